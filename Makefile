@@ -1,0 +1,36 @@
+# dcmik pipelines. `make demo` and `make test` work on a fresh clone; `make paper` and `make bench`
+# run the full experiments. Every target is a file, so a rerun skips what is done.
+SHELL := /bin/bash
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+DCMIK := $(BIN)/dcmik
+STAMP := $(VENV)/.installed
+# torch 2.13.0 (CPU) lies on this machine's disk; installing it first keeps pip from taking a CUDA build.
+TORCH_PIN ?= torch==2.13.0
+
+.PHONY: setup test lint demo paper bench clean help
+help:
+	@echo "make setup | test | lint | demo | paper | bench | clean"
+
+$(STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet "$(TORCH_PIN)"
+	$(BIN)/python -m pip install --quiet -e ".[test]"
+	touch $@
+
+setup: $(STAMP)
+
+test: $(STAMP)
+	$(BIN)/ruff check dcmik_cli tests pipelines
+	$(BIN)/python -m pytest -q
+
+lint: $(STAMP)
+	$(BIN)/ruff check dcmik_cli tests pipelines
+	$(BIN)/ruff format --check dcmik_cli tests pipelines
+
+clean:
+	rm -rf out runs reports/demo
+
+include pipelines/demo.mk

@@ -1,0 +1,66 @@
+"""What every command shares: the consoles, the bad-input exit, device and table helpers."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any, NoReturn
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from dcmik_cli.errors import DcmikError
+
+console = Console()
+err_console = Console(stderr=True, soft_wrap=True, highlight=False)
+
+
+def fail(message: str) -> NoReturn:
+    """Bad input: one line on stderr, exit status 2."""
+    raise DcmikError(message)
+
+
+def report_error(exc: object) -> NoReturn:
+    err_console.print(f"error: {exc}", markup=False)
+    raise SystemExit(2)
+
+
+def parse_device(name: str) -> Any:
+    """``cpu`` or ``cuda[:N]`` as a ``torch.device``, refused when CUDA is absent."""
+    import torch
+
+    try:
+        device = torch.device(name)
+    except RuntimeError:
+        fail(f"unknown --device {name!r}; use cpu or cuda")
+    if device.type == "cuda" and not torch.cuda.is_available():
+        fail("--device cuda asked for, but no CUDA device is available")
+    if device.type not in ("cpu", "cuda"):
+        fail(f"unsupported --device {name!r}; use cpu or cuda")
+    return device
+
+
+def progress() -> Progress:
+    return Progress(
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        TextColumn("{task.fields[status]}"),
+        console=console,
+        transient=False,
+    )
+
+
+def summary_table(title: str, rows: Sequence[tuple[str, Any]]) -> Table:
+    table = Table(title=title, show_header=False, title_justify="left")
+    table.add_column("what", style="bold")
+    table.add_column("value", justify="right")
+    for key, value in rows:
+        table.add_row(key, value if isinstance(value, str) else f"{value:,}" if isinstance(value, int) else f"{value:.4g}")
+    return table
+
+
+DeviceOption = typer.Option("cpu", "--device", help="cpu or cuda")
+SeedOption = typer.Option(0, "--seed", help="random seed")

@@ -1,0 +1,58 @@
+"""``dcmik gen-data``: a dataset of (joint values, pose) pairs for a chain or a URDF arm."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from dcmik_cli.arms import Arm, chain_arm, urdf_arm
+from dcmik_cli.cli.common import SeedOption, console, fail, progress, summary_table
+from dcmik_cli.generate import GenDataConfig, generate_dataset
+
+
+def build_arm(chain: int | None, urdf: str | None, ee_link: str | None, base_link: str | None) -> Arm:
+    """The arm named by ``--chain N`` or ``--urdf PATH [--ee-link L]`` (exactly one of them)."""
+    if (chain is None) == (urdf is None):
+        fail("give exactly one of --chain N and --urdf PATH")
+    if chain is not None:
+        if ee_link is not None or base_link is not None:
+            fail("--ee-link and --base-link apply to --urdf arms only")
+        return chain_arm(chain)
+    assert urdf is not None
+    return urdf_arm(urdf, ee_link=ee_link, base_link=base_link)
+
+
+def gen_data(
+    out: Path = typer.Option(..., "--out", help="output Parquet file"),
+    chain: int | None = typer.Option(None, "--chain", help="universal-joint chain with N joints"),
+    urdf: str | None = typer.Option(None, "--urdf", help="URDF file, or a path in PyBullet's data folder"),
+    ee_link: str | None = typer.Option(None, "--ee-link", help="end-effector link (default: deepest)"),
+    base_link: str | None = typer.Option(None, "--base-link", help="base link (default: URDF root)"),
+    samples: int = typer.Option(20_000, "--samples", help="number of samples"),
+    seed: int = SeedOption,
+    angle_scale: float = typer.Option(1.0, "--angle-scale", help="shrink every joint range to S of its width"),
+) -> None:
+    """Sample joint vectors uniformly within the limits and write them with their true poses."""
+    arm = build_arm(chain, urdf, ee_link, base_link)
+    if not (0.0 < angle_scale <= 1.0):
+        fail(f"--angle-scale must lie in (0, 1], got {angle_scale}")
+    if angle_scale != 1.0:
+        arm = arm.with_angle_scale(angle_scale)
+    config = GenDataConfig(samples=samples, seed=seed)
+    with progress() as bar:
+        task = bar.add_task(f"gen-data {arm.name}", total=samples, status="")
+        stats = generate_dataset(arm, config, out, on_progress=lambda n: bar.advance(task, n))
+    console.print(
+        summary_table(
+            f"dataset {out}",
+            [
+                ("arm", arm.name),
+                ("rows", stats.rows),
+                ("dof", stats.dof),
+                ("file size", f"{stats.bytes / 1e6:.2f} MB"),
+                ("seconds", stats.seconds),
+                ("samples/s", f"{stats.samples_per_s:,.0f}"),
+            ],
+        )
+    )

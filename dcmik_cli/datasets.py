@@ -1,0 +1,165 @@
+"""Self-describing Parquet files: datasets (DESIGN §2.1) and solutions (§2.3).
+
+Vector columns are ``fixed_size_list<float64>[k]``; the schema metadata key ``dcmik`` holds one JSON
+object describing the file (the arm, the generator or solver and its settings). Writers stream row
+groups and write atomically; readers turn every kind of bad file into a :class:`DcmikError`.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from dcmik_cli.arms import Arm
+from dcmik_cli.errors import DcmikError
+from dcmik_cli.io import atomic_path
+
+FORMAT_VERSION = 1
+META_KEY = b"dcmik"
+
+
+def vector_array(values: np.ndarray) -> pa.FixedSizeListArray:
+    """An ``(N, k)`` float array as a ``fixed_size_list<float64>[k]`` column."""
+    values = np.ascontiguousarray(values, dtype=np.float64)
+    if values.ndim != 2:
+        raise ValueError(f"vector columns need shape (N, k), got {values.shape}")
+    return pa.FixedSizeListArray.from_arrays(pa.array(values.reshape(-1)), values.shape[1])
+
+
+def _to_arrow(name: str, values: np.ndarray) -> pa.Array:
+    values = np.asarray(values)
+    if values.ndim == 2:
+        return vector_array(values)
+    if values.ndim == 1:
+        return pa.array(values)
+    raise ValueError(f"column {name!r} has unsupported shape {values.shape}")
+
+
+def write_parquet(
+    path: str | os.PathLike[str],
+    batches: Iterable[Mapping[str, np.ndarray]],
+    meta: Mapping[str, Any],
+) -> int:
+    """Stream ``batches`` (each a dict of equal-length columns) into one Parquet file, atomically.
+
+    Each batch becomes one row group, so memory stays bounded by the batch size. Returns the row count.
+    """
+    rows = 0
+    with atomic_path(path) as tmp:
+        writer: pq.ParquetWriter | None = None
+        try:
+            for batch in batches:
+                table = pa.table({k: _to_arrow(k, v) for k, v in batch.items()})
+                if writer is None:
+                    schema = table.schema.with_metadata({META_KEY: json.dumps(dict(meta)).encode()})
+                    writer = pq.ParquetWriter(tmp, schema, compression="zstd")
+                writer.write_table(table.replace_schema_metadata(writer.schema.metadata))
+                rows += table.num_rows
+        finally:
+            if writer is not None:
+                writer.close()
+        if writer is None:
+            raise DcmikError("nothing to write")
+    return rows
+
+
+def _open(path: str | os.PathLike[str]) -> pq.ParquetFile:
+    p = Path(path)
+    if not p.is_file():
+        raise DcmikError(f"file not found: {path}")
+    try:
+        return pq.ParquetFile(p)
+    except (pa.ArrowException, OSError) as exc:
+        raise DcmikError(f"{path} is not a readable Parquet file: {str(exc).splitlines()[0]}") from None
+
+
+def read_meta(path: str | os.PathLike[str], required: bool = True) -> dict[str, Any] | None:
+    """The ``dcmik`` metadata object of a Parquet file, or ``None`` if absent and not ``required``."""
+    raw = (_open(path).schema_arrow.metadata or {}).get(META_KEY)
+    if raw is None:
+        if required:
+            raise DcmikError(f"{path} is not a dcmik file (no 'dcmik' metadata)")
+        return None
+    try:
+        meta = json.loads(raw)
+    except json.JSONDecodeError:
+        raise DcmikError(f"{path} has corrupt 'dcmik' metadata") from None
+    if not isinstance(meta, dict):
+        raise DcmikError(f"{path} has corrupt 'dcmik' metadata")
+    return meta
+
+
+def read_vectors(path: str | os.PathLike[str], column: str, width: int | None = None) -> np.ndarray:
+    """A vector column as float64 ``(N, width)``; checks width and finiteness."""
+    pf = _open(path)
+    if column not in pf.schema_arrow.names:
+        raise DcmikError(f"{path} has no column {column!r} (columns: {', '.join(pf.schema_arrow.names)})")
+    try:
+        col = pf.read(columns=[column]).column(column).combine_chunks()
+    except (pa.ArrowException, OSError) as exc:
+        raise DcmikError(f"cannot read column {column!r} of {path}: {str(exc).splitlines()[0]}") from None
+    if not pa.types.is_fixed_size_list(col.type) and not pa.types.is_list(col.type):
+        raise DcmikError(f"column {column!r} of {path} is not a list of numbers")
+    if col.null_count:
+        raise DcmikError(f"column {column!r} of {path} has missing rows")
+    try:
+        flat = col.flatten().to_numpy(zero_copy_only=False).astype(np.float64)
+    except (pa.ArrowException, ValueError, TypeError):
+        raise DcmikError(f"column {column!r} of {path} is not numeric") from None
+    n = len(col)
+    if n == 0:
+        raise DcmikError(f"{path} has no rows")
+    if flat.size % n:
+        raise DcmikError(f"column {column!r} of {path} has rows of different widths")
+    values = flat.reshape(n, -1)
+    if width is not None and values.shape[1] != width:
+        raise DcmikError(f"column {column!r} of {path} is {values.shape[1]} wide, expected {width}")
+    if not np.isfinite(values).all():
+        bad = int((~np.isfinite(values)).any(axis=1).sum())
+        raise DcmikError(f"column {column!r} of {path} has {bad} rows with NaN or infinite values")
+    return values
+
+
+@dataclass(frozen=True)
+class Dataset:
+    """A loaded dataset: its arm, its metadata, joint values ``q (N, dof)`` and poses ``pose (N, 9)``."""
+
+    arm: Arm
+    meta: dict[str, Any]
+    q: np.ndarray
+    pose: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.q)
+
+
+def dataset_meta(arm: Arm, generator: Mapping[str, Any]) -> dict[str, Any]:
+    return {"format": FORMAT_VERSION, "arm": arm.to_json(), "generator": dict(generator)}
+
+
+def read_arm(meta: Mapping[str, Any], path: str | os.PathLike[str]) -> Arm:
+    if "arm" not in meta or not isinstance(meta["arm"], dict):
+        raise DcmikError(f"{path} has no arm description in its metadata")
+    return Arm.from_json(meta["arm"])
+
+
+def read_dataset(path: str | os.PathLike[str]) -> Dataset:
+    """Load a gen-data Parquet file; raises :class:`DcmikError` on any problem."""
+    meta = read_meta(path)
+    assert meta is not None
+    if meta.get("format") != FORMAT_VERSION:
+        raise DcmikError(f"{path} has unsupported dcmik format {meta.get('format')!r}")
+    arm = read_arm(meta, path)
+    q = read_vectors(path, "q", arm.dof)
+    pose = read_vectors(path, "pose", 9)
+    if len(q) != len(pose):
+        raise DcmikError(f"{path}: q and pose have different lengths")
+    return Dataset(arm=arm, meta=meta, q=q, pose=pose)

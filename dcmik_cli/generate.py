@@ -1,0 +1,93 @@
+"""Dataset generation (``dcmik gen-data``): uniform joint samples and their true poses, streamed to
+Parquet in row groups so memory stays bounded whatever the sample count."""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from dcmik_cli.arms import Arm
+from dcmik_cli.datasets import dataset_meta, write_parquet
+from dcmik_cli.errors import DcmikError
+from dcmik_cli.kinematics import forward_kinematics, sample_joints
+
+SAMPLER = "uniform"
+
+
+@dataclass(frozen=True)
+class GenDataConfig:
+    samples: int
+    seed: int
+    chunk: int = 50_000  # rows per Parquet row group and per sampling batch
+
+    def __post_init__(self) -> None:
+        if self.samples < 1:
+            raise DcmikError(f"--samples must be at least 1, got {self.samples}")
+        if self.chunk < 1:
+            raise DcmikError("chunk must be at least 1")
+
+
+@dataclass(frozen=True)
+class GenDataStats:
+    rows: int
+    dof: int
+    bytes: int
+    seconds: float
+
+    @property
+    def samples_per_s(self) -> float:
+        return self.rows / max(self.seconds, 1e-9)
+
+
+def pose_function(arm: Arm) -> tuple[Callable[[np.ndarray], np.ndarray], Callable[[], None]]:
+    """The true-pose function ``q (N, dof) -> pose (N, 9)`` used for datasets, and its cleanup:
+    the analytic kinematics for chains, PyBullet for URDF arms (DESIGN §1.2)."""
+    if arm.kind == "chain":
+
+        def chain_poses(q: np.ndarray) -> np.ndarray:
+            with torch.no_grad():
+                return forward_kinematics(arm, torch.from_numpy(q)).numpy()
+
+        return chain_poses, lambda: None
+    from dcmik_cli.pybullet_fk import PyBulletArm
+
+    sim = PyBulletArm(arm)
+    return sim.poses, sim.close
+
+
+def generate_dataset(
+    arm: Arm,
+    config: GenDataConfig,
+    out: str | os.PathLike[str],
+    on_progress: Callable[[int], None] | None = None,
+) -> GenDataStats:
+    """Draw ``config.samples`` uniform joint vectors within the arm's limits, compute their poses and
+    write them to ``out`` (DESIGN §2.1). Same seed and arguments give the same bytes of q and pose."""
+    start = time.perf_counter()
+    rng = np.random.default_rng(config.seed)
+    poses_of, close = pose_function(arm)
+    generator = {"sampler": SAMPLER, **asdict(config)}
+    generator.pop("chunk")
+    generator["pose_source"] = "analytic" if arm.kind == "chain" else "pybullet"
+
+    def batches() -> Iterator[dict[str, np.ndarray]]:
+        done = 0
+        while done < config.samples:
+            n = min(config.chunk, config.samples - done)
+            q = sample_joints(arm, n, rng)
+            yield {"q": q, "pose": poses_of(q)}
+            done += n
+            if on_progress is not None:
+                on_progress(n)
+
+    try:
+        rows = write_parquet(out, batches(), dataset_meta(arm, generator))
+    finally:
+        close()
+    return GenDataStats(rows=rows, dof=arm.dof, bytes=Path(out).stat().st_size, seconds=time.perf_counter() - start)

@@ -1,0 +1,133 @@
+"""Poses of URDF arms computed by PyBullet (DIRECT mode): the reference for URDF datasets (DESIGN §1.2).
+
+PyBullet reports a base's pose at its *inertial* frame, so the base link's URDF frame is recovered by
+removing the inertial offset (``getDynamicsInfo(..., -1)``); link frames come from ``getLinkState``
+items 4 and 5. PyBullet has no batched API, so poses are computed one sample at a time.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import sys
+import tempfile
+import xml.etree.ElementTree as ET
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+
+from dcmik_cli.arms import Arm
+from dcmik_cli.errors import DcmikError
+
+
+@contextlib.contextmanager
+def _quiet() -> Iterator[None]:
+    """PyBullet prints its build time and URDF warnings from C straight to fds 1 and 2; keep the CLI's
+    output to what it says itself (an error stays one line on stderr)."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    saved = [os.dup(1), os.dup(2)]
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 1)
+        os.dup2(devnull, 2)
+        yield
+    finally:
+        os.dup2(saved[0], 1)
+        os.dup2(saved[1], 2)
+        for fd in (*saved, devnull):
+            os.close(fd)
+
+
+with _quiet():
+    import pybullet as pb
+
+
+def strip_geometry(urdf_text: str) -> str:
+    """The URDF without visual and collision elements: kinematics need no meshes, and the text
+    stored in a dataset no longer sits beside the meshes it names."""
+    root = ET.fromstring(urdf_text.encode("utf-8"))
+    for link in root.iter("link"):
+        for tag in ("visual", "collision"):
+            for elem in link.findall(tag):
+                link.remove(elem)
+    return ET.tostring(root, encoding="unicode")
+
+
+def _quat_to_matrix(quat: tuple[float, float, float, float]) -> np.ndarray:
+    return np.asarray(pb.getMatrixFromQuaternion(quat), dtype=np.float64).reshape(3, 3)
+
+
+class PyBulletArm:
+    """One URDF arm loaded into its own PyBullet DIRECT client; use as a context manager."""
+
+    def __init__(self, arm: Arm) -> None:
+        if arm.kind != "urdf" or arm.urdf is None:
+            raise DcmikError("PyBullet poses need a URDF arm")
+        self.arm = arm
+        with _quiet():
+            self._client = pb.connect(pb.DIRECT)
+        try:
+            with tempfile.TemporaryDirectory(prefix="dcmik-urdf-") as tmp:
+                path = Path(tmp) / "arm.urdf"
+                path.write_text(strip_geometry(arm.urdf))
+                with _quiet():
+                    self._body = pb.loadURDF(
+                        str(path), useFixedBase=True, flags=pb.URDF_USE_INERTIA_FROM_FILE,
+                        physicsClientId=self._client,
+                    )
+        except pb.error as exc:
+            self.close()
+            raise DcmikError(f"PyBullet cannot load the URDF: {exc}") from None
+        joint_index: dict[str, int] = {}
+        link_index: dict[str, int] = {}
+        for i in range(pb.getNumJoints(self._body, physicsClientId=self._client)):
+            info = pb.getJointInfo(self._body, i, physicsClientId=self._client)
+            joint_index[info[1].decode()] = i
+            link_index[info[12].decode()] = i
+        root = pb.getBodyInfo(self._body, physicsClientId=self._client)[0].decode()
+        link_index[root] = -1
+        self._joints = [joint_index[name] for name in arm.joint_names]
+        self._base = link_index[arm.base_link or root]
+        self._ee = link_index[arm.ee_link or root]
+
+    def close(self) -> None:
+        if self._client is not None and self._client >= 0:
+            pb.disconnect(physicsClientId=self._client)
+            self._client = -1
+
+    def __enter__(self) -> PyBulletArm:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _link_frame(self, link: int) -> tuple[np.ndarray, np.ndarray]:
+        """``(R_world_link, p_world_link)`` of a link's URDF frame."""
+        c = self._client
+        if link >= 0:
+            state = pb.getLinkState(self._body, link, computeForwardKinematics=True, physicsClientId=c)
+            return _quat_to_matrix(state[5]), np.asarray(state[4], dtype=np.float64)
+        p_world_inertial, q_world_inertial = pb.getBasePositionAndOrientation(self._body, physicsClientId=c)
+        p_link_inertial, q_link_inertial = pb.getDynamicsInfo(self._body, -1, physicsClientId=c)[3:5]
+        p_inertial_link, q_inertial_link = pb.invertTransform(p_link_inertial, q_link_inertial)
+        p, q = pb.multiplyTransforms(p_world_inertial, q_world_inertial, p_inertial_link, q_inertial_link)
+        return _quat_to_matrix(q), np.asarray(p, dtype=np.float64)
+
+    def poses(self, q: np.ndarray) -> np.ndarray:
+        """Poses ``(N, 9)`` (DESIGN §1.3, in the base link frame, arm lengths) of ``q (N, dof)``."""
+        q = np.asarray(q, dtype=np.float64)
+        out = np.empty((len(q), 9), dtype=np.float64)
+        c = self._client
+        for n, values in enumerate(q):
+            for joint, value in zip(self._joints, values, strict=True):
+                pb.resetJointState(self._body, joint, float(value), physicsClientId=c)
+            R_world_base, p_world_base = self._link_frame(self._base)
+            R_world_ee, p_world_ee = self._link_frame(self._ee)
+            R_base_ee = R_world_base.T @ R_world_ee
+            p_base_ee = R_world_base.T @ (p_world_ee - p_world_base)
+            out[n, :3] = p_base_ee / self.arm.scale
+            out[n, 3:6] = R_base_ee[:, 2]
+            out[n, 6:9] = R_base_ee[:, 0]
+        return out
