@@ -34,3 +34,5 @@ clean:
 	rm -rf out runs reports/demo
 
 include pipelines/demo.mk
+include pipelines/paper.mk
+-include pipelines/bench.mk

@@ -8,6 +8,7 @@ The kinematics themselves live in :mod:`dcmik_cli.kinematics`; this module only 
 from __future__ import annotations
 
 import io
+import logging
 import math
 import os
 from dataclasses import dataclass, field, replace
@@ -192,11 +193,24 @@ def urdf_arm(path: str | os.PathLike[str], ee_link: str | None = None, base_link
 
 
 def _parse_urdf(text: str, source: str) -> Any:
+    import xml.etree.ElementTree as ET
+
     import yourdfpy
 
+    data = text.encode("utf-8")
+    # Parse strictly first: on malformed XML yourdfpy logs two lines to stderr and retries with a
+    # recovering parser that turns garbage or a truncated file into a half robot.
+    try:
+        ET.fromstring(data)
+    except ET.ParseError as exc:
+        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise DcmikError(f"cannot parse URDF {source}: {msg}") from None
+    logger = logging.getLogger("yourdfpy")  # parent of yourdfpy.urdf, which logs the warnings
+    saved_level = logger.level
+    logger.setLevel(logging.CRITICAL + 1)  # keep them off stderr: an error stays one line (DESIGN §3)
     try:
         robot = yourdfpy.URDF.load(
-            io.BytesIO(text.encode("utf-8")),
+            io.BytesIO(data),
             build_scene_graph=False,
             build_collision_scene_graph=False,
             load_meshes=False,
@@ -205,6 +219,8 @@ def _parse_urdf(text: str, source: str) -> Any:
     except Exception as exc:  # yourdfpy raises lxml, ValueError, AttributeError... on bad files
         msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         raise DcmikError(f"cannot parse URDF {source}: {msg}") from None
+    finally:
+        logger.setLevel(saved_level)
     if robot is None or not robot.robot.links:
         raise DcmikError(f"cannot parse URDF {source}: no links")
     return robot.robot
@@ -216,7 +232,17 @@ def urdf_arm_from_text(
     """Parse URDF text into an :class:`Arm` (DESIGN §1.2): the path base → end effector."""
     robot = _parse_urdf(text, source)
     links = [link.name for link in robot.links]
+    known = set(links)
+    for j in robot.joints:
+        for role, name in (("parent", j.parent), ("child", j.child)):
+            if name not in known:
+                raise DcmikError(
+                    f"cannot parse URDF {source}: joint {j.name!r} names an unknown {role} link {name!r}"
+                )
     joint_by_child = {j.child: j for j in robot.joints}
+    if len(joint_by_child) != len(robot.joints):
+        twice = sorted({j.child for j in robot.joints if sum(k.child == j.child for k in robot.joints) > 1})
+        raise DcmikError(f"cannot parse URDF {source}: link {twice[0]!r} is the child of several joints")
     children: dict[str, list[str]] = {}
     for j in robot.joints:
         children.setdefault(j.parent, []).append(j.child)
@@ -273,11 +299,19 @@ def urdf_arm_from_text(
         norm = float(np.linalg.norm(axis))
         if norm == 0.0 or not math.isfinite(norm):
             raise DcmikError(f"joint {joint.name!r} in {source} has a zero axis")
-        axis = axis / norm
+        if joint.type != "prismatic":
+            # Rotation axes are normalised (as PyBullet and yourdfpy do); a prismatic joint moves by
+            # q times the axis as written, which is what PyBullet and yourdfpy do with a non-unit axis.
+            axis = axis / norm
         limit = joint.limit
         if joint.type == "continuous":
             lo, hi = -math.pi, math.pi
-        elif limit is None or limit.lower is None or limit.upper is None:
+        elif limit is None:  # required by the URDF spec; PyBullet refuses to load such a file
+            raise DcmikError(
+                f"{joint.type} joint {joint.name!r} in {source} has no <limit> element"
+                + ("; use type continuous for an unlimited joint" if joint.type == "revolute" else "")
+            )
+        elif limit.lower is None or limit.upper is None:
             if joint.type == "prismatic":
                 raise DcmikError(f"prismatic joint {joint.name!r} in {source} has no limits")
             lo, hi = -math.pi, math.pi

@@ -53,21 +53,26 @@ def write_parquet(
     Each batch becomes one row group, so memory stays bounded by the batch size. Returns the row count.
     """
     rows = 0
-    with atomic_path(path) as tmp:
-        writer: pq.ParquetWriter | None = None
-        try:
-            for batch in batches:
-                table = pa.table({k: _to_arrow(k, v) for k, v in batch.items()})
-                if writer is None:
-                    schema = table.schema.with_metadata({META_KEY: json.dumps(dict(meta)).encode()})
-                    writer = pq.ParquetWriter(tmp, schema, compression="zstd")
-                writer.write_table(table.replace_schema_metadata(writer.schema.metadata))
-                rows += table.num_rows
-        finally:
-            if writer is not None:
-                writer.close()
-        if writer is None:
-            raise DcmikError("nothing to write")
+    if Path(path).is_dir():
+        raise DcmikError(f"cannot write {path}: it is a directory")
+    try:
+        with atomic_path(path) as tmp:
+            writer: pq.ParquetWriter | None = None
+            try:
+                for batch in batches:
+                    table = pa.table({k: _to_arrow(k, v) for k, v in batch.items()})
+                    if writer is None:
+                        schema = table.schema.with_metadata({META_KEY: json.dumps(dict(meta)).encode()})
+                        writer = pq.ParquetWriter(tmp, schema, compression="zstd")
+                    writer.write_table(table.replace_schema_metadata(writer.schema.metadata))
+                    rows += table.num_rows
+            finally:
+                if writer is not None:
+                    writer.close()
+            if writer is None:
+                raise DcmikError("nothing to write")
+    except OSError as exc:  # an unwritable folder, a full disk, a directory in the way...
+        raise DcmikError(f"cannot write {path}: {exc.strerror or exc}") from None
     return rows
 
 

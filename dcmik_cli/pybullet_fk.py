@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 import sys
 import tempfile
 import xml.etree.ElementTree as ET
@@ -22,22 +23,37 @@ from dcmik_cli.errors import DcmikError
 
 
 @contextlib.contextmanager
-def _quiet() -> Iterator[None]:
+def _quiet(capture: list[str] | None = None) -> Iterator[None]:
     """PyBullet prints its build time and URDF warnings from C straight to fds 1 and 2; keep the CLI's
-    output to what it says itself (an error stays one line on stderr)."""
+    output to what it says itself (an error stays one line on stderr). With ``capture``, what PyBullet
+    printed is appended to it as one string instead of being thrown away."""
     sys.stdout.flush()
     sys.stderr.flush()
-    saved = [os.dup(1), os.dup(2)]
-    devnull = os.open(os.devnull, os.O_WRONLY)
-    try:
-        os.dup2(devnull, 1)
-        os.dup2(devnull, 2)
-        yield
-    finally:
-        os.dup2(saved[0], 1)
-        os.dup2(saved[1], 2)
-        for fd in (*saved, devnull):
-            os.close(fd)
+    with contextlib.ExitStack() as stack:
+        sink = stack.enter_context(tempfile.TemporaryFile()) if capture is not None else None
+        saved = [os.dup(1), os.dup(2)]
+        target = os.open(os.devnull, os.O_WRONLY) if sink is None else os.dup(sink.fileno())
+        try:
+            os.dup2(target, 1)
+            os.dup2(target, 2)
+            yield
+        finally:
+            os.dup2(saved[0], 1)
+            os.dup2(saved[1], 2)
+            for fd in (*saved, target):
+                os.close(fd)
+            if sink is not None and capture is not None:
+                sink.seek(0)
+                capture.append(sink.read().decode("utf-8", errors="replace"))
+
+
+def _pybullet_errors(log: str) -> str:
+    """The ``b3Error`` messages in PyBullet's output, as one line."""
+    parts = re.split(r"b3(Error|Warning)\[[^\]]*\]:", log)
+    pairs = zip(parts[1::2], parts[2::2], strict=True)
+    errors = [" ".join(msg.split()) for kind, msg in pairs if kind == "Error"]
+    line = "; ".join(e for e in errors if e)
+    return line if len(line) <= 300 else line[:297] + "..."
 
 
 with _quiet():
@@ -68,18 +84,20 @@ class PyBulletArm:
         self.arm = arm
         with _quiet():
             self._client = pb.connect(pb.DIRECT)
+        log: list[str] = []
         try:
             with tempfile.TemporaryDirectory(prefix="dcmik-urdf-") as tmp:
                 path = Path(tmp) / "arm.urdf"
                 path.write_text(strip_geometry(arm.urdf))
-                with _quiet():
+                with _quiet(capture=log):
                     self._body = pb.loadURDF(
                         str(path), useFixedBase=True, flags=pb.URDF_USE_INERTIA_FROM_FILE,
                         physicsClientId=self._client,
                     )
         except pb.error as exc:
             self.close()
-            raise DcmikError(f"PyBullet cannot load the URDF: {exc}") from None
+            reason = _pybullet_errors("".join(log))
+            raise DcmikError(f"PyBullet cannot load the URDF: {reason or exc}") from None
         joint_index: dict[str, int] = {}
         link_index: dict[str, int] = {}
         for i in range(pb.getNumJoints(self._body, physicsClientId=self._client)):

@@ -58,7 +58,8 @@ def summary_table(title: str, rows: Sequence[tuple[str, Any]]) -> Table:
     table.add_column("what", style="bold")
     table.add_column("value", justify="right")
     for key, value in rows:
-        table.add_row(key, value if isinstance(value, str) else f"{value:,}" if isinstance(value, int) else f"{value:.4g}")
+        text = value if isinstance(value, str) else f"{value:,}" if isinstance(value, int) else f"{value:.4g}"
+        table.add_row(key, text)
     return table
 
 

@@ -34,6 +34,8 @@ def gen_data(
     angle_scale: float = typer.Option(1.0, "--angle-scale", help="shrink every joint range to S of its width"),
 ) -> None:
     """Sample joint vectors uniformly within the limits and write them with their true poses."""
+    if out.is_dir():  # found before the work rather than at the final rename
+        fail(f"--out {out} is a directory; give a file name")
     arm = build_arm(chain, urdf, ee_link, base_link)
     if not (0.0 < angle_scale <= 1.0):
         fail(f"--angle-scale must lie in (0, 1], got {angle_scale}")
