@@ -1,0 +1,125 @@
+"""``dcmik train``: fit a recurrent forward model (DESIGN §5) to a gen-data file."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Any
+
+import torch
+import typer
+
+from dcmik_cli.cli.common import console, err_console, fail, parse_device, progress, summary_table
+from dcmik_cli.training import TrainConfig, TrainingInterrupted, train_model
+
+
+def train(
+    data: Annotated[Path, typer.Option("--data", help="gen-data Parquet file")],
+    out: Annotated[Path, typer.Option("--out", help="output model checkpoint (.pt)")],
+    cell: Annotated[str | None, typer.Option("--cell", help="dcm | lstm | rnn (default dcm, or --init-from's)")] = None,
+    epochs: Annotated[int | None, typer.Option("--epochs", help="epochs (default 60; paper 20 per stage)")] = None,
+    schedule: Annotated[
+        str, typer.Option("--schedule", help="default (Adam, cosine) | paper (SGD, stages)")
+    ] = "default",
+    init_from: Annotated[Path | None, typer.Option("--init-from", help="start from this model (curriculum)")] = None,
+    skip_stages: Annotated[int, typer.Option("--skip-stages", help="skip the first K learning-rate stages")] = 0,
+    batch_size: Annotated[int, typer.Option("--batch-size", help="minibatch size")] = 128,
+    lr: Annotated[float | None, typer.Option("--lr", help="peak / first-stage learning rate")] = None,
+    blocks: Annotated[int | None, typer.Option("--blocks", help="blocks per hidden layer (default 24)")] = None,
+    cells: Annotated[int | None, typer.Option("--cells", help="cells per block (default 3)")] = None,
+    val_fraction: Annotated[float, typer.Option("--val-fraction", help="held-out validation fraction")] = 0.1,
+    seed: Annotated[int, typer.Option("--seed", help="random seed")] = 0,
+    device: Annotated[str, typer.Option("--device", help="cpu or cuda")] = "cpu",
+    threads: Annotated[int, typer.Option("--threads", help="CPU threads (small matrices: 1 is usually fastest)")] = 1,
+    resume: Annotated[
+        bool,
+        typer.Option("--resume", help="continue the run saved in --out, with its settings (--epochs may extend it)"),
+    ] = False,
+) -> None:
+    """Train the forward model q -> pose; the checkpoint is saved after every epoch."""
+    dev = parse_device(device)
+    if threads < 1:
+        fail(f"--threads must be at least 1, got {threads}")
+    torch.set_num_threads(threads)
+    config = TrainConfig(
+        cell=cell,
+        blocks=blocks,
+        cells=cells,
+        epochs=epochs,
+        schedule=schedule,
+        lr=lr,
+        batch_size=batch_size,
+        skip_stages=skip_stages,
+        val_fraction=val_fraction,
+        seed=seed,
+        init_from=str(init_from) if init_from is not None else None,
+    )
+    bar = progress()
+    state: dict[str, Any] = {}
+
+    def on_start(run: Any) -> None:
+        total = run.config.total_epochs
+        state.update(total=total, epoch=run.start_epoch)
+        name = f"train {run.arm.name} {run.model.config.cell}"
+        state["task"] = bar.add_task(name, total=total, completed=min(run.start_epoch, total), status="")
+        if resume:
+            console.print(f"resuming {out} after epoch {run.start_epoch} of {total}")
+
+    def on_batch(step: int, steps: int, loss: float) -> None:
+        bar.update(state["task"], status=f"epoch {state['epoch'] + 1}: batch {step}/{steps} loss {loss:.3g}")
+
+    def on_epoch(rec: dict[str, Any]) -> None:
+        state["epoch"] = rec["epoch"]
+        bar.update(
+            state["task"],
+            completed=rec["epoch"],
+            status=(
+                f"epoch {rec['epoch']}/{state['total']} loss {rec['train_loss']:.3g} "
+                f"val MSE {rec['val_mse']:.3g} lr {rec['lr']:.2g} {rec['samples_per_s']:,.0f} samples/s"
+            ),
+        )
+
+    try:
+        with bar:
+            result = train_model(
+                data,
+                out,
+                config,
+                device=dev,
+                resume=resume,
+                on_start=on_start,
+                on_epoch=on_epoch,
+                on_batch=on_batch,
+            )
+    except TrainingInterrupted as exc:
+        if exc.epoch:
+            err_console.print(
+                f"interrupted: saved epoch {exc.epoch} to {exc.path}; continue with --resume", markup=False
+            )
+        else:
+            err_console.print("interrupted before the first epoch finished; nothing saved", markup=False)
+        raise SystemExit(130) from None
+
+    hist = result.history
+    new = hist[result.start_epoch :]
+    rows: list[tuple[str, Any]] = [
+        ("arm", result.arm.name),
+        ("cell", f"{result.model.config.cell} {result.model.config.blocks}x{result.model.config.cells}"),
+        ("parameters", result.model.parameter_count()),
+        ("schedule", result.config.schedule),
+        ("train / val rows", f"{result.train_rows:,} / {result.val_rows:,}"),
+        ("epochs", len(hist)),
+    ]
+    if hist:
+        best = min(hist, key=lambda r: r["val_mse"])
+        rows += [
+            ("final train loss (normalised)", hist[-1]["train_loss"]),
+            ("final val pose MSE", hist[-1]["val_mse"]),
+            ("best val pose MSE", f"{best['val_mse']:.4g} (epoch {best['epoch']})"),
+        ]
+    if new:
+        rows += [
+            ("seconds", result.seconds),
+            ("samples/s", f"{sum(r['samples_per_s'] for r in new) / len(new):,.0f}"),
+        ]
+    rows.append(("model", str(out)))
+    console.print(summary_table(f"model {out}", rows))

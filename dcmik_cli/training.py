@@ -1,0 +1,416 @@
+"""Training the forward model (``dcmik train``): data split, normalisation, schedules, checkpoints.
+
+- A seeded ``val_fraction`` of the rows is held out; the normalisation (per step feature of the
+  input, per pose component of the output) is fitted on the training rows and stored in the model's
+  buffers. The loss is the MSE of the *normalised* outputs; the reported validation MSE is in real
+  pose units (mean over the 9 components, DESIGN §4).
+- ``paper`` schedule (DESIGN §5): SGD with momentum 0.95 and the learning rate dropping through
+  1e-2, 5e-3, 1e-3, 5e-4, 1e-4, 5e-5, 1e-5, 20 epochs each (140). ``skip_stages=K`` drops the first
+  K stages; ``epochs`` spreads the remaining stages evenly over that many epochs; ``lr`` scales all
+  stages so that the first (unskipped) one starts at ``lr``. The paper trained online (one sample
+  per update), so its rates are per-sample rates: a minibatch's gradient is the *sum* of its
+  per-sample gradients (the mean-loss gradient times the batch size).
+- ``default`` schedule: Adam (batch 128, gradient norm clipped at 1), a linear warm-up over the
+  first 3 % of the steps to the peak learning rate 3e-2 and a cosine decay to 1/1000 of it, over 60
+  epochs unless ``epochs`` says otherwise; ``skip_stages=K`` lowers the peak the way the paper's
+  stages do (×0.5, ×0.1, ...), for warm starts.
+- ``init_from``: a checkpoint of the same cell and step width and any joint count (curriculum). Its
+  weights *and its normalisation* are kept, so training starts from the function it learned.
+- After every epoch the checkpoint is written atomically, with the optimizer state and the epoch
+  count under ``"resume"``, so that ``resume`` continues an interrupted run and an interrupt or a
+  diverging (NaN / inf) loss leaves the last good epoch on disk.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, fields, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from dcmik_cli.arms import Arm
+from dcmik_cli.checkpoint import load_checkpoint, model_from_dict, read_checkpoint_dict, save_checkpoint
+from dcmik_cli.datasets import read_dataset
+from dcmik_cli.errors import DcmikError
+from dcmik_cli.model import CELLS, ModelConfig, PoseModel
+
+SCHEDULES = ("default", "paper")
+PAPER_LRS = (1e-2, 5e-3, 1e-3, 5e-4, 1e-4, 5e-5, 1e-5)
+PAPER_STAGE_EPOCHS = 20
+PAPER_MOMENTUM = 0.95
+DEFAULT_PEAK_LR = 3e-2
+DEFAULT_CLIP = 1.0  # gradient-norm clip of the default schedule (spikes on long arms)
+DEFAULT_EPOCHS = 60
+DEFAULT_WARMUP = 0.03  # fraction of all steps
+DEFAULT_FINAL_LR_RATIO = 1e-3
+EVAL_BATCH = 8192
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Settings of one training run. ``None`` means: the schedule's or the ``init_from`` model's."""
+
+    cell: str | None = None  # dcm | lstm | rnn (None: init_from's cell, else dcm)
+    blocks: int | None = None  # None: init_from's, else 24
+    cells: int | None = None  # None: init_from's, else 3
+    epochs: int | None = None  # None: paper 20 per stage, default 60
+    schedule: str = "default"
+    lr: float | None = None
+    batch_size: int = 128
+    skip_stages: int = 0
+    val_fraction: float = 0.1
+    seed: int = 0
+    init_from: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.cell is not None and self.cell not in CELLS:
+            raise DcmikError(f"unknown --cell {self.cell!r}; use one of {', '.join(CELLS)}")
+        if self.schedule not in SCHEDULES:
+            raise DcmikError(f"unknown --schedule {self.schedule!r}; use one of {', '.join(SCHEDULES)}")
+        for name in ("blocks", "cells", "epochs"):
+            value = getattr(self, name)
+            if value is not None and (isinstance(value, bool) or int(value) != value or value < 1):
+                raise DcmikError(f"--{name} must be at least 1, got {value}")
+        if isinstance(self.batch_size, bool) or int(self.batch_size) != self.batch_size or self.batch_size < 1:
+            raise DcmikError(f"--batch-size must be at least 1, got {self.batch_size}")
+        if not (0 <= self.skip_stages < len(PAPER_LRS)):
+            raise DcmikError(f"--skip-stages must lie in 0..{len(PAPER_LRS) - 1}, got {self.skip_stages}")
+        if not (0.0 < self.val_fraction < 1.0):
+            raise DcmikError(f"--val-fraction must lie in (0, 1), got {self.val_fraction}")
+        if self.lr is not None and not (math.isfinite(self.lr) and self.lr > 0):
+            raise DcmikError(f"--lr must be a positive number, got {self.lr}")
+
+    @property
+    def total_epochs(self) -> int:
+        if self.epochs is not None:
+            return int(self.epochs)
+        if self.schedule == "paper":
+            return PAPER_STAGE_EPOCHS * (len(PAPER_LRS) - self.skip_stages)
+        return DEFAULT_EPOCHS
+
+    def to_json(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @staticmethod
+    def from_json(d: dict[str, Any]) -> TrainConfig:
+        known = {f.name for f in fields(TrainConfig)}
+        try:
+            return TrainConfig(**{k: v for k, v in d.items() if k in known})
+        except TypeError as exc:
+            raise DcmikError(f"malformed training configuration: {exc}") from None
+
+
+def learning_rate(config: TrainConfig, epoch: int, step: int, steps_per_epoch: int) -> float:
+    """The learning rate of batch ``step`` (0-based) of ``epoch`` (0-based)."""
+    E, K = config.total_epochs, config.skip_stages
+    if config.schedule == "paper":
+        stages = len(PAPER_LRS) - K
+        stage = min(stages - 1, epoch * stages // E)
+        scale = 1.0 if config.lr is None else config.lr / PAPER_LRS[K]
+        return PAPER_LRS[K + stage] * scale
+    peak = (config.lr if config.lr is not None else DEFAULT_PEAK_LR) * (PAPER_LRS[K] / PAPER_LRS[0])
+    total = max(1, E * steps_per_epoch)
+    pos = epoch * steps_per_epoch + step
+    warm = max(1, round(DEFAULT_WARMUP * total))
+    if pos < warm:
+        return peak * (pos + 1) / warm
+    progress = (pos - warm) / max(1, total - warm)
+    floor = peak * DEFAULT_FINAL_LR_RATIO
+    return floor + (peak - floor) * 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress)))
+
+
+def make_optimizer(config: TrainConfig, model: PoseModel) -> torch.optim.Optimizer:
+    params = [p for p in model.parameters() if p.requires_grad]
+    # The fused (single-kernel) optimizers are several times faster per step on CPU and CUDA.
+    fused = all(p.device.type in ("cpu", "cuda") and p.dtype == torch.float32 for p in params)
+    if config.schedule == "paper":
+        return torch.optim.SGD(params, lr=PAPER_LRS[config.skip_stages], momentum=PAPER_MOMENTUM, fused=fused)
+    return torch.optim.Adam(params, lr=DEFAULT_PEAK_LR, fused=fused)
+
+
+@dataclass(frozen=True)
+class Split:
+    """Normalised training and validation tensors (float32, on the training device)."""
+
+    u_train: Tensor  # (n, T, w) normalised step inputs
+    y_train: Tensor  # (n, 9) normalised poses
+    u_val: Tensor
+    pose_val: Tensor  # (m, 9) real poses
+
+
+def split_indices(n: int, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Seeded (train, val) row indices; at least one row each."""
+    if n < 2:
+        raise DcmikError(f"the dataset has {n} row(s); training needs at least 2 (train and validation)")
+    n_val = min(n - 1, max(1, round(val_fraction * n)))
+    perm = np.random.default_rng(seed).permutation(n)
+    return np.sort(perm[n_val:]), np.sort(perm[:n_val])
+
+
+def fit_normalisation(model: PoseModel, q: np.ndarray, pose: np.ndarray) -> None:
+    w = model.config.step_width
+    steps = q.reshape(len(q), -1, w)
+    model.set_normalisation(
+        torch.from_numpy(steps.mean(axis=(0, 1))),
+        torch.from_numpy(steps.std(axis=(0, 1))),
+        torch.from_numpy(pose.mean(axis=0)),
+        torch.from_numpy(pose.std(axis=0)),
+    )
+
+
+def make_split(
+    model: PoseModel,
+    q: np.ndarray,
+    pose: np.ndarray,
+    train_idx: np.ndarray,
+    val_idx: np.ndarray,
+    device: torch.device,
+) -> Split:
+    with torch.no_grad():
+        qt = torch.from_numpy(q).to(device=device, dtype=torch.float32)
+        pt = torch.from_numpy(pose).to(device=device, dtype=torch.float32)
+        u = model.normalise_input(qt)
+        y = (pt - model.out_mean) / model.out_std
+        ti = torch.from_numpy(train_idx).to(device)
+        vi = torch.from_numpy(val_idx).to(device)
+        return Split(
+            u_train=u[ti].contiguous(),
+            y_train=y[ti].contiguous(),
+            u_val=u[vi].contiguous(),
+            pose_val=pt[vi].contiguous(),
+        )
+
+
+@torch.no_grad()
+def validation_mse(model: PoseModel, u: Tensor, pose: Tensor) -> float:
+    """Pose MSE in real units: the mean over rows and the 9 components."""
+    was_training = model.training
+    model.eval()
+    total = torch.zeros((), dtype=torch.float64, device=u.device)
+    for i in range(0, len(u), EVAL_BATCH):
+        est = model.denormalise_output(model.core(u[i : i + EVAL_BATCH]))
+        total += ((est - pose[i : i + EVAL_BATCH]) ** 2).sum(dtype=torch.float64)
+    model.train(was_training)
+    return float(total) / (len(u) * pose.shape[1])
+
+
+class TrainingInterrupted(Exception):  # noqa: N818 - not an error: the user pressed Ctrl-C
+    """Ctrl-C during training; ``epoch`` epochs are saved in ``path`` (0: nothing saved)."""
+
+    def __init__(self, epoch: int, path: Path) -> None:
+        super().__init__(f"interrupted after epoch {epoch}")
+        self.epoch, self.path = epoch, path
+
+
+class TrainingDiverged(DcmikError):  # noqa: N818 - reads better than ...Error
+    """The loss became NaN or infinite; the last good checkpoint (if any) is kept."""
+
+
+@dataclass(frozen=True)
+class TrainResult:
+    model: PoseModel
+    arm: Arm
+    config: TrainConfig
+    history: list[dict[str, Any]]
+    out: Path
+    start_epoch: int  # epochs already done before this call (resume)
+    seconds: float
+    train_rows: int
+    val_rows: int
+
+
+@dataclass
+class _Run:
+    """Everything a run needs, built before any output is written (so bad input writes nothing)."""
+
+    config: TrainConfig
+    model: PoseModel
+    arm: Arm
+    optimizer: torch.optim.Optimizer
+    split: Split
+    history: list[dict[str, Any]]
+    start_epoch: int
+    info: dict[str, Any]
+
+
+def _resolve_architecture(
+    config: TrainConfig, arm: Arm, init: ModelConfig | None, init_path: str | None
+) -> ModelConfig:
+    if init is None:
+        return ModelConfig(
+            cell=config.cell or "dcm",
+            blocks=config.blocks or 24,
+            cells=config.cells or 3,
+            step_width=arm.step_width,
+        )
+    if init.step_width != arm.step_width:
+        raise DcmikError(
+            f"--init-from {init_path} has step width {init.step_width}, the data's arm has {arm.step_width}"
+        )
+    for name in ("cell", "blocks", "cells"):
+        wanted = getattr(config, name)
+        if wanted is not None and wanted != getattr(init, name):
+            raise DcmikError(
+                f"--init-from {init_path} has {name} {getattr(init, name)!r}, but --{name} {wanted!r} was given"
+            )
+    return init
+
+
+def _prepare(data: str | os.PathLike[str], out: Path, config: TrainConfig, device: torch.device, resume: bool) -> _Run:
+    ds = read_dataset(data)
+    arm = ds.arm
+    history: list[dict[str, Any]] = []
+    start_epoch = 0
+    init = None
+    if resume:
+        d = read_checkpoint_dict(out) if out.is_file() else None
+        if d is None:
+            raise DcmikError(f"--resume: no checkpoint at {out} to continue")
+        state = d.get("resume")
+        if not isinstance(state, dict) or "optimizer" not in state or "epoch" not in state:
+            raise DcmikError(f"--resume: {out} holds no training state to continue from")
+        stored = TrainConfig.from_json(d.get("train_config", {}))
+        if d["arm"] != arm.to_json() or state.get("rows") != len(ds):
+            raise DcmikError(f"--resume: {data} is not the dataset that {out} was trained on")
+        config = stored if config.epochs is None else replace(stored, epochs=config.epochs)
+        model = model_from_dict(d, out, device).train()
+        history = list(d.get("history", []))
+        start_epoch = int(state["epoch"])
+    else:
+        torch.manual_seed(config.seed)
+        init = load_checkpoint(config.init_from, device) if config.init_from else None
+        mc = _resolve_architecture(config, arm, init.config if init else None, config.init_from)
+        config = replace(config, cell=mc.cell, blocks=mc.blocks, cells=mc.cells)
+        model = PoseModel(mc).to(device)
+    train_idx, val_idx = split_indices(len(ds), config.val_fraction, config.seed)
+    if not resume:
+        if init is not None:
+            model.load_state_dict(init.model.state_dict())  # weights and normalisation
+        else:
+            fit_normalisation(model, ds.q[train_idx], ds.pose[train_idx])
+    model.train()
+    split = make_split(model, ds.q, ds.pose, train_idx, val_idx, device)
+    optimizer = make_optimizer(config, model)
+    if resume:
+        try:
+            optimizer.load_state_dict(state["optimizer"])
+        except (ValueError, KeyError, TypeError) as exc:
+            raise DcmikError(f"--resume: {out} has an unusable optimizer state ({exc})") from None
+    info = {"data": str(data), "rows": len(ds), "train_rows": len(train_idx), "val_rows": len(val_idx)}
+    return _Run(config, model, arm, optimizer, split, history, start_epoch, info)
+
+
+def _train_epoch(
+    run: _Run, epoch: int, on_batch: Callable[[int, int, float], None] | None
+) -> tuple[float, float, float]:
+    """One pass over the training rows; returns ``(mean loss, last lr, seconds)``."""
+    model, opt, split, config = run.model, run.optimizer, run.split, run.config
+    n, bs = len(split.u_train), config.batch_size
+    steps = math.ceil(n / bs)
+    g = torch.Generator().manual_seed(config.seed * 1_000_003 + epoch)
+    perm = torch.randperm(n, generator=g).to(split.u_train.device)
+    total = torch.zeros((), dtype=torch.float64, device=split.u_train.device)
+    lr = 0.0
+    params = [p for p in model.parameters() if p.requires_grad]
+    start = time.perf_counter()
+    for step in range(steps):
+        idx = perm[step * bs : (step + 1) * bs]
+        lr = learning_rate(config, epoch, step, steps)
+        for group in opt.param_groups:
+            group["lr"] = lr
+        opt.zero_grad(set_to_none=True)
+        loss = torch.nn.functional.mse_loss(model.core(split.u_train[idx]), split.y_train[idx])
+        # The paper's rates are online (per-sample) rates: its minibatch gradient is the sum of the
+        # per-sample gradients. The default schedule (Adam) is scale-free and uses the mean.
+        if config.schedule == "paper":
+            (loss * len(idx)).backward()
+        else:
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(params, DEFAULT_CLIP, foreach=True)
+        opt.step()
+        total += loss.detach() * len(idx)
+        if on_batch is not None and (step % 16 == 15 or step == steps - 1):
+            on_batch(step + 1, steps, float(total) / min(n, (step + 1) * bs))
+    return float(total) / n, lr, time.perf_counter() - start
+
+
+def _resume_state(run: _Run, epoch: int) -> dict[str, Any]:
+    return {"epoch": epoch, "optimizer": run.optimizer.state_dict(), "rows": run.info["rows"]}
+
+
+def train_model(
+    data: str | os.PathLike[str],
+    out: str | os.PathLike[str],
+    config: TrainConfig,
+    device: str | torch.device = "cpu",
+    resume: bool = False,
+    on_start: Callable[[_Run], None] | None = None,
+    on_epoch: Callable[[dict[str, Any]], None] | None = None,
+    on_batch: Callable[[int, int, float], None] | None = None,
+) -> TrainResult:
+    """Train (or continue training) a forward model on a gen-data file and save it to ``out``.
+
+    Raises :class:`DcmikError` on bad input (before anything is written), :class:`TrainingDiverged`
+    when the loss stops being finite and :class:`TrainingInterrupted` on Ctrl-C.
+    """
+    out = Path(out)
+    device = torch.device(device)
+    run = _prepare(data, out, config, device, resume)
+    config = run.config
+    train_config = {**config.to_json(), **run.info}
+    if on_start is not None:
+        on_start(run)
+    began = time.perf_counter()
+    done = run.start_epoch
+    try:
+        for epoch in range(run.start_epoch, config.total_epochs):
+            epoch_start = time.perf_counter()
+            loss, lr, seconds = _train_epoch(run, epoch, on_batch)
+            val = validation_mse(run.model, run.split.u_val, run.split.pose_val) if math.isfinite(loss) else math.nan
+            if not (math.isfinite(loss) and math.isfinite(val)):
+                kept = f"kept the last good checkpoint (epoch {done}) at {out}" if done else "nothing was saved"
+                raise TrainingDiverged(
+                    f"training diverged in epoch {epoch + 1} (train loss {loss:.4g}, val MSE {val:.4g}); "
+                    f"{kept}; try a smaller --lr"
+                )
+            record = {
+                "epoch": epoch + 1,
+                "train_loss": loss,
+                "val_mse": val,
+                "lr": lr,
+                "seconds": time.perf_counter() - epoch_start,
+                "samples_per_s": len(run.split.u_train) / max(seconds, 1e-9),
+            }
+            run.history.append(record)
+            save_checkpoint(
+                out,
+                run.model,
+                run.arm,
+                train_config,
+                run.history,
+                extra={"resume": _resume_state(run, epoch + 1)},
+            )
+            done = epoch + 1
+            if on_epoch is not None:
+                on_epoch(record)
+    except KeyboardInterrupt:
+        raise TrainingInterrupted(done, out) from None
+    run.model.eval()
+    return TrainResult(
+        model=run.model,
+        arm=run.arm,
+        config=config,
+        history=run.history,
+        out=out,
+        start_epoch=run.start_epoch,
+        seconds=time.perf_counter() - began,
+        train_rows=run.info["train_rows"],
+        val_rows=run.info["val_rows"],
+    )
