@@ -9,6 +9,14 @@ STAMP := $(VENV)/.installed
 # torch 2.13.0 (CPU) lies on this machine's disk; installing it first keeps pip from taking a CUDA build.
 TORCH_PIN ?= torch==2.13.0
 
+# `dcmik train` saves after every epoch: train to a scratch name and rename when it finishes, so an
+# interrupted run never looks done to make. $(1): the target, the rest: train arguments.
+define train_model
+	rm -f $(1).partial.pt
+	$(DCMIK) train --out $(1).partial.pt $(2)
+	mv $(1).partial.pt $(1)
+endef
+
 .PHONY: setup test lint demo paper bench clean help
 help:
 	@echo "make setup | test | lint | demo | paper | bench | clean"

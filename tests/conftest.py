@@ -1,7 +1,26 @@
-"""Shared test setup: small thread counts so the suite behaves the same on two cores."""
+"""Shared test setup: thread counts fixed for two cores, and one tiny trained model for the
+end-to-end tests (gen-data → train → solve → eval), built once per session."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
+import pytest
 import torch
 
 torch.set_num_threads(2)
+
+
+@pytest.fixture(scope="session")
+def tiny_chain_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A small DCM trained for a few epochs on a 2-joint chain: enough to be better than chance."""
+    from dcmik_cli.arms import chain_arm
+    from dcmik_cli.generate import GenDataConfig, generate_dataset
+    from dcmik_cli.training import TrainConfig, train_model
+
+    folder = tmp_path_factory.mktemp("tiny-chain")
+    data = folder / "data.parquet"
+    generate_dataset(chain_arm(2), GenDataConfig(samples=3000, seed=0), data)
+    model = folder / "model.pt"
+    train_model(data, model, TrainConfig(blocks=8, cells=3, epochs=8, batch_size=64, seed=0))
+    return model

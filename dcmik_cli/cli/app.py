@@ -6,7 +6,8 @@ import sys
 
 import typer
 
-from dcmik_cli.cli import gen_data
+from dcmik_cli.cli import eval as eval_cli
+from dcmik_cli.cli import gen_data, solve, train
 from dcmik_cli.cli.common import report_error
 from dcmik_cli.errors import DcmikError
 
@@ -25,6 +26,9 @@ def _root() -> None:
 
 
 app.command("gen-data")(gen_data.gen_data)
+app.command("train")(train.train)
+app.command("solve")(solve.solve)
+app.command("eval")(eval_cli.eval_command)
 
 
 def main(argv: list[str] | None = None) -> None:

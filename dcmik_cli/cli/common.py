@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Sequence
 from typing import Any, NoReturn
 
@@ -12,7 +13,8 @@ from rich.table import Table
 
 from dcmik_cli.errors import DcmikError
 
-console = Console()
+# Piped output (make, CI logs) gets a fixed width so tables are not cut to rich's 80-column default.
+console = Console(width=None if sys.stdout.isatty() else 130)
 err_console = Console(stderr=True, soft_wrap=True, highlight=False)
 
 
@@ -41,6 +43,16 @@ def parse_device(name: str) -> Any:
     return device
 
 
+def set_threads(threads: int) -> None:
+    """torch's CPU threads. The networks' matrices are small: one thread is usually fastest, and on a
+    shared two-core machine two threads were measured 6-9x slower than one."""
+    import torch
+
+    if threads < 1:
+        fail(f"--threads must be at least 1, got {threads}")
+    torch.set_num_threads(threads)
+
+
 def progress() -> Progress:
     return Progress(
         TextColumn("[bold]{task.description}"),
@@ -54,7 +66,7 @@ def progress() -> Progress:
 
 
 def summary_table(title: str, rows: Sequence[tuple[str, Any]]) -> Table:
-    table = Table(title=title, show_header=False, title_justify="left")
+    table = Table(title=title, show_header=False, title_justify="left", min_width=len(title))
     table.add_column("what", style="bold")
     table.add_column("value", justify="right")
     for key, value in rows:
@@ -64,4 +76,5 @@ def summary_table(title: str, rows: Sequence[tuple[str, Any]]) -> Table:
 
 
 DeviceOption = typer.Option("cpu", "--device", help="cpu or cuda")
+ThreadsOption = typer.Option(1, "--threads", help="CPU threads (small matrices: 1 is usually fastest)")
 SeedOption = typer.Option(0, "--seed", help="random seed")

@@ -5,10 +5,17 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Annotated, Any
 
-import torch
 import typer
 
-from dcmik_cli.cli.common import console, err_console, fail, parse_device, progress, summary_table
+from dcmik_cli.cli.common import (
+    ThreadsOption,
+    console,
+    err_console,
+    parse_device,
+    progress,
+    set_threads,
+    summary_table,
+)
 from dcmik_cli.training import TrainConfig, TrainingInterrupted, train_model
 
 
@@ -29,7 +36,7 @@ def train(
     val_fraction: Annotated[float, typer.Option("--val-fraction", help="held-out validation fraction")] = 0.1,
     seed: Annotated[int, typer.Option("--seed", help="random seed")] = 0,
     device: Annotated[str, typer.Option("--device", help="cpu or cuda")] = "cpu",
-    threads: Annotated[int, typer.Option("--threads", help="CPU threads (small matrices: 1 is usually fastest)")] = 1,
+    threads: int = ThreadsOption,
     resume: Annotated[
         bool,
         typer.Option("--resume", help="continue the run saved in --out, with its settings (--epochs may extend it)"),
@@ -37,9 +44,7 @@ def train(
 ) -> None:
     """Train the forward model q -> pose; the checkpoint is saved after every epoch."""
     dev = parse_device(device)
-    if threads < 1:
-        fail(f"--threads must be at least 1, got {threads}")
-    torch.set_num_threads(threads)
+    set_threads(threads)
     config = TrainConfig(
         cell=cell,
         blocks=blocks,

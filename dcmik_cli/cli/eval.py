@@ -1,0 +1,78 @@
+"""``dcmik eval``: the paper's convergence experiment, every solver side by side, with figures."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import typer
+from rich.table import Table
+
+from dcmik_cli.cli.common import DeviceOption, SeedOption, ThreadsOption, console, fail, parse_device, set_threads
+
+if TYPE_CHECKING:
+    from dcmik_cli.evaluation import EvalOutcome
+
+
+def _table(outcomes: list[EvalOutcome]) -> Table:
+    table = Table(title="dcmik eval", title_justify="left")
+    for col in ("arm", "solver", "success", "pos err med", "pos err p95", "rot err med", "iters med", "seconds"):
+        table.add_column(col, justify="left" if col in ("arm", "solver") else "right")
+    for o in outcomes:
+        for name, m in o.metrics["methods"].items():
+            table.add_row(
+                o.metrics["arm"],
+                name,
+                f"{100 * m['success']:.1f} %",
+                f"{m['pos_err_median']:.2e}",
+                f"{m['pos_err_p95']:.2e}",
+                f"{m['rot_err_median']:.2e}",
+                f"{m['iterations_median']:.0f}",
+                f"{m['seconds']:.2f}",
+            )
+    return table
+
+
+def eval_command(
+    model: list[Path] = typer.Option(..., "--model", help="checkpoint; repeat for one plot over several arms"),
+    out: Path = typer.Option(..., "--out", help="output folder"),
+    targets: int = typer.Option(100, "--targets", help="random reachable targets"),
+    iterations: int = typer.Option(500, "--iterations", help="solver iterations"),
+    methods: str = typer.Option(
+        "all", "--methods", help="comma-separated: gradient, gradient-no-feedback, lm, exact (default all)"
+    ),
+    conditions: bool = typer.Option(True, "--conditions/--no-conditions", help="the paper's difficult cases"),
+    seed: int = SeedOption,
+    device: str = DeviceOption,
+    threads: int = ThreadsOption,
+) -> None:
+    """Solve the same reachable targets with every solver; write metrics.json, figures and report.md."""
+    # Imported here so that `dcmik --help` and the other commands start without matplotlib.
+    from dcmik_cli.checkpoint import load_checkpoint
+    from dcmik_cli.evaluation import METHODS, EvalConfig, evaluate
+    from dcmik_cli.report import slug, write_combined, write_outcome
+
+    if targets < 1:
+        fail(f"--targets must be at least 1, got {targets}")
+    if iterations < 1:
+        fail(f"--iterations must be at least 1, got {iterations}")
+    chosen = tuple(METHODS) if methods == "all" else tuple(m.strip() for m in methods.split(",") if m.strip())
+    unknown = [m for m in chosen if m not in METHODS]
+    if unknown or not chosen:
+        fail(f"unknown --methods {', '.join(unknown) or '(none)'}; choose from {', '.join(METHODS)}")
+    dev = parse_device(device)
+    set_threads(threads)
+    checkpoints = [load_checkpoint(path, device=dev) for path in model]  # all validated before any work
+    config = EvalConfig(targets=targets, iterations=iterations, seed=seed, methods=chosen, conditions=conditions)
+    outcomes = []
+    for path, ckpt in zip(model, checkpoints, strict=True):
+        with console.status(f"evaluating {ckpt.arm.name} ({path})"):
+            outcome = evaluate(ckpt, config, device=dev, model_path=str(path))
+        folder = out if len(model) == 1 else out / slug(ckpt.arm.name)
+        write_outcome(outcome, folder)
+        outcomes.append(outcome)
+    report = out / "report.md"
+    if len(outcomes) > 1:
+        report = write_combined(outcomes, out)["report"]
+    console.print(_table(outcomes))
+    console.print(f"report: {report}")

@@ -1,0 +1,201 @@
+"""The paper's evaluation (``dcmik eval``): every solver on the same reachable targets and starts,
+pose-MSE convergence curves, success rates, and the paper's difficult conditions (DESIGN §4).
+
+This module computes; :mod:`dcmik_cli.figures` draws and :mod:`dcmik_cli.report` writes.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+import torch
+
+from dcmik_cli.arms import Arm
+from dcmik_cli.checkpoint import Checkpoint
+from dcmik_cli.kinematics import forward_kinematics, sample_joints
+from dcmik_cli.solvers import SolveConfig, SolveResult, solve
+
+# The solvers every table reports, side by side: the paper's method with and without the feedback of
+# eq. 4, the damped Gauss-Newton step on the learned Jacobian, and the exact-kinematics baseline.
+METHODS: dict[str, SolveConfig] = {
+    "gradient": SolveConfig(method="gradient", feedback=True),
+    "gradient-no-feedback": SolveConfig(method="gradient", feedback=False),
+    "lm": SolveConfig(method="lm", feedback=True),
+    "exact": SolveConfig(method="exact"),
+}
+
+
+FIGURE_TARGETS = 3
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    targets: int = 100
+    iterations: int = 500
+    seed: int = 0
+    forward_samples: int = 2000
+    methods: tuple[str, ...] = tuple(METHODS)
+    conditions: bool = True
+
+
+@dataclass
+class Scenario:
+    """One solved set of targets, kept with what its figures need."""
+
+    name: str
+    description: str
+    targets: np.ndarray  # (N, 9)
+    start: np.ndarray  # (N, dof)
+    result: SolveResult
+    locked: tuple[int, ...] = ()
+
+
+@dataclass
+class EvalOutcome:
+    arm: Arm
+    metrics: dict[str, Any]
+    results: dict[str, SolveResult]
+    targets: np.ndarray
+    start: np.ndarray
+    q_true: np.ndarray
+    reach: Scenario | None = None  # a few of the targets again, with q traced, for the Fig. 4 figure
+    conditions: list[Scenario] = field(default_factory=list)
+
+
+def forward_mse(checkpoint: Checkpoint, samples: int, seed: int, device: torch.device | str = "cpu") -> float:
+    """The model's pose MSE (mean over the 9 components) on fresh uniform samples of its arm."""
+    arm = checkpoint.arm
+    q = torch.from_numpy(sample_joints(arm, samples, np.random.default_rng(seed)))
+    with torch.no_grad():
+        truth = forward_kinematics(arm, q)
+        estimate = checkpoint.model(q.to(device=device, dtype=torch.float32)).double().cpu()
+    return float(((estimate - truth) ** 2).mean())
+
+
+def summarise(result: SolveResult) -> dict[str, Any]:
+    """One row of the metrics table (DESIGN §4)."""
+    return {
+        "success": float(np.mean(result.converged)),
+        "mse": [float(v) for v in result.mse_curve],
+        "pos_err_median": float(np.median(result.pos_err)),
+        "pos_err_p95": float(np.percentile(result.pos_err, 95)),
+        "rot_err_median": float(np.median(result.rot_err)),
+        "rot_err_p95": float(np.percentile(result.rot_err, 95)),
+        "iterations_median": float(np.median(result.iterations)),
+        "seconds": float(result.seconds),
+    }
+
+
+def _solve(
+    checkpoint: Checkpoint, targets: np.ndarray, config: SolveConfig, start: np.ndarray, device: Any
+) -> SolveResult:
+    return solve(
+        checkpoint.arm,
+        torch.from_numpy(targets),
+        config,
+        model=None if config.method == "exact" else checkpoint.model,
+        start=torch.from_numpy(start),
+        device=device,
+    )
+
+
+def difficult_conditions(
+    checkpoint: Checkpoint, config: EvalConfig, device: Any, rng: np.random.Generator
+) -> list[Scenario]:
+    """The paper's Fig. 4, bottom row: an unreachable target, a heavily twisted start, locked joints.
+
+    Each is solved with the paper's method (gradient with feedback), tracing q for the figures.
+    """
+    arm = checkpoint.arm
+    lo, hi = arm.limits()
+    iterations = config.iterations
+    method = replace(METHODS["gradient"], iterations=iterations, trace=True, trace_q=True, seed=config.seed)
+    q_goal = sample_joints(arm, 3, rng)
+    with torch.no_grad():
+        reachable = forward_kinematics(arm, torch.from_numpy(q_goal)).numpy()
+    middle = np.broadcast_to(arm.middle(), q_goal.shape).copy()
+
+    # Unreachable: the reachable target's position pushed out to 1.5 arm lengths from the base.
+    unreachable = reachable.copy()
+    direction = unreachable[:, :3] / np.linalg.norm(unreachable[:, :3], axis=1, keepdims=True)
+    unreachable[:, :3] = 1.5 * direction
+    # Heavily twisted: start at 90 % of the way to alternating ends of every joint range.
+    sign = np.where(np.arange(arm.dof) % 2 == 0, 1.0, -1.0)
+    twisted = np.broadcast_to(0.5 * (lo + hi) + 0.45 * (hi - lo) * sign, q_goal.shape).copy()
+    # Locked: the first third of the joint values frozen (at the goal's values, so the target stays
+    # reachable however few joints the arm has); the others start at the middle and must compensate.
+    locked = tuple(range(max(1, arm.dof // 3)))
+    locked_start = middle.copy()
+    locked_start[:, list(locked)] = q_goal[:, list(locked)]
+
+    scenarios = [
+        ("unreachable", "target 1.5 arm lengths from the base", unreachable, middle, method),
+        ("twisted", "start twisted to 90 % of alternating joint limits", reachable, twisted, method),
+        (
+            "locked",
+            f"joint values {locked[0]}..{locked[-1]} locked",
+            reachable,
+            locked_start,
+            replace(method, lock=locked),
+        ),
+    ]
+    out = []
+    for name, description, targets, start, cfg in scenarios:
+        result = _solve(checkpoint, targets, cfg, start, device)
+        out.append(Scenario(name, description, targets, start, result, cfg.lock))
+    return out
+
+
+def evaluate(checkpoint: Checkpoint, config: EvalConfig, device: Any = "cpu", model_path: str = "") -> EvalOutcome:
+    """Solve ``config.targets`` reachable targets with every method from the same starts."""
+    arm = checkpoint.arm
+    rng = np.random.default_rng(config.seed)
+    q_true = sample_joints(arm, config.targets, rng)
+    with torch.no_grad():
+        targets = forward_kinematics(arm, torch.from_numpy(q_true)).numpy()
+    start = np.broadcast_to(arm.middle(), q_true.shape).copy()
+
+    results: dict[str, SolveResult] = {}
+    for name in config.methods:
+        cfg = replace(METHODS[name], iterations=config.iterations, seed=config.seed)
+        results[name] = _solve(checkpoint, targets, cfg, start, device)
+
+    t0 = time.perf_counter()
+    fwd = forward_mse(checkpoint, config.forward_samples, config.seed + 1, device)
+    metrics: dict[str, Any] = {
+        "arm": arm.name,
+        "arm_kind": arm.kind,
+        "dof": arm.dof,
+        "model": model_path,
+        "cell": checkpoint.config.cell,
+        "forward_mse": fwd,
+        "forward_mse_seconds": time.perf_counter() - t0,
+        "targets": config.targets,
+        "iterations": config.iterations,
+        "seed": config.seed,
+        "success_thresholds": {"pos": 1e-3, "rot": 0.01},
+        "methods": {name: summarise(r) for name, r in results.items()},
+    }
+    # The figure's targets solved again with q traced: each target's solve is independent of the
+    # batch, so this is the same run as above, without keeping every q of every target in memory.
+    shown = "gradient" if "gradient" in results else config.methods[0]
+    k = min(FIGURE_TARGETS, config.targets)
+    cfg = replace(METHODS[shown], iterations=config.iterations, seed=config.seed, trace=True, trace_q=True)
+    reach = Scenario(shown, f"{shown} from the middle of the limits", targets[:k], start[:k],
+                     _solve(checkpoint, targets[:k], cfg, start[:k], device))
+    conditions = difficult_conditions(checkpoint, config, device, rng) if config.conditions else []
+    if conditions:
+        metrics["conditions"] = {
+            s.name: {
+                "description": s.description,
+                "pos_err": [float(v) for v in s.result.pos_err],
+                "rot_err": [float(v) for v in s.result.rot_err],
+                "converged": [bool(v) for v in s.result.converged],
+                "locked": list(s.locked),
+            }
+            for s in conditions
+        }
+    return EvalOutcome(arm, metrics, results, targets, start, q_true, reach, conditions)

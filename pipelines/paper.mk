@@ -1,0 +1,42 @@
+# `make paper`: the paper's experiments. Chains of 5, 10, 20 and 40 universal joints (10 and up
+# initialised from the next smaller chain: the paper's curriculum, skipping the two largest learning
+# rates), the four-joint crustcrawler4 and Panda. Every step is a file target: a rerun skips what is
+# done. PAPER_EPOCHS and PAPER_SCHEDULE trade accuracy for time (the paper: 140 epochs, paper schedule).
+PAPER := out/paper
+PAPER_SAMPLES ?= 20000
+PAPER_EPOCHS ?= 60
+PAPER_SCHEDULE ?= default
+PAPER_TARGETS ?= 100
+PAPER_ITERATIONS ?= 500
+PAPER_TRAIN = --schedule $(PAPER_SCHEDULE) --epochs $(PAPER_EPOCHS) --seed 0
+PAPER_ARMS := chain5 chain10 chain20 chain40 crustcrawler4 panda
+PAPER_MODELS := $(PAPER_ARMS:%=$(PAPER)/%.pt)
+
+paper: reports/paper/README.md
+
+$(PAPER)/chain%.parquet: $(STAMP)
+	$(DCMIK) gen-data --chain $* --samples $(PAPER_SAMPLES) --seed 0 --out $@
+$(PAPER)/crustcrawler4.parquet: $(STAMP) data/arms/crustcrawler4.urdf
+	$(DCMIK) gen-data --urdf data/arms/crustcrawler4.urdf --samples $(PAPER_SAMPLES) --seed 0 --out $@
+$(PAPER)/panda.parquet: $(STAMP)
+	$(DCMIK) gen-data --urdf franka_panda/panda.urdf --ee-link panda_hand --samples $(PAPER_SAMPLES) --seed 0 --out $@
+
+$(PAPER)/chain5.pt: $(PAPER)/chain5.parquet
+	$(call train_model,$@,$(PAPER_TRAIN) --data $<)
+$(PAPER)/chain10.pt: $(PAPER)/chain10.parquet $(PAPER)/chain5.pt
+	$(call train_model,$@,$(PAPER_TRAIN) --data $< --init-from $(PAPER)/chain5.pt --skip-stages 2)
+$(PAPER)/chain20.pt: $(PAPER)/chain20.parquet $(PAPER)/chain10.pt
+	$(call train_model,$@,$(PAPER_TRAIN) --data $< --init-from $(PAPER)/chain10.pt --skip-stages 2)
+$(PAPER)/chain40.pt: $(PAPER)/chain40.parquet $(PAPER)/chain20.pt
+	$(call train_model,$@,$(PAPER_TRAIN) --data $< --init-from $(PAPER)/chain20.pt --skip-stages 2)
+$(PAPER)/crustcrawler4.pt: $(PAPER)/crustcrawler4.parquet
+	$(call train_model,$@,$(PAPER_TRAIN) --data $< --blocks 20)
+$(PAPER)/panda.pt: $(PAPER)/panda.parquet
+	$(call train_model,$@,$(PAPER_TRAIN) --data $<)
+
+$(PAPER)/eval/report.md: $(PAPER_MODELS)
+	$(DCMIK) eval $(PAPER_MODELS:%=--model %) --out $(PAPER)/eval --targets $(PAPER_TARGETS) --iterations $(PAPER_ITERATIONS)
+
+reports/paper/README.md: $(PAPER)/eval/report.md pipelines/paper_report.py
+	$(BIN)/python pipelines/paper_report.py --eval $(PAPER)/eval --models $(PAPER) --out reports/paper \
+		--command "make paper PAPER_EPOCHS=$(PAPER_EPOCHS) PAPER_SCHEDULE=$(PAPER_SCHEDULE) PAPER_SAMPLES=$(PAPER_SAMPLES)"

@@ -1,0 +1,138 @@
+"""Smoke test of `make bench`'s pieces on a few targets (skips without the `bench` extra)."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("pytorch_kinematics")
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "pipelines"))
+
+import bench
+from bench_ik import (
+    bench_solver,
+    dcmik_solver,
+    evaluate,
+    make_targets,
+    matrix_to_quaternion_xyzw,
+    pk_solver,
+    pybullet_solver,
+)
+from bench_report import render
+from bench_urdf import EE_LINK, chain_urdf, verify_chain_urdf
+
+from dcmik_cli.arms import chain_arm, urdf_arm
+from dcmik_cli.solvers import SolveConfig
+
+
+def test_chain_urdf_matches_the_analytic_chain() -> None:
+    diffs = verify_chain_urdf(3, samples=20)
+    assert diffs["dcmik_urdf"] < 1e-12
+    assert diffs["pytorch_kinematics"] < 1e-6
+
+
+def test_evaluate_accepts_the_true_joints_and_rejects_others() -> None:
+    arm = chain_arm(2)
+    q, targets = make_targets(arm, 5, seed=3)
+    assert evaluate(arm, q, targets).success.all()
+    check = evaluate(arm, np.tile(arm.middle(), (5, 1)), targets)
+    assert not check.success.any()
+    assert check.outside_limits == 0
+
+
+def test_quaternion_round_trip() -> None:
+    Rotation = pytest.importorskip("scipy.spatial.transform").Rotation
+
+    R = Rotation.random(20, random_state=0).as_matrix()
+    quat = matrix_to_quaternion_xyzw(R)
+    assert np.allclose(Rotation.from_quat(quat).as_matrix(), R, atol=1e-12)
+
+
+def test_every_solver_runs_on_a_few_panda_targets() -> None:
+    arm = urdf_arm(bench.PANDA_URDF, bench.PANDA_EE)
+    _, targets = make_targets(arm, 4, seed=bench.TARGET_SEED)
+    solvers = [
+        dcmik_solver("dcmik-exact", arm, SolveConfig(method="exact", iterations=30, restarts=2, seed=1)),
+        pk_solver(arm, arm.urdf or "", bench.PANDA_EE, seed=0),
+        pybullet_solver(arm, seed=0, restarts=2),
+    ]
+    for solver in solvers:
+        row, check = bench_solver(solver, arm, targets, runs=1, warmup=1)
+        assert row["targets"] == 4 and row["seconds"] > 0
+        assert check.outside_limits == 0
+        assert row["success"] >= 0.5, (solver.name, row)
+
+
+def test_pytorch_kinematics_solves_the_chain_urdf() -> None:
+    arm = chain_arm(3)
+    _, targets = make_targets(arm, 4, seed=1)
+    row, _ = bench_solver(pk_solver(arm, chain_urdf(3), EE_LINK, seed=0), arm, targets, runs=1, warmup=0)
+    assert row["success"] >= 0.5
+
+
+def _row(solver: str, arm: str = "franka_panda") -> dict:
+    return {
+        "arm": arm,
+        "solver": solver,
+        "targets": 10,
+        "success": 0.9,
+        "seconds": 1.0,
+        "pos_err_median": 1e-4,
+        "rot_err_median": 1e-4,
+        "pos_err_p95": 1e-3,
+        "rot_err_p95": 1e-3,
+        "outside_limits": 0,
+        "settings": {"iterations": 5},
+    }
+
+
+def test_report_renders_every_section() -> None:
+    res = {
+        "machine": {
+            "date": "today",
+            "cpu": "cpu",
+            "cores": 2,
+            "torch_threads": 1,
+            "load_average_at_start": [0, 0, 0],
+            "python": "3",
+            "torch": "2",
+            "pytorch_kinematics": "0",
+            "pybullet": "3",
+            "platform": "p",
+        },
+        "criterion": {"pos_err_max_arm_lengths": 1e-3, "rot_err_max_rad": 0.01},
+        "targets": {"count": 10, "seed": 0},
+        "runs": 1,
+        "ik": [_row("dcmik-exact"), _row("pytorch_kinematics"), _row("dcmik-exact", "chain40")],
+        "fk_check": {"chain40_urdf": {"dcmik_urdf": 1e-15, "pytorch_kinematics": 1e-8}},
+        "skipped": [{"arm": "chain40", "solver": "dcmik-lm", "reason": "no model"}],
+        "training": [
+            {"cell": c, "samples_per_s": 100.0, "batch": 128, "hidden": 72, "threads": 1, "joints": 20}
+            for c in ("dcm", "torch-lstm")
+        ],
+        "scaling": [
+            {
+                "joints": 5,
+                "dof": 15,
+                "targets": 10,
+                "exact_s_per_iter": 0.01,
+                "gradient_s_per_iter": 0.02,
+                "train_dcm_samples_per_s": 10.0,
+                "train_torch_lstm_samples_per_s": 20.0,
+            }
+        ],
+    }
+    res["goals"] = bench.goals(res)
+    assert [g["met"] for g in res["goals"]] == [False, False, True]
+    text = render(res)
+    for heading in ("IK on the Franka Panda", "40-joint universal chain", "Training throughput", "Scaling", "Goals"):
+        assert heading in text
+
+
+def test_bench_writes_its_files(tmp_path: Path) -> None:
+    assert bench.main(["--out", str(tmp_path), "--skip", "panda,chain,training,scaling", "--threads", "2"]) == 0
+    assert (tmp_path / "bench.json").is_file() and (tmp_path / "README.md").is_file()

@@ -1,0 +1,333 @@
+"""The inverse solvers (DESIGN §6): gradients, steps, feedback, restarts, locks, limits, batching."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator
+
+import numpy as np
+import pytest
+import torch
+
+from dcmik_cli.arms import Arm, chain_arm, urdf_arm, urdf_arm_from_text
+from dcmik_cli.errors import DcmikError
+from dcmik_cli.kinematics import forward_kinematics, pose_errors, sample_joints
+from dcmik_cli.model import ModelConfig, PoseModel
+from dcmik_cli.solvers import (
+    SolveConfig,
+    SolveResult,
+    damped_step,
+    fk_jacobian,
+    input_gradient,
+    jacobian,
+    parse_lock,
+    pose_weights,
+    solve,
+)
+
+F64 = torch.float64
+METHODS = ("gradient", "lm", "exact")
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread() -> Iterator[None]:
+    # The solvers run many small batched ops: on a shared two-core machine one thread is faster.
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def chain3() -> Arm:
+    return chain_arm(3)
+
+
+@pytest.fixture(scope="module")
+def panda() -> Arm:
+    return urdf_arm("franka_panda/panda.urdf", ee_link="panda_hand")
+
+
+def true_model(arm: Arm) -> Callable[[torch.Tensor], torch.Tensor]:
+    return lambda q: forward_kinematics(arm, q)
+
+
+def targets_of(arm: Arm, n: int, seed: int, spread: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """Poses of ``n`` random joint vectors (within ``spread`` of the range about the middle)."""
+    q = sample_joints(arm, n, np.random.default_rng(seed))
+    q = arm.middle() + spread * (q - arm.middle())
+    with torch.no_grad():
+        return q, forward_kinematics(arm, torch.from_numpy(q)).numpy()
+
+
+def within_limits(arm: Arm, q: np.ndarray) -> bool:
+    lo, hi = arm.limits()
+    return bool(np.all(q >= lo) and np.all(q <= hi))
+
+
+def score(r: SolveResult) -> np.ndarray:
+    return np.where(r.converged, 0.0, 1e6) + r.pos_err + r.rot_err
+
+
+# --- derivatives ------------------------------------------------------------------------------
+def test_bptt_input_gradient_matches_finite_differences() -> None:
+    torch.manual_seed(0)
+    model = PoseModel(ModelConfig(blocks=3, cells=2, step_width=3)).double().eval()
+    with torch.no_grad():  # make the tiny untrained model's outputs depend clearly on the inputs
+        for p in model.parameters():
+            p.mul_(3.0)
+    q = torch.randn(4, 9, dtype=F64)
+    target = torch.randn(4, 9, dtype=F64)
+    W = torch.diag(pose_weights(0.5))
+
+    def loss(qq: torch.Tensor) -> torch.Tensor:  # per target: ½ (y − z)ᵀ W (y − z)
+        d = model(qq) - target
+        return 0.5 * ((d @ W) * d).sum(-1)
+
+    _, g = input_gradient(model, q, lambda y: (y - target) @ W, F64)
+    eps = 1e-6
+    fd = torch.stack([(loss(q + eps * e) - loss(q - eps * e)) / (2 * eps) for e in torch.eye(9, dtype=F64)], -1)
+    assert torch.allclose(g, fd, atol=1e-8, rtol=1e-6), (g - fd).abs().max()
+    assert g.abs().max() > 1e-3  # not trivially zero
+    # and the nine-VJP Jacobian agrees with the same finite differences, on the fused BPTT path
+    y, J = jacobian(model, q, F64)
+    Jfd = torch.stack([(model(q + eps * e) - model(q - eps * e)) / (2 * eps) for e in torch.eye(9, dtype=F64)], -1)
+    assert torch.allclose(J, Jfd, atol=1e-8)
+    assert torch.allclose(y, model(q).detach())
+
+
+PRISMATIC_URDF = """<robot name="slide">
+  <link name="base"/><link name="a"/><link name="b"/><link name="tip"/>
+  <joint name="j0" type="revolute"><parent link="base"/><child link="a"/>
+    <origin xyz="0 0 0.3" rpy="0.1 0 0"/><axis xyz="0 0 1"/><limit lower="-2" upper="2"/></joint>
+  <joint name="j1" type="prismatic"><parent link="a"/><child link="b"/>
+    <origin xyz="0.2 0 0" rpy="0 0.3 0"/><axis xyz="1 0 0"/><limit lower="-0.1" upper="0.2"/></joint>
+  <joint name="j2" type="revolute"><parent link="b"/><child link="tip"/>
+    <origin xyz="0 0.1 0.2" rpy="0 0 0.2"/><axis xyz="0 1 1"/><limit lower="-2" upper="2"/></joint>
+</robot>"""
+
+
+@pytest.mark.parametrize("which", ["chain3", "chain4", "panda", "prismatic"])
+def test_analytic_jacobian_equals_autograd(which: str, panda: Arm) -> None:
+    arm = {"chain3": chain_arm(3), "chain4": chain_arm(4), "panda": panda}.get(which) or urdf_arm_from_text(
+        PRISMATIC_URDF
+    )
+    q = torch.from_numpy(sample_joints(arm, 16, np.random.default_rng(1)))
+    pose, J = fk_jacobian(arm, q)
+    y_ref, J_ref = jacobian(true_model(arm), q)
+    assert torch.allclose(pose, y_ref, atol=1e-12)
+    assert torch.allclose(J, J_ref, atol=1e-12)
+
+
+# --- one exact step against a numpy reference ---------------------------------------------------
+@pytest.mark.parametrize("which", ["chain3", "chain4", "panda"])
+def test_one_exact_step_matches_numpy_reference(which: str, panda: Arm) -> None:
+    arm = {"chain3": chain_arm(3), "chain4": chain_arm(4), "panda": panda}[which]
+    rng = np.random.default_rng(3)
+    q0 = arm.middle() + 0.3 * (sample_joints(arm, 1, rng)[0] - arm.middle())
+    q_goal = q0 + 0.05 * rng.standard_normal(arm.dof)  # near q0: the first step is accepted
+
+    def fk(q: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            return forward_kinematics(arm, torch.from_numpy(q)).numpy()
+
+    z = fk(q_goal)
+    lam, rot_weight, gamma = 0.03, 0.5, np.array([0.9] * 3 + [0.7] * 6)
+    h = 1e-6
+    J = np.stack([(fk(q0 + h * e) - fk(q0 - h * e)) / (2 * h) for e in np.eye(arm.dof)], axis=1)  # (9, dof)
+    W = np.diag([1.0] * 3 + [rot_weight] * 6)
+    e = gamma * (z - fk(q0))
+    delta = np.linalg.solve(J.T @ W @ J + lam * np.eye(arm.dof), J.T @ W @ e)
+    config = SolveConfig(method="exact", iterations=1, damping=lam, rot_weight=rot_weight, gamma_pos=0.9,
+                         gamma_rot=0.7, pos_tol=1e-12, rot_tol=1e-12)
+    r = solve(arm, z[None], config, start=q0)
+    assert r.iterations[0] == 1
+    np.testing.assert_allclose(r.q[0], q0 + delta, atol=1e-7)
+
+
+def test_damped_step_dual_form_equals_primal() -> None:
+    gen = torch.Generator().manual_seed(0)
+    J = torch.randn(5, 9, 14, dtype=F64, generator=gen)
+    e = torch.randn(5, 9, dtype=F64, generator=gen)
+    w, lam = pose_weights(0.5), torch.full((5,), 0.05, dtype=F64)
+    free = torch.ones(14, dtype=torch.bool)
+    free[[2, 7]] = False
+    d = damped_step(J, e, w, lam, free)
+    Jw = torch.sqrt(w)[:, None] * J * free
+    ref = torch.linalg.solve(Jw.mT @ Jw + 0.05 * torch.eye(14, dtype=F64), Jw.mT @ (torch.sqrt(w) * e)[..., None])
+    assert torch.allclose(d, ref[..., 0], atol=1e-10)
+    assert torch.all(d[:, [2, 7]] == 0)
+
+
+# --- feedback ------------------------------------------------------------------------------------
+OFFSET = torch.tensor([0.04, -0.03, 0.02, 0, 0, 0, 0, 0, 0], dtype=F64)
+
+
+def biased_models(arm: Arm) -> dict[str, Callable[[torch.Tensor], torch.Tensor]]:
+    scale = torch.tensor([1.08] * 3 + [1.0] * 6, dtype=F64)
+    return {
+        "offset": lambda q: forward_kinematics(arm, q) + OFFSET,
+        "scaled": lambda q: forward_kinematics(arm, q) * scale,
+    }
+
+
+@pytest.mark.parametrize("bias", ["offset", "scaled"])
+@pytest.mark.parametrize("method", ["gradient", "lm"])
+def test_feedback_reaches_the_true_target_with_a_biased_model(chain3: Arm, method: str, bias: str) -> None:
+    q_goal, z = targets_of(chain3, 6, seed=5, spread=0.4)
+    model = biased_models(chain3)[bias]
+    start = chain3.middle() + 0.2 * (q_goal - chain3.middle())  # a start in the goal's basin
+    its = 300 if method == "gradient" else 100
+    fb = solve(chain3, z, SolveConfig(method=method, iterations=its), model=model, start=start)
+    assert fb.converged.all() and (fb.pos_err < 1e-3).all(), (fb.pos_err, fb.rot_err)
+    nofb = solve(chain3, z, SolveConfig(method=method, iterations=its, feedback=False), model=model, start=start)
+    assert not nofb.converged.any()
+    # pure network inversion stops where the *model* meets the target: the biased answer
+    with torch.no_grad():
+        y = model(torch.from_numpy(nofb.q))
+    model_pos_err, _ = pose_errors(y, torch.from_numpy(z))
+    assert (model_pos_err.numpy() < 2e-3).all()
+    assert (nofb.pos_err > 0.02).all()
+
+
+# --- restarts, locks, limits ---------------------------------------------------------------------
+@pytest.mark.parametrize("method", METHODS)
+def test_restarts_are_never_worse_than_the_first_start(chain3: Arm, method: str) -> None:
+    _, z = targets_of(chain3, 30, seed=11)
+    model = true_model(chain3)
+    its = 60
+    one = solve(chain3, z, SolveConfig(method=method, iterations=its), model=model)
+    many = solve(chain3, z, SolveConfig(method=method, iterations=its, restarts=3, seed=4), model=model)
+    assert np.all(score(many) <= score(one) + 1e-12)
+    assert many.converged.sum() >= one.converged.sum()
+    assert many.converged.sum() > one.converged.sum()  # these targets include some the middle misses
+    assert set(np.unique(many.restart)) <= {0, 1, 2, 3}
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_locked_joints_keep_their_start_exactly_and_limits_hold(chain3: Arm, method: str) -> None:
+    _, z = targets_of(chain3, 8, seed=2)
+    lo, hi = chain3.limits()
+    start = sample_joints(chain3, 8, np.random.default_rng(9))
+    start[0] = hi + 0.5  # outside the limits: projected first
+    lock = (0, 4, 8)
+    config = SolveConfig(method=method, iterations=40, lock=lock, restarts=2, trace_q=True)
+    r = solve(chain3, z, config, model=true_model(chain3), start=start)
+    start_in = np.clip(start, lo, hi)
+    assert np.array_equal(r.q[:, list(lock)], start_in[:, list(lock)])
+    assert r.trace_q is not None
+    assert np.array_equal(r.trace_q[:, :, list(lock)], np.broadcast_to(start_in[:, list(lock)], (41, 8, 3)))
+    assert within_limits(chain3, r.q) and within_limits(chain3, r.trace_q)
+    # the free joints did move, and the solution's pose is its true forward kinematics
+    assert not np.allclose(r.q, start_in)
+    with torch.no_grad():
+        np.testing.assert_allclose(r.pose, forward_kinematics(chain3, torch.from_numpy(r.q)).numpy(), atol=1e-12)
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_solutions_stay_within_limits_when_the_target_pulls_outwards(panda: Arm, method: str) -> None:
+    _, z = targets_of(panda, 10, seed=8)
+    z[:, :3] *= 1.3  # partly beyond the workspace: the joints press against their limits
+    r = solve(panda, z, SolveConfig(method=method, iterations=40, restarts=1, trace_q=True), model=true_model(panda))
+    assert within_limits(panda, r.q)
+    assert r.trace_q is not None and within_limits(panda, r.trace_q)
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_unreachable_target_ends_finite_and_not_converged(chain3: Arm, method: str) -> None:
+    _, z = targets_of(chain3, 3, seed=4)
+    z[:, :3] = 2.0 * z[:, :3] / np.linalg.norm(z[:, :3], axis=1, keepdims=True)  # 2 arm lengths away
+    r = solve(chain3, z, SolveConfig(method=method, iterations=60, restarts=2, trace=True), model=true_model(chain3))
+    assert not r.converged.any()
+    for value in (r.q, r.pose, r.pos_err, r.rot_err, r.mse_curve, r.trace_pos_err, r.trace_rot_err):
+        assert np.all(np.isfinite(value))
+    assert np.all(r.pos_err >= 1.0 - 1e-9)  # the arm has length 1
+    start_pe, start_re = pose_errors(forward_kinematics(chain3, torch.from_numpy(chain3.middle())), torch.from_numpy(z))
+    assert np.all(r.pos_err + r.rot_err < 0.9 * (start_pe + start_re).numpy())  # it did get closer
+    assert np.all(r.pos_err < 1.6)
+    assert within_limits(chain3, r.q)
+
+
+# --- batching ------------------------------------------------------------------------------------
+@pytest.mark.parametrize("method", METHODS)
+def test_batched_solve_equals_one_target_at_a_time(chain3: Arm, method: str) -> None:
+    _, z = targets_of(chain3, 5, seed=21)
+    start = sample_joints(chain3, 5, np.random.default_rng(22))
+    config = SolveConfig(method=method, iterations=50)
+    model = true_model(chain3)
+    batch = solve(chain3, z, config, model=model, start=start)
+    for i in range(5):
+        one = solve(chain3, z[i : i + 1], config, model=model, start=start[i])
+        np.testing.assert_allclose(one.q[0], batch.q[i], atol=1e-10, rtol=0)
+        assert one.iterations[0] == batch.iterations[i]
+        assert one.converged[0] == batch.converged[i]
+
+
+def test_curves_and_traces_have_the_documented_shapes(chain3: Arm) -> None:
+    _, z = targets_of(chain3, 4, seed=1)
+    r = solve(chain3, z, SolveConfig(method="lm", iterations=30, trace_q=True), model=true_model(chain3))
+    assert r.mse_curve.shape == (31,)
+    assert r.trace_pos_err is not None and r.trace_pos_err.shape == (31, 4)
+    assert r.trace_rot_err is not None and r.trace_rot_err.shape == (31, 4)
+    assert r.trace_q is not None and r.trace_q.shape == (31, 4, 9)
+    start_pose = forward_kinematics(chain3, torch.from_numpy(chain3.middle()))
+    assert r.mse_curve[0] == pytest.approx(float(((start_pose.numpy() - z) ** 2).mean()))
+    assert r.mse_curve[-1] == pytest.approx(float(((r.pose - z) ** 2).mean()))
+    assert np.all(np.diff(r.mse_curve) <= 1e-9) or r.mse_curve[-1] < r.mse_curve[0]
+    np.testing.assert_allclose(r.trace_pos_err[-1], r.pos_err)
+    assert np.all(r.trace_q[0] == chain3.middle())
+
+
+# --- success ---------------------------------------------------------------------------------------
+@pytest.mark.parametrize("which", ["chain3", "panda"])
+def test_exact_solves_99_percent_of_random_targets(which: str, chain3: Arm, panda: Arm) -> None:
+    arm = chain3 if which == "chain3" else panda
+    _, z = targets_of(arm, 200, seed=100)
+    r = solve(arm, z, SolveConfig(method="exact", iterations=100, restarts=4))
+    assert r.success_rate >= 0.99, r.success_rate
+    assert np.all(r.iterations <= 100)
+    ok = r.converged
+    assert np.all(r.pos_err[ok] <= 1e-3) and np.all(r.rot_err[ok] <= 0.01)
+
+
+def test_gradient_with_an_exact_model_converges(chain3: Arm) -> None:
+    _, z = targets_of(chain3, 40, seed=31)
+    r = solve(chain3, z, SolveConfig(method="gradient", iterations=300, restarts=2), model=true_model(chain3))
+    assert r.success_rate >= 0.9, r.success_rate
+    plain = solve(chain3, z, SolveConfig(method="gradient", iterations=60, metric_every=0), model=true_model(chain3))
+    assert plain.mse_curve[-1] < 0.1 * plain.mse_curve[0]  # the paper's plain loss descends too
+
+
+def test_a_float32_pose_model_runs_every_method(chain3: Arm) -> None:
+    torch.manual_seed(0)
+    model = PoseModel(ModelConfig(blocks=2, cells=2, step_width=3)).eval()
+    _, z = targets_of(chain3, 3, seed=3)
+    for method in ("gradient", "lm"):
+        r = solve(chain3, z, SolveConfig(method=method, iterations=5, restarts=1), model=model)
+        assert r.q.dtype == np.float64 and np.all(np.isfinite(r.q)) and within_limits(chain3, r.q)
+
+
+# --- bad input -------------------------------------------------------------------------------------
+def test_bad_settings_and_inputs_raise_dcmik_errors(chain3: Arm) -> None:
+    for kwargs in ({"method": "newton"}, {"iterations": 0}, {"restarts": -1}, {"eta": 0.0},
+                   {"momentum": 1.0}, {"lock": (1, 1)}, {"damping": float("nan")}):
+        with pytest.raises(DcmikError):
+            SolveConfig(**kwargs)  # type: ignore[arg-type]
+    _, z = targets_of(chain3, 2, seed=0)
+    model = true_model(chain3)
+    with pytest.raises(DcmikError, match="out of range"):
+        solve(chain3, z, SolveConfig(lock=(9,)), model=model)
+    with pytest.raises(DcmikError, match="needs a model"):
+        solve(chain3, z, SolveConfig(method="lm"))
+    with pytest.raises(DcmikError, match="9 values"):
+        solve(chain3, z[:, :8], SolveConfig(method="exact"))
+    bad = z.copy()
+    bad[1, 4] = np.nan
+    with pytest.raises(DcmikError, match="NaN"):
+        solve(chain3, bad, SolveConfig(method="exact"))
+    with pytest.raises(DcmikError, match="rows"):
+        solve(chain3, z, SolveConfig(method="exact"), start=np.zeros((3, 9)))
+    assert parse_lock("0, 3,8", 9) == (0, 3, 8)
+    assert parse_lock(None, 9) == ()
+    for text in ("a,b", "1,,2", "9", "-1", "2,2"):
+        with pytest.raises(DcmikError):
+            parse_lock(text, 9)
