@@ -39,6 +39,7 @@ class EvalConfig:
     forward_samples: int = 2000
     methods: tuple[str, ...] = tuple(METHODS)
     conditions: bool = True
+    restarts: int = 0  # the paper's protocol: one start per target
 
 
 @dataclass
@@ -160,7 +161,7 @@ def evaluate(checkpoint: Checkpoint, config: EvalConfig, device: Any = "cpu", mo
 
     results: dict[str, SolveResult] = {}
     for name in config.methods:
-        cfg = replace(METHODS[name], iterations=config.iterations, seed=config.seed)
+        cfg = replace(METHODS[name], iterations=config.iterations, seed=config.seed, restarts=config.restarts)
         results[name] = _solve(checkpoint, targets, cfg, start, device)
 
     t0 = time.perf_counter()
@@ -176,6 +177,7 @@ def evaluate(checkpoint: Checkpoint, config: EvalConfig, device: Any = "cpu", mo
         "targets": config.targets,
         "iterations": config.iterations,
         "seed": config.seed,
+        "restarts": config.restarts,
         "success_thresholds": {"pos": 1e-3, "rot": 0.01},
         "methods": {name: summarise(r) for name, r in results.items()},
     }
@@ -183,7 +185,10 @@ def evaluate(checkpoint: Checkpoint, config: EvalConfig, device: Any = "cpu", mo
     # batch, so this is the same run as above, without keeping every q of every target in memory.
     shown = "gradient" if "gradient" in results else config.methods[0]
     k = min(FIGURE_TARGETS, config.targets)
-    cfg = replace(METHODS[shown], iterations=config.iterations, seed=config.seed, trace=True, trace_q=True)
+    cfg = replace(
+        METHODS[shown], iterations=config.iterations, seed=config.seed, restarts=config.restarts, trace=True,
+        trace_q=True,
+    )
     reach = Scenario(shown, f"{shown} from the middle of the limits", targets[:k], start[:k],
                      _solve(checkpoint, targets[:k], cfg, start[:k], device))
     conditions = difficult_conditions(checkpoint, config, device, rng) if config.conditions else []

@@ -77,7 +77,8 @@ def outcome_markdown(outcome: EvalOutcome, paths: dict[str, Path]) -> str:
         "",
         f"Model `{m['model']}` ({m['cell']}, {m['dof']} joint values); forward pose MSE on fresh samples "
         f"{m['forward_mse']:.3e}. {m['targets']} reachable targets (poses of uniform random joint vectors, "
-        f"seed {m['seed']}), every solver from the middle of the joint limits, at most {m['iterations']} "
+        f"seed {m['seed']}), every solver from the middle of the joint limits"
+        f"{' plus ' + str(m['restarts']) + ' random restarts' if m.get('restarts') else ''}, at most {m['iterations']} "
         "iterations. Success: position error ≤ 1e-3 arm lengths and orientation error ≤ 0.01 rad, "
         "both measured with the true kinematics.",
         "",

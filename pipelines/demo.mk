@@ -1,7 +1,7 @@
 # `make demo`: the 5-joint chain from gen-data through train and solve to eval, in minutes on two
 # CPU cores. Ends with the report's path and the summary table.
 DEMO := out/demo
-DEMO_EPOCHS ?= 30
+DEMO_EPOCHS ?= 60
 
 demo: $(DEMO)/eval/report.md
 	@echo

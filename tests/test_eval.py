@@ -97,6 +97,7 @@ def test_several_models_give_one_combined_plot(tiny_chain_model: Path, tmp_path:
         ["--targets", "0"],
         ["--iterations", "0"],
         ["--methods", "newton"],
+        ["--restarts", "-1"],
     ],
 )
 def test_bad_eval_input_exits_2_with_one_line(tiny_chain_model: Path, tmp_path: Path, args: list[str]) -> None:

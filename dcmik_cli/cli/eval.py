@@ -42,6 +42,7 @@ def eval_command(
         "all", "--methods", help="comma-separated: gradient, gradient-no-feedback, lm, exact (default all)"
     ),
     conditions: bool = typer.Option(True, "--conditions/--no-conditions", help="the paper's difficult cases"),
+    restarts: int = typer.Option(0, "--restarts", help="extra random starts per target (paper: 0)"),
     seed: int = SeedOption,
     device: str = DeviceOption,
     threads: int = ThreadsOption,
@@ -56,6 +57,8 @@ def eval_command(
         fail(f"--targets must be at least 1, got {targets}")
     if iterations < 1:
         fail(f"--iterations must be at least 1, got {iterations}")
+    if restarts < 0:
+        fail(f"--restarts must be at least 0, got {restarts}")
     chosen = tuple(METHODS) if methods == "all" else tuple(m.strip() for m in methods.split(",") if m.strip())
     unknown = [m for m in chosen if m not in METHODS]
     if unknown or not chosen:
@@ -63,7 +66,8 @@ def eval_command(
     dev = parse_device(device)
     set_threads(threads)
     checkpoints = [load_checkpoint(path, device=dev) for path in model]  # all validated before any work
-    config = EvalConfig(targets=targets, iterations=iterations, seed=seed, methods=chosen, conditions=conditions)
+    config = EvalConfig(targets=targets, iterations=iterations, seed=seed, methods=chosen, conditions=conditions,
+                        restarts=restarts)
     outcomes = []
     for path, ckpt in zip(model, checkpoints, strict=True):
         with console.status(f"evaluating {ckpt.arm.name} ({path})"):
