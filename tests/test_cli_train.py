@@ -164,6 +164,9 @@ def test_ctrl_c_saves_last_epoch_and_resume_continues(files: dict[str, Path], tm
         text=True,
         env=ENV,
         cwd=ROOT,
+        # A job started in the background (nohup, `&`) inherits SIGINT ignored, and Python then keeps
+        # ignoring it; give the child the default so Ctrl-C reaches it as on a terminal.
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     try:
         deadline = time.monotonic() + 90
