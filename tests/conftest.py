@@ -1,5 +1,5 @@
-"""Shared test setup: thread counts fixed for two cores, and one tiny trained model for the
-end-to-end tests (gen-data → train → solve → eval), built once per session."""
+"""Shared test setup: one torch thread, and one tiny trained model for the end-to-end tests
+(gen-data → train → solve → eval), built once per session."""
 
 from __future__ import annotations
 
@@ -8,7 +8,8 @@ from pathlib import Path
 import pytest
 import torch
 
-torch.set_num_threads(2)
+# The networks' and solvers' ops are small: one thread is fastest, and far faster on shared cores.
+torch.set_num_threads(1)
 
 
 @pytest.fixture(scope="session")

@@ -8,15 +8,6 @@ import torch
 from dcmik_cli.errors import DcmikError
 from dcmik_cli.model import ModelConfig, PoseModel, parameter_count
 
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 # --- a hand-written reference of DESIGN §5, one block and one sample at a time ----------------------
 
 

@@ -29,14 +29,6 @@ from dcmik_cli.training import (
 TINY = {"blocks": 4, "cells": 2, "batch_size": 32, "lr": 3e-2}
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Tiny models train fastest on one thread, and much faster when the two cores are shared."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
 
 @pytest.fixture(scope="module")
 def data(tmp_path_factory: pytest.TempPathFactory) -> dict[int, Path]:
