@@ -60,6 +60,7 @@ class Arm:
     urdf: str | None = field(default=None, repr=False)
     # URDF only, derived from `urdf`: the movable joints and the fixed tail to the end-effector frame.
     joint_specs: tuple[JointSpec, ...] = field(default=(), repr=False, compare=False)
+    robot: str | None = field(default=None, compare=False)  # the URDF's <robot name>
     T_last_ee: Matrix4 | None = field(default=None, repr=False, compare=False)
 
     @property
@@ -74,10 +75,10 @@ class Arm:
 
     @property
     def name(self) -> str:
-        """A short human-readable name: ``chain5`` or the URDF robot's end-effector link path."""
+        """A short human-readable name: ``chain5``, or the URDF robot's name and end-effector link."""
         if self.kind == "chain":
             return f"chain{self.joints}"
-        return f"{self.base_link}->{self.ee_link}"
+        return f"{self.robot or 'urdf'}-{self.ee_link}"
 
     def limits(self) -> tuple[np.ndarray, np.ndarray]:
         """``(lower, upper)`` as float64 arrays of shape ``(dof,)``."""
@@ -339,4 +340,5 @@ def urdf_arm_from_text(
         urdf=text,
         joint_specs=tuple(specs),
         T_last_ee=_as_matrix4(pending),
+        robot=getattr(robot, "name", None) or None,
     )

@@ -8,6 +8,7 @@ PAPER_EPOCHS ?= 60
 PAPER_SCHEDULE ?= default
 PAPER_TARGETS ?= 100
 PAPER_ITERATIONS ?= 500
+PAPER_RESTARTS ?= 4
 PAPER_TRAIN = --schedule $(PAPER_SCHEDULE) --epochs $(PAPER_EPOCHS) --seed 0
 PAPER_ARMS := chain5 chain10 chain20 chain40 crustcrawler4 panda
 PAPER_MODELS := $(PAPER_ARMS:%=$(PAPER)/%.pt)
@@ -37,6 +38,11 @@ $(PAPER)/panda.pt: $(PAPER)/panda.parquet
 $(PAPER)/eval/report.md: $(PAPER_MODELS)
 	$(DCMIK) eval $(PAPER_MODELS:%=--model %) --out $(PAPER)/eval --targets $(PAPER_TARGETS) --iterations $(PAPER_ITERATIONS)
 
-reports/paper/README.md: $(PAPER)/eval/report.md pipelines/paper_report.py
-	$(BIN)/python pipelines/paper_report.py --eval $(PAPER)/eval --models $(PAPER) --out reports/paper \
+# The same targets again with random restarts: what a user of the tool would run on a hard arm.
+$(PAPER)/eval-restarts/report.md: $(PAPER_MODELS)
+	$(DCMIK) eval $(PAPER_MODELS:%=--model %) --out $(PAPER)/eval-restarts --targets $(PAPER_TARGETS) \
+		--iterations $(PAPER_ITERATIONS) --restarts $(PAPER_RESTARTS) --no-conditions
+
+reports/paper/README.md: $(PAPER)/eval/report.md $(PAPER)/eval-restarts/report.md pipelines/paper_report.py
+	$(BIN)/python pipelines/paper_report.py --eval $(PAPER)/eval --restarts-eval $(PAPER)/eval-restarts --out reports/paper \
 		--command "make paper PAPER_EPOCHS=$(PAPER_EPOCHS) PAPER_SCHEDULE=$(PAPER_SCHEDULE) PAPER_SAMPLES=$(PAPER_SAMPLES)"

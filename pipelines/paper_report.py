@@ -30,12 +30,15 @@ def cpu_model() -> str:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--eval", type=Path, required=True)
-    parser.add_argument("--models", type=Path, required=True)
+    parser.add_argument("--restarts-eval", type=Path, help="the same evaluation with random restarts")
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--command", default="make paper")
     args = parser.parse_args()
 
     models = json.loads((args.eval / "metrics.json").read_text())["models"]
+    restarted = []
+    if args.restarts_eval is not None:
+        restarted = json.loads((args.restarts_eval / "metrics.json").read_text())["models"]
     args.out.mkdir(parents=True, exist_ok=True)
     shutil.copy(args.eval / "convergence.png", args.out / "convergence.png")
     rows, training, missed = [], [], []
@@ -70,6 +73,16 @@ def main() -> None:
         "",
         methods_table(rows),
         "",
+        *(
+            [
+                f"## The same targets with {restarted[0]['restarts']} random restarts per target",
+                "",
+                methods_table([(m["arm"], name, s) for m in restarted for name, s in m["methods"].items()]),
+                "",
+            ]
+            if restarted
+            else []
+        ),
         "## Convergence (the paper's Fig. 3, gradient with feedback)",
         "",
         "![convergence](convergence.png)",
@@ -80,7 +93,7 @@ def main() -> None:
         "|---|---:|---|---:|---:|---:|---:|---|",
         *training,
         "",
-        "## What did not reach its target",
+        "## What did not reach its target (one start per target, the paper's protocol)",
         "",
         *([f"- {x}" for x in missed] or ["- every solver reached ≥ 90 % success on every arm."]),
         "",
