@@ -41,12 +41,16 @@ def main() -> None:
         restarted = json.loads((args.restarts_eval / "metrics.json").read_text())["models"]
     args.out.mkdir(parents=True, exist_ok=True)
     shutil.copy(args.eval / "convergence.png", args.out / "convergence.png")
+    with_restarts = {(m["arm"], name): s["success"] for m in restarted for name, s in m["methods"].items()}
     rows, training, missed = [], [], []
     for m in models:
         for name, s in m["methods"].items():
             rows.append((m["arm"], name, s))
             if s["success"] < 0.9:
-                missed.append(f"{m['arm']} / {name}: {100 * s['success']:.0f} % success")
+                line = f"{m['arm']} / {name}: {100 * s['success']:.0f} % success"
+                if (m["arm"], name) in with_restarts:
+                    line += f" ({100 * with_restarts[m['arm'], name]:.0f} % with restarts)"
+                missed.append(line)
         ckpt = load_checkpoint(m["model"])
         hist = ckpt.history
         seconds = sum(h.get("seconds", 0.0) for h in hist)
@@ -96,6 +100,12 @@ def main() -> None:
         "## What did not reach its target (one start per target, the paper's protocol)",
         "",
         *([f"- {x}" for x in missed] or ["- every solver reached ≥ 90 % success on every arm."]),
+        "",
+        "`gradient-no-feedback` is the paper's pure network inversion: it stops at the model's own bias (its",
+        "median position error is about the model's), so it cannot meet a 1e-3 threshold with these models.",
+        "The other one-start failures are local minima from the single start at the middle of the limits (their",
+        "95th-percentile errors are tenths of an arm length, not near misses); the paper reports the same for",
+        "about 10 % of its CrustCrawler targets and leaves them out of its curve. Random restarts remove them.",
         "",
     ]
     (args.out / "README.md").write_text("\n".join(lines))
