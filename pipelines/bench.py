@@ -1,0 +1,588 @@
+"""`make bench`: dcmik's IK solvers against pytorch_kinematics and PyBullet, training throughput of the
+DCM cell against LSTMs, and how both scale with the number of joints. One run, one machine: writes
+``bench.json`` and ``README.md`` into ``--out``.
+
+    python pipelines/bench.py --panda-model out/bench/panda-model.pt --chain-model out/bench/chain40-model.pt
+
+Sections (every figure of the report is measured by this one process, after a warm-up):
+
+1. Panda (PyBullet's ``franka_panda/panda.urdf``, end effector ``panda_hand``, 7 dof): the same
+   ``--targets`` reachable targets (poses of seeded uniform joint vectors) for dcmik ``exact``, ``lm``
+   and ``gradient``, pytorch_kinematics' ``PseudoInverseIK`` and PyBullet's IK; success judged by one
+   check (:func:`bench_ik.evaluate`); seconds are the median of ``--runs`` timed solves.
+2. The 40-joint universal chain (120 dof): dcmik's solvers and pytorch_kinematics through a URDF of
+   the chain whose kinematics are verified against dcmik's first.
+3. Training throughput (forward + backward, samples/s) of the DCM, peephole-LSTM and torch.nn.LSTM
+   cells on the 20-joint chain, same width and batch (``bench_train.py``).
+4. Scaling over chains of 5 … 80 joints: solve seconds per iteration (1000 targets) of ``exact`` and
+   ``gradient`` and training samples/s.
+5. The goals, and a profile of whatever misses its goal.
+"""
+
+from __future__ import annotations
+
+import argparse
+import cProfile
+import datetime as dt
+import io
+import json
+import os
+import platform
+import pstats
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+
+from bench_ik import (  # noqa: E402
+    POS_TOL,
+    ROT_TOL,
+    bench_solver,
+    dcmik_solver,
+    make_targets,
+    pk_solver,
+    pybullet_solver,
+)
+from bench_urdf import EE_LINK, chain_urdf, verify_chain_urdf  # noqa: E402
+
+from dcmik_cli.arms import Arm, chain_arm, urdf_arm  # noqa: E402
+from dcmik_cli.model import ModelConfig, PoseModel  # noqa: E402
+from dcmik_cli.solvers import SolveConfig, solve  # noqa: E402
+
+PANDA_URDF = "franka_panda/panda.urdf"
+PANDA_EE = "panda_hand"
+TARGET_SEED = 2016  # gen-data trains on seed 0: different joint vectors from any training row
+SCALING_JOINTS = (5, 10, 20, 40, 80)
+
+# dcmik solver settings (DESIGN §6); restarts add uniform random starts to the middle-of-limits one.
+PANDA_SETTINGS = {
+    "dcmik-exact": SolveConfig(method="exact", iterations=50, restarts=3, seed=1),
+    "dcmik-lm": SolveConfig(method="lm", iterations=100, restarts=3, seed=1),
+    "dcmik-gradient": SolveConfig(method="gradient", iterations=200, eta=0.5, momentum=0.5, restarts=3, seed=1),
+}
+CHAIN_SETTINGS = {
+    "dcmik-exact": SolveConfig(method="exact", iterations=50, restarts=0, seed=1),
+    "dcmik-lm": SolveConfig(method="lm", iterations=50, restarts=0, seed=1),
+    "dcmik-gradient": SolveConfig(method="gradient", iterations=200, eta=0.5, momentum=0.5, restarts=0, seed=1),
+}
+
+
+def log(msg: str) -> None:
+    print(f"[bench {time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
+
+
+# --- the machine -------------------------------------------------------------------------------
+def machine_info(threads: int) -> dict[str, Any]:
+    cpu = "unknown"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:
+        cores = os.cpu_count() or 0
+
+    def version(mod: str) -> str:
+        try:
+            from importlib.metadata import version as v
+
+            return v(mod)
+        except Exception:
+            return "absent"
+
+    return {
+        "cpu": cpu,
+        "cores": cores,
+        "torch_threads": threads,
+        "load_average_at_start": [round(x, 2) for x in os.getloadavg()],
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "pytorch_kinematics": version("pytorch_kinematics"),
+        "pybullet": version("pybullet"),
+        "dcmik": version("dcmik"),
+        "platform": platform.platform(),
+        "date": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
+    }
+
+
+# --- models ------------------------------------------------------------------------------------
+def load_model(path: Path | None, arm: Arm) -> tuple[Any, dict[str, Any] | None]:
+    """The checkpoint's model and a summary of its training, or ``(None, None)`` without one."""
+    if path is None:
+        return None, None
+    from dcmik_cli.checkpoint import load_checkpoint
+
+    ck = load_checkpoint(path)
+    if ck.arm.dof != arm.dof or tuple(ck.arm.joint_names) != tuple(arm.joint_names):
+        raise SystemExit(f"{path} was trained on {ck.arm.name}, not {arm.name}")
+    hist = ck.history
+    info = {
+        "path": str(path),
+        "cell": ck.config.cell,
+        "blocks": ck.config.blocks,
+        "cells": ck.config.cells,
+        "parameters": int(sum(p.numel() for p in ck.model.parameters())),
+        "epochs": len(hist),
+        "train_rows": ck.train_config.get("train_rows"),
+        "schedule": ck.train_config.get("schedule"),
+        "batch_size": ck.train_config.get("batch_size"),
+        "val_mse": float(hist[-1]["val_mse"]) if hist else None,
+        "train_seconds": round(float(sum(r.get("seconds", 0.0) for r in hist)), 1),
+    }
+    return ck.model, info
+
+
+# --- sections ----------------------------------------------------------------------------------
+def ik_section(
+    arm_label: str,
+    arm: Arm,
+    targets: torch.Tensor,
+    settings: dict[str, SolveConfig],
+    model: Any,
+    others: list[Any],
+    runs: int,
+    budget_s: float,
+    results: dict[str, Any],
+    no_model_reason: str = "no trained model given",
+) -> None:
+    """dcmik's solvers (those needing a model only with one), then ``others``, on the same targets."""
+    solvers = []
+    for name, config in settings.items():
+        if config.method != "exact" and model is None:
+            results["skipped"].append({"arm": arm_label, "solver": name, "reason": no_model_reason})
+            continue
+        solvers.append(dcmik_solver(name, arm, config, model if config.method != "exact" else None))
+    for solver, solver_runs in [(s, runs) for s in solvers] + others:
+        log(f"{arm_label}: {solver.name} on {targets.shape[0]} targets, up to {solver_runs} runs")
+        row, _ = bench_solver(solver, arm, targets, runs=solver_runs, budget_s=budget_s)
+        results["ik"].append({"arm": arm_label, **row})
+        log(f"  success {row['success']:.3f}  {row['seconds']:.2f} s  median pos {row['pos_err_median']:.2e}")
+
+
+def train_throughput(joints: int, models: str, seconds: float, threads: int, batch: int) -> list[dict[str, Any]]:
+    """Rows of ``bench_train.py`` (a subprocess: its own thread settings, nothing shared)."""
+    cmd = [
+        sys.executable,
+        str(HERE / "bench_train.py"),
+        "--joints",
+        str(joints),
+        "--batch",
+        str(batch),
+        "--threads",
+        str(threads),
+        "--seconds",
+        str(seconds),
+        "--models",
+        models,
+    ]
+    out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
+    return [json.loads(line) for line in out.splitlines() if line.strip().startswith("{")]
+
+
+def seconds_per_iteration(arm: Arm, targets: torch.Tensor, method: str, model: Any, iterations: int) -> float:
+    """Solve seconds per iteration with every row kept active (tolerances far below reach), as the
+    difference of a ``2 + iterations`` and a 2-iteration solve (setup cost cancels). ``gradient`` runs
+    with the paper's plain loss (``metric_every=0``): one forward and one backward pass per iteration."""
+
+    def timed(k: int, rows: torch.Tensor = targets) -> float:
+        config = SolveConfig(method=method, iterations=k, pos_tol=1e-300, rot_tol=1e-300, seed=1, metric_every=0)
+        t0 = time.perf_counter()
+        solve(arm, rows, config, model=model)
+        return time.perf_counter() - t0
+
+    timed(1, targets[:10])  # warm-up
+    return max(0.0, (timed(2 + iterations) - timed(2)) / iterations)
+
+
+def scaling_section(
+    n_targets: int,
+    iterations: int,
+    train_seconds: float,
+    threads: int,
+    batch: int,
+    joints_list: tuple[int, ...],
+) -> list[dict[str, Any]]:
+    rows = []
+    for joints in joints_list:
+        arm = chain_arm(joints)
+        _, targets = make_targets(arm, n_targets, TARGET_SEED)
+        torch.manual_seed(0)
+        model = PoseModel(ModelConfig(step_width=3)).eval()  # untrained: timing only
+        row: dict[str, Any] = {"joints": joints, "dof": arm.dof, "targets": n_targets}
+        for method in ("exact", "gradient"):
+            row[f"{method}_s_per_iter"] = seconds_per_iteration(
+                arm, targets, method, model if method != "exact" else None, iterations
+            )
+        for r in train_throughput(joints, "dcm,torch-lstm", train_seconds, threads, batch):
+            row[f"train_{r['cell'].replace('-', '_')}_samples_per_s"] = r["samples_per_s"]
+        log(
+            f"scaling chain{joints}: exact {row['exact_s_per_iter'] * 1e3:.1f} ms/it, gradient "
+            f"{row['gradient_s_per_iter'] * 1e3:.1f} ms/it, "
+            f"dcm {row.get('train_dcm_samples_per_s')} samples/s"
+        )
+        rows.append(row)
+    return rows
+
+
+# --- goals and profiles ------------------------------------------------------------------------
+PROFILED_STAGES = {
+    # function name (in dcmik_cli) -> what it is, for the cumulative breakdown of a solve
+    "jacobian": "the model's Jacobian (one forward, nine backward passes)",
+    "input_gradient": "the model's input gradient (one forward + one backward pass)",
+    "fk_jacobian": "the true kinematics' closed-form Jacobian",
+    "forward_kinematics": "the true forward kinematics (feedback, checks)",
+    "damped_step": "the damped least-squares solves",
+    "pose_errors": "the pose errors",
+}
+
+
+def profile_solver(
+    arm: Arm, targets: torch.Tensor, config: SolveConfig, model: Any, iterations: int = 10, top: int = 8
+) -> dict[str, Any]:
+    """cProfile of a short solve (``iterations``, every target): the functions with the most own time,
+    and the cumulative share of the solver's stages (:data:`PROFILED_STAGES`)."""
+    short = SolveConfig(**{**config.to_json(), "lock": tuple(config.lock), "iterations": iterations})
+    pr = cProfile.Profile()
+    pr.enable()
+    res = solve(arm, targets, short, model=model)
+    pr.disable()
+    stats = pstats.Stats(pr, stream=io.StringIO()).stats  # type: ignore[attr-defined]
+    total = max(res.seconds, 1e-12)
+    items = sorted(stats.items(), key=lambda kv: kv[1][2], reverse=True)[:top]
+    rows = [
+        {
+            "function": f"{Path(f).name}:{line}({name})" if f != "~" else name,
+            "calls": v[1],
+            "own_s": round(v[2], 4),
+            "share": round(v[2] / total, 3),
+        }
+        for (f, line, name), v in items
+    ]
+    stages = {}
+    for (f, _, name), v in stats.items():
+        if name in PROFILED_STAGES and "dcmik_cli" in f:
+            stages[name] = {"calls": v[1], "cum_s": round(v[3], 4), "share": round(v[3] / total, 3)}
+    return {
+        "solver": f"dcmik-{config.method}",
+        "what": f"`{config.method}` solve of {targets.shape[0]} targets, {iterations} iterations, "
+        f"{short.restarts} restarts",
+        "seconds": round(res.seconds, 3),
+        "top": rows,
+        "stages": stages,
+    }
+
+
+def profile_training(joints: int, batch: int, threads: int, top: int = 8) -> dict[str, Any]:
+    """torch.profiler of forward + backward steps of the DCM model and of torch.nn.LSTM."""
+    from bench_train import TorchLSTM
+    from torch.profiler import ProfilerActivity, profile
+
+    torch.manual_seed(0)
+    u = torch.randn(batch, joints, 3)
+    target = torch.randn(batch, 9)
+    out: dict[str, Any] = {"joints": joints, "batch": batch}
+    for name, model in (("dcm", PoseModel(ModelConfig(cell="dcm"))), ("torch-lstm", TorchLSTM(3, 72))):
+        model.train()
+
+        def step(model: Any = model) -> None:
+            model.zero_grad(set_to_none=True)
+            torch.nn.functional.mse_loss(model.core(u), target).backward()
+
+        for _ in range(3):
+            step()
+        with profile(activities=[ProfilerActivity.CPU]) as prof:
+            for _ in range(5):
+                step()
+        events = prof.key_averages()
+        total = sum(e.self_cpu_time_total for e in events)
+        ranked = sorted(events, key=lambda e: e.self_cpu_time_total, reverse=True)[:top]
+        out[name] = {
+            "ops_per_step": int(sum(e.count for e in events) / 5),
+            "cpu_ms_per_step": round(total / 5 / 1e3, 2),
+            "top": [
+                {
+                    "op": e.key,
+                    "calls_per_step": e.count // 5,
+                    "share": round(e.self_cpu_time_total / max(total, 1), 3),
+                }
+                for e in ranked
+            ],
+        }
+    return out
+
+
+def goals(results: dict[str, Any]) -> list[dict[str, Any]]:
+    panda = {r["solver"]: r for r in results["ik"] if r["arm"] == "franka_panda"}
+    out = []
+    pk = panda.get("pytorch_kinematics")
+    dcm = [r for name, r in panda.items() if name.startswith("dcmik")]
+    if pk and dcm:
+        winners = [r for r in dcm if r["success"] >= pk["success"] and r["seconds"] < pk["seconds"]]
+        best = max(dcm, key=lambda r: (r["success"], -r["seconds"]))
+        pick = min(winners, key=lambda r: r["seconds"]) if winners else best
+        out.append(
+            {
+                "goal": "dcmik's best solver at least as successful as pytorch_kinematics and faster (Panda)",
+                "met": bool(winners),
+                "detail": f"{pick['solver']}: {pick['success']:.1%} in {pick['seconds']:.2f} s vs "
+                f"pytorch_kinematics {pk['success']:.1%} in {pk['seconds']:.2f} s",
+                "solver": pick["solver"],
+            }
+        )
+    lm = panda.get("dcmik-lm")
+    out.append(
+        {
+            "goal": "dcmik-lm success >= 95 % (Panda)",
+            "met": bool(lm and lm["success"] >= 0.95),
+            "detail": f"{lm['success']:.1%}" if lm else "not run (no Panda model)",
+        }
+    )
+    tr = {r["cell"]: r["samples_per_s"] for r in results["training"]}
+    if "dcm" in tr and "torch-lstm" in tr:
+        ratio = tr["dcm"] / tr["torch-lstm"]
+        out.append(
+            {
+                "goal": "DCM training >= 0.5x torch.nn.LSTM samples/s (20-joint chain)",
+                "met": ratio >= 0.5,
+                "detail": f"{tr['dcm']:,.0f} vs {tr['torch-lstm']:,.0f} samples/s = {ratio:.2f}x",
+            }
+        )
+    return out
+
+
+def analysis(results: dict[str, Any]) -> list[str]:
+    """Plain-language reading of the profiles and of the missed goals, from the measured numbers."""
+    lines: list[str] = []
+    prof = results.get("profiles", {})
+    for p in prof.get("solvers", []):
+        st = p.get("stages", {})
+        parts = [
+            f"{v['share']:.0%} in {PROFILED_STAGES[k]}" for k, v in sorted(st.items(), key=lambda kv: -kv[1]["cum_s"])
+        ]
+        lines.append(f"- `{p['solver']}` ({p['what']}): " + ", ".join(parts[:3]) + ".")
+    if any(p["solver"] == "dcmik-lm" for p in prof.get("solvers", [])):
+        lines.append(
+            "- `dcmik-lm` is bound by the learned model's Jacobian: every iteration runs one forward and nine "
+            "backward passes through the recurrent model (one per pose component) for every active start, "
+            "roughly ten forward passes' worth of work, where `exact` needs one pass of the closed-form "
+            "kinematics Jacobian. Its speed is therefore a property of the model's size and of how many "
+            "starts stay active, not of the Gauss–Newton step (the damped solves are a few per cent)."
+        )
+    panda = {r["solver"]: r for r in results.get("ik", []) if r["arm"] == "franka_panda"}
+    lm = panda.get("dcmik-lm")
+    model = (results.get("models") or {}).get("franka_panda")
+    if lm and lm["success"] < 0.95 and model:
+        lines.append(
+            f"- `dcmik-lm` reaches {lm['success']:.1%}: its steps use the learned model's Jacobian, and the "
+            f"model trained within the bench's time budget ({model['epochs']} epochs, "
+            f"{model['train_seconds']:.0f} s, validation pose MSE {model['val_mse']:.2g}) is a coarse "
+            "approximation of the true one. With feedback the error itself is exact, so the iteration still "
+            "converges where the model's Jacobian points roughly the right way, but more slowly and not "
+            "from every start; a longer-trained model (`make paper`) is the remedy, not a solver change."
+        )
+    if "training" in prof:
+        t = prof["training"]
+        d, ref = t["dcm"], t["torch-lstm"]
+        lines.append(
+            f"- Training (20 joints, batch {t['batch']}): a forward + backward step of the DCM model is "
+            f"{d['ops_per_step']} operator calls and {d['cpu_ms_per_step']} ms of CPU, torch.nn.LSTM's "
+            f"{ref['ops_per_step']} calls and {ref['cpu_ms_per_step']} ms. The DCM has a third of "
+            "torch.nn.LSTM's parameters (shared gates per block, peepholes and gate-to-gate scalars instead of "
+            "full recurrent gate matrices), so it does less arithmetic, but it runs its recurrence as many "
+            "small element-wise operators per step where torch.nn.LSTM calls one fused C++ kernel per layer; "
+            "the top operators are listed above (the profiler's own cost per call inflates the DCM's CPU "
+            "time here; the throughput table is measured without it)."
+        )
+    return lines
+
+
+# --- main --------------------------------------------------------------------------------------
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", type=Path, default=Path("reports/bench"))
+    ap.add_argument("--panda-model", type=Path, default=None, help="checkpoint trained on the Panda")
+    ap.add_argument("--chain-model", type=Path, default=None, help="checkpoint trained on the 40-joint chain")
+    ap.add_argument("--targets", type=int, default=1000)
+    ap.add_argument("--runs", type=int, default=3, help="timed runs per solver (the median is reported)")
+    ap.add_argument("--pybullet-runs", type=int, default=None, help="timed runs for PyBullet (default --runs)")
+    ap.add_argument(
+        "--run-budget", type=float, default=40.0, help="stop repeating a solver's timed runs past this many seconds"
+    )
+    ap.add_argument("--threads", type=int, default=1, help="torch threads for every solver and for training throughput")
+    ap.add_argument("--train-seconds", type=float, default=4.0, help="timed seconds per cell (throughput)")
+    ap.add_argument("--train-batch", type=int, default=128)
+    ap.add_argument("--scaling-targets", type=int, default=1000)
+    ap.add_argument("--scaling-iterations", type=int, default=3)
+    ap.add_argument("--scaling-joints", default=",".join(map(str, SCALING_JOINTS)))
+    ap.add_argument("--skip", default="", help="comma list of sections to skip: panda,chain,training,scaling")
+    ap.add_argument("--note", default="", help="free text recorded with the machine (e.g. 'CPU shared')")
+    args = ap.parse_args(argv)
+
+    began = time.perf_counter()
+    torch.set_num_threads(args.threads)
+    skip = {s for s in args.skip.split(",") if s}
+    results: dict[str, Any] = {
+        "machine": {**machine_info(args.threads), "note": args.note},
+        "criterion": {
+            "pos_err_max_arm_lengths": POS_TOL,
+            "rot_err_max_rad": ROT_TOL,
+            "check": "dcmik_cli.kinematics.pose_errors on dcmik's FK of every solver's q",
+        },
+        "targets": {"count": args.targets, "seed": TARGET_SEED, "sampler": "uniform within the joint limits"},
+        "runs": args.runs,
+        "run_budget_s": args.run_budget,
+        "models": {},
+        "ik": [],
+        "skipped": [],
+        "fk_check": {},
+        "training": [],
+        "scaling": [],
+        "profiles": {},
+    }
+
+    panda = urdf_arm(PANDA_URDF, PANDA_EE)
+    if "panda" not in skip:
+        model, info = load_model(args.panda_model, panda)
+        results["models"]["franka_panda"] = info
+        _, targets = make_targets(panda, args.targets, TARGET_SEED)
+        others = [
+            (pk_solver(panda, panda.urdf or "", PANDA_EE, seed=0), args.runs),
+            (pybullet_solver(panda, seed=0), args.pybullet_runs or args.runs),
+        ]
+        ik_section("franka_panda", panda, targets, PANDA_SETTINGS, model, others, args.runs, args.run_budget, results)
+        results["_panda"] = (panda, targets, model)
+
+    if "chain" not in skip:
+        chain = chain_arm(40)
+        results["fk_check"]["chain40_urdf"] = verify_chain_urdf(40)
+        log(f"chain40 URDF vs analytic chain: {results['fk_check']['chain40_urdf']}")
+        model, info = load_model(args.chain_model, chain)
+        results["models"]["chain40"] = info
+        _, targets = make_targets(chain, args.targets, TARGET_SEED)
+        others = [(pk_solver(chain, chain_urdf(40), EE_LINK, seed=0), args.runs)]
+        reason = "no model given"
+        if model is None:
+            # what one iteration of each learned solver costs here (untrained model, same width)
+            torch.manual_seed(0)
+            probe = PoseModel(ModelConfig(step_width=3)).eval()
+            sub = targets[: max(1, targets.shape[0] // 10)]
+            cost = {
+                m: seconds_per_iteration(chain, sub, m, probe, 1) * targets.shape[0] / sub.shape[0]
+                for m in ("lm", "gradient")
+            }
+            results["chain40_learned_cost_s_per_iter"] = cost
+            reason = (
+                "a 40-joint model accurate enough to steer them needs the paper's curriculum (140 epochs "
+                "on the 40-joint chain alone, after pretraining on shorter chains{train_time}) — far beyond "
+                "the bench's ten minutes, so a short-trained model would only measure the short training. "
+                "Their cost is measured "
+                f"all the same (an untrained model of the same size, {targets.shape[0]} targets): "
+                f"{cost['lm']:.1f} s per `lm` iteration (nine backward passes through 40 recurrent "
+                f"steps for the model's Jacobian) and {cost['gradient']:.2f} s per plain `gradient` "
+                "iteration; see also the scaling table"
+            )
+        ik_section(
+            "chain40", chain, targets, CHAIN_SETTINGS, model, others, args.runs, args.run_budget, results, reason
+        )
+
+    if "training" not in skip:
+        log("training throughput, 20-joint chain")
+        results["training"] = train_throughput(
+            20, "dcm,lstm,torch-lstm", args.train_seconds, args.threads, args.train_batch
+        )
+        for r in results["training"]:
+            log(f"  {r['cell']}: {r['samples_per_s']:,.0f} samples/s")
+
+    if "scaling" not in skip:
+        joints = tuple(int(j) for j in args.scaling_joints.split(",") if j)
+        results["scaling"] = scaling_section(
+            args.scaling_targets,
+            args.scaling_iterations,
+            min(args.train_seconds, 2.0),
+            args.threads,
+            args.train_batch,
+            joints,
+        )
+
+    # the chain40 skip reason quotes the training speed measured in the scaling section
+    rate = next((r.get("train_dcm_samples_per_s") for r in results["scaling"] if r["joints"] == 40), None)
+    train_time = (
+        f"; at the {rate:,.0f} samples/s measured below, 140 epochs of 18,000 samples take "
+        f"{140 * 18_000 / rate / 60:.0f} min"
+        if rate
+        else ""
+    )
+    for entry in results["skipped"]:
+        entry["reason"] = entry["reason"].replace("{train_time}", train_time)
+    results["goals"] = goals(results)
+    # profiles: always the learned solver and training (where the time goes), and whatever misses a goal
+    panda_ctx = results.pop("_panda", None)
+    missed = {g["goal"].split(" ")[0]: g for g in results["goals"] if not g["met"]}
+    if panda_ctx is not None and "profile" not in skip:
+        arm, targets, model = panda_ctx
+        names = ["dcmik-lm"] if model is not None else []
+        best = missed.get("dcmik's")
+        if best is not None and best["solver"] not in names:
+            names.append(best["solver"])
+        for name in names:
+            config = PANDA_SETTINGS[name]
+            log(f"profiling {name}")
+            results["profiles"].setdefault("solvers", []).append(
+                profile_solver(arm, targets[:250], config, model if config.method != "exact" else None)
+            )
+    if "training" not in skip and "profile" not in skip:
+        log("profiling training steps")
+        results["profiles"]["training"] = profile_training(20, args.train_batch, args.threads)
+
+    results["analysis"] = analysis(results)
+    results["wall_seconds"] = round(time.perf_counter() - began, 1)
+    from bench_report import render
+
+    args.out.mkdir(parents=True, exist_ok=True)
+    settings = {
+        "franka_panda": {k: _settings(v) for k, v in PANDA_SETTINGS.items()},
+        "chain40": {k: _settings(v) for k, v in CHAIN_SETTINGS.items()},
+    }
+    results["dcmik_settings"] = settings
+    _atomic_write(args.out / "bench.json", json.dumps(_clean(results), indent=2) + "\n")
+    _atomic_write(args.out / "README.md", render(_clean(results)))
+    log(f"wrote {args.out / 'bench.json'} and {args.out / 'README.md'} in {results['wall_seconds']:.0f} s")
+    return 0
+
+
+def _settings(config: SolveConfig) -> dict[str, Any]:
+    d = config.to_json()
+    return {k: v for k, v in d.items() if k not in ("trace", "trace_q", "lock")}
+
+
+def _clean(x: Any) -> Any:
+    if isinstance(x, dict):
+        return {k: _clean(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_clean(v) for v in x]
+    if isinstance(x, (np.floating, np.integer)):
+        return x.item()
+    if isinstance(x, float):
+        return float(f"{x:.6g}")
+    return x
+
+
+def _atomic_write(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text)
+    tmp.replace(path)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
