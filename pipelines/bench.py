@@ -236,15 +236,9 @@ def scaling_section(
 
 
 # --- goals and profiles ------------------------------------------------------------------------
-PROFILED_STAGES = {
-    # function name (in dcmik_cli) -> what it is, for the cumulative breakdown of a solve
-    "jacobian": "the model's Jacobian (one forward, nine backward passes)",
-    "input_gradient": "the model's input gradient (one forward + one backward pass)",
-    "fk_jacobian": "the true kinematics' closed-form Jacobian",
-    "forward_kinematics": "the true forward kinematics (feedback, checks)",
-    "damped_step": "the damped least-squares solves",
-    "pose_errors": "the pose errors",
-}
+# function name (in dcmik_cli) -> what it is, for the cumulative breakdown of a solve; one table,
+# shared with the report.
+from bench_report import STAGES as PROFILED_STAGES  # noqa: E402
 
 
 def profile_solver(
