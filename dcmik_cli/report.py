@@ -22,6 +22,19 @@ def write_text(path: Path, text: str) -> None:
         tmp.write_text(text)
 
 
+def summary_cells(m: dict[str, Any]) -> list[str]:
+    """One solver's summary as table cells: success, pos err median and p95, rot err median,
+    iterations median, seconds (shared by the Markdown report and the CLI's table)."""
+    return [
+        f"{100 * m['success']:.1f} %",
+        f"{m['pos_err_median']:.2e}",
+        f"{m['pos_err_p95']:.2e}",
+        f"{m['rot_err_median']:.2e}",
+        f"{m['iterations_median']:.0f}",
+        f"{m['seconds']:.2f}",
+    ]
+
+
 def methods_table(rows: Sequence[tuple[str, str, dict[str, Any]]]) -> str:
     """A Markdown table of (arm, solver, summary) rows."""
     lines = [
@@ -29,11 +42,7 @@ def methods_table(rows: Sequence[tuple[str, str, dict[str, Any]]]) -> str:
         "| seconds |",
         "|---|---|---:|---:|---:|---:|---:|---:|",
     ]
-    for arm, name, m in rows:
-        lines.append(
-            f"| {arm} | {name} | {100 * m['success']:.1f} % | {m['pos_err_median']:.2e} | {m['pos_err_p95']:.2e} "
-            f"| {m['rot_err_median']:.2e} | {m['iterations_median']:.0f} | {m['seconds']:.2f} |"
-        )
+    lines += ["| " + " | ".join([arm, name, *summary_cells(m)]) + " |" for arm, name, m in rows]
     return "\n".join(lines)
 
 

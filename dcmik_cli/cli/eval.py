@@ -15,21 +15,14 @@ if TYPE_CHECKING:
 
 
 def _table(outcomes: list[EvalOutcome]) -> Table:
+    from dcmik_cli.report import summary_cells
+
     table = Table(title="dcmik eval", title_justify="left")
     for col in ("arm", "solver", "success", "pos err med", "pos err p95", "rot err med", "iters med", "seconds"):
         table.add_column(col, justify="left" if col in ("arm", "solver") else "right")
     for o in outcomes:
         for name, m in o.metrics["methods"].items():
-            table.add_row(
-                o.metrics["arm"],
-                name,
-                f"{100 * m['success']:.1f} %",
-                f"{m['pos_err_median']:.2e}",
-                f"{m['pos_err_p95']:.2e}",
-                f"{m['rot_err_median']:.2e}",
-                f"{m['iterations_median']:.0f}",
-                f"{m['seconds']:.2f}",
-            )
+            table.add_row(o.metrics["arm"], name, *summary_cells(m))
     return table
 
 
