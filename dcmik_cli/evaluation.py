@@ -1,5 +1,9 @@
 """The paper's evaluation (``dcmik eval``): every solver on the same reachable targets and starts,
-pose-MSE convergence curves, success rates, and the paper's difficult conditions (DESIGN §4).
+pose-MSE convergence curves, success rates, and the paper's difficult conditions (docs/design.md §4).
+
+The solvers compared are every registered method's ``eval_rows`` (:func:`dcmik_cli.solvers.eval_methods`):
+the paper's method with and without the feedback of eq. 4, the damped Gauss-Newton step on the learned
+Jacobian, the exact-kinematics baseline, and any method registered beside them.
 
 This module computes; :mod:`dcmik_cli.figures` draws and :mod:`dcmik_cli.report` writes.
 """
@@ -8,6 +12,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field, replace
+from numbers import Integral
 from typing import Any
 
 import numpy as np
@@ -15,31 +20,41 @@ import torch
 
 from dcmik_cli.arms import Arm
 from dcmik_cli.checkpoint import Checkpoint
+from dcmik_cli.errors import FieldError
 from dcmik_cli.kinematics import forward_kinematics, sample_joints
-from dcmik_cli.solvers import SolveConfig, SolveResult, solve
+from dcmik_cli.solvers import SolveConfig, SolveResult, eval_methods, solve
 
-# The solvers every table reports, side by side: the paper's method with and without the feedback of
-# eq. 4, the damped Gauss-Newton step on the learned Jacobian, and the exact-kinematics baseline.
-METHODS: dict[str, SolveConfig] = {
-    "gradient": SolveConfig(method="gradient", feedback=True),
-    "gradient-no-feedback": SolveConfig(method="gradient", feedback=False),
-    "lm": SolveConfig(method="lm", feedback=True),
-    "exact": SolveConfig(method="exact"),
-}
-
+# The built-in rows of every table, side by side (a method registered later adds its own rows).
+METHODS: dict[str, SolveConfig] = eval_methods()
 
 FIGURE_TARGETS = 3
 
 
+def _all_methods() -> tuple[str, ...]:
+    return tuple(eval_methods())
+
+
 @dataclass(frozen=True)
 class EvalConfig:
+    """Settings of one evaluation; validated on construction (fields, not flags)."""
+
     targets: int = 100
     iterations: int = 500
     seed: int = 0
     forward_samples: int = 2000
-    methods: tuple[str, ...] = tuple(METHODS)
+    methods: tuple[str, ...] = field(default_factory=_all_methods)
     conditions: bool = True
     restarts: int = 0  # the paper's protocol: one start per target
+
+    def __post_init__(self) -> None:
+        for name, least in (("targets", 1), ("iterations", 1), ("restarts", 0)):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, Integral) or value < least:
+                raise FieldError(name, f"must be at least {least}, got {value}")
+        known = eval_methods()
+        unknown = [m for m in self.methods if m not in known]
+        if unknown or not self.methods:
+            raise FieldError("methods", f"{', '.join(unknown) or '(none)'} unknown; choose from {', '.join(known)}")
 
 
 @dataclass
@@ -77,7 +92,7 @@ def forward_mse(checkpoint: Checkpoint, samples: int, seed: int, device: torch.d
 
 
 def summarise(result: SolveResult) -> dict[str, Any]:
-    """One row of the metrics table (DESIGN §4)."""
+    """One row of the metrics table (docs/design.md §4)."""
     return {
         "success": float(np.mean(result.converged)),
         "mse": [float(v) for v in result.mse_curve],
@@ -97,7 +112,7 @@ def _solve(
         checkpoint.arm,
         torch.from_numpy(targets),
         config,
-        model=None if config.method == "exact" else checkpoint.model,
+        model=checkpoint.model,
         start=torch.from_numpy(start),
         device=device,
     )
@@ -113,10 +128,8 @@ def difficult_conditions(
     arm = checkpoint.arm
     lo, hi = arm.limits()
     iterations = config.iterations
-    method = replace(METHODS["gradient"], iterations=iterations, trace=True, trace_q=True, seed=config.seed)
-    q_goal = sample_joints(arm, 3, rng)
-    with torch.no_grad():
-        reachable = forward_kinematics(arm, torch.from_numpy(q_goal)).numpy()
+    method = replace(eval_methods()["gradient"], iterations=iterations, trace=True, trace_q=True, seed=config.seed)
+    q_goal, reachable = arm.random_targets(3, rng)
     middle = np.broadcast_to(arm.middle(), q_goal.shape).copy()
 
     # Unreachable: the reachable target's position pushed out to 1.5 arm lengths from the base.
@@ -154,14 +167,13 @@ def evaluate(checkpoint: Checkpoint, config: EvalConfig, device: Any = "cpu", mo
     """Solve ``config.targets`` reachable targets with every method from the same starts."""
     arm = checkpoint.arm
     rng = np.random.default_rng(config.seed)
-    q_true = sample_joints(arm, config.targets, rng)
-    with torch.no_grad():
-        targets = forward_kinematics(arm, torch.from_numpy(q_true)).numpy()
+    q_true, targets = arm.random_targets(config.targets, rng)
     start = np.broadcast_to(arm.middle(), q_true.shape).copy()
 
+    methods = eval_methods()
     results: dict[str, SolveResult] = {}
     for name in config.methods:
-        cfg = replace(METHODS[name], iterations=config.iterations, seed=config.seed, restarts=config.restarts)
+        cfg = replace(methods[name], iterations=config.iterations, seed=config.seed, restarts=config.restarts)
         results[name] = _solve(checkpoint, targets, cfg, start, device)
 
     t0 = time.perf_counter()
@@ -186,7 +198,7 @@ def evaluate(checkpoint: Checkpoint, config: EvalConfig, device: Any = "cpu", mo
     shown = "gradient" if "gradient" in results else config.methods[0]
     k = min(FIGURE_TARGETS, config.targets)
     cfg = replace(
-        METHODS[shown], iterations=config.iterations, seed=config.seed, restarts=config.restarts, trace=True,
+        methods[shown], iterations=config.iterations, seed=config.seed, restarts=config.restarts, trace=True,
         trace_q=True,
     )
     reach = Scenario(shown, f"{shown} from the middle of the limits", targets[:k], start[:k],

@@ -77,7 +77,7 @@ def reach_figure(
         reach = 1.05 * max(1.0, float(np.abs(target[:3]).max()))
         ax.set_xlim(-reach, reach)
         ax.set_ylim(-reach, reach)
-        ax.set_zlim(-reach if arm.kind == "chain" else -0.2 * reach, reach)
+        ax.set_zlim(-0.2 * reach if arm.stands_on_floor else -reach, reach)
         ax.set_title(titles[i], fontsize=9)
         ax.set_xlabel("x")
         ax.set_ylabel("y")

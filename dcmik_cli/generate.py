@@ -10,12 +10,11 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from dcmik_cli.arms import Arm
 from dcmik_cli.datasets import dataset_meta, write_parquet
 from dcmik_cli.errors import DcmikError
-from dcmik_cli.kinematics import forward_kinematics, sample_joints
+from dcmik_cli.kinematics import sample_joints
 
 SAMPLER = "uniform"
 
@@ -45,22 +44,6 @@ class GenDataStats:
         return self.rows / max(self.seconds, 1e-9)
 
 
-def pose_function(arm: Arm) -> tuple[Callable[[np.ndarray], np.ndarray], Callable[[], None]]:
-    """The true-pose function ``q (N, dof) -> pose (N, 9)`` used for datasets, and its cleanup:
-    the analytic kinematics for chains, PyBullet for URDF arms (DESIGN §1.2)."""
-    if arm.kind == "chain":
-
-        def chain_poses(q: np.ndarray) -> np.ndarray:
-            with torch.no_grad():
-                return forward_kinematics(arm, torch.from_numpy(q)).numpy()
-
-        return chain_poses, lambda: None
-    from dcmik_cli.pybullet_fk import PyBulletArm
-
-    sim = PyBulletArm(arm)
-    return sim.poses, sim.close
-
-
 def generate_dataset(
     arm: Arm,
     config: GenDataConfig,
@@ -71,10 +54,10 @@ def generate_dataset(
     write them to ``out`` (DESIGN §2.1). Same seed and arguments give the same bytes of q and pose."""
     start = time.perf_counter()
     rng = np.random.default_rng(config.seed)
-    poses_of, close = pose_function(arm)
+    poses_of, close, pose_source = arm.dataset_poses()
     generator = {"sampler": SAMPLER, **asdict(config)}
     generator.pop("chunk")
-    generator["pose_source"] = "analytic" if arm.kind == "chain" else "pybullet"
+    generator["pose_source"] = pose_source
 
     def batches() -> Iterator[dict[str, np.ndarray]]:
         done = 0

@@ -79,7 +79,7 @@ class PyBulletArm:
     """One URDF arm loaded into its own PyBullet DIRECT client; use as a context manager."""
 
     def __init__(self, arm: Arm) -> None:
-        if arm.kind != "urdf" or arm.urdf is None:
+        if getattr(arm, "urdf", None) is None:
             raise DcmikError("PyBullet poses need a URDF arm")
         self.arm = arm
         with _quiet():

@@ -31,9 +31,25 @@ app.command("solve")(solve.solve)
 app.command("eval")(eval_cli.eval_command)
 
 
+def _registry_help(command: typer.main.click.Group) -> None:  # type: ignore[name-defined]
+    """Fill the solver options' help from the registry, as it is when the command runs (a method
+    registered by a plug-in or a test shows up too)."""
+    from dcmik_cli.solvers import SOLVERS, eval_methods
+
+    methods = "; ".join(f"{name}: {cls.summary}" for name, cls in SOLVERS.items())
+    for name, param, text in (
+        ("solve", "method", f"the solver — {methods}"),
+        ("eval", "methods", f"comma-separated rows, default all: {', '.join(eval_methods())}"),
+    ):
+        for p in command.commands[name].params:
+            if p.name == param:
+                p.help = text
+
+
 def main(argv: list[str] | None = None) -> None:
     """Run the CLI; bad input of any kind ends in one stderr line and exit status 2."""
     command = typer.main.get_command(app)
+    _registry_help(command)
     try:
         rv = command.main(args=argv if argv is not None else sys.argv[1:], prog_name="dcmik", standalone_mode=False)
     except DcmikError as exc:

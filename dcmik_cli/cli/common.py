@@ -11,7 +11,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from dcmik_cli.errors import DcmikError
+from dcmik_cli.errors import DcmikError, FieldError
 
 # Piped output (make, CI logs) gets a fixed width so tables are not cut to rich's 80-column default.
 console = Console(width=None if sys.stdout.isatty() else 130)
@@ -23,8 +23,19 @@ def fail(message: str) -> NoReturn:
     raise DcmikError(message)
 
 
+def flag_of(field: str) -> str:
+    """The command-line flag of a library field: ``pos_tol`` → ``--pos-tol``."""
+    return FLAGS.get(field, "--" + field.replace("_", "-"))
+
+
+# library fields whose flag is not their name with dashes
+FLAGS: dict[str, str] = {}
+
+
 def report_error(exc: object) -> NoReturn:
-    err_console.print(f"error: {exc}", markup=False)
+    """One line on stderr (a field error names its flag), exit status 2."""
+    message = exc.with_name(flag_of(exc.field)) if isinstance(exc, FieldError) else str(exc)
+    err_console.print(f"error: {message}", markup=False)
     raise SystemExit(2)
 
 

@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING
 import typer
 from rich.table import Table
 
-from dcmik_cli.cli.common import DeviceOption, SeedOption, ThreadsOption, console, fail, parse_device, set_threads
+from dcmik_cli.cli.common import DeviceOption, SeedOption, ThreadsOption, console, parse_device, set_threads
 
 if TYPE_CHECKING:
     from dcmik_cli.evaluation import EvalOutcome
@@ -31,9 +31,7 @@ def eval_command(
     out: Path = typer.Option(..., "--out", help="output folder"),
     targets: int = typer.Option(100, "--targets", help="random reachable targets"),
     iterations: int = typer.Option(500, "--iterations", help="solver iterations"),
-    methods: str = typer.Option(
-        "all", "--methods", help="comma-separated: gradient, gradient-no-feedback, lm, exact (default all)"
-    ),
+    methods: str = typer.Option("all", "--methods", help="comma-separated solver rows (filled in from the registry)"),
     conditions: bool = typer.Option(True, "--conditions/--no-conditions", help="the paper's difficult cases"),
     restarts: int = typer.Option(0, "--restarts", help="extra random starts per target (paper: 0)"),
     seed: int = SeedOption,
@@ -43,24 +41,16 @@ def eval_command(
     """Solve the same reachable targets with every solver; write metrics.json, figures and report.md."""
     # Imported here so that `dcmik --help` and the other commands start without matplotlib.
     from dcmik_cli.checkpoint import load_checkpoint
-    from dcmik_cli.evaluation import METHODS, EvalConfig, evaluate
+    from dcmik_cli.evaluation import EvalConfig, evaluate
     from dcmik_cli.report import slug, write_combined, write_outcome
+    from dcmik_cli.solvers import eval_methods
 
-    if targets < 1:
-        fail(f"--targets must be at least 1, got {targets}")
-    if iterations < 1:
-        fail(f"--iterations must be at least 1, got {iterations}")
-    if restarts < 0:
-        fail(f"--restarts must be at least 0, got {restarts}")
-    chosen = tuple(METHODS) if methods == "all" else tuple(m.strip() for m in methods.split(",") if m.strip())
-    unknown = [m for m in chosen if m not in METHODS]
-    if unknown or not chosen:
-        fail(f"unknown --methods {', '.join(unknown) or '(none)'}; choose from {', '.join(METHODS)}")
+    chosen = tuple(eval_methods()) if methods == "all" else tuple(m.strip() for m in methods.split(",") if m.strip())
+    config = EvalConfig(targets=targets, iterations=iterations, seed=seed, methods=chosen, conditions=conditions,
+                        restarts=restarts)  # validates the settings before anything is loaded
     dev = parse_device(device)
     set_threads(threads)
     checkpoints = [load_checkpoint(path, device=dev) for path in model]  # all validated before any work
-    config = EvalConfig(targets=targets, iterations=iterations, seed=seed, methods=chosen, conditions=conditions,
-                        restarts=restarts)
     outcomes = []
     for path, ckpt in zip(model, checkpoints, strict=True):
         with console.status(f"evaluating {ckpt.arm.name} ({path})"):

@@ -6,21 +6,9 @@ from pathlib import Path
 
 import typer
 
-from dcmik_cli.arms import Arm, chain_arm, urdf_arm
+from dcmik_cli.arms import build_arm
 from dcmik_cli.cli.common import SeedOption, console, fail, progress, summary_table
 from dcmik_cli.generate import GenDataConfig, generate_dataset
-
-
-def build_arm(chain: int | None, urdf: str | None, ee_link: str | None, base_link: str | None) -> Arm:
-    """The arm named by ``--chain N`` or ``--urdf PATH [--ee-link L]`` (exactly one of them)."""
-    if (chain is None) == (urdf is None):
-        fail("give exactly one of --chain N and --urdf PATH")
-    if chain is not None:
-        if ee_link is not None or base_link is not None:
-            fail("--ee-link and --base-link apply to --urdf arms only")
-        return chain_arm(chain)
-    assert urdf is not None
-    return urdf_arm(urdf, ee_link=ee_link, base_link=base_link)
 
 
 def gen_data(
@@ -37,8 +25,6 @@ def gen_data(
     if out.is_dir():  # found before the work rather than at the final rename
         fail(f"--out {out} is a directory; give a file name")
     arm = build_arm(chain, urdf, ee_link, base_link)
-    if not (0.0 < angle_scale <= 1.0):
-        fail(f"--angle-scale must lie in (0, 1], got {angle_scale}")
     if angle_scale != 1.0:
         arm = arm.with_angle_scale(angle_scale)
     config = GenDataConfig(samples=samples, seed=seed)

@@ -10,22 +10,13 @@ import numpy as np
 import torch
 import typer
 
-from dcmik_cli.arms import Arm
+from dcmik_cli.arms import build_arm
 from dcmik_cli.cli.common import ThreadsOption, console, fail, parse_device, progress, set_threads, summary_table
-from dcmik_cli.cli.gen_data import build_arm
-from dcmik_cli.kinematics import forward_kinematics, sample_joints
 from dcmik_cli.solutions import read_start, read_targets, solution_meta, write_solutions, write_trace
-from dcmik_cli.solvers import METHODS, SolveConfig, parse_lock
+from dcmik_cli.solvers import SOLVERS, SolveConfig, parse_lock
 from dcmik_cli.solvers import solve as solve_batch
 
 TARGET_STREAM = 0x7A5  # --random targets use their own random stream, apart from the solver's restarts
-
-
-def random_targets(arm: Arm, n: int, seed: int) -> np.ndarray:
-    """Poses of ``n`` uniform random joint vectors of ``arm`` (reachable targets), ``(n, 9)``."""
-    q = sample_joints(arm, n, np.random.default_rng([seed, TARGET_STREAM]))
-    with torch.no_grad():
-        return forward_kinematics(arm, torch.from_numpy(q)).numpy()
 
 
 def solve(
@@ -37,7 +28,7 @@ def solve(
     random: Annotated[
         int | None, typer.Option("--random", help="solve the poses of N uniform random joint vectors")
     ] = None,
-    method: Annotated[str, typer.Option("--method", help="gradient | lm | exact")] = "gradient",
+    method: Annotated[str, typer.Option("--method", help="the solver (filled in from the registry)")] = "gradient",
     iterations: Annotated[int, typer.Option("--iterations", help="iterations per target")] = 500,
     eta: Annotated[float, typer.Option("--eta", help="gradient: step size η")] = 0.2,
     momentum: Annotated[float, typer.Option("--momentum", help="gradient: momentum μ")] = 0.5,
@@ -84,8 +75,6 @@ def solve(
 ) -> None:
     """Solve target poses (a file or random ones) and write the solutions with their true errors."""
     # --- check everything before any work or output ---
-    if method not in METHODS:
-        fail(f"unknown --method {method!r}; use one of {', '.join(METHODS)}")
     if (targets is None) == (random is None):
         fail("give exactly one of --targets FILE and --random N")
     if random is not None and random < 1:
@@ -94,8 +83,8 @@ def solve(
         fail("--trace-q needs --trace FILE")
     explicit_arm = chain is not None or urdf is not None
     if explicit_arm:
-        if method != "exact":
-            fail("--chain / --urdf name the arm of the exact solver only; the other methods use --model's")
+        if method in SOLVERS and SOLVERS[method].needs_model:
+            fail(f"--chain / --urdf name the arm of a solver without a model; --method {method} uses --model's")
         if model is not None:
             fail("give either --model or --chain / --urdf, not both")
     elif model is None:
@@ -134,7 +123,10 @@ def solve(
         checkpoint = load_checkpoint(model, device=dev)
         arm, net = checkpoint.arm, checkpoint.model
     config = replace(config, lock=parse_lock(lock, arm.dof))
-    goal = read_targets(targets) if targets is not None else random_targets(arm, int(random or 0), seed)
+    if targets is not None:
+        goal = read_targets(targets)
+    else:
+        _, goal = arm.random_targets(int(random or 0), np.random.default_rng([seed, TARGET_STREAM]))
     q0 = read_start(start, arm, len(goal)) if start is not None else None
 
     # --- solve ---
@@ -149,7 +141,7 @@ def solve(
             arm,
             torch.from_numpy(goal),
             config,
-            model=None if method == "exact" else net,
+            model=net,
             start=None if q0 is None else torch.from_numpy(q0),
             device=dev,
             on_iteration=on_iteration,
@@ -171,7 +163,7 @@ def solve(
             f"solutions {out}",
             [
                 ("arm", arm.name),
-                ("method", method + ("" if feedback or method == "exact" else " (no feedback)")),
+                ("method", SOLVERS[method].label(config)),
                 ("targets", n),
                 ("starts per target", restarts + 1),
                 ("success", f"{100 * result.success_rate:.1f} %"),

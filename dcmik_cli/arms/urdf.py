@@ -1,8 +1,10 @@
-"""Arm descriptions: analytic universal-joint chains and URDF arms (DESIGN §1).
+"""URDF arms (docs/design.md §1.2): the path base link → end-effector link of any URDF.
 
-An :class:`Arm` is a frozen, hashable description that round-trips through the ``ARM`` JSON object
-stored in every dataset, checkpoint and solution (DESIGN §2.1), so any artefact can rebuild its arm.
-The kinematics themselves live in :mod:`dcmik_cli.kinematics`; this module only parses and describes.
+Revolute, continuous and prismatic joints move (fixed joints and side branches are fine); the arm's
+unit is the metre and ``scale``, its arm length, is the sum of the joint origins' norms on the path.
+The URDF text travels inside the ``ARM`` object, so an artefact rebuilds the arm without the file.
+Datasets take their poses from PyBullet (an independent implementation); dcmik's own batched
+kinematics here agree with PyBullet and yourdfpy to better than 1e-6 (tests/test_urdf.py).
 """
 
 from __future__ import annotations
@@ -11,16 +13,20 @@ import io
 import logging
 import math
 import os
-from dataclasses import dataclass, field, replace
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
+from torch import Tensor
 
+from dcmik_cli.arms.base import Arm, geometric_jacobian, register_arm_kind
 from dcmik_cli.errors import DcmikError
+from dcmik_cli.kinematics import axis_angle_rotation
 
 MOVABLE_TYPES = ("revolute", "continuous", "prismatic")
-CHAIN_LIMITS = ((-math.pi / 4, math.pi / 4), (-math.pi / 2, math.pi / 2), (-math.pi / 2, math.pi / 2))
 
 Matrix4 = tuple[tuple[float, float, float, float], ...]
 
@@ -43,126 +49,74 @@ class JointSpec:
     T_prev_joint: Matrix4
 
 
-@dataclass(frozen=True)
-class Arm:
-    """A serial chain base → end effector with ``dof`` joint values (DESIGN §1)."""
+@register_arm_kind
+@dataclass(frozen=True, kw_only=True)
+class UrdfArm(Arm):
+    """The path base → end effector of a URDF; one joint value per movable joint."""
 
-    kind: str  # "chain" or "urdf"
-    dof: int
-    joint_names: tuple[str, ...]
-    lower: tuple[float, ...]
-    upper: tuple[float, ...]
-    scale: float
-    joints: int | None = None  # chains: number of universal joints
-    angle_scale: float = 1.0
+    kind = "urdf"
+
     base_link: str | None = None
     ee_link: str | None = None
     urdf: str | None = field(default=None, repr=False)
-    # URDF only, derived from `urdf`: the movable joints and the fixed tail to the end-effector frame.
+    # derived from `urdf`: the movable joints and the fixed tail to the end-effector frame
     joint_specs: tuple[JointSpec, ...] = field(default=(), repr=False, compare=False)
     robot: str | None = field(default=None, compare=False)  # the URDF's <robot name>
     T_last_ee: Matrix4 | None = field(default=None, repr=False, compare=False)
 
     @property
-    def step_width(self) -> int:
-        """Joint values per recurrent step: 3 for a universal joint, 1 for a URDF joint."""
-        return 3 if self.kind == "chain" else 1
-
-    @property
-    def steps(self) -> int:
-        """Recurrent steps (joints) of the forward model."""
-        return self.dof // self.step_width
-
-    @property
     def name(self) -> str:
-        """A short human-readable name: ``chain5``, or the URDF robot's name and end-effector link."""
-        if self.kind == "chain":
-            return f"chain{self.joints}"
         return f"{self.robot or 'urdf'}-{self.ee_link}"
 
-    def limits(self) -> tuple[np.ndarray, np.ndarray]:
-        """``(lower, upper)`` as float64 arrays of shape ``(dof,)``."""
-        return np.asarray(self.lower, dtype=np.float64), np.asarray(self.upper, dtype=np.float64)
+    def _constants(self, dtype: torch.dtype, device: torch.device) -> tuple[Tensor, Tensor, Tensor]:
+        T_prev = torch.tensor([s.T_prev_joint for s in self.joint_specs], dtype=dtype, device=device)
+        axes = torch.tensor([s.axis for s in self.joint_specs], dtype=dtype, device=device)
+        T_tail = torch.tensor(self.T_last_ee, dtype=dtype, device=device)
+        return T_prev, axes, T_tail
 
-    def middle(self) -> np.ndarray:
-        """The middle of the joint limits, shape ``(dof,)``: the default solver start."""
-        lo, hi = self.limits()
-        return 0.5 * (lo + hi)
-
-    def with_angle_scale(self, angle_scale: float) -> Arm:
-        """The same arm with every joint range shrunk to ``angle_scale`` times its width, centred."""
-        if not (0.0 < angle_scale <= 1.0) or not math.isfinite(angle_scale):
-            raise DcmikError(f"--angle-scale must lie in (0, 1], got {angle_scale}")
-        lo, hi = self.limits()
-        mid, half = 0.5 * (lo + hi), 0.5 * (hi - lo) * angle_scale
-        return replace(
-            self,
-            lower=tuple(float(v) for v in mid - half),
-            upper=tuple(float(v) for v in mid + half),
-            angle_scale=self.angle_scale * angle_scale,
-        )
-
-    # --- JSON -----------------------------------------------------------------------------------
-    def to_json(self) -> dict[str, Any]:
-        """The ``ARM`` object of DESIGN §2.1."""
-        d: dict[str, Any] = {
-            "kind": self.kind,
-            "dof": self.dof,
-            "joint_names": list(self.joint_names),
-            "lower": list(self.lower),
-            "upper": list(self.upper),
-            "scale": self.scale,
-            "angle_scale": self.angle_scale,
-        }
-        if self.kind == "chain":
-            d["joints"] = self.joints
-        else:
-            d.update(base_link=self.base_link, ee_link=self.ee_link, urdf=self.urdf)
-        return d
-
-    @staticmethod
-    def from_json(d: dict[str, Any]) -> Arm:
-        """Rebuild an arm from its ``ARM`` object; raises :class:`DcmikError` when it is malformed."""
-        try:
-            kind = d["kind"]
-            if kind == "chain":
-                arm = chain_arm(int(d["joints"]))
-            elif kind == "urdf":
-                arm = urdf_arm_from_text(d["urdf"], ee_link=d["ee_link"], base_link=d["base_link"])
+    def frames(self, q: Tensor) -> tuple[Tensor, Tensor]:
+        """``(R (..., dof + 1, 3, 3), p (..., dof + 1, 3))`` in metres: after every movable joint,
+        then the end-effector link frame."""
+        T_prev, axes, T_tail = self._constants(q.dtype, q.device)
+        batch = q.shape[:-1]
+        R = torch.eye(3, dtype=q.dtype, device=q.device).expand(*batch, 3, 3)
+        p = torch.zeros(*batch, 3, dtype=q.dtype, device=q.device)
+        rotations, positions = [], []
+        for i, spec in enumerate(self.joint_specs):
+            p = p + (R @ T_prev[i, :3, 3, None])[..., 0]
+            R = R @ T_prev[i, :3, :3]
+            if spec.type == "prismatic":
+                p = p + q[..., i, None] * (R @ axes[i, :, None])[..., 0]
             else:
-                raise DcmikError(f"unknown arm kind {kind!r}")
-            arm = replace(
-                arm,
-                lower=tuple(float(v) for v in d["lower"]),
-                upper=tuple(float(v) for v in d["upper"]),
-                angle_scale=float(d.get("angle_scale", 1.0)),
-            )
-        except (KeyError, TypeError, ValueError) as exc:
-            raise DcmikError(f"malformed arm description: {exc!r}") from None
-        if arm.dof != int(d["dof"]) or len(arm.lower) != arm.dof or len(arm.upper) != arm.dof:
-            raise DcmikError("malformed arm description: dof does not match its joints and limits")
-        return arm
+                R = R @ axis_angle_rotation(axes[i], q[..., i])
+            rotations.append(R)
+            positions.append(p)
+        p = p + (R @ T_tail[:3, 3, None])[..., 0]
+        R = R @ T_tail[:3, :3]
+        rotations.append(R)
+        positions.append(p)
+        return torch.stack(rotations, dim=-3), torch.stack(positions, dim=-2)
 
+    def jacobian(self, q: Tensor) -> tuple[Tensor, Tensor]:
+        q = q.to(torch.float64)
+        Rf, pf = self.frames(q)  # (B, dof + 1, ...): after every movable joint, then the ee
+        axes = torch.tensor([s.axis for s in self.joint_specs], dtype=q.dtype, device=q.device)
+        omega = (Rf[:, :-1] @ axes[None, :, :, None])[..., 0]  # (B, dof, 3) world axes
+        prismatic = torch.tensor([s.type == "prismatic" for s in self.joint_specs], device=q.device)
+        return geometric_jacobian(omega, pf[:, :-1], prismatic, Rf[:, -1], pf[:, -1], self.scale)
 
-# --- analytic chains ---------------------------------------------------------------------------
-def chain_arm(joints: int, angle_scale: float = 1.0) -> Arm:
-    """The universal-joint chain of DESIGN §1.1 with ``joints`` joints and ``3 * joints`` values."""
-    if isinstance(joints, bool) or int(joints) != joints or joints < 1:
-        raise DcmikError(f"--chain must be at least 1, got {joints}")
-    joints = int(joints)
-    lower = [lim[0] for _ in range(joints) for lim in CHAIN_LIMITS]
-    upper = [lim[1] for _ in range(joints) for lim in CHAIN_LIMITS]
-    names = tuple(f"j{j}_{axis}" for j in range(joints) for axis in ("a", "b", "c"))
-    arm = Arm(
-        kind="chain",
-        dof=3 * joints,
-        joint_names=names,
-        lower=tuple(lower),
-        upper=tuple(upper),
-        scale=1.0,
-        joints=joints,
-    )
-    return arm if angle_scale == 1.0 else arm.with_angle_scale(angle_scale)
+    def dataset_poses(self) -> tuple[Callable[[np.ndarray], np.ndarray], Callable[[], None], str]:
+        from dcmik_cli.pybullet_fk import PyBulletArm
+
+        sim = PyBulletArm(self)
+        return sim.poses, sim.close, "pybullet"
+
+    def json_fields(self) -> dict[str, Any]:
+        return {"base_link": self.base_link, "ee_link": self.ee_link, "urdf": self.urdf}
+
+    @classmethod
+    def from_json_fields(cls, d: dict[str, Any]) -> Arm:
+        return urdf_arm_from_text(d["urdf"], ee_link=d["ee_link"], base_link=d["base_link"])
 
 
 # --- URDF arms ---------------------------------------------------------------------------------
@@ -183,8 +137,8 @@ def resolve_urdf_path(path: str | os.PathLike[str]) -> Path:
     raise DcmikError(f"URDF file not found: {path}")
 
 
-def urdf_arm(path: str | os.PathLike[str], ee_link: str | None = None, base_link: str | None = None) -> Arm:
-    """Parse a URDF file (or a PyBullet data path) into an :class:`Arm`."""
+def urdf_arm(path: str | os.PathLike[str], ee_link: str | None = None, base_link: str | None = None) -> UrdfArm:
+    """Parse a URDF file (or a PyBullet data path) into a :class:`UrdfArm`."""
     resolved = resolve_urdf_path(path)
     try:
         text = resolved.read_text()
@@ -208,7 +162,7 @@ def _parse_urdf(text: str, source: str) -> Any:
         raise DcmikError(f"cannot parse URDF {source}: {msg}") from None
     logger = logging.getLogger("yourdfpy")  # parent of yourdfpy.urdf, which logs the warnings
     saved_level = logger.level
-    logger.setLevel(logging.CRITICAL + 1)  # keep them off stderr: an error stays one line (DESIGN §3)
+    logger.setLevel(logging.CRITICAL + 1)  # keep them off stderr: an error stays one line (docs/design.md §3)
     try:
         robot = yourdfpy.URDF.load(
             io.BytesIO(data),
@@ -229,8 +183,8 @@ def _parse_urdf(text: str, source: str) -> Any:
 
 def urdf_arm_from_text(
     text: str, ee_link: str | None = None, base_link: str | None = None, source: str = "<text>"
-) -> Arm:
-    """Parse URDF text into an :class:`Arm` (DESIGN §1.2): the path base → end effector."""
+) -> UrdfArm:
+    """Parse URDF text into a :class:`UrdfArm` (docs/design.md §1.2): the path base → end effector."""
     robot = _parse_urdf(text, source)
     links = [link.name for link in robot.links]
     known = set(links)
@@ -328,8 +282,7 @@ def urdf_arm_from_text(
         raise DcmikError(f"no movable joint on the path {base} -> {ee} in {source}")
     if scale <= 0.0:
         raise DcmikError(f"the path {base} -> {ee} in {source} has zero length")
-    return Arm(
-        kind="urdf",
+    return UrdfArm(
         dof=len(specs),
         joint_names=tuple(s.name for s in specs),
         lower=tuple(lower),

@@ -1,0 +1,60 @@
+"""Arm kinds (docs/design.md §1): one module per kind, each registering one :class:`Arm` subclass.
+
+Importing this package imports every module in it, so adding an arm kind is adding one module whose
+class is decorated with :func:`register_arm_kind`; :data:`ARM_KINDS` maps the ``kind`` of the ``ARM``
+JSON object to its class.
+"""
+
+from __future__ import annotations
+
+import importlib
+import pkgutil
+
+from dcmik_cli.arms.base import ARM_KINDS, Arm, geometric_jacobian, register_arm_kind
+from dcmik_cli.arms.chain import CHAIN_LIMITS, ChainArm, chain_arm
+from dcmik_cli.arms.urdf import (
+    MOVABLE_TYPES,
+    JointSpec,
+    UrdfArm,
+    pybullet_data_path,
+    resolve_urdf_path,
+    urdf_arm,
+    urdf_arm_from_text,
+)
+from dcmik_cli.errors import DcmikError
+
+for _module in pkgutil.iter_modules(__path__):
+    importlib.import_module(f"{__name__}.{_module.name}")
+
+
+def build_arm(
+    chain: int | None = None, urdf: str | None = None, ee_link: str | None = None, base_link: str | None = None
+) -> Arm:
+    """The arm named by ``chain`` (joints of the paper's chain) or ``urdf`` (a path, with optional
+    ``ee_link`` and ``base_link``): exactly one of the two."""
+    if (chain is None) == (urdf is None):
+        raise DcmikError("give exactly one of --chain N and --urdf PATH")
+    if chain is not None:
+        if ee_link is not None or base_link is not None:
+            raise DcmikError("--ee-link and --base-link apply to --urdf arms only")
+        return chain_arm(chain)
+    assert urdf is not None
+    return urdf_arm(urdf, ee_link=ee_link, base_link=base_link)
+
+__all__ = [
+    "ARM_KINDS",
+    "CHAIN_LIMITS",
+    "MOVABLE_TYPES",
+    "Arm",
+    "ChainArm",
+    "JointSpec",
+    "UrdfArm",
+    "build_arm",
+    "chain_arm",
+    "geometric_jacobian",
+    "pybullet_data_path",
+    "register_arm_kind",
+    "resolve_urdf_path",
+    "urdf_arm",
+    "urdf_arm_from_text",
+]

@@ -1,0 +1,55 @@
+"""Batched inverse kinematics (docs/design.md §6): one loop, one small class per method.
+
+:data:`SOLVERS` maps a method's name to its :class:`Solver` class; every module of this package is
+imported here, so adding a method is adding one module with one class decorated by
+:func:`register_solver` (a test or a user may also register one from outside). The built-in methods
+come first (their ``rank``), in the order the tables show them: ``gradient`` (the paper's method), ``lm`` and ``exact``.
+"""
+
+from __future__ import annotations
+
+import importlib
+import pkgutil
+
+from dcmik_cli.solvers.base import SOLVERS, Measured, PoseSource, Problem, Solver, eval_methods, register_solver
+from dcmik_cli.solvers.config import SolveConfig, SolveResult, check_lock, parse_lock
+from dcmik_cli.solvers.loop import RESTART_STREAM, solve
+from dcmik_cli.solvers.ops import (
+    Model,
+    damped_step,
+    feedback_gains,
+    fk_jacobian,
+    gradient_metric,
+    input_gradient,
+    jacobian,
+    model_dtype,
+    pose_weights,
+)
+
+for _module in pkgutil.iter_modules(__path__):
+    importlib.import_module(f"{__name__}.{_module.name}")
+
+__all__ = [
+    "RESTART_STREAM",
+    "SOLVERS",
+    "Measured",
+    "Model",
+    "PoseSource",
+    "Problem",
+    "SolveConfig",
+    "SolveResult",
+    "Solver",
+    "check_lock",
+    "damped_step",
+    "eval_methods",
+    "feedback_gains",
+    "fk_jacobian",
+    "gradient_metric",
+    "input_gradient",
+    "jacobian",
+    "model_dtype",
+    "parse_lock",
+    "pose_weights",
+    "register_solver",
+    "solve",
+]

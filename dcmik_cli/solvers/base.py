@@ -1,0 +1,182 @@
+"""The solver contract (docs/design.md §6.1): one small class per method behind :data:`SOLVERS`.
+
+A solver is a step rule. The batched loop (:mod:`dcmik_cli.solvers.loop`), written once, owns
+everything else: the rows (targets × starts), restarts, freezing, the best pose of each row, traces and
+curves, and measuring poses. It hands a solver a :class:`Problem` (what is being solved, shared and
+read-only) and calls, for the rows still searching:
+
+- :meth:`Solver.reset` when rows begin (at the start, and when a stalled restart row begins again);
+- :meth:`Solver.step` once per iteration: the rows' new joint values and their :class:`Measured` pose;
+- :meth:`Solver.after_iteration` after the loop's own bookkeeping (a method's periodic refresh).
+
+Adding a method is one module with one class decorated by :func:`register_solver`; the CLI's
+``--method`` help, ``dcmik eval``'s table and the bench read this registry.
+"""
+
+from __future__ import annotations
+
+import math
+from abc import ABC, abstractmethod
+from collections.abc import Callable
+from dataclasses import dataclass, fields
+from typing import Any, ClassVar, TypeVar
+
+import torch
+from torch import Tensor
+
+from dcmik_cli.arms import Arm
+from dcmik_cli.errors import DcmikError
+from dcmik_cli.kinematics import pose_errors
+from dcmik_cli.solvers.config import SolveConfig
+from dcmik_cli.solvers.ops import Model, jacobian
+
+SOLVERS: dict[str, type[Solver]] = {}
+S = TypeVar("S", bound="type[Solver]")
+
+# A pose source: joint values ``(R, dof)`` float64 → measured 9-vector poses ``(R, 9)`` float64 in arm
+# lengths (docs/design.md §1.3). ``None`` in a :class:`Problem` means the arm's own kinematics.
+PoseSource = Callable[[Tensor], Tensor]
+
+
+def register_solver(cls: S) -> S:
+    """Class decorator: make ``cls`` the method ``cls.name`` of ``dcmik solve``, ``eval`` and the bench."""
+    SOLVERS[cls.name] = cls
+    ordered = sorted(SOLVERS.items(), key=lambda item: item[1].rank)  # stable: ties keep registry order
+    SOLVERS.clear()
+    SOLVERS.update(ordered)
+    return cls
+
+
+@dataclass
+class Measured:
+    """The measured pose of some rows and how far it is from their targets; every field ``(R, ...)``."""
+
+    pose: Tensor  # (R, 9) the pose source's 9-vector
+    pos_err: Tensor  # (R,) arm lengths; inf where the pose is not finite
+    rot_err: Tensor  # (R,) radians; inf where the pose is not finite
+    converged: Tensor  # (R,) bool: within both tolerances
+    sq: Tensor  # (R,) mean squared error of the 9-vector (the MSE curve, docs/design.md §4)
+    objective: Tensor  # (R,) Σ w (z − u)²: the weighted error a restart row's progress is judged by
+
+    def where(self, mask: Tensor, other: Measured) -> Measured:
+        """Row-wise ``self`` where ``mask``, else ``other``."""
+        out = {}
+        for f in fields(self):
+            a, b = getattr(self, f.name), getattr(other, f.name)
+            out[f.name] = torch.where(mask[:, None] if a.ndim == 2 else mask, a, b)
+        return Measured(**out)
+
+
+@dataclass
+class Problem:
+    """What one call solves, shared by the loop and its solver (rows = starts × targets)."""
+
+    arm: Arm
+    config: SolveConfig
+    model: Model | None
+    model_dtype: torch.dtype
+    targets: Tensor  # (B, 9): the target of every row
+    lower: Tensor  # (dof,)
+    upper: Tensor  # (dof,)
+    free: Tensor  # (dof,) bool: joints that are not locked
+    locked_values: Tensor  # (B, locked): the locked joints' values in every row
+    weights: Tensor  # (9,) row weights w of the pose error
+    gains: Tensor  # (9,) feedback gains γ of eq. 4
+    queries: Tensor  # (B,) int64: joint rows each row has passed to the pose source
+    pose_source: PoseSource | None = None  # None: the arm's own kinematics
+
+    @property
+    def span(self) -> Tensor:
+        """``(dof,)`` joint ranges (at least 1e-9)."""
+        return torch.clamp(self.upper - self.lower, min=1e-9)
+
+    def project(self, q: Tensor) -> Tensor:
+        """``q (R, dof)`` projected onto the joint limits."""
+        return torch.minimum(torch.maximum(q, self.lower), self.upper)
+
+    def hold_locked(self, q: Tensor, rows: Tensor) -> Tensor:
+        """``q (R, dof)`` with the locked joints of ``rows`` put back at their values (in place)."""
+        q[:, ~self.free] = self.locked_values[rows]
+        return q
+
+    def measure(self, q: Tensor, rows: Tensor, kinematic_pose: Tensor | None = None) -> Measured:
+        """The pose source's pose of ``q (R, dof)`` for ``rows`` and its errors; counts the queries.
+
+        ``kinematic_pose``: the arm's own pose of ``q`` where the caller has it already (the exact
+        solver's linearisation); used instead of a second evaluation when the source is the arm itself.
+        """
+        self.queries[rows] += 1
+        if self.pose_source is not None:
+            u = self.pose_source(q)
+        elif kinematic_pose is not None:
+            u = kinematic_pose
+        else:
+            with torch.no_grad():
+                u = self.arm.forward_kinematics(q)
+        z = self.targets[rows]
+        pe, re = pose_errors(u, z)
+        pe, re = torch.nan_to_num(pe, nan=math.inf), torch.nan_to_num(re, nan=math.inf)
+        return Measured(
+            pose=u,
+            pos_err=pe,
+            rot_err=re,
+            converged=(pe <= self.config.pos_tol) & (re <= self.config.rot_tol),
+            sq=((u - z) ** 2).mean(-1),
+            objective=(self.weights * (z - u) ** 2).sum(-1),
+        )
+
+    def model_jacobian(self, q: Tensor) -> tuple[Tensor, Tensor]:
+        """``(y (R, 9), J (R, 9, dof))`` of the learned model at ``q``, float64."""
+        assert self.model is not None
+        return jacobian(self.model, q, self.model_dtype)
+
+
+class Solver(ABC):
+    """One method's step rule and its per-row state (see the module docstring)."""
+
+    name: ClassVar[str]
+    summary: ClassVar[str]  # one line for ``dcmik solve --help``
+    rank: ClassVar[int] = 100  # position in tables and help (the built-ins first)
+    needs_model: ClassVar[bool] = True  # steps through the learned model
+    needs_kinematics: ClassVar[bool] = False  # steps through the arm's own kinematics
+    uses_feedback: ClassVar[bool] = True  # ``feedback=False`` changes what it does
+    # the rows of ``dcmik eval``'s table this method contributes: row name → SolveConfig overrides
+    eval_rows: ClassVar[dict[str, dict[str, Any]]] = {}
+
+    def __init__(self, problem: Problem) -> None:
+        self.problem = problem
+
+    @classmethod
+    def check(cls, arm: Arm, model: Model | None) -> None:
+        """Refuse what this method cannot solve, before any work."""
+        if cls.needs_model and model is None:
+            raise DcmikError(f"--method {cls.name} needs a model")
+        if cls.needs_kinematics and not arm.has_kinematics:
+            raise DcmikError(
+                f"--method {cls.name} needs the arm's kinematics, but {arm.name} is known only by measurement"
+            )
+
+    @classmethod
+    def label(cls, config: SolveConfig) -> str:
+        """How a summary names this method with these settings."""
+        return cls.name + ("" if config.feedback or not cls.uses_feedback else " (no feedback)")
+
+    @abstractmethod
+    def reset(self, rows: Tensor, q: Tensor, measured: Measured) -> None:
+        """Rows ``rows`` begin at ``q (R, dof)`` with pose ``measured``: (re)initialise their state."""
+
+    @abstractmethod
+    def step(self, rows: Tensor, q: Tensor, measured: Measured) -> tuple[Tensor, Measured]:
+        """One iteration of the searching ``rows`` at ``q (R, dof)``: their next joints and pose."""
+
+    def after_iteration(self, tau: int, rows: Tensor, q: Tensor) -> None:  # noqa: B027 - optional hook
+        """Called after iteration ``tau`` with the rows still searching and their joints."""
+
+
+def eval_methods() -> dict[str, SolveConfig]:
+    """Every registered method's rows of ``dcmik eval``'s table, in registry order."""
+    out: dict[str, SolveConfig] = {}
+    for name, cls in SOLVERS.items():
+        for row, overrides in (cls.eval_rows or {name: {}}).items():
+            out[row] = SolveConfig(method=name, **overrides)
+    return out

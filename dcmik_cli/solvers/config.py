@@ -1,0 +1,129 @@
+"""What one inverse solve is asked (:class:`SolveConfig`) and what it returns (:class:`SolveResult`).
+
+The configuration validates itself on construction and names the field it refuses
+(:class:`~dcmik_cli.errors.FieldError`); the command line maps fields to flags. One flat record for
+every method, so a solution file's ``solver`` metadata reads the same whatever the method; each solver
+reads only the fields it uses (docs/design.md §6).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from numbers import Real
+from typing import Any
+
+import numpy as np
+
+from dcmik_cli.errors import DcmikError, FieldError
+
+
+@dataclass(frozen=True)
+class SolveConfig:
+    """Settings of one inverse solve (docs/design.md §6); validated on construction."""
+
+    method: str = "gradient"  # a name in dcmik_cli.solvers.SOLVERS
+    iterations: int = 500
+    eta: float = 0.2
+    momentum: float = 0.5
+    feedback: bool = True
+    gamma_pos: float = 1.0
+    gamma_rot: float = 1.0
+    damping: float = 1e-2  # initial λ of lm / exact; adaptive per target
+    lock: tuple[int, ...] = ()
+    restarts: int = 0
+    pos_tol: float = 1e-3
+    rot_tol: float = 0.01
+    seed: int = 0
+    trace: bool = False
+    trace_q: bool = False
+    rot_weight: float = 0.5  # weight of the six orientation rows against the three position rows
+    metric_every: int = 10  # gradient: refresh period of the loss metric; 0 = the paper's plain loss
+    patience: int = 10  # restart rows begin again after this many iterations without progress; 0: never
+
+    def __post_init__(self) -> None:
+        from dcmik_cli.solvers.base import SOLVERS
+
+        if self.method not in SOLVERS:
+            raise FieldError("method", f"{self.method!r} is unknown; use one of {', '.join(SOLVERS)}")
+        for name, least in (("iterations", 1), ("restarts", 0), ("metric_every", 0), ("patience", 0)):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < least:
+                raise FieldError(name, f"must be an integer of at least {least}, got {value}")
+        for name in ("eta", "damping", "pos_tol", "rot_tol", "rot_weight"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, Real) or not (math.isfinite(value) and value > 0):
+                raise FieldError(name, f"must be positive, got {value}")
+        if not (isinstance(self.momentum, Real) and math.isfinite(self.momentum) and 0.0 <= self.momentum < 1.0):
+            raise FieldError("momentum", f"must lie in [0, 1), got {self.momentum}")
+        for name in ("gamma_pos", "gamma_rot"):
+            value = getattr(self, name)
+            if not (isinstance(value, Real) and math.isfinite(value) and value >= 0):
+                raise FieldError(name, f"must be non-negative, got {value}")
+        if any(isinstance(j, bool) or not isinstance(j, (int, np.integer)) for j in self.lock):
+            raise FieldError("lock", f"must list joint indices, got {self.lock!r}")
+        if len(set(self.lock)) != len(self.lock):
+            raise FieldError("lock", f"lists a joint twice: {','.join(map(str, self.lock))}")
+        if self.trace_q and not self.trace:
+            object.__setattr__(self, "trace", True)
+
+    def to_json(self) -> dict[str, Any]:
+        """The settings as a plain JSON object (solution metadata)."""
+        d = asdict(self)
+        d["lock"] = [int(j) for j in self.lock]
+        return d
+
+
+@dataclass
+class SolveResult:
+    """The solutions of one call, one row per target (the best start of each)."""
+
+    q: np.ndarray  # (N, dof) float64, within the limits
+    pose: np.ndarray  # (N, 9) true forward kinematics of q (or the plant's measured pose)
+    pos_err: np.ndarray  # (N,) arm lengths
+    rot_err: np.ndarray  # (N,) radians
+    iterations: np.ndarray  # (N,) int64: iterations the returned row ran until its target froze
+    converged: np.ndarray  # (N,) bool: pos_err <= pos_tol and rot_err <= rot_tol
+    # (iterations + 1,) pose MSE (docs/design.md §4) per iteration, [0] = the starts; like the traces it
+    # follows each returned row's best pose so far (what the solve would return if stopped then), and a
+    # row that froze keeps its final value
+    mse_curve: np.ndarray
+    trace_pos_err: np.ndarray | None = None  # (iterations + 1, N)
+    trace_rot_err: np.ndarray | None = None  # (iterations + 1, N)
+    trace_q: np.ndarray | None = None  # (iterations + 1, N, dof)
+    seconds: float = 0.0
+    restart: np.ndarray | None = None  # (N,) the start each returned row came from (0: the base start)
+    # (N,) int64: rows of joint values this target's solve passed to the pose source (all its starts)
+    plant_queries: np.ndarray | None = None
+
+    @property
+    def success_rate(self) -> float:
+        return float(np.mean(self.converged)) if len(self.converged) else 0.0
+
+    @property
+    def targets_per_s(self) -> float:
+        return len(self.q) / max(self.seconds, 1e-9)
+
+
+def parse_lock(text: str | None, dof: int) -> tuple[int, ...]:
+    """``"0,3,5"`` as joint indices, checked against ``dof``; raises :class:`FieldError`."""
+    if text is None or text.strip() == "":
+        return ()
+    items = [s.strip() for s in text.split(",")]
+    try:
+        lock = tuple(int(s) for s in items)
+    except ValueError:
+        raise FieldError("lock", f"must be comma-separated joint indices, got {text!r}") from None
+    check_lock(lock, dof)
+    return lock
+
+
+def check_lock(lock: tuple[int, ...], dof: int) -> None:
+    bad = [j for j in lock if not 0 <= j < dof]
+    if bad:
+        raise FieldError("lock", f"index {bad[0]} is out of range: the arm has joint values 0..{dof - 1}")
+    if len(set(lock)) != len(lock):
+        raise FieldError("lock", "lists a joint twice")
+
+
+__all__ = ["DcmikError", "SolveConfig", "SolveResult", "check_lock", "parse_lock"]

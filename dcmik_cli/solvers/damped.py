@@ -1,0 +1,116 @@
+"""``lm`` and ``exact``: one damped Gauss–Newton step, two linearisations (docs/design.md §6.3).
+
+The step ``Δ = (JᵀWJ + λ I)⁻¹ JᵀW e`` (Levenberg) in joint units: thanks to the arm-length
+normalisation ``JᵀWJ`` is of order one on every arm, so one absolute ``λ`` means the same on chains and
+URDF arms, and unlike Marquardt's ``diag(JᵀJ)`` it stays positive definite when a joint has no effect
+(a singular configuration, a locked joint). Arms with more than nine joint values solve the identical
+9 × 9 system ``Δ = Jᵀ (J Jᵀ + λ I)⁻¹ e``. A joint at a limit that the step pushes outwards sits that
+step out (the step is solved again without it): a merely clamped step crawls along the limits.
+
+A step is kept only if it lowers the weighted error ``eᵀWe`` (or reaches the target); ``λ`` starts at
+``damping``, is divided by 3 after an accepted step and multiplied by 10 after a rejected one, within
+``[1e-9, 1e6]``, per row; a rejected row retries from the same joints.
+
+- ``lm`` linearises the learned model, ``(y, J)`` at the joints; the error is the feedback form
+  ``e = z̃ − y = γ (z − u)`` with the measured pose ``u`` (``z − y`` without feedback).
+- ``exact`` linearises the arm's own kinematics: no network, the baseline; its error is always
+  ``γ (z − u)``.
+"""
+
+from __future__ import annotations
+
+from typing import Any, ClassVar
+
+import torch
+from torch import Tensor
+
+from dcmik_cli.solvers.base import Measured, Solver, register_solver
+from dcmik_cli.solvers.ops import damped_step
+
+LAMBDA_MIN, LAMBDA_MAX = 1e-9, 1e6
+LAMBDA_DOWN, LAMBDA_UP = 1.0 / 3.0, 10.0
+
+
+class DampedSolver(Solver):
+    """The damped step on some linearisation ``(y, J)``; subclasses say which."""
+
+    true_linearisation: ClassVar[bool] = False  # True: y is the arm's own pose
+
+    def __init__(self, problem: Any) -> None:
+        super().__init__(problem)
+        B, dof = problem.targets.shape[0], problem.arm.dof
+        f64, dev = torch.float64, problem.targets.device
+        self.damping = torch.full((B,), float(problem.config.damping), dtype=f64, device=dev)  # λ per row
+        self.jac = torch.zeros(B, 9, dof, dtype=f64, device=dev)  # J: its Jacobian
+        self.error = torch.zeros(B, 9, dtype=f64, device=dev)  # e = z̃ − y
+        self.objective = torch.zeros(B, dtype=f64, device=dev)  # eᵀ W e
+
+    def linearise(self, q: Tensor) -> tuple[Tensor, Tensor]:
+        """``(y (R, 9), J (R, 9, dof))`` at ``q (R, dof)``, float64."""
+        raise NotImplementedError
+
+    def error_of(self, y: Tensor, u: Tensor, targets: Tensor) -> Tensor:
+        """``e = z̃ − y``: ``γ (z − u)`` with feedback (always for ``exact``), ``z − y`` without."""
+        p = self.problem
+        return p.gains * (targets - u) if (p.config.feedback or self.true_linearisation) else targets - y
+
+    def reset(self, rows: Tensor, q: Tensor, measured: Measured) -> None:
+        p = self.problem
+        self.damping[rows] = p.config.damping
+        y, J = self.linearise(q)
+        error = self.error_of(y, measured.pose, p.targets[rows])
+        self.jac[rows], self.error[rows] = J, error
+        self.objective[rows] = (p.weights * error**2).sum(-1)
+
+    def step(self, rows: Tensor, q: Tensor, measured: Measured) -> tuple[Tensor, Measured]:
+        p = self.problem
+        J, error, damping = self.jac[rows], self.error[rows], self.damping[rows]
+        delta = damped_step(J, error, p.weights, damping, p.free)
+        # a joint at a limit that the step pushes outwards sits this step out
+        blocked = ((q <= p.lower) & (delta < 0)) | ((q >= p.upper) & (delta > 0))
+        if bool(blocked.any()):
+            delta = damped_step(J, error, p.weights, damping, p.free & ~blocked)
+        candidate = p.hold_locked(p.project(q + delta), rows)
+        y_c, J_c = self.linearise(candidate)
+        measured_c = p.measure(candidate, rows, kinematic_pose=y_c if self.true_linearisation else None)
+        error_c = self.error_of(y_c, measured_c.pose, p.targets[rows])
+        objective_c = (p.weights * error_c**2).sum(-1)
+        accept = (torch.isfinite(objective_c) & (objective_c < self.objective[rows])) | measured_c.converged
+        kept = rows[accept]
+        self.jac[kept], self.error[kept], self.objective[kept] = J_c[accept], error_c[accept], objective_c[accept]
+        self.damping[rows] = torch.where(
+            accept,
+            torch.clamp(damping * LAMBDA_DOWN, min=LAMBDA_MIN),
+            torch.clamp(damping * LAMBDA_UP, max=LAMBDA_MAX),
+        )
+        return torch.where(accept[:, None], candidate, q), measured_c.where(accept, measured)
+
+
+@register_solver
+class LearnedDampedSolver(DampedSolver):
+    """Levenberg–Marquardt on the learned model's Jacobian, with feedback."""
+
+    name = "lm"
+    rank = 1
+    summary = "damped Gauss-Newton on the learned model's Jacobian, with the same feedback"
+    eval_rows: ClassVar[dict[str, dict[str, Any]]] = {"lm": {"feedback": True}}
+
+    def linearise(self, q: Tensor) -> tuple[Tensor, Tensor]:
+        return self.problem.model_jacobian(q)
+
+
+@register_solver
+class ExactDampedSolver(DampedSolver):
+    """The same damped step on the arm's own kinematics: the baseline, no network."""
+
+    name = "exact"
+    rank = 2
+    summary = "the same damped step on the true kinematics' Jacobian (baseline, no network)"
+    needs_model = False
+    needs_kinematics = True
+    uses_feedback = False  # its error is always the measured one
+    true_linearisation = True
+
+    def linearise(self, q: Tensor) -> tuple[Tensor, Tensor]:
+        with torch.no_grad():
+            return self.problem.arm.jacobian(q)

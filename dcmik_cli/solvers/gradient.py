@@ -1,0 +1,91 @@
+"""``gradient``: the paper's method (eqs. 2–4, docs/design.md §6.2).
+
+A forward pass of the model on ``Φ(τ)``, the pose loss back-propagated through time to the joint
+values, and the update ``Φ(τ+1) = Φ(τ) − η ∇L + μ (Φ(τ) − Φ(τ−1))`` projected onto the joint limits.
+With feedback the desired output is ``z̃ = y + γ (z − u)``, ``u`` the measured pose of ``Φ(τ)`` and ``y``
+the model's; without it, ``z̃ = z``.
+
+**The loss.** Per row ``L = ½ (y − z̃)ᵀ M (y − z̃)``. Its metric ``M`` (9 × 9) makes ``η`` mean the same
+on every arm:
+
+- ``metric_every = K > 0`` (default 10): ``M = W½ V (Λ + ε s I)⁻¹ Vᵀ W½``, where ``V Λ Vᵀ`` holds the
+  six leading eigenpairs of ``J_w J_wᵀ`` (``J_w = W½ J``, the model's weighted Jacobian), ``s =
+  tr(J_w J_wᵀ) / 6`` and ``ε = 0.01``; refreshed every ``K`` iterations. At the refresh point the
+  gradient ``Jᵀ M e`` is the damped Gauss–Newton step, so ``η`` is the fraction of that step taken,
+  whatever the arm's units, joints or conditioning. Only the six leading directions are kept (fewer
+  with fewer free joints): the pose has six degrees of freedom, and the other three directions are
+  the axes' unit-length and orthogonality constraints, which no joint moves and which a stale metric
+  would amplify by ``1/ε``. Between refreshes an iteration is one forward and one backward pass.
+- ``metric_every = 0``: the paper's plain squared loss, ``M = W / s`` with ``s`` taken at the start.
+- In both, the gradient term of one iteration moves no joint by more than ``STEP_CAP`` (5 %) of its
+  range (the whole step scaled, its direction kept), so a metric taken near a singular configuration
+  cannot throw the arm about.
+
+Why the metric (measured, reports/paper): with the plain loss the Jacobian's two to three decades of
+conditioning leave most targets short of 1e-3 within a few hundred iterations.
+"""
+
+from __future__ import annotations
+
+from typing import Any, ClassVar
+
+import torch
+from torch import Tensor
+
+from dcmik_cli.solvers.base import Measured, Solver, register_solver
+from dcmik_cli.solvers.ops import gradient_metric, input_gradient
+
+STEP_CAP = 0.05  # the gradient term moves no joint by more than this fraction of its range per iteration
+
+
+@register_solver
+class GradientSolver(Solver):
+    """Back-propagation through time to the joints, a momentum step, feedback (eqs. 2–4)."""
+
+    name = "gradient"
+    rank = 0
+    summary = "the paper's method: BPTT to the joints, momentum step, measured-pose feedback (eq. 4)"
+    eval_rows: ClassVar[dict[str, dict[str, Any]]] = {
+        "gradient": {"feedback": True},
+        "gradient-no-feedback": {"feedback": False},
+    }
+
+    def __init__(self, problem: Any) -> None:
+        super().__init__(problem)
+        B, dof = problem.targets.shape[0], problem.arm.dof
+        dev = problem.targets.device
+        self.q_prev = torch.zeros(B, dof, dtype=torch.float64, device=dev)  # Φ(τ−1), for the momentum
+        self.metric = torch.zeros(B, 9, 9, dtype=torch.float64, device=dev)  # M of every row
+
+    def refresh_metric(self, rows: Tensor, q: Tensor) -> None:
+        p = self.problem
+        _, J = p.model_jacobian(q)
+        self.metric[rows] = gradient_metric(J, p.weights, p.free, p.config.metric_every > 0)
+
+    def reset(self, rows: Tensor, q: Tensor, measured: Measured) -> None:
+        self.q_prev[rows] = q
+        self.refresh_metric(rows, q)
+
+    def step(self, rows: Tensor, q: Tensor, measured: Measured) -> tuple[Tensor, Measured]:
+        p, cfg = self.problem, self.problem.config
+        targets, u, metric = p.targets[rows], measured.pose, self.metric[rows]
+
+        def output_gradient(y: Tensor) -> Tensor:
+            desired = y + p.gains * (targets - u) if cfg.feedback else targets
+            return (metric @ (y - desired)[..., None])[..., 0]
+
+        assert p.model is not None
+        _, grad = input_gradient(p.model, q, output_gradient, p.model_dtype)
+        step = cfg.eta * (grad * p.free)
+        # no joint moves by more than STEP_CAP of its range in one gradient step (the direction is
+        # kept): a stale metric near a singular start would otherwise throw the arm about
+        largest = (step.abs() / p.span).amax(-1, keepdim=True)
+        step = step * torch.clamp(STEP_CAP / torch.clamp(largest, min=1e-300), max=1.0)
+        new = p.hold_locked(p.project(q - step + cfg.momentum * (q - self.q_prev[rows])), rows)
+        self.q_prev[rows] = q
+        return new, p.measure(new, rows)
+
+    def after_iteration(self, tau: int, rows: Tensor, q: Tensor) -> None:
+        every = self.problem.config.metric_every
+        if every and tau % every == 0 and tau < self.problem.config.iterations and rows.numel():
+            self.refresh_metric(rows, q)

@@ -1,0 +1,153 @@
+"""Numerical building blocks of the solvers, batched over rows (docs/design.md §6): the pose weights,
+Jacobians of a model and of an arm, the damped least-squares step, the gradient's metric.
+
+Shapes: ``B`` rows (targets × starts), ``dof`` joint values, 9 pose components. Everything here is pure
+torch on float64 unless it says otherwise; non-finite values are zeroed where a step is computed, so a
+singular row stands still instead of poisoning its batch.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from dcmik_cli.arms import Arm
+from dcmik_cli.errors import DcmikError
+from dcmik_cli.kinematics import POSE_DIM
+
+POSE_DOF = 6  # degrees of freedom of a pose: the curvature normaliser of the gradient loss
+METRIC_EPS = 1e-2  # regularisation of the gradient's Gauss–Newton metric, relative to its mean curvature
+
+Model = Callable[[Tensor], Tensor]
+
+
+def pose_weights(rot_weight: float, dtype: torch.dtype = torch.float64, device: Any = "cpu") -> Tensor:
+    """The row weights ``w`` (9,) of the pose error: 1 on the positions, ``rot_weight`` on the axes."""
+    w = torch.full((POSE_DIM,), float(rot_weight), dtype=dtype, device=device)
+    w[:3] = 1.0
+    return w
+
+
+def feedback_gains(gamma_pos: float, gamma_rot: float, dtype: torch.dtype, device: Any) -> Tensor:
+    """The feedback gains ``γ`` (9,) of eq. 4: ``gamma_pos`` on the positions, ``gamma_rot`` on the axes."""
+    g = torch.full((POSE_DIM,), float(gamma_rot), dtype=dtype, device=device)
+    g[:3] = gamma_pos
+    return g
+
+
+def model_dtype(model: Model) -> torch.dtype:
+    """The float dtype a model computes in: its parameters' (a PoseModel's float32), else float64."""
+    if isinstance(model, torch.nn.Module):
+        for p in model.parameters():
+            if p.is_floating_point():
+                return p.dtype
+    return torch.float64
+
+
+def jacobian(fn: Model, q: Tensor, dtype: torch.dtype = torch.float64) -> tuple[Tensor, Tensor]:
+    """``(y (B, 9), J (B, 9, dof))`` of any differentiable ``fn`` at ``q (B, dof)``, float64.
+
+    One forward pass and nine backward passes (BPTT for a recurrent model), one per pose component:
+    nine batched vector–Jacobian products, which need nothing but first-order autograd from ``fn``
+    (about twice as fast on CPU as one backward pass through a nine times replicated batch).
+    """
+    B = q.shape[0]
+    with torch.enable_grad():
+        qm = q.detach().to(dtype).requires_grad_(True)
+        y = fn(qm)
+        eye = torch.eye(POSE_DIM, dtype=y.dtype, device=y.device)
+        rows = [
+            torch.autograd.grad(y, qm, grad_outputs=eye[k].expand(B, POSE_DIM), retain_graph=k < POSE_DIM - 1)[0]
+            for k in range(POSE_DIM)
+        ]
+    J = torch.stack(rows, dim=1).detach().to(torch.float64)
+    return finite(y.detach().to(torch.float64)), finite(J)
+
+
+def input_gradient(fn: Model, q: Tensor, grad_out: Callable[[Tensor], Tensor], dtype: torch.dtype) -> tuple[
+    Tensor, Tensor
+]:
+    """One forward pass of ``fn`` at ``q (B, dof)`` and the back-propagated input gradient.
+
+    ``grad_out(y)`` gives ``∂L/∂y (B, 9)`` from the detached float64 output; returns
+    ``(y (B, 9), ∂L/∂q (B, dof))``, both float64.
+    """
+    with torch.enable_grad():
+        qm = q.detach().to(dtype).requires_grad_(True)
+        y = fn(qm)
+        y64 = finite(y.detach().to(torch.float64))
+        (g,) = torch.autograd.grad(y, qm, grad_outputs=grad_out(y64).to(y.dtype))
+    return y64, finite(g.detach().to(torch.float64))
+
+
+def fk_jacobian(arm: Arm, q: Tensor) -> tuple[Tensor, Tensor]:
+    """The true pose ``(B, 9)`` and its analytic Jacobian ``(B, 9, dof)`` at ``q (B, dof)``: the arm's own
+    (:meth:`Arm.jacobian`, equal to autograd through its forward kinematics; tested), one pass, float64."""
+    return arm.jacobian(q)
+
+
+def damped_step(J: Tensor, e: Tensor, w: Tensor, lam: Tensor, free: Tensor) -> Tensor:
+    """The damped least-squares step ``Δ = (Jᵀ W J + λ I)⁻¹ Jᵀ W e`` over the free joints.
+
+    ``J (B, 9, dof)``, ``e (B, 9)``, ``w (9,)`` row weights, ``lam (B,)``, ``free (dof,)`` or
+    ``(B, dof)`` bool: the columns of joints that are not free are zeroed, so their step is exactly 0.
+    For ``dof > 9`` the identical ``Jᵀ (J Jᵀ + λ I)⁻¹ e`` form (a 9 × 9 solve) is used. Non-finite
+    values come back as 0.
+    """
+    sw = torch.sqrt(w)
+    free_b = free.to(J.dtype).expand(J.shape[0], J.shape[2])
+    Jw = J * sw[None, :, None] * free_b[:, None, :]
+    ew = (e * sw)[..., None]
+    m, dof = Jw.shape[1], Jw.shape[2]
+    Jt = Jw.transpose(1, 2)
+    if dof <= m:
+        A = Jt @ Jw + lam[:, None, None] * torch.eye(dof, dtype=J.dtype, device=J.device)
+        delta = torch.linalg.solve(A, Jt @ ew)[..., 0]
+    else:
+        A = Jw @ Jt + lam[:, None, None] * torch.eye(m, dtype=J.dtype, device=J.device)
+        delta = (Jt @ torch.linalg.solve(A, ew))[..., 0]
+    return finite(delta)
+
+
+def gradient_metric(J: Tensor, w: Tensor, free: Tensor, whiten: bool) -> Tensor:
+    """The metric ``M (B, 9, 9)`` of the gradient loss ``½ (y − z̃)ᵀ M (y − z̃)`` (module docstring)."""
+    sw = torch.sqrt(w)
+    Jw = J * sw[None, :, None] * free.to(J.dtype)[None, None, :]
+    G = Jw @ Jw.transpose(1, 2)  # (B, 9, 9)
+    s = torch.clamp(torch.diagonal(G, dim1=1, dim2=2).sum(-1) / POSE_DOF, min=1e-12)  # (B,)
+    if not whiten:
+        return torch.diag(w)[None] / s[:, None, None]
+    # the pose has six degrees of freedom (fewer with fewer free joints): the other eigendirections
+    # of G are the axes' unit-length and orthogonality constraints, which no joint motion changes
+    k = min(POSE_DOF, int(free.sum()))
+    lam, V = torch.linalg.eigh(G)
+    lam, V = torch.clamp(lam[:, -k:], min=0.0), V[:, :, -k:]
+    inner = (V / (lam + (METRIC_EPS * s)[:, None])[:, None, :]) @ V.transpose(1, 2)
+    inner = 0.5 * (inner + inner.transpose(1, 2))
+    return finite(sw[None, :, None] * inner * sw[None, None, :])
+
+
+def finite(x: Tensor) -> Tensor:
+    return torch.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0)
+
+
+def as_batch(x: Tensor | np.ndarray, width: int, rows: int | None, what: str) -> Tensor:
+    t = x if isinstance(x, Tensor) else torch.as_tensor(np.asarray(x, dtype=np.float64))
+    t = t.detach().to(torch.float64)
+    if t.ndim == 1:
+        t = t[None, :]
+    if t.ndim != 2 or t.shape[1] != width:
+        raise DcmikError(f"{what} must have {width} values per row, got shape {tuple(t.shape)}")
+    if t.shape[0] == 0:
+        raise DcmikError(f"{what} has no rows")
+    if rows is not None and t.shape[0] not in (1, rows):
+        raise DcmikError(f"{what} has {t.shape[0]} rows; give one per target ({rows}) or a single row")
+    if not torch.isfinite(t).all():
+        raise DcmikError(f"{what} has NaN or infinite values")
+    return t
+
+

@@ -1,0 +1,175 @@
+"""The registries (docs/design.md §10): a solver and an arm kind are each one class registered in one
+place, and everything that lists solvers (``dcmik solve --help``, ``dcmik eval``, the bench) reads it."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import torch
+from torch import Tensor
+
+from dcmik_cli.arms import ARM_KINDS, Arm, chain_arm, geometric_jacobian, register_arm_kind
+from dcmik_cli.cli.app import main
+from dcmik_cli.datasets import read_dataset
+from dcmik_cli.figures import reach_figure
+from dcmik_cli.generate import GenDataConfig, generate_dataset
+from dcmik_cli.solvers import SOLVERS, Measured, SolveConfig, Solver, eval_methods, register_solver, solve
+
+
+class JacobianTransposeSolver(Solver):
+    """A toy method: ``Δ = α Jᵀ W e`` on the arm's own Jacobian, kept only when it helps."""
+
+    name = "toy-jt"
+    summary = "toy Jacobian-transpose step (test suite)"
+    needs_model = False
+    needs_kinematics = True
+    uses_feedback = False
+
+    def reset(self, rows: Tensor, q: Tensor, measured: Measured) -> None:
+        pass
+
+    def step(self, rows: Tensor, q: Tensor, measured: Measured) -> tuple[Tensor, Measured]:
+        p = self.problem
+        _, J = p.arm.jacobian(q)
+        e = p.targets[rows] - measured.pose
+        delta = 0.5 * (J.transpose(1, 2) @ (p.weights * e)[..., None])[..., 0] * p.free
+        new = p.hold_locked(p.project(q + delta), rows)
+        after = p.measure(new, rows)
+        better = after.objective < measured.objective
+        return torch.where(better[:, None], new, q), after.where(better, measured)
+
+
+@pytest.fixture
+def toy_solver() -> Iterator[type[Solver]]:
+    register_solver(JacobianTransposeSolver)
+    try:
+        yield JacobianTransposeSolver
+    finally:
+        SOLVERS.pop(JacobianTransposeSolver.name)
+
+
+def test_builtin_order_and_eval_rows() -> None:
+    assert list(SOLVERS)[:3] == ["gradient", "lm", "exact"]
+    assert list(eval_methods())[:4] == ["gradient", "gradient-no-feedback", "lm", "exact"]
+    assert eval_methods()["gradient-no-feedback"].feedback is False
+    assert set(ARM_KINDS) >= {"chain", "urdf"}
+
+
+def test_toy_solver_solves_and_counts_its_queries(toy_solver: type[Solver]) -> None:
+    arm = chain_arm(2)
+    _, targets = arm.random_targets(6, np.random.default_rng(4))
+    r = solve(arm, targets, SolveConfig(method="toy-jt", iterations=200))
+    start_pose = arm.forward_kinematics(torch.from_numpy(arm.middle())).numpy()
+    start_err = np.linalg.norm(targets[:, :3] - start_pose[:3], axis=1)
+    assert np.all(r.pos_err <= start_err) and np.median(r.pos_err) < 0.5 * np.median(start_err)
+    assert r.plant_queries is not None
+    # one pose per row at the start, then one per row and iteration it searched
+    assert np.array_equal(r.plant_queries, r.iterations + 1)
+
+
+def test_toy_solver_appears_in_solve_help(toy_solver: type[Solver], capsys: pytest.CaptureFixture[str]) -> None:
+    main(["solve", "--help"])  # prints the help and returns (exit status 0)
+    out = capsys.readouterr().out
+    assert "toy-jt" in out and "Jacobian-transpose" in " ".join(out.split())
+
+
+def test_toy_solver_runs_in_solve_and_eval(
+    toy_solver: type[Solver], tiny_chain_model: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "sol.parquet"
+    main(["solve", "--model", str(tiny_chain_model), "--random", "4", "--method", "toy-jt", "--iterations", "20",
+          "--out", str(out)])
+    assert out.is_file() and "toy-jt" in capsys.readouterr().out
+    folder = tmp_path / "eval"
+    main(["eval", "--model", str(tiny_chain_model), "--out", str(folder), "--targets", "4", "--iterations", "10",
+          "--no-conditions"])
+    metrics: dict[str, Any] = json.loads((folder / "metrics.json").read_text())
+    assert list(metrics["methods"]) == ["gradient", "gradient-no-feedback", "lm", "exact", "toy-jt"]
+
+
+def test_arm_kinds_round_trip_through_their_registry() -> None:
+    arm = chain_arm(3)
+    again = Arm.from_json(json.loads(json.dumps(arm.to_json())))
+    assert type(again) is ARM_KINDS["chain"] and again == arm
+    with pytest.raises(Exception, match="unknown arm kind"):
+        Arm.from_json({**arm.to_json(), "kind": "hexapod"})
+
+
+@dataclass(frozen=True, kw_only=True)
+class PlanarArm(Arm):
+    """A toy kind: ``links`` revolute joints about z in a plane, total length 1."""
+
+    kind = "toy-planar"
+    links: int
+
+    @property
+    def name(self) -> str:
+        return f"planar{self.links}"
+
+    def frames(self, q: Tensor) -> tuple[Tensor, Tensor]:
+        angle = torch.cumsum(q, dim=-1)  # (..., n)
+        c, s, o, z = torch.cos(angle), torch.sin(angle), torch.ones_like(angle), torch.zeros_like(angle)
+        R = torch.stack([c, -s, z, s, c, z, z, z, o], dim=-1).unflatten(-1, (3, 3))
+        step = torch.stack([c, s, z], dim=-1) / self.links
+        return R, torch.cumsum(step, dim=-2)
+
+    def jacobian(self, q: Tensor) -> tuple[Tensor, Tensor]:
+        q = q.to(torch.float64)
+        R, p = self.frames(q)
+        omega = torch.zeros_like(p)
+        omega[..., 2] = 1.0
+        origin = torch.cat([torch.zeros_like(p[:, :1]), p[:, :-1]], dim=1)
+        prismatic = torch.zeros(self.dof, dtype=torch.bool)
+        return geometric_jacobian(omega, origin, prismatic, R[:, -1], p[:, -1], self.scale)
+
+    def json_fields(self) -> dict[str, Any]:
+        return {"links": self.links}
+
+    @classmethod
+    def from_json_fields(cls, d: dict[str, Any]) -> Arm:
+        return planar(int(d["links"]))
+
+
+def planar(links: int) -> PlanarArm:
+    return PlanarArm(dof=links, joint_names=tuple(f"q{i}" for i in range(links)), lower=(-2.0,) * links,
+                     upper=(2.0,) * links, scale=1.0, links=links)
+
+
+@pytest.fixture
+def toy_arm_kind() -> Iterator[type[Arm]]:
+    register_arm_kind(PlanarArm)
+    try:
+        yield PlanarArm
+    finally:
+        ARM_KINDS.pop(PlanarArm.kind)
+
+
+def test_a_new_arm_kind_is_one_class(toy_arm_kind: type[Arm], tmp_path: Path) -> None:
+    """Datasets, artefact round trips, the Jacobian the exact solver uses, and figures all just ask the arm."""
+    arm = planar(4)
+    data = tmp_path / "planar.parquet"
+    generate_dataset(arm, GenDataConfig(samples=300, seed=0), data)
+    ds = read_dataset(data)
+    assert ds.arm == arm and type(ds.arm) is PlanarArm
+    # independent reference: the planar chain's tip by a numpy loop
+    q = ds.q[:5]
+    tip = np.stack([np.cos(np.cumsum(q, 1)).sum(1), np.sin(np.cumsum(q, 1)).sum(1)], 1) / 4
+    np.testing.assert_allclose(ds.pose[:5, :2], tip, atol=1e-12)
+    # its analytic Jacobian against finite differences of its own FK
+    q0 = torch.from_numpy(q[:2])
+    _, J = arm.jacobian(q0)
+    eps = 1e-6
+    fd = torch.stack([(arm.forward_kinematics(q0 + eps * e) - arm.forward_kinematics(q0 - eps * e)) / (2 * eps)
+                      for e in torch.eye(4, dtype=torch.float64)], dim=-1)
+    torch.testing.assert_close(J, fd, atol=1e-6, rtol=0)
+    # the exact solver on it: position-reachable targets in the plane with their own orientation
+    r = solve(arm, ds.pose[:20], SolveConfig(method="exact", iterations=100, restarts=2))
+    assert r.success_rate >= 0.9
+    reach_figure(arm, [np.stack([arm.middle(), r.q[0]])], [ds.pose[0]], tmp_path / "arm.png", ["planar"])
+    assert (tmp_path / "arm.png").stat().st_size > 0
