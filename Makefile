@@ -30,8 +30,8 @@ $(STAMP): pyproject.toml
 
 setup: $(STAMP)
 
-test: $(STAMP)
-	$(BIN)/ruff check dcmik_cli tests pipelines
+# lint first: the suite is the slow part, and an unformatted tree fails CI either way
+test: lint
 	$(BIN)/python -m pytest -q
 
 lint: $(STAMP)

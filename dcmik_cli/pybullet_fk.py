@@ -15,6 +15,7 @@ import tempfile
 import xml.etree.ElementTree as ET
 from collections.abc import Iterator
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -75,6 +76,16 @@ def _quat_to_matrix(quat: tuple[float, float, float, float]) -> np.ndarray:
     return np.asarray(pb.getMatrixFromQuaternion(quat), dtype=np.float64).reshape(3, 3)
 
 
+class BulletIds(NamedTuple):
+    """PyBullet's ids of a loaded arm, for calling PyBullet directly (its IK, say)."""
+
+    client: int  # the physics client
+    body: int  # the arm's body
+    joints: tuple[int, ...]  # PyBullet's joint index of each of dcmik's joint values, in q's order
+    base: int  # link index of the arm's base link (-1: the URDF's root)
+    ee: int  # link index of the end-effector link (-1: the URDF's root)
+
+
 class PyBulletArm:
     """One URDF arm loaded into its own PyBullet DIRECT client; use as a context manager."""
 
@@ -132,6 +143,16 @@ class PyBulletArm:
         p_inertial_link, q_inertial_link = pb.invertTransform(p_link_inertial, q_link_inertial)
         p, q = pb.multiplyTransforms(p_world_inertial, q_world_inertial, p_inertial_link, q_inertial_link)
         return _quat_to_matrix(q), np.asarray(p, dtype=np.float64)
+
+    @property
+    def ids(self) -> BulletIds:
+        """The PyBullet ids of this arm (its client, body, joints and links)."""
+        return BulletIds(self._client, self._body, tuple(self._joints), self._base, self._ee)
+
+    def link_frame(self, link: int) -> tuple[np.ndarray, np.ndarray]:
+        """``(R_world_link (3, 3), p_world_link (3,))`` of a link's URDF frame (-1: the root) at the
+        current joint state; the root's comes back from PyBullet's inertial frame as in :meth:`poses`."""
+        return self._link_frame(link)
 
     def poses(self, q: np.ndarray) -> np.ndarray:
         """Poses ``(N, 9)`` (DESIGN §1.3, in the base link frame, arm lengths) of ``q (N, dof)``."""

@@ -16,12 +16,6 @@ bench: $(BENCH_REPORT)/bench.json
 
 bench-models: $(BENCH)/panda-model.pt
 
-# pytorch_kinematics, the optional `bench` extra (pyproject.toml).
-$(BENCH)/.bench-extra: $(STAMP) pyproject.toml
-	$(BIN)/python -m pip install --quiet -e ".[bench]"
-	@mkdir -p $(@D)
-	touch $@
-
 $(BENCH)/panda-data.parquet: $(STAMP)
 	$(DCMIK) gen-data --urdf franka_panda/panda.urdf --ee-link panda_hand --samples $(BENCH_SAMPLES) --seed 0 --out $@
 
@@ -31,5 +25,6 @@ $(BENCH)/panda-model.pt: $(BENCH)/panda-data.parquet
 
 # The 40-joint chain runs dcmik's exact solver and pytorch_kinematics only (bench.py says why); pass
 # BENCH_ARGS="--chain-model MODEL.pt" to add the learned solvers with a model of your own.
-$(BENCH_REPORT)/bench.json: $(BENCH)/.bench-extra $(BENCH)/panda-model.pt $(wildcard pipelines/bench*.py)
-	$(BIN)/python pipelines/bench.py --out $(BENCH_REPORT) --panda-model $(BENCH)/panda-model.pt $(BENCH_ARGS)
+# pytorch_kinematics comes with the `test` extra that `make setup` installs.
+$(BENCH_REPORT)/bench.json: $(STAMP) $(BENCH)/panda-model.pt $(wildcard pipelines/bench*.py)
+	$(BIN)/python -m pipelines.bench --out $(BENCH_REPORT) --panda-model $(BENCH)/panda-model.pt $(BENCH_ARGS)

@@ -2,7 +2,7 @@
 DCM cell against LSTMs, and how both scale with the number of joints. One run, one machine: writes
 ``bench.json`` and ``README.md`` into ``--out``.
 
-    python pipelines/bench.py --panda-model out/bench/panda-model.pt --chain-model out/bench/chain40-model.pt
+    python -m pipelines.bench --panda-model out/bench/panda-model.pt --chain-model out/bench/chain40-model.pt
 
 Sections (every figure of the report is measured by this one process, after a warm-up):
 
@@ -38,40 +38,47 @@ from typing import Any
 import numpy as np
 import torch
 
-HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE))
-
-from bench_ik import (  # noqa: E402
+from dcmik_cli.arms import Arm, chain_arm, urdf_arm
+from dcmik_cli.io import atomic_path
+from dcmik_cli.model import ModelConfig, PoseModel
+from dcmik_cli.solvers import SolveConfig, solve
+from pipelines.bench_ik import (
     POS_TOL,
     ROT_TOL,
     bench_solver,
+    dcmik_label,
     dcmik_solver,
+    dcmik_solvers,
     make_targets,
     pk_solver,
     pybullet_solver,
 )
-from bench_urdf import EE_LINK, chain_urdf, verify_chain_urdf  # noqa: E402
+from pipelines.bench_report import STAGES as PROFILED_STAGES
+from pipelines.bench_report import render
+from pipelines.bench_train import TorchLSTM
+from pipelines.bench_urdf import EE_LINK, chain_urdf, verify_chain_urdf
 
-from dcmik_cli.arms import Arm, chain_arm, urdf_arm  # noqa: E402
-from dcmik_cli.model import ModelConfig, PoseModel  # noqa: E402
-from dcmik_cli.solvers import SolveConfig, solve  # noqa: E402
-
+REPO = Path(__file__).resolve().parents[1]  # the working directory of `python -m pipelines.bench_train`
 PANDA_URDF = "franka_panda/panda.urdf"
 PANDA_EE = "panda_hand"
 TARGET_SEED = 2016  # gen-data trains on seed 0: different joint vectors from any training row
 SCALING_JOINTS = (5, 10, 20, 40, 80)
 
+
+def dcmik_settings(per_method: dict[str, dict[str, Any]], **common: Any) -> dict[str, SolveConfig]:
+    """``dcmik-<method>`` -> its settings, for every method of :func:`bench_ik.dcmik_solvers` (a method
+    without an entry in ``per_method`` runs with ``common`` and SolveConfig's defaults)."""
+    return {dcmik_label(m): SolveConfig(method=m, **{**common, **per_method.get(m, {})}) for m in dcmik_solvers()}
+
+
 # dcmik solver settings (DESIGN §6); restarts add uniform random starts to the middle-of-limits one.
-PANDA_SETTINGS = {
-    "dcmik-exact": SolveConfig(method="exact", iterations=50, restarts=3, seed=1),
-    "dcmik-lm": SolveConfig(method="lm", iterations=100, restarts=3, seed=1),
-    "dcmik-gradient": SolveConfig(method="gradient", iterations=200, eta=0.5, momentum=0.5, restarts=3, seed=1),
-}
-CHAIN_SETTINGS = {
-    "dcmik-exact": SolveConfig(method="exact", iterations=50, restarts=0, seed=1),
-    "dcmik-lm": SolveConfig(method="lm", iterations=50, restarts=0, seed=1),
-    "dcmik-gradient": SolveConfig(method="gradient", iterations=200, eta=0.5, momentum=0.5, restarts=0, seed=1),
-}
+GRADIENT = {"iterations": 200, "eta": 0.5, "momentum": 0.5}
+PANDA_SETTINGS = dcmik_settings(
+    {"exact": {"iterations": 50}, "lm": {"iterations": 100}, "gradient": GRADIENT}, restarts=3, seed=1
+)
+CHAIN_SETTINGS = dcmik_settings(
+    {"exact": {"iterations": 50}, "lm": {"iterations": 50}, "gradient": GRADIENT}, restarts=0, seed=1
+)
 
 
 def log(msg: str) -> None:
@@ -174,7 +181,8 @@ def train_throughput(joints: int, models: str, seconds: float, threads: int, bat
     """Rows of ``bench_train.py`` (a subprocess: its own thread settings, nothing shared)."""
     cmd = [
         sys.executable,
-        str(HERE / "bench_train.py"),
+        "-m",
+        "pipelines.bench_train",
         "--joints",
         str(joints),
         "--batch",
@@ -186,7 +194,7 @@ def train_throughput(joints: int, models: str, seconds: float, threads: int, bat
         "--models",
         models,
     ]
-    out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
+    out = subprocess.run(cmd, check=True, capture_output=True, text=True, cwd=REPO).stdout
     return [json.loads(line) for line in out.splitlines() if line.strip().startswith("{")]
 
 
@@ -236,9 +244,8 @@ def scaling_section(
 
 
 # --- goals and profiles ------------------------------------------------------------------------
-# function name (in dcmik_cli) -> what it is, for the cumulative breakdown of a solve; one table,
-# shared with the report.
-from bench_report import STAGES as PROFILED_STAGES  # noqa: E402
+# PROFILED_STAGES (bench_report.STAGES): function name (in dcmik_cli) -> what it is, for the cumulative
+# breakdown of a solve; one table, shared with the report.
 
 
 def profile_solver(
@@ -268,7 +275,7 @@ def profile_solver(
         if name in PROFILED_STAGES and "dcmik_cli" in f:
             stages[name] = {"calls": v[1], "cum_s": round(v[3], 4), "share": round(v[3] / total, 3)}
     return {
-        "solver": f"dcmik-{config.method}",
+        "solver": dcmik_label(config.method),
         "what": f"`{config.method}` solve of {targets.shape[0]} targets, {iterations} iterations, "
         f"{short.restarts} restarts",
         "seconds": round(res.seconds, 3),
@@ -279,7 +286,6 @@ def profile_solver(
 
 def profile_training(joints: int, batch: int, threads: int, top: int = 8) -> dict[str, Any]:
     """torch.profiler of forward + backward steps of the DCM model and of torch.nn.LSTM."""
-    from bench_train import TorchLSTM
     from torch.profiler import ProfilerActivity, profile
 
     torch.manual_seed(0)
@@ -541,16 +547,14 @@ def main(argv: list[str] | None = None) -> int:
 
     results["analysis"] = analysis(results)
     results["wall_seconds"] = round(time.perf_counter() - began, 1)
-    from bench_report import render
-
     args.out.mkdir(parents=True, exist_ok=True)
     settings = {
         "franka_panda": {k: _settings(v) for k, v in PANDA_SETTINGS.items()},
         "chain40": {k: _settings(v) for k, v in CHAIN_SETTINGS.items()},
     }
     results["dcmik_settings"] = settings
-    _atomic_write(args.out / "bench.json", json.dumps(_clean(results), indent=2) + "\n")
-    _atomic_write(args.out / "README.md", render(_clean(results)))
+    _write_text(args.out / "bench.json", json.dumps(_clean(results), indent=2) + "\n")
+    _write_text(args.out / "README.md", render(_clean(results)))
     log(f"wrote {args.out / 'bench.json'} and {args.out / 'README.md'} in {results['wall_seconds']:.0f} s")
     return 0
 
@@ -572,10 +576,9 @@ def _clean(x: Any) -> Any:
     return x
 
 
-def _atomic_write(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    tmp.replace(path)
+def _write_text(path: Path, text: str) -> None:
+    with atomic_path(path) as tmp:
+        tmp.write_text(text)
 
 
 if __name__ == "__main__":

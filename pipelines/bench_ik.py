@@ -24,7 +24,7 @@ import torch
 
 from dcmik_cli.arms import Arm
 from dcmik_cli.kinematics import forward_kinematics, pose_errors, pose_to_rotation, sample_joints
-from dcmik_cli.solvers import SolveConfig, solve
+from dcmik_cli.solvers import METHODS, SolveConfig, solve
 
 POS_TOL = 1e-3  # arm lengths (DESIGN §4)
 ROT_TOL = 0.01  # radians
@@ -33,6 +33,8 @@ ROT_TOL = 0.01  # radians
 # --- targets and the check ---------------------------------------------------------------------
 def make_targets(arm: Arm, n: int, seed: int) -> tuple[np.ndarray, torch.Tensor]:
     """``(q (n, dof), targets (n, 9) float64)``: the poses of uniform random joint vectors."""
+    # TODO(lead): once it exists, this body is
+    # `q, poses = kinematics.random_targets(arm, n, np.random.default_rng(seed)); return q, torch.as_tensor(poses)`
     q = sample_joints(arm, n, np.random.default_rng(seed))
     with torch.no_grad():
         return q, forward_kinematics(arm, torch.from_numpy(q))
@@ -110,21 +112,64 @@ def matrix_to_quaternion_xyzw(R: np.ndarray) -> np.ndarray:
 # --- solvers -----------------------------------------------------------------------------------
 @dataclass
 class Solver:
-    """A named IK solver: ``run(targets (N, 9)) -> q (N, dof)``; ``settings`` go into the report."""
+    """A named IK solver: ``run(targets (N, 9)) -> q (N, dof)``; ``note`` and ``settings`` go into the
+    report."""
 
     name: str
     run: Callable[[torch.Tensor], np.ndarray]
     settings: dict[str, Any] = field(default_factory=dict)
+    note: str = ""
+
+
+def dcmik_solvers() -> tuple[str, ...]:
+    """dcmik's solver methods, in the library's order: the one list the bench runs and reports.
+
+    When ``dcmik_cli.solvers.SOLVERS`` (name -> solver class) replaces ``METHODS`` this becomes
+    ``return tuple(SOLVERS)``, and :data:`DCMIK_NOTES` gives way to each class's ``help``."""
+    return tuple(METHODS)
+
+
+def dcmik_label(method: str) -> str:
+    """The bench's name of a dcmik method: ``dcmik-<method>``."""
+    return f"dcmik-{method}"
+
+
+# How the report describes a dcmik method and which of its settings it lists; a method missing here
+# is still run and reported (no note, every setting).
+DCMIK_NOTES = {
+    "exact": "damped Gauss–Newton with the true kinematics' Jacobian (no network)",
+    "lm": "damped Gauss–Newton with the learned model's Jacobian and true-pose feedback (eq. 4)",
+    "gradient": "the paper's BPTT gradient descent with momentum through the model, feedback on",
+}
+DCMIK_SETTING_KEYS = {
+    "exact": ("iterations", "restarts", "damping", "rot_weight", "patience", "seed"),
+    "lm": ("iterations", "restarts", "damping", "feedback", "gamma_pos", "gamma_rot", "rot_weight", "patience", "seed"),
+    "gradient": (
+        "iterations",
+        "restarts",
+        "eta",
+        "momentum",
+        "feedback",
+        "gamma_pos",
+        "gamma_rot",
+        "metric_every",
+        "rot_weight",
+        "patience",
+        "seed",
+    ),
+}
 
 
 def dcmik_solver(name: str, arm: Arm, config: SolveConfig, model: Any = None) -> Solver:
-    """dcmik's own solver (``exact``, ``lm`` or ``gradient``) through :func:`dcmik_cli.solvers.solve`."""
+    """dcmik's own solver (one of :func:`dcmik_solvers`) through :func:`dcmik_cli.solvers.solve`."""
 
     def run(targets: torch.Tensor) -> np.ndarray:
         return solve(arm, targets, config, model=model).q
 
-    settings = {k: v for k, v in config.to_json().items() if k not in ("trace", "trace_q", "lock")}
-    return Solver(name, run, settings)
+    every = {k: v for k, v in config.to_json().items() if k not in ("trace", "trace_q", "lock")}
+    keys = DCMIK_SETTING_KEYS.get(config.method, tuple(every))
+    settings = {"method": config.method, **{k: every[k] for k in keys if k in every}}
+    return Solver(name, run, settings, DCMIK_NOTES.get(config.method, ""))
 
 
 def pk_solver(
@@ -141,10 +186,10 @@ def pk_solver(
     10 retries, ``lr=0.2``, early stopping when any retry converged or no retry improves), its default
     float32, and its tolerances set to our success threshold (1e-3 arm lengths in metres, 0.01 rad)."""
     import pytorch_kinematics as pk
-    from bench_urdf import build_pk_chain
     from pytorch_kinematics.transforms import rotation_conversions
 
     from dcmik_cli.pybullet_fk import strip_geometry
+    from pipelines.bench_urdf import build_pk_chain
 
     chain = build_pk_chain(strip_links(strip_geometry(urdf_text)), ee_link, dtype=dtype)
     names = list(chain.get_joint_parameter_names())
@@ -190,7 +235,7 @@ def pk_solver(
         "dtype": str(dtype).replace("torch.", ""),
         "retry_configs": f"{num_retries} uniform within limits, seed {seed}",
     }
-    return Solver("pytorch_kinematics", run, settings)
+    return Solver("pytorch_kinematics", run, settings, "PseudoInverseIK, the settings of its README")
 
 
 def strip_links(urdf_text: str) -> str:
@@ -223,8 +268,9 @@ def pybullet_solver(
         R, p = target_frames(arm, targets)
         rng = np.random.default_rng(seed)
         with PyBulletArm(arm) as sim:
-            c, body, ee = sim._client, sim._body, sim._ee
-            R_wb, p_wb = sim._link_frame(sim._base)
+            ids = sim.ids
+            c, body, ee = ids.client, ids.body, ids.ee
+            R_wb, p_wb = sim.link_frame(ids.base)
             movable = [
                 i
                 for i in range(pb.getNumJoints(body, physicsClientId=c))
@@ -234,7 +280,7 @@ def pybullet_solver(
             ll = np.array([x[8] for x in info], dtype=np.float64)
             ul = np.array([x[9] for x in info], dtype=np.float64)
             ll, ul = np.minimum(ll, ul), np.maximum(ll, ul)
-            ours = [movable.index(j) for j in sim._joints]  # positions of dcmik's q in PyBullet's list
+            ours = [movable.index(j) for j in ids.joints]  # positions of dcmik's q in PyBullet's list
             lo, hi = arm.limits()
             ll[ours], ul[ours] = lo, hi
             jr = (ul - ll).tolist()
@@ -290,7 +336,7 @@ def pybullet_solver(
         "null_space": "lower/upperLimits, jointRanges, restPoses = current joints",
         "projection": "clip to limits after every call",
     }
-    return Solver("pybullet", run, settings)
+    return Solver("pybullet", run, settings, "calculateInverseKinematics in a loop with restarts")
 
 
 # --- timing ------------------------------------------------------------------------------------
@@ -326,6 +372,7 @@ def bench_solver(
         "runs": len(seconds),
         "seconds_runs": [round(s, 4) for s in seconds],
         "deterministic": all(np.array_equal(q, other) for other in qs),
+        "note": solver.note,
         "settings": solver.settings,
     }
     return row, check

@@ -8,7 +8,7 @@ link ``ee`` after the last one), so every movable joint turns about the point wh
 segment ends, exactly as in the analytic chain. Limits are the chain's (``a ∈ [-π/4, π/4]``,
 ``b, c ∈ [-π/2, π/2]``), and the movable joints appear in dcmik's ``q`` order.
 
-    python pipelines/bench_urdf.py --joints 40 --out out/bench/chain40.urdf   # writes and verifies
+    python -m pipelines.bench_urdf --joints 40 --out out/bench/chain40.urdf   # writes and verifies
 """
 
 from __future__ import annotations
@@ -21,6 +21,7 @@ import numpy as np
 import torch
 
 from dcmik_cli.arms import Arm, chain_arm, urdf_arm_from_text
+from dcmik_cli.io import atomic_path
 from dcmik_cli.kinematics import forward_kinematics, sample_joints
 
 AXES = (("a", "0 0 1"), ("b", "0 1 0"), ("c", "1 0 0"))
@@ -112,8 +113,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=None, help="write the URDF here")
     args = ap.parse_args(argv)
     if args.out is not None:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(chain_urdf(args.joints))
+        with atomic_path(args.out) as tmp:
+            tmp.write_text(chain_urdf(args.joints))
     diffs = verify_chain_urdf(args.joints)
     print(" ".join(f"{k}={v:.2e}" for k, v in diffs.items()))
     return 0 if max(diffs.values()) <= FK_TOLERANCE else 1

@@ -44,5 +44,5 @@ $(PAPER)/eval-restarts/report.md: $(PAPER_MODELS)
 		--iterations $(PAPER_ITERATIONS) --restarts $(PAPER_RESTARTS) --no-conditions
 
 reports/paper/README.md: $(PAPER)/eval/report.md $(PAPER)/eval-restarts/report.md pipelines/paper_report.py
-	$(BIN)/python pipelines/paper_report.py --eval $(PAPER)/eval --restarts-eval $(PAPER)/eval-restarts --out reports/paper \
+	$(BIN)/python -m pipelines.paper_report --eval $(PAPER)/eval --restarts-eval $(PAPER)/eval-restarts --out reports/paper \
 		--command "make paper PAPER_EPOCHS=$(PAPER_EPOCHS) PAPER_SCHEDULE=$(PAPER_SCHEDULE) PAPER_SAMPLES=$(PAPER_SAMPLES)"

@@ -14,6 +14,7 @@ from pathlib import Path
 import torch
 
 from dcmik_cli.checkpoint import load_checkpoint
+from dcmik_cli.io import atomic_path
 from dcmik_cli.report import methods_table, slug
 
 
@@ -108,7 +109,8 @@ def main() -> None:
         "about 10 % of its CrustCrawler targets and leaves them out of its curve. Random restarts remove them.",
         "",
     ]
-    (args.out / "README.md").write_text("\n".join(lines))
+    with atomic_path(args.out / "README.md") as tmp:
+        tmp.write_text("\n".join(lines))
     print(f"wrote {args.out / 'README.md'}")
 
 

@@ -1,32 +1,28 @@
-"""Smoke test of `make bench`'s pieces on a few targets (skips without the `bench` extra)."""
+"""Smoke test of `make bench`'s pieces on a few targets. pytorch_kinematics and scipy are in the `test`
+extra: without them this module fails to import (it never skips)."""
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import numpy as np
-import pytest
+from scipy.spatial.transform import Rotation
 
-pytest.importorskip("pytorch_kinematics")
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "pipelines"))
-
-import bench
-from bench_ik import (
+from dcmik_cli.arms import chain_arm, urdf_arm
+from dcmik_cli.solvers import METHODS, SolveConfig
+from pipelines import bench
+from pipelines.bench_ik import (
     bench_solver,
     dcmik_solver,
+    dcmik_solvers,
     evaluate,
     make_targets,
     matrix_to_quaternion_xyzw,
     pk_solver,
     pybullet_solver,
 )
-from bench_report import render
-from bench_urdf import EE_LINK, chain_urdf, verify_chain_urdf
-
-from dcmik_cli.arms import chain_arm, urdf_arm
-from dcmik_cli.solvers import SolveConfig
+from pipelines.bench_report import render
+from pipelines.bench_urdf import EE_LINK, chain_urdf, verify_chain_urdf
 
 
 def test_chain_urdf_matches_the_analytic_chain() -> None:
@@ -45,8 +41,6 @@ def test_evaluate_accepts_the_true_joints_and_rejects_others() -> None:
 
 
 def test_quaternion_round_trip() -> None:
-    Rotation = pytest.importorskip("scipy.spatial.transform").Rotation
-
     R = Rotation.random(20, random_state=0).as_matrix()
     quat = matrix_to_quaternion_xyzw(R)
     assert np.allclose(Rotation.from_quat(quat).as_matrix(), R, atol=1e-12)
@@ -72,6 +66,13 @@ def test_pytorch_kinematics_solves_the_chain_urdf() -> None:
     _, targets = make_targets(arm, 4, seed=1)
     row, _ = bench_solver(pk_solver(arm, chain_urdf(3), EE_LINK, seed=0), arm, targets, runs=1, warmup=0)
     assert row["success"] >= 0.5
+
+
+def test_the_bench_runs_every_dcmik_method_the_library_has() -> None:
+    assert dcmik_solvers() == tuple(METHODS)
+    for settings in (bench.PANDA_SETTINGS, bench.CHAIN_SETTINGS):
+        assert [c.method for c in settings.values()] == list(METHODS)
+        assert list(settings) == [f"dcmik-{m}" for m in METHODS]
 
 
 def _row(solver: str, arm: str = "franka_panda") -> dict:
@@ -136,3 +137,19 @@ def test_report_renders_every_section() -> None:
 def test_bench_writes_its_files(tmp_path: Path) -> None:
     assert bench.main(["--out", str(tmp_path), "--skip", "panda,chain,training,scaling", "--threads", "2"]) == 0
     assert (tmp_path / "bench.json").is_file() and (tmp_path / "README.md").is_file()
+
+
+def test_pybullet_ids_name_the_arms_joints_and_links() -> None:
+    from dcmik_cli.pybullet_fk import PyBulletArm, pb
+
+    arm = urdf_arm(bench.PANDA_URDF, bench.PANDA_EE)
+    with PyBulletArm(arm) as sim:
+        ids = sim.ids
+        info = [pb.getJointInfo(ids.body, j, physicsClientId=ids.client) for j in ids.joints]
+        assert [i[1].decode() for i in info] == list(arm.joint_names)
+        assert pb.getJointInfo(ids.body, ids.ee, physicsClientId=ids.client)[12].decode() == bench.PANDA_EE
+        assert ids.base == -1  # the Panda's base is the URDF's root
+        R, p = sim.link_frame(ids.ee)
+        pose = sim.poses(np.zeros((1, arm.dof)))[0]  # base at the world origin: the same frame
+        np.testing.assert_allclose(p / arm.scale, pose[:3], atol=1e-12)
+        np.testing.assert_allclose(R[:, 2], pose[3:6], atol=1e-12)
