@@ -56,6 +56,20 @@ def within_limits(arm: Arm, q: np.ndarray) -> bool:
     return bool(np.all(q >= lo) and np.all(q <= hi))
 
 
+def np_rot_err(pose: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """Geodesic angle ``(...,)`` between the orientations of two pose arrays ``(..., 9)`` (z axis at 3:6,
+    x axis at 6:9), from the rotation matrices' skew part and trace (no dcmik code)."""
+
+    def rotation(p: np.ndarray) -> np.ndarray:
+        zax, xax = p[..., 3:6], p[..., 6:9]
+        return np.stack([xax, np.cross(zax, xax), zax], axis=-1)  # columns x, y, z
+
+    R = np.swapaxes(rotation(pose), -1, -2) @ rotation(target)
+    cos = (np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2.0
+    skew = np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1)
+    return np.arctan2(np.linalg.norm(skew, axis=-1) / 2.0, cos)
+
+
 def score(r: SolveResult) -> np.ndarray:
     return np.where(r.converged, 0.0, 1e6) + r.pos_err + r.rot_err
 
@@ -183,16 +197,27 @@ def test_feedback_reaches_the_true_target_with_a_biased_model(chain3: Arm, metho
 
 # --- restarts, locks, limits ---------------------------------------------------------------------
 @pytest.mark.parametrize("method", METHODS)
-def test_restarts_are_never_worse_than_the_first_start(chain3: Arm, method: str) -> None:
+def test_restarts_return_the_best_start_and_ties_go_to_the_lowest_index(chain3: Arm, method: str) -> None:
     _, z = targets_of(chain3, 30, seed=11)
     model = true_model(chain3)
     its = 60
     one = solve(chain3, z, SolveConfig(method=method, iterations=its), model=model)
     many = solve(chain3, z, SolveConfig(method=method, iterations=its, restarts=3, seed=4), model=model)
-    assert np.all(score(many) <= score(one) + 1e-12)
-    assert many.converged.sum() >= one.converged.sum()
-    assert many.converged.sum() > one.converged.sum()  # these targets include some the middle misses
+    assert many.restart is not None and many.restart.shape == (30,)
     assert set(np.unique(many.restart)) <= {0, 1, 2, 3}
+    base = many.restart == 0
+    assert base.any() and not base.all()  # both cases occur on these targets
+    # start 0 runs exactly as it would alone (DESIGN §6), so where it wins the answer is the lone solve's
+    np.testing.assert_array_equal(many.q[base], one.q[base])
+    np.testing.assert_array_equal(many.pos_err[base], one.pos_err[base])
+    # a random start wins only by beating start 0 strictly: argmin gives a tie to the lowest index
+    assert np.all(score(many)[~base] < score(one)[~base])
+    assert np.all(score(many) <= score(one))
+    assert many.converged.sum() > one.converged.sum()  # these targets include some the middle misses
+    # every joint locked: every start is the base start, all four rows of a target tie, and row 0 wins
+    tied = solve(chain3, z, SolveConfig(method=method, iterations=3, restarts=3, lock=tuple(range(9))), model=model)
+    assert tied.restart is not None and np.all(tied.restart == 0)
+    np.testing.assert_array_equal(tied.q, np.broadcast_to(chain3.middle(), (30, 9)))
 
 
 @pytest.mark.parametrize("method", METHODS)
@@ -254,19 +279,28 @@ def test_batched_solve_equals_one_target_at_a_time(chain3: Arm, method: str) -> 
         assert one.converged[0] == batch.converged[i]
 
 
-def test_curves_and_traces_have_the_documented_shapes(chain3: Arm) -> None:
+@pytest.mark.parametrize("method", METHODS)
+def test_curves_and_traces_follow_the_best_pose_so_far(chain3: Arm, method: str) -> None:
     _, z = targets_of(chain3, 4, seed=1)
-    r = solve(chain3, z, SolveConfig(method="lm", iterations=30, trace_q=True), model=true_model(chain3))
+    r = solve(chain3, z, SolveConfig(method=method, iterations=30, trace_q=True), model=true_model(chain3))
     assert r.mse_curve.shape == (31,)
     assert r.trace_pos_err is not None and r.trace_pos_err.shape == (31, 4)
     assert r.trace_rot_err is not None and r.trace_rot_err.shape == (31, 4)
     assert r.trace_q is not None and r.trace_q.shape == (31, 4, 9)
-    start_pose = forward_kinematics(chain3, torch.from_numpy(chain3.middle()))
-    assert r.mse_curve[0] == pytest.approx(float(((start_pose.numpy() - z) ** 2).mean()))
-    assert r.mse_curve[-1] == pytest.approx(float(((r.pose - z) ** 2).mean()))
-    assert np.all(np.diff(r.mse_curve) <= 1e-9) or r.mse_curve[-1] < r.mse_curve[0]
-    np.testing.assert_allclose(r.trace_pos_err[-1], r.pos_err)
     assert np.all(r.trace_q[0] == chain3.middle())
+    np.testing.assert_array_equal(r.trace_q[-1], r.q)
+    # the curves are the true errors of the traced joints (forward kinematics of trace_q, errors in numpy)
+    with torch.no_grad():
+        poses = forward_kinematics(chain3, torch.from_numpy(r.trace_q.reshape(-1, 9))).numpy().reshape(31, 4, 9)
+    np.testing.assert_allclose(r.mse_curve, ((poses - z) ** 2).mean(axis=(1, 2)), rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(r.trace_pos_err, np.linalg.norm(poses[..., :3] - z[:, :3], axis=-1), atol=1e-12)
+    np.testing.assert_allclose(r.trace_rot_err, np_rot_err(poses, z), atol=1e-7)
+    # each row's best pose so far never gets worse: its score (success first, then pos_err + rot_err) —
+    # the order restarts are chosen by — is non-increasing, for every method, momentum or not
+    ok = (r.trace_pos_err <= 1e-3) & (r.trace_rot_err <= 0.01)
+    trace_score = np.where(ok, 0.0, 1e6) + r.trace_pos_err + r.trace_rot_err
+    assert np.all(np.diff(trace_score, axis=0) <= 0), np.diff(trace_score, axis=0).max()
+    assert np.all(trace_score[-1] < trace_score[0])  # and every row did improve
 
 
 # --- success ---------------------------------------------------------------------------------------
@@ -275,10 +309,29 @@ def test_exact_solves_99_percent_of_random_targets(which: str, chain3: Arm, pand
     arm = chain3 if which == "chain3" else panda
     _, z = targets_of(arm, 200, seed=100)
     r = solve(arm, z, SolveConfig(method="exact", iterations=100, restarts=4))
-    assert r.success_rate >= 0.99, r.success_rate
     assert np.all(r.iterations <= 100)
-    ok = r.converged
-    assert np.all(r.pos_err[ok] <= 1e-3) and np.all(r.rot_err[ok] <= 0.01)
+    # success judged on the returned joints alone, not on the solver's own flags or errors: their true
+    # pose (PyBullet for the Panda), the errors in numpy, the thresholds of DESIGN §4
+    if which == "panda":
+        from dcmik_cli.pybullet_fk import PyBulletArm
+
+        with PyBulletArm(arm) as sim:
+            pose = sim.poses(r.q)
+    else:
+        with torch.no_grad():
+            pose = forward_kinematics(arm, torch.from_numpy(r.q)).numpy()
+    pos_err = np.linalg.norm(pose[:, :3] - z[:, :3], axis=1)
+    rot_err = np_rot_err(pose, z)
+    success = (pos_err <= 1e-3) & (rot_err <= 0.01)
+    assert success.mean() >= 0.99, success.mean()
+    # and the solver's report agrees with that judgement (dcmik's kinematics and PyBullet's differ by
+    # < 1e-6: a flag may differ only that close to a threshold)
+    tol = 1e-6 if which == "panda" else 1e-9
+    np.testing.assert_allclose(r.pos_err, pos_err, atol=tol)
+    np.testing.assert_allclose(r.rot_err, rot_err, atol=tol)
+    margin = np.minimum(np.abs(pos_err - 1e-3), np.abs(rot_err - 0.01))
+    assert np.all((r.converged == success) | (margin <= tol))
+    assert abs(r.success_rate - success.mean()) <= np.mean(margin <= tol)
 
 
 def test_gradient_with_an_exact_model_converges(chain3: Arm) -> None:
