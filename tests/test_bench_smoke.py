@@ -6,6 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pytorch_kinematics  # noqa: F401  (the bench's reference; a missing `test` extra fails here, never skips)
 from scipy.spatial.transform import Rotation
 
 from dcmik_cli.arms import chain_arm, urdf_arm
