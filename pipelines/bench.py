@@ -50,6 +50,7 @@ from pipelines.bench_ik import (
     dcmik_solver,
     dcmik_solvers,
     make_targets,
+    needs_model,
     pk_solver,
     pybullet_solver,
 )
@@ -166,10 +167,10 @@ def ik_section(
     """dcmik's solvers (those needing a model only with one), then ``others``, on the same targets."""
     solvers = []
     for name, config in settings.items():
-        if config.method != "exact" and model is None:
+        if needs_model(config.method) and model is None:
             results["skipped"].append({"arm": arm_label, "solver": name, "reason": no_model_reason})
             continue
-        solvers.append(dcmik_solver(name, arm, config, model if config.method != "exact" else None))
+        solvers.append(dcmik_solver(name, arm, config, model if needs_model(config.method) else None))
     for solver, solver_runs in [(s, runs) for s in solvers] + others:
         log(f"{arm_label}: {solver.name} on {targets.shape[0]} targets, up to {solver_runs} runs")
         row, _ = bench_solver(solver, arm, targets, runs=solver_runs, budget_s=budget_s)
@@ -230,7 +231,7 @@ def scaling_section(
         row: dict[str, Any] = {"joints": joints, "dof": arm.dof, "targets": n_targets}
         for method in ("exact", "gradient"):
             row[f"{method}_s_per_iter"] = seconds_per_iteration(
-                arm, targets, method, model if method != "exact" else None, iterations
+                arm, targets, method, model if needs_model(method) else None, iterations
             )
         for r in train_throughput(joints, "dcm,torch-lstm", train_seconds, threads, batch):
             row[f"train_{r['cell'].replace('-', '_')}_samples_per_s"] = r["samples_per_s"]
@@ -539,7 +540,7 @@ def main(argv: list[str] | None = None) -> int:
             config = PANDA_SETTINGS[name]
             log(f"profiling {name}")
             results["profiles"].setdefault("solvers", []).append(
-                profile_solver(arm, targets[:250], config, model if config.method != "exact" else None)
+                profile_solver(arm, targets[:250], config, model if needs_model(config.method) else None)
             )
     if "training" not in skip and "profile" not in skip:
         log("profiling training steps")

@@ -23,8 +23,8 @@ import numpy as np
 import torch
 
 from dcmik_cli.arms import Arm
-from dcmik_cli.kinematics import forward_kinematics, pose_errors, pose_to_rotation, sample_joints
-from dcmik_cli.solvers import METHODS, SolveConfig, solve
+from dcmik_cli.kinematics import forward_kinematics, pose_errors, pose_to_rotation
+from dcmik_cli.solvers import SOLVERS, SolveConfig, solve
 
 POS_TOL = 1e-3  # arm lengths (DESIGN §4)
 ROT_TOL = 0.01  # radians
@@ -33,11 +33,8 @@ ROT_TOL = 0.01  # radians
 # --- targets and the check ---------------------------------------------------------------------
 def make_targets(arm: Arm, n: int, seed: int) -> tuple[np.ndarray, torch.Tensor]:
     """``(q (n, dof), targets (n, 9) float64)``: the poses of uniform random joint vectors."""
-    # TODO(lead): once it exists, this body is
-    # `q, poses = kinematics.random_targets(arm, n, np.random.default_rng(seed)); return q, torch.as_tensor(poses)`
-    q = sample_joints(arm, n, np.random.default_rng(seed))
-    with torch.no_grad():
-        return q, forward_kinematics(arm, torch.from_numpy(q))
+    q, poses = arm.random_targets(n, np.random.default_rng(seed))
+    return q, torch.as_tensor(poses)
 
 
 @dataclass
@@ -122,11 +119,14 @@ class Solver:
 
 
 def dcmik_solvers() -> tuple[str, ...]:
-    """dcmik's solver methods, in the library's order: the one list the bench runs and reports.
+    """dcmik's solver methods, in the registry's order (:data:`dcmik_cli.solvers.SOLVERS`): the one list
+    the bench runs and reports."""
+    return tuple(SOLVERS)
 
-    When ``dcmik_cli.solvers.SOLVERS`` (name -> solver class) replaces ``METHODS`` this becomes
-    ``return tuple(SOLVERS)``, and :data:`DCMIK_NOTES` gives way to each class's ``help``."""
-    return tuple(METHODS)
+
+def needs_model(method: str) -> bool:
+    """Whether a dcmik method steps through the learned model (the registry says)."""
+    return SOLVERS[method].needs_model
 
 
 def dcmik_label(method: str) -> str:
@@ -134,13 +134,7 @@ def dcmik_label(method: str) -> str:
     return f"dcmik-{method}"
 
 
-# How the report describes a dcmik method and which of its settings it lists; a method missing here
-# is still run and reported (no note, every setting).
-DCMIK_NOTES = {
-    "exact": "damped Gauss–Newton with the true kinematics' Jacobian (no network)",
-    "lm": "damped Gauss–Newton with the learned model's Jacobian and true-pose feedback (eq. 4)",
-    "gradient": "the paper's BPTT gradient descent with momentum through the model, feedback on",
-}
+# Which settings of a dcmik method the report lists; a method missing here lists every setting.
 DCMIK_SETTING_KEYS = {
     "exact": ("iterations", "restarts", "damping", "rot_weight", "patience", "seed"),
     "lm": ("iterations", "restarts", "damping", "feedback", "gamma_pos", "gamma_rot", "rot_weight", "patience", "seed"),
@@ -169,7 +163,7 @@ def dcmik_solver(name: str, arm: Arm, config: SolveConfig, model: Any = None) ->
     every = {k: v for k, v in config.to_json().items() if k not in ("trace", "trace_q", "lock")}
     keys = DCMIK_SETTING_KEYS.get(config.method, tuple(every))
     settings = {"method": config.method, **{k: every[k] for k in keys if k in every}}
-    return Solver(name, run, settings, DCMIK_NOTES.get(config.method, ""))
+    return Solver(name, run, settings, SOLVERS[config.method].summary)
 
 
 def pk_solver(

@@ -10,7 +10,7 @@ import pytorch_kinematics  # noqa: F401  (the bench's reference; a missing `test
 from scipy.spatial.transform import Rotation
 
 from dcmik_cli.arms import chain_arm, urdf_arm
-from dcmik_cli.solvers import METHODS, SolveConfig
+from dcmik_cli.solvers import SOLVERS, SolveConfig
 from pipelines import bench
 from pipelines.bench_ik import (
     bench_solver,
@@ -70,10 +70,10 @@ def test_pytorch_kinematics_solves_the_chain_urdf() -> None:
 
 
 def test_the_bench_runs_every_dcmik_method_the_library_has() -> None:
-    assert dcmik_solvers() == tuple(METHODS)
+    assert dcmik_solvers() == tuple(SOLVERS)
     for settings in (bench.PANDA_SETTINGS, bench.CHAIN_SETTINGS):
-        assert [c.method for c in settings.values()] == list(METHODS)
-        assert list(settings) == [f"dcmik-{m}" for m in METHODS]
+        assert [c.method for c in settings.values()] == list(SOLVERS)
+        assert list(settings) == [f"dcmik-{m}" for m in SOLVERS]
 
 
 def _row(solver: str, arm: str = "franka_panda") -> dict:

@@ -173,3 +173,18 @@ def test_a_new_arm_kind_is_one_class(toy_arm_kind: type[Arm], tmp_path: Path) ->
     assert r.success_rate >= 0.9
     reach_figure(arm, [np.stack([arm.middle(), r.q[0]])], [ds.pose[0]], tmp_path / "arm.png", ["planar"])
     assert (tmp_path / "arm.png").stat().st_size > 0
+
+
+def test_toy_solver_appears_in_the_bench(toy_solver: type[Solver]) -> None:
+    from pipelines.bench import dcmik_settings
+    from pipelines.bench_ik import bench_solver, dcmik_solver, dcmik_solvers, make_targets
+
+    assert dcmik_solvers()[-1] == "toy-jt"
+    settings = dcmik_settings({}, iterations=30)
+    assert "dcmik-toy-jt" in settings
+    arm = chain_arm(2)
+    _, targets = make_targets(arm, 5, 0)
+    solver = dcmik_solver("dcmik-toy-jt", arm, settings["dcmik-toy-jt"])
+    assert solver.note == JacobianTransposeSolver.summary
+    row, check = bench_solver(solver, arm, targets, runs=1, warmup=0)
+    assert row["solver"] == "dcmik-toy-jt" and 0.0 <= row["success"] <= 1.0 and len(check.pos_err) == 5
