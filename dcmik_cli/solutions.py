@@ -1,17 +1,35 @@
 """Solution and trace files of ``dcmik solve`` (DESIGN §2.3), written atomically and read back.
 
-A solution file has one row per target: ``target (9)``, ``q (dof)``, ``pose (9)`` (the true forward
-kinematics of ``q``), ``pos_err``, ``rot_err`` (rad), ``iterations`` and ``converged`` (bool). Its
-``dcmik`` metadata holds ``format``, ``kind: "solutions"``, the ``arm``, the ``solver`` settings, the
-``model`` path and the wall time. A trace file has one row per iteration and target: ``iteration``,
+A solution file has one row per target. Its format follows the ``--out`` extension
+(:func:`check_solution_path`; anything but ``.parquet``, ``.csv`` and ``.json`` is bad input):
+
+``.parquet``
+    ``target (9)``, ``q (dof)``, ``pose (9)`` (the true forward kinematics of ``q``), ``pos_err`` (arm
+    lengths), ``rot_err`` (rad), ``iterations`` and ``converged`` (bool). Written with the ``arm``
+    (:func:`write_solutions`'s keyword; the units interface of issue 10), it also holds, in people's
+    units, ``target_m (3)`` and ``pose_m (3)`` (positions in metres; arm lengths for chains),
+    ``target_quat (4)`` and ``quat (4)`` (x, y, z, w, ``w >= 0``), ``pos_err_m`` (= ``pos_err × scale``)
+    and, when given, ``position_only`` (bool). Its ``dcmik`` metadata holds ``format``,
+    ``kind: "solutions"``, the ``arm``, the ``solver`` settings, the ``model`` path and the wall time.
+``.csv`` / ``.json``
+    One scalar column per joint, named after the joint (radians, metres for prismatic joints), then
+    ``target_x, target_y, target_z, target_qx, target_qy, target_qz, target_qw``, the achieved ``x, y,
+    z, qx, qy, qz, qw``, ``pos_err_m``, ``rot_err``, ``iterations``, ``converged`` (and
+    ``position_only`` when given). The JSON file is ``{"dcmik": metadata, "solutions": [row, ...]}``,
+    one object per row; the CSV has a header line and no metadata.
+
+Any of the three works as ``--start`` (:func:`read_start`): the ``q`` column of a Parquet, the joint
+columns by name of a CSV or JSON. A trace file has one row per iteration and target: ``iteration``,
 ``target``, ``pos_err``, ``rot_err`` and, when asked for, ``q``.
 """
 
 from __future__ import annotations
 
+import json
 import os
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -19,7 +37,9 @@ import numpy as np
 from dcmik_cli.arms import Arm
 from dcmik_cli.datasets import FORMAT_VERSION, read_arm, read_meta, read_vectors, write_parquet
 from dcmik_cli.errors import DcmikError
+from dcmik_cli.io import atomic_path
 from dcmik_cli.solvers import SolveConfig, SolveResult
+from dcmik_cli.units import check_pose9, pose9_to_metres
 
 TRACE_ROWS_PER_GROUP = 200_000
 
@@ -42,20 +62,108 @@ def solution_meta(
     return meta
 
 
+SOLUTION_SUFFIXES = (".parquet", ".csv", ".json")
+START_SUFFIXES = SOLUTION_SUFFIXES
+
+
+def check_solution_path(path: str | os.PathLike[str], flag: str = "--out") -> str:
+    """The format of a solution path (``"parquet"``, ``"csv"`` or ``"json"``) from its extension; any
+    other extension, or a directory, is bad input. Call it before any work."""
+    p = Path(path)
+    suffix = p.suffix.lower()
+    if suffix not in SOLUTION_SUFFIXES:
+        raise DcmikError(f"{flag} {path}: unknown extension {suffix or '(none)'!r}; use .parquet, .csv or .json")
+    if p.is_dir():
+        raise DcmikError(f"{flag} {path} is a directory; give a file name")
+    return suffix[1:]
+
+
+def unit_columns(
+    arm: Arm, targets: np.ndarray, result: SolveResult, position_only: np.ndarray | None = None
+) -> dict[str, np.ndarray]:
+    """The solution in people's units, scalar columns only: joints by name, target and achieved
+    ``x, y, z`` (metres; arm lengths for chains) and ``qx, qy, qz, qw``, ``pos_err_m``, ``rot_err``,
+    ``iterations``, ``converged`` (and ``position_only``). Every column has ``N`` rows."""
+    t_xyz, t_quat = pose9_to_metres(arm, targets)
+    a_xyz, a_quat = pose9_to_metres(arm, result.pose)
+    cols: dict[str, np.ndarray] = {}
+    for j, name in enumerate(arm.joint_names):
+        cols[name] = result.q[:, j]
+    fixed: dict[str, np.ndarray] = {}
+    for prefix, xyz, quat in (("target_", t_xyz, t_quat), ("", a_xyz, a_quat)):
+        for k, axis in enumerate("xyz"):
+            fixed[prefix + axis] = xyz[:, k]
+        for k, axis in enumerate(("qx", "qy", "qz", "qw")):
+            fixed[prefix + axis] = quat[:, k]
+    fixed["pos_err_m"] = result.pos_err.astype(np.float64) * arm.scale
+    fixed["rot_err"] = result.rot_err.astype(np.float64)
+    fixed["iterations"] = result.iterations.astype(np.int64)
+    fixed["converged"] = result.converged.astype(bool)
+    if position_only is not None:
+        fixed["position_only"] = np.asarray(position_only, dtype=bool)
+    clash = sorted(set(cols) & set(fixed))
+    if clash:
+        raise DcmikError(f"joint name {clash[0]!r} clashes with a solution column; write a .parquet file instead")
+    return {**cols, **fixed}
+
+
 def write_solutions(
-    path: str | os.PathLike[str], targets: np.ndarray, result: SolveResult, meta: Mapping[str, Any]
+    path: str | os.PathLike[str],
+    targets: np.ndarray,
+    result: SolveResult,
+    meta: Mapping[str, Any],
+    *,
+    arm: Arm | None = None,
+    position_only: np.ndarray | None = None,
 ) -> int:
-    """Write the solution file (one row group); returns the row count."""
-    batch = {
-        "target": np.asarray(targets, dtype=np.float64),
-        "q": result.q,
-        "pose": result.pose,
-        "pos_err": result.pos_err.astype(np.float64),
-        "rot_err": result.rot_err.astype(np.float64),
-        "iterations": result.iterations.astype(np.int64),
-        "converged": result.converged.astype(bool),
-    }
-    return write_parquet(path, [batch], meta)
+    """Write the solution file in the format of ``path``'s extension, atomically; returns the row count.
+
+    ``targets (N, 9)`` internal poses. With ``arm`` (the units interface) a Parquet file also gets the
+    metre / quaternion columns of the module docstring; CSV and JSON always have them (the arm is
+    rebuilt from ``meta["arm"]`` when not given). ``position_only (N,)`` marks position-only rows.
+    """
+    fmt = check_solution_path(path)
+    targets = np.asarray(targets, dtype=np.float64)
+    if fmt == "parquet":
+        batch = {
+            "target": targets,
+            "q": result.q,
+            "pose": result.pose,
+            "pos_err": result.pos_err.astype(np.float64),
+            "rot_err": result.rot_err.astype(np.float64),
+            "iterations": result.iterations.astype(np.int64),
+            "converged": result.converged.astype(bool),
+        }
+        if arm is not None:
+            (t_xyz, t_quat), (a_xyz, a_quat) = pose9_to_metres(arm, targets), pose9_to_metres(arm, result.pose)
+            batch.update(
+                target_m=t_xyz,
+                target_quat=t_quat,
+                pose_m=a_xyz,
+                quat=a_quat,
+                pos_err_m=result.pos_err.astype(np.float64) * arm.scale,
+            )
+            if position_only is not None:
+                batch["position_only"] = np.asarray(position_only, dtype=bool)
+        return write_parquet(path, [batch], meta)
+    if arm is None:
+        arm = read_arm(meta, "the solution metadata")
+    cols = unit_columns(arm, targets, result, position_only)
+    try:
+        with atomic_path(path) as tmp:
+            if fmt == "csv":
+                import pyarrow as pa
+                import pyarrow.csv as pacsv
+
+                pacsv.write_csv(pa.table(cols), tmp)
+            else:
+                import pyarrow as pa
+
+                rows = pa.table(cols).to_pylist()
+                tmp.write_text(json.dumps({"dcmik": dict(meta), "solutions": rows}, indent=1, allow_nan=False))
+    except OSError as exc:
+        raise DcmikError(f"cannot write {path}: {exc.strerror or exc}") from None
+    return len(result.q)
 
 
 def _trace_batches(result: SolveResult) -> Iterator[dict[str, np.ndarray]]:
@@ -141,13 +249,38 @@ def read_solutions(path: str | os.PathLike[str]) -> Solutions:
 
 
 def read_targets(path: str | os.PathLike[str]) -> np.ndarray:
-    """Target poses ``(N, 9)`` from the ``pose`` column of a Parquet file (a dataset, for instance)."""
-    return read_vectors(path, "pose", 9)
+    """Target poses ``(N, 9)`` from the ``pose`` column of a Parquet file (a dataset, for instance),
+    checked to be poses (:func:`~dcmik_cli.units.check_pose9`). Metres and quaternions, CSV files and
+    the arm check: :func:`dcmik_cli.targets.read_targets`."""
+    return check_pose9(read_vectors(path, "pose", 9), f"--targets {path}")
 
 
 def read_start(path: str | os.PathLike[str], arm: Arm, targets: int) -> np.ndarray:
-    """Start joints from the ``q`` column of a Parquet file: one row per target, or one for all."""
-    q = read_vectors(path, "q", arm.dof)
+    """Start joints ``(1 or targets, dof)``: one row per target, or one for all.
+
+    From the ``q`` column of a Parquet file (a solution, a dataset) or the joint columns, by name, of a
+    solution CSV or JSON (any file with one numeric column per joint of ``arm``). A file whose ``dcmik``
+    metadata names another arm is bad input.
+    """
+    from dcmik_cli.targets import check_same_arm, json_meta, read_table, scalar_columns
+
+    suffix = Path(path).suffix.lower()
+    if suffix not in START_SUFFIXES:
+        raise DcmikError(f"--start {path}: unknown extension {suffix or '(none)'!r}; use .parquet, .csv or .json")
+    if suffix == ".parquet":
+        check_same_arm(arm, read_meta(path, required=False), path, "--start")
+        q = read_vectors(path, "q", arm.dof)
+    else:
+        table = read_table(path, "--start")
+        if suffix == ".json":
+            check_same_arm(arm, json_meta(path), path, "--start")
+        missing = [name for name in arm.joint_names if name not in table.column_names]
+        if missing:
+            raise DcmikError(
+                f"--start {path} has no column for joint{'s' if len(missing) > 1 else ''} {', '.join(missing)} "
+                f"(one column per joint of {arm.name}: {', '.join(arm.joint_names)})"
+            )
+        q = scalar_columns(table, arm.joint_names, path, "--start")
     if len(q) not in (1, targets):
         raise DcmikError(f"--start {path} has {len(q)} rows; give one per target ({targets}) or a single row")
     return q

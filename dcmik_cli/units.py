@@ -1,0 +1,229 @@
+"""A roboticist's units around the internal pose: metres, quaternions, roll/pitch/yaw (issue 10).
+
+The solver core and every dataset speak the internal 9-vector of DESIGN §1.3,
+``[p / scale (3), z axis (3), x axis (3)]``: the end-effector position divided by ``arm.scale`` (the arm
+length in metres for URDF arms; 1 for the analytic chains, whose unit *is* the arm length) and the
+first and third columns of the rotation base → end effector. This module converts between that
+vector and what people write:
+
+- positions in **metres** for URDF arms (arm lengths for chains: ``scale = 1``),
+- quaternions in **x, y, z, w** order (the ROS / scipy convention), normalised on the way in,
+- roll, pitch, yaw in radians with the URDF / ROS convention ``R = Rz(yaw) · Ry(pitch) · Rx(roll)``.
+
+Everything is pure and batched numpy (no Python loop over rows); torch tensors on the CPU are
+accepted wherever an array is. Rotations are ``(N, 3, 3)`` and act on column vectors (the columns are
+the end-effector axes in the base frame). Bad input — a zero or non-finite quaternion, a 9-vector
+whose axes are not unit length and orthogonal — raises :class:`~dcmik_cli.errors.DcmikError` naming the
+first bad row (rows counted from 0), never a silent wrong answer.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from dcmik_cli.errors import DcmikError
+
+AXIS_TOL = 1e-6  # |z| - 1, |x| - 1 and z·x of a 9-wide pose must be within this
+POSE_FLAG = "--pose"
+POSE_HELP = "X,Y,Z[,QX,QY,QZ,QW]: metres (arm lengths for chains) and a quaternion in x, y, z, w order"
+
+
+def _rows(values: Any, width: int, what: str) -> np.ndarray:
+    """``values`` as a float64 ``(N, width)`` array (one row may be given as ``(width,)``), all finite."""
+    a = np.asarray(values, dtype=np.float64)
+    if a.ndim == 1:
+        a = a[None, :]
+    if a.ndim != 2 or a.shape[1] != width:
+        raise DcmikError(f"{what} must have {width} values per row, got shape {tuple(np.shape(values))}")
+    if len(a) == 0:
+        raise DcmikError(f"{what} has no rows")
+    bad = ~np.isfinite(a).all(axis=1)
+    if bad.any():
+        raise DcmikError(f"{what}: row {int(np.argmax(bad))} has NaN or infinite values ({int(bad.sum())} rows)")
+    return a
+
+
+# --- quaternions -------------------------------------------------------------------------------
+def normalise_quaternions(quat: Any, what: str = "quaternions") -> np.ndarray:
+    """Unit quaternions ``(N, 4)`` (x, y, z, w) from any non-zero finite ones; a zero one is bad input."""
+    q = _rows(quat, 4, what)
+    norm = np.linalg.norm(q, axis=1)
+    # A quaternion this short has no direction to normalise to: it is a typo, not a rotation.
+    bad = norm < 1e-9
+    if bad.any():
+        raise DcmikError(f"{what}: row {int(np.argmax(bad))} is a zero quaternion (x, y, z, w = 0, 0, 0, 0)")
+    return q / norm[:, None]
+
+
+def quat_to_matrix(quat: Any, what: str = "quaternions") -> np.ndarray:
+    """Rotation matrices ``(N, 3, 3)`` of quaternions ``(N, 4)`` in x, y, z, w order (normalised first)."""
+    x, y, z, w = normalise_quaternions(quat, what).T
+    return np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], axis=-1),
+            np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], axis=-1),
+            np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], axis=-1),
+        ],
+        axis=-2,
+    )
+
+
+def matrix_to_quat(R: Any) -> np.ndarray:
+    """Unit quaternions ``(N, 4)`` (x, y, z, w, with ``w >= 0``) of rotation matrices ``(N, 3, 3)``.
+
+    Shepperd's method: of the four algebraically equal formulas the one with the largest square root
+    is taken per row, so no row divides by a small number (a rotation by π has ``w = 0``).
+    """
+    R = np.asarray(R, dtype=np.float64)
+    if R.ndim == 2:
+        R = R[None]
+    if R.ndim != 3 or R.shape[1:] != (3, 3):
+        raise DcmikError(f"rotation matrices must have shape (N, 3, 3), got {R.shape}")
+    r00, r01, r02 = R[:, 0, 0], R[:, 0, 1], R[:, 0, 2]
+    r10, r11, r12 = R[:, 1, 0], R[:, 1, 1], R[:, 1, 2]
+    r20, r21, r22 = R[:, 2, 0], R[:, 2, 1], R[:, 2, 2]
+    t = np.stack([1 + r00 + r11 + r22, 1 + r00 - r11 - r22, 1 - r00 + r11 - r22, 1 - r00 - r11 + r22], axis=1)
+    k = np.argmax(t, axis=1)
+    s = 2.0 * np.sqrt(np.maximum(np.take_along_axis(t, k[:, None], axis=1)[:, 0], 1e-300))  # 4 × the big one
+    cand = np.stack(
+        [  # (x, y, z, w) of each case, all divided by s below
+            np.stack([r21 - r12, r02 - r20, r10 - r01, s * s / 4], axis=1),
+            np.stack([s * s / 4, r01 + r10, r02 + r20, r21 - r12], axis=1),
+            np.stack([r01 + r10, s * s / 4, r12 + r21, r02 - r20], axis=1),
+            np.stack([r02 + r20, r12 + r21, s * s / 4, r10 - r01], axis=1),
+        ],
+        axis=1,
+    )  # (N, case, 4)
+    q = np.take_along_axis(cand, k[:, None, None], axis=1)[:, 0] / s[:, None]
+    q = q / np.linalg.norm(q, axis=1, keepdims=True)
+    return np.where(q[:, 3:4] < 0, -q, q)  # q and -q are one rotation: report the one with w >= 0
+
+
+def rpy_to_matrix(rpy: Any, what: str = "roll, pitch, yaw") -> np.ndarray:
+    """Rotations ``(N, 3, 3)`` of roll, pitch, yaw ``(N, 3)`` in radians: ``Rz(yaw) · Ry(pitch) · Rx(roll)``
+    (the URDF ``rpy`` attribute and ROS's fixed-axis X-Y-Z convention)."""
+    roll, pitch, yaw = _rows(rpy, 3, what).T
+    cr, sr, cp, sp, cy, sy = np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch), np.cos(yaw), np.sin(yaw)
+    return np.stack(
+        [
+            np.stack([cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr], axis=-1),
+            np.stack([sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr], axis=-1),
+            np.stack([-sp, cp * sr, cp * cr], axis=-1),
+        ],
+        axis=-2,
+    )
+
+
+# --- the internal 9-vector ---------------------------------------------------------------------
+def check_pose9(pose: Any, what: str = "targets") -> np.ndarray:
+    """A 9-wide pose array ``(N, 9)`` checked to be one: finite, axes unit length and orthogonal to 1e-6.
+
+    Returns it as float64. Metres written straight into the 9-vector still pass (only the position is
+    scaled); a hand-made orientation that is not a rotation does not, so it cannot give a silent 0 %.
+    """
+    p = _rows(pose, 9, what)
+    z, x = p[:, 3:6], p[:, 6:9]
+    dev = np.stack(
+        [np.abs(np.linalg.norm(z, axis=1) - 1), np.abs(np.linalg.norm(x, axis=1) - 1), np.abs((z * x).sum(1))], axis=1
+    )
+    bad = (dev > AXIS_TOL).any(axis=1)
+    if bad.any():
+        i = int(np.argmax(bad))
+        raise DcmikError(
+            f"{what}: row {i} is not a pose: columns 4-6 (z axis) and 7-9 (x axis) must be unit length and "
+            f"orthogonal to {AXIS_TOL:g} (|z| = {np.linalg.norm(z[i]):.6g}, |x| = {np.linalg.norm(x[i]):.6g}, "
+            f"z·x = {(z[i] * x[i]).sum():.3g}; {int(bad.sum())} bad rows)"
+        )
+    return p
+
+
+def rotation_to_axes(R: Any) -> np.ndarray:
+    """The ``[z axis (3), x axis (3)]`` part of the 9-vector, ``(N, 6)``, of rotations ``(N, 3, 3)``."""
+    R = np.asarray(R, dtype=np.float64)
+    return np.concatenate([R[..., :, 2], R[..., :, 0]], axis=-1)
+
+
+def axes_to_rotation(pose: Any) -> np.ndarray:
+    """Rotations ``(N, 3, 3)`` from the axes of 9-vectors ``(N, 9)`` (or of ``(N, 6)`` axes).
+
+    The axes are re-orthonormalised (z first, as :func:`dcmik_cli.kinematics.pose_to_rotation`), so the
+    achieved pose of a float32 model or a rounded file still gives a proper rotation.
+    """
+    a = np.asarray(pose, dtype=np.float64)
+    if a.ndim == 1:
+        a = a[None]
+    axes = a[:, -6:]
+    z = axes[:, :3] / np.linalg.norm(axes[:, :3], axis=1, keepdims=True)
+    x = axes[:, 3:] - (axes[:, 3:] * z).sum(1, keepdims=True) * z
+    x = x / np.linalg.norm(x, axis=1, keepdims=True)
+    y = np.cross(z, x)
+    return np.stack([x, y, z], axis=-1)
+
+
+def _scale(arm: Any) -> float:
+    return float(getattr(arm, "scale", arm))
+
+
+def pose9_from_rotation(arm: Any, xyz: Any, R: Any, what: str = "targets") -> np.ndarray:
+    """9-vectors ``(N, 9)`` of positions ``(N, 3)`` (metres; arm lengths for chains) and rotations."""
+    p = _rows(xyz, 3, what)
+    R = np.asarray(R, dtype=np.float64).reshape(-1, 3, 3)
+    if len(R) != len(p):
+        raise DcmikError(f"{what}: {len(p)} positions but {len(R)} orientations")
+    return np.concatenate([p / _scale(arm), rotation_to_axes(R)], axis=1)
+
+
+def poses_from_metres(
+    arm: Any, xyz: Any, quat: Any | None = None, what: str = "targets"
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(pose9 (N, 9), position_only (N,) bool)`` of positions ``(N, 3)`` in metres (arm lengths for
+    chains) and quaternions ``(N, 4)`` (x, y, z, w; normalised), or ``None`` for position-only targets.
+
+    ``arm`` is an :class:`~dcmik_cli.arms.Arm` (its ``scale``) or the scale itself. Position-only rows
+    carry the identity orientation, which the solver ignores for them.
+    """
+    p = _rows(xyz, 3, what)
+    if quat is None:
+        R = np.broadcast_to(np.eye(3), (len(p), 3, 3))
+        only = np.ones(len(p), dtype=bool)
+    else:
+        R = quat_to_matrix(quat, what)
+        if len(R) == 1 and len(p) > 1:
+            R = np.broadcast_to(R, (len(p), 3, 3))
+        only = np.zeros(len(p), dtype=bool)
+    return pose9_from_rotation(arm, p, R, what), only
+
+
+def pose9_to_metres(arm: Any, pose: Any) -> tuple[np.ndarray, np.ndarray]:
+    """``(xyz (N, 3) metres, quat (N, 4) x, y, z, w with w >= 0)`` of 9-vectors ``(N, 9)``."""
+    a = np.asarray(pose, dtype=np.float64)
+    if a.ndim == 1:
+        a = a[None]
+    if a.ndim != 2 or a.shape[1] != 9:
+        raise DcmikError(f"poses must have 9 values per row, got shape {a.shape}")
+    return a[:, :3] * _scale(arm), matrix_to_quat(axes_to_rotation(a))
+
+
+# --- the command line --------------------------------------------------------------------------
+def parse_pose(text: str, flag: str = POSE_FLAG) -> np.ndarray:
+    """One ``--pose X,Y,Z[,QX,QY,QZ,QW]`` value: a float64 array of 3 or 7 finite numbers.
+
+    A quaternion must not be zero (it is normalised later); anything else is one :class:`DcmikError`
+    line naming the flag.
+    """
+    usage = f"give X,Y,Z or X,Y,Z,QX,QY,QZ,QW (metres, quaternion in x, y, z, w order), got {text!r}"
+    items = [s.strip() for s in str(text).split(",")]
+    try:
+        values = np.array([float(s) for s in items], dtype=np.float64)
+    except ValueError:
+        raise DcmikError(f"{flag} must be comma-separated numbers: {usage}") from None
+    if len(values) not in (3, 7):
+        raise DcmikError(f"{flag} takes 3 or 7 numbers, not {len(values)}: {usage}")
+    if not np.isfinite(values).all():
+        raise DcmikError(f"{flag} has a NaN or infinite number: {usage}")
+    if len(values) == 7 and math.sqrt(float((values[3:] ** 2).sum())) < 1e-9:
+        raise DcmikError(f"{flag} has a zero quaternion (0,0,0,0 is no rotation; the identity is 0,0,0,1): {usage}")
+    return values
