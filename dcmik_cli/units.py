@@ -26,6 +26,7 @@ import numpy as np
 
 from dcmik_cli.errors import DcmikError
 
+HALF_TURN_W = 1e-6  # below this |w| a quaternion's sign is chosen by its largest component
 AXIS_TOL = 1e-6  # |z| - 1, |x| - 1 and z·x of a 9-wide pose must be within this
 POSE_FLAG = "--pose"
 POSE_HELP = "X,Y,Z[,QX,QY,QZ,QW]: metres (arm lengths for chains) and a quaternion in x, y, z, w order"
@@ -72,7 +73,8 @@ def quat_to_matrix(quat: Any, what: str = "quaternions") -> np.ndarray:
 
 
 def matrix_to_quat(R: Any) -> np.ndarray:
-    """Unit quaternions ``(N, 4)`` (x, y, z, w, with ``w >= 0``) of rotation matrices ``(N, 3, 3)``.
+    """Unit quaternions ``(N, 4)`` (x, y, z, w) of rotation matrices ``(N, 3, 3)``: ``w > 0``, or for a
+    half turn (``|w| <= 1e-6``) the largest component positive.
 
     Shepperd's method: of the four algebraically equal formulas the one with the largest square root
     is taken per row, so no row divides by a small number (a rotation by π has ``w = 0``).
@@ -99,7 +101,11 @@ def matrix_to_quat(R: Any) -> np.ndarray:
     )  # (N, case, 4)
     q = np.take_along_axis(cand, k[:, None, None], axis=1)[:, 0] / s[:, None]
     q = q / np.linalg.norm(q, axis=1, keepdims=True)
-    return np.where(q[:, 3:4] < 0, -q, q)  # q and -q are one rotation: report the one with w >= 0
+    # q and -q are one rotation: report w > 0, and for half turns (w ~ 0, where rounding would pick the
+    # sign) the largest component positive, so "pointing down" reads (1, 0, 0, 0), not (-1, 0, 0, 0)
+    big = np.take_along_axis(q, np.argmax(np.abs(q), axis=1)[:, None], axis=1)
+    sign = np.where(np.abs(q[:, 3:4]) > HALF_TURN_W, np.sign(q[:, 3:4]), np.sign(big))
+    return q * sign
 
 
 def rpy_to_matrix(rpy: Any, what: str = "roll, pitch, yaw") -> np.ndarray:
@@ -198,7 +204,7 @@ def poses_from_metres(
 
 
 def pose9_to_metres(arm: Any, pose: Any) -> tuple[np.ndarray, np.ndarray]:
-    """``(xyz (N, 3) metres, quat (N, 4) x, y, z, w with w >= 0)`` of 9-vectors ``(N, 9)``."""
+    """``(xyz (N, 3) metres, quat (N, 4) x, y, z, w, sign as :func:`matrix_to_quat`)`` of 9-vectors ``(N, 9)``."""
     a = np.asarray(pose, dtype=np.float64)
     if a.ndim == 1:
         a = a[None]

@@ -108,13 +108,16 @@ def test_matrix_to_quat_inverts_and_is_canonical() -> None:
     # Rotations by π (w = 0) and just below: the cases where the trace formula alone divides by ~0
     half_turns = np.concatenate([random_quats(20)[:, :3], np.zeros((20, 1))], axis=1)
     half_turns[:, :3] /= np.linalg.norm(half_turns[:, :3], axis=1, keepdims=True)
-    near = half_turns + [0, 0, 0, 1e-9]
+    near = half_turns + np.array([0, 0, 0, 1e-9])
     quats = np.concatenate([quats, half_turns, near, [[0, 0, 0, 1.0], [1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0]]])
     R = np.stack([rodrigues(q / np.linalg.norm(q)) for q in quats])
     back = matrix_to_quat(R)
     assert back.shape == quats.shape
     np.testing.assert_allclose(np.linalg.norm(back, axis=1), 1.0, atol=1e-12)
-    assert (back[:, 3] >= 0).all()
+    big = np.take_along_axis(back, np.argmax(np.abs(back), axis=1)[:, None], axis=1)[:, 0]
+    assert ((back[:, 3] > 1e-6) | ((np.abs(back[:, 3]) <= 1e-6) & (big > 0))).all()
+    tilted = rodrigues(np.array([1.0, 1e-8, 0.0, -1e-8]) / np.linalg.norm([1.0, 1e-8, 0.0, -1e-8]))
+    np.testing.assert_allclose(matrix_to_quat(tilted)[0], [1, 1e-8, 0, -1e-8], atol=1e-12)  # down reads +x
     assert same_rotation_quat(back, quats / np.linalg.norm(quats, axis=1, keepdims=True)).max() < 1e-8
     np.testing.assert_allclose(np.stack([rodrigues(q) for q in back]), R, atol=1e-12)
 
@@ -327,7 +330,7 @@ def test_bad_target_csv_is_one_line(panda, tmp_path: Path, name: str) -> None:
 def test_bad_target_files(panda, panda_targets: dict, tmp_path: Path) -> None:
     d = tmp_path
     (d / "t.txt").write_text("x,y,z\n1,2,3\n")
-    with pytest.raises(DcmikError, match="unknown extension '.txt'"):
+    with pytest.raises(DcmikError, match=r"unknown extension '\.txt'"):
         read_targets(d / "t.txt", panda)
     with pytest.raises(DcmikError, match="not found"):
         read_targets(d / "absent.csv", panda)

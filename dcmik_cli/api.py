@@ -1,0 +1,206 @@
+"""A Python API for code that calls inverse kinematics in a loop (issue 10): load once, solve often.
+
+::
+
+    from dcmik_cli.api import IK
+
+    ik = IK.from_urdf("franka_panda/panda.urdf", ee_link="panda_hand")   # exact kinematics
+    # ik = IK.from_model("model.pt")                                     # a learned forward model
+    sol = ik.solve([0.5, 0.1, 0.4, 1, 0, 0, 0], pos_tol_m=1e-4)          # x, y, z (m), qx, qy, qz, qw
+    sol.q[0], sol.converged[0], sol.pos_err_m[0]
+
+The units are the command line's: poses are ``(N, 3)`` positions or ``(N, 7)`` positions and
+quaternions, in metres for URDF arms (arm lengths for the analytic chains, whose unit is the arm
+length), quaternions in x, y, z, w order (ROS / scipy) and normalised; joints in radians (metres for
+prismatic joints), in the arm's ``joint_names`` order. A ``(3,)`` or ``(7,)`` list is one pose. The
+solver is :func:`dcmik_cli.solvers.solve` on the internal 9-vector (:mod:`dcmik_cli.units`), all poses
+and restarts in one batch; an :class:`IK` holds the arm (and model) so a loop pays no start-up. Bad
+input raises :class:`~dcmik_cli.errors.DcmikError`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from dcmik_cli.arms import Arm, chain_arm, urdf_arm
+from dcmik_cli.errors import DcmikError
+from dcmik_cli.kinematics import forward_kinematics
+from dcmik_cli.solvers import SolveConfig, SolveResult, solve
+from dcmik_cli.units import pose9_to_metres, poses_from_metres
+
+
+def supports_position_only() -> bool:
+    """Whether the solver core takes position-only targets (``SolveConfig.position_only``)."""
+    return "position_only" in {f.name for f in dataclasses.fields(SolveConfig)}
+
+
+@dataclass(frozen=True)
+class IKSolution:
+    """The answers of one :meth:`IK.solve` call, one row per pose (the best start of each).
+
+    ``q (N, dof)`` joints (radians; metres for prismatic), ``converged (N,)``, ``pos_err_m (N,)``
+    (metres; arm lengths for chains), ``rot_err (N,)`` radians (ignored by success when
+    ``position_only``), the achieved ``xyz (N, 3)`` and ``quat (N, 4)`` (x, y, z, w; ``w > 0``, or a
+    half turn's largest component positive) from the true kinematics, ``iterations (N,)``, the
+    ``joint_names`` and the raw ``result``.
+    """
+
+    q: np.ndarray
+    converged: np.ndarray
+    pos_err_m: np.ndarray
+    rot_err: np.ndarray
+    xyz: np.ndarray
+    quat: np.ndarray
+    iterations: np.ndarray
+    joint_names: tuple[str, ...]
+    position_only: bool
+    result: SolveResult = dataclasses.field(repr=False)
+
+    def __len__(self) -> int:
+        return len(self.q)
+
+
+def _poses(poses: Any) -> np.ndarray:
+    a = np.asarray(poses, dtype=np.float64)
+    if a.ndim == 1:
+        a = a[None, :]
+    if a.ndim != 2 or a.shape[1] not in (3, 7):
+        raise DcmikError(
+            f"poses must be (N, 3) x, y, z or (N, 7) x, y, z, qx, qy, qz, qw (one pose may be a list), "
+            f"got shape {np.shape(poses)}"
+        )
+    return a
+
+
+class IK:
+    """An arm (and optionally its learned forward model), ready to solve poses in people's units."""
+
+    def __init__(self, arm: Arm, model: torch.nn.Module | None = None, device: str | torch.device = "cpu") -> None:
+        self.arm = arm
+        self.model = model
+        self.device = torch.device(device)
+
+    @classmethod
+    def from_model(cls, path: str | os.PathLike[str], device: str | torch.device = "cpu") -> IK:
+        """The arm and model of a checkpoint (read with ``weights_only=True``); solves with ``gradient``
+        by default, ``lm`` and ``exact`` on request."""
+        from dcmik_cli.checkpoint import load_checkpoint
+
+        checkpoint = load_checkpoint(path, device=device)
+        return cls(checkpoint.arm, checkpoint.model, device)
+
+    @classmethod
+    def from_urdf(
+        cls,
+        path: str | os.PathLike[str],
+        ee_link: str | None = None,
+        base_link: str | None = None,
+        device: str | torch.device = "cpu",
+    ) -> IK:
+        """A URDF arm (a file, or a path in PyBullet's data folder) for the ``exact`` solver."""
+        return cls(urdf_arm(path, ee_link=ee_link, base_link=base_link), None, device)
+
+    @classmethod
+    def from_chain(cls, joints: int, device: str | torch.device = "cpu") -> IK:
+        """The paper's universal-joint chain with ``joints`` joints (unit: the arm length)."""
+        return cls(chain_arm(joints), None, device)
+
+    @property
+    def joint_names(self) -> tuple[str, ...]:
+        return self.arm.joint_names
+
+    @property
+    def dof(self) -> int:
+        return self.arm.dof
+
+    def fk(self, q: Any) -> tuple[np.ndarray, np.ndarray]:
+        """``(xyz (N, 3) metres, quat (N, 4) x, y, z, w)`` of joints ``q (N, dof)`` by the true kinematics."""
+        qt = torch.as_tensor(np.asarray(q, dtype=np.float64))
+        if qt.ndim == 1:
+            qt = qt[None]
+        with torch.no_grad():
+            return pose9_to_metres(self.arm, forward_kinematics(self.arm, qt).numpy())
+
+    def solve(
+        self,
+        poses: Any,
+        *,
+        method: str | None = None,
+        position_only: bool | None = None,
+        restarts: int = 0,
+        iterations: int | None = None,
+        seed: int = 0,
+        start: Any = None,
+        pos_tol_m: float | None = None,
+        **options: Any,
+    ) -> IKSolution:
+        """Solve ``poses`` (``(N, 3)`` or ``(N, 7)``, see the module docstring) in one batch.
+
+        ``method``: ``gradient`` | ``lm`` | ``exact`` (default ``gradient`` with a model, else
+        ``exact``). ``position_only`` defaults to ``True`` for 3-wide poses (a 7-wide pose's quaternion
+        is then ignored). ``start``: joints ``(dof,)`` or ``(N, dof)``, or a solution file of any format
+        (default the middle of the limits). ``pos_tol_m``: the success tolerance in metres (arm lengths
+        for chains; default ``SolveConfig.pos_tol`` = 1e-3 arm lengths). Other keywords are
+        :class:`~dcmik_cli.solvers.SolveConfig` fields, as the CLI flags (``eta``, ``lock``, ``rot_tol``...).
+        """
+        p = _poses(poses)
+        if position_only is None:
+            position_only = p.shape[1] == 3
+        if not position_only and p.shape[1] == 3:
+            raise DcmikError("poses of 3 numbers have no orientation; give x, y, z, qx, qy, qz, qw or position_only")
+        pose9, _ = poses_from_metres(self.arm, p[:, :3], None if p.shape[1] == 3 else p[:, 3:], "poses")
+        if method is None:
+            method = "exact" if self.model is None else "gradient"
+        settings: dict[str, Any] = {"method": method, "restarts": restarts, "seed": seed, **options}
+        if iterations is not None:
+            settings["iterations"] = iterations
+        if pos_tol_m is not None:
+            settings["pos_tol"] = float(pos_tol_m) / self.arm.scale
+        if "lock" in settings:
+            settings["lock"] = tuple(settings["lock"])
+        if position_only:
+            if not supports_position_only():
+                raise DcmikError(
+                    "position-only targets need a solver with SolveConfig.position_only (not in this build)"
+                )
+            settings["position_only"] = True
+        try:
+            config = SolveConfig(**settings)
+        except TypeError as exc:
+            raise DcmikError(f"unknown solve option: {exc}") from None
+        if method != "exact" and self.model is None:
+            raise DcmikError(f"method {method!r} needs a learned model: use IK.from_model, or method='exact'")
+        q0 = None
+        if isinstance(start, (str, os.PathLike)):
+            from dcmik_cli.solutions import read_start
+
+            q0 = read_start(start, self.arm, len(pose9))
+        elif start is not None:
+            q0 = np.asarray(start, dtype=np.float64)
+        result = solve(
+            self.arm,
+            torch.from_numpy(pose9),
+            config,
+            model=None if method == "exact" else self.model,
+            start=None if q0 is None else torch.from_numpy(q0),
+            device=self.device,
+        )
+        xyz, quat = pose9_to_metres(self.arm, result.pose)
+        return IKSolution(
+            q=result.q,
+            converged=result.converged,
+            pos_err_m=result.pos_err * self.arm.scale,
+            rot_err=result.rot_err,
+            xyz=xyz,
+            quat=quat,
+            iterations=result.iterations,
+            joint_names=self.arm.joint_names,
+            position_only=bool(position_only),
+            result=result,
+        )

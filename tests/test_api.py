@@ -1,0 +1,140 @@
+"""The Python API (issue 10): the README example runs as written, and its answers put the real link
+where asked — checked with PyBullet, not with dcmik's own kinematics."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from dcmik_cli.api import IK, supports_position_only
+from dcmik_cli.arms import chain_arm
+from dcmik_cli.checkpoint import save_checkpoint
+from dcmik_cli.errors import DcmikError
+from dcmik_cli.model import ModelConfig, PoseModel
+from dcmik_cli.pybullet_fk import PyBulletArm
+from dcmik_cli.solutions import solution_meta, write_solutions
+from dcmik_cli.solvers import SolveConfig
+
+# The README's "Python API" example, executed verbatim by test_readme_example.
+README_EXAMPLE = """\
+import numpy as np
+from dcmik_cli.api import IK
+
+ik = IK.from_urdf("franka_panda/panda.urdf", ee_link="panda_hand")  # load once
+# x, y, z in metres, then the quaternion qx, qy, qz, qw: (1, 0, 0, 0) is the hand pointing down
+sol = ik.solve([0.5, 0.1, 0.4, 1, 0, 0, 0], pos_tol_m=1e-4)
+print("converged:", sol.converged[0], f"error {sol.pos_err_m[0] * 1000:.3f} mm {sol.rot_err[0]:.2g} rad")
+for name, value in zip(sol.joint_names, sol.q[0]):
+    print(f"{name:14s} {value:+.4f} rad {np.degrees(value):+8.2f} deg")
+
+# a straight line, each point started from the answer before it: the joints move smoothly
+line = np.linspace([0.5, -0.2, 0.4], [0.5, 0.2, 0.4], 20)
+path, q = [], None
+for point in line:
+    q = ik.solve([*point, 1, 0, 0, 0], start=q, pos_tol_m=1e-4).q[0]
+    path.append(q)
+print("largest joint step:", np.abs(np.diff(path, axis=0)).max(), "rad")
+"""
+
+DOWN = np.array([0.0, 0.0, -1.0])
+TARGET = [0.5, 0.1, 0.4, 1.0, 0.0, 0.0, 0.0]
+
+
+def test_readme_example(capsys: pytest.CaptureFixture[str]) -> None:
+    namespace: dict = {}
+    exec(compile(README_EXAMPLE, "README example", "exec"), namespace)
+    out = capsys.readouterr().out
+    assert "converged: True" in out and "panda_joint7" in out and "largest joint step" in out
+    sol, ik = namespace["sol"], namespace["ik"]
+    with PyBulletArm(ik.arm) as sim:
+        ref = sim.poses(np.asarray(namespace["path"]))
+    line = namespace["line"]
+    np.testing.assert_allclose(ref[:, :3] * ik.arm.scale, line, atol=1e-3)
+    assert np.arccos(np.clip(ref[:, 3:6] @ DOWN, -1, 1)).max() < 0.01
+    assert np.abs(np.diff(namespace["path"], axis=0)).max() < 0.2
+    assert sol.q.shape == (1, 7) and sol.joint_names[0] == "panda_joint1"
+
+
+@pytest.mark.parametrize(
+    ("urdf", "ee"), [("franka_panda/panda.urdf", "panda_hand"), ("kuka_iiwa/model.urdf", "lbr_iiwa_link_7")]
+)
+@pytest.mark.parametrize("tol", [None, 1e-4])
+def test_gripper_down_at_half_a_metre_checked_by_pybullet(urdf: str, ee: str, tol: float | None) -> None:
+    ik = IK.from_urdf(urdf, ee_link=ee)
+    sol = ik.solve(TARGET, pos_tol_m=tol)
+    assert sol.converged.all()
+    with PyBulletArm(ik.arm) as sim:
+        ref = sim.poses(sol.q)
+    xyz_ref = ref[0, :3] * ik.arm.scale
+    assert np.linalg.norm(xyz_ref - TARGET[:3]) < 1e-3  # within 1 mm, by PyBullet
+    assert math.acos(min(1.0, float(ref[0, 3:6] @ DOWN))) < 0.01  # z axis down within 0.01 rad
+    assert abs(float(ref[0, 6:9] @ [1.0, 0, 0]) - 1.0) < 1e-3  # and the x axis along the base's x
+    np.testing.assert_allclose(sol.xyz[0], xyz_ref, atol=1e-5)
+    assert sol.pos_err_m[0] == pytest.approx(np.linalg.norm(sol.xyz[0] - TARGET[:3]), abs=1e-9)
+    lo, hi = ik.arm.limits()
+    assert ((sol.q >= lo) & (sol.q <= hi)).all()
+
+
+def test_many_poses_are_one_batch_like_single_calls() -> None:
+    """Rows are independent: a batch gives what the same poses give one at a time."""
+    ik = IK.from_chain(3)
+    q = np.random.default_rng(1).uniform(-0.5, 0.5, (6, 9))
+    xyz, quat = ik.fk(q)
+    poses = np.concatenate([xyz, quat], axis=1)
+    batch = ik.solve(poses, iterations=60)
+    singles = [ik.solve(p, iterations=60) for p in poses]
+    np.testing.assert_allclose(batch.q, np.concatenate([s.q for s in singles]), atol=1e-10)
+    assert batch.converged.all() and len(batch) == 6
+    np.testing.assert_allclose(batch.xyz, xyz, atol=2e-3)
+
+
+def test_start_from_a_solution_file_and_from_a_model(tmp_path: Path) -> None:
+    arm = chain_arm(2)
+    torch.manual_seed(0)
+    save_checkpoint(tmp_path / "m.pt", PoseModel(ModelConfig(blocks=2, cells=2, step_width=3)), arm, {}, [])
+    ik = IK.from_model(tmp_path / "m.pt")
+    assert ik.arm == arm and ik.model is not None
+    xyz, quat = ik.fk(np.full(6, 0.2))
+    pose = np.concatenate([xyz, quat], axis=1)
+    sol = ik.solve(pose, method="lm", iterations=3)  # an untrained model: only the plumbing is checked
+    assert sol.q.shape == (1, 6) and sol.iterations[0] <= 3
+    exact = ik.solve(pose, method="exact", iterations=100)
+    out = tmp_path / "s.json"
+    write_solutions(out, exact.result.pose, exact.result, solution_meta(arm, SolveConfig(), exact.result, None))
+    assert exact.converged.all()
+    again = ik.solve(pose, method="exact", start=out, iterations=5)
+    np.testing.assert_allclose(again.q, exact.q, atol=1e-12)  # started at the answer: it stays there
+    assert again.iterations[0] == 0
+
+
+@pytest.mark.parametrize(
+    ("poses", "kw", "match"),
+    [
+        ([0.5, 0.1, 0.4, 1, 0], {}, "poses must be"),
+        ([[0.5, 0.1, 0.4, 0, 0, 0, 0]], {}, "zero quaternion"),
+        ([0.5, 0.1, np.nan], {}, "NaN"),
+        ([0.5, 0.1, 0.4], {"position_only": False}, "no orientation"),
+        (TARGET, {"method": "gradient"}, "needs a learned model"),
+        (TARGET, {"method": "newton"}, "unknown --method"),
+        (TARGET, {"bogus": 1}, "unknown solve option"),
+    ],
+)
+def test_bad_input(poses, kw: dict, match: str) -> None:
+    ik = IK.from_chain(2)
+    with pytest.raises(DcmikError, match=match):
+        ik.solve(poses, **kw)
+
+
+def test_position_only() -> None:
+    if not supports_position_only():
+        pytest.skip("the solver core has no SolveConfig.position_only yet (the lead's solver rewrite adds it)")
+    ik = IK.from_urdf("kuka_iiwa/model.urdf", ee_link="lbr_iiwa_link_7")
+    sol = ik.solve([0.5, 0.1, 0.4], pos_tol_m=1e-4)
+    assert sol.position_only and sol.converged.all()
+    with PyBulletArm(ik.arm) as sim:
+        ref = sim.poses(sol.q)
+    assert np.linalg.norm(ref[0, :3] * ik.arm.scale - [0.5, 0.1, 0.4]) < 1e-3
