@@ -1,15 +1,43 @@
-"""The ``dcmik`` Typer application and its entry point."""
+"""The ``dcmik`` Typer application and its entry point.
+
+CLI manners (issue 10): ``dcmik --version``; bare ``dcmik`` prints the help and exits 0; flags that take
+no value show no ``<bool>`` type in the help, and an option whose help text already says its default
+(``(default ...)``) does not repeat it as ``[default: ...]``. Each command's ``--help`` ends with the pose
+layout and examples of :mod:`dcmik_cli.cli.help`.
+"""
 
 from __future__ import annotations
 
+import re
 import sys
+from typing import Annotated, Any
 
 import typer
 
 from dcmik_cli.cli import eval as eval_cli
-from dcmik_cli.cli import gen_data, solve, train
-from dcmik_cli.cli.common import report_error
+from dcmik_cli.cli import gen_data, info, solve, train
+from dcmik_cli.cli.common import console, report_error
+from dcmik_cli.cli.help import epilog
 from dcmik_cli.errors import DcmikError
+
+
+def package_version() -> str:
+    """The installed distribution's version, or the source tree's ``__version__``."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("dcmik")
+    except PackageNotFoundError:
+        from dcmik_cli import __version__
+
+        return __version__
+
+
+def _show_version(value: bool) -> None:
+    if value:
+        console.print(f"dcmik {package_version()}", markup=False, highlight=False)
+        raise typer.Exit()
+
 
 app = typer.Typer(
     name="dcmik",
@@ -21,7 +49,12 @@ app = typer.Typer(
 
 
 @app.callback()
-def _root() -> None:
+def _root(
+    version: Annotated[
+        bool,
+        typer.Option("--version", help="print the version and exit", callback=_show_version, is_eager=True),
+    ] = False,
+) -> None:
     """Inverse kinematics of many-joint robot arms with learned recurrent (DCM) forward models."""
 
 
@@ -29,13 +62,44 @@ app.command("gen-data")(gen_data.gen_data)
 app.command("train")(train.train)
 app.command("solve")(solve.solve)
 app.command("eval")(eval_cli.eval_command)
+app.command("info", epilog=epilog("info"))(info.info)
+
+_DEFAULT_IN_HELP = re.compile(r"\(default[ :]")
+
+
+def tidy_help(command: Any) -> Any:
+    """Help manners on the built click command tree: no type for value-less flags (``--help`` too),
+    no ``[default: ...]`` where the help text already states the default. Returns ``command``."""
+    params = list(getattr(command, "params", []))
+    make_help = getattr(command, "get_help_option", None)
+    if make_help is not None:
+        original = make_help
+
+        def get_help_option(ctx: Any, _original: Any = original) -> Any:
+            option = _original(ctx)
+            if option is not None:
+                option.metavar = ""
+            return option
+
+        command.get_help_option = get_help_option
+    for param in params:
+        if getattr(param, "is_flag", False) or getattr(param, "count", False):
+            param.metavar = ""  # shown as the type column: empty, not <bool>
+        if isinstance(param.help, str) and _DEFAULT_IN_HELP.search(param.help):
+            param.show_default = False
+    for sub in getattr(command, "commands", {}).values():
+        tidy_help(sub)
+    return command
 
 
 def main(argv: list[str] | None = None) -> None:
     """Run the CLI; bad input of any kind ends in one stderr line and exit status 2."""
-    command = typer.main.get_command(app)
+    command = tidy_help(typer.main.get_command(app))
+    args = list(argv if argv is not None else sys.argv[1:])
+    if not args:  # bare `dcmik`: the help, on stdout, and success
+        args = ["--help"]
     try:
-        rv = command.main(args=argv if argv is not None else sys.argv[1:], prog_name="dcmik", standalone_mode=False)
+        rv = command.main(args=args, prog_name="dcmik", standalone_mode=False)
     except DcmikError as exc:
         report_error(exc)
     except KeyboardInterrupt:

@@ -1,0 +1,48 @@
+"""Help texts shared by every command: the pose layout and two real examples per command (issue 10).
+
+``EXAMPLES[name]`` is plain text; :func:`epilog` gives the text to pass as a Typer command's
+``epilog=`` (the pose layout, then the examples, escaped for Rich markup so that ``[x, y, z]`` shows
+as written). Every command's ``--help`` should end with it: ``app.command("solve",
+epilog=epilog("solve"))``.
+"""
+
+from __future__ import annotations
+
+POSE_LAYOUT = """\
+Poses. --pose X,Y,Z[,QX,QY,QZ,QW] and CSV/Parquet target columns x,y,z [qx,qy,qz,qw | roll,pitch,yaw]:
+metres for URDF arms (arm lengths for the --chain arms), quaternion in x, y, z, w order (ROS/scipy;
+normalised), roll/pitch/yaw in radians (R = Rz(yaw) Ry(pitch) Rx(roll)); 3 numbers = position only.
+Inside datasets, models and the 'pose'/'target' columns: the 9-vector [x, y, z / arm length, z axis (3),
+x axis (3)] of the end-effector link in the base link's frame; `dcmik info FILE` shows the arm length."""
+
+EXAMPLES: dict[str, str] = {
+    "gen-data": """\
+Examples:
+  dcmik gen-data --chain 5 --samples 20000 --seed 0 --out data.parquet
+  dcmik gen-data --urdf franka_panda/panda.urdf --ee-link panda_hand --samples 20000 --out panda.parquet""",
+    "train": """\
+Examples:
+  dcmik train --data data.parquet --out model.pt --epochs 60
+  dcmik train --data panda.parquet --out panda.pt --cell lstm --epochs 40 --seed 1""",
+    "solve": """\
+Examples:
+  dcmik solve --urdf franka_panda/panda.urdf --ee-link panda_hand --method exact --pose 0.5,0.1,0.4,1,0,0,0 --out a.csv
+  dcmik solve --model model.pt --random 100 --restarts 2 --iterations 300 --out sol.parquet
+  (a targets CSV: columns x,y,z,qx,qy,qz,qw in metres; any solution file works as --start)""",
+    "eval": """\
+Examples:
+  dcmik eval --model model.pt --out eval --targets 100 --iterations 300
+  dcmik eval --model dcm.pt --model lstm.pt --out eval --methods gradient,lm,exact""",
+    "info": """\
+Examples:
+  dcmik info model.pt
+  dcmik info panda.parquet --urdf-out panda-arm.urdf
+  dcmik info franka_panda/panda.urdf --ee-link panda_hand""",
+}
+
+
+def epilog(command: str) -> str:
+    """The ``epilog=`` text of ``command``: the pose layout and its examples, escaped for Rich markup."""
+    from rich.markup import escape
+
+    return escape(f"{POSE_LAYOUT}\n\n{EXAMPLES[command]}")

@@ -1,0 +1,213 @@
+"""``dcmik info FILE``: what arm (and what training) a dataset, model, solution or URDF holds (issue 10).
+
+For any arm: its name and kind, dof, every joint with its type and limits (degrees; metres for
+prismatic joints), the arm length in metres (the unit of the 9-vector's position), the base and
+end-effector links and, for a URDF, the leaf links (the candidate end effectors). For a model
+checkpoint also the training facts (cell, blocks × cells, parameters, epochs, validation MSE, dataset
+rows), read only through :func:`dcmik_cli.checkpoint.read_checkpoint_dict` (``weights_only=True``);
+for a dataset its generator, for a solution file its solver and success. ``--urdf-out PATH`` writes
+the arm's embedded URDF text back out, atomically; an arm without one (a chain) is bad input.
+
+Formats by extension: ``.pt`` checkpoint, ``.parquet`` (any dcmik Parquet), ``.json`` solution,
+``.csv`` (rows and columns only: a CSV carries no arm), anything else a URDF (a file or a path in
+PyBullet's data folder).
+"""
+
+from __future__ import annotations
+
+import math
+import xml.etree.ElementTree as ET
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+from rich.table import Table
+
+from dcmik_cli.arms import Arm, resolve_urdf_path, urdf_arm
+from dcmik_cli.cli.common import console, fail, summary_table
+from dcmik_cli.errors import DcmikError
+from dcmik_cli.io import atomic_path
+
+
+def leaf_links(urdf_text: str) -> list[str]:
+    """Links that are no joint's parent (the candidate end effectors), in file order."""
+    root = ET.fromstring(urdf_text.encode("utf-8"))
+    parents = {j.find("parent").get("link") for j in root.iter("joint") if j.find("parent") is not None}
+    return [link.get("name") for link in root.iter("link") if link.get("name") not in parents]
+
+
+def _joint_types(arm: Arm) -> list[str]:
+    if arm.kind == "chain":
+        return ["universal (" + "zyx"[i % 3] + ")" for i in range(arm.dof)]
+    return [spec.type for spec in arm.joint_specs]
+
+
+def joint_table(arm: Arm) -> Table:
+    """Every joint value: index, name, type and limits (degrees, metres for prismatic joints)."""
+    table = Table(title=f"joints of {arm.name}", title_justify="left")
+    for column, justify in (("#", "right"), ("joint", "left"), ("type", "left"), ("lower", "right")):
+        table.add_column(column, justify=justify)  # type: ignore[arg-type]
+    table.add_column("upper", justify="right")
+    table.add_column("unit")
+    for i, (name, kind, lo, hi) in enumerate(
+        zip(arm.joint_names, _joint_types(arm), arm.lower, arm.upper, strict=True)
+    ):
+        if kind == "prismatic":
+            table.add_row(str(i), name, kind, f"{lo:.4g}", f"{hi:.4g}", "m")
+        else:
+            table.add_row(str(i), name, kind, f"{math.degrees(lo):.2f}", f"{math.degrees(hi):.2f}", "deg")
+    return table
+
+
+def arm_rows(arm: Arm) -> list[tuple[str, Any]]:
+    rows: list[tuple[str, Any]] = [("arm", arm.name), ("kind", arm.kind)]
+    if arm.kind == "chain":
+        rows += [("joints", f"{arm.joints} universal"), ("dof", arm.dof)]
+        rows.append(("arm length", "1 (the unit: positions are in arm lengths)"))
+    else:
+        rows += [("robot", arm.robot or "?"), ("dof", arm.dof), ("arm length", f"{arm.scale:.6g} m")]
+        rows += [("base link", arm.base_link or "?"), ("end-effector link", arm.ee_link or "?")]
+        if arm.urdf is not None:
+            leaves = leaf_links(arm.urdf)
+            rows.append(("leaf links", ", ".join(leaves)))
+    if arm.angle_scale != 1.0:
+        rows.append(("angle scale", f"{arm.angle_scale:g}"))
+    rows.append(("embedded URDF", "yes" if arm.urdf else "no"))
+    return rows
+
+
+def _parquet(path: Path) -> tuple[Arm | None, list[tuple[str, Any]]]:
+    import pyarrow.parquet as pq
+
+    from dcmik_cli.datasets import read_arm, read_meta
+
+    meta = read_meta(path)
+    assert meta is not None
+    pf = pq.ParquetFile(path)
+    kind = str(meta.get("kind") or ("dataset" if "generator" in meta else "dcmik Parquet"))
+    rows: list[tuple[str, Any]] = [("file", f"{kind} ({pf.metadata.num_rows:,} rows)")]
+    rows.append(("columns", ", ".join(pf.schema_arrow.names)))
+    if isinstance(meta.get("generator"), dict):
+        rows += [(f"generator {k}", str(v)) for k, v in meta["generator"].items()]
+    rows += _solver_rows(meta)
+    arm = read_arm(meta, path) if "arm" in meta else None
+    return arm, rows
+
+
+def _solver_rows(meta: dict[str, Any]) -> list[tuple[str, Any]]:
+    rows: list[tuple[str, Any]] = []
+    solver = meta.get("solver")
+    if isinstance(solver, dict):
+        rows.append(("method", str(solver.get("method"))))
+        rows.append(("iterations / restarts", f"{solver.get('iterations')} / {solver.get('restarts')}"))
+    if meta.get("model"):
+        rows.append(("model", str(meta["model"])))
+    if isinstance(meta.get("success_rate"), (int, float)):
+        rows.append(("success", f"{100 * meta['success_rate']:.1f} %"))
+    return rows
+
+
+def _json(path: Path) -> tuple[Arm | None, list[tuple[str, Any]]]:
+    from dcmik_cli.datasets import read_arm
+    from dcmik_cli.targets import _json_rows, json_meta
+
+    meta = json_meta(path)
+    rows_data = _json_rows(path, "info")
+    rows: list[tuple[str, Any]] = [("file", f"{(meta or {}).get('kind', 'JSON')} ({len(rows_data):,} rows)")]
+    if meta is None:
+        return None, rows
+    rows += _solver_rows(meta)
+    return (read_arm(meta, path) if "arm" in meta else None), rows
+
+
+def _csv(path: Path) -> tuple[Arm | None, list[tuple[str, Any]]]:
+    from dcmik_cli.targets import read_table
+
+    table = read_table(path, "info")
+    return None, [
+        ("file", f"CSV ({table.num_rows:,} rows; no arm description)"),
+        ("columns", ", ".join(table.column_names)),
+    ]
+
+
+def _checkpoint(path: Path) -> tuple[Arm, list[tuple[str, Any]]]:
+    from dcmik_cli.checkpoint import read_checkpoint_dict
+
+    d = read_checkpoint_dict(path)
+    arm = Arm.from_json(d["arm"])
+    mc, tc = d["model_config"], d.get("train_config") or {}
+    history = d.get("history") or []
+    rows: list[tuple[str, Any]] = [("file", "dcmik model checkpoint")]
+    rows.append(("cell", f"{mc.get('cell')} {mc.get('blocks')}x{mc.get('cells')} (blocks x cells per layer)"))
+    if isinstance(d.get("parameters"), int):
+        rows.append(("parameters", d["parameters"]))
+    if tc:
+        planned = tc.get("epochs")
+        rows.append(("schedule", f"{tc.get('schedule')}, batch {tc.get('batch_size')}, seed {tc.get('seed')}"))
+        rows.append(("epochs", f"{len(history)}" + (f" of {planned}" if planned else "")))
+        if "data" in tc:
+            rows.append(("dataset", str(tc["data"])))
+        if "rows" in tc:
+            rows.append(
+                (
+                    "dataset rows (train / val)",
+                    f"{tc['rows']:,} ({tc.get('train_rows', 0):,} / {tc.get('val_rows', 0):,})",
+                )
+            )
+        if tc.get("init_from"):
+            rows.append(("initialised from", str(tc["init_from"])))
+    finite = [h for h in history if isinstance(h.get("val_mse"), (int, float)) and math.isfinite(h["val_mse"])]
+    if finite:
+        last, best = finite[-1], min(finite, key=lambda h: h["val_mse"])
+        rows.append(("final val pose MSE", f"{last['val_mse']:.4g} (epoch {last.get('epoch')})"))
+        rows.append(("best val pose MSE", f"{best['val_mse']:.4g} (epoch {best.get('epoch')})"))
+        rows.append(("training seconds", f"{sum(float(h.get('seconds', 0.0)) for h in history):.1f}"))
+    return arm, rows
+
+
+def _urdf(path: str, ee_link: str | None, base_link: str | None) -> tuple[Arm, list[tuple[str, Any]]]:
+    return urdf_arm(path, ee_link=ee_link, base_link=base_link), [("file", f"URDF {resolve_urdf_path(path)}")]
+
+
+def describe(
+    path: str, ee_link: str | None = None, base_link: str | None = None
+) -> tuple[Arm | None, list[tuple[str, Any]]]:
+    """``(arm or None, rows of facts)`` of any file ``dcmik info`` reads; raises :class:`DcmikError`."""
+    suffix = Path(path).suffix.lower()
+    if suffix in (".pt", ".parquet", ".json", ".csv"):
+        if ee_link is not None or base_link is not None:
+            raise DcmikError("--ee-link and --base-link apply to URDF files only")
+        if not Path(path).is_file():
+            raise DcmikError(f"file not found: {path}")
+        reader = {".pt": _checkpoint, ".parquet": _parquet, ".json": _json, ".csv": _csv}[suffix]
+        return reader(Path(path))
+    return _urdf(path, ee_link, base_link)
+
+
+def info(
+    file: Annotated[
+        str, typer.Argument(metavar="FILE", help="dataset / solution (.parquet, .json, .csv), model (.pt) or URDF")
+    ],
+    urdf_out: Annotated[
+        Path | None, typer.Option("--urdf-out", help="write the arm's embedded URDF text to this file")
+    ] = None,
+    ee_link: Annotated[str | None, typer.Option("--ee-link", help="URDF only: end-effector link")] = None,
+    base_link: Annotated[str | None, typer.Option("--base-link", help="URDF only: base link")] = None,
+) -> None:
+    """Show the arm of a dataset, model, solution or URDF: joints, limits, arm length, links, training."""
+    if urdf_out is not None and urdf_out.is_dir():
+        fail(f"--urdf-out {urdf_out} is a directory; give a file name")
+    arm, rows = describe(file, ee_link, base_link)
+    if urdf_out is not None:
+        if arm is None or not arm.urdf:
+            fail(f"--urdf-out: {file} holds no URDF ({'a chain arm' if arm is not None else 'no arm description'})")
+        try:
+            with atomic_path(urdf_out) as tmp:
+                tmp.write_text(arm.urdf)
+        except OSError as exc:
+            fail(f"cannot write {urdf_out}: {exc.strerror or exc}")
+    console.print(summary_table(f"info {file}", [*rows, *(arm_rows(arm) if arm is not None else [])]))
+    if arm is not None:
+        console.print(joint_table(arm))
+    if urdf_out is not None:
+        console.print(f"URDF written to {urdf_out}")
