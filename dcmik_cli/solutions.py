@@ -8,9 +8,10 @@ A solution file has one row per target. Its format follows the ``--out`` extensi
     lengths), ``rot_err`` (rad), ``iterations`` and ``converged`` (bool). Written with the ``arm``
     (:func:`write_solutions`'s keyword; the units interface of issue 10), it also holds, in people's
     units, ``target_m (3)`` and ``pose_m (3)`` (positions in metres; arm lengths for chains),
-    ``target_quat (4)`` and ``quat (4)`` (x, y, z, w, ``w >= 0``), ``pos_err_m`` (= ``pos_err × scale``)
-    and, when given, ``position_only`` (bool). Its ``dcmik`` metadata holds ``format``,
-    ``kind: "solutions"``, the ``arm``, the ``solver`` settings, the ``model`` path and the wall time.
+    ``target_quat (4)`` and ``quat (4)`` (x, y, z, w; ``w > 0`` or, for a half turn, the largest
+    component positive), ``pos_err_m`` (= ``pos_err × scale``) and, when given, ``position_only``
+    (bool). Its ``dcmik`` metadata holds ``format``, ``kind: "solutions"``, the ``arm``, the ``solver``
+    settings, the ``model`` path and the wall time.
 ``.csv`` / ``.json``
     One scalar column per joint, named after the joint (radians, metres for prismatic joints), then
     ``target_x, target_y, target_z, target_qx, target_qy, target_qz, target_qw``, the achieved ``x, y,
