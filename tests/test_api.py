@@ -119,7 +119,7 @@ def test_start_from_a_solution_file_and_from_a_model(tmp_path: Path) -> None:
         ([0.5, 0.1, np.nan], {}, "NaN"),
         ([0.5, 0.1, 0.4], {"position_only": False}, "no orientation"),
         (TARGET, {"method": "gradient"}, "needs a learned model"),
-        (TARGET, {"method": "newton"}, "unknown --method"),
+        (TARGET, {"method": "newton"}, "method 'newton' is unknown"),
         (TARGET, {"bogus": 1}, "unknown solve option"),
     ],
 )

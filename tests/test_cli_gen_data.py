@@ -69,7 +69,10 @@ BAD = {
     "truncated_urdf": (["--urdf", "{tmp}/truncated.urdf"], "cannot parse"),
     "unknown_link_in_urdf": (["--urdf", "{tmp}/unknown_link.urdf"], "unknown child link 'zz'"),
     "revolute_without_limit": (["--urdf", "{tmp}/no_limit.urdf"], "no <limit>"),
-    "pybullet_refuses": (["--urdf", "{tmp}/pybullet_refuses.urdf"], "PyBullet cannot load the URDF: Joint"),
+    "pybullet_refuses": (
+        ["--urdf", "{tmp}/pybullet_refuses.urdf", "--ee-link", "b"],
+        "PyBullet cannot load the URDF: Joint",
+    ),
     "unknown_ee_link": (["--urdf", CRUSTCRAWLER, "--ee-link", "no_such_link"], "no_such_link"),
     "only_fixed_joints": (["--urdf", "{tmp}/rigid.urdf"], "no movable joint"),
     "samples_0": (["--chain", "2", "--samples", "0"], "--samples"),

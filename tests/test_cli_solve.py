@@ -82,7 +82,9 @@ def test_exact_on_a_named_chain_writes_the_solution_file(capsys: pytest.CaptureF
                             "--iterations", "100", "--out", str(out))
     assert code == 0, err
     cols = columns(out)
-    assert set(cols) == {"target", "q", "pose", "pos_err", "rot_err", "iterations", "converged"}
+    assert set(cols) >= {"target", "q", "pose", "pos_err", "rot_err", "iterations", "converged"}
+    assert set(cols) - {"target", "q", "pose", "pos_err", "rot_err", "iterations", "converged"} == {
+        "target_m", "target_quat", "pose_m", "quat", "pos_err_m", "position_only"}  # issue 10: people's units
     assert cols["q"] == pa.list_(pa.float64(), 9) and cols["target"] == pa.list_(pa.float64(), 9)
     assert cols["converged"] == pa.bool_()
     sol = read_solutions(out)

@@ -32,7 +32,7 @@ TOL = 1e-6  # DESIGN §1.2: position in arm lengths, axes componentwise
 
 # (URDF, --ee-link or None, expected ee link, expected dof)
 SHIPPED = [
-    ("franka_panda/panda.urdf", None, "panda_leftfinger", 8),
+    ("franka_panda/panda.urdf", "panda_leftfinger", "panda_leftfinger", 8),
     ("franka_panda/panda.urdf", "panda_hand", "panda_hand", 7),
     ("kuka_iiwa/model.urdf", None, "lbr_iiwa_link_7", 7),
     ("xarm/xarm6_robot.urdf", None, "link6", 6),
@@ -367,8 +367,9 @@ UNSEEN_URDF = """<?xml version="1.0"?>
 """
 
 UNSEEN_CASES = {
-    # --ee-link: (expected ee, expected joints, expected limits)
-    None: (
+    # --ee-link: (expected ee, expected joints, expected limits); the arm has a side branch, so the
+    # end effector must be named (issue 10: several leaves without --ee-link are refused)
+    "tool": (
         "tool",
         ["j1", "j2", "j3", "j4", "j5"],
         [(-2.5, 2.5), (-2.0, 1.5), (-math.pi, math.pi), (-0.05, 0.1), (-1, 1)],
@@ -385,7 +386,7 @@ def unseen_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return path
 
 
-@pytest.mark.parametrize("ee_arg", list(UNSEEN_CASES), ids=["default_ee", "side_branch_ee", "fixed_mid_ee"])
+@pytest.mark.parametrize("ee_arg", list(UNSEEN_CASES), ids=["tool_ee", "side_branch_ee", "fixed_mid_ee"])
 def test_unseen_arm_gen_data_matches_pybullet(unseen_file: Path, tmp_path: Path, ee_arg: str | None) -> None:
     ee, joints, limits = UNSEEN_CASES[ee_arg]
     out = tmp_path / "x.parquet"
@@ -425,7 +426,7 @@ def test_unseen_arm_gen_data_matches_pybullet(unseen_file: Path, tmp_path: Path,
 
 
 def test_unseen_arm_structure(unseen_file: Path) -> None:
-    arm = urdf_arm(unseen_file)
+    arm = urdf_arm(unseen_file, ee_link="tool")
     assert arm.base_link == "base_link" and arm.ee_link == "tool" and arm.dof == 5
     assert arm.joint_names == ("j1", "j2", "j3", "j4", "j5")
     again = Arm.from_json(json.loads(json.dumps(arm.to_json())))
@@ -497,6 +498,16 @@ def test_pybullet_load_error_says_why() -> None:
         joints=_JOINT.format(name="j", type="revolute", parent="a", child="b", body=_LIM)
         + _JOINT.format(name="side", type="revolute", parent="a", child="c", body="")
     )
-    arm = urdf_arm_from_text(text)
+    arm = urdf_arm_from_text(text, ee_link="b")
     with pytest.raises(DcmikError, match=r"PyBullet cannot load the URDF: .*does not specify limits"):
         PyBulletArm(arm)
+
+
+def test_several_end_links_need_an_ee_link() -> None:
+    """Without --ee-link a tree with several leaves is refused, listing them (no silent finger)."""
+    with pytest.raises(DcmikError, match="choose one with --ee-link") as info:
+        urdf_arm("franka_panda/panda.urdf")
+    root = ET.fromstring(resolve_urdf_path("franka_panda/panda.urdf").read_text())
+    parents = {j.find("parent").get("link") for j in root.findall("joint")}
+    leaves = [link.get("name") for link in root.findall("link") if link.get("name") not in parents]
+    assert len(leaves) > 1 and all(leaf in str(info.value) for leaf in leaves)

@@ -44,6 +44,7 @@ class Arm(ABC):
     step_width: ClassVar[int] = 1  # joint values per recurrent step of the forward model
     has_kinematics: ClassVar[bool] = True  # False: known only by measurement, no FK or Jacobian
     stands_on_floor: ClassVar[bool] = True  # figures: the arm works above its base plane
+    unit: ClassVar[str] = "m"  # the unit of positions where users meet the arm
 
     dof: int
     joint_names: tuple[str, ...]
@@ -86,6 +87,11 @@ class Arm(ABC):
                 return self.forward_kinematics(torch.from_numpy(q)).numpy()
 
         return poses, lambda: None, "analytic"
+
+    @property
+    def joint_units(self) -> tuple[str, ...]:
+        """Each joint value's unit: ``"rad"``, or ``"m"`` for a prismatic joint."""
+        return ("rad",) * self.dof
 
     # --- derived from the frames -----------------------------------------------------------------
     @property

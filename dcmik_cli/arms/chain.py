@@ -29,6 +29,7 @@ class ChainArm(Arm):
     kind = "chain"
     step_width = 3
     stands_on_floor = False
+    unit = "arm lengths"  # the chain has length 1: its unit is the arm length
 
     joints: int
 

@@ -68,6 +68,10 @@ class UrdfArm(Arm):
     def name(self) -> str:
         return f"{self.robot or 'urdf'}-{self.ee_link}"
 
+    @property
+    def joint_units(self) -> tuple[str, ...]:
+        return tuple("m" if s.type == "prismatic" else "rad" for s in self.joint_specs)
+
     def _constants(self, dtype: torch.dtype, device: torch.device) -> tuple[Tensor, Tensor, Tensor]:
         T_prev = torch.tensor([s.T_prev_joint for s in self.joint_specs], dtype=dtype, device=device)
         axes = torch.tensor([s.axis for s in self.joint_specs], dtype=dtype, device=device)
@@ -220,8 +224,14 @@ def urdf_arm_from_text(
 
     below_base = depth_from(base)
     if ee_link is None:
-        deepest = max(below_base.values())
-        ee = next(name for name in links if below_base.get(name) == deepest)  # first in file order
+        # the only leaf below the base; several leaves (a hand with two fingers) are a choice the user
+        # makes: guessing one would solve for the wrong link without a word
+        leaves = [name for name in links if name in below_base and not children.get(name)]
+        if len(leaves) > 1:
+            raise DcmikError(
+                f"{source} has several end links below {base!r}; choose one with --ee-link: {', '.join(leaves)}"
+            )
+        ee = leaves[0]
     else:
         ee = ee_link
     if ee not in links:

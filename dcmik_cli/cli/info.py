@@ -67,12 +67,12 @@ def arm_rows(arm: Arm) -> list[tuple[str, Any]]:
     else:
         rows += [("robot", arm.robot or "?"), ("dof", arm.dof), ("arm length", f"{arm.scale:.6g} m")]
         rows += [("base link", arm.base_link or "?"), ("end-effector link", arm.ee_link or "?")]
-        if arm.urdf is not None:
-            leaves = leaf_links(arm.urdf)
+        if getattr(arm, "urdf", None) is not None:
+            leaves = leaf_links(getattr(arm, "urdf", None))
             rows.append(("leaf links", ", ".join(leaves)))
     if arm.angle_scale != 1.0:
         rows.append(("angle scale", f"{arm.angle_scale:g}"))
-    rows.append(("embedded URDF", "yes" if arm.urdf else "no"))
+    rows.append(("embedded URDF", "yes" if getattr(arm, "urdf", None) else "no"))
     return rows
 
 
@@ -199,11 +199,11 @@ def info(
         fail(f"--urdf-out {urdf_out} is a directory; give a file name")
     arm, rows = describe(file, ee_link, base_link)
     if urdf_out is not None:
-        if arm is None or not arm.urdf:
+        if arm is None or not getattr(arm, "urdf", None):
             fail(f"--urdf-out: {file} holds no URDF ({'a chain arm' if arm is not None else 'no arm description'})")
         try:
             with atomic_path(urdf_out) as tmp:
-                tmp.write_text(arm.urdf)
+                tmp.write_text(getattr(arm, "urdf", None))
         except OSError as exc:
             fail(f"cannot write {urdf_out}: {exc.strerror or exc}")
     console.print(summary_table(f"info {file}", [*rows, *(arm_rows(arm) if arm is not None else [])]))

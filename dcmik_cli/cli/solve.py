@@ -9,22 +9,41 @@ from typing import Annotated
 import numpy as np
 import torch
 import typer
+from rich.table import Table
 
-from dcmik_cli.arms import build_arm
+from dcmik_cli.arms import Arm, build_arm
 from dcmik_cli.cli.common import ThreadsOption, console, fail, parse_device, progress, set_threads, summary_table
-from dcmik_cli.solutions import read_start, read_targets, solution_meta, write_solutions, write_trace
-from dcmik_cli.solvers import SOLVERS, SolveConfig, parse_lock
+from dcmik_cli.solutions import check_solution_path, read_start, solution_meta, write_solutions, write_trace
+from dcmik_cli.solvers import SOLVERS, SolveConfig, largest_joint_step, parse_lock, solve_sequence
 from dcmik_cli.solvers import solve as solve_batch
+from dcmik_cli.targets import Targets, read_targets, targets_from_poses
 
 TARGET_STREAM = 0x7A5  # --random targets use their own random stream, apart from the solver's restarts
 
 
 def solve(
-    out: Annotated[Path, typer.Option("--out", help="output solution Parquet file")],
+    out: Annotated[
+        Path, typer.Option("--out", help="solution file: .parquet (full), .csv or .json (joints by name, metres)")
+    ],
     model: Annotated[Path | None, typer.Option("--model", help="model checkpoint (.pt)")] = None,
     targets: Annotated[
-        Path | None, typer.Option("--targets", help="Parquet file with a 9-wide 'pose' column")
+        Path | None,
+        typer.Option(
+            "--targets",
+            help="CSV or Parquet: columns x,y,z [qx,qy,qz,qw | roll,pitch,yaw] in metres, or a 9-wide 'pose' column",
+        ),
     ] = None,
+    pose: Annotated[
+        list[str] | None,
+        typer.Option("--pose", help="one target X,Y,Z[,QX,QY,QZ,QW] in metres (arm lengths for chains); repeatable"),
+    ] = None,
+    position_only: Annotated[
+        bool, typer.Option("--position-only", help="ignore orientation in the solve and in success")
+    ] = False,
+    sequential: Annotated[
+        bool,
+        typer.Option("--sequential", help="solve the targets in order, each from the previous solution (a path)"),
+    ] = False,
     random: Annotated[
         int | None, typer.Option("--random", help="solve the poses of N uniform random joint vectors")
     ] = None,
@@ -60,7 +79,12 @@ def solve(
     patience: Annotated[
         int, typer.Option("--patience", help="restart rows begin anew after K iterations without progress; 0: never")
     ] = 10,
-    pos_tol: Annotated[float, typer.Option("--pos-tol", help="success: position error (arm lengths)")] = 1e-3,
+    pos_tol: Annotated[
+        float | None, typer.Option("--pos-tol", help="success: position error in arm lengths (default 1e-3)")
+    ] = None,
+    pos_tol_m: Annotated[
+        float | None, typer.Option("--pos-tol-m", help="success: position error in metres (instead of --pos-tol)")
+    ] = None,
     rot_tol: Annotated[float, typer.Option("--rot-tol", help="success: orientation error (rad)")] = 0.01,
     chain: Annotated[
         int | None, typer.Option("--chain", help="exact only: solve for this chain instead of a model's arm")
@@ -69,18 +93,27 @@ def solve(
         str | None, typer.Option("--urdf", help="exact only: solve for this URDF arm instead of a model's")
     ] = None,
     ee_link: Annotated[str | None, typer.Option("--ee-link", help="with --urdf: end-effector link")] = None,
+    base_link: Annotated[str | None, typer.Option("--base-link", help="with --urdf: base link")] = None,
     seed: Annotated[int, typer.Option("--seed", help="random seed (targets, restarts)")] = 0,
     device: Annotated[str, typer.Option("--device", help="cpu or cuda")] = "cpu",
     threads: int = ThreadsOption,
 ) -> None:
-    """Solve target poses (a file or random ones) and write the solutions with their true errors."""
+    """Solve target poses (a file, --pose flags or random ones) and write the solutions with their errors."""
     # --- check everything before any work or output ---
-    if (targets is None) == (random is None):
-        fail("give exactly one of --targets FILE and --random N")
+    given = [name for name, value in (("--targets FILE", targets), ("--pose", pose), ("--random N", random)) if value]
+    if len(given) != 1:
+        fail("give exactly one of --targets FILE, --pose X,Y,Z[,QX,QY,QZ,QW] (repeatable) and --random N")
     if random is not None and random < 1:
         fail(f"--random must be at least 1, got {random}")
     if trace_q and trace is None:
         fail("--trace-q needs --trace FILE")
+    if trace is not None and trace.suffix.lower() != ".parquet":
+        fail(f"--trace {trace}: a trace is a .parquet file")
+    if trace is not None and trace.resolve() == out.resolve():
+        fail("--trace and --out name the same file")
+    check_solution_path(out)
+    if pos_tol is not None and pos_tol_m is not None:
+        fail("give --pos-tol (arm lengths) or --pos-tol-m (metres), not both")
     explicit_arm = chain is not None or urdf is not None
     if explicit_arm:
         if method in SOLVERS and SOLVERS[method].needs_model:
@@ -89,8 +122,8 @@ def solve(
             fail("give either --model or --chain / --urdf, not both")
     elif model is None:
         fail("--model is required (or --chain N / --urdf PATH with --method exact)")
-    if ee_link is not None and urdf is None:
-        fail("--ee-link applies to --urdf only")
+    if (ee_link is not None or base_link is not None) and urdf is None:
+        fail("--ee-link and --base-link apply to --urdf only")
     dev = parse_device(device)
     set_threads(threads)
     config = SolveConfig(  # validates the settings before anything is loaded
@@ -103,7 +136,7 @@ def solve(
         gamma_rot=gamma_rot,
         damping=damping,
         restarts=restarts,
-        pos_tol=pos_tol,
+        pos_tol=1e-3 if pos_tol is None else pos_tol,
         rot_tol=rot_tol,
         seed=seed,
         trace=trace is not None,
@@ -115,65 +148,132 @@ def solve(
 
     net = None
     if explicit_arm:
-        arm = build_arm(chain, urdf, ee_link, None)
+        arm = build_arm(chain, urdf, ee_link, base_link)
     else:
         from dcmik_cli.checkpoint import load_checkpoint
 
         assert model is not None
         checkpoint = load_checkpoint(model, device=dev)
         arm, net = checkpoint.arm, checkpoint.model
-    config = replace(config, lock=parse_lock(lock, arm.dof))
     if targets is not None:
-        goal = read_targets(targets)
+        goal = read_targets(targets, arm)
+    elif pose:
+        goal = targets_from_poses(arm, pose)
     else:
-        _, goal = arm.random_targets(int(random or 0), np.random.default_rng([seed, TARGET_STREAM]))
-    q0 = read_start(start, arm, len(goal)) if start is not None else None
+        n = int(random or 0)
+        _, poses = arm.random_targets(n, np.random.default_rng([seed, TARGET_STREAM]))
+        goal = Targets(pose=poses, position_only=np.zeros(n, dtype=bool), source=f"{n} random poses")
+    only = np.ones(len(goal), dtype=bool) if position_only else goal.position_only
+    if only.any() and not only.all():
+        fail("the targets mix positions with full poses; give every target an orientation, or use --position-only")
+    config = replace(
+        config,
+        lock=parse_lock(lock, arm.dof),
+        position_only=bool(only.all()),
+        pos_tol=config.pos_tol if pos_tol_m is None else pos_tol_m / arm.scale,
+    )
+    q0 = read_start(start, arm, 1 if sequential else len(goal)) if start is not None else None
 
     # --- solve ---
-    source = f"{targets}" if targets is not None else f"{random} random poses"
+    label = SOLVERS[method].label(config)
     with progress() as bar:
-        task = bar.add_task(f"solve {arm.name} {method}", total=iterations, status="")
+        if sequential:
+            task = bar.add_task(f"solve {arm.name} {label} in order", total=len(goal), status="")
+            result = solve_sequence(
+                arm,
+                torch.from_numpy(goal.pose),
+                config,
+                model=net,
+                start=None if q0 is None else torch.from_numpy(q0),
+                device=dev,
+                on_target=lambda i: bar.update(task, completed=i, status=f"target {i:,} of {len(goal):,}"),
+            )
+        else:
+            task = bar.add_task(f"solve {arm.name} {label}", total=iterations, status="")
 
-        def on_iteration(tau: int, active: int) -> None:
-            bar.update(task, completed=tau, status=f"{active:,} rows searching")
+            def on_iteration(tau: int, active: int) -> None:
+                bar.update(task, completed=tau, status=f"{active:,} rows searching")
 
-        result = solve_batch(
-            arm,
-            torch.from_numpy(goal),
-            config,
-            model=net,
-            start=None if q0 is None else torch.from_numpy(q0),
-            device=dev,
-            on_iteration=on_iteration,
-        )
+            result = solve_batch(
+                arm,
+                torch.from_numpy(goal.pose),
+                config,
+                model=net,
+                start=None if q0 is None else torch.from_numpy(q0),
+                device=dev,
+                on_iteration=on_iteration,
+            )
     meta = solution_meta(
         arm,
         config,
         result,
         str(model) if model is not None else None,
-        {"targets_source": source, "device": str(dev)},
+        {
+            "targets_source": str(targets) if targets is not None else goal.source,
+            "device": str(dev),
+            "sequential": sequential,
+            "arm_length_m": arm.scale,
+            "units": UNITS,
+        },
     )
-    write_solutions(out, goal, result, meta)
-    if trace is not None:
+    if trace is not None:  # first: a failing trace must not have replaced --out already
         write_trace(trace, result, meta)
+    write_solutions(out, goal.pose, result, meta, arm=arm, position_only=only)
 
     n = len(result.q)
-    console.print(
-        summary_table(
-            f"solutions {out}",
-            [
-                ("arm", arm.name),
-                ("method", SOLVERS[method].label(config)),
-                ("targets", n),
-                ("starts per target", restarts + 1),
-                ("success", f"{100 * result.success_rate:.1f} %"),
-                ("pos err median", f"{np.median(result.pos_err):.3g}"),
-                ("pos err p95", f"{np.percentile(result.pos_err, 95):.3g}"),
-                ("rot err median (rad)", f"{np.median(result.rot_err):.3g}"),
-                ("rot err p95 (rad)", f"{np.percentile(result.rot_err, 95):.3g}"),
-                ("iterations median", f"{np.median(result.iterations):g}"),
-                ("seconds", result.seconds),
-                ("targets/s", f"{result.targets_per_s:,.1f}"),
-            ],
-        )
-    )
+    metres = arm.unit == "m"
+    rows: list[tuple[str, object]] = [
+        ("arm", arm.name),
+        ("method", label),
+        ("targets", n),
+        ("starts per target", restarts + 1),
+        ("success", f"{100 * result.success_rate:.1f} %"),
+    ]
+    if metres:
+        rows += [
+            ("pos err median (mm)", f"{1e3 * arm.scale * np.median(result.pos_err):.3g}"),
+            ("pos err p95 (mm)", f"{1e3 * arm.scale * np.percentile(result.pos_err, 95):.3g}"),
+        ]
+    else:
+        rows += [
+            ("pos err median", f"{np.median(result.pos_err):.3g}"),
+            ("pos err p95", f"{np.percentile(result.pos_err, 95):.3g}"),
+        ]
+    if not config.position_only:
+        rows += [
+            ("rot err median (rad)", f"{np.median(result.rot_err):.3g}"),
+            ("rot err p95 (rad)", f"{np.percentile(result.rot_err, 95):.3g}"),
+        ]
+    rows += [("iterations median", f"{np.median(result.iterations):g}")]
+    if sequential:
+        rows += [("largest joint step (rad)", f"{largest_joint_step(result.q):.3g}")]
+    rows += [("seconds", result.seconds), ("targets/s", f"{result.targets_per_s:,.1f}")]
+    console.print(summary_table(f"solutions {out}", rows))
+    if n <= JOINTS_SHOWN:
+        console.print(joint_table(arm, result.q))
+
+
+JOINTS_SHOWN = 10  # up to this many targets, the summary lists every joint value
+UNITS = {
+    "q": "rad (m for prismatic joints)",
+    "target, pose": "9-vector: position / arm length, z axis, x axis (docs/design.md §1.3)",
+    "target_m, pose_m": "m (arm lengths for chains)",
+    "target_quat, quat": "x, y, z, w",
+    "pos_err": "arm lengths",
+    "pos_err_m": "m",
+    "rot_err": "rad",
+}
+
+
+def joint_table(arm: Arm, q: np.ndarray) -> Table:
+    """Every joint value of every solution, in radians and degrees (metres for prismatic joints)."""
+    table = Table(title="joint values", title_justify="left")
+    table.add_column("joint", style="bold")
+    for i in range(len(q)):
+        table.add_column(f"target {i}", justify="right")
+    for j, (name, unit) in enumerate(zip(arm.joint_names, arm.joint_units, strict=True)):
+        if unit == "m":
+            table.add_row(name, *(f"{v:+.4f} m" for v in q[:, j]))
+        else:
+            table.add_row(name, *(f"{v:+.4f} rad {np.degrees(v):+8.2f}°" for v in q[:, j]))
+    return table

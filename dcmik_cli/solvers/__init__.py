@@ -13,7 +13,7 @@ import pkgutil
 
 from dcmik_cli.solvers.base import SOLVERS, Measured, PoseSource, Problem, Solver, eval_methods, register_solver
 from dcmik_cli.solvers.config import SolveConfig, SolveResult, check_lock, parse_lock
-from dcmik_cli.solvers.loop import RESTART_STREAM, solve
+from dcmik_cli.solvers.loop import RESTART_STREAM, largest_joint_step, solve, solve_sequence
 from dcmik_cli.solvers.ops import (
     Model,
     damped_step,
@@ -47,9 +47,11 @@ __all__ = [
     "gradient_metric",
     "input_gradient",
     "jacobian",
+    "largest_joint_step",
     "model_dtype",
     "parse_lock",
     "pose_weights",
     "register_solver",
     "solve",
+    "solve_sequence",
 ]

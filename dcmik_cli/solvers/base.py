@@ -86,6 +86,18 @@ class Problem:
     pose_source: PoseSource | None = None  # None: the arm's own kinematics
 
     @property
+    def pose_dof(self) -> int:
+        """Degrees of freedom of the targets: 6, or 3 for position-only targets."""
+        return 3 if self.config.position_only else 6
+
+    def score(self, measured: Measured) -> Tensor:
+        """``(R,)`` how good a pose is, lower better: success first, then the error that counts."""
+        rot = torch.zeros_like(measured.rot_err) if self.config.position_only else measured.rot_err
+        return torch.where(measured.converged, 0.0, 1e6) + torch.nan_to_num(
+            measured.pos_err + rot, nan=1e5, posinf=1e5
+        )
+
+    @property
     def span(self) -> Tensor:
         """``(dof,)`` joint ranges (at least 1e-9)."""
         return torch.clamp(self.upper - self.lower, min=1e-9)
@@ -116,11 +128,14 @@ class Problem:
         z = self.targets[rows]
         pe, re = pose_errors(u, z)
         pe, re = torch.nan_to_num(pe, nan=math.inf), torch.nan_to_num(re, nan=math.inf)
+        rot_ok = re <= self.config.rot_tol
+        if self.config.position_only:
+            rot_ok = torch.ones_like(rot_ok)
         return Measured(
             pose=u,
             pos_err=pe,
             rot_err=re,
-            converged=(pe <= self.config.pos_tol) & (re <= self.config.rot_tol),
+            converged=(pe <= self.config.pos_tol) & rot_ok,
             sq=((u - z) ** 2).mean(-1),
             objective=(self.weights * (z - u) ** 2).sum(-1),
         )

@@ -40,6 +40,7 @@ class SolveConfig:
     rot_weight: float = 0.5  # weight of the six orientation rows against the three position rows
     metric_every: int = 10  # gradient: refresh period of the loss metric; 0 = the paper's plain loss
     patience: int = 10  # restart rows begin again after this many iterations without progress; 0: never
+    position_only: bool = False  # orientation ignored in the solve and in success (targets of 3 numbers)
 
     def __post_init__(self) -> None:
         from dcmik_cli.solvers.base import SOLVERS

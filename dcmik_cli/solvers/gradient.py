@@ -60,7 +60,7 @@ class GradientSolver(Solver):
     def refresh_metric(self, rows: Tensor, q: Tensor) -> None:
         p = self.problem
         _, J = p.model_jacobian(q)
-        self.metric[rows] = gradient_metric(J, p.weights, p.free, p.config.metric_every > 0)
+        self.metric[rows] = gradient_metric(J, p.weights, p.free, p.config.metric_every > 0, p.pose_dof)
 
     def reset(self, rows: Tensor, q: Tensor, measured: Measured) -> None:
         self.q_prev[rows] = q

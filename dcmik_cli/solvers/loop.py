@@ -63,11 +63,6 @@ class Best:
     score: Tensor
 
 
-def score_of(pos_err: Tensor, rot_err: Tensor, converged: Tensor) -> Tensor:
-    """Success first, then the smallest ``pos_err + rot_err``: lower is better."""
-    return torch.where(converged, 0.0, 1e6) + torch.nan_to_num(pos_err + rot_err, nan=1e5, posinf=1e5)
-
-
 @dataclass
 class LoopState:
     """The loop's per-row state; every tensor ``(B, ...)``, rows as in the module docstring."""
@@ -86,10 +81,10 @@ class LoopState:
         for name in ("pose", "pos_err", "rot_err", "converged", "sq", "objective"):
             getattr(self.now, name)[rows] = getattr(measured, name)
 
-    def keep_best(self, rows: Tensor) -> None:
+    def keep_best(self, rows: Tensor, problem: Problem) -> None:
         """Remember the current pose of ``rows`` where it is their best so far."""
         now, best = self.now, self.best
-        s = score_of(now.pos_err[rows], now.rot_err[rows], now.converged[rows])
+        s = problem.score(_select(now, rows))
         better = s < best.score[rows]
         r = rows[better]
         best.q[r], best.pose[r], best.sq[r] = self.q[r], now.pose[r], now.sq[r]
@@ -186,7 +181,7 @@ def solve(
         upper=upper,
         free=free,
         locked_values=q[:, ~free].clone(),  # (B, locked): equal to the base start in every row
-        weights=pose_weights(config.rot_weight, f64, dev),
+        weights=pose_weights(config.rot_weight, f64, dev, config.position_only),
         gains=feedback_gains(config.gamma_pos, config.gamma_rot, f64, dev),
         queries=torch.zeros(B, dtype=torch.long, device=dev),
         pose_source=pose_source,
@@ -208,7 +203,7 @@ def solve(
             rot_err=now.rot_err.clone(),
             sq=now.sq.clone(),
             converged=now.converged.clone(),
-            score=score_of(now.pos_err, now.rot_err, now.converged),
+            score=problem.score(now),
         ),
     )
     solver.reset(all_rows, q.clone(), now)
@@ -223,7 +218,7 @@ def solve(
 
     def begin_again(rows: Tensor) -> None:
         """Stalled restart rows begin again from new random joints."""
-        state.keep_best(rows)
+        state.keep_best(rows, problem)
         fresh = random_starts(rows)
         measured = problem.measure(fresh, rows)
         state.store(rows, fresh, measured)
@@ -239,7 +234,7 @@ def solve(
         q_new, measured = solver.step(rows, state.q[rows], _select(state.now, rows))
         state.store(rows, q_new, measured)
         state.iterations[rows] = tau
-        state.keep_best(rows)
+        state.keep_best(rows, problem)
         freeze()
         if config.restarts and config.patience and tau < T:
             active = rows[~state.done[rows]]
@@ -258,9 +253,9 @@ def solve(
     if len(history.sq) < T + 1 and on_iteration is not None:  # every target froze early
         on_iteration(T, 0)
 
-    state.keep_best(all_rows)
+    state.keep_best(all_rows, problem)
     best = state.best
-    winner = best.score.view(starts, N).argmin(dim=0)  # (N,): success first, then pos_err + rot_err
+    winner = best.score.view(starts, N).argmin(dim=0)  # (N,): success first, then the error that counts
     sel = winner * N + torch.arange(N, device=dev)
     q_out = best.q[sel]
     length = T + 1 if T + 1 <= PAD_LIMIT else len(history.sq)
@@ -292,3 +287,57 @@ def solve(
 
 def _select(measured: Measured, rows: Tensor) -> Measured:
     return Measured(**{name: getattr(measured, name)[rows] for name in measured.__dataclass_fields__})
+
+
+def solve_sequence(
+    arm: Arm,
+    targets: Tensor | np.ndarray,
+    config: SolveConfig,
+    model: Model | None = None,
+    start: Tensor | np.ndarray | None = None,
+    device: str | torch.device = "cpu",
+    on_target: Callable[[int], None] | None = None,
+    pose_source: PoseSource | None = None,
+) -> SolveResult:
+    """Solve ``targets (N, 9)`` in order, each from the previous target's solution (a trajectory).
+
+    The first starts at ``start`` (one row, or the middle of the limits); every later one at the
+    answer before it, so consecutive solutions stay on one branch of the inverse kinematics. One
+    :func:`solve` per target: the order is the point. ``on_target(i)`` after each. The result has one
+    row per target, as from :func:`solve`; its curve is the mean of the targets' curves.
+    """
+    t0 = time.perf_counter()
+    z = as_batch(targets, POSE_DIM, None, "targets")
+    first = None if start is None else as_batch(start, arm.dof, 1, "start")
+    results: list[SolveResult] = []
+    for i in range(z.shape[0]):
+        begin = first if not results else torch.from_numpy(results[-1].q)
+        results.append(solve(arm, z[i : i + 1], config, model, begin, device, pose_source=pose_source))
+        if on_target is not None:
+            on_target(i + 1)
+
+    def cat(name: str) -> np.ndarray | None:
+        parts = [getattr(r, name) for r in results]
+        return None if parts[0] is None else np.concatenate(parts, axis=1 if name.startswith("trace") else 0)
+
+    length = min(len(r.mse_curve) for r in results)
+    return SolveResult(
+        q=cat("q"),  # type: ignore[arg-type]
+        pose=cat("pose"),  # type: ignore[arg-type]
+        pos_err=cat("pos_err"),  # type: ignore[arg-type]
+        rot_err=cat("rot_err"),  # type: ignore[arg-type]
+        iterations=cat("iterations"),  # type: ignore[arg-type]
+        converged=cat("converged"),  # type: ignore[arg-type]
+        mse_curve=np.mean([r.mse_curve[:length] for r in results], axis=0),
+        trace_pos_err=cat("trace_pos_err"),
+        trace_rot_err=cat("trace_rot_err"),
+        trace_q=cat("trace_q"),
+        seconds=time.perf_counter() - t0,
+        restart=cat("restart"),
+        plant_queries=cat("plant_queries"),
+    )
+
+
+def largest_joint_step(q: np.ndarray) -> float:
+    """The largest change of any joint value between consecutive rows of ``q (N, dof)`` (0 for N < 2)."""
+    return float(np.abs(np.diff(q, axis=0)).max()) if len(q) > 1 else 0.0

@@ -25,9 +25,12 @@ METRIC_EPS = 1e-2  # regularisation of the gradient's Gauss–Newton metric, rel
 Model = Callable[[Tensor], Tensor]
 
 
-def pose_weights(rot_weight: float, dtype: torch.dtype = torch.float64, device: Any = "cpu") -> Tensor:
-    """The row weights ``w`` (9,) of the pose error: 1 on the positions, ``rot_weight`` on the axes."""
-    w = torch.full((POSE_DIM,), float(rot_weight), dtype=dtype, device=device)
+def pose_weights(
+    rot_weight: float, dtype: torch.dtype = torch.float64, device: Any = "cpu", position_only: bool = False
+) -> Tensor:
+    """The row weights ``w`` (9,) of the pose error: 1 on the positions, ``rot_weight`` on the axes (0 for
+    position-only targets: their orientation is ignored)."""
+    w = torch.full((POSE_DIM,), 0.0 if position_only else float(rot_weight), dtype=dtype, device=device)
     w[:3] = 1.0
     return w
 
@@ -113,17 +116,17 @@ def damped_step(J: Tensor, e: Tensor, w: Tensor, lam: Tensor, free: Tensor) -> T
     return finite(delta)
 
 
-def gradient_metric(J: Tensor, w: Tensor, free: Tensor, whiten: bool) -> Tensor:
+def gradient_metric(J: Tensor, w: Tensor, free: Tensor, whiten: bool, pose_dof: int = POSE_DOF) -> Tensor:
     """The metric ``M (B, 9, 9)`` of the gradient loss ``½ (y − z̃)ᵀ M (y − z̃)`` (module docstring)."""
     sw = torch.sqrt(w)
     Jw = J * sw[None, :, None] * free.to(J.dtype)[None, None, :]
     G = Jw @ Jw.transpose(1, 2)  # (B, 9, 9)
-    s = torch.clamp(torch.diagonal(G, dim1=1, dim2=2).sum(-1) / POSE_DOF, min=1e-12)  # (B,)
+    s = torch.clamp(torch.diagonal(G, dim1=1, dim2=2).sum(-1) / pose_dof, min=1e-12)  # (B,)
     if not whiten:
         return torch.diag(w)[None] / s[:, None, None]
     # the pose has six degrees of freedom (fewer with fewer free joints): the other eigendirections
     # of G are the axes' unit-length and orthogonality constraints, which no joint motion changes
-    k = min(POSE_DOF, int(free.sum()))
+    k = min(pose_dof, int(free.sum()))
     lam, V = torch.linalg.eigh(G)
     lam, V = torch.clamp(lam[:, -k:], min=0.0), V[:, :, -k:]
     inner = (V / (lam + (METRIC_EPS * s)[:, None])[:, None, :]) @ V.transpose(1, 2)
