@@ -19,10 +19,21 @@
 - After every epoch the checkpoint is written atomically, with the optimizer state and the epoch
   count under ``"resume"``, so that ``resume`` continues an interrupted run and an interrupt or a
   diverging (NaN / inf) loss leaves the last good epoch on disk.
+- Several processes (``torchrun``, :mod:`dcmik_cli.distributed`): the model is wrapped in
+  ``DistributedDataParallel``. ``batch_size`` is the batch *per process*; the global batch is
+  ``batch_size × processes``, fixed for the whole run (also on ``resume`` under another process
+  count). Every epoch the seeded permutation of the training rows (the same on every rank) is cut into
+  global batches, and rank ``r`` takes the ``r``-th contiguous part of each; each rank's loss is scaled
+  so that DDP's gradient average is the gradient of the mean (default) or sum (paper) over the global
+  batch. So 1 process with batch ``2b`` and 2 processes with batch ``b`` take the same steps (to
+  rounding). The epoch's loss and the validation MSE (validation rows split over ranks) are reduced
+  over ranks, so a NaN on any rank stops every rank in the same epoch; rank 0 alone writes the
+  checkpoint. The checkpoint's ``train_config`` then also records ``processes`` and ``global_batch``.
 """
 
 from __future__ import annotations
 
+import inspect
 import math
 import os
 import time
@@ -35,6 +46,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from dcmik_cli import distributed
 from dcmik_cli.arms import Arm
 from dcmik_cli.checkpoint import load_checkpoint, model_from_dict, read_checkpoint_dict, save_checkpoint
 from dcmik_cli.datasets import read_dataset
@@ -224,6 +236,8 @@ class TrainResult:
     seconds: float
     train_rows: int
     val_rows: int
+    processes: int = 1  # torchrun's world size of this call
+    global_batch: int = 0  # rows per optimizer step over all processes (config.batch_size × processes)
 
 
 @dataclass
@@ -238,6 +252,34 @@ class _Run:
     history: list[dict[str, Any]]
     start_epoch: int
     info: dict[str, Any]
+    global_batch: int  # rows per optimizer step over all processes
+    net: Callable[[Tensor], Tensor] | None = None  # the training forward: model.core, or its DDP wrapper
+
+
+class _Core(torch.nn.Module):
+    """``model.core`` as a module's ``forward``, which is what DistributedDataParallel wraps."""
+
+    def __init__(self, model: PoseModel) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, u: Tensor) -> Tensor:
+        return self.model.core(u)
+
+
+def _no_buffer_sync() -> dict[str, bool]:
+    """DDP's keyword to skip the per-step buffer broadcast: the normalisation buffers are equal on
+    every rank. Newer torch renamed ``broadcast_buffers`` (a FutureWarning) to ``forward_sync_buffers``."""
+    params = inspect.signature(torch.nn.parallel.DistributedDataParallel.__init__).parameters
+    return {"forward_sync_buffers": False} if "forward_sync_buffers" in params else {"broadcast_buffers": False}
+
+
+def _global_batch(stored: dict[str, Any], config: TrainConfig) -> int:
+    """The global batch of a run being resumed: recorded by several processes, else the batch of one."""
+    value = stored.get("global_batch")
+    if isinstance(value, int) and not isinstance(value, bool) and value >= 1:
+        return value
+    return int(config.batch_size)
 
 
 def _resolve_architecture(
@@ -280,6 +322,10 @@ def _prepare(data: str | os.PathLike[str], out: Path, config: TrainConfig, devic
         if d["arm"] != arm.to_json() or state.get("rows") != len(ds):
             raise DcmikError(f"--resume: {data} is not the dataset that {out} was trained on")
         config = stored if config.epochs is None else replace(stored, epochs=config.epochs)
+        global_batch = _global_batch(d.get("train_config", {}), stored)
+        # The global batch (the schedule) stays; the per-process batch follows the process count.
+        config = replace(config, batch_size=max(1, math.ceil(global_batch / distributed.world_size())))
+        recorded = "global_batch" in d.get("train_config", {})
         model = model_from_dict(d, out, device).train()
         history = list(d.get("history", []))
         start_epoch = int(state["epoch"])
@@ -289,6 +335,7 @@ def _prepare(data: str | os.PathLike[str], out: Path, config: TrainConfig, devic
         mc = _resolve_architecture(config, arm, init.config if init else None, config.init_from)
         config = replace(config, cell=mc.cell, blocks=mc.blocks, cells=mc.cells)
         model = PoseModel(mc).to(device)
+        global_batch, recorded = config.batch_size * distributed.world_size(), False
     train_idx, val_idx = split_indices(len(ds), config.val_fraction, config.seed)
     if not resume:
         if init is not None:
@@ -303,42 +350,92 @@ def _prepare(data: str | os.PathLike[str], out: Path, config: TrainConfig, devic
             optimizer.load_state_dict(state["optimizer"])
         except (ValueError, KeyError, TypeError) as exc:
             raise DcmikError(f"--resume: {out} has an unusable optimizer state ({exc})") from None
-    info = {"data": str(data), "rows": len(ds), "train_rows": len(train_idx), "val_rows": len(val_idx)}
-    return _Run(config, model, arm, optimizer, split, history, start_epoch, info)
+    info: dict[str, Any] = {
+        "data": str(data),
+        "rows": len(ds),
+        "train_rows": len(train_idx),
+        "val_rows": len(val_idx),
+    }
+    if distributed.world_size() > 1 or recorded:  # one process records exactly what it always did
+        info.update(processes=distributed.world_size(), global_batch=global_batch)
+    return _Run(config, model, arm, optimizer, split, history, start_epoch, info, global_batch)
+
+
+def _rank_part(rows: int) -> tuple[int, int]:
+    """This rank's contiguous ``[lo, hi)`` of a global batch of ``rows`` rows."""
+    r, w = distributed.rank(), distributed.world_size()
+    return rows * r // w, rows * (r + 1) // w
+
+
+def _local_rows(n: int, global_batch: int) -> int:
+    """How many of the ``n`` training rows this rank trains on per epoch."""
+    full, last = divmod(n, global_batch)
+    lo, hi = _rank_part(global_batch)
+    lo_last, hi_last = _rank_part(last)
+    return full * (hi - lo) + (hi_last - lo_last)
 
 
 def _train_epoch(
     run: _Run, epoch: int, on_batch: Callable[[int, int, float], None] | None
 ) -> tuple[float, float, float]:
-    """One pass over the training rows; returns ``(mean loss, last lr, seconds)``."""
+    """One pass over the training rows; returns ``(mean loss over this rank's rows, last lr, seconds)``.
+
+    ``run.global_batch`` rows per step; with several processes this rank takes its contiguous part of
+    each global batch (see the module docstring for the loss scaling).
+    """
     model, opt, split, config = run.model, run.optimizer, run.split, run.config
-    n, bs = len(split.u_train), config.batch_size
+    net = run.net if run.net is not None else model.core
+    n, bs = len(split.u_train), run.global_batch
+    world = distributed.world_size()
     steps = math.ceil(n / bs)
     g = torch.Generator().manual_seed(config.seed * 1_000_003 + epoch)
     perm = torch.randperm(n, generator=g).to(split.u_train.device)
     total = torch.zeros((), dtype=torch.float64, device=split.u_train.device)
     lr = 0.0
     params = [p for p in model.parameters() if p.requires_grad]
+    seen = 0  # rows this rank has trained on in this epoch
     start = time.perf_counter()
     for step in range(steps):
         idx = perm[step * bs : (step + 1) * bs]
+        # DDP averages the ranks' gradients: rank r's loss is scaled by W·n_r/n (mean over the global
+        # batch of n rows) or W·n_r (sum), n_r = its rows. A rank without rows (a last batch smaller
+        # than W) still takes part in the gradient all-reduce, with one row at weight 0.
+        scale, rows = 1.0, len(idx)
+        if world > 1:
+            lo, hi = _rank_part(len(idx))
+            global_rows, rows = len(idx), hi - lo
+            idx = idx[lo:hi] if rows else idx[:1]
+            scale = world * rows / (global_rows if config.schedule != "paper" else 1)
         lr = learning_rate(config, epoch, step, steps)
         for group in opt.param_groups:
             group["lr"] = lr
         opt.zero_grad(set_to_none=True)
-        loss = torch.nn.functional.mse_loss(model.core(split.u_train[idx]), split.y_train[idx])
+        loss = torch.nn.functional.mse_loss(net(split.u_train[idx]), split.y_train[idx])
         # The paper's rates are online (per-sample) rates: its minibatch gradient is the sum of the
         # per-sample gradients. The default schedule (Adam) is scale-free and uses the mean.
         if config.schedule == "paper":
-            (loss * len(idx)).backward()
+            (loss * (len(idx) if world == 1 else scale)).backward()
         else:
-            loss.backward()
+            (loss if world == 1 else loss * scale).backward()
             torch.nn.utils.clip_grad_norm_(params, DEFAULT_CLIP, foreach=True)
         opt.step()
-        total += loss.detach() * len(idx)
+        total += loss.detach() * rows
+        seen += rows
         if on_batch is not None and (step % 16 == 15 or step == steps - 1):
-            on_batch(step + 1, steps, float(total) / min(n, (step + 1) * bs))
-    return float(total) / n, lr, time.perf_counter() - start
+            # this rank's running loss (no collective for a progress bar)
+            on_batch(step + 1, steps, float(total) / max(seen, 1))
+    return float(total) / max(seen, 1), lr, time.perf_counter() - start
+
+
+def _validation(run: _Run) -> float:
+    """The validation pose MSE of all ranks' validation rows (each rank scores its contiguous part)."""
+    u, pose = run.split.u_val, run.split.pose_val
+    if distributed.world_size() == 1:
+        return validation_mse(run.model, u, pose)
+    part = distributed.shard(len(u))
+    rows = part.stop - part.start
+    local = validation_mse(run.model, u[part], pose[part]) if rows else 0.0
+    return distributed.all_reduce_mean(local, rows)
 
 
 def _resume_state(run: _Run, epoch: int) -> dict[str, Any]:
@@ -358,22 +455,37 @@ def train_model(
     """Train (or continue training) a forward model on a gen-data file and save it to ``out``.
 
     Raises :class:`DcmikError` on bad input (before anything is written), :class:`TrainingDiverged`
-    when the loss stops being finite and :class:`TrainingInterrupted` on Ctrl-C.
+    when the loss stops being finite and :class:`TrainingInterrupted` on Ctrl-C. Under torchrun
+    (:func:`dcmik_cli.distributed.init_from_env` called first) every rank calls this with the same
+    arguments; each gets the same result, rank 0 alone writes ``out``, and a peer that dies raises
+    :class:`dcmik_cli.distributed.PeerFailure`. The callbacks are best given on rank 0 only.
     """
     out = Path(out)
     device = torch.device(device)
     run = _prepare(data, out, config, device, resume)
     config = run.config
     train_config = {**config.to_json(), **run.info}
+    world = distributed.world_size()
+    if world > 1:
+        with distributed.peer_guard():  # DDP broadcasts rank 0's weights: a first collective
+            ddp = torch.nn.parallel.DistributedDataParallel(
+                _Core(run.model),
+                device_ids=[device.index] if device.type == "cuda" else None,
+                **_no_buffer_sync(),
+            )
+        run.net = ddp
     if on_start is not None:
         on_start(run)
     began = time.perf_counter()
     done = run.start_epoch
+    local_rows = _local_rows(len(run.split.u_train), run.global_batch)
     try:
         for epoch in range(run.start_epoch, config.total_epochs):
             epoch_start = time.perf_counter()
-            loss, lr, seconds = _train_epoch(run, epoch, on_batch)
-            val = validation_mse(run.model, run.split.u_val, run.split.pose_val) if math.isfinite(loss) else math.nan
+            with distributed.peer_guard():
+                loss, lr, seconds = _train_epoch(run, epoch, on_batch)
+                loss = distributed.all_reduce_mean(loss, local_rows)  # every rank: the same loss
+                val = _validation(run) if math.isfinite(loss) else math.nan
             if not (math.isfinite(loss) and math.isfinite(val)):
                 kept = f"kept the last good checkpoint (epoch {done}) at {out}" if done else "nothing was saved"
                 raise TrainingDiverged(
@@ -389,14 +501,15 @@ def train_model(
                 "samples_per_s": len(run.split.u_train) / max(seconds, 1e-9),
             }
             run.history.append(record)
-            save_checkpoint(
-                out,
-                run.model,
-                run.arm,
-                train_config,
-                run.history,
-                extra={"resume": _resume_state(run, epoch + 1)},
-            )
+            if distributed.is_main():
+                save_checkpoint(
+                    out,
+                    run.model,
+                    run.arm,
+                    train_config,
+                    run.history,
+                    extra={"resume": _resume_state(run, epoch + 1)},
+                )
             done = epoch + 1
             if on_epoch is not None:
                 on_epoch(record)
@@ -413,4 +526,6 @@ def train_model(
         seconds=time.perf_counter() - began,
         train_rows=run.info["train_rows"],
         val_rows=run.info["val_rows"],
+        processes=world,
+        global_batch=run.global_batch,
     )

@@ -1,12 +1,19 @@
-"""``dcmik train``: fit a recurrent forward model (DESIGN §5) to a gen-data file."""
+"""``dcmik train``: fit a recurrent forward model (DESIGN §5) to a gen-data file.
+
+Under ``torchrun --nproc-per-node N -m dcmik_cli train ...`` every process trains its share of each
+global batch (``--batch-size`` per process, ``× N`` in all); rank 0 alone prints the progress bar and
+the summary and writes the checkpoint, and an error that every rank meets is printed once, by rank 0.
+"""
 
 from __future__ import annotations
 
+import contextlib
 from pathlib import Path
 from typing import Annotated, Any
 
 import typer
 
+from dcmik_cli import distributed
 from dcmik_cli.cli.common import (
     ThreadsOption,
     console,
@@ -16,6 +23,7 @@ from dcmik_cli.cli.common import (
     set_threads,
     summary_table,
 )
+from dcmik_cli.errors import DcmikError
 from dcmik_cli.training import TrainConfig, TrainingInterrupted, train_model
 
 
@@ -29,7 +37,9 @@ def train(
     ] = "default",
     init_from: Annotated[Path | None, typer.Option("--init-from", help="start from this model (curriculum)")] = None,
     skip_stages: Annotated[int, typer.Option("--skip-stages", help="skip the first K learning-rate stages")] = 0,
-    batch_size: Annotated[int, typer.Option("--batch-size", help="minibatch size")] = 128,
+    batch_size: Annotated[
+        int, typer.Option("--batch-size", help="minibatch size per process (torchrun: × processes in all)")
+    ] = 128,
     lr: Annotated[float | None, typer.Option("--lr", help="peak / first-stage learning rate")] = None,
     blocks: Annotated[int | None, typer.Option("--blocks", help="blocks per hidden layer (default 24)")] = None,
     cells: Annotated[int | None, typer.Option("--cells", help="cells per block (default 3)")] = None,
@@ -43,21 +53,35 @@ def train(
     ] = False,
 ) -> None:
     """Train the forward model q -> pose; the checkpoint is saved after every epoch."""
-    dev = parse_device(device)
-    set_threads(threads)
-    config = TrainConfig(
-        cell=cell,
-        blocks=blocks,
-        cells=cells,
-        epochs=epochs,
-        schedule=schedule,
-        lr=lr,
-        batch_size=batch_size,
-        skip_stages=skip_stages,
-        val_fraction=val_fraction,
-        seed=seed,
-        init_from=str(init_from) if init_from is not None else None,
-    )
+    try:
+        dev = parse_device(device)
+        set_threads(threads)
+        config = TrainConfig(
+            cell=cell,
+            blocks=blocks,
+            cells=cells,
+            epochs=epochs,
+            schedule=schedule,
+            lr=lr,
+            batch_size=batch_size,
+            skip_stages=skip_stages,
+            val_fraction=val_fraction,
+            seed=seed,
+            init_from=str(init_from) if init_from is not None else None,
+        )
+        dev = distributed.init_from_env(dev)
+        _train(data, out, config, dev, resume)
+    except DcmikError as exc:
+        # Bad input and divergence reach every rank alike: rank 0 says it, the others exit quietly.
+        if not distributed.reports_error(exc):
+            raise SystemExit(2) from None
+        raise
+    finally:
+        distributed.shutdown()
+
+
+def _train(data: Path, out: Path, config: TrainConfig, dev: Any, resume: bool) -> None:
+    main = distributed.is_main()
     bar = progress()
     state: dict[str, Any] = {}
 
@@ -84,18 +108,20 @@ def train(
         )
 
     try:
-        with bar:
+        with bar if main else contextlib.nullcontext():
             result = train_model(
                 data,
                 out,
                 config,
                 device=dev,
                 resume=resume,
-                on_start=on_start,
-                on_epoch=on_epoch,
-                on_batch=on_batch,
+                on_start=on_start if main else None,
+                on_epoch=on_epoch if main else None,
+                on_batch=on_batch if main else None,
             )
     except TrainingInterrupted as exc:
+        if not main:
+            raise SystemExit(130) from None
         if exc.epoch:
             err_console.print(
                 f"interrupted: saved epoch {exc.epoch} to {exc.path}; continue with --resume", markup=False
@@ -104,6 +130,8 @@ def train(
             err_console.print("interrupted before the first epoch finished; nothing saved", markup=False)
         raise SystemExit(130) from None
 
+    if not main:
+        return
     hist = result.history
     new = hist[result.start_epoch :]
     rows: list[tuple[str, Any]] = [
@@ -112,8 +140,15 @@ def train(
         ("parameters", result.model.parameter_count()),
         ("schedule", result.config.schedule),
         ("train / val rows", f"{result.train_rows:,} / {result.val_rows:,}"),
-        ("epochs", len(hist)),
     ]
+    if result.processes > 1 or result.global_batch != result.config.batch_size:
+        rows.append(
+            (
+                "batch",
+                f"{result.config.batch_size} per process × {result.processes} = {result.global_batch} global",
+            )
+        )
+    rows += [("epochs", len(hist))]
     if hist:
         best = min(hist, key=lambda r: r["val_mse"])
         rows += [
