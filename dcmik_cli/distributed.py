@@ -170,6 +170,17 @@ def _first_line(exc: BaseException) -> str:
     return text[0][:200] if text else type(exc).__name__
 
 
+def _reason(exc: BaseException) -> str:
+    """A few words for a failed collective, instead of gloo's paragraph."""
+    text = str(exc).lower()
+    if "timed out" in text or "timeout" in text:
+        return f"no answer within {_state['timeout']:g} s; {TIMEOUT_ENV} sets the limit"
+    for phrase in ("connection reset by peer", "connection closed by peer", "broken pipe"):
+        if phrase in text:
+            return f"it stopped: {phrase}"
+    return _first_line(exc)[:120]
+
+
 def _is_comm_error(exc: BaseException) -> bool:
     if isinstance(exc, getattr(torch.distributed, "DistError", ())):
         return True
@@ -193,8 +204,8 @@ def peer_guard() -> Iterator[None]:
             raise PeerFailure("stopping: another process of this run failed") from None
         _state["stopping"] = True
         raise PeerFailure(
-            f"lost contact with another process of this {world_size()}-process run (it stopped, or did not "
-            f"answer within {_state['timeout']:g} s); process {rank()} stops too: {_first_line(exc)}"
+            f"lost contact with another process of this {world_size()}-process run ({_reason(exc)}); "
+            f"process {rank()} stops too"
         ) from None
 
 
@@ -269,5 +280,7 @@ def shutdown() -> None:
             torch.distributed.destroy_process_group()
     old = _state.pop("old_sigterm", None)
     _state["old_sigterm"] = None
-    if old is not None:
+    # While stopping after a failure, torchrun's SIGTERM is still on its way: keep ignoring it, so
+    # this process ends with its own exit status after its one line.
+    if old is not None and not _state["stopping"]:
         signal.signal(signal.SIGTERM, old)
