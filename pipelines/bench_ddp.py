@@ -1,0 +1,153 @@
+"""Training samples/s of ``dcmik train`` in 1 and N processes (torchrun, gloo on CPU), same global batch.
+
+:func:`measure` returns one row per process count for ``bench.json``'s ``training`` list::
+
+    {"model": "dcm", "joints": 20, "processes": n, "samples_per_s": ..., "batch": 128,
+     "per_process_batch": 128 // n, "threads": 1, "device": "cpu", "train_rows": ..., "runs": [...]}
+
+What is timed: the real command, ``python -m dcmik_cli train`` for 1 process (no torchrun: today's
+path) and ``python -m torch.distributed.run --standalone --nproc-per-node n -m dcmik_cli train`` for
+n, on a seeded chain dataset, the paper's network (DCM 24×3), one torch thread per process and the
+same global batch (``batch`` rows per optimizer step, ``batch / n`` per process), so every process
+count trains the same schedule. ``samples_per_s`` is the training pass of each epoch as the
+checkpoint's history records it (rows / seconds of the epoch's forward, backward and optimizer
+steps, gradient all-reduce included; start-up, validation and checkpoint writes excluded), the first
+epoch dropped as warm-up, averaged over the rest; with ``repeats`` > 1 the process counts alternate
+(1, N, 1, N, …) and the best repeat is kept, which is what a loaded, shared machine distorts least.
+
+    python pipelines/bench_ddp.py --processes 1,2 --joints 20 --seconds 20
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+RATE_GUESS = 2000.0  # samples/s of one process on the 20-joint chain on a 2-core machine: sizes the data
+EPOCHS = 3  # the first is warm-up
+
+
+def _command(processes: int, data: Path, out: Path, epochs: int, batch: int, threads: int) -> list[str]:
+    train = [
+        *("train", "--data", str(data), "--out", str(out), "--epochs", str(epochs)),
+        *("--batch-size", str(batch // processes), "--threads", str(threads), "--seed", "0"),
+    ]
+    if processes == 1:
+        return [sys.executable, "-m", "dcmik_cli", *train]
+    return [
+        sys.executable,
+        *("-m", "torch.distributed.run", "--standalone", "--nproc-per-node", str(processes)),
+        *("-m", "dcmik_cli", *train),
+    ]
+
+
+def _one_run(processes: int, data: Path, folder: Path, epochs: int, batch: int, threads: int) -> dict[str, Any]:
+    out = folder / f"model-{processes}.pt"
+    out.unlink(missing_ok=True)
+    env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)}
+    began = time.perf_counter()
+    r = subprocess.run(
+        _command(processes, data, out, epochs, batch, threads),
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=ROOT,
+    )
+    wall = time.perf_counter() - began
+    if r.returncode != 0:
+        raise RuntimeError(f"dcmik train with {processes} process(es) failed:\n{r.stderr[-2000:]}")
+    ck = torch.load(out, weights_only=True)
+    rates = [h["samples_per_s"] for h in ck["history"]]
+    timed = rates[1:] if len(rates) > 1 else rates
+    return {
+        "samples_per_s": sum(timed) / len(timed),
+        "epoch_samples_per_s": [round(x, 1) for x in rates],
+        "wall_s": round(wall, 2),
+        "train_rows": int(ck["train_config"]["train_rows"]),
+    }
+
+
+def measure(
+    processes: list[int],
+    joints: int = 20,
+    seconds: float = 20.0,
+    batch: int = 128,
+    threads: int = 1,
+    repeats: int = 1,
+) -> list[dict[str, Any]]:
+    """Rows ``{"model": "dcm", "joints", "processes", "samples_per_s", ...}``, one per process count.
+
+    ``seconds``: about how long each run trains (timed epochs) at :data:`RATE_GUESS`; it sizes the
+    dataset (``seconds × RATE_GUESS / (EPOCHS - 1)`` training rows, at least 16 global batches).
+    ``batch`` is the global batch: it must split evenly over every process count.
+    """
+    from dcmik_cli.arms import chain_arm
+    from dcmik_cli.generate import GenDataConfig, generate_dataset
+
+    for n in processes:
+        if n < 1 or batch % n:
+            raise ValueError(f"the global batch {batch} does not split over {n} process(es)")
+    train_rows = max(16 * batch, round(seconds * RATE_GUESS / (EPOCHS - 1)))
+    rows = round(train_rows / 0.9)  # dcmik train holds out 10 % for validation
+    runs: dict[int, list[dict[str, Any]]] = {n: [] for n in processes}
+    with tempfile.TemporaryDirectory(prefix="bench-ddp-") as tmp:
+        folder = Path(tmp)
+        data = folder / f"chain{joints}.parquet"
+        generate_dataset(chain_arm(joints), GenDataConfig(samples=rows, seed=0), data)
+        for _ in range(repeats):
+            for n in processes:
+                runs[n].append(_one_run(n, data, folder, EPOCHS, batch, threads))
+    return [
+        {
+            "model": "dcm",
+            "joints": joints,
+            "processes": n,
+            "samples_per_s": round(max(r["samples_per_s"] for r in runs[n]), 1),
+            "batch": batch,
+            "per_process_batch": batch // n,
+            "threads": threads,
+            "device": "cpu",
+            "train_rows": runs[n][0]["train_rows"],
+            "runs": runs[n],
+        }
+        for n in processes
+    ]
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--processes", default="1,2", help="comma list of process counts")
+    ap.add_argument("--joints", type=int, default=20)
+    ap.add_argument("--seconds", type=float, default=20.0, help="about how long each run trains")
+    ap.add_argument("--batch", type=int, default=128, help="global batch (split over the processes)")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads per process")
+    ap.add_argument("--repeats", type=int, default=1)
+    args = ap.parse_args(argv)
+    rows = measure(
+        [int(x) for x in args.processes.split(",")],
+        joints=args.joints,
+        seconds=args.seconds,
+        batch=args.batch,
+        threads=args.threads,
+        repeats=args.repeats,
+    )
+    for row in rows:
+        print(json.dumps(row), flush=True)
+    base = next((r["samples_per_s"] for r in rows if r["processes"] == 1), None)
+    if base:
+        for row in rows:
+            print(f"{row['processes']} process(es): {row['samples_per_s'] / base:.2f}x one process", file=sys.stderr)
+
+
+if __name__ == "__main__":
+    main()
