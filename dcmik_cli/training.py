@@ -397,9 +397,9 @@ def _train_epoch(
     start = time.perf_counter()
     for step in range(steps):
         idx = perm[step * bs : (step + 1) * bs]
-        # DDP averages the ranks' gradients: rank r's loss is scaled by W·n_r/n (mean over the global
-        # batch of n rows) or W·n_r (sum), n_r = its rows. A rank without rows (a last batch smaller
-        # than W) still takes part in the gradient all-reduce, with one row at weight 0.
+        # DDP averages the W ranks' gradients: rank r's mean loss over its n_r rows is scaled by
+        # W·n_r/B (the mean over the global batch of B rows) or W·n_r (the sum, paper schedule). A
+        # rank without rows (a last batch smaller than W) still joins the all-reduce, one row at weight 0.
         scale, rows = 1.0, len(idx)
         if world > 1:
             lo, hi = _rank_part(len(idx))

@@ -33,7 +33,6 @@ from typing import Any
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
-RATE_GUESS = 2000.0  # samples/s of one process on the 20-joint chain on a 2-core machine: sizes the data
 EPOCHS = 3  # the first is warm-up
 
 
@@ -49,6 +48,30 @@ def _command(processes: int, data: Path, out: Path, epochs: int, batch: int, thr
         *("-m", "torch.distributed.run", "--standalone", "--nproc-per-node", str(processes)),
         *("-m", "dcmik_cli", *train),
     ]
+
+
+def probe_rate(joints: int, batch: int, threads: int, steps: int = 4) -> float:
+    """Training samples/s of one process, from a few steps here: sizes the dataset to ``seconds``."""
+    from dcmik_cli.model import ModelConfig, PoseModel
+
+    previous = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        torch.manual_seed(0)
+        model = PoseModel(ModelConfig(step_width=3)).train()
+        u, y = torch.randn(batch, joints, 3), torch.randn(batch, 9)
+
+        def step() -> None:
+            model.zero_grad(set_to_none=True)
+            torch.nn.functional.mse_loss(model.core(u), y).backward()
+
+        step()  # warm-up
+        began = time.perf_counter()
+        for _ in range(steps):
+            step()
+        return steps * batch / (time.perf_counter() - began)
+    finally:
+        torch.set_num_threads(previous)
 
 
 def _one_run(processes: int, data: Path, folder: Path, epochs: int, batch: int, threads: int) -> dict[str, Any]:
@@ -87,9 +110,10 @@ def measure(
 ) -> list[dict[str, Any]]:
     """Rows ``{"model": "dcm", "joints", "processes", "samples_per_s", ...}``, one per process count.
 
-    ``seconds``: about how long each run trains (timed epochs) at :data:`RATE_GUESS`; it sizes the
-    dataset (``seconds × RATE_GUESS / (EPOCHS - 1)`` training rows, at least 16 global batches).
-    ``batch`` is the global batch: it must split evenly over every process count.
+    ``seconds``: about how long the timed epochs of one process take; with the rate of
+    :func:`probe_rate` it sizes the dataset (``seconds × rate / (EPOCHS - 1)`` training rows, at
+    least 16 global batches). Each run also spends torchrun's and torch's start-up (seconds) and one
+    warm-up epoch. ``batch`` is the global batch: it must split evenly over every process count.
     """
     from dcmik_cli.arms import chain_arm
     from dcmik_cli.generate import GenDataConfig, generate_dataset
@@ -97,7 +121,8 @@ def measure(
     for n in processes:
         if n < 1 or batch % n:
             raise ValueError(f"the global batch {batch} does not split over {n} process(es)")
-    train_rows = max(16 * batch, round(seconds * RATE_GUESS / (EPOCHS - 1)))
+    rate = probe_rate(joints, batch, threads)
+    train_rows = max(16 * batch, round(seconds * rate / (EPOCHS - 1)))
     rows = round(train_rows / 0.9)  # dcmik train holds out 10 % for validation
     runs: dict[int, list[dict[str, Any]]] = {n: [] for n in processes}
     with tempfile.TemporaryDirectory(prefix="bench-ddp-") as tmp:
