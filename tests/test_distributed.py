@@ -96,6 +96,29 @@ def test_two_processes_train_the_weights_of_one_with_the_same_global_batch(data:
 
 
 @pytest.mark.slow
+def test_two_process_solve_equals_one_process(tiny_chain_model: Path, tmp_path: Path) -> None:
+    """Targets split over 2 processes, gathered by rank 0 into one file: the one-process answer."""
+    from dcmik_cli.solutions import read_solutions
+
+    args = ["--model", str(tiny_chain_model), "--random", "9", "--seed", "4", "--restarts", "2"]
+    for method, iterations in (("exact", "40"), ("lm", "15")):
+        one, two = tmp_path / f"one-{method}.parquet", tmp_path / f"two-{method}.parquet"
+        r1 = subprocess.run(
+            [sys.executable, "-m", "dcmik_cli", "solve", *args, "--method", method, "--iterations", iterations,
+             "--out", str(one)], capture_output=True, text=True, env=ENV, cwd=ROOT, timeout=150,
+        )
+        assert r1.returncode == 0, r1.stderr
+        r2 = torchrun("-m", "dcmik_cli", "solve", *args, "--method", method, "--iterations", iterations,
+                      "--out", str(two))
+        assert r2.returncode == 0, r2.stderr
+        assert r2.stdout.count(f"solutions {two}") == 1  # rank 0 alone writes and prints
+        a, b = read_solutions(one), read_solutions(two)
+        assert b.meta["processes"] == 2 and a.meta["processes"] == 1
+        for name in ("q", "pose", "pos_err", "rot_err", "iterations", "converged"):
+            np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=f"{method} {name}")
+
+
+@pytest.mark.slow
 def test_helpers_and_a_rank_that_dies(data: Path, tmp_path: Path) -> None:
     """shard / gather_rows / all_reduce_mean / barrier against numpy; then rank 1 dies in epoch 2 of a
     training: rank 0 ends within seconds with one error line, and epoch 1's checkpoint stays."""

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import replace
 from pathlib import Path
 from typing import Annotated
@@ -11,10 +12,12 @@ import torch
 import typer
 from rich.table import Table
 
+from dcmik_cli import distributed
 from dcmik_cli.arms import Arm, build_arm
 from dcmik_cli.cli.common import ThreadsOption, console, fail, parse_device, progress, set_threads, summary_table
+from dcmik_cli.errors import DcmikError
 from dcmik_cli.solutions import check_solution_path, read_start, solution_meta, write_solutions, write_trace
-from dcmik_cli.solvers import SOLVERS, SolveConfig, largest_joint_step, parse_lock, solve_sequence
+from dcmik_cli.solvers import SOLVERS, SolveConfig, SolveResult, largest_joint_step, parse_lock, solve_sequence
 from dcmik_cli.solvers import solve as solve_batch
 from dcmik_cli.targets import Targets, read_targets, targets_from_poses
 
@@ -146,6 +149,46 @@ def solve(
         patience=patience,
     )
 
+    try:
+        dev = distributed.init_from_env(dev)
+        with distributed.peer_guard():
+            done = _solve_and_write(
+                out, model, targets, pose, random, position_only, sequential, pos_tol_m, start, trace, lock,
+                chain, urdf, ee_link, base_link, seed, config, explicit_arm, dev,
+            )
+    except DcmikError as exc:
+        if not distributed.reports_error(exc):  # rank 0 says it; the others exit quietly
+            raise SystemExit(2) from None
+        raise
+    finally:
+        distributed.shutdown()
+    if done is not None:
+        _summary(*done)
+
+
+def _solve_and_write(
+    out: Path,
+    model: Path | None,
+    targets: Path | None,
+    pose: list[str] | None,
+    random: int | None,
+    position_only: bool,
+    sequential: bool,
+    pos_tol_m: float | None,
+    start: Path | None,
+    trace: Path | None,
+    lock: str | None,
+    chain: int | None,
+    urdf: str | None,
+    ee_link: str | None,
+    base_link: str | None,
+    seed: int,
+    config: SolveConfig,
+    explicit_arm: bool,
+    dev: torch.device,
+) -> tuple[Path, Arm, SolveConfig, SolveResult, bool] | None:
+    """Load, solve (this process's share of the targets under torchrun) and write; rank 0 returns
+    what the summary shows, the other ranks ``None``."""
     net = None
     if explicit_arm:
         arm = build_arm(chain, urdf, ee_link, base_link)
@@ -173,10 +216,17 @@ def solve(
         pos_tol=config.pos_tol if pos_tol_m is None else pos_tol_m / arm.scale,
     )
     q0 = read_start(start, arm, 1 if sequential else len(goal)) if start is not None else None
+    if distributed.world_size() > 1:
+        if sequential:
+            fail("--sequential solves one target after the other: run it in one process, without torchrun")
+        if len(goal) < distributed.world_size():
+            fail(f"{len(goal)} targets for {distributed.world_size()} processes: give at least one per process")
+    part = distributed.shard(len(goal))
+    main = distributed.is_main()
 
     # --- solve ---
-    label = SOLVERS[method].label(config)
-    with progress() as bar:
+    label = SOLVERS[config.method].label(config)
+    with progress() if main else contextlib.nullcontext() as bar:
         if sequential:
             task = bar.add_task(f"solve {arm.name} {label} in order", total=len(goal), status="")
             result = solve_sequence(
@@ -189,20 +239,24 @@ def solve(
                 on_target=lambda i: bar.update(task, completed=i, status=f"target {i:,} of {len(goal):,}"),
             )
         else:
-            task = bar.add_task(f"solve {arm.name} {label}", total=iterations, status="")
+            task = bar.add_task(f"solve {arm.name} {label}", total=config.iterations, status="") if main else 0
 
             def on_iteration(tau: int, active: int) -> None:
                 bar.update(task, completed=tau, status=f"{active:,} rows searching")
 
             result = solve_batch(
                 arm,
-                torch.from_numpy(goal.pose),
+                torch.from_numpy(goal.pose[part]),
                 config,
                 model=net,
-                start=None if q0 is None else torch.from_numpy(q0),
+                start=None if q0 is None else torch.from_numpy(q0 if len(q0) == 1 else q0[part]),
                 device=dev,
-                on_iteration=on_iteration,
+                on_iteration=on_iteration if main else None,
+                first_target=part.start,
             )
+            result = distributed.gather_result(result)
+    if result is None:  # not rank 0: rank 0 writes the answer of every process
+        return None
     meta = solution_meta(
         arm,
         config,
@@ -211,6 +265,7 @@ def solve(
         {
             "targets_source": str(targets) if targets is not None else goal.source,
             "device": str(dev),
+            "processes": distributed.world_size(),
             "sequential": sequential,
             "arm_length_m": arm.scale,
             "units": UNITS,
@@ -220,13 +275,19 @@ def solve(
         write_trace(trace, result, meta)
     write_solutions(out, goal.pose, result, meta, arm=arm, position_only=only)
 
+    return out, arm, config, result, sequential
+
+
+def _summary(out: Path, arm: Arm, config: SolveConfig, result: SolveResult, sequential: bool) -> None:
+    """The summary table, and every joint value for a few targets."""
+    label = SOLVERS[config.method].label(config)
     n = len(result.q)
     metres = arm.unit == "m"
     rows: list[tuple[str, object]] = [
         ("arm", arm.name),
         ("method", label),
         ("targets", n),
-        ("starts per target", restarts + 1),
+        ("starts per target", config.restarts + 1),
         ("success", f"{100 * result.success_rate:.1f} %"),
     ]
     if metres:

@@ -48,6 +48,28 @@ PAD_LIMIT = 100_000  # curves of solves that stop early are padded to `iteration
 # random restarts draw from their own stream of the seed, so that they never repeat the joint vectors
 # of targets drawn with ``default_rng(seed)`` (which would hand the solver the answers)
 RESTART_STREAM = 0x5EED
+_MASK = np.uint64(0xFFFFFFFFFFFFFFFF)
+
+
+def _mix(x: np.ndarray) -> np.ndarray:
+    """splitmix64's finaliser on uint64 arrays (wrapping arithmetic)."""
+    x = (x + np.uint64(0x9E3779B97F4A7C15)) & _MASK
+    x = ((x ^ (x >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)) & _MASK
+    x = ((x ^ (x >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)) & _MASK
+    return x ^ (x >> np.uint64(31))
+
+
+def counter_uniform(keys: list[np.ndarray], width: int) -> np.ndarray:
+    """``(R, width)`` uniform floats in [0, 1), a pure function of each row's integer ``keys`` (each
+    ``(R,)``): the random starts of a row depend on its seed, target, start and attempt only, not on
+    which other rows share its batch, so a solve split over processes draws what one process draws."""
+    with np.errstate(over="ignore"):
+        h = np.zeros(len(keys[0]), dtype=np.uint64)
+        for k in keys:
+            h = _mix(h ^ np.asarray(k).astype(np.uint64))
+        cols = np.arange(width, dtype=np.uint64)
+        u = _mix(h[:, None] ^ _mix(cols)[None, :])
+    return (u >> np.uint64(11)).astype(np.float64) * (1.0 / 9007199254740992.0)
 
 
 @dataclass
@@ -128,13 +150,16 @@ def solve(
     device: str | torch.device = "cpu",
     on_iteration: Callable[[int, int], None] | None = None,
     pose_source: PoseSource | None = None,
+    first_target: int = 0,
 ) -> SolveResult:
     """Solve the inverse kinematics of every target pose in one batch (docs/design.md §6).
 
     ``targets (N, 9)``; ``model``: any differentiable callable ``q (B, dof) -> pose (B, 9)`` (needed by
     the methods that step through it; a :class:`~dcmik_cli.model.PoseModel` on ``device``); ``start
     (N, dof)`` or ``(dof,)``, default the middle of the limits, projected onto the limits;
-    ``pose_source``: where measured poses come from (default: the arm's own kinematics).
+    ``pose_source``: where measured poses come from (default: the arm's own kinematics);
+    ``first_target``: the index of ``targets[0]`` in a larger set split over processes (the random
+    starts of target ``i`` are drawn for ``first_target + i``, so a split solve equals the whole).
     ``on_iteration(τ, active_rows)`` is called after every iteration (progress bars). Raises
     :class:`DcmikError` on bad input.
     """
@@ -157,15 +182,20 @@ def solve(
     base = torch.minimum(torch.maximum(base.to(dev).expand(N, dof).clone(), lower), upper)
     free = torch.ones(dof, dtype=torch.bool, device=dev)
     free[list(config.lock)] = False
-    rng = np.random.default_rng([config.seed, RESTART_STREAM])
+    B = N * starts
+    attempts = np.zeros(B, dtype=np.int64)  # how often each row has begun (its random stream's counter)
+    lo_np, hi_np = arm.limits()
 
     def random_starts(rows: Tensor) -> Tensor:
         """Uniform random joints for ``rows``; locked joints keep their base start."""
-        qs = torch.as_tensor(arm.sample_joints(int(rows.numel()), rng), dtype=f64, device=dev)
+        r = rows.cpu().numpy()
+        attempts[r] += 1
+        seed = np.full(len(r), config.seed)
+        u = counter_uniform([seed, seed * 0 + RESTART_STREAM, first_target + r % N, r // N, attempts[r]], dof)
+        qs = torch.as_tensor(lo_np + u * (hi_np - lo_np), dtype=f64, device=dev)
         qs[:, ~free] = base[rows % N][:, ~free]
         return qs
 
-    B = N * starts
     all_rows = torch.arange(B, device=dev)
     q = torch.cat([base, random_starts(all_rows[N:])]) if starts > 1 else base.clone()
     target_of = all_rows % N
