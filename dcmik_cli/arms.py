@@ -231,6 +231,9 @@ def urdf_arm_from_text(
     text: str, ee_link: str | None = None, base_link: str | None = None, source: str = "<text>"
 ) -> Arm:
     """Parse URDF text into an :class:`Arm` (DESIGN §1.2): the path base → end effector."""
+    from dcmik_cli.urdf_checks import check_urdf_text  # hook (issue 13): refuse what PyBullet/trimesh choke on
+
+    check_urdf_text(text, source)
     robot = _parse_urdf(text, source)
     links = [link.name for link in robot.links]
     known = set(links)

@@ -3,6 +3,11 @@
 Vector columns are ``fixed_size_list<float64>[k]``; the schema metadata key ``dcmik`` holds one JSON
 object describing the file (the arm, the generator or solver and its settings). Writers stream row
 groups and write atomically; readers turn every kind of bad file into a :class:`DcmikError`.
+
+Readers trust nothing in a file before checking it (issue 13): the arm description's sizes and joint
+limits (:func:`dcmik_cli.limits.check_arm_json`) before an :class:`Arm` is built from it, and a
+column's row count, from the Parquet footer, against the memory available before it is decompressed
+(a few kilobytes of Parquet can hold millions of identical rows).
 """
 
 from __future__ import annotations
@@ -20,7 +25,8 @@ import pyarrow.parquet as pq
 
 from dcmik_cli.arms import Arm
 from dcmik_cli.errors import DcmikError
-from dcmik_cli.io import atomic_path
+from dcmik_cli.io import Inputs, atomic_path
+from dcmik_cli.limits import check_arm_json, check_memory
 
 FORMAT_VERSION = 1
 META_KEY = b"dcmik"
@@ -47,16 +53,18 @@ def write_parquet(
     path: str | os.PathLike[str],
     batches: Iterable[Mapping[str, np.ndarray]],
     meta: Mapping[str, Any],
+    flag: str = "output",
+    inputs: Inputs = (),
 ) -> int:
     """Stream ``batches`` (each a dict of equal-length columns) into one Parquet file, atomically.
 
     Each batch becomes one row group, so memory stays bounded by the batch size. Returns the row count.
+    ``flag`` names the output in messages; ``path`` may not be one of ``inputs`` (see
+    :func:`dcmik_cli.io.check_output`).
     """
     rows = 0
-    if Path(path).is_dir():
-        raise DcmikError(f"cannot write {path}: it is a directory")
     try:
-        with atomic_path(path) as tmp:
+        with atomic_path(path, flag, inputs) as tmp:
             writer: pq.ParquetWriter | None = None
             try:
                 for batch in batches:
@@ -102,11 +110,23 @@ def read_meta(path: str | os.PathLike[str], required: bool = True) -> dict[str, 
     return meta
 
 
+def _check_rows(pf: pq.ParquetFile, path: str | os.PathLike[str], column: str) -> None:
+    """Refuse a column whose decompressed size (from the footer's row and value counts) cannot fit."""
+    md = pf.metadata
+    # A list column's leaf holds rows x width values; the footer counts them per row group.
+    leaves = [i for i in range(md.num_columns) if md.schema.column(i).path.split(".")[0] == column]
+    values = sum(md.row_group(g).column(i).num_values for g in range(md.num_row_groups) for i in leaves)
+    values = max(values, md.num_rows)
+    # the Arrow column, its flattened float64 copy and the reshaped numpy array
+    check_memory(3 * 8 * values, f"column {column!r} of {path} ({md.num_rows:,} rows)")
+
+
 def read_vectors(path: str | os.PathLike[str], column: str, width: int | None = None) -> np.ndarray:
     """A vector column as float64 ``(N, width)``; checks width and finiteness."""
     pf = _open(path)
     if column not in pf.schema_arrow.names:
         raise DcmikError(f"{path} has no column {column!r} (columns: {', '.join(pf.schema_arrow.names)})")
+    _check_rows(pf, path, column)
     try:
         col = pf.read(columns=[column]).column(column).combine_chunks()
     except (pa.ArrowException, OSError) as exc:
@@ -151,8 +171,10 @@ def dataset_meta(arm: Arm, generator: Mapping[str, Any]) -> dict[str, Any]:
 
 
 def read_arm(meta: Mapping[str, Any], path: str | os.PathLike[str]) -> Arm:
+    """The arm of a dataset's or solution file's metadata; sizes and limits are checked first."""
     if "arm" not in meta or not isinstance(meta["arm"], dict):
         raise DcmikError(f"{path} has no arm description in its metadata")
+    check_arm_json(meta["arm"], str(path))
     return Arm.from_json(meta["arm"])
 
 

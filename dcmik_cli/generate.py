@@ -1,11 +1,15 @@
 """Dataset generation (``dcmik gen-data``): uniform joint samples and their true poses, streamed to
-Parquet in row groups so memory stays bounded whatever the sample count."""
+Parquet in row groups so memory stays bounded whatever the sample count.
+
+The configuration is checked when it is made (``--samples`` at least 1, ``--seed`` a non-negative
+integer, as numpy's generator needs) and the output path before any sample is drawn
+(:func:`dcmik_cli.io.check_output`), so bad input costs no work and writes nothing."""
 
 from __future__ import annotations
 
 import os
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -15,6 +19,7 @@ import torch
 from dcmik_cli.arms import Arm
 from dcmik_cli.datasets import dataset_meta, write_parquet
 from dcmik_cli.errors import DcmikError
+from dcmik_cli.io import check_output
 from dcmik_cli.kinematics import forward_kinematics, sample_joints
 
 SAMPLER = "uniform"
@@ -27,9 +32,11 @@ class GenDataConfig:
     chunk: int = 50_000  # rows per Parquet row group and per sampling batch
 
     def __post_init__(self) -> None:
-        if self.samples < 1:
+        if isinstance(self.samples, bool) or not isinstance(self.samples, int) or self.samples < 1:
             raise DcmikError(f"--samples must be at least 1, got {self.samples}")
-        if self.chunk < 1:
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise DcmikError(f"--seed must be a non-negative integer, got {self.seed}")
+        if isinstance(self.chunk, bool) or not isinstance(self.chunk, int) or self.chunk < 1:
             raise DcmikError("chunk must be at least 1")
 
 
@@ -66,9 +73,13 @@ def generate_dataset(
     config: GenDataConfig,
     out: str | os.PathLike[str],
     on_progress: Callable[[int], None] | None = None,
+    inputs: Mapping[str, str | os.PathLike[str] | None] | None = None,
 ) -> GenDataStats:
     """Draw ``config.samples`` uniform joint vectors within the arm's limits, compute their poses and
-    write them to ``out`` (DESIGN §2.1). Same seed and arguments give the same bytes of q and pose."""
+    write them to ``out`` (DESIGN §2.1). Same seed and arguments give the same bytes of q and pose.
+
+    ``inputs`` are the files the dataset is made from (``{"--urdf": path}``): ``out`` may not be one."""
+    check_output(out, "--out", inputs or {})
     start = time.perf_counter()
     rng = np.random.default_rng(config.seed)
     poses_of, close = pose_function(arm)
@@ -87,7 +98,7 @@ def generate_dataset(
                 on_progress(n)
 
     try:
-        rows = write_parquet(out, batches(), dataset_meta(arm, generator))
+        rows = write_parquet(out, batches(), dataset_meta(arm, generator), flag="--out", inputs=inputs or {})
     finally:
         close()
     return GenDataStats(rows=rows, dof=arm.dof, bytes=Path(out).stat().st_size, seconds=time.perf_counter() - start)

@@ -3,6 +3,9 @@
 PyBullet reports a base's pose at its *inertial* frame, so the base link's URDF frame is recovered by
 removing the inertial offset (``getDynamicsInfo(..., -1)``); link frames come from ``getLinkState``
 items 4 and 5. PyBullet has no batched API, so poses are computed one sample at a time.
+
+The URDF text is checked (:func:`dcmik_cli.urdf_checks.check_urdf_text`) before PyBullet sees it:
+PyBullet segfaults on some files (two joints of the same name) instead of reporting an error.
 """
 
 from __future__ import annotations
@@ -20,6 +23,7 @@ import numpy as np
 
 from dcmik_cli.arms import Arm
 from dcmik_cli.errors import DcmikError
+from dcmik_cli.urdf_checks import check_urdf_text
 
 
 @contextlib.contextmanager
@@ -81,6 +85,7 @@ class PyBulletArm:
     def __init__(self, arm: Arm) -> None:
         if arm.kind != "urdf" or arm.urdf is None:
             raise DcmikError("PyBullet poses need a URDF arm")
+        check_urdf_text(arm.urdf, arm.name)  # before PyBullet, which crashes on some bad files
         self.arm = arm
         with _quiet():
             self._client = pb.connect(pb.DIRECT)
@@ -91,7 +96,9 @@ class PyBulletArm:
                 path.write_text(strip_geometry(arm.urdf))
                 with _quiet(capture=log):
                     self._body = pb.loadURDF(
-                        str(path), useFixedBase=True, flags=pb.URDF_USE_INERTIA_FROM_FILE,
+                        str(path),
+                        useFixedBase=True,
+                        flags=pb.URDF_USE_INERTIA_FROM_FILE,
                         physicsClientId=self._client,
                     )
         except pb.error as exc:

@@ -36,7 +36,13 @@ import torch
 from torch import Tensor
 
 from dcmik_cli.arms import Arm
-from dcmik_cli.checkpoint import load_checkpoint, model_from_dict, read_checkpoint_dict, save_checkpoint
+from dcmik_cli.checkpoint import (
+    check_optimizer_state,
+    load_checkpoint,
+    model_from_dict,
+    read_checkpoint_dict,
+    save_checkpoint,
+)
 from dcmik_cli.datasets import read_dataset
 from dcmik_cli.errors import DcmikError
 from dcmik_cli.model import CELLS, ModelConfig, PoseModel
@@ -299,6 +305,7 @@ def _prepare(data: str | os.PathLike[str], out: Path, config: TrainConfig, devic
     split = make_split(model, ds.q, ds.pose, train_idx, val_idx, device)
     optimizer = make_optimizer(config, model)
     if resume:
+        check_optimizer_state(state["optimizer"], optimizer, out)  # hook (issue 13): bad shapes segfault
         try:
             optimizer.load_state_dict(state["optimizer"])
         except (ValueError, KeyError, TypeError) as exc:

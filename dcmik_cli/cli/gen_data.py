@@ -9,6 +9,7 @@ import typer
 from dcmik_cli.arms import Arm, chain_arm, urdf_arm
 from dcmik_cli.cli.common import SeedOption, console, fail, progress, summary_table
 from dcmik_cli.generate import GenDataConfig, generate_dataset
+from dcmik_cli.io import check_output
 
 
 def build_arm(chain: int | None, urdf: str | None, ee_link: str | None, base_link: str | None) -> Arm:
@@ -34,8 +35,7 @@ def gen_data(
     angle_scale: float = typer.Option(1.0, "--angle-scale", help="shrink every joint range to S of its width"),
 ) -> None:
     """Sample joint vectors uniformly within the limits and write them with their true poses."""
-    if out.is_dir():  # found before the work rather than at the final rename
-        fail(f"--out {out} is a directory; give a file name")
+    check_output(out, "--out", {"--urdf": urdf})  # before the work: a device, an input, no way to write
     arm = build_arm(chain, urdf, ee_link, base_link)
     if not (0.0 < angle_scale <= 1.0):
         fail(f"--angle-scale must lie in (0, 1], got {angle_scale}")
@@ -44,7 +44,7 @@ def gen_data(
     config = GenDataConfig(samples=samples, seed=seed)
     with progress() as bar:
         task = bar.add_task(f"gen-data {arm.name}", total=samples, status="")
-        stats = generate_dataset(arm, config, out, on_progress=lambda n: bar.advance(task, n))
+        stats = generate_dataset(arm, config, out, on_progress=lambda n: bar.advance(task, n), inputs={"--urdf": urdf})
     console.print(
         summary_table(
             f"dataset {out}",

@@ -1,0 +1,183 @@
+"""Bounds on what a file or a flag may ask dcmik to allocate, and checks of joint limits.
+
+Contract:
+
+- :func:`check_size` refuses a count (a flag such as ``--restarts``, or a field read from a file such
+  as a checkpoint's ``blocks``) that is not an integer in ``[minimum, maximum]``. The ``MAX_*``
+  constants are sanity bounds far above any real arm or network (the paper's largest arm has 40
+  joints, its network 24 blocks of 3 cells); they only stop absurd values before any allocation.
+- :func:`check_memory` refuses work whose estimated size cannot fit in the memory available now
+  (``MemAvailable`` of ``/proc/meminfo``, bounded by the cgroup's ``memory.max``; on CUDA the free
+  device memory). ``DCMIK_MEMORY_LIMIT`` (bytes, or with a ``K``/``M``/``G`` suffix) caps that
+  figure further, for a shared machine or a test.
+- :func:`check_arm_limits` refuses joint limits that are not finite, exceed ``MAX_LIMIT`` in size, or
+  have ``lower > upper``; :func:`check_arm_json` checks a raw ``ARM`` object (DESIGN §2.1) read from a
+  file, before :meth:`Arm.from_json` builds anything from it.
+
+Every refusal is a :class:`DcmikError` whose message names the flag or field, so the CLI prints one
+line and exits with status 2.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from dcmik_cli.errors import DcmikError
+
+MAX_JOINTS = 10_000  # joints of an arm (a chain's universal joints, a URDF's movable joints)
+MAX_DOF = 3 * MAX_JOINTS
+MAX_BLOCKS = 10_000  # blocks per hidden layer
+MAX_CELLS = 1_000  # cells per block
+MAX_LIMIT = 1e6  # |joint limit| in rad or m: a larger value is a corrupt file, not an arm
+MAX_URDF_CHARS = 50_000_000  # URDF text stored in an artefact's metadata
+MEMORY_ENV = "DCMIK_MEMORY_LIMIT"
+
+
+def check_size(name: str, value: Any, maximum: int, minimum: int = 1) -> int:
+    """``value`` as an ``int`` in ``[minimum, maximum]``; ``name`` is the flag or field it came from.
+
+    Booleans, floats with a fraction, strings and anything else that is not an integer are refused.
+    """
+    if isinstance(value, bool) or not isinstance(value, int):
+        if isinstance(value, float) and math.isfinite(value) and value == int(value):
+            value = int(value)
+        else:
+            raise DcmikError(f"{name} must be an integer, got {value!r}")
+    if value < minimum:
+        raise DcmikError(f"{name} must be at least {minimum:,}, got {value:,}")
+    if value > maximum:
+        raise DcmikError(f"{name} is {value:,}, more than the {maximum:,} dcmik accepts")
+    return value
+
+
+def _parse_bytes(text: str) -> int:
+    units = {"K": 1 << 10, "M": 1 << 20, "G": 1 << 30, "T": 1 << 40}
+    s = text.strip().upper().removesuffix("B").removesuffix("I")
+    factor = units.get(s[-1:], 1)
+    number = s[:-1] if s[-1:] in units else s
+    try:
+        value = float(number) * factor
+    except ValueError:
+        raise DcmikError(f"{MEMORY_ENV}={text!r} is not a size in bytes (e.g. 4000000000 or 4G)") from None
+    if not math.isfinite(value) or value <= 0:
+        raise DcmikError(f"{MEMORY_ENV}={text!r} must be a positive size")
+    return int(value)
+
+
+def _cgroup_free() -> int | None:
+    """Bytes left under the cgroup (v2, then v1) memory limit, or ``None`` where there is none."""
+    for limit_file, usage_file in (
+        ("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory.current"),
+        ("/sys/fs/cgroup/memory/memory.limit_in_bytes", "/sys/fs/cgroup/memory/memory.usage_in_bytes"),
+    ):
+        try:
+            limit = Path(limit_file).read_text().strip()
+            usage = Path(usage_file).read_text().strip()
+        except OSError:
+            continue
+        if limit == "max" or not limit.isdigit() or not usage.isdigit() or int(limit) >= 1 << 60:
+            return None
+        return max(0, int(limit) - int(usage))
+    return None
+
+
+def available_memory(device: Any = None) -> int:
+    """Bytes of memory free for new allocations now: host RAM, or the free memory of a CUDA device."""
+    free: int | None = None
+    if device is not None and str(getattr(device, "type", device)).startswith("cuda"):
+        import torch
+
+        free = int(torch.cuda.mem_get_info(device)[0])
+    else:
+        try:
+            for line in Path("/proc/meminfo").read_text().splitlines():
+                if line.startswith("MemAvailable:"):
+                    free = int(line.split()[1]) * 1024
+                    break
+        except (OSError, ValueError, IndexError):
+            free = None
+        if free is None:
+            try:
+                free = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+            except (ValueError, OSError, AttributeError):
+                free = 1 << 62  # no way to know: do not refuse
+        cgroup = _cgroup_free()
+        if cgroup is not None:
+            free = min(free, cgroup)
+    cap = os.environ.get(MEMORY_ENV)
+    if cap:
+        free = min(free, _parse_bytes(cap))
+    return free
+
+
+def _human(n: float) -> str:
+    for unit in ("B", "KB", "MB", "GB", "TB", "PB"):
+        if abs(n) < 1000 or unit == "PB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1000
+    raise AssertionError("unreachable")
+
+
+def check_memory(bytes_needed: float, what: str, device: Any = None) -> None:
+    """Refuse work that needs about ``bytes_needed`` bytes when less is available.
+
+    ``what`` names the cause as the user wrote it, e.g. ``"--random 1000000000"`` or ``"the 20,000,000
+    rows of targets.parquet"``; the message reads "<what> needs about X of memory, but only Y is free".
+    """
+    if not math.isfinite(bytes_needed) or bytes_needed < 0:
+        raise DcmikError(f"{what} needs an unbounded amount of memory")
+    free = available_memory(device)
+    if bytes_needed > free:
+        where = "on the GPU" if device is not None and "cuda" in str(device) else "in memory"
+        raise DcmikError(f"{what} needs about {_human(bytes_needed)} {where}, but only {_human(free)} is free")
+
+
+def check_arm_limits(lower: Sequence[Any], upper: Sequence[Any], what: str) -> None:
+    """Refuse joint limits that are not numbers, not finite, larger than ``MAX_LIMIT`` or with
+    ``lower > upper``; ``what`` names where they came from (a file, a URDF)."""
+    if len(lower) != len(upper):
+        raise DcmikError(f"{what}: {len(lower)} lower but {len(upper)} upper joint limits")
+    for i, (lo, hi) in enumerate(zip(lower, upper, strict=True)):
+        for side, v in (("lower", lo), ("upper", hi)):
+            if isinstance(v, bool) or not isinstance(v, (int, float)):
+                raise DcmikError(f"{what}: {side} limit of joint {i} is not a number ({v!r})")
+            if not math.isfinite(v):
+                raise DcmikError(f"{what}: {side} limit of joint {i} is {v}; limits must be finite")
+            if abs(v) > MAX_LIMIT:
+                raise DcmikError(f"{what}: {side} limit of joint {i} is {v:g}, beyond ±{MAX_LIMIT:g}")
+        if lo > hi:
+            raise DcmikError(f"{what}: joint {i} has lower limit {lo:g} above its upper limit {hi:g}")
+
+
+def check_arm_json(d: Any, what: str) -> None:
+    """Check the sizes and limits of a raw ``ARM`` object before an :class:`Arm` is built from it,
+    so that a tampered ``joints`` or ``dof`` never allocates."""
+    if not isinstance(d, Mapping):
+        raise DcmikError(f"{what}: malformed arm description")
+    kind = d.get("kind")
+    dof = check_size(f"{what}: arm field 'dof'", d.get("dof"), MAX_DOF)
+    if kind == "chain":
+        joints = check_size(f"{what}: arm field 'joints'", d.get("joints"), MAX_JOINTS)
+        if dof != 3 * joints:
+            raise DcmikError(f"{what}: arm field 'dof' is {dof}, but a {joints}-joint chain has {3 * joints}")
+    elif kind == "urdf":
+        check_size(f"{what}: arm field 'dof'", dof, MAX_JOINTS)
+        text = d.get("urdf")
+        if not isinstance(text, str):
+            raise DcmikError(f"{what}: the arm description holds no URDF text")
+        check_size(f"{what}: length of the stored URDF", len(text), MAX_URDF_CHARS)
+    else:
+        raise DcmikError(f"{what}: unknown arm kind {kind!r}")
+    lower, upper = d.get("lower"), d.get("upper")
+    if not isinstance(lower, list) or not isinstance(upper, list):
+        raise DcmikError(f"{what}: the arm description has no joint limits")
+    if len(lower) != dof or len(upper) != dof:
+        raise DcmikError(f"{what}: the arm has {dof} joint values but {len(lower)} / {len(upper)} limits")
+    check_arm_limits(lower, upper, what)
+    angle_scale = d.get("angle_scale", 1.0)
+    if isinstance(angle_scale, bool) or not isinstance(angle_scale, (int, float)) or not 0 < angle_scale <= 1:
+        raise DcmikError(f"{what}: arm field 'angle_scale' must lie in (0, 1], got {angle_scale!r}")

@@ -1,0 +1,104 @@
+"""Checks of a URDF's text for what PyBullet cannot survive and what would give silently wrong data.
+
+:func:`check_urdf_text` is called before any parser or simulator sees the text (by
+:class:`dcmik_cli.pybullet_fk.PyBulletArm` and by the arm parser) and raises :class:`DcmikError`,
+naming the element, for:
+
+- two joints, or two links, of the same name (PyBullet segfaults on duplicate joint names);
+- a ``<mimic>`` joint: dcmik samples every movable joint independently, so a mimic joint would be
+  treated as free, a silently wrong dataset;
+- ``origin xyz/rpy``, ``axis xyz``, ``limit lower/upper``, ``mass value`` and ``inertia`` values that
+  are not finite numbers, or vectors of the wrong length (NaN/inf origins give datasets full of NaN);
+- a zero ``axis``; limits with ``lower > upper`` or ``|limit| > MAX_LIMIT`` (infinite or ±1e300
+  limits make uniform sampling produce NaN or meaningless values);
+- more than ``MAX_JOINTS`` joints.
+
+Malformed XML is refused too (strict parse, no entity expansion beyond what expat allows).
+"""
+
+from __future__ import annotations
+
+import math
+import xml.etree.ElementTree as ET
+
+from dcmik_cli.errors import DcmikError
+from dcmik_cli.limits import MAX_JOINTS, MAX_LIMIT
+
+# element tag -> {attribute: number of values}
+_VECTORS = {
+    "origin": {"xyz": 3, "rpy": 3},
+    "axis": {"xyz": 3},
+    "mass": {"value": 1},
+    "inertia": {a: 1 for a in ("ixx", "ixy", "ixz", "iyy", "iyz", "izz")},
+    "limit": {"lower": 1, "upper": 1},
+}
+
+
+def _numbers(text: str, count: int, where: str) -> list[float]:
+    parts = text.split()
+    if len(parts) != count:
+        raise DcmikError(f"{where} has {len(parts)} value(s), expected {count}")
+    try:
+        values = [float(p) for p in parts]
+    except ValueError:
+        raise DcmikError(f"{where} is not a number: {text.strip()[:40]!r}") from None
+    if not all(math.isfinite(v) for v in values):
+        raise DcmikError(f"{where} is not finite: {text.strip()[:40]!r}")
+    return values
+
+
+def _owner(elem: ET.Element, parents: dict[ET.Element, ET.Element]) -> str:
+    """``joint 'x'`` / ``link 'y'`` for the element's nearest named joint or link."""
+    cur: ET.Element | None = elem
+    while cur is not None:
+        if cur.tag in ("joint", "link") and cur.get("name") is not None:
+            return f"{cur.tag} {cur.get('name')!r}"
+        cur = parents.get(cur)
+    return "the robot"
+
+
+def check_urdf_text(text: str, source: str = "<text>") -> None:
+    """Refuse URDF text that PyBullet cannot load safely or that dcmik would sample wrongly."""
+    try:
+        root = ET.fromstring(text.encode("utf-8"))
+    except ET.ParseError as exc:
+        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise DcmikError(f"cannot parse URDF {source}: {msg}") from None
+    parents = {child: parent for parent in root.iter() for child in parent}
+    joints = [e for e in root.iter("joint") if parents.get(e) is root]
+    links = [e for e in root.iter("link") if parents.get(e) is root]
+    if len(joints) > MAX_JOINTS:
+        raise DcmikError(f"URDF {source} has {len(joints):,} joints, more than the {MAX_JOINTS:,} dcmik accepts")
+    for kind, elems in (("joint", joints), ("link", links)):
+        seen: set[str] = set()
+        for e in elems:
+            name = e.get("name")
+            if name is None:
+                raise DcmikError(f"URDF {source}: a {kind} has no name")
+            if name in seen:
+                raise DcmikError(f"URDF {source} has two {kind}s named {name!r}; {kind} names must be unique")
+            seen.add(name)
+    for joint in joints:
+        if joint.find("mimic") is not None:
+            raise DcmikError(
+                f"URDF {source}: joint {joint.get('name')!r} is a mimic joint, which dcmik does not support "
+                "(it would be sampled as a free joint)"
+            )
+    for tag, attributes in _VECTORS.items():
+        for elem in root.iter(tag):
+            for attr, count in attributes.items():
+                raw = elem.get(attr)
+                if raw is None:
+                    continue
+                where = f"URDF {source}: {_owner(elem, parents)} <{tag} {attr}>"
+                values = _numbers(raw, count, where)
+                if tag == "axis" and not any(values):
+                    raise DcmikError(f"{where} is the zero vector")
+                if tag == "limit" and abs(values[0]) > MAX_LIMIT:
+                    raise DcmikError(f"{where} is {values[0]:g}, beyond ±{MAX_LIMIT:g}")
+            if tag == "limit" and elem.get("lower") is not None and elem.get("upper") is not None:
+                lo, hi = float(elem.get("lower", "0")), float(elem.get("upper", "0"))
+                if lo > hi:
+                    raise DcmikError(
+                        f"URDF {source}: {_owner(elem, parents)} has lower limit {lo:g} above upper limit {hi:g}"
+                    )
