@@ -103,9 +103,13 @@ def check_output(path: PathLike, flag: str = "--out", inputs: Inputs = ()) -> Pa
         raise DcmikError(f"{flag} {path}: give a file name")
     try:
         st = os.stat(target)
-    except FileNotFoundError:
+    except (FileNotFoundError, NotADirectoryError):  # a file as a folder: refused below, by name
         st = None
     except OSError as exc:  # a file used as a folder (ENOTDIR), a loop of links, no permission...
+        if exc.errno == errno.ENAMETOOLONG:
+            raise DcmikError(
+                f"cannot write {flag} {path}: the file name is longer than the file system allows"
+            ) from None
         raise DcmikError(f"cannot write {flag} {path}: {exc.strerror or exc}") from None
     if st is not None:
         kind = _kind(st.st_mode)

@@ -85,7 +85,7 @@ class PyBulletArm:
     def __init__(self, arm: Arm) -> None:
         if arm.kind != "urdf" or arm.urdf is None:
             raise DcmikError("PyBullet poses need a URDF arm")
-        check_urdf_text(arm.urdf, arm.name)  # before PyBullet, which crashes on some bad files
+        check_urdf_text(arm.urdf, arm.name, arm.joint_names)  # before PyBullet: it crashes on some bad files
         self.arm = arm
         with _quiet():
             self._client = pb.connect(pb.DIRECT)

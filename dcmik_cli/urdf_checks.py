@@ -5,11 +5,12 @@
 naming the element, for:
 
 - two joints, or two links, of the same name (PyBullet segfaults on duplicate joint names);
-- a ``<mimic>`` joint: dcmik samples every movable joint independently, so a mimic joint would be
-  treated as free, a silently wrong dataset;
+- a ``<mimic>`` joint among ``joints`` (the arm's movable joints base → end effector, when given):
+  dcmik samples every joint of the path independently, so a mimic joint would be treated as free, a
+  silently wrong dataset (mimic joints off the path, such as a gripper's fingers, do not matter);
 - ``origin xyz/rpy``, ``axis xyz``, ``limit lower/upper``, ``mass value`` and ``inertia`` values that
   are not finite numbers, or vectors of the wrong length (NaN/inf origins give datasets full of NaN);
-- a zero ``axis``; limits with ``lower > upper`` or ``|limit| > MAX_LIMIT`` (infinite or ±1e300
+- a zero ``axis`` of a movable joint; limits with ``lower > upper`` or ``|limit| > MAX_LIMIT`` (infinite or ±1e300
   limits make uniform sampling produce NaN or meaningless values);
 - more than ``MAX_JOINTS`` joints.
 
@@ -20,6 +21,7 @@ from __future__ import annotations
 
 import math
 import xml.etree.ElementTree as ET
+from collections.abc import Iterable
 
 from dcmik_cli.errors import DcmikError
 from dcmik_cli.limits import MAX_JOINTS, MAX_LIMIT
@@ -57,19 +59,20 @@ def _owner(elem: ET.Element, parents: dict[ET.Element, ET.Element]) -> str:
     return "the robot"
 
 
-def check_urdf_text(text: str, source: str = "<text>") -> None:
-    """Refuse URDF text that PyBullet cannot load safely or that dcmik would sample wrongly."""
+def check_urdf_text(text: str, source: str = "<text>", joints: Iterable[str] | None = None) -> None:
+    """Refuse URDF text that PyBullet cannot load safely or that dcmik would sample wrongly;
+    ``joints``: the names of the arm's path joints, checked for ``<mimic>`` (not checked if ``None``)."""
     try:
         root = ET.fromstring(text.encode("utf-8"))
     except ET.ParseError as exc:
         msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         raise DcmikError(f"cannot parse URDF {source}: {msg}") from None
     parents = {child: parent for parent in root.iter() for child in parent}
-    joints = [e for e in root.iter("joint") if parents.get(e) is root]
+    joint_elems = [e for e in root.iter("joint") if parents.get(e) is root]
     links = [e for e in root.iter("link") if parents.get(e) is root]
-    if len(joints) > MAX_JOINTS:
-        raise DcmikError(f"URDF {source} has {len(joints):,} joints, more than the {MAX_JOINTS:,} dcmik accepts")
-    for kind, elems in (("joint", joints), ("link", links)):
+    if len(joint_elems) > MAX_JOINTS:
+        raise DcmikError(f"URDF {source} has {len(joint_elems):,} joints, more than the {MAX_JOINTS:,} dcmik accepts")
+    for kind, elems in (("joint", joint_elems), ("link", links)):
         seen: set[str] = set()
         for e in elems:
             name = e.get("name")
@@ -78,8 +81,9 @@ def check_urdf_text(text: str, source: str = "<text>") -> None:
             if name in seen:
                 raise DcmikError(f"URDF {source} has two {kind}s named {name!r}; {kind} names must be unique")
             seen.add(name)
-    for joint in joints:
-        if joint.find("mimic") is not None:
+    on_path = set(joints) if joints is not None else set()
+    for joint in joint_elems:
+        if joint.get("name") in on_path and joint.find("mimic") is not None:
             raise DcmikError(
                 f"URDF {source}: joint {joint.get('name')!r} is a mimic joint, which dcmik does not support "
                 "(it would be sampled as a free joint)"
@@ -92,7 +96,9 @@ def check_urdf_text(text: str, source: str = "<text>") -> None:
                     continue
                 where = f"URDF {source}: {_owner(elem, parents)} <{tag} {attr}>"
                 values = _numbers(raw, count, where)
-                if tag == "axis" and not any(values):
+                owner = parents.get(elem)
+                movable = owner is not None and owner.get("type") in ("revolute", "continuous", "prismatic")
+                if tag == "axis" and movable and not any(values):  # fixed joints often carry "0 0 0"
                     raise DcmikError(f"{where} is the zero vector")
                 if tag == "limit" and abs(values[0]) > MAX_LIMIT:
                     raise DcmikError(f"{where} is {values[0]:g}, beyond ±{MAX_LIMIT:g}")
