@@ -166,7 +166,7 @@ def read_checkpoint_dict(path: str | os.PathLike[str]) -> dict[str, Any]:
     # torch.save writes a zip archive; anything else (a Parquet file, an old-style pickle) is refused
     # here, before torch prints warnings about it or advises loading it unsafely.
     if not zipfile.is_zipfile(p):
-        raise DcmikError(f"{path} is not a checkpoint (not a torch.save zip archive)")
+        raise DcmikError(f"refusing to load {path}: it is not a checkpoint (not a torch.save zip archive)")
     check_memory(2 * p.stat().st_size, f"checkpoint {path}")
     try:
         with warnings.catch_warnings():

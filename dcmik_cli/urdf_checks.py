@@ -99,12 +99,12 @@ def check_urdf_text(text: str, source: str = "<text>", joints: Iterable[str] | N
                 owner = parents.get(elem)
                 movable = owner is not None and owner.get("type") in ("revolute", "continuous", "prismatic")
                 if tag == "axis" and movable and not any(values):  # fixed joints often carry "0 0 0"
-                    raise DcmikError(f"{where} is the zero vector")
+                    raise DcmikError(f"URDF {source}: {_owner(elem, parents)} has a zero axis")
                 if tag == "limit" and abs(values[0]) > MAX_LIMIT:
                     raise DcmikError(f"{where} is {values[0]:g}, beyond ±{MAX_LIMIT:g}")
             if tag == "limit" and elem.get("lower") is not None and elem.get("upper") is not None:
                 lo, hi = float(elem.get("lower", "0")), float(elem.get("upper", "0"))
                 if lo > hi:
                     raise DcmikError(
-                        f"URDF {source}: {_owner(elem, parents)} has lower limit {lo:g} above upper limit {hi:g}"
+                        f"URDF {source}: {_owner(elem, parents)} has lower limit above upper ({lo:g} > {hi:g})"
                     )

@@ -91,7 +91,7 @@ URDF_CASES = {
     "nan_inertial_origin": (lambda t: t.replace('xyz="0 0 0.03"', 'xyz="0 0 nan"', 1), "link 'base_link'"),
     "nan_axis": (lambda t: t.replace('<axis xyz="0 1 0"/>', '<axis xyz="0 nan 1"/>', 1), "not finite"),
     "two_value_axis": (lambda t: t.replace('<axis xyz="0 1 0"/>', '<axis xyz="0 1"/>', 1), "2 value(s)"),
-    "zero_axis": (lambda t: t.replace('<axis xyz="0 1 0"/>', '<axis xyz="0 0 0"/>', 1), "zero vector"),
+    "zero_axis": (lambda t: t.replace('<axis xyz="0 1 0"/>', '<axis xyz="0 0 0"/>', 1), "zero axis"),
     "infinite_limit": (lambda t: t.replace('lower="-2.094"', 'lower="-inf"'), "not finite"),
     "huge_limit": (lambda t: t.replace('upper="2.094"', 'upper="1e300"'), "beyond"),
     "lower_above_upper": (lambda t: t.replace('lower="-2.094" upper="2.094"', 'lower="2" upper="1"'), "above"),
