@@ -47,7 +47,7 @@ class EvalConfig:
     restarts: int = 0  # the paper's protocol: one start per target
 
     def __post_init__(self) -> None:
-        for name, least in (("targets", 1), ("iterations", 1), ("restarts", 0)):
+        for name, least in (("targets", 1), ("iterations", 1), ("restarts", 0), ("seed", 0)):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, Integral) or value < least:
                 raise FieldError(name, f"must be at least {least}, got {value}")

@@ -48,9 +48,15 @@ from torch import Tensor
 
 from dcmik_cli import distributed
 from dcmik_cli.arms import Arm
-from dcmik_cli.checkpoint import load_checkpoint, model_from_dict, read_checkpoint_dict, save_checkpoint
+from dcmik_cli.checkpoint import (
+    check_optimizer_state,
+    load_checkpoint,
+    model_from_dict,
+    read_checkpoint_dict,
+    save_checkpoint,
+)
 from dcmik_cli.datasets import read_dataset
-from dcmik_cli.errors import DcmikError
+from dcmik_cli.errors import DcmikError, FieldError
 from dcmik_cli.model import CELLS, ModelConfig, PoseModel
 
 SCHEDULES = ("default", "paper")
@@ -82,6 +88,8 @@ class TrainConfig:
     init_from: str | None = None
 
     def __post_init__(self) -> None:
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise FieldError("seed", f"must be a non-negative integer, got {self.seed}")
         if self.cell is not None and self.cell not in CELLS:
             raise DcmikError(f"unknown --cell {self.cell!r}; use one of {', '.join(CELLS)}")
         if self.schedule not in SCHEDULES:
@@ -346,6 +354,7 @@ def _prepare(data: str | os.PathLike[str], out: Path, config: TrainConfig, devic
     split = make_split(model, ds.q, ds.pose, train_idx, val_idx, device)
     optimizer = make_optimizer(config, model)
     if resume:
+        check_optimizer_state(state["optimizer"], optimizer, out)  # hook (issue 13): bad shapes segfault
         try:
             optimizer.load_state_dict(state["optimizer"])
         except (ValueError, KeyError, TypeError) as exc:

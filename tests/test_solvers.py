@@ -214,10 +214,9 @@ def test_restarts_return_the_best_start_and_ties_go_to_the_lowest_index(chain3: 
     assert np.all(score(many)[~base] < score(one)[~base])
     assert np.all(score(many) <= score(one))
     assert many.converged.sum() > one.converged.sum()  # these targets include some the middle misses
-    # every joint locked: every start is the base start, all four rows of a target tie, and row 0 wins
-    tied = solve(chain3, z, SolveConfig(method=method, iterations=3, restarts=3, lock=tuple(range(9))), model=model)
-    assert tied.restart is not None and np.all(tied.restart == 0)
-    np.testing.assert_array_equal(tied.q, np.broadcast_to(chain3.middle(), (30, 9)))
+    # locking every joint leaves nothing to solve: refused (issue 13)
+    with pytest.raises(DcmikError, match="locks all 9"):
+        solve(chain3, z, SolveConfig(method=method, iterations=3, restarts=3, lock=tuple(range(9))), model=model)
 
 
 @pytest.mark.parametrize("method", METHODS)

@@ -15,8 +15,9 @@ import torch
 from torch import Tensor
 
 from dcmik_cli.arms.base import Arm, geometric_jacobian, register_arm_kind
-from dcmik_cli.errors import DcmikError
+from dcmik_cli.errors import FieldError
 from dcmik_cli.kinematics import rot_x, rot_y, rot_z
+from dcmik_cli.limits import MAX_JOINTS
 
 CHAIN_LIMITS = ((-math.pi / 4, math.pi / 4), (-math.pi / 2, math.pi / 2), (-math.pi / 2, math.pi / 2))
 
@@ -82,8 +83,10 @@ class ChainArm(Arm):
 def chain_arm(joints: int, angle_scale: float = 1.0) -> ChainArm:
     """The universal-joint chain with ``joints`` joints and ``3 * joints`` values."""
     if isinstance(joints, bool) or int(joints) != joints or joints < 1:
-        raise DcmikError(f"--chain must be at least 1, got {joints}")
+        raise FieldError("chain", f"must be at least 1, got {joints}")
     joints = int(joints)
+    if joints > MAX_JOINTS:
+        raise FieldError("chain", f"is {joints:,} joints, more than the {MAX_JOINTS:,} dcmik accepts")
     lower = tuple(lim[0] for _ in range(joints) for lim in CHAIN_LIMITS)
     upper = tuple(lim[1] for _ in range(joints) for lim in CHAIN_LIMITS)
     names = tuple(f"j{j}_{axis}" for j in range(joints) for axis in ("a", "b", "c"))

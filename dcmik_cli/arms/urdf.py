@@ -25,6 +25,7 @@ from torch import Tensor
 from dcmik_cli.arms.base import Arm, geometric_jacobian, register_arm_kind
 from dcmik_cli.errors import DcmikError
 from dcmik_cli.kinematics import axis_angle_rotation
+from dcmik_cli.urdf_checks import check_urdf_text
 
 MOVABLE_TYPES = ("revolute", "continuous", "prismatic")
 
@@ -189,6 +190,7 @@ def urdf_arm_from_text(
     text: str, ee_link: str | None = None, base_link: str | None = None, source: str = "<text>"
 ) -> UrdfArm:
     """Parse URDF text into a :class:`UrdfArm` (docs/design.md §1.2): the path base → end effector."""
+    check_urdf_text(text, source)  # refuse what PyBullet or trimesh would crash or warn on (issue 13)
     robot = _parse_urdf(text, source)
     links = [link.name for link in robot.links]
     known = set(links)

@@ -9,6 +9,7 @@ layout and examples of :mod:`dcmik_cli.cli.help`.
 from __future__ import annotations
 
 import re
+import signal
 import sys
 from typing import Annotated, Any
 
@@ -16,9 +17,10 @@ import typer
 
 from dcmik_cli.cli import eval as eval_cli
 from dcmik_cli.cli import gen_data, info, solve, train
-from dcmik_cli.cli.common import console, report_error
+from dcmik_cli.cli.common import console, err_console, report_error
 from dcmik_cli.cli.help import epilog
 from dcmik_cli.errors import DcmikError
+from dcmik_cli.io import interrupts_raise
 
 
 def package_version() -> str:
@@ -114,22 +116,28 @@ def main(argv: list[str] | None = None) -> None:
     args = list(argv if argv is not None else sys.argv[1:])
     if not args:  # bare `dcmik`: the help, on stdout, and success
         args = ["--help"]
-    try:
-        rv = command.main(args=args, prog_name="dcmik", standalone_mode=False)
-    except DcmikError as exc:
-        report_error(exc)
-    except KeyboardInterrupt:
-        report_error("interrupted")
-    except Exception as exc:
-        # Typer's (vendored) click exceptions: usage errors carry format_message(); Exit and Abort
-        # carry only an exit code. Matched by shape so this works across Typer versions.
-        if hasattr(exc, "format_message"):
-            report_error(exc.format_message().replace("\n", " "))
-        if type(exc).__name__ == "Exit":
-            raise SystemExit(getattr(exc, "exit_code", 0)) from None
-        if type(exc).__name__ == "Abort":
-            report_error("aborted")
-        raise
+    # SIGTERM (a `timeout`, a CI cancel) and Ctrl-C raise KeyboardInterrupt, so temporary files are
+    # removed; Typer turns it into exit code 130 silently, hence the list of signals received.
+    with interrupts_raise((signal.SIGINT, signal.SIGTERM)) as received:
+        try:
+            rv = command.main(args=args, prog_name="dcmik", standalone_mode=False)
+        except DcmikError as exc:
+            report_error(exc)
+        except KeyboardInterrupt:
+            received.append(signal.SIGINT)
+        except Exception as exc:
+            # Typer's (vendored) click exceptions: usage errors carry format_message(); Exit and Abort
+            # carry only an exit code. Matched by shape so this works across Typer versions.
+            if hasattr(exc, "format_message"):
+                report_error(exc.format_message().replace("\n", " "))
+            if type(exc).__name__ == "Exit":
+                raise SystemExit(getattr(exc, "exit_code", 0)) from None
+            if type(exc).__name__ == "Abort":
+                report_error("aborted")
+            raise
+    if received:
+        err_console.print("error: interrupted", markup=False)
+        raise SystemExit(128 + received[0])
     if isinstance(rv, int) and rv:
         raise SystemExit(rv)
 

@@ -47,7 +47,7 @@ class SolveConfig:
 
         if self.method not in SOLVERS:
             raise FieldError("method", f"{self.method!r} is unknown; use one of {', '.join(SOLVERS)}")
-        for name, least in (("iterations", 1), ("restarts", 0), ("metric_every", 0), ("patience", 0)):
+        for name, least in (("iterations", 1), ("restarts", 0), ("metric_every", 0), ("patience", 0), ("seed", 0)):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < least:
                 raise FieldError(name, f"must be an integer of at least {least}, got {value}")

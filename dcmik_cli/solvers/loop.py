@@ -36,8 +36,9 @@ import torch
 from torch import Tensor
 
 from dcmik_cli.arms import Arm
-from dcmik_cli.errors import DcmikError
+from dcmik_cli.errors import DcmikError, FieldError
 from dcmik_cli.kinematics import POSE_DIM
+from dcmik_cli.limits import check_memory
 from dcmik_cli.solvers.base import SOLVERS, Measured, PoseSource, Problem
 from dcmik_cli.solvers.config import SolveConfig, SolveResult, check_lock
 from dcmik_cli.solvers.ops import Model, as_batch, feedback_gains, model_dtype, pose_weights
@@ -141,6 +142,24 @@ class History:
         return x
 
 
+def solve_size(targets: int, config: SolveConfig) -> str:
+    """How a refused solve size reads: what the user asked for."""
+    return f"{targets:,} targets × {config.restarts + 1} starts × {config.iterations:,} iterations"
+
+
+def solve_bytes(arm: Arm, rows: int, config: SolveConfig, model: Model | None) -> float:
+    """A generous estimate of a solve's memory in bytes, before anything is allocated: the rows' state
+    and Jacobians, the model's saved activations, and the per-iteration curves (and traces) for every
+    iteration asked for (they grow only while rows search, but may reach this)."""
+    dof, f = arm.dof, 8.0
+    per_row = f * (40 * dof + 9 * 9 + 9 * dof * 3 + 64)
+    if model is not None:
+        hidden = sum(p.numel() for p in getattr(model, "parameters", lambda: [])()) ** 0.5  # ~ layer width
+        per_row += 4.0 * 40 * arm.steps * max(hidden, 64) * 2
+    per_iteration = f * (1 + (2 if config.trace else 0) + (dof if config.trace_q else 0))
+    return rows * (per_row + per_iteration * (config.iterations + 1))
+
+
 def solve(
     arm: Arm,
     targets: Tensor | np.ndarray,
@@ -173,8 +192,11 @@ def solve(
             f"{arm.name} is known only by measurement: give a plant for the feedback, or solve without feedback"
         )
     check_lock(tuple(config.lock), arm.dof)
+    if not len(config.lock) < arm.dof:
+        raise FieldError("lock", f"locks all {arm.dof} joint values: nothing would move")
     z = as_batch(targets, POSE_DIM, None, "targets").to(dev)
     N, dof, starts, T = z.shape[0], arm.dof, config.restarts + 1, config.iterations
+    check_memory(solve_bytes(arm, N * starts, config, model), solve_size(N, config), dev)
     lower = torch.tensor(arm.lower, dtype=f64, device=dev)
     upper = torch.tensor(arm.upper, dtype=f64, device=dev)
 
