@@ -40,7 +40,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import torch
 from torch import Tensor, nn
@@ -172,191 +172,366 @@ def gated_step(
     return h, s, gates, cell_in, tau
 
 
-def _one_minus_square(x: Tensor, scale: Tensor) -> Tensor:
-    """``scale * (1 - x²)`` without scalar operands (slow on some CPU builds)."""
-    sx = scale * x
-    return torch.addcmul(scale, sx, x, value=-1.0)
+# --- the fused network: feature-major buffers, recurrent links as block-diagonal matmuls ------------
+#
+# Layout: every per-step tensor is feature-major, ``(features..., K, N)`` with the batch ``N`` last
+# and ``K`` the output seeds (backward) or tangent directions (forward mode; 1 in the forward pass).
+# Any slice along the features (a gate, the cells) is then one contiguous block, and a gate
+# broadcast over the cells of its block is a broadcast over a leading axis: on CPU the elementwise
+# kernels run 2-3x faster than on the row slices and (N, 1, B) broadcasts of a batch-major layout.
+# Per layer and step the whole block state is one tensor ``z_t (C+3, B, 1, N) = [s_t (C) | ι_t φ_t ω_t]``
+# written in place into per-step buffers (no cat/stack per step). The peephole and gate-to-gate
+# weights are per-block scalars, i.e. block-diagonal matrices: one dense matmul with them
+# (``_Links``, built once per call) replaces the broadcast products and short-axis reductions of the
+# recurrent terms and is cheaper at the paper's size. Exact zeros add nothing: the result is the sum
+# of the written-out equations (tested against them).
 
 
-def gated_step_backward(
-    dh: Tensor,
-    ds_next: Tensor | None,
-    dg_next: Tensor | None,
-    s_prev: Tensor | None,
-    gates: Tensor,
-    cell_in: Tensor,
-    tau: Tensor,
-    peep: Tensor,
-    v: Tensor | None,
-    B: int,
-    C: int,
-) -> tuple[Tensor, Tensor, Tensor, Tensor | None, Tensor | None]:
-    """Backward pass of :func:`gated_step` (``s_prev = None``: the first step).
+class _Links(NamedTuple):
+    """The peephole / gate-link weights of a gated layer as dense block-diagonal matrices."""
 
-    ``dh (N, H)`` is the gradient reaching ``h_t`` from outside the block, ``ds_next (N, C, B)`` and
-    ``dg_next (N, 3, B)`` the gradients reaching ``s_t`` and the gates from step ``t+1`` (``None``:
-    zero). Returns ``da (N, 3B + H)`` (w.r.t. ``a``), the ι/φ and ω preactivation gradients
-    ``(N, 2, B)`` and ``(N, B)`` (for the peephole and gate-link weights), and the gradients that
-    flow to ``s_{t-1}`` and ``gates_{t-1}`` (``None`` on the first step / without gate links).
-    """
-    N = dh.shape[0]
-    dh = dh.view(N, C, B)
-    g_if, o_t = gates[:, :2], gates[:, 2]
-    do = (dh * tau).sum(1)
-    if dg_next is not None:
-        do = do + dg_next[:, 2]
-    do_g = do * o_t
-    do_pre = torch.addcmul(do_g, do_g, o_t, value=-1.0)  # σ' = o (1 - o)
-    ds = _one_minus_square(tau, dh * o_t.unsqueeze(1))
-    ds = torch.addcmul(ds, do_pre.unsqueeze(1), peep[2])
-    if ds_next is not None:
-        ds = ds + ds_next
-    # d/dι and d/dφ of this step, (N, 2, B): through s_t, the ω links and step t+1's links.
-    if s_prev is not None:
-        dif = torch.stack([(ds * cell_in).sum(1), (ds * s_prev).sum(1)], dim=1)
+    rec: Tensor  # (nr·B, kr·B): z_{t-1}[:kr] -> preactivations of the first nr gates (ι, φ[, ω])
+    cur: Tensor  # (B, kc·B): z_t[:kc] (s_t, and ι_t, φ_t with gate links) -> ω_t's preactivation
+    kr: int  # C + 3 (dcm: s, ι, φ, ω of the previous step) or C (lstm: s only)
+    nr: int  # 3 (dcm: ω reads ω_{t-1}) or 2 (lstm)
+    kc: int  # C + 2 (dcm) or C (lstm)
+
+
+def _links(P: Tensor, V: Tensor | None, B: int) -> _Links:
+    """``P (3, C, B)``, ``V (3, 3, B)`` or ``None`` as :class:`_Links`."""
+    C = P.shape[1]
+    if V is None:
+        K_rec, K_cur = P[:2], P[2]  # (2, C, B), (C, B)
     else:
-        dif = torch.stack([(ds * cell_in).sum(1), torch.zeros_like(do)], dim=1)
-    if v is not None:
-        dif = torch.addcmul(dif, do_pre.unsqueeze(1), v[2, :2])
-    if dg_next is not None:
-        dif = dif + dg_next[:, :2]
-    dif_g = dif * g_if
-    dif_pre = torch.addcmul(dif_g, dif_g, g_if, value=-1.0)
-    dc_pre = _one_minus_square(cell_in, ds * g_if[:, :1])
-    da = torch.cat([dif_pre.view(N, 2 * B), do_pre, dc_pre.view(N, B * C)], dim=1)
-    ds_prev = dg_prev = None
-    if s_prev is not None:
-        ds_prev = torch.addcmul((dif_pre.unsqueeze(2) * peep[:2]).sum(1), ds, g_if[:, 1:])
-        if v is not None:
-            dg_prev = (dif_pre.unsqueeze(2) * v[:2]).sum(1)  # (N, 3, B): through ι_t, φ_t
-            dg_o = torch.addcmul(dg_prev[:, 2:], do_pre.unsqueeze(1), v[2, 2])  # and ω_t's own link
-            dg_prev = torch.cat([dg_prev[:, :2], dg_o], 1)
-    return da, dif_pre, do_pre, ds_prev, dg_prev
+        top = torch.cat([P[:2], V[:2]], 1)  # ι, φ read s_{t-1} and all three gates of t-1: (2, C+3, B)
+        bottom = torch.cat([torch.zeros_like(top[:1, : C + 2]), V[2:, 2:]], 1)  # ω reads only ω_{t-1}
+        K_rec = torch.cat([top, bottom])  # (3, C+3, B)
+        K_cur = torch.cat([P[2], V[2, :2]])  # ω reads s_t, ι_t, φ_t: (C+2, B)
+    nr, kr, kc = K_rec.shape[0], K_rec.shape[1], K_cur.shape[0]
+    # diag_embed: [i, k, b, b'] = K[i, k, b]·δ(b, b'); rows (i, b), columns (k, b')
+    rec = torch.diag_embed(K_rec).permute(0, 2, 1, 3).reshape(nr * B, kr * B)
+    cur = torch.diag_embed(K_cur).permute(1, 0, 2).reshape(B, kc * B)
+    return _Links(rec, cur, kr, nr, kc)
 
 
-def _gated_forward(
-    u: Tensor, params: tuple[Tensor | None, ...], B: int, C: int, save: bool
-) -> tuple[Tensor, dict[str, Any] | None]:
+class _Saved(NamedTuple):
+    """Per-layer step buffers of :func:`_gated_forward` (index 0: layer 1, 1: layer 2), ``(n, ...)``."""
+
+    Z: tuple[Tensor, Tensor]  # (n, C+3, B, 1, N): s_t, ι_t, φ_t, ω_t
+    CS: tuple[Tensor, Tensor]  # (n, 2, C, B, 1, N): tanh(cell input)_t and s_{t-1} (zero at t = 0)
+    TAU: tuple[Tensor, Tensor]  # (n, C, B, 1, N): tanh(s_t)
+    H: tuple[Tensor, Tensor]  # (n, H, N): h_t (unit c·B + b)
+    L: tuple[_Links, _Links]
+
+
+def _gated_step_into(a: Tensor, t: int, i: int, p: int, S: _Saved, layer: int, B: int, C: int) -> None:
+    """One step of a gated layer from ``a = W x_t + b (3B + H, N)`` (changed in place for t > 0),
+    written into slot ``i`` of the buffers; ``p`` is the previous step's slot."""
+    N = a.shape[1]
+    Z, CS, L = S.Z[layer], S.CS[layer], S.L[layer]
+    z, cs = Z[i], CS[i]
+    if t:
+        cs[1].copy_(Z[p][:C])
+        a[: L.nr * B].addmm_(L.rec, Z[p].view(-1, N)[: L.kr * B])  # peepholes and gate links of t-1
+    else:
+        cs[1].zero_()
+    torch.sigmoid(a[: 2 * B].view(2, B, 1, N), out=z[C : C + 2])  # ι, φ
+    c = cs[0]
+    torch.tanh(a[3 * B :].view(C, B, 1, N), out=c)
+    s = z[:C]
+    torch.mul(z[C : C + 1], c, out=s)
+    if t:
+        s.addcmul_(z[C + 1 : C + 2], cs[1])
+    o_pre = torch.addmm(a[2 * B : 3 * B], L.cur, z.view(-1, N)[: L.kc * B])  # p_ω·s_t (+ v_ωι ι_t + v_ωφ φ_t)
+    torch.sigmoid(o_pre.view(B, 1, N), out=z[C + 2])
+    tau = S.TAU[layer][i]
+    torch.tanh(s, out=tau)
+    torch.mul(z[C + 2 :], tau, out=S.H[layer][i].view(C, B, 1, N))
+
+
+def _gated_forward(u: Tensor, params: tuple[Tensor | None, ...], B: int, C: int, save: bool) -> tuple[Tensor, _Saved]:
     """The whole two-layer gated network on normalised inputs ``u (N, T, w)``, without autograd.
 
-    Returns the normalised output ``(N, 9)`` and, with ``save``, what the backward pass needs.
+    Returns the normalised output ``(N, 9)`` and the step buffers: all ``T`` steps with ``save``
+    (what the backward and tangent passes read), else two alternating slots.
     """
     W1, b1, P1, V1, W2, b2, P2, V2, Wo, bo = params
+    assert W1 is not None and b1 is not None and P1 is not None and W2 is not None and b2 is not None
+    assert P2 is not None and Wo is not None and bo is not None
     N, T, w = u.shape
-    W1x, W1h = W1[:w], W1[w:]
-    base1 = torch.addmm(b1, u.reshape(N * T, w), W1x).view(N, T, -1).unbind(1)
-    st1: list[Any] = [None, None]  # s, gates of layer 1
-    st2: list[Any] = [None, None]
-    keep: dict[str, list[Tensor]] = {k: [] for k in ("h1", "h2", "s1", "s2", "g1", "g2", "c1", "c2", "t1", "t2")}
-    h2: Tensor | None = None
+    n = T if save else min(T, 2)
+    kw: dict[str, Any] = {"dtype": u.dtype, "device": u.device}
+    S = _Saved(
+        Z=(torch.empty(n, C + 3, B, 1, N, **kw), torch.empty(n, C + 3, B, 1, N, **kw)),
+        CS=(torch.empty(n, 2, C, B, 1, N, **kw), torch.empty(n, 2, C, B, 1, N, **kw)),
+        TAU=(torch.empty(n, C, B, 1, N, **kw), torch.empty(n, C, B, 1, N, **kw)),
+        H=(torch.empty(n, B * C, N, **kw), torch.empty(n, B * C, N, **kw)),
+        L=(_links(P1, V1, B), _links(P2, V2, B)),
+    )
+    # layer 1's step-input part and bias for every step in one batched matmul: (T, 3B + H, N)
+    base1 = torch.baddbmm(b1.view(1, -1, 1), W1[:w].t().expand(T, -1, -1), u.permute(1, 2, 0))
+    W1h_t, W2_t, b2c = W1[w:].t(), W2.t(), b2.view(-1, 1)
     for t in range(T):
-        a1 = base1[t] if h2 is None else torch.addmm(base1[t], h2, W1h)
-        h1, s1, g1, c1, t1 = gated_step(a1, st1[0], st1[1], P1, V1, B, C)
-        a2 = torch.addmm(b2, h1, W2)
-        h2, s2, g2, c2, t2 = gated_step(a2, st2[0], st2[1], P2, V2, B, C)
-        st1, st2 = [s1, g1], [s2, g2]
-        if save:
-            for k, x in (
-                ("h1", h1),
-                ("h2", h2),
-                ("s1", s1),
-                ("s2", s2),
-                ("g1", g1),
-                ("g2", g2),
-                ("c1", c1),
-                ("c2", c2),
-                ("t1", t1),
-                ("t2", t2),
-            ):
-                keep[k].append(x)
-    assert h2 is not None
-    y = torch.addmm(bo, h2, Wo.t())
-    return y, (keep if save else None)
+        i, p = t % n, (t - 1) % n
+        a1 = base1[t] if t == 0 else torch.addmm(base1[t], W1h_t, S.H[1][p])
+        _gated_step_into(a1, t, i, p, S, 0, B, C)
+        _gated_step_into(torch.addmm(b2c, W2_t, S.H[0][i]), t, i, p, S, 1, B, C)
+    y = torch.addmm(bo.view(-1, 1), Wo, S.H[1][(T - 1) % n]).t()
+    return y, S
 
 
-def _sum_tn(x: Tensor) -> Tensor:
-    """Sum over the two leading (time, batch) dimensions."""
-    return x.sum((0, 1))
+def _gated_step_grad(
+    dh: Tensor, dz: Tensor | None, t: int, S: _Saved, layer: int, B: int, C: int
+) -> tuple[Tensor, Tensor | None]:
+    """Backward of one gated step for ``K`` output seeds at once (``K = 1`` for training).
+
+    ``dh (H, K, N)``: gradient reaching ``h_t`` from outside the layer; ``dz (kr, B, K, N)``: the
+    gradient reaching ``z_t`` from step ``t+1`` (``None`` at the last step). Returns ``da (3B+H, K, N)``
+    (w.r.t. ``W x_t + b``) and the gradient reaching ``z_{t-1}`` (``None`` at t = 0). Out-of-place
+    except on its own fresh results (``torch.func`` may run it under ``vmap``).
+    """
+    K, N = dh.shape[1:]
+    L = S.L[layer]
+    z, cs, tau = S.Z[layer][t], S.CS[layer][t], S.TAU[layer][t]
+    dh = dh.view(C, B, K, N)
+    o = z[C + 2]
+    do = (dh * tau).sum(0)
+    if dz is not None and L.nr == 3:
+        do = do + dz[C + 2]
+    do_g = do * o
+    do_pre = torch.addcmul(do_g, do_g, o, value=-1.0)  # σ' = ω (1 - ω): (B, K, N)
+    # gradient reaching [s_t | ι_t φ_t] through ω_t's links, plus what step t+1 sends there
+    flat = do_pre.view(B, K * N)
+    if dz is None:
+        dzc = L.cur.t() @ flat
+    else:
+        dzc = torch.addmm(dz[: L.kc].reshape(L.kc * B, K * N), L.cur.t(), flat)
+    dzc = dzc.view(L.kc, B, K, N)
+    dho = dh * o
+    ds = torch.addcmul(dzc[:C] + dho, dho * tau, tau, value=-1.0)  # + dh ω (1 - τ²)
+    dif = (ds * cs).sum(1)  # through s_t = ι c + φ s_{t-1}: (2, B, K, N)
+    if L.nr == 3:
+        dif = dif + dzc[C:]
+    g_if = z[C : C + 2]
+    dif_g = dif * g_if
+    dif_pre = torch.addcmul(dif_g, dif_g, g_if, value=-1.0)
+    c = cs[0]
+    dsi = ds * z[C]
+    dc_pre = torch.addcmul(dsi, dsi * c, c, value=-1.0)
+    da = torch.cat([dif_pre.reshape(2 * B, K, N), do_pre, dc_pre.reshape(C * B, K, N)])
+    if t == 0:
+        return da, None
+    dz_prev = (L.rec.t() @ da[: L.nr * B].reshape(L.nr * B, K * N)).view(L.kr, B, K, N)
+    dz_prev[:C].addcmul_(ds, z[C + 1])  # s_{t-1} -> s_t through φ_t
+    return da, dz_prev
+
+
+def _gated_bptt(
+    u: Tensor, params: tuple[Tensor | None, ...], S: _Saved, dh2: Tensor, B: int, C: int, keep_da: bool
+) -> list[Tensor]:
+    """Back-propagation through time from ``dh2 (H, K, N)``, the gradient at layer 2's last output.
+
+    ``keep_da``: returns the per-step preactivation gradients of both layers, ``(3B+H, K, N)`` each,
+    interleaved ``[da1_T-1, da2_T-1, da1_T-2, ...]`` (for the weight gradients); otherwise only the
+    input gradients ``(w, K·N)`` per step, in reverse step order (the Jacobian: nothing else kept).
+    """
+    W1, W2 = params[0], params[4]
+    assert W1 is not None and W2 is not None
+    K, N = dh2.shape[1:]
+    T, w = u.shape[1], u.shape[2]
+    G = W1.shape[1]
+    W1h, W1x = W1[w:], W1[:w]
+    out: list[Tensor] = []
+    dz1 = dz2 = None
+    for t in range(T - 1, -1, -1):
+        da2, dz2 = _gated_step_grad(dh2, dz2, t, S, 1, B, C)
+        dh1 = (W2 @ da2.view(G, K * N)).view(-1, K, N)
+        da1, dz1 = _gated_step_grad(dh1, dz1, t, S, 0, B, C)
+        if keep_da:
+            out += [da1, da2]
+        else:
+            out.append(W1x @ da1.view(G, K * N))
+        if t:
+            dh2 = (W1h @ da1.view(G, K * N)).view(-1, K, N)
+    return out
+
+
+def _link_grads(DA: Tensor, Z: Tensor, L: _Links, B: int, C: int) -> tuple[Tensor, Tensor | None]:
+    """``(dP (3, C, B), dV (3, 3, B) or None)`` from ``DA (T, 3B+H, N)`` and ``Z (T, C+3, B, 1, N)``."""
+    T, N = DA.shape[0], DA.shape[-1]
+    DG = DA[:, : 3 * B].reshape(T, 3, B, N)
+    Zs = Z.reshape(T, C + 3, B, N)
+    if T > 1:  # gates of step t read z_{t-1}
+        d_rec = (DG[1:, : L.nr].unsqueeze(2) * Zs[:-1, : L.kr].unsqueeze(1)).sum((0, 4))  # (nr, kr, B)
+    else:
+        d_rec = torch.zeros(L.nr, L.kr, B, dtype=DA.dtype, device=DA.device)
+    d_cur = (DG[:, 2].unsqueeze(1) * Zs[:, : L.kc]).sum((0, 3))  # ω of step t reads z_t: (kc, B)
+    dP = torch.cat([d_rec[:2, :C], d_cur[:C].unsqueeze(0)])
+    if L.nr == 2:
+        return dP, None
+    dV = torch.cat([d_rec[:2, C:], torch.cat([d_cur[C:], d_rec[2, C + 2 :]]).unsqueeze(0)])
+    return dP, dV
+
+
+def _gated_tangent_step(
+    da: Tensor, dzp: Tensor | None, t: int, S: _Saved, layer: int, B: int, C: int
+) -> tuple[Tensor, Tensor]:
+    """Forward-mode derivative of one gated step for ``A`` tangent directions at once.
+
+    ``da (3B+H, A, N)``: tangents of ``W x_t + b`` (changed in place); ``dzp (C+3, B, Ap, N)``:
+    tangents of ``z_{t-1}`` for the first ``Ap <= A`` directions (the others enter at this step:
+    zero state tangent), ``None`` at t = 0. Returns the tangents of ``z_t (C+3, B, A, N)`` and
+    ``h_t (H, A, N)``.
+    """
+    G, A, N = da.shape
+    L = S.L[layer]
+    z, cs, tau = S.Z[layer][t], S.CS[layer][t], S.TAU[layer][t]
+    if dzp is not None:
+        Ap = dzp.shape[2]
+        da.view(G, A * N)[: L.nr * B, : Ap * N].addmm_(L.rec, dzp.view(-1, Ap * N)[: L.kr * B])
+    g = z[C:]
+    sg = torch.addcmul(g, g, g, value=-1.0)  # σ' of ι, φ, ω: (3, B, 1, N)
+    c = cs[0]
+    dz = torch.empty(C + 3, B, A, N, dtype=da.dtype, device=da.device)
+    torch.mul(da[: 2 * B].view(2, B, A, N), sg[:2], out=dz[C : C + 2])
+    dc = da[3 * B :].view(C, B, A, N) * torch.addcmul(torch.ones_like(c), c, c, value=-1.0)
+    ds = dz[:C]
+    torch.mul(dz[C : C + 1], c, out=ds)  # dι c
+    ds.addcmul_(z[C : C + 1], dc)  # ι dc
+    if dzp is not None:
+        ds.addcmul_(dz[C + 1 : C + 2], cs[1])  # dφ s_{t-1}
+        ds[:, :, : dzp.shape[2]].addcmul_(z[C + 1 : C + 2], dzp[:C])  # φ ds_{t-1}
+    o_pre = torch.addmm(da[2 * B : 3 * B].view(B, A * N), L.cur, dz.view(-1, A * N)[: L.kc * B])
+    torch.mul(o_pre.view(B, A, N), sg[2], out=dz[C + 2])
+    o = z[C + 2 :]
+    q = torch.addcmul(o, o * tau, tau, value=-1.0)  # ω (1 - τ²)
+    dh = dz[C + 2 :] * tau
+    dh.addcmul_(q, ds)
+    return dz, dh.view(B * C, A, N)
+
+
+def _gated_tangents(u: Tensor, params: tuple[Tensor | None, ...], S: _Saved, inv_std: Tensor, B: int, C: int) -> Tensor:
+    """``d y_normalised / d q (9, D, N)`` for all ``D = T·w`` joint values, forward mode.
+
+    Direction ``j`` (joint value ``j``, step ``j // w``) enters at its own step, so step ``t`` carries
+    only the ``(t+1)·w`` directions that can have reached it: ``(D + w)/2`` on average, not ``D``.
+    """
+    W1, W2, Wo = params[0], params[4], params[8]
+    assert W1 is not None and W2 is not None and Wo is not None
+    N, T, w = u.shape
+    G = W1.shape[1]
+    W1h_t, W2_t = W1[w:].t(), W2.t()
+    fresh = (W1[:w] * inv_std.unsqueeze(1)).t().unsqueeze(2).expand(G, w, N)  # d a1 / d q_j at j's step
+    dh2: Tensor | None = None
+    dz1 = dz2 = None
+    for t in range(T):
+        if dh2 is None:
+            da1 = fresh.contiguous()
+        else:
+            Ap = dh2.shape[1]
+            da1 = torch.cat([(W1h_t @ dh2.view(-1, Ap * N)).view(G, Ap, N), fresh], 1)
+        A = da1.shape[1]
+        dz1, dh1 = _gated_tangent_step(da1, dz1, t, S, 0, B, C)
+        da2 = (W2_t @ dh1.view(-1, A * N)).view(G, A, N)
+        dz2, dh2 = _gated_tangent_step(da2, dz2, t, S, 1, B, C)
+    assert dh2 is not None
+    return (Wo @ dh2.view(dh2.shape[0], -1)).view(POSE_DIM, -1, N)
 
 
 class _FusedGated(torch.autograd.Function):
     """The gated network with a hand-written backpropagation through time.
 
     Autograd would record ~40 small operations per step and reduce the weight gradients inside the
-    step loop; here the loop only carries the recurrent gradients (two matmuls per step) and every
-    weight gradient is one batched reduction over all steps afterwards. First-order only.
+    step loop; here the loop only carries the recurrent gradients and every weight gradient is one
+    batched reduction over all steps afterwards. First-order only.
     """
 
     @staticmethod
     def forward(ctx: Any, u: Tensor, B: int, C: int, *params: Tensor | None) -> Tensor:
-        y, keep = _gated_forward(u, params, B, C, save=True)
-        ctx.B, ctx.C, ctx.keep = B, C, keep  # intermediates (made here, without autograd history)
+        y, saved = _gated_forward(u, params, B, C, save=True)
+        ctx.B, ctx.C, ctx.keep = B, C, saved  # intermediates (made here, without autograd history)
         ctx.save_for_backward(u, *params)  # inputs: version-checked against in-place changes
         return y
 
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx: Any, dy: Tensor) -> tuple[Tensor | None, ...]:
-        u, W1, _b1, P1, V1, W2, _b2, P2, V2, Wo, _bo = ctx.saved_tensors
-        B, C, k = ctx.B, ctx.C, ctx.keep
+        u, W1, b1, P1, V1, W2, b2, P2, V2, Wo, bo = ctx.saved_tensors
+        params = (W1, b1, P1, V1, W2, b2, P2, V2, Wo, bo)
+        B, C, S = ctx.B, ctx.C, ctx.keep
         N, T, w = u.shape
-        W1h_t, W2_t = W1[w:].t(), W2.t()
         need = ctx.needs_input_grad  # (u, B, C, W1, b1, P1, V1, W2, b2, P2, V2, Wo, bo)
-        need_params = any(need[3:])
-        da1s: list[Tensor] = [None] * T  # type: ignore[list-item]
-        da2s: list[Tensor] = [None] * T  # type: ignore[list-item]
-        dif1s, do1s, dif2s, do2s = [None] * T, [None] * T, [None] * T, [None] * T
-        dh2 = dy @ Wo
-        ds1 = dg1 = ds2 = dg2 = None
-        for t in range(T - 1, -1, -1):
-            sp2 = k["s2"][t - 1] if t else None
-            da2, dif2s[t], do2s[t], ds2, dg2 = gated_step_backward(
-                dh2, ds2, dg2, sp2, k["g2"][t], k["c2"][t], k["t2"][t], P2, V2, B, C
-            )
-            dh1 = da2 @ W2_t
-            sp1 = k["s1"][t - 1] if t else None
-            da1, dif1s[t], do1s[t], ds1, dg1 = gated_step_backward(
-                dh1, ds1, dg1, sp1, k["g1"][t], k["c1"][t], k["t1"][t], P1, V1, B, C
-            )
-            da1s[t], da2s[t] = da1, da2
-            if t:
-                dh2 = da1 @ W1h_t
-        DA1 = torch.stack(da1s)  # (T, N, G)
-        G = DA1.shape[-1]
+        das = _gated_bptt(u, params, S, (Wo.t() @ dy.t()).unsqueeze(1), B, C, keep_da=True)
+        G = W1.shape[1]
+        DA1 = torch.stack(das[-2::-2]).view(T, G, N)  # step order
         grads: list[Tensor | None] = [None] * 13
         if need[0]:
-            grads[0] = (DA1.reshape(T * N, G) @ W1[:w].t()).view(T, N, w).transpose(0, 1)
-        if need_params:
-            DA2 = torch.stack(da2s)
-            H1, H2 = torch.stack(k["h1"]), torch.stack(k["h2"])
-            uT = u.transpose(0, 1).reshape(T * N, w)
-            dW1x = uT.t() @ DA1.reshape(T * N, G)
-            H2_prev = H2[:-1].reshape(-1, H2.shape[-1])  # layer 2's output read at steps 1..T-1
-            dW1h = H2_prev.t() @ DA1[1:].reshape(-1, G) if T > 1 else torch.zeros_like(W1[w:])
+            grads[0] = (W1[:w] @ DA1).permute(2, 0, 1)  # (N, T, w)
+        if any(need[3:]):
+            DA2 = torch.stack(das[::-2]).view(T, G, N)
+            H1, H2 = S.H
+            dW1x = torch.bmm(u.permute(1, 2, 0), DA1.transpose(1, 2)).sum(0)
+            # layer 2's output is read by layer 1 at steps 1..T-1
+            dW1h = torch.bmm(H2[:-1], DA1[1:].transpose(1, 2)).sum(0) if T > 1 else torch.zeros_like(W1[w:])
             # (no in-place writes into fresh tensors: torch.func may run this under vmap)
-            grads[3], grads[4] = torch.cat([dW1x, dW1h]), DA1.sum((0, 1))
-            grads[7] = H1.reshape(T * N, -1).t() @ DA2.reshape(T * N, G)
-            grads[8] = DA2.sum((0, 1))
-            for layer, (dif, do, ss, gg, P, V) in enumerate(
-                ((dif1s, do1s, k["s1"], k["g1"], P1, V1), (dif2s, do2s, k["s2"], k["g2"], P2, V2))
-            ):
-                DIF, DO, S, GG = torch.stack(dif), torch.stack(do), torch.stack(ss), torch.stack(gg)
-                # peepholes of ι, φ read s_{t-1} (zero at t = 0); ω's reads s_t
-                dP_if = _sum_tn(DIF[1:].unsqueeze(3) * S[:-1].unsqueeze(2)) if T > 1 else torch.zeros_like(P[:2])
-                dP = torch.cat([dP_if, _sum_tn(DO.unsqueeze(2) * S).unsqueeze(0)])
-                dV = None
-                if V is not None:
-                    if T > 1:
-                        dV_if = _sum_tn(DIF[1:].unsqueeze(3) * GG[:-1].unsqueeze(2))  # (2, 3, B)
-                        dV_oo = _sum_tn(DO[1:] * GG[:-1, :, 2])  # (B,)
-                    else:
-                        dV_if, dV_oo = torch.zeros_like(V[:2]), torch.zeros_like(V[2, 2])
-                    dV_o_if = _sum_tn(DO.unsqueeze(2) * GG[:, :, :2])  # (2, B)
-                    dV = torch.cat([dV_if, torch.cat([dV_o_if, dV_oo.unsqueeze(0)]).unsqueeze(0)])
-                grads[5 + 4 * layer], grads[6 + 4 * layer] = dP, dV
-            grads[11] = dy.t() @ H2[-1]
+            grads[3], grads[4] = torch.cat([dW1x, dW1h]), DA1.sum((0, 2))
+            grads[7] = torch.bmm(H1, DA2.transpose(1, 2)).sum(0)
+            grads[8] = DA2.sum((0, 2))
+            for layer, DA in enumerate((DA1, DA2)):
+                grads[5 + 4 * layer], grads[6 + 4 * layer] = _link_grads(DA, S.Z[layer], S.L[layer], B, C)
+            grads[11] = dy.t() @ H2[-1].t()
             grads[12] = dy.sum(0)
         return tuple(g if n else None for g, n in zip(grads, need, strict=True))
+
+
+
+# --- the plain tanh network (--cell rnn): forward, reverse and forward-mode Jacobian ---------------
+
+
+def _rnn_forward(u: Tensor, params: tuple[Tensor, ...]) -> tuple[Tensor, Tensor, Tensor]:
+    """``(y_normalised (N, 9), H1 (T, N, H), H2 (T, N, H))`` of the rnn on ``u (N, T, w)``."""
+    W1, b1, W2, b2, Wo, bo = params
+    N, T, w = u.shape
+    base1 = torch.addmm(b1, u.transpose(0, 1).reshape(T * N, w), W1[:w]).view(T, N, -1)
+    H1 = torch.empty(T, N, W1.shape[1], dtype=u.dtype, device=u.device)
+    H2 = torch.empty_like(H1)
+    for t in range(T):
+        a1 = base1[t] if t == 0 else torch.addmm(base1[t], H2[t - 1], W1[w:])
+        torch.tanh(a1, out=H1[t])
+        torch.tanh(torch.addmm(b2, H1[t], W2), out=H2[t])
+    return torch.addmm(bo, H2[-1], Wo.t()), H1, H2
+
+
+def _rnn_input_grads(params: tuple[Tensor, ...], H1: Tensor, H2: Tensor, dh2: Tensor, w: int) -> Tensor:
+    """Reverse mode: ``du (T, K, N, w)`` for the seeds ``dh2 (K, N, H)`` at layer 2's last output."""
+    W1, _, W2, _, _, _ = params
+    T = H1.shape[0]
+    K, N, Hd = dh2.shape
+    dus = []
+    for t in range(T - 1, -1, -1):
+        da2 = dh2 - dh2 * H2[t] * H2[t]  # tanh' = 1 - h²
+        dh1 = (da2.reshape(K * N, Hd) @ W2.t()).view(K, N, Hd)
+        da1 = (dh1 - dh1 * H1[t] * H1[t]).reshape(K * N, Hd)
+        dus.append((da1 @ W1[:w].t()).view(K, N, w))
+        if t:
+            dh2 = (da1 @ W1[w:].t()).view(K, N, Hd)
+    return torch.stack(dus[::-1])
+
+
+def _rnn_tangents(params: tuple[Tensor, ...], H1: Tensor, H2: Tensor, inv_std: Tensor, w: int) -> Tensor:
+    """Forward mode: ``d y_normalised / d q (D, N, 9)``, directions entering at their own step."""
+    W1, _, W2, _, Wo, _ = params
+    T, N, Hd = H1.shape
+    fresh = (W1[:w] * inv_std.unsqueeze(1)).unsqueeze(1).expand(w, N, Hd)
+    dh2: Tensor | None = None
+    for t in range(T):
+        da1 = fresh if dh2 is None else torch.cat([(dh2.reshape(-1, Hd) @ W1[w:]).view(-1, N, Hd), fresh])
+        dh1 = da1 - da1 * H1[t] * H1[t]
+        da2 = (dh1.reshape(-1, Hd) @ W2).view(-1, N, Hd)
+        dh2 = da2 - da2 * H2[t] * H2[t]
+    assert dh2 is not None
+    return (dh2.reshape(-1, Hd) @ Wo.t()).view(-1, N, POSE_DIM)
+
 
 
 class _TanhLayer(nn.Module):
@@ -487,6 +662,67 @@ class PoseModel(nn.Module):
         lead = u.shape[:-2]
         y = self.core(u.reshape(-1, *u.shape[-2:]))
         return self.denormalise_output(y).reshape(*lead, POSE_DIM).to(out_dtype)
+
+    # --- the Jacobian ---------------------------------------------------------------------------------
+    def _fused_params(self) -> tuple[Tensor | None, ...]:
+        L1, L2 = self.layer1, self.layer2
+        if self.config.cell == "rnn":
+            return (L1.weight, L1.bias, L2.weight, L2.bias, self.out.weight, self.out.bias)
+        return (L1.weight, L1.bias, L1.peep, L1.v, L2.weight, L2.bias, L2.peep, L2.v, self.out.weight, self.out.bias)
+
+    def jacobian_mode(self, dof: int) -> str:
+        """The cheaper way to a Jacobian of ``dof`` joint values: ``"forward"`` or ``"reverse"``.
+
+        Reverse mode costs nine seeds through every step; forward mode carries, at step ``t``, the
+        ``(t+1)·w`` directions that have entered by then: ``(dof + w)/2`` on average. A forward-mode
+        direction-step costs about as much as a reverse-mode seed-step (measured, see
+        ``pipelines/profile_model.py --jacobian``), so forward mode wins while ``(dof + w)/2 < 9``.
+        """
+        return "forward" if dof + self.config.step_width < 2 * POSE_DIM else "reverse"
+
+    def jacobian(self, q: Tensor, mode: str = "auto") -> tuple[Tensor, Tensor]:
+        """``(y (N, 9), J (N, 9, dof))``: the pose in real units and ``∂ forward(q) / ∂q`` at ``q (N, dof)``.
+
+        One forward pass without autograd, then either all nine output rows in one batched reverse
+        sweep over the saved states (``mode="reverse"``, no weight gradients) or all ``dof`` input
+        directions as forward-mode tangents (``"forward"``); ``"auto"`` picks
+        :meth:`jacobian_mode`. The normalisation is included. ``q`` is cast to the model's dtype and
+        both results are in it; no autograd graph is kept. All cells, any device.
+        """
+        if q.ndim != 2:
+            raise DcmikError(f"jacobian expects joint vectors (N, dof), got shape {tuple(q.shape)}")
+        if mode == "auto":
+            mode = self.jacobian_mode(q.shape[1])
+        if mode not in ("forward", "reverse"):
+            raise DcmikError(f"unknown jacobian mode {mode!r}; use auto, forward or reverse")
+        dtype = self.out.weight.dtype
+        with torch.no_grad():
+            u = self.normalise_input(q.to(dtype))
+            N, T, w = u.shape
+            inv_std = 1.0 / self.in_std
+            params = self._fused_params()
+            Wo = self.out.weight
+            if self.config.cell == "rnn":
+                yn, H1, H2 = _rnn_forward(u, params)  # type: ignore[arg-type]
+            else:
+                yn, saved = _gated_forward(u, params, self.config.blocks, self.config.cells, save=True)
+            seeds = self.out_std.unsqueeze(1) * Wo  # (9, H): d y_k / d h2_{T-1}, the same for every row
+            if self.config.cell == "rnn":
+                if mode == "reverse":
+                    du = _rnn_input_grads(params, H1, H2, seeds.unsqueeze(1).expand(-1, N, -1), w)  # type: ignore[arg-type]
+                    J = du.permute(2, 1, 0, 3).reshape(N, POSE_DIM, T * w) * inv_std.repeat(T)
+                else:
+                    dY = _rnn_tangents(params, H1, H2, inv_std, w)  # type: ignore[arg-type]  # (D, N, 9)
+                    J = dY.permute(1, 2, 0) * self.out_std.unsqueeze(1)
+            elif mode == "reverse":
+                dh2 = seeds.t().unsqueeze(2).expand(-1, -1, N).contiguous()  # (H, 9, N)
+                dus = _gated_bptt(u, params, saved, dh2, self.config.blocks, self.config.cells, keep_da=False)
+                du = torch.stack(dus[::-1]).view(T, w, POSE_DIM, N)
+                J = du.permute(3, 2, 0, 1).reshape(N, POSE_DIM, T * w) * inv_std.repeat(T)
+            else:
+                dY = _gated_tangents(u, params, saved, inv_std, self.config.blocks, self.config.cells)  # (9, D, N)
+                J = dY.permute(2, 0, 1) * self.out_std.unsqueeze(1)
+            return self.denormalise_output(yn), J.contiguous()
 
     def parameter_count(self) -> int:
         return sum(p.numel() for p in self.parameters() if p.requires_grad)
