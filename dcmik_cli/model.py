@@ -195,6 +195,7 @@ class _Links(NamedTuple):
     kr: int  # C + 3 (dcm: s, ι, φ, ω of the previous step) or C (lstm: s only)
     nr: int  # 3 (dcm: ω reads ω_{t-1}) or 2 (lstm)
     kc: int  # C + 2 (dcm) or C (lstm)
+    k_cur: Tensor  # (kc, B, 1, 1): the weights of ``cur`` as a broadcastable tensor (backward)
 
 
 def _links(P: Tensor, V: Tensor | None, B: int) -> _Links:
@@ -211,7 +212,7 @@ def _links(P: Tensor, V: Tensor | None, B: int) -> _Links:
     # diag_embed: [i, k, b, b'] = K[i, k, b]·δ(b, b'); rows (i, b), columns (k, b')
     rec = torch.diag_embed(K_rec).permute(0, 2, 1, 3).reshape(nr * B, kr * B)
     cur = torch.diag_embed(K_cur).permute(1, 0, 2).reshape(B, kc * B)
-    return _Links(rec, cur, kr, nr, kc)
+    return _Links(rec, cur, kr, nr, kc, K_cur.view(kc, B, 1, 1))
 
 
 class _Saved(NamedTuple):
@@ -281,14 +282,15 @@ def _gated_forward(u: Tensor, params: tuple[Tensor | None, ...], B: int, C: int,
 
 
 def _gated_step_grad(
-    dh: Tensor, dz: Tensor | None, t: int, S: _Saved, layer: int, B: int, C: int
+    dh: Tensor, dz: Tensor | None, t: int, S: _Saved, layer: int, B: int, C: int, out: Tensor | None = None
 ) -> tuple[Tensor, Tensor | None]:
     """Backward of one gated step for ``K`` output seeds at once (``K = 1`` for training).
 
     ``dh (H, K, N)``: gradient reaching ``h_t`` from outside the layer; ``dz (kr, B, K, N)``: the
     gradient reaching ``z_t`` from step ``t+1`` (``None`` at the last step). Returns ``da (3B+H, K, N)``
-    (w.r.t. ``W x_t + b``) and the gradient reaching ``z_{t-1}`` (``None`` at t = 0). Out-of-place
-    except on its own fresh results (``torch.func`` may run it under ``vmap``).
+    (w.r.t. ``W x_t + b``; written into ``out`` when given) and the gradient reaching ``z_{t-1}``
+    (``None`` at t = 0). Without ``out`` it writes only into its own fresh results (``torch.func``
+    may run it under ``vmap``, where ``out=`` into other tensors is not allowed).
     """
     K, N = dh.shape[1:]
     L = S.L[layer]
@@ -301,12 +303,7 @@ def _gated_step_grad(
     do_g = do * o
     do_pre = torch.addcmul(do_g, do_g, o, value=-1.0)  # σ' = ω (1 - ω): (B, K, N)
     # gradient reaching [s_t | ι_t φ_t] through ω_t's links, plus what step t+1 sends there
-    flat = do_pre.view(B, K * N)
-    if dz is None:
-        dzc = L.cur.t() @ flat
-    else:
-        dzc = torch.addmm(dz[: L.kc].reshape(L.kc * B, K * N), L.cur.t(), flat)
-    dzc = dzc.view(L.kc, B, K, N)
+    dzc = L.k_cur * do_pre if dz is None else torch.addcmul(dz[: L.kc], L.k_cur, do_pre)  # (kc, B, K, N)
     dho = dh * o
     ds = torch.addcmul(dzc[:C] + dho, dho * tau, tau, value=-1.0)  # + dh ω (1 - τ²)
     dif = (ds * cs).sum(1)  # through s_t = ι c + φ s_{t-1}: (2, B, K, N)
@@ -314,11 +311,17 @@ def _gated_step_grad(
         dif = dif + dzc[C:]
     g_if = z[C : C + 2]
     dif_g = dif * g_if
-    dif_pre = torch.addcmul(dif_g, dif_g, g_if, value=-1.0)
     c = cs[0]
     dsi = ds * z[C]
-    dc_pre = torch.addcmul(dsi, dsi * c, c, value=-1.0)
-    da = torch.cat([dif_pre.reshape(2 * B, K, N), do_pre, dc_pre.reshape(C * B, K, N)])
+    if out is None:
+        dif_pre = torch.addcmul(dif_g, dif_g, g_if, value=-1.0)
+        dc_pre = torch.addcmul(dsi, dsi * c, c, value=-1.0)
+        da = torch.cat([dif_pre.reshape(2 * B, K, N), do_pre, dc_pre.reshape(C * B, K, N)])
+    else:
+        da = out
+        torch.addcmul(dif_g, dif_g, g_if, value=-1.0, out=da[: 2 * B].view(2, B, K, N))
+        da[2 * B : 3 * B].copy_(do_pre)
+        torch.addcmul(dsi, dsi * c, c, value=-1.0, out=da[3 * B :].view(C, B, K, N))
     if t == 0:
         return da, None
     dz_prev = (L.rec.t() @ da[: L.nr * B].reshape(L.nr * B, K * N)).view(L.kr, B, K, N)
@@ -326,14 +329,22 @@ def _gated_step_grad(
     return da, dz_prev
 
 
+def _plain(x: Tensor) -> bool:
+    """Whether ``x`` is an ordinary CPU/CUDA tensor (not a ``vmap`` batched one, which refuses ``out=``)."""
+    keys = torch._C._dispatch_keys(x)
+    K = torch._C.DispatchKey
+    return (keys.has(K.CPU) or keys.has(K.CUDA)) and not keys.has(K.FuncTorchBatched)
+
+
 def _gated_bptt(
     u: Tensor, params: tuple[Tensor | None, ...], S: _Saved, dh2: Tensor, B: int, C: int, keep_da: bool
 ) -> list[Tensor]:
     """Back-propagation through time from ``dh2 (H, K, N)``, the gradient at layer 2's last output.
 
-    ``keep_da``: returns the per-step preactivation gradients of both layers, ``(3B+H, K, N)`` each,
-    interleaved ``[da1_T-1, da2_T-1, da1_T-2, ...]`` (for the weight gradients); otherwise only the
-    input gradients ``(w, K·N)`` per step, in reverse step order (the Jacobian: nothing else kept).
+    ``keep_da``: returns the per-step preactivation gradients of both layers (for the weight
+    gradients): ``[DA1, DA2]`` of shape ``(T, 3B+H, K, N)``, or under ``vmap`` the steps interleaved
+    ``[da1_T-1, da2_T-1, da1_T-2, ...]``; otherwise only the input gradients ``(w, K·N)`` per step,
+    in reverse step order (the Jacobian: nothing else kept).
     """
     W1, W2 = params[0], params[4]
     assert W1 is not None and W2 is not None
@@ -343,14 +354,23 @@ def _gated_bptt(
     W1h, W1x = W1[w:], W1[:w]
     out: list[Tensor] = []
     dz1 = dz2 = None
-    for t in range(T - 1, -1, -1):
-        da2, dz2 = _gated_step_grad(dh2, dz2, t, S, 1, B, C)
-        dh1 = (W2 @ da2.view(G, K * N)).view(-1, K, N)
-        da1, dz1 = _gated_step_grad(dh1, dz1, t, S, 0, B, C)
+    # Outside vmap, every step's da goes straight into one buffer (no cat per step, no stack after).
+    bufs = None
+    if _plain(dh2):
+        kw: dict[str, Any] = {"dtype": dh2.dtype, "device": dh2.device}
+        n = T if keep_da else 1
+        bufs = (torch.empty(n, G, K, N, **kw), torch.empty(n, G, K, N, **kw))
         if keep_da:
-            out += [da1, da2]
-        else:
+            out += [bufs[0], bufs[1]]
+    for t in range(T - 1, -1, -1):
+        i = t if keep_da else 0
+        da2, dz2 = _gated_step_grad(dh2, dz2, t, S, 1, B, C, None if bufs is None else bufs[1][i])
+        dh1 = (W2 @ da2.view(G, K * N)).view(-1, K, N)
+        da1, dz1 = _gated_step_grad(dh1, dz1, t, S, 0, B, C, None if bufs is None else bufs[0][i])
+        if not keep_da:
             out.append(W1x @ da1.view(G, K * N))
+        elif bufs is None:
+            out += [da1, da2]
         if t:
             dh2 = (W1h @ da1.view(G, K * N)).view(-1, K, N)
     return out
@@ -361,11 +381,14 @@ def _link_grads(DA: Tensor, Z: Tensor, L: _Links, B: int, C: int) -> tuple[Tenso
     T, N = DA.shape[0], DA.shape[-1]
     DG = DA[:, : 3 * B].reshape(T, 3, B, N)
     Zs = Z.reshape(T, C + 3, B, N)
-    if T > 1:  # gates of step t read z_{t-1}
-        d_rec = (DG[1:, : L.nr].unsqueeze(2) * Zs[:-1, : L.kr].unsqueeze(1)).sum((0, 4))  # (nr, kr, B)
+    def per_block(x: Tensor) -> Tensor:  # (T', k, B, N) -> (B, k, T'·N)
+        return x.permute(2, 1, 0, 3).reshape(B, x.shape[1], -1)
+
+    if T > 1:  # gates of step t read z_{t-1}: one small matmul per block
+        d_rec = torch.bmm(per_block(DG[1:, : L.nr]), per_block(Zs[:-1, : L.kr]).transpose(1, 2)).permute(1, 2, 0)
     else:
         d_rec = torch.zeros(L.nr, L.kr, B, dtype=DA.dtype, device=DA.device)
-    d_cur = (DG[:, 2].unsqueeze(1) * Zs[:, : L.kc]).sum((0, 3))  # ω of step t reads z_t: (kc, B)
+    d_cur = torch.bmm(per_block(DG[:, 2:]), per_block(Zs[:, : L.kc]).transpose(1, 2))[:, 0].t()  # ω reads z_t
     dP = torch.cat([d_rec[:2, :C], d_cur[:C].unsqueeze(0)])
     if L.nr == 2:
         return dP, None
@@ -463,12 +486,13 @@ class _FusedGated(torch.autograd.Function):
         need = ctx.needs_input_grad  # (u, B, C, W1, b1, P1, V1, W2, b2, P2, V2, Wo, bo)
         das = _gated_bptt(u, params, S, (Wo.t() @ dy.t()).unsqueeze(1), B, C, keep_da=True)
         G = W1.shape[1]
-        DA1 = torch.stack(das[-2::-2]).view(T, G, N)  # step order
+        if len(das) > 2:  # under vmap: the steps one by one, last first
+            das = [torch.stack(das[-2::-2]), torch.stack(das[::-2])]
+        DA1, DA2 = das[0].view(T, G, N), das[1].view(T, G, N)
         grads: list[Tensor | None] = [None] * 13
         if need[0]:
             grads[0] = (W1[:w] @ DA1).permute(2, 0, 1)  # (N, T, w)
         if any(need[3:]):
-            DA2 = torch.stack(das[::-2]).view(T, G, N)
             H1, H2 = S.H
             dW1x = torch.bmm(u.permute(1, 2, 0), DA1.transpose(1, 2)).sum(0)
             # layer 2's output is read by layer 1 at steps 1..T-1
