@@ -254,3 +254,125 @@ def test_cuda_matches_cpu() -> None:
     (gc,) = torch.autograd.grad(yc.sum(), qc)
     torch.testing.assert_close(yc.cpu(), y, rtol=1e-4, atol=1e-5)
     torch.testing.assert_close(gc.cpu(), g, rtol=1e-4, atol=1e-5)
+
+
+# --- PoseModel.jacobian: one forward pass, then a batched reverse sweep or forward-mode tangents -----
+
+
+def nine_pass_jacobian(model: PoseModel, q: torch.Tensor) -> torch.Tensor:
+    """Reference: one autograd backward pass per pose component through ``model.forward``."""
+    qm = q.detach().clone().requires_grad_(True)
+    y = model(qm)
+    rows = [torch.autograd.grad(y[:, k].sum(), qm, retain_graph=True)[0] for k in range(9)]
+    return torch.stack(rows, 1)
+
+
+def normalised(model: PoseModel, w: int) -> PoseModel:
+    """Non-trivial normalisation buffers: J must include them."""
+    g = torch.Generator().manual_seed(5)
+    model.set_normalisation(
+        torch.rand(w, generator=g) - 0.5, torch.rand(w, generator=g) + 0.5, torch.randn(9, generator=g),
+        torch.rand(9, generator=g) + 0.5,
+    )
+    return model
+
+
+@pytest.mark.parametrize("cell", ["dcm", "lstm", "rnn"])
+@pytest.mark.parametrize("mode", ["reverse", "forward"])
+@pytest.mark.parametrize("rows", [1, 4])
+@pytest.mark.parametrize("step_width", [1, 3])
+def test_jacobian_matches_nine_pass_autograd_float64(cell: str, mode: str, rows: int, step_width: int) -> None:
+    model = normalised(tiny(cell, blocks=3, cells=2, step_width=step_width), step_width)
+    for p in model.parameters():
+        p.requires_grad_(False)
+    q = torch.randn(rows, 4 * step_width, dtype=torch.float64)
+    y, J = model.jacobian(q, mode=mode)
+    assert y.shape == (rows, 9) and J.shape == (rows, 9, 4 * step_width) and J.dtype == torch.float64
+    assert not y.requires_grad and not J.requires_grad
+    torch.testing.assert_close(y, model(q), rtol=1e-12, atol=1e-12)
+    model.fused = False  # the reference through plain autograd, op by op
+    torch.testing.assert_close(J, nine_pass_jacobian(model, q), rtol=1e-10, atol=1e-10)
+
+
+@pytest.mark.parametrize("cell", ["dcm", "lstm", "rnn"])
+def test_jacobian_matches_central_differences(cell: str) -> None:
+    model = normalised(tiny(cell, blocks=2, cells=3), 3)
+    q = torch.randn(3, 9, dtype=torch.float64)
+    h = 1e-6
+    fd = torch.stack(
+        [(model(q + h * e) - model(q - h * e)) / (2 * h) for e in torch.eye(9, dtype=torch.float64)], dim=2
+    )
+    for mode in ("reverse", "forward"):
+        _, J = model.jacobian(q, mode=mode)
+        torch.testing.assert_close(J, fd, rtol=1e-6, atol=1e-7)
+
+
+@pytest.mark.parametrize("cell", ["dcm", "lstm", "rnn"])
+def test_jacobian_reverse_and_forward_agree(cell: str) -> None:
+    """Both paths on a longer arm (12 steps), a batch of 6: against each other, and against the solvers'
+    nine-pass float64 Jacobian through the fused BPTT."""
+    from dcmik_cli.solvers import jacobian as solver_jacobian
+
+    model = normalised(tiny(cell, seed=2, blocks=4, cells=3), 3)
+    q = torch.randn(6, 36, dtype=torch.float64)
+    y_r, J_r = model.jacobian(q, mode="reverse")
+    y_f, J_f = model.jacobian(q, mode="forward")
+    torch.testing.assert_close(y_r, y_f, rtol=0, atol=0)
+    torch.testing.assert_close(J_r, J_f, rtol=1e-10, atol=1e-12)
+    y_s, J_s = solver_jacobian(model, q, torch.float64)
+    torch.testing.assert_close(J_r, J_s, rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(y_r, y_s, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("cell", ["dcm", "lstm"])
+def test_jacobian_float32_paper_width(cell: str) -> None:
+    """The paper's 24x3 network in float32 against the nine-pass autograd Jacobian (~1e-5)."""
+    torch.manual_seed(0)
+    model = normalised(PoseModel(ModelConfig(cell=cell)), 3)
+    q = torch.randn(5, 30)
+    ref = nine_pass_jacobian(model, q)
+    for mode in ("reverse", "forward", "auto"):
+        y, J = model.jacobian(q, mode=mode)
+        assert J.dtype == torch.float32
+        torch.testing.assert_close(J, ref, rtol=1e-4, atol=1e-5)
+        torch.testing.assert_close(y, model(q), rtol=1e-5, atol=1e-6)
+
+
+def test_jacobian_mode_rule_and_bad_input() -> None:
+    panda = PoseModel(ModelConfig(step_width=1))
+    chain = PoseModel(ModelConfig(step_width=3))
+    assert panda.jacobian_mode(7) == "forward" and chain.jacobian_mode(120) == "reverse"
+    with pytest.raises(DcmikError):
+        chain.jacobian(torch.randn(2, 10))  # not a multiple of the step width
+    with pytest.raises(DcmikError):
+        chain.jacobian(torch.randn(9))  # no batch dimension
+    with pytest.raises(DcmikError):
+        chain.jacobian(torch.randn(2, 9), mode="sideways")
+
+
+def test_fused_forward_matches_autograd_path_paper_width() -> None:
+    """Fixed weights, the paper's network: the fused core equals the op-by-op one, value and gradients."""
+    torch.manual_seed(3)
+    model = PoseModel(ModelConfig()).double()
+    u = torch.randn(7, 11, 3, dtype=torch.float64, requires_grad=True)
+    y0 = model.core_autograd(u)
+    y1 = model.core(u)
+    torch.testing.assert_close(y1, y0, rtol=1e-12, atol=1e-13)
+    w = torch.randn(9, dtype=torch.float64)
+    g0 = torch.autograd.grad((y0 * w).sum(), [u, *model.parameters()])
+    g1 = torch.autograd.grad((y1 * w).sum(), [u, *model.parameters()])
+    for a, b in zip(g0, g1, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+@pytest.mark.parametrize("cell", ["dcm", "lstm", "rnn"])
+def test_cuda_jacobian_matches_cpu(cell: str) -> None:
+    model = normalised(tiny(cell, blocks=4, cells=3), 3)
+    q = torch.randn(16, 15, dtype=torch.float64)
+    mc = normalised(tiny(cell, blocks=4, cells=3), 3).cuda()
+    for mode in ("reverse", "forward"):
+        y, J = model.jacobian(q, mode=mode)
+        yc, Jc = mc.jacobian(q.cuda(), mode=mode)
+        torch.testing.assert_close(yc.cpu(), y, rtol=1e-10, atol=1e-12)
+        torch.testing.assert_close(Jc.cpu(), J, rtol=1e-10, atol=1e-12)
