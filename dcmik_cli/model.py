@@ -698,11 +698,13 @@ class PoseModel(nn.Module):
         """The cheaper way to a Jacobian of ``dof`` joint values: ``"forward"`` or ``"reverse"``.
 
         Reverse mode costs nine seeds through every step; forward mode carries, at step ``t``, the
-        ``(t+1)·w`` directions that have entered by then: ``(dof + w)/2`` on average. A forward-mode
-        direction-step costs about as much as a reverse-mode seed-step (measured, see
-        ``pipelines/profile_model.py --jacobian``), so forward mode wins while ``(dof + w)/2 < 9``.
+        ``(t+1)·w`` directions that have entered by then: ``(dof + w)/2`` on average. Measured on CPU
+        (paper width 24x3, 500 rows, 1 thread, ``w`` = 1 and 3): a forward-mode direction-step costs
+        about 0.75 of a reverse-mode seed-step, so forward mode wins while ``(dof + w)/2 < 9/0.75 = 12``
+        (forward/reverse ms: dof 7 w 1: 56/130; dof 20 w 1: 340/415; dof 24 w 1: 472/452;
+        dof 21 w 3: 116/128).
         """
-        return "forward" if dof + self.config.step_width < 2 * POSE_DIM else "reverse"
+        return "forward" if dof + self.config.step_width < 24 else "reverse"
 
     def jacobian(self, q: Tensor, mode: str = "auto") -> tuple[Tensor, Tensor]:
         """``(y (N, 9), J (N, 9, dof))``: the pose in real units and ``∂ forward(q) / ∂q`` at ``q (N, dof)``.

@@ -50,10 +50,10 @@ def train_step_profile(args: argparse.Namespace) -> None:
 
 def _time(fn, reps: int) -> float:
     fn()
-    t0 = time.perf_counter()
+    t0 = time.thread_time()
     for _ in range(reps):
         fn()
-    return (time.perf_counter() - t0) / reps
+    return (time.thread_time() - t0) / reps
 
 
 def jacobian_timing(args: argparse.Namespace) -> None:
