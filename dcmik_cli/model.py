@@ -222,6 +222,7 @@ class _Saved(NamedTuple):
     CS: tuple[Tensor, Tensor]  # (n, 2, C, B, 1, N): tanh(cell input)_t and s_{t-1} (zero at t = 0)
     TAU: tuple[Tensor, Tensor]  # (n, C, B, 1, N): tanh(s_t)
     H: tuple[Tensor, Tensor]  # (n, H, N): h_t (unit c·B + b)
+    D: tuple[Tensor, Tensor] | None  # (n, 2C+3, B, 1, N): ω(1-τ²), σ' of ι φ ω, ι(1-c²); with save only
     L: tuple[_Links, _Links]
 
 
@@ -247,7 +248,16 @@ def _gated_step_into(a: Tensor, t: int, i: int, p: int, S: _Saved, layer: int, B
     torch.sigmoid(o_pre.view(B, 1, N), out=z[C + 2])
     tau = S.TAU[layer][i]
     torch.tanh(s, out=tau)
-    torch.mul(z[C + 2 :], tau, out=S.H[layer][i].view(C, B, 1, N))
+    o = z[C + 2 :]
+    torch.mul(o, tau, out=S.H[layer][i].view(C, B, 1, N))
+    if S.D is not None:  # the local derivatives both derivative passes read, once per step here
+        d = S.D[layer][i]
+        torch.addcmul(o, S.H[layer][i].view(C, B, 1, N), tau, value=-1.0, out=d[:C])  # ∂h/∂s = ω (1 - τ²)
+        g = z[C:]
+        torch.addcmul(g, g, g, value=-1.0, out=d[C : C + 3])  # σ' = g (1 - g)
+        ic = d[C + 3 :]
+        torch.mul(c, c, out=ic)
+        torch.addcmul(z[C : C + 1], z[C : C + 1], ic, value=-1.0, out=ic)  # ∂s/∂(cell input) = ι (1 - c²)
 
 
 def _gated_forward(u: Tensor, params: tuple[Tensor | None, ...], B: int, C: int, save: bool) -> tuple[Tensor, _Saved]:
@@ -267,6 +277,7 @@ def _gated_forward(u: Tensor, params: tuple[Tensor | None, ...], B: int, C: int,
         CS=(torch.empty(n, 2, C, B, 1, N, **kw), torch.empty(n, 2, C, B, 1, N, **kw)),
         TAU=(torch.empty(n, C, B, 1, N, **kw), torch.empty(n, C, B, 1, N, **kw)),
         H=(torch.empty(n, B * C, N, **kw), torch.empty(n, B * C, N, **kw)),
+        D=(torch.empty(n, 2 * C + 3, B, 1, N, **kw), torch.empty(n, 2 * C + 3, B, 1, N, **kw)) if save else None,
         L=(_links(P1, V1, B), _links(P2, V2, B)),
     )
     # layer 1's step-input part and bias for every step in one batched matmul: (T, 3B + H, N)
@@ -294,34 +305,30 @@ def _gated_step_grad(
     """
     K, N = dh.shape[1:]
     L = S.L[layer]
-    z, cs, tau = S.Z[layer][t], S.CS[layer][t], S.TAU[layer][t]
+    assert S.D is not None
+    z, cs, tau, d = S.Z[layer][t], S.CS[layer][t], S.TAU[layer][t], S.D[layer][t]
     dh = dh.view(C, B, K, N)
-    o = z[C + 2]
     do = (dh * tau).sum(0)
     if dz is not None and L.nr == 3:
         do = do + dz[C + 2]
-    do_g = do * o
-    do_pre = torch.addcmul(do_g, do_g, o, value=-1.0)  # σ' = ω (1 - ω): (B, K, N)
+    if out is None:
+        do_pre = do * d[C + 2]  # (B, K, N)
+    else:
+        do_pre = torch.mul(do, d[C + 2], out=out[2 * B : 3 * B].view(B, K, N))
     # gradient reaching [s_t | ι_t φ_t] through ω_t's links, plus what step t+1 sends there
     dzc = L.k_cur * do_pre if dz is None else torch.addcmul(dz[: L.kc], L.k_cur, do_pre)  # (kc, B, K, N)
-    dho = dh * o
-    ds = torch.addcmul(dzc[:C] + dho, dho * tau, tau, value=-1.0)  # + dh ω (1 - τ²)
+    ds = torch.addcmul(dzc[:C], dh, d[:C])  # + dh ω (1 - τ²)
     dif = (ds * cs).sum(1)  # through s_t = ι c + φ s_{t-1}: (2, B, K, N)
     if L.nr == 3:
         dif = dif + dzc[C:]
-    g_if = z[C : C + 2]
-    dif_g = dif * g_if
-    c = cs[0]
-    dsi = ds * z[C]
     if out is None:
-        dif_pre = torch.addcmul(dif_g, dif_g, g_if, value=-1.0)
-        dc_pre = torch.addcmul(dsi, dsi * c, c, value=-1.0)
+        dif_pre = dif * d[C : C + 2]
+        dc_pre = ds * d[C + 3 :]
         da = torch.cat([dif_pre.reshape(2 * B, K, N), do_pre, dc_pre.reshape(C * B, K, N)])
     else:
         da = out
-        torch.addcmul(dif_g, dif_g, g_if, value=-1.0, out=da[: 2 * B].view(2, B, K, N))
-        da[2 * B : 3 * B].copy_(do_pre)
-        torch.addcmul(dsi, dsi * c, c, value=-1.0, out=da[3 * B :].view(C, B, K, N))
+        torch.mul(dif, d[C : C + 2], out=da[: 2 * B].view(2, B, K, N))
+        torch.mul(ds, d[C + 3 :], out=da[3 * B :].view(C, B, K, N))
     if t == 0:
         return da, None
     dz_prev = (L.rec.t() @ da[: L.nr * B].reshape(L.nr * B, K * N)).view(L.kr, B, K, N)
@@ -412,24 +419,21 @@ def _gated_tangent_step(
     if dzp is not None:
         Ap = dzp.shape[2]
         da.view(G, A * N)[: L.nr * B, : Ap * N].addmm_(L.rec, dzp.view(-1, Ap * N)[: L.kr * B])
-    g = z[C:]
-    sg = torch.addcmul(g, g, g, value=-1.0)  # σ' of ι, φ, ω: (3, B, 1, N)
+    assert S.D is not None
+    d = S.D[layer][t]
     c = cs[0]
     dz = torch.empty(C + 3, B, A, N, dtype=da.dtype, device=da.device)
-    torch.mul(da[: 2 * B].view(2, B, A, N), sg[:2], out=dz[C : C + 2])
-    dc = da[3 * B :].view(C, B, A, N) * torch.addcmul(torch.ones_like(c), c, c, value=-1.0)
+    torch.mul(da[: 2 * B].view(2, B, A, N), d[C : C + 2], out=dz[C : C + 2])  # dι, dφ
     ds = dz[:C]
-    torch.mul(dz[C : C + 1], c, out=ds)  # dι c
-    ds.addcmul_(z[C : C + 1], dc)  # ι dc
+    torch.mul(da[3 * B :].view(C, B, A, N), d[C + 3 :], out=ds)  # ι (1 - c²) d(cell input)
+    ds.addcmul_(dz[C : C + 1], c)  # + dι c
     if dzp is not None:
         ds.addcmul_(dz[C + 1 : C + 2], cs[1])  # dφ s_{t-1}
         ds[:, :, : dzp.shape[2]].addcmul_(z[C + 1 : C + 2], dzp[:C])  # φ ds_{t-1}
     o_pre = torch.addmm(da[2 * B : 3 * B].view(B, A * N), L.cur, dz.view(-1, A * N)[: L.kc * B])
-    torch.mul(o_pre.view(B, A, N), sg[2], out=dz[C + 2])
-    o = z[C + 2 :]
-    q = torch.addcmul(o, o * tau, tau, value=-1.0)  # ω (1 - τ²)
+    torch.mul(o_pre.view(B, A, N), d[C + 2], out=dz[C + 2])
     dh = dz[C + 2 :] * tau
-    dh.addcmul_(q, ds)
+    dh.addcmul_(d[:C], ds)  # + ω (1 - τ²) ds
     return dz, dh.view(B * C, A, N)
 
 
