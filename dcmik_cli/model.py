@@ -224,40 +224,93 @@ class _Saved(NamedTuple):
     H: tuple[Tensor, Tensor]  # (n, H, N): h_t (unit c·B + b)
     D: tuple[Tensor, Tensor] | None  # (n, 2C+3, B, 1, N): ω(1-τ²), σ' of ι φ ω, ι(1-c²); with save only
     L: tuple[_Links, _Links]
+    V: tuple[list[_StepViews], list[_StepViews]]  # per layer and slot: the views the steps use
 
 
-def _gated_step_into(a: Tensor, t: int, i: int, p: int, S: _Saved, layer: int, B: int, C: int) -> None:
-    """One step of a gated layer from ``a = W x_t + b (3B + H, N)`` (changed in place for t > 0),
-    written into slot ``i`` of the buffers; ``p`` is the previous step's slot."""
-    N = a.shape[1]
-    Z, CS, L = S.Z[layer], S.CS[layer], S.L[layer]
-    z, cs = Z[i], CS[i]
-    if t:
-        cs[1].copy_(Z[p][:C])
-        a[: L.nr * B].addmm_(L.rec, Z[p].view(-1, N)[: L.kr * B])  # peepholes and gate links of t-1
+class _StepViews(NamedTuple):
+    """Views of one buffer slot, made once per call (``unbind``/``split``: a few operator calls in all,
+    instead of ~40 Python-level slices per step and layer, a measurable part of the step time)."""
+
+    z: Tensor  # (C+3, B, 1, N)
+    z_rec: Tensor  # (kr·B, N): what the next step's gates read
+    z_cur: Tensor  # (kc·B, N): what this step's ω reads
+    s: Tensor  # (C, B, 1, N)
+    gif: Tensor  # (2, B, 1, N): ι, φ
+    i: Tensor  # (1, B, 1, N)
+    f: Tensor  # (1, B, 1, N)
+    o: Tensor  # (B, 1, N)
+    o1: Tensor  # (1, B, 1, N)
+    g: Tensor  # (3, B, 1, N)
+    cs: Tensor  # (2, C, B, 1, N)
+    c: Tensor  # (C, B, 1, N): tanh(cell input)
+    sp: Tensor  # (C, B, 1, N): s_{t-1}
+    tau: Tensor  # (C, B, 1, N)
+    h: Tensor  # (C, B, 1, N)
+    hf: Tensor  # (H, N)
+    dq: Tensor | None  # (C, B, 1, N): ω (1 - τ²)
+    dsg: Tensor | None  # (3, B, 1, N): σ'
+    dsg_if: Tensor | None  # (2, B, 1, N)
+    dsg_o: Tensor | None  # (B, 1, N)
+    dic: Tensor | None  # (C, B, 1, N): ι (1 - c²)
+
+
+def _step_views(
+    Z: Tensor, CS: Tensor, TAU: Tensor, Hb: Tensor, D: Tensor | None, L: _Links, B: int, C: int
+) -> list[_StepViews]:
+    n, N = Z.shape[0], Z.shape[-1]
+    zf = Z.view(n, -1, N)
+    s, i, f, o1 = Z.split([C, 1, 1, 1], 1)
+    gates = Z[:, C:]
+    cols: list[Any] = [
+        Z.unbind(0),
+        zf[:, : L.kr * B].unbind(0),
+        zf[:, : L.kc * B].unbind(0),
+        s.unbind(0),
+        gates[:, :2].unbind(0),
+        i.unbind(0),
+        f.unbind(0),
+        Z[:, C + 2].unbind(0),
+        o1.unbind(0),
+        gates.unbind(0),
+        CS.unbind(0),
+        CS[:, 0].unbind(0),
+        CS[:, 1].unbind(0),
+        TAU.unbind(0),
+        Hb.view(n, C, B, 1, N).unbind(0),
+        Hb.unbind(0),
+    ]
+    if D is None:
+        cols += [[None] * n] * 5
     else:
-        cs[1].zero_()
-    torch.sigmoid(a[: 2 * B].view(2, B, 1, N), out=z[C : C + 2])  # ι, φ
-    c = cs[0]
-    torch.tanh(a[3 * B :].view(C, B, 1, N), out=c)
-    s = z[:C]
-    torch.mul(z[C : C + 1], c, out=s)
+        dq, dsg, dic = D.split([C, 3, C], 1)
+        cols += [dq.unbind(0), dsg.unbind(0), dsg[:, :2].unbind(0), D[:, C + 2].unbind(0), dic.unbind(0)]
+    return [_StepViews(*x) for x in zip(*cols, strict=True)]
+
+
+def _gated_step_into(a: Tensor, t: int, v: _StepViews, vp: _StepViews, L: _Links, B: int, C: int) -> None:
+    """One step of a gated layer from ``a = W x_t + b (3B + H, N)`` (changed in place for t > 0),
+    written into the slot ``v``; ``vp`` is the previous step's slot."""
+    N = a.shape[1]
+    a_if, a_o, a_c = a.split([2 * B, B, C * B])
     if t:
-        s.addcmul_(z[C + 1 : C + 2], cs[1])
-    o_pre = torch.addmm(a[2 * B : 3 * B], L.cur, z.view(-1, N)[: L.kc * B])  # p_ω·s_t (+ v_ωι ι_t + v_ωφ φ_t)
-    torch.sigmoid(o_pre.view(B, 1, N), out=z[C + 2])
-    tau = S.TAU[layer][i]
-    torch.tanh(s, out=tau)
-    o = z[C + 2 :]
-    torch.mul(o, tau, out=S.H[layer][i].view(C, B, 1, N))
-    if S.D is not None:  # the local derivatives both derivative passes read, once per step here
-        d = S.D[layer][i]
-        torch.addcmul(o, S.H[layer][i].view(C, B, 1, N), tau, value=-1.0, out=d[:C])  # ∂h/∂s = ω (1 - τ²)
-        g = z[C:]
-        torch.addcmul(g, g, g, value=-1.0, out=d[C : C + 3])  # σ' = g (1 - g)
-        ic = d[C + 3 :]
-        torch.mul(c, c, out=ic)
-        torch.addcmul(z[C : C + 1], z[C : C + 1], ic, value=-1.0, out=ic)  # ∂s/∂(cell input) = ι (1 - c²)
+        v.sp.copy_(vp.s)
+        a[: L.nr * B].addmm_(L.rec, vp.z_rec)  # peepholes and gate links of t-1
+    else:
+        v.sp.zero_()
+    torch.sigmoid(a_if.view(2, B, 1, N), out=v.gif)  # ι, φ
+    torch.tanh(a_c.view(C, B, 1, N), out=v.c)
+    torch.mul(v.i, v.c, out=v.s)
+    if t:
+        v.s.addcmul_(v.f, v.sp)
+    o_pre = torch.addmm(a_o, L.cur, v.z_cur)  # p_ω·s_t (+ v_ωι ι_t + v_ωφ φ_t)
+    torch.sigmoid(o_pre.view(B, 1, N), out=v.o)
+    torch.tanh(v.s, out=v.tau)
+    torch.mul(v.o1, v.tau, out=v.h)
+    if v.dq is not None:  # the local derivatives both derivative passes read, once per step here
+        torch.addcmul(v.o1, v.h, v.tau, value=-1.0, out=v.dq)  # ∂h/∂s = ω (1 - τ²)
+        torch.addcmul(v.g, v.g, v.g, value=-1.0, out=v.dsg)  # σ' = g (1 - g)
+        torch.mul(v.c, v.c, out=v.dic)
+        torch.addcmul(v.i, v.i, v.dic, value=-1.0, out=v.dic)  # ∂s/∂(cell input) = ι (1 - c²)
 
 
 def _gated_forward(u: Tensor, params: tuple[Tensor | None, ...], B: int, C: int, save: bool) -> tuple[Tensor, _Saved]:
@@ -279,15 +332,20 @@ def _gated_forward(u: Tensor, params: tuple[Tensor | None, ...], B: int, C: int,
         H=(torch.empty(n, B * C, N, **kw), torch.empty(n, B * C, N, **kw)),
         D=(torch.empty(n, 2 * C + 3, B, 1, N, **kw), torch.empty(n, 2 * C + 3, B, 1, N, **kw)) if save else None,
         L=(_links(P1, V1, B), _links(P2, V2, B)),
+        V=([], []),
     )
+    for layer in (0, 1):
+        D = None if S.D is None else S.D[layer]
+        S.V[layer].extend(_step_views(S.Z[layer], S.CS[layer], S.TAU[layer], S.H[layer], D, S.L[layer], B, C))
+    V1s, V2s = S.V
     # layer 1's step-input part and bias for every step in one batched matmul: (T, 3B + H, N)
     base1 = torch.baddbmm(b1.view(1, -1, 1), W1[:w].t().expand(T, -1, -1), u.permute(1, 2, 0))
     W1h_t, W2_t, b2c = W1[w:].t(), W2.t(), b2.view(-1, 1)
     for t in range(T):
         i, p = t % n, (t - 1) % n
-        a1 = base1[t] if t == 0 else torch.addmm(base1[t], W1h_t, S.H[1][p])
-        _gated_step_into(a1, t, i, p, S, 0, B, C)
-        _gated_step_into(torch.addmm(b2c, W2_t, S.H[0][i]), t, i, p, S, 1, B, C)
+        a1 = base1[t] if t == 0 else torch.addmm(base1[t], W1h_t, V2s[p].hf)
+        _gated_step_into(a1, t, V1s[i], V1s[p], S.L[0], B, C)
+        _gated_step_into(torch.addmm(b2c, W2_t, V1s[i].hf), t, V2s[i], V2s[p], S.L[1], B, C)
     y = torch.addmm(bo.view(-1, 1), Wo, S.H[1][(T - 1) % n]).t()
     return y, S
 
@@ -305,34 +363,35 @@ def _gated_step_grad(
     """
     K, N = dh.shape[1:]
     L = S.L[layer]
-    assert S.D is not None
-    z, cs, tau, d = S.Z[layer][t], S.CS[layer][t], S.TAU[layer][t], S.D[layer][t]
+    v = S.V[layer][t]
+    assert v.dq is not None and v.dsg_o is not None and v.dsg_if is not None and v.dic is not None
     dh = dh.view(C, B, K, N)
-    do = (dh * tau).sum(0)
+    do = (dh * v.tau).sum(0)
     if dz is not None and L.nr == 3:
         do = do + dz[C + 2]
     if out is None:
-        do_pre = do * d[C + 2]  # (B, K, N)
+        do_pre = do * v.dsg_o  # (B, K, N)
     else:
-        do_pre = torch.mul(do, d[C + 2], out=out[2 * B : 3 * B].view(B, K, N))
+        out_if, out_o, out_c = out.split([2 * B, B, C * B])
+        do_pre = torch.mul(do, v.dsg_o, out=out_o.view(B, K, N))
     # gradient reaching [s_t | ι_t φ_t] through ω_t's links, plus what step t+1 sends there
     dzc = L.k_cur * do_pre if dz is None else torch.addcmul(dz[: L.kc], L.k_cur, do_pre)  # (kc, B, K, N)
-    ds = torch.addcmul(dzc[:C], dh, d[:C])  # + dh ω (1 - τ²)
-    dif = (ds * cs).sum(1)  # through s_t = ι c + φ s_{t-1}: (2, B, K, N)
+    ds = torch.addcmul(dzc[:C], dh, v.dq)  # + dh ω (1 - τ²)
+    dif = (ds * v.cs).sum(1)  # through s_t = ι c + φ s_{t-1}: (2, B, K, N)
     if L.nr == 3:
         dif = dif + dzc[C:]
     if out is None:
-        dif_pre = dif * d[C : C + 2]
-        dc_pre = ds * d[C + 3 :]
+        dif_pre = dif * v.dsg_if
+        dc_pre = ds * v.dic
         da = torch.cat([dif_pre.reshape(2 * B, K, N), do_pre, dc_pre.reshape(C * B, K, N)])
     else:
         da = out
-        torch.mul(dif, d[C : C + 2], out=da[: 2 * B].view(2, B, K, N))
-        torch.mul(ds, d[C + 3 :], out=da[3 * B :].view(C, B, K, N))
+        torch.mul(dif, v.dsg_if, out=out_if.view(2, B, K, N))
+        torch.mul(ds, v.dic, out=out_c.view(C, B, K, N))
     if t == 0:
         return da, None
     dz_prev = (L.rec.t() @ da[: L.nr * B].reshape(L.nr * B, K * N)).view(L.kr, B, K, N)
-    dz_prev[:C].addcmul_(ds, z[C + 1])  # s_{t-1} -> s_t through φ_t
+    dz_prev[:C].addcmul_(ds, v.f)  # s_{t-1} -> s_t through φ_t
     return da, dz_prev
 
 
