@@ -447,6 +447,7 @@ def _link_grads(DA: Tensor, Z: Tensor, L: _Links, B: int, C: int) -> tuple[Tenso
     T, N = DA.shape[0], DA.shape[-1]
     DG = DA[:, : 3 * B].reshape(T, 3, B, N)
     Zs = Z.reshape(T, C + 3, B, N)
+
     def per_block(x: Tensor) -> Tensor:  # (T', k, B, N) -> (B, k, T'·N)
         return x.permute(2, 1, 0, 3).reshape(B, x.shape[1], -1)
 
@@ -571,7 +572,6 @@ class _FusedGated(torch.autograd.Function):
         return tuple(g if n else None for g, n in zip(grads, need, strict=True))
 
 
-
 # --- the plain tanh network (--cell rnn): forward, reverse and forward-mode Jacobian ---------------
 
 
@@ -618,7 +618,6 @@ def _rnn_tangents(params: tuple[Tensor, ...], H1: Tensor, H2: Tensor, inv_std: T
         dh2 = da2 - da2 * H2[t] * H2[t]
     assert dh2 is not None
     return (dh2.reshape(-1, Hd) @ Wo.t()).view(-1, N, POSE_DIM)
-
 
 
 class _TanhLayer(nn.Module):

@@ -5,7 +5,7 @@ plus the settings. ``dcm-autograd`` / ``lstm-autograd`` run our cells through pl
 of the hand-written BPTT. ``torch-lstm`` is ``torch.nn.LSTM(step_width, blocks*cells, num_layers=2)`` and a
 linear output layer: the same width, torch's own (C++) recurrent kernel, no peepholes.
 
-    python pipelines/bench_train.py --joints 20 --batch 128 --threads 1 --seconds 5
+    python pipelines/bench_train.py --joints 20 --batch 128 --threads 1 --seconds 5 [--clock thread]
 """
 
 from __future__ import annotations
@@ -31,7 +31,9 @@ class TorchLSTM(nn.Module):
         return self.out(y[:, -1])
 
 
-def bench(model: nn.Module, u: torch.Tensor, target: torch.Tensor, seconds: float, min_iters: int) -> float:
+def bench(
+    model: nn.Module, u: torch.Tensor, target: torch.Tensor, seconds: float, min_iters: int, clock=time.perf_counter
+) -> float:
     def one() -> None:
         model.zero_grad(set_to_none=True)
         loss = torch.nn.functional.mse_loss(model.core(u), target)
@@ -39,11 +41,11 @@ def bench(model: nn.Module, u: torch.Tensor, target: torch.Tensor, seconds: floa
 
     for _ in range(3):  # warm-up
         one()
-    iters, start = 0, time.perf_counter()
-    while iters < min_iters or time.perf_counter() - start < seconds:
+    iters, start = 0, clock()
+    while iters < min_iters or clock() - start < seconds:
         one()
         iters += 1
-    return iters * u.shape[0] / (time.perf_counter() - start)
+    return iters * u.shape[0] / (clock() - start)
 
 
 def main() -> None:
@@ -57,6 +59,12 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=5.0, help="time per model")
     ap.add_argument("--min-iters", type=int, default=5)
     ap.add_argument("--device", default="cpu")
+    ap.add_argument(
+        "--clock",
+        choices=("wall", "thread"),
+        default="wall",
+        help="thread: CPU time of this thread (with --threads 1 on a CPU: steady on a shared, loaded machine)",
+    )
     ap.add_argument(
         "--models", default="dcm,lstm,torch-lstm", help="comma list: dcm lstm rnn torch-lstm dcm-autograd ..."
     )
@@ -76,7 +84,8 @@ def main() -> None:
             model = PoseModel(cfg)
             model.fused = not name.endswith("-autograd")  # "dcm-autograd": without the fused BPTT
         model.to(device).train()
-        rate = bench(model, u, target, args.seconds, args.min_iters)
+        clock = time.thread_time if args.clock == "thread" else time.perf_counter
+        rate = bench(model, u, target, args.seconds, args.min_iters, clock)
         row = {
             "cell": name,
             "samples_per_s": round(rate, 1),
@@ -85,6 +94,7 @@ def main() -> None:
             "hidden": args.blocks * args.cells,
             "threads": args.threads,
             "device": str(device),
+            "clock": args.clock,
             "params": sum(p.numel() for p in model.parameters()),
         }
         print(json.dumps(row), flush=True)

@@ -271,7 +271,9 @@ def normalised(model: PoseModel, w: int) -> PoseModel:
     """Non-trivial normalisation buffers: J must include them."""
     g = torch.Generator().manual_seed(5)
     model.set_normalisation(
-        torch.rand(w, generator=g) - 0.5, torch.rand(w, generator=g) + 0.5, torch.randn(9, generator=g),
+        torch.rand(w, generator=g) - 0.5,
+        torch.rand(w, generator=g) + 0.5,
+        torch.randn(9, generator=g),
         torch.rand(9, generator=g) + 0.5,
     )
     return model
