@@ -28,12 +28,19 @@ columns ``[ι (B) | φ (B) | ω (B) | cell inputs (H)]``, the cell inputs cell-m
 
 Speed (the step loop is the hot path of training and of the solvers): all blocks and gates of a
 layer are one ``addmm`` per step; layer 1's step-input part is computed for all steps in one
-matmul before the loop; the first step, whose states are all zero, skips the recurrent terms; the
-peephole and gate-to-gate terms are broadcast products over contiguous ``(N, C, B)`` views rather
-than matmuls with mostly-zero matrices. For the gated cells, :class:`_FusedGated` replaces autograd
-with a hand-written backpropagation through time: the step loop carries only the recurrent
-gradients and every weight gradient is one reduction over all steps afterwards (about 1.3x faster
-training on CPU; the autograd path stays available as :meth:`PoseModel.core_autograd`).
+matmul before the loop; the first step, whose states are all zero, skips the recurrent terms. For
+the gated cells the fused path (:class:`_FusedGated`, and :meth:`PoseModel.jacobian`) works
+feature-major (batch last, so a gate broadcast over its block's cells is a leading-axis broadcast
+over contiguous memory), keeps each layer's state as one tensor written in place into per-step
+buffers, applies the peephole and gate-to-gate weights as block-diagonal matmuls, saves the local
+derivatives once per step, and replaces autograd with a hand-written backpropagation through time:
+the step loop carries only the recurrent gradients and every weight gradient is one reduction over
+all steps afterwards. The autograd path stays available as :meth:`PoseModel.core_autograd` (any
+order of derivatives, ``torch.func``); both give the same outputs on the same weights (tested).
+
+:meth:`PoseModel.jacobian` gives ``∂ pose / ∂q (N, 9, dof)`` from one forward pass: the nine output
+rows as one batched reverse sweep over the saved states, or, for short arms, the ``dof`` input
+directions as forward-mode tangents (:meth:`PoseModel.jacobian_mode` picks by a measured rule).
 """
 
 from __future__ import annotations
