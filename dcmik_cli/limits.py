@@ -158,20 +158,14 @@ def check_arm_json(d: Any, what: str) -> None:
     so that a tampered ``joints`` or ``dof`` never allocates."""
     if not isinstance(d, Mapping):
         raise DcmikError(f"{what}: malformed arm description")
+    from dcmik_cli.arms import ARM_KINDS  # the kind checks its own fields
+
     kind = d.get("kind")
     dof = check_size(f"{what}: arm field 'dof'", d.get("dof"), MAX_DOF)
-    if kind == "chain":
-        joints = check_size(f"{what}: arm field 'joints'", d.get("joints"), MAX_JOINTS)
-        if dof != 3 * joints:
-            raise DcmikError(f"{what}: arm field 'dof' is {dof}, but a {joints}-joint chain has {3 * joints}")
-    elif kind == "urdf":
-        check_size(f"{what}: arm field 'dof'", dof, MAX_JOINTS)
-        text = d.get("urdf")
-        if not isinstance(text, str):
-            raise DcmikError(f"{what}: the arm description holds no URDF text")
-        check_size(f"{what}: length of the stored URDF", len(text), MAX_URDF_CHARS)
-    else:
+    cls = ARM_KINDS.get(kind) if isinstance(kind, str) else None
+    if cls is None:
         raise DcmikError(f"{what}: unknown arm kind {kind!r}")
+    cls.check_json_fields(d, dof, what)
     lower, upper = d.get("lower"), d.get("upper")
     if not isinstance(lower, list) or not isinstance(upper, list):
         raise DcmikError(f"{what}: the arm description has no joint limits")

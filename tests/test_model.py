@@ -321,7 +321,7 @@ def test_jacobian_reverse_and_forward_agree(cell: str) -> None:
     y_f, J_f = model.jacobian(q, mode="forward")
     torch.testing.assert_close(y_r, y_f, rtol=0, atol=0)
     torch.testing.assert_close(J_r, J_f, rtol=1e-10, atol=1e-12)
-    y_s, J_s = solver_jacobian(model, q, torch.float64)
+    y_s, J_s = solver_jacobian(lambda x: model(x), q, torch.float64)  # the nine-pass VJP path
     torch.testing.assert_close(J_r, J_s, rtol=1e-10, atol=1e-12)
     torch.testing.assert_close(y_r, y_s, rtol=1e-12, atol=1e-12)
 

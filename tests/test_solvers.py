@@ -207,12 +207,15 @@ def test_restarts_return_the_best_start_and_ties_go_to_the_lowest_index(chain3: 
     assert set(np.unique(many.restart)) <= {0, 1, 2, 3}
     base = many.restart == 0
     assert base.any() and not base.all()  # both cases occur on these targets
-    # start 0 runs exactly as it would alone (DESIGN §6), so where it wins the answer is the lone solve's
+    # start 0 runs as it would alone until its target is solved (docs/design.md §6.1), so where it wins
+    # the answer is the lone solve's
     np.testing.assert_array_equal(many.q[base], one.q[base])
     np.testing.assert_array_equal(many.pos_err[base], one.pos_err[base])
-    # a random start wins only by beating start 0 strictly: argmin gives a tie to the lowest index
-    assert np.all(score(many)[~base] < score(one)[~base])
-    assert np.all(score(many) <= score(one))
+    # a random start wins only with a success (which stops the target's rows) or by beating start 0
+    # strictly: argmin gives a tie to the lowest index
+    assert np.all(many.converged[~base] | (score(many)[~base] < score(one)[~base]))
+    assert np.all(many.converged >= one.converged)  # restarts never lose a success
+    assert np.all(many.converged | (score(many) <= score(one)))
     assert many.converged.sum() > one.converged.sum()  # these targets include some the middle misses
     # locking every joint leaves nothing to solve: refused (issue 13)
     with pytest.raises(DcmikError, match="locks all 9"):

@@ -77,6 +77,12 @@ class Arm(ABC):
     def from_json_fields(cls, d: dict[str, Any]) -> Arm:
         """The arm of an ``ARM`` object of this kind, before its limits are applied."""
 
+    @classmethod
+    def check_json_fields(cls, d: dict[str, Any], dof: int, what: str) -> None:
+        """Refuse a tampered ``ARM`` object of this kind before anything is built from it (sizes that
+        would allocate without bound); the common fields are checked by the caller."""
+        return None
+
     def dataset_poses(self) -> tuple[Callable[[np.ndarray], np.ndarray], Callable[[], None], str]:
         """``(poses, close, source)``: the true-pose function ``q (N, dof) -> pose (N, 9)`` that
         datasets are made from, its cleanup, and its name in the dataset's provenance. By default the

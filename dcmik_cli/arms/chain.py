@@ -15,9 +15,9 @@ import torch
 from torch import Tensor
 
 from dcmik_cli.arms.base import Arm, geometric_jacobian, register_arm_kind
-from dcmik_cli.errors import FieldError
+from dcmik_cli.errors import DcmikError, FieldError
 from dcmik_cli.kinematics import rot_x, rot_y, rot_z
-from dcmik_cli.limits import MAX_JOINTS
+from dcmik_cli.limits import MAX_JOINTS, check_size
 
 CHAIN_LIMITS = ((-math.pi / 4, math.pi / 4), (-math.pi / 2, math.pi / 2), (-math.pi / 2, math.pi / 2))
 
@@ -78,6 +78,12 @@ class ChainArm(Arm):
     @classmethod
     def from_json_fields(cls, d: dict[str, Any]) -> Arm:
         return chain_arm(int(d["joints"]))
+
+    @classmethod
+    def check_json_fields(cls, d: dict[str, Any], dof: int, what: str) -> None:
+        joints = check_size(f"{what}: arm field 'joints'", d.get("joints"), MAX_JOINTS)
+        if dof != 3 * joints:
+            raise DcmikError(f"{what}: arm field 'dof' is {dof}, but a {joints}-joint chain has {3 * joints}")
 
 
 def chain_arm(joints: int, angle_scale: float = 1.0) -> ChainArm:

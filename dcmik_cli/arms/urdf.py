@@ -25,6 +25,7 @@ from torch import Tensor
 from dcmik_cli.arms.base import Arm, geometric_jacobian, register_arm_kind
 from dcmik_cli.errors import DcmikError
 from dcmik_cli.kinematics import axis_angle_rotation
+from dcmik_cli.limits import MAX_JOINTS, MAX_URDF_CHARS, check_size
 from dcmik_cli.urdf_checks import check_urdf_text
 
 MOVABLE_TYPES = ("revolute", "continuous", "prismatic")
@@ -122,6 +123,14 @@ class UrdfArm(Arm):
     @classmethod
     def from_json_fields(cls, d: dict[str, Any]) -> Arm:
         return urdf_arm_from_text(d["urdf"], ee_link=d["ee_link"], base_link=d["base_link"])
+
+    @classmethod
+    def check_json_fields(cls, d: dict[str, Any], dof: int, what: str) -> None:
+        check_size(f"{what}: arm field 'dof'", dof, MAX_JOINTS)
+        text = d.get("urdf")
+        if not isinstance(text, str):
+            raise DcmikError(f"{what}: the arm description holds no URDF text")
+        check_size(f"{what}: length of the stored URDF", len(text), MAX_URDF_CHARS)
 
 
 # --- URDF arms ---------------------------------------------------------------------------------

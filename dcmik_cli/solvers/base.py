@@ -140,6 +140,12 @@ class Problem:
             objective=(self.weights * (z - u) ** 2).sum(-1),
         )
 
+    def model_pose(self, q: Tensor) -> Tensor:
+        """``(R, 9)`` the learned model's pose estimate at ``q``, float64 (one forward pass)."""
+        assert self.model is not None
+        with torch.no_grad():
+            return self.model(q.to(self.model_dtype)).to(torch.float64)
+
     def model_jacobian(self, q: Tensor) -> tuple[Tensor, Tensor]:
         """``(y (R, 9), J (R, 9, dof))`` of the learned model at ``q``, float64."""
         assert self.model is not None

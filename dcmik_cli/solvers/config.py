@@ -41,13 +41,15 @@ class SolveConfig:
     metric_every: int = 10  # gradient: refresh period of the loss metric; 0 = the paper's plain loss
     patience: int = 10  # restart rows begin again after this many iterations without progress; 0: never
     position_only: bool = False  # orientation ignored in the solve and in success (targets of 3 numbers)
+    jacobian_every: int = 1  # lm: the model's Jacobian is taken every K accepted steps, Broyden-updated between
 
     def __post_init__(self) -> None:
         from dcmik_cli.solvers.base import SOLVERS
 
         if self.method not in SOLVERS:
             raise FieldError("method", f"{self.method!r} is unknown; use one of {', '.join(SOLVERS)}")
-        for name, least in (("iterations", 1), ("restarts", 0), ("metric_every", 0), ("patience", 0), ("seed", 0)):
+        counts = (("iterations", 1), ("restarts", 0), ("metric_every", 0), ("patience", 0), ("seed", 0))
+        for name, least in (*counts, ("jacobian_every", 1)):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < least:
                 raise FieldError(name, f"must be an integer of at least {least}, got {value}")

@@ -25,7 +25,7 @@ import torch
 from torch import Tensor
 
 from dcmik_cli.solvers.base import Measured, Solver, register_solver
-from dcmik_cli.solvers.ops import damped_step
+from dcmik_cli.solvers.ops import damped_step, finite
 
 LAMBDA_MIN, LAMBDA_MAX = 1e-9, 1e6
 LAMBDA_DOWN, LAMBDA_UP = 1.0 / 3.0, 10.0
@@ -44,19 +44,24 @@ class DampedSolver(Solver):
         self.jac = torch.zeros(B, 9, dof, dtype=f64, device=dev)  # J: its Jacobian
         self.error = torch.zeros(B, 9, dtype=f64, device=dev)  # e = z̃ − y
         self.objective = torch.zeros(B, dtype=f64, device=dev)  # eᵀ W e
+        self.steps_since = torch.zeros(B, dtype=torch.long, device=dev)  # accepted steps since J was taken
 
     def linearise(self, q: Tensor) -> tuple[Tensor, Tensor]:
         """``(y (R, 9), J (R, 9, dof))`` at ``q (R, dof)``, float64."""
         raise NotImplementedError
 
-    def error_of(self, y: Tensor, u: Tensor, targets: Tensor) -> Tensor:
+    def error_of(self, y: Tensor | None, u: Tensor, targets: Tensor) -> Tensor:
         """``e = z̃ − y``: ``γ (z − u)`` with feedback (always for ``exact``), ``z − y`` without."""
         p = self.problem
-        return p.gains * (targets - u) if (p.config.feedback or self.true_linearisation) else targets - y
+        if p.config.feedback or self.true_linearisation:
+            return p.gains * (targets - u)
+        assert y is not None
+        return targets - y
 
     def reset(self, rows: Tensor, q: Tensor, measured: Measured) -> None:
         p = self.problem
         self.damping[rows] = p.config.damping
+        self.steps_since[rows] = 0
         y, J = self.linearise(q)
         error = self.error_of(y, measured.pose, p.targets[rows])
         self.jac[rows], self.error[rows] = J, error
@@ -71,19 +76,45 @@ class DampedSolver(Solver):
         if bool(blocked.any()):
             delta = damped_step(J, error, p.weights, damping, p.free & ~blocked)
         candidate = p.hold_locked(p.project(q + delta), rows)
-        y_c, J_c = self.linearise(candidate)
-        measured_c = p.measure(candidate, rows, kinematic_pose=y_c if self.true_linearisation else None)
+        # the true linearisation gives the pose with its Jacobian; the learned one is only asked for
+        # what the error needs (its pose, without feedback) and for Jacobians of accepted steps
+        y_c, J_c = self.linearise(candidate) if self.true_linearisation else (None, None)
+        measured_c = p.measure(candidate, rows, kinematic_pose=y_c)
+        if y_c is None and not p.config.feedback:
+            y_c = p.model_pose(candidate)
         error_c = self.error_of(y_c, measured_c.pose, p.targets[rows])
         objective_c = (p.weights * error_c**2).sum(-1)
         accept = (torch.isfinite(objective_c) & (objective_c < self.objective[rows])) | measured_c.converged
         kept = rows[accept]
-        self.jac[kept], self.error[kept], self.objective[kept] = J_c[accept], error_c[accept], objective_c[accept]
+        if J_c is not None:
+            self.jac[kept] = J_c[accept]
+        elif kept.numel():
+            self.update_jacobian(kept, candidate[accept] - q[accept], measured_c.pose[accept] - measured.pose[accept],
+                                 candidate[accept])
+        self.error[kept], self.objective[kept] = error_c[accept], objective_c[accept]
         self.damping[rows] = torch.where(
             accept,
             torch.clamp(damping * LAMBDA_DOWN, min=LAMBDA_MIN),
             torch.clamp(damping * LAMBDA_UP, max=LAMBDA_MAX),
         )
         return torch.where(accept[:, None], candidate, q), measured_c.where(accept, measured)
+
+    def update_jacobian(self, rows: Tensor, dq: Tensor, du: Tensor, q: Tensor) -> None:
+        """The Jacobian of ``rows`` after accepted steps ``dq (R, dof)`` that moved the measured pose by
+        ``du (R, 9)``: taken afresh at ``q`` every ``jacobian_every`` steps, and in between updated by
+        Broyden's rank-one secant ``J += (du − J dq) dqᵀ / dqᵀdq`` from the measured change."""
+        every = self.problem.config.jacobian_every
+        self.steps_since[rows] += 1
+        fresh = self.steps_since[rows] >= every
+        if bool(fresh.any()):
+            _, self.jac[rows[fresh]] = self.linearise(q[fresh])
+            self.steps_since[rows[fresh]] = 0
+        old = ~fresh
+        if bool(old.any()):
+            r, step, moved = rows[old], dq[old], du[old]
+            J = self.jac[r]
+            norm = torch.clamp((step * step).sum(-1), min=1e-300)[:, None, None]
+            self.jac[r] = finite(J + ((moved - (J @ step[..., None])[..., 0])[..., None] * step[:, None, :]) / norm)
 
 
 @register_solver

@@ -7,14 +7,13 @@ start), and each of them begins again from new random joints when it stalls: its
 error falls by less than 10 % in ``patience`` iterations.
 
 **Freezing.** A row freezes when it succeeds (within ``pos_tol`` and ``rot_tol`` of its target, judged
-on the measured pose); the restart rows of a target also freeze once any of its rows has succeeded,
-while its base row runs on exactly as it would alone. The loop stops when every row is frozen or after
-``iterations``.
+on the measured pose), and so do all other rows of its target: their work could not change the answer
+from a failure to a success. The loop stops when every row is frozen or after ``iterations``.
 
 **Answers.** Each row returns the best pose it visited (the closest pose found: for an unreachable
 target, or a method without a descent guarantee), and the best row of each target wins (success
-first, then the smallest ``pos_err + rot_err``), so restarts never return a worse answer than the first
-start alone.
+first, then the smallest ``pos_err + rot_err``): a target that any start solves comes back solved, and
+one that none solves comes back at the closest pose of all its starts.
 
 **Measuring.** Every pose the loop judges comes from the pose source: the arm's own kinematics, or a
 plant (a simulator or a real arm) that the caller passes; each row counts the joint rows it passed to
@@ -264,9 +263,8 @@ def solve(
     def freeze() -> None:
         solved = torch.zeros(N, dtype=torch.bool, device=dev)
         solved[target_of[state.now.converged]] = True
-        # a solved target stops its restart rows; its base row runs on exactly as it would alone, so
-        # that the best of all rows is never worse than the base start's answer
-        state.done = state.done | state.now.converged | (solved[target_of] & is_restart)
+        # a solved target stops all its rows: the answer is a success whichever row found it
+        state.done = state.done | state.now.converged | solved[target_of]
 
     def begin_again(rows: Tensor) -> None:
         """Stalled restart rows begin again from new random joints."""

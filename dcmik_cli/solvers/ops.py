@@ -54,10 +54,15 @@ def model_dtype(model: Model) -> torch.dtype:
 def jacobian(fn: Model, q: Tensor, dtype: torch.dtype = torch.float64) -> tuple[Tensor, Tensor]:
     """``(y (B, 9), J (B, 9, dof))`` of any differentiable ``fn`` at ``q (B, dof)``, float64.
 
-    One forward pass and nine backward passes (BPTT for a recurrent model), one per pose component:
+    A model with its own ``jacobian`` (a :class:`~dcmik_cli.model.PoseModel`: one pass for all nine
+    rows) uses it. Any other callable: one forward and nine backward passes, one per pose component:
     nine batched vector–Jacobian products, which need nothing but first-order autograd from ``fn``
     (about twice as fast on CPU as one backward pass through a nine times replicated batch).
     """
+    one_pass = getattr(fn, "jacobian", None)
+    if callable(one_pass):  # a PoseModel: all nine rows in one sweep (or forward-mode tangents)
+        y, J = one_pass(q.detach().to(dtype))
+        return finite(y.to(torch.float64)), finite(J.to(torch.float64))
     B = q.shape[0]
     with torch.enable_grad():
         qm = q.detach().to(dtype).requires_grad_(True)
