@@ -52,7 +52,8 @@ from typing import Any, NamedTuple
 import torch
 from torch import Tensor, nn
 
-from dcmik_cli.errors import DcmikError
+from dcmik_cli.errors import DcmikError, FieldError
+from dcmik_cli.limits import MAX_BLOCKS, MAX_CELLS
 
 CELLS = ("dcm", "lstm", "rnn")
 POSE_DIM = 9
@@ -70,10 +71,12 @@ class ModelConfig:
     def __post_init__(self) -> None:
         if self.cell not in CELLS:
             raise DcmikError(f"unknown --cell {self.cell!r}; use one of {', '.join(CELLS)}")
-        for name in ("blocks", "cells", "step_width"):
+        for name, most in (("blocks", MAX_BLOCKS), ("cells", MAX_CELLS), ("step_width", 100)):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise DcmikError(f"--{name.replace('_', '-')} must be a positive integer, got {value!r}")
+                raise FieldError(name, f"must be a positive integer, got {value!r}")
+            if value > most:
+                raise FieldError(name, f"is {value:,}, more than the {most:,} dcmik accepts")
 
     @property
     def hidden(self) -> int:

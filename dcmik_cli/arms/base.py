@@ -148,6 +148,9 @@ class Arm(ABC):
     def random_targets(self, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         """``(q (n, dof), pose (n, 9))``: uniform random joints and their true poses, the reachable
         targets of ``dcmik solve --random``, ``dcmik eval`` and the bench."""
+        from dcmik_cli.limits import check_memory
+
+        check_memory(8.0 * n * (3 * self.dof + 4 * 9), f"{n:,} random targets")  # q, poses and the FK's temporaries
         q = self.sample_joints(n, rng)
         with torch.no_grad():
             return q, self.forward_kinematics(torch.from_numpy(q)).numpy()

@@ -16,6 +16,7 @@ from dcmik_cli import distributed
 from dcmik_cli.arms import Arm, build_arm
 from dcmik_cli.cli.common import ThreadsOption, console, fail, parse_device, progress, set_threads, summary_table
 from dcmik_cli.errors import DcmikError
+from dcmik_cli.io import check_output
 from dcmik_cli.solutions import check_solution_path, read_start, solution_meta, write_solutions, write_trace
 from dcmik_cli.solvers import SOLVERS, SolveConfig, SolveResult, largest_joint_step, parse_lock, solve_sequence
 from dcmik_cli.solvers import solve as solve_batch
@@ -115,6 +116,10 @@ def solve(
     if trace is not None and trace.resolve() == out.resolve():
         fail("--trace and --out name the same file")
     check_solution_path(out)
+    inputs = {"--model": model, "--targets": targets, "--start": start, "--urdf": urdf}
+    check_output(out, "--out", inputs)
+    if trace is not None:
+        check_output(trace, "--trace", {**inputs, "--out": out})
     if pos_tol is not None and pos_tol_m is not None:
         fail("give --pos-tol (arm lengths) or --pos-tol-m (metres), not both")
     explicit_arm = chain is not None or urdf is not None

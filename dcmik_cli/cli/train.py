@@ -24,6 +24,7 @@ from dcmik_cli.cli.common import (
     summary_table,
 )
 from dcmik_cli.errors import DcmikError
+from dcmik_cli.io import check_output
 from dcmik_cli.training import TrainConfig, TrainingInterrupted, train_model
 
 
@@ -54,6 +55,7 @@ def train(
 ) -> None:
     """Train the forward model q -> pose; the checkpoint is saved after every epoch."""
     try:
+        check_output(out, "--out", {"--data": data, "--init-from": init_from})  # before any work
         dev = parse_device(device)
         set_threads(threads)
         config = TrainConfig(

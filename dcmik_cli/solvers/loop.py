@@ -143,20 +143,20 @@ class History:
 
 def solve_size(targets: int, config: SolveConfig) -> str:
     """How a refused solve size reads: what the user asked for."""
-    return f"{targets:,} targets × {config.restarts + 1} starts × {config.iterations:,} iterations"
+    return f"{targets:,} targets × {config.restarts + 1} starts"
 
 
 def solve_bytes(arm: Arm, rows: int, config: SolveConfig, model: Model | None) -> float:
-    """A generous estimate of a solve's memory in bytes, before anything is allocated: the rows' state
-    and Jacobians, the model's saved activations, and the per-iteration curves (and traces) for every
-    iteration asked for (they grow only while rows search, but may reach this)."""
+    """A generous estimate of a solve's memory in bytes before anything is allocated: the rows' state
+    and Jacobians and the model's saved activations. The per-iteration curves and traces are not in
+    it: they grow with the iterations actually run (8 bytes per row and iteration, more with traces),
+    so a large ``iterations`` costs nothing when the rows converge early."""
     dof, f = arm.dof, 8.0
     per_row = f * (40 * dof + 9 * 9 + 9 * dof * 3 + 64)
     if model is not None:
         hidden = sum(p.numel() for p in getattr(model, "parameters", lambda: [])()) ** 0.5  # ~ layer width
         per_row += 4.0 * 40 * arm.steps * max(hidden, 64) * 2
-    per_iteration = f * (1 + (2 if config.trace else 0) + (dof if config.trace_q else 0))
-    return rows * (per_row + per_iteration * (config.iterations + 1))
+    return rows * per_row
 
 
 def solve(
