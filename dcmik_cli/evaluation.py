@@ -20,9 +20,9 @@ import torch
 
 from dcmik_cli.arms import Arm
 from dcmik_cli.checkpoint import Checkpoint
-from dcmik_cli.errors import FieldError
+from dcmik_cli.errors import DcmikError, FieldError
 from dcmik_cli.kinematics import forward_kinematics, sample_joints
-from dcmik_cli.solvers import SolveConfig, SolveResult, eval_methods, solve
+from dcmik_cli.solvers import SOLVERS, SolveConfig, SolveResult, eval_methods, solve
 
 # The built-in rows of every table, side by side (a method registered later adds its own rows).
 METHODS: dict[str, SolveConfig] = eval_methods()
@@ -81,18 +81,22 @@ class EvalOutcome:
     conditions: list[Scenario] = field(default_factory=list)
 
 
-def forward_mse(checkpoint: Checkpoint, samples: int, seed: int, device: torch.device | str = "cpu") -> float:
-    """The model's pose MSE (mean over the 9 components) on fresh uniform samples of its arm."""
+def forward_mse(
+    checkpoint: Checkpoint, samples: int, seed: int, device: torch.device | str = "cpu", plant: Any = None
+) -> float:
+    """The model's pose MSE (mean over the 9 components) on fresh uniform samples of its arm; the truth
+    is the plant's measured pose where a plant is given (issue 11)."""
     arm = checkpoint.arm
     q = torch.from_numpy(sample_joints(arm, samples, np.random.default_rng(seed)))
     with torch.no_grad():
-        truth = forward_kinematics(arm, q)
+        truth = forward_kinematics(arm, q) if plant is None else plant(q)
         estimate = checkpoint.model(q.to(device=device, dtype=torch.float32)).double().cpu()
     return float(((estimate - truth) ** 2).mean())
 
 
 def summarise(result: SolveResult) -> dict[str, Any]:
     """One row of the metrics table (docs/design.md §4)."""
+    queries = result.plant_queries
     return {
         "success": float(np.mean(result.converged)),
         "mse": [float(v) for v in result.mse_curve],
@@ -102,11 +106,14 @@ def summarise(result: SolveResult) -> dict[str, Any]:
         "rot_err_p95": float(np.percentile(result.rot_err, 95)),
         "iterations_median": float(np.median(result.iterations)),
         "seconds": float(result.seconds),
+        # issue 11: pose-source rows per target (all starts), the yardstick of a real arm
+        "plant_queries_median": None if queries is None else float(np.median(queries)),
+        "plant_queries_p95": None if queries is None else float(np.percentile(queries, 95)),
     }
 
 
 def _solve(
-    checkpoint: Checkpoint, targets: np.ndarray, config: SolveConfig, start: np.ndarray, device: Any
+    checkpoint: Checkpoint, targets: np.ndarray, config: SolveConfig, start: np.ndarray, device: Any, plant: Any = None
 ) -> SolveResult:
     return solve(
         checkpoint.arm,
@@ -115,6 +122,7 @@ def _solve(
         model=checkpoint.model,
         start=torch.from_numpy(start),
         device=device,
+        pose_source=plant,
     )
 
 
@@ -163,21 +171,35 @@ def difficult_conditions(
     return out
 
 
-def evaluate(checkpoint: Checkpoint, config: EvalConfig, device: Any = "cpu", model_path: str = "") -> EvalOutcome:
-    """Solve ``config.targets`` reachable targets with every method from the same starts."""
+def evaluate(
+    checkpoint: Checkpoint, config: EvalConfig, device: Any = "cpu", model_path: str = "", plant: Any = None
+) -> EvalOutcome:
+    """Solve ``config.targets`` reachable targets with every method from the same starts.
+
+    ``plant`` (issue 11): targets, feedback, success and the forward MSE come from its measured pose;
+    an arm known only by measurement needs one, and skips the methods that need its kinematics.
+    """
     arm = checkpoint.arm
     rng = np.random.default_rng(config.seed)
-    q_true, targets = arm.random_targets(config.targets, rng)
+    if plant is None and not arm.has_kinematics:
+        raise DcmikError(f"{arm.name} is known only by measurement: evaluating it needs a plant (--plant)")
+    if plant is None:
+        q_true, targets = arm.random_targets(config.targets, rng)
+    else:
+        q_true = arm.sample_joints(config.targets, rng)
+        targets = plant.poses(q_true)
+        config = replace(config, methods=tuple(m for m in config.methods if arm.has_kinematics
+                                               or not SOLVERS[eval_methods()[m].method].needs_kinematics))
     start = np.broadcast_to(arm.middle(), q_true.shape).copy()
 
     methods = eval_methods()
     results: dict[str, SolveResult] = {}
     for name in config.methods:
         cfg = replace(methods[name], iterations=config.iterations, seed=config.seed, restarts=config.restarts)
-        results[name] = _solve(checkpoint, targets, cfg, start, device)
+        results[name] = _solve(checkpoint, targets, cfg, start, device, plant)
 
     t0 = time.perf_counter()
-    fwd = forward_mse(checkpoint, config.forward_samples, config.seed + 1, device)
+    fwd = forward_mse(checkpoint, config.forward_samples, config.seed + 1, device, plant)
     metrics: dict[str, Any] = {
         "arm": arm.name,
         "arm_kind": arm.kind,
@@ -191,6 +213,8 @@ def evaluate(checkpoint: Checkpoint, config: EvalConfig, device: Any = "cpu", mo
         "seed": config.seed,
         "restarts": config.restarts,
         "success_thresholds": {"pos": 1e-3, "rot": 0.01},
+        "judged_on": "plant" if plant is not None else "kinematics",
+        "plant": getattr(plant, "spec", None),
         "methods": {name: summarise(r) for name, r in results.items()},
     }
     # The figure's targets solved again with q traced: each target's solve is independent of the
@@ -201,9 +225,11 @@ def evaluate(checkpoint: Checkpoint, config: EvalConfig, device: Any = "cpu", mo
         methods[shown], iterations=config.iterations, seed=config.seed, restarts=config.restarts, trace=True,
         trace_q=True,
     )
-    reach = Scenario(shown, f"{shown} from the middle of the limits", targets[:k], start[:k],
-                     _solve(checkpoint, targets[:k], cfg, start[:k], device))
-    conditions = difficult_conditions(checkpoint, config, device, rng) if config.conditions else []
+    reach = None
+    if arm.has_kinematics:  # the figures draw the arm with its own kinematics
+        reach = Scenario(shown, f"{shown} from the middle of the limits", targets[:k], start[:k],
+                         _solve(checkpoint, targets[:k], cfg, start[:k], device, plant))
+    conditions = difficult_conditions(checkpoint, config, device, rng) if config.conditions and plant is None else []
     if conditions:
         metrics["conditions"] = {
             s.name: {

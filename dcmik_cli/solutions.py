@@ -19,6 +19,9 @@ A solution file has one row per target. Its format follows the ``--out`` extensi
     ``position_only`` when given). The JSON file is ``{"dcmik": metadata, "solutions": [row, ...]}``,
     one object per row; the CSV has a header line and no metadata.
 
+With a pose source (issue 11) every row also carries ``plant_queries`` (the joint rows its solve, all
+starts, passed to the plant) and the metadata ``plant_queries``, their total.
+
 Any of the three works as ``--start`` (:func:`read_start`): the ``q`` column of a Parquet, the joint
 columns by name of a CSV or JSON. A trace file has one row per iteration and target: ``iteration``,
 ``target``, ``pos_err``, ``rot_err`` and, when asked for, ``q``.
@@ -59,6 +62,8 @@ def solution_meta(
         "targets": len(result.q),
         "success_rate": result.success_rate,
     }
+    if result.plant_queries is not None:  # issue 11: pose-source rows of the solve, all targets
+        meta["plant_queries"] = int(np.sum(result.plant_queries))
     meta.update(extra or {})
     return meta
 
@@ -102,6 +107,8 @@ def unit_columns(
     fixed["converged"] = result.converged.astype(bool)
     if position_only is not None:
         fixed["position_only"] = np.asarray(position_only, dtype=bool)
+    if result.plant_queries is not None:  # issue 11
+        fixed["plant_queries"] = result.plant_queries.astype(np.int64)
     clash = sorted(set(cols) & set(fixed))
     if clash:
         raise DcmikError(f"joint name {clash[0]!r} clashes with a solution column; write a .parquet file instead")
@@ -135,6 +142,8 @@ def write_solutions(
             "iterations": result.iterations.astype(np.int64),
             "converged": result.converged.astype(bool),
         }
+        if result.plant_queries is not None:  # issue 11
+            batch["plant_queries"] = result.plant_queries.astype(np.int64)
         if arm is not None:
             (t_xyz, t_quat), (a_xyz, a_quat) = pose9_to_metres(arm, targets), pose9_to_metres(arm, result.pose)
             batch.update(

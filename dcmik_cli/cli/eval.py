@@ -37,6 +37,9 @@ def eval_command(
     seed: int = SeedOption,
     device: str = DeviceOption,
     threads: int = ThreadsOption,
+    # plants (issue 11)
+    plant: str | None = typer.Option(None, "--plant", help="judge on PATH.urdf (PyBullet) or FILE.py:FUNCTION"),
+    plant_ee_link: str | None = typer.Option(None, "--plant-ee-link", help="with --plant PATH.urdf: its end effector"),
 ) -> None:
     """Solve the same reachable targets with every solver; write metrics.json, figures and report.md."""
     # Imported here so that `dcmik --help` and the other commands start without matplotlib.
@@ -51,10 +54,13 @@ def eval_command(
     dev = parse_device(device)
     set_threads(threads)
     checkpoints = [load_checkpoint(path, device=dev) for path in model]  # all validated before any work
+    from dcmik_cli.cli.measured import open_plant
+
+    plants = [open_plant(plant, plant_ee_link, c.arm) for c in checkpoints]  # issue 11: checked before any work
     outcomes = []
-    for path, ckpt in zip(model, checkpoints, strict=True):
+    for path, ckpt, source in zip(model, checkpoints, plants, strict=True):
         with console.status(f"evaluating {ckpt.arm.name} ({path})"):
-            outcome = evaluate(ckpt, config, device=dev, model_path=str(path))
+            outcome = evaluate(ckpt, config, device=dev, model_path=str(path), plant=source)
         folder = out if len(model) == 1 else out / slug(ckpt.arm.name)
         write_outcome(outcome, folder)
         outcomes.append(outcome)

@@ -20,10 +20,23 @@ def gen_data(
     samples: int = typer.Option(20_000, "--samples", help="number of samples"),
     seed: int = SeedOption,
     angle_scale: float = typer.Option(1.0, "--angle-scale", help="shrink every joint range to S of its width"),
+    # measured arms (issue 11)
+    measurements: Path | None = typer.Option(
+        None, "--measurements", help="CSV/Parquet: joint columns + measured x,y,z,qx,qy,qz,qw (metres)"
+    ),
+    lower: str | None = typer.Option(None, "--lower", help="with --measurements: lower limits L,..."),
+    upper: str | None = typer.Option(None, "--upper", help="with --measurements: upper limits U,..."),
+    arm_length: float | None = typer.Option(
+        None, "--arm-length", help="with --measurements: arm length in metres (default: farthest measured point)"
+    ),
 ) -> None:
     """Sample joint vectors uniformly within the limits and write them with their true poses."""
     if out.is_dir():  # found before the work rather than at the final rename
         fail(f"--out {out} is a directory; give a file name")
+    if measurements is not None or lower is not None or upper is not None or arm_length is not None:
+        from dcmik_cli.cli.measured import gen_measured
+
+        return gen_measured(out, measurements, lower, upper, arm_length, chain, urdf, angle_scale)
     arm = build_arm(chain, urdf, ee_link, base_link)
     if angle_scale != 1.0:
         arm = arm.with_angle_scale(angle_scale)

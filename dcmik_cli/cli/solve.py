@@ -12,6 +12,7 @@ import typer
 
 from dcmik_cli.arms import build_arm
 from dcmik_cli.cli.common import ThreadsOption, console, fail, parse_device, progress, set_threads, summary_table
+from dcmik_cli.cli.measured import dataset_arm, open_plant, plant_meta, plant_rows, pose_source_for, random_targets
 from dcmik_cli.solutions import read_start, read_targets, solution_meta, write_solutions, write_trace
 from dcmik_cli.solvers import SOLVERS, SolveConfig, parse_lock
 from dcmik_cli.solvers import solve as solve_batch
@@ -72,6 +73,16 @@ def solve(
     seed: Annotated[int, typer.Option("--seed", help="random seed (targets, restarts)")] = 0,
     device: Annotated[str, typer.Option("--device", help="cpu or cuda")] = "cpu",
     threads: int = ThreadsOption,
+    # plants and measured arms (issue 11)
+    plant: Annotated[
+        str | None, typer.Option("--plant", help="measured poses from PATH.urdf (PyBullet) or FILE.py:FUNCTION")
+    ] = None,
+    plant_ee_link: Annotated[
+        str | None, typer.Option("--plant-ee-link", help="with --plant PATH.urdf: its end-effector link")
+    ] = None,
+    data: Annotated[
+        Path | None, typer.Option("--data", help="methods without a model: the arm of this (measured) dataset")
+    ] = None,
 ) -> None:
     """Solve target poses (a file or random ones) and write the solutions with their true errors."""
     # --- check everything before any work or output ---
@@ -81,7 +92,7 @@ def solve(
         fail(f"--random must be at least 1, got {random}")
     if trace_q and trace is None:
         fail("--trace-q needs --trace FILE")
-    explicit_arm = chain is not None or urdf is not None
+    explicit_arm = chain is not None or urdf is not None or data is not None
     if explicit_arm:
         if method in SOLVERS and SOLVERS[method].needs_model:
             fail(f"--chain / --urdf name the arm of a solver without a model; --method {method} uses --model's")
@@ -115,7 +126,7 @@ def solve(
 
     net = None
     if explicit_arm:
-        arm = build_arm(chain, urdf, ee_link, None)
+        arm = build_arm(chain, urdf, ee_link, None) if data is None else dataset_arm(data)
     else:
         from dcmik_cli.checkpoint import load_checkpoint
 
@@ -123,10 +134,14 @@ def solve(
         checkpoint = load_checkpoint(model, device=dev)
         arm, net = checkpoint.arm, checkpoint.model
     config = replace(config, lock=parse_lock(lock, arm.dof))
+    # --- plants and measured arms (issue 11): refused before any work ---
+    pose_source, judged_on = pose_source_for(arm, method, config, net, open_plant(plant, plant_ee_link, arm))
+    target_queries = 0
     if targets is not None:
         goal = read_targets(targets)
     else:
-        _, goal = arm.random_targets(int(random or 0), np.random.default_rng([seed, TARGET_STREAM]))
+        _, goal = random_targets(arm, int(random or 0), np.random.default_rng([seed, TARGET_STREAM]), pose_source)
+        target_queries = getattr(pose_source, "queries", 0)
     q0 = read_start(start, arm, len(goal)) if start is not None else None
 
     # --- solve ---
@@ -145,13 +160,14 @@ def solve(
             start=None if q0 is None else torch.from_numpy(q0),
             device=dev,
             on_iteration=on_iteration,
+            pose_source=pose_source,
         )
     meta = solution_meta(
         arm,
         config,
         result,
         str(model) if model is not None else None,
-        {"targets_source": source, "device": str(dev)},
+        {"targets_source": source, "device": str(dev), **plant_meta(plant, judged_on, result, target_queries)},
     )
     write_solutions(out, goal, result, meta)
     if trace is not None:
@@ -172,6 +188,7 @@ def solve(
                 ("rot err median (rad)", f"{np.median(result.rot_err):.3g}"),
                 ("rot err p95 (rad)", f"{np.percentile(result.rot_err, 95):.3g}"),
                 ("iterations median", f"{np.median(result.iterations):g}"),
+                *plant_rows(judged_on, result),
                 ("seconds", result.seconds),
                 ("targets/s", f"{result.targets_per_s:,.1f}"),
             ],

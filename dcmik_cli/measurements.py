@@ -1,0 +1,136 @@
+"""Measurement files → datasets of a ``measured`` arm (``dcmik gen-data --measurements``, issue 11).
+
+A measurement file is CSV or Parquet, one row per measured configuration:
+
+- ``x, y, z, qx, qy, qz, qw``: the measured end-effector pose in the base frame, metres and a unit
+  quaternion (x, y, z, w order; normalised on the way in, but one whose norm is off by more than
+  ``QUAT_TOL`` is bad input: it is a column mix-up or a broken tracker row, not a rotation);
+- every other column is a joint value (radians, metres for prismatic joints), in file order, named
+  by its header.
+
+The arm (:class:`~dcmik_cli.arms.measured.MeasuredArm`) takes its limits from ``lower`` / ``upper``
+(comma lists, one value per joint) or the data's per-joint min / max, and its length from
+``arm_length`` or the largest measured distance from the base origin. Poses become the internal
+9-vector ``[p / arm_length, z axis, x axis]`` through :mod:`dcmik_cli.units`.
+
+Bad input — another extension, a missing pose column, duplicate headers, no joint column, fewer than
+``MIN_ROWS`` rows, an empty or NaN cell, a zero or non-unit quaternion, limits that do not fit — is
+one :class:`~dcmik_cli.errors.DcmikError` (fields of the limits and length are :class:`FieldError`).
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from dcmik_cli.arms.measured import MeasuredArm, measured_arm
+from dcmik_cli.errors import DcmikError, FieldError
+from dcmik_cli.units import poses_from_metres
+
+POSE_COLUMNS = ("x", "y", "z", "qx", "qy", "qz", "qw")
+SUFFIXES = (".csv", ".parquet")
+MIN_ROWS = 2
+QUAT_TOL = 1e-3  # |‖quaternion‖ − 1| above this is bad input
+
+
+@dataclass(frozen=True)
+class Measurements:
+    """A measurement file read: its arm, joints ``q (N, dof)`` and poses ``pose (N, 9)`` (arm lengths)."""
+
+    arm: MeasuredArm
+    q: np.ndarray
+    pose: np.ndarray
+    source: str
+
+    def __len__(self) -> int:
+        return len(self.q)
+
+
+def parse_limits(text: str | None, dof: int, field: str) -> np.ndarray | None:
+    """``"a,b,..."`` as ``dof`` finite floats, ``None`` for ``None``; a single value applies to every joint."""
+    if text is None:
+        return None
+    try:
+        values = np.array([float(s) for s in str(text).split(",")], dtype=np.float64)
+    except ValueError:
+        raise FieldError(field, f"must be comma-separated numbers, got {text!r}") from None
+    if len(values) == 1:
+        values = np.full(dof, values[0])
+    if len(values) != dof:
+        raise FieldError(field, f"has {len(values)} values, the measurements have {dof} joints")
+    if not np.isfinite(values).all():
+        raise FieldError(field, f"must be finite numbers, got {text!r}")
+    return values
+
+
+def read_measurements(
+    path: str | os.PathLike[str],
+    lower: str | None = None,
+    upper: str | None = None,
+    arm_length: float | None = None,
+    label: str | None = None,
+    what: str = "--measurements",
+) -> Measurements:
+    """Read a measurement file (see the module docstring); ``label`` names the arm (default: the file stem)."""
+    from dcmik_cli.targets import read_table, scalar_columns
+
+    suffix = Path(path).suffix.lower()
+    if suffix not in SUFFIXES:
+        raise DcmikError(f"{what} {path}: unknown extension {suffix or '(none)'!r}; use .csv or .parquet")
+    table = read_table(path, what)
+    names = list(table.column_names)
+    where = f"{what} {path}"
+    twice = sorted({n for n in names if names.count(n) > 1})
+    if twice:
+        raise DcmikError(f"{where}: column {twice[0]!r} appears more than once; every header must be unique")
+    missing = [c for c in POSE_COLUMNS if c not in names]
+    if missing:
+        raise DcmikError(
+            f"{where} has no pose column{'s' if len(missing) > 1 else ''} {', '.join(missing)} "
+            f"(needs {', '.join(POSE_COLUMNS)} in metres and a quaternion, x, y, z, w)"
+        )
+    joints = [n for n in names if n not in POSE_COLUMNS]
+    if not joints:
+        raise DcmikError(f"{where} has no joint columns (every column other than {', '.join(POSE_COLUMNS)})")
+    if table.num_rows < MIN_ROWS:
+        raise DcmikError(f"{where} has {table.num_rows} row; a measured arm needs at least {MIN_ROWS}")
+    q = scalar_columns(table, joints, path, what)
+    xyz = scalar_columns(table, POSE_COLUMNS[:3], path, what)
+    quat = scalar_columns(table, POSE_COLUMNS[3:], path, what)
+    norm = np.linalg.norm(quat, axis=1)
+    bad = np.abs(norm - 1.0) > QUAT_TOL
+    if bad.any():
+        i = int(np.argmax(bad))
+        raise DcmikError(
+            f"{where}: row {i} has a quaternion of norm {norm[i]:.4g} ({int(bad.sum())} rows); "
+            f"qx, qy, qz, qw must be a unit quaternion (to {QUAT_TOL:g})"
+        )
+    lo = parse_limits(lower, len(joints), "lower")
+    hi = parse_limits(upper, len(joints), "upper")
+    lo = q.min(axis=0) if lo is None else lo
+    hi = q.max(axis=0) if hi is None else hi
+    outside = (q < lo - 1e-12) | (q > hi + 1e-12)
+    if outside.any():
+        i, j = (int(v[0]) for v in np.nonzero(outside))
+        raise DcmikError(f"{where}: row {i} has {joints[j]} = {q[i, j]:g}, outside the limits [{lo[j]:g}, {hi[j]:g}]")
+    if arm_length is None:
+        arm_length = float(np.linalg.norm(xyz, axis=1).max())
+        if arm_length <= 0:
+            raise DcmikError(f"{where}: every measured position is the base origin; give --arm-length")
+    elif not (np.isfinite(arm_length) and arm_length > 0):
+        raise FieldError("arm_length", f"must be positive, got {arm_length}")
+    arm = measured_arm(joints, lo, hi, float(arm_length), label=label or Path(path).stem)
+    pose, _ = poses_from_metres(arm, xyz, quat, where)
+    return Measurements(arm=arm, q=q, pose=pose, source=str(path))
+
+
+def write_measured_dataset(m: Measurements, out: str | os.PathLike[str]) -> int:
+    """Write the measurements as a dcmik dataset (docs/design.md §2.1) of their measured arm; rows written."""
+    from dcmik_cli.datasets import dataset_meta, write_parquet
+
+    generator: dict[str, Any] = {"sampler": "measurements", "source": m.source, "pose_source": "measured"}
+    return write_parquet(out, [{"q": m.q, "pose": m.pose}], dataset_meta(m.arm, generator))

@@ -1,0 +1,36 @@
+"""Plants: the arm whose measured pose feeds eq. 4 in place of dcmik's own kinematics (issue 11).
+
+A plant is a :data:`~dcmik_cli.solvers.PoseSource` that counts the joint rows it is asked about: called
+with ``q (R, dof)`` float64 in the model's arm's joint order, it returns the measured 9-vector poses
+``(R, 9)`` in that arm's lengths, and adds ``R`` to :attr:`Plant.queries`. Each kind is one module of
+this package with one :class:`Plant` subclass decorated by :func:`register_plant_kind` (imported
+here); :func:`plant_from_spec` picks the first kind whose :meth:`Plant.accepts` takes the spec:
+
+- ``PATH.urdf`` (:mod:`.urdf`): the URDF simulated in PyBullet, joints matched to the arm's by name;
+- ``FILE.py:FUNCTION`` (:mod:`.function`): user code, ``(B, dof)`` → ``(B, 7)`` or ``(B, 4, 4)`` metres.
+"""
+
+from __future__ import annotations
+
+import importlib
+import pkgutil
+from typing import Any
+
+from dcmik_cli.errors import DcmikError
+from dcmik_cli.plants.base import PLANT_KINDS, Plant, register_plant_kind, to_pose9
+
+for _module in pkgutil.iter_modules(__path__):
+    importlib.import_module(f"{__name__}.{_module.name}")
+
+SPEC_FORMS = "PATH.urdf (simulated in PyBullet) or FILE.py:FUNCTION (your code)"
+
+
+def plant_from_spec(spec: str, arm: Any, ee_link: str | None = None) -> Plant:
+    """The plant of ``--plant SPEC`` for the model's ``arm`` (``ee_link``: ``--plant-ee-link``)."""
+    for cls in PLANT_KINDS.values():
+        if cls.accepts(spec):
+            return cls(spec, arm, ee_link)
+    raise DcmikError(f"--plant {spec!r} is not a plant; give {SPEC_FORMS}")
+
+
+__all__ = ["PLANT_KINDS", "SPEC_FORMS", "Plant", "plant_from_spec", "register_plant_kind", "to_pose9"]

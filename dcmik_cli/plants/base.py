@@ -1,0 +1,97 @@
+"""The plant contract (issue 11): measured poses of joint rows, counted, in the arm's 9-vector.
+
+A :class:`Plant` subclass implements :meth:`Plant.measure_metres`: float64 joints ``(B, dof)`` in the
+arm's joint order → ``(B, 7)`` ``[x, y, z, qx, qy, qz, qw]`` (metres, base frame, quaternion x, y, z,
+w) or ``(B, 4, 4)`` homogeneous matrices. Calling the plant (:meth:`Plant.__call__`, the loop's pose
+source) counts the rows, asks :meth:`measure_metres` once for the whole batch and converts its answer
+with :func:`to_pose9`: a wrong shape, a NaN, a zero quaternion or a matrix that is no rotation is one
+:class:`~dcmik_cli.errors.DcmikError` line naming the plant, never a silent wrong pose.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from typing import Any, ClassVar, TypeVar
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from dcmik_cli.errors import DcmikError
+from dcmik_cli.units import pose9_from_rotation, poses_from_metres
+
+PLANT_KINDS: dict[str, type[Plant]] = {}
+P = TypeVar("P", bound="type[Plant]")
+ROTATION_TOL = 1e-5  # ‖RᵀR − I‖∞ of a returned matrix
+
+
+def register_plant_kind(cls: P) -> P:
+    """Class decorator: make ``cls`` the plant kind ``cls.kind`` of ``--plant``."""
+    PLANT_KINDS[cls.kind] = cls
+    return cls
+
+
+def to_pose9(arm: Any, raw: Any, rows: int, name: str) -> np.ndarray:
+    """The arm's 9-vectors ``(rows, 9)`` of a plant's answer ``(rows, 7)`` or ``(rows, 4, 4)`` in metres."""
+    try:
+        out = np.asarray(raw, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise DcmikError(f"plant {name} returned {type(raw).__name__}, not an array of numbers") from None
+    expected = f"expected ({rows}, 7) [x, y, z, qx, qy, qz, qw] or ({rows}, 4, 4) for {rows} joint rows"
+    if out.shape not in ((rows, 7), (rows, 4, 4)):
+        raise DcmikError(f"plant {name} returned shape {out.shape}; {expected}")
+    finite = np.isfinite(out.reshape(rows, -1)).all(axis=1)
+    if not finite.all():
+        i = int(np.argmax(~finite))
+        raise DcmikError(f"plant {name} returned NaN or infinite values in row {i} ({int((~finite).sum())} rows)")
+    what = f"plant {name}"
+    if out.ndim == 2:
+        pose, _ = poses_from_metres(arm, out[:, :3], out[:, 3:], what)
+        return pose
+    R = out[:, :3, :3]
+    off = np.abs(np.swapaxes(R, 1, 2) @ R - np.eye(3)).max(axis=(1, 2))
+    bad = (off > ROTATION_TOL) | (np.linalg.det(R) <= 0) | (np.abs(out[:, 3] - [0, 0, 0, 1]).max(axis=1) > 1e-9)
+    if bad.any():
+        i = int(np.argmax(bad))
+        raise DcmikError(f"plant {name} returned a matrix in row {i} that is not a homogeneous rigid transform")
+    return pose9_from_rotation(arm, out[:, :3, 3], R, what)
+
+
+class Plant(ABC):
+    """A pose source that counts its rows (``queries``); use as a context manager or call :meth:`close`."""
+
+    kind: ClassVar[str]
+
+    def __init__(self, spec: str, arm: Any, ee_link: str | None = None) -> None:
+        self.spec = spec
+        self.arm = arm
+        self.queries = 0  # joint rows passed to the plant so far
+
+    @classmethod
+    @abstractmethod
+    def accepts(cls, spec: str) -> bool:
+        """Whether ``spec`` (the ``--plant`` value) names a plant of this kind."""
+
+    @abstractmethod
+    def measure_metres(self, q: np.ndarray) -> Any:
+        """``q (B, dof)`` float64 → ``(B, 7)`` or ``(B, 4, 4)`` in metres (see the module docstring)."""
+
+    def poses(self, q: np.ndarray) -> np.ndarray:
+        """Measured 9-vectors ``(B, 9)`` of ``q (B, dof)``, counted."""
+        q = np.array(q, dtype=np.float64, copy=True).reshape(-1, self.arm.dof)
+        self.queries += len(q)
+        return to_pose9(self.arm, self.measure_metres(q), len(q), self.spec)
+
+    def __call__(self, q: Tensor) -> Tensor:
+        """The loop's pose source: ``q (R, dof)`` → ``(R, 9)`` float64 on ``q``'s device."""
+        pose = self.poses(q.detach().to("cpu", torch.float64).numpy())
+        return torch.from_numpy(pose).to(q.device)
+
+    def close(self) -> None:  # noqa: B027 - optional hook
+        """Release what the plant holds (a simulator)."""
+
+    def __enter__(self) -> Plant:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

@@ -1,0 +1,68 @@
+"""``--plant PATH.urdf``: the measured pose of a URDF simulated in PyBullet (issue 11).
+
+The plant URDF is the *real* arm (a calibrated or perturbed twin of the model's arm). Its path runs
+from its root (or the model arm's base link, where the plant has it) to ``--plant-ee-link`` (default:
+the model arm's end-effector link where the plant has it, else the deepest link). Its movable joints
+on that path must be exactly the model arm's joints, matched by name (the order may differ); joint
+limits are not enforced (a real arm's controller would). Poses come from PyBullet one row at a time
+(it has no batched API) and are converted from the plant's metres into the model arm's lengths.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from typing import Any
+
+import numpy as np
+
+from dcmik_cli.errors import DcmikError
+from dcmik_cli.plants.base import Plant, register_plant_kind
+from dcmik_cli.units import pose9_to_metres
+
+
+@register_plant_kind
+class UrdfPlant(Plant):
+    """A URDF in its own PyBullet DIRECT client."""
+
+    kind = "urdf"
+
+    @classmethod
+    def accepts(cls, spec: str) -> bool:
+        return spec.lower().endswith(".urdf")
+
+    def __init__(self, spec: str, arm: Any, ee_link: str | None = None) -> None:
+        super().__init__(spec, arm, ee_link)
+        from dcmik_cli.arms import urdf_arm
+        from dcmik_cli.arms.urdf import _parse_urdf, resolve_urdf_path
+        from dcmik_cli.pybullet_fk import PyBulletArm
+
+        path = resolve_urdf_path(spec)
+        links = {link.name for link in _parse_urdf(path.read_text(), str(spec)).links}
+        ee = ee_link
+        if ee is None and getattr(arm, "ee_link", None) in links:
+            ee = arm.ee_link
+        base = arm.base_link if getattr(arm, "base_link", None) in links else None
+        try:
+            plant_arm = urdf_arm(path, ee_link=ee, base_link=base)
+        except DcmikError as exc:
+            raise DcmikError(f"--plant {spec}: {str(exc).replace('--ee-link', '--plant-ee-link')}") from None
+        ours, theirs = list(arm.joint_names), list(plant_arm.joint_names)
+        missing = [n for n in ours if n not in theirs]
+        extra = [n for n in theirs if n not in ours]
+        if missing or extra:
+            why = (f"has no joint {', '.join(missing)}" if missing else "") + ("; " if missing and extra else "")
+            why += f"moves joint {', '.join(extra)}, which the arm lacks" if extra else ""
+            raise DcmikError(
+                f"--plant {spec} (path {plant_arm.base_link} -> {plant_arm.ee_link}) {why}; its joints are "
+                f"matched to {arm.name}'s by name: {', '.join(ours)}"
+            )
+        # PyBulletArm maps q's columns to PyBullet joints by name: the model arm's order
+        self.plant_arm = replace(plant_arm, joint_names=tuple(ours))
+        self.sim = PyBulletArm(self.plant_arm)
+
+    def measure_metres(self, q: np.ndarray) -> Any:
+        xyz, quat = pose9_to_metres(self.plant_arm, self.sim.poses(q))
+        return np.concatenate([xyz, quat], axis=1)
+
+    def close(self) -> None:
+        self.sim.close()
