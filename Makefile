@@ -17,7 +17,7 @@ define train_model
 	mv $(1).partial.pt $(1)
 endef
 
-.PHONY: setup test lint demo paper bench clean help
+.PHONY: setup test lint demo paper bench realarm clean help
 help:
 	@echo "make setup | test | lint | demo | paper | bench | clean"
 
@@ -44,3 +44,4 @@ clean:
 include pipelines/demo.mk
 include pipelines/paper.mk
 -include pipelines/bench.mk
+-include pipelines/realarm.mk

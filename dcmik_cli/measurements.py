@@ -134,3 +134,24 @@ def write_measured_dataset(m: Measurements, out: str | os.PathLike[str]) -> int:
 
     generator: dict[str, Any] = {"sampler": "measurements", "source": m.source, "pose_source": "measured"}
     return write_parquet(out, [{"q": m.q, "pose": m.pose}], dataset_meta(m.arm, generator))
+
+
+SCALE_RTOL = 1e-6  # arm lengths of a model and the measured arm it is fine-tuned onto must agree to this
+
+
+def check_init_arm(init_arm: Any, arm: Any, init_path: str | os.PathLike[str] | None) -> None:
+    """``train --init-from`` onto a measured dataset (issue 11): the model (a nominal URDF's, say) must
+    have the same joints, by name and order, and the same arm length, because its outputs are 9-vectors
+    in that length; anything else is a :class:`DcmikError` naming the fix. Other arms: no check here."""
+    if getattr(arm, "kind", None) != "measured":
+        return
+    if tuple(init_arm.joint_names) != tuple(arm.joint_names):
+        raise DcmikError(
+            f"--init-from {init_path} has joints {', '.join(init_arm.joint_names)}; the measured arm has "
+            f"{', '.join(arm.joint_names)} (same names in the same order needed)"
+        )
+    if abs(init_arm.scale / arm.scale - 1.0) > SCALE_RTOL:
+        raise DcmikError(
+            f"--init-from {init_path} has arm length {init_arm.scale!r} m, the measured arm {arm.scale!r} m; "
+            f"write the measured dataset with gen-data --arm-length {init_arm.scale!r}"
+        )

@@ -286,6 +286,10 @@ def _prepare(data: str | os.PathLike[str], out: Path, config: TrainConfig, devic
     else:
         torch.manual_seed(config.seed)
         init = load_checkpoint(config.init_from, device) if config.init_from else None
+        if init is not None:  # issue 11: a nominal model onto its measured twin
+            from dcmik_cli.measurements import check_init_arm
+
+            check_init_arm(init.arm, arm, config.init_from)
         mc = _resolve_architecture(config, arm, init.config if init else None, config.init_from)
         config = replace(config, cell=mc.cell, blocks=mc.blocks, cells=mc.cells)
         model = PoseModel(mc).to(device)

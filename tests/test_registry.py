@@ -90,7 +90,7 @@ def test_toy_solver_runs_in_solve_and_eval(
     main(["eval", "--model", str(tiny_chain_model), "--out", str(folder), "--targets", "4", "--iterations", "10",
           "--no-conditions"])
     metrics: dict[str, Any] = json.loads((folder / "metrics.json").read_text())
-    assert list(metrics["methods"]) == ["gradient", "gradient-no-feedback", "lm", "exact", "toy-jt"]
+    assert list(metrics["methods"]) == ["gradient", "gradient-no-feedback", "lm", "exact", "fd", "toy-jt"]
 
 
 def test_arm_kinds_round_trip_through_their_registry() -> None:

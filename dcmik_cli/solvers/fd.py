@@ -27,7 +27,7 @@ from dcmik_cli.solvers.base import Measured, register_solver
 from dcmik_cli.solvers.damped import LAMBDA_DOWN, LAMBDA_MAX, LAMBDA_MIN, LAMBDA_UP, DampedSolver
 from dcmik_cli.solvers.ops import damped_step
 
-FD_STEP = 1e-6  # joint units (rad, or metres for prismatic joints); the plant is float64
+FD_STEP = 1e-4  # joint units (rad; metres for prismatic joints): PyBullet reports float32 poses (~1e-7 m)
 
 
 @register_solver
