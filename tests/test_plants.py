@@ -316,9 +316,9 @@ def test_measured_arm_rules(plant_file: Path, tmp_path: Path, capsys: pytest.Cap
         (["--method", "exact"], "known only by measurement"),
         (["--method", "fd"], "needs --plant"),
     ):
-        code, stdout, err = cli(capsys, *base, *extra, "--out", str(out))
+        code, _, err = cli(capsys, *base, *extra, "--out", str(out))
         assert code == 2 and fragment in err and err.count("\n") == 1 and not out.exists(), err
-    code, stdout, err = cli(capsys, *base, "--no-feedback", "--out", str(out))
+    code, _, err = cli(capsys, *base, "--no-feedback", "--out", str(out))
     assert code == 0, err
     meta = read_meta(out)
     assert meta is not None and meta["judged_on"] == "model" and meta["plant_queries"] == 0
