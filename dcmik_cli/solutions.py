@@ -19,7 +19,7 @@ A solution file has one row per target. Its format follows the ``--out`` extensi
     ``position_only`` when given). The JSON file is ``{"dcmik": metadata, "solutions": [row, ...]}``,
     one object per row; the CSV has a header line and no metadata.
 
-With a pose source (issue 11) every row also carries ``plant_queries`` (the joint rows its solve, all
+With a plant (``--plant``, issue 11) every row also carries ``plant_queries`` (the joint rows its solve, all
 starts, passed to the plant) and the metadata ``plant_queries``, their total.
 
 Any of the three works as ``--start`` (:func:`read_start`): the ``q`` column of a Parquet, the joint
@@ -62,7 +62,7 @@ def solution_meta(
         "targets": len(result.q),
         "success_rate": result.success_rate,
     }
-    if result.plant_queries is not None:  # issue 11: pose-source rows of the solve, all targets
+    if result.plant_queries is not None and (extra or {}).get("plant"):  # issue 11: plant rows, all targets
         meta["plant_queries"] = int(np.sum(result.plant_queries))
     meta.update(extra or {})
     return meta
@@ -107,8 +107,6 @@ def unit_columns(
     fixed["converged"] = result.converged.astype(bool)
     if position_only is not None:
         fixed["position_only"] = np.asarray(position_only, dtype=bool)
-    if result.plant_queries is not None:  # issue 11
-        fixed["plant_queries"] = result.plant_queries.astype(np.int64)
     clash = sorted(set(cols) & set(fixed))
     if clash:
         raise DcmikError(f"joint name {clash[0]!r} clashes with a solution column; write a .parquet file instead")
@@ -142,7 +140,7 @@ def write_solutions(
             "iterations": result.iterations.astype(np.int64),
             "converged": result.converged.astype(bool),
         }
-        if result.plant_queries is not None:  # issue 11
+        if result.plant_queries is not None and meta.get("plant"):  # issue 11
             batch["plant_queries"] = result.plant_queries.astype(np.int64)
         if arm is not None:
             (t_xyz, t_quat), (a_xyz, a_quat) = pose9_to_metres(arm, targets), pose9_to_metres(arm, result.pose)
@@ -159,6 +157,8 @@ def write_solutions(
     if arm is None:
         arm = read_arm(meta, "the solution metadata")
     cols = unit_columns(arm, targets, result, position_only)
+    if result.plant_queries is not None and meta.get("plant"):  # issue 11
+        cols["plant_queries"] = result.plant_queries.astype(np.int64)
     try:
         with atomic_path(path) as tmp:
             if fmt == "csv":

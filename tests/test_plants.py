@@ -321,7 +321,7 @@ def test_measured_arm_rules(plant_file: Path, tmp_path: Path, capsys: pytest.Cap
     code, _, err = cli(capsys, *base, "--no-feedback", "--out", str(out))
     assert code == 0, err
     meta = read_meta(out)
-    assert meta is not None and meta["judged_on"] == "model" and meta["plant_queries"] == 0
+    assert meta is not None and meta["judged_on"] == "model" and "plant_queries" not in meta
     code, _, err = cli(capsys, *base, "--method", "lm", "--plant", f"{plant_file}:real", "--out", str(out))
     assert code == 0, err
     # the arm of a measured dataset serves fd without any model
