@@ -15,6 +15,7 @@ from rich.table import Table
 from dcmik_cli import distributed
 from dcmik_cli.arms import Arm, build_arm
 from dcmik_cli.cli.common import ThreadsOption, console, fail, parse_device, progress, set_threads, summary_table
+from dcmik_cli.cli.measured import dataset_arm, open_plant, plant_meta, plant_rows, pose_source_for, random_targets
 from dcmik_cli.errors import DcmikError
 from dcmik_cli.io import check_output
 from dcmik_cli.solutions import check_solution_path, read_start, solution_meta, write_solutions, write_trace
@@ -101,6 +102,16 @@ def solve(
     seed: Annotated[int, typer.Option("--seed", help="random seed (targets, restarts)")] = 0,
     device: Annotated[str, typer.Option("--device", help="cpu or cuda")] = "cpu",
     threads: int = ThreadsOption,
+    # plants and measured arms (issue 11)
+    plant: Annotated[
+        str | None, typer.Option("--plant", help="measured poses from PATH.urdf (PyBullet) or FILE.py:FUNCTION")
+    ] = None,
+    plant_ee_link: Annotated[
+        str | None, typer.Option("--plant-ee-link", help="with --plant PATH.urdf: its end-effector link")
+    ] = None,
+    data: Annotated[
+        Path | None, typer.Option("--data", help="methods without a model: the arm of this (measured) dataset")
+    ] = None,
 ) -> None:
     """Solve target poses (a file, --pose flags or random ones) and write the solutions with their errors."""
     # --- check everything before any work or output ---
@@ -122,7 +133,7 @@ def solve(
         check_output(trace, "--trace", {**inputs, "--out": out})
     if pos_tol is not None and pos_tol_m is not None:
         fail("give --pos-tol (arm lengths) or --pos-tol-m (metres), not both")
-    explicit_arm = chain is not None or urdf is not None
+    explicit_arm = chain is not None or urdf is not None or data is not None
     if explicit_arm:
         if method in SOLVERS and SOLVERS[method].needs_model:
             fail(f"--chain / --urdf name the arm of a solver without a model; --method {method} uses --model's")
@@ -159,7 +170,7 @@ def solve(
         with distributed.peer_guard():
             done = _solve_and_write(
                 out, model, targets, pose, random, position_only, sequential, pos_tol_m, start, trace, lock,
-                chain, urdf, ee_link, base_link, seed, config, explicit_arm, dev,
+                chain, urdf, ee_link, base_link, seed, config, explicit_arm, dev, plant, plant_ee_link, data,
             )
     except DcmikError as exc:
         if not distributed.reports_error(exc):  # rank 0 says it; the others exit quietly
@@ -191,25 +202,32 @@ def _solve_and_write(
     config: SolveConfig,
     explicit_arm: bool,
     dev: torch.device,
-) -> tuple[Path, Arm, SolveConfig, SolveResult, bool] | None:
+    plant: str | None,
+    plant_ee_link: str | None,
+    data: Path | None,
+) -> tuple[Path, Arm, SolveConfig, SolveResult, bool, str] | None:
     """Load, solve (this process's share of the targets under torchrun) and write; rank 0 returns
     what the summary shows, the other ranks ``None``."""
     net = None
     if explicit_arm:
-        arm = build_arm(chain, urdf, ee_link, base_link)
+        arm = build_arm(chain, urdf, ee_link, base_link) if data is None else dataset_arm(data)
     else:
         from dcmik_cli.checkpoint import load_checkpoint
 
         assert model is not None
         checkpoint = load_checkpoint(model, device=dev)
         arm, net = checkpoint.arm, checkpoint.model
+    # plants and measured arms (issue 11): refused before any work
+    pose_source, judged_on = pose_source_for(arm, config.method, config, net, open_plant(plant, plant_ee_link, arm))
+    target_queries = 0
     if targets is not None:
         goal = read_targets(targets, arm)
     elif pose:
         goal = targets_from_poses(arm, pose)
     else:
         n = int(random or 0)
-        _, poses = arm.random_targets(n, np.random.default_rng([seed, TARGET_STREAM]))
+        _, poses = random_targets(arm, n, np.random.default_rng([seed, TARGET_STREAM]), pose_source)
+        target_queries = getattr(pose_source, "queries", 0)
         goal = Targets(pose=poses, position_only=np.zeros(n, dtype=bool), source=f"{n} random poses")
     only = np.ones(len(goal), dtype=bool) if position_only else goal.position_only
     if only.any() and not only.all():
@@ -242,6 +260,7 @@ def _solve_and_write(
                 start=None if q0 is None else torch.from_numpy(q0),
                 device=dev,
                 on_target=lambda i: bar.update(task, completed=i, status=f"target {i:,} of {len(goal):,}"),
+                pose_source=pose_source,
             )
         else:
             task = bar.add_task(f"solve {arm.name} {label}", total=config.iterations, status="") if main else 0
@@ -258,6 +277,7 @@ def _solve_and_write(
                 device=dev,
                 on_iteration=on_iteration if main else None,
                 first_target=part.start,
+                pose_source=pose_source,
             )
             result = distributed.gather_result(result)
     if result is None:  # not rank 0: rank 0 writes the answer of every process
@@ -274,16 +294,17 @@ def _solve_and_write(
             "sequential": sequential,
             "arm_length_m": arm.scale,
             "units": UNITS,
+            **plant_meta(plant, judged_on, result, target_queries),
         },
     )
     if trace is not None:  # first: a failing trace must not have replaced --out already
         write_trace(trace, result, meta)
     write_solutions(out, goal.pose, result, meta, arm=arm, position_only=only)
 
-    return out, arm, config, result, sequential
+    return out, arm, config, result, sequential, judged_on
 
 
-def _summary(out: Path, arm: Arm, config: SolveConfig, result: SolveResult, sequential: bool) -> None:
+def _summary(out: Path, arm: Arm, config: SolveConfig, result: SolveResult, sequential: bool, judged_on: str) -> None:
     """The summary table, and every joint value for a few targets."""
     label = SOLVERS[config.method].label(config)
     n = len(result.q)
@@ -310,7 +331,7 @@ def _summary(out: Path, arm: Arm, config: SolveConfig, result: SolveResult, sequ
             ("rot err median (rad)", f"{np.median(result.rot_err):.3g}"),
             ("rot err p95 (rad)", f"{np.percentile(result.rot_err, 95):.3g}"),
         ]
-    rows += [("iterations median", f"{np.median(result.iterations):g}")]
+    rows += [("iterations median", f"{np.median(result.iterations):g}"), *plant_rows(judged_on, result)]
     if sequential:
         rows += [("largest joint step (rad)", f"{largest_joint_step(result.q):.3g}")]
     rows += [("seconds", result.seconds), ("targets/s", f"{result.targets_per_s:,.1f}")]
