@@ -42,6 +42,8 @@ class SolveConfig:
     patience: int = 10  # restart rows begin again after this many iterations without progress; 0: never
     position_only: bool = False  # orientation ignored in the solve and in success (targets of 3 numbers)
     jacobian_every: int = 1  # lm: the model's Jacobian is taken every K accepted steps, Broyden-updated between
+    lazy_restarts: bool = False  # restart rows wait until their target's first start stalls (saves plant rows)
+    inner_steps: int = 1  # lm with feedback: model-only steps per measured pose (eq. 4's z̃ held fixed)
 
     def __post_init__(self) -> None:
         from dcmik_cli.solvers.base import SOLVERS
@@ -49,7 +51,7 @@ class SolveConfig:
         if self.method not in SOLVERS:
             raise FieldError("method", f"{self.method!r} is unknown; use one of {', '.join(SOLVERS)}")
         counts = (("iterations", 1), ("restarts", 0), ("metric_every", 0), ("patience", 0), ("seed", 0))
-        for name, least in (*counts, ("jacobian_every", 1)):
+        for name, least in (*counts, ("jacobian_every", 1), ("inner_steps", 1)):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < least:
                 raise FieldError(name, f"must be an integer of at least {least}, got {value}")

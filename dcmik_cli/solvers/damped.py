@@ -67,18 +67,50 @@ class DampedSolver(Solver):
         self.jac[rows], self.error[rows] = J, error
         self.objective[rows] = (p.weights * error**2).sum(-1)
 
-    def step(self, rows: Tensor, q: Tensor, measured: Measured) -> tuple[Tensor, Measured]:
+    def proposal(self, rows: Tensor, q: Tensor, J: Tensor, error: Tensor, damping: Tensor) -> Tensor:
+        """The damped step from ``q``, within the limits, locked joints held."""
         p = self.problem
-        J, error, damping = self.jac[rows], self.error[rows], self.damping[rows]
         delta = damped_step(J, error, p.weights, damping, p.free)
         # a joint at a limit that the step pushes outwards sits this step out
         blocked = ((q <= p.lower) & (delta < 0)) | ((q >= p.upper) & (delta > 0))
         if bool(blocked.any()):
             delta = damped_step(J, error, p.weights, damping, p.free & ~blocked)
-        candidate = p.hold_locked(p.project(q + delta), rows)
+        return p.hold_locked(p.project(q + delta), rows)
+
+    def inner_solve(self, rows: Tensor, q: Tensor, measured: Measured) -> tuple[Tensor, Tensor]:
+        """``inner_steps`` damped steps on the learned model alone towards eq. 4's desired output
+        ``z̃ = y(q) + γ (z − u)``, held fixed: the model, corrected by the one measured pose, stands in for
+        the arm, so a plant is asked once per iteration however many model steps it takes.
+        Returns the joints reached and the model's Jacobian there."""
+        p = self.problem
+        y, J = p.model_jacobian(q)
+        desired = y + p.gains * (p.targets[rows] - measured.pose)
+        damping = self.damping[rows].clone()
+        objective = (p.weights * (desired - y) ** 2).sum(-1)
+        for _ in range(p.config.inner_steps):
+            candidate = self.proposal(rows, q, J, desired - y, damping)
+            y_c, J_c = p.model_jacobian(candidate)
+            objective_c = (p.weights * (desired - y_c) ** 2).sum(-1)
+            better = torch.isfinite(objective_c) & (objective_c < objective)
+            q = torch.where(better[:, None], candidate, q)
+            y, J = torch.where(better[:, None], y_c, y), torch.where(better[:, None, None], J_c, J)
+            objective = torch.where(better, objective_c, objective)
+            damping = torch.where(better, damping * LAMBDA_DOWN, damping * LAMBDA_UP).clamp(LAMBDA_MIN, LAMBDA_MAX)
+        return q, J
+
+    def step(self, rows: Tensor, q: Tensor, measured: Measured) -> tuple[Tensor, Measured]:
+        p = self.problem
+        J, error, damping = self.jac[rows], self.error[rows], self.damping[rows]
+        inner = p.config.inner_steps > 1 and not self.true_linearisation and p.config.feedback
+        if inner:
+            candidate, J_inner = self.inner_solve(rows, q, measured)
+        else:
+            candidate = self.proposal(rows, q, J, error, damping)
         # the true linearisation gives the pose with its Jacobian; the learned one is only asked for
         # what the error needs (its pose, without feedback) and for Jacobians of accepted steps
         y_c, J_c = self.linearise(candidate) if self.true_linearisation else (None, None)
+        if inner:
+            J_c = J_inner
         measured_c = p.measure(candidate, rows, kinematic_pose=y_c)
         if y_c is None and not p.config.feedback:
             y_c = p.model_pose(candidate)

@@ -26,6 +26,7 @@ the source (``SolveResult.plant_queries``).
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -239,7 +240,14 @@ def solve(
     )
     solver = method(problem)
 
-    now = problem.measure(q, all_rows)
+    # lazy restarts: a target's restart rows sleep until its first start stalls (a plant is asked
+    # nothing for targets the first start solves); asleep rows are neither measured nor stepped
+    awake = ~is_restart if config.lazy_restarts else torch.ones(B, dtype=torch.bool, device=dev)
+    now = _asleep(B, dof, dev)
+    woke = all_rows[awake]
+    first = problem.measure(q[woke], woke)
+    for name in ("pose", "pos_err", "rot_err", "converged", "sq", "objective"):
+        getattr(now, name)[woke] = getattr(first, name)
     state = LoopState(
         q=q,
         now=now,
@@ -257,7 +265,7 @@ def solve(
             score=problem.score(now),
         ),
     )
-    solver.reset(all_rows, q.clone(), now)
+    solver.reset(woke, q[woke].clone(), first)
     history = History(config)
 
     def freeze() -> None:
@@ -278,7 +286,7 @@ def solve(
     freeze()
     history.record(state.best)
     for tau in range(1, T + 1):
-        rows = (~state.done).nonzero()[:, 0]
+        rows = (~state.done & awake).nonzero()[:, 0]
         if rows.numel() == 0:
             break
         q_new, measured = solver.step(rows, state.q[rows], _select(state.now, rows))
@@ -292,6 +300,13 @@ def solve(
             state.reference[active[gained]] = state.now.objective[active[gained]]
             state.since[active] = torch.where(gained, 0, state.since[active] + 1)
             stalled = active[is_restart[active] & (state.since[active] >= config.patience)]
+            if config.lazy_restarts:  # a stalled first start wakes its target's restart rows
+                first_stalled = active[~is_restart[active] & (state.since[active] >= config.patience)]
+                sleepers = torch.zeros(N, dtype=torch.bool, device=dev)
+                sleepers[target_of[first_stalled]] = True
+                waking = all_rows[sleepers[target_of] & ~awake & ~state.done]
+                awake[waking] = True
+                stalled = torch.cat([stalled, waking])
             if stalled.numel():
                 begin_again(stalled)
                 freeze()
@@ -299,7 +314,7 @@ def solve(
         solver.after_iteration(tau, active, state.q[active])
         history.record(state.best)
         if on_iteration is not None:
-            on_iteration(tau, int((~state.done).sum()))
+            on_iteration(tau, int((~state.done & awake).sum()))
     if len(history.sq) < T + 1 and on_iteration is not None:  # every target froze early
         on_iteration(T, 0)
 
@@ -310,8 +325,19 @@ def solve(
     q_out = best.q[sel]
     length = T + 1 if T + 1 <= PAD_LIMIT else len(history.sq)
 
+    # a lazy restart row that wins has no record before it woke: it shows its target's first start there
+    asleep_then = torch.isinf(History.stacked(history.sq, sel, length))  # (length, N)
+    first_rows = torch.arange(N, device=dev)
+
+    def records_of(records: list[Tensor]) -> Tensor:
+        x = History.stacked(records, sel, length)
+        if not config.lazy_restarts:
+            return x
+        mask = asleep_then.reshape(*asleep_then.shape, *([1] * (x.ndim - 2)))
+        return torch.where(mask, History.stacked(records, first_rows, length), x)
+
     def trace(records: list[Tensor] | None) -> np.ndarray | None:
-        return None if records is None else History.stacked(records, sel, length).cpu().numpy()
+        return None if records is None else records_of(records).cpu().numpy()
 
     if pose_source is None:
         with torch.no_grad():
@@ -325,13 +351,26 @@ def solve(
         rot_err=best.rot_err[sel].cpu().numpy(),
         iterations=state.iterations[sel].cpu().numpy().astype(np.int64),
         converged=best.converged[sel].cpu().numpy().astype(bool),
-        mse_curve=History.stacked(history.sq, sel, length).mean(dim=1).cpu().numpy(),
+        mse_curve=records_of(history.sq).mean(dim=1).cpu().numpy(),
         trace_pos_err=trace(history.pos_err),
         trace_rot_err=trace(history.rot_err),
         trace_q=trace(history.q),
         seconds=time.perf_counter() - t0,
         restart=winner.cpu().numpy().astype(np.int64),
         plant_queries=problem.queries.view(starts, N).sum(0).cpu().numpy().astype(np.int64),
+    )
+
+
+def _asleep(rows: int, dof: int, device: torch.device) -> Measured:
+    """The measurement of rows not measured yet: no pose, infinitely far from their targets."""
+    inf = torch.full((rows,), math.inf, dtype=torch.float64, device=device)
+    return Measured(
+        pose=torch.zeros(rows, POSE_DIM, dtype=torch.float64, device=device),
+        pos_err=inf.clone(),
+        rot_err=inf.clone(),
+        converged=torch.zeros(rows, dtype=torch.bool, device=device),
+        sq=inf.clone(),
+        objective=inf.clone(),
     )
 
 
