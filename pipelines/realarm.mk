@@ -7,10 +7,16 @@ RA_REPORT := reports/realarm
 RA_PY := $(BIN)/python -m pipelines.realarm
 RA_TARGETS ?= 1000
 RA_MEASUREMENTS ?= 2000
-RA_RESTARTS ?= 2
-RA_ITERATIONS ?= 100
+RA_RESTARTS ?= 4
+RA_ITERATIONS ?= 150
+RA_EPOCHS ?= 100
+# plant rows are the cost: restarts wake only when a target's first start stalls, and the learned solvers
+# take model-only steps between two measured poses (eq. 4's desired output held fixed)
+RA_FRUGAL := --lazy-restarts
 RA_PLANT := --plant $(RA)/real.urdf --plant-ee-link panda_hand
-RA_SOLVE := --targets $(RA)/targets.parquet --iterations $(RA_ITERATIONS) --restarts $(RA_RESTARTS) --seed 1
+RA_SOLVE = --targets $(RA)/targets.parquet --iterations $(RA_ITERATIONS) --restarts $(RA_RESTARTS) --seed 1 $(RA_FRUGAL)
+RA_LM := --method lm --inner-steps 5
+RA_GRADIENT := --method gradient --eta 0.5 --metric-every 1 --inner-steps 10
 
 .PHONY: realarm
 realarm: $(RA_REPORT)/README.md
@@ -22,7 +28,7 @@ $(RA)/nominal-data.parquet: $(STAMP)
 	$(DCMIK) gen-data --urdf franka_panda/panda.urdf --ee-link panda_hand --samples 20000 --seed 0 --out $@
 
 $(RA)/nominal-model.pt: $(RA)/nominal-data.parquet
-	$(call train_model,$@,--data $< --epochs 30 --seed 0)
+	$(call train_model,$@,--data $< --epochs $(RA_EPOCHS) --seed 0)
 
 # the real arm, its measurements (as a tracker gives them) and reachable targets of it
 $(RA)/real.urdf: pipelines/realarm.py $(STAMP)
@@ -49,16 +55,16 @@ $(RA)/a-exact.parquet: $(RA)/targets.parquet
 	$(DCMIK) solve --urdf franka_panda/panda.urdf --ee-link panda_hand --method exact $(RA_SOLVE) --out $@
 
 $(RA)/b-lm.parquet: $(RA)/targets.parquet $(RA)/nominal-model.pt
-	$(DCMIK) solve --model $(RA)/nominal-model.pt --method lm $(RA_PLANT) $(RA_SOLVE) --out $@
+	$(DCMIK) solve --model $(RA)/nominal-model.pt $(RA_LM) $(RA_PLANT) $(RA_SOLVE) --out $@
 
 $(RA)/b-gradient.parquet: $(RA)/targets.parquet $(RA)/nominal-model.pt
-	$(DCMIK) solve --model $(RA)/nominal-model.pt --method gradient --eta 0.5 $(RA_PLANT) $(RA_SOLVE) --out $@
+	$(DCMIK) solve --model $(RA)/nominal-model.pt $(RA_GRADIENT) $(RA_PLANT) $(RA_SOLVE) --out $@
 
 $(RA)/c-lm.parquet: $(RA)/targets.parquet $(RA)/finetuned-model.pt
-	$(DCMIK) solve --model $(RA)/finetuned-model.pt --method lm $(RA_PLANT) $(RA_SOLVE) --out $@
+	$(DCMIK) solve --model $(RA)/finetuned-model.pt $(RA_LM) $(RA_PLANT) $(RA_SOLVE) --out $@
 
 $(RA)/d-lm.parquet: $(RA)/targets.parquet $(RA)/measured-model.pt
-	$(DCMIK) solve --model $(RA)/measured-model.pt --method lm $(RA_PLANT) $(RA_SOLVE) --out $@
+	$(DCMIK) solve --model $(RA)/measured-model.pt $(RA_LM) $(RA_PLANT) $(RA_SOLVE) --out $@
 
 $(RA)/e-fd.parquet: $(RA)/targets.parquet $(RA)/measured.parquet
 	$(DCMIK) solve --data $(RA)/measured.parquet --method fd $(RA_PLANT) $(RA_SOLVE) --out $@

@@ -16,7 +16,9 @@ def gen_data(
     out: Path = typer.Option(..., "--out", help="output Parquet file"),
     chain: int | None = typer.Option(None, "--chain", help="universal-joint chain with N joints"),
     urdf: str | None = typer.Option(None, "--urdf", help="URDF file, or a path in PyBullet's data folder"),
-    ee_link: str | None = typer.Option(None, "--ee-link", help="end-effector link (default: deepest)"),
+    ee_link: str | None = typer.Option(
+        None, "--ee-link", help="end-effector link (needed when the URDF has several end links)"
+    ),
     base_link: str | None = typer.Option(None, "--base-link", help="base link (default: URDF root)"),
     samples: int = typer.Option(20_000, "--samples", help="number of samples"),
     seed: int = SeedOption,

@@ -84,6 +84,15 @@ def solve(
     patience: Annotated[
         int, typer.Option("--patience", help="restart rows begin anew after K iterations without progress; 0: never")
     ] = 10,
+    lazy_restarts: Annotated[
+        bool, typer.Option("--lazy-restarts", help="restart rows wait until the first start stalls (fewer plant rows)")
+    ] = False,
+    inner_steps: Annotated[
+        int, typer.Option("--inner-steps", help="lm / gradient with feedback: model-only steps per measured pose")
+    ] = 1,
+    jacobian_every: Annotated[
+        int, typer.Option("--jacobian-every", help="lm: fresh model Jacobian every K accepted steps (Broyden between)")
+    ] = 1,
     pos_tol: Annotated[
         float | None, typer.Option("--pos-tol", help="success: position error in arm lengths (default 1e-3)")
     ] = None,
@@ -163,6 +172,9 @@ def solve(
         rot_weight=rot_weight,
         metric_every=metric_every,
         patience=patience,
+        lazy_restarts=lazy_restarts,
+        inner_steps=inner_steps,
+        jacobian_every=jacobian_every,
     )
 
     try:

@@ -69,21 +69,33 @@ class GradientSolver(Solver):
     def step(self, rows: Tensor, q: Tensor, measured: Measured) -> tuple[Tensor, Measured]:
         p, cfg = self.problem, self.problem.config
         targets, u, metric = p.targets[rows], measured.pose, self.metric[rows]
+        held: list[Tensor] = []  # with inner steps: eq. 4's desired output, taken at the measured joints
 
         def output_gradient(y: Tensor) -> Tensor:
-            desired = y + p.gains * (targets - u) if cfg.feedback else targets
+            if not cfg.feedback:
+                desired = targets
+            elif held:
+                desired = held[0]
+            else:
+                desired = y + p.gains * (targets - u)
+                if cfg.inner_steps > 1:
+                    held.append(desired)
             return (metric @ (y - desired)[..., None])[..., 0]
 
         assert p.model is not None
-        _, grad = input_gradient(p.model, q, output_gradient, p.model_dtype)
-        step = cfg.eta * (grad * p.free)
-        # no joint moves by more than STEP_CAP of its range in one gradient step (the direction is
-        # kept): a stale metric near a singular start would otherwise throw the arm about
-        largest = (step.abs() / p.span).amax(-1, keepdim=True)
-        step = step * torch.clamp(STEP_CAP / torch.clamp(largest, min=1e-300), max=1.0)
-        new = p.hold_locked(p.project(q - step + cfg.momentum * (q - self.q_prev[rows])), rows)
-        self.q_prev[rows] = q
-        return new, p.measure(new, rows)
+        previous = self.q_prev[rows]
+        # one measured pose per iteration; with ``inner_steps`` K > 1 the model alone takes K momentum
+        # steps towards the held z̃ in between (the paper's feedback, asked of the arm once per K steps)
+        for _ in range(cfg.inner_steps if cfg.feedback else 1):
+            _, grad = input_gradient(p.model, q, output_gradient, p.model_dtype)
+            step = cfg.eta * (grad * p.free)
+            # no joint moves by more than STEP_CAP of its range in one gradient step (the direction is
+            # kept): a stale metric near a singular start would otherwise throw the arm about
+            largest = (step.abs() / p.span).amax(-1, keepdim=True)
+            step = step * torch.clamp(STEP_CAP / torch.clamp(largest, min=1e-300), max=1.0)
+            q, previous = p.hold_locked(p.project(q - step + cfg.momentum * (q - previous)), rows), q
+        self.q_prev[rows] = previous
+        return q, p.measure(q, rows)
 
     def after_iteration(self, tau: int, rows: Tensor, q: Tensor) -> None:
         every = self.problem.config.metric_every
