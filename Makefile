@@ -44,3 +44,4 @@ clean:
 include pipelines/demo.mk
 include pipelines/paper.mk
 -include pipelines/bench.mk
+-include pipelines/cells.mk

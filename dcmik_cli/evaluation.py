@@ -95,7 +95,10 @@ def summarise(result: SolveResult) -> dict[str, Any]:
     """One row of the metrics table (docs/design.md §4)."""
     return {
         "success": float(np.mean(result.converged)),
-        "mse": [float(v) for v in result.mse_curve],
+        "mse": [float(v) for v in result.mse_curve],  # the mean over targets
+        # the typical target beside the mean, which a few missed targets rule (issue 15)
+        "mse_median": None if result.trace_mse is None else [float(v) for v in np.median(result.trace_mse, axis=1)],
+        "targets": len(result.converged),
         "pos_err_median": float(np.median(result.pos_err)),
         "pos_err_p95": float(np.percentile(result.pos_err, 95)),
         "rot_err_median": float(np.median(result.rot_err)),

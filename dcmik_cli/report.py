@@ -1,4 +1,10 @@
-"""Writing an evaluation to disk: ``metrics.json``, the figures and ``report.md``."""
+"""Writing an evaluation to disk: ``metrics.json``, the figures and ``report.md``.
+
+Several models (``dcmik eval --model A --model B``) are kept apart by their file, never by their arm
+alone (two cells of one arm are two models): each gets a label ``arm (cell, file name)`` and a folder
+named after the file's stem, both made unique (:func:`model_keys`); the combined curves, table rows and
+``metrics.json`` entries carry that label.
+"""
 
 from __future__ import annotations
 
@@ -35,10 +41,10 @@ def summary_cells(m: dict[str, Any]) -> list[str]:
     ]
 
 
-def methods_table(rows: Sequence[tuple[str, str, dict[str, Any]]]) -> str:
-    """A Markdown table of (arm, solver, summary) rows."""
+def methods_table(rows: Sequence[tuple[str, str, dict[str, Any]]], first: str = "arm") -> str:
+    """A Markdown table of (arm or model label, solver, summary) rows; ``first`` heads the first column."""
     lines = [
-        "| arm | solver | success | pos err median | pos err p95 | rot err median (rad) | iterations median "
+        f"| {first} | solver | success | pos err median | pos err p95 | rot err median (rad) | iterations median "
         "| seconds |",
         "|---|---|---:|---:|---:|---:|---:|---:|",
     ]
@@ -46,32 +52,61 @@ def methods_table(rows: Sequence[tuple[str, str, dict[str, Any]]]) -> str:
     return "\n".join(lines)
 
 
+def model_keys(paths: Sequence[Path], arms: Sequence[str], cells: Sequence[str]) -> list[tuple[str, str]]:
+    """``(label, folder)`` per model: ``chain5 (dcm, model.pt)`` and the file's stem, both unique.
+
+    Two files of one name in different folders are labelled by the path as given; the same file given
+    twice gets ``#2``; folders take ``-2``, ``-3``, ... in the order given.
+    """
+    names = [Path(p).name for p in paths]
+    labels = []
+    for path, name, arm, cell in zip(paths, names, arms, cells, strict=True):
+        shown = name if names.count(name) == 1 else str(path)
+        labels.append(f"{arm} ({cell}, {shown})")
+    labels = _unique(labels, " #{}")
+    folders = _unique([slug(Path(p).stem) or "model" for p in paths], "-{}")
+    return list(zip(labels, folders, strict=True))
+
+
+def _unique(names: Sequence[str], suffix: str) -> list[str]:
+    """``names`` with the second and later copies of a name suffixed (``suffix.format(k)``, k = 2, 3, ...)."""
+    seen: set[str] = set()
+    out = []
+    for name in names:
+        candidate, k = name, 1
+        while candidate.lower() in seen:  # case-insensitive: folders on macOS and Windows
+            k += 1
+            candidate = name + suffix.format(k)
+        seen.add(candidate.lower())
+        out.append(candidate)
+    return out
+
+
 def write_outcome(outcome: EvalOutcome, out: Path) -> dict[str, Path]:
     """Write ``metrics.json``, ``convergence.png``, ``arm.png``, one figure per difficult condition
     and ``report.md`` into ``out``; returns the paths written."""
     out.mkdir(parents=True, exist_ok=True)
     m = outcome.metrics
+    label = m.get("label", m["arm"])
     paths = {"metrics": out / "metrics.json", "convergence": out / "convergence.png"}
     write_json(paths["metrics"], m)
-    convergence_figure(
-        {name: s["mse"] for name, s in m["methods"].items()},
-        paths["convergence"],
-        f"{m['arm']}: pose MSE over {m['targets']} targets",
-    )
-    scenarios = [("arm", outcome.reach)] if outcome.reach is not None else []
-    scenarios += [(f"condition-{c.name}", c) for c in outcome.conditions]
-    for key, scenario in scenarios:
-        r = scenario.result
-        if r.trace_q is None:
+    convergence_figure(m["methods"], paths["convergence"], f"{label}: pose MSE per iteration")
+    tolerances = m.get("success_thresholds", {"pos": 1e-3, "rot": 0.01})
+    scenarios = [("arm", outcome.reach, f"{label}: {outcome.reach.description}")] if outcome.reach is not None else []
+    scenarios += [(f"condition-{c.name}", c, f"{label}, {c.name}: {c.description}") for c in outcome.conditions]
+    for key, scenario, title in scenarios:
+        if scenario.result.trace_q is None:
             continue
         paths[key] = out / f"{key}.png"
         reach_figure(
             outcome.arm,
-            [r.trace_q[:, i] for i in range(len(scenario.targets))],
-            list(scenario.targets),
+            scenario.targets,
+            scenario.result,
             paths[key],
-            [f"{scenario.name}: pos err {r.pos_err[i]:.1e}, rot err {r.rot_err[i]:.1e}" for i in range(len(r.pos_err))],
+            title,
             locked=scenario.locked,
+            pos_tol=tolerances["pos"],
+            rot_tol=tolerances["rot"],
         )
     write_text(out / "report.md", outcome_markdown(outcome, paths))
     paths["report"] = out / "report.md"
@@ -82,7 +117,7 @@ def outcome_markdown(outcome: EvalOutcome, paths: dict[str, Path]) -> str:
     m = outcome.metrics
     rows = [(m["arm"], name, s) for name, s in m["methods"].items()]
     parts = [
-        f"# dcmik eval: {m['arm']}",
+        f"# dcmik eval: {m.get('label', m['arm'])}",
         "",
         f"Model `{m['model']}` ({m['cell']}, {m['dof']} joint values); forward pose MSE on fresh samples "
         f"{m['forward_mse']:.3e}. {m['targets']} reachable targets (poses of uniform random joint vectors, "
@@ -95,12 +130,21 @@ def outcome_markdown(outcome: EvalOutcome, paths: dict[str, Path]) -> str:
         "",
         "## Convergence (the paper's Fig. 3)",
         "",
+        f"Solid: the mean over the {m['targets']} targets of each target's pose MSE; dashed: the median "
+        "(the typical target: a few missed targets rule the mean).",
+        "",
         "![convergence](convergence.png)",
         "",
     ]
     if "arm" in paths:
         parts += ["## Reaching the target (the paper's Fig. 4)", "", "![arm](arm.png)", ""]
-        parts += ["Grey: start and intermediate iterates; blue: the final pose; dashed: the target frame.", ""]
+        parts += [
+            f"Positions in {outcome.arm.length_unit}. Grey dashed: the start; light to dark blue: the iterates; "
+            "blue: the solution; orange: the end-effector path; star and thick red/green/blue axes: the target "
+            "frame (x, y, z), thin axes: the frame reached. A panel titled in red failed. Right: each target's "
+            "errors over the iterations against the success tolerances.",
+            "",
+        ]
     if outcome.conditions:
         parts += ["## Difficult conditions", ""]
         for s in outcome.conditions:
@@ -122,22 +166,33 @@ def outcome_markdown(outcome: EvalOutcome, paths: dict[str, Path]) -> str:
 
 
 def write_combined(outcomes: Sequence[EvalOutcome], out: Path, method: str = "gradient") -> dict[str, Path]:
-    """Several models: one convergence plot with a curve per arm, and a table of all arms and solvers."""
+    """Several models: one convergence plot with a curve per model (its label), and a table of every
+    model and solver; each model's own report lies in its folder (``metrics["folder"]``)."""
     out.mkdir(parents=True, exist_ok=True)
-    curves = {o.metrics["arm"]: o.metrics["methods"][method]["mse"] for o in outcomes if method in o.metrics["methods"]}
+    label = [o.metrics.get("label", o.metrics["arm"]) for o in outcomes]
+    curves = {
+        lab: o.metrics["methods"][method]
+        for lab, o in zip(label, outcomes, strict=True)
+        if method in o.metrics["methods"]
+    }
     paths = {"convergence": out / "convergence.png", "metrics": out / "metrics.json", "report": out / "report.md"}
-    convergence_figure(curves, paths["convergence"], f"pose MSE over iterations ({method})")
+    convergence_figure(curves, paths["convergence"], f"pose MSE per iteration ({method}), one colour per model")
     write_json(paths["metrics"], {"models": [o.metrics for o in outcomes]})
-    rows = [(o.metrics["arm"], name, s) for o in outcomes for name, s in o.metrics["methods"].items()]
+    rows = [(lab, name, s) for lab, o in zip(label, outcomes, strict=True) for name, s in o.metrics["methods"].items()]
     text = "\n".join(
         [
-            "# dcmik eval: all arms",
+            "# dcmik eval: all models",
             "",
-            methods_table(rows),
+            methods_table(rows, first="model"),
+            "",
+            f"Solid: the mean over targets of each target's pose MSE with `{method}`; dashed: the median.",
             "",
             "![convergence](convergence.png)",
             "",
-            *[f"- [{o.metrics['arm']}]({slug(o.metrics['arm'])}/report.md)" for o in outcomes],
+            *[
+                f"- [{lab}]({o.metrics.get('folder', slug(o.metrics['arm']))}/report.md): `{o.metrics['model']}`"
+                for lab, o in zip(label, outcomes, strict=True)
+            ],
             "",
         ]
     )

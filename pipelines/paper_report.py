@@ -1,5 +1,6 @@
 """Write reports/paper/README.md from a `make paper` run: the table of every arm and solver, the
-combined Fig. 3, training facts per model, the commands and the machine."""
+combined Fig. 3, training facts per model, the commands and the machine. The sections that
+pipelines/cells_report.py wrote between their markers are kept."""
 
 from __future__ import annotations
 
@@ -7,6 +8,7 @@ import argparse
 import json
 import os
 import platform
+import re
 import shutil
 from datetime import datetime, timezone
 from pathlib import Path
@@ -16,6 +18,9 @@ import torch
 from dcmik_cli.checkpoint import load_checkpoint
 from dcmik_cli.io import atomic_path
 from dcmik_cli.report import methods_table, slug
+
+# a section of README.md between `<!-- kind:begin -->` and `<!-- kind:end -->` belongs to another pipeline
+KEPT_SECTION = re.compile(r"<!-- (\w+):begin -->.*?<!-- \1:end -->\n?", re.S)
 
 
 def cpu_model() -> str:
@@ -59,9 +64,11 @@ def main() -> None:
             f"| {m['arm']} | {m['dof']} | {ckpt.config.cell} | {len(hist)} | {hist[-1]['val_mse']:.2e} | "
             f"{m['forward_mse']:.2e} | {seconds / 60:.1f} | {ckpt.train_config.get('init_from') or '-'} |"
         )
-        arm_png = args.eval / slug(m["arm"]) / "arm.png"
-        if arm_png.is_file():
-            shutil.copy(arm_png, args.out / f"arm-{slug(m['arm'])}.png")
+        folder = args.eval / m.get("folder", slug(m["arm"]))  # dcmik eval keys folders by model file
+        for name in ("arm", "condition-unreachable", "condition-twisted", "condition-locked"):
+            png = folder / f"{name}.png"
+            if png.is_file():
+                shutil.copy(png, args.out / f"{name}-{slug(m['arm'])}.png")
 
     lines = [
         "# dcmik: the paper's experiments",
@@ -109,8 +116,10 @@ def main() -> None:
         "about 10 % of its CrustCrawler targets and leaves them out of its curve. Random restarts remove them.",
         "",
     ]
-    with atomic_path(args.out / "README.md") as tmp:
-        tmp.write_text("\n".join(lines))
+    readme = args.out / "README.md"
+    kept = [m.group(0) for m in KEPT_SECTION.finditer(readme.read_text())] if readme.is_file() else []
+    with atomic_path(readme) as tmp:  # the sections other pipelines wrote (pipelines/cells_report.py) stay
+        tmp.write_text("\n".join(lines) + "".join("\n" + block.rstrip() + "\n" for block in kept))
     print(f"wrote {args.out / 'README.md'}")
 
 

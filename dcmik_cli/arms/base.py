@@ -44,6 +44,7 @@ class Arm(ABC):
     step_width: ClassVar[int] = 1  # joint values per recurrent step of the forward model
     has_kinematics: ClassVar[bool] = True  # False: known only by measurement, no FK or Jacobian
     stands_on_floor: ClassVar[bool] = True  # figures: the arm works above its base plane
+    length_unit: ClassVar[str] = "m"  # the unit of positions times ``scale`` (figures, reports)
 
     dof: int
     joint_names: tuple[str, ...]

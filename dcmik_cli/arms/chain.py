@@ -29,6 +29,7 @@ class ChainArm(Arm):
     kind = "chain"
     step_width = 3
     stands_on_floor = False
+    length_unit = "arm lengths"  # scale = 1: the chain's unit is its own length
 
     joints: int
 

@@ -1,4 +1,9 @@
-"""``dcmik eval``: the paper's convergence experiment, every solver side by side, with figures."""
+"""``dcmik eval``: the paper's convergence experiment, every solver side by side, with figures.
+
+Several ``--model``s are kept apart by their file (two cells of one arm are two models): each has a
+label ``arm (cell, file)`` in the table, the combined plot and ``metrics.json``, and its own folder
+named after the file's stem, de-duplicated (:func:`dcmik_cli.report.model_keys`).
+"""
 
 from __future__ import annotations
 
@@ -18,16 +23,16 @@ def _table(outcomes: list[EvalOutcome]) -> Table:
     from dcmik_cli.report import summary_cells
 
     table = Table(title="dcmik eval", title_justify="left")
-    for col in ("arm", "solver", "success", "pos err med", "pos err p95", "rot err med", "iters med", "seconds"):
-        table.add_column(col, justify="left" if col in ("arm", "solver") else "right")
+    for col in ("model", "solver", "success", "pos err med", "pos err p95", "rot err med", "iters med", "seconds"):
+        table.add_column(col, justify="left" if col in ("model", "solver") else "right")
     for o in outcomes:
         for name, m in o.metrics["methods"].items():
-            table.add_row(o.metrics["arm"], name, *summary_cells(m))
+            table.add_row(o.metrics.get("label", o.metrics["arm"]), name, *summary_cells(m))
     return table
 
 
 def eval_command(
-    model: list[Path] = typer.Option(..., "--model", help="checkpoint; repeat for one plot over several arms"),
+    model: list[Path] = typer.Option(..., "--model", help="checkpoint; repeat to compare models, kept apart by file"),
     out: Path = typer.Option(..., "--out", help="output folder"),
     targets: int = typer.Option(100, "--targets", help="random reachable targets"),
     iterations: int = typer.Option(500, "--iterations", help="solver iterations"),
@@ -42,21 +47,24 @@ def eval_command(
     # Imported here so that `dcmik --help` and the other commands start without matplotlib.
     from dcmik_cli.checkpoint import load_checkpoint
     from dcmik_cli.evaluation import EvalConfig, evaluate
-    from dcmik_cli.report import slug, write_combined, write_outcome
+    from dcmik_cli.report import model_keys, write_combined, write_outcome
     from dcmik_cli.solvers import eval_methods
 
     chosen = tuple(eval_methods()) if methods == "all" else tuple(m.strip() for m in methods.split(",") if m.strip())
-    config = EvalConfig(targets=targets, iterations=iterations, seed=seed, methods=chosen, conditions=conditions,
-                        restarts=restarts)  # validates the settings before anything is loaded
+    config = EvalConfig(
+        targets=targets, iterations=iterations, seed=seed, methods=chosen, conditions=conditions, restarts=restarts
+    )  # validates the settings before anything is loaded
     dev = parse_device(device)
     set_threads(threads)
     checkpoints = [load_checkpoint(path, device=dev) for path in model]  # all validated before any work
+    keys = model_keys(model, [c.arm.name for c in checkpoints], [c.config.cell for c in checkpoints])
     outcomes = []
-    for path, ckpt in zip(model, checkpoints, strict=True):
-        with console.status(f"evaluating {ckpt.arm.name} ({path})"):
+    for path, ckpt, (label, folder) in zip(model, checkpoints, keys, strict=True):
+        with console.status(f"evaluating {label} ({path})"):
             outcome = evaluate(ckpt, config, device=dev, model_path=str(path))
-        folder = out if len(model) == 1 else out / slug(ckpt.arm.name)
-        write_outcome(outcome, folder)
+        outcome.metrics["label"] = label
+        outcome.metrics["folder"] = "." if len(model) == 1 else folder
+        write_outcome(outcome, out if len(model) == 1 else out / folder)
         outcomes.append(outcome)
     report = out / "report.md"
     if len(outcomes) > 1:

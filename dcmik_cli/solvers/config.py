@@ -88,6 +88,7 @@ class SolveResult:
     # follows each returned row's best pose so far (what the solve would return if stopped then), and a
     # row that froze keeps its final value
     mse_curve: np.ndarray
+    trace_mse: np.ndarray | None = None  # (iterations + 1, N): each target's pose MSE, mse_curve = its mean
     trace_pos_err: np.ndarray | None = None  # (iterations + 1, N)
     trace_rot_err: np.ndarray | None = None  # (iterations + 1, N)
     trace_q: np.ndarray | None = None  # (iterations + 1, N, dof)

@@ -281,6 +281,7 @@ def solve(
         iterations=state.iterations[sel].cpu().numpy().astype(np.int64),
         converged=best.converged[sel].cpu().numpy().astype(bool),
         mse_curve=History.stacked(history.sq, sel, length).mean(dim=1).cpu().numpy(),
+        trace_mse=trace(history.sq),
         trace_pos_err=trace(history.pos_err),
         trace_rot_err=trace(history.rot_err),
         trace_q=trace(history.q),

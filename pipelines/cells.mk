@@ -1,0 +1,124 @@
+# `make paper-cells`: the paper's claims about its cell, tested (issue 15). DCM, LSTM and RNN of the
+# paper's width (two layers of 24 blocks x 3 cells; 20 blocks on crustcrawler4, as in `make paper`)
+# on every arm of CELLS_ARMS, the same CELLS_EPOCHS for every cell, chains of 10 joints and more
+# initialised from the next smaller chain of the same cell (the paper's curriculum). Each arm's three
+# models are evaluated together (`dcmik eval` keys them by model file) with `gradient` and `lm`, from
+# one start and with CELLS_RESTARTS random restarts; pipelines/cells_report.py writes the tables and
+# figures into reports/paper/ and a section of reports/paper/README.md.
+#
+# The full run (the default variables) takes hours on two cores; a reduced one, for example
+#   make paper-cells CELLS_ARMS="chain5 crustcrawler4" CELLS_EPOCHS=20 CELLS_TARGETS=100
+# says what it ran in the section it writes.
+#
+# `make paper-curriculum` (chain 20 and 40 from scratch against initialised from the next smaller
+# chain, the same total epochs) and `make paper-schedule` (the paper's SGD schedule against the
+# default at CURRICULUM/SCHEDULE epochs) are the other two experiments of issue 15, written the same
+# way; their sections go into the same README.
+CELLS := out/cells
+CURRICULUM := out/curriculum
+SCHEDULE := out/schedule
+CELLS_SAMPLES ?= 20000
+CELLS_EPOCHS ?= 60
+CELLS_SCHEDULE ?= default
+CELLS_TARGETS ?= 100
+CELLS_ITERATIONS ?= 500
+CELLS_RESTARTS ?= 4
+CELLS_METHODS ?= gradient,lm
+CELLS_CELLS ?= dcm lstm rnn
+CELLS_ARMS ?= chain5 chain10 chain20 chain40 crustcrawler4
+CELLS_TRAIN = --schedule $(CELLS_SCHEDULE) --epochs $(CELLS_EPOCHS) --seed 0
+CELLS_EVAL = --targets $(CELLS_TARGETS) --iterations $(CELLS_ITERATIONS) --methods $(CELLS_METHODS) --seed 0
+# the arms of `make paper`'s data, under this pipeline's own folder so the two never share a stale file
+CELLS_URDF_crustcrawler4 := data/arms/crustcrawler4.urdf
+CELLS_WIDTH_crustcrawler4 := --blocks 20
+# curriculum: each chain starts from the next smaller one (chain5 from scratch)
+CELLS_PREV_chain10 := chain5
+CELLS_PREV_chain20 := chain10
+CELLS_PREV_chain40 := chain20
+
+.PHONY: paper-cells paper-curriculum paper-schedule
+
+$(CELLS)/data/chain%.parquet: $(STAMP)
+	$(DCMIK) gen-data --chain $* --samples $(CELLS_SAMPLES) --seed 0 --out $@
+$(CELLS)/data/crustcrawler4.parquet: $(STAMP) $(CELLS_URDF_crustcrawler4)
+	$(DCMIK) gen-data --urdf $(CELLS_URDF_crustcrawler4) --samples $(CELLS_SAMPLES) --seed 0 --out $@
+
+# $(1): arm, $(2): cell. One model per (arm, cell); the curriculum's parent is the same cell's model.
+define cells_model
+$(CELLS)/$(1)-$(2).pt: $(CELLS)/data/$(1).parquet $(if $(CELLS_PREV_$(1)),$(CELLS)/$(CELLS_PREV_$(1))-$(2).pt)
+	$$(call train_model,$$@,$(CELLS_TRAIN) --cell $(2) --data $$< $(CELLS_WIDTH_$(1)) \
+		$(if $(CELLS_PREV_$(1)),--init-from $(CELLS)/$(CELLS_PREV_$(1))-$(2).pt --skip-stages 2))
+endef
+$(foreach arm,chain5 chain10 chain20 chain40 crustcrawler4,\
+	$(foreach cell,$(CELLS_CELLS),$(eval $(call cells_model,$(arm),$(cell)))))
+
+# $(1): arm. Its cells evaluated together, from one start (with the difficult conditions) and with restarts.
+define cells_eval
+$(CELLS)/eval/$(1)/metrics.json: $(CELLS_CELLS:%=$(CELLS)/$(1)-%.pt)
+	$(DCMIK) eval $(CELLS_CELLS:%=--model $(CELLS)/$(1)-%.pt) --out $(CELLS)/eval/$(1) $(CELLS_EVAL)
+$(CELLS)/eval-restarts/$(1)/metrics.json: $(CELLS_CELLS:%=$(CELLS)/$(1)-%.pt)
+	$(DCMIK) eval $(CELLS_CELLS:%=--model $(CELLS)/$(1)-%.pt) --out $(CELLS)/eval-restarts/$(1) $(CELLS_EVAL) \
+		--restarts $(CELLS_RESTARTS) --no-conditions
+endef
+$(foreach arm,$(CELLS_ARMS),$(eval $(call cells_eval,$(arm))))
+
+CELLS_RESULTS := $(CELLS_ARMS:%=$(CELLS)/eval/%/metrics.json) $(CELLS_ARMS:%=$(CELLS)/eval-restarts/%/metrics.json)
+CELLS_COMMAND = make paper-cells CELLS_ARMS="$(CELLS_ARMS)" CELLS_CELLS="$(CELLS_CELLS)" CELLS_EPOCHS=$(CELLS_EPOCHS) \
+	CELLS_SAMPLES=$(CELLS_SAMPLES) CELLS_TARGETS=$(CELLS_TARGETS) CELLS_ITERATIONS=$(CELLS_ITERATIONS) \
+	CELLS_RESTARTS=$(CELLS_RESTARTS)
+
+paper-cells: $(CELLS_RESULTS) pipelines/cells_report.py
+	$(BIN)/python -m pipelines.cells_report cells --root $(CELLS) --arms $(CELLS_ARMS) --cells $(CELLS_CELLS) \
+		--out reports/paper --epochs $(CELLS_EPOCHS) --command '$(CELLS_COMMAND)'
+
+# --- curriculum, measured: chain 20 and 40 from scratch against from the next smaller chain ---------
+# Both get CURRICULUM_EPOCHS in total: the initialised model's parent chain counts towards it, so the
+# scratch model trains CURRICULUM_EPOCHS on its own arm and the initialised one CURRICULUM_EPOCHS / 2 on
+# the smaller chain, then CURRICULUM_EPOCHS / 2 on its own.
+CURRICULUM_EPOCHS ?= 60
+CURRICULUM_HALF = $(shell echo $$(( $(CURRICULUM_EPOCHS) / 2 )))
+CURRICULUM_CHAINS ?= 20 40
+CURRICULUM_TRAIN = --schedule $(CELLS_SCHEDULE) --seed 0
+
+$(CURRICULUM)/chain%-scratch.pt: $(CELLS)/data/chain%.parquet
+	$(call train_model,$@,$(CURRICULUM_TRAIN) --epochs $(CURRICULUM_EPOCHS) --data $<)
+# the parent: the chain of half the joints, CURRICULUM_EPOCHS / 2 from scratch
+$(CURRICULUM)/parent-chain%.pt: $(CELLS)/data/chain%.parquet
+	$(call train_model,$@,$(CURRICULUM_TRAIN) --epochs $(CURRICULUM_HALF) --data $<)
+$(CURRICULUM)/chain20-init.pt: $(CELLS)/data/chain20.parquet $(CURRICULUM)/parent-chain10.pt
+	$(call train_model,$@,$(CURRICULUM_TRAIN) --epochs $(CURRICULUM_HALF) --data $< \
+		--init-from $(CURRICULUM)/parent-chain10.pt --skip-stages 2)
+$(CURRICULUM)/chain40-init.pt: $(CELLS)/data/chain40.parquet $(CURRICULUM)/parent-chain20.pt
+	$(call train_model,$@,$(CURRICULUM_TRAIN) --epochs $(CURRICULUM_HALF) --data $< \
+		--init-from $(CURRICULUM)/parent-chain20.pt --skip-stages 2)
+$(CURRICULUM)/eval/chain%/metrics.json: $(CURRICULUM)/chain%-scratch.pt $(CURRICULUM)/chain%-init.pt
+	$(DCMIK) eval --model $(CURRICULUM)/chain$*-scratch.pt --model $(CURRICULUM)/chain$*-init.pt \
+		--out $(CURRICULUM)/eval/chain$* $(CELLS_EVAL) --no-conditions
+
+paper-curriculum: $(CURRICULUM_CHAINS:%=$(CURRICULUM)/eval/chain%/metrics.json) pipelines/cells_report.py
+	$(BIN)/python -m pipelines.cells_report curriculum --root $(CURRICULUM) --chains $(CURRICULUM_CHAINS) \
+		--out reports/paper --epochs $(CURRICULUM_EPOCHS) \
+		--command 'make paper-curriculum CURRICULUM_EPOCHS=$(CURRICULUM_EPOCHS) CURRICULUM_CHAINS="$(CURRICULUM_CHAINS)"'
+
+# --- the paper's own schedule (SGD with momentum, seven stages of 20 epochs) against the default ----
+SCHEDULE_EPOCHS ?= 140
+SCHEDULE_ARMS ?= chain5 chain10 crustcrawler4
+
+define schedule_model
+$(SCHEDULE)/$(1)-$(2).pt: $(CELLS)/data/$(1).parquet
+	$$(call train_model,$$@,--schedule $(2) --epochs $(SCHEDULE_EPOCHS) --seed 0 --data $$< $(CELLS_WIDTH_$(1)))
+endef
+$(foreach arm,$(SCHEDULE_ARMS),$(foreach s,paper default,$(eval $(call schedule_model,$(arm),$(s)))))
+$(SCHEDULE)/eval/%/metrics.json: $(SCHEDULE)/%-paper.pt $(SCHEDULE)/%-default.pt
+	$(DCMIK) eval --model $(SCHEDULE)/$*-paper.pt --model $(SCHEDULE)/$*-default.pt --out $(SCHEDULE)/eval/$* \
+		$(CELLS_EVAL) --no-conditions
+
+paper-schedule: $(SCHEDULE_ARMS:%=$(SCHEDULE)/eval/%/metrics.json) pipelines/cells_report.py
+	$(BIN)/python -m pipelines.cells_report schedule --root $(SCHEDULE) --arms $(SCHEDULE_ARMS) \
+		--out reports/paper --epochs $(SCHEDULE_EPOCHS) \
+		--command 'make paper-schedule SCHEDULE_EPOCHS=$(SCHEDULE_EPOCHS) SCHEDULE_ARMS="$(SCHEDULE_ARMS)"'
+
+# pattern-made models and datasets are the experiments' data, not intermediates for make to delete
+.SECONDARY: $(foreach n,5 10 20 40,$(CELLS)/data/chain$(n).parquet) \
+	$(CURRICULUM_CHAINS:%=$(CURRICULUM)/chain%-scratch.pt) $(CURRICULUM_CHAINS:%=$(CURRICULUM)/chain%-init.pt) \
+	$(CURRICULUM)/parent-chain10.pt $(CURRICULUM)/parent-chain20.pt
