@@ -225,3 +225,23 @@ def test_eval_of_two_models_of_one_arm_writes_two_folders_and_two_curves(
         assert f"| {label} | gradient |" in report
     assert "(model/report.md)" in report and "(model-2/report.md)" in report
     assert (out / "convergence.png").is_file()
+
+
+def test_report_sections_are_replaced_in_place_and_kept_by_the_paper_report(tmp_path: Path) -> None:
+    from pipelines.cells_report import replace_section
+    from pipelines.paper_report import KEPT_SECTION
+
+    readme = tmp_path / "README.md"
+    readme.write_text("# paper\n\ntable\n")
+    replace_section(readme, "cells", "## cells\nfirst")
+    replace_section(readme, "schedule", "## schedule\nonly")
+    replace_section(readme, "cells", "## cells\nsecond")
+    text = readme.read_text()
+    assert text.startswith("# paper\n\ntable\n")
+    assert "first" not in text and text.count("<!-- cells:begin -->") == 1
+    assert text.index("second") < text.index("## schedule")  # replaced where it was, not appended again
+    kept = [m.group(0) for m in KEPT_SECTION.finditer(text)]
+    assert kept == [
+        "<!-- cells:begin -->\n## cells\nsecond\n<!-- cells:end -->\n",
+        "<!-- schedule:begin -->\n## schedule\nonly\n<!-- schedule:end -->\n",
+    ]
