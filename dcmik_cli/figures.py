@@ -11,8 +11,9 @@ Contract (issue 15):
 - **Reaching** (:func:`reach_figure`): one 3-D panel per target with the start (grey, dashed), the
   traced iterates fading from light to dark, the solution (blue), the end-effector path (orange), the
   target frame (x, y, z axes in red, green, blue, labelled) and the reached frame (thin). Each panel has
-  equal aspect, its limits from the solution, the base and the target frame with a margin (the start
-  and early iterates are clipped to that box: a 40-joint arm's knot fills its panel). Its title says
+  equal aspect, its limits from the solution, the base and the target frame with a margin, and the start
+  where it is at most twice that size (else the start and early iterates are clipped to the box: a
+  40-joint arm's knot fills its panel instead of a corner of its straight start's). Its title says
   ``reached`` (green) or ``failed`` (red) with the iterations and both errors. A last column plots
   every target's position and orientation error over the iterations against the success tolerances.
 - **Units**: positions are drawn in ``arm.length_unit``: metres (arm lengths times ``arm.scale``) for
@@ -172,7 +173,11 @@ def _draw_panel(ax: Any, arm: Arm, trace: np.ndarray, target: np.ndarray, stop: 
     if locked:  # joint j of the model sits at the start of its segment: frame j // step_width
         joints = sorted({index // arm.step_width for index in locked})
         ax.scatter(*points[-1][joints].T, color="black", s=24, depthshade=False)
-    _equal_limits(ax, np.concatenate([solution, origin[None], tips, 1.15 * r_tips - 0.15 * r_origin]))
+    box = np.concatenate([solution, origin[None], tips, 1.15 * r_tips - 0.15 * r_origin])
+    start_extent = float((points[0].max(0) - points[0].min(0)).max())
+    if start_extent <= 2.0 * float((box.max(0) - box.min(0)).max()):  # a start of the arm's size stays in view
+        box = np.concatenate([box, points[0]])
+    _equal_limits(ax, box)
     for axis in (ax.xaxis, ax.yaxis, ax.zaxis):
         axis.set_major_locator(MaxNLocator(4))
     unit = arm.length_unit

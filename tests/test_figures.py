@@ -82,9 +82,23 @@ def test_chain_axes_are_in_arm_lengths_and_the_box_is_equal_and_fits_the_arm() -
         solution = chain_points_numpy(result.q[i])
         inside = np.concatenate([solution, targets[i, None, :3]])
         assert np.all(inside >= limits[:, 0]) and np.all(inside <= limits[:, 1])
-        # ... and the box scaled to them: at most their largest extent plus the margin and the frame's axes
-        assert widths[0] <= 1.8 * np.ptp(inside, axis=0).max()
-        assert widths[0] < 1.0  # not the fixed [-1, 1] box of old: a 6-joint arm of length 1 fits a smaller one
+        # ... and the box scaled to them and the start: their largest extent plus the margin and frame axes
+        start = chain_points_numpy(result.trace_q[0, i])
+        assert widths[0] <= 1.3 * max(1.3 * np.ptp(inside, axis=0).max(), np.ptp(start, axis=0).max())
+        assert widths[0] < 2.0  # not the fixed [-1, 1] box of old
+
+
+def test_a_forty_joint_knot_fills_its_panel_rather_than_its_straight_start() -> None:
+    arm = chain_arm(40)
+    _, targets = arm.random_targets(1, np.random.default_rng(0))
+    result = traced_solve(arm, targets)
+    ax = panels(make_reach_figure(arm, targets, result, "chain40"))[0]
+    limits = np.array([ax.get_xlim(), ax.get_ylim(), ax.get_zlim()])
+    inside = np.concatenate([chain_points_numpy(result.q[0]), targets[:, :3]])
+    assert np.all(inside >= limits[:, 0]) and np.all(inside <= limits[:, 1])
+    # the straight start is one arm length tall; the box follows the knot, not the start
+    assert np.ptp(chain_points_numpy(result.trace_q[0, 0]), axis=0).max() > 0.99
+    assert limits[0, 1] - limits[0, 0] <= 1.6 * np.ptp(inside, axis=0).max() < 0.8
 
 
 def chain_points_numpy(q: np.ndarray) -> np.ndarray:
