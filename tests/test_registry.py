@@ -171,7 +171,8 @@ def test_a_new_arm_kind_is_one_class(toy_arm_kind: type[Arm], tmp_path: Path) ->
     # the exact solver on it: position-reachable targets in the plane with their own orientation
     r = solve(arm, ds.pose[:20], SolveConfig(method="exact", iterations=100, restarts=2))
     assert r.success_rate >= 0.9
-    reach_figure(arm, [np.stack([arm.middle(), r.q[0]])], [ds.pose[0]], tmp_path / "arm.png", ["planar"])
+    traced = solve(arm, ds.pose[:1], SolveConfig(method="exact", iterations=100, trace_q=True))
+    reach_figure(arm, np.asarray(ds.pose[:1]), traced, tmp_path / "arm.png", "planar")
     assert (tmp_path / "arm.png").stat().st_size > 0
 
 
