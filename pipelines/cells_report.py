@@ -149,8 +149,11 @@ def cells_section(args: argparse.Namespace) -> str:
     targets = next((d["targets"] for cells in data.values() for d in cells.values()), "?")
     lines += [
         "",
-        f"{targets} targets per arm; restarts: {restarts} random restarts per target. Train minutes include the "
-        "curriculum's smaller chains. Convergence of `gradient` per cell (solid: mean over targets, dashed: median):",
+        f"{targets} targets per arm; restarts: {restarts} random restarts per target. One training seed per cell. "
+        "Train minutes include the curriculum's smaller chains and were measured on a shared, loaded machine "
+        "(compare them only roughly). The RNN of the same width has about half the parameters (one weight set "
+        "per layer instead of the gates'). Convergence of `gradient` per cell (solid: mean over targets, "
+        "dashed: median):",
         "",
     ]
     for arm in args.arms:
@@ -188,22 +191,38 @@ def claims(data: dict[str, dict[str, dict[str, Any]]]) -> list[str]:
     best = {arm: min(m, key=m.get) for arm, m in mse.items()}
     listing = "; ".join(f"{arm}: " + ", ".join(f"{c} {v:.2e}" for c, v in m.items()) for arm, m in mse.items())
     dcm_wins = [arm for arm, b in best.items() if b == "dcm"]
+    margin = {arm: min(m["lstm"], m["rnn"]) / m["dcm"] for arm, m in mse.items()}
+    narrow = min(margin.values()) < 1.5
     out.append(
         claim(
             len(dcm_wins) == len(best),
             f'"the DCM was the best architecture we discovered": the DCM has the lowest validation MSE on '
-            f"{len(dcm_wins)} of {len(best)} arms ({listing}).",
+            f"{len(dcm_wins)} of {len(best)} arms ({listing}); the next cell's MSE is "
+            + ", ".join(f"{r:.2f}x the DCM's on {arm}" for arm, r in margin.items())
+            + (
+                ". The margin is narrow: one seed per cell cannot tell it from seed-to-seed noise."
+                if narrow and len(dcm_wins) == len(best)
+                else "."
+            ),
         )
     )
     ratios = {arm: m["rnn"] / min(m["dcm"], m["lstm"]) for arm, m in mse.items()}
     imprecise = all(r >= 3.0 for r in ratios.values())
+
+    def ik(arm: str, cell: str) -> str:
+        g = complete[arm][cell]["one"].get("gradient")
+        return "-" if g is None else f"{100 * g['success']:.0f} %"
+
     out.append(
         claim(
             imprecise,
             '"traditional RNNs were not able to learn the forward model precisely" (read here as: a validation MSE '
             "at least 3x the better gated cell's on every arm): the RNN's MSE is "
             + ", ".join(f"{r:.1f}x on {arm}" for arm, r in ratios.items())
-            + " the better gated cell's.",
+            + " the better gated cell's. What that costs the IK (`gradient`, one start, RNN against DCM): "
+            + ", ".join(f"{ik(arm, 'rnn')} against {ik(arm, 'dcm')} on {arm}" for arm in complete)
+            + "; the feedback of eq. 4 makes up for a model that is merely imprecise, not for one that has not "
+            "learnt the arm.",
         )
     )
 
