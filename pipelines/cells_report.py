@@ -75,7 +75,10 @@ def replace_section(readme: Path, kind: str, text: str) -> None:
     block = f"{begin}\n{text.rstrip()}\n{end}\n"
     old = readme.read_text() if readme.is_file() else ""
     pattern = re.compile(re.escape(begin) + r".*?" + re.escape(end) + r"\n?", re.S)
-    new = pattern.sub(lambda _: block, old) if pattern.search(old) else old.rstrip() + "\n\n" + block
+    if pattern.search(old):
+        new = pattern.sub(lambda _: block, old)
+    else:
+        new = (old.rstrip() + "\n\n" if old.strip() else "") + block
     with atomic_path(readme) as tmp:
         tmp.write_text(new)
 
