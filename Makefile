@@ -45,3 +45,4 @@ include pipelines/demo.mk
 include pipelines/paper.mk
 -include pipelines/bench.mk
 -include pipelines/realarm.mk
+-include pipelines/cells.mk
