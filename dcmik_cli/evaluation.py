@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from dcmik_cli import distributed
 from dcmik_cli.arms import Arm
 from dcmik_cli.checkpoint import Checkpoint
 from dcmik_cli.errors import DcmikError, FieldError
@@ -176,8 +177,9 @@ def difficult_conditions(
 
 def evaluate(
     checkpoint: Checkpoint, config: EvalConfig, device: Any = "cpu", model_path: str = "", plant: Any = None
-) -> EvalOutcome:
-    """Solve ``config.targets`` reachable targets with every method from the same starts.
+) -> EvalOutcome | None:
+    """Solve ``config.targets`` reachable targets with every method from the same starts (split over
+    the processes of a torchrun job; then only rank 0 gets the outcome, the others ``None``).
 
     ``plant`` (issue 11): targets, feedback, success and the forward MSE come from its measured pose;
     an arm known only by measurement needs one, and skips the methods that need its kinematics.
@@ -197,9 +199,24 @@ def evaluate(
 
     methods = eval_methods()
     results: dict[str, SolveResult] = {}
+    # under torchrun every rank solves its share of the targets and rank 0 gathers them (the same
+    # answers as one process: a target's starts do not depend on its batch); the rest is rank 0's
+    part = distributed.shard(config.targets) if config.targets >= distributed.world_size() else slice(0, None)
     for name in config.methods:
         cfg = replace(methods[name], iterations=config.iterations, seed=config.seed, restarts=config.restarts)
-        results[name] = _solve(checkpoint, targets, cfg, start, device, plant)
+        mine = solve(
+            checkpoint.arm,
+            torch.from_numpy(targets[part]),
+            cfg,
+            model=checkpoint.model,
+            start=torch.from_numpy(start[part]),
+            device=device,
+            pose_source=plant,
+            first_target=part.start or 0,
+        )
+        results[name] = distributed.gather_result(mine) if part != slice(0, None) else mine
+    if not distributed.is_main():
+        return None
 
     t0 = time.perf_counter()
     fwd = forward_mse(checkpoint, config.forward_samples, config.seed + 1, device, plant)

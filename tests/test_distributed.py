@@ -119,6 +119,30 @@ def test_two_process_solve_equals_one_process(tiny_chain_model: Path, tmp_path: 
 
 
 @pytest.mark.slow
+def test_two_process_eval_equals_one_process(tiny_chain_model: Path, tmp_path: Path) -> None:
+    """dcmik eval under torchrun: the targets split over 2 processes, one report by rank 0."""
+    args = ["--model", str(tiny_chain_model), "--targets", "6", "--iterations", "12", "--no-conditions",
+            "--methods", "gradient,lm,exact"]
+    one, two = tmp_path / "one", tmp_path / "two"
+    r1 = subprocess.run([sys.executable, "-m", "dcmik_cli", "eval", *args, "--out", str(one)],
+                        capture_output=True, text=True, env=ENV, cwd=ROOT, timeout=150)
+    assert r1.returncode == 0, r1.stderr
+    r2 = torchrun("-m", "dcmik_cli", "eval", *args, "--out", str(two))
+    assert r2.returncode == 0, r2.stderr
+    assert r2.stdout.count("report:") == 1
+    a = json.loads((one / "metrics.json").read_text())["methods"]
+    b = json.loads((two / "metrics.json").read_text())["methods"]
+    # exact: bit for bit; the learned methods run a float32 model whose matmuls may round differently in
+    # a batch of 3 than of 6, so equal to float32 rounding
+    for name in a:
+        assert a[name]["success"] == b[name]["success"], name
+        tol = 0.0 if name == "exact" else 1e-4
+        for key in ("pos_err_median", "pos_err_p95", "rot_err_median", "iterations_median"):
+            np.testing.assert_allclose(a[name][key], b[name][key], rtol=tol, err_msg=f"{name} {key}")
+        np.testing.assert_allclose(a[name]["mse"], b[name]["mse"], rtol=max(tol, 1e-12))
+
+
+@pytest.mark.slow
 def test_helpers_and_a_rank_that_dies(data: Path, tmp_path: Path) -> None:
     """shard / gather_rows / all_reduce_mean / barrier against numpy; then rank 1 dies in epoch 2 of a
     training: rank 0 ends within seconds with one error line, and epoch 1's checkpoint stays."""

@@ -7,13 +7,16 @@ named after the file's stem, de-duplicated (:func:`dcmik_cli.report.model_keys`)
 
 from __future__ import annotations
 
+import contextlib
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import typer
 from rich.table import Table
 
+from dcmik_cli import distributed
 from dcmik_cli.cli.common import DeviceOption, SeedOption, ThreadsOption, console, fail, parse_device, set_threads
+from dcmik_cli.errors import DcmikError
 
 if TYPE_CHECKING:
     from dcmik_cli.evaluation import EvalOutcome
@@ -48,9 +51,8 @@ def eval_command(
 ) -> None:
     """Solve the same reachable targets with every solver; write metrics.json, figures and report.md."""
     # Imported here so that `dcmik --help` and the other commands start without matplotlib.
-    from dcmik_cli.checkpoint import load_checkpoint
-    from dcmik_cli.evaluation import EvalConfig, evaluate
-    from dcmik_cli.report import model_keys, write_combined, write_outcome
+    from dcmik_cli.evaluation import EvalConfig
+    from dcmik_cli.report import write_combined
     from dcmik_cli.solvers import eval_methods
 
     chosen = tuple(eval_methods()) if methods == "all" else tuple(m.strip() for m in methods.split(",") if m.strip())
@@ -61,21 +63,45 @@ def eval_command(
         fail(f"--out {out} is a file; eval writes a folder")
     dev = parse_device(device)
     set_threads(threads)
-    checkpoints = [load_checkpoint(path, device=dev) for path in model]  # all validated before any work
-    from dcmik_cli.cli.measured import open_plant
-
-    plants = [open_plant(plant, plant_ee_link, c.arm) for c in checkpoints]  # issue 11: checked before any work
-    keys = model_keys(model, [c.arm.name for c in checkpoints], [c.config.cell for c in checkpoints])
-    outcomes = []
-    for path, ckpt, source, (label, folder) in zip(model, checkpoints, plants, keys, strict=True):
-        with console.status(f"evaluating {label} ({path})"):
-            outcome = evaluate(ckpt, config, device=dev, model_path=str(path), plant=source)
-        outcome.metrics["label"] = label
-        outcome.metrics["folder"] = "." if len(model) == 1 else folder
-        write_outcome(outcome, out if len(model) == 1 else out / folder)
-        outcomes.append(outcome)
+    try:
+        dev = distributed.init_from_env(dev)
+        with distributed.peer_guard():
+            outcomes = _evaluate_all(model, out, config, dev, plant, plant_ee_link)
+    except DcmikError as exc:
+        if not distributed.reports_error(exc):  # rank 0 says it; the others exit quietly
+            raise SystemExit(2) from None
+        raise
+    finally:
+        distributed.shutdown()
+    if outcomes is None:  # not rank 0
+        return
     report = out / "report.md"
     if len(outcomes) > 1:
         report = write_combined(outcomes, out)["report"]
     console.print(_table(outcomes))
     console.print(f"report: {report}")
+
+
+def _evaluate_all(
+    model: list[Path], out: Path, config: Any, dev: Any, plant: str | None, plant_ee_link: str | None
+) -> list[EvalOutcome] | None:
+    """Every model evaluated and written (rank 0 writes; the other ranks of a torchrun job get ``None``)."""
+    from dcmik_cli.checkpoint import load_checkpoint
+    from dcmik_cli.cli.measured import open_plant
+    from dcmik_cli.evaluation import evaluate
+    from dcmik_cli.report import model_keys, write_outcome
+
+    checkpoints = [load_checkpoint(path, device=dev) for path in model]  # all validated before any work
+    plants = [open_plant(plant, plant_ee_link, c.arm) for c in checkpoints]  # issue 11: checked before any work
+    keys = model_keys(model, [c.arm.name for c in checkpoints], [c.config.cell for c in checkpoints])
+    outcomes = []
+    for path, ckpt, source, (label, folder) in zip(model, checkpoints, plants, keys, strict=True):
+        with console.status(f"evaluating {label} ({path})") if distributed.is_main() else contextlib.nullcontext():
+            outcome = evaluate(ckpt, config, device=dev, model_path=str(path), plant=source)
+        if outcome is None:
+            continue
+        outcome.metrics["label"] = label
+        outcome.metrics["folder"] = "." if len(model) == 1 else folder
+        write_outcome(outcome, out if len(model) == 1 else out / folder)
+        outcomes.append(outcome)
+    return outcomes if distributed.is_main() else None
