@@ -1,4 +1,4 @@
-"""Model checkpoints (DESIGN §2.2): one file that ``solve`` and ``eval`` need nothing beside.
+"""Model checkpoints (docs/design.md §2.2): one file that ``solve`` and ``eval`` need nothing beside.
 
 The file is a ``torch.save`` of plain data only — tensors, numbers, strings, lists and dicts::
 

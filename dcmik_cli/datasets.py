@@ -1,4 +1,4 @@
-"""Self-describing Parquet files: datasets (DESIGN §2.1) and solutions (§2.3).
+"""Self-describing Parquet files: datasets (docs/design.md §2.1) and solutions (§2.3).
 
 Vector columns are ``fixed_size_list<float64>[k]``; the schema metadata key ``dcmik`` holds one JSON
 object describing the file (the arm, the generator or solver and its settings). Writers stream row

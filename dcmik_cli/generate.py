@@ -17,7 +17,7 @@ import numpy as np
 
 from dcmik_cli.arms import Arm
 from dcmik_cli.datasets import dataset_meta, write_parquet
-from dcmik_cli.errors import DcmikError
+from dcmik_cli.errors import DcmikError, FieldError
 from dcmik_cli.io import check_output
 from dcmik_cli.kinematics import sample_joints
 
@@ -32,9 +32,9 @@ class GenDataConfig:
 
     def __post_init__(self) -> None:
         if isinstance(self.samples, bool) or not isinstance(self.samples, int) or self.samples < 1:
-            raise DcmikError(f"--samples must be at least 1, got {self.samples}")
+            raise FieldError("samples", f"must be at least 1, got {self.samples}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
-            raise DcmikError(f"--seed must be a non-negative integer, got {self.seed}")
+            raise FieldError("seed", f"must be a non-negative integer, got {self.seed}")
         if isinstance(self.chunk, bool) or not isinstance(self.chunk, int) or self.chunk < 1:
             raise DcmikError("chunk must be at least 1")
 
@@ -59,7 +59,7 @@ def generate_dataset(
     inputs: Mapping[str, str | os.PathLike[str] | None] | None = None,
 ) -> GenDataStats:
     """Draw ``config.samples`` uniform joint vectors within the arm's limits, compute their poses and
-    write them to ``out`` (DESIGN §2.1). Same seed and arguments give the same bytes of q and pose.
+    write them to ``out`` (docs/design.md §2.1). Same seed and arguments give the same bytes of q and pose.
 
     ``inputs`` are the files the dataset is made from (``{"--urdf": path}``): ``out`` may not be one."""
     check_output(out, "--out", inputs or {})

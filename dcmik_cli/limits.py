@@ -11,7 +11,7 @@ Contract:
   device memory). ``DCMIK_MEMORY_LIMIT`` (bytes, or with a ``K``/``M``/``G`` suffix) caps that
   figure further, for a shared machine or a test.
 - :func:`check_arm_limits` refuses joint limits that are not finite, exceed ``MAX_LIMIT`` in size, or
-  have ``lower > upper``; :func:`check_arm_json` checks a raw ``ARM`` object (DESIGN §2.1) read from a
+  have ``lower > upper``; :func:`check_arm_json` checks a raw ``ARM`` object (docs/design.md §2.1) read from a
   file, before :meth:`Arm.from_json` builds anything from it.
 
 Every refusal is a :class:`DcmikError` whose message names the flag or field, so the CLI prints one

@@ -1,4 +1,4 @@
-"""The recurrent forward model (DESIGN §5): joint values ``q`` in, pose estimate (9) out.
+"""The recurrent forward model (docs/design.md §5): joint values ``q`` in, pose estimate (9) out.
 
 One recurrent step per joint; the step input is that joint's ``step_width`` values. Two hidden
 layers of ``blocks`` blocks with ``cells`` cells each: layer 1 reads the step input and layer 2's
@@ -70,7 +70,7 @@ class ModelConfig:
 
     def __post_init__(self) -> None:
         if self.cell not in CELLS:
-            raise DcmikError(f"unknown --cell {self.cell!r}; use one of {', '.join(CELLS)}")
+            raise FieldError("cell", f"{self.cell!r} is unknown; use one of {', '.join(CELLS)}")
         for name, most in (("blocks", MAX_BLOCKS), ("cells", MAX_CELLS), ("step_width", 100)):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:

@@ -1,4 +1,4 @@
-"""Poses of URDF arms computed by PyBullet (DIRECT mode): the reference for URDF datasets (DESIGN §1.2).
+"""Poses of URDF arms computed by PyBullet (DIRECT mode): the reference for URDF datasets (docs/design.md §1.2).
 
 PyBullet reports a base's pose at its *inertial* frame, so the base link's URDF frame is recovered by
 removing the inertial offset (``getDynamicsInfo(..., -1)``); link frames come from ``getLinkState``
@@ -162,7 +162,7 @@ class PyBulletArm:
         return self._link_frame(link)
 
     def poses(self, q: np.ndarray) -> np.ndarray:
-        """Poses ``(N, 9)`` (DESIGN §1.3, in the base link frame, arm lengths) of ``q (N, dof)``."""
+        """Poses ``(N, 9)`` (docs/design.md §1.3, in the base link frame, arm lengths) of ``q (N, dof)``."""
         q = np.asarray(q, dtype=np.float64)
         out = np.empty((len(q), 9), dtype=np.float64)
         c = self._client

@@ -1,4 +1,4 @@
-"""Solution and trace files of ``dcmik solve`` (DESIGN §2.3), written atomically and read back.
+"""Solution and trace files of ``dcmik solve`` (docs/design.md §2.3), written atomically and read back.
 
 A solution file has one row per target. Its format follows the ``--out`` extension
 (:func:`check_solution_path`; anything but ``.parquet``, ``.csv`` and ``.json`` is bad input):

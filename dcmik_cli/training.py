@@ -3,8 +3,8 @@
 - A seeded ``val_fraction`` of the rows is held out; the normalisation (per step feature of the
   input, per pose component of the output) is fitted on the training rows and stored in the model's
   buffers. The loss is the MSE of the *normalised* outputs; the reported validation MSE is in real
-  pose units (mean over the 9 components, DESIGN §4).
-- ``paper`` schedule (DESIGN §5): SGD with momentum 0.95 and the learning rate dropping through
+  pose units (mean over the 9 components, docs/design.md §4).
+- ``paper`` schedule (docs/design.md §5): SGD with momentum 0.95 and the learning rate dropping through
   1e-2, 5e-3, 1e-3, 5e-4, 1e-4, 5e-5, 1e-5, 20 epochs each (140). ``skip_stages=K`` drops the first
   K stages; ``epochs`` spreads the remaining stages evenly over that many epochs; ``lr`` scales all
   stages so that the first (unskipped) one starts at ``lr``. The paper trained online (one sample
@@ -91,21 +91,21 @@ class TrainConfig:
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise FieldError("seed", f"must be a non-negative integer, got {self.seed}")
         if self.cell is not None and self.cell not in CELLS:
-            raise DcmikError(f"unknown --cell {self.cell!r}; use one of {', '.join(CELLS)}")
+            raise FieldError("cell", f"{self.cell!r} is unknown; use one of {', '.join(CELLS)}")
         if self.schedule not in SCHEDULES:
-            raise DcmikError(f"unknown --schedule {self.schedule!r}; use one of {', '.join(SCHEDULES)}")
+            raise FieldError("schedule", f"{self.schedule!r} is unknown; use one of {', '.join(SCHEDULES)}")
         for name in ("blocks", "cells", "epochs"):
             value = getattr(self, name)
             if value is not None and (isinstance(value, bool) or int(value) != value or value < 1):
-                raise DcmikError(f"--{name} must be at least 1, got {value}")
+                raise FieldError(name, f"must be at least 1, got {value}")
         if isinstance(self.batch_size, bool) or int(self.batch_size) != self.batch_size or self.batch_size < 1:
-            raise DcmikError(f"--batch-size must be at least 1, got {self.batch_size}")
+            raise FieldError("batch_size", f"must be at least 1, got {self.batch_size}")
         if not (0 <= self.skip_stages < len(PAPER_LRS)):
-            raise DcmikError(f"--skip-stages must lie in 0..{len(PAPER_LRS) - 1}, got {self.skip_stages}")
+            raise FieldError("skip_stages", f"must lie in 0..{len(PAPER_LRS) - 1}, got {self.skip_stages}")
         if not (0.0 < self.val_fraction < 1.0):
-            raise DcmikError(f"--val-fraction must lie in (0, 1), got {self.val_fraction}")
+            raise FieldError("val_fraction", f"must lie in (0, 1), got {self.val_fraction}")
         if self.lr is not None and not (math.isfinite(self.lr) and self.lr > 0):
-            raise DcmikError(f"--lr must be a positive number, got {self.lr}")
+            raise FieldError("lr", f"must be a positive number, got {self.lr}")
 
     @property
     def total_epochs(self) -> int:

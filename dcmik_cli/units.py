@@ -1,6 +1,6 @@
 """A roboticist's units around the internal pose: metres, quaternions, roll/pitch/yaw (issue 10).
 
-The solver core and every dataset speak the internal 9-vector of DESIGN §1.3,
+The solver core and every dataset speak the internal 9-vector of docs/design.md §1.3,
 ``[p / scale (3), z axis (3), x axis (3)]``: the end-effector position divided by ``arm.scale`` (the arm
 length in metres for URDF arms; 1 for the analytic chains, whose unit *is* the arm length) and the
 first and third columns of the rotation base → end effector. This module converts between that

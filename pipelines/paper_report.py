@@ -77,7 +77,7 @@ def main() -> None:
         f"Machine: {cpu_model()}, {os.cpu_count()} cores, torch {torch.__version__}, "
         f"Python {platform.python_version()}.",
         "",
-        "Protocol (DESIGN §4): for each arm, reachable targets are the poses of uniform random joint vectors;",
+        "Protocol (docs/design.md §4): for each arm, reachable targets are the poses of uniform random joint vectors;",
         "every solver starts from the middle of the joint limits; success = position error ≤ 1e-3 arm",
         "lengths and orientation error ≤ 0.01 rad, measured with the true kinematics.",
         "",

@@ -1,4 +1,4 @@
-"""``dcmik gen-data`` on bad input (DESIGN §3): exit status 2, exactly one line on stderr, no output
+"""``dcmik gen-data`` on bad input (docs/design.md §3): exit status 2, exactly one line on stderr, no output
 file and no temporary file left behind.
 
 Every case runs in a process of its own, so the exit status and the stderr bytes are what a user would

@@ -1,4 +1,4 @@
-"""gen-data files (DESIGN §2.1): schema, metadata, determinism, row groups, self-description."""
+"""gen-data files (docs/design.md §2.1): schema, metadata, determinism, row groups, self-description."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The analytic universal-joint chain (DESIGN §1.1), pose errors (§1.3) and joint sampling.
+"""The analytic universal-joint chain (docs/design.md §1.1), pose errors (§1.3) and joint sampling.
 
 The reference here is a plain numpy implementation of §1.1 written in this file from the design text
 alone, with 4x4 homogeneous matrices (F_j = F_{j-1} · Rot(Rz(a) Ry(b) Rx(c)) · Trans(0, 0, 1/n)), so it

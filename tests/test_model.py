@@ -1,4 +1,4 @@
-"""The forward model (DESIGN §5): the DCM equations, gradients, LSTM/RNN variants, sizes."""
+"""The forward model (docs/design.md §5): the DCM equations, gradients, LSTM/RNN variants, sizes."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import torch
 from dcmik_cli.errors import DcmikError
 from dcmik_cli.model import ModelConfig, PoseModel, parameter_count
 
-# --- a hand-written reference of DESIGN §5, one block and one sample at a time ----------------------
+# --- a hand-written reference of docs/design.md §5, one block and one sample at a time ----------------------
 
 
 def _sig(x: torch.Tensor) -> torch.Tensor:

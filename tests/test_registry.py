@@ -1,4 +1,4 @@
-"""The registries (docs/design.md §10): a solver and an arm kind are each one class registered in one
+"""The registries (docs/design.md §9): a solver and an arm kind are each one class registered in one
 place, and everything that lists solvers (``dcmik solve --help``, ``dcmik eval``, the bench) reads it."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The inverse solvers (DESIGN §6): gradients, steps, feedback, restarts, locks, limits, batching."""
+"""The inverse solvers (docs/design.md §6): gradients, steps, feedback, restarts, locks, limits, batching."""
 
 from __future__ import annotations
 
@@ -313,7 +313,7 @@ def test_exact_solves_99_percent_of_random_targets(which: str, chain3: Arm, pand
     r = solve(arm, z, SolveConfig(method="exact", iterations=100, restarts=4))
     assert np.all(r.iterations <= 100)
     # success judged on the returned joints alone, not on the solver's own flags or errors: their true
-    # pose (PyBullet for the Panda), the errors in numpy, the thresholds of DESIGN §4
+    # pose (PyBullet for the Panda), the errors in numpy, the thresholds of docs/design.md §4
     if which == "panda":
         from dcmik_cli.pybullet_fk import PyBulletArm
 

@@ -1,4 +1,4 @@
-"""Training and checkpoints: schedules, resume, NaN stop, curriculum, save/load (DESIGN §2.2, §5)."""
+"""Training and checkpoints: schedules, resume, NaN stop, curriculum, save/load (docs/design.md §2.2, §5)."""
 
 from __future__ import annotations
 

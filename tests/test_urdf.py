@@ -1,4 +1,4 @@
-"""URDF arms (DESIGN §1.2): our torch forward kinematics against PyBullet and yourdfpy.
+"""URDF arms (docs/design.md §1.2): our torch forward kinematics against PyBullet and yourdfpy.
 
 Two independent references: PyBullet (through :class:`PyBulletArm` for the shipped arms, and loaded
 directly in this file for the unseen arm) and yourdfpy's own scene graph. The joint lists, limits and
@@ -28,7 +28,7 @@ from dcmik_cli.pybullet_fk import PyBulletArm
 REPO = Path(__file__).resolve().parents[1]
 CRUSTCRAWLER = str(REPO / "data" / "arms" / "crustcrawler4.urdf")
 N_CONFIGS = 200
-TOL = 1e-6  # DESIGN §1.2: position in arm lengths, axes componentwise
+TOL = 1e-6  # docs/design.md §1.2: position in arm lengths, axes componentwise
 
 # (URDF, --ee-link or None, expected ee link, expected dof)
 SHIPPED = [

@@ -1,4 +1,4 @@
-"""``dcmik train``: fit a recurrent forward model (DESIGN §5) to a gen-data file.
+"""``dcmik train``: fit a recurrent forward model (docs/design.md §5) to a gen-data file.
 
 Under ``torchrun --nproc-per-node N -m dcmik_cli train ...`` every process trains its share of each
 global batch (``--batch-size`` per process, ``× N`` in all); rank 0 alone prints the progress bar and
