@@ -311,7 +311,8 @@ def _summary(out: Path, arm: Arm, config: SolveConfig, result: SolveResult, sequ
     rows += [("seconds", result.seconds), ("targets/s", f"{result.targets_per_s:,.1f}")]
     console.print(summary_table(f"solutions {out}", rows))
     if n <= JOINTS_SHOWN:
-        console.print(joint_table(arm, result.q))
+        for table in joint_tables(arm, result.q, console.width):
+            console.print(table)
 
 
 JOINTS_SHOWN = 10  # up to this many targets, the summary lists every joint value
@@ -326,15 +327,37 @@ UNITS = {
 }
 
 
-def joint_table(arm: Arm, q: np.ndarray) -> Table:
-    """Every joint value of every solution, in radians and degrees (metres for prismatic joints)."""
-    table = Table(title="joint values", title_justify="left")
-    table.add_column("joint", style="bold")
-    for i in range(len(q)):
-        table.add_column(f"target {i}", justify="right")
-    for j, (name, unit) in enumerate(zip(arm.joint_names, arm.joint_units, strict=True)):
+def _joint_cells(arm: Arm, q: np.ndarray) -> list[list[str]]:
+    """The text of every joint value ``q (N, dof)``: one list per joint, one string per target."""
+    cells = []
+    for j, unit in enumerate(arm.joint_units):
         if unit == "m":
-            table.add_row(name, *(f"{v:+.4f} m" for v in q[:, j]))
+            cells.append([f"{v:+.4f} m" for v in q[:, j]])
         else:
-            table.add_row(name, *(f"{v:+.4f} rad {np.degrees(v):+8.2f}°" for v in q[:, j]))
-    return table
+            cells.append([f"{v:+.4f} rad {np.degrees(v):+8.2f}°" for v in q[:, j]])
+    return cells
+
+
+def joint_tables(arm: Arm, q: np.ndarray, width: int) -> list[Table]:
+    """Every joint value of every solution ``q (N, dof)``, in radians and degrees (metres for prismatic
+    joints), as tables of as many targets side by side as fit ``width`` columns.
+
+    One table of ten targets is wider than a terminal: rich would then cut the joint names and break
+    every value over three lines, so the targets are split over several tables instead.
+    """
+    cells = _joint_cells(arm, q)
+    name_width = max(len("joint"), *(len(name) for name in arm.joint_names)) + 3  # padding and border
+    cell_width = max(len(f"target {len(q) - 1}"), *(len(c) for row in cells for c in row)) + 3
+    per_table = max(1, (width - 1 - name_width) // cell_width)
+    tables = []
+    for first in range(0, len(q), per_table):
+        last = min(len(q), first + per_table)
+        title = "joint values" if per_table >= len(q) else f"joint values, targets {first}-{last - 1}"
+        table = Table(title=title, title_justify="left")
+        table.add_column("joint", style="bold", no_wrap=True)
+        for i in range(first, last):
+            table.add_column(f"target {i}", justify="right", no_wrap=True)
+        for name, row in zip(arm.joint_names, cells, strict=True):
+            table.add_row(name, *row[first:last])
+        tables.append(table)
+    return tables
