@@ -354,3 +354,22 @@ def test_summary_lists_every_joint_in_radians_and_degrees(
         for i, (rad, deg) in enumerate(shown[name]):
             assert rad == pytest.approx(q[i, j], abs=5e-5 + 1e-12)
             assert deg == pytest.approx(math.degrees(q[i, j]), abs=5e-3 + 1e-9)
+
+
+# --- the README's "Your own arm in five minutes" --------------------------------------------------
+def test_readme_shows_the_python_example_that_test_api_runs() -> None:
+    """The README's Python block is ``tests/test_api.py::README_EXAMPLE``, which that test executes."""
+    import ast
+
+    tree = ast.parse((Path(__file__).parent / "test_api.py").read_text())
+    example = next(
+        node.value.value
+        for node in tree.body
+        if isinstance(node, ast.Assign) and getattr(node.targets[0], "id", None) == "README_EXAMPLE"
+    )
+    readme = (Path(__file__).parent.parent / "README.md").read_text()
+    section = readme[readme.index("## Your own arm in five minutes") :]
+    section = section[: section.index("\n## ", 1)]
+    assert f"```python\n{example}```" in section
+    for command in ("dcmik info", "dcmik solve --urdf", "dcmik gen-data", "dcmik train", "dcmik solve --model"):
+        assert f"$ {command}" in section, command
