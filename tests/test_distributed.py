@@ -114,8 +114,15 @@ def test_two_process_solve_equals_one_process(tiny_chain_model: Path, tmp_path: 
         assert r2.stdout.count(f"solutions {two}") == 1  # rank 0 alone writes and prints
         a, b = read_solutions(one), read_solutions(two)
         assert b.meta["processes"] == 2 and a.meta["processes"] == 1
-        for name in ("q", "pose", "pos_err", "rot_err", "iterations", "converged"):
-            np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=f"{method} {name}")
+        # exact: bit for bit (per-row float64 maths); lm steps through a float32 model whose matmuls may
+        # round differently in a batch of 4 or 5 rows than of 9: equal to that rounding
+        assert np.array_equal(a.converged, b.converged) and np.array_equal(a.iterations, b.iterations)
+        for name in ("q", "pose", "pos_err", "rot_err"):
+            x, y = getattr(a, name), getattr(b, name)
+            if method == "exact":
+                np.testing.assert_array_equal(x, y, err_msg=f"{method} {name}")
+            else:
+                np.testing.assert_allclose(x, y, rtol=0, atol=1e-5, err_msg=f"{method} {name}")
 
 
 @pytest.mark.slow
