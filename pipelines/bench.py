@@ -10,13 +10,19 @@ Sections (every figure of the report is measured by this one process, after a wa
    ``--targets`` reachable targets (poses of seeded uniform joint vectors) for dcmik ``exact``, ``lm``
    and ``gradient``, pytorch_kinematics' ``PseudoInverseIK`` and PyBullet's IK; success judged by one
    check (:func:`bench_ik.evaluate`); seconds are the median of ``--runs`` timed solves.
-2. The 40-joint universal chain (120 dof): dcmik's solvers and pytorch_kinematics through a URDF of
-   the chain whose kinematics are verified against dcmik's first.
+   A tight-tolerance row for ``exact`` and ``lm`` (1e-5 m and 1e-4 rad, the precision TRAC-IK is
+   judged at), solved *and* judged at that tolerance; and ``lm`` with its Jacobian refreshed every
+   1, 3 or 5 accepted steps (Broyden updates between) on the first 200 targets.
+2. The 40-joint universal chain (120 dof): dcmik's solvers (the learned ones with the curriculum
+   model of ``--chain-model``, within 50 iterations) and pytorch_kinematics through a URDF of the chain
+   whose kinematics are verified against dcmik's first.
 3. Training throughput (forward + backward, samples/s) of the DCM, peephole-LSTM and torch.nn.LSTM
-   cells on the 20-joint chain, same width and batch (``bench_train.py``).
+   cells on the 20-joint chain, same width and batch (``bench_train.py``), and ``dcmik train`` in 1 and
+   2 processes (torchrun, ``bench_ddp.py``; rows with a ``processes`` field).
 4. Scaling over chains of 5 … 80 joints: solve seconds per iteration (1000 targets) of ``exact`` and
    ``gradient`` and training samples/s.
-5. The goals, and a profile of whatever misses its goal.
+5. The goals of issue 12 (:func:`goals`, each met or missed with its numbers), and profiles of the
+   learned solvers and of a training step.
 """
 
 from __future__ import annotations
@@ -42,9 +48,12 @@ from dcmik_cli.arms import Arm, chain_arm, urdf_arm
 from dcmik_cli.io import atomic_path
 from dcmik_cli.model import ModelConfig, PoseModel
 from dcmik_cli.solvers import SolveConfig, solve
+from pipelines.bench_ddp import measure as ddp_measure
 from pipelines.bench_ik import (
     POS_TOL,
     ROT_TOL,
+    TIGHT_POS_M,
+    TIGHT_ROT,
     bench_solver,
     dcmik_label,
     dcmik_solver,
@@ -74,12 +83,52 @@ def dcmik_settings(per_method: dict[str, dict[str, Any]], **common: Any) -> dict
 
 # dcmik solver settings (DESIGN §6); restarts add uniform random starts to the middle-of-limits one.
 GRADIENT = {"iterations": 200, "eta": 0.5, "momentum": 0.5}
+# lm on the Panda: a fresh Jacobian every 3 accepted steps, Broyden updates between. Measured before this
+# run (200 targets, K = 1 / 3 / 5: 95.5 % in 7.2 s, 96.0 % in 8.6 s, 95.5 % in 8.3 s): 3 solves one more
+# target, which comes first; the bench measures the comparison again in every run (README). The chain's
+# lm keeps SolveConfig's default 1 (not compared there).
+LM_JACOBIAN_EVERY = 3
 PANDA_SETTINGS = dcmik_settings(
-    {"exact": {"iterations": 50}, "lm": {"iterations": 100}, "gradient": GRADIENT}, restarts=3, seed=1
+    {
+        "exact": {"iterations": 50},
+        "lm": {"iterations": 100, "jacobian_every": LM_JACOBIAN_EVERY},
+        "gradient": GRADIENT,
+        "fd": {"iterations": 50},
+    },
+    restarts=3,
+    seed=1,
 )
+CHAIN_ITERATIONS = 50  # issue 12: the 40-joint learned rows are judged "within 50 iterations"
 CHAIN_SETTINGS = dcmik_settings(
-    {"exact": {"iterations": 50}, "lm": {"iterations": 50}, "gradient": GRADIENT}, restarts=0, seed=1
+    {
+        "exact": {"iterations": CHAIN_ITERATIONS},
+        "lm": {"iterations": CHAIN_ITERATIONS},
+        "gradient": {**GRADIENT, "iterations": CHAIN_ITERATIONS},
+        "fd": {"iterations": CHAIN_ITERATIONS},
+    },
+    restarts=0,
+    seed=1,
 )
+TIGHT_METHODS = ("exact", "lm")  # the tight-tolerance rows (Panda)
+JACOBIAN_EVERY = (1, 3, 5)  # lm's Jacobian refresh periods compared on the Panda
+JACOBIAN_EVERY_TARGETS = 200
+
+
+def tight_label(name: str) -> str:
+    """The bench's name of a tight-tolerance row: ``dcmik-exact`` -> ``dcmik-exact-tight``."""
+    return f"{name}-tight"
+
+
+def tight_settings(arm: Arm, settings: dict[str, SolveConfig]) -> dict[str, SolveConfig]:
+    """The tight-tolerance rows: :data:`TIGHT_METHODS` of ``settings`` solving to 1e-5 m (in ``arm``'s arm
+    lengths: ``1e-5 / arm.scale``) and 1e-4 rad, everything else unchanged."""
+    tol = {"pos_tol": TIGHT_POS_M / arm.scale, "rot_tol": TIGHT_ROT}
+    return {
+        tight_label(dcmik_label(m)): SolveConfig(
+            **{**settings[dcmik_label(m)].to_json(), "lock": tuple(settings[dcmik_label(m)].lock), **tol}
+        )
+        for m in TIGHT_METHODS
+    }
 
 
 def log(msg: str) -> None:
@@ -178,6 +227,20 @@ def ik_section(
         log(f"  success {row['success']:.3f}  {row['seconds']:.2f} s  median pos {row['pos_err_median']:.2e}")
 
 
+def jacobian_every_section(
+    arm: Arm, targets: torch.Tensor, config: SolveConfig, model: Any, periods: tuple[int, ...] = JACOBIAN_EVERY
+) -> list[dict[str, Any]]:
+    """``lm`` with its Jacobian taken every K accepted steps (Broyden updates between), one timed solve
+    each after a warm-up, success by the bench's check: ``{"jacobian_every", "success", "seconds", ...}``."""
+    rows = []
+    for k in periods:
+        c = SolveConfig(**{**config.to_json(), "lock": tuple(config.lock), "jacobian_every": k})
+        row, _ = bench_solver(dcmik_solver(f"dcmik-lm K={k}", arm, c, model), arm, targets, runs=1, warmup=10)
+        rows.append({"jacobian_every": k, **{f: row[f] for f in ("targets", "success", "seconds", "pos_err_median")}})
+        log(f"  lm jacobian_every={k}: success {row['success']:.3f} in {row['seconds']:.2f} s")
+    return rows
+
+
 def train_throughput(joints: int, models: str, seconds: float, threads: int, batch: int) -> list[dict[str, Any]]:
     """Rows of ``bench_train.py`` (a subprocess: its own thread settings, nothing shared)."""
     cmd = [
@@ -245,7 +308,7 @@ def scaling_section(
 
 
 # --- goals and profiles ------------------------------------------------------------------------
-# PROFILED_STAGES (bench_report.STAGES): function name (in dcmik_cli) -> what it is, for the cumulative
+# PROFILED_STAGES (bench_report.STAGES): "file.py:function" (in dcmik_cli) -> what it is, for the cumulative
 # breakdown of a solve; one table, shared with the report.
 
 
@@ -273,8 +336,9 @@ def profile_solver(
     ]
     stages = {}
     for (f, _, name), v in stats.items():
-        if name in PROFILED_STAGES and "dcmik_cli" in f:
-            stages[name] = {"calls": v[1], "cum_s": round(v[3], 4), "share": round(v[3] / total, 3)}
+        key = f"{Path(f).name}:{name}"  # several modules have a `jacobian`: the file tells them apart
+        if key in PROFILED_STAGES and "dcmik_cli" in f:
+            stages[key] = {"calls": v[1], "cum_s": round(v[3], 4), "share": round(v[3] / total, 3)}
     return {
         "solver": dcmik_label(config.method),
         "what": f"`{config.method}` solve of {targets.shape[0]} targets, {iterations} iterations, "
@@ -323,47 +387,77 @@ def profile_training(joints: int, batch: int, threads: int, top: int = 8) -> dic
     return out
 
 
-def goals(results: dict[str, Any]) -> list[dict[str, Any]]:
-    panda = {r["solver"]: r for r in results["ik"] if r["arm"] == "franka_panda"}
-    out = []
-    pk = panda.get("pytorch_kinematics")
-    dcm = [r for name, r in panda.items() if name.startswith("dcmik")]
-    if pk and dcm:
-        winners = [r for r in dcm if r["success"] >= pk["success"] and r["seconds"] < pk["seconds"]]
-        best = max(dcm, key=lambda r: (r["success"], -r["seconds"]))
-        pick = min(winners, key=lambda r: r["seconds"]) if winners else best
-        out.append(
-            {
-                "goal": "dcmik's best solver at least as successful as pytorch_kinematics and faster (Panda)",
-                "met": bool(winners),
-                "detail": f"{pick['solver']}: {pick['success']:.1%} in {pick['seconds']:.2f} s vs "
-                f"pytorch_kinematics {pk['success']:.1%} in {pk['seconds']:.2f} s",
-                "solver": pick["solver"],
-            }
-        )
-    lm = panda.get("dcmik-lm")
-    out.append(
-        {
-            "goal": "dcmik-lm success >= 95 % (Panda)",
-            "met": bool(lm and lm["success"] >= 0.95),
-            "detail": f"{lm['success']:.1%}" if lm else "not run (no Panda model)",
-        }
+def _goal(goal: str, met: bool, detail: str, **extra: Any) -> dict[str, Any]:
+    return {"goal": goal, "met": bool(met), "detail": detail, **extra}
+
+
+def _solve_goal(
+    rows: dict[str, dict[str, Any]], name: str, success: float, ref: str, factor: float, where: str, extra: str = ""
+) -> dict[str, Any]:
+    """``name`` ≥ ``success`` in at most ``factor`` × the seconds of ``ref`` (same arm, same targets)."""
+    times = "its" if factor == 1 else f"{factor:g}× its"
+    goal = f"{where} `{name}` >= {success:.0%}{extra} in at most {times} seconds of `{ref}`"
+    r, pk = rows.get(name), rows.get(ref)
+    if r is None or pk is None:
+        return _goal(goal, False, f"not run ({name if r is None else ref} missing)")
+    ok_s, ok_t = r["success"] >= success, r["seconds"] <= factor * pk["seconds"]
+    detail = (
+        f"{r['success']:.1%} in {r['seconds']:.2f} s vs `{ref}` {pk['success']:.1%} in {pk['seconds']:.2f} s "
+        f"(success {'met' if ok_s else 'missed'}, time {'met' if ok_t else 'missed'}: "
+        f"{r['seconds'] / max(pk['seconds'], 1e-12):.2f}× its seconds)"
     )
-    tr = {r["cell"]: r["samples_per_s"] for r in results["training"]}
+    return _goal(goal, ok_s and ok_t, detail, solver=name)
+
+
+def goals(results: dict[str, Any]) -> list[dict[str, Any]]:
+    """Issue 12's goals, every one met or missed with its numbers, all from this run."""
+    ik = results.get("ik", [])
+    panda = {r["solver"]: r for r in ik if r["arm"] == "franka_panda"}
+    chain = {r["solver"]: r for r in ik if r["arm"] == "chain40"}
+    pk = "pytorch_kinematics"
+    out = [
+        _solve_goal(panda, "dcmik-lm", 0.99, pk, 1.0, "Panda:"),
+        _solve_goal(panda, "dcmik-gradient", 0.97, pk, 2.0, "Panda:"),
+    ]
+    for name in ("dcmik-lm", "dcmik-gradient"):
+        g = _solve_goal(chain, name, 0.99, pk, 1.0, "chain40:", f" within {CHAIN_ITERATIONS} iterations")
+        r = chain.get(name)
+        if r is not None and int(r["settings"].get("iterations", 0)) > CHAIN_ITERATIONS:
+            g["met"], g["detail"] = False, g["detail"] + f"; ran {r['settings']['iterations']} iterations"
+        out.append(g)
+    # throughput rows (bench_train.py) carry no `processes`; the torchrun rows do
+    tr = {r["cell"]: r["samples_per_s"] for r in results.get("training", []) if "processes" not in r}
+    goal = "DCM training >= 1.0x torch.nn.LSTM samples/s (20-joint chain)"
     if "dcm" in tr and "torch-lstm" in tr:
         ratio = tr["dcm"] / tr["torch-lstm"]
-        out.append(
-            {
-                "goal": "DCM training >= 0.5x torch.nn.LSTM samples/s (20-joint chain)",
-                "met": ratio >= 0.5,
-                "detail": f"{tr['dcm']:,.0f} vs {tr['torch-lstm']:,.0f} samples/s = {ratio:.2f}x",
-            }
-        )
+        out.append(_goal(goal, ratio >= 1.0, f"{tr['dcm']:,.0f} vs {tr['torch-lstm']:,.0f} samples/s = {ratio:.2f}x"))
+    else:
+        out.append(_goal(goal, False, "not run"))
+    sc = {r["joints"]: r for r in results.get("scaling", [])}
+    for what, cost in (
+        ("exact solve", lambda r: r.get("exact_s_per_iter")),
+        ("DCM training", lambda r: 1.0 / r["train_dcm_samples_per_s"] if r.get("train_dcm_samples_per_s") else None),
+    ):
+        goal = f"{what} cost from 40 to 80 joints <= 2.2x (scaling table)"
+        a, b = (cost(sc[j]) if j in sc else None for j in (40, 80))
+        if a and b:
+            unit = "ms per iteration (1,000 targets)" if what == "exact solve" else "ms per sample"
+            detail = f"{a * 1e3:.3g} -> {b * 1e3:.3g} {unit} = {b / a:.2f}x"
+            out.append(_goal(goal, b / a <= 2.2, detail))
+        else:
+            out.append(_goal(goal, False, "not run (the scaling table lacks 40 or 80 joints)"))
+    ddp = {r["processes"]: r["samples_per_s"] for r in results.get("training", []) if "processes" in r}
+    goal = "2-process training (torchrun) >= 1.6x one process (20-joint chain)"
+    if 1 in ddp and 2 in ddp:
+        ratio = ddp[2] / ddp[1]
+        out.append(_goal(goal, ratio >= 1.6, f"{ddp[2]:,.0f} vs {ddp[1]:,.0f} samples/s = {ratio:.2f}x"))
+    else:
+        out.append(_goal(goal, False, "not run"))
     return out
 
 
 def analysis(results: dict[str, Any]) -> list[str]:
-    """Plain-language reading of the profiles and of the missed goals, from the measured numbers."""
+    """Plain-language reading of the profiles and of the goals, from this run's numbers only."""
     lines: list[str] = []
     prof = results.get("profiles", {})
     for p in prof.get("solvers", []):
@@ -372,38 +466,47 @@ def analysis(results: dict[str, Any]) -> list[str]:
             f"{v['share']:.0%} in {PROFILED_STAGES[k]}" for k, v in sorted(st.items(), key=lambda kv: -kv[1]["cum_s"])
         ]
         lines.append(f"- `{p['solver']}` ({p['what']}): " + ", ".join(parts[:3]) + ".")
-    if any(p["solver"] == "dcmik-lm" for p in prof.get("solvers", [])):
+    lm_prof = next((p for p in prof.get("solvers", []) if p["solver"] == "dcmik-lm"), None)
+    if lm_prof is not None:
+        jac = lm_prof.get("stages", {}).get("ops.py:jacobian")
+        share = f"{jac['share']:.0%} of its time" if jac else "a share too small to list"
         lines.append(
-            "- `dcmik-lm` is bound by the learned model's Jacobian: every iteration runs one forward and nine "
-            "backward passes through the recurrent model (one per pose component) for every active start, "
-            "roughly ten forward passes' worth of work, where `exact` needs one pass of the closed-form "
-            "kinematics Jacobian. Its speed is therefore a property of the model's size and of how many "
-            "starts stay active, not of the Gauss–Newton step (the damped solves are a few per cent)."
+            "- `dcmik-lm` takes the learned model's Jacobian in one pass (`PoseModel.jacobian`: all nine "
+            "output rows through one batched reverse sweep, or forward-mode tangents where the arm has fewer "
+            f"than nine joints), only for accepted steps, and a solved target stops all its rows; the "
+            f"Jacobian now costs {share} in the profile above."
+        )
+    je = results.get("jacobian_every")
+    if je:
+        text = ", ".join(f"K={r['jacobian_every']}: {r['success']:.1%} in {r['seconds']:.2f} s" for r in je)
+        lines.append(
+            f"- `lm` with a fresh Jacobian every K accepted steps (Broyden updates between), "
+            f"{je[0]['targets']} Panda targets: {text}; the Panda rows run K={LM_JACOBIAN_EVERY} "
+            "(chosen before this run by success first, then seconds)."
         )
     panda = {r["solver"]: r for r in results.get("ik", []) if r["arm"] == "franka_panda"}
-    lm = panda.get("dcmik-lm")
     model = (results.get("models") or {}).get("franka_panda")
-    if lm and lm["success"] < 0.95 and model:
-        lines.append(
-            f"- `dcmik-lm` reaches {lm['success']:.1%}: its steps use the learned model's Jacobian, and the "
-            f"model trained within the bench's time budget ({model['epochs']} epochs, "
-            f"{model['train_seconds']:.0f} s, validation pose MSE {model['val_mse']:.2g}) is a coarse "
-            "approximation of the true one. With feedback the error itself is exact, so the iteration still "
-            "converges where the model's Jacobian points roughly the right way, but more slowly and not "
-            "from every start; a longer-trained model (`make paper`) is the remedy, not a solver change."
-        )
+    for name, want in (("dcmik-lm", 0.99), ("dcmik-gradient", 0.97)):
+        r = panda.get(name)
+        if r and r["success"] < want and model:
+            lines.append(
+                f"- `{name}` reaches {r['success']:.1%} (goal {want:.0%}): its steps follow the learned model, "
+                f"trained within the bench's budget ({model['epochs']} epochs, validation pose MSE "
+                f"{model['val_mse']:.2g}); with feedback the error is the true one, so a row converges where "
+                "the model points roughly the right way, but not from every start."
+            )
+    tight = {k: v for k, v in panda.items() if k.endswith("-tight")}
+    if tight:
+        text = ", ".join(f"`{k}` {v['success']:.1%} in {v['seconds']:.2f} s" for k, v in tight.items())
+        lines.append(f"- At 1e-5 m and 1e-4 rad (solved and judged at that tolerance): {text}.")
     if "training" in prof:
         t = prof["training"]
         d, ref = t["dcm"], t["torch-lstm"]
         lines.append(
-            f"- Training (20 joints, batch {t['batch']}): a forward + backward step of the DCM model is "
-            f"{d['ops_per_step']} operator calls and {d['cpu_ms_per_step']} ms of CPU, torch.nn.LSTM's "
-            f"{ref['ops_per_step']} calls and {ref['cpu_ms_per_step']} ms. The DCM has a third of "
-            "torch.nn.LSTM's parameters (shared gates per block, peepholes and gate-to-gate scalars instead of "
-            "full recurrent gate matrices), so it does less arithmetic, but it runs its recurrence as many "
-            "small element-wise operators per step where torch.nn.LSTM calls one fused C++ kernel per layer; "
-            "the top operators are listed above (the profiler's own cost per call inflates the DCM's CPU "
-            "time here; the throughput table is measured without it)."
+            f"- Training (20 joints, batch {t['batch']}): a forward + backward step of the fused DCM model is "
+            f"{d['ops_per_step']} operator calls and {d['cpu_ms_per_step']} ms of CPU under the profiler, "
+            f"torch.nn.LSTM's {ref['ops_per_step']} calls and {ref['cpu_ms_per_step']} ms (the profiler's own "
+            "cost per call inflates the side with more calls; the throughput table is measured without it)."
         )
     return lines
 
@@ -423,10 +526,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=1, help="torch threads for every solver and for training throughput")
     ap.add_argument("--train-seconds", type=float, default=4.0, help="timed seconds per cell (throughput)")
     ap.add_argument("--train-batch", type=int, default=128)
+    ap.add_argument("--ddp-processes", default="1,2", help="process counts of the torchrun training rows")
+    ap.add_argument("--ddp-seconds", type=float, default=10.0, help="about how long each torchrun run trains")
     ap.add_argument("--scaling-targets", type=int, default=1000)
     ap.add_argument("--scaling-iterations", type=int, default=3)
     ap.add_argument("--scaling-joints", default=",".join(map(str, SCALING_JOINTS)))
-    ap.add_argument("--skip", default="", help="comma list of sections to skip: panda,chain,training,scaling")
+    ap.add_argument(
+        "--skip",
+        default="",
+        help="comma list of sections to skip: panda,chain,training,ddp,scaling,jacobian_every,profile",
+    )
     ap.add_argument("--note", default="", help="free text recorded with the machine (e.g. 'CPU shared')")
     args = ap.parse_args(argv)
 
@@ -462,6 +571,13 @@ def main(argv: list[str] | None = None) -> int:
             (pybullet_solver(panda, seed=0), args.pybullet_runs or args.runs),
         ]
         ik_section("franka_panda", panda, targets, PANDA_SETTINGS, model, others, args.runs, args.run_budget, results)
+        tight = tight_settings(panda, PANDA_SETTINGS)
+        ik_section("franka_panda", panda, targets, tight, model, [], args.runs, args.run_budget, results)
+        if model is not None and "jacobian_every" not in skip:
+            log(f"franka_panda: lm jacobian_every {JACOBIAN_EVERY} on {JACOBIAN_EVERY_TARGETS} targets")
+            results["jacobian_every"] = jacobian_every_section(
+                panda, targets[:JACOBIAN_EVERY_TARGETS], PANDA_SETTINGS["dcmik-lm"], model
+            )
         results["_panda"] = (panda, targets, model)
 
     if "chain" not in skip:
@@ -489,8 +605,8 @@ def main(argv: list[str] | None = None) -> int:
                 "the bench's ten minutes, so a short-trained model would only measure the short training. "
                 "Their cost is measured "
                 f"all the same (an untrained model of the same size, {targets.shape[0]} targets): "
-                f"{cost['lm']:.1f} s per `lm` iteration (nine backward passes through 40 recurrent "
-                f"steps for the model's Jacobian) and {cost['gradient']:.2f} s per plain `gradient` "
+                f"{cost['lm']:.1f} s per `lm` iteration (the model's Jacobian: one pass for all nine rows "
+                f"through 40 recurrent steps) and {cost['gradient']:.2f} s per plain `gradient` "
                 "iteration; see also the scaling table"
             )
         ik_section(
@@ -504,6 +620,14 @@ def main(argv: list[str] | None = None) -> int:
         )
         for r in results["training"]:
             log(f"  {r['cell']}: {r['samples_per_s']:,.0f} samples/s")
+        if "ddp" not in skip:
+            log(f"dcmik train in {args.ddp_processes} processes (torchrun), 20-joint chain")
+            procs = [int(n) for n in args.ddp_processes.split(",") if n]
+            ddp = ddp_measure(procs, joints=20, seconds=args.ddp_seconds, batch=args.train_batch, threads=args.threads)
+            for r in ddp:
+                # the same model as the `dcm` throughput row; `processes` tells the two kinds of row apart
+                results["training"].append({"cell": r["model"], **r})
+                log(f"  {r['processes']} process(es): {r['samples_per_s']:,.0f} samples/s")
 
     if "scaling" not in skip:
         joints = tuple(int(j) for j in args.scaling_joints.split(",") if j)
@@ -529,13 +653,9 @@ def main(argv: list[str] | None = None) -> int:
     results["goals"] = goals(results)
     # profiles: always the learned solver and training (where the time goes), and whatever misses a goal
     panda_ctx = results.pop("_panda", None)
-    missed = {g["goal"].split(" ")[0]: g for g in results["goals"] if not g["met"]}
     if panda_ctx is not None and "profile" not in skip:
         arm, targets, model = panda_ctx
-        names = ["dcmik-lm"] if model is not None else []
-        best = missed.get("dcmik's")
-        if best is not None and best["solver"] not in names:
-            names.append(best["solver"])
+        names = ["dcmik-lm", "dcmik-gradient"] if model is not None else []
         for name in names:
             config = PANDA_SETTINGS[name]
             log(f"profiling {name}")
@@ -550,7 +670,9 @@ def main(argv: list[str] | None = None) -> int:
     results["wall_seconds"] = round(time.perf_counter() - began, 1)
     args.out.mkdir(parents=True, exist_ok=True)
     settings = {
-        "franka_panda": {k: _settings(v) for k, v in PANDA_SETTINGS.items()},
+        "franka_panda": {
+            k: _settings(v) for k, v in {**PANDA_SETTINGS, **tight_settings(panda, PANDA_SETTINGS)}.items()
+        },
         "chain40": {k: _settings(v) for k, v in CHAIN_SETTINGS.items()},
     }
     results["dcmik_settings"] = settings

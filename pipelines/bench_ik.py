@@ -28,6 +28,8 @@ from dcmik_cli.solvers import SOLVERS, SolveConfig, solve
 
 POS_TOL = 1e-3  # arm lengths (DESIGN §4)
 ROT_TOL = 0.01  # radians
+TIGHT_POS_M = 1e-5  # metres: the precision TRAC-IK is judged at (a tight-tolerance row, converted per arm)
+TIGHT_ROT = 1e-4  # radians
 
 
 # --- targets and the check ---------------------------------------------------------------------
@@ -61,8 +63,11 @@ class Check:
         }
 
 
-def evaluate(arm: Arm, q: np.ndarray, targets: torch.Tensor) -> Check:
-    """Success at ``pos_err ≤ 1e-3`` arm lengths and ``rot_err ≤ 0.01`` rad of ``q``'s true pose."""
+def evaluate(
+    arm: Arm, q: np.ndarray, targets: torch.Tensor, pos_tol: float = POS_TOL, rot_tol: float = ROT_TOL
+) -> Check:
+    """Success at ``pos_err ≤ pos_tol`` arm lengths and ``rot_err ≤ rot_tol`` rad of ``q (N, dof)``'s true
+    pose (by default the bench's threshold, 1e-3 arm lengths and 0.01 rad)."""
     qt = torch.as_tensor(np.asarray(q, dtype=np.float64))
     if qt.shape != (targets.shape[0], arm.dof):
         raise ValueError(f"solver returned q of shape {tuple(qt.shape)}, expected {(targets.shape[0], arm.dof)}")
@@ -73,7 +78,7 @@ def evaluate(arm: Arm, q: np.ndarray, targets: torch.Tensor) -> Check:
     lo, hi = arm.limits()
     slack = 1e-9
     outside = int((~((q >= lo - slack) & (q <= hi + slack)).all(axis=1)).sum())
-    return Check(pos_err=pe, rot_err=re, success=(pe <= POS_TOL) & (re <= ROT_TOL), outside_limits=outside)
+    return Check(pos_err=pe, rot_err=re, success=(pe <= pos_tol) & (re <= rot_tol), outside_limits=outside)
 
 
 def target_frames(arm: Arm, targets: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
@@ -110,12 +115,15 @@ def matrix_to_quaternion_xyzw(R: np.ndarray) -> np.ndarray:
 @dataclass
 class Solver:
     """A named IK solver: ``run(targets (N, 9)) -> q (N, dof)``; ``note`` and ``settings`` go into the
-    report."""
+    report. Its success is judged at its own ``pos_tol`` (arm lengths) and ``rot_tol`` (rad): the bench's
+    threshold unless it is a tight-tolerance row."""
 
     name: str
     run: Callable[[torch.Tensor], np.ndarray]
     settings: dict[str, Any] = field(default_factory=dict)
     note: str = ""
+    pos_tol: float = POS_TOL
+    rot_tol: float = ROT_TOL
 
 
 def dcmik_solvers() -> tuple[str, ...]:
@@ -137,7 +145,18 @@ def dcmik_label(method: str) -> str:
 # Which settings of a dcmik method the report lists; a method missing here lists every setting.
 DCMIK_SETTING_KEYS = {
     "exact": ("iterations", "restarts", "damping", "rot_weight", "patience", "seed"),
-    "lm": ("iterations", "restarts", "damping", "feedback", "gamma_pos", "gamma_rot", "rot_weight", "patience", "seed"),
+    "lm": (
+        "iterations",
+        "restarts",
+        "damping",
+        "jacobian_every",
+        "feedback",
+        "gamma_pos",
+        "gamma_rot",
+        "rot_weight",
+        "patience",
+        "seed",
+    ),
     "gradient": (
         "iterations",
         "restarts",
@@ -155,7 +174,8 @@ DCMIK_SETTING_KEYS = {
 
 
 def dcmik_solver(name: str, arm: Arm, config: SolveConfig, model: Any = None) -> Solver:
-    """dcmik's own solver (one of :func:`dcmik_solvers`) through :func:`dcmik_cli.solvers.solve`."""
+    """dcmik's own solver (one of :func:`dcmik_solvers`) through :func:`dcmik_cli.solvers.solve`, judged at
+    the tolerances it solves to (``config.pos_tol``, ``config.rot_tol``)."""
 
     def run(targets: torch.Tensor) -> np.ndarray:
         return solve(arm, targets, config, model=model).q
@@ -163,7 +183,9 @@ def dcmik_solver(name: str, arm: Arm, config: SolveConfig, model: Any = None) ->
     every = {k: v for k, v in config.to_json().items() if k not in ("trace", "trace_q", "lock")}
     keys = DCMIK_SETTING_KEYS.get(config.method, tuple(every))
     settings = {"method": config.method, **{k: every[k] for k in keys if k in every}}
-    return Solver(name, run, settings, SOLVERS[config.method].summary)
+    if (config.pos_tol, config.rot_tol) != (POS_TOL, ROT_TOL):
+        settings.update(pos_tol=config.pos_tol, rot_tol=config.rot_tol)
+    return Solver(name, run, settings, SOLVERS[config.method].summary, config.pos_tol, config.rot_tol)
 
 
 def pk_solver(
@@ -344,8 +366,9 @@ def bench_solver(
 ) -> tuple[dict[str, Any], Check]:
     """Warm up on the first ``warmup`` targets, then time up to ``runs`` full solves, stopping early
     once the next run would take the timed total past ``budget_s`` (at least one run always happens).
-    The row reports the median seconds and the check of the last run; ``deterministic`` says whether
-    every run returned the same joint vectors (every solver here is seeded)."""
+    The row reports the median seconds and the check of the last run at the solver's own tolerances
+    (``pos_tol``, ``rot_tol`` in the row); ``deterministic`` says whether every run returned the same
+    joint vectors (every solver here is seeded)."""
     if warmup:
         solver.run(targets[:warmup])
     seconds: list[float] = []
@@ -357,10 +380,12 @@ def bench_solver(
         if sum(seconds) + seconds[-1] > budget_s:
             break
     q = qs[-1]
-    check = evaluate(arm, q, targets)
+    check = evaluate(arm, q, targets, solver.pos_tol, solver.rot_tol)
     row = {
         "solver": solver.name,
         "targets": int(targets.shape[0]),
+        "pos_tol": solver.pos_tol,
+        "rot_tol": solver.rot_tol,
         **check.summary(),
         "seconds": float(np.median(seconds)),
         "runs": len(seconds),

@@ -28,12 +28,16 @@ def _table(header: list[str], rows: list[list[str]]) -> list[str]:
 def _ik_table(rows: list[dict[str, Any]], scale: float | None) -> list[str]:
     body = []
     for r in rows:
+        name = f"`{r['solver']}`"
+        if "pos_tol" in r and (r["pos_tol"], r["rot_tol"]) != (1e-3, 0.01):  # a tight-tolerance row
+            metres = f"{r['pos_tol'] * scale:.0e} m" if scale else f"{r['pos_tol']:.0e} arm lengths"
+            name += f" (judged at {metres}, {r['rot_tol']:.0e} rad)"
         pos = f"{r['pos_err_median']:.2e}"
         if scale:
             pos += f" ({r['pos_err_median'] * scale * 1e3:.3f} mm)"
         body.append(
             [
-                f"`{r['solver']}`",
+                name,
                 f"**{r['success']:.1%}**",
                 f"{r['seconds']:.3f}",
                 str(r.get("runs", 1)),
@@ -71,13 +75,15 @@ def _settings_lines(rows: list[dict[str, Any]]) -> list[str]:
     return out
 
 
+# "file.py:function" in dcmik_cli -> what it is (several modules define a `jacobian`)
 STAGES = {
-    "jacobian": "the model's Jacobian (one forward, nine backward passes)",
-    "input_gradient": "the model's input gradient (one forward + one backward pass)",
-    "fk_jacobian": "the true kinematics' closed-form Jacobian",
-    "forward_kinematics": "the true forward kinematics (feedback, checks)",
-    "damped_step": "the damped least-squares solves",
-    "pose_errors": "the pose errors",
+    "ops.py:jacobian": "the learned model's Jacobian (PoseModel.jacobian: all nine rows in one pass)",
+    "damped.py:update_jacobian": "lm's Jacobian after accepted steps (fresh every K, Broyden between)",
+    "ops.py:input_gradient": "the model's input gradient (one forward + one backward pass)",
+    "gradient.py:refresh_metric": "gradient's metric refresh (the model's Jacobian every 10 iterations)",
+    "base.py:measure": "the true forward kinematics and pose errors of candidates (feedback, checks)",
+    "ops.py:damped_step": "the damped least-squares solves",
+    "kinematics.py:pose_errors": "the pose errors",
 }
 
 
@@ -145,6 +151,27 @@ def render(res: dict[str, Any]) -> str:
         ]
         L += _ik_table(panda, scale)
         L += ["", "Settings:", "", *_settings_lines(panda), ""]
+        je = res.get("jacobian_every")
+        if je:
+            L += [
+                f"`dcmik-lm` with the model's Jacobian taken afresh every K accepted steps and Broyden rank-one "
+                f"updates from the measured pose change between (`SolveConfig.jacobian_every`), the first "
+                f"{je[0]['targets']} targets, otherwise the settings above, one timed solve each:",
+                "",
+            ]
+            L += _table(
+                ["jacobian_every", "success", "seconds", "median pos err"],
+                [
+                    [
+                        str(r["jacobian_every"]),
+                        f"{r['success']:.1%}",
+                        f"{r['seconds']:.2f}",
+                        f"{r['pos_err_median']:.2e}",
+                    ]
+                    for r in je
+                ],
+            )
+            L.append("")
     chain = [r for r in res["ik"] if r["arm"] == "chain40"]
     if chain:
         L += ["## IK on the 40-joint universal chain (120 dof)", ""]
@@ -200,16 +227,20 @@ def render(res: dict[str, Any]) -> str:
         )
         L += [
             "",
-            "`make bench` trains the Panda model itself (20,000 `dcmik gen-data` samples, seed 0, "
-            "`dcmik train` with its default schedule cut to a bounded number of epochs so that the whole "
-            "bench stays within ten minutes on two cores) and caches it in `out/bench/`. It is far "
-            "shorter-trained than the paper's curriculum; `lm` and `gradient` use true-pose feedback "
-            "(eq. 4), so the model only has to point each step roughly the right way.",
+            "`make bench` trains these models itself and caches them in `out/bench/` (a rerun never "
+            "retrains): the Panda model from 20,000 `dcmik gen-data` samples (seed 0, `dcmik train` with its "
+            "default schedule cut to 30 epochs), and the 40-joint model through a curriculum — chain5 for 40 "
+            "epochs, then chain10, chain20 and chain40 each 40 epochs `--init-from` the previous one with "
+            "`--skip-stages 2`, 20,000 samples each, seed 0 (a long first run; the table gives the last "
+            "stage's epochs and seconds). Both are far shorter-trained than the paper's curriculum; `lm` "
+            "and `gradient` use true-pose feedback (eq. 4), so the model only has to point each step "
+            "roughly the right way.",
             "",
         ]
 
-    if res.get("training"):
-        tr = res["training"]
+    tr = [r for r in res.get("training", []) if "processes" not in r]
+    ddp = [r for r in res.get("training", []) if "processes" in r]
+    if tr:
         ref = next((r["samples_per_s"] for r in tr if r["cell"] == "torch-lstm"), None)
         r0 = tr[0]
         L += ["## Training throughput (20-joint chain)", ""]
@@ -230,6 +261,30 @@ def render(res: dict[str, Any]) -> str:
                     str(r.get("params", "–")),
                 ]
                 for r in tr
+            ],
+        )
+        L.append("")
+    if ddp:
+        one = next((r["samples_per_s"] for r in ddp if r["processes"] == 1), None)
+        d0 = ddp[0]
+        L += [
+            f"`dcmik train` itself on a {d0['joints']}-joint chain in 1 process and under torchrun "
+            f"(`pipelines/bench_ddp.py`: gloo on CPU, {d0['threads']} torch thread per process, the same "
+            f"global batch {d0['batch']} split over the processes, {d0['train_rows']:,} training rows); "
+            "samples/s of the training passes as the checkpoint records them, the first epoch dropped as "
+            "warm-up:",
+            "",
+        ]
+        L += _table(
+            ["processes", "batch per process", "samples/s", "× one process"],
+            [
+                [
+                    str(r["processes"]),
+                    str(r["per_process_batch"]),
+                    f"{r['samples_per_s']:,.0f}",
+                    f"{r['samples_per_s'] / one:.2f}" if one else "–",
+                ]
+                for r in ddp
             ],
         )
         L.append("")
@@ -329,11 +384,11 @@ def render(res: dict[str, Any]) -> str:
         "- PyBullet's null-space IK with a fixed rest pose is pulled off the target (a few % success), and "
         "without null space it leaves the joint limits; the loop therefore passes the limits with the "
         "current joints as rest pose and clips after each call; restarts as listed.",
-        "- dcmik's solvers run every start of every target as one batch: a start stops when it meets the "
-        "threshold and a target's random restarts stop once any of its starts has, while its first start "
-        "(the middle of the limits) runs on until it succeeds or its iterations end, so that restarts never "
-        "change the first start's answer (`dcmik_cli.solvers`). Their seconds include everything "
-        "`dcmik_cli.solvers.solve` does (setup, restarts, the final true-pose check).",
+        "- dcmik's solvers run every start of every target as one batch: a target stops all its rows as "
+        "soon as any of its starts meets the tolerance (`dcmik_cli.solvers`). Their seconds include "
+        "everything `dcmik_cli.solvers.solve` does (setup, restarts, the final true-pose check).",
+        "- The machine was shared with other engineers' jobs during the run (the load average at start is "
+        "in the machine table): compare only numbers of this one run, not with other runs.",
         "",
     ]
     return "\n".join(L)

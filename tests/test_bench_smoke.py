@@ -76,13 +76,38 @@ def test_the_bench_runs_every_dcmik_method_the_library_has() -> None:
         assert list(settings) == [f"dcmik-{m}" for m in SOLVERS]
 
 
-def _row(solver: str, arm: str = "franka_panda") -> dict:
+def test_success_is_judged_at_the_solvers_own_tolerance() -> None:
+    arm = urdf_arm(bench.PANDA_URDF, bench.PANDA_EE)
+    q, targets = make_targets(arm, 6, seed=bench.TARGET_SEED)
+    off = q + 1e-4  # every joint 1e-4 rad off: well inside the bench's threshold, outside 1e-5 m / 1e-4 rad
+    tight = bench.tight_settings(arm, bench.PANDA_SETTINGS)
+    assert list(tight) == ["dcmik-exact-tight", "dcmik-lm-tight"]
+    cfg = tight["dcmik-exact-tight"]
+    assert np.isclose(cfg.pos_tol * arm.scale, 1e-5) and cfg.rot_tol == 1e-4
+    assert cfg.iterations == bench.PANDA_SETTINGS["dcmik-exact"].iterations
+    assert evaluate(arm, off, targets).success.all()
+    assert not evaluate(arm, off, targets, cfg.pos_tol, cfg.rot_tol).success.any()
+    solver = dcmik_solver("dcmik-exact-tight", arm, cfg)
+    assert (solver.pos_tol, solver.rot_tol) == (cfg.pos_tol, cfg.rot_tol)
+    row, check = bench_solver(solver, arm, targets, runs=1, warmup=0)
+    assert row["pos_tol"] == cfg.pos_tol and row["settings"]["rot_tol"] == 1e-4
+    # the row's success is the tight check of its q, recomputed here independently
+    assert row["success"] == evaluate(arm, solver.run(targets), targets, cfg.pos_tol, cfg.rot_tol).success_rate
+    assert (check.pos_err[check.success] <= cfg.pos_tol).all()
+
+
+def test_chain_learned_rows_run_within_50_iterations() -> None:
+    for name in ("dcmik-lm", "dcmik-gradient"):
+        assert bench.CHAIN_SETTINGS[name].iterations == 50
+
+
+def _row(solver: str, arm: str = "franka_panda", success: float = 0.9, seconds: float = 1.0) -> dict:
     return {
         "arm": arm,
         "solver": solver,
         "targets": 10,
-        "success": 0.9,
-        "seconds": 1.0,
+        "success": success,
+        "seconds": seconds,
         "pos_err_median": 1e-4,
         "rot_err_median": 1e-4,
         "pos_err_p95": 1e-3,
@@ -109,30 +134,63 @@ def test_report_renders_every_section() -> None:
         "criterion": {"pos_err_max_arm_lengths": 1e-3, "rot_err_max_rad": 0.01},
         "targets": {"count": 10, "seed": 0},
         "runs": 1,
-        "ik": [_row("dcmik-exact"), _row("pytorch_kinematics"), _row("dcmik-exact", "chain40")],
+        "ik": [
+            _row("dcmik-exact"),
+            _row("dcmik-lm", success=0.995, seconds=0.9),  # met: >= 99 % in <= pk's 1 s
+            _row("dcmik-gradient", success=0.98, seconds=2.5),  # missed: slower than 2x pk
+            _row("pytorch_kinematics"),
+            {**_row("dcmik-lm-tight", success=0.5), "pos_tol": 7.6e-6, "rot_tol": 1e-4},
+            _row("dcmik-exact", "chain40"),
+            {**_row("dcmik-lm", "chain40", 1.0, 5.0), "settings": {"iterations": 50}},  # met
+            {**_row("dcmik-gradient", "chain40", 0.98, 5.0), "settings": {"iterations": 50}},  # missed: 98 %
+            _row("pytorch_kinematics", "chain40", 0.9, 10.0),
+        ],
+        "jacobian_every": [
+            {"jacobian_every": k, "targets": 200, "success": 0.99, "seconds": 1.0, "pos_err_median": 1e-4}
+            for k in (1, 3, 5)
+        ],
         "fk_check": {"chain40_urdf": {"dcmik_urdf": 1e-15, "pytorch_kinematics": 1e-8}},
         "skipped": [{"arm": "chain40", "solver": "dcmik-lm", "reason": "no model"}],
         "training": [
             {"cell": c, "samples_per_s": 100.0, "batch": 128, "hidden": 72, "threads": 1, "joints": 20}
             for c in ("dcm", "torch-lstm")
+        ]
+        + [
+            {
+                "cell": "dcm",
+                "model": "dcm",
+                "processes": n,
+                "samples_per_s": rate,
+                "batch": 128,
+                "per_process_batch": 128 // n,
+                "threads": 1,
+                "joints": 20,
+                "train_rows": 1000,
+            }
+            for n, rate in ((1, 1000.0), (2, 1500.0))  # 1.5x: missed
         ],
         "scaling": [
             {
-                "joints": 5,
-                "dof": 15,
+                "joints": j,
+                "dof": 3 * j,
                 "targets": 10,
-                "exact_s_per_iter": 0.01,
+                "exact_s_per_iter": s,
                 "gradient_s_per_iter": 0.02,
-                "train_dcm_samples_per_s": 10.0,
+                "train_dcm_samples_per_s": rate,
                 "train_torch_lstm_samples_per_s": 20.0,
             }
+            for j, s, rate in ((40, 0.01, 100.0), (80, 0.03, 50.0))  # exact 3.0x: missed; training 2.0x: met
         ],
     }
     res["goals"] = bench.goals(res)
-    assert [g["met"] for g in res["goals"]] == [False, False, True]
+    assert [g["met"] for g in res["goals"]] == [True, False, True, False, True, False, True, False]
+    assert "3.00x" in res["goals"][5]["detail"] and "1.50x" in res["goals"][7]["detail"]
     text = render(res)
     for heading in ("IK on the Franka Panda", "40-joint universal chain", "Training throughput", "Scaling", "Goals"):
         assert heading in text
+    assert "jacobian_every" in text and "× one process" in text and "judged at 1e-05 m, 1e-04 rad" in text
+    # the ddp rows stay out of the throughput ratio: dcm 100 vs torch-lstm 100
+    assert "100 vs 100 samples/s = 1.00x" in res["goals"][4]["detail"]
 
 
 def test_bench_writes_its_files(tmp_path: Path) -> None:
