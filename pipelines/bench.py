@@ -395,8 +395,8 @@ def _solve_goal(
     rows: dict[str, dict[str, Any]], name: str, success: float, ref: str, factor: float, where: str, extra: str = ""
 ) -> dict[str, Any]:
     """``name`` ≥ ``success`` in at most ``factor`` × the seconds of ``ref`` (same arm, same targets)."""
-    times = "its" if factor == 1 else f"{factor:g}× its"
-    goal = f"{where} `{name}` >= {success:.0%}{extra} in at most {times} seconds of `{ref}`"
+    times = "" if factor == 1 else f"{factor:g}× "
+    goal = f"{where} `{name}` >= {success:.0%}{extra} in at most {times}`{ref}`'s seconds"
     r, pk = rows.get(name), rows.get(ref)
     if r is None or pk is None:
         return _goal(goal, False, f"not run ({name if r is None else ref} missing)")

@@ -157,6 +157,7 @@ DCMIK_SETTING_KEYS = {
         "patience",
         "seed",
     ),
+    "fd": ("iterations", "restarts", "damping", "rot_weight", "patience", "seed"),
     "gradient": (
         "iterations",
         "restarts",

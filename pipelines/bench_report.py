@@ -78,7 +78,8 @@ def _settings_lines(rows: list[dict[str, Any]]) -> list[str]:
 # "file.py:function" in dcmik_cli -> what it is (several modules define a `jacobian`)
 STAGES = {
     "ops.py:jacobian": "the learned model's Jacobian (PoseModel.jacobian: all nine rows in one pass)",
-    "damped.py:update_jacobian": "lm's Jacobian after accepted steps (fresh every K, Broyden between)",
+    "damped.py:update_jacobian": "lm's Jacobian after accepted steps (fresh every K, so it contains "
+    "most `ops.py:jacobian` calls; Broyden between)",
     "ops.py:input_gradient": "the model's input gradient (one forward + one backward pass)",
     "gradient.py:refresh_metric": "gradient's metric refresh (the model's Jacobian every 10 iterations)",
     "base.py:measure": "the true forward kinematics and pose errors of candidates (feedback, checks)",
@@ -332,7 +333,11 @@ def render(res: dict[str, Any]) -> str:
     if prof or res.get("analysis"):
         L += ["## Where the time goes (profiles from this run)", ""]
     for p in prof.get("solvers", []):
-        L += [f"cProfile of a {p['what']} ({p['seconds']:.2f} s under the profiler). Stages (cumulative):", ""]
+        L += [
+            f"cProfile of a {p['what']} ({p['seconds']:.2f} s under the profiler). Stages (cumulative, so a "
+            "stage that calls another contains it and the shares overlap):",
+            "",
+        ]
         L += _table(
             ["stage", "calls", "seconds", "share"],
             [
