@@ -193,8 +193,14 @@ def evaluate(
     else:
         q_true = arm.sample_joints(config.targets, rng)
         targets = plant.poses(q_true)
-        config = replace(config, methods=tuple(m for m in config.methods if arm.has_kinematics
-                                               or not SOLVERS[eval_methods()[m].method].needs_kinematics))
+        config = replace(
+            config,
+            methods=tuple(
+                m
+                for m in config.methods
+                if arm.has_kinematics or not SOLVERS[eval_methods()[m].method].needs_kinematics
+            ),
+        )
     start = np.broadcast_to(arm.middle(), q_true.shape).copy()
 
     methods = eval_methods()
@@ -242,13 +248,22 @@ def evaluate(
     shown = "gradient" if "gradient" in results else config.methods[0]
     k = min(FIGURE_TARGETS, config.targets)
     cfg = replace(
-        methods[shown], iterations=config.iterations, seed=config.seed, restarts=config.restarts, trace=True,
+        methods[shown],
+        iterations=config.iterations,
+        seed=config.seed,
+        restarts=config.restarts,
+        trace=True,
         trace_q=True,
     )
     reach = None
     if arm.has_kinematics:  # the figures draw the arm with its own kinematics
-        reach = Scenario(shown, f"{shown} from the middle of the limits", targets[:k], start[:k],
-                         _solve(checkpoint, targets[:k], cfg, start[:k], device, plant))
+        reach = Scenario(
+            shown,
+            f"{shown} from the middle of the limits",
+            targets[:k],
+            start[:k],
+            _solve(checkpoint, targets[:k], cfg, start[:k], device, plant),
+        )
     conditions = difficult_conditions(checkpoint, config, device, rng) if config.conditions and plant is None else []
     if conditions:
         metrics["conditions"] = {

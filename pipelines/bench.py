@@ -81,13 +81,12 @@ def dcmik_settings(per_method: dict[str, dict[str, Any]], **common: Any) -> dict
     return {dcmik_label(m): SolveConfig(method=m, **{**common, **per_method.get(m, {})}) for m in dcmik_solvers()}
 
 
-# dcmik solver settings (DESIGN §6); restarts add uniform random starts to the middle-of-limits one.
+# dcmik solver settings (docs/design.md §6); restarts add uniform random starts to the middle-of-limits one.
 GRADIENT = {"iterations": 200, "eta": 0.5, "momentum": 0.5}
-# lm on the Panda: a fresh Jacobian every 3 accepted steps, Broyden updates between. Measured before this
-# run (200 targets, K = 1 / 3 / 5: 95.5 % in 7.2 s, 96.0 % in 8.6 s, 95.5 % in 8.3 s): 3 solves one more
-# target, which comes first; the bench measures the comparison again in every run (README). The chain's
-# lm keeps SolveConfig's default 1 (not compared there).
-LM_JACOBIAN_EVERY = 3
+# lm on the Panda: a fresh Jacobian every accepted step (K = 1). With the 100-epoch Panda model, 300
+# targets, 3 restarts: K = 1 99.3 % vs K = 3 98.7 % at the same seconds (lazy restarts), so K = 1; the
+# bench measures the comparison again in every run (README).
+LM_JACOBIAN_EVERY = 1
 PANDA_SETTINGS = dcmik_settings(
     {
         "exact": {"iterations": 50},

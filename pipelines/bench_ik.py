@@ -1,6 +1,6 @@
 """IK solvers under one interface for `make bench`, and the one success check they are all judged by.
 
-Every solver gets the same targets in dcmik's pose encoding (DESIGN §1.3: position in arm lengths,
+Every solver gets the same targets in dcmik's pose encoding (docs/design.md §1.3: position in arm lengths,
 base frame) and returns joint vectors ``q (N, dof)``; :func:`evaluate` puts every ``q`` through
 dcmik's own forward kinematics and :func:`dcmik_cli.kinematics.pose_errors`, so a solver's own
 convergence flags never count. Targets are converted to each library's units and frames here:
@@ -26,7 +26,7 @@ from dcmik_cli.arms import Arm
 from dcmik_cli.kinematics import forward_kinematics, pose_errors, pose_to_rotation
 from dcmik_cli.solvers import SOLVERS, SolveConfig, solve
 
-POS_TOL = 1e-3  # arm lengths (DESIGN §4)
+POS_TOL = 1e-3  # arm lengths (docs/design.md §4)
 ROT_TOL = 0.01  # radians
 TIGHT_POS_M = 1e-5  # metres: the precision TRAC-IK is judged at (a tight-tolerance row, converted per arm)
 TIGHT_ROT = 1e-4  # radians

@@ -124,7 +124,7 @@ def render(res: dict[str, Any]) -> str:
     t = res["targets"]
     L += [
         "",
-        "**Success** (DESIGN §4): position error ≤ "
+        "**Success** (docs/design.md §4): position error ≤ "
         f"{c['pos_err_max_arm_lengths']:g} arm lengths **and** orientation error ≤ "
         f"{c['rot_err_max_rad']:g} rad, "
         "judged for every solver by the same check: the solver's returned joint vector is put through "
@@ -146,7 +146,7 @@ def render(res: dict[str, Any]) -> str:
         L += ["## IK on the Franka Panda (7 dof)", ""]
         L += [
             "PyBullet's `franka_panda/panda.urdf`, end effector `panda_hand` (its URDF frame), base "
-            f"`panda_link0`; one arm length = {scale:.4f} m (DESIGN §1.2), so the position threshold is "
+            f"`panda_link0`; one arm length = {scale:.4f} m (docs/design.md §1.2), so the position threshold is "
             f"{1e-3 * scale * 1e3:.2f} mm.",
             "",
         ]

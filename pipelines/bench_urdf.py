@@ -1,4 +1,4 @@
-"""A URDF of dcmik's universal-joint chain (DESIGN §1.1), so that URDF-only IK libraries can solve
+"""A URDF of dcmik's universal-joint chain (docs/design.md §1.1), so that URDF-only IK libraries can solve
 the same arm, and the check that its kinematics match dcmik's analytic chain.
 
 Universal joint ``j`` is ``Rz(a) · Ry(b) · Rx(c)`` followed by the segment ``Trans(0, 0, 1/n)``. In
@@ -27,7 +27,7 @@ from dcmik_cli.kinematics import forward_kinematics, sample_joints
 AXES = (("a", "0 0 1"), ("b", "0 1 0"), ("c", "1 0 0"))
 EE_LINK = "ee"
 BASE_LINK = "base"
-FK_TOLERANCE = 1e-6  # DESIGN §1.2: kinematics agree to 1e-6 (pytorch_kinematics parses origins in float32)
+FK_TOLERANCE = 1e-6  # docs/design.md §1.2: kinematics agree to 1e-6 (pytorch_kinematics parses origins in float32)
 
 
 def chain_urdf(joints: int) -> str:
@@ -82,7 +82,7 @@ def build_pk_chain(urdf_text: str, ee_link: str, dtype: torch.dtype = torch.floa
 
 
 def pk_poses(chain: object, arm: Arm, q: torch.Tensor) -> torch.Tensor:
-    """DESIGN §1.3 poses ``(N, 9)`` of ``q`` from a pytorch_kinematics serial chain rooted at the base."""
+    """docs/design.md §1.3 poses ``(N, 9)`` of ``q`` from a pytorch_kinematics serial chain rooted at the base."""
     m = chain.forward_kinematics(q.to(chain.dtype)).get_matrix().to(torch.float64)  # type: ignore[attr-defined]
     return torch.cat([m[:, :3, 3] / arm.scale, m[:, :3, 2], m[:, :3, 0]], dim=-1)
 

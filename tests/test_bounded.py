@@ -17,8 +17,9 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def dcmik(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "dcmik_cli", *args], capture_output=True, text=True, cwd=ROOT,
-                          timeout=120)
+    return subprocess.run(
+        [sys.executable, "-m", "dcmik_cli", *args], capture_output=True, text=True, cwd=ROOT, timeout=120
+    )
 
 
 def test_a_billion_iterations_on_converging_targets_finish_at_once() -> None:
@@ -34,8 +35,9 @@ def test_a_billion_iterations_on_converging_targets_finish_at_once() -> None:
 
 def test_a_billion_iterations_through_the_cli(tmp_path: Path) -> None:
     out = tmp_path / "sol.parquet"
-    r = dcmik("solve", "--chain", "2", "--method", "exact", "--random", "3", "--iterations", "1000000000",
-              "--out", str(out))
+    r = dcmik(
+        "solve", "--chain", "2", "--method", "exact", "--random", "3", "--iterations", "1000000000", "--out", str(out)
+    )
     assert r.returncode == 0, r.stderr
     assert out.is_file()
 

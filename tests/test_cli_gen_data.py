@@ -52,8 +52,7 @@ INPUTS = {
     # the path is fine, but a side-branch joint makes PyBullet refuse the file
     "pybullet_refuses.urdf": ONE_JOINT.format(
         limit=LIMIT,
-        extra='\n  <link name="c"/>\n  <joint name="side" type="revolute">'
-        '<parent link="a"/><child link="c"/></joint>',
+        extra='\n  <link name="c"/>\n  <joint name="side" type="revolute"><parent link="a"/><child link="c"/></joint>',
     ),
 }
 
@@ -154,8 +153,13 @@ def env() -> dict[str, str]:
 
 def start(args: list[str]) -> subprocess.Popen[str]:
     return subprocess.Popen(
-        [sys.executable, *args], stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-        text=True, env=env(), cwd=REPO,
+        [sys.executable, *args],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env(),
+        cwd=REPO,
     )
 
 
@@ -207,13 +211,15 @@ def runs(inputs: Path, tmp_path_factory: pytest.TempPathFactory) -> Runs:
 
     logs = mktemp("logs")
     jobs = [
-        {"argv": case_argv(case, inputs, out_dirs[case]), "stdout": str(logs / f"{i}.out"),
-         "stderr": str(logs / f"{i}.err")}
+        {
+            "argv": case_argv(case, inputs, out_dirs[case]),
+            "stdout": str(logs / f"{i}.out"),
+            "stderr": str(logs / f"{i}.err"),
+        }
         for i, case in enumerate(cases)
     ]
     helper = start(["-c", FORK_HELPER])
-    reals = {case: start(["-m", "dcmik_cli.cli.app", *case_argv(case, inputs, real_dirs[case])])
-             for case in REAL}
+    reals = {case: start(["-m", "dcmik_cli.cli.app", *case_argv(case, inputs, real_dirs[case])]) for case in REAL}
     done = finish(helper, json.dumps(jobs))
     assert done.returncode == 0, done.stderr
     results: Runs = {}

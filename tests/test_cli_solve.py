@@ -78,13 +78,32 @@ def columns(path: Path) -> dict[str, pa.DataType]:
 
 def test_exact_on_a_named_chain_writes_the_solution_file(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
     out = tmp_path / "sol.parquet"
-    code, stdout, err = run(capsys, "--chain", "3", "--method", "exact", "--random", "30", "--restarts", "2",
-                            "--iterations", "100", "--out", str(out))
+    code, stdout, err = run(
+        capsys,
+        "--chain",
+        "3",
+        "--method",
+        "exact",
+        "--random",
+        "30",
+        "--restarts",
+        "2",
+        "--iterations",
+        "100",
+        "--out",
+        str(out),
+    )
     assert code == 0, err
     cols = columns(out)
     assert set(cols) >= {"target", "q", "pose", "pos_err", "rot_err", "iterations", "converged"}
     assert set(cols) - {"target", "q", "pose", "pos_err", "rot_err", "iterations", "converged"} == {
-        "target_m", "target_quat", "pose_m", "quat", "pos_err_m", "position_only"}  # issue 10: people's units
+        "target_m",
+        "target_quat",
+        "pose_m",
+        "quat",
+        "pos_err_m",
+        "position_only",
+    }  # issue 10: people's units
     assert cols["q"] == pa.list_(pa.float64(), 9) and cols["target"] == pa.list_(pa.float64(), 9)
     assert cols["converged"] == pa.bool_()
     sol = read_solutions(out)
@@ -102,8 +121,23 @@ def test_exact_on_a_named_chain_writes_the_solution_file(capsys: pytest.CaptureF
 
 def test_exact_on_a_named_urdf_arm(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
     out = tmp_path / "panda.parquet"
-    code, _, err = run(capsys, "--urdf", "franka_panda/panda.urdf", "--ee-link", "panda_hand", "--method", "exact",
-                       "--random", "20", "--restarts", "4", "--iterations", "100", "--out", str(out))
+    code, _, err = run(
+        capsys,
+        "--urdf",
+        "franka_panda/panda.urdf",
+        "--ee-link",
+        "panda_hand",
+        "--method",
+        "exact",
+        "--random",
+        "20",
+        "--restarts",
+        "4",
+        "--iterations",
+        "100",
+        "--out",
+        str(out),
+    )
     assert code == 0, err
     sol = read_solutions(out)
     assert sol.arm.dof == 7 and sol.arm.ee_link == "panda_hand"
@@ -114,9 +148,28 @@ def test_model_solve_with_targets_start_lock_and_trace(
     capsys: pytest.CaptureFixture[str], files: dict[str, Path], tmp_path: Path
 ) -> None:
     out, trace = tmp_path / "sol.parquet", tmp_path / "trace.parquet"
-    code, _, err = run(capsys, "--model", str(files["model"]), "--targets", str(files["targets"]), "--method", "lm",
-                       "--iterations", "7", "--start", str(files["start1"]), "--lock", "0,4", "--restarts", "1",
-                       "--trace", str(trace), "--trace-q", "--out", str(out))
+    code, _, err = run(
+        capsys,
+        "--model",
+        str(files["model"]),
+        "--targets",
+        str(files["targets"]),
+        "--method",
+        "lm",
+        "--iterations",
+        "7",
+        "--start",
+        str(files["start1"]),
+        "--lock",
+        "0,4",
+        "--restarts",
+        "1",
+        "--trace",
+        str(trace),
+        "--trace-q",
+        "--out",
+        str(out),
+    )
     assert code == 0, err
     sol = read_solutions(out)
     start = pq.read_table(files["start1"]).column("q").to_pylist()[0]
@@ -138,8 +191,9 @@ def test_gradient_and_no_feedback_run_on_random_targets(
 ) -> None:
     for extra in ([], ["--no-feedback", "--eta", "0.1", "--momentum", "0.3"]):
         out = tmp_path / f"g{len(extra)}.parquet"
-        code, _, err = run(capsys, "--model", str(files["model"]), "--random", "4", "--iterations", "5",
-                           "--out", str(out), *extra)
+        code, _, err = run(
+            capsys, "--model", str(files["model"]), "--random", "4", "--iterations", "5", "--out", str(out), *extra
+        )
         assert code == 0, err
         sol = read_solutions(out)
         assert len(sol) == 4 and np.all(np.isfinite(sol.q)) and np.all(sol.iterations <= 5)

@@ -106,8 +106,9 @@ def test_urdf_dataset_is_self_describing(tmp_path: Path) -> None:
 
 
 def test_urdf_ee_link_is_recorded(tmp_path: Path) -> None:
-    out = gen(tmp_path / "hand.parquet", "--urdf", "franka_panda/panda.urdf", "--ee-link", "panda_hand",
-              "--samples", "50")
+    out = gen(
+        tmp_path / "hand.parquet", "--urdf", "franka_panda/panda.urdf", "--ee-link", "panda_hand", "--samples", "50"
+    )
     ds = read_dataset(out)
     assert ds.arm.ee_link == "panda_hand" and ds.arm.dof == 7
     assert ds.arm == Arm.from_json(ds.meta["arm"])

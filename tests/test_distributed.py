@@ -104,12 +104,29 @@ def test_two_process_solve_equals_one_process(tiny_chain_model: Path, tmp_path: 
     for method, iterations in (("exact", "40"), ("lm", "15")):
         one, two = tmp_path / f"one-{method}.parquet", tmp_path / f"two-{method}.parquet"
         r1 = subprocess.run(
-            [sys.executable, "-m", "dcmik_cli", "solve", *args, "--method", method, "--iterations", iterations,
-             "--out", str(one)], capture_output=True, text=True, env=ENV, cwd=ROOT, timeout=150,
+            [
+                sys.executable,
+                "-m",
+                "dcmik_cli",
+                "solve",
+                *args,
+                "--method",
+                method,
+                "--iterations",
+                iterations,
+                "--out",
+                str(one),
+            ],
+            capture_output=True,
+            text=True,
+            env=ENV,
+            cwd=ROOT,
+            timeout=150,
         )
         assert r1.returncode == 0, r1.stderr
-        r2 = torchrun("-m", "dcmik_cli", "solve", *args, "--method", method, "--iterations", iterations,
-                      "--out", str(two))
+        r2 = torchrun(
+            "-m", "dcmik_cli", "solve", *args, "--method", method, "--iterations", iterations, "--out", str(two)
+        )
         assert r2.returncode == 0, r2.stderr
         assert r2.stdout.count(f"solutions {two}") == 1  # rank 0 alone writes and prints
         a, b = read_solutions(one), read_solutions(two)
@@ -128,11 +145,26 @@ def test_two_process_solve_equals_one_process(tiny_chain_model: Path, tmp_path: 
 @pytest.mark.slow
 def test_two_process_eval_equals_one_process(tiny_chain_model: Path, tmp_path: Path) -> None:
     """dcmik eval under torchrun: the targets split over 2 processes, one report by rank 0."""
-    args = ["--model", str(tiny_chain_model), "--targets", "6", "--iterations", "12", "--no-conditions",
-            "--methods", "gradient,lm,exact"]
+    args = [
+        "--model",
+        str(tiny_chain_model),
+        "--targets",
+        "6",
+        "--iterations",
+        "12",
+        "--no-conditions",
+        "--methods",
+        "gradient,lm,exact",
+    ]
     one, two = tmp_path / "one", tmp_path / "two"
-    r1 = subprocess.run([sys.executable, "-m", "dcmik_cli", "eval", *args, "--out", str(one)],
-                        capture_output=True, text=True, env=ENV, cwd=ROOT, timeout=150)
+    r1 = subprocess.run(
+        [sys.executable, "-m", "dcmik_cli", "eval", *args, "--out", str(one)],
+        capture_output=True,
+        text=True,
+        env=ENV,
+        cwd=ROOT,
+        timeout=150,
+    )
     assert r1.returncode == 0, r1.stderr
     r2 = torchrun("-m", "dcmik_cli", "eval", *args, "--out", str(two))
     assert r2.returncode == 0, r2.stderr

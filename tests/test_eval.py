@@ -47,8 +47,13 @@ def test_metrics_have_every_solver_with_a_falling_curve(eval_dir: Path) -> None:
 
 
 def test_figures_and_report_are_written(eval_dir: Path) -> None:
-    for name in ("convergence.png", "arm.png", "condition-unreachable.png", "condition-twisted.png",
-                 "condition-locked.png"):
+    for name in (
+        "convergence.png",
+        "arm.png",
+        "condition-unreachable.png",
+        "condition-twisted.png",
+        "condition-locked.png",
+    ):
         data = (eval_dir / name).read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5000, name
     report = (eval_dir / "report.md").read_text()
@@ -83,8 +88,22 @@ def test_unreachable_condition_ends_finite_and_unconverged(tiny_chain_model: Pat
 
 def test_several_models_give_one_combined_plot(tiny_chain_model: Path, tmp_path: Path) -> None:
     out = tmp_path / "both"
-    proc = run_cli("eval", "--model", str(tiny_chain_model), "--model", str(tiny_chain_model), "--out", str(out),
-                   "--targets", "3", "--iterations", "5", "--no-conditions", "--methods", "exact,gradient")
+    proc = run_cli(
+        "eval",
+        "--model",
+        str(tiny_chain_model),
+        "--model",
+        str(tiny_chain_model),
+        "--out",
+        str(out),
+        "--targets",
+        "3",
+        "--iterations",
+        "5",
+        "--no-conditions",
+        "--methods",
+        "exact,gradient",
+    )
     assert proc.returncode == 0, proc.stderr
     assert (out / "convergence.png").is_file()
     combined = json.loads((out / "metrics.json").read_text())

@@ -142,9 +142,7 @@ def test_two_joint_chain_bends_at_the_middle() -> None:
     """Second joint at Ry(pi/2): first half up z, second half along x; tip at (1/2, 0, 1/2)."""
     arm = chain_arm(2)
     q = torch.tensor([0, 0, 0, 0, math.pi / 2, 0], dtype=torch.float64)
-    np.testing.assert_allclose(
-        forward_kinematics(arm, q).numpy(), [0.5, 0, 0.5, 1, 0, 0, 0, 0, -1], rtol=0, atol=1e-15
-    )
+    np.testing.assert_allclose(forward_kinematics(arm, q).numpy(), [0.5, 0, 0.5, 1, 0, 0, 0, 0, -1], rtol=0, atol=1e-15)
     pts = joint_positions(arm, q).numpy()
     np.testing.assert_allclose(pts, [[0, 0, 0], [0, 0, 0.5], [0.5, 0, 0.5]], rtol=0, atol=1e-15)
 

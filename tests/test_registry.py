@@ -83,12 +83,37 @@ def test_toy_solver_runs_in_solve_and_eval(
     toy_solver: type[Solver], tiny_chain_model: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     out = tmp_path / "sol.parquet"
-    main(["solve", "--model", str(tiny_chain_model), "--random", "4", "--method", "toy-jt", "--iterations", "20",
-          "--out", str(out)])
+    main(
+        [
+            "solve",
+            "--model",
+            str(tiny_chain_model),
+            "--random",
+            "4",
+            "--method",
+            "toy-jt",
+            "--iterations",
+            "20",
+            "--out",
+            str(out),
+        ]
+    )
     assert out.is_file() and "toy-jt" in capsys.readouterr().out
     folder = tmp_path / "eval"
-    main(["eval", "--model", str(tiny_chain_model), "--out", str(folder), "--targets", "4", "--iterations", "10",
-          "--no-conditions"])
+    main(
+        [
+            "eval",
+            "--model",
+            str(tiny_chain_model),
+            "--out",
+            str(folder),
+            "--targets",
+            "4",
+            "--iterations",
+            "10",
+            "--no-conditions",
+        ]
+    )
     metrics: dict[str, Any] = json.loads((folder / "metrics.json").read_text())
     assert list(metrics["methods"]) == ["gradient", "gradient-no-feedback", "lm", "exact", "fd", "toy-jt"]
 
@@ -137,8 +162,14 @@ class PlanarArm(Arm):
 
 
 def planar(links: int) -> PlanarArm:
-    return PlanarArm(dof=links, joint_names=tuple(f"q{i}" for i in range(links)), lower=(-2.0,) * links,
-                     upper=(2.0,) * links, scale=1.0, links=links)
+    return PlanarArm(
+        dof=links,
+        joint_names=tuple(f"q{i}" for i in range(links)),
+        lower=(-2.0,) * links,
+        upper=(2.0,) * links,
+        scale=1.0,
+        links=links,
+    )
 
 
 @pytest.fixture
@@ -165,8 +196,13 @@ def test_a_new_arm_kind_is_one_class(toy_arm_kind: type[Arm], tmp_path: Path) ->
     q0 = torch.from_numpy(q[:2])
     _, J = arm.jacobian(q0)
     eps = 1e-6
-    fd = torch.stack([(arm.forward_kinematics(q0 + eps * e) - arm.forward_kinematics(q0 - eps * e)) / (2 * eps)
-                      for e in torch.eye(4, dtype=torch.float64)], dim=-1)
+    fd = torch.stack(
+        [
+            (arm.forward_kinematics(q0 + eps * e) - arm.forward_kinematics(q0 - eps * e)) / (2 * eps)
+            for e in torch.eye(4, dtype=torch.float64)
+        ],
+        dim=-1,
+    )
     torch.testing.assert_close(J, fd, atol=1e-6, rtol=0)
     # the exact solver on it: position-reachable targets in the plane with their own orientation
     r = solve(arm, ds.pose[:20], SolveConfig(method="exact", iterations=100, restarts=2))

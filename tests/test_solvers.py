@@ -28,7 +28,6 @@ F64 = torch.float64
 METHODS = ("gradient", "lm", "exact")
 
 
-
 @pytest.fixture(scope="module")
 def chain3() -> Arm:
     return chain_arm(3)
@@ -143,8 +142,16 @@ def test_one_exact_step_matches_numpy_reference(which: str, panda: Arm) -> None:
     W = np.diag([1.0] * 3 + [rot_weight] * 6)
     e = gamma * (z - fk(q0))
     delta = np.linalg.solve(J.T @ W @ J + lam * np.eye(arm.dof), J.T @ W @ e)
-    config = SolveConfig(method="exact", iterations=1, damping=lam, rot_weight=rot_weight, gamma_pos=0.9,
-                         gamma_rot=0.7, pos_tol=1e-12, rot_tol=1e-12)
+    config = SolveConfig(
+        method="exact",
+        iterations=1,
+        damping=lam,
+        rot_weight=rot_weight,
+        gamma_pos=0.9,
+        gamma_rot=0.7,
+        pos_tol=1e-12,
+        rot_tol=1e-12,
+    )
     r = solve(arm, z[None], config, start=q0)
     assert r.iterations[0] == 1
     np.testing.assert_allclose(r.q[0], q0 + delta, atol=1e-7)
@@ -355,8 +362,15 @@ def test_a_float32_pose_model_runs_every_method(chain3: Arm) -> None:
 
 # --- bad input -------------------------------------------------------------------------------------
 def test_bad_settings_and_inputs_raise_dcmik_errors(chain3: Arm) -> None:
-    for kwargs in ({"method": "newton"}, {"iterations": 0}, {"restarts": -1}, {"eta": 0.0},
-                   {"momentum": 1.0}, {"lock": (1, 1)}, {"damping": float("nan")}):
+    for kwargs in (
+        {"method": "newton"},
+        {"iterations": 0},
+        {"restarts": -1},
+        {"eta": 0.0},
+        {"momentum": 1.0},
+        {"lock": (1, 1)},
+        {"damping": float("nan")},
+    ):
         with pytest.raises(DcmikError):
             SolveConfig(**kwargs)  # type: ignore[arg-type]
     _, z = targets_of(chain3, 2, seed=0)

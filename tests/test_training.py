@@ -29,7 +29,6 @@ from dcmik_cli.training import (
 TINY = {"blocks": 4, "cells": 2, "batch_size": 32, "lr": 3e-2}
 
 
-
 @pytest.fixture(scope="module")
 def data(tmp_path_factory: pytest.TempPathFactory) -> dict[int, Path]:
     folder = tmp_path_factory.mktemp("data")

@@ -111,11 +111,12 @@ def encode(R: np.ndarray, p: np.ndarray, scale: float) -> np.ndarray:
     return np.concatenate([p / scale, R[:, 2], R[:, 0]])
 
 
-def yourdfpy_poses(
-    urdf_file: str, joints: list[str], base: str, ee: str, scale: float, q: np.ndarray
-) -> np.ndarray:
+def yourdfpy_poses(urdf_file: str, joints: list[str], base: str, ee: str, scale: float, q: np.ndarray) -> np.ndarray:
     robot = yourdfpy.URDF.load(
-        urdf_file, build_scene_graph=True, build_collision_scene_graph=False, load_meshes=False,
+        urdf_file,
+        build_scene_graph=True,
+        build_collision_scene_graph=False,
+        load_meshes=False,
         load_collision_meshes=False,
     )
     out = []
@@ -126,9 +127,7 @@ def yourdfpy_poses(
     return np.asarray(out)
 
 
-def pybullet_direct_poses(
-    urdf_file: str, joints: list[str], ee: str, scale: float, q: np.ndarray
-) -> np.ndarray:
+def pybullet_direct_poses(urdf_file: str, joints: list[str], ee: str, scale: float, q: np.ndarray) -> np.ndarray:
     """Poses of ``ee`` in the root link's frame straight from PyBullet: loadURDF puts the root link's
     URDF frame at the world origin, and getLinkState items 4 and 5 are the link's URDF frame."""
     client = pb.connect(pb.DIRECT)
@@ -168,8 +167,15 @@ def shipped(request: pytest.FixtureRequest) -> dict:
         ref_pb = sim.poses(q)
     ref_yd = yourdfpy_poses(file, list(arm.joint_names), arm.base_link, arm.ee_link, arm.scale, q)
     return {
-        "urdf": urdf, "ee_arg": ee_arg, "file": file, "ee": ee, "dof": dof, "arm": arm, "q": q,
-        "pb": ref_pb, "yd": ref_yd,
+        "urdf": urdf,
+        "ee_arg": ee_arg,
+        "file": file,
+        "ee": ee,
+        "dof": dof,
+        "arm": arm,
+        "q": q,
+        "pb": ref_pb,
+        "yd": ref_yd,
     }
 
 
@@ -469,9 +475,13 @@ def _one(type_: str = "revolute", body: str = _LIM, parent: str = "a", child: st
         ("not xml", "cannot parse"),
         (_one(child="zz"), "unknown child link 'zz'"),
         (_one(parent="zz"), "unknown parent link 'zz'"),
-        (_TWO_LINKS.format(joints=_JOINT.format(name="j1", type="revolute", parent="a", child="b", body=_LIM)
-                           + _JOINT.format(name="j2", type="revolute", parent="a", child="b", body=_LIM)),
-         "child of several joints"),
+        (
+            _TWO_LINKS.format(
+                joints=_JOINT.format(name="j1", type="revolute", parent="a", child="b", body=_LIM)
+                + _JOINT.format(name="j2", type="revolute", parent="a", child="b", body=_LIM)
+            ),
+            "child of several joints",
+        ),
         (_one(body='<origin xyz="0 0 1"/>'), "no <limit>"),
         (_one(type_="prismatic", body='<origin xyz="0 0 1"/>'), "no <limit>"),
         (_one(body=_LIM.replace('lower="-1" upper="1"', 'lower="1" upper="-1"')), "lower limit above upper"),

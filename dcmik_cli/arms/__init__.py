@@ -41,6 +41,7 @@ def build_arm(
     assert urdf is not None
     return urdf_arm(urdf, ee_link=ee_link, base_link=base_link)
 
+
 __all__ = [
     "ARM_KINDS",
     "CHAIN_LIMITS",

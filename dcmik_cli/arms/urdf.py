@@ -206,9 +206,7 @@ def urdf_arm_from_text(
     for j in robot.joints:
         for role, name in (("parent", j.parent), ("child", j.child)):
             if name not in known:
-                raise DcmikError(
-                    f"cannot parse URDF {source}: joint {j.name!r} names an unknown {role} link {name!r}"
-                )
+                raise DcmikError(f"cannot parse URDF {source}: joint {j.name!r} names an unknown {role} link {name!r}")
     joint_by_child = {j.child: j for j in robot.joints}
     if len(joint_by_child) != len(robot.joints):
         twice = sorted({j.child for j in robot.joints if sum(k.child == j.child for k in robot.joints) > 1})

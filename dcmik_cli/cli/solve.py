@@ -62,12 +62,8 @@ def solve(
     gamma_pos: Annotated[float, typer.Option("--gamma-pos", help="feedback weight γ of the position")] = 1.0,
     gamma_rot: Annotated[float, typer.Option("--gamma-rot", help="feedback weight γ of the orientation")] = 1.0,
     damping: Annotated[float, typer.Option("--damping", help="lm / exact: initial damping λ")] = 1e-2,
-    lock: Annotated[
-        str | None, typer.Option("--lock", help="joint indices J,... that keep their start value")
-    ] = None,
-    restarts: Annotated[
-        int, typer.Option("--restarts", help="extra random starts per target; the best is kept")
-    ] = 0,
+    lock: Annotated[str | None, typer.Option("--lock", help="joint indices J,... that keep their start value")] = None,
+    restarts: Annotated[int, typer.Option("--restarts", help="extra random starts per target; the best is kept")] = 0,
     start: Annotated[
         Path | None, typer.Option("--start", help="Parquet 'q' column: one start per target, or one row")
     ] = None,
@@ -181,8 +177,28 @@ def solve(
         dev = distributed.init_from_env(dev)
         with distributed.peer_guard():
             done = _solve_and_write(
-                out, model, targets, pose, random, position_only, sequential, pos_tol_m, start, trace, lock,
-                chain, urdf, ee_link, base_link, seed, config, explicit_arm, dev, plant, plant_ee_link, data,
+                out,
+                model,
+                targets,
+                pose,
+                random,
+                position_only,
+                sequential,
+                pos_tol_m,
+                start,
+                trace,
+                lock,
+                chain,
+                urdf,
+                ee_link,
+                base_link,
+                seed,
+                config,
+                explicit_arm,
+                dev,
+                plant,
+                plant_ee_link,
+                data,
             )
     except DcmikError as exc:
         if not distributed.reports_error(exc):  # rank 0 says it; the others exit quietly

@@ -93,9 +93,7 @@ class Problem:
     def score(self, measured: Measured) -> Tensor:
         """``(R,)`` how good a pose is, lower better: success first, then the error that counts."""
         rot = torch.zeros_like(measured.rot_err) if self.config.position_only else measured.rot_err
-        return torch.where(measured.converged, 0.0, 1e6) + torch.nan_to_num(
-            measured.pos_err + rot, nan=1e5, posinf=1e5
-        )
+        return torch.where(measured.converged, 0.0, 1e6) + torch.nan_to_num(measured.pos_err + rot, nan=1e5, posinf=1e5)
 
     @property
     def span(self) -> Tensor:

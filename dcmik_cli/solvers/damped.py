@@ -121,8 +121,9 @@ class DampedSolver(Solver):
         if J_c is not None:
             self.jac[kept] = J_c[accept]
         elif kept.numel():
-            self.update_jacobian(kept, candidate[accept] - q[accept], measured_c.pose[accept] - measured.pose[accept],
-                                 candidate[accept])
+            self.update_jacobian(
+                kept, candidate[accept] - q[accept], measured_c.pose[accept] - measured.pose[accept], candidate[accept]
+            )
         self.error[kept], self.objective[kept] = error_c[accept], objective_c[accept]
         self.damping[rows] = torch.where(
             accept,

@@ -112,7 +112,10 @@ class LoopState:
         r = rows[better]
         best.q[r], best.pose[r], best.sq[r] = self.q[r], now.pose[r], now.sq[r]
         best.pos_err[r], best.rot_err[r], best.converged[r], best.score[r] = (
-            now.pos_err[r], now.rot_err[r], now.converged[r], s[better]
+            now.pos_err[r],
+            now.rot_err[r],
+            now.converged[r],
+            s[better],
         )
 
 

@@ -76,9 +76,9 @@ def jacobian(fn: Model, q: Tensor, dtype: torch.dtype = torch.float64) -> tuple[
     return finite(y.detach().to(torch.float64)), finite(J)
 
 
-def input_gradient(fn: Model, q: Tensor, grad_out: Callable[[Tensor], Tensor], dtype: torch.dtype) -> tuple[
-    Tensor, Tensor
-]:
+def input_gradient(
+    fn: Model, q: Tensor, grad_out: Callable[[Tensor], Tensor], dtype: torch.dtype
+) -> tuple[Tensor, Tensor]:
     """One forward pass of ``fn`` at ``q (B, dof)`` and the back-propagated input gradient.
 
     ``grad_out(y)`` gives ``∂L/∂y (B, 9)`` from the detached float64 output; returns
@@ -157,5 +157,3 @@ def as_batch(x: Tensor | np.ndarray, width: int, rows: int | None, what: str) ->
     if not torch.isfinite(t).all():
         raise DcmikError(f"{what} has NaN or infinite values")
     return t
-
-
