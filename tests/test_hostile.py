@@ -535,6 +535,6 @@ def test_refusals_never_quote_torch_advice(tmp_path: Path) -> None:
 
 
 def test_negative_seed_is_refused_by_the_config() -> None:
-    with pytest.raises(DcmikError, match="--seed must be a non-negative integer"):
+    with pytest.raises(DcmikError, match="seed must be a non-negative integer"):
         GenDataConfig(samples=10, seed=-1)
     GenDataConfig(samples=10, seed=0)
