@@ -445,11 +445,18 @@ def goals(results: dict[str, Any]) -> list[dict[str, Any]]:
             out.append(_goal(goal, b / a <= 2.2, detail))
         else:
             out.append(_goal(goal, False, "not run (the scaling table lacks 40 or 80 joints)"))
-    ddp = {r["processes"]: r["samples_per_s"] for r in results.get("training", []) if "processes" in r}
-    goal = "2-process training (torchrun) >= 1.6x one process (20-joint chain)"
+    rows = [r for r in results.get("training", []) if "processes" in r]
+    ddp = {r["processes"]: r["samples_per_s"] for r in rows if r.get("batch_mode", "per process") == "per process"}
+    same = {r["processes"]: r["samples_per_s"] for r in rows if r.get("batch_mode") == "global"}
+    goal = "2-process training (torchrun) >= 1.6x one process (20-joint chain, batch 128 per process)"
     if 1 in ddp and 2 in ddp:
         ratio = ddp[2] / ddp[1]
-        out.append(_goal(goal, ratio >= 1.6, f"{ddp[2]:,.0f} vs {ddp[1]:,.0f} samples/s = {ratio:.2f}x"))
+        detail = f"{ddp[2]:,.0f} vs {ddp[1]:,.0f} samples/s = {ratio:.2f}x"
+        if 1 in same and 2 in same:
+            detail += (
+                f" (one global batch of 128 cut in two: {same[2]:,.0f} vs {same[1]:,.0f} = {same[2] / same[1]:.2f}x)"
+            )
+        out.append(_goal(goal, ratio >= 1.6, detail))
     else:
         out.append(_goal(goal, False, "not run"))
     return out
@@ -622,11 +629,23 @@ def main(argv: list[str] | None = None) -> int:
         if "ddp" not in skip:
             log(f"dcmik train in {args.ddp_processes} processes (torchrun), 20-joint chain")
             procs = [int(n) for n in args.ddp_processes.split(",") if n]
-            ddp = ddp_measure(procs, joints=20, seconds=args.ddp_seconds, batch=args.train_batch, threads=args.threads)
+            # both ways to split: each process a batch of its own (DDP's scaling, the goal), and one global
+            # batch cut over the processes (the same training as one process, its step shared)
+            ddp = [
+                *ddp_measure(
+                    procs,
+                    joints=20,
+                    seconds=args.ddp_seconds,
+                    batch=args.train_batch,
+                    threads=args.threads,
+                    per_process=True,
+                ),
+                *ddp_measure(procs, joints=20, seconds=args.ddp_seconds, batch=args.train_batch, threads=args.threads),
+            ]
             for r in ddp:
                 # the same model as the `dcm` throughput row; `processes` tells the two kinds of row apart
                 results["training"].append({"cell": r["model"], **r})
-                log(f"  {r['processes']} process(es): {r['samples_per_s']:,.0f} samples/s")
+                log(f"  {r['processes']} process(es), batch {r['batch_mode']}: {r['samples_per_s']:,.0f} samples/s")
 
     if "scaling" not in skip:
         joints = tuple(int(j) for j in args.scaling_joints.split(",") if j)

@@ -107,19 +107,22 @@ def measure(
     batch: int = 128,
     threads: int = 1,
     repeats: int = 1,
+    per_process: bool = False,
 ) -> list[dict[str, Any]]:
     """Rows ``{"model": "dcm", "joints", "processes", "samples_per_s", ...}``, one per process count.
 
     ``seconds``: about how long the timed epochs of one process take; with the rate of
     :func:`probe_rate` it sizes the dataset (``seconds × rate / (EPOCHS - 1)`` training rows, at
     least 16 global batches). Each run also spends torchrun's and torch's start-up (seconds) and one
-    warm-up epoch. ``batch`` is the global batch: it must split evenly over every process count.
+    warm-up epoch. ``batch`` is the global batch: it must split evenly over every process count; with
+    ``per_process`` it is each process's batch instead (the global batch grows with the processes, as DDP
+    scales: ``--batch-size`` is per process).
     """
     from dcmik_cli.arms import chain_arm
     from dcmik_cli.generate import GenDataConfig, generate_dataset
 
     for n in processes:
-        if n < 1 or batch % n:
+        if n < 1 or (batch % n and not per_process):
             raise ValueError(f"the global batch {batch} does not split over {n} process(es)")
     rate = probe_rate(joints, batch, threads)
     train_rows = max(16 * batch, round(seconds * rate / (EPOCHS - 1)))
@@ -131,15 +134,16 @@ def measure(
         generate_dataset(chain_arm(joints), GenDataConfig(samples=rows, seed=0), data)
         for _ in range(repeats):
             for n in processes:
-                runs[n].append(_one_run(n, data, folder, EPOCHS, batch, threads))
+                runs[n].append(_one_run(n, data, folder, EPOCHS, batch * n if per_process else batch, threads))
     return [
         {
             "model": "dcm",
             "joints": joints,
             "processes": n,
             "samples_per_s": round(max(r["samples_per_s"] for r in runs[n]), 1),
-            "batch": batch,
-            "per_process_batch": batch // n,
+            "batch": batch * n if per_process else batch,
+            "per_process_batch": batch if per_process else batch // n,
+            "batch_mode": "per process" if per_process else "global",
             "threads": threads,
             "device": "cpu",
             "train_rows": runs[n][0]["train_rows"],

@@ -266,28 +266,32 @@ def render(res: dict[str, Any]) -> str:
         )
         L.append("")
     if ddp:
-        one = next((r["samples_per_s"] for r in ddp if r["processes"] == 1), None)
         d0 = ddp[0]
         L += [
             f"`dcmik train` itself on a {d0['joints']}-joint chain in 1 process and under torchrun "
-            f"(`pipelines/bench_ddp.py`: gloo on CPU, {d0['threads']} torch thread per process, the same "
-            f"global batch {d0['batch']} split over the processes, {d0['train_rows']:,} training rows); "
-            "samples/s of the training passes as the checkpoint records them, the first epoch dropped as "
-            "warm-up:",
+            f"(`pipelines/bench_ddp.py`: gloo on CPU, {d0['threads']} torch thread per process, "
+            f"{d0['train_rows']:,} training rows), two ways: each process a batch of its own (the global batch "
+            "grows with the processes: how DDP scales, `--batch-size` is per process) and one global batch cut "
+            "over the processes (the same training as one process). Samples/s of the training passes as the "
+            "checkpoint records them, the first epoch dropped as warm-up:",
             "",
         ]
-        L += _table(
-            ["processes", "batch per process", "samples/s", "× one process"],
-            [
+        rows = []
+        for mode in ("per process", "global"):
+            part = [r for r in ddp if r.get("batch_mode", "global") == mode]
+            one = next((r["samples_per_s"] for r in part if r["processes"] == 1), None)
+            rows += [
                 [
+                    mode,
                     str(r["processes"]),
                     str(r["per_process_batch"]),
+                    str(r["batch"]),
                     f"{r['samples_per_s']:,.0f}",
                     f"{r['samples_per_s'] / one:.2f}" if one else "–",
                 ]
-                for r in ddp
-            ],
-        )
+                for r in part
+            ]
+        L += _table(["batch", "processes", "batch per process", "global batch", "samples/s", "× one process"], rows)
         L.append("")
 
     if res.get("scaling"):
