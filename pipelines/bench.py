@@ -48,7 +48,7 @@ from dcmik_cli.arms import Arm, chain_arm, urdf_arm
 from dcmik_cli.io import atomic_path
 from dcmik_cli.model import ModelConfig, PoseModel
 from dcmik_cli.solvers import SolveConfig, solve
-from pipelines.bench_ddp import measure as ddp_measure
+from pipelines.bench_ddp import measure_fresh as ddp_measure
 from pipelines.bench_ik import (
     POS_TOL,
     ROT_TOL,

@@ -100,6 +100,22 @@ def _one_run(processes: int, data: Path, folder: Path, epochs: int, batch: int, 
     }
 
 
+def measure_fresh(processes: list[int], **kw: Any) -> list[dict[str, Any]]:
+    """:func:`measure` in a fresh Python process: a parent that has run other torch work (the bench)
+    keeps threads that take CPU from the training runs (measured: 2 processes 1.0x one process inside
+    the bench, 1.7x from a fresh process on the same idle machine)."""
+    flags = [f"--processes={','.join(map(str, processes))}"]
+    for key, value in kw.items():
+        if key == "per_process":
+            flags += ["--per-process"] if value else []
+        else:
+            flags.append(f"--{key}={value}")
+    r = subprocess.run([sys.executable, "-m", "pipelines.bench_ddp", *flags], capture_output=True, text=True, cwd=ROOT)
+    if r.returncode != 0:
+        raise RuntimeError(f"pipelines.bench_ddp failed:\n{r.stderr[-2000:]}")
+    return [json.loads(line) for line in r.stdout.splitlines() if line.startswith("{")]
+
+
 def measure(
     processes: list[int],
     joints: int = 20,
@@ -161,6 +177,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--batch", type=int, default=128, help="global batch (split over the processes)")
     ap.add_argument("--threads", type=int, default=1, help="torch threads per process")
     ap.add_argument("--repeats", type=int, default=1)
+    ap.add_argument("--per-process", action="store_true", help="--batch is each process's batch, not the global one")
     args = ap.parse_args(argv)
     rows = measure(
         [int(x) for x in args.processes.split(",")],
@@ -169,6 +186,7 @@ def main(argv: list[str] | None = None) -> None:
         batch=args.batch,
         threads=args.threads,
         repeats=args.repeats,
+        per_process=args.per_process,
     )
     for row in rows:
         print(json.dumps(row), flush=True)
