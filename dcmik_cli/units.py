@@ -162,10 +162,11 @@ def axes_to_rotation(pose: Any) -> np.ndarray:
     if a.ndim == 1:
         a = a[None]
     axes = a[:, -6:]
-    z = axes[:, :3] / np.linalg.norm(axes[:, :3], axis=1, keepdims=True)
-    x = axes[:, 3:] - (axes[:, 3:] * z).sum(1, keepdims=True) * z
-    x = x / np.linalg.norm(x, axis=1, keepdims=True)
-    y = np.cross(z, x)
+    with np.errstate(invalid="ignore", divide="ignore"):  # a degenerate row (no pose) gives NaN, not a warning
+        z = axes[:, :3] / np.linalg.norm(axes[:, :3], axis=1, keepdims=True)
+        x = axes[:, 3:] - (axes[:, 3:] * z).sum(1, keepdims=True) * z
+        x = x / np.linalg.norm(x, axis=1, keepdims=True)
+        y = np.cross(z, x)
     return np.stack([x, y, z], axis=-1)
 
 
