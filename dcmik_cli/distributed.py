@@ -209,6 +209,22 @@ def peer_guard() -> Iterator[None]:
         ) from None
 
 
+@contextlib.contextmanager
+def ranks() -> Iterator[None]:
+    """What every command does around its work: a failed collective becomes one :class:`PeerFailure`
+    (:func:`peer_guard`); bad input, which every rank meets alike, is printed by rank 0 while the other
+    ranks exit quietly with status 2 (:func:`reports_error`); the process group is left at the end."""
+    try:
+        with peer_guard():
+            yield
+    except DcmikError as exc:
+        if not reports_error(exc):
+            raise SystemExit(2) from None
+        raise
+    finally:
+        shutdown()
+
+
 def barrier() -> None:
     """Wait until every process gets here (no-op in one process)."""
     if is_distributed():

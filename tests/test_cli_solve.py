@@ -10,10 +10,10 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 import torch
+from cli_run import dcmik_in_process
 
 from dcmik_cli.arms import chain_arm
 from dcmik_cli.checkpoint import save_checkpoint
-from dcmik_cli.cli.app import main
 from dcmik_cli.datasets import write_parquet
 from dcmik_cli.kinematics import forward_kinematics, sample_joints
 from dcmik_cli.model import ModelConfig, PoseModel
@@ -22,13 +22,7 @@ from dcmik_cli.solutions import read_solutions
 
 def run(capsys: pytest.CaptureFixture[str], *args: str) -> tuple[int, str, str]:
     """Run the CLI in this process; returns (exit status, stdout, stderr)."""
-    code = 0
-    try:
-        main(["solve", *args])
-    except SystemExit as exc:
-        code = int(exc.code or 0)
-    out, err = capsys.readouterr()
-    return code, out, err
+    return dcmik_in_process(capsys, "solve", *args)
 
 
 class _Evil:

@@ -25,9 +25,8 @@ import pyarrow.parquet as pq
 import pybullet as pb
 import pybullet_data
 import pytest
+from cli_run import dcmik_in_process
 from scipy.spatial.transform import Rotation
-
-from dcmik_cli.cli.app import main
 
 PANDA = ("franka_panda/panda.urdf", "panda_hand")
 IIWA = ("kuka_iiwa/model.urdf", "lbr_iiwa_link_7")
@@ -37,13 +36,7 @@ TARGET = (0.5, 0.1, 0.4)  # metres; with (1, 0, 0, 0) the link's z axis points d
 
 def run(capsys: pytest.CaptureFixture[str], *args: str) -> tuple[int, str, str]:
     """``dcmik solve ARGS`` in this process; returns (exit status, stdout, stderr)."""
-    code = 0
-    try:
-        main(["solve", *args])
-    except SystemExit as exc:
-        code = int(exc.code or 0)
-    out, err = capsys.readouterr()
-    return code, out, err
+    return dcmik_in_process(capsys, "solve", *args)
 
 
 def read_csv(path: Path) -> list[dict[str, str]]:

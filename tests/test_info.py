@@ -16,26 +16,17 @@ import numpy as np
 import pytest
 import torch
 import yourdfpy
+from cli_run import dcmik_in_process as run
 
 from dcmik_cli.arms import chain_arm, resolve_urdf_path, urdf_arm, urdf_arm_from_text
 from dcmik_cli.checkpoint import save_checkpoint
-from dcmik_cli.cli.app import app, main, tidy_help
+from dcmik_cli.cli.app import app, tidy_help
 from dcmik_cli.cli.help import EXAMPLES
 from dcmik_cli.datasets import dataset_meta, write_parquet
 from dcmik_cli.kinematics import forward_kinematics, sample_joints
 from dcmik_cli.model import ModelConfig, PoseModel
 from dcmik_cli.solutions import solution_meta, write_solutions
 from dcmik_cli.solvers import SolveConfig, solve
-
-
-def run(capsys: pytest.CaptureFixture[str], *args: str) -> tuple[int, str, str]:
-    code = 0
-    try:
-        main(list(args))
-    except SystemExit as exc:
-        code = int(exc.code or 0)
-    out, err = capsys.readouterr()
-    return code, out, err
 
 
 def xml_limits(urdf_text: str) -> dict[str, tuple[str, float, float]]:

@@ -10,25 +10,15 @@ import pyarrow as pa
 import pyarrow.csv as pacsv
 import pytest
 import torch
+from cli_run import dcmik_in_process as cli
 
 from dcmik_cli.arms import Arm, chain_arm
 from dcmik_cli.arms.measured import MeasuredArm, measured_arm
-from dcmik_cli.cli.app import main
 from dcmik_cli.datasets import read_dataset
 from dcmik_cli.errors import DcmikError
 from dcmik_cli.units import pose9_to_metres
 
 POSE = ("x", "y", "z", "qx", "qy", "qz", "qw")
-
-
-def cli(capsys: pytest.CaptureFixture[str], *args: str) -> tuple[int, str, str]:
-    code = 0
-    try:
-        main(list(args))
-    except SystemExit as exc:
-        code = int(exc.code or 0)
-    out, err = capsys.readouterr()
-    return code, out, err
 
 
 def chain_measurements(n: int = 50, seed: int = 0) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:

@@ -10,9 +10,9 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 import torch
+from cli_run import dcmik_in_process as cli
 
 from dcmik_cli.arms import chain_arm, urdf_arm
-from dcmik_cli.cli.app import main
 from dcmik_cli.datasets import FORMAT_VERSION, read_meta, write_parquet
 from dcmik_cli.errors import DcmikError
 from dcmik_cli.kinematics import pose_errors
@@ -73,16 +73,6 @@ def plant_file(tmp_path: Path) -> Path:
 def counted(plant_file: Path) -> int:
     log = plant_file.with_suffix(".count")
     return sum(int(line) for line in log.read_text().split()) if log.exists() else 0
-
-
-def cli(capsys: pytest.CaptureFixture[str], *args: str) -> tuple[int, str, str]:
-    code = 0
-    try:
-        main(list(args))
-    except SystemExit as exc:
-        code = int(exc.code or 0)
-    out, err = capsys.readouterr()
-    return code, out, err
 
 
 def real_targets(n: int, seed: int = 3) -> np.ndarray:

@@ -16,7 +16,6 @@ from rich.table import Table
 
 from dcmik_cli import distributed
 from dcmik_cli.cli.common import DeviceOption, SeedOption, ThreadsOption, console, fail, parse_device, set_threads
-from dcmik_cli.errors import DcmikError
 
 if TYPE_CHECKING:
     from dcmik_cli.evaluation import EvalOutcome
@@ -63,16 +62,9 @@ def eval_command(
         fail(f"--out {out} is a file; eval writes a folder")
     dev = parse_device(device)
     set_threads(threads)
-    try:
+    with distributed.ranks():  # rank 0 says an error; the others exit quietly
         dev = distributed.init_from_env(dev)
-        with distributed.peer_guard():
-            outcomes = _evaluate_all(model, out, config, dev, plant, plant_ee_link)
-    except DcmikError as exc:
-        if not distributed.reports_error(exc):  # rank 0 says it; the others exit quietly
-            raise SystemExit(2) from None
-        raise
-    finally:
-        distributed.shutdown()
+        outcomes = _evaluate_all(model, out, config, dev, plant, plant_ee_link)
     if outcomes is None:  # not rank 0
         return
     report = out / "report.md"

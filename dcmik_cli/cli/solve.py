@@ -16,7 +16,6 @@ from dcmik_cli import distributed
 from dcmik_cli.arms import Arm, build_arm
 from dcmik_cli.cli.common import ThreadsOption, console, fail, parse_device, progress, set_threads, summary_table
 from dcmik_cli.cli.measured import dataset_arm, open_plant, plant_meta, plant_rows, pose_source_for, random_targets
-from dcmik_cli.errors import DcmikError
 from dcmik_cli.io import check_output
 from dcmik_cli.solutions import check_solution_path, read_start, solution_meta, write_solutions, write_trace
 from dcmik_cli.solvers import SOLVERS, SolveConfig, SolveResult, largest_joint_step, parse_lock, solve_sequence
@@ -173,39 +172,32 @@ def solve(
         jacobian_every=jacobian_every,
     )
 
-    try:
+    with distributed.ranks():  # rank 0 says an error; the others exit quietly
         dev = distributed.init_from_env(dev)
-        with distributed.peer_guard():
-            done = _solve_and_write(
-                out,
-                model,
-                targets,
-                pose,
-                random,
-                position_only,
-                sequential,
-                pos_tol_m,
-                start,
-                trace,
-                lock,
-                chain,
-                urdf,
-                ee_link,
-                base_link,
-                seed,
-                config,
-                explicit_arm,
-                dev,
-                plant,
-                plant_ee_link,
-                data,
-            )
-    except DcmikError as exc:
-        if not distributed.reports_error(exc):  # rank 0 says it; the others exit quietly
-            raise SystemExit(2) from None
-        raise
-    finally:
-        distributed.shutdown()
+        done = _solve_and_write(
+            out,
+            model,
+            targets,
+            pose,
+            random,
+            position_only,
+            sequential,
+            pos_tol_m,
+            start,
+            trace,
+            lock,
+            chain,
+            urdf,
+            ee_link,
+            base_link,
+            seed,
+            config,
+            explicit_arm,
+            dev,
+            plant,
+            plant_ee_link,
+            data,
+        )
     if done is not None:
         _summary(*done)
 

@@ -23,7 +23,6 @@ from dcmik_cli.cli.common import (
     set_threads,
     summary_table,
 )
-from dcmik_cli.errors import DcmikError
 from dcmik_cli.io import check_output
 from dcmik_cli.training import TrainConfig, TrainingInterrupted, train_model
 
@@ -54,7 +53,7 @@ def train(
     ] = False,
 ) -> None:
     """Train the forward model q -> pose; the checkpoint is saved after every epoch."""
-    try:
+    with distributed.ranks():  # bad input and divergence reach every rank alike: rank 0 says it
         check_output(out, "--out", {"--data": data, "--init-from": init_from})  # before any work
         dev = parse_device(device)
         set_threads(threads)
@@ -73,13 +72,6 @@ def train(
         )
         dev = distributed.init_from_env(dev)
         _train(data, out, config, dev, resume)
-    except DcmikError as exc:
-        # Bad input and divergence reach every rank alike: rank 0 says it, the others exit quietly.
-        if not distributed.reports_error(exc):
-            raise SystemExit(2) from None
-        raise
-    finally:
-        distributed.shutdown()
 
 
 def _train(data: Path, out: Path, config: TrainConfig, dev: Any, resume: bool) -> None:
