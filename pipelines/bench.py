@@ -48,6 +48,7 @@ from dcmik_cli.arms import Arm, chain_arm, urdf_arm
 from dcmik_cli.io import atomic_path
 from dcmik_cli.model import ModelConfig, PoseModel
 from dcmik_cli.solvers import SolveConfig, solve
+from pipelines.bench_ddp import cpu_share, cpu_ticks
 from pipelines.bench_ddp import measure_fresh as ddp_measure
 from pipelines.bench_ik import (
     POS_TOL,
@@ -82,7 +83,13 @@ def dcmik_settings(per_method: dict[str, dict[str, Any]], **common: Any) -> dict
 
 
 # dcmik solver settings (docs/design.md §6); restarts add uniform random starts to the middle-of-limits one.
+# Where they differ from SolveConfig's defaults they were chosen on validation targets (VALIDATION_SEED,
+# never the bench's own), and the bench measures the alternatives again on them in every run
+# (`settings_section`, the report's "How the settings were chosen").
 GRADIENT = {"iterations": 200, "eta": 0.5, "momentum": 0.5}
+# lm on the Panda: restart rows wait until their target's first start stalls, and a row stalls after 5
+# iterations without a 10 % gain (eager restarts ran four rows per target from the first iteration)
+LM_RESTARTS = {"lazy_restarts": True, "patience": 5}
 # lm on the Panda: a fresh Jacobian every accepted step (K = 1). With the 100-epoch Panda model, 300
 # targets, 3 restarts: K = 1 99.3 % vs K = 3 98.7 % at the same seconds (lazy restarts), so K = 1; the
 # bench measures the comparison again in every run (README).
@@ -90,7 +97,7 @@ LM_JACOBIAN_EVERY = 1
 PANDA_SETTINGS = dcmik_settings(
     {
         "exact": {"iterations": 50},
-        "lm": {"iterations": 100, "jacobian_every": LM_JACOBIAN_EVERY},
+        "lm": {"iterations": 100, "jacobian_every": LM_JACOBIAN_EVERY, **LM_RESTARTS},
         "gradient": GRADIENT,
         "fd": {"iterations": 50},
     },
@@ -102,12 +109,31 @@ CHAIN_SETTINGS = dcmik_settings(
     {
         "exact": {"iterations": CHAIN_ITERATIONS},
         "lm": {"iterations": CHAIN_ITERATIONS},
-        "gradient": {**GRADIENT, "iterations": CHAIN_ITERATIONS},
+        # 120 joint values: the Jacobian turns faster along the path than on 7, so the metric is taken
+        # every 3 iterations (at no extra pass: the step after a refresh reads its gradient off it)
+        "gradient": {**GRADIENT, "iterations": CHAIN_ITERATIONS, "metric_every": 3, "eta": 0.7},
         "fd": {"iterations": CHAIN_ITERATIONS},
     },
     restarts=0,
     seed=1,
 )
+VALIDATION_SEED = 77  # the targets the settings were chosen on (the bench's own: TARGET_SEED)
+# the alternatives the bench measures again on validation targets: arm -> (method, overrides, targets)
+SETTING_CHOICES: dict[str, tuple[tuple[str, dict[str, Any]], ...]] = {
+    "franka_panda": (
+        ("lm", {"lazy_restarts": False, "patience": 10}),
+        ("lm", {"lazy_restarts": True, "patience": 10}),
+        ("lm", {"lazy_restarts": True, "patience": 5}),
+        ("gradient", {"lazy_restarts": False}),
+        ("gradient", {"lazy_restarts": True}),
+    ),
+    "chain40": (
+        ("gradient", {"metric_every": 10, "eta": 0.5}),
+        ("gradient", {"metric_every": 5, "eta": 0.7}),
+        ("gradient", {"metric_every": 3, "eta": 0.7}),
+    ),
+}
+SETTING_TARGETS = {"franka_panda": 300, "chain40": 200}
 TIGHT_METHODS = ("exact", "lm")  # the tight-tolerance rows (Panda)
 JACOBIAN_EVERY = (1, 3, 5)  # lm's Jacobian refresh periods compared on the Panda
 JACOBIAN_EVERY_TARGETS = 200
@@ -237,6 +263,28 @@ def jacobian_every_section(
         row, _ = bench_solver(dcmik_solver(f"dcmik-lm K={k}", arm, c, model), arm, targets, runs=1, warmup=10)
         rows.append({"jacobian_every": k, **{f: row[f] for f in ("targets", "success", "seconds", "pos_err_median")}})
         log(f"  lm jacobian_every={k}: success {row['success']:.3f} in {row['seconds']:.2f} s")
+    return rows
+
+
+def settings_section(arm_name: str, arm: Arm, settings: dict[str, SolveConfig], model: Any) -> list[dict[str, Any]]:
+    """The alternatives of :data:`SETTING_CHOICES` for ``arm_name`` against the bench's settings, on
+    validation targets (:data:`VALIDATION_SEED`), one timed solve each after a warm-up:
+    ``{"method", "changes", "chosen", "targets", "success", "seconds", ...}``."""
+    _, targets = make_targets(arm, SETTING_TARGETS[arm_name], VALIDATION_SEED)
+    rows = []
+    for method, changes in SETTING_CHOICES[arm_name]:
+        base = settings[dcmik_label(method)]
+        c = SolveConfig(**{**base.to_json(), "lock": tuple(base.lock), **changes})
+        row, _ = bench_solver(dcmik_solver(f"dcmik-{method} {changes}", arm, c, model), arm, targets, runs=1, warmup=10)
+        rows.append(
+            {
+                "method": method,
+                "changes": changes,
+                "chosen": c == base,
+                **{f: row[f] for f in ("targets", "success", "seconds", "pos_err_median")},
+            }
+        )
+        log(f"  {method} {changes}: success {row['success']:.3f} in {row['seconds']:.2f} s")
     return rows
 
 
@@ -452,6 +500,9 @@ def goals(results: dict[str, Any]) -> list[dict[str, Any]]:
     if 1 in ddp and 2 in ddp:
         ratio = ddp[2] / ddp[1]
         detail = f"{ddp[2]:,.0f} vs {ddp[1]:,.0f} samples/s = {ratio:.2f}x"
+        two = next(r for r in rows if r["processes"] == 2 and r.get("batch_mode", "per process") == "per process")
+        if two.get("busy_cores") is not None:
+            detail += f"; the 2-process run got {two['busy_cores']:.2f} busy cores, {100 * two['steal']:.0f}% stolen"
         if 1 in same and 2 in same:
             detail += (
                 f" (one global batch of 128 cut in two: {same[2]:,.0f} vs {same[1]:,.0f} = {same[2] / same[1]:.2f}x)"
@@ -540,12 +591,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--skip",
         default="",
-        help="comma list of sections to skip: panda,chain,training,ddp,scaling,jacobian_every,profile",
+        help="comma list of sections to skip: panda,chain,training,ddp,scaling,jacobian_every,settings,profile",
     )
     ap.add_argument("--note", default="", help="free text recorded with the machine (e.g. 'CPU shared')")
     args = ap.parse_args(argv)
 
     began = time.perf_counter()
+    ticks = cpu_ticks()
     torch.set_num_threads(args.threads)
     skip = {s for s in args.skip.split(",") if s}
     results: dict[str, Any] = {
@@ -584,6 +636,11 @@ def main(argv: list[str] | None = None) -> int:
             results["jacobian_every"] = jacobian_every_section(
                 panda, targets[:JACOBIAN_EVERY_TARGETS], PANDA_SETTINGS["dcmik-lm"], model
             )
+        if model is not None and "settings" not in skip:
+            log(f"franka_panda: settings on {SETTING_TARGETS['franka_panda']} validation targets")
+            results.setdefault("settings", {})["franka_panda"] = settings_section(
+                "franka_panda", panda, PANDA_SETTINGS, model
+            )
         results["_panda"] = (panda, targets, model)
 
     if "chain" not in skip:
@@ -618,6 +675,9 @@ def main(argv: list[str] | None = None) -> int:
         ik_section(
             "chain40", chain, targets, CHAIN_SETTINGS, model, others, args.runs, args.run_budget, results, reason
         )
+        if model is not None and "settings" not in skip:
+            log(f"chain40: settings on {SETTING_TARGETS['chain40']} validation targets")
+            results.setdefault("settings", {})["chain40"] = settings_section("chain40", chain, CHAIN_SETTINGS, model)
 
     if "training" not in skip:
         log("training throughput, 20-joint chain")
@@ -686,6 +746,8 @@ def main(argv: list[str] | None = None) -> int:
 
     results["analysis"] = analysis(results)
     results["wall_seconds"] = round(time.perf_counter() - began, 1)
+    # what the machine's CPUs did during the whole run (another guest's load on the host shows as steal)
+    results["machine"]["cpu_during_run"] = cpu_share(ticks, cpu_ticks(), results["wall_seconds"])
     args.out.mkdir(parents=True, exist_ok=True)
     settings = {
         "franka_panda": {

@@ -15,6 +15,12 @@ steps, gradient all-reduce included; start-up, validation and checkpoint writes 
 epoch dropped as warm-up, averaged over the rest; with ``repeats`` > 1 the process counts alternate
 (1, N, 1, N, …) and the best repeat is kept, which is what a loaded, shared machine distorts least.
 
+Each run also records what the machine's CPUs did meanwhile (``/proc/stat``, Linux): ``busy_cores``,
+the CPU time all processes got per second of the run, and ``steal``, the share of CPU time the
+hypervisor gave to other guests. On a virtual machine whose host is oversubscribed two busy vCPUs can
+get the work of one core between them: the samples/s of N processes then measure the host, not
+DDP, and the report says so.
+
     python pipelines/bench_ddp.py --processes 1,2 --joints 20 --seconds 20
 """
 
@@ -74,10 +80,39 @@ def probe_rate(joints: int, batch: int, threads: int, steps: int = 4) -> float:
         torch.set_num_threads(previous)
 
 
+def cpu_ticks() -> dict[str, int] | None:
+    """The machine's CPU time so far in clock ticks, all CPUs together (``/proc/stat``'s ``cpu`` line:
+    ``busy`` = user + nice + system + irq + softirq, ``idle`` = idle + iowait, ``steal``), or ``None``
+    where there is no ``/proc/stat``."""
+    try:
+        fields = Path("/proc/stat").read_text().splitlines()[0].split()
+    except (OSError, IndexError):
+        return None
+    if fields[0] != "cpu" or len(fields) < 9:
+        return None
+    user, nice, system, idle, iowait, irq, softirq, steal = (int(x) for x in fields[1:9])
+    return {"busy": user + nice + system + irq + softirq, "idle": idle + iowait, "steal": steal}
+
+
+def cpu_share(before: dict[str, int] | None, after: dict[str, int] | None, wall: float) -> dict[str, float | None]:
+    """``busy_cores`` (CPU time all processes got per second of ``wall``) and ``steal`` (the share of
+    all CPU time the hypervisor took for other guests) between two :func:`cpu_ticks` readings."""
+    if before is None or after is None or wall <= 0:
+        return {"busy_cores": None, "steal": None}
+    d = {k: after[k] - before[k] for k in before}
+    total = sum(d.values())
+    hz = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+    return {
+        "busy_cores": round(d["busy"] / hz / wall, 2),
+        "steal": round(d["steal"] / total, 3) if total > 0 else None,
+    }
+
+
 def _one_run(processes: int, data: Path, folder: Path, epochs: int, batch: int, threads: int) -> dict[str, Any]:
     out = folder / f"model-{processes}.pt"
     out.unlink(missing_ok=True)
     env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)}
+    ticks = cpu_ticks()
     began = time.perf_counter()
     r = subprocess.run(
         _command(processes, data, out, epochs, batch, threads),
@@ -87,6 +122,7 @@ def _one_run(processes: int, data: Path, folder: Path, epochs: int, batch: int, 
         cwd=ROOT,
     )
     wall = time.perf_counter() - began
+    cpu = cpu_share(ticks, cpu_ticks(), wall)
     if r.returncode != 0:
         raise RuntimeError(f"dcmik train with {processes} process(es) failed:\n{r.stderr[-2000:]}")
     ck = torch.load(out, weights_only=True)
@@ -97,6 +133,7 @@ def _one_run(processes: int, data: Path, folder: Path, epochs: int, batch: int, 
         "epoch_samples_per_s": [round(x, 1) for x in rates],
         "wall_s": round(wall, 2),
         "train_rows": int(ck["train_config"]["train_rows"]),
+        **cpu,
     }
 
 
@@ -157,6 +194,8 @@ def measure(
             "joints": joints,
             "processes": n,
             "samples_per_s": round(max(r["samples_per_s"] for r in runs[n]), 1),
+            # the CPU share of the best run (the one whose samples/s is reported)
+            **{k: max(runs[n], key=lambda r: r["samples_per_s"])[k] for k in ("busy_cores", "steal")},
             "batch": batch * n if per_process else batch,
             "per_process_batch": batch if per_process else batch // n,
             "batch_mode": "per process" if per_process else "global",

@@ -88,6 +88,14 @@ STAGES = {
 }
 
 
+def _cpu(share: dict[str, Any] | None) -> str:
+    """How the machine table reads :func:`pipelines.bench_ddp.cpu_share`."""
+    if not share or share.get("busy_cores") is None:
+        return "not measured"
+    stolen = f"{100 * share['steal']:.0f}% of CPU time stolen by the hypervisor"
+    return f"{share['busy_cores']:.2f} busy cores on average, {stolen}"
+
+
 def _wall(res: dict[str, Any]) -> str:
     text = f"{res.get('wall_seconds', 0):.0f} s for `pipelines/bench.py`"
     model = (res.get("models") or {}).get("franka_panda")
@@ -117,6 +125,7 @@ def render(res: dict[str, Any]) -> str:
             ["pytorch_kinematics / pybullet", f"{m['pytorch_kinematics']} / {m['pybullet']}"],
             ["platform", m["platform"]],
             ["bench wall time", _wall(res)],
+            ["CPU during the run", _cpu(m.get("cpu_during_run"))],
         ]
         + ([["note", m["note"]]] if m.get("note") else []),
     )
@@ -273,7 +282,9 @@ def render(res: dict[str, Any]) -> str:
             f"{d0['train_rows']:,} training rows), two ways: each process a batch of its own (the global batch "
             "grows with the processes: how DDP scales, `--batch-size` is per process) and one global batch cut "
             "over the processes (the same training as one process). Samples/s of the training passes as the "
-            "checkpoint records them, the first epoch dropped as warm-up:",
+            "checkpoint records them, the first epoch dropped as warm-up. *busy cores*: the CPU time all "
+            "processes of the machine got per second of the run; *steal*: the share of the machine's CPU time "
+            "its hypervisor gave to other guests meanwhile (`/proc/stat`):",
             "",
         ]
         rows = []
@@ -288,10 +299,32 @@ def render(res: dict[str, Any]) -> str:
                     str(r["batch"]),
                     f"{r['samples_per_s']:,.0f}",
                     f"{r['samples_per_s'] / one:.2f}" if one else "–",
+                    "–" if r.get("busy_cores") is None else f"{r['busy_cores']:.2f}",
+                    "–" if r.get("steal") is None else f"{100 * r['steal']:.0f}%",
                 ]
                 for r in part
             ]
-        L += _table(["batch", "processes", "batch per process", "global batch", "samples/s", "× one process"], rows)
+        head = ["batch", "processes", "batch per process", "global batch", "samples/s", "× one process"]
+        L += _table([*head, "busy cores", "steal"], rows)
+        L.append("")
+
+    if res.get("settings"):
+        L += ["## How the settings were chosen", ""]
+        L += [
+            "Where the dcmik rows above differ from `SolveConfig`'s defaults, the setting was chosen on "
+            "validation targets drawn with another seed (`VALIDATION_SEED` in `pipelines/bench.py`, never the "
+            "targets above), success first, then seconds. The same comparison, measured again in this run "
+            "(one timed solve each; **bold**: the setting the rows above use):",
+            "",
+        ]
+        rows = []
+        for arm_name, part in res["settings"].items():
+            for r in part:
+                changes = ", ".join(f"{k}={v}" for k, v in r["changes"].items())
+                cell = f"**{changes}**" if r["chosen"] else changes
+                result = [str(r["targets"]), f"{r['success']:.1%}", f"{r['seconds']:.2f}"]
+                rows.append([arm_name, f"`{r['method']}`", cell, *result])
+        L += _table(["arm", "method", "settings", "targets", "success", "seconds"], rows)
         L.append("")
 
     if res.get("scaling"):

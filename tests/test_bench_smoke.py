@@ -96,6 +96,18 @@ def test_success_is_judged_at_the_solvers_own_tolerance() -> None:
     assert (check.pos_err[check.success] <= cfg.pos_tol).all()
 
 
+def test_each_setting_choice_holds_the_bench_setting_once() -> None:
+    """The validation comparison must contain the setting the bench rows use, exactly once per method."""
+    for arm_name, settings in (("franka_panda", bench.PANDA_SETTINGS), ("chain40", bench.CHAIN_SETTINGS)):
+        chosen: dict[str, int] = {}
+        for method, changes in bench.SETTING_CHOICES[arm_name]:
+            base = settings[f"dcmik-{method}"]
+            variant = SolveConfig(**{**base.to_json(), "lock": tuple(base.lock), **changes})
+            chosen[method] = chosen.get(method, 0) + (variant == base)
+        assert set(chosen.values()) == {1}, (arm_name, chosen)
+    assert bench.VALIDATION_SEED != bench.TARGET_SEED
+
+
 def test_chain_learned_rows_run_within_50_iterations() -> None:
     for name in ("dcmik-lm", "dcmik-gradient"):
         assert bench.CHAIN_SETTINGS[name].iterations == 50
@@ -130,6 +142,7 @@ def test_report_renders_every_section() -> None:
             "pytorch_kinematics": "0",
             "pybullet": "3",
             "platform": "p",
+            "cpu_during_run": {"busy_cores": 1.5, "steal": 0.25},
         },
         "criterion": {"pos_err_max_arm_lengths": 1e-3, "rot_err_max_rad": 0.01},
         "targets": {"count": 10, "seed": 0},
@@ -149,6 +162,13 @@ def test_report_renders_every_section() -> None:
             {"jacobian_every": k, "targets": 200, "success": 0.99, "seconds": 1.0, "pos_err_median": 1e-4}
             for k in (1, 3, 5)
         ],
+        "settings": {
+            "franka_panda": [
+                {"method": "lm", "changes": {"patience": p}, "chosen": p == 5, "targets": 300, "success": 0.99}
+                | {"seconds": 1.0, "pos_err_median": 1e-4}
+                for p in (5, 10)
+            ]
+        },
         "fk_check": {"chain40_urdf": {"dcmik_urdf": 1e-15, "pytorch_kinematics": 1e-8}},
         "skipped": [{"arm": "chain40", "solver": "dcmik-lm", "reason": "no model"}],
         "training": [
@@ -166,6 +186,8 @@ def test_report_renders_every_section() -> None:
                 "threads": 1,
                 "joints": 20,
                 "train_rows": 1000,
+                "busy_cores": 1.1 * n,
+                "steal": 0.1 * (n - 1),
             }
             for n, rate in ((1, 1000.0), (2, 1500.0))  # 1.5x: missed
         ],
@@ -189,6 +211,8 @@ def test_report_renders_every_section() -> None:
     for heading in ("IK on the Franka Panda", "40-joint universal chain", "Training throughput", "Scaling", "Goals"):
         assert heading in text
     assert "jacobian_every" in text and "× one process" in text and "judged at 1e-05 m, 1e-04 rad" in text
+    assert "How the settings were chosen" in text and "**patience=5**" in text and "patience=10 |" in text
+    assert "25% of CPU time stolen" in text and "2.20 busy cores, 10% stolen" in res["goals"][7]["detail"]
     # the ddp rows stay out of the throughput ratio: dcm 100 vs torch-lstm 100
     assert "100 vs 100 samples/s = 1.00x" in res["goals"][4]["detail"]
 

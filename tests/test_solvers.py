@@ -351,6 +351,41 @@ def test_gradient_with_an_exact_model_converges(chain3: Arm) -> None:
     assert plain.mse_curve[-1] < 0.1 * plain.mse_curve[0]  # the paper's plain loss descends too
 
 
+@pytest.mark.parametrize("every", [1, 3])
+def test_gradient_read_off_the_refresh_jacobian_equals_back_propagation(
+    chain3: Arm, every: int, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """After a metric refresh the step's gradient is ``Jᵀ M (y − z̃)`` from the refresh; it must be the
+    gradient a forward and backward pass gives at the same joints (float64: to rounding)."""
+    from dcmik_cli.solvers import gradient as gradient_module
+
+    model = true_model(chain3)  # float64 and well conditioned: the steps stay below the step cap
+    _, z = targets_of(chain3, 12, seed=8)
+    config = SolveConfig(method="gradient", iterations=12, restarts=1, metric_every=every, inner_steps=2)
+    passes: list[int] = []
+    real = gradient_module.input_gradient
+
+    def counted(*args: object, **kwargs: object) -> tuple[torch.Tensor, torch.Tensor]:
+        passes.append(args[1].shape[0])  # type: ignore[union-attr]
+        return real(*args, **kwargs)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(gradient_module, "input_gradient", counted)
+    read_off = solve(chain3, z, config, model=model)
+    reused = sum(passes)
+    refresh = gradient_module.GradientSolver.refresh_metric
+
+    def stale(self: gradient_module.GradientSolver, rows: torch.Tensor, q: torch.Tensor) -> None:
+        refresh(self, rows, q)
+        self.fresh[rows] = False  # force a forward and backward pass for every gradient
+
+    monkeypatch.setattr(gradient_module.GradientSolver, "refresh_metric", stale)
+    passes.clear()
+    backprop = solve(chain3, z, config, model=model)
+    assert sum(passes) > reused  # the refresh's Jacobian did save passes
+    np.testing.assert_allclose(read_off.q, backprop.q, atol=1e-10)
+    np.testing.assert_allclose(read_off.mse_curve, backprop.mse_curve, rtol=1e-8, atol=1e-14)
+
+
 def test_a_float32_pose_model_runs_every_method(chain3: Arm) -> None:
     torch.manual_seed(0)
     model = PoseModel(ModelConfig(blocks=2, cells=2, step_width=3)).eval()

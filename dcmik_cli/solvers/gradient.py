@@ -21,12 +21,18 @@ on every arm:
   range (the whole step scaled, its direction kept), so a metric taken near a singular configuration
   cannot throw the arm about.
 
+**No pass twice.** A metric refresh takes the model's pose ``y`` and Jacobian ``J`` at the rows' joints;
+the next step's gradient at those same joints is then ``Jᵀ M (y − z̃)``, read off them instead of a
+second forward and backward pass (the same gradient: tested against back-propagation). With
+``metric_every = 1`` every iteration costs one Jacobian, as ``lm``'s does.
+
 Why the metric (measured, reports/paper): with the plain loss the Jacobian's two to three decades of
 conditioning leave most targets short of 1e-3 within a few hundred iterations.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any, ClassVar
 
 import torch
@@ -56,11 +62,33 @@ class GradientSolver(Solver):
         dev = problem.targets.device
         self.q_prev = torch.zeros(B, dof, dtype=torch.float64, device=dev)  # Φ(τ−1), for the momentum
         self.metric = torch.zeros(B, 9, 9, dtype=torch.float64, device=dev)  # M of every row
+        # the model's (y, J) of the last refresh, valid while the row has not moved since (``fresh``)
+        self.y = torch.zeros(B, 9, dtype=torch.float64, device=dev)
+        self.jac = torch.zeros(B, 9, dof, dtype=torch.float64, device=dev)
+        self.fresh = torch.zeros(B, dtype=torch.bool, device=dev)
 
     def refresh_metric(self, rows: Tensor, q: Tensor) -> None:
         p = self.problem
-        _, J = p.model_jacobian(q)
+        y, J = p.model_jacobian(q)
         self.metric[rows] = gradient_metric(J, p.weights, p.free, p.config.metric_every > 0, p.pose_dof)
+        self.y[rows], self.jac[rows], self.fresh[rows] = y, J, True
+
+    def gradient(self, rows: Tensor, q: Tensor, output_gradient: Callable[[Tensor, Tensor], Tensor]) -> Tensor:
+        """``∂L/∂q (R, dof)`` at ``q`` of ``rows``: ``Jᵀ ∂L/∂y`` for rows whose refresh was taken at
+        ``q``, one forward and one backward pass through the model for the others.
+        ``output_gradient(y (R', 9), index (R',))`` gives ``∂L/∂y`` of the rows ``index`` of ``rows``."""
+        p = self.problem
+        assert p.model is not None
+        fresh = self.fresh[rows]
+        grad = torch.empty_like(q)
+        if bool(fresh.any()):
+            i = fresh.nonzero()[:, 0]
+            r = rows[i]
+            grad[i] = (self.jac[r].transpose(1, 2) @ output_gradient(self.y[r], i)[..., None])[..., 0]
+        if not bool(fresh.all()):
+            i = (~fresh).nonzero()[:, 0]
+            _, grad[i] = input_gradient(p.model, q[i], lambda y: output_gradient(y, i), p.model_dtype)
+        return grad
 
     def reset(self, rows: Tensor, q: Tensor, measured: Measured) -> None:
         self.q_prev[rows] = q
@@ -69,25 +97,24 @@ class GradientSolver(Solver):
     def step(self, rows: Tensor, q: Tensor, measured: Measured) -> tuple[Tensor, Measured]:
         p, cfg = self.problem, self.problem.config
         targets, u, metric = p.targets[rows], measured.pose, self.metric[rows]
-        held: list[Tensor] = []  # with inner steps: eq. 4's desired output, taken at the measured joints
+        # with inner steps: eq. 4's desired output, taken at the measured joints (first inner step)
+        held = torch.zeros_like(targets)
 
-        def output_gradient(y: Tensor) -> Tensor:
+        def output_gradient(y: Tensor, i: Tensor, first: bool) -> Tensor:
             if not cfg.feedback:
-                desired = targets
-            elif held:
-                desired = held[0]
+                desired = targets[i]
+            elif not first:
+                desired = held[i]
             else:
-                desired = y + p.gains * (targets - u)
-                if cfg.inner_steps > 1:
-                    held.append(desired)
-            return (metric @ (y - desired)[..., None])[..., 0]
+                desired = held[i] = y + p.gains * (targets[i] - u[i])
+            return (metric[i] @ (y - desired)[..., None])[..., 0]
 
-        assert p.model is not None
         previous = self.q_prev[rows]
         # one measured pose per iteration; with ``inner_steps`` K > 1 the model alone takes K momentum
         # steps towards the held z̃ in between (the paper's feedback, asked of the arm once per K steps)
-        for _ in range(cfg.inner_steps if cfg.feedback else 1):
-            _, grad = input_gradient(p.model, q, output_gradient, p.model_dtype)
+        for k in range(cfg.inner_steps if cfg.feedback else 1):
+            grad = self.gradient(rows, q, lambda y, i, first=k == 0: output_gradient(y, i, first))
+            self.fresh[rows] = False  # the rows move now: the refresh's (y, J) no longer describe them
             step = cfg.eta * (grad * p.free)
             # no joint moves by more than STEP_CAP of its range in one gradient step (the direction is
             # kept): a stale metric near a singular start would otherwise throw the arm about
