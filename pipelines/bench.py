@@ -44,6 +44,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from dcmik_cli.allocator import keep_freed_memory
 from dcmik_cli.arms import Arm, chain_arm, urdf_arm
 from dcmik_cli.io import atomic_path
 from dcmik_cli.model import ModelConfig, PoseModel
@@ -117,6 +118,7 @@ CHAIN_SETTINGS = dcmik_settings(
     restarts=0,
     seed=1,
 )
+TRAIN_ROUNDS = 3  # turns of the training-throughput models (bench_train.py --rounds)
 VALIDATION_SEED = 77  # the targets the settings were chosen on (the bench's own: TARGET_SEED)
 # the alternatives the bench measures again on validation targets: arm -> (method, overrides, targets)
 SETTING_CHOICES: dict[str, tuple[tuple[str, dict[str, Any]], ...]] = {
@@ -304,6 +306,9 @@ def train_throughput(joints: int, models: str, seconds: float, threads: int, bat
         str(seconds),
         "--models",
         models,
+        # the models take turns and each keeps its best round, timed by the CPU time of the one thread
+        # (a host that steals CPU from this virtual machine distorts wall-clock rates by tens of %)
+        *("--rounds", str(TRAIN_ROUNDS), "--clock", "thread" if threads == 1 else "wall"),
     ]
     out = subprocess.run(cmd, check=True, capture_output=True, text=True, cwd=REPO).stdout
     return [json.loads(line) for line in out.splitlines() if line.strip().startswith("{")]
@@ -581,7 +586,7 @@ def main(argv: list[str] | None = None) -> int:
         "--run-budget", type=float, default=40.0, help="stop repeating a solver's timed runs past this many seconds"
     )
     ap.add_argument("--threads", type=int, default=1, help="torch threads for every solver and for training throughput")
-    ap.add_argument("--train-seconds", type=float, default=4.0, help="timed seconds per cell (throughput)")
+    ap.add_argument("--train-seconds", type=float, default=6.0, help="timed seconds per cell (throughput)")
     ap.add_argument("--train-batch", type=int, default=128)
     ap.add_argument("--ddp-processes", default="1,2", help="process counts of the torchrun training rows")
     ap.add_argument("--ddp-seconds", type=float, default=10.0, help="about how long each torchrun run trains")
@@ -598,6 +603,7 @@ def main(argv: list[str] | None = None) -> int:
 
     began = time.perf_counter()
     ticks = cpu_ticks()
+    keep_freed_memory()  # as `dcmik` does (dcmik_cli.allocator)
     torch.set_num_threads(args.threads)
     skip = {s for s in args.skip.split(",") if s}
     results: dict[str, Any] = {

@@ -258,7 +258,14 @@ def render(res: dict[str, Any]) -> str:
             f"Forward + backward of the MSE loss, batch {r0['batch']}, {r0['hidden']} units per hidden layer "
             f"(24 blocks × 3 cells), {r0['threads']} torch thread(s), {r0['joints']} recurrent steps "
             "(`pipelines/bench_train.py`). `torch-lstm` is `torch.nn.LSTM(3, 72, num_layers=2)` + a linear "
-            "layer: the same width with torch's fused C++ kernel (no peepholes, no gate-to-gate weights).",
+            "layer: the same width with torch's fused C++ kernel (no peepholes, no gate-to-gate weights). "
+            + (
+                f"The models took {len(r0['rounds'])} turns each and keep their best; "
+                f"{'CPU time of the one thread' if r0.get('clock') == 'thread' else 'wall clock'}; every round "
+                "is in `bench.json`."
+                if r0.get("rounds")
+                else ""
+            ),
             "",
         ]
         L += _table(

@@ -5,7 +5,11 @@ plus the settings. ``dcm-autograd`` / ``lstm-autograd`` run our cells through pl
 of the hand-written BPTT. ``torch-lstm`` is ``torch.nn.LSTM(step_width, blocks*cells, num_layers=2)`` and a
 linear output layer: the same width, torch's own (C++) recurrent kernel, no peepholes.
 
-    python pipelines/bench_train.py --joints 20 --batch 128 --threads 1 --seconds 5 [--clock thread]
+    python pipelines/bench_train.py --joints 20 --batch 128 --threads 1 --seconds 5 [--clock thread] [--rounds 3]
+
+With ``--rounds R`` the models take turns (dcm, torch-lstm, dcm, torch-lstm, …), each round ``seconds / R``
+per model, and each model's best round is kept: on a shared virtual machine the host's load comes and
+goes over seconds, and taking turns gives every model the same chances of a quiet moment.
 """
 
 from __future__ import annotations
@@ -17,6 +21,7 @@ import time
 import torch
 from torch import nn
 
+from dcmik_cli.allocator import keep_freed_memory
 from dcmik_cli.model import ModelConfig, PoseModel
 
 
@@ -68,13 +73,16 @@ def main() -> None:
     ap.add_argument(
         "--models", default="dcm,lstm,torch-lstm", help="comma list: dcm lstm rnn torch-lstm dcm-autograd ..."
     )
+    ap.add_argument("--rounds", type=int, default=1, help="the models take turns this many times; best round kept")
     args = ap.parse_args()
 
+    keep_freed_memory()  # as `dcmik` does: step buffers reused, not faulted in afresh each step
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     device = torch.device(args.device)
     u = torch.randn(args.batch, args.joints, args.step_width, device=device)
     target = torch.randn(args.batch, 9, device=device)
+    models: dict[str, nn.Module] = {}
     for name in args.models.split(","):
         if name == "torch-lstm":
             model: nn.Module = TorchLSTM(args.step_width, args.blocks * args.cells)
@@ -83,12 +91,18 @@ def main() -> None:
             cfg = ModelConfig(cell=cell, blocks=args.blocks, cells=args.cells, step_width=args.step_width)
             model = PoseModel(cfg)
             model.fused = not name.endswith("-autograd")  # "dcm-autograd": without the fused BPTT
-        model.to(device).train()
-        clock = time.thread_time if args.clock == "thread" else time.perf_counter
-        rate = bench(model, u, target, args.seconds, args.min_iters, clock)
+        models[name] = model.to(device).train()
+    clock = time.thread_time if args.clock == "thread" else time.perf_counter
+    rounds = max(1, args.rounds)
+    rates: dict[str, list[float]] = {name: [] for name in models}
+    for _ in range(rounds):
+        for name, model in models.items():
+            rates[name].append(bench(model, u, target, args.seconds / rounds, args.min_iters, clock))
+    for name, model in models.items():
         row = {
             "cell": name,
-            "samples_per_s": round(rate, 1),
+            "samples_per_s": round(max(rates[name]), 1),
+            "rounds": [round(r, 1) for r in rates[name]],
             "joints": args.joints,
             "batch": args.batch,
             "hidden": args.blocks * args.cells,

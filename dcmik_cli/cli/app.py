@@ -15,6 +15,7 @@ from typing import Annotated, Any
 
 import typer
 
+from dcmik_cli.allocator import keep_freed_memory
 from dcmik_cli.cli import eval as eval_cli
 from dcmik_cli.cli import gen_data, info, solve, train
 from dcmik_cli.cli.common import console, err_console, report_error
@@ -111,6 +112,7 @@ def _registry_help(command: typer.main.click.Group) -> None:  # type: ignore[nam
 
 def main(argv: list[str] | None = None) -> None:
     """Run the CLI; bad input of any kind ends in one stderr line and exit status 2."""
+    keep_freed_memory()  # the step buffers of every training step and solver iteration: no page faults
     command = tidy_help(typer.main.get_command(app))
     _registry_help(command)
     args = list(argv if argv is not None else sys.argv[1:])
