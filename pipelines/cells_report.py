@@ -123,9 +123,11 @@ def cells_section(args: argparse.Namespace) -> str:
         lines += [
             f"**Reduced run**: arms {', '.join(args.arms)} only"
             + (f" (left out: {', '.join(left_out)})" if left_out else "")
-            + f", {args.epochs} epochs per cell, because the machine is shared by several engineers and the full "
-            "run takes hours on two cores. The full configuration is `make paper-cells` with its defaults "
-            "(chains 5, 10, 20, 40 and crustcrawler4, 60 epochs).",
+            + f", {args.epochs} epochs per cell, because the full run takes hours on this machine: two virtual "
+            "cores whose host can, when both are busy, give them about one core's work between them (the share "
+            "the hypervisor takes is its steal time, which `reports/bench/README.md` records per run). The full "
+            "configuration is `make paper-cells` with its defaults (chains 5, 10, 20, 40 and crustcrawler4, "
+            "60 epochs).",
             "",
         ]
     lines += [
