@@ -26,6 +26,9 @@ CELLS_RESTARTS ?= 4
 CELLS_METHODS ?= gradient,lm
 CELLS_CELLS ?= dcm lstm rnn
 CELLS_ARMS ?= chain5 chain10 chain20 chain40 crustcrawler4
+# the RNN once more on chain5 at a tenth of the default peak learning rate: whether it fails for its cell
+# or for a learning rate tuned for the gated cells
+CELLS_RNN_LR ?= 3e-3
 CELLS_TRAIN = --schedule $(CELLS_SCHEDULE) --epochs $(CELLS_EPOCHS) --seed 0
 CELLS_EVAL = --targets $(CELLS_TARGETS) --iterations $(CELLS_ITERATIONS) --methods $(CELLS_METHODS) --seed 0
 # the arms of `make paper`'s data, under this pipeline's own folder so the two never share a stale file
@@ -67,9 +70,13 @@ CELLS_COMMAND = make paper-cells CELLS_ARMS="$(CELLS_ARMS)" CELLS_CELLS="$(CELLS
 	CELLS_SAMPLES=$(CELLS_SAMPLES) CELLS_TARGETS=$(CELLS_TARGETS) CELLS_ITERATIONS=$(CELLS_ITERATIONS) \
 	CELLS_RESTARTS=$(CELLS_RESTARTS)
 
-paper-cells: $(CELLS_RESULTS) pipelines/cells_report.py
+$(CELLS)/chain5-rnn-lr.pt: $(CELLS)/data/chain5.parquet
+	$(call train_model,$@,$(CELLS_TRAIN) --cell rnn --lr $(CELLS_RNN_LR) --data $<)
+
+paper-cells: $(CELLS_RESULTS) $(CELLS)/chain5-rnn-lr.pt pipelines/cells_report.py
 	$(BIN)/python -m pipelines.cells_report cells --root $(CELLS) --arms $(CELLS_ARMS) --cells $(CELLS_CELLS) \
-		--out reports/paper --epochs $(CELLS_EPOCHS) --command '$(CELLS_COMMAND)'
+		--out reports/paper --epochs $(CELLS_EPOCHS) --command '$(CELLS_COMMAND)' \
+		--rnn-lr-model $(CELLS)/chain5-rnn-lr.pt
 
 # --- curriculum, measured: chain 20 and 40 from scratch against from the next smaller chain ---------
 # Both get CURRICULUM_EPOCHS in total: the initialised model's parent chain counts towards it, so the

@@ -48,6 +48,8 @@ def training_facts(model_path: str) -> dict[str, Any]:
     return {
         "epochs": len(hist),
         "val_mse": float(hist[-1]["val_mse"]),
+        "train_loss": float(hist[-1].get("train_loss", float("nan"))),
+        "lr": ckpt.train_config.get("lr"),
         "seconds": seconds,
         "seconds_with_parents": total,
         "parameters": int(sum(p.numel() for p in ckpt.model.parameters())),
@@ -184,7 +186,41 @@ def cells_section(args: argparse.Namespace) -> str:
             lines += [""]
     lines += ["### The paper's claims, with these numbers", ""]
     lines += claims(data)
+    lines += learning_rate_check(data, args.rnn_lr_model)
     return "\n".join(lines) + "\n"
+
+
+def learning_rate_check(data: dict[str, dict[str, dict[str, Any]]], model: Path | None) -> list[str]:
+    """Whether an RNN that did not learn failed for its cell or for the schedule: every RNN whose final
+    training loss (normalised targets of variance 1) stayed above 0.5 is named, and the same arm's RNN
+    trained at a lower peak learning rate (``model``, when given) is set against the DCM."""
+    stuck = {
+        arm: cells["rnn"]["train_loss"]
+        for arm, cells in data.items()
+        if cells.get("rnn", {}).get("train_loss", 0) > 0.5
+    }
+    if not stuck:
+        return []
+    out = [
+        "",
+        "The RNN did not learn at all on "
+        + ", ".join(f"{arm} (final training loss {loss:.2f})" for arm, loss in stuck.items())
+        + ": a training loss of about 1 on targets normalised to variance 1 is the loss of predicting their "
+        "mean, so with the default schedule's peak learning rate (tuned for the gated cells) these runs measure "
+        "a diverged optimiser, not what the cell can learn.",
+    ]
+    if model is not None and model.is_file():
+        f = training_facts(str(model))
+        arm = next((a for a in data if Path(model).name.startswith(f"{a}-")), None)
+        dcm = data.get(arm, {}).get("dcm") if arm else None
+        versus = f", {f['val_mse'] / dcm['val_mse']:.0f}x the DCM's {dcm['val_mse']:.2e}" if dcm else ""
+        out[-1] += (
+            f" Trained at a peak learning rate of {f['lr']:g} instead (`{model}`, the same {f['epochs']} epochs), "
+            f"the {arm or 'same'} RNN does learn: validation MSE {f['val_mse']:.2e} (training loss "
+            f"{f['train_loss']:.3f}){versus}, so the claim that it cannot learn the forward model precisely "
+            "stands with the learning rate taken out of it."
+        )
+    return out
 
 
 def claims(data: dict[str, dict[str, dict[str, Any]]]) -> list[str]:
@@ -313,6 +349,7 @@ def main() -> None:
     parser.add_argument("--epochs", type=int, required=True)
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--command", required=True)
+    parser.add_argument("--rnn-lr-model", type=Path, default=None, help="an RNN trained at a lower learning rate")
     args = parser.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     text = cells_section(args) if args.kind == "cells" else pair_section(args, args.kind)

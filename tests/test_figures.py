@@ -259,3 +259,14 @@ def test_report_sections_are_replaced_in_place_and_kept_by_the_paper_report(tmp_
         "<!-- cells:begin -->\n## cells\nsecond\n<!-- cells:end -->\n",
         "<!-- schedule:begin -->\n## schedule\nonly\n<!-- schedule:end -->\n",
     ]
+
+
+def test_an_rnn_that_did_not_learn_is_named_with_the_learning_rate_check() -> None:
+    from pipelines.cells_report import learning_rate_check
+
+    cell = {"val_mse": 1e-3, "train_loss": 0.01}
+    learnt = {"chain5": {"dcm": cell, "rnn": {**cell, "train_loss": 0.2}}}
+    assert learning_rate_check(learnt, None) == []
+    stuck = {"chain5": {"dcm": cell, "rnn": {**cell, "train_loss": 1.02}}, "chain10": {"dcm": cell}}
+    text = " ".join(learning_rate_check(stuck, None))
+    assert "did not learn at all on chain5 (final training loss 1.02)" in text and "chain10" not in text
