@@ -320,6 +320,7 @@ def pair_section(args: argparse.Namespace, kind: str) -> str:
         "|---|---|---:|---:|---:|---:|---:|",
     ]
     verdicts = []
+    gains: dict[str, float] = {}  # curriculum: scratch MSE / initialised MSE per chain
     for arm in arms:
         models = load_models(args.root / "eval" / arm / "metrics.json")
         facts = {}
@@ -336,6 +337,21 @@ def pair_section(args: argparse.Namespace, kind: str) -> str:
             better, worse = (a, b) if fa["val_mse"] < fb["val_mse"] else (b, a)
             ratio = max(fa["val_mse"], fb["val_mse"]) / min(fa["val_mse"], fb["val_mse"])
             verdicts.append(f"- {arm}: `{better}` reaches a {ratio:.1f}x lower validation MSE than `{worse}`.")
+            if kind == "curriculum":
+                by = {name.rsplit("-", 1)[-1]: f for name, (_, f) in facts.items()}
+                if {"scratch", "init"} <= set(by):
+                    gains[arm] = by["scratch"]["val_mse"] / by["init"]["val_mse"]
+    if gains:
+        verdicts += [
+            "",
+            claim(
+                all(g >= 2.0 for g in gains.values()),
+                '"pretraining on fewer joints significantly improves the forward model" (read here as: at least '
+                "2x lower validation MSE for the same total epochs on every chain): "
+                + ", ".join(f"{g:.1f}x on {arm}" for arm, g in gains.items())
+                + ".",
+            ),
+        ]
     return "\n".join([*lines, "", *verdicts]) + "\n"
 
 
