@@ -10,6 +10,7 @@ PAPER_TARGETS ?= 100
 PAPER_ITERATIONS ?= 500
 PAPER_RESTARTS ?= 4
 PAPER_NOTE ?=
+export PAPER_NOTE  # read by the report's recipe from the environment: any quotes in the note stay intact
 PAPER_TRAIN = --schedule $(PAPER_SCHEDULE) --epochs $(PAPER_EPOCHS) --seed 0
 
 # Training runs in NPROC processes (torchrun, gloo on CPU; default: the number of cores). The global
@@ -64,4 +65,4 @@ $(PAPER)/eval-restarts/report.md: $(PAPER_MODELS)
 reports/paper/README.md: $(PAPER)/eval/report.md $(PAPER)/eval-restarts/report.md pipelines/paper_report.py
 	$(BIN)/python -m pipelines.paper_report --eval $(PAPER)/eval --restarts-eval $(PAPER)/eval-restarts --out reports/paper \
 		--command "make paper PAPER_EPOCHS=$(PAPER_EPOCHS) PAPER_SCHEDULE=$(PAPER_SCHEDULE) PAPER_SAMPLES=$(PAPER_SAMPLES)" \
-		--note '$(PAPER_NOTE)'
+		--note "$$PAPER_NOTE"
