@@ -436,8 +436,10 @@ def render(res: dict[str, Any]) -> str:
         "- dcmik's solvers run every start of every target as one batch: a target stops all its rows as "
         "soon as any of its starts meets the tolerance (`dcmik_cli.solvers`). Their seconds include "
         "everything `dcmik_cli.solvers.solve` does (setup, restarts, the final true-pose check).",
-        "- The machine was shared with other engineers' jobs during the run (the load average at start is "
-        "in the machine table): compare only numbers of this one run, not with other runs.",
+        "- The machine is a virtual one whose host runs other guests: the CPU time they take from it is its "
+        "steal time (the machine table's *CPU during the run*, and per torchrun run in its table), and it "
+        "varies over minutes. Every solver and model of this run was timed under the same conditions in "
+        "turn; compare only numbers of this one run, not with other runs.",
         "",
     ]
     return "\n".join(L)
