@@ -4,22 +4,18 @@ target that converges costs nothing, and sizes that cannot fit are refused befor
 from __future__ import annotations
 
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
+from cli_run import dcmik_process
 
 from dcmik_cli.arms import chain_arm
 from dcmik_cli.solvers import SolveConfig, solve
 
-ROOT = Path(__file__).resolve().parents[1]
-
 
 def dcmik(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "dcmik_cli", *args], capture_output=True, text=True, cwd=ROOT, timeout=120
-    )
+    return dcmik_process(*args)
 
 
 def test_a_billion_iterations_on_converging_targets_finish_at_once() -> None:

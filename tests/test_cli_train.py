@@ -6,7 +6,6 @@ from __future__ import annotations
 import os
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -14,26 +13,18 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 import torch
+from cli_run import ROOT, dcmik_process, dcmik_spawn
 
 from dcmik_cli.arms import chain_arm, urdf_arm
 from dcmik_cli.checkpoint import load_checkpoint, save_checkpoint
 from dcmik_cli.generate import GenDataConfig, generate_dataset
 from dcmik_cli.model import ModelConfig, PoseModel
 
-ROOT = Path(__file__).parents[1]
-ENV = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "COLUMNS": "200"}
 TINY = ["--blocks", "3", "--cells", "2", "--batch-size", "32"]
 
 
 def dcmik(*args: str, timeout: float = 120) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "dcmik_cli.cli.app", *args],
-        capture_output=True,
-        text=True,
-        env=ENV,
-        cwd=ROOT,
-        timeout=timeout,
-    )
+    return dcmik_process(*args, timeout=timeout)
 
 
 @pytest.fixture(scope="module")
@@ -157,13 +148,8 @@ def test_diverging_run_exits_2_without_output(files: dict[str, Path], tmp_path: 
 def test_ctrl_c_saves_last_epoch_and_resume_continues(files: dict[str, Path], tmp_path: Path) -> None:
     out = tmp_path / "m.pt"
     args = ["train", "--data", str(files["data"]), "--out", str(out), "--epochs", "400", *TINY]
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "dcmik_cli.cli.app", *args],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        env=ENV,
-        cwd=ROOT,
+    proc = dcmik_spawn(
+        *args,
         # A job started in the background (nohup, `&`) inherits SIGINT ignored, and Python then keeps
         # ignoring it; give the child the default so Ctrl-C reaches it as on a terminal.
         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),

@@ -20,8 +20,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from cli_run import ROOT, dcmik_process
 
-ROOT = Path(__file__).parents[1]
 HERE = Path(__file__).resolve()
 # DCMIK_DIST_TIMEOUT bounds every collective: a hang would end after it, the dead-rank test must end sooner.
 TIMEOUT_S = 60
@@ -103,25 +103,8 @@ def test_two_process_solve_equals_one_process(tiny_chain_model: Path, tmp_path: 
     args = ["--model", str(tiny_chain_model), "--random", "9", "--seed", "4", "--restarts", "2"]
     for method, iterations in (("exact", "40"), ("lm", "15")):
         one, two = tmp_path / f"one-{method}.parquet", tmp_path / f"two-{method}.parquet"
-        r1 = subprocess.run(
-            [
-                sys.executable,
-                "-m",
-                "dcmik_cli",
-                "solve",
-                *args,
-                "--method",
-                method,
-                "--iterations",
-                iterations,
-                "--out",
-                str(one),
-            ],
-            capture_output=True,
-            text=True,
-            env=ENV,
-            cwd=ROOT,
-            timeout=150,
+        r1 = dcmik_process(
+            "solve", *args, "--method", method, "--iterations", iterations, "--out", str(one), env=ENV, timeout=150
         )
         assert r1.returncode == 0, r1.stderr
         r2 = torchrun(
@@ -157,14 +140,7 @@ def test_two_process_eval_equals_one_process(tiny_chain_model: Path, tmp_path: P
         "gradient,lm,exact",
     ]
     one, two = tmp_path / "one", tmp_path / "two"
-    r1 = subprocess.run(
-        [sys.executable, "-m", "dcmik_cli", "eval", *args, "--out", str(one)],
-        capture_output=True,
-        text=True,
-        env=ENV,
-        cwd=ROOT,
-        timeout=150,
-    )
+    r1 = dcmik_process("eval", *args, "--out", str(one), env=ENV, timeout=150)
     assert r1.returncode == 0, r1.stderr
     r2 = torchrun("-m", "dcmik_cli", "eval", *args, "--out", str(two))
     assert r2.returncode == 0, r2.stderr

@@ -11,7 +11,6 @@ import signal
 import socket
 import stat
 import subprocess
-import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -21,6 +20,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 import torch
+from cli_run import ROOT, dcmik_process, dcmik_spawn
 
 from dcmik_cli.arms import chain_arm, urdf_arm, urdf_arm_from_text
 from dcmik_cli.checkpoint import check_optimizer_state, load_checkpoint, model_from_dict, read_checkpoint_dict
@@ -33,20 +33,11 @@ from dcmik_cli.pybullet_fk import PyBulletArm
 from dcmik_cli.training import TrainConfig, make_optimizer, train_model
 from dcmik_cli.urdf_checks import check_urdf_text
 
-ROOT = Path(__file__).parents[1]
 URDF = ROOT / "data/arms/crustcrawler4.urdf"
-ENV = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "COLUMNS": "200"}
 
 
 def dcmik(*args: str, env: dict[str, str] | None = None, timeout: float = 120) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "dcmik_cli.cli.app", *args],
-        capture_output=True,
-        text=True,
-        env={**ENV, **(env or {})},
-        cwd=ROOT,
-        timeout=timeout,
-    )
+    return dcmik_process(*args, env=env, timeout=timeout)
 
 
 def snapshot(folder: Path) -> dict[str, Any]:
@@ -193,14 +184,7 @@ def cli_runs(base: dict[str, Path], tmp_path_factory: pytest.TempPathFactory) ->
         folder = tmp_path_factory.mktemp(case)
         args, words = _cli_cases(base, folder)[case]
         before = snapshot(folder)
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "dcmik_cli.cli.app", *args],
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-            env=ENV,
-            cwd=ROOT,
-        )
+        proc = dcmik_spawn(*args)
         started[case] = (proc, args, before, folder, words)
     runs = {}
     for case, (proc, args, before, folder, words) in started.items():
@@ -338,14 +322,7 @@ def test_interrupts_remove_the_temporary_file(tmp_path: Path) -> None:
 def test_cli_sigterm_leaves_no_file(tmp_path: Path) -> None:
     out = tmp_path / "big.parquet"
     args = ["gen-data", "--chain", "40", "--samples", "2000000", "--out", str(out)]
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "dcmik_cli.cli.app", *args],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
-        text=True,
-        env=ENV,
-        cwd=ROOT,
-    )
+    proc = dcmik_spawn(*args, stdout=subprocess.DEVNULL)
     try:
         deadline = time.monotonic() + 60
         while not list(tmp_path.iterdir()) and time.monotonic() < deadline and proc.poll() is None:
