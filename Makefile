@@ -26,6 +26,9 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet "$(TORCH_PIN)"
 	$(BIN)/python -m pip install --quiet -e ".[test]"
+	# the gated cells' compiled step kernels (dcmik_cli/fastcell.py), built once here so that no timed
+	# run pays for it; where they cannot be built dcmik runs its pure-torch steps
+	$(BIN)/python -m dcmik_cli.fastcell
 	touch $@
 
 setup: $(STAMP)

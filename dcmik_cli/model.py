@@ -35,7 +35,10 @@ over contiguous memory), keeps each layer's state as one tensor written in place
 buffers, applies the peephole and gate-to-gate weights as block-diagonal matmuls, saves the local
 derivatives once per step, and replaces autograd with a hand-written backpropagation through time:
 the step loop carries only the recurrent gradients and every weight gradient is one reduction over
-all steps afterwards. The autograd path stays available as :meth:`PoseModel.core_autograd` (any
+all steps afterwards. On CPU the step itself (forward, backward, tangents) is a compiled kernel where
+one can be built (:mod:`dcmik_cli.fastcell`: a few loops over these buffers instead of ~15 operators,
+the local derivatives recomputed in the backward instead of stored); the pure-torch steps below are
+the fallback and the kernels' reference. The autograd path stays available as :meth:`PoseModel.core_autograd` (any
 order of derivatives, ``torch.func``); both give the same outputs on the same weights (tested).
 
 :meth:`PoseModel.jacobian` gives ``∂ pose / ∂q (N, 9, dof)`` from one forward pass: the nine output
@@ -232,9 +235,14 @@ class _Saved(NamedTuple):
     CS: tuple[Tensor, Tensor]  # (n, 2, C, B, 1, N): tanh(cell input)_t and s_{t-1} (zero at t = 0)
     TAU: tuple[Tensor, Tensor]  # (n, C, B, 1, N): tanh(s_t)
     H: tuple[Tensor, Tensor]  # (n, H, N): h_t (unit c·B + b)
-    D: tuple[Tensor, Tensor] | None  # (n, 2C+3, B, 1, N): ω(1-τ²), σ' of ι φ ω, ι(1-c²); with save only
+    # (n, 2C+3, B, 1, N) per layer: ω(1-τ²), σ' of ι φ ω, ι(1-c²); with save only, and after compiled
+    # steps only once a pure-torch pass asks for them (:func:`_torch_views`)
+    D: list[Tensor | None] | None
     L: tuple[_Links, _Links]
-    V: tuple[list[_StepViews], list[_StepViews]]  # per layer and slot: the views the steps use
+    V: tuple[list[_StepViews], list[_StepViews]]  # per layer and slot: the views the pure-torch steps use
+    params: tuple[Tensor | None, ...]
+    B: int
+    C: int
 
 
 class _StepViews(NamedTuple):
@@ -323,6 +331,47 @@ def _gated_step_into(a: Tensor, t: int, v: _StepViews, vp: _StepViews, L: _Links
         torch.addcmul(v.i, v.i, v.dic, value=-1.0, out=v.dic)  # ∂s/∂(cell input) = ι (1 - c²)
 
 
+def _fast_ops(x: Tensor) -> Any | None:
+    """The compiled step kernels (:mod:`dcmik_cli.fastcell`) where they apply to ``x``: a plain CPU
+    tensor (not under ``vmap``) of float32 or float64; else ``None`` (the pure-torch steps)."""
+    if x.device.type != "cpu" or x.dtype not in (torch.float32, torch.float64) or not _plain(x):
+        return None
+    from dcmik_cli import fastcell
+
+    return fastcell.ops()
+
+
+def _torch_views(S: _Saved, with_derivatives: bool) -> None:
+    """Give ``S`` what the pure-torch steps read: the local derivatives (``with_derivatives``, computed
+    from the saved states in one batched pass when compiled steps made them) and the step views."""
+    B, C = S.B, S.C
+    if S.V[0]:
+        return
+    if with_derivatives:
+        _derivatives(S)
+    for layer in (0, 1):
+        D = None if S.D is None else S.D[layer]
+        S.V[layer].extend(_step_views(S.Z[layer], S.CS[layer], S.TAU[layer], S.H[layer], D, S.L[layer], B, C))
+
+
+def _derivatives(S: _Saved) -> None:
+    """Fill ``S.D`` (saved passes only) where compiled steps left it to be computed on demand."""
+    assert S.D is not None, "the local derivatives exist only for a saved forward pass"
+    for layer in (0, 1):
+        if S.D[layer] is None:
+            S.D[layer] = _local_derivatives(S.Z[layer], S.CS[layer], S.TAU[layer], S.C)
+
+
+def _local_derivatives(Z: Tensor, CS: Tensor, TAU: Tensor, C: int) -> Tensor:
+    """``D (n, 2C+3, B, 1, N)`` of :class:`_Saved` from the states: ω(1-τ²), σ' = g(1-g), ι(1-c²)."""
+    g = Z[:, C:]
+    D = torch.empty(Z.shape[0], 2 * C + 3, *Z.shape[2:], dtype=Z.dtype, device=Z.device)
+    torch.mul(g[:, 2:3], 1 - TAU * TAU, out=D[:, :C])
+    torch.mul(g, 1 - g, out=D[:, C : C + 3])
+    torch.mul(g[:, :1], 1 - CS[:, 0] * CS[:, 0], out=D[:, C + 3 :])
+    return D
+
+
 def _gated_forward(u: Tensor, params: tuple[Tensor | None, ...], B: int, C: int, save: bool) -> tuple[Tensor, _Saved]:
     """The whole two-layer gated network on normalised inputs ``u (N, T, w)``, without autograd.
 
@@ -335,27 +384,37 @@ def _gated_forward(u: Tensor, params: tuple[Tensor | None, ...], B: int, C: int,
     N, T, w = u.shape
     n = T if save else min(T, 2)
     kw: dict[str, Any] = {"dtype": u.dtype, "device": u.device}
+    fast = _fast_ops(u)
     S = _Saved(
         Z=(torch.empty(n, C + 3, B, 1, N, **kw), torch.empty(n, C + 3, B, 1, N, **kw)),
         CS=(torch.empty(n, 2, C, B, 1, N, **kw), torch.empty(n, 2, C, B, 1, N, **kw)),
         TAU=(torch.empty(n, C, B, 1, N, **kw), torch.empty(n, C, B, 1, N, **kw)),
         H=(torch.empty(n, B * C, N, **kw), torch.empty(n, B * C, N, **kw)),
-        D=(torch.empty(n, 2 * C + 3, B, 1, N, **kw), torch.empty(n, 2 * C + 3, B, 1, N, **kw)) if save else None,
+        D=[None, None] if save else None,
         L=(_links(P1, V1, B), _links(P2, V2, B)),
         V=([], []),
+        params=params,
+        B=B,
+        C=C,
     )
-    for layer in (0, 1):
-        D = None if S.D is None else S.D[layer]
-        S.V[layer].extend(_step_views(S.Z[layer], S.CS[layer], S.TAU[layer], S.H[layer], D, S.L[layer], B, C))
+    if fast is None:
+        _torch_views(S, with_derivatives=save)
     V1s, V2s = S.V
     # layer 1's step-input part and bias for every step in one batched matmul: (T, 3B + H, N)
     base1 = torch.baddbmm(b1.view(1, -1, 1), W1[:w].t().expand(T, -1, -1), u.permute(1, 2, 0))
     W1h_t, W2_t, b2c = W1[w:].t(), W2.t(), b2.view(-1, 1)
     for t in range(T):
         i, p = t % n, (t - 1) % n
-        a1 = base1[t] if t == 0 else torch.addmm(base1[t], W1h_t, V2s[p].hf)
-        _gated_step_into(a1, t, V1s[i], V1s[p], S.L[0], B, C)
-        _gated_step_into(torch.addmm(b2c, W2_t, V1s[i].hf), t, V2s[i], V2s[p], S.L[1], B, C)
+        a1 = base1[t] if t == 0 else torch.addmm(base1[t], W1h_t, S.H[1][p])
+        if fast is None:
+            _gated_step_into(a1, t, V1s[i], V1s[p], S.L[0], B, C)
+            _gated_step_into(torch.addmm(b2c, W2_t, V1s[i].hf), t, V2s[i], V2s[p], S.L[1], B, C)
+            continue
+        for layer, a, P, V in ((0, a1, P1, V1), (1, None, P2, V2)):
+            if a is None:
+                a = torch.addmm(b2c, W2_t, S.H[0][i])
+            Z = S.Z[layer]
+            fast.step_forward(a, Z[p] if t else None, Z[i], S.CS[layer][i], S.TAU[layer][i], S.H[layer][i], P, V)
     y = torch.addmm(bo.view(-1, 1), Wo, S.H[1][(T - 1) % n]).t()
     return y, S
 
@@ -438,11 +497,30 @@ def _gated_bptt(
         bufs = (torch.empty(n, G, K, N, **kw), torch.empty(n, G, K, N, **kw))
         if keep_da:
             out += [bufs[0], bufs[1]]
+    fast = _fast_ops(dh2) if not S.V[0] else None  # compiled steps read the states, not the step views
+    if fast is None:
+        _torch_views(S, with_derivatives=True)
+    else:
+        assert bufs is not None
+        kr = [S.L[layer].kr for layer in (0, 1)]
+        # two slots per layer for the gradient reaching z_{t-1}: one is read while the other is written
+        DZ = [torch.empty(2, kr[layer], B, K, N, dtype=dh2.dtype, device=dh2.device) for layer in (0, 1)]
+        P = (params[2], params[6])
+        V = (params[3], params[7])
     for t in range(T - 1, -1, -1):
         i = t if keep_da else 0
-        da2, dz2 = _gated_step_grad(dh2, dz2, t, S, 1, B, C, None if bufs is None else bufs[1][i])
-        dh1 = (W2 @ da2.view(G, K * N)).view(-1, K, N)
-        da1, dz1 = _gated_step_grad(dh1, dz1, t, S, 0, B, C, None if bufs is None else bufs[0][i])
+        if fast is not None:
+            da2, da1 = bufs[1][i], bufs[0][i]
+            dz2_prev = DZ[1][t % 2] if t else None
+            fast.step_backward(dh2, dz2, S.Z[1][t], S.CS[1][t], S.TAU[1][t], P[1], V[1], da2, dz2_prev)
+            dh1 = (W2 @ da2.view(G, K * N)).view(-1, K, N)
+            dz1_prev = DZ[0][t % 2] if t else None
+            fast.step_backward(dh1, dz1, S.Z[0][t], S.CS[0][t], S.TAU[0][t], P[0], V[0], da1, dz1_prev)
+            dz1, dz2 = dz1_prev, dz2_prev
+        else:
+            da2, dz2 = _gated_step_grad(dh2, dz2, t, S, 1, B, C, None if bufs is None else bufs[1][i])
+            dh1 = (W2 @ da2.view(G, K * N)).view(-1, K, N)
+            da1, dz1 = _gated_step_grad(dh1, dz1, t, S, 0, B, C, None if bufs is None else bufs[0][i])
         if not keep_da:
             out.append(W1x @ da1.view(G, K * N))
         elif bufs is None:
@@ -489,7 +567,7 @@ def _gated_tangent_step(
     if dzp is not None:
         Ap = dzp.shape[2]
         da.view(G, A * N)[: L.nr * B, : Ap * N].addmm_(L.rec, dzp.view(-1, Ap * N)[: L.kr * B])
-    assert S.D is not None
+    assert S.D is not None and S.D[layer] is not None
     d = S.D[layer][t]
     c = cs[0]
     dz = torch.empty(C + 3, B, A, N, dtype=da.dtype, device=da.device)
@@ -518,6 +596,20 @@ def _gated_tangents(u: Tensor, params: tuple[Tensor | None, ...], S: _Saved, inv
     N, T, w = u.shape
     G = W1.shape[1]
     W1h_t, W2_t = W1[w:].t(), W2.t()
+    fast = _fast_ops(u)
+    if fast is None:
+        _derivatives(S)
+
+    def step(da: Tensor, dzp: Tensor | None, t: int, layer: int) -> tuple[Tensor, Tensor]:
+        if fast is None:
+            return _gated_tangent_step(da, dzp, t, S, layer, B, C)
+        A, N_ = da.shape[1:]
+        dz = torch.empty(C + 3, B, A, N_, dtype=da.dtype, device=da.device)
+        dh = torch.empty(B * C, A, N_, dtype=da.dtype, device=da.device)
+        P, V = params[2 + 4 * layer], params[3 + 4 * layer]
+        fast.step_tangent(da, dzp, S.Z[layer][t], S.CS[layer][t], S.TAU[layer][t], P, V, dz, dh)
+        return dz, dh
+
     fresh = (W1[:w] * inv_std.unsqueeze(1)).t().unsqueeze(2).expand(G, w, N)  # d a1 / d q_j at j's step
     dh2: Tensor | None = None
     dz1 = dz2 = None
@@ -528,9 +620,9 @@ def _gated_tangents(u: Tensor, params: tuple[Tensor | None, ...], S: _Saved, inv
             Ap = dh2.shape[1]
             da1 = torch.cat([(W1h_t @ dh2.view(-1, Ap * N)).view(G, Ap, N), fresh], 1)
         A = da1.shape[1]
-        dz1, dh1 = _gated_tangent_step(da1, dz1, t, S, 0, B, C)
+        dz1, dh1 = step(da1, dz1, t, 0)
         da2 = (W2_t @ dh1.view(-1, A * N)).view(G, A, N)
-        dz2, dh2 = _gated_tangent_step(da2, dz2, t, S, 1, B, C)
+        dz2, dh2 = step(da2, dz2, t, 1)
     assert dh2 is not None
     return (Wo @ dh2.view(dh2.shape[0], -1)).view(POSE_DIM, -1, N)
 
@@ -771,12 +863,17 @@ class PoseModel(nn.Module):
 
         Reverse mode costs nine seeds through every step; forward mode carries, at step ``t``, the
         ``(t+1)·w`` directions that have entered by then: ``(dof + w)/2`` on average. Measured on CPU
-        (paper width 24x3, 500 rows, 1 thread, ``w`` = 1 and 3): a forward-mode direction-step costs
-        about 0.75 of a reverse-mode seed-step, so forward mode wins while ``(dof + w)/2 < 9/0.75 = 12``
-        (forward/reverse ms: dof 7 w 1: 56/130; dof 20 w 1: 340/415; dof 24 w 1: 472/452;
-        dof 21 w 3: 116/128).
+        (paper width 24x3, 500 rows, 1 thread, float32):
+
+        - compiled steps (:mod:`dcmik_cli.fastcell`): a direction-step costs about a seed-step, so
+          forward mode wins while ``dof + w <= 18`` (forward/reverse ms: w 1: dof 7 26/49, dof 16
+          108/110, dof 18 131/119; w 3: dof 15 32/34, dof 18 43/39);
+        - pure-torch steps: a direction-step costs about 0.75 of a seed-step, forward while
+          ``dof + w < 24`` (dof 7 w 1: 56/130; dof 20 w 1: 340/415; dof 24 w 1: 472/452; dof 21 w 3:
+          116/128).
         """
-        return "forward" if dof + self.config.step_width < 24 else "reverse"
+        limit = 18 if _fast_ops(self.out.weight.detach()) is not None else 23
+        return "forward" if dof + self.config.step_width <= limit else "reverse"
 
     def jacobian(self, q: Tensor, mode: str = "auto") -> tuple[Tensor, Tensor]:
         """``(y (N, 9), J (N, 9, dof))``: the pose in real units and ``∂ forward(q) / ∂q`` at ``q (N, dof)``.

@@ -344,6 +344,7 @@ def test_jacobian_mode_rule_and_bad_input() -> None:
     panda = PoseModel(ModelConfig(step_width=1))
     chain = PoseModel(ModelConfig(step_width=3))
     assert panda.jacobian_mode(7) == "forward" and chain.jacobian_mode(120) == "reverse"
+    assert chain.jacobian_mode(15) == "forward" and chain.jacobian_mode(30) == "reverse"  # either step kind
     with pytest.raises(DcmikError):
         chain.jacobian(torch.randn(2, 10))  # not a multiple of the step width
     with pytest.raises(DcmikError):

@@ -215,9 +215,10 @@ def test_restarts_return_the_best_start_and_ties_go_to_the_lowest_index(chain3: 
     base = many.restart == 0
     assert base.any() and not base.all()  # both cases occur on these targets
     # start 0 runs as it would alone until its target is solved (docs/design.md §6.1), so where it wins
-    # the answer is the lone solve's
-    np.testing.assert_array_equal(many.q[base], one.q[base])
-    np.testing.assert_array_equal(many.pos_err[base], one.pos_err[base])
+    # the answer is the lone solve's: to rounding, since a row's last bits depend on whether a vector
+    # kernel's body or its scalar tail computed it (its place in the batch; seen on AVX2, not AVX-512)
+    np.testing.assert_allclose(many.q[base], one.q[base], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(many.pos_err[base], one.pos_err[base], rtol=0, atol=1e-12)
     # a random start wins only with a success (which stops the target's rows) or by beating start 0
     # strictly: argmin gives a tie to the lowest index
     assert np.all(many.converged[~base] | (score(many)[~base] < score(one)[~base]))

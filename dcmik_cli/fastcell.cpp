@@ -1,0 +1,331 @@
+// One step of a gated layer (dcm or peephole lstm), forward and backward, for dcmik_cli/model.py.
+//
+// The contract is model.py's: the same feature-major buffers (batch ``N`` innermost), the same
+// equations and the same results as its pure-torch step functions (``_gated_step_into``,
+// ``_gated_step_grad``; tested against them). What this file adds is speed: the step's
+// elementwise work and the peephole / gate-link terms are a few loops over contiguous memory
+// instead of ~15 separate torch operators, each with its own dispatch and its own pass over memory.
+// sigmoid and tanh stay ATen's (vectorised) kernels.
+//
+// Layouts (B blocks, C cells, G = 3B + C·B preactivation rows [ι (B) | φ (B) | ω (B) | cells (C·B)]):
+//   a        (G, N)             preactivations W x_t + b; the forward adds the link terms in place
+//   z        (C+3, B, N)        [s_t (C) | ι_t | φ_t | ω_t]
+//   cs       (2, C, B, N)       [tanh(cell input)_t (C) | s_{t-1} (C)]
+//   tau, h   (C, B, N)          tanh(s_t), h_t = ω_t tanh(s_t) (unit c·B + b)
+//   P        (3, C, B)          peepholes of [ι, φ, ω];  V (3, 3, B) gate links v[i, j] (j -> i), or empty
+// Backward with K output seeds sharing one forward: dh (C·B, K, N), dz (kr, B, K, N) the gradient
+// reaching z_t from step t+1 (kr = C+3 with links, C without), da (G, K, N), dzp (kr, B, K, N).
+// Forward mode with A tangent directions: da (G, A, N) the tangents of the preactivations, dzp
+// (C+3 or C, B, Ap, N) those of z_{t-1} for the first Ap <= A directions (the others enter at this
+// step), dz (C+3, B, A, N) and dh (C·B, A, N) out.
+#include <ATen/ATen.h>
+#include <torch/library.h>
+
+namespace {
+
+template <typename T>
+void links_prev(T* __restrict a, const T* __restrict zp, const T* __restrict P, const T* __restrict V, int64_t B,
+                int64_t C, int64_t N) {
+  // ι, φ read s_{t-1} (peepholes) and, with links, all three gates of t-1; ω reads ω_{t-1}
+  for (int64_t b = 0; b < B; ++b) {
+    T* __restrict ai = a + b * N;
+    T* __restrict af = a + (B + b) * N;
+    for (int64_t c = 0; c < C; ++c) {
+      const T pi = P[c * B + b], pf = P[(C + c) * B + b];
+      const T* __restrict s = zp + (c * B + b) * N;
+      for (int64_t n = 0; n < N; ++n) {
+        ai[n] += pi * s[n];
+        af[n] += pf * s[n];
+      }
+    }
+    if (V) {
+      for (int64_t j = 0; j < 3; ++j) {
+        const T vi = V[j * B + b], vf = V[(3 + j) * B + b];
+        const T* __restrict g = zp + ((C + j) * B + b) * N;
+        for (int64_t n = 0; n < N; ++n) {
+          ai[n] += vi * g[n];
+          af[n] += vf * g[n];
+        }
+      }
+      T* __restrict ao = a + (2 * B + b) * N;
+      const T vo = V[8 * B + b];
+      const T* __restrict g = zp + ((C + 2) * B + b) * N;
+      for (int64_t n = 0; n < N; ++n) ao[n] += vo * g[n];
+    }
+  }
+}
+
+template <typename T>
+void cell_state(T* __restrict a, T* __restrict z, T* __restrict cs, const T* __restrict zp, const T* __restrict P,
+                const T* __restrict V, int64_t B, int64_t C, int64_t N) {
+  // s_t = ι c + φ s_{t-1}; ω's preactivation gains p_ω·s_t (+ v_ωι ι_t + v_ωφ φ_t)
+  for (int64_t b = 0; b < B; ++b) {
+    const T* __restrict gi = z + ((C + 0) * B + b) * N;
+    const T* __restrict gf = z + ((C + 1) * B + b) * N;
+    T* __restrict ao = a + (2 * B + b) * N;
+    for (int64_t c = 0; c < C; ++c) {
+      const T* __restrict cin = cs + (c * B + b) * N;
+      T* __restrict sp = cs + ((C + c) * B + b) * N;
+      T* __restrict s = z + (c * B + b) * N;
+      const T po = P[(2 * C + c) * B + b];
+      if (zp) {
+        const T* __restrict s_prev = zp + (c * B + b) * N;
+        for (int64_t n = 0; n < N; ++n) {
+          sp[n] = s_prev[n];
+          s[n] = gi[n] * cin[n] + gf[n] * s_prev[n];
+          ao[n] += po * s[n];
+        }
+      } else {
+        for (int64_t n = 0; n < N; ++n) {
+          sp[n] = T(0);
+          s[n] = gi[n] * cin[n];
+          ao[n] += po * s[n];
+        }
+      }
+    }
+    if (V) {
+      const T vi = V[6 * B + b], vf = V[7 * B + b];
+      for (int64_t n = 0; n < N; ++n) ao[n] += vi * gi[n] + vf * gf[n];
+    }
+  }
+}
+
+void step_forward(at::Tensor a, const std::optional<at::Tensor>& zp, at::Tensor z, at::Tensor cs, at::Tensor tau,
+                  at::Tensor h, const at::Tensor& P, const std::optional<at::Tensor>& V) {
+  const int64_t C = P.size(1), B = P.size(2), N = a.size(1);
+  TORCH_CHECK(a.is_contiguous() && z.is_contiguous() && cs.is_contiguous() && tau.is_contiguous() &&
+                  h.is_contiguous() && P.is_contiguous(),
+              "fastcell: buffers must be contiguous");
+  AT_DISPATCH_FLOATING_TYPES(a.scalar_type(), "dcmik_step_forward", [&] {
+    using T = scalar_t;
+    T* A = a.data_ptr<T>();
+    T* Z = z.data_ptr<T>();
+    T* CS = cs.data_ptr<T>();
+    const T* ZP = zp ? zp->data_ptr<T>() : nullptr;
+    const T* Pp = P.data_ptr<T>();
+    const T* Vp = V ? V->data_ptr<T>() : nullptr;
+    if (ZP) links_prev<T>(A, ZP, Pp, Vp, B, C, N);
+    at::Tensor zf = z.view({C + 3, B * N}), af = a.view({-1, N});
+    at::Tensor gif = zf.narrow(0, C, 2).view({2 * B, N}), cin = cs.view({2 * C * B, N}).narrow(0, 0, C * B);
+    at::sigmoid_out(gif, af.narrow(0, 0, 2 * B));  // ι, φ
+    at::tanh_out(cin, af.narrow(0, 3 * B, C * B));  // cell inputs
+    cell_state<T>(A, Z, CS, ZP, Pp, Vp, B, C, N);
+    at::Tensor go = zf.narrow(0, C + 2, 1).view({B, N}), tf = tau.view({C * B, N});
+    at::sigmoid_out(go, af.narrow(0, 2 * B, B));  // ω
+    at::tanh_out(tf, zf.narrow(0, 0, C).view({C * B, N}));
+    const T* G = Z + (C + 2) * B * N;
+    const T* TAU = tau.data_ptr<T>();
+    T* H = h.data_ptr<T>();
+    for (int64_t c = 0; c < C; ++c)
+      for (int64_t b = 0; b < B; ++b) {
+        const T* __restrict o = G + b * N;
+        const T* __restrict t = TAU + (c * B + b) * N;
+        T* __restrict out = H + (c * B + b) * N;
+        for (int64_t n = 0; n < N; ++n) out[n] = o[n] * t[n];
+      }
+  });
+}
+
+template <typename T>
+void backward_block(const T* __restrict dh, const T* __restrict dz, const T* __restrict Z, const T* __restrict CS,
+                    const T* __restrict TAU, const T* __restrict P, const T* __restrict V, T* __restrict da,
+                    T* __restrict dzp, int64_t B, int64_t C, int64_t K, int64_t N, int64_t b, int64_t k,
+                    T* __restrict w_o, T* __restrict w_i, T* __restrict w_f) {
+  const bool links = V != nullptr;
+  const int64_t KN = K * N;
+  auto row = [&](int64_t r) { return (r * B + b) * KN + k * N; };  // (rows, B, K, N) tensors
+  auto srow = [&](int64_t r) { return (r * B + b) * N; };           // (rows, B, N) states
+  const T* __restrict zi = Z + srow(C);
+  const T* __restrict zf = Z + srow(C + 1);
+  const T* __restrict zo = Z + srow(C + 2);
+  // do: through h = ω τ, and (links) what step t+1 sends to ω_t; then σ'
+  for (int64_t n = 0; n < N; ++n) w_o[n] = (links && dz) ? dz[row(C + 2) + n] : T(0);
+  for (int64_t c = 0; c < C; ++c) {
+    const T* __restrict g = dh + row(c);
+    const T* __restrict t = TAU + srow(c);
+    for (int64_t n = 0; n < N; ++n) w_o[n] += g[n] * t[n];
+  }
+  T* __restrict dao = da + (2 * B + b) * KN + k * N;
+  for (int64_t n = 0; n < N; ++n) {
+    const T o = zo[n];
+    w_o[n] *= o * (T(1) - o);
+    dao[n] = w_o[n];
+  }
+  // ι_t, φ_t are read by ω_t's links and by step t+1
+  const T vi = links ? V[6 * B + b] : T(0), vf = links ? V[7 * B + b] : T(0);
+  for (int64_t n = 0; n < N; ++n) {
+    w_i[n] = links ? vi * w_o[n] + (dz ? dz[row(C) + n] : T(0)) : T(0);
+    w_f[n] = links ? vf * w_o[n] + (dz ? dz[row(C + 1) + n] : T(0)) : T(0);
+  }
+  for (int64_t c = 0; c < C; ++c) {
+    const T po = P[(2 * C + c) * B + b];
+    const T* __restrict g = dh + row(c);
+    const T* __restrict t = TAU + srow(c);
+    const T* __restrict cin = CS + srow(c);
+    const T* __restrict sp = CS + srow(C + c);
+    const T* __restrict dzs = dz ? dz + row(c) : nullptr;
+    T* __restrict dac = da + ((3 + c) * B + b) * KN + k * N;
+    T* __restrict dps = dzp ? dzp + row(c) : nullptr;
+    for (int64_t n = 0; n < N; ++n) {
+      const T tn = t[n], cn = cin[n];
+      T ds = po * w_o[n] + g[n] * zo[n] * (T(1) - tn * tn);
+      if (dzs) ds += dzs[n];
+      w_i[n] += ds * cn;
+      w_f[n] += ds * sp[n];
+      dac[n] = ds * zi[n] * (T(1) - cn * cn);
+      if (dps) dps[n] = ds * zf[n];  // s_{t-1} -> s_t through φ_t
+    }
+  }
+  T* __restrict dai = da + b * KN + k * N;
+  T* __restrict daf = da + (B + b) * KN + k * N;
+  for (int64_t n = 0; n < N; ++n) {
+    dai[n] = w_i[n] * zi[n] * (T(1) - zi[n]);
+    daf[n] = w_f[n] * zf[n] * (T(1) - zf[n]);
+  }
+  if (!dzp) return;
+  // what reaches z_{t-1}: the peepholes and gate links of this step's ι, φ (and ω)
+  for (int64_t c = 0; c < C; ++c) {
+    const T pi = P[c * B + b], pf = P[(C + c) * B + b];
+    T* __restrict d = dzp + row(c);
+    for (int64_t n = 0; n < N; ++n) d[n] += pi * dai[n] + pf * daf[n];
+  }
+  if (links)
+    for (int64_t j = 0; j < 3; ++j) {
+      const T a_ = V[j * B + b], f_ = V[(3 + j) * B + b], o_ = j == 2 ? V[8 * B + b] : T(0);
+      T* __restrict d = dzp + row(C + j);
+      for (int64_t n = 0; n < N; ++n) d[n] = a_ * dai[n] + f_ * daf[n] + o_ * dao[n];
+    }
+}
+
+void step_backward(const at::Tensor& dh, const std::optional<at::Tensor>& dz, const at::Tensor& z, const at::Tensor& cs,
+                   const at::Tensor& tau, const at::Tensor& P, const std::optional<at::Tensor>& V, at::Tensor da,
+                   const std::optional<at::Tensor>& dzp) {
+  const int64_t C = P.size(1), B = P.size(2), K = da.size(1), N = da.size(2);
+  TORCH_CHECK(dh.is_contiguous() && da.is_contiguous() && z.is_contiguous() && cs.is_contiguous() &&
+                  tau.is_contiguous() && (!dz || dz->is_contiguous()) && (!dzp || dzp->is_contiguous()),
+              "fastcell: buffers must be contiguous");
+  AT_DISPATCH_FLOATING_TYPES(da.scalar_type(), "dcmik_step_backward", [&] {
+    using T = scalar_t;
+    std::vector<T> work(3 * N);
+    const T* Vp = V ? V->data_ptr<T>() : nullptr;
+    for (int64_t b = 0; b < B; ++b)
+      for (int64_t k = 0; k < K; ++k)
+        backward_block<T>(dh.data_ptr<T>(), dz ? dz->data_ptr<T>() : nullptr, z.data_ptr<T>(), cs.data_ptr<T>(),
+                          tau.data_ptr<T>(), P.data_ptr<T>(), Vp, da.data_ptr<T>(), dzp ? dzp->data_ptr<T>() : nullptr,
+                          B, C, K, N, b, k, work.data(), work.data() + N, work.data() + 2 * N);
+  });
+}
+
+template <typename T>
+void tangent_block(const T* __restrict da, const T* __restrict dzp, const T* __restrict Z, const T* __restrict CS,
+                   const T* __restrict TAU, const T* __restrict P, const T* __restrict V, T* __restrict dz,
+                   T* __restrict dh, int64_t B, int64_t C, int64_t A, int64_t Ap, int64_t N, int64_t b, int64_t a) {
+  const bool links = V != nullptr, prev = dzp != nullptr, carried = prev && a < Ap;
+  const int64_t AN = A * N, ApN = Ap * N;
+  auto row = [&](int64_t r) { return (r * B + b) * AN + a * N; };       // (rows, B, A, N)
+  auto prow = [&](int64_t r) { return (r * B + b) * ApN + a * N; };     // (rows, B, Ap, N)
+  auto srow = [&](int64_t r) { return (r * B + b) * N; };               // (rows, B, N)
+  const T* __restrict zi = Z + srow(C);
+  const T* __restrict zf = Z + srow(C + 1);
+  const T* __restrict zo = Z + srow(C + 2);
+  T* __restrict di = dz + row(C);
+  T* __restrict df = dz + row(C + 1);
+  T* __restrict dom = dz + row(C + 2);
+  const T* __restrict dai = da + b * AN + a * N;
+  const T* __restrict daf = da + (B + b) * AN + a * N;
+  const T* __restrict dao = da + (2 * B + b) * AN + a * N;
+  // dι, dφ: the input's tangent, and what z_{t-1}'s tangent brings through the peepholes and links
+  for (int64_t n = 0; n < N; ++n) {
+    di[n] = dai[n];
+    df[n] = daf[n];
+    dom[n] = dao[n];
+  }
+  if (carried) {
+    for (int64_t c = 0; c < C; ++c) {
+      const T pi = P[c * B + b], pf = P[(C + c) * B + b];
+      const T* __restrict s = dzp + prow(c);
+      for (int64_t n = 0; n < N; ++n) {
+        di[n] += pi * s[n];
+        df[n] += pf * s[n];
+      }
+    }
+    if (links) {
+      for (int64_t j = 0; j < 3; ++j) {
+        const T vi = V[j * B + b], vf = V[(3 + j) * B + b];
+        const T* __restrict g = dzp + prow(C + j);
+        for (int64_t n = 0; n < N; ++n) {
+          di[n] += vi * g[n];
+          df[n] += vf * g[n];
+        }
+      }
+      const T vo = V[8 * B + b];
+      const T* __restrict g = dzp + prow(C + 2);
+      for (int64_t n = 0; n < N; ++n) dom[n] += vo * g[n];
+    }
+  }
+  for (int64_t n = 0; n < N; ++n) {
+    di[n] *= zi[n] * (T(1) - zi[n]);
+    df[n] *= zf[n] * (T(1) - zf[n]);
+  }
+  // ds = ι (1 - c²) d(cell input) + dι c + dφ s_{t-1} + φ ds_{t-1}; ω's preactivation reads s_t
+  for (int64_t c = 0; c < C; ++c) {
+    const T po = P[(2 * C + c) * B + b];
+    const T* __restrict dac = da + ((3 + c) * B + b) * AN + a * N;
+    const T* __restrict cin = CS + srow(c);
+    const T* __restrict sp = CS + srow(C + c);
+    const T* __restrict dsp = carried ? dzp + prow(c) : nullptr;
+    T* __restrict ds = dz + row(c);
+    for (int64_t n = 0; n < N; ++n) {
+      const T cn = cin[n];
+      T v = dac[n] * zi[n] * (T(1) - cn * cn) + di[n] * cn;
+      if (prev) v += df[n] * sp[n];
+      if (dsp) v += zf[n] * dsp[n];
+      ds[n] = v;
+      dom[n] += po * v;
+    }
+  }
+  if (links) {
+    const T vi = V[6 * B + b], vf = V[7 * B + b];
+    for (int64_t n = 0; n < N; ++n) dom[n] += vi * di[n] + vf * df[n];
+  }
+  for (int64_t n = 0; n < N; ++n) dom[n] *= zo[n] * (T(1) - zo[n]);
+  for (int64_t c = 0; c < C; ++c) {
+    const T* __restrict t = TAU + srow(c);
+    const T* __restrict ds = dz + row(c);
+    T* __restrict out = dh + row(c);
+    for (int64_t n = 0; n < N; ++n) out[n] = dom[n] * t[n] + zo[n] * (T(1) - t[n] * t[n]) * ds[n];
+  }
+}
+
+void step_tangent(const at::Tensor& da, const std::optional<at::Tensor>& dzp, const at::Tensor& z, const at::Tensor& cs,
+                  const at::Tensor& tau, const at::Tensor& P, const std::optional<at::Tensor>& V, at::Tensor dz,
+                  at::Tensor dh) {
+  const int64_t C = P.size(1), B = P.size(2), A = da.size(1), N = da.size(2);
+  const int64_t Ap = dzp ? dzp->size(2) : 0;
+  TORCH_CHECK(da.is_contiguous() && z.is_contiguous() && cs.is_contiguous() && tau.is_contiguous() &&
+                  dz.is_contiguous() && dh.is_contiguous() && (!dzp || dzp->is_contiguous()),
+              "fastcell: buffers must be contiguous");
+  AT_DISPATCH_FLOATING_TYPES(da.scalar_type(), "dcmik_step_tangent", [&] {
+    using T = scalar_t;
+    const T* Vp = V ? V->data_ptr<T>() : nullptr;
+    for (int64_t b = 0; b < B; ++b)
+      for (int64_t a = 0; a < A; ++a)
+        tangent_block<T>(da.data_ptr<T>(), dzp ? dzp->data_ptr<T>() : nullptr, z.data_ptr<T>(), cs.data_ptr<T>(),
+                         tau.data_ptr<T>(), P.data_ptr<T>(), Vp, dz.data_ptr<T>(), dh.data_ptr<T>(), B, C, A, Ap, N, b,
+                         a);
+  });
+}
+
+}  // namespace
+
+TORCH_LIBRARY(dcmik_fastcell, m) {
+  m.def("step_forward(Tensor(a!) a, Tensor? zp, Tensor(b!) z, Tensor(c!) cs, Tensor(d!) tau, Tensor(e!) h, Tensor P, Tensor? V) -> ()");
+  m.def("step_tangent(Tensor da, Tensor? dzp, Tensor z, Tensor cs, Tensor tau, Tensor P, Tensor? V, Tensor(a!) dz, Tensor(b!) dh) -> ()");
+  m.def("step_backward(Tensor dh, Tensor? dz, Tensor z, Tensor cs, Tensor tau, Tensor P, Tensor? V, Tensor(a!) da, Tensor(b!)? dzp) -> ()");
+}
+
+TORCH_LIBRARY_IMPL(dcmik_fastcell, CPU, m) {
+  m.impl("step_forward", &step_forward);
+  m.impl("step_backward", &step_backward);
+  m.impl("step_tangent", &step_tangent);
+}

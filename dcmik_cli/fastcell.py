@@ -1,0 +1,81 @@
+"""The gated cells' step kernels, compiled once per machine (``fastcell.cpp``), or ``None``.
+
+:mod:`dcmik_cli.model` runs its step loop through :func:`ops` where it can and through its own
+pure-torch steps otherwise: the same equations and buffers, the same results to rounding (tested).
+The kernels replace the ~15 torch operators of a layer's step, each dispatched from Python and
+each one more pass over memory, by a few loops; a training step or a solver iteration then costs
+about half (``reports/bench``).
+
+They are built with PyTorch's own extension builder on first use and cached by it (under
+``TORCH_EXTENSIONS_DIR``, default ``~/.cache/torch_extensions``; ``make setup`` builds them, so no
+timed run pays for it). That needs a C++ compiler and nothing else: nothing is downloaded. Without a
+compiler, on CUDA tensors, under ``torch.func`` transforms, or with ``DCMIK_FASTCELL=0`` in the
+environment, dcmik runs the pure-torch steps.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import platform
+from pathlib import Path
+from typing import Any
+
+import torch
+
+SOURCE = Path(__file__).with_name("fastcell.cpp")
+_state: dict[str, Any] = {}
+
+
+def _cpu_flags() -> list[str]:
+    """Vector instructions the compiler may use: the ones this machine's CPU reports (the build is
+    cached per machine, under a name that includes the flags)."""
+    if platform.machine() not in ("x86_64", "AMD64"):
+        return []
+    try:
+        info = Path("/proc/cpuinfo").read_text(errors="replace")
+    except OSError:
+        return []
+    flags = set(next((line.split(":", 1)[1].split() for line in info.splitlines() if line.startswith("flags")), []))
+    return ["-mavx2", "-mfma"] if {"avx2", "fma"} <= flags else []
+
+
+def enabled() -> bool:
+    """Whether the environment allows the compiled kernels (``DCMIK_FASTCELL=0`` turns them off)."""
+    return os.environ.get("DCMIK_FASTCELL", "1") != "0"
+
+
+def ops() -> Any | None:
+    """``torch.ops.dcmik_fastcell`` (``step_forward``, ``step_backward``), built on first use, or
+    ``None`` where they cannot be had (:func:`build_error` says why). Tried once per process."""
+    if not enabled():
+        return None
+    if "ops" not in _state:
+        _state["ops"] = None
+        try:
+            from torch.utils.cpp_extension import load
+
+            # no fused multiply-add contraction: the vector loop body and its scalar tail must round alike,
+            # so a row gets the same bits whatever its position in the batch (tested)
+            flags = ["-O3", "-ffp-contract=off", *_cpu_flags()]
+            tag = hashlib.sha256(SOURCE.read_bytes() + " ".join(flags).encode()).hexdigest()[:12]
+            load(
+                name=f"dcmik_fastcell_{tag}",
+                sources=[str(SOURCE)],
+                extra_cflags=flags,
+                is_python_module=False,
+                verbose=False,
+            )
+            _state["ops"] = torch.ops.dcmik_fastcell
+        except Exception as exc:  # no compiler, no headers, a failed build: the pure-torch steps remain
+            _state["error"] = f"{type(exc).__name__}: {str(exc).strip().splitlines()[-1] if str(exc).strip() else ''}"
+    return _state["ops"]
+
+
+def build_error() -> str | None:
+    """Why :func:`ops` is ``None`` after it was tried (``None`` if it built or was not tried)."""
+    return _state.get("error")
+
+
+if __name__ == "__main__":  # `python -m dcmik_cli.fastcell`: build now (make setup), say what happened
+    print("dcmik fastcell:", "built" if ops() is not None else f"unavailable ({build_error() or 'DCMIK_FASTCELL=0'})")
