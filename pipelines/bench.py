@@ -88,6 +88,21 @@ def dcmik_settings(per_method: dict[str, dict[str, Any]], **common: Any) -> dict
 # never the bench's own), and the bench measures the alternatives again on them in every run
 # (`settings_section`, the report's "How the settings were chosen").
 GRADIENT = {"iterations": 200, "eta": 0.5, "momentum": 0.5}
+# gradient on the Panda: its metric taken afresh every iteration (the step reads its gradient off that
+# Jacobian: no back-propagation pass), and a fresh metric is never stale, so it bears less damping (ε) and
+# a larger step cap than one kept for 10 iterations; restarts lazy as lm's. On validation targets (300,
+# seed 77) this reached 100 % in 2.07 s against 98.7 % in 4.26 s with GRADIENT (the earlier Panda setting:
+# metric every 10, η 0.5, μ 0.5, eager restarts); the bench measures the comparison again in every run.
+PANDA_GRADIENT = {
+    "iterations": 200,
+    "eta": 0.8,
+    "momentum": 0.3,
+    "metric_every": 1,
+    "damping": 1e-3,
+    "step_cap": 0.2,
+    "lazy_restarts": True,
+    "patience": 5,
+}
 # lm on the Panda: restart rows wait until their target's first start stalls, and a row stalls after 5
 # iterations without a 10 % gain (eager restarts ran four rows per target from the first iteration)
 LM_RESTARTS = {"lazy_restarts": True, "patience": 5}
@@ -99,7 +114,7 @@ PANDA_SETTINGS = dcmik_settings(
     {
         "exact": {"iterations": 50},
         "lm": {"iterations": 100, "jacobian_every": LM_JACOBIAN_EVERY, **LM_RESTARTS},
-        "gradient": GRADIENT,
+        "gradient": PANDA_GRADIENT,
         "fd": {"iterations": 50},
     },
     restarts=3,
@@ -126,8 +141,22 @@ SETTING_CHOICES: dict[str, tuple[tuple[str, dict[str, Any]], ...]] = {
         ("lm", {"lazy_restarts": False, "patience": 10}),
         ("lm", {"lazy_restarts": True, "patience": 10}),
         ("lm", {"lazy_restarts": True, "patience": 5}),
-        ("gradient", {"lazy_restarts": False}),
-        ("gradient", {"lazy_restarts": True}),
+        # GRADIENT, the earlier setting: a metric kept for 10 iterations, the default ε and cap, eager restarts
+        (
+            "gradient",
+            {
+                "metric_every": 10,
+                "eta": 0.5,
+                "momentum": 0.5,
+                "damping": 1e-2,
+                "step_cap": 0.05,
+                "lazy_restarts": False,
+                "patience": 10,
+            },
+        ),
+        ("gradient", {"damping": 1e-2, "step_cap": 0.05}),  # a fresh metric with the default ε and cap
+        ("gradient", {"lazy_restarts": False, "patience": 10}),
+        ("gradient", {"damping": 1e-3, "step_cap": 0.2, "lazy_restarts": True}),
     ),
     "chain40": (
         ("gradient", {"metric_every": 10, "eta": 0.5}),

@@ -81,7 +81,7 @@ STAGES = {
     "damped.py:update_jacobian": "lm's Jacobian after accepted steps (fresh every K, so it contains "
     "most `ops.py:jacobian` calls; Broyden between)",
     "ops.py:input_gradient": "the model's input gradient (one forward + one backward pass)",
-    "gradient.py:refresh_metric": "gradient's metric refresh (the model's Jacobian every 10 iterations)",
+    "gradient.py:refresh_metric": "gradient's metric refresh (the model's Jacobian every `metric_every` iterations)",
     "base.py:measure": "the true forward kinematics and pose errors of candidates (feedback, checks)",
     "ops.py:damped_step": "the damped least-squares solves",
     "kinematics.py:pose_errors": "the pose errors",

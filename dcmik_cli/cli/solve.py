@@ -60,7 +60,12 @@ def solve(
     ] = True,
     gamma_pos: Annotated[float, typer.Option("--gamma-pos", help="feedback weight γ of the position")] = 1.0,
     gamma_rot: Annotated[float, typer.Option("--gamma-rot", help="feedback weight γ of the orientation")] = 1.0,
-    damping: Annotated[float, typer.Option("--damping", help="lm / exact: initial damping λ")] = 1e-2,
+    damping: Annotated[
+        float, typer.Option("--damping", help="lm / exact / fd: initial damping λ; gradient: the metric's ε")
+    ] = 1e-2,
+    step_cap: Annotated[
+        float, typer.Option("--step-cap", help="gradient: largest move of a joint per iteration, share of its range")
+    ] = 0.05,
     lock: Annotated[str | None, typer.Option("--lock", help="joint indices J,... that keep their start value")] = None,
     restarts: Annotated[int, typer.Option("--restarts", help="extra random starts per target; the best is kept")] = 0,
     start: Annotated[
@@ -158,6 +163,7 @@ def solve(
         gamma_pos=gamma_pos,
         gamma_rot=gamma_rot,
         damping=damping,
+        step_cap=step_cap,
         restarts=restarts,
         pos_tol=1e-3 if pos_tol is None else pos_tol,
         rot_tol=rot_tol,

@@ -29,7 +29,8 @@ class SolveConfig:
     feedback: bool = True
     gamma_pos: float = 1.0
     gamma_rot: float = 1.0
-    damping: float = 1e-2  # initial λ of lm / exact; adaptive per target
+    damping: float = 1e-2  # lm / exact / fd: initial λ, adaptive per target; gradient: the metric's ε
+    step_cap: float = 0.05  # gradient: no joint moves by more than this fraction of its range per iteration
     lock: tuple[int, ...] = ()
     restarts: int = 0
     pos_tol: float = 1e-3
@@ -59,6 +60,9 @@ class SolveConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, Real) or not (math.isfinite(value) and value > 0):
                 raise FieldError(name, f"must be positive, got {value}")
+        cap = self.step_cap
+        if isinstance(cap, bool) or not isinstance(cap, Real) or not (math.isfinite(cap) and 0.0 < cap <= 1.0):
+            raise FieldError("step_cap", f"must lie in (0, 1], got {cap}")
         if not (isinstance(self.momentum, Real) and math.isfinite(self.momentum) and 0.0 <= self.momentum < 1.0):
             raise FieldError("momentum", f"must lie in [0, 1), got {self.momentum}")
         for name in ("gamma_pos", "gamma_rot"):

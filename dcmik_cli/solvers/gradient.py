@@ -10,16 +10,17 @@ on every arm:
 
 - ``metric_every = K > 0`` (default 10): ``M = W½ V (Λ + ε s I)⁻¹ Vᵀ W½``, where ``V Λ Vᵀ`` holds the
   six leading eigenpairs of ``J_w J_wᵀ`` (``J_w = W½ J``, the model's weighted Jacobian), ``s =
-  tr(J_w J_wᵀ) / 6`` and ``ε = 0.01``; refreshed every ``K`` iterations. At the refresh point the
+  tr(J_w J_wᵀ) / 6`` and ``ε = damping`` (default 0.01); refreshed every ``K`` iterations. At the refresh point the
   gradient ``Jᵀ M e`` is the damped Gauss–Newton step, so ``η`` is the fraction of that step taken,
   whatever the arm's units, joints or conditioning. Only the six leading directions are kept (fewer
   with fewer free joints): the pose has six degrees of freedom, and the other three directions are
   the axes' unit-length and orthogonality constraints, which no joint moves and which a stale metric
   would amplify by ``1/ε``. Between refreshes an iteration is one forward and one backward pass.
 - ``metric_every = 0``: the paper's plain squared loss, ``M = W / s`` with ``s`` taken at the start.
-- In both, the gradient term of one iteration moves no joint by more than ``STEP_CAP`` (5 %) of its
-  range (the whole step scaled, its direction kept), so a metric taken near a singular configuration
-  cannot throw the arm about.
+- In both, the gradient term of one iteration moves no joint by more than ``step_cap`` (default 5 %) of
+  its range (the whole step scaled, its direction kept), so a metric taken near a singular
+  configuration cannot throw the arm about. A metric refreshed every iteration is never stale: it
+  bears a larger cap and a smaller ``ε`` (the bench's Panda row, chosen on validation targets).
 
 **No pass twice.** A metric refresh takes the model's pose ``y`` and Jacobian ``J`` at the rows' joints;
 the next step's gradient at those same joints is then ``Jᵀ M (y − z̃)``, read off them instead of a
@@ -40,8 +41,6 @@ from torch import Tensor
 
 from dcmik_cli.solvers.base import Measured, Solver, register_solver
 from dcmik_cli.solvers.ops import gradient_metric, input_gradient
-
-STEP_CAP = 0.05  # the gradient term moves no joint by more than this fraction of its range per iteration
 
 
 @register_solver
@@ -70,7 +69,8 @@ class GradientSolver(Solver):
     def refresh_metric(self, rows: Tensor, q: Tensor) -> None:
         p = self.problem
         y, J = p.model_jacobian(q)
-        self.metric[rows] = gradient_metric(J, p.weights, p.free, p.config.metric_every > 0, p.pose_dof)
+        cfg = p.config
+        self.metric[rows] = gradient_metric(J, p.weights, p.free, cfg.metric_every > 0, p.pose_dof, cfg.damping)
         self.y[rows], self.jac[rows], self.fresh[rows] = y, J, True
 
     def gradient(self, rows: Tensor, q: Tensor, output_gradient: Callable[[Tensor, Tensor], Tensor]) -> Tensor:
@@ -116,10 +116,10 @@ class GradientSolver(Solver):
             grad = self.gradient(rows, q, lambda y, i, first=k == 0: output_gradient(y, i, first))
             self.fresh[rows] = False  # the rows move now: the refresh's (y, J) no longer describe them
             step = cfg.eta * (grad * p.free)
-            # no joint moves by more than STEP_CAP of its range in one gradient step (the direction is
+            # no joint moves by more than step_cap of its range in one gradient step (the direction is
             # kept): a stale metric near a singular start would otherwise throw the arm about
             largest = (step.abs() / p.span).amax(-1, keepdim=True)
-            step = step * torch.clamp(STEP_CAP / torch.clamp(largest, min=1e-300), max=1.0)
+            step = step * torch.clamp(cfg.step_cap / torch.clamp(largest, min=1e-300), max=1.0)
             q, previous = p.hold_locked(p.project(q - step + cfg.momentum * (q - previous)), rows), q
         self.q_prev[rows] = previous
         return q, p.measure(q, rows)

@@ -20,7 +20,6 @@ from dcmik_cli.errors import DcmikError
 from dcmik_cli.kinematics import POSE_DIM
 
 POSE_DOF = 6  # degrees of freedom of a pose: the curvature normaliser of the gradient loss
-METRIC_EPS = 1e-2  # regularisation of the gradient's Gauss–Newton metric, relative to its mean curvature
 
 Model = Callable[[Tensor], Tensor]
 
@@ -121,8 +120,11 @@ def damped_step(J: Tensor, e: Tensor, w: Tensor, lam: Tensor, free: Tensor) -> T
     return finite(delta)
 
 
-def gradient_metric(J: Tensor, w: Tensor, free: Tensor, whiten: bool, pose_dof: int = POSE_DOF) -> Tensor:
-    """The metric ``M (B, 9, 9)`` of the gradient loss ``½ (y − z̃)ᵀ M (y − z̃)`` (module docstring)."""
+def gradient_metric(
+    J: Tensor, w: Tensor, free: Tensor, whiten: bool, pose_dof: int = POSE_DOF, eps: float = 1e-2
+) -> Tensor:
+    """The metric ``M (B, 9, 9)`` of the gradient loss ``½ (y − z̃)ᵀ M (y − z̃)`` (solvers/gradient.py);
+    ``eps``: its regularisation relative to the mean curvature (``SolveConfig.damping``)."""
     sw = torch.sqrt(w)
     Jw = J * sw[None, :, None] * free.to(J.dtype)[None, None, :]
     G = Jw @ Jw.transpose(1, 2)  # (B, 9, 9)
@@ -134,7 +136,7 @@ def gradient_metric(J: Tensor, w: Tensor, free: Tensor, whiten: bool, pose_dof: 
     k = min(pose_dof, int(free.sum()))
     lam, V = torch.linalg.eigh(G)
     lam, V = torch.clamp(lam[:, -k:], min=0.0), V[:, :, -k:]
-    inner = (V / (lam + (METRIC_EPS * s)[:, None])[:, None, :]) @ V.transpose(1, 2)
+    inner = (V / (lam + (eps * s)[:, None])[:, None, :]) @ V.transpose(1, 2)
     inner = 0.5 * (inner + inner.transpose(1, 2))
     return finite(sw[None, :, None] * inner * sw[None, None, :])
 
