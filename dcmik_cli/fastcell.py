@@ -8,16 +8,20 @@ about half (``reports/bench``).
 
 They are built with PyTorch's own extension builder on first use and cached by it (under
 ``TORCH_EXTENSIONS_DIR``, default ``~/.cache/torch_extensions``; ``make setup`` builds them, so no
-timed run pays for it). That needs a C++ compiler and nothing else: nothing is downloaded. Without a
-compiler, on CUDA tensors, under ``torch.func`` transforms, or with ``DCMIK_FASTCELL=0`` in the
+timed run pays for it). That needs a C++ compiler and ``ninja`` (a dependency of dcmik): nothing is
+downloaded. Without a compiler, on CUDA tensors, under ``torch.func`` transforms, or with ``DCMIK_FASTCELL=0`` in the
 environment, dcmik runs the pure-torch steps.
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
 import platform
+import shutil
+import sys
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -40,6 +44,20 @@ def _cpu_flags() -> list[str]:
     return ["-mavx2", "-mfma"] if {"avx2", "fma"} <= flags else []
 
 
+@contextlib.contextmanager
+def _ninja_on_path() -> Iterator[None]:
+    """torch's builder runs ``ninja`` from ``PATH``; the one pip installed with dcmik (the ``ninja``
+    dependency) sits beside this interpreter, which need not be on ``PATH`` (``.venv/bin/python``)."""
+    old = os.environ.get("PATH", "")
+    here = str(Path(sys.executable).parent)
+    if shutil.which("ninja") is None and (Path(here) / "ninja").exists():
+        os.environ["PATH"] = here + os.pathsep + old
+    try:
+        yield
+    finally:
+        os.environ["PATH"] = old
+
+
 def enabled() -> bool:
     """Whether the environment allows the compiled kernels (``DCMIK_FASTCELL=0`` turns them off)."""
     return os.environ.get("DCMIK_FASTCELL", "1") != "0"
@@ -59,13 +77,14 @@ def ops() -> Any | None:
             # so a row gets the same bits whatever its position in the batch (tested)
             flags = ["-O3", "-ffp-contract=off", *_cpu_flags()]
             tag = hashlib.sha256(SOURCE.read_bytes() + " ".join(flags).encode()).hexdigest()[:12]
-            load(
-                name=f"dcmik_fastcell_{tag}",
-                sources=[str(SOURCE)],
-                extra_cflags=flags,
-                is_python_module=False,
-                verbose=False,
-            )
+            with _ninja_on_path():
+                load(
+                    name=f"dcmik_fastcell_{tag}",
+                    sources=[str(SOURCE)],
+                    extra_cflags=flags,
+                    is_python_module=False,
+                    verbose=False,
+                )
             _state["ops"] = torch.ops.dcmik_fastcell
         except Exception as exc:  # no compiler, no headers, a failed build: the pure-torch steps remain
             _state["error"] = f"{type(exc).__name__}: {str(exc).strip().splitlines()[-1] if str(exc).strip() else ''}"
