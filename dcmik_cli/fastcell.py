@@ -58,6 +58,25 @@ def _ninja_on_path() -> Iterator[None]:
         os.environ["PATH"] = old
 
 
+@contextlib.contextmanager
+def _build_lock(folder: Path) -> Iterator[None]:
+    """One dcmik process builds at a time, under a lock the kernel drops when its holder dies.
+
+    torch's builder has its own lock, a file it deletes when done: a build killed midway (Ctrl-C, a
+    time limit) leaves that file behind, and every later build waits for it forever. Whoever holds
+    this lock knows any such file to be stale and removes it."""
+    import fcntl  # POSIX: elsewhere the ImportError leaves the pure-torch steps
+
+    folder.mkdir(parents=True, exist_ok=True)
+    with open(folder / "dcmik.lock", "a") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            (folder / "lock").unlink(missing_ok=True)
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
 def enabled() -> bool:
     """Whether the environment allows the compiled kernels (``DCMIK_FASTCELL=0`` turns them off)."""
     return os.environ.get("DCMIK_FASTCELL", "1") != "0"
@@ -71,17 +90,20 @@ def ops() -> Any | None:
     if "ops" not in _state:
         _state["ops"] = None
         try:
-            from torch.utils.cpp_extension import load
+            from torch.utils.cpp_extension import _get_build_directory, load
 
             # no fused multiply-add contraction: the vector loop body and its scalar tail must round alike,
             # so a row gets the same bits whatever its position in the batch (tested)
             flags = ["-O3", "-ffp-contract=off", *_cpu_flags()]
             tag = hashlib.sha256(SOURCE.read_bytes() + " ".join(flags).encode()).hexdigest()[:12]
-            with _ninja_on_path():
+            name = f"dcmik_fastcell_{tag}"
+            folder = Path(_get_build_directory(name, False))
+            with _ninja_on_path(), _build_lock(folder):
                 load(
-                    name=f"dcmik_fastcell_{tag}",
+                    name=name,
                     sources=[str(SOURCE)],
                     extra_cflags=flags,
+                    build_directory=str(folder),
                     is_python_module=False,
                     verbose=False,
                 )

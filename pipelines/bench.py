@@ -192,6 +192,16 @@ def log(msg: str) -> None:
 
 
 # --- the machine -------------------------------------------------------------------------------
+def fastcell_state() -> str:
+    """Whether the model's compiled step kernels ran in this process (dcmik_cli/fastcell.py): every
+    learned row and the training rows depend on it."""
+    from dcmik_cli import fastcell
+
+    if fastcell.ops() is not None:
+        return "compiled (dcmik_cli/fastcell.cpp)"
+    return f"pure-torch steps ({fastcell.build_error() or 'DCMIK_FASTCELL=0'})"
+
+
 def machine_info(threads: int) -> dict[str, Any]:
     cpu = "unknown"
     try:
@@ -224,6 +234,7 @@ def machine_info(threads: int) -> dict[str, Any]:
         "pytorch_kinematics": version("pytorch_kinematics"),
         "pybullet": version("pybullet"),
         "dcmik": version("dcmik"),
+        "fastcell": fastcell_state(),
         "platform": platform.platform(),
         "date": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
     }
@@ -345,7 +356,8 @@ def train_throughput(joints: int, models: str, seconds: float, threads: int, bat
 
 def seconds_per_iteration(arm: Arm, targets: torch.Tensor, method: str, model: Any, iterations: int) -> float:
     """Solve seconds per iteration with every row kept active (tolerances far below reach), as the
-    difference of a ``2 + iterations`` and a 2-iteration solve (setup cost cancels). ``gradient`` runs
+    difference of the fastest of three ``2 + iterations`` and of three 2-iteration solves (setup cost
+    cancels). ``gradient`` runs
     with the paper's plain loss (``metric_every=0``): one forward and one backward pass per iteration."""
 
     def timed(k: int, rows: torch.Tensor = targets) -> float:
@@ -355,7 +367,10 @@ def seconds_per_iteration(arm: Arm, targets: torch.Tensor, method: str, model: A
         return time.perf_counter() - t0
 
     timed(1, targets[:10])  # warm-up
-    return max(0.0, (timed(2 + iterations) - timed(2)) / iterations)
+    # the fastest of three of each length: one timing of a few iterations is at the mercy of the host
+    # (a single one gave exact 80 joints as 1.04x 40 joints in one run, 2.06x when repeated)
+    longer, shorter = min(timed(2 + iterations) for _ in range(3)), min(timed(2) for _ in range(3))
+    return max(0.0, (longer - shorter) / iterations)
 
 
 def scaling_section(
@@ -563,8 +578,8 @@ def analysis(results: dict[str, Any]) -> list[str]:
         share = f"{jac['share']:.0%} of its time" if jac else "a share too small to list"
         lines.append(
             "- `dcmik-lm` takes the learned model's Jacobian in one pass (`PoseModel.jacobian`: all nine "
-            "output rows through one batched reverse sweep, or forward-mode tangents where the arm has fewer "
-            f"than nine joints), only for accepted steps, and a solved target stops all its rows; the "
+            "output rows through one batched reverse sweep, or forward-mode tangents for short arms: "
+            f"`PoseModel.jacobian_mode`), only for accepted steps, and a solved target stops all its rows; the "
             f"Jacobian now costs {share} in the profile above."
         )
     je = results.get("jacobian_every")
@@ -594,7 +609,8 @@ def analysis(results: dict[str, Any]) -> list[str]:
         t = prof["training"]
         d, ref = t["dcm"], t["torch-lstm"]
         lines.append(
-            f"- Training (20 joints, batch {t['batch']}): a forward + backward step of the fused DCM model is "
+            f"- Training (20 joints, batch {t['batch']}): a forward + backward step of the fused DCM model "
+            f"(step kernels: {results['machine'].get('fastcell', 'unknown')}) is "
             f"{d['ops_per_step']} operator calls and {d['cpu_ms_per_step']} ms of CPU under the profiler, "
             f"torch.nn.LSTM's {ref['ops_per_step']} calls and {ref['cpu_ms_per_step']} ms (the profiler's own "
             "cost per call inflates the side with more calls; the throughput table is measured without it)."
@@ -620,7 +636,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--ddp-processes", default="1,2", help="process counts of the torchrun training rows")
     ap.add_argument("--ddp-seconds", type=float, default=10.0, help="about how long each torchrun run trains")
     ap.add_argument("--scaling-targets", type=int, default=1000)
-    ap.add_argument("--scaling-iterations", type=int, default=3)
+    ap.add_argument("--scaling-iterations", type=int, default=10)
     ap.add_argument("--scaling-joints", default=",".join(map(str, SCALING_JOINTS)))
     ap.add_argument(
         "--skip",

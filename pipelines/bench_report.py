@@ -123,6 +123,7 @@ def render(res: dict[str, Any]) -> str:
             ["load average at start", " / ".join(map(str, m["load_average_at_start"]))],
             ["python / torch", f"{m['python']} / {m['torch']}"],
             ["pytorch_kinematics / pybullet", f"{m['pytorch_kinematics']} / {m['pybullet']}"],
+            ["model step kernels", m.get("fastcell", "not recorded")],
             ["platform", m["platform"]],
             ["bench wall time", _wall(res)],
             ["CPU during the run", _cpu(m.get("cpu_during_run"))],
@@ -339,7 +340,8 @@ def render(res: dict[str, Any]) -> str:
         sc = res["scaling"]
         L += [
             f"Universal-joint chains; solve seconds per iteration for {sc[0]['targets']} targets with every "
-            "row active (the difference of two solve lengths, so setup cancels; `gradient` with the "
+            "row active (the difference of two solve lengths, each the fastest of three, so setup cancels; "
+            "`gradient` with the "
             "paper's plain loss, i.e. one forward and one backward pass through an untrained model of the "
             "default width, which costs the same as a trained one), and training samples/s as above.",
             "",

@@ -21,6 +21,7 @@ import time
 import torch
 from torch import nn
 
+from dcmik_cli import fastcell
 from dcmik_cli.allocator import keep_freed_memory
 from dcmik_cli.model import ModelConfig, PoseModel
 
@@ -110,6 +111,7 @@ def main() -> None:
             "device": str(device),
             "clock": args.clock,
             "params": sum(p.numel() for p in model.parameters()),
+            "fastcell": fastcell.ops() is not None,  # the gated cells' compiled steps ran (dcmik_cli/fastcell.py)
         }
         print(json.dumps(row), flush=True)
 

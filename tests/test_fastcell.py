@@ -7,6 +7,7 @@ the pure-torch path on the same weights, and the switch between them is checked.
 from __future__ import annotations
 
 import shutil
+from pathlib import Path
 
 import pytest
 import torch
@@ -103,3 +104,10 @@ def test_the_switch_reaches_a_running_process(monkeypatch: pytest.MonkeyPatch) -
     assert not fastcell.enabled() and fastcell.ops() is None
     monkeypatch.setenv("DCMIK_FASTCELL", "1")
     assert fastcell.enabled() and fastcell.ops() is not None
+
+
+def test_a_build_killed_midway_does_not_block_the_next(tmp_path: Path) -> None:
+    # torch's own lock file, left by a build that died: the next build removes it under dcmik's lock
+    (tmp_path / "lock").write_text("")
+    with fastcell._build_lock(tmp_path):
+        assert not (tmp_path / "lock").exists()
