@@ -98,15 +98,32 @@ def ops() -> Any | None:
             tag = hashlib.sha256(SOURCE.read_bytes() + " ".join(flags).encode()).hexdigest()[:12]
             name = f"dcmik_fastcell_{tag}"
             folder = Path(_get_build_directory(name, False))
-            with _ninja_on_path(), _build_lock(folder):
-                load(
-                    name=name,
-                    sources=[str(SOURCE)],
-                    extra_cflags=flags,
-                    build_directory=str(folder),
-                    is_python_module=False,
-                    verbose=False,
-                )
+            library, done = folder / f"{name}.so", folder / "dcmik.built"
+            loaded = False
+            if done.exists():
+                # built before: load it as it is (torch's loader would run ninja in the shared folder
+                # again, in every process, several at once under torchrun)
+                try:
+                    torch.ops.load_library(str(library))
+                    loaded = True
+                except OSError:  # deleted or damaged since: build it again
+                    done.unlink(missing_ok=True)
+            if not loaded:
+                # "dcmik.built" only once a build has loaded, so a library that a killed link left
+                # half-written is never taken for a good one
+                with _ninja_on_path(), _build_lock(folder):
+                    if done.exists():  # another process built it meanwhile
+                        torch.ops.load_library(str(library))
+                    else:
+                        load(
+                            name=name,
+                            sources=[str(SOURCE)],
+                            extra_cflags=flags,
+                            build_directory=str(folder),
+                            is_python_module=False,
+                            verbose=False,
+                        )
+                        done.write_text(tag + "\n")
             _state["ops"] = torch.ops.dcmik_fastcell
         except Exception as exc:  # no compiler, no headers, a failed build: the pure-torch steps remain
             _state["error"] = f"{type(exc).__name__}: {str(exc).strip().splitlines()[-1] if str(exc).strip() else ''}"

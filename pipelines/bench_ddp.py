@@ -147,10 +147,20 @@ def measure_fresh(processes: list[int], **kw: Any) -> list[dict[str, Any]]:
             flags += ["--per-process"] if value else []
         else:
             flags.append(f"--{key}={value}")
-    r = subprocess.run([sys.executable, "-m", "pipelines.bench_ddp", *flags], capture_output=True, text=True, cwd=ROOT)
+    cmd = [sys.executable, "-m", "pipelines.bench_ddp", *flags]
+    r = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
+    retried = None
     if r.returncode != 0:
-        raise RuntimeError(f"pipelines.bench_ddp failed:\n{r.stderr[-2000:]}")
-    return [json.loads(line) for line in r.stdout.splitlines() if line.startswith("{")]
+        # once (of many runs) a rank died with SIGABRT and left no message; the run is tried once more,
+        # and the rows say so, with what the failure printed last
+        print(f"pipelines.bench_ddp failed, trying once more:\n{r.stderr[-8000:]}", file=sys.stderr, flush=True)
+        lines = [x.strip() for x in r.stderr.splitlines() if "exitcode" in x or "Signal" in x]
+        retried = lines[-1] if lines else f"exit status {r.returncode}"
+        r = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
+        if r.returncode != 0:
+            raise RuntimeError(f"pipelines.bench_ddp failed twice:\n{r.stderr[-8000:]}")
+    rows = [json.loads(line) for line in r.stdout.splitlines() if line.startswith("{")]
+    return [{**row, "retried_after": retried} if retried else row for row in rows]
 
 
 def measure(

@@ -315,6 +315,8 @@ def render(res: dict[str, Any]) -> str:
         head = ["batch", "processes", "batch per process", "global batch", "samples/s", "× one process"]
         L += _table([*head, "busy cores", "steal"], rows)
         L.append("")
+        for why in sorted({r["retried_after"] for r in ddp if r.get("retried_after")}):
+            L += [f"One torchrun measurement failed and was run again; the failure's last line: `{why}`.", ""]
 
     if res.get("settings"):
         L += ["## How the settings were chosen", ""]
