@@ -57,6 +57,7 @@ from pipelines.bench_ik import (
     TIGHT_POS_M,
     TIGHT_ROT,
     bench_solver,
+    bench_solvers,
     dcmik_label,
     dcmik_solver,
     dcmik_solvers,
@@ -287,11 +288,14 @@ def ik_section(
             results["skipped"].append({"arm": arm_label, "solver": name, "reason": no_model_reason})
             continue
         solvers.append(dcmik_solver(name, arm, config, model if needs_model(config.method) else None))
-    for solver, solver_runs in [(s, runs) for s in solvers] + others:
-        log(f"{arm_label}: {solver.name} on {targets.shape[0]} targets, up to {solver_runs} runs")
-        row, _ = bench_solver(solver, arm, targets, runs=solver_runs, budget_s=budget_s)
+    pairs = [(s, runs) for s in solvers] + list(others)
+    log(f"{arm_label}: {', '.join(s.name for s, _ in pairs)} on {targets.shape[0]} targets, taking turns")
+    for row, _ in bench_solvers(pairs, arm, targets, budget_s=budget_s, log=log):
         results["ik"].append({"arm": arm_label, **row})
-        log(f"  success {row['success']:.3f}  {row['seconds']:.2f} s  median pos {row['pos_err_median']:.2e}")
+        log(
+            f"  {row['solver']}: success {row['success']:.3f}  {row['seconds']:.2f} s  "
+            f"median pos {row['pos_err_median']:.2e}"
+        )
 
 
 def jacobian_every_section(

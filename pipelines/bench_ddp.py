@@ -124,7 +124,7 @@ def _one_run(processes: int, data: Path, folder: Path, epochs: int, batch: int, 
     wall = time.perf_counter() - began
     cpu = cpu_share(ticks, cpu_ticks(), wall)
     if r.returncode != 0:
-        raise RuntimeError(f"dcmik train with {processes} process(es) failed:\n{r.stderr[-2000:]}")
+        raise RuntimeError(f"dcmik train with {processes} process(es) failed:\n{r.stderr[-8000:]}")
     ck = torch.load(out, weights_only=True)
     rates = [h["samples_per_s"] for h in ck["history"]]
     timed = rates[1:] if len(rates) > 1 else rates

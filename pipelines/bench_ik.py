@@ -370,29 +370,52 @@ def bench_solver(
     The row reports the median seconds and the check of the last run at the solver's own tolerances
     (``pos_tol``, ``rot_tol`` in the row); ``deterministic`` says whether every run returned the same
     joint vectors (every solver here is seeded)."""
-    if warmup:
-        solver.run(targets[:warmup])
-    seconds: list[float] = []
-    qs: list[np.ndarray] = []
-    for _ in range(runs):
-        t0 = time.perf_counter()
-        qs.append(solver.run(targets))
-        seconds.append(time.perf_counter() - t0)
-        if sum(seconds) + seconds[-1] > budget_s:
-            break
-    q = qs[-1]
-    check = evaluate(arm, q, targets, solver.pos_tol, solver.rot_tol)
-    row = {
-        "solver": solver.name,
-        "targets": int(targets.shape[0]),
-        "pos_tol": solver.pos_tol,
-        "rot_tol": solver.rot_tol,
-        **check.summary(),
-        "seconds": float(np.median(seconds)),
-        "runs": len(seconds),
-        "seconds_runs": [round(s, 4) for s in seconds],
-        "deterministic": all(np.array_equal(q, other) for other in qs),
-        "note": solver.note,
-        "settings": solver.settings,
-    }
-    return row, check
+    return bench_solvers([(solver, runs)], arm, targets, warmup, budget_s)[0]
+
+
+def bench_solvers(
+    solvers: list[tuple[Solver, int]],
+    arm: Arm,
+    targets: torch.Tensor,
+    warmup: int = 20,
+    budget_s: float = math.inf,
+    log: Callable[[str], None] | None = None,
+) -> list[tuple[dict[str, Any], Check]]:
+    """:func:`bench_solver` for several ``(solver, runs)`` that take turns: every solver's first run,
+    then every solver's second, and so on (each within its own ``runs`` and ``budget_s``). The host of
+    a virtual machine speeds up and slows down over minutes; taken in turns, every solver meets the
+    same spells, and a comparison between them is not one of moments."""
+    for solver, _ in solvers:
+        if warmup:
+            solver.run(targets[:warmup])
+    seconds: list[list[float]] = [[] for _ in solvers]
+    qs: list[list[np.ndarray]] = [[] for _ in solvers]
+    for turn in range(max((runs for _, runs in solvers), default=0)):
+        for i, (solver, runs) in enumerate(solvers):
+            s = seconds[i]
+            if turn >= runs or (s and sum(s) + s[-1] > budget_s):
+                continue
+            t0 = time.perf_counter()
+            qs[i].append(solver.run(targets))
+            s.append(time.perf_counter() - t0)
+            if log is not None:
+                log(f"  turn {turn + 1}: {solver.name} {s[-1]:.2f} s")
+    out = []
+    for (solver, _), s, q_runs in zip(solvers, seconds, qs, strict=True):
+        q = q_runs[-1]
+        check = evaluate(arm, q, targets, solver.pos_tol, solver.rot_tol)
+        row = {
+            "solver": solver.name,
+            "targets": int(targets.shape[0]),
+            "pos_tol": solver.pos_tol,
+            "rot_tol": solver.rot_tol,
+            **check.summary(),
+            "seconds": float(np.median(s)),
+            "runs": len(s),
+            "seconds_runs": [round(x, 4) for x in s],
+            "deterministic": all(np.array_equal(q, other) for other in q_runs),
+            "note": solver.note,
+            "settings": solver.settings,
+        }
+        out.append((row, check))
+    return out

@@ -144,8 +144,9 @@ def render(res: dict[str, Any]) -> str:
         "so none is a training sample), the same for every solver, so every target is reachable. "
         f"*seconds* is the median of up to {res['runs']} timed solves of all targets (*runs*; a solver "
         f"whose runs would pass {res.get('run_budget_s', 0):.0f} s in all is timed fewer times) after a "
-        "warm-up solve of 20 targets; every solver is seeded and returned the same joint vectors in every "
-        "run, so success does not vary between runs.",
+        "warm-up solve of 20 targets; the solvers of an arm take turns (every solver's first run, then "
+        "every solver's second, …), so each meets the host's fast and slow spells alike; every solver is "
+        "seeded and returned the same joint vectors in every run, so success does not vary between runs.",
         "",
     ]
 

@@ -13,7 +13,9 @@ from dcmik_cli.arms import chain_arm, urdf_arm
 from dcmik_cli.solvers import SOLVERS, SolveConfig
 from pipelines import bench
 from pipelines.bench_ik import (
+    Solver,
     bench_solver,
+    bench_solvers,
     dcmik_solver,
     dcmik_solvers,
     evaluate,
@@ -60,6 +62,24 @@ def test_every_solver_runs_on_a_few_panda_targets() -> None:
         assert row["targets"] == 4 and row["seconds"] > 0
         assert check.outside_limits == 0
         assert row["success"] >= 0.5, (solver.name, row)
+
+
+def test_solvers_take_turns_within_their_runs_and_budget() -> None:
+    arm = chain_arm(2)
+    q, targets = make_targets(arm, 3, seed=0)
+    calls: list[tuple[str, int]] = []
+
+    def solver(name: str) -> Solver:
+        return Solver(name, lambda t: calls.append((name, len(t))) or q[: len(t)])
+
+    rows = bench_solvers([(solver("a"), 3), (solver("b"), 2), (solver("c"), 3)], arm, targets, warmup=1)
+    timed = [name for name, n in calls if n == 3]
+    assert [name for name, n in calls if n == 1] == ["a", "b", "c"]  # every warm-up comes first
+    assert timed == ["a", "b", "c", "a", "b", "c", "a", "c"]  # turns, each solver within its runs
+    assert [r["runs"] for r, _ in rows] == [3, 2, 3] and all(r["success"] == 1.0 for r, _ in rows)
+    calls.clear()
+    ((row, _),) = bench_solvers([(solver("d"), 3)], arm, targets, warmup=0, budget_s=0.0)
+    assert row["runs"] == 1 and len(calls) == 1  # the budget stops it after the one run it always gets
 
 
 def test_pytorch_kinematics_solves_the_chain_urdf() -> None:
