@@ -26,6 +26,7 @@ import contextlib
 import datetime as dt
 import os
 import signal
+import sys
 from collections.abc import Iterator, Mapping
 from types import FrameType
 from typing import Any
@@ -124,7 +125,25 @@ def init_from_env(device: str | torch.device = "cpu") -> torch.device:
             f"could not join the {world}-process group ({backend}) within {timeout:g} s: {_first_line(exc)}"
         ) from None
     _state["old_sigterm"] = signal.signal(signal.SIGTERM, _on_sigterm)
+    _state["joined"] = True
     return device
+
+
+def leave_process(code: int) -> None:
+    """End this process now with ``code`` if it joined a process group (else return): stdout and stderr
+    flushed, Python's finalisation skipped.
+
+    Why: with gloo, a process that has left its group still aborts now and then while the interpreter
+    shuts down ("terminate called without an active exception", SIGABRT, no Python frame; measured on
+    the 2-core machine: 1 of 6-10 two-process `dcmik train` runs, with and without dcmik's compiled
+    kernels), after its work is done; torchrun then reports the whole run as failed. Nothing of dcmik
+    is left to run by then: its files are written and closed, the group is left (:func:`shutdown`)."""
+    if not _state.get("joined"):
+        return
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(Exception):
+            stream.flush()
+    os._exit(code)
 
 
 def is_distributed() -> bool:

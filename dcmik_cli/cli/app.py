@@ -15,6 +15,7 @@ from typing import Annotated, Any
 
 import typer
 
+from dcmik_cli import distributed
 from dcmik_cli.allocator import keep_freed_memory
 from dcmik_cli.cli import eval as eval_cli
 from dcmik_cli.cli import gen_data, info, solve, train
@@ -112,6 +113,16 @@ def _registry_help(command: typer.main.click.Group) -> None:  # type: ignore[nam
 
 def main(argv: list[str] | None = None) -> None:
     """Run the CLI; bad input of any kind ends in one stderr line and exit status 2."""
+    try:
+        _main(argv)
+    except SystemExit as exc:
+        code = exc.code
+        distributed.leave_process(code if isinstance(code, int) else (0 if code is None else 1))
+        raise
+    distributed.leave_process(0)  # one of several processes: no interpreter shutdown (it can abort)
+
+
+def _main(argv: list[str] | None) -> None:
     keep_freed_memory()  # the step buffers of every training step and solver iteration: no page faults
     command = tidy_help(typer.main.get_command(app))
     _registry_help(command)
