@@ -45,6 +45,9 @@ class DampedSolver(Solver):
         self.error = torch.zeros(B, 9, dtype=f64, device=dev)  # e = z̃ − y
         self.objective = torch.zeros(B, dtype=f64, device=dev)  # eᵀ W e
         self.steps_since = torch.zeros(B, dtype=torch.long, device=dev)  # accepted steps since J was taken
+        # J to be taken at the row's joints when it next steps (:meth:`settle`): the Jacobians of rows
+        # that restarted and of rows that moved become one call per iteration instead of two
+        self.pending = torch.zeros(B, dtype=torch.bool, device=dev)
 
     def linearise(self, q: Tensor) -> tuple[Tensor, Tensor]:
         """``(y (R, 9), J (R, 9, dof))`` at ``q (R, dof)``, float64."""
@@ -58,14 +61,32 @@ class DampedSolver(Solver):
         assert y is not None
         return targets - y
 
+    def defers(self) -> bool:
+        """Whether Jacobians wait for the row's next step: a learned linearisation whose error is the
+        measured one (with feedback the error needs no model pose at the restart)."""
+        return not self.true_linearisation and self.problem.config.feedback
+
     def reset(self, rows: Tensor, q: Tensor, measured: Measured) -> None:
         p = self.problem
         self.damping[rows] = p.config.damping
         self.steps_since[rows] = 0
-        y, J = self.linearise(q)
-        error = self.error_of(y, measured.pose, p.targets[rows])
-        self.jac[rows], self.error[rows] = J, error
+        if self.defers():
+            self.pending[rows] = True
+            error = self.error_of(None, measured.pose, p.targets[rows])
+        else:
+            y, J = self.linearise(q)
+            error = self.error_of(y, measured.pose, p.targets[rows])
+            self.jac[rows] = J
+        self.error[rows] = error
         self.objective[rows] = (p.weights * error**2).sum(-1)
+
+    def settle(self, rows: Tensor, q: Tensor) -> None:
+        """Take the pending Jacobians of ``rows`` at their joints ``q``, all in one call."""
+        pend = self.pending[rows]
+        if bool(pend.any()):
+            i = pend.nonzero()[:, 0]
+            _, self.jac[rows[i]] = self.linearise(q[i])
+            self.pending[rows[i]] = False
 
     def proposal(self, rows: Tensor, q: Tensor, J: Tensor, error: Tensor, damping: Tensor) -> Tensor:
         """The damped step from ``q``, within the limits, locked joints held."""
@@ -100,6 +121,7 @@ class DampedSolver(Solver):
 
     def step(self, rows: Tensor, q: Tensor, measured: Measured) -> tuple[Tensor, Measured]:
         p = self.problem
+        self.settle(rows, q)
         J, error, damping = self.jac[rows], self.error[rows], self.damping[rows]
         inner = p.config.inner_steps > 1 and not self.true_linearisation and p.config.feedback
         if inner:
@@ -140,7 +162,10 @@ class DampedSolver(Solver):
         self.steps_since[rows] += 1
         fresh = self.steps_since[rows] >= every
         if bool(fresh.any()):
-            _, self.jac[rows[fresh]] = self.linearise(q[fresh])
+            if self.defers():  # taken at these joints when the rows next step, with the restarts'
+                self.pending[rows[fresh]] = True
+            else:
+                _, self.jac[rows[fresh]] = self.linearise(q[fresh])
             self.steps_since[rows[fresh]] = 0
         old = ~fresh
         if bool(old.any()):

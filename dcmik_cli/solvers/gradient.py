@@ -65,6 +65,9 @@ class GradientSolver(Solver):
         self.y = torch.zeros(B, 9, dtype=torch.float64, device=dev)
         self.jac = torch.zeros(B, 9, dof, dtype=torch.float64, device=dev)
         self.fresh = torch.zeros(B, dtype=torch.bool, device=dev)
+        # a refresh due at the row's joints, taken when it next steps: restarted rows and rows due for
+        # their periodic refresh share one Jacobian call per iteration (and none is taken twice)
+        self.pending = torch.zeros(B, dtype=torch.bool, device=dev)
 
     def refresh_metric(self, rows: Tensor, q: Tensor) -> None:
         p = self.problem
@@ -92,10 +95,19 @@ class GradientSolver(Solver):
 
     def reset(self, rows: Tensor, q: Tensor, measured: Measured) -> None:
         self.q_prev[rows] = q
-        self.refresh_metric(rows, q)
+        self.fresh[rows], self.pending[rows] = False, True
+
+    def settle(self, rows: Tensor, q: Tensor) -> None:
+        """Take the pending metric refreshes of ``rows`` at their joints ``q``, all in one call."""
+        pend = self.pending[rows]
+        if bool(pend.any()):
+            i = pend.nonzero()[:, 0]
+            self.refresh_metric(rows[i], q[i])
+            self.pending[rows[i]] = False
 
     def step(self, rows: Tensor, q: Tensor, measured: Measured) -> tuple[Tensor, Measured]:
         p, cfg = self.problem, self.problem.config
+        self.settle(rows, q)
         targets, u, metric = p.targets[rows], measured.pose, self.metric[rows]
         # with inner steps: eq. 4's desired output, taken at the measured joints (first inner step)
         held = torch.zeros_like(targets)
@@ -127,4 +139,4 @@ class GradientSolver(Solver):
     def after_iteration(self, tau: int, rows: Tensor, q: Tensor) -> None:
         every = self.problem.config.metric_every
         if every and tau % every == 0 and tau < self.problem.config.iterations and rows.numel():
-            self.refresh_metric(rows, q)
+            self.pending[rows] = True  # taken at q when the rows next step (settle)
