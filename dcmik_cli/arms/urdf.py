@@ -9,6 +9,7 @@ kinematics here agree with PyBullet and yourdfpy to better than 1e-6 (tests/test
 
 from __future__ import annotations
 
+import functools
 import io
 import logging
 import math
@@ -24,7 +25,6 @@ from torch import Tensor
 
 from dcmik_cli.arms.base import Arm, geometric_jacobian, register_arm_kind
 from dcmik_cli.errors import DcmikError
-from dcmik_cli.kinematics import axis_angle_rotation
 from dcmik_cli.limits import MAX_JOINTS, MAX_URDF_CHARS, check_size
 from dcmik_cli.urdf_checks import check_urdf_text
 
@@ -83,25 +83,42 @@ class UrdfArm(Arm):
     def frames(self, q: Tensor) -> tuple[Tensor, Tensor]:
         """``(R (..., dof + 1, 3, 3), p (..., dof + 1, 3))`` in metres: after every movable joint,
         then the end-effector link frame."""
-        T_prev, axes, T_tail = self._constants(q.dtype, q.device)
+        rotations, positions = self._walk(q, keep=True)
+        return torch.stack(rotations, dim=-3), torch.stack(positions, dim=-2)
+
+    def end_effector(self, q: Tensor) -> tuple[Tensor, Tensor]:
+        # the last frame only: no stack of all the others (the solvers measure every candidate)
+        self.check_q(q)
+        rotations, positions = self._walk(q, keep=False)
+        return rotations[-1], positions[-1] / self.scale
+
+    def _walk(self, q: Tensor, keep: bool) -> tuple[list[Tensor], list[Tensor]]:
+        """The frames after every movable joint and the end effector's (only the last with ``keep``
+        false). A revolute joint's origin rotation and Rodrigues' formula are folded into three
+        constant matrices, ``T·Rot(a, θ) = A + sin θ · B + (1 − cos θ) · C`` with ``A = T``, ``B = T·K``,
+        ``C = T·K²`` (``K`` the axis' cross-product matrix): one product per joint and row."""
+        T_prev, axes, T_tail, folded = _walk_constants(self, q.dtype, q.device)
         batch = q.shape[:-1]
         R = torch.eye(3, dtype=q.dtype, device=q.device).expand(*batch, 3, 3)
         p = torch.zeros(*batch, 3, dtype=q.dtype, device=q.device)
         rotations, positions = [], []
         for i, spec in enumerate(self.joint_specs):
             p = p + (R @ T_prev[i, :3, 3, None])[..., 0]
-            R = R @ T_prev[i, :3, :3]
             if spec.type == "prismatic":
+                R = R @ T_prev[i, :3, :3]
                 p = p + q[..., i, None] * (R @ axes[i, :, None])[..., 0]
             else:
-                R = R @ axis_angle_rotation(axes[i], q[..., i])
-            rotations.append(R)
-            positions.append(p)
+                A, B, C = folded[i]
+                angle = q[..., i, None, None]
+                R = R @ (A + torch.sin(angle) * B + (1.0 - torch.cos(angle)) * C)
+            if keep:
+                rotations.append(R)
+                positions.append(p)
         p = p + (R @ T_tail[:3, 3, None])[..., 0]
         R = R @ T_tail[:3, :3]
         rotations.append(R)
         positions.append(p)
-        return torch.stack(rotations, dim=-3), torch.stack(positions, dim=-2)
+        return rotations, positions
 
     def jacobian(self, q: Tensor) -> tuple[Tensor, Tensor]:
         q = q.to(torch.float64)
@@ -314,3 +331,16 @@ def urdf_arm_from_text(
         T_last_ee=_as_matrix4(pending),
         robot=getattr(robot, "name", None) or None,
     )
+
+
+@functools.lru_cache(maxsize=64)
+def _walk_constants(arm: Any, dtype: torch.dtype, device: torch.device) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """``(T_prev, axes, T_tail, folded (dof, 3, 3, 3))`` of :meth:`UrdfArm._walk`, made once per arm,
+    dtype and device (arms are frozen and hashable)."""
+    T_prev, axes, T_tail = arm._constants(dtype, device)
+    x, y, z = axes.unbind(-1)
+    zero = torch.zeros_like(x)
+    K = torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], -1).view(-1, 3, 3)
+    A = T_prev[:, :3, :3]
+    B = A @ K
+    return T_prev, axes, T_tail, torch.stack([A, B, B @ K], 1)
