@@ -24,35 +24,37 @@
 namespace {
 
 template <typename T>
-void links_prev(T* __restrict a, const T* __restrict zp, const T* __restrict P, const T* __restrict V, int64_t B,
-                int64_t C, int64_t N) {
-  // ι, φ read s_{t-1} (peepholes) and, with links, all three gates of t-1; ω reads ω_{t-1}
-  for (int64_t b = 0; b < B; ++b) {
-    T* __restrict ai = a + b * N;
-    T* __restrict af = a + (B + b) * N;
-    for (int64_t c = 0; c < C; ++c) {
-      const T pi = P[c * B + b], pf = P[(C + c) * B + b];
-      const T* __restrict s = zp + (c * B + b) * N;
-      for (int64_t n = 0; n < N; ++n) {
-        ai[n] += pi * s[n];
-        af[n] += pf * s[n];
-      }
-    }
-    if (V) {
-      for (int64_t j = 0; j < 3; ++j) {
-        const T vi = V[j * B + b], vf = V[(3 + j) * B + b];
-        const T* __restrict g = zp + ((C + j) * B + b) * N;
-        for (int64_t n = 0; n < N; ++n) {
-          ai[n] += vi * g[n];
-          af[n] += vf * g[n];
-        }
-      }
-      T* __restrict ao = a + (2 * B + b) * N;
-      const T vo = V[8 * B + b];
-      const T* __restrict g = zp + ((C + 2) * B + b) * N;
-      for (int64_t n = 0; n < N; ++n) ao[n] += vo * g[n];
+void add_links_of_prev(T* __restrict ai, T* __restrict af, T* __restrict ao, const T* __restrict prev, int64_t stride,
+                       const T* __restrict P, const T* __restrict V, int64_t B, int64_t C, int64_t b, int64_t N) {
+  // block b's ι, φ read s_{t-1} (peepholes) and, with links, all three gates of t-1; ω reads ω_{t-1}.
+  // prev + r·stride is row r (of s (C), ι, φ, ω) of the previous step, for this block; the forward pass
+  // adds to the preactivations, the tangent pass to their tangents
+  for (int64_t c = 0; c < C; ++c) {
+    const T pi = P[c * B + b], pf = P[(C + c) * B + b];
+    const T* __restrict s = prev + c * stride;
+    for (int64_t n = 0; n < N; ++n) {
+      ai[n] += pi * s[n];
+      af[n] += pf * s[n];
     }
   }
+  if (!V) return;
+  for (int64_t j = 0; j < 3; ++j) {
+    const T vi = V[j * B + b], vf = V[(3 + j) * B + b];
+    const T* __restrict g = prev + (C + j) * stride;
+    for (int64_t n = 0; n < N; ++n) {
+      ai[n] += vi * g[n];
+      af[n] += vf * g[n];
+    }
+  }
+  const T vo = V[8 * B + b];
+  const T* __restrict g = prev + (C + 2) * stride;
+  for (int64_t n = 0; n < N; ++n) ao[n] += vo * g[n];
+}
+
+template <typename T>
+void links_prev(T* a, const T* zp, const T* P, const T* V, int64_t B, int64_t C, int64_t N) {
+  for (int64_t b = 0; b < B; ++b)
+    add_links_of_prev<T>(a + b * N, a + (B + b) * N, a + (2 * B + b) * N, zp + b * N, B * N, P, V, B, C, b, N);
 }
 
 template <typename T>
@@ -240,29 +242,7 @@ void tangent_block(const T* __restrict da, const T* __restrict dzp, const T* __r
     df[n] = daf[n];
     dom[n] = dao[n];
   }
-  if (carried) {
-    for (int64_t c = 0; c < C; ++c) {
-      const T pi = P[c * B + b], pf = P[(C + c) * B + b];
-      const T* __restrict s = dzp + prow(c);
-      for (int64_t n = 0; n < N; ++n) {
-        di[n] += pi * s[n];
-        df[n] += pf * s[n];
-      }
-    }
-    if (links) {
-      for (int64_t j = 0; j < 3; ++j) {
-        const T vi = V[j * B + b], vf = V[(3 + j) * B + b];
-        const T* __restrict g = dzp + prow(C + j);
-        for (int64_t n = 0; n < N; ++n) {
-          di[n] += vi * g[n];
-          df[n] += vf * g[n];
-        }
-      }
-      const T vo = V[8 * B + b];
-      const T* __restrict g = dzp + prow(C + 2);
-      for (int64_t n = 0; n < N; ++n) dom[n] += vo * g[n];
-    }
-  }
+  if (carried) add_links_of_prev<T>(di, df, dom, dzp + prow(0), B * ApN, P, V, B, C, b, N);
   for (int64_t n = 0; n < N; ++n) {
     di[n] *= zi[n] * (T(1) - zi[n]);
     df[n] *= zf[n] * (T(1) - zf[n]);

@@ -35,11 +35,12 @@ over contiguous memory), keeps each layer's state as one tensor written in place
 buffers, applies the peephole and gate-to-gate weights as block-diagonal matmuls, saves the local
 derivatives once per step, and replaces autograd with a hand-written backpropagation through time:
 the step loop carries only the recurrent gradients and every weight gradient is one reduction over
-all steps afterwards. On CPU the step itself (forward, backward, tangents) is a compiled kernel where
-one can be built (:mod:`dcmik_cli.fastcell`: a few loops over these buffers instead of ~15 operators,
-the local derivatives recomputed in the backward instead of stored); the pure-torch steps below are
-the fallback and the kernels' reference. The autograd path stays available as :meth:`PoseModel.core_autograd` (any
-order of derivatives, ``torch.func``); both give the same outputs on the same weights (tested).
+all steps afterwards. On CPU the step itself (forward, backward, tangents) is a compiled kernel
+where one can be built (:mod:`dcmik_cli.fastcell`: a few loops over these buffers instead of ~15
+operators, the local derivatives recomputed in the backward instead of stored); the pure-torch steps
+below are the fallback and the kernels' reference. The autograd path stays available as
+:meth:`PoseModel.core_autograd` (any order of derivatives, ``torch.func``); both give the same
+outputs on the same weights (tested).
 
 :meth:`PoseModel.jacobian` gives ``∂ pose / ∂q (N, 9, dof)`` from one forward pass: the nine output
 rows as one batched reverse sweep over the saved states, or, for short arms, the ``dof`` input
@@ -240,7 +241,6 @@ class _Saved(NamedTuple):
     D: list[Tensor | None] | None
     L: tuple[_Links, _Links]
     V: tuple[list[_StepViews], list[_StepViews]]  # per layer and slot: the views the pure-torch steps use
-    params: tuple[Tensor | None, ...]
     B: int
     C: int
 
@@ -393,7 +393,6 @@ def _gated_forward(u: Tensor, params: tuple[Tensor | None, ...], B: int, C: int,
         D=[None, None] if save else None,
         L=(_links(P1, V1, B), _links(P2, V2, B)),
         V=([], []),
-        params=params,
         B=B,
         C=C,
     )
@@ -410,11 +409,10 @@ def _gated_forward(u: Tensor, params: tuple[Tensor | None, ...], B: int, C: int,
             _gated_step_into(a1, t, V1s[i], V1s[p], S.L[0], B, C)
             _gated_step_into(torch.addmm(b2c, W2_t, V1s[i].hf), t, V2s[i], V2s[p], S.L[1], B, C)
             continue
-        for layer, a, P, V in ((0, a1, P1, V1), (1, None, P2, V2)):
-            if a is None:
-                a = torch.addmm(b2c, W2_t, S.H[0][i])
-            Z = S.Z[layer]
-            fast.step_forward(a, Z[p] if t else None, Z[i], S.CS[layer][i], S.TAU[layer][i], S.H[layer][i], P, V)
+        Z1, Z2 = S.Z
+        fast.step_forward(a1, Z1[p] if t else None, Z1[i], S.CS[0][i], S.TAU[0][i], S.H[0][i], P1, V1)
+        a2 = torch.addmm(b2c, W2_t, S.H[0][i])
+        fast.step_forward(a2, Z2[p] if t else None, Z2[i], S.CS[1][i], S.TAU[1][i], S.H[1][i], P2, V2)
     y = torch.addmm(bo.view(-1, 1), Wo, S.H[1][(T - 1) % n]).t()
     return y, S
 
