@@ -150,6 +150,17 @@ class Problem:
         return jacobian(self.model, q, self.model_dtype)
 
 
+def take_due(flags: Tensor, rows: Tensor) -> Tensor | None:
+    """Positions within ``rows`` whose ``flags`` are set, the flags cleared; ``None`` if there are none.
+    (A solver's work that waits for a row's next step, so that rows due it are served in one call.)"""
+    due = flags[rows]
+    if not bool(due.any()):
+        return None
+    i = due.nonzero()[:, 0]
+    flags[rows[i]] = False
+    return i
+
+
 class Solver(ABC):
     """One method's step rule and its per-row state (see the module docstring)."""
 

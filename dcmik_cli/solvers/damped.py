@@ -24,7 +24,7 @@ from typing import Any, ClassVar
 import torch
 from torch import Tensor
 
-from dcmik_cli.solvers.base import Measured, Solver, register_solver
+from dcmik_cli.solvers.base import Measured, Solver, register_solver, take_due
 from dcmik_cli.solvers.ops import damped_step, finite
 
 LAMBDA_MIN, LAMBDA_MAX = 1e-9, 1e6
@@ -82,11 +82,9 @@ class DampedSolver(Solver):
 
     def settle(self, rows: Tensor, q: Tensor) -> None:
         """Take the pending Jacobians of ``rows`` at their joints ``q``, all in one call."""
-        pend = self.pending[rows]
-        if bool(pend.any()):
-            i = pend.nonzero()[:, 0]
+        i = take_due(self.pending, rows)
+        if i is not None:
             _, self.jac[rows[i]] = self.linearise(q[i])
-            self.pending[rows[i]] = False
 
     def proposal(self, rows: Tensor, q: Tensor, J: Tensor, error: Tensor, damping: Tensor) -> Tensor:
         """The damped step from ``q``, within the limits, locked joints held."""

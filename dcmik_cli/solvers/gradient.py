@@ -39,7 +39,7 @@ from typing import Any, ClassVar
 import torch
 from torch import Tensor
 
-from dcmik_cli.solvers.base import Measured, Solver, register_solver
+from dcmik_cli.solvers.base import Measured, Solver, register_solver, take_due
 from dcmik_cli.solvers.ops import gradient_metric, input_gradient
 
 
@@ -99,11 +99,9 @@ class GradientSolver(Solver):
 
     def settle(self, rows: Tensor, q: Tensor) -> None:
         """Take the pending metric refreshes of ``rows`` at their joints ``q``, all in one call."""
-        pend = self.pending[rows]
-        if bool(pend.any()):
-            i = pend.nonzero()[:, 0]
+        i = take_due(self.pending, rows)
+        if i is not None:
             self.refresh_metric(rows[i], q[i])
-            self.pending[rows[i]] = False
 
     def step(self, rows: Tensor, q: Tensor, measured: Measured) -> tuple[Tensor, Measured]:
         p, cfg = self.problem, self.problem.config
