@@ -428,3 +428,26 @@ def test_bad_settings_and_inputs_raise_dcmik_errors(chain3: Arm) -> None:
     for text in ("a,b", "1,,2", "9", "-1", "2,2"):
         with pytest.raises(DcmikError):
             parse_lock(text, 9)
+
+
+@pytest.mark.parametrize("method", ["lm", "gradient"])
+def test_restarts_and_refreshes_share_one_jacobian_call_per_iteration(
+    chain3: Arm, method: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # restarted rows and rows due their Jacobian are served together when they next step: at most one
+    # call of the model's Jacobian per iteration (before: one for the moved rows, one for the restarts)
+    torch.manual_seed(0)
+    model = PoseModel(ModelConfig(step_width=3)).double()  # untrained: many rows stall and restart
+    calls: list[int] = []
+    jacobian = PoseModel.jacobian
+
+    def counted(self: PoseModel, q: torch.Tensor, mode: str = "auto") -> tuple[torch.Tensor, torch.Tensor]:
+        calls.append(q.shape[0])
+        return jacobian(self, q, mode)
+
+    monkeypatch.setattr(PoseModel, "jacobian", counted)
+    _, z = targets_of(chain3, 12, seed=5)
+    config = SolveConfig(method=method, iterations=20, restarts=3, patience=2, metric_every=1, seed=2)
+    result = solve(chain3, z, config, model=model)
+    assert result.restart is not None and (result.restart > 0).any()  # restarts did happen
+    assert 0 < len(calls) <= config.iterations
