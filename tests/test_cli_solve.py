@@ -214,10 +214,11 @@ def _bad_cases(f: dict[str, Path]) -> list[tuple[str, list[str]]]:
         ("no model", ["--random", "3"]),
         ("chain with gradient", ["--chain", "3", "--random", "3"]),
         ("negative restarts", ["--model", m, "--random", "3", "--restarts", "-1"]),
+        ("step cap of nothing", ["--model", m, "--random", "3", "--step-cap", "0"]),
     ]
 
 
-@pytest.mark.parametrize("case", range(17))
+@pytest.mark.parametrize("case", range(18))
 def test_bad_input_one_line_exit_2_no_output(
     case: int, capsys: pytest.CaptureFixture[str], files: dict[str, Path], tmp_path: Path
 ) -> None:

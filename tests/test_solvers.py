@@ -406,9 +406,13 @@ def test_bad_settings_and_inputs_raise_dcmik_errors(chain3: Arm) -> None:
         {"momentum": 1.0},
         {"lock": (1, 1)},
         {"damping": float("nan")},
+        {"step_cap": 0.0},
+        {"step_cap": 1.5},
+        {"step_cap": float("inf")},
     ):
         with pytest.raises(DcmikError):
             SolveConfig(**kwargs)  # type: ignore[arg-type]
+    assert SolveConfig(step_cap=1.0).step_cap == 1.0  # the whole range in one step is allowed
     _, z = targets_of(chain3, 2, seed=0)
     model = true_model(chain3)
     with pytest.raises(DcmikError, match="out of range"):
