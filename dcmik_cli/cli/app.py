@@ -17,8 +17,8 @@ import typer
 
 from dcmik_cli import distributed
 from dcmik_cli.allocator import keep_freed_memory
+from dcmik_cli.cli import calibrate, gen_data, info, solve, train
 from dcmik_cli.cli import eval as eval_cli
-from dcmik_cli.cli import gen_data, info, solve, train
 from dcmik_cli.cli.common import console, err_console, report_error
 from dcmik_cli.cli.help import epilog
 from dcmik_cli.errors import DcmikError
@@ -67,6 +67,7 @@ app.command("train", epilog=epilog("train"))(train.train)
 app.command("solve", epilog=epilog("solve"))(solve.solve)
 app.command("eval", epilog=epilog("eval"))(eval_cli.eval_command)
 app.command("info", epilog=epilog("info"))(info.info)
+app.command("calibrate", epilog=epilog("calibrate"))(calibrate.calibrate)
 
 _DEFAULT_IN_HELP = re.compile(r"\(default[ :]")
 

@@ -33,6 +33,11 @@ Examples:
 Examples:
   dcmik eval --model model.pt --out eval --targets 100 --iterations 300
   dcmik eval --model dcm.pt --model lstm.pt --out eval --methods gradient,lm,exact""",
+    "calibrate": """\
+Examples:
+  dcmik calibrate --urdf franka_panda/panda.urdf --ee-link panda_hand --measurements tracker.csv --out panda-cal.urdf
+  dcmik calibrate --urdf ur5.urdf --ee-link tool0 --measurements m.parquet --holdout 0.3 --out ur5-cal.urdf
+  (measurements: a column per movable joint, by name, and x,y,z,qx,qy,qz,qw in metres)""",
     "info": """\
 Examples:
   dcmik info model.pt
