@@ -13,6 +13,9 @@ Contract:
 - Ranks split ``N`` rows contiguously (:func:`shard`: rank ``r`` holds rows ``[N·r/W, N·(r+1)/W)``), and
   :func:`gather_rows` concatenates the per-rank rows on rank 0 in rank order, so a shard-then-gather
   gives back the rows of one process in their order.
+- Training (:mod:`dcmik_cli.training`): :func:`data_parallel` wraps a model's ``core`` in
+  ``DistributedDataParallel``; rank ``r`` trains on its contiguous part of every global batch
+  (:func:`rank_part`, :func:`local_rows`).
 - :func:`all_reduce_mean` is a weighted mean over ranks (the validation metric, the epoch's loss); a
   NaN on any rank makes the result NaN on every rank, so all ranks stop the same way.
 
@@ -24,6 +27,7 @@ from __future__ import annotations
 
 import contextlib
 import datetime as dt
+import inspect
 import os
 import signal
 import sys
@@ -260,6 +264,49 @@ def shard(n: int) -> slice:
         raise DcmikError(f"cannot shard {n} rows")
     r, w = rank(), world_size()
     return slice(n * r // w, n * (r + 1) // w)
+
+
+class _Core(torch.nn.Module):
+    """``model.core`` as a module's ``forward``, which is what DistributedDataParallel wraps."""
+
+    def __init__(self, model: torch.nn.Module) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, u: torch.Tensor) -> torch.Tensor:
+        return self.model.core(u)
+
+
+def _no_buffer_sync() -> dict[str, bool]:
+    """DDP's keyword to skip the per-step buffer broadcast: the normalisation buffers are equal on
+    every rank. Newer torch renamed ``broadcast_buffers`` (a FutureWarning) to ``forward_sync_buffers``."""
+    params = inspect.signature(torch.nn.parallel.DistributedDataParallel.__init__).parameters
+    return {"forward_sync_buffers": False} if "forward_sync_buffers" in params else {"broadcast_buffers": False}
+
+
+def data_parallel(model: torch.nn.Module, device: torch.device) -> torch.nn.Module:
+    """``model.core`` (normalised step inputs to normalised poses) wrapped in DistributedDataParallel:
+    a collective (rank 0's weights are broadcast), so call it on every rank."""
+    with peer_guard():
+        return torch.nn.parallel.DistributedDataParallel(
+            _Core(model),
+            device_ids=[device.index] if device.type == "cuda" else None,
+            **_no_buffer_sync(),
+        )
+
+
+def rank_part(rows: int) -> tuple[int, int]:
+    """This rank's contiguous ``[lo, hi)`` of a global batch of ``rows`` rows."""
+    r, w = rank(), world_size()
+    return rows * r // w, rows * (r + 1) // w
+
+
+def local_rows(n: int, global_batch: int) -> int:
+    """How many of ``n`` training rows this rank trains on per epoch, in global batches of ``global_batch``."""
+    full, last = divmod(n, global_batch)
+    lo, hi = rank_part(global_batch)
+    lo_last, hi_last = rank_part(last)
+    return full * (hi - lo) + (hi_last - lo_last)
 
 
 def gather_rows(arrays: Mapping[str, np.ndarray]) -> dict[str, np.ndarray] | None:

@@ -1,6 +1,6 @@
 """The gated cells' step kernels, compiled once per machine (``fastcell.cpp``), or ``None``.
 
-:mod:`dcmik_cli.model` runs its step loop through :func:`ops` where it can and through its own
+:mod:`dcmik_cli.recurrent.fused` runs its step loop through :func:`ops` where it can and through its own
 pure-torch steps otherwise: the same equations and buffers, the same results to rounding (tested).
 The kernels replace the ~15 torch operators of a layer's step, each dispatched from Python and
 each one more pass over memory, by a few loops; a training step or a solver iteration then costs

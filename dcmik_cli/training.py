@@ -4,16 +4,8 @@
   input, per pose component of the output) is fitted on the training rows and stored in the model's
   buffers. The loss is the MSE of the *normalised* outputs; the reported validation MSE is in real
   pose units (mean over the 9 components, docs/design.md §4).
-- ``paper`` schedule (docs/design.md §5): SGD with momentum 0.95 and the learning rate dropping through
-  1e-2, 5e-3, 1e-3, 5e-4, 1e-4, 5e-5, 1e-5, 20 epochs each (140). ``skip_stages=K`` drops the first
-  K stages; ``epochs`` spreads the remaining stages evenly over that many epochs; ``lr`` scales all
-  stages so that the first (unskipped) one starts at ``lr``. The paper trained online (one sample
-  per update), so its rates are per-sample rates: a minibatch's gradient is the *sum* of its
-  per-sample gradients (the mean-loss gradient times the batch size).
-- ``default`` schedule: Adam (batch 128, gradient norm clipped at 1), a linear warm-up over the
-  first 3 % of the steps to the peak learning rate 3e-2 and a cosine decay to 1/1000 of it, over 60
-  epochs unless ``epochs`` says otherwise; ``skip_stages=K`` lowers the peak the way the paper's
-  stages do (×0.5, ×0.1, ...), for warm starts.
+- The schedule (``paper``, ``default``: :mod:`dcmik_cli.schedules`) gives the length of the run, every
+  batch's learning rate, the optimizer, the gradient's sum or mean over a batch and the clip.
 - ``init_from``: a checkpoint of the same cell and step width and any joint count (curriculum). Its
   weights *and its normalisation* are kept, so training starts from the function it learned.
 - After every epoch the checkpoint is written atomically, with the optimizer state and the epoch
@@ -33,7 +25,6 @@
 
 from __future__ import annotations
 
-import inspect
 import math
 import os
 import time
@@ -58,16 +49,8 @@ from dcmik_cli.checkpoint import (
 from dcmik_cli.datasets import read_dataset
 from dcmik_cli.errors import DcmikError, FieldError
 from dcmik_cli.model import CELLS, ModelConfig, PoseModel
+from dcmik_cli.schedules import PAPER_LRS, SCHEDULES, Schedule
 
-SCHEDULES = ("default", "paper")
-PAPER_LRS = (1e-2, 5e-3, 1e-3, 5e-4, 1e-4, 5e-5, 1e-5)
-PAPER_STAGE_EPOCHS = 20
-PAPER_MOMENTUM = 0.95
-DEFAULT_PEAK_LR = 3e-2
-DEFAULT_CLIP = 1.0  # gradient-norm clip of the default schedule (spikes on long arms)
-DEFAULT_EPOCHS = 60
-DEFAULT_WARMUP = 0.03  # fraction of all steps
-DEFAULT_FINAL_LR_RATIO = 1e-3
 EVAL_BATCH = 8192
 
 
@@ -111,9 +94,12 @@ class TrainConfig:
     def total_epochs(self) -> int:
         if self.epochs is not None:
             return int(self.epochs)
-        if self.schedule == "paper":
-            return PAPER_STAGE_EPOCHS * (len(PAPER_LRS) - self.skip_stages)
-        return DEFAULT_EPOCHS
+        return self.schedule_rules.epochs(self)
+
+    @property
+    def schedule_rules(self) -> type[Schedule]:
+        """The :class:`~dcmik_cli.schedules.Schedule` named by ``schedule``."""
+        return SCHEDULES[self.schedule]
 
     def to_json(self) -> dict[str, Any]:
         return asdict(self)
@@ -128,31 +114,15 @@ class TrainConfig:
 
 
 def learning_rate(config: TrainConfig, epoch: int, step: int, steps_per_epoch: int) -> float:
-    """The learning rate of batch ``step`` (0-based) of ``epoch`` (0-based)."""
-    E, K = config.total_epochs, config.skip_stages
-    if config.schedule == "paper":
-        stages = len(PAPER_LRS) - K
-        stage = min(stages - 1, epoch * stages // E)
-        scale = 1.0 if config.lr is None else config.lr / PAPER_LRS[K]
-        return PAPER_LRS[K + stage] * scale
-    peak = (config.lr if config.lr is not None else DEFAULT_PEAK_LR) * (PAPER_LRS[K] / PAPER_LRS[0])
-    total = max(1, E * steps_per_epoch)
-    pos = epoch * steps_per_epoch + step
-    warm = max(1, round(DEFAULT_WARMUP * total))
-    if pos < warm:
-        return peak * (pos + 1) / warm
-    progress = (pos - warm) / max(1, total - warm)
-    floor = peak * DEFAULT_FINAL_LR_RATIO
-    return floor + (peak - floor) * 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress)))
+    """The learning rate of batch ``step`` (0-based) of ``epoch`` (0-based), by the config's schedule."""
+    return config.schedule_rules.learning_rate(config, epoch, step, steps_per_epoch)
 
 
 def make_optimizer(config: TrainConfig, model: PoseModel) -> torch.optim.Optimizer:
     params = [p for p in model.parameters() if p.requires_grad]
     # The fused (single-kernel) optimizers are several times faster per step on CPU and CUDA.
     fused = all(p.device.type in ("cpu", "cuda") and p.dtype == torch.float32 for p in params)
-    if config.schedule == "paper":
-        return torch.optim.SGD(params, lr=PAPER_LRS[config.skip_stages], momentum=PAPER_MOMENTUM, fused=fused)
-    return torch.optim.Adam(params, lr=DEFAULT_PEAK_LR, fused=fused)
+    return config.schedule_rules.optimizer(config, params, fused)
 
 
 @dataclass(frozen=True)
@@ -264,24 +234,6 @@ class _Run:
     net: Callable[[Tensor], Tensor] | None = None  # the training forward: model.core, or its DDP wrapper
 
 
-class _Core(torch.nn.Module):
-    """``model.core`` as a module's ``forward``, which is what DistributedDataParallel wraps."""
-
-    def __init__(self, model: PoseModel) -> None:
-        super().__init__()
-        self.model = model
-
-    def forward(self, u: Tensor) -> Tensor:
-        return self.model.core(u)
-
-
-def _no_buffer_sync() -> dict[str, bool]:
-    """DDP's keyword to skip the per-step buffer broadcast: the normalisation buffers are equal on
-    every rank. Newer torch renamed ``broadcast_buffers`` (a FutureWarning) to ``forward_sync_buffers``."""
-    params = inspect.signature(torch.nn.parallel.DistributedDataParallel.__init__).parameters
-    return {"forward_sync_buffers": False} if "forward_sync_buffers" in params else {"broadcast_buffers": False}
-
-
 def _global_batch(stored: dict[str, Any], config: TrainConfig) -> int:
     """The global batch of a run being resumed: recorded by several processes, else the batch of one."""
     value = stored.get("global_batch")
@@ -374,20 +326,6 @@ def _prepare(data: str | os.PathLike[str], out: Path, config: TrainConfig, devic
     return _Run(config, model, arm, optimizer, split, history, start_epoch, info, global_batch)
 
 
-def _rank_part(rows: int) -> tuple[int, int]:
-    """This rank's contiguous ``[lo, hi)`` of a global batch of ``rows`` rows."""
-    r, w = distributed.rank(), distributed.world_size()
-    return rows * r // w, rows * (r + 1) // w
-
-
-def _local_rows(n: int, global_batch: int) -> int:
-    """How many of the ``n`` training rows this rank trains on per epoch."""
-    full, last = divmod(n, global_batch)
-    lo, hi = _rank_part(global_batch)
-    lo_last, hi_last = _rank_part(last)
-    return full * (hi - lo) + (hi_last - lo_last)
-
-
 def _train_epoch(
     run: _Run, epoch: int, on_batch: Callable[[int, int, float], None] | None
 ) -> tuple[float, float, float]:
@@ -397,6 +335,7 @@ def _train_epoch(
     each global batch (see the module docstring for the loss scaling).
     """
     model, opt, split, config = run.model, run.optimizer, run.split, run.config
+    schedule = config.schedule_rules
     net = run.net if run.net is not None else model.core
     n, bs = len(split.u_train), run.global_batch
     world = distributed.world_size()
@@ -411,26 +350,30 @@ def _train_epoch(
     for step in range(steps):
         idx = perm[step * bs : (step + 1) * bs]
         # DDP averages the W ranks' gradients: rank r's mean loss over its n_r rows is scaled by
-        # W·n_r/B (the mean over the global batch of B rows) or W·n_r (the sum, paper schedule). A
+        # W·n_r/B (the mean over the global batch of B rows) or W·n_r (the sum: paper schedule). A
         # rank without rows (a last batch smaller than W) still joins the all-reduce, one row at weight 0.
         scale, rows = 1.0, len(idx)
         if world > 1:
-            lo, hi = _rank_part(len(idx))
+            lo, hi = distributed.rank_part(len(idx))
             global_rows, rows = len(idx), hi - lo
             idx = idx[lo:hi] if rows else idx[:1]
-            scale = world * rows / (global_rows if config.schedule != "paper" else 1)
+            scale = world * rows / (1 if schedule.sums_gradient else global_rows)
         lr = learning_rate(config, epoch, step, steps)
         for group in opt.param_groups:
             group["lr"] = lr
         opt.zero_grad(set_to_none=True)
         loss = torch.nn.functional.mse_loss(net(split.u_train[idx]), split.y_train[idx])
         # The paper's rates are online (per-sample) rates: its minibatch gradient is the sum of the
-        # per-sample gradients. The default schedule (Adam) is scale-free and uses the mean.
-        if config.schedule == "paper":
-            (loss * (len(idx) if world == 1 else scale)).backward()
+        # per-sample gradients. Adam (default) is scale-free and uses the mean.
+        if world > 1:
+            loss_grad = loss * scale
+        elif schedule.sums_gradient:
+            loss_grad = loss * len(idx)
         else:
-            (loss if world == 1 else loss * scale).backward()
-            torch.nn.utils.clip_grad_norm_(params, DEFAULT_CLIP, foreach=True)
+            loss_grad = loss
+        loss_grad.backward()
+        if schedule.clip is not None:
+            torch.nn.utils.clip_grad_norm_(params, schedule.clip, foreach=True)
         opt.step()
         total += loss.detach() * rows
         seen += rows
@@ -480,18 +423,12 @@ def train_model(
     train_config = {**config.to_json(), **run.info}
     world = distributed.world_size()
     if world > 1:
-        with distributed.peer_guard():  # DDP broadcasts rank 0's weights: a first collective
-            ddp = torch.nn.parallel.DistributedDataParallel(
-                _Core(run.model),
-                device_ids=[device.index] if device.type == "cuda" else None,
-                **_no_buffer_sync(),
-            )
-        run.net = ddp
+        run.net = distributed.data_parallel(run.model, device)
     if on_start is not None:
         on_start(run)
     began = time.perf_counter()
     done = run.start_epoch
-    local_rows = _local_rows(len(run.split.u_train), run.global_batch)
+    local_rows = distributed.local_rows(len(run.split.u_train), run.global_batch)
     try:
         for epoch in range(run.start_epoch, config.total_epochs):
             epoch_start = time.perf_counter()

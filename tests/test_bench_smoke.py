@@ -11,7 +11,7 @@ from scipy.spatial.transform import Rotation
 
 from dcmik_cli.arms import chain_arm, urdf_arm
 from dcmik_cli.solvers import SOLVERS, SolveConfig
-from pipelines import bench
+from pipelines import bench, bench_goals, bench_settings
 from pipelines.bench_ik import (
     Solver,
     bench_solver,
@@ -50,11 +50,11 @@ def test_quaternion_round_trip() -> None:
 
 
 def test_every_solver_runs_on_a_few_panda_targets() -> None:
-    arm = urdf_arm(bench.PANDA_URDF, bench.PANDA_EE)
-    _, targets = make_targets(arm, 4, seed=bench.TARGET_SEED)
+    arm = urdf_arm(bench_settings.PANDA_URDF, bench_settings.PANDA_EE)
+    _, targets = make_targets(arm, 4, seed=bench_settings.TARGET_SEED)
     solvers = [
         dcmik_solver("dcmik-exact", arm, SolveConfig(method="exact", iterations=30, restarts=2, seed=1)),
-        pk_solver(arm, arm.urdf or "", bench.PANDA_EE, seed=0),
+        pk_solver(arm, arm.urdf or "", bench_settings.PANDA_EE, seed=0),
         pybullet_solver(arm, seed=0, restarts=2),
     ]
     for solver in solvers:
@@ -91,20 +91,20 @@ def test_pytorch_kinematics_solves_the_chain_urdf() -> None:
 
 def test_the_bench_runs_every_dcmik_method_the_library_has() -> None:
     assert dcmik_solvers() == tuple(SOLVERS)
-    for settings in (bench.PANDA_SETTINGS, bench.CHAIN_SETTINGS):
+    for settings in (bench_settings.PANDA_SETTINGS, bench_settings.CHAIN_SETTINGS):
         assert [c.method for c in settings.values()] == list(SOLVERS)
         assert list(settings) == [f"dcmik-{m}" for m in SOLVERS]
 
 
 def test_success_is_judged_at_the_solvers_own_tolerance() -> None:
-    arm = urdf_arm(bench.PANDA_URDF, bench.PANDA_EE)
-    q, targets = make_targets(arm, 6, seed=bench.TARGET_SEED)
+    arm = urdf_arm(bench_settings.PANDA_URDF, bench_settings.PANDA_EE)
+    q, targets = make_targets(arm, 6, seed=bench_settings.TARGET_SEED)
     off = q + 1e-4  # every joint 1e-4 rad off: well inside the bench's threshold, outside 1e-5 m / 1e-4 rad
-    tight = bench.tight_settings(arm, bench.PANDA_SETTINGS)
+    tight = bench_settings.tight_settings(arm, bench_settings.PANDA_SETTINGS)
     assert list(tight) == ["dcmik-exact-tight", "dcmik-lm-tight"]
     cfg = tight["dcmik-exact-tight"]
     assert np.isclose(cfg.pos_tol * arm.scale, 1e-5) and cfg.rot_tol == 1e-4
-    assert cfg.iterations == bench.PANDA_SETTINGS["dcmik-exact"].iterations
+    assert cfg.iterations == bench_settings.PANDA_SETTINGS["dcmik-exact"].iterations
     assert evaluate(arm, off, targets).success.all()
     assert not evaluate(arm, off, targets, cfg.pos_tol, cfg.rot_tol).success.any()
     solver = dcmik_solver("dcmik-exact-tight", arm, cfg)
@@ -118,19 +118,22 @@ def test_success_is_judged_at_the_solvers_own_tolerance() -> None:
 
 def test_each_setting_choice_holds_the_bench_setting_once() -> None:
     """The validation comparison must contain the setting the bench rows use, exactly once per method."""
-    for arm_name, settings in (("franka_panda", bench.PANDA_SETTINGS), ("chain40", bench.CHAIN_SETTINGS)):
+    for arm_name, settings in (
+        ("franka_panda", bench_settings.PANDA_SETTINGS),
+        ("chain40", bench_settings.CHAIN_SETTINGS),
+    ):
         chosen: dict[str, int] = {}
-        for method, changes in bench.SETTING_CHOICES[arm_name]:
+        for method, changes in bench_settings.SETTING_CHOICES[arm_name]:
             base = settings[f"dcmik-{method}"]
             variant = SolveConfig(**{**base.to_json(), "lock": tuple(base.lock), **changes})
             chosen[method] = chosen.get(method, 0) + (variant == base)
         assert set(chosen.values()) == {1}, (arm_name, chosen)
-    assert bench.VALIDATION_SEED != bench.TARGET_SEED
+    assert bench_settings.VALIDATION_SEED != bench_settings.TARGET_SEED
 
 
 def test_chain_learned_rows_run_within_50_iterations() -> None:
     for name in ("dcmik-lm", "dcmik-gradient"):
-        assert bench.CHAIN_SETTINGS[name].iterations == 50
+        assert bench_settings.CHAIN_SETTINGS[name].iterations == 50
 
 
 def _row(solver: str, arm: str = "franka_panda", success: float = 0.9, seconds: float = 1.0) -> dict:
@@ -224,7 +227,7 @@ def test_report_renders_every_section() -> None:
             for j, s, rate in ((40, 0.01, 100.0), (80, 0.03, 50.0))  # exact 3.0x: missed; training 2.0x: met
         ],
     }
-    res["goals"] = bench.goals(res)
+    res["goals"] = bench_goals.goals(res)
     assert [g["met"] for g in res["goals"]] == [True, False, True, False, True, False, True, False]
     assert "3.00x" in res["goals"][5]["detail"] and "1.50x" in res["goals"][7]["detail"]
     text = render(res)
@@ -245,14 +248,24 @@ def test_bench_writes_its_files(tmp_path: Path) -> None:
 def test_pybullet_ids_name_the_arms_joints_and_links() -> None:
     from dcmik_cli.pybullet_fk import PyBulletArm, pb
 
-    arm = urdf_arm(bench.PANDA_URDF, bench.PANDA_EE)
+    arm = urdf_arm(bench_settings.PANDA_URDF, bench_settings.PANDA_EE)
     with PyBulletArm(arm) as sim:
         ids = sim.ids
         info = [pb.getJointInfo(ids.body, j, physicsClientId=ids.client) for j in ids.joints]
         assert [i[1].decode() for i in info] == list(arm.joint_names)
-        assert pb.getJointInfo(ids.body, ids.ee, physicsClientId=ids.client)[12].decode() == bench.PANDA_EE
+        assert pb.getJointInfo(ids.body, ids.ee, physicsClientId=ids.client)[12].decode() == bench_settings.PANDA_EE
         assert ids.base == -1  # the Panda's base is the URDF's root
         R, p = sim.link_frame(ids.ee)
         pose = sim.poses(np.zeros((1, arm.dof)))[0]  # base at the world origin: the same frame
         np.testing.assert_allclose(p / arm.scale, pose[:3], atol=1e-12)
         np.testing.assert_allclose(R[:, 2], pose[3:6], atol=1e-12)
+
+
+def test_the_chain_skip_reason_quotes_the_scaling_tables_training_speed() -> None:
+    cost = {"lm": 2.5, "gradient": 0.25}
+    reason = bench.chain_skip_reason(cost, 1000, [{"joints": 40, "train_dcm_samples_per_s": 700.0}])
+    assert "at the 700 samples/s measured below, 140 epochs of 18,000 samples take 60 min" in reason
+    assert "2.5 s per `lm` iteration" in reason and "0.25 s per plain `gradient`" in reason
+    assert "1000 targets" in reason
+    bare = bench.chain_skip_reason(cost, 1000, [{"joints": 20, "train_dcm_samples_per_s": 700.0}])
+    assert "samples/s measured below" not in bare and "pretraining on shorter chains)" in bare

@@ -13,7 +13,8 @@ import pytest
 import torch
 
 from dcmik_cli import fastcell
-from dcmik_cli.model import ModelConfig, PoseModel, _fast_ops
+from dcmik_cli.model import ModelConfig, PoseModel
+from dcmik_cli.recurrent.fused import fast_ops
 
 
 @pytest.fixture
@@ -23,7 +24,7 @@ def pure(monkeypatch: pytest.MonkeyPatch):
     def run(fn, *args):
         with monkeypatch.context() as m:
             m.setenv("DCMIK_FASTCELL", "0")
-            assert _fast_ops(torch.zeros(1)) is None
+            assert fast_ops(torch.zeros(1)) is None
             return fn(*args)
 
     return run
@@ -50,8 +51,8 @@ def train_grads(m: PoseModel, u: torch.Tensor, target: torch.Tensor) -> list[tor
 def test_kernels_build_where_a_compiler_is() -> None:
     # with a compiler the kernels must build: otherwise every speed claim in reports/bench is void
     assert fastcell.ops() is not None, fastcell.build_error()
-    assert _fast_ops(torch.zeros(1)) is not None
-    assert _fast_ops(torch.zeros(1, dtype=torch.float16)) is None  # other dtypes: the pure-torch steps
+    assert fast_ops(torch.zeros(1)) is not None
+    assert fast_ops(torch.zeros(1, dtype=torch.float16)) is None  # other dtypes: the pure-torch steps
 
 
 needs_kernels = pytest.mark.skipif(fastcell.ops() is None, reason="compiled kernels unavailable")

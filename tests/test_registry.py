@@ -1,4 +1,4 @@
-"""The registries (docs/design.md §9): a solver and an arm kind are each one class registered in one
+"""The registries (docs/design.md §9): a solver, an arm kind and a cell are each one class registered in one
 place, and everything that lists solvers (``dcmik solve --help``, ``dcmik eval``, the bench) reads it."""
 
 from __future__ import annotations
@@ -15,11 +15,18 @@ import torch
 from torch import Tensor
 
 from dcmik_cli.arms import ARM_KINDS, Arm, chain_arm, geometric_jacobian, register_arm_kind
+from dcmik_cli.checkpoint import load_checkpoint, save_checkpoint
 from dcmik_cli.cli.app import main
 from dcmik_cli.datasets import read_dataset
+from dcmik_cli.errors import FieldError
 from dcmik_cli.figures import reach_figure
 from dcmik_cli.generate import GenDataConfig, generate_dataset
+from dcmik_cli.model import ModelConfig, PoseModel, parameter_count
+from dcmik_cli.recurrent import CELLS, Cell, register_cell
+from dcmik_cli.recurrent.rnn import RNN
+from dcmik_cli.schedules import SCHEDULES
 from dcmik_cli.solvers import SOLVERS, Measured, SolveConfig, Solver, eval_methods, register_solver, solve
+from dcmik_cli.training import TrainConfig
 
 
 class JacobianTransposeSolver(Solver):
@@ -213,8 +220,8 @@ def test_a_new_arm_kind_is_one_class(toy_arm_kind: type[Arm], tmp_path: Path) ->
 
 
 def test_toy_solver_appears_in_the_bench(toy_solver: type[Solver]) -> None:
-    from pipelines.bench import dcmik_settings
     from pipelines.bench_ik import bench_solver, dcmik_solver, dcmik_solvers, make_targets
+    from pipelines.bench_settings import dcmik_settings
 
     assert dcmik_solvers()[-1] == "toy-jt"
     settings = dcmik_settings({}, iterations=30)
@@ -225,3 +232,46 @@ def test_toy_solver_appears_in_the_bench(toy_solver: type[Solver]) -> None:
     assert solver.note == JacobianTransposeSolver.summary
     row, check = bench_solver(solver, arm, targets, runs=1, warmup=0)
     assert row["solver"] == "dcmik-toy-jt" and 0.0 <= row["success"] <= 1.0 and len(check.pos_err) == 5
+
+
+class ToyCell(RNN):
+    """A toy cell: the rnn's equations under another name (what registering a cell takes)."""
+
+    name = "toy-tanh"
+    rank = 50
+
+
+@pytest.fixture
+def toy_cell() -> Iterator[type[Cell]]:
+    register_cell(ToyCell)
+    try:
+        yield ToyCell
+    finally:
+        CELLS.pop(ToyCell.name)
+
+
+def test_builtin_cells_and_schedules_come_from_their_registries() -> None:
+    assert list(CELLS) == ["dcm", "lstm", "rnn"]
+    assert list(SCHEDULES) == ["default", "paper"]
+    with pytest.raises(FieldError, match="use one of dcm, lstm, rnn"):
+        ModelConfig(cell="gru")
+
+
+def test_a_new_cell_is_one_class(toy_cell: type[Cell], tmp_path: Path) -> None:
+    assert list(CELLS) == ["dcm", "lstm", "rnn", "toy-tanh"]  # ordered by rank
+    config = ModelConfig(cell="toy-tanh", blocks=3, cells=2, step_width=3)
+    torch.manual_seed(0)
+    model = PoseModel(config)
+    assert isinstance(model.cell, ToyCell)
+    assert model.parameter_count() == parameter_count(config)
+    q = torch.randn(4, 6, dtype=torch.float64)
+    model = model.double()
+    _, J = model.jacobian(q)
+    auto = torch.func.vmap(torch.func.jacrev(model))(q)  # autograd through the layers' own steps
+    torch.testing.assert_close(J, auto)
+    assert TrainConfig(cell="toy-tanh").cell == "toy-tanh"  # `dcmik train --cell` takes it
+    path = tmp_path / "toy.pt"
+    save_checkpoint(path, model.float(), chain_arm(2), {}, [])
+    again = load_checkpoint(path)
+    assert again.config == config and isinstance(again.model.cell, ToyCell)
+    torch.testing.assert_close(again.model(q.float()), model(q.float()))

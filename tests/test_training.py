@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from dcmik_cli import training
+from dcmik_cli import schedules, training
 from dcmik_cli.arms import chain_arm
 from dcmik_cli.checkpoint import load_checkpoint, save_checkpoint
 from dcmik_cli.datasets import read_dataset
@@ -71,7 +71,7 @@ def test_default_schedule_warms_up_then_decays() -> None:
     cfg = TrainConfig(epochs=10)
     lrs = [learning_rate(cfg, e, s, 50) for e in range(10) for s in range(50)]
     peak = max(lrs)
-    assert peak == pytest.approx(training.DEFAULT_PEAK_LR)
+    assert peak == pytest.approx(schedules.DEFAULT_PEAK_LR)
     top = lrs.index(peak)
     assert 0 < top < len(lrs) // 10
     assert all(a >= b for a, b in zip(lrs[top:], lrs[top + 1 :], strict=False))

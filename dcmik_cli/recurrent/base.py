@@ -1,0 +1,76 @@
+"""The cell contract (docs/design.md §5): one small class per kind of recurrent cell behind :data:`CELLS`.
+
+A :class:`Cell` is the strategy a :class:`dcmik_cli.model.PoseModel` delegates to for everything that
+differs between kinds of cell: its two layers (modules with ``weight``, ``bias`` and
+``step(a, state) -> (h, state)``, whose parameters make the checkpoint's ``state_dict``), its
+parameter count, its fast path for :meth:`~dcmik_cli.model.PoseModel.core` and its Jacobian. The
+model owns the rest: the normalisation, the shapes, the autograd path written once over the layers'
+``step``. Adding a cell is one module in this package with one class decorated by
+:func:`register_cell`; ``--cell`` and the checkpoint's validation read the registry.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from typing import TYPE_CHECKING, ClassVar, TypeVar
+
+from torch import Tensor, nn
+
+from dcmik_cli.kinematics import POSE_DIM
+
+if TYPE_CHECKING:
+    from dcmik_cli.model import ModelConfig, PoseModel
+
+CELLS: dict[str, type[Cell]] = {}
+C_ = TypeVar("C_", bound="type[Cell]")
+__all__ = ["CELLS", "POSE_DIM", "Cell", "register_cell"]
+
+
+def register_cell(cls: C_) -> C_:
+    """Class decorator: make ``cls`` the cell ``cls.name`` of ``--cell`` (ordered by ``rank``)."""
+    CELLS[cls.name] = cls
+    ordered = sorted(CELLS.items(), key=lambda item: item[1].rank)  # stable: ties keep registry order
+    CELLS.clear()
+    CELLS.update(ordered)
+    return cls
+
+
+class Cell(ABC):
+    """One kind of cell for one :class:`~dcmik_cli.model.ModelConfig` (see the module docstring)."""
+
+    name: ClassVar[str]
+    rank: ClassVar[int] = 100  # position in help and tables (the paper's cells first)
+
+    def __init__(self, config: ModelConfig) -> None:
+        self.config = config
+
+    @staticmethod
+    @abstractmethod
+    def parameter_count(config: ModelConfig) -> int:
+        """Trainable parameters of a model with this configuration (without building it)."""
+
+    @abstractmethod
+    def layers(self) -> tuple[nn.Module, nn.Module]:
+        """Fresh layer 1 (reads ``step_width + H`` inputs) and layer 2 (reads ``H``), initialised."""
+
+    @abstractmethod
+    def params(self, model: PoseModel) -> tuple[Tensor | None, ...]:
+        """The model's parameters in the order this cell's engine reads them (the output layer last)."""
+
+    def fused_core(self, model: PoseModel, u: Tensor) -> Tensor | None:
+        """The normalised poses ``(N, 9)`` of ``u (N, T, w)`` by a faster path than autograd's, or
+        ``None`` where the cell has none (the model then records :meth:`PoseModel.core_autograd`)."""
+        return None
+
+    def forward_mode_limit(self, x: Tensor) -> int:
+        """Forward-mode Jacobians win while ``dof + step_width`` is at most this (for tensors like ``x``);
+        see :meth:`dcmik_cli.model.PoseModel.jacobian_mode` for the measurements."""
+        from dcmik_cli.recurrent.fused import fast_ops
+
+        return 18 if fast_ops(x) is not None else 23
+
+    @abstractmethod
+    def jacobian(self, model: PoseModel, u: Tensor, mode: str) -> tuple[Tensor, Tensor]:
+        """``(y_normalised (N, 9), J (N, 9, T·w))`` at normalised inputs ``u (N, T, w)``, without
+        autograd; ``J`` is ``∂ pose / ∂q`` in real units (the normalisation included). ``mode``:
+        ``"forward"`` or ``"reverse"``."""

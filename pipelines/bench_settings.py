@@ -1,0 +1,131 @@
+"""The bench's settings (`make bench`, pipelines/bench.py): the arms, the targets' seeds and every dcmik
+solver setting, in one place that the bench, its report and its tests read.
+
+Where a setting differs from SolveConfig's defaults it was chosen on validation targets
+(:data:`VALIDATION_SEED`, never the bench's own :data:`TARGET_SEED`), and the bench measures the
+alternatives of :data:`SETTING_CHOICES` again on them in every run (the report's "How the settings were
+chosen").
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from dcmik_cli.arms import Arm
+from dcmik_cli.solvers import SolveConfig
+from pipelines.bench_ik import TIGHT_POS_M, TIGHT_ROT, dcmik_label, dcmik_solvers
+
+PANDA_URDF = "franka_panda/panda.urdf"
+PANDA_EE = "panda_hand"
+TARGET_SEED = 2016  # gen-data trains on seed 0: different joint vectors from any training row
+SCALING_JOINTS = (5, 10, 20, 40, 80)
+
+
+def dcmik_settings(per_method: dict[str, dict[str, Any]], **common: Any) -> dict[str, SolveConfig]:
+    """``dcmik-<method>`` -> its settings, for every method of :func:`bench_ik.dcmik_solvers` (a method
+    without an entry in ``per_method`` runs with ``common`` and SolveConfig's defaults)."""
+    return {dcmik_label(m): SolveConfig(method=m, **{**common, **per_method.get(m, {})}) for m in dcmik_solvers()}
+
+
+# dcmik solver settings (docs/design.md §6); restarts add uniform random starts to the middle-of-limits one.
+# Where they differ from SolveConfig's defaults they were chosen on validation targets (VALIDATION_SEED,
+# never the bench's own), and the bench measures the alternatives again on them in every run
+# (`settings_section`, the report's "How the settings were chosen").
+GRADIENT = {"iterations": 200, "eta": 0.5, "momentum": 0.5}
+# gradient on the Panda: its metric taken afresh every iteration (the step reads its gradient off that
+# Jacobian: no back-propagation pass), and a fresh metric is never stale, so it bears less damping (ε) and
+# a larger step cap than one kept for 10 iterations; restarts lazy as lm's. On validation targets (300,
+# seed 77) this reached 100 % in 2.07 s against 98.7 % in 4.26 s with GRADIENT (the earlier Panda setting:
+# metric every 10, η 0.5, μ 0.5, eager restarts); the bench measures the comparison again in every run.
+PANDA_GRADIENT = {
+    "iterations": 200,
+    "eta": 0.8,
+    "momentum": 0.3,
+    "metric_every": 1,
+    "damping": 1e-3,
+    "step_cap": 0.2,
+    "lazy_restarts": True,
+    "patience": 5,
+}
+# lm on the Panda: restart rows wait until their target's first start stalls, and a row stalls after 5
+# iterations without a 10 % gain (eager restarts ran four rows per target from the first iteration)
+LM_RESTARTS = {"lazy_restarts": True, "patience": 5}
+# lm on the Panda: a fresh Jacobian every accepted step (K = 1). With the 100-epoch Panda model, 300
+# targets, 3 restarts: K = 1 99.3 % vs K = 3 98.7 % at the same seconds (lazy restarts), so K = 1; the
+# bench measures the comparison again in every run (README).
+LM_JACOBIAN_EVERY = 1
+PANDA_SETTINGS = dcmik_settings(
+    {
+        "exact": {"iterations": 50},
+        "lm": {"iterations": 100, "jacobian_every": LM_JACOBIAN_EVERY, **LM_RESTARTS},
+        "gradient": PANDA_GRADIENT,
+        "fd": {"iterations": 50},
+    },
+    restarts=3,
+    seed=1,
+)
+CHAIN_ITERATIONS = 50  # issue 12: the 40-joint learned rows are judged "within 50 iterations"
+CHAIN_SETTINGS = dcmik_settings(
+    {
+        "exact": {"iterations": CHAIN_ITERATIONS},
+        "lm": {"iterations": CHAIN_ITERATIONS},
+        # 120 joint values: the Jacobian turns faster along the path than on 7, so the metric is taken
+        # every 3 iterations (at no extra pass: the step after a refresh reads its gradient off it)
+        "gradient": {**GRADIENT, "iterations": CHAIN_ITERATIONS, "metric_every": 3, "eta": 0.7},
+        "fd": {"iterations": CHAIN_ITERATIONS},
+    },
+    restarts=0,
+    seed=1,
+)
+TRAIN_ROUNDS = 3  # turns of the training-throughput models (bench_train.py --rounds)
+VALIDATION_SEED = 77  # the targets the settings were chosen on (the bench's own: TARGET_SEED)
+# the alternatives the bench measures again on validation targets: arm -> (method, overrides, targets)
+SETTING_CHOICES: dict[str, tuple[tuple[str, dict[str, Any]], ...]] = {
+    "franka_panda": (
+        ("lm", {"lazy_restarts": False, "patience": 10}),
+        ("lm", {"lazy_restarts": True, "patience": 10}),
+        ("lm", {"lazy_restarts": True, "patience": 5}),
+        # GRADIENT, the earlier setting: a metric kept for 10 iterations, the default ε and cap, eager restarts
+        (
+            "gradient",
+            {
+                "metric_every": 10,
+                "eta": 0.5,
+                "momentum": 0.5,
+                "damping": 1e-2,
+                "step_cap": 0.05,
+                "lazy_restarts": False,
+                "patience": 10,
+            },
+        ),
+        ("gradient", {"damping": 1e-2, "step_cap": 0.05}),  # a fresh metric with the default ε and cap
+        ("gradient", {"lazy_restarts": False, "patience": 10}),
+        ("gradient", {"damping": 1e-3, "step_cap": 0.2, "lazy_restarts": True}),
+    ),
+    "chain40": (
+        ("gradient", {"metric_every": 10, "eta": 0.5}),
+        ("gradient", {"metric_every": 5, "eta": 0.7}),
+        ("gradient", {"metric_every": 3, "eta": 0.7}),
+    ),
+}
+SETTING_TARGETS = {"franka_panda": 300, "chain40": 200}
+TIGHT_METHODS = ("exact", "lm")  # the tight-tolerance rows (Panda)
+JACOBIAN_EVERY = (1, 3, 5)  # lm's Jacobian refresh periods compared on the Panda
+JACOBIAN_EVERY_TARGETS = 200
+
+
+def tight_label(name: str) -> str:
+    """The bench's name of a tight-tolerance row: ``dcmik-exact`` -> ``dcmik-exact-tight``."""
+    return f"{name}-tight"
+
+
+def tight_settings(arm: Arm, settings: dict[str, SolveConfig]) -> dict[str, SolveConfig]:
+    """The tight-tolerance rows: :data:`TIGHT_METHODS` of ``settings`` solving to 1e-5 m (in ``arm``'s arm
+    lengths: ``1e-5 / arm.scale``) and 1e-4 rad, everything else unchanged."""
+    tol = {"pos_tol": TIGHT_POS_M / arm.scale, "rot_tol": TIGHT_ROT}
+    return {
+        tight_label(dcmik_label(m)): SolveConfig(
+            **{**settings[dcmik_label(m)].to_json(), "lock": tuple(settings[dcmik_label(m)].lock), **tol}
+        )
+        for m in TIGHT_METHODS
+    }
