@@ -368,31 +368,23 @@ def shutdown() -> None:
         signal.signal(signal.SIGTERM, old)
 
 
+def gather_objects(obj: Any) -> list[Any] | None:
+    """Every rank's ``obj`` in rank order on rank 0, ``None`` on the other ranks; ``[obj]`` in one
+    process. The objects travel pickled between the processes of one job (trusted peers)."""
+    if not is_distributed():
+        return [obj]
+    gathered: list[Any] | None = [None] * world_size() if is_main() else None
+    with peer_guard():  # under NCCL this uses the current CUDA device, set by init_from_env
+        torch.distributed.gather_object(obj, gathered, dst=0)
+    return gathered
+
+
 def gather_result(result: Any) -> Any:
     """A :class:`~dcmik_cli.solvers.SolveResult` of this rank's targets → the whole call's on rank 0
-    (targets in rank order; ``None`` on the other ranks). Per-target rows are concatenated, traces along
-    their target axis, the MSE curve is the target-weighted mean, the seconds the slowest rank's.
-    One process: ``result`` itself."""
+    (targets in rank order, joined by :meth:`~dcmik_cli.solvers.SolveResult.concat`: every field as its
+    metadata says; the seconds the slowest rank's); ``None`` on the other ranks. One process: ``result``
+    itself."""
     if not is_distributed():
         return result
-    from dataclasses import replace
-
-    n = len(result.q)
-    per_target = ("q", "pose", "pos_err", "rot_err", "iterations", "converged", "restart", "plant_queries")
-    traces = ("trace_pos_err", "trace_rot_err", "trace_q")
-    arrays = {k: getattr(result, k) for k in per_target if getattr(result, k) is not None}
-    arrays.update({k: np.moveaxis(getattr(result, k), 1, 0) for k in traces if getattr(result, k) is not None})
-    arrays["curve_sum"] = (result.mse_curve * n)[None]
-    arrays["seconds"] = np.array([result.seconds])
-    whole = gather_rows(arrays)
-    if whole is None:
-        return None
-    total = sum(len(v) for v in [whole["q"]])
-    fields: dict[str, Any] = {k: whole[k] for k in per_target if k in whole}
-    fields.update({k: np.moveaxis(whole[k], 0, 1) for k in traces if k in whole})
-    return replace(
-        result,
-        **fields,
-        mse_curve=whole["curve_sum"].sum(0) / max(total, 1),
-        seconds=float(whole["seconds"].max()),
-    )
+    parts = gather_objects(result)
+    return None if parts is None else type(result).concat(parts)

@@ -155,6 +155,9 @@ def test_two_process_eval_equals_one_process(tiny_chain_model: Path, tmp_path: P
         for key in ("pos_err_median", "pos_err_p95", "rot_err_median", "iterations_median"):
             np.testing.assert_allclose(a[name][key], b[name][key], rtol=tol, err_msg=f"{name} {key}")
         np.testing.assert_allclose(a[name]["mse"], b[name]["mse"], rtol=max(tol, 1e-12))
+        # the typical target's curve is every target's, not rank 0's (issue 24: trace_mse was not gathered)
+        assert len(a[name]["mse_median"]) == len(b[name]["mse_median"]) == 13, name
+        np.testing.assert_allclose(a[name]["mse_median"], b[name]["mse_median"], rtol=max(tol, 1e-12), err_msg=name)
 
 
 @pytest.mark.slow

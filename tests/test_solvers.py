@@ -22,6 +22,7 @@ from dcmik_cli.solvers import (
     parse_lock,
     pose_weights,
     solve,
+    solve_sequence,
 )
 
 F64 = torch.float64
@@ -287,6 +288,39 @@ def test_batched_solve_equals_one_target_at_a_time(chain3: Arm, method: str) -> 
         np.testing.assert_allclose(one.q[0], batch.q[i], atol=1e-10, rtol=0)
         assert one.iterations[0] == batch.iterations[i]
         assert one.converged[0] == batch.converged[i]
+
+
+def test_a_solve_split_in_parts_and_concatenated_is_the_whole(chain3: Arm) -> None:
+    """SolveResult.concat of the parts of a split solve (as processes split it, with first_target) is
+    the whole call's result in every field, the per-target MSE trace included; select is its inverse."""
+    from dataclasses import fields
+
+    _, z = targets_of(chain3, 7, seed=5)
+    config = SolveConfig(method="exact", iterations=25, restarts=2, trace_q=True, seed=3)
+    whole = solve(chain3, z, config)
+    parts = [solve(chain3, z[a:b], config, first_target=a) for a, b in ((0, 3), (3, 7))]
+    joined = SolveResult.concat(parts)
+    for f in fields(SolveResult):
+        if f.name == "seconds":
+            assert joined.seconds == max(p.seconds for p in parts)
+            continue
+        a, b = getattr(whole, f.name), getattr(joined, f.name)
+        assert a is not None and b is not None, f.name
+        if f.name == "mse_curve":  # a weighted mean of the parts' means: equal to rounding
+            np.testing.assert_allclose(b, a, rtol=1e-12, atol=0)
+            np.testing.assert_allclose(b, whole.trace_mse.mean(axis=1), rtol=1e-12, atol=0)
+        else:
+            np.testing.assert_array_equal(b, a, err_msg=f.name)
+    assert joined.trace_mse is not None and joined.trace_mse.shape == (26, 7)
+    back = joined.select(slice(3, 7))
+    for f in fields(SolveResult):
+        if f.name not in ("seconds", "mse_curve"):
+            np.testing.assert_array_equal(getattr(back, f.name), getattr(parts[1], f.name), err_msg=f.name)
+    np.testing.assert_allclose(back.mse_curve, parts[1].mse_curve, rtol=1e-12, atol=0)
+    # a sequence keeps every target's trace too (it dropped trace_mse when its fields were listed by hand)
+    seq = solve_sequence(chain3, z[:3], SolveConfig(method="exact", iterations=10))
+    assert seq.trace_mse is not None and seq.trace_mse.shape == (11, 3)
+    np.testing.assert_allclose(seq.trace_mse.mean(axis=1), seq.mse_curve, rtol=1e-12, atol=0)
 
 
 @pytest.mark.parametrize("method", METHODS)

@@ -32,6 +32,7 @@ from dcmik_cli.solvers.ops import Model, jacobian
 
 SOLVERS: dict[str, type[Solver]] = {}
 S = TypeVar("S", bound="type[Solver]")
+R = TypeVar("R", bound="RowRecord")
 
 # A pose source: joint values ``(R, dof)`` float64 → measured 9-vector poses ``(R, 9)`` float64 in arm
 # lengths (docs/design.md §1.3). ``None`` in a :class:`Problem` means the arm's own kinematics.
@@ -47,8 +48,35 @@ def register_solver(cls: S) -> S:
     return cls
 
 
+class RowRecord:
+    """A dataclass whose every field is a tensor ``(R, ...)`` with one entry per row: selecting,
+    assigning and blending rows are written once, from its fields."""
+
+    def select(self: R, rows: Tensor) -> R:
+        """The records of ``rows`` (an index tensor or a mask)."""
+        return type(self)(**{f.name: getattr(self, f.name)[rows] for f in fields(self)})  # type: ignore[arg-type]
+
+    def clone(self: R) -> R:
+        """A copy of every field."""
+        return type(self)(**{f.name: getattr(self, f.name).clone() for f in fields(self)})  # type: ignore[arg-type]
+
+    def assign(self, rows: Tensor, other: RowRecord) -> None:
+        """Rows ``rows`` take ``other``'s records (in place); every field of ``other`` must be one of
+        this record's (a :class:`Best` takes a :class:`Measured`'s shared fields this way)."""
+        for f in fields(other):  # type: ignore[arg-type]
+            getattr(self, f.name)[rows] = getattr(other, f.name)
+
+    def where(self: R, mask: Tensor, other: R) -> R:
+        """Row-wise ``self`` where ``mask``, else ``other``."""
+        out = {}
+        for f in fields(self):  # type: ignore[arg-type]
+            a, b = getattr(self, f.name), getattr(other, f.name)
+            out[f.name] = torch.where(mask.reshape(-1, *([1] * (a.ndim - 1))), a, b)
+        return type(self)(**out)
+
+
 @dataclass
-class Measured:
+class Measured(RowRecord):
     """The measured pose of some rows and how far it is from their targets; every field ``(R, ...)``."""
 
     pose: Tensor  # (R, 9) the pose source's 9-vector
@@ -57,14 +85,6 @@ class Measured:
     converged: Tensor  # (R,) bool: within both tolerances
     sq: Tensor  # (R,) mean squared error of the 9-vector (the MSE curve, docs/design.md §4)
     objective: Tensor  # (R,) Σ w (z − u)²: the weighted error a restart row's progress is judged by
-
-    def where(self, mask: Tensor, other: Measured) -> Measured:
-        """Row-wise ``self`` where ``mask``, else ``other``."""
-        out = {}
-        for f in fields(self):
-            a, b = getattr(self, f.name), getattr(other, f.name)
-            out[f.name] = torch.where(mask[:, None] if a.ndim == 2 else mask, a, b)
-        return Measured(**out)
 
 
 @dataclass

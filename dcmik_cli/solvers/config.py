@@ -9,7 +9,8 @@ reads only the fields it uses (docs/design.md §6).
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field, fields
 from numbers import Real
 from typing import Any
 
@@ -83,28 +84,42 @@ class SolveConfig:
         return d
 
 
+# How :meth:`SolveResult.concat` joins a field of several results (``dataclasses.field`` metadata "join"):
+ROWS = {"join": "rows"}  # one row per target, axis 0
+TRACE = {"join": "trace"}  # (iterations + 1, N, ...): targets on axis 1, time on axis 0
+CURVE = {"join": "curve"}  # (iterations + 1,): the mean over targets
+SLOWEST = {"join": "max"}  # the seconds of parts that ran side by side: the slowest part's
+
+
 @dataclass
 class SolveResult:
-    """The solutions of one call, one row per target (the best start of each)."""
+    """The solutions of one call, one row per target (the best start of each).
 
-    q: np.ndarray  # (N, dof) float64, within the limits
-    pose: np.ndarray  # (N, 9) true forward kinematics of q (or the plant's measured pose)
-    pos_err: np.ndarray  # (N,) arm lengths
-    rot_err: np.ndarray  # (N,) radians
-    iterations: np.ndarray  # (N,) int64: iterations the returned row ran until its target froze
-    converged: np.ndarray  # (N,) bool: pos_err <= pos_tol and rot_err <= rot_tol
+    Every field says in its metadata how the results of several parts of one call (target shards of
+    processes, the targets of a sequence) join: :meth:`concat` and :meth:`select` are written from
+    those, so a new field is joined wherever results are joined.
+    """
+
+    q: np.ndarray = field(metadata=ROWS)  # (N, dof) float64, within the limits
+    pose: np.ndarray = field(metadata=ROWS)  # (N, 9) true forward kinematics of q (or the plant's measured pose)
+    pos_err: np.ndarray = field(metadata=ROWS)  # (N,) arm lengths
+    rot_err: np.ndarray = field(metadata=ROWS)  # (N,) radians
+    iterations: np.ndarray = field(metadata=ROWS)  # (N,) int64: iterations the returned row ran until it froze
+    converged: np.ndarray = field(metadata=ROWS)  # (N,) bool: pos_err <= pos_tol and rot_err <= rot_tol
     # (iterations + 1,) pose MSE (docs/design.md §4) per iteration, [0] = the starts; like the traces it
     # follows each returned row's best pose so far (what the solve would return if stopped then), and a
     # row that froze keeps its final value
-    mse_curve: np.ndarray
-    trace_mse: np.ndarray | None = None  # (iterations + 1, N): each target's pose MSE, mse_curve = its mean
-    trace_pos_err: np.ndarray | None = None  # (iterations + 1, N)
-    trace_rot_err: np.ndarray | None = None  # (iterations + 1, N)
-    trace_q: np.ndarray | None = None  # (iterations + 1, N, dof)
-    seconds: float = 0.0
-    restart: np.ndarray | None = None  # (N,) the start each returned row came from (0: the base start)
+    mse_curve: np.ndarray = field(metadata=CURVE)
+    # (iterations + 1, N): each target's pose MSE, mse_curve = its mean
+    trace_mse: np.ndarray | None = field(default=None, metadata=TRACE)
+    trace_pos_err: np.ndarray | None = field(default=None, metadata=TRACE)  # (iterations + 1, N)
+    trace_rot_err: np.ndarray | None = field(default=None, metadata=TRACE)  # (iterations + 1, N)
+    trace_q: np.ndarray | None = field(default=None, metadata=TRACE)  # (iterations + 1, N, dof)
+    seconds: float = field(default=0.0, metadata=SLOWEST)
+    # (N,) the start each returned row came from (0: the base start)
+    restart: np.ndarray | None = field(default=None, metadata=ROWS)
     # (N,) int64: rows of joint values this target's solve passed to the pose source (all its starts)
-    plant_queries: np.ndarray | None = None
+    plant_queries: np.ndarray | None = field(default=None, metadata=ROWS)
 
     @property
     def success_rate(self) -> float:
@@ -113,6 +128,69 @@ class SolveResult:
     @property
     def targets_per_s(self) -> float:
         return len(self.q) / max(self.seconds, 1e-9)
+
+    def __len__(self) -> int:
+        return len(self.q)
+
+    @classmethod
+    def concat(cls, parts: Sequence[SolveResult]) -> SolveResult:
+        """One result of the targets of ``parts`` in their order (parts of one call: the same settings).
+
+        Per-target fields and traces are concatenated along their target axis; the MSE curve is the
+        target-weighted mean of the parts' curves; the seconds are the slowest part's (parts that ran
+        side by side; a caller that ran them one after the other sets its own). Curves and traces of
+        different lengths (a solve that stopped early past ``PAD_LIMIT``) are padded with their final
+        values to the longest, as the loop pads its own.
+        """
+        if not parts:
+            raise ValueError("SolveResult.concat needs at least one part")
+        n = np.array([len(p) for p in parts], dtype=np.float64)
+        length = max(len(p.mse_curve) for p in parts)
+        out: dict[str, Any] = {}
+        for f in fields(cls):
+            values = [getattr(p, f.name) for p in parts]
+            join = f.metadata["join"]
+            if join == "max":
+                out[f.name] = max(values)
+                continue
+            if all(v is None for v in values):
+                out[f.name] = None
+                continue
+            if any(v is None for v in values):
+                raise ValueError(f"SolveResult.concat: {f.name} is missing in some parts")
+            if join == "rows":
+                out[f.name] = np.concatenate(values, axis=0)
+            elif join == "trace":
+                out[f.name] = np.concatenate([_pad(v, length) for v in values], axis=1)
+            else:  # "curve"; a part without targets (a rank with no share) has a NaN mean and no weight
+                kept = [(v, k) for v, k in zip(values, n, strict=True) if k > 0] or [(values[0], 1.0)]
+                weighted = np.stack([_pad(v, length) * k for v, k in kept])
+                out[f.name] = weighted.sum(0) / sum(k for _, k in kept)
+        return cls(**out)
+
+    def select(self, rows: Any) -> SolveResult:
+        """The result of the targets ``rows`` (an index array, a mask or a slice) alone; the MSE curve
+        is their mean (from ``trace_mse``, which every solve keeps), the seconds the whole call's."""
+        out: dict[str, Any] = {}
+        for f in fields(self):
+            value, join = getattr(self, f.name), f.metadata["join"]
+            if value is None or join == "max":
+                out[f.name] = value
+            elif join == "rows":
+                out[f.name] = value[rows]
+            elif join == "trace":
+                out[f.name] = value[:, rows]
+        if self.trace_mse is None:
+            raise ValueError("SolveResult.select needs trace_mse for the curve of the selected targets")
+        out["mse_curve"] = out["trace_mse"].mean(axis=1)
+        return type(self)(**out)
+
+
+def _pad(x: np.ndarray, length: int) -> np.ndarray:
+    """``x (T, ...)`` with its last entry repeated up to ``length`` entries."""
+    if len(x) >= length:
+        return x
+    return np.concatenate([x, np.repeat(x[-1:], length - len(x), axis=0)])
 
 
 def parse_lock(text: str | None, dof: int) -> tuple[int, ...]:

@@ -29,7 +29,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, fields, replace
 
 import numpy as np
 import torch
@@ -39,7 +39,7 @@ from dcmik_cli.arms import Arm
 from dcmik_cli.errors import DcmikError, FieldError
 from dcmik_cli.kinematics import POSE_DIM
 from dcmik_cli.limits import check_memory
-from dcmik_cli.solvers.base import SOLVERS, Measured, PoseSource, Problem
+from dcmik_cli.solvers.base import SOLVERS, Measured, PoseSource, Problem, RowRecord
 from dcmik_cli.solvers.config import SolveConfig, SolveResult, check_lock
 from dcmik_cli.solvers.ops import Model, as_batch, feedback_gains, model_dtype, pose_weights
 
@@ -74,8 +74,9 @@ def counter_uniform(keys: list[np.ndarray], width: int) -> np.ndarray:
 
 
 @dataclass
-class Best:
-    """Each row's best pose so far (what it returns), ``(B, ...)``."""
+class Best(RowRecord):
+    """Each row's best pose so far (what it returns), ``(B, ...)``: a :class:`Measured`'s fields but
+    the objective, its joints and its score."""
 
     q: Tensor
     pose: Tensor  # the measured pose of q
@@ -84,6 +85,12 @@ class Best:
     sq: Tensor
     converged: Tensor
     score: Tensor
+
+    @classmethod
+    def of(cls, q: Tensor, measured: Measured, score: Tensor) -> Best:
+        """The best record of rows at ``q`` with pose ``measured`` and ``score`` (not copies)."""
+        shared = {f.name: getattr(measured, f.name) for f in fields(cls) if hasattr(measured, f.name)}
+        return cls(q=q, score=score, **shared)
 
 
 @dataclass
@@ -101,22 +108,14 @@ class LoopState:
     def store(self, rows: Tensor, q: Tensor, measured: Measured) -> None:
         """Rows ``rows`` are now at ``q`` with pose ``measured``."""
         self.q[rows] = q
-        for name in ("pose", "pos_err", "rot_err", "converged", "sq", "objective"):
-            getattr(self.now, name)[rows] = getattr(measured, name)
+        self.now.assign(rows, measured)
 
     def keep_best(self, rows: Tensor, problem: Problem) -> None:
         """Remember the current pose of ``rows`` where it is their best so far."""
-        now, best = self.now, self.best
-        s = problem.score(_select(now, rows))
-        better = s < best.score[rows]
+        s = problem.score(self.now.select(rows))
+        better = s < self.best.score[rows]
         r = rows[better]
-        best.q[r], best.pose[r], best.sq[r] = self.q[r], now.pose[r], now.sq[r]
-        best.pos_err[r], best.rot_err[r], best.converged[r], best.score[r] = (
-            now.pos_err[r],
-            now.rot_err[r],
-            now.converged[r],
-            s[better],
-        )
+        self.best.assign(r, Best.of(self.q[r], self.now.select(r), s[better]))
 
 
 class History:
@@ -249,8 +248,7 @@ def solve(
     now = _asleep(B, dof, dev)
     woke = all_rows[awake]
     first = problem.measure(q[woke], woke)
-    for name in ("pose", "pos_err", "rot_err", "converged", "sq", "objective"):
-        getattr(now, name)[woke] = getattr(first, name)
+    now.assign(woke, first)
     state = LoopState(
         q=q,
         now=now,
@@ -258,15 +256,7 @@ def solve(
         since=torch.zeros(B, dtype=torch.long, device=dev),
         iterations=torch.zeros(B, dtype=torch.long, device=dev),
         done=torch.zeros(B, dtype=torch.bool, device=dev),
-        best=Best(
-            q=q.clone(),
-            pose=now.pose.clone(),
-            pos_err=now.pos_err.clone(),
-            rot_err=now.rot_err.clone(),
-            sq=now.sq.clone(),
-            converged=now.converged.clone(),
-            score=problem.score(now),
-        ),
+        best=Best.of(q, now, problem.score(now)).clone(),
     )
     solver.reset(woke, q[woke].clone(), first)
     history = History(config)
@@ -292,7 +282,7 @@ def solve(
         rows = (~state.done & awake).nonzero()[:, 0]
         if rows.numel() == 0:
             break
-        q_new, measured = solver.step(rows, state.q[rows], _select(state.now, rows))
+        q_new, measured = solver.step(rows, state.q[rows], state.now.select(rows))
         state.store(rows, q_new, measured)
         state.iterations[rows] = tau
         state.keep_best(rows, problem)
@@ -378,10 +368,6 @@ def _asleep(rows: int, dof: int, device: torch.device) -> Measured:
     )
 
 
-def _select(measured: Measured, rows: Tensor) -> Measured:
-    return Measured(**{name: getattr(measured, name)[rows] for name in measured.__dataclass_fields__})
-
-
 def solve_sequence(
     arm: Arm,
     targets: Tensor | np.ndarray,
@@ -409,26 +395,7 @@ def solve_sequence(
         if on_target is not None:
             on_target(i + 1)
 
-    def cat(name: str) -> np.ndarray | None:
-        parts = [getattr(r, name) for r in results]
-        return None if parts[0] is None else np.concatenate(parts, axis=1 if name.startswith("trace") else 0)
-
-    length = min(len(r.mse_curve) for r in results)
-    return SolveResult(
-        q=cat("q"),  # type: ignore[arg-type]
-        pose=cat("pose"),  # type: ignore[arg-type]
-        pos_err=cat("pos_err"),  # type: ignore[arg-type]
-        rot_err=cat("rot_err"),  # type: ignore[arg-type]
-        iterations=cat("iterations"),  # type: ignore[arg-type]
-        converged=cat("converged"),  # type: ignore[arg-type]
-        mse_curve=np.mean([r.mse_curve[:length] for r in results], axis=0),
-        trace_pos_err=cat("trace_pos_err"),
-        trace_rot_err=cat("trace_rot_err"),
-        trace_q=cat("trace_q"),
-        seconds=time.perf_counter() - t0,
-        restart=cat("restart"),
-        plant_queries=cat("plant_queries"),
-    )
+    return replace(SolveResult.concat(results), seconds=time.perf_counter() - t0)
 
 
 def largest_joint_step(q: np.ndarray) -> float:
