@@ -32,7 +32,7 @@ from dcmik_cli.arms import Arm, chain_arm, urdf_arm
 from dcmik_cli.errors import DcmikError
 from dcmik_cli.kinematics import forward_kinematics
 from dcmik_cli.solvers import SolveConfig, SolveResult, solve
-from dcmik_cli.units import pose9_to_metres, poses_from_metres
+from dcmik_cli.units import DEFAULT_POS_TOL_M, pose9_to_metres, poses_from_metres
 
 
 def supports_position_only() -> bool:
@@ -146,7 +146,7 @@ class IK:
         ``exact``). ``position_only`` defaults to ``True`` for 3-wide poses (a 7-wide pose's quaternion
         is then ignored). ``start``: joints ``(dof,)`` or ``(N, dof)``, or a solution file of any format
         (default the middle of the limits). ``pos_tol_m``: the success tolerance in metres (arm lengths
-        for chains; default ``SolveConfig.pos_tol`` = 1e-3 arm lengths). Other keywords are
+        for chains; default 1 mm, or ``pos_tol`` in arm lengths). Other keywords are
         :class:`~dcmik_cli.solvers.SolveConfig` fields, as the CLI flags (``eta``, ``lock``, ``rot_tol``...).
         """
         p = _poses(poses)
@@ -162,6 +162,8 @@ class IK:
             settings["iterations"] = iterations
         if pos_tol_m is not None:
             settings["pos_tol"] = float(pos_tol_m) / self.arm.scale
+        elif "pos_tol" not in settings:  # 1 mm, as on the command line (1e-3 arm lengths of a chain)
+            settings["pos_tol"] = DEFAULT_POS_TOL_M / self.arm.scale
         if "lock" in settings:
             settings["lock"] = tuple(settings["lock"])
         if position_only:

@@ -22,7 +22,7 @@ from dcmik_cli import distributed
 from dcmik_cli.arms import Arm
 from dcmik_cli.checkpoint import Checkpoint
 from dcmik_cli.errors import DcmikError, FieldError
-from dcmik_cli.kinematics import forward_kinematics, sample_joints
+from dcmik_cli.kinematics import forward_kinematics, pose_errors, sample_joints
 from dcmik_cli.solvers import SOLVERS, SolveConfig, SolveResult, eval_methods, solve
 
 # The built-in rows of every table, side by side (a method registered later adds its own rows).
@@ -82,17 +82,33 @@ class EvalOutcome:
     conditions: list[Scenario] = field(default_factory=list)
 
 
-def forward_mse(
+def forward_errors(
     checkpoint: Checkpoint, samples: int, seed: int, device: torch.device | str = "cpu", plant: Any = None
-) -> float:
-    """The model's pose MSE (mean over the 9 components) on fresh uniform samples of its arm; the truth
-    is the plant's measured pose where a plant is given (issue 11)."""
+) -> dict[str, float]:
+    """The model's error on fresh uniform samples of its arm: ``forward_mse`` (the pose MSE, mean over
+    the 9 components) and the position (arm lengths) and orientation (radians) error, median and p95
+    (``forward_pos_median``, ``forward_pos_p95``, ``forward_rot_median``, ``forward_rot_p95``). The
+    truth is the plant's measured pose where a plant is given (issue 11)."""
     arm = checkpoint.arm
     q = torch.from_numpy(sample_joints(arm, samples, np.random.default_rng(seed)))
     with torch.no_grad():
         truth = forward_kinematics(arm, q) if plant is None else plant(q)
         estimate = checkpoint.model(q.to(device=device, dtype=torch.float32)).double().cpu()
-    return float(((estimate - truth) ** 2).mean())
+        pos, rot = (e.numpy() for e in pose_errors(estimate, truth.double()))
+    return {
+        "forward_mse": float(((estimate - truth) ** 2).mean()),
+        "forward_pos_median": float(np.median(pos)),
+        "forward_pos_p95": float(np.percentile(pos, 95)),
+        "forward_rot_median": float(np.median(rot)),
+        "forward_rot_p95": float(np.percentile(rot, 95)),
+    }
+
+
+def forward_mse(
+    checkpoint: Checkpoint, samples: int, seed: int, device: torch.device | str = "cpu", plant: Any = None
+) -> float:
+    """The model's pose MSE (mean over the 9 components) on fresh uniform samples (:func:`forward_errors`)."""
+    return forward_errors(checkpoint, samples, seed, device, plant)["forward_mse"]
 
 
 def summarise(result: SolveResult) -> dict[str, Any]:
@@ -225,14 +241,16 @@ def evaluate(
         return None
 
     t0 = time.perf_counter()
-    fwd = forward_mse(checkpoint, config.forward_samples, config.seed + 1, device, plant)
+    fwd = forward_errors(checkpoint, config.forward_samples, config.seed + 1, device, plant)
     metrics: dict[str, Any] = {
         "arm": arm.name,
         "arm_kind": arm.kind,
         "dof": arm.dof,
+        "arm_length_m": arm.scale if arm.unit == "m" else None,
         "model": model_path,
         "cell": checkpoint.config.cell,
-        "forward_mse": fwd,
+        **fwd,  # forward_mse and the position / orientation error (arm lengths, radians)
+        "forward_samples": config.forward_samples,
         "forward_mse_seconds": time.perf_counter() - t0,
         "targets": config.targets,
         "iterations": config.iterations,

@@ -109,3 +109,35 @@ def clamp_to_limits(arm: Arm, q: Tensor) -> Tensor:
     lo = torch.tensor(arm.lower, dtype=q.dtype, device=q.device)
     hi = torch.tensor(arm.upper, dtype=q.dtype, device=q.device)
     return torch.minimum(torch.maximum(q, lo), hi)
+
+
+TURN = 2.0 * math.pi
+
+
+def nearest_equivalent(arm: Arm, q: Tensor, reference: Tensor) -> Tensor:
+    """``q (..., dof)`` with every revolute joint whose range spans a full turn (``upper - lower ≥ 2π``)
+    moved by whole turns to the equivalent angle within its limits nearest ``reference (..., dof)``.
+
+    A joint at ``q + 2πk`` puts every link where ``q`` does, so the pose is unchanged; a UR5's ±2π
+    joints would otherwise come back as whatever value the search wandered to (+5.5 rad where -0.8
+    rad is the same pose). Prismatic joints and joints of a smaller range are returned as they are.
+    """
+    lo = torch.tensor(arm.lower, dtype=q.dtype, device=q.device)
+    hi = torch.tensor(arm.upper, dtype=q.dtype, device=q.device)
+    turns = torch.tensor(
+        [
+            unit == "rad" and h - l >= TURN - 1e-9
+            for unit, l, h in zip(arm.joint_units, arm.lower, arm.upper, strict=True)
+        ],
+        dtype=torch.bool,
+        device=q.device,
+    )
+    if not bool(turns.any()):
+        return q
+    ref = reference.to(dtype=q.dtype, device=q.device).expand_as(q)
+    c = q + TURN * torch.round((ref - q) / TURN)  # the nearest equivalent of all
+    # outside the limits: the fewest whole turns back inside (a range of 2π or more has room)
+    c = c - TURN * torch.ceil(torch.clamp(c - hi, min=0) / TURN) + TURN * torch.ceil(torch.clamp(lo - c, min=0) / TURN)
+    inside = (c >= lo - 1e-9) & (c <= hi + 1e-9)
+    c = torch.minimum(torch.maximum(c, lo), hi)  # rounding of a value at a limit
+    return torch.where(turns & inside, c, q)

@@ -136,7 +136,7 @@ def write_measured_dataset(m: Measurements, out: str | os.PathLike[str]) -> int:
     return write_parquet(out, [{"q": m.q, "pose": m.pose}], dataset_meta(m.arm, generator))
 
 
-SCALE_RTOL = 1e-6  # arm lengths of a model and the measured arm it is fine-tuned onto must agree to this
+SCALE_RTOL = 1e-9  # arm lengths of a model and its measured twin agree to this (`dcmik info` prints them in full)
 
 
 def check_init_arm(init_arm: Any, arm: Any, init_path: str | os.PathLike[str] | None) -> None:

@@ -113,6 +113,14 @@ def write_outcome(outcome: EvalOutcome, out: Path) -> dict[str, Path]:
     return paths
 
 
+def _forward_error(outcome: EvalOutcome) -> str:
+    """The model's forward error on the fresh samples in people's units (mm and degrees), or ``""``."""
+    from dcmik_cli.units import pose_error_text
+
+    text = pose_error_text(outcome.arm, outcome.metrics, prefix="forward_")
+    return "" if text is None else f" (error {text})"
+
+
 def outcome_markdown(outcome: EvalOutcome, paths: dict[str, Path]) -> str:
     m = outcome.metrics
     rows = [(m["arm"], name, s) for name, s in m["methods"].items()]
@@ -120,7 +128,8 @@ def outcome_markdown(outcome: EvalOutcome, paths: dict[str, Path]) -> str:
         f"# dcmik eval: {m.get('label', m['arm'])}",
         "",
         f"Model `{m['model']}` ({m['cell']}, {m['dof']} joint values); forward pose MSE on fresh samples "
-        f"{m['forward_mse']:.3e}. {m['targets']} reachable targets (poses of uniform random joint vectors, "
+        f"{m['forward_mse']:.3e}{_forward_error(outcome)}. {m['targets']} reachable targets (poses of uniform "
+        "random joint vectors, "
         f"seed {m['seed']}), every solver from the middle of the joint limits"
         f"{' plus ' + str(m['restarts']) + ' random restarts' if m.get('restarts') else ''}, at most {m['iterations']} "
         "iterations. Success: position error ≤ 1e-3 arm lengths and orientation error ≤ 0.01 rad, "

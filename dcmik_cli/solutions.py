@@ -16,8 +16,14 @@ A solution file has one row per target. Its format follows the ``--out`` extensi
     One scalar column per joint, named after the joint (radians, metres for prismatic joints), then
     ``target_x, target_y, target_z, target_qx, target_qy, target_qz, target_qw``, the achieved ``x, y,
     z, qx, qy, qz, qw``, ``pos_err_m``, ``rot_err``, ``iterations``, ``converged`` (and
-    ``position_only`` when given). The JSON file is ``{"dcmik": metadata, "solutions": [row, ...]}``,
-    one object per row; the CSV has a header line and no metadata.
+    ``position_only`` when given). The JSON file is a list of one flat object per row (what
+    ``pandas.read_json`` reads as it is); its ``dcmik`` metadata lies beside it in ``NAME.meta.json``
+    (:func:`json_sidecar`), where ``dcmik info`` and ``--start`` find it. The CSV has a header line and
+    no metadata. Files of the older layout ``{"dcmik": metadata, "solutions": [row, ...]}`` are still read.
+
+The target columns (``target_m``, ``target_quat`` and their CSV / JSON twins) are the targets *as given*
+(the quaternion normalised, never sign-flipped) when the caller passes them (``target_given``), so a
+solution joins back to its input rows by value; otherwise they are derived from the 9-vector (``w > 0``).
 
 With a plant (``--plant``, issue 11) every row also carries ``plant_queries`` (the joint rows its solve, all
 starts, passed to the plant) and the metadata ``plant_queries``, their total.
@@ -84,13 +90,41 @@ def check_solution_path(path: str | os.PathLike[str], flag: str = "--out") -> st
     return suffix[1:]
 
 
+def json_sidecar(path: str | os.PathLike[str]) -> Path:
+    """Where the metadata of a solution JSON lies: ``NAME.json`` → ``NAME.meta.json`` beside it."""
+    p = Path(path)
+    return p.with_name(p.stem + ".meta.json")
+
+
+def solution_outputs(path: str | os.PathLike[str]) -> list[Path]:
+    """Every file :func:`write_solutions` writes for ``path``: the file, and a JSON file's metadata."""
+    return [Path(path), json_sidecar(path)] if check_solution_path(path) == "json" else [Path(path)]
+
+
+Given = tuple[np.ndarray, np.ndarray]  # targets as given: (xyz (N, 3) metres, quat (N, 4) x, y, z, w)
+
+
+def _target_metres(arm: Arm, targets: np.ndarray, given: Given | None) -> Given:
+    if given is None:
+        return pose9_to_metres(arm, targets)
+    xyz, quat = (np.asarray(a, dtype=np.float64) for a in given)
+    if xyz.shape != (len(targets), 3) or quat.shape != (len(targets), 4):
+        raise DcmikError(f"target_given must be ({len(targets)}, 3) and ({len(targets)}, 4) arrays")
+    return xyz, quat
+
+
 def unit_columns(
-    arm: Arm, targets: np.ndarray, result: SolveResult, position_only: np.ndarray | None = None
+    arm: Arm,
+    targets: np.ndarray,
+    result: SolveResult,
+    position_only: np.ndarray | None = None,
+    target_given: Given | None = None,
 ) -> dict[str, np.ndarray]:
     """The solution in people's units, scalar columns only: joints by name, target and achieved
     ``x, y, z`` (metres; arm lengths for chains) and ``qx, qy, qz, qw``, ``pos_err_m``, ``rot_err``,
-    ``iterations``, ``converged`` (and ``position_only``). Every column has ``N`` rows."""
-    t_xyz, t_quat = pose9_to_metres(arm, targets)
+    ``iterations``, ``converged`` (and ``position_only``). Every column has ``N`` rows. The target
+    columns are ``target_given`` where given (see the module docstring)."""
+    t_xyz, t_quat = _target_metres(arm, targets, target_given)
     a_xyz, a_quat = pose9_to_metres(arm, result.pose)
     cols: dict[str, np.ndarray] = {}
     for j, name in enumerate(arm.joint_names):
@@ -121,12 +155,15 @@ def write_solutions(
     *,
     arm: Arm | None = None,
     position_only: np.ndarray | None = None,
+    target_given: Given | None = None,
 ) -> int:
     """Write the solution file in the format of ``path``'s extension, atomically; returns the row count.
 
     ``targets (N, 9)`` internal poses. With ``arm`` (the units interface) a Parquet file also gets the
     metre / quaternion columns of the module docstring; CSV and JSON always have them (the arm is
-    rebuilt from ``meta["arm"]`` when not given). ``position_only (N,)`` marks position-only rows.
+    rebuilt from ``meta["arm"]`` when not given). ``position_only (N,)`` marks position-only rows;
+    ``target_given``: the targets as the user gave them, ``(xyz (N, 3) metres, quat (N, 4))``. A JSON
+    file's metadata goes to :func:`json_sidecar`, renamed into place after the rows.
     """
     fmt = check_solution_path(path)
     targets = np.asarray(targets, dtype=np.float64)
@@ -143,7 +180,8 @@ def write_solutions(
         if result.plant_queries is not None and meta.get("plant"):  # issue 11
             batch["plant_queries"] = result.plant_queries.astype(np.int64)
         if arm is not None:
-            (t_xyz, t_quat), (a_xyz, a_quat) = pose9_to_metres(arm, targets), pose9_to_metres(arm, result.pose)
+            (t_xyz, t_quat) = _target_metres(arm, targets, target_given)
+            (a_xyz, a_quat) = pose9_to_metres(arm, result.pose)
             batch.update(
                 target_m=t_xyz,
                 target_quat=t_quat,
@@ -156,21 +194,23 @@ def write_solutions(
         return write_parquet(path, [batch], meta)
     if arm is None:
         arm = read_arm(meta, "the solution metadata")
-    cols = unit_columns(arm, targets, result, position_only)
+    cols = unit_columns(arm, targets, result, position_only, target_given)
     if result.plant_queries is not None and meta.get("plant"):  # issue 11
         cols["plant_queries"] = result.plant_queries.astype(np.int64)
+    import pyarrow as pa
+
     try:
-        with atomic_path(path) as tmp:
-            if fmt == "csv":
-                import pyarrow as pa
-                import pyarrow.csv as pacsv
+        if fmt == "csv":
+            import pyarrow.csv as pacsv
 
+            with atomic_path(path) as tmp:
                 pacsv.write_csv(pa.table(cols), tmp)
-            else:
-                import pyarrow as pa
-
-                rows = pa.table(cols).to_pylist()
-                tmp.write_text(json.dumps({"dcmik": dict(meta), "solutions": rows}, indent=1, allow_nan=False))
+        else:
+            rows = pa.table(cols).to_pylist()
+            # both written before either is renamed; the rows land first, their metadata right after
+            with atomic_path(json_sidecar(path)) as tmp_meta, atomic_path(path) as tmp:
+                tmp_meta.write_text(json.dumps(dict(meta), indent=1, allow_nan=False))
+                tmp.write_text(json.dumps(rows, indent=1, allow_nan=False))
     except OSError as exc:
         raise DcmikError(f"cannot write {path}: {exc.strerror or exc}") from None
     return len(result.q)

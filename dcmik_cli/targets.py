@@ -29,7 +29,15 @@ import numpy as np
 
 from dcmik_cli.arms import Arm
 from dcmik_cli.errors import DcmikError
-from dcmik_cli.units import check_pose9, parse_pose, pose9_from_rotation, poses_from_metres, rpy_to_matrix
+from dcmik_cli.units import (
+    check_pose9,
+    matrix_to_quat,
+    normalise_quaternions,
+    parse_pose,
+    pose9_from_rotation,
+    poses_from_metres,
+    rpy_to_matrix,
+)
 
 TARGET_SUFFIXES = (".parquet", ".csv")
 POSITION = ("x", "y", "z")
@@ -40,14 +48,27 @@ RPY = ("roll", "pitch", "yaw")
 @dataclass(frozen=True)
 class Targets:
     """Targets in the solver's units: ``pose (N, 9)`` internal 9-vectors, ``position_only (N,)`` bool
-    (rows whose orientation is to be ignored; they carry the identity) and where they came from."""
+    (rows whose orientation is to be ignored; they carry the identity) and where they came from.
+
+    ``given``: the targets as the user wrote them, ``(xyz (N, 3) metres, quat (N, 4) x, y, z, w)``, the
+    quaternion normalised but with its sign kept (``q`` and ``-q`` are one rotation, but a solution
+    file that flips it no longer joins back to its input by value); ``None`` for 9-vector input."""
 
     pose: np.ndarray
     position_only: np.ndarray
     source: str
+    given: tuple[np.ndarray, np.ndarray] | None = None
 
     def __len__(self) -> int:
         return len(self.pose)
+
+
+def _given(xyz: np.ndarray, quat: np.ndarray | None, where: str) -> tuple[np.ndarray, np.ndarray]:
+    """``given`` of :class:`Targets`: positions as they are, quaternions normalised (identity if none)."""
+    if quat is None:
+        quat = np.broadcast_to(np.array([0.0, 0.0, 0.0, 1.0]), (len(xyz), 4))
+    q = normalise_quaternions(quat, where)
+    return np.array(xyz, dtype=np.float64), np.array(np.broadcast_to(q, (len(xyz), 4)))
 
 
 def arm_mismatch(arm: Arm, other: Mapping[str, Any]) -> str | None:
@@ -111,14 +132,19 @@ def read_table(path: str | os.PathLike[str], what: str = "--targets") -> Any:
     return table
 
 
-def _json_rows(path: Path, what: str) -> list[dict[str, Any]]:
-    """The rows of a solution JSON file (``{"dcmik": meta, "solutions": [rows]}``) or a bare list of rows."""
+def _load_json(path: Path, what: str) -> Any:
     import json
 
     try:
-        doc = json.loads(path.read_text())
+        return json.loads(path.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise DcmikError(f"{what} {path} is not a readable JSON file: {exc}") from None
+        raise DcmikError(f"{what} {path} is not a readable JSON file: {exc}".lstrip()) from None
+
+
+def _json_rows(path: Path, what: str) -> list[dict[str, Any]]:
+    """The rows of a solution JSON file: a list of row objects (or, the older layout, the
+    ``"solutions"`` list of ``{"dcmik": meta, "solutions": [rows]}``)."""
+    doc = _load_json(path, what)
     rows = doc.get("solutions") if isinstance(doc, dict) else doc
     if not isinstance(rows, list) or not all(isinstance(r, dict) for r in rows):
         raise DcmikError(f"{what} {path}: expected a list of row objects (or {{'solutions': [...]}})")
@@ -126,14 +152,18 @@ def _json_rows(path: Path, what: str) -> list[dict[str, Any]]:
 
 
 def json_meta(path: str | os.PathLike[str]) -> dict[str, Any] | None:
-    """The ``dcmik`` object of a solution JSON file, or ``None``."""
-    import json
-
-    try:
-        doc = json.loads(Path(path).read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise DcmikError(f"{path} is not a readable JSON file: {exc}") from None
-    meta = doc.get("dcmik") if isinstance(doc, dict) else None
+    """The ``dcmik`` metadata of a solution JSON file, or ``None``: its ``NAME.meta.json`` beside it
+    (:func:`dcmik_cli.solutions.json_sidecar`), a metadata file itself, or the older layout's ``dcmik``
+    object. A sidecar that is not readable JSON is bad input; one that is missing means no metadata."""
+    p = Path(path)
+    doc = _load_json(p, "")
+    if isinstance(doc, dict):
+        meta = doc.get("dcmik") if "dcmik" in doc else doc if "kind" in doc and "format" in doc else None
+        return meta if isinstance(meta, dict) else None
+    side = p.with_name(p.stem + ".meta.json")
+    if not side.is_file():
+        return None
+    meta = _load_json(side, f"the metadata of {path},")
     return meta if isinstance(meta, dict) else None
 
 
@@ -185,10 +215,11 @@ def read_targets(path: str | os.PathLike[str], arm: Arm, what: str = "--targets"
         if has_rpy:
             R = rpy_to_matrix(scalar_columns(table, RPY, path, what), where)
             pose, only = pose9_from_rotation(arm, xyz, R, where), np.zeros(len(xyz), dtype=bool)
+            quat = matrix_to_quat(R)
         else:
             quat = scalar_columns(table, QUATERNION, path, what) if has_q else None
             pose, only = poses_from_metres(arm, xyz, quat, where)
-        return Targets(pose=pose, position_only=only, source=str(path))
+        return Targets(pose=pose, position_only=only, source=str(path), given=_given(xyz, quat, where))
     if "pose" in cols and suffix == ".parquet":
         pose = check_pose9(read_vectors(path, "pose", 9), where)
         return Targets(pose=pose, position_only=np.zeros(len(pose), dtype=bool), source=str(path))
@@ -212,4 +243,5 @@ def targets_from_poses(arm: Arm, texts: Iterable[str], flag: str = "--pose") -> 
     identity = np.array([0.0, 0.0, 0.0, 1.0])
     quat = np.stack([identity if len(v) == 3 else v[3:] for v in values])
     pose, _ = poses_from_metres(arm, xyz, quat, flag)
-    return Targets(pose=pose, position_only=only, source=" ".join(f"{flag} {t}" for t in texts))
+    source = " ".join(f"{flag} {t}" for t in texts)
+    return Targets(pose=pose, position_only=only, source=source, given=_given(xyz, quat, flag))

@@ -3,7 +3,9 @@
 - A seeded ``val_fraction`` of the rows is held out; the normalisation (per step feature of the
   input, per pose component of the output) is fitted on the training rows and stored in the model's
   buffers. The loss is the MSE of the *normalised* outputs; the reported validation MSE is in real
-  pose units (mean over the 9 components, docs/design.md §4).
+  pose units (mean over the 9 components, docs/design.md §4), and every epoch also records the
+  validation pose error a roboticist reads (:func:`error_summary`: position median and p95 in arm
+  lengths, orientation in radians; ``dcmik train``, ``info`` and ``eval`` show mm and degrees).
 - The schedule (``paper``, ``default``: :mod:`dcmik_cli.schedules`) gives the length of the run, every
   batch's learning rate, the optimizer, the gradient's sum or mean over a batch and the clip.
 - ``init_from``: a checkpoint of the same cell and step width and any joint count (curriculum). Its
@@ -48,6 +50,7 @@ from dcmik_cli.checkpoint import (
 )
 from dcmik_cli.datasets import read_dataset
 from dcmik_cli.errors import DcmikError, FieldError
+from dcmik_cli.kinematics import pose_errors
 from dcmik_cli.model import CELLS, ModelConfig, PoseModel
 from dcmik_cli.schedules import PAPER_LRS, SCHEDULES, Schedule
 
@@ -179,16 +182,45 @@ def make_split(
 
 
 @torch.no_grad()
-def validation_mse(model: PoseModel, u: Tensor, pose: Tensor) -> float:
-    """Pose MSE in real units: the mean over rows and the 9 components."""
+def validation_errors(model: PoseModel, u: Tensor, pose: Tensor) -> tuple[float, np.ndarray, np.ndarray]:
+    """``(pose MSE, pos_err (m,), rot_err (m,))`` of the model on ``m`` validation rows ``u (m, T, w)``
+    with true poses ``pose (m, 9)``: the MSE in real pose units (the mean over rows and the 9
+    components), each row's position error in arm lengths and orientation error in radians
+    (:func:`~dcmik_cli.kinematics.pose_errors`, the predicted axes orthonormalised), in float64."""
     was_training = model.training
     model.eval()
     total = torch.zeros((), dtype=torch.float64, device=u.device)
+    pos, rot = [], []
     for i in range(0, len(u), EVAL_BATCH):
-        est = model.denormalise_output(model.core(u[i : i + EVAL_BATCH]))
-        total += ((est - pose[i : i + EVAL_BATCH]) ** 2).sum(dtype=torch.float64)
+        est = model.denormalise_output(model.core(u[i : i + EVAL_BATCH])).double()
+        true = pose[i : i + EVAL_BATCH].double()
+        total += ((est - true) ** 2).sum()
+        pe, re = pose_errors(est, true)
+        pos.append(pe.cpu())
+        rot.append(re.cpu())
     model.train(was_training)
-    return float(total) / (len(u) * pose.shape[1])
+    mse = float(total) / (len(u) * pose.shape[1])
+    cat = (lambda parts: torch.cat(parts).numpy()) if pos else (lambda parts: np.zeros(0))
+    return mse, cat(pos), cat(rot)
+
+
+def validation_mse(model: PoseModel, u: Tensor, pose: Tensor) -> float:
+    """Pose MSE in real units: the mean over rows and the 9 components."""
+    return validation_errors(model, u, pose)[0]
+
+
+def error_summary(pos_err: np.ndarray, rot_err: np.ndarray) -> dict[str, float]:
+    """The validation error a roboticist reads, as recorded in every epoch of a checkpoint's history:
+    ``val_pos_median``, ``val_pos_p95`` (arm lengths: × ``arm.scale`` for metres) and
+    ``val_rot_median``, ``val_rot_p95`` (radians), of per-row errors ``(m,)``."""
+    if len(pos_err) == 0:
+        return {}
+    return {
+        "val_pos_median": float(np.median(pos_err)),
+        "val_pos_p95": float(np.percentile(pos_err, 95)),
+        "val_rot_median": float(np.median(rot_err)),
+        "val_rot_p95": float(np.percentile(rot_err, 95)),
+    }
 
 
 class TrainingInterrupted(Exception):  # noqa: N818 - not an error: the user pressed Ctrl-C
@@ -383,15 +415,19 @@ def _train_epoch(
     return float(total) / max(seen, 1), lr, time.perf_counter() - start
 
 
-def _validation(run: _Run) -> float:
-    """The validation pose MSE of all ranks' validation rows (each rank scores its contiguous part)."""
+def _validation(run: _Run) -> tuple[float, dict[str, float]]:
+    """The validation pose MSE of all ranks' validation rows (each rank scores its contiguous part) and,
+    on rank 0, their :func:`error_summary` (empty on the other ranks)."""
     u, pose = run.split.u_val, run.split.pose_val
     if distributed.world_size() == 1:
-        return validation_mse(run.model, u, pose)
+        mse, pos_err, rot_err = validation_errors(run.model, u, pose)
+        return mse, error_summary(pos_err, rot_err)
     part = distributed.shard(len(u))
     rows = part.stop - part.start
-    local = validation_mse(run.model, u[part], pose[part]) if rows else 0.0
-    return distributed.all_reduce_mean(local, rows)
+    local, pos_err, rot_err = validation_errors(run.model, u[part], pose[part]) if rows else (0.0, [], [])
+    errors = distributed.gather_rows({"pos": np.asarray(pos_err), "rot": np.asarray(rot_err)})
+    summary = error_summary(errors["pos"], errors["rot"]) if errors is not None else {}
+    return distributed.all_reduce_mean(local, rows), summary
 
 
 def _resume_state(run: _Run, epoch: int) -> dict[str, Any]:
@@ -435,7 +471,7 @@ def train_model(
             with distributed.peer_guard():
                 loss, lr, seconds = _train_epoch(run, epoch, on_batch)
                 loss = distributed.all_reduce_mean(loss, local_rows)  # every rank: the same loss
-                val = _validation(run) if math.isfinite(loss) else math.nan
+                val, errors = _validation(run) if math.isfinite(loss) else (math.nan, {})
             if not (math.isfinite(loss) and math.isfinite(val)):
                 kept = f"kept the last good checkpoint (epoch {done}) at {out}" if done else "nothing was saved"
                 raise TrainingDiverged(
@@ -446,6 +482,7 @@ def train_model(
                 "epoch": epoch + 1,
                 "train_loss": loss,
                 "val_mse": val,
+                **errors,  # the validation pose error in arm lengths and radians (error_summary)
                 "lr": lr,
                 "seconds": time.perf_counter() - epoch_start,
                 "samples_per_s": len(run.split.u_train) / max(seconds, 1e-9),

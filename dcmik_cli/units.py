@@ -30,6 +30,8 @@ HALF_TURN_W = 1e-6  # below this |w| a quaternion's sign is chosen by its larges
 AXIS_TOL = 1e-6  # |z| - 1, |x| - 1 and z·x of a 9-wide pose must be within this
 POSE_FLAG = "--pose"
 POSE_HELP = "X,Y,Z[,QX,QY,QZ,QW]: metres (arm lengths for chains) and a quaternion in x, y, z, w order"
+# the success tolerance of a position when none is given: 1 mm (1e-3 arm lengths of a chain, whose unit is its length)
+DEFAULT_POS_TOL_M = 1e-3
 
 
 def _rows(values: Any, width: int, what: str) -> np.ndarray:
@@ -234,3 +236,26 @@ def parse_pose(text: str, flag: str = POSE_FLAG) -> np.ndarray:
     if len(values) == 7 and math.sqrt(float((values[3:] ** 2).sum())) < 1e-9:
         raise DcmikError(f"{flag} has a zero quaternion (0,0,0,0 is no rotation; the identity is 0,0,0,1): {usage}")
     return values
+
+
+# --- errors in people's units --------------------------------------------------------------------
+def length_text(arm: Any, value: float) -> str:
+    """A position error given in arm lengths as people read it: millimetres for metre arms
+    (``arm.unit == "m"``), arm lengths for the chains."""
+    if getattr(arm, "unit", "m") == "m":
+        return f"{1e3 * _scale(arm) * value:.3g} mm"
+    return f"{value:.3g} arm lengths"
+
+
+def pose_error_text(arm: Any, record: Any, prefix: str = "val_") -> str | None:
+    """``"pos 1.2 mm median, 3.4 mm p95; rot 0.5° median, 1.1° p95"`` of a record with the keys of
+    :func:`dcmik_cli.training.error_summary` (arm lengths, radians; ``prefix`` ``"forward_"`` for
+    :func:`dcmik_cli.evaluation.forward_errors`), or ``None`` when it has none."""
+    keys = tuple(prefix + k for k in ("pos_median", "pos_p95", "rot_median", "rot_p95"))
+    if not all(isinstance(record.get(k), (int, float)) for k in keys):
+        return None
+    pm, pp, rm, rp = (float(record[k]) for k in keys)
+    return (
+        f"pos {length_text(arm, pm)} median, {length_text(arm, pp)} p95; "
+        f"rot {math.degrees(rm):.3g}° median, {math.degrees(rp):.3g}° p95"
+    )

@@ -98,7 +98,8 @@ def test_info_of_a_urdf_dataset_and_urdf_out(capsys: pytest.CaptureFixture[str],
         for j in ET.fromstring(text).iter("joint")
         if j.get("name") in {f"panda_joint{i}" for i in range(1, 8)} | {"panda_joint8", "panda_hand_joint"}
     )
-    assert f"{scale:.6g} m" in out
+    printed = re.search(r"arm length\s*│\s*([0-9.e+-]+) m", out)
+    assert printed and float(printed.group(1)) == pytest.approx(scale, rel=1e-12)  # printed in full
     # the written URDF is the embedded one: the same robot for yourdfpy, and the same arm for dcmik
     robot = yourdfpy.URDF.load(str(out_urdf), build_scene_graph=False, load_meshes=False)
     assert {j.name for j in robot.robot.joints} >= {f"panda_joint{i}" for i in range(1, 8)}
@@ -114,7 +115,7 @@ def test_info_of_a_urdf_with_a_prismatic_joint(capsys: pytest.CaptureFixture[str
     assert "prismatic" in slide and "-0.25" in slide and "0.5" in slide and " m " in slide
     turn = next(line for line in out.splitlines() if " turn " in line)
     assert f"{math.degrees(-1.5):.2f}" in turn and f"{math.degrees(2):.2f}" in turn and "deg" in turn
-    assert "0.6 m" in out  # 0.2 + 0.1 + 0.3
+    assert f"{0.2 + 0.1 + 0.3!r} m" in out  # in full: 0.6000000000000001
     assert "tip" in out and "base" in out
 
 

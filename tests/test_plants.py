@@ -176,10 +176,10 @@ def test_cli_solve_total_equals_the_plants_count(
         str(out),
     )
     assert code == 0, err
-    doc = json.loads(out.read_text())
-    rows = [r["plant_queries"] for r in doc["solutions"]]
-    assert doc["dcmik"]["plant_target_queries"] == 4
-    assert sum(rows) + 4 == counted(plant_file) - before == doc["dcmik"]["plant_queries"] + 4
+    rows = [r["plant_queries"] for r in json.loads(out.read_text())]
+    meta = json.loads(out.with_name("random.meta.json").read_text())
+    assert meta["plant_target_queries"] == 4
+    assert sum(rows) + 4 == counted(plant_file) - before == meta["plant_queries"] + 4
 
 
 def _problem(arm: object, n: int, pose_source: object = None) -> Problem:

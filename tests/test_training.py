@@ -118,7 +118,10 @@ def test_training_reduces_val_mse_and_saves_a_complete_checkpoint(data: dict[int
     assert [r["epoch"] for r in hist] == list(range(1, 7))
     assert hist[-1]["val_mse"] < 0.8 * hist[0]["val_mse"]
     assert hist[-1]["val_mse"] < 0.6 * float(np.var(read_dataset(data[2]).pose, axis=0).mean())
-    assert set(hist[0]) == {"epoch", "train_loss", "val_mse", "lr", "seconds", "samples_per_s"}
+    errors = {"val_pos_median", "val_pos_p95", "val_rot_median", "val_rot_p95"}  # issue 23: mm and degrees
+    assert set(hist[0]) == {"epoch", "train_loss", "val_mse", "lr", "seconds", "samples_per_s", *errors}
+    assert 0 < hist[-1]["val_pos_median"] <= hist[-1]["val_pos_p95"]
+    assert hist[-1]["val_rot_median"] > 0
     # the normalisation is fitted on the training rows and lives in the model
     q = read_dataset(data[2]).q
     tr, _ = split_indices(len(q), 0.1, 0)

@@ -410,11 +410,10 @@ def test_solution_files_in_three_formats(panda, tmp_path: Path) -> None:
     np.testing.assert_allclose(np.stack([rodrigues(v)[:, 2] for v in quat]), result.pose[:, 3:6], atol=1e-12)
     t_quat = np.array(table.column("target_quat").to_pylist())
     np.testing.assert_allclose(np.stack([rodrigues(v)[:, 0] for v in t_quat]), targets[:, 6:9], atol=1e-12)
-    # CSV and JSON: joints by name, metres, quaternions; JSON carries the metadata
+    # CSV and JSON: joints by name, metres, quaternions; the JSON's metadata lies beside it
     csv = pacsv.read_csv(csv_out)
-    doc = json.loads(json_out.read_text())
-    assert doc["dcmik"]["arm"]["joint_names"] == list(panda.joint_names)
-    rows = doc["solutions"]
+    rows = json.loads(json_out.read_text())  # a list of records; the metadata beside it
+    assert json.loads((tmp_path / "s.meta.json").read_text())["arm"]["joint_names"] == list(panda.joint_names)
     expected = [*panda.joint_names, "target_x", "target_y", "target_z", "target_qx", "target_qy", "target_qz"]
     expected += ["target_qw", "x", "y", "z", "qx", "qy", "qz", "qw", "pos_err_m", "rot_err", "iterations"]
     expected += ["converged", "position_only"]

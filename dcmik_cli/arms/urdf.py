@@ -14,7 +14,7 @@ import io
 import logging
 import math
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -212,6 +212,29 @@ def _parse_urdf(text: str, source: str) -> Any:
     return robot.robot
 
 
+def end_links(links: Iterable[str], joints: Iterable[tuple[str, str, str]], base: str) -> list[str]:
+    """The candidate end effectors below ``base``, in file order: leaf links (no joint's parent) with
+    at least one movable joint on their path from ``base``.
+
+    ``joints`` are ``(type, parent, child)``. A leaf that only fixed joints join to the base never
+    moves, so it cannot be an end effector: a UR5's ``base`` (ROS-Industrial's side frame of
+    ``base_link``) is no candidate, and a URDF whose only other leaf is the hand needs no ``--ee-link``.
+    """
+    joints = list(joints)
+    children: dict[str, list[tuple[str, str]]] = {}
+    for kind, parent, child in joints:
+        children.setdefault(parent, []).append((kind, child))
+    moved = {base: False}
+    stack = [base]
+    while stack:
+        cur = stack.pop()
+        for kind, child in children.get(cur, []):
+            if child not in moved:
+                moved[child] = moved[cur] or kind != "fixed"
+                stack.append(child)
+    return [name for name in links if moved.get(name) and name not in children]
+
+
 def urdf_arm_from_text(
     text: str, ee_link: str | None = None, base_link: str | None = None, source: str = "<text>"
 ) -> UrdfArm:
@@ -252,7 +275,11 @@ def urdf_arm_from_text(
     if ee_link is None:
         # the only leaf below the base; several leaves (a hand with two fingers) are a choice the user
         # makes: guessing one would solve for the wrong link without a word
-        leaves = [name for name in links if name in below_base and not children.get(name)]
+        leaves = end_links(links, [(j.type, j.parent, j.child) for j in robot.joints], base)
+        if not leaves:
+            raise DcmikError(
+                f"no movable joint below the base link {base!r} in {source}: no link could be an end effector"
+            )
         if len(leaves) > 1:
             raise DcmikError(
                 f"{source} has several end links below {base!r}; choose one with --ee-link: {', '.join(leaves)}"

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import sys
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any, NoReturn
 
 import typer
@@ -89,3 +89,24 @@ def summary_table(title: str, rows: Sequence[tuple[str, Any]]) -> Table:
 DeviceOption = typer.Option("cpu", "--device", help="cpu or cuda")
 ThreadsOption = typer.Option(1, "--threads", help="CPU threads (small matrices: 1 is usually fastest)")
 SeedOption = typer.Option(0, "--seed", help="random seed")
+
+
+def validation_rows(arm: Any, record: Mapping[str, Any], what: str = "val") -> list[tuple[str, str]]:
+    """Summary rows of a model's validation pose error (a history record with the keys of
+    :func:`dcmik_cli.training.error_summary`): position median / p95 in mm (arm lengths for chains),
+    orientation in degrees. None for a checkpoint trained before they were recorded."""
+    import math
+
+    from dcmik_cli.units import length_text
+
+    keys = ("val_pos_median", "val_pos_p95", "val_rot_median", "val_rot_p95")
+    if not all(isinstance(record.get(k), (int, float)) for k in keys):
+        return []
+    unit = "mm" if getattr(arm, "unit", "m") == "m" else "arm lengths"
+    return [
+        (f"{what} pos err median / p95 ({unit})", " / ".join(length_text(arm, record[k]).split()[0] for k in keys[:2])),
+        (
+            f"{what} rot err median / p95 (deg)",
+            " / ".join(f"{math.degrees(record[k]):.3g}" for k in keys[2:]),
+        ),
+    ]

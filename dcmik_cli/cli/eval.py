@@ -16,6 +16,7 @@ from rich.table import Table
 
 from dcmik_cli import distributed
 from dcmik_cli.cli.common import DeviceOption, SeedOption, ThreadsOption, console, fail, parse_device, set_threads
+from dcmik_cli.units import pose_error_text
 
 if TYPE_CHECKING:
     from dcmik_cli.evaluation import EvalOutcome
@@ -71,6 +72,13 @@ def eval_command(
     if len(outcomes) > 1:
         report = write_combined(outcomes, out)["report"]
     console.print(_table(outcomes))
+    for o in outcomes:  # the model's own error, in mm and degrees: what its solves can be trusted to
+        error = pose_error_text(o.arm, o.metrics, prefix="forward_")
+        if error is not None:
+            samples = o.metrics.get("forward_samples")
+            console.print(
+                f"{o.metrics.get('label', o.metrics['arm'])}: forward error on {samples:,} fresh samples {error}"
+            )
     console.print(f"report: {report}")
 
 

@@ -1,12 +1,13 @@
 """``dcmik info FILE``: what arm (and what training) a dataset, model, solution or URDF holds (issue 10).
 
 For any arm: its name and kind, dof, every joint with its type and limits (degrees; metres for
-prismatic joints), the arm length in metres (the unit of the 9-vector's position), the base and
-end-effector links and, for a URDF, the leaf links (the candidate end effectors). For a model
-checkpoint also the training facts (cell, blocks × cells, parameters, epochs, validation MSE, dataset
-rows), read only through :func:`dcmik_cli.checkpoint.read_checkpoint_dict` (``weights_only=True``);
-for a dataset its generator, for a solution file its solver and success. ``--urdf-out PATH`` writes
-the arm's embedded URDF text back out, atomically; an arm without one (a chain) is bad input.
+prismatic joints), the arm length in metres in full (the unit of the 9-vector's position), the base
+and end-effector links and, for a URDF, the end links (the candidate end effectors: leaf links that a
+movable joint moves). For a model checkpoint also the training facts (cell, blocks × cells,
+parameters, epochs, validation pose error in mm and degrees, dataset rows), read only through
+:func:`dcmik_cli.checkpoint.read_checkpoint_dict` (``weights_only=True``); for a dataset its
+generator, for a solution file its solver and success. ``--urdf-out PATH`` writes the arm's embedded
+URDF text back out, atomically; an arm without one (a chain) is bad input.
 
 Formats by extension: ``.pt`` checkpoint, ``.parquet`` (any dcmik Parquet), ``.json`` solution,
 ``.csv`` (rows and columns only: a CSV carries no arm), anything else a URDF (a file or a path in
@@ -24,16 +25,28 @@ import typer
 from rich.table import Table
 
 from dcmik_cli.arms import Arm, resolve_urdf_path, urdf_arm
-from dcmik_cli.cli.common import console, fail, summary_table
+from dcmik_cli.cli.common import console, fail, summary_table, validation_rows
 from dcmik_cli.errors import DcmikError
 from dcmik_cli.io import atomic_path
 
 
-def leaf_links(urdf_text: str) -> list[str]:
-    """Links that are no joint's parent (the candidate end effectors), in file order."""
+def leaf_links(urdf_text: str, base: str | None = None) -> list[str]:
+    """The candidate end effectors below ``base`` (default the root link), in file order: leaf links
+    that a movable joint moves (:func:`dcmik_cli.arms.urdf.end_links`; a side frame on fixed joints
+    only, such as a UR5's ``base``, is none)."""
+    from dcmik_cli.arms.urdf import end_links
+
     root = ET.fromstring(urdf_text.encode("utf-8"))
-    parents = {j.find("parent").get("link") for j in root.iter("joint") if j.find("parent") is not None}
-    return [link.get("name") for link in root.iter("link") if link.get("name") not in parents]
+    links = [str(link.get("name")) for link in root.iter("link")]
+    joints = []
+    for j in root.iter("joint"):
+        parent, child = j.find("parent"), j.find("child")
+        if parent is not None and child is not None:
+            joints.append((str(j.get("type")), str(parent.get("link")), str(child.get("link"))))
+    if base is None:
+        children = {child for _, _, child in joints}
+        base = next((name for name in links if name not in children), links[0] if links else "")
+    return end_links(links, joints, base)
 
 
 def _joint_types(arm: Arm) -> list[str]:
@@ -65,11 +78,11 @@ def arm_rows(arm: Arm) -> list[tuple[str, Any]]:
         rows += [("joints", f"{arm.joints} universal"), ("dof", arm.dof)]
         rows.append(("arm length", "1 (the unit: positions are in arm lengths)"))
     else:
-        rows += [("robot", arm.robot or "?"), ("dof", arm.dof), ("arm length", f"{arm.scale:.6g} m")]
+        rows += [("robot", arm.robot or "?"), ("dof", arm.dof), ("arm length", f"{arm.scale!r} m")]
         rows += [("base link", arm.base_link or "?"), ("end-effector link", arm.ee_link or "?")]
         if getattr(arm, "urdf", None) is not None:
-            leaves = leaf_links(getattr(arm, "urdf", None))
-            rows.append(("leaf links", ", ".join(leaves)))
+            leaves = leaf_links(getattr(arm, "urdf", None), arm.base_link)
+            rows.append(("end links (--ee-link)", ", ".join(leaves)))
     if arm.angle_scale != 1.0:
         rows.append(("angle scale", f"{arm.angle_scale:g}"))
     rows.append(("embedded URDF", "yes" if getattr(arm, "urdf", None) else "no"))
@@ -159,6 +172,7 @@ def _checkpoint(path: Path) -> tuple[Arm, list[tuple[str, Any]]]:
     finite = [h for h in history if isinstance(h.get("val_mse"), (int, float)) and math.isfinite(h["val_mse"])]
     if finite:
         last, best = finite[-1], min(finite, key=lambda h: h["val_mse"])
+        rows += validation_rows(arm, last, f"val (epoch {last.get('epoch')})")
         rows.append(("final val pose MSE", f"{last['val_mse']:.4g} (epoch {last.get('epoch')})"))
         rows.append(("best val pose MSE", f"{best['val_mse']:.4g} (epoch {best.get('epoch')})"))
         rows.append(("training seconds", f"{sum(float(h.get('seconds', 0.0)) for h in history):.1f}"))

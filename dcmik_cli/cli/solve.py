@@ -17,10 +17,18 @@ from dcmik_cli.arms import Arm, build_arm
 from dcmik_cli.cli.common import ThreadsOption, console, fail, parse_device, progress, set_threads, summary_table
 from dcmik_cli.cli.measured import dataset_arm, open_plant, plant_meta, plant_rows, pose_source_for, random_targets
 from dcmik_cli.io import check_output
-from dcmik_cli.solutions import check_solution_path, read_start, solution_meta, write_solutions, write_trace
+from dcmik_cli.solutions import (
+    check_solution_path,
+    read_start,
+    solution_meta,
+    solution_outputs,
+    write_solutions,
+    write_trace,
+)
 from dcmik_cli.solvers import SOLVERS, SolveConfig, SolveResult, largest_joint_step, parse_lock, solve_sequence
 from dcmik_cli.solvers import solve as solve_batch
 from dcmik_cli.targets import Targets, read_targets, targets_from_poses
+from dcmik_cli.units import DEFAULT_POS_TOL_M
 
 TARGET_STREAM = 0x7A5  # --random targets use their own random stream, apart from the solver's restarts
 
@@ -69,7 +77,12 @@ def solve(
     lock: Annotated[str | None, typer.Option("--lock", help="joint indices J,... that keep their start value")] = None,
     restarts: Annotated[int, typer.Option("--restarts", help="extra random starts per target; the best is kept")] = 0,
     start: Annotated[
-        Path | None, typer.Option("--start", help="Parquet 'q' column: one start per target, or one row")
+        Path | None,
+        typer.Option(
+            "--start",
+            help="start joints (radians; metres for prismatic): any solution file, a CSV or JSON with one column per "
+            "joint name, or a Parquet 'q' column; one row per target, or one for all",
+        ),
     ] = None,
     trace: Annotated[
         Path | None, typer.Option("--trace", help="write errors per iteration and target to this Parquet")
@@ -94,10 +107,15 @@ def solve(
         int, typer.Option("--jacobian-every", help="lm: fresh model Jacobian every K accepted steps (Broyden between)")
     ] = 1,
     pos_tol: Annotated[
-        float | None, typer.Option("--pos-tol", help="success: position error in arm lengths (default 1e-3)")
+        float | None,
+        typer.Option("--pos-tol", help="success: position error in arm lengths (instead of --pos-tol-m)"),
     ] = None,
     pos_tol_m: Annotated[
-        float | None, typer.Option("--pos-tol-m", help="success: position error in metres (instead of --pos-tol)")
+        float | None,
+        typer.Option(
+            "--pos-tol-m",
+            help=f"success: position error in metres (default {DEFAULT_POS_TOL_M:g} = 1 mm; chains: arm lengths)",
+        ),
     ] = None,
     rot_tol: Annotated[float, typer.Option("--rot-tol", help="success: orientation error (rad)")] = 0.01,
     chain: Annotated[
@@ -137,11 +155,14 @@ def solve(
         fail("--trace and --out name the same file")
     check_solution_path(out)
     inputs = {"--model": model, "--targets": targets, "--start": start, "--urdf": urdf}
-    check_output(out, "--out", inputs)
+    for written in solution_outputs(out):  # a .json's metadata file beside it too
+        check_output(written, "--out", inputs)
     if trace is not None:
         check_output(trace, "--trace", {**inputs, "--out": out})
     if pos_tol is not None and pos_tol_m is not None:
         fail("give --pos-tol (arm lengths) or --pos-tol-m (metres), not both")
+    if pos_tol is None and pos_tol_m is None:  # 1 mm, whatever the arm's length (1e-3 arm lengths of a chain)
+        pos_tol_m = DEFAULT_POS_TOL_M
     explicit_arm = chain is not None or urdf is not None or data is not None
     if explicit_arm:
         if method in SOLVERS and SOLVERS[method].needs_model:
@@ -325,7 +346,7 @@ def _solve_and_write(
     )
     if trace is not None:  # first: a failing trace must not have replaced --out already
         write_trace(trace, result, meta)
-    write_solutions(out, goal.pose, result, meta, arm=arm, position_only=only)
+    write_solutions(out, goal.pose, result, meta, arm=arm, position_only=only, target_given=goal.given)
 
     return out, arm, config, result, sequential, judged_on
 

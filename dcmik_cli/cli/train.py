@@ -22,9 +22,11 @@ from dcmik_cli.cli.common import (
     progress,
     set_threads,
     summary_table,
+    validation_rows,
 )
 from dcmik_cli.io import check_output
 from dcmik_cli.training import TrainConfig, TrainingInterrupted, train_model
+from dcmik_cli.units import pose_error_text
 
 
 def train(
@@ -74,6 +76,16 @@ def train(
         _train(data, out, config, dev, resume)
 
 
+def epoch_line(arm: Any, rec: dict[str, Any], total: int) -> str:
+    """One plain line per epoch for logs: epoch, loss, validation error (mm and degrees), seconds."""
+    error = pose_error_text(arm, rec)
+    return (
+        f"epoch {rec['epoch']}/{total}  loss {rec['train_loss']:.4g}  val "
+        + (error if error is not None else f"MSE {rec['val_mse']:.4g}")
+        + f"  (MSE {rec['val_mse']:.3g})  {rec['seconds']:.1f} s"
+    )
+
+
 def _train(data: Path, out: Path, config: TrainConfig, dev: Any, resume: bool) -> None:
     main = distributed.is_main()
     bar = progress()
@@ -81,7 +93,7 @@ def _train(data: Path, out: Path, config: TrainConfig, dev: Any, resume: bool) -
 
     def on_start(run: Any) -> None:
         total = run.config.total_epochs
-        state.update(total=total, epoch=run.start_epoch)
+        state.update(total=total, epoch=run.start_epoch, arm=run.arm)
         name = f"train {run.arm.name} {run.model.config.cell}"
         state["task"] = bar.add_task(name, total=total, completed=min(run.start_epoch, total), status="")
         if resume:
@@ -92,6 +104,8 @@ def _train(data: Path, out: Path, config: TrainConfig, dev: Any, resume: bool) -
 
     def on_epoch(rec: dict[str, Any]) -> None:
         state["epoch"] = rec["epoch"]
+        if not console.is_terminal:  # a log file or a pipe: the bar shows only at the end, so one line per epoch
+            console.print(epoch_line(state["arm"], rec, state["total"]), markup=False, highlight=False)
         bar.update(
             state["task"],
             completed=rec["epoch"],
@@ -145,6 +159,7 @@ def _train(data: Path, out: Path, config: TrainConfig, dev: Any, resume: bool) -
     rows += [("epochs", len(hist))]
     if hist:
         best = min(hist, key=lambda r: r["val_mse"])
+        rows += validation_rows(result.arm, hist[-1])
         rows += [
             ("final train loss (normalised)", hist[-1]["train_loss"]),
             ("final val pose MSE", hist[-1]["val_mse"]),

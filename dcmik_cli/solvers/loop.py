@@ -13,7 +13,9 @@ from a failure to a success. The loop stops when every row is frozen or after ``
 **Answers.** Each row returns the best pose it visited (the closest pose found: for an unreachable
 target, or a method without a descent guarantee), and the best row of each target wins (success
 first, then the smallest ``pos_err + rot_err``): a target that any start solves comes back solved, and
-one that none solves comes back at the closest pose of all its starts.
+one that none solves comes back at the closest pose of all its starts. A joint whose range spans a
+full turn or more comes back as the equivalent angle within its limits nearest the target's start
+(:func:`~dcmik_cli.kinematics.nearest_equivalent`; the same pose).
 
 **Measuring.** Every pose the loop judges comes from the pose source: the arm's own kinematics, or a
 plant (a simulator or a real arm) that the caller passes; each row counts the joint rows it passed to
@@ -37,7 +39,7 @@ from torch import Tensor
 
 from dcmik_cli.arms import Arm
 from dcmik_cli.errors import DcmikError, FieldError
-from dcmik_cli.kinematics import POSE_DIM
+from dcmik_cli.kinematics import POSE_DIM, nearest_equivalent
 from dcmik_cli.limits import check_memory
 from dcmik_cli.solvers.base import SOLVERS, Measured, PoseSource, Problem, RowRecord
 from dcmik_cli.solvers.config import SolveConfig, SolveResult, check_lock
@@ -315,7 +317,8 @@ def solve(
     best = state.best
     winner = best.score.view(starts, N).argmin(dim=0)  # (N,): success first, then the error that counts
     sel = winner * N + torch.arange(N, device=dev)
-    q_out = best.q[sel]
+    # a joint of a full turn or more answers with the equivalent angle nearest the start (one pose)
+    q_out = nearest_equivalent(arm, best.q[sel], base)
     length = T + 1 if T + 1 <= PAD_LIMIT else len(history.sq)
 
     # a lazy restart row that wins has no record before it woke: it shows its target's first start there
