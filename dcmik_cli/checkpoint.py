@@ -61,7 +61,7 @@ class Checkpoint:
     """A loaded checkpoint: the model (eval mode, float32, frozen weights, on the requested device) and
     its context."""
 
-    model: PoseModel
+    model: PoseModel  # or a ResidualModel (its ``net`` a PoseModel) where the file embeds a prior
     arm: Arm
     config: ModelConfig
     train_config: dict[str, Any]
@@ -324,6 +324,10 @@ def load_checkpoint(path: str | os.PathLike[str], device: Any = "cpu") -> Checkp
     if not isinstance(history, list) or not isinstance(train_config, dict):
         raise DcmikError(f"{path} is a malformed dcmik checkpoint (history / train_config)")
     extra = {k: v for k, v in d.items() if k not in _RESERVED}
+    if "prior" in extra:  # a learned residual over a kinematic prior (issue 20): the model is their sum
+        from dcmik_cli.residual import ResidualModel, prior_from_json
+
+        model = ResidualModel(model, prior_from_json(extra["prior"], arm, str(path))).eval()  # type: ignore[assignment]
     return Checkpoint(
         model=model, arm=arm, config=model.config, train_config=train_config, history=history, extra=extra
     )

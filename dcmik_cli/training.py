@@ -72,6 +72,8 @@ class TrainConfig:
     val_fraction: float = 0.1
     seed: int = 0
     init_from: str | None = None
+    prior: str | None = None  # a URDF: learn the residual over its kinematics (issue 20, dcmik_cli.residual)
+    prior_ee_link: str | None = None  # the prior's end-effector link
 
     def __post_init__(self) -> None:
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
@@ -264,6 +266,7 @@ class _Run:
     info: dict[str, Any]
     global_batch: int  # rows per optimizer step over all processes
     net: Callable[[Tensor], Tensor] | None = None  # the training forward: model.core, or its DDP wrapper
+    prior: Any = None  # the kinematic prior of a residual model (dcmik_cli.residual.Prior), saved with it
 
 
 def _global_batch(stored: dict[str, Any], config: TrainConfig) -> int:
@@ -303,6 +306,7 @@ def _prepare(data: str | os.PathLike[str], out: Path, config: TrainConfig, devic
     history: list[dict[str, Any]] = []
     start_epoch = 0
     init = None
+    prior = None
     if resume:
         d = read_checkpoint_dict(out) if out.is_file() else None
         if d is None:
@@ -319,6 +323,10 @@ def _prepare(data: str | os.PathLike[str], out: Path, config: TrainConfig, devic
         config = replace(config, batch_size=max(1, math.ceil(global_batch / distributed.world_size())))
         recorded = "global_batch" in d.get("train_config", {})
         model = model_from_dict(d, out, device).train()
+        if "prior" in d:
+            from dcmik_cli.residual import prior_from_json
+
+            prior = prior_from_json(d["prior"], arm, str(out))
         history = list(d.get("history", []))
         start_epoch = int(state["epoch"])
     else:
@@ -328,18 +336,24 @@ def _prepare(data: str | os.PathLike[str], out: Path, config: TrainConfig, devic
             from dcmik_cli.measurements import check_init_arm
 
             check_init_arm(init.arm, arm, config.init_from)
+        prior = _prior(config, arm, init)
         mc = _resolve_architecture(config, arm, init.config if init else None, config.init_from)
         config = replace(config, cell=mc.cell, blocks=mc.blocks, cells=mc.cells)
         model = PoseModel(mc).to(device)
         global_batch, recorded = config.batch_size * distributed.world_size(), False
     train_idx, val_idx = split_indices(len(ds), config.val_fraction, config.seed)
+    pose = ds.pose
+    if prior is not None:  # the network learns what the prior's kinematics miss
+        from dcmik_cli.residual import residual_targets
+
+        pose = residual_targets(prior, ds.q, ds.pose)
     if not resume:
         if init is not None:
-            model.load_state_dict(init.model.state_dict())  # weights and normalisation
+            model.load_state_dict(getattr(init.model, "net", init.model).state_dict())  # weights and normalisation
         else:
-            fit_normalisation(model, ds.q[train_idx], ds.pose[train_idx])
+            fit_normalisation(model, ds.q[train_idx], pose[train_idx])
     model.train()
-    split = make_split(model, ds.q, ds.pose, train_idx, val_idx, device)
+    split = make_split(model, ds.q, pose, train_idx, val_idx, device)
     optimizer = make_optimizer(config, model)
     if resume:
         check_optimizer_state(state["optimizer"], optimizer, out)  # hook (issue 13): bad shapes segfault
@@ -355,7 +369,25 @@ def _prepare(data: str | os.PathLike[str], out: Path, config: TrainConfig, devic
     }
     if distributed.world_size() > 1 or recorded:  # one process records exactly what it always did
         info.update(processes=distributed.world_size(), global_batch=global_batch)
-    return _Run(config, model, arm, optimizer, split, history, start_epoch, info, global_batch)
+    return _Run(config, model, arm, optimizer, split, history, start_epoch, info, global_batch, prior=prior)
+
+
+def _prior(config: TrainConfig, arm: Arm, init: Any) -> Any:
+    """The kinematic prior of a new run: ``config.prior``'s URDF, or the ``init_from`` model's own; a
+    model of whole poses cannot be fine-tuned into a residual (its outputs mean something else)."""
+    init_prior = getattr(init.model, "prior", None) if init is not None else None
+    if config.prior is None:
+        if config.prior_ee_link is not None:
+            raise FieldError("prior_ee_link", "applies to a prior URDF only (give --prior)")
+        return init_prior
+    if init is not None and init_prior is None:
+        raise DcmikError(
+            f"--init-from {config.init_from} models whole poses, not a residual over a prior; train the "
+            "residual from scratch (drop --init-from)"
+        )
+    from dcmik_cli.residual import load_prior
+
+    return load_prior(config.prior, config.prior_ee_link, arm)
 
 
 def _train_epoch(
@@ -430,6 +462,10 @@ def _validation(run: _Run) -> tuple[float, dict[str, float]]:
     return distributed.all_reduce_mean(local, rows), summary
 
 
+def _prior_extra(run: _Run) -> dict[str, Any]:
+    return {} if run.prior is None else {"prior": run.prior.to_json()}
+
+
 def _resume_state(run: _Run, epoch: int) -> dict[str, Any]:
     return {"epoch": epoch, "optimizer": run.optimizer.state_dict(), "rows": run.info["rows"]}
 
@@ -495,7 +531,7 @@ def train_model(
                     run.arm,
                     train_config,
                     run.history,
-                    extra={"resume": _resume_state(run, epoch + 1)},
+                    extra={"resume": _resume_state(run, epoch + 1), **_prior_extra(run)},
                 )
             done = epoch + 1
             if on_epoch is not None:

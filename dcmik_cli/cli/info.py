@@ -52,6 +52,8 @@ def leaf_links(urdf_text: str, base: str | None = None) -> list[str]:
 def _joint_types(arm: Arm) -> list[str]:
     if arm.kind == "chain":
         return ["universal (" + "zyx"[i % 3] + ")" for i in range(arm.dof)]
+    if not hasattr(arm, "joint_specs"):  # a measured arm: known by its joint names only
+        return ["?"] * arm.dof
     return [spec.type for spec in arm.joint_specs]
 
 
@@ -78,8 +80,10 @@ def arm_rows(arm: Arm) -> list[tuple[str, Any]]:
         rows += [("joints", f"{arm.joints} universal"), ("dof", arm.dof)]
         rows.append(("arm length", "1 (the unit: positions are in arm lengths)"))
     else:
-        rows += [("robot", arm.robot or "?"), ("dof", arm.dof), ("arm length", f"{arm.scale!r} m")]
-        rows += [("base link", arm.base_link or "?"), ("end-effector link", arm.ee_link or "?")]
+        # a measured arm (issue 11) has neither robot nor links
+        rows += [("robot", getattr(arm, "robot", None) or "?"), ("dof", arm.dof), ("arm length", f"{arm.scale!r} m")]
+        base, ee = getattr(arm, "base_link", None), getattr(arm, "ee_link", None)
+        rows += [("base link", base or "?"), ("end-effector link", ee or "?")]
         if getattr(arm, "urdf", None) is not None:
             leaves = leaf_links(getattr(arm, "urdf", None), arm.base_link)
             rows.append(("end links (--ee-link)", ", ".join(leaves)))
@@ -169,6 +173,11 @@ def _checkpoint(path: Path) -> tuple[Arm, list[tuple[str, Any]]]:
             )
         if tc.get("init_from"):
             rows.append(("initialised from", str(tc["init_from"])))
+    prior = d.get("prior")
+    if isinstance(prior, dict):  # a residual over a kinematic prior (issue 20)
+        robot = prior.get("robot") or "urdf"
+        rows.append(("kinematic prior", f"{robot} URDF, {prior.get('base_link')} -> {prior.get('ee_link')} (embedded)"))
+        rows.append(("model pose", f"prior FK + learned correction ({prior.get('representation')})"))
     finite = [h for h in history if isinstance(h.get("val_mse"), (int, float)) and math.isfinite(h["val_mse"])]
     if finite:
         last, best = finite[-1], min(finite, key=lambda h: h["val_mse"])

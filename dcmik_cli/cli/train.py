@@ -46,6 +46,13 @@ def train(
     blocks: Annotated[int | None, typer.Option("--blocks", help="blocks per hidden layer (default 24)")] = None,
     cells: Annotated[int | None, typer.Option("--cells", help="cells per block (default 3)")] = None,
     val_fraction: Annotated[float, typer.Option("--val-fraction", help="held-out validation fraction")] = 0.1,
+    prior: Annotated[
+        str | None,
+        typer.Option("--prior", help="a URDF (nominal or calibrated): learn the residual over its kinematics"),
+    ] = None,
+    prior_ee_link: Annotated[
+        str | None, typer.Option("--prior-ee-link", help="the prior URDF's end-effector link")
+    ] = None,
     seed: Annotated[int, typer.Option("--seed", help="random seed")] = 0,
     device: Annotated[str, typer.Option("--device", help="cpu or cuda")] = "cpu",
     threads: int = ThreadsOption,
@@ -56,7 +63,7 @@ def train(
 ) -> None:
     """Train the forward model q -> pose; the checkpoint is saved after every epoch."""
     with distributed.ranks():  # bad input and divergence reach every rank alike: rank 0 says it
-        check_output(out, "--out", {"--data": data, "--init-from": init_from})  # before any work
+        check_output(out, "--out", {"--data": data, "--init-from": init_from, "--prior": prior})  # before any work
         dev = parse_device(device)
         set_threads(threads)
         config = TrainConfig(
@@ -71,6 +78,8 @@ def train(
             val_fraction=val_fraction,
             seed=seed,
             init_from=str(init_from) if init_from is not None else None,
+            prior=prior,
+            prior_ee_link=prior_ee_link,
         )
         dev = distributed.init_from_env(dev)
         _train(data, out, config, dev, resume)
