@@ -26,9 +26,11 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet "$(TORCH_PIN)"
 	$(BIN)/python -m pip install --quiet -e ".[test]"
-	# the gated cells' compiled step kernels (dcmik_cli/fastcell.py), built once here so that no timed
+	# the gated cells' compiled step kernels (dcmik_cli/fastcell.py) and the compiled kinematics and exact
+	# solve (dcmik_cli/fastkin.py), built once here so that no timed
 	# run pays for it; where they cannot be built dcmik runs its pure-torch steps
 	$(BIN)/python -m dcmik_cli.fastcell
+	$(BIN)/python -m dcmik_cli.fastkin
 	touch $@
 
 setup: $(STAMP)

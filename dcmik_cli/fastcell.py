@@ -31,7 +31,7 @@ SOURCE = Path(__file__).with_name("fastcell.cpp")
 _state: dict[str, Any] = {}
 
 
-def _cpu_flags() -> list[str]:
+def cpu_flags() -> list[str]:
     """Vector instructions the compiler may use: the ones this machine's CPU reports (the build is
     cached per machine, under a name that includes the flags)."""
     if platform.machine() not in ("x86_64", "AMD64"):
@@ -77,6 +77,40 @@ def _build_lock(folder: Path) -> Iterator[None]:
             fcntl.flock(f, fcntl.LOCK_UN)
 
 
+def load_extension(prefix: str, source: Path, flags: list[str]) -> None:
+    """Build (once per machine, source and flags) and load the torch extension ``source``; raises where
+    it cannot (no compiler, a failed build). Shared by :mod:`dcmik_cli.fastkin`."""
+    from torch.utils.cpp_extension import _get_build_directory, load
+
+    tag = hashlib.sha256(source.read_bytes() + " ".join(flags).encode()).hexdigest()[:12]
+    name = f"{prefix}_{tag}"
+    folder = Path(_get_build_directory(name, False))
+    library, done = folder / f"{name}.so", folder / "dcmik.built"
+    if done.exists():
+        # built before: load it as it is (torch's loader would run ninja in the shared folder
+        # again, in every process, several at once under torchrun)
+        try:
+            torch.ops.load_library(str(library))
+            return
+        except OSError:  # deleted or damaged since: build it again
+            done.unlink(missing_ok=True)
+    # "dcmik.built" only once a build has loaded, so a library that a killed link left
+    # half-written is never taken for a good one
+    with _ninja_on_path(), _build_lock(folder):
+        if done.exists():  # another process built it meanwhile
+            torch.ops.load_library(str(library))
+        else:
+            load(
+                name=name,
+                sources=[str(source)],
+                extra_cflags=flags,
+                build_directory=str(folder),
+                is_python_module=False,
+                verbose=False,
+            )
+            done.write_text(tag + "\n")
+
+
 def enabled() -> bool:
     """Whether the environment allows the compiled kernels (``DCMIK_FASTCELL=0`` turns them off)."""
     return os.environ.get("DCMIK_FASTCELL", "1") != "0"
@@ -90,40 +124,9 @@ def ops() -> Any | None:
     if "ops" not in _state:
         _state["ops"] = None
         try:
-            from torch.utils.cpp_extension import _get_build_directory, load
-
             # no fused multiply-add contraction: the vector loop body and its scalar tail must round alike,
             # so a row gets the same bits whatever its position in the batch (tested)
-            flags = ["-O3", "-ffp-contract=off", *_cpu_flags()]
-            tag = hashlib.sha256(SOURCE.read_bytes() + " ".join(flags).encode()).hexdigest()[:12]
-            name = f"dcmik_fastcell_{tag}"
-            folder = Path(_get_build_directory(name, False))
-            library, done = folder / f"{name}.so", folder / "dcmik.built"
-            loaded = False
-            if done.exists():
-                # built before: load it as it is (torch's loader would run ninja in the shared folder
-                # again, in every process, several at once under torchrun)
-                try:
-                    torch.ops.load_library(str(library))
-                    loaded = True
-                except OSError:  # deleted or damaged since: build it again
-                    done.unlink(missing_ok=True)
-            if not loaded:
-                # "dcmik.built" only once a build has loaded, so a library that a killed link left
-                # half-written is never taken for a good one
-                with _ninja_on_path(), _build_lock(folder):
-                    if done.exists():  # another process built it meanwhile
-                        torch.ops.load_library(str(library))
-                    else:
-                        load(
-                            name=name,
-                            sources=[str(SOURCE)],
-                            extra_cflags=flags,
-                            build_directory=str(folder),
-                            is_python_module=False,
-                            verbose=False,
-                        )
-                        done.write_text(tag + "\n")
+            load_extension("dcmik_fastcell", SOURCE, ["-O3", "-ffp-contract=off", *cpu_flags()])
             _state["ops"] = torch.ops.dcmik_fastcell
         except Exception as exc:  # no compiler, no headers, a failed build: the pure-torch steps remain
             _state["error"] = f"{type(exc).__name__}: {str(exc).strip().splitlines()[-1] if str(exc).strip() else ''}"

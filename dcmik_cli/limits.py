@@ -35,6 +35,7 @@ MAX_CELLS = 1_000  # cells per block
 MAX_LIMIT = 1e6  # |joint limit| in rad or m: a larger value is a corrupt file, not an arm
 MAX_URDF_CHARS = 50_000_000  # URDF text stored in an artefact's metadata
 MEMORY_ENV = "DCMIK_MEMORY_LIMIT"
+SMALL_NEED = 16 * 2**20  # bytes: check_memory takes a need below this as granted
 
 
 def check_size(name: str, value: Any, maximum: int, minimum: int = 1) -> int:
@@ -130,6 +131,8 @@ def check_memory(bytes_needed: float, what: str, device: Any = None) -> None:
     """
     if not math.isfinite(bytes_needed) or bytes_needed < 0:
         raise DcmikError(f"{what} needs an unbounded amount of memory")
+    if bytes_needed < SMALL_NEED and not os.environ.get(MEMORY_ENV):
+        return  # not worth reading /proc and the cgroup for (a solve of one target calls this)
     free = available_memory(device)
     if bytes_needed > free:
         where = "on the GPU" if device is not None and "cuda" in str(device) else "in memory"

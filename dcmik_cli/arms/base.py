@@ -23,6 +23,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from dcmik_cli import fastkin
 from dcmik_cli.errors import DcmikError, FieldError
 from dcmik_cli.kinematics import encode_pose
 
@@ -109,6 +110,11 @@ class Arm(ABC):
         if q.shape[-1] != self.dof:
             raise DcmikError(f"joint vectors have width {q.shape[-1]}, the arm has {self.dof} values")
 
+    def serial_chain(self) -> np.ndarray | None:
+        """The arm as a chain of revolute and prismatic joints for the compiled kinematics
+        (:func:`dcmik_cli.fastkin.chain_from_transforms`), or ``None`` (pure torch only)."""
+        return None
+
     def end_effector(self, q: Tensor) -> tuple[Tensor, Tensor]:
         """``(R_base_ee (..., 3, 3), p_base_ee (..., 3))``, the position in arm lengths."""
         self.check_q(q)
@@ -117,6 +123,10 @@ class Arm(ABC):
 
     def forward_kinematics(self, q: Tensor) -> Tensor:
         """The true pose of ``q (..., dof)`` as the 9-vector of docs/design.md §1.3, ``(..., 9)``."""
+        self.check_q(q)
+        pose = fastkin.fk(self, q) if self.has_kinematics else None  # compiled where it can (fastkin.py)
+        if pose is not None:
+            return pose
         R, p = self.end_effector(q)
         return encode_pose(R, p)
 

@@ -11,9 +11,11 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
 import torch
 from torch import Tensor
 
+from dcmik_cli import fastkin
 from dcmik_cli.arms.base import Arm, geometric_jacobian, register_arm_kind
 from dcmik_cli.errors import DcmikError, FieldError
 from dcmik_cli.kinematics import rot_x, rot_y, rot_z
@@ -54,8 +56,22 @@ class ChainArm(Arm):
             positions.append(p)
         return torch.stack(rotations, dim=-3), torch.stack(positions, dim=-2)
 
+    def serial_chain(self) -> np.ndarray:
+        # joint j's Rz(a)·Ry(b)·Rx(c) as three revolute joints about z, y, x; each segment's 1/n along
+        # the new z axis is the next joint's constant transform (and the tail's)
+        n, dof = self.steps, self.dof
+        T_prev = np.tile(np.eye(4), (dof, 1, 1))
+        T_prev[3::3, 2, 3] = 1.0 / n
+        axes = np.tile(np.eye(3)[[2, 1, 0]], (n, 1))
+        tail = np.eye(4)
+        tail[2, 3] = 1.0 / n
+        return fastkin.chain_from_transforms(T_prev, axes, np.zeros(dof, dtype=bool), tail, 1.0)
+
     def jacobian(self, q: Tensor) -> tuple[Tensor, Tensor]:
         q = q.to(torch.float64)
+        fast = fastkin.fk_jac(self, q)  # compiled where it can (fastkin.py), the same to rounding
+        if fast is not None:
+            return fast
         B, dof = q.shape
         R, p = self.frames(q)  # (B, n, 3, 3), (B, n, 3): frame after every joint
         n = self.steps

@@ -23,6 +23,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from dcmik_cli import fastkin
 from dcmik_cli.arms.base import Arm, geometric_jacobian, register_arm_kind
 from dcmik_cli.errors import DcmikError
 from dcmik_cli.limits import MAX_JOINTS, MAX_URDF_CHARS, check_size
@@ -120,8 +121,20 @@ class UrdfArm(Arm):
         positions.append(p)
         return rotations, positions
 
+    def serial_chain(self) -> np.ndarray:
+        return fastkin.chain_from_transforms(
+            np.array([s.T_prev_joint for s in self.joint_specs]),
+            np.array([s.axis for s in self.joint_specs]),
+            np.array([s.type == "prismatic" for s in self.joint_specs]),
+            np.array(self.T_last_ee),
+            self.scale,
+        )
+
     def jacobian(self, q: Tensor) -> tuple[Tensor, Tensor]:
         q = q.to(torch.float64)
+        fast = fastkin.fk_jac(self, q)  # compiled where it can (fastkin.py), the same to rounding
+        if fast is not None:
+            return fast
         Rf, pf = self.frames(q)  # (B, dof + 1, ...): after every movable joint, then the ee
         axes = torch.tensor([s.axis for s in self.joint_specs], dtype=q.dtype, device=q.device)
         omega = (Rf[:, :-1] @ axes[None, :, :, None])[..., 0]  # (B, dof, 3) world axes

@@ -46,6 +46,7 @@ class SolveConfig:
     jacobian_every: int = 1  # lm: the model's Jacobian is taken every K accepted steps, Broyden-updated between
     lazy_restarts: bool = False  # restart rows wait until their target's first start stalls (saves plant rows)
     inner_steps: int = 1  # lm with feedback: model-only steps per measured pose (eq. 4's z̃ held fixed)
+    stall_iterations: int = 100  # a row whose best error gains < 0.1 % in this many iterations stops, stalled; 0: never
 
     def __post_init__(self) -> None:
         from dcmik_cli.solvers.base import SOLVERS
@@ -53,6 +54,7 @@ class SolveConfig:
         if self.method not in SOLVERS:
             raise FieldError("method", f"{self.method!r} is unknown; use one of {', '.join(SOLVERS)}")
         counts = (("iterations", 1), ("restarts", 0), ("metric_every", 0), ("patience", 0), ("seed", 0))
+        counts = (*counts, ("stall_iterations", 0))
         for name, least in (*counts, ("jacobian_every", 1), ("inner_steps", 1)):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < least:
@@ -120,6 +122,9 @@ class SolveResult:
     restart: np.ndarray | None = field(default=None, metadata=ROWS)
     # (N,) int64: rows of joint values this target's solve passed to the pose source (all its starts)
     plant_queries: np.ndarray | None = field(default=None, metadata=ROWS)
+    # (N,) bool: the target's search stopped because no start's best error improved any more (the stall
+    # stop, ``stall_iterations``), not because it succeeded or ran out of iterations
+    stalled: np.ndarray | None = field(default=None, metadata=ROWS)
 
     @property
     def success_rate(self) -> float:

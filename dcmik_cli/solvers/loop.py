@@ -41,11 +41,13 @@ from dcmik_cli.arms import Arm
 from dcmik_cli.errors import DcmikError, FieldError
 from dcmik_cli.kinematics import POSE_DIM, nearest_equivalent
 from dcmik_cli.limits import check_memory
+from dcmik_cli.solvers import fast_exact
 from dcmik_cli.solvers.base import SOLVERS, Measured, PoseSource, Problem, RowRecord
 from dcmik_cli.solvers.config import SolveConfig, SolveResult, check_lock
 from dcmik_cli.solvers.ops import Model, as_batch, feedback_gains, model_dtype, pose_weights
 
 STALL_GAIN = 0.9  # a restart row stalls when its error stays above this fraction for `patience` iterations
+STALL_REL = 1e-3  # the stall stop: a row whose best error gains less than this fraction in `stall_iterations`
 PAD_LIMIT = 100_000  # curves of solves that stop early are padded to `iterations + 1` up to this length
 
 # random restarts draw from their own stream of the seed, so that they never repeat the joint vectors
@@ -106,6 +108,9 @@ class LoopState:
     iterations: Tensor  # (B,) the last iteration each row ran
     done: Tensor  # (B,) bool: frozen
     best: Best
+    stall_ref: Tensor  # (B,) the best error at the row's last gain of STALL_REL (the stall stop)
+    stall_since: Tensor  # (B,) iterations since that gain
+    stalled: Tensor  # (B,) bool: frozen by the stall stop
 
     def store(self, rows: Tensor, q: Tensor, measured: Measured) -> None:
         """Rows ``rows`` are now at ``q`` with pose ``measured``."""
@@ -201,6 +206,13 @@ def solve(
     z = as_batch(targets, POSE_DIM, None, "targets").to(dev)
     N, dof, starts, T = z.shape[0], arm.dof, config.restarts + 1, config.iterations
     check_memory(solve_bytes(arm, N * starts, config, model), solve_size(N, config), dev)
+    if fast_exact.eligible(arm, config, dev, pose_source):  # this loop, compiled (fast_exact.py)
+        constants = {"stall_gain": STALL_GAIN, "stall_rel": STALL_REL, "restart_stream": RESTART_STREAM}
+        base = z.new_tensor(arm.middle())[None] if start is None else as_batch(start, dof, N, "start")
+        result = fast_exact.exact_solve(arm, config, z, base, first_target, {**constants, "pad_limit": PAD_LIMIT}, t0)
+        if on_iteration is not None:
+            on_iteration(T, 0)
+        return result
     lower = torch.tensor(arm.lower, dtype=f64, device=dev)
     upper = torch.tensor(arm.upper, dtype=f64, device=dev)
 
@@ -259,7 +271,11 @@ def solve(
         iterations=torch.zeros(B, dtype=torch.long, device=dev),
         done=torch.zeros(B, dtype=torch.bool, device=dev),
         best=Best.of(q, now, problem.score(now)).clone(),
+        stall_ref=torch.zeros(B, dtype=f64, device=dev),
+        stall_since=torch.zeros(B, dtype=torch.long, device=dev),
+        stalled=torch.zeros(B, dtype=torch.bool, device=dev),
     )
+    state.stall_ref = best_error(state.best, config)
     solver.reset(woke, q[woke].clone(), first)
     history = History(config)
 
@@ -305,6 +321,8 @@ def solve(
             if stalled.numel():
                 begin_again(stalled)
                 freeze()
+        if config.stall_iterations:
+            stall_stop(state, config, awake, target_of, N)
         active = rows[~state.done[rows]]
         solver.after_iteration(tau, active, state.q[active])
         history.record(state.best)
@@ -355,7 +373,31 @@ def solve(
         seconds=time.perf_counter() - t0,
         restart=winner.cpu().numpy().astype(np.int64),
         plant_queries=problem.queries.view(starts, N).sum(0).cpu().numpy().astype(np.int64),
+        stalled=(state.stalled[sel] & ~best.converged[sel]).cpu().numpy(),
     )
+
+
+def best_error(best: Best, config: SolveConfig) -> Tensor:
+    """``(B,)`` each row's best error so far (the score's error part; 0 once it succeeded)."""
+    e = best.pos_err + (0.0 if config.position_only else best.rot_err)
+    return torch.where(best.converged, 0.0, torch.nan_to_num(e, nan=1e5, posinf=1e5))
+
+
+def stall_stop(state: LoopState, config: SolveConfig, awake: Tensor, target_of: Tensor, targets: int) -> None:
+    """Freeze the searching rows whose best error has not gained ``STALL_REL`` (relatively) in
+    ``stall_iterations`` iterations, as stalled: an unreachable target stops at its closest pose instead
+    of running every iteration. A target's asleep rows freeze with its last searching row."""
+    searching = ~state.done & awake
+    e = best_error(state.best, config)
+    gained = e < (1.0 - STALL_REL) * state.stall_ref
+    state.stall_ref = torch.where(searching & gained, e, state.stall_ref)
+    state.stall_since = torch.where(searching, torch.where(gained, 0, state.stall_since + 1), state.stall_since)
+    newly = searching & (state.stall_since >= config.stall_iterations)
+    state.stalled |= newly
+    state.done |= newly
+    alive = torch.zeros(targets, dtype=torch.bool, device=state.done.device)
+    alive[target_of[~state.done & awake]] = True
+    state.done |= ~alive[target_of]
 
 
 def _asleep(rows: int, dof: int, device: torch.device) -> Measured:

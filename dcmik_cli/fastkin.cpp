@@ -1,0 +1,591 @@
+// Serial-chain kinematics and the exact solver's whole loop, for dcmik_cli/fastkin.py.
+//
+// The contract is the pure-torch code's: `fk` and `fk_jac` give what Arm.forward_kinematics and
+// Arm.jacobian give (arms/urdf.py, arms/chain.py; tested against them, PyBullet and finite
+// differences), and `exact_solve` runs what solvers/loop.py runs with solvers/damped.py's exact step
+// (the same rows, starts, random streams, freezing, restarts, stall stop and answers; tested against
+// it). What this file adds is speed: a row's kinematics is a few dozen flops on 3 x 3 matrices, which
+// torch spends hundreds of dispatched operators on.
+//
+// An arm is a chain tensor (dof + 1, 16) float64: row i < dof is movable joint i, [R (9, row-major) |
+// t (3)] the constant transform from the previous joint's moving frame, [12:15] its axis in its own
+// frame, [15] 1 for a prismatic joint (moves by q times the axis), 0 for a revolute one (turns by q
+// about the axis); row dof is the fixed tail to the end effector [R | t] and [12] the arm length.
+// Poses are dcmik's 9-vector [p / scale | z axis | x axis]; J (9, dof) its geometric Jacobian.
+#include <ATen/ATen.h>
+#include <ATen/Parallel.h>
+#include <torch/library.h>
+
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+#include <limits>
+#include <vector>
+
+namespace {
+
+constexpr int64_t W = 16;  // chain row width
+constexpr double INF = std::numeric_limits<double>::infinity();
+
+inline void matmul3(const double* a, const double* b, double* out) {
+  double r[9];
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 3; ++j) r[3 * i + j] = a[3 * i] * b[j] + a[3 * i + 1] * b[3 + j] + a[3 * i + 2] * b[6 + j];
+  for (int k = 0; k < 9; ++k) out[k] = r[k];
+}
+
+inline void matvec3(const double* a, const double* v, double* out) {
+  double r[3];
+  for (int i = 0; i < 3; ++i) r[i] = a[3 * i] * v[0] + a[3 * i + 1] * v[1] + a[3 * i + 2] * v[2];
+  out[0] = r[0], out[1] = r[1], out[2] = r[2];
+}
+
+inline void cross(const double* a, const double* b, double* out) {
+  out[0] = a[1] * b[2] - a[2] * b[1];
+  out[1] = a[2] * b[0] - a[0] * b[2];
+  out[2] = a[0] * b[1] - a[1] * b[0];
+}
+
+// The pose (9) of one row and, where J is not null, its Jacobian (9, dof) row-major.
+void kin_row(const double* chain, int64_t dof, const double* q, double* pose, double* J) {
+  double R[9] = {1, 0, 0, 0, 1, 0, 0, 0, 1}, p[3] = {0, 0, 0};
+  // world axes and points on them, kept for the Jacobian (dof <= MAX_JOINTS: on the heap past 64)
+  double small[2 * 3 * 64];
+  std::vector<double> big;
+  double* omega = small;
+  if (J && dof > 64) {
+    big.resize(6 * dof);
+    omega = big.data();
+  }
+  double* origin = omega + 3 * dof;
+  for (int64_t i = 0; i < dof; ++i) {
+    const double* c = chain + W * i;
+    const double t[3] = {c[9], c[10], c[11]};
+    double d[3];
+    matvec3(R, t, d);
+    p[0] += d[0], p[1] += d[1], p[2] += d[2];
+    matmul3(R, c, R);
+    const double* ax = c + 12;
+    double w[3];
+    matvec3(R, ax, w);
+    if (c[15] != 0.0) {
+      p[0] += q[i] * w[0], p[1] += q[i] * w[1], p[2] += q[i] * w[2];
+    } else {
+      // R · Rot(ax, θ) = R + sin θ · R K + (1 − cos θ) · R K², K the axis' cross-product matrix
+      const double s = std::sin(q[i]), v = 1.0 - std::cos(q[i]);
+      const double x = ax[0], y = ax[1], z = ax[2];
+      const double K[9] = {0, -z, y, z, 0, -x, -y, x, 0};
+      double RK[9], RKK[9];
+      matmul3(R, K, RK);
+      matmul3(RK, K, RKK);
+      for (int k = 0; k < 9; ++k) R[k] += s * RK[k] + v * RKK[k];
+    }
+    if (J) {
+      omega[3 * i] = w[0], omega[3 * i + 1] = w[1], omega[3 * i + 2] = w[2];
+      origin[3 * i] = p[0], origin[3 * i + 1] = p[1], origin[3 * i + 2] = p[2];
+    }
+  }
+  const double* tail = chain + W * dof;
+  const double scale = tail[12];
+  {
+    const double t[3] = {tail[9], tail[10], tail[11]};
+    double d[3];
+    matvec3(R, t, d);
+    p[0] += d[0], p[1] += d[1], p[2] += d[2];
+    matmul3(R, tail, R);
+  }
+  const double zx[3] = {R[2], R[5], R[8]}, xx[3] = {R[0], R[3], R[6]};
+  pose[0] = p[0] / scale, pose[1] = p[1] / scale, pose[2] = p[2] / scale;
+  pose[3] = zx[0], pose[4] = zx[1], pose[5] = zx[2];
+  pose[6] = xx[0], pose[7] = xx[1], pose[8] = xx[2];
+  if (!J) return;
+  for (int64_t i = 0; i < dof; ++i) {
+    const double* w = omega + 3 * i;
+    double dp[3], dz[3], dx[3];
+    if (chain[W * i + 15] != 0.0) {
+      dp[0] = w[0] / scale, dp[1] = w[1] / scale, dp[2] = w[2] / scale;
+      dz[0] = dz[1] = dz[2] = dx[0] = dx[1] = dx[2] = 0.0;
+    } else {
+      const double r[3] = {p[0] - origin[3 * i], p[1] - origin[3 * i + 1], p[2] - origin[3 * i + 2]};
+      cross(w, r, dp);
+      dp[0] /= scale, dp[1] /= scale, dp[2] /= scale;
+      cross(w, zx, dz);
+      cross(w, xx, dx);
+    }
+    for (int k = 0; k < 3; ++k) {
+      J[k * dof + i] = dp[k];
+      J[(3 + k) * dof + i] = dz[k];
+      J[(6 + k) * dof + i] = dx[k];
+    }
+  }
+}
+
+void check_chain(const at::Tensor& q, const at::Tensor& chain) {
+  TORCH_CHECK(q.scalar_type() == at::kDouble && chain.scalar_type() == at::kDouble, "fastkin: float64 only");
+  TORCH_CHECK(q.device().is_cpu() && chain.device().is_cpu(), "fastkin: CPU tensors only");
+  TORCH_CHECK(chain.dim() == 2 && chain.size(1) == W && chain.size(0) == q.size(-1) + 1, "fastkin: bad chain");
+}
+
+at::Tensor fk(const at::Tensor& q_in, const at::Tensor& chain_in) {
+  check_chain(q_in, chain_in);
+  const at::Tensor q = q_in.contiguous(), chain = chain_in.contiguous();
+  const int64_t dof = q.size(-1), B = q.numel() / std::max<int64_t>(dof, 1);
+  auto sizes = q.sizes().vec();
+  sizes.back() = 9;
+  at::Tensor pose = at::empty(sizes, q.options());
+  const double *qp = q.data_ptr<double>(), *c = chain.data_ptr<double>();
+  double* out = pose.data_ptr<double>();
+  at::parallel_for(0, B, 256, [&](int64_t b0, int64_t b1) {
+    for (int64_t b = b0; b < b1; ++b) kin_row(c, dof, qp + b * dof, out + 9 * b, nullptr);
+  });
+  return pose;
+}
+
+std::tuple<at::Tensor, at::Tensor> fk_jac(const at::Tensor& q_in, const at::Tensor& chain_in) {
+  check_chain(q_in, chain_in);
+  TORCH_CHECK(q_in.dim() == 2, "fastkin: q must be (B, dof)");
+  const at::Tensor q = q_in.contiguous(), chain = chain_in.contiguous();
+  const int64_t B = q.size(0), dof = q.size(1);
+  at::Tensor pose = at::empty({B, 9}, q.options()), J = at::empty({B, 9, dof}, q.options());
+  const double *qp = q.data_ptr<double>(), *c = chain.data_ptr<double>();
+  double *po = pose.data_ptr<double>(), *Jo = J.data_ptr<double>();
+  at::parallel_for(0, B, 64, [&](int64_t b0, int64_t b1) {
+    for (int64_t b = b0; b < b1; ++b) kin_row(c, dof, qp + b * dof, po + 9 * b, Jo + 9 * dof * b);
+  });
+  return {pose, J};
+}
+
+// --- the exact solve ---------------------------------------------------------------------------
+// Solves A x = b (n x n, row-major, overwritten) by Gaussian elimination with partial pivoting, as
+// torch.linalg.solve's LU does; a zero pivot leaves non-finite values, which the caller zeroes.
+void lu_solve(double* A, double* b, int n) {
+  for (int k = 0; k < n; ++k) {
+    int piv = k;
+    double best = std::fabs(A[k * n + k]);
+    for (int i = k + 1; i < n; ++i)
+      if (std::fabs(A[i * n + k]) > best) best = std::fabs(A[i * n + k]), piv = i;
+    if (piv != k) {
+      for (int j = 0; j < n; ++j) std::swap(A[k * n + j], A[piv * n + j]);
+      std::swap(b[k], b[piv]);
+    }
+    const double d = A[k * n + k];
+    for (int i = k + 1; i < n; ++i) {
+      const double f = A[i * n + k] / d;
+      if (f == 0.0) continue;
+      for (int j = k + 1; j < n; ++j) A[i * n + j] -= f * A[k * n + j];
+      b[i] -= f * b[k];
+    }
+  }
+  for (int k = n - 1; k >= 0; --k) {
+    double s = b[k];
+    for (int j = k + 1; j < n; ++j) s -= A[k * n + j] * b[j];
+    b[k] = s / A[k * n + k];
+  }
+}
+
+// solvers/ops.py damped_step for one row: Δ = (Jᵀ W J + λ I)⁻¹ Jᵀ W e over the joints with use[j],
+// or Jᵀ (J Jᵀ + λ I)⁻¹ e for more than nine joint values; non-finite values come back as 0.
+void damped_step(const double* J, const double* e, const double* sw, double lam, const char* use, int64_t dof,
+                 double* delta, std::vector<double>& scratch) {
+  scratch.resize(9 * dof + 81 + 9 + (dof <= 9 ? dof * dof : 0));
+  double* Jw = scratch.data();  // (9, dof)
+  for (int k = 0; k < 9; ++k)
+    for (int64_t j = 0; j < dof; ++j) Jw[k * dof + j] = use[j] ? J[k * dof + j] * sw[k] : 0.0;
+  double ew[9];
+  for (int k = 0; k < 9; ++k) ew[k] = e[k] * sw[k];
+  if (dof <= 9) {
+    const int n = static_cast<int>(dof);
+    double* A = Jw + 9 * dof;
+    for (int i = 0; i < n; ++i)
+      for (int j = 0; j < n; ++j) {
+        double s = 0.0;
+        for (int k = 0; k < 9; ++k) s += Jw[k * dof + i] * Jw[k * dof + j];
+        A[i * n + j] = s + (i == j ? lam : 0.0);
+      }
+    for (int i = 0; i < n; ++i) {
+      double s = 0.0;
+      for (int k = 0; k < 9; ++k) s += Jw[k * dof + i] * ew[k];
+      delta[i] = s;
+    }
+    lu_solve(A, delta, n);
+  } else {
+    double* A = Jw + 9 * dof;
+    for (int i = 0; i < 9; ++i)
+      for (int j = 0; j < 9; ++j) {
+        double s = 0.0;
+        for (int64_t c = 0; c < dof; ++c) s += Jw[i * dof + c] * Jw[j * dof + c];
+        A[i * 9 + j] = s + (i == j ? lam : 0.0);
+      }
+    lu_solve(A, ew, 9);
+    for (int64_t c = 0; c < dof; ++c) {
+      double s = 0.0;
+      for (int k = 0; k < 9; ++k) s += Jw[k * dof + c] * ew[k];
+      delta[c] = s;
+    }
+  }
+  for (int64_t j = 0; j < dof; ++j)
+    if (!std::isfinite(delta[j])) delta[j] = 0.0;
+}
+
+// kinematics.pose_to_rotation: the rotation (row-major) rebuilt from a 9-vector's axes, z first
+void pose_rotation(const double* pose, double* R) {
+  double z[3] = {pose[3], pose[4], pose[5]}, x[3] = {pose[6], pose[7], pose[8]};
+  // torch.nn.functional.normalize: x / max(|x|, 1e-12)
+  double nz = std::max(std::sqrt(z[0] * z[0] + z[1] * z[1] + z[2] * z[2]), 1e-12);
+  for (double& v : z) v /= nz;
+  const double d = x[0] * z[0] + x[1] * z[1] + x[2] * z[2];
+  for (int k = 0; k < 3; ++k) x[k] -= d * z[k];
+  double nx = std::max(std::sqrt(x[0] * x[0] + x[1] * x[1] + x[2] * x[2]), 1e-12);
+  for (double& v : x) v /= nx;
+  double y[3];
+  cross(z, x, y);
+  for (int k = 0; k < 3; ++k) R[3 * k] = x[k], R[3 * k + 1] = y[k], R[3 * k + 2] = z[k];
+}
+
+struct Settings {
+  double damping, pos_tol, rot_tol, stall_gain, stall_rel;
+  bool position_only, lazy;
+  int64_t N, starts, T, patience, stall_after, seed, stream, first_target, pad_limit;
+  const double *w, *sw, *gain, *lower, *upper;
+  const bool* free;
+};
+
+constexpr double LAMBDA_MIN = 1e-9, LAMBDA_MAX = 1e6, LAMBDA_DOWN = 1.0 / 3.0, LAMBDA_UP = 10.0;
+
+// loop.py's counter_uniform: splitmix64's finaliser over a row's keys, one draw per column
+inline uint64_t mix(uint64_t x) {
+  x += 0x9E3779B97F4A7C15ULL;
+  x = (x ^ (x >> 30)) * 0xBF58476D1CE4E5B9ULL;
+  x = (x ^ (x >> 27)) * 0x94D049BB133111EBULL;
+  return x ^ (x >> 31);
+}
+
+struct Row {
+  std::vector<double> q, J, bq, hist;
+  double pose[9], err[9], bpose[9];
+  double pos_err = INF, rot_err = INF, sq = INF, obj = INF;  // the measured pose now
+  double sobj = INF, lam = 0.0;                                // the solver's objective and λ
+  double bpos = INF, brot = INF, bsq = INF, bscore = 0.0;      // the best pose so far
+  bool conv = false, bconv = false, done = false, awake = true, stalled = false;
+  double reference = INF, stall_ref = INF;
+  int64_t since = 0, stall_since = 0, iterations = 0, queries = 0, attempts = 0;
+};
+
+struct Target {
+  const double* chain;
+  int64_t dof;
+  const Settings* s;
+  const double* z;  // (9,)
+  double Rz[9];
+  const double* base;  // (dof,)
+  int64_t index;
+  std::vector<double> scratch, qc, Jc, delta;
+  std::vector<char> use;
+
+  double score(const Row& r) const {
+    double e = r.pos_err + (s->position_only ? 0.0 : r.rot_err);
+    if (std::isnan(e)) e = 1e5;
+    if (std::isinf(e)) e = e > 0 ? 1e5 : -std::numeric_limits<double>::max();
+    return (r.conv ? 0.0 : 1e6) + e;
+  }
+
+  // Problem.measure: the pose of q, its errors; the Jacobian with it (the exact linearisation)
+  void measure(const double* q, double* pose, double* J, double& pe, double& re, bool& conv, double& sq,
+               double& obj) {
+    kin_row(chain, dof, q, pose, J);
+    double d2 = 0.0;
+    for (int k = 0; k < 3; ++k) d2 += (pose[k] - z[k]) * (pose[k] - z[k]);
+    pe = std::sqrt(d2);
+    double R[9], f = 0.0;
+    pose_rotation(pose, R);
+    for (int k = 0; k < 9; ++k) f += (R[k] - Rz[k]) * (R[k] - Rz[k]);
+    re = 2.0 * std::asin(std::min(std::sqrt(f) / std::sqrt(8.0), 1.0));
+    if (std::isnan(pe)) pe = INF;
+    if (std::isnan(re)) re = INF;
+    conv = pe <= s->pos_tol && (s->position_only || re <= s->rot_tol);
+    sq = 0.0, obj = 0.0;
+    for (int k = 0; k < 9; ++k) {
+      const double e = z[k] - pose[k];
+      sq += e * e;
+      obj += s->w[k] * e * e;
+    }
+    sq /= 9.0;
+  }
+
+  // DampedSolver.reset (exact): λ, the Jacobian (taken with the pose) and the error γ (z − u)
+  void reset_solver(Row& r) {
+    r.lam = s->damping;
+    r.sobj = 0.0;
+    for (int k = 0; k < 9; ++k) {
+      r.err[k] = s->gain[k] * (z[k] - r.pose[k]);
+      r.sobj += s->w[k] * r.err[k] * r.err[k];
+    }
+  }
+
+  void begin(Row& r, const double* q) {
+    r.q.assign(q, q + dof);
+    r.queries += 1;
+    measure(r.q.data(), r.pose, r.J.data(), r.pos_err, r.rot_err, r.conv, r.sq, r.obj);
+    reset_solver(r);
+  }
+
+  void keep_best(Row& r) {
+    const double sc = score(r);
+    if (sc < r.bscore) {
+      r.bq = r.q;
+      std::copy(r.pose, r.pose + 9, r.bpose);
+      r.bpos = r.pos_err, r.brot = r.rot_err, r.bsq = r.sq, r.bconv = r.conv, r.bscore = sc;
+    }
+  }
+
+  void random_start(Row& r, int64_t k) {
+    r.attempts += 1;
+    const uint64_t keys[5] = {(uint64_t)s->seed, (uint64_t)s->stream, (uint64_t)(s->first_target + index),
+                              (uint64_t)k, (uint64_t)r.attempts};
+    uint64_t h = 0;
+    for (uint64_t key : keys) h = mix(h ^ key);
+    for (int64_t j = 0; j < dof; ++j) {
+      const double u = (double)(mix(h ^ mix((uint64_t)j)) >> 11) * (1.0 / 9007199254740992.0);
+      qc[j] = s->free[j] ? s->lower[j] + u * (s->upper[j] - s->lower[j]) : base[j];
+    }
+  }
+
+  // DampedSolver.step (exact) for one row: the damped step within the limits, kept if it lowers the error
+  void step(Row& r) {
+    const bool* fr = s->free;
+    for (int64_t j = 0; j < dof; ++j) use[j] = fr[j];
+    damped_step(r.J.data(), r.err, s->sw, r.lam, use.data(), dof, delta.data(), scratch);
+    bool blocked = false;
+    for (int64_t j = 0; j < dof; ++j) {
+      const bool b = (r.q[j] <= s->lower[j] && delta[j] < 0) || (r.q[j] >= s->upper[j] && delta[j] > 0);
+      if (b && fr[j]) use[j] = 0;
+      blocked |= b;
+    }
+    if (blocked) damped_step(r.J.data(), r.err, s->sw, r.lam, use.data(), dof, delta.data(), scratch);
+    for (int64_t j = 0; j < dof; ++j)
+      qc[j] = fr[j] ? std::min(std::max(r.q[j] + delta[j], s->lower[j]), s->upper[j]) : base[j];
+    double pose[9], pe, re, sq, obj;
+    bool conv;
+    r.queries += 1;
+    measure(qc.data(), pose, Jc.data(), pe, re, conv, sq, obj);
+    double err[9], sobj = 0.0;
+    for (int k = 0; k < 9; ++k) {
+      err[k] = s->gain[k] * (z[k] - pose[k]);
+      sobj += s->w[k] * err[k] * err[k];
+    }
+    const bool accept = (std::isfinite(sobj) && sobj < r.sobj) || conv;
+    if (accept) {
+      std::copy(qc.begin(), qc.end(), r.q.begin());
+      std::swap(r.J, Jc);
+      std::copy(pose, pose + 9, r.pose);
+      std::copy(err, err + 9, r.err);
+      r.pos_err = pe, r.rot_err = re, r.conv = conv, r.sq = sq, r.obj = obj, r.sobj = sobj;
+      r.lam = std::max(r.lam * LAMBDA_DOWN, LAMBDA_MIN);
+    } else {
+      r.lam = std::min(r.lam * LAMBDA_UP, LAMBDA_MAX);
+    }
+  }
+
+  // the best error a row has visited (the score's error part), for the stall stop
+  double best_error(const Row& r) const {
+    if (r.bconv) return 0.0;
+    const double e = r.bpos + (s->position_only ? 0.0 : r.brot);
+    return std::isfinite(e) ? e : 1e5;
+  }
+
+  // the whole solve of this target's rows (loop.py's iteration, restricted to one target)
+  void run(std::vector<Row>& rows, int64_t& ran) {
+    const int64_t S = s->starts;
+    qc.resize(dof), Jc.resize(9 * dof), delta.resize(dof), use.resize(dof);
+    for (int64_t k = 0; k < S; ++k) {
+      Row& r = rows[k];
+      r.J.assign(9 * dof, 0.0);
+      r.awake = !(s->lazy && k > 0);
+      // start 0 at the base start, the others at their first random draw
+      if (k == 0) std::copy(base, base + dof, qc.begin());
+      else random_start(r, k);
+      if (r.awake) {
+        begin(r, qc.data());
+      } else {
+        r.q = qc;
+        std::fill(r.pose, r.pose + 9, 0.0);
+      }
+      r.bq = r.q;
+      std::copy(r.pose, r.pose + 9, r.bpose);
+      r.bpos = r.pos_err, r.brot = r.rot_err, r.bsq = r.sq, r.bconv = r.conv;
+      r.bscore = score(r);
+      r.reference = r.obj;
+      r.stall_ref = best_error(r);
+    }
+    auto freeze = [&]() {
+      bool solved = false;
+      for (const Row& r : rows) solved |= r.conv;
+      for (Row& r : rows) r.done = r.done || r.conv || solved;
+    };
+    auto record = [&]() {
+      for (Row& r : rows) r.hist.push_back(r.bsq);
+    };
+    freeze();
+    record();
+    ran = 0;
+    std::vector<int64_t> stepped;
+    for (int64_t tau = 1; tau <= s->T; ++tau) {
+      stepped.clear();
+      for (int64_t k = 0; k < S; ++k)
+        if (!rows[k].done && rows[k].awake) stepped.push_back(k);
+      if (stepped.empty()) break;
+      ran = tau;
+      for (int64_t k : stepped) {
+        Row& r = rows[k];
+        step(r);
+        r.iterations = tau;
+        keep_best(r);
+      }
+      freeze();
+      if (S > 1 && s->patience && tau < s->T) {
+        std::vector<int64_t> again;
+        bool first_stalled = false;
+        for (int64_t k : stepped) {
+          Row& r = rows[k];
+          if (r.done) continue;
+          const bool gained = r.obj < s->stall_gain * r.reference;
+          if (gained) r.reference = r.obj;
+          r.since = gained ? 0 : r.since + 1;
+          if (r.since >= s->patience) {
+            if (k > 0) again.push_back(k);
+            else first_stalled = true;
+          }
+        }
+        if (s->lazy && first_stalled)
+          for (int64_t k = 1; k < S; ++k)
+            if (!rows[k].awake && !rows[k].done) rows[k].awake = true, again.push_back(k);
+        for (int64_t k : again) {
+          Row& r = rows[k];
+          keep_best(r);
+          random_start(r, k);
+          begin(r, qc.data());
+          r.reference = r.obj, r.since = 0;
+        }
+        if (!again.empty()) freeze();
+      }
+      if (s->stall_after) {
+        // the stall stop: a row whose best error has not improved by stall_rel in stall_after iterations
+        for (Row& r : rows) {
+          if (r.done || !r.awake) continue;
+          const double e = best_error(r);
+          if (e < (1.0 - s->stall_rel) * r.stall_ref) {
+            r.stall_ref = e, r.stall_since = 0;
+          } else if (++r.stall_since >= s->stall_after) {
+            r.done = true, r.stalled = true;
+          }
+        }
+        // asleep rows of a target whose awake rows are all frozen would never wake: they freeze too
+        bool any = false;
+        for (const Row& r : rows) any |= !r.done && r.awake;
+        if (!any)
+          for (Row& r : rows) r.done = true;
+      }
+      record();
+    }
+  }
+};
+
+// The exact solve of N targets with `starts` rows each (row k·N + i: start k of target i), from the
+// base starts (N or 1, dof) projected onto the limits (their values are the locked joints'). Returns
+// [q (N, dof), pose (N, 9), pos_err, rot_err (N,), iterations, restart, queries (N,) int64, converged,
+// stalled (N,) bool, curve (length,)]: what loop.solve returns, the winner of each target first by
+// success, then by its error.
+std::vector<at::Tensor> exact_solve(const at::Tensor& chain_in, const at::Tensor& targets_in, const at::Tensor& base_in, const at::Tensor& lower_in, const at::Tensor& upper_in,
+                                    const at::Tensor& free_in, const at::Tensor& weights_in, const at::Tensor& gains_in,
+                                    const at::Tensor& fparams_in, const at::Tensor& iparams_in) {
+  const at::Tensor chain = chain_in.contiguous(), targets = targets_in.contiguous();
+  const at::Tensor base = base_in.contiguous(), lower = lower_in.contiguous(), upper = upper_in.contiguous();
+  const at::Tensor free_t = free_in.to(at::kBool).contiguous(), weights = weights_in.contiguous();
+  const at::Tensor gains = gains_in.contiguous(), fp = fparams_in.contiguous(), ip = iparams_in.contiguous();
+  check_chain(base, chain);
+  const int64_t dof = base.size(1);
+  const double* f = fp.data_ptr<double>();
+  const int64_t* n = ip.data_ptr<int64_t>();
+  std::vector<double> sw(9);
+  for (int k = 0; k < 9; ++k) sw[k] = std::sqrt(weights.data_ptr<double>()[k]);
+  Settings s{f[0], f[1], f[2], f[3], f[4], f[5] != 0.0, n[0] != 0, n[1], n[2], n[3], n[4], n[5], n[6], n[7], n[8],
+             n[9], weights.data_ptr<double>(), sw.data(), gains.data_ptr<double>(), lower.data_ptr<double>(),
+             upper.data_ptr<double>(), free_t.data_ptr<bool>()};
+  const int64_t N = s.N, S = s.starts;
+  TORCH_CHECK(targets.size(0) == N && (base.size(0) == N || base.size(0) == 1) && targets.size(1) == 9,
+              "fastkin: bad solve shapes");
+  const int64_t base_rows = base.size(0);
+  auto f64 = targets.options();
+  auto i64 = f64.dtype(at::kLong);
+  auto b8 = f64.dtype(at::kBool);
+  at::Tensor q_out = at::empty({N, dof}, f64), pose_out = at::empty({N, 9}, f64);
+  at::Tensor pe_out = at::empty({N}, f64), re_out = at::empty({N}, f64);
+  at::Tensor it_out = at::empty({N}, i64), restart_out = at::empty({N}, i64), queries_out = at::empty({N}, i64);
+  at::Tensor conv_out = at::empty({N}, b8), stalled_out = at::empty({N}, b8);
+  std::vector<std::vector<double>> curves(N);
+  std::vector<int64_t> ran(N, 0);
+  const double *tp = targets.data_ptr<double>(), *bp = base.data_ptr<double>();
+  const double* cp = chain.data_ptr<double>();
+  double *qo = q_out.data_ptr<double>(), *po = pose_out.data_ptr<double>();
+  double *peo = pe_out.data_ptr<double>(), *reo = re_out.data_ptr<double>();
+  int64_t *ito = it_out.data_ptr<int64_t>(), *rso = restart_out.data_ptr<int64_t>(),
+          *quo = queries_out.data_ptr<int64_t>();
+  bool *co = conv_out.data_ptr<bool>(), *so = stalled_out.data_ptr<bool>();
+  at::parallel_for(0, N, 1, [&](int64_t i0, int64_t i1) {
+    Target t;
+    t.chain = cp, t.dof = dof, t.s = &s;
+    std::vector<Row> rows;
+    std::vector<double> b(dof);
+    for (int64_t i = i0; i < i1; ++i) {
+      const double* bi = bp + dof * (base_rows == 1 ? 0 : i);
+      for (int64_t j = 0; j < dof; ++j) b[j] = std::min(std::max(bi[j], s.lower[j]), s.upper[j]);
+      t.z = tp + 9 * i, t.base = b.data(), t.index = i;
+      pose_rotation(t.z, t.Rz);
+      rows.assign(S, Row());
+      t.run(rows, ran[i]);
+      int64_t win = 0;
+      for (int64_t k = 1; k < S; ++k)
+        if (rows[k].bscore < rows[win].bscore) win = k;
+      const Row& r = rows[win];
+      std::copy(r.bq.begin(), r.bq.end(), qo + dof * i);
+      kin_row(cp, dof, r.bq.data(), po + 9 * i, nullptr);
+      peo[i] = r.bpos, reo[i] = r.brot, ito[i] = r.iterations, rso[i] = win, co[i] = r.bconv;
+      so[i] = r.stalled && !r.bconv;
+      int64_t qsum = 0;
+      for (const Row& x : rows) qsum += x.queries;
+      quo[i] = qsum;
+      // a lazy restart row that wins has no record before it woke: its target's first start shows there
+      std::vector<double>& c = curves[i];
+      c = r.hist;
+      for (size_t k = 0; k < c.size(); ++k)
+        if (std::isinf(c[k])) c[k] = rows[0].hist[k];
+    }
+  });
+  int64_t longest = 0;
+  for (int64_t i = 0; i < N; ++i) longest = std::max<int64_t>(longest, (int64_t)curves[i].size());
+  const int64_t length = s.T + 1 <= s.pad_limit ? s.T + 1 : longest;
+  at::Tensor curve = at::zeros({length}, f64);
+  double* cv = curve.data_ptr<double>();
+  for (int64_t i = 0; i < N; ++i) {
+    const std::vector<double>& c = curves[i];
+    for (int64_t t = 0; t < length; ++t) cv[t] += c[std::min<int64_t>(t, (int64_t)c.size() - 1)];
+  }
+  for (int64_t t = 0; t < length; ++t) cv[t] /= (double)N;
+  return {q_out, pose_out, pe_out, re_out, it_out, restart_out, queries_out, conv_out, stalled_out, curve};
+}
+
+}  // namespace
+
+TORCH_LIBRARY(dcmik_fastkin, m) {
+  m.def("fk(Tensor q, Tensor chain) -> Tensor");
+  m.def("fk_jac(Tensor q, Tensor chain) -> (Tensor, Tensor)");
+  m.def(
+      "exact_solve(Tensor chain, Tensor targets, Tensor base, Tensor lower, Tensor upper, Tensor free, "
+      "Tensor weights, Tensor gains, Tensor fparams, Tensor iparams) -> Tensor[]");
+}
+
+TORCH_LIBRARY_IMPL(dcmik_fastkin, CPU, m) {
+  m.impl("fk", &fk);
+  m.impl("fk_jac", &fk_jac);
+  m.impl("exact_solve", &exact_solve);
+}

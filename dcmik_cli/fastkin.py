@@ -1,0 +1,112 @@
+"""Serial-chain kinematics and the exact solver's loop, compiled once per machine (``fastkin.cpp``).
+
+An arm that can describe itself as a serial chain (:meth:`~dcmik_cli.arms.base.Arm.serial_chain`:
+the chain and URDF arms) gets its forward kinematics, its geometric Jacobian and the exact solve from
+here where it can, and from its own pure-torch code otherwise: the same equations and the same results
+to rounding (tests/test_fastkin.py, against the pure-torch code, PyBullet and finite differences).
+Torch spends hundreds of dispatched operators on a row's few dozen flops; a compiled row costs
+microseconds, so one target's whole exact solve costs about as much as its Python call.
+
+Built like :mod:`dcmik_cli.fastcell` (``make setup`` builds both, torch's extension builder caches
+them). Pure torch runs instead on CUDA tensors, on other dtypes than float64, where autograd needs
+the graph, without a compiler, or with ``DCMIK_FASTKIN=0`` in the environment.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+SOURCE = Path(__file__).with_name("fastkin.cpp")
+_state: dict[str, Any] = {}
+
+
+def enabled() -> bool:
+    """Whether the environment allows the compiled kernels (``DCMIK_FASTKIN=0`` turns them off)."""
+    return os.environ.get("DCMIK_FASTKIN", "1") != "0"
+
+
+def ops() -> Any | None:
+    """``torch.ops.dcmik_fastkin`` (``fk``, ``fk_jac``, ``exact_solve``), built on first use, or ``None``
+    where they cannot be had (:func:`build_error` says why). Tried once per process."""
+    if not enabled():
+        return None
+    if "ops" not in _state:
+        _state["ops"] = None
+        try:
+            from dcmik_cli import fastcell
+
+            fastcell.load_extension("dcmik_fastkin", SOURCE, ["-O3", *fastcell.cpu_flags()])
+            _state["ops"] = torch.ops.dcmik_fastkin
+        except Exception as exc:  # no compiler, no headers, a failed build: pure torch remains
+            text = str(exc).strip()
+            _state["error"] = f"{type(exc).__name__}: {text.splitlines()[-1] if text else ''}"
+    return _state["ops"]
+
+
+def build_error() -> str | None:
+    """Why :func:`ops` is ``None`` after it was tried (``None`` if it built or was not tried)."""
+    return _state.get("error")
+
+
+def source_tag() -> str:
+    return hashlib.sha256(SOURCE.read_bytes()).hexdigest()[:12]
+
+
+@functools.lru_cache(maxsize=64)
+def chain_tensor(arm: Any) -> Tensor | None:
+    """The arm's serial chain as the kernels take it, ``(dof + 1, 16)`` float64 (``fastkin.cpp``), made
+    once per arm (arms are frozen and hashable); ``None`` for an arm without one."""
+    chain = arm.serial_chain()
+    return None if chain is None else torch.from_numpy(np.ascontiguousarray(chain, dtype=np.float64))
+
+
+def usable(arm: Any, q: Tensor) -> Tensor | None:
+    """The chain tensor where the compiled kernels may compute ``q``'s kinematics, else ``None``: CPU
+    float64 without a graph to build."""
+    if q.dtype != torch.float64 or q.device.type != "cpu" or (q.requires_grad and torch.is_grad_enabled()):
+        return None
+    if q.shape[-1] == 0 or ops() is None:
+        return None
+    return chain_tensor(arm)
+
+
+def fk(arm: Any, q: Tensor) -> Tensor | None:
+    """The 9-vector pose ``(..., 9)`` of ``q (..., dof)``, or ``None`` where pure torch must do it."""
+    chain = usable(arm, q)
+    return None if chain is None else ops().fk(q, chain)
+
+
+def fk_jac(arm: Any, q: Tensor) -> tuple[Tensor, Tensor] | None:
+    """``(pose (B, 9), J (B, 9, dof))`` of ``q (B, dof)``, or ``None`` where pure torch must do it."""
+    chain = usable(arm, q) if q.ndim == 2 else None
+    return None if chain is None else ops().fk_jac(q, chain)
+
+
+def chain_from_transforms(
+    T_prev: np.ndarray, axes: np.ndarray, prismatic: np.ndarray, T_tail: np.ndarray, scale: float
+) -> np.ndarray:
+    """Pack a serial chain: ``T_prev (dof, 4, 4)`` each movable joint's constant transform from the
+    previous joint's moving frame, ``axes (dof, 3)`` in the joint's frame, ``prismatic (dof,)`` bool,
+    ``T_tail (4, 4)`` the last joint's frame to the end effector, ``scale`` the arm length."""
+    dof = len(axes)
+    out = np.zeros((dof + 1, 16))
+    out[:dof, :9] = np.asarray(T_prev)[:, :3, :3].reshape(dof, 9)
+    out[:dof, 9:12] = np.asarray(T_prev)[:, :3, 3]
+    out[:dof, 12:15] = axes
+    out[:dof, 15] = np.asarray(prismatic, dtype=np.float64)
+    out[dof, :9] = np.asarray(T_tail)[:3, :3].reshape(9)
+    out[dof, 9:12] = np.asarray(T_tail)[:3, 3]
+    out[dof, 12] = scale
+    return out
+
+
+if __name__ == "__main__":  # `python -m dcmik_cli.fastkin`: build now (make setup), say what happened
+    print("dcmik fastkin:", "built" if ops() is not None else f"unavailable ({build_error() or 'DCMIK_FASTKIN=0'})")

@@ -1,0 +1,102 @@
+"""The exact solve in one compiled call (``fastkin.cpp``'s ``exact_solve``): what :func:`loop.solve`
+does with ``--method exact``, for every target and all its starts, without a Python loop.
+
+It runs where the loop would only dispatch small torch operators around the arm's own kinematics:
+the ``exact`` method on the arm's kinematics (no plant), on the CPU, without traces, with compiled
+kinematics (:mod:`dcmik_cli.fastkin`). Everything else, and ``DCMIK_FASTKIN=0``, takes the loop, which
+is the reference: tests/test_fastkin.py holds the two to the same answers.
+"""
+
+from __future__ import annotations
+
+import functools
+import time
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from dcmik_cli import fastkin
+from dcmik_cli.solvers.config import SolveConfig, SolveResult
+
+
+def eligible(arm: Any, config: SolveConfig, device: torch.device, pose_source: Any) -> bool:
+    """Whether :func:`exact_solve` can run this solve."""
+    if config.method != "exact" or pose_source is not None or config.trace or device.type != "cpu":
+        return False
+    return fastkin.ops() is not None and fastkin.chain_tensor(arm) is not None
+
+
+@functools.lru_cache(maxsize=64)
+def _limits(arm: Any) -> tuple[Tensor, Tensor]:
+    lo, hi = arm.limits()
+    return torch.as_tensor(lo, dtype=torch.float64), torch.as_tensor(hi, dtype=torch.float64)
+
+
+@functools.lru_cache(maxsize=256)
+def _settings(arm: Any, config: SolveConfig, constants: tuple[tuple[str, float], ...]) -> tuple[Tensor, ...]:
+    """The kernel's per-call constants, made once per arm and settings (both frozen and hashable)."""
+    c = dict(constants)
+    free = torch.ones(arm.dof, dtype=torch.bool)
+    free[list(config.lock)] = False
+    w = np.full(9, 0.0 if config.position_only else float(config.rot_weight))
+    w[:3] = 1.0
+    gains = np.full(9, float(config.gamma_rot))
+    gains[:3] = config.gamma_pos
+    fparams = [config.damping, config.pos_tol, config.rot_tol, c["stall_gain"], c["stall_rel"], config.position_only]
+    iparams = [
+        config.lazy_restarts,
+        0,  # the number of targets, set per call
+        config.restarts + 1,
+        config.iterations,
+        config.patience,
+        config.stall_iterations,
+        config.seed,
+        c["restart_stream"],
+        0,  # the first target's index, set per call
+        c["pad_limit"],
+    ]
+    return (
+        free,
+        torch.from_numpy(w),
+        torch.from_numpy(gains),
+        torch.tensor([float(v) for v in fparams], dtype=torch.float64),
+        torch.tensor([int(v) for v in iparams], dtype=torch.int64),
+    )
+
+
+def exact_solve(
+    arm: Any,
+    config: SolveConfig,
+    targets: Tensor,
+    base: Tensor,
+    first_target: int,
+    constants: dict[str, float],
+    t0: float,
+) -> SolveResult:
+    """The solve of ``targets (N, 9)`` from the base starts ``base (N or 1, dof)`` (projected onto the
+    limits in the kernel), restarts drawn from the loop's streams. ``constants``: the loop's
+    ``stall_gain``, ``stall_rel``, ``restart_stream`` and ``pad_limit``."""
+    free, weights, gains, fparams, iparams = _settings(arm, config, tuple(sorted(constants.items())))
+    iparams = iparams.clone()
+    iparams[1] = targets.shape[0]
+    iparams[8] = first_target
+    lower, upper = _limits(arm)
+    out = fastkin.ops().exact_solve(
+        fastkin.chain_tensor(arm), targets, base, lower, upper, free, weights, gains, fparams, iparams
+    )
+    q, pose, pos_err, rot_err, iterations, restart, queries, converged, stalled, curve = (t.numpy() for t in out)
+    return SolveResult(
+        q=q,
+        pose=pose,
+        pos_err=pos_err,
+        rot_err=rot_err,
+        iterations=iterations,
+        converged=converged,
+        mse_curve=curve,
+        seconds=time.perf_counter() - t0,
+        restart=restart,
+        plant_queries=queries,
+        stalled=stalled,
+    )
