@@ -493,7 +493,7 @@ struct Target {
 // The exact solve of N targets with `starts` rows each (row k·N + i: start k of target i), from the
 // base starts (N or 1, dof) projected onto the limits (their values are the locked joints'). Returns
 // [q (N, dof), pose (N, 9), pos_err, rot_err (N,), iterations, restart, queries (N,) int64, converged,
-// stalled (N,) bool, curve (length,)]: what loop.solve returns, the winner of each target first by
+// stalled (N,) bool, curve (length,), trace (length, N)]: what loop.solve returns, the winner of each target first by
 // success, then by its error.
 std::vector<at::Tensor> exact_solve(const at::Tensor& chain_in, const at::Tensor& targets_in, const at::Tensor& base_in, const at::Tensor& lower_in, const at::Tensor& upper_in,
                                     const at::Tensor& free_in, const at::Tensor& weights_in, const at::Tensor& gains_in,
@@ -564,14 +564,15 @@ std::vector<at::Tensor> exact_solve(const at::Tensor& chain_in, const at::Tensor
   int64_t longest = 0;
   for (int64_t i = 0; i < N; ++i) longest = std::max<int64_t>(longest, (int64_t)curves[i].size());
   const int64_t length = s.T + 1 <= s.pad_limit ? s.T + 1 : longest;
-  at::Tensor curve = at::zeros({length}, f64);
-  double* cv = curve.data_ptr<double>();
+  // each target's best-so-far MSE per iteration, its last value repeated (the loop's trace_mse)
+  at::Tensor trace = at::empty({length, N}, f64);
+  double* tr = trace.data_ptr<double>();
   for (int64_t i = 0; i < N; ++i) {
     const std::vector<double>& c = curves[i];
-    for (int64_t t = 0; t < length; ++t) cv[t] += c[std::min<int64_t>(t, (int64_t)c.size() - 1)];
+    for (int64_t t = 0; t < length; ++t) tr[t * N + i] = c[std::min<int64_t>(t, (int64_t)c.size() - 1)];
   }
-  for (int64_t t = 0; t < length; ++t) cv[t] /= (double)N;
-  return {q_out, pose_out, pe_out, re_out, it_out, restart_out, queries_out, conv_out, stalled_out, curve};
+  at::Tensor curve = trace.mean(1);
+  return {q_out, pose_out, pe_out, re_out, it_out, restart_out, queries_out, conv_out, stalled_out, curve, trace};
 }
 
 }  // namespace

@@ -5,7 +5,8 @@ A solution file has one row per target. Its format follows the ``--out`` extensi
 
 ``.parquet``
     ``target (9)``, ``q (dof)``, ``pose (9)`` (the true forward kinematics of ``q``), ``pos_err`` (arm
-    lengths), ``rot_err`` (rad), ``iterations`` and ``converged`` (bool). Written with the ``arm``
+    lengths), ``rot_err`` (rad), ``iterations``, ``converged`` and ``stalled`` (bool: no start's best
+    error improved any more, docs/design.md §6.1). Written with the ``arm``
     (:func:`write_solutions`'s keyword; the units interface of issue 10), it also holds, in people's
     units, ``target_m (3)`` and ``pose_m (3)`` (positions in metres; arm lengths for chains),
     ``target_quat (4)`` and ``quat (4)`` (x, y, z, w; ``w > 0`` or, for a half turn, the largest
@@ -15,7 +16,7 @@ A solution file has one row per target. Its format follows the ``--out`` extensi
 ``.csv`` / ``.json``
     One scalar column per joint, named after the joint (radians, metres for prismatic joints), then
     ``target_x, target_y, target_z, target_qx, target_qy, target_qz, target_qw``, the achieved ``x, y,
-    z, qx, qy, qz, qw``, ``pos_err_m``, ``rot_err``, ``iterations``, ``converged`` (and
+    z, qx, qy, qz, qw``, ``pos_err_m``, ``rot_err``, ``iterations``, ``converged``, ``stalled`` (and
     ``position_only`` when given). The JSON file is a list of one flat object per row (what
     ``pandas.read_json`` reads as it is); its ``dcmik`` metadata lies beside it in ``NAME.meta.json``
     (:func:`json_sidecar`), where ``dcmik info`` and ``--start`` find it. The CSV has a header line and
@@ -139,6 +140,8 @@ def unit_columns(
     fixed["rot_err"] = result.rot_err.astype(np.float64)
     fixed["iterations"] = result.iterations.astype(np.int64)
     fixed["converged"] = result.converged.astype(bool)
+    if result.stalled is not None:  # the stall stop ended the search (docs/design.md §6.1)
+        fixed["stalled"] = result.stalled.astype(bool)
     if position_only is not None:
         fixed["position_only"] = np.asarray(position_only, dtype=bool)
     clash = sorted(set(cols) & set(fixed))
@@ -177,6 +180,8 @@ def write_solutions(
             "iterations": result.iterations.astype(np.int64),
             "converged": result.converged.astype(bool),
         }
+        if result.stalled is not None:  # the stall stop ended the search (docs/design.md §6.1)
+            batch["stalled"] = result.stalled.astype(bool)
         if result.plant_queries is not None and meta.get("plant"):  # issue 11
             batch["plant_queries"] = result.plant_queries.astype(np.int64)
         if arm is not None:

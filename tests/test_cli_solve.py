@@ -97,6 +97,7 @@ def test_exact_on_a_named_chain_writes_the_solution_file(capsys: pytest.CaptureF
         "quat",
         "pos_err_m",
         "position_only",
+        "stalled",  # issue 21: the stall stop ended the search
     }  # issue 10: people's units
     assert cols["q"] == pa.list_(pa.float64(), 9) and cols["target"] == pa.list_(pa.float64(), 9)
     assert cols["converged"] == pa.bool_()

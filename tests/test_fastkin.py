@@ -114,7 +114,8 @@ def test_exact_solve_matches_the_loop(name: str, case: str, monkeypatch: pytest.
     np.testing.assert_allclose(fast.q[ok], ref.q[ok], rtol=0, atol=1e-7)
     np.testing.assert_allclose(fast.pose, arm.forward_kinematics(torch.from_numpy(fast.q)).numpy(), rtol=0, atol=1e-12)
     np.testing.assert_allclose(fast.pos_err[ok], ref.pos_err[ok], rtol=1e-4, atol=1e-12)
-    assert fast.mse_curve.shape == ref.mse_curve.shape
+    assert fast.mse_curve.shape == ref.mse_curve.shape and fast.trace_mse.shape == ref.trace_mse.shape
+    np.testing.assert_allclose(fast.trace_mse[:, ok], ref.trace_mse[:, ok], rtol=1e-5, atol=1e-14)
     if ok.all():
         np.testing.assert_allclose(fast.mse_curve, ref.mse_curve, rtol=1e-5, atol=1e-14)
 

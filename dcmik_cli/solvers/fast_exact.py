@@ -86,7 +86,7 @@ def exact_solve(
     out = fastkin.ops().exact_solve(
         fastkin.chain_tensor(arm), targets, base, lower, upper, free, weights, gains, fparams, iparams
     )
-    q, pose, pos_err, rot_err, iterations, restart, queries, converged, stalled, curve = (t.numpy() for t in out)
+    q, pose, pos_err, rot_err, iterations, restart, queries, converged, stalled, curve, trace = (t.numpy() for t in out)
     return SolveResult(
         q=q,
         pose=pose,
@@ -95,6 +95,7 @@ def exact_solve(
         iterations=iterations,
         converged=converged,
         mse_curve=curve,
+        trace_mse=trace,
         seconds=time.perf_counter() - t0,
         restart=restart,
         plant_queries=queries,
