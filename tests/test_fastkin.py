@@ -3,6 +3,8 @@ pure-torch kinematics, PyBullet, finite differences, and solvers/loop.py's pure-
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -19,6 +21,7 @@ ARMS = {
     "panda": lambda: urdf_arm("franka_panda/panda.urdf", ee_link="panda_hand"),
     "iiwa": lambda: urdf_arm("kuka_iiwa/model.urdf"),
     "crustcrawler4": lambda: urdf_arm(CRUSTCRAWLER),
+    "ur5": lambda: urdf_arm(Path(__file__).parent / "data" / "ur5.urdf", ee_link="tool0"),
     "unseen-prismatic": lambda: urdf_arm_from_text(UNSEEN_URDF, ee_link="tool"),
     "chain5": lambda: chain_arm(5),
     "chain40": lambda: chain_arm(40),
@@ -94,7 +97,7 @@ CASES = {
 
 
 @pytest.mark.parametrize("case", list(CASES))
-@pytest.mark.parametrize("name", ["panda", "unseen-prismatic", "chain5"])
+@pytest.mark.parametrize("name", ["panda", "ur5", "unseen-prismatic", "chain5"])
 def test_exact_solve_matches_the_loop(name: str, case: str, monkeypatch: pytest.MonkeyPatch) -> None:
     arm = ARMS[name]()
     config = SolveConfig(method="exact", **{"iterations": 100, "seed": 5, **CASES[case]})

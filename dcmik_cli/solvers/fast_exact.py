@@ -18,6 +18,7 @@ import torch
 from torch import Tensor
 
 from dcmik_cli import fastkin
+from dcmik_cli.kinematics import nearest_equivalent
 from dcmik_cli.solvers.config import SolveConfig, SolveResult
 
 
@@ -26,6 +27,13 @@ def eligible(arm: Any, config: SolveConfig, device: torch.device, pose_source: A
     if config.method != "exact" or pose_source is not None or config.trace or device.type != "cpu":
         return False
     return fastkin.ops() is not None and fastkin.chain_tensor(arm) is not None
+
+
+@functools.lru_cache(maxsize=64)
+def _full_turns(arm: Any) -> bool:
+    """Whether a joint's range spans a full turn (:func:`~dcmik_cli.kinematics.nearest_equivalent`)."""
+    q = torch.zeros(1, arm.dof, dtype=torch.float64)
+    return nearest_equivalent(arm, q, q + 1.0) is not q
 
 
 @functools.lru_cache(maxsize=64)
@@ -87,6 +95,9 @@ def exact_solve(
         fastkin.chain_tensor(arm), targets, base, lower, upper, free, weights, gains, fparams, iparams
     )
     q, pose, pos_err, rot_err, iterations, restart, queries, converged, stalled, curve, trace = (t.numpy() for t in out)
+    if _full_turns(arm):  # as the loop does: whole turns moved to the equivalent nearest the start
+        start = torch.minimum(torch.maximum(base, lower), upper)
+        q = nearest_equivalent(arm, torch.from_numpy(q), start).numpy()
     return SolveResult(
         q=q,
         pose=pose,
