@@ -30,14 +30,8 @@ import torch
 
 from dcmik_cli.arms import Arm, chain_arm, urdf_arm
 from dcmik_cli.errors import DcmikError
-from dcmik_cli.kinematics import forward_kinematics
 from dcmik_cli.solvers import SolveConfig, SolveResult, solve
 from dcmik_cli.units import DEFAULT_POS_TOL_M, pose9_to_metres, poses_from_metres
-
-
-def supports_position_only() -> bool:
-    """Whether the solver core takes position-only targets (``SolveConfig.position_only``)."""
-    return "position_only" in {f.name for f in dataclasses.fields(SolveConfig)}
 
 
 @dataclass(frozen=True)
@@ -125,7 +119,7 @@ class IK:
         if qt.ndim == 1:
             qt = qt[None]
         with torch.no_grad():
-            return pose9_to_metres(self.arm, forward_kinematics(self.arm, qt).numpy())
+            return pose9_to_metres(self.arm, self.arm.forward_kinematics(qt).numpy())
 
     def solve(
         self,
@@ -167,10 +161,6 @@ class IK:
         if "lock" in settings:
             settings["lock"] = tuple(settings["lock"])
         if position_only:
-            if not supports_position_only():
-                raise DcmikError(
-                    "position-only targets need a solver with SolveConfig.position_only (not in this build)"
-                )
             settings["position_only"] = True
         try:
             config = SolveConfig(**settings)

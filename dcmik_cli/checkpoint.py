@@ -36,10 +36,10 @@ from typing import Any
 
 import torch
 
-from dcmik_cli.arms import Arm
+from dcmik_cli.arms import Arm, check_arm_json
 from dcmik_cli.errors import DcmikError
 from dcmik_cli.io import atomic_path
-from dcmik_cli.limits import MAX_BLOCKS, MAX_CELLS, check_arm_json, check_memory, check_size
+from dcmik_cli.limits import MAX_BLOCKS, MAX_CELLS, check_memory, check_size
 from dcmik_cli.model import ModelConfig, PoseModel, parameter_count
 
 FORMAT_VERSION = 1

@@ -5,7 +5,7 @@ object describing the file (the arm, the generator or solver and its settings). 
 groups and write atomically; readers turn every kind of bad file into a :class:`DcmikError`.
 
 Readers trust nothing in a file before checking it (issue 13): the arm description's sizes and joint
-limits (:func:`dcmik_cli.limits.check_arm_json`) before an :class:`Arm` is built from it, and a
+limits (:func:`dcmik_cli.arms.check_arm_json`) before an :class:`Arm` is built from it, and a
 column's row count, from the Parquet footer, against the memory available before it is decompressed
 (a few kilobytes of Parquet can hold millions of identical rows).
 """
@@ -23,10 +23,10 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from dcmik_cli.arms import Arm
+from dcmik_cli.arms import Arm, check_arm_json
 from dcmik_cli.errors import DcmikError
 from dcmik_cli.io import Inputs, atomic_path
-from dcmik_cli.limits import check_arm_json, check_memory
+from dcmik_cli.limits import check_memory
 
 FORMAT_VERSION = 1
 META_KEY = b"dcmik"

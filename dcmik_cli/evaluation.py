@@ -22,7 +22,7 @@ from dcmik_cli import distributed
 from dcmik_cli.arms import Arm
 from dcmik_cli.checkpoint import Checkpoint
 from dcmik_cli.errors import DcmikError, FieldError
-from dcmik_cli.kinematics import forward_kinematics, pose_errors, sample_joints
+from dcmik_cli.kinematics import pose_errors
 from dcmik_cli.solvers import SOLVERS, SolveConfig, SolveResult, eval_methods, solve
 
 # The built-in rows of every table, side by side (a method registered later adds its own rows).
@@ -90,9 +90,9 @@ def forward_errors(
     (``forward_pos_median``, ``forward_pos_p95``, ``forward_rot_median``, ``forward_rot_p95``). The
     truth is the plant's measured pose where a plant is given (issue 11)."""
     arm = checkpoint.arm
-    q = torch.from_numpy(sample_joints(arm, samples, np.random.default_rng(seed)))
+    q = torch.from_numpy(arm.sample_joints(samples, np.random.default_rng(seed)))
     with torch.no_grad():
-        truth = forward_kinematics(arm, q) if plant is None else plant(q)
+        truth = arm.forward_kinematics(q) if plant is None else plant(q)
         estimate = checkpoint.model(q.to(device=device, dtype=torch.float32)).double().cpu()
         pos, rot = (e.numpy() for e in pose_errors(estimate, truth.double()))
     return {

@@ -19,7 +19,6 @@ from dcmik_cli.arms import Arm
 from dcmik_cli.datasets import dataset_meta, write_parquet
 from dcmik_cli.errors import DcmikError, FieldError
 from dcmik_cli.io import check_output
-from dcmik_cli.kinematics import sample_joints
 
 SAMPLER = "uniform"
 
@@ -74,7 +73,7 @@ def generate_dataset(
         done = 0
         while done < config.samples:
             n = min(config.chunk, config.samples - done)
-            q = sample_joints(arm, n, rng)
+            q = arm.sample_joints(n, rng)
             yield {"q": q, "pose": poses_of(q)}
             done += n
             if on_progress is not None:

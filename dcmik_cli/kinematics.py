@@ -1,10 +1,11 @@
-"""Batched, differentiable pose maths (docs/design.md §1.3): rotations, the 9-vector pose, pose
-errors, and the functions that ask an arm for its kinematics. Pure torch, no IO.
+"""Batched, differentiable pose maths (docs/design.md §1.3): rotations, the 9-vector pose, pose errors,
+and joint angles moved by whole turns (:func:`nearest_equivalent`, which reads an arm's limits). Pure
+torch, no IO; nothing here computes an arm's kinematics.
 
-Every function takes joint values ``q`` of shape ``(..., dof)`` in any float dtype and device and
-returns tensors of the same dtype and device, so autograd gives Jacobians and the solvers run batched.
-The kinematics themselves belong to each arm kind (:mod:`dcmik_cli.arms`); the functions here that take
-an ``arm`` only ask it.
+Every function takes tensors of shape ``(..., k)`` in any float dtype and device and returns tensors of
+the same dtype and device, so autograd gives Jacobians and the solvers run batched. The kinematics
+themselves belong to each arm kind (:mod:`dcmik_cli.arms`: ``arm.forward_kinematics(q)``,
+``arm.sample_joints(n, rng)``, ...), which builds its poses with :func:`encode_pose`.
 """
 
 from __future__ import annotations
@@ -12,7 +13,6 @@ from __future__ import annotations
 import math
 from typing import TYPE_CHECKING
 
-import numpy as np
 import torch
 from torch import Tensor
 
@@ -48,28 +48,9 @@ def axis_angle_rotation(axis: Tensor, angle: Tensor) -> Tensor:
     return eye + s * K + (1.0 - c) * (K @ K)
 
 
-def check_q(arm: Arm, q: Tensor) -> None:
-    arm.check_q(q)
-
-
-def joint_positions(arm: Arm, q: Tensor) -> Tensor:
-    """Positions of the base and of every joint frame in arm lengths, ``(..., K, 3)`` (for figures)."""
-    return arm.joint_positions(q)
-
-
-def end_effector(arm: Arm, q: Tensor) -> tuple[Tensor, Tensor]:
-    """``(R_base_ee (..., 3, 3), p_base_ee (..., 3))``, the position in arm lengths."""
-    return arm.end_effector(q)
-
-
 def encode_pose(R_base_ee: Tensor, p_base_ee: Tensor) -> Tensor:
     """The 9-vector pose of docs/design.md §1.3: ``[p (3), z axis (3), x axis (3)]``, shape ``(..., 9)``."""
     return torch.cat([p_base_ee, R_base_ee[..., :, 2], R_base_ee[..., :, 0]], dim=-1)
-
-
-def forward_kinematics(arm: Arm, q: Tensor) -> Tensor:
-    """The true pose of joint values ``q (..., dof)`` as the 9-vector of docs/design.md §1.3, ``(..., 9)``."""
-    return arm.forward_kinematics(q)
 
 
 def pose_to_rotation(pose: Tensor) -> Tensor:
@@ -92,23 +73,6 @@ def pose_errors(pose: Tensor, target: Tensor) -> tuple[Tensor, Tensor]:
     diff = torch.linalg.matrix_norm(pose_to_rotation(pose) - pose_to_rotation(target))
     rot_err = 2.0 * torch.asin(torch.clamp(diff / math.sqrt(8.0), max=1.0))
     return pos_err, rot_err
-
-
-def sample_joints(arm: Arm, n: int, rng: np.random.Generator) -> np.ndarray:
-    """``n`` joint vectors drawn uniformly within the limits, float64 ``(n, dof)`` (:meth:`Arm.sample_joints`)."""
-    return arm.sample_joints(n, rng)
-
-
-def random_targets(arm: Arm, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """``(q (n, dof), pose (n, 9))``: the poses of uniform random joints (:meth:`Arm.random_targets`)."""
-    return arm.random_targets(n, rng)
-
-
-def clamp_to_limits(arm: Arm, q: Tensor) -> Tensor:
-    """Project ``q (..., dof)`` onto the joint limits."""
-    lo = torch.tensor(arm.lower, dtype=q.dtype, device=q.device)
-    hi = torch.tensor(arm.upper, dtype=q.dtype, device=q.device)
-    return torch.minimum(torch.maximum(q, lo), hi)
 
 
 TURN = 2.0 * math.pi

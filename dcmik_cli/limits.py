@@ -11,8 +11,7 @@ Contract:
   device memory). ``DCMIK_MEMORY_LIMIT`` (bytes, or with a ``K``/``M``/``G`` suffix) caps that
   figure further, for a shared machine or a test.
 - :func:`check_arm_limits` refuses joint limits that are not finite, exceed ``MAX_LIMIT`` in size, or
-  have ``lower > upper``; :func:`check_arm_json` checks a raw ``ARM`` object (docs/design.md §2.1) read from a
-  file, before :meth:`Arm.from_json` builds anything from it.
+  have ``lower > upper`` (:func:`dcmik_cli.arms.check_arm_json` checks a raw ``ARM`` object with them).
 
 Every refusal is a :class:`DcmikError` whose message names the flag or field, so the CLI prints one
 line and exits with status 2.
@@ -22,7 +21,7 @@ from __future__ import annotations
 
 import math
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -154,27 +153,3 @@ def check_arm_limits(lower: Sequence[Any], upper: Sequence[Any], what: str) -> N
                 raise DcmikError(f"{what}: {side} limit of joint {i} is {v:g}, beyond ±{MAX_LIMIT:g}")
         if lo > hi:
             raise DcmikError(f"{what}: joint {i} has lower limit {lo:g} above its upper limit {hi:g}")
-
-
-def check_arm_json(d: Any, what: str) -> None:
-    """Check the sizes and limits of a raw ``ARM`` object before an :class:`Arm` is built from it,
-    so that a tampered ``joints`` or ``dof`` never allocates."""
-    if not isinstance(d, Mapping):
-        raise DcmikError(f"{what}: malformed arm description")
-    from dcmik_cli.arms import ARM_KINDS  # the kind checks its own fields
-
-    kind = d.get("kind")
-    dof = check_size(f"{what}: arm field 'dof'", d.get("dof"), MAX_DOF)
-    cls = ARM_KINDS.get(kind) if isinstance(kind, str) else None
-    if cls is None:
-        raise DcmikError(f"{what}: unknown arm kind {kind!r}")
-    cls.check_json_fields(d, dof, what)
-    lower, upper = d.get("lower"), d.get("upper")
-    if not isinstance(lower, list) or not isinstance(upper, list):
-        raise DcmikError(f"{what}: the arm description has no joint limits")
-    if len(lower) != dof or len(upper) != dof:
-        raise DcmikError(f"{what}: the arm has {dof} joint values but {len(lower)} / {len(upper)} limits")
-    check_arm_limits(lower, upper, what)
-    angle_scale = d.get("angle_scale", 1.0)
-    if isinstance(angle_scale, bool) or not isinstance(angle_scale, (int, float)) or not 0 < angle_scale <= 1:
-        raise DcmikError(f"{what}: arm field 'angle_scale' must lie in (0, 1], got {angle_scale!r}")

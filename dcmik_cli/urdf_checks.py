@@ -1,7 +1,7 @@
 """Checks of a URDF's text for what PyBullet cannot survive and what would give silently wrong data.
 
 :func:`check_urdf_text` is called before any parser or simulator sees the text (by
-:class:`dcmik_cli.pybullet_fk.PyBulletArm` and by the arm parser) and raises :class:`DcmikError`,
+:class:`dcmik_cli.arms.pybullet.PyBulletArm` and by the arm parser) and raises :class:`DcmikError`,
 naming the element, for:
 
 - two joints, or two links, of the same name (PyBullet segfaults on duplicate joint names);

@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 from dcmik_cli.arms import Arm
-from dcmik_cli.kinematics import forward_kinematics, pose_errors, pose_to_rotation
+from dcmik_cli.kinematics import pose_errors, pose_to_rotation
 from dcmik_cli.solvers import SOLVERS, SolveConfig, solve
 
 POS_TOL = 1e-3  # arm lengths (docs/design.md §4)
@@ -72,7 +72,7 @@ def evaluate(
     if qt.shape != (targets.shape[0], arm.dof):
         raise ValueError(f"solver returned q of shape {tuple(qt.shape)}, expected {(targets.shape[0], arm.dof)}")
     with torch.no_grad():
-        pe, re = pose_errors(forward_kinematics(arm, qt), targets)
+        pe, re = pose_errors(arm.forward_kinematics(qt), targets)
     pe = torch.nan_to_num(pe, nan=math.inf).numpy()
     re = torch.nan_to_num(re, nan=math.inf).numpy()
     lo, hi = arm.limits()
@@ -205,7 +205,7 @@ def pk_solver(
     import pytorch_kinematics as pk
     from pytorch_kinematics.transforms import rotation_conversions
 
-    from dcmik_cli.pybullet_fk import strip_geometry
+    from dcmik_cli.arms.pybullet import strip_geometry
     from pipelines.bench_urdf import build_pk_chain
 
     chain = build_pk_chain(strip_links(strip_geometry(urdf_text)), ee_link, dtype=dtype)
@@ -279,7 +279,7 @@ def pybullet_solver(
     and with that result as the rest pose (a fixed rest pose pulls the null-space solution off the
     target); a start ends when PyBullet's own link frame meets the success threshold. The first start
     is the middle of the limits, up to ``restarts`` more are uniform random (seeded); the best is kept."""
-    from dcmik_cli.pybullet_fk import PyBulletArm, pb
+    from dcmik_cli.arms.pybullet import PyBulletArm, pb
 
     def run(targets: torch.Tensor) -> np.ndarray:
         R, p = target_frames(arm, targets)

@@ -22,7 +22,6 @@ import torch
 
 from dcmik_cli.arms import Arm, chain_arm, urdf_arm_from_text
 from dcmik_cli.io import atomic_path
-from dcmik_cli.kinematics import forward_kinematics, sample_joints
 
 AXES = (("a", "0 0 1"), ("b", "0 1 0"), ("c", "1 0 0"))
 EE_LINK = "ee"
@@ -92,10 +91,10 @@ def verify_chain_urdf(joints: int, samples: int = 200, seed: int = 0) -> dict[st
     uniform joint vectors, through dcmik's URDF kinematics and through pytorch_kinematics (float64)."""
     arm = chain_arm(joints)
     text = chain_urdf(joints)
-    q = torch.from_numpy(sample_joints(arm, samples, np.random.default_rng(seed)))
-    ref = forward_kinematics(arm, q)
+    q = torch.from_numpy(arm.sample_joints(samples, np.random.default_rng(seed)))
+    ref = arm.forward_kinematics(q)
     as_urdf = urdf_arm_from_text(text, ee_link=EE_LINK)
-    out = {"dcmik_urdf": float((forward_kinematics(as_urdf, q) - ref).abs().max())}
+    out = {"dcmik_urdf": float((as_urdf.forward_kinematics(q) - ref).abs().max())}
     if as_urdf.joint_names != arm.joint_names or as_urdf.lower != arm.lower or as_urdf.upper != arm.upper:
         raise AssertionError("the chain URDF's joints or limits differ from the analytic chain")
     if abs(as_urdf.scale - arm.scale) > 1e-12:

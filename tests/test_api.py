@@ -10,14 +10,15 @@ import numpy as np
 import pytest
 import torch
 
-from dcmik_cli.api import IK, supports_position_only
+from dcmik_cli.api import IK
 from dcmik_cli.arms import chain_arm
+from dcmik_cli.arms.pybullet import PyBulletArm
 from dcmik_cli.checkpoint import save_checkpoint
 from dcmik_cli.errors import DcmikError
 from dcmik_cli.model import ModelConfig, PoseModel
-from dcmik_cli.pybullet_fk import PyBulletArm
 from dcmik_cli.solutions import solution_meta, write_solutions
-from dcmik_cli.solvers import SolveConfig
+from dcmik_cli.solvers import SolveConfig, solve
+from dcmik_cli.units import poses_from_metres
 
 # The README's "Python API" example, executed verbatim by test_readme_example.
 README_EXAMPLE = """\
@@ -100,8 +101,14 @@ def test_start_from_a_solution_file_and_from_a_model(tmp_path: Path) -> None:
     assert ik.arm == arm and ik.model is not None
     xyz, quat = ik.fk(np.full(6, 0.2))
     pose = np.concatenate([xyz, quat], axis=1)
-    sol = ik.solve(pose, method="lm", iterations=3)  # an untrained model: only the plumbing is checked
+    sol = ik.solve(pose, method="lm", iterations=3)  # an untrained model: the plumbing is checked
     assert sol.q.shape == (1, 6) and sol.iterations[0] <= 3
+    # the same steps as the solver core's lm on the same model (not the default method, nor exact)
+    pose9, _ = poses_from_metres(arm, xyz, quat, "poses")
+    core = solve(arm, torch.from_numpy(pose9), SolveConfig(method="lm", iterations=3), model=ik.model)
+    np.testing.assert_array_equal(sol.q, core.q)
+    assert not np.array_equal(sol.q, solve(arm, torch.from_numpy(pose9), SolveConfig(method="exact", iterations=3)).q)
+    np.testing.assert_allclose(sol.xyz, ik.fk(sol.q)[0], atol=1e-12)  # the pose of its own joints
     exact = ik.solve(pose, method="exact", iterations=100)
     out = tmp_path / "s.json"
     write_solutions(out, exact.result.pose, exact.result, solution_meta(arm, SolveConfig(), exact.result, None))
@@ -130,8 +137,6 @@ def test_bad_input(poses, kw: dict, match: str) -> None:
 
 
 def test_position_only() -> None:
-    if not supports_position_only():
-        pytest.skip("the solver core has no SolveConfig.position_only yet (the lead's solver rewrite adds it)")
     ik = IK.from_urdf("kuka_iiwa/model.urdf", ee_link="lbr_iiwa_link_7")
     sol = ik.solve([0.5, 0.1, 0.4], pos_tol_m=1e-4)
     assert sol.position_only and sol.converged.all()

@@ -246,7 +246,7 @@ def test_bench_writes_its_files(tmp_path: Path) -> None:
 
 
 def test_pybullet_ids_name_the_arms_joints_and_links() -> None:
-    from dcmik_cli.pybullet_fk import PyBulletArm, pb
+    from dcmik_cli.arms.pybullet import PyBulletArm, pb
 
     arm = urdf_arm(bench_settings.PANDA_URDF, bench_settings.PANDA_EE)
     with PyBulletArm(arm) as sim:

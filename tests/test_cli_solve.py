@@ -15,7 +15,6 @@ from cli_run import dcmik_in_process
 from dcmik_cli.arms import chain_arm
 from dcmik_cli.checkpoint import save_checkpoint
 from dcmik_cli.datasets import write_parquet
-from dcmik_cli.kinematics import forward_kinematics, sample_joints
 from dcmik_cli.model import ModelConfig, PoseModel
 from dcmik_cli.solutions import read_solutions
 
@@ -41,9 +40,9 @@ def files(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     model = PoseModel(ModelConfig(blocks=2, cells=2, step_width=3))
     paths = {"model": d / "m.pt"}
     save_checkpoint(paths["model"], model, arm, {}, [])
-    q = sample_joints(arm, 6, np.random.default_rng(0))
+    q = arm.sample_joints(6, np.random.default_rng(0))
     with torch.no_grad():
-        pose = forward_kinematics(arm, torch.from_numpy(q)).numpy()
+        pose = arm.forward_kinematics(torch.from_numpy(q)).numpy()
     meta = {"format": 1}
     paths["targets"] = d / "targets.parquet"
     write_parquet(paths["targets"], [{"pose": pose, "q": q}], meta)
@@ -108,7 +107,7 @@ def test_exact_on_a_named_chain_writes_the_solution_file(capsys: pytest.CaptureF
     assert meta["format"] == 1 and meta["model"] is None and meta["seconds"] > 0
     assert meta["solver"]["method"] == "exact" and meta["solver"]["restarts"] == 2
     with torch.no_grad():
-        pose = forward_kinematics(chain_arm(3), torch.from_numpy(sol.q)).numpy()
+        pose = chain_arm(3).forward_kinematics(torch.from_numpy(sol.q)).numpy()
     np.testing.assert_allclose(sol.pose, pose, atol=1e-12)
     for word in ("success", "targets/s", "pos err p95", "iterations median"):
         assert word in stdout

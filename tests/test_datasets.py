@@ -15,12 +15,11 @@ import torch
 
 import dcmik_cli.generate as generate_module
 from dcmik_cli.arms import Arm, chain_arm, urdf_arm
+from dcmik_cli.arms.pybullet import PyBulletArm
 from dcmik_cli.cli.app import main
 from dcmik_cli.datasets import read_dataset
 from dcmik_cli.errors import DcmikError
 from dcmik_cli.generate import GenDataConfig, generate_dataset
-from dcmik_cli.kinematics import forward_kinematics
-from dcmik_cli.pybullet_fk import PyBulletArm
 
 REPO = Path(__file__).resolve().parents[1]
 CRUSTCRAWLER = REPO / "data" / "arms" / "crustcrawler4.urdf"
@@ -62,7 +61,7 @@ def test_chain_dataset_round_trip(tmp_path: Path) -> None:
     assert ds.arm == chain_arm(3)
     lo, hi = ds.arm.limits()
     assert (ds.q >= lo).all() and (ds.q <= hi).all()
-    fk = forward_kinematics(ds.arm, torch.from_numpy(ds.q)).numpy()
+    fk = ds.arm.forward_kinematics(torch.from_numpy(ds.q)).numpy()
     np.testing.assert_allclose(ds.pose, fk, rtol=0, atol=1e-12)
     # the axes are unit vectors and orthogonal
     np.testing.assert_allclose(np.linalg.norm(ds.pose[:, 3:6], axis=1), 1.0, atol=1e-12)
@@ -99,7 +98,7 @@ def test_urdf_dataset_is_self_describing(tmp_path: Path) -> None:
     urdf_copy.unlink()  # the file alone must be enough from here on
     ds = read_dataset(out)
     assert ds.arm == urdf_arm(CRUSTCRAWLER)
-    fk = forward_kinematics(ds.arm, torch.from_numpy(ds.q)).numpy()
+    fk = ds.arm.forward_kinematics(torch.from_numpy(ds.q)).numpy()
     np.testing.assert_allclose(ds.pose, fk, rtol=0, atol=1e-6)
     with PyBulletArm(ds.arm) as sim:
         assert sim.poses(ds.q).tobytes() == ds.pose.tobytes()
@@ -112,7 +111,7 @@ def test_urdf_ee_link_is_recorded(tmp_path: Path) -> None:
     ds = read_dataset(out)
     assert ds.arm.ee_link == "panda_hand" and ds.arm.dof == 7
     assert ds.arm == Arm.from_json(ds.meta["arm"])
-    np.testing.assert_allclose(ds.pose, forward_kinematics(ds.arm, torch.from_numpy(ds.q)).numpy(), atol=1e-6)
+    np.testing.assert_allclose(ds.pose, ds.arm.forward_kinematics(torch.from_numpy(ds.q)).numpy(), atol=1e-6)
 
 
 @pytest.mark.parametrize("arm_args", [["--chain", "4"], ["--urdf", str(CRUSTCRAWLER)]], ids=["chain", "urdf"])

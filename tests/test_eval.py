@@ -13,7 +13,6 @@ import torch
 
 from dcmik_cli.checkpoint import load_checkpoint
 from dcmik_cli.evaluation import METHODS, EvalConfig, evaluate
-from dcmik_cli.kinematics import forward_kinematics, sample_joints
 
 pytestmark = pytest.mark.slow
 
@@ -67,13 +66,13 @@ def test_first_mse_is_the_mse_of_the_start_poses(tiny_chain_model: Path) -> None
     ckpt = load_checkpoint(tiny_chain_model)
     config = EvalConfig(targets=8, iterations=5, seed=3, methods=("gradient", "exact"), conditions=False)
     outcome = evaluate(ckpt, config)
-    start_pose = forward_kinematics(ckpt.arm, torch.from_numpy(outcome.start)).numpy()
+    start_pose = ckpt.arm.forward_kinematics(torch.from_numpy(outcome.start)).numpy()
     start_mse = float(((start_pose - outcome.targets) ** 2).mean())
     for name in ("gradient", "exact"):
         assert outcome.metrics["methods"][name]["mse"][0] == pytest.approx(start_mse, rel=1e-9)
     # And the targets are reachable: the poses of joint vectors within the limits.
-    q = sample_joints(ckpt.arm, 8, np.random.default_rng(3))
-    np.testing.assert_allclose(forward_kinematics(ckpt.arm, torch.from_numpy(q)).numpy(), outcome.targets)
+    q = ckpt.arm.sample_joints(8, np.random.default_rng(3))
+    np.testing.assert_allclose(ckpt.arm.forward_kinematics(torch.from_numpy(q)).numpy(), outcome.targets)
 
 
 def test_unreachable_condition_ends_finite_and_unconverged(tiny_chain_model: Path) -> None:

@@ -11,7 +11,7 @@ import torch
 
 from dcmik_cli import fastkin
 from dcmik_cli.arms import chain_arm, urdf_arm, urdf_arm_from_text
-from dcmik_cli.pybullet_fk import PyBulletArm
+from dcmik_cli.arms.pybullet import PyBulletArm
 from dcmik_cli.solvers import SolveConfig, solve
 from tests.test_urdf import CRUSTCRAWLER, UNSEEN_URDF
 

@@ -23,7 +23,6 @@ from dcmik_cli.checkpoint import save_checkpoint
 from dcmik_cli.cli.app import app, tidy_help
 from dcmik_cli.cli.help import EXAMPLES
 from dcmik_cli.datasets import dataset_meta, write_parquet
-from dcmik_cli.kinematics import forward_kinematics, sample_joints
 from dcmik_cli.model import ModelConfig, PoseModel
 from dcmik_cli.solutions import solution_meta, write_solutions
 from dcmik_cli.solvers import SolveConfig, solve
@@ -53,9 +52,9 @@ PRISMATIC_URDF = """<robot name="slider">
 def files(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     d = tmp_path_factory.mktemp("info")
     panda = urdf_arm("franka_panda/panda.urdf", ee_link="panda_hand")
-    q = sample_joints(panda, 8, np.random.default_rng(0))
+    q = panda.sample_joints(8, np.random.default_rng(0))
     with torch.no_grad():
-        pose = forward_kinematics(panda, torch.from_numpy(q)).numpy()
+        pose = panda.forward_kinematics(torch.from_numpy(q)).numpy()
     paths = {"dataset": d / "panda.parquet", "dir": d}
     write_parquet(paths["dataset"], [{"q": q, "pose": pose}], dataset_meta(panda, {"samples": 8, "seed": 0}))
     config = SolveConfig(method="exact", iterations=30)

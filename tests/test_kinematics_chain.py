@@ -15,13 +15,7 @@ import torch
 
 from dcmik_cli.arms import chain_arm
 from dcmik_cli.errors import DcmikError
-from dcmik_cli.kinematics import (
-    check_q,
-    forward_kinematics,
-    joint_positions,
-    pose_errors,
-    sample_joints,
-)
+from dcmik_cli.kinematics import pose_errors
 
 # --- independent reference ----------------------------------------------------------------------
 
@@ -86,7 +80,7 @@ def pose_of(R: np.ndarray, p: np.ndarray) -> np.ndarray:
 def test_chain_fk_matches_numpy_reference_float64(n_joints: int) -> None:
     arm = chain_arm(n_joints)
     q = random_q(n_joints, 64, seed=n_joints)
-    ours = forward_kinematics(arm, torch.from_numpy(q)).numpy()
+    ours = arm.forward_kinematics(torch.from_numpy(q)).numpy()
     ref = np.stack([ref_chain_pose(row) for row in q])
     assert ours.shape == (64, 9)
     np.testing.assert_allclose(ours, ref, rtol=0, atol=1e-12)
@@ -96,7 +90,7 @@ def test_chain_fk_outside_the_limits_is_still_the_chain() -> None:
     """FK is a function of the angles, not of the limits: values beyond them are not clamped."""
     arm = chain_arm(4)
     q = random_q(4, 32, seed=11, spread=2.5)
-    ours = forward_kinematics(arm, torch.from_numpy(q)).numpy()
+    ours = arm.forward_kinematics(torch.from_numpy(q)).numpy()
     ref = np.stack([ref_chain_pose(row) for row in q])
     np.testing.assert_allclose(ours, ref, rtol=0, atol=1e-12)
 
@@ -105,7 +99,7 @@ def test_chain_fk_outside_the_limits_is_still_the_chain() -> None:
 def test_chain_fk_float32(n_joints: int) -> None:
     arm = chain_arm(n_joints)
     q = random_q(n_joints, 64, seed=100 + n_joints)
-    out = forward_kinematics(arm, torch.from_numpy(q).float())
+    out = arm.forward_kinematics(torch.from_numpy(q).float())
     assert out.dtype == torch.float32
     ref = np.stack([ref_chain_pose(row) for row in q])
     np.testing.assert_allclose(out.numpy(), ref, rtol=0, atol=2e-5)
@@ -114,7 +108,7 @@ def test_chain_fk_float32(n_joints: int) -> None:
 @pytest.mark.parametrize("n_joints", [1, 3, 7])
 def test_straight_chain_pose(n_joints: int) -> None:
     arm = chain_arm(n_joints)
-    pose = forward_kinematics(arm, torch.zeros(arm.dof, dtype=torch.float64))
+    pose = arm.forward_kinematics(torch.zeros(arm.dof, dtype=torch.float64))
     expected = torch.tensor([0, 0, 1, 0, 0, 1, 1, 0, 0], dtype=torch.float64)
     torch.testing.assert_close(pose, expected, rtol=0, atol=1e-15)
 
@@ -134,7 +128,7 @@ def test_hand_worked_single_joint_poses() -> None:
         (math.pi / 4, h, 0.0): [r, r, 0, r, r, 0, 0, 0, -1],
     }
     for q, expected in cases.items():
-        pose = forward_kinematics(arm, torch.tensor(q, dtype=torch.float64))
+        pose = arm.forward_kinematics(torch.tensor(q, dtype=torch.float64))
         np.testing.assert_allclose(pose.numpy(), expected, rtol=0, atol=1e-15, err_msg=str(q))
 
 
@@ -142,15 +136,15 @@ def test_two_joint_chain_bends_at_the_middle() -> None:
     """Second joint at Ry(pi/2): first half up z, second half along x; tip at (1/2, 0, 1/2)."""
     arm = chain_arm(2)
     q = torch.tensor([0, 0, 0, 0, math.pi / 2, 0], dtype=torch.float64)
-    np.testing.assert_allclose(forward_kinematics(arm, q).numpy(), [0.5, 0, 0.5, 1, 0, 0, 0, 0, -1], rtol=0, atol=1e-15)
-    pts = joint_positions(arm, q).numpy()
+    np.testing.assert_allclose(arm.forward_kinematics(q).numpy(), [0.5, 0, 0.5, 1, 0, 0, 0, 0, -1], rtol=0, atol=1e-15)
+    pts = arm.joint_positions(q).numpy()
     np.testing.assert_allclose(pts, [[0, 0, 0], [0, 0, 0.5], [0.5, 0, 0.5]], rtol=0, atol=1e-15)
 
 
 def test_joint_positions_match_reference_frames() -> None:
     arm = chain_arm(6)
     q = random_q(6, 8, seed=3)
-    pts = joint_positions(arm, torch.from_numpy(q)).numpy()
+    pts = arm.joint_positions(torch.from_numpy(q)).numpy()
     assert pts.shape == (8, 7, 3)
     for row, got in zip(q, pts, strict=True):
         ref = np.stack([np.zeros(3)] + [F[:3, 3] for F in ref_chain_frames(row)])
@@ -166,7 +160,7 @@ def test_jacobian_matches_central_differences() -> None:
     h = 1e-6
     for row in q0:
         J = torch.autograd.functional.jacobian(
-            lambda q: forward_kinematics(arm, q), torch.from_numpy(row.copy())
+            lambda q: arm.forward_kinematics(q), torch.from_numpy(row.copy())
         ).numpy()
         assert J.shape == (9, arm.dof)
         fd = np.empty((9, arm.dof))
@@ -183,10 +177,10 @@ def test_jacobian_matches_central_differences() -> None:
 def test_batched_extra_dims_match_a_loop() -> None:
     arm = chain_arm(3)
     q = torch.from_numpy(random_q(3, 2 * 3 * 4, seed=5)).reshape(2, 3, 4, arm.dof)
-    out = forward_kinematics(arm, q)
+    out = arm.forward_kinematics(q)
     assert out.shape == (2, 3, 4, 9)
     for idx in np.ndindex(2, 3, 4):
-        single = forward_kinematics(arm, q[idx])
+        single = arm.forward_kinematics(q[idx])
         assert single.shape == (9,)
         torch.testing.assert_close(out[idx], single, rtol=0, atol=1e-14)
         np.testing.assert_allclose(single.numpy(), ref_chain_pose(q[idx].numpy()), rtol=0, atol=1e-12)
@@ -194,11 +188,11 @@ def test_batched_extra_dims_match_a_loop() -> None:
 
 def test_empty_batch_and_wrong_width() -> None:
     arm = chain_arm(2)
-    assert forward_kinematics(arm, torch.zeros(0, 6, dtype=torch.float64)).shape == (0, 9)
+    assert arm.forward_kinematics(torch.zeros(0, 6, dtype=torch.float64)).shape == (0, 9)
     with pytest.raises(DcmikError):
-        forward_kinematics(arm, torch.zeros(4, 5, dtype=torch.float64))
+        arm.forward_kinematics(torch.zeros(4, 5, dtype=torch.float64))
     with pytest.raises(DcmikError):
-        check_q(arm, torch.zeros(9))
+        arm.check_q(torch.zeros(9))
 
 
 # --- pose errors ----------------------------------------------------------------------------------
@@ -249,7 +243,7 @@ def test_rotation_error_between_two_chain_poses() -> None:
     """The geodesic angle between two FK poses equals the angle of R_a^T R_b from its trace."""
     arm = chain_arm(3)
     q = torch.from_numpy(random_q(3, 50, seed=9))
-    poses = forward_kinematics(arm, q)
+    poses = arm.forward_kinematics(q)
     _, rot_err = pose_errors(poses[:25], poses[25:])
     for k in range(25):
         Ra = ref_chain_frames(q[k].numpy())[-1][:3, :3]
@@ -305,22 +299,22 @@ def test_bad_chain_size_is_refused(n: int) -> None:
 def test_sample_joints_within_limits_and_deterministic() -> None:
     arm = chain_arm(4, angle_scale=0.3)
     lo, hi = arm.limits()
-    q = sample_joints(arm, 5000, np.random.default_rng(42))
+    q = arm.sample_joints(5000, np.random.default_rng(42))
     assert q.shape == (5000, 12) and q.dtype == np.float64
     assert (q >= lo).all() and (q <= hi).all()
     # uniform: it fills the ranges (within 1% of each end) and is centred
     width = hi - lo
     assert (q.min(axis=0) < lo + 0.01 * width).all() and (q.max(axis=0) > hi - 0.01 * width).all()
     np.testing.assert_allclose(q.mean(axis=0), 0.5 * (lo + hi), atol=0.03 * width.max())
-    again = sample_joints(arm, 5000, np.random.default_rng(42))
+    again = arm.sample_joints(5000, np.random.default_rng(42))
     assert again.tobytes() == q.tobytes()
-    other = sample_joints(arm, 5000, np.random.default_rng(43))
+    other = arm.sample_joints(5000, np.random.default_rng(43))
     assert not np.array_equal(other, q)
 
 
 def test_sample_joints_chunked_stream_equals_one_draw() -> None:
     arm = chain_arm(3)
-    whole = sample_joints(arm, 1000, np.random.default_rng(0))
+    whole = arm.sample_joints(1000, np.random.default_rng(0))
     rng = np.random.default_rng(0)
-    parts = [sample_joints(arm, n, rng) for n in (1, 299, 300, 400)]
+    parts = [arm.sample_joints(n, rng) for n in (1, 299, 300, 400)]
     assert np.concatenate(parts).tobytes() == whole.tobytes()

@@ -213,7 +213,7 @@ def test_fd_jacobian_matches_the_analytic_one(which: str) -> None:
     solver = FiniteDifferenceSolver(problem)
     rows = torch.arange(6)
     u = arm.forward_kinematics(q) if source is None else source(q)
-    J = solver.fd_jacobian(rows, q, u)
+    J = solver.measured_jacobian(rows, q, u)
     _, J_true = arm.jacobian(q)
     torch.testing.assert_close(J, J_true, atol=tol, rtol=0)
     assert problem.queries.tolist() == [arm.dof] * 6  # one perturbed row per joint

@@ -10,13 +10,12 @@ import torch
 
 from dcmik_cli.arms import Arm, chain_arm, urdf_arm, urdf_arm_from_text
 from dcmik_cli.errors import DcmikError
-from dcmik_cli.kinematics import forward_kinematics, pose_errors, sample_joints
+from dcmik_cli.kinematics import pose_errors
 from dcmik_cli.model import ModelConfig, PoseModel
 from dcmik_cli.solvers import (
     SolveConfig,
     SolveResult,
     damped_step,
-    fk_jacobian,
     input_gradient,
     jacobian,
     parse_lock,
@@ -40,15 +39,15 @@ def panda() -> Arm:
 
 
 def true_model(arm: Arm) -> Callable[[torch.Tensor], torch.Tensor]:
-    return lambda q: forward_kinematics(arm, q)
+    return lambda q: arm.forward_kinematics(q)
 
 
 def targets_of(arm: Arm, n: int, seed: int, spread: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
     """Poses of ``n`` random joint vectors (within ``spread`` of the range about the middle)."""
-    q = sample_joints(arm, n, np.random.default_rng(seed))
+    q = arm.sample_joints(n, np.random.default_rng(seed))
     q = arm.middle() + spread * (q - arm.middle())
     with torch.no_grad():
-        return q, forward_kinematics(arm, torch.from_numpy(q)).numpy()
+        return q, arm.forward_kinematics(torch.from_numpy(q)).numpy()
 
 
 def within_limits(arm: Arm, q: np.ndarray) -> bool:
@@ -117,8 +116,8 @@ def test_analytic_jacobian_equals_autograd(which: str, panda: Arm) -> None:
     arm = {"chain3": chain_arm(3), "chain4": chain_arm(4), "panda": panda}.get(which) or urdf_arm_from_text(
         PRISMATIC_URDF
     )
-    q = torch.from_numpy(sample_joints(arm, 16, np.random.default_rng(1)))
-    pose, J = fk_jacobian(arm, q)
+    q = torch.from_numpy(arm.sample_joints(16, np.random.default_rng(1)))
+    pose, J = arm.jacobian(q)
     y_ref, J_ref = jacobian(true_model(arm), q)
     assert torch.allclose(pose, y_ref, atol=1e-12)
     assert torch.allclose(J, J_ref, atol=1e-12)
@@ -129,12 +128,12 @@ def test_analytic_jacobian_equals_autograd(which: str, panda: Arm) -> None:
 def test_one_exact_step_matches_numpy_reference(which: str, panda: Arm) -> None:
     arm = {"chain3": chain_arm(3), "chain4": chain_arm(4), "panda": panda}[which]
     rng = np.random.default_rng(3)
-    q0 = arm.middle() + 0.3 * (sample_joints(arm, 1, rng)[0] - arm.middle())
+    q0 = arm.middle() + 0.3 * (arm.sample_joints(1, rng)[0] - arm.middle())
     q_goal = q0 + 0.05 * rng.standard_normal(arm.dof)  # near q0: the first step is accepted
 
     def fk(q: np.ndarray) -> np.ndarray:
         with torch.no_grad():
-            return forward_kinematics(arm, torch.from_numpy(q)).numpy()
+            return arm.forward_kinematics(torch.from_numpy(q)).numpy()
 
     z = fk(q_goal)
     lam, rot_weight, gamma = 0.03, 0.5, np.array([0.9] * 3 + [0.7] * 6)
@@ -179,8 +178,8 @@ OFFSET = torch.tensor([0.04, -0.03, 0.02, 0, 0, 0, 0, 0, 0], dtype=F64)
 def biased_models(arm: Arm) -> dict[str, Callable[[torch.Tensor], torch.Tensor]]:
     scale = torch.tensor([1.08] * 3 + [1.0] * 6, dtype=F64)
     return {
-        "offset": lambda q: forward_kinematics(arm, q) + OFFSET,
-        "scaled": lambda q: forward_kinematics(arm, q) * scale,
+        "offset": lambda q: arm.forward_kinematics(q) + OFFSET,
+        "scaled": lambda q: arm.forward_kinematics(q) * scale,
     }
 
 
@@ -235,7 +234,7 @@ def test_restarts_return_the_best_start_and_ties_go_to_the_lowest_index(chain3: 
 def test_locked_joints_keep_their_start_exactly_and_limits_hold(chain3: Arm, method: str) -> None:
     _, z = targets_of(chain3, 8, seed=2)
     lo, hi = chain3.limits()
-    start = sample_joints(chain3, 8, np.random.default_rng(9))
+    start = chain3.sample_joints(8, np.random.default_rng(9))
     start[0] = hi + 0.5  # outside the limits: projected first
     lock = (0, 4, 8)
     config = SolveConfig(method=method, iterations=40, lock=lock, restarts=2, trace_q=True)
@@ -248,7 +247,7 @@ def test_locked_joints_keep_their_start_exactly_and_limits_hold(chain3: Arm, met
     # the free joints did move, and the solution's pose is its true forward kinematics
     assert not np.allclose(r.q, start_in)
     with torch.no_grad():
-        np.testing.assert_allclose(r.pose, forward_kinematics(chain3, torch.from_numpy(r.q)).numpy(), atol=1e-12)
+        np.testing.assert_allclose(r.pose, chain3.forward_kinematics(torch.from_numpy(r.q)).numpy(), atol=1e-12)
 
 
 @pytest.mark.parametrize("method", METHODS)
@@ -269,7 +268,7 @@ def test_unreachable_target_ends_finite_and_not_converged(chain3: Arm, method: s
     for value in (r.q, r.pose, r.pos_err, r.rot_err, r.mse_curve, r.trace_pos_err, r.trace_rot_err):
         assert np.all(np.isfinite(value))
     assert np.all(r.pos_err >= 1.0 - 1e-9)  # the arm has length 1
-    start_pe, start_re = pose_errors(forward_kinematics(chain3, torch.from_numpy(chain3.middle())), torch.from_numpy(z))
+    start_pe, start_re = pose_errors(chain3.forward_kinematics(torch.from_numpy(chain3.middle())), torch.from_numpy(z))
     assert np.all(r.pos_err + r.rot_err < 0.9 * (start_pe + start_re).numpy())  # it did get closer
     assert np.all(r.pos_err < 1.6)
     assert within_limits(chain3, r.q)
@@ -279,7 +278,7 @@ def test_unreachable_target_ends_finite_and_not_converged(chain3: Arm, method: s
 @pytest.mark.parametrize("method", METHODS)
 def test_batched_solve_equals_one_target_at_a_time(chain3: Arm, method: str) -> None:
     _, z = targets_of(chain3, 5, seed=21)
-    start = sample_joints(chain3, 5, np.random.default_rng(22))
+    start = chain3.sample_joints(5, np.random.default_rng(22))
     config = SolveConfig(method=method, iterations=50)
     model = true_model(chain3)
     batch = solve(chain3, z, config, model=model, start=start)
@@ -335,7 +334,7 @@ def test_curves_and_traces_follow_the_best_pose_so_far(chain3: Arm, method: str)
     np.testing.assert_array_equal(r.trace_q[-1], r.q)
     # the curves are the true errors of the traced joints (forward kinematics of trace_q, errors in numpy)
     with torch.no_grad():
-        poses = forward_kinematics(chain3, torch.from_numpy(r.trace_q.reshape(-1, 9))).numpy().reshape(31, 4, 9)
+        poses = chain3.forward_kinematics(torch.from_numpy(r.trace_q.reshape(-1, 9))).numpy().reshape(31, 4, 9)
     np.testing.assert_allclose(r.mse_curve, ((poses - z) ** 2).mean(axis=(1, 2)), rtol=1e-12, atol=1e-15)
     np.testing.assert_allclose(r.trace_pos_err, np.linalg.norm(poses[..., :3] - z[:, :3], axis=-1), atol=1e-12)
     np.testing.assert_allclose(r.trace_rot_err, np_rot_err(poses, z), atol=1e-7)
@@ -357,13 +356,13 @@ def test_exact_solves_99_percent_of_random_targets(which: str, chain3: Arm, pand
     # success judged on the returned joints alone, not on the solver's own flags or errors: their true
     # pose (PyBullet for the Panda), the errors in numpy, the thresholds of docs/design.md §4
     if which == "panda":
-        from dcmik_cli.pybullet_fk import PyBulletArm
+        from dcmik_cli.arms.pybullet import PyBulletArm
 
         with PyBulletArm(arm) as sim:
             pose = sim.poses(r.q)
     else:
         with torch.no_grad():
-            pose = forward_kinematics(arm, torch.from_numpy(r.q)).numpy()
+            pose = arm.forward_kinematics(torch.from_numpy(r.q)).numpy()
     pos_err = np.linalg.norm(pose[:, :3] - z[:, :3], axis=1)
     rot_err = np_rot_err(pose, z)
     success = (pos_err <= 1e-3) & (rot_err <= 0.01)

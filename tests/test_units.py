@@ -23,10 +23,10 @@ import pytest
 import torch
 
 from dcmik_cli.arms import chain_arm, urdf_arm
+from dcmik_cli.arms.pybullet import PyBulletArm
 from dcmik_cli.datasets import dataset_meta, write_parquet
 from dcmik_cli.errors import DcmikError
-from dcmik_cli.kinematics import forward_kinematics, pose_errors, sample_joints
-from dcmik_cli.pybullet_fk import PyBulletArm
+from dcmik_cli.kinematics import pose_errors
 from dcmik_cli.solutions import check_solution_path, read_solutions, read_start, solution_meta, write_solutions
 from dcmik_cli.solvers import SolveConfig, SolveResult
 from dcmik_cli.targets import read_targets, targets_from_poses
@@ -135,9 +135,9 @@ def test_rpy_matches_explicit_products_and_pybullet() -> None:
 
 # --- the 9-vector ---------------------------------------------------------------------------------
 def fk_poses(arm, n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    q = sample_joints(arm, n, np.random.default_rng(seed))
+    q = arm.sample_joints(n, np.random.default_rng(seed))
     with torch.no_grad():
-        return q, forward_kinematics(arm, torch.from_numpy(q)).numpy()
+        return q, arm.forward_kinematics(torch.from_numpy(q)).numpy()
 
 
 def test_check_pose9_accepts_poses_and_refuses_what_is_not_one() -> None:

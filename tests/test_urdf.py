@@ -20,10 +20,9 @@ import torch
 import yourdfpy
 
 from dcmik_cli.arms import Arm, resolve_urdf_path, urdf_arm, urdf_arm_from_text
+from dcmik_cli.arms.pybullet import PyBulletArm
 from dcmik_cli.cli.app import main
 from dcmik_cli.errors import DcmikError
-from dcmik_cli.kinematics import forward_kinematics, sample_joints
-from dcmik_cli.pybullet_fk import PyBulletArm
 
 REPO = Path(__file__).resolve().parents[1]
 CRUSTCRAWLER = str(REPO / "data" / "arms" / "crustcrawler4.urdf")
@@ -151,7 +150,7 @@ def pybullet_direct_poses(urdf_file: str, joints: list[str], ee: str, scale: flo
 
 def torch_poses(arm: Arm, q: np.ndarray) -> np.ndarray:
     with torch.no_grad():
-        return forward_kinematics(arm, torch.from_numpy(q)).numpy()
+        return arm.forward_kinematics(torch.from_numpy(q)).numpy()
 
 
 # --- shipped arms ---------------------------------------------------------------------------------
@@ -161,7 +160,7 @@ def torch_poses(arm: Arm, q: np.ndarray) -> np.ndarray:
 def shipped(request: pytest.FixtureRequest) -> dict:
     urdf, ee_arg, ee, dof = request.param
     arm = urdf_arm(urdf, ee_link=ee_arg)
-    q = sample_joints(arm, N_CONFIGS, np.random.default_rng(2016))
+    q = arm.sample_joints(N_CONFIGS, np.random.default_rng(2016))
     file = str(resolve_urdf_path(urdf))
     with PyBulletArm(arm) as sim:
         ref_pb = sim.poses(q)
@@ -213,7 +212,7 @@ def test_shipped_arm_fk_matches_yourdfpy(shipped: dict) -> None:
 
 
 def test_shipped_arm_fk_float32(shipped: dict) -> None:
-    ours = forward_kinematics(shipped["arm"], torch.from_numpy(shipped["q"]).float())
+    ours = shipped["arm"].forward_kinematics(torch.from_numpy(shipped["q"]).float())
     assert ours.dtype == torch.float32
     np.testing.assert_allclose(ours.numpy(), shipped["yd"], rtol=0, atol=2e-5)
 
@@ -223,7 +222,7 @@ def test_shipped_arm_json_round_trip(shipped: dict) -> None:
     again = Arm.from_json(json.loads(json.dumps(arm.to_json())))
     assert again == arm
     q = torch.from_numpy(shipped["q"])
-    assert torch.equal(forward_kinematics(again, q), forward_kinematics(arm, q))
+    assert torch.equal(again.forward_kinematics(q), arm.forward_kinematics(q))
     narrow = arm.with_angle_scale(0.5)
     narrow_again = Arm.from_json(json.loads(json.dumps(narrow.to_json())))
     assert narrow_again.lower == narrow.lower and narrow_again.upper == narrow.upper
@@ -245,7 +244,7 @@ def test_base_link_below_the_root(urdf: str, base: str, ee: str | None, joints: 
     below = [j for j in path if j.find("parent").get("link") == base]
     assert below, "the base link must be on the root -> ee path"
     assert arm.scale == pytest.approx(xml_scale(path[path.index(below[0]) :]), rel=1e-12)
-    q = sample_joints(arm, 50, np.random.default_rng(5))
+    q = arm.sample_joints(50, np.random.default_rng(5))
     ours = torch_poses(arm, q)
     with PyBulletArm(arm) as sim:
         assert np.abs(ours - sim.poses(q)).max() < TOL
@@ -436,8 +435,8 @@ def test_unseen_arm_structure(unseen_file: Path) -> None:
     assert arm.base_link == "base_link" and arm.ee_link == "tool" and arm.dof == 5
     assert arm.joint_names == ("j1", "j2", "j3", "j4", "j5")
     again = Arm.from_json(json.loads(json.dumps(arm.to_json())))
-    q = torch.from_numpy(sample_joints(arm, 50, np.random.default_rng(0)))
-    assert torch.equal(forward_kinematics(again, q), forward_kinematics(arm, q))
+    q = torch.from_numpy(arm.sample_joints(50, np.random.default_rng(0)))
+    assert torch.equal(again.forward_kinematics(q), arm.forward_kinematics(q))
 
 
 def test_unseen_arm_prismatic_moves_by_q_times_axis(unseen_file: Path) -> None:

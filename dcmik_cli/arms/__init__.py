@@ -2,7 +2,10 @@
 
 Importing this package imports every module in it, so adding an arm kind is adding one module whose
 class is decorated with :func:`register_arm_kind`; :data:`ARM_KINDS` maps the ``kind`` of the ``ARM``
-JSON object to its class.
+JSON object to its class, and :func:`check_arm_json` checks a raw ``ARM`` object (docs/design.md §2.1)
+read from a file before :meth:`Arm.from_json` builds anything from it. :mod:`dcmik_cli.arms.pybullet`
+(PyBullet's poses of URDF arms, the reference) is no kind and is imported where it is used: loading
+PyBullet's C module costs every command that does not need it.
 """
 
 from __future__ import annotations
@@ -10,7 +13,7 @@ from __future__ import annotations
 import importlib
 import pkgutil
 
-from dcmik_cli.arms.base import ARM_KINDS, Arm, geometric_jacobian, register_arm_kind
+from dcmik_cli.arms.base import ARM_KINDS, Arm, check_arm_json, geometric_jacobian, register_arm_kind
 from dcmik_cli.arms.chain import CHAIN_LIMITS, ChainArm, chain_arm
 from dcmik_cli.arms.urdf import (
     MOVABLE_TYPES,
@@ -23,8 +26,10 @@ from dcmik_cli.arms.urdf import (
 )
 from dcmik_cli.errors import DcmikError
 
+NOT_KINDS = ("pybullet",)  # modules of this package that register no kind
 for _module in pkgutil.iter_modules(__path__):
-    importlib.import_module(f"{__name__}.{_module.name}")
+    if _module.name not in NOT_KINDS:
+        importlib.import_module(f"{__name__}.{_module.name}")
 
 
 def build_arm(
@@ -52,6 +57,7 @@ __all__ = [
     "UrdfArm",
     "build_arm",
     "chain_arm",
+    "check_arm_json",
     "geometric_jacobian",
     "pybullet_data_path",
     "register_arm_kind",

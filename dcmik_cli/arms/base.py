@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import math
 from abc import ABC, abstractmethod
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, replace
 from typing import Any, ClassVar, TypeVar
 
@@ -26,6 +26,7 @@ from torch import Tensor
 from dcmik_cli import fastkin
 from dcmik_cli.errors import DcmikError, FieldError
 from dcmik_cli.kinematics import encode_pose
+from dcmik_cli.limits import MAX_DOF, check_arm_limits, check_memory, check_size
 
 ARM_KINDS: dict[str, type[Arm]] = {}
 A = TypeVar("A", bound="type[Arm]")
@@ -35,6 +36,28 @@ def register_arm_kind(cls: A) -> A:
     """Class decorator: make ``cls`` the arm of ``cls.kind`` in artefacts and on the command line."""
     ARM_KINDS[cls.kind] = cls
     return cls
+
+
+def check_arm_json(d: Any, what: str) -> None:
+    """Check the sizes and limits of a raw ``ARM`` object before an :class:`Arm` is built from it,
+    so that a tampered ``joints`` or ``dof`` never allocates."""
+    if not isinstance(d, Mapping):
+        raise DcmikError(f"{what}: malformed arm description")
+    kind = d.get("kind")
+    dof = check_size(f"{what}: arm field 'dof'", d.get("dof"), MAX_DOF)
+    cls = ARM_KINDS.get(kind) if isinstance(kind, str) else None
+    if cls is None:
+        raise DcmikError(f"{what}: unknown arm kind {kind!r}")
+    cls.check_json_fields(d, dof, what)
+    lower, upper = d.get("lower"), d.get("upper")
+    if not isinstance(lower, list) or not isinstance(upper, list):
+        raise DcmikError(f"{what}: the arm description has no joint limits")
+    if len(lower) != dof or len(upper) != dof:
+        raise DcmikError(f"{what}: the arm has {dof} joint values but {len(lower)} / {len(upper)} limits")
+    check_arm_limits(lower, upper, what)
+    angle_scale = d.get("angle_scale", 1.0)
+    if isinstance(angle_scale, bool) or not isinstance(angle_scale, (int, float)) or not 0 < angle_scale <= 1:
+        raise DcmikError(f"{what}: arm field 'angle_scale' must lie in (0, 1], got {angle_scale!r}")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -158,8 +181,6 @@ class Arm(ABC):
     def random_targets(self, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         """``(q (n, dof), pose (n, 9))``: uniform random joints and their true poses, the reachable
         targets of ``dcmik solve --random``, ``dcmik eval`` and the bench."""
-        from dcmik_cli.limits import check_memory
-
         check_memory(8.0 * n * (3 * self.dof + 4 * 9), f"{n:,} random targets")  # q, poses and the FK's temporaries
         q = self.sample_joints(n, rng)
         with torch.no_grad():

@@ -142,7 +142,7 @@ class UrdfArm(Arm):
         return geometric_jacobian(omega, pf[:, :-1], prismatic, Rf[:, -1], pf[:, -1], self.scale)
 
     def dataset_poses(self) -> tuple[Callable[[np.ndarray], np.ndarray], Callable[[], None], str]:
-        from dcmik_cli.pybullet_fk import PyBulletArm
+        from dcmik_cli.arms.pybullet import PyBulletArm
 
         sim = PyBulletArm(self)
         return sim.poses, sim.close, "pybullet"

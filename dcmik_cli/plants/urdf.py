@@ -33,8 +33,8 @@ class UrdfPlant(Plant):
     def __init__(self, spec: str, arm: Any, ee_link: str | None = None) -> None:
         super().__init__(spec, arm, ee_link)
         from dcmik_cli.arms import urdf_arm
+        from dcmik_cli.arms.pybullet import PyBulletArm
         from dcmik_cli.arms.urdf import _parse_urdf, resolve_urdf_path
-        from dcmik_cli.pybullet_fk import PyBulletArm
 
         path = resolve_urdf_path(spec)
         links = {link.name for link in _parse_urdf(path.read_text(), str(spec)).links}

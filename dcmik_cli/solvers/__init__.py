@@ -11,20 +11,20 @@ from __future__ import annotations
 import importlib
 import pkgutil
 
-from dcmik_cli.solvers.base import SOLVERS, Measured, PoseSource, Problem, Solver, eval_methods, register_solver
+from dcmik_cli.solvers.base import Measured, PoseSource, Problem, Solver, eval_methods
 from dcmik_cli.solvers.config import SolveConfig, SolveResult, check_lock, parse_lock
 from dcmik_cli.solvers.loop import RESTART_STREAM, largest_joint_step, solve, solve_sequence
 from dcmik_cli.solvers.ops import (
     Model,
     damped_step,
     feedback_gains,
-    fk_jacobian,
     gradient_metric,
     input_gradient,
     jacobian,
     model_dtype,
     pose_weights,
 )
+from dcmik_cli.solvers.registry import SOLVERS, register_solver
 
 for _module in pkgutil.iter_modules(__path__):
     importlib.import_module(f"{__name__}.{_module.name}")
@@ -43,7 +43,6 @@ __all__ = [
     "damped_step",
     "eval_methods",
     "feedback_gains",
-    "fk_jacobian",
     "gradient_metric",
     "input_gradient",
     "jacobian",

@@ -9,7 +9,8 @@ read-only) and calls, for the rows still searching:
 - :meth:`Solver.step` once per iteration: the rows' new joint values and their :class:`Measured` pose;
 - :meth:`Solver.after_iteration` after the loop's own bookkeeping (a method's periodic refresh).
 
-Adding a method is one module with one class decorated by :func:`register_solver`; the CLI's
+Adding a method is one module with one class decorated by
+:func:`~dcmik_cli.solvers.registry.register_solver`; the CLI's
 ``--method`` help, ``dcmik eval``'s table and the bench read this registry.
 """
 
@@ -29,23 +30,13 @@ from dcmik_cli.errors import DcmikError
 from dcmik_cli.kinematics import pose_errors
 from dcmik_cli.solvers.config import SolveConfig
 from dcmik_cli.solvers.ops import Model, jacobian
+from dcmik_cli.solvers.registry import SOLVERS
 
-SOLVERS: dict[str, type[Solver]] = {}
-S = TypeVar("S", bound="type[Solver]")
 R = TypeVar("R", bound="RowRecord")
 
 # A pose source: joint values ``(R, dof)`` float64 → measured 9-vector poses ``(R, 9)`` float64 in arm
 # lengths (docs/design.md §1.3). ``None`` in a :class:`Problem` means the arm's own kinematics.
 PoseSource = Callable[[Tensor], Tensor]
-
-
-def register_solver(cls: S) -> S:
-    """Class decorator: make ``cls`` the method ``cls.name`` of ``dcmik solve``, ``eval`` and the bench."""
-    SOLVERS[cls.name] = cls
-    ordered = sorted(SOLVERS.items(), key=lambda item: item[1].rank)  # stable: ties keep registry order
-    SOLVERS.clear()
-    SOLVERS.update(ordered)
-    return cls
 
 
 class RowRecord:

@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from dcmik_cli.errors import DcmikError, FieldError
+from dcmik_cli.solvers.registry import SOLVERS
 
 
 @dataclass(frozen=True)
@@ -49,8 +50,6 @@ class SolveConfig:
     stall_iterations: int = 100  # a row whose best error gains < 0.1 % in this many iterations stops, stalled; 0: never
 
     def __post_init__(self) -> None:
-        from dcmik_cli.solvers.base import SOLVERS
-
         if self.method not in SOLVERS:
             raise FieldError("method", f"{self.method!r} is unknown; use one of {', '.join(SOLVERS)}")
         counts = (("iterations", 1), ("restarts", 0), ("metric_every", 0), ("patience", 0), ("seed", 0))

@@ -15,6 +15,8 @@ A step is kept only if it lowers the weighted error ``eᵀWe`` (or reaches the t
   ``e = z̃ − y = γ (z − u)`` with the measured pose ``u`` (``z − y`` without feedback).
 - ``exact`` linearises the arm's own kinematics: no network, the baseline; its error is always
   ``γ (z − u)``.
+- ``fd`` (:mod:`dcmik_cli.solvers.fd`) measures its Jacobian from the pose source (``measure_first``):
+  the candidate is measured first and only an accepted one that goes on is differentiated.
 """
 
 from __future__ import annotations
@@ -24,17 +26,31 @@ from typing import Any, ClassVar
 import torch
 from torch import Tensor
 
-from dcmik_cli.solvers.base import Measured, Solver, register_solver, take_due
+from dcmik_cli.solvers.base import Measured, Solver, take_due
 from dcmik_cli.solvers.ops import damped_step, finite
+from dcmik_cli.solvers.registry import register_solver
 
 LAMBDA_MIN, LAMBDA_MAX = 1e-9, 1e6
 LAMBDA_DOWN, LAMBDA_UP = 1.0 / 3.0, 10.0
+
+
+def next_damping(damping: Tensor, accept: Tensor) -> Tensor:
+    """``λ (R,)`` after a step: divided by 3 where ``accept``, multiplied by 10 elsewhere, within
+    ``[LAMBDA_MIN, LAMBDA_MAX]`` (the one damping rule of every damped step, inner steps included)."""
+    return torch.where(
+        accept,
+        torch.clamp(damping * LAMBDA_DOWN, min=LAMBDA_MIN),
+        torch.clamp(damping * LAMBDA_UP, max=LAMBDA_MAX),
+    )
 
 
 class DampedSolver(Solver):
     """The damped step on some linearisation ``(y, J)``; subclasses say which."""
 
     true_linearisation: ClassVar[bool] = False  # True: y is the arm's own pose
+    # True: the Jacobian is measured from the pose source at a measured pose (:meth:`measured_jacobian`),
+    # so a candidate is measured first and only an accepted one that goes on is differentiated
+    measure_first: ClassVar[bool] = False
 
     def __init__(self, problem: Any) -> None:
         super().__init__(problem)
@@ -51,6 +67,10 @@ class DampedSolver(Solver):
 
     def linearise(self, q: Tensor) -> tuple[Tensor, Tensor]:
         """``(y (R, 9), J (R, 9, dof))`` at ``q (R, dof)``, float64."""
+        raise NotImplementedError
+
+    def measured_jacobian(self, rows: Tensor, q: Tensor, u: Tensor) -> Tensor:
+        """``J (R, 9, dof)`` at ``q (R, dof)`` whose measured pose is ``u (R, 9)`` (``measure_first``)."""
         raise NotImplementedError
 
     def error_of(self, y: Tensor | None, u: Tensor, targets: Tensor) -> Tensor:
@@ -70,7 +90,10 @@ class DampedSolver(Solver):
         p = self.problem
         self.damping[rows] = p.config.damping
         self.steps_since[rows] = 0
-        if self.defers():
+        if self.measure_first:
+            error = self.error_of(None, measured.pose, p.targets[rows])
+            self.jac[rows] = self.measured_jacobian(rows, q, measured.pose)
+        elif self.defers():
             self.pending[rows] = True
             error = self.error_of(None, measured.pose, p.targets[rows])
         else:
@@ -114,7 +137,7 @@ class DampedSolver(Solver):
             q = torch.where(better[:, None], candidate, q)
             y, J = torch.where(better[:, None], y_c, y), torch.where(better[:, None, None], J_c, J)
             objective = torch.where(better, objective_c, objective)
-            damping = torch.where(better, damping * LAMBDA_DOWN, damping * LAMBDA_UP).clamp(LAMBDA_MIN, LAMBDA_MAX)
+            damping = next_damping(damping, better)
         return q, J
 
     def step(self, rows: Tensor, q: Tensor, measured: Measured) -> tuple[Tensor, Measured]:
@@ -128,11 +151,12 @@ class DampedSolver(Solver):
             candidate = self.proposal(rows, q, J, error, damping)
         # the true linearisation gives the pose with its Jacobian; the learned one is only asked for
         # what the error needs (its pose, without feedback) and for Jacobians of accepted steps
-        y_c, J_c = self.linearise(candidate) if self.true_linearisation else (None, None)
+        computes = self.true_linearisation and not self.measure_first
+        y_c, J_c = self.linearise(candidate) if computes else (None, None)
         if inner:
             J_c = J_inner
         measured_c = p.measure(candidate, rows, kinematic_pose=y_c)
-        if y_c is None and not p.config.feedback:
+        if y_c is None and not (p.config.feedback or self.true_linearisation):
             y_c = p.model_pose(candidate)
         error_c = self.error_of(y_c, measured_c.pose, p.targets[rows])
         objective_c = (p.weights * error_c**2).sum(-1)
@@ -140,16 +164,19 @@ class DampedSolver(Solver):
         kept = rows[accept]
         if J_c is not None:
             self.jac[kept] = J_c[accept]
+        elif self.measure_first:
+            # a converged row freezes: its Jacobian is never used again, so it is not measured
+            goes_on = accept & ~measured_c.converged
+            if bool(goes_on.any()):
+                self.jac[rows[goes_on]] = self.measured_jacobian(
+                    rows[goes_on], candidate[goes_on], measured_c.pose[goes_on]
+                )
         elif kept.numel():
             self.update_jacobian(
                 kept, candidate[accept] - q[accept], measured_c.pose[accept] - measured.pose[accept], candidate[accept]
             )
         self.error[kept], self.objective[kept] = error_c[accept], objective_c[accept]
-        self.damping[rows] = torch.where(
-            accept,
-            torch.clamp(damping * LAMBDA_DOWN, min=LAMBDA_MIN),
-            torch.clamp(damping * LAMBDA_UP, max=LAMBDA_MAX),
-        )
+        self.damping[rows] = next_damping(damping, accept)
         return torch.where(accept[:, None], candidate, q), measured_c.where(accept, measured)
 
     def update_jacobian(self, rows: Tensor, dq: Tensor, du: Tensor, q: Tensor) -> None:

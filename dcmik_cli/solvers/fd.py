@@ -2,7 +2,7 @@
 finite-difference Jacobian of the measured pose.
 
 The step, damping schedule, limit handling and acceptance rule are :mod:`dcmik_cli.solvers.damped`'s
-(``exact`` with a Jacobian it measures instead of computing). The Jacobian at ``q`` is forward
+(``exact`` with a Jacobian it measures instead of computing: ``measure_first``). The Jacobian at ``q`` is forward
 differences of the pose source (the plant, or the arm's own kinematics where no plant is given):
 ``J[:, j] = (u(q + h e_j) − u(q)) / h`` with ``h = FD_STEP`` in joint units (backwards at an upper
 limit), one perturbed row per free joint, all rows of all searching targets in one batched call.
@@ -23,9 +23,8 @@ from typing import Any, ClassVar
 import torch
 from torch import Tensor
 
-from dcmik_cli.solvers.base import Measured, register_solver
-from dcmik_cli.solvers.damped import LAMBDA_DOWN, LAMBDA_MAX, LAMBDA_MIN, LAMBDA_UP, DampedSolver
-from dcmik_cli.solvers.ops import damped_step
+from dcmik_cli.solvers.damped import DampedSolver
+from dcmik_cli.solvers.registry import register_solver
 
 FD_STEP = 1e-4  # joint units (rad; metres for prismatic joints): PyBullet reports float32 poses (~1e-7 m)
 
@@ -40,6 +39,7 @@ class FiniteDifferenceSolver(DampedSolver):
     needs_model = False
     uses_feedback = False  # its error is always the measured one
     true_linearisation = True  # e = γ (z − u) with the measured pose u
+    measure_first = True  # measure the candidate (1 row), pay for its Jacobian only if it is accepted
     eval_rows: ClassVar[dict[str, dict[str, Any]]] = {"fd": {}}
 
     def _poses(self, q: Tensor) -> Tensor:
@@ -50,7 +50,7 @@ class FiniteDifferenceSolver(DampedSolver):
         with torch.no_grad():
             return p.arm.forward_kinematics(q)
 
-    def fd_jacobian(self, rows: Tensor, q: Tensor, u: Tensor) -> Tensor:
+    def measured_jacobian(self, rows: Tensor, q: Tensor, u: Tensor) -> Tensor:
         """``J (R, 9, dof)`` at ``q (R, dof)`` whose measured pose is ``u (R, 9)``; counts ``n_free`` rows each."""
         p = self.problem
         free = p.free.nonzero()[:, 0]
@@ -65,38 +65,3 @@ class FiniteDifferenceSolver(DampedSolver):
         u_moved = self._poses(moved.reshape(R * k, -1)).reshape(R, k, 9)
         J[:, :, free] = ((u_moved - u[:, None, :]) / h[..., None]).transpose(1, 2)
         return J
-
-    def reset(self, rows: Tensor, q: Tensor, measured: Measured) -> None:
-        p = self.problem
-        self.damping[rows] = p.config.damping
-        error = p.gains * (p.targets[rows] - measured.pose)
-        self.jac[rows] = self.fd_jacobian(rows, q, measured.pose)
-        self.error[rows] = error
-        self.objective[rows] = (p.weights * error**2).sum(-1)
-
-    def step(self, rows: Tensor, q: Tensor, measured: Measured) -> tuple[Tensor, Measured]:
-        # DampedSolver.step with the order changed: measure the candidate first (1 row) and pay for
-        # its Jacobian only if it is accepted, since every plant row is a move of the real arm
-        p = self.problem
-        J, damping = self.jac[rows], self.damping[rows]
-        delta = damped_step(J, self.error[rows], p.weights, damping, p.free)
-        blocked = ((q <= p.lower) & (delta < 0)) | ((q >= p.upper) & (delta > 0))
-        if bool(blocked.any()):
-            delta = damped_step(J, self.error[rows], p.weights, damping, p.free & ~blocked)
-        candidate = p.hold_locked(p.project(q + delta), rows)
-        measured_c = p.measure(candidate, rows)
-        error_c = p.gains * (p.targets[rows] - measured_c.pose)
-        objective_c = (p.weights * error_c**2).sum(-1)
-        accept = (torch.isfinite(objective_c) & (objective_c < self.objective[rows])) | measured_c.converged
-        # a converged row freezes: its Jacobian is never used again, so it is not measured
-        relinearise = accept & ~measured_c.converged
-        kept, fresh = rows[accept], rows[relinearise]
-        self.error[kept], self.objective[kept] = error_c[accept], objective_c[accept]
-        if fresh.numel():
-            self.jac[fresh] = self.fd_jacobian(fresh, candidate[relinearise], measured_c.pose[relinearise])
-        self.damping[rows] = torch.where(
-            accept,
-            torch.clamp(damping * LAMBDA_DOWN, min=LAMBDA_MIN),
-            torch.clamp(damping * LAMBDA_UP, max=LAMBDA_MAX),
-        )
-        return torch.where(accept[:, None], candidate, q), measured_c.where(accept, measured)

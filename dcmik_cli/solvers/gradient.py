@@ -39,8 +39,9 @@ from typing import Any, ClassVar
 import torch
 from torch import Tensor
 
-from dcmik_cli.solvers.base import Measured, Solver, register_solver, take_due
+from dcmik_cli.solvers.base import Measured, Solver, take_due
 from dcmik_cli.solvers.ops import gradient_metric, input_gradient
+from dcmik_cli.solvers.registry import register_solver
 
 
 @register_solver

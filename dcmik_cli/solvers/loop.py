@@ -42,9 +42,10 @@ from dcmik_cli.errors import DcmikError, FieldError
 from dcmik_cli.kinematics import POSE_DIM, nearest_equivalent
 from dcmik_cli.limits import check_memory
 from dcmik_cli.solvers import fast_exact
-from dcmik_cli.solvers.base import SOLVERS, Measured, PoseSource, Problem, RowRecord
+from dcmik_cli.solvers.base import Measured, PoseSource, Problem, RowRecord
 from dcmik_cli.solvers.config import SolveConfig, SolveResult, check_lock
 from dcmik_cli.solvers.ops import Model, as_batch, feedback_gains, model_dtype, pose_weights
+from dcmik_cli.solvers.registry import SOLVERS
 
 STALL_GAIN = 0.9  # a restart row stalls when its error stays above this fraction for `patience` iterations
 STALL_REL = 1e-3  # the stall stop: a row whose best error gains less than this fraction in `stall_iterations`

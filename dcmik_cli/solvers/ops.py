@@ -15,7 +15,6 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from dcmik_cli.arms import Arm
 from dcmik_cli.errors import DcmikError
 from dcmik_cli.kinematics import POSE_DIM
 
@@ -89,12 +88,6 @@ def input_gradient(
         y64 = finite(y.detach().to(torch.float64))
         (g,) = torch.autograd.grad(y, qm, grad_outputs=grad_out(y64).to(y.dtype))
     return y64, finite(g.detach().to(torch.float64))
-
-
-def fk_jacobian(arm: Arm, q: Tensor) -> tuple[Tensor, Tensor]:
-    """The true pose ``(B, 9)`` and its analytic Jacobian ``(B, 9, dof)`` at ``q (B, dof)``: the arm's own
-    (:meth:`Arm.jacobian`, equal to autograd through its forward kinematics; tested), one pass, float64."""
-    return arm.jacobian(q)
 
 
 def damped_step(J: Tensor, e: Tensor, w: Tensor, lam: Tensor, free: Tensor) -> Tensor:

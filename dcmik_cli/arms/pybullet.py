@@ -22,7 +22,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from dcmik_cli.arms import Arm
+from dcmik_cli.arms.base import Arm
 from dcmik_cli.errors import DcmikError
 from dcmik_cli.urdf_checks import check_urdf_text
 
