@@ -4,7 +4,6 @@ target that converges costs nothing, and sizes that cannot fit are refused befor
 from __future__ import annotations
 
 import subprocess
-import time
 from pathlib import Path
 
 import numpy as np
@@ -21,10 +20,11 @@ def dcmik(*args: str) -> subprocess.CompletedProcess[str]:
 def test_a_billion_iterations_on_converging_targets_finish_at_once() -> None:
     arm = chain_arm(2)
     _, targets = arm.random_targets(4, np.random.default_rng(1))
-    t0 = time.perf_counter()
     r = solve(arm, targets, SolveConfig(method="exact", iterations=1_000_000_000, restarts=2))
-    assert time.perf_counter() - t0 < 60  # generous: the point is seconds, not weeks
     assert r.converged.all()
+    # the work done is what convergence needed (counted, not timed): a few steps and poses per row
+    assert int(r.iterations.max()) < 100
+    assert int(r.plant_queries.max()) < 3 * 100
     # the curve holds what ran, not a billion entries (it is padded only up to PAD_LIMIT)
     assert len(r.mse_curve) == int(r.iterations.max()) + 1 < 1000
 

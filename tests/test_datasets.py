@@ -13,7 +13,6 @@ import pyarrow.parquet as pq
 import pytest
 import torch
 
-import dcmik_cli.generate as generate_module
 from dcmik_cli.arms import Arm, chain_arm, urdf_arm
 from dcmik_cli.arms.pybullet import PyBulletArm
 from dcmik_cli.cli.app import main
@@ -144,18 +143,19 @@ def test_failure_mid_write_leaves_nothing(tmp_path: Path, monkeypatch: pytest.Mo
     out_dir.mkdir()
     out = out_dir / "x.parquet"
     out.write_bytes(b"old")
-    real = generate_module.sample_joints
+    arm = chain_arm(2)
+    real = type(arm).sample_joints
     calls = []
 
-    def flaky(arm: Arm, n: int, rng: np.random.Generator) -> np.ndarray:
+    def flaky(self: Arm, n: int, rng: np.random.Generator) -> np.ndarray:
         calls.append(n)
         if len(calls) == 2:
             raise DcmikError("boom")
-        return real(arm, n, rng)
+        return real(self, n, rng)
 
-    monkeypatch.setattr(generate_module, "sample_joints", flaky)
+    monkeypatch.setattr(type(arm), "sample_joints", flaky)
     with pytest.raises(DcmikError, match="boom"):
-        generate_dataset(chain_arm(2), GenDataConfig(samples=30, seed=0, chunk=10), out)
+        generate_dataset(arm, GenDataConfig(samples=30, seed=0, chunk=10), out)
     assert calls == [10, 10]
     assert sorted(p.name for p in out_dir.iterdir()) == ["x.parquet"]
     assert out.read_bytes() == b"old"

@@ -13,6 +13,7 @@ import torch
 
 from dcmik_cli.checkpoint import load_checkpoint
 from dcmik_cli.evaluation import METHODS, EvalConfig, evaluate
+from dcmik_cli.kinematics import pose_errors
 
 pytestmark = pytest.mark.slow
 
@@ -38,7 +39,7 @@ def test_metrics_have_every_solver_with_a_falling_curve(eval_dir: Path) -> None:
         assert len(curve) == 61, name
         assert np.isfinite(curve).all()
         assert curve[-1] < 0.5 * curve[0], f"{name}: MSE {curve[0]:.3g} -> {curve[-1]:.3g}"
-        assert 0.0 <= m["success"] <= 1.0
+        assert m["targets"] == 12 and m["success"] * 12 == pytest.approx(round(m["success"] * 12)), name
         for key in ("pos_err_median", "pos_err_p95", "rot_err_median", "iterations_median", "seconds"):
             assert np.isfinite(m[key]), (name, key)
     # The exact baseline solves reachable targets of a 2-joint chain.
@@ -70,6 +71,13 @@ def test_first_mse_is_the_mse_of_the_start_poses(tiny_chain_model: Path) -> None
     start_mse = float(((start_pose - outcome.targets) ** 2).mean())
     for name in ("gradient", "exact"):
         assert outcome.metrics["methods"][name]["mse"][0] == pytest.approx(start_mse, rel=1e-9)
+    # success is the share of targets whose joints' true pose is within the thresholds, recomputed here
+    tol = outcome.metrics["success_thresholds"]
+    for name, result in outcome.results.items():
+        pose = ckpt.arm.forward_kinematics(torch.from_numpy(result.q))
+        pe, re = pose_errors(pose, torch.from_numpy(outcome.targets))
+        within = ((pe <= tol["pos"]) & (re <= tol["rot"])).double().mean().item()
+        assert outcome.metrics["methods"][name]["success"] == pytest.approx(within), name
     # And the targets are reachable: the poses of joint vectors within the limits.
     q = ckpt.arm.sample_joints(8, np.random.default_rng(3))
     np.testing.assert_allclose(ckpt.arm.forward_kinematics(torch.from_numpy(q)).numpy(), outcome.targets)

@@ -363,7 +363,11 @@ def test_hostile_urdfs_are_refused(case: str) -> None:
 def test_real_urdfs_pass_the_checks(path: Path | str, ee: str | None) -> None:
     arm = urdf_arm(path, ee_link=ee)
     check_urdf_text(arm.urdf or "", str(path), arm.joint_names)
-    PyBulletArm(arm).close()
+    # what passed the checks loads in PyBullet with the kinematics dcmik reads from the same file
+    q = arm.sample_joints(4, np.random.default_rng(0))
+    with PyBulletArm(arm) as sim:
+        poses = sim.poses(q)
+    np.testing.assert_allclose(poses, arm.forward_kinematics(torch.from_numpy(q)).numpy(), atol=1e-5)
 
 
 def _optimizer_cases() -> dict[str, Any]:

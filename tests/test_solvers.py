@@ -13,7 +13,9 @@ from dcmik_cli.errors import DcmikError
 from dcmik_cli.kinematics import pose_errors
 from dcmik_cli.model import ModelConfig, PoseModel
 from dcmik_cli.solvers import (
+    SOLVERS,
     SolveConfig,
+    Solver,
     SolveResult,
     damped_step,
     input_gradient,
@@ -475,16 +477,25 @@ def test_restarts_and_refreshes_share_one_jacobian_call_per_iteration(
     # call of the model's Jacobian per iteration (before: one for the moved rows, one for the restarts)
     torch.manual_seed(0)
     model = PoseModel(ModelConfig(step_width=3)).double()  # untrained: many rows stall and restart
-    calls: list[int] = []
+    events: list[str] = []  # "J": a call of the model's Jacobian; "|": the end of an iteration
     jacobian = PoseModel.jacobian
+    solver = SOLVERS[method]
+    after = solver.after_iteration
 
     def counted(self: PoseModel, q: torch.Tensor, mode: str = "auto") -> tuple[torch.Tensor, torch.Tensor]:
-        calls.append(q.shape[0])
+        events.append("J")
         return jacobian(self, q, mode)
 
+    def ended(self: Solver, tau: int, rows: torch.Tensor, q: torch.Tensor) -> None:
+        events.append("|")
+        after(self, tau, rows, q)
+
     monkeypatch.setattr(PoseModel, "jacobian", counted)
+    monkeypatch.setattr(solver, "after_iteration", ended)
     _, z = targets_of(chain3, 12, seed=5)
     config = SolveConfig(method=method, iterations=20, restarts=3, patience=2, metric_every=1, seed=2)
     result = solve(chain3, z, config, model=model)
     assert result.restart is not None and (result.restart > 0).any()  # restarts did happen
-    assert 0 < len(calls) <= config.iterations
+    per_iteration = [len(part) for part in "".join(events).split("|")]
+    assert events.count("|") == int(result.iterations.max())  # every iteration was seen
+    assert events.count("J") > 0 and max(per_iteration) <= 1, per_iteration

@@ -123,6 +123,18 @@ class Arm(ABC):
         """Each joint value's unit: ``"rad"``, or ``"m"`` for a prismatic joint."""
         return ("rad",) * self.dof
 
+    @property
+    def joint_types(self) -> tuple[str, ...]:
+        """What each joint value is, for ``dcmik info``'s joint table (``?`` where the kind does not know:
+        a measured arm is known by its joint names only)."""
+        return ("?",) * self.dof
+
+    def describe(self) -> list[tuple[str, Any]]:
+        """``dcmik info``'s rows about this arm after its name and kind: ``(label, value)`` (the arm
+        length in full: two arms compare equal to 1e-9)."""
+        rows: list[tuple[str, Any]] = [("robot", "?"), ("dof", self.dof), ("arm length", f"{self.scale!r} m")]
+        return [*rows, ("base link", "?"), ("end-effector link", "?")]
+
     # --- derived from the frames -----------------------------------------------------------------
     @property
     def steps(self) -> int:

@@ -88,6 +88,17 @@ class ChainArm(Arm):
         prismatic = torch.zeros(dof, dtype=torch.bool, device=q.device)
         return geometric_jacobian(omega, origin.repeat_interleave(3, dim=1), prismatic, R[:, -1], p[:, -1], 1.0)
 
+    @property
+    def joint_types(self) -> tuple[str, ...]:
+        return tuple("universal (" + "zyx"[i % 3] + ")" for i in range(self.dof))
+
+    def describe(self) -> list[tuple[str, Any]]:
+        return [
+            ("joints", f"{self.joints} universal"),
+            ("dof", self.dof),
+            ("arm length", "1 (the unit: positions are in arm lengths)"),
+        ]
+
     def json_fields(self) -> dict[str, Any]:
         return {"joints": self.joints}
 

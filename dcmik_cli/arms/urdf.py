@@ -14,6 +14,7 @@ import io
 import logging
 import math
 import os
+import xml.etree.ElementTree as ET
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -147,6 +148,18 @@ class UrdfArm(Arm):
         sim = PyBulletArm(self)
         return sim.poses, sim.close, "pybullet"
 
+    @property
+    def joint_types(self) -> tuple[str, ...]:
+        return tuple(spec.type for spec in self.joint_specs)
+
+    def describe(self) -> list[tuple[str, Any]]:
+        rows: list[tuple[str, Any]] = [("robot", self.robot or "?"), ("dof", self.dof)]
+        rows += [("arm length", f"{self.scale!r} m"), ("base link", self.base_link or "?")]
+        rows.append(("end-effector link", self.ee_link or "?"))
+        if self.urdf is not None:
+            rows.append(("end links (--ee-link)", ", ".join(leaf_links(self.urdf, self.base_link))))
+        return rows
+
     def json_fields(self) -> dict[str, Any]:
         return {"base_link": self.base_link, "ee_link": self.ee_link, "urdf": self.urdf}
 
@@ -179,6 +192,23 @@ def resolve_urdf_path(path: str | os.PathLike[str]) -> Path:
     if not p.is_absolute() and shipped.is_file():
         return shipped
     raise DcmikError(f"URDF file not found: {path}")
+
+
+def leaf_links(urdf_text: str, base: str | None = None) -> list[str]:
+    """The candidate end effectors below ``base`` (default the root link), in file order: leaf links
+    that a movable joint moves (:func:`end_links`; a side frame on fixed joints only, such as a UR5's
+    ``base``, is none)."""
+    root = ET.fromstring(urdf_text.encode("utf-8"))
+    links = [str(link.get("name")) for link in root.iter("link")]
+    joints = []
+    for j in root.iter("joint"):
+        parent, child = j.find("parent"), j.find("child")
+        if parent is not None and child is not None:
+            joints.append((str(j.get("type")), str(parent.get("link")), str(child.get("link"))))
+    if base is None:
+        children = {child for _, _, child in joints}
+        base = next((name for name in links if name not in children), links[0] if links else "")
+    return end_links(links, joints, base)
 
 
 def urdf_arm(path: str | os.PathLike[str], ee_link: str | None = None, base_link: str | None = None) -> UrdfArm:

@@ -17,7 +17,6 @@ PyBullet's data folder).
 from __future__ import annotations
 
 import math
-import xml.etree.ElementTree as ET
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -30,33 +29,6 @@ from dcmik_cli.errors import DcmikError
 from dcmik_cli.io import atomic_path
 
 
-def leaf_links(urdf_text: str, base: str | None = None) -> list[str]:
-    """The candidate end effectors below ``base`` (default the root link), in file order: leaf links
-    that a movable joint moves (:func:`dcmik_cli.arms.urdf.end_links`; a side frame on fixed joints
-    only, such as a UR5's ``base``, is none)."""
-    from dcmik_cli.arms.urdf import end_links
-
-    root = ET.fromstring(urdf_text.encode("utf-8"))
-    links = [str(link.get("name")) for link in root.iter("link")]
-    joints = []
-    for j in root.iter("joint"):
-        parent, child = j.find("parent"), j.find("child")
-        if parent is not None and child is not None:
-            joints.append((str(j.get("type")), str(parent.get("link")), str(child.get("link"))))
-    if base is None:
-        children = {child for _, _, child in joints}
-        base = next((name for name in links if name not in children), links[0] if links else "")
-    return end_links(links, joints, base)
-
-
-def _joint_types(arm: Arm) -> list[str]:
-    if arm.kind == "chain":
-        return ["universal (" + "zyx"[i % 3] + ")" for i in range(arm.dof)]
-    if not hasattr(arm, "joint_specs"):  # a measured arm: known by its joint names only
-        return ["?"] * arm.dof
-    return [spec.type for spec in arm.joint_specs]
-
-
 def joint_table(arm: Arm) -> Table:
     """Every joint value: index, name, type and limits (degrees, metres for prismatic joints)."""
     table = Table(title=f"joints of {arm.name}", title_justify="left")
@@ -64,9 +36,7 @@ def joint_table(arm: Arm) -> Table:
         table.add_column(column, justify=justify)  # type: ignore[arg-type]
     table.add_column("upper", justify="right")
     table.add_column("unit")
-    for i, (name, kind, lo, hi) in enumerate(
-        zip(arm.joint_names, _joint_types(arm), arm.lower, arm.upper, strict=True)
-    ):
+    for i, (name, kind, lo, hi) in enumerate(zip(arm.joint_names, arm.joint_types, arm.lower, arm.upper, strict=True)):
         if kind == "prismatic":
             table.add_row(str(i), name, kind, f"{lo:.4g}", f"{hi:.4g}", "m")
         else:
@@ -75,18 +45,7 @@ def joint_table(arm: Arm) -> Table:
 
 
 def arm_rows(arm: Arm) -> list[tuple[str, Any]]:
-    rows: list[tuple[str, Any]] = [("arm", arm.name), ("kind", arm.kind)]
-    if arm.kind == "chain":
-        rows += [("joints", f"{arm.joints} universal"), ("dof", arm.dof)]
-        rows.append(("arm length", "1 (the unit: positions are in arm lengths)"))
-    else:
-        # a measured arm (issue 11) has neither robot nor links
-        rows += [("robot", getattr(arm, "robot", None) or "?"), ("dof", arm.dof), ("arm length", f"{arm.scale!r} m")]
-        base, ee = getattr(arm, "base_link", None), getattr(arm, "ee_link", None)
-        rows += [("base link", base or "?"), ("end-effector link", ee or "?")]
-        if getattr(arm, "urdf", None) is not None:
-            leaves = leaf_links(getattr(arm, "urdf", None), arm.base_link)
-            rows.append(("end links (--ee-link)", ", ".join(leaves)))
+    rows: list[tuple[str, Any]] = [("arm", arm.name), ("kind", arm.kind), *arm.describe()]
     if arm.angle_scale != 1.0:
         rows.append(("angle scale", f"{arm.angle_scale:g}"))
     rows.append(("embedded URDF", "yes" if getattr(arm, "urdf", None) else "no"))
