@@ -39,7 +39,7 @@ import torch
 from dcmik_cli.arms import Arm, check_arm_json
 from dcmik_cli.errors import DcmikError
 from dcmik_cli.io import atomic_path
-from dcmik_cli.limits import MAX_BLOCKS, MAX_CELLS, check_memory, check_size
+from dcmik_cli.limits import MAX_BLOCKS, MAX_CELLS, MAX_STEP_WIDTH, check_memory, check_size
 from dcmik_cli.model import ModelConfig, PoseModel, parameter_count
 
 FORMAT_VERSION = 1
@@ -198,7 +198,7 @@ def _model_config(d: dict[str, Any], path: str | os.PathLike[str]) -> ModelConfi
     raw = d["model_config"]
     check_size(f"{path}: model_config 'blocks'", raw.get("blocks"), MAX_BLOCKS)
     check_size(f"{path}: model_config 'cells'", raw.get("cells"), MAX_CELLS)
-    check_size(f"{path}: model_config 'step_width'", raw.get("step_width"), 3)
+    check_size(f"{path}: model_config 'step_width'", raw.get("step_width"), MAX_STEP_WIDTH)
     config = ModelConfig.from_json(raw)
     # float32 weights, plus the state dict being loaded and a float() copy
     check_memory(

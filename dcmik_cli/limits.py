@@ -31,6 +31,7 @@ MAX_JOINTS = 10_000  # joints of an arm (a chain's universal joints, a URDF's mo
 MAX_DOF = 3 * MAX_JOINTS
 MAX_BLOCKS = 10_000  # blocks per hidden layer
 MAX_CELLS = 1_000  # cells per block
+MAX_STEP_WIDTH = 3  # joint values per recurrent step: a universal joint's 3, the widest of any arm kind
 MAX_LIMIT = 1e6  # |joint limit| in rad or m: a larger value is a corrupt file, not an arm
 MAX_URDF_CHARS = 50_000_000  # URDF text stored in an artefact's metadata
 MEMORY_ENV = "DCMIK_MEMORY_LIMIT"

@@ -27,7 +27,7 @@ import torch
 from torch import Tensor, nn
 
 from dcmik_cli.errors import DcmikError, FieldError
-from dcmik_cli.limits import MAX_BLOCKS, MAX_CELLS
+from dcmik_cli.limits import MAX_BLOCKS, MAX_CELLS, MAX_STEP_WIDTH
 from dcmik_cli.recurrent import CELLS, POSE_DIM, Cell
 
 __all__ = ["CELLS", "POSE_DIM", "ModelConfig", "PoseModel", "parameter_count"]
@@ -45,7 +45,7 @@ class ModelConfig:
     def __post_init__(self) -> None:
         if self.cell not in CELLS:
             raise FieldError("cell", f"{self.cell!r} is unknown; use one of {', '.join(CELLS)}")
-        for name, most in (("blocks", MAX_BLOCKS), ("cells", MAX_CELLS), ("step_width", 100)):
+        for name, most in (("blocks", MAX_BLOCKS), ("cells", MAX_CELLS), ("step_width", MAX_STEP_WIDTH)):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise FieldError(name, f"must be a positive integer, got {value!r}")

@@ -21,6 +21,7 @@ from dcmik_cli.datasets import read_dataset
 from dcmik_cli.errors import FieldError
 from dcmik_cli.figures import reach_figure
 from dcmik_cli.generate import GenDataConfig, generate_dataset
+from dcmik_cli.limits import MAX_STEP_WIDTH
 from dcmik_cli.model import ModelConfig, PoseModel, parameter_count
 from dcmik_cli.recurrent import CELLS, Cell, register_cell
 from dcmik_cli.recurrent.rnn import RNN
@@ -275,3 +276,11 @@ def test_a_new_cell_is_one_class(toy_cell: type[Cell], tmp_path: Path) -> None:
     again = load_checkpoint(path)
     assert again.config == config and isinstance(again.model.cell, ToyCell)
     torch.testing.assert_close(again.model(q.float()), model(q.float()))
+
+
+def test_every_arm_kinds_step_fits_the_models_one_bound() -> None:
+    # ModelConfig and the checkpoint check read the same bound (limits.MAX_STEP_WIDTH)
+    assert max(cls.step_width for cls in ARM_KINDS.values()) <= MAX_STEP_WIDTH
+    assert ModelConfig(step_width=MAX_STEP_WIDTH).step_width == MAX_STEP_WIDTH
+    with pytest.raises(FieldError, match="step_width"):
+        ModelConfig(step_width=MAX_STEP_WIDTH + 1)

@@ -46,7 +46,7 @@ class SolveConfig:
     position_only: bool = False  # orientation ignored in the solve and in success (targets of 3 numbers)
     jacobian_every: int = 1  # lm: the model's Jacobian is taken every K accepted steps, Broyden-updated between
     lazy_restarts: bool = False  # restart rows wait until their target's first start stalls (saves plant rows)
-    inner_steps: int = 1  # lm with feedback: model-only steps per measured pose (eq. 4's z̃ held fixed)
+    inner_steps: int = 1  # lm, gradient with feedback: model-only steps per measured pose (z̃ held fixed)
     stall_iterations: int = 100  # a row whose best error gains < 0.1 % in this many iterations stops, stalled; 0: never
 
     def __post_init__(self) -> None:
