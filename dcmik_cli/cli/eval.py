@@ -16,6 +16,7 @@ from rich.table import Table
 
 from dcmik_cli import distributed
 from dcmik_cli.cli.common import DeviceOption, SeedOption, ThreadsOption, console, fail, parse_device, set_threads
+from dcmik_cli.io import command_files
 from dcmik_cli.units import pose_error_text
 
 if TYPE_CHECKING:
@@ -34,6 +35,7 @@ def _table(outcomes: list[EvalOutcome]) -> Table:
     return table
 
 
+@command_files(inputs=["model", "plant"], folders=["out"])
 def eval_command(
     model: list[Path] = typer.Option(..., "--model", help="checkpoint; repeat to compare models, kept apart by file"),
     out: Path = typer.Option(..., "--out", help="output folder"),

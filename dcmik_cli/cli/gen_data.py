@@ -9,9 +9,10 @@ import typer
 from dcmik_cli.arms import build_arm
 from dcmik_cli.cli.common import SeedOption, console, progress, summary_table
 from dcmik_cli.generate import GenDataConfig, generate_dataset
-from dcmik_cli.io import check_output
+from dcmik_cli.io import check_output, command_files
 
 
+@command_files(inputs=["urdf", "measurements"], outputs=["out"])
 def gen_data(
     out: Path = typer.Option(..., "--out", help="output Parquet file"),
     chain: int | None = typer.Option(None, "--chain", help="universal-joint chain with N joints"),

@@ -26,7 +26,7 @@ from rich.table import Table
 from dcmik_cli.arms import Arm, resolve_urdf_path, urdf_arm
 from dcmik_cli.cli.common import console, fail, summary_table, validation_rows
 from dcmik_cli.errors import DcmikError
-from dcmik_cli.io import atomic_path
+from dcmik_cli.io import atomic_path, command_files
 
 
 def joint_table(arm: Arm) -> Table:
@@ -166,6 +166,7 @@ def describe(
     return _urdf(path, ee_link, base_link)
 
 
+@command_files(inputs=[("file", "FILE")], outputs=["urdf_out"])
 def info(
     file: Annotated[
         str, typer.Argument(metavar="FILE", help="dataset / solution (.parquet, .json, .csv), model (.pt) or URDF")
@@ -177,14 +178,12 @@ def info(
     base_link: Annotated[str | None, typer.Option("--base-link", help="URDF only: base link")] = None,
 ) -> None:
     """Show the arm of a dataset, model, solution or URDF: joints, limits, arm length, links, training."""
-    if urdf_out is not None and urdf_out.is_dir():
-        fail(f"--urdf-out {urdf_out} is a directory; give a file name")
     arm, rows = describe(file, ee_link, base_link)
     if urdf_out is not None:
         if arm is None or not getattr(arm, "urdf", None):
             fail(f"--urdf-out: {file} holds no URDF ({'a chain arm' if arm is not None else 'no arm description'})")
         try:
-            with atomic_path(urdf_out) as tmp:
+            with atomic_path(urdf_out, "--urdf-out") as tmp:
                 tmp.write_text(getattr(arm, "urdf", None))
         except OSError as exc:
             fail(f"cannot write {urdf_out}: {exc.strerror or exc}")

@@ -16,7 +16,7 @@ from dcmik_cli import distributed
 from dcmik_cli.arms import Arm, build_arm
 from dcmik_cli.cli.common import ThreadsOption, console, fail, parse_device, progress, set_threads, summary_table
 from dcmik_cli.cli.measured import dataset_arm, open_plant, plant_meta, plant_rows, pose_source_for, random_targets
-from dcmik_cli.io import check_output
+from dcmik_cli.io import check_output, command_files
 from dcmik_cli.solutions import (
     check_solution_path,
     read_start,
@@ -33,6 +33,10 @@ from dcmik_cli.units import DEFAULT_POS_TOL_M
 TARGET_STREAM = 0x7A5  # --random targets use their own random stream, apart from the solver's restarts
 
 
+@command_files(
+    inputs=["model", "targets", "start", "urdf", "data", "plant"],
+    outputs=[("out", "--out", solution_outputs), "trace"],  # a .json solution: its NAME.meta.json too
+)
 def solve(
     out: Annotated[
         Path, typer.Option("--out", help="solution file: .parquet (full), .csv or .json (joints by name, metres)")

@@ -24,11 +24,12 @@ from dcmik_cli.cli.common import (
     summary_table,
     validation_rows,
 )
-from dcmik_cli.io import check_output
+from dcmik_cli.io import check_output, command_files
 from dcmik_cli.training import TrainConfig, TrainingInterrupted, train_model
 from dcmik_cli.units import pose_error_text
 
 
+@command_files(inputs=["data", "init_from"], outputs=["out"])
 def train(
     data: Annotated[Path, typer.Option("--data", help="gen-data Parquet file")],
     out: Annotated[Path, typer.Option("--out", help="output model checkpoint (.pt)")],
