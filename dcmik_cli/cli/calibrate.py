@@ -14,9 +14,10 @@ from typing import Annotated
 import typer
 
 from dcmik_cli.cli.common import console, summary_table
-from dcmik_cli.io import atomic_path, check_output
+from dcmik_cli.io import atomic_path, check_output, command_files
 
 
+@command_files(inputs=["urdf", "measurements"], outputs=["out", "report"])
 def calibrate(
     urdf: Annotated[str, typer.Option("--urdf", help="the nominal URDF (a file or a path in PyBullet's data)")],
     measurements: Annotated[
