@@ -222,10 +222,10 @@ class CommandFiles:
     def parameters(self) -> set[str]:
         return {name for name, _ in (*self.inputs, *self.outputs, *self.folders)}
 
-    def written(self, name: str, value: Any) -> list[Path]:
-        """The files output parameter ``name`` writes for ``value``."""
+    def companions(self, name: str, value: Any) -> list[Path]:
+        """The files output parameter ``name`` writes for ``value`` besides ``value`` itself."""
         how = dict(self.expand).get(name)
-        return [Path(v) for v in how(value)] if how is not None else [Path(value)]
+        return [Path(v) for v in how(value) if Path(v) != Path(value)] if how is not None else []
 
 
 @dataclass(frozen=True)
@@ -338,12 +338,17 @@ def check_command_files(files: CommandFiles, values: Mapping[str, Any]) -> _Run:
                     )
             written.append((flag, folder))
     outputs: list[Path] = []
+
+    def add(path: Path, flag: str) -> None:
+        check_output(path, flag, [*inputs, *written])
+        written.append((flag, path))
+        outputs.append(_absolute(path, cwd))
+
     for name, flag in files.outputs:
         for value in _values(values.get(name)):
-            for path in files.written(name, value):
-                check_output(path, flag, [*inputs, *written])
-                written.append((flag, path))
-                outputs.append(_absolute(path, cwd))
+            add(Path(value), flag)  # first: finding its companions may refuse the name itself
+            for path in files.companions(name, value):
+                add(path, flag)
     folders = [_absolute(Path(v), cwd) for name, _ in files.folders for v in _values(values.get(name))]
     absolute_inputs = tuple((flag, cwd / p) for flag, p in inputs)
     return _Run(cwd, absolute_inputs, tuple(outputs), tuple(folders))

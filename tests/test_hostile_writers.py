@@ -123,6 +123,17 @@ def test_a_plant_file_is_an_input(tmp_path: Path, capsys: pytest.CaptureFixture[
     assert plant.read_bytes() == before
 
 
+def test_the_companion_files_of_an_output_are_checked_too(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """``solve --out NAME.json`` also writes ``NAME.meta.json``: it may not be an input either."""
+    start = tmp_path / "s.meta.json"
+    start.write_bytes(VICTIM)
+    code, _, err = dcmik_in_process(
+        capsys, "solve", "--model", "m.pt", "--random", "2", "--start", str(start), "--out", str(tmp_path / "s.json")
+    )
+    assert code == 2 and "same file as --start" in err, err
+    assert start.read_bytes() == VICTIM and sorted(p.name for p in tmp_path.iterdir()) == ["s.meta.json"]
+
+
 def test_hard_links_and_symlinks_onto_an_input_are_refused(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     data = tmp_path / "data.parquet"
     data.write_bytes(VICTIM)
