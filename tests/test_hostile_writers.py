@@ -37,7 +37,7 @@ def _commands() -> dict[str, tuple[Any, Any]]:
 
 def _is_file_option(param: Any) -> bool:
     annotation = repr(param.type_descriptor.annotation)
-    if param.name in NOT_FILES or not ("Path" in annotation or "str" in annotation):
+    if param.name in NOT_FILES or param.name.endswith("_link") or not ("Path" in annotation or "str" in annotation):
         return False
     if "Path" in annotation:
         return True

@@ -29,7 +29,7 @@ from dcmik_cli.training import TrainConfig, TrainingInterrupted, train_model
 from dcmik_cli.units import pose_error_text
 
 
-@command_files(inputs=["data", "init_from"], outputs=["out"])
+@command_files(inputs=["data", "init_from", "prior"], outputs=["out"])
 def train(
     data: Annotated[Path, typer.Option("--data", help="gen-data Parquet file")],
     out: Annotated[Path, typer.Option("--out", help="output model checkpoint (.pt)")],
