@@ -497,7 +497,8 @@ struct Target {
 // success, then by its error.
 std::vector<at::Tensor> exact_solve(const at::Tensor& chain_in, const at::Tensor& targets_in, const at::Tensor& base_in, const at::Tensor& lower_in, const at::Tensor& upper_in,
                                     const at::Tensor& free_in, const at::Tensor& weights_in, const at::Tensor& gains_in,
-                                    const at::Tensor& fparams_in, const at::Tensor& iparams_in) {
+                                    const at::Tensor& fparams_in, const at::Tensor& iparams_in, int64_t n_targets,
+                                    int64_t first_target) {
   const at::Tensor chain = chain_in.contiguous(), targets = targets_in.contiguous();
   const at::Tensor base = base_in.contiguous(), lower = lower_in.contiguous(), upper = upper_in.contiguous();
   const at::Tensor free_t = free_in.to(at::kBool).contiguous(), weights = weights_in.contiguous();
@@ -508,8 +509,8 @@ std::vector<at::Tensor> exact_solve(const at::Tensor& chain_in, const at::Tensor
   const int64_t* n = ip.data_ptr<int64_t>();
   std::vector<double> sw(9);
   for (int k = 0; k < 9; ++k) sw[k] = std::sqrt(weights.data_ptr<double>()[k]);
-  Settings s{f[0], f[1], f[2], f[3], f[4], f[5] != 0.0, n[0] != 0, n[1], n[2], n[3], n[4], n[5], n[6], n[7], n[8],
-             n[9], weights.data_ptr<double>(), sw.data(), gains.data_ptr<double>(), lower.data_ptr<double>(),
+  Settings s{f[0], f[1], f[2], f[3], f[4], f[5] != 0.0, n[0] != 0, n_targets, n[2], n[3], n[4], n[5], n[6], n[7],
+             first_target, n[9], weights.data_ptr<double>(), sw.data(), gains.data_ptr<double>(), lower.data_ptr<double>(),
              upper.data_ptr<double>(), free_t.data_ptr<bool>()};
   const int64_t N = s.N, S = s.starts;
   TORCH_CHECK(targets.size(0) == N && (base.size(0) == N || base.size(0) == 1) && targets.size(1) == 9,
@@ -575,18 +576,67 @@ std::vector<at::Tensor> exact_solve(const at::Tensor& chain_in, const at::Tensor
   return {q_out, pose_out, pe_out, re_out, it_out, restart_out, queries_out, conv_out, stalled_out, curve, trace};
 }
 
+// units.pose9_to_metres: [x, y, z (metres), qx, qy, qz, qw] of 9-vectors (N, 9): the rotation rebuilt
+// from the axes (z first), Shepperd's quaternion (the largest of the four roots), w > 0 or, for a half
+// turn (|w| <= half_turn_w), the largest component positive
+at::Tensor pose_to_xyzquat(const at::Tensor& pose_in, double scale, double half_turn_w) {
+  TORCH_CHECK(pose_in.scalar_type() == at::kDouble && pose_in.device().is_cpu(), "fastkin: CPU float64 only");
+  TORCH_CHECK(pose_in.dim() == 2 && pose_in.size(1) == 9, "fastkin: poses must be (N, 9)");
+  const at::Tensor pose = pose_in.contiguous();
+  const int64_t N = pose.size(0);
+  at::Tensor out = at::empty({N, 7}, pose.options());
+  const double* a = pose.data_ptr<double>();
+  double* o = out.data_ptr<double>();
+  for (int64_t n = 0; n < N; ++n, a += 9, o += 7) {
+    double z[3] = {a[3], a[4], a[5]}, x[3] = {a[6], a[7], a[8]}, y[3];
+    const double nz = std::sqrt(z[0] * z[0] + z[1] * z[1] + z[2] * z[2]);
+    for (double& v : z) v /= nz;
+    const double d = x[0] * z[0] + x[1] * z[1] + x[2] * z[2];
+    for (int k = 0; k < 3; ++k) x[k] -= d * z[k];
+    const double nx = std::sqrt(x[0] * x[0] + x[1] * x[1] + x[2] * x[2]);
+    for (double& v : x) v /= nx;
+    cross(z, x, y);
+    // R = [x y z] (columns): r_ij = column j's component i
+    const double r00 = x[0], r01 = y[0], r02 = z[0], r10 = x[1], r11 = y[1], r12 = z[1], r20 = x[2], r21 = y[2],
+                 r22 = z[2];
+    const double t[4] = {1 + r00 + r11 + r22, 1 + r00 - r11 - r22, 1 - r00 + r11 - r22, 1 - r00 - r11 + r22};
+    int k = 0;
+    for (int i = 1; i < 4; ++i)
+      if (t[i] > t[k]) k = i;
+    const double s = 2.0 * std::sqrt(std::max(t[k], 1e-300)), big = s * s / 4;
+    double q[4];  // x, y, z, w
+    if (k == 0) q[0] = r21 - r12, q[1] = r02 - r20, q[2] = r10 - r01, q[3] = big;
+    else if (k == 1) q[0] = big, q[1] = r01 + r10, q[2] = r02 + r20, q[3] = r21 - r12;
+    else if (k == 2) q[0] = r01 + r10, q[1] = big, q[2] = r12 + r21, q[3] = r02 - r20;
+    else q[0] = r02 + r20, q[1] = r12 + r21, q[2] = big, q[3] = r10 - r01;
+    for (double& v : q) v /= s;
+    const double nq = std::sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]);
+    for (double& v : q) v /= nq;
+    int m = 0;
+    for (int i = 1; i < 4; ++i)
+      if (std::fabs(q[i]) > std::fabs(q[m])) m = i;
+    const double ref = std::fabs(q[3]) > half_turn_w ? q[3] : q[m];
+    const double sign = ref > 0 ? 1.0 : (ref < 0 ? -1.0 : 0.0);
+    o[0] = a[0] * scale, o[1] = a[1] * scale, o[2] = a[2] * scale;
+    for (int i = 0; i < 4; ++i) o[3 + i] = q[i] * sign;
+  }
+  return out;
+}
+
 }  // namespace
 
 TORCH_LIBRARY(dcmik_fastkin, m) {
   m.def("fk(Tensor q, Tensor chain) -> Tensor");
   m.def("fk_jac(Tensor q, Tensor chain) -> (Tensor, Tensor)");
+  m.def("pose_to_xyzquat(Tensor pose, float scale, float half_turn_w) -> Tensor");
   m.def(
       "exact_solve(Tensor chain, Tensor targets, Tensor base, Tensor lower, Tensor upper, Tensor free, "
-      "Tensor weights, Tensor gains, Tensor fparams, Tensor iparams) -> Tensor[]");
+      "Tensor weights, Tensor gains, Tensor fparams, Tensor iparams, int n_targets, int first_target) -> Tensor[]");
 }
 
 TORCH_LIBRARY_IMPL(dcmik_fastkin, CPU, m) {
   m.impl("fk", &fk);
   m.impl("fk_jac", &fk_jac);
+  m.impl("pose_to_xyzquat", &pose_to_xyzquat);
   m.impl("exact_solve", &exact_solve);
 }

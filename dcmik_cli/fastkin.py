@@ -90,6 +90,17 @@ def fk_jac(arm: Any, q: Tensor) -> tuple[Tensor, Tensor] | None:
     return None if chain is None else ops().fk_jac(q, chain)
 
 
+def pose_to_xyzquat(pose: np.ndarray, scale: float, half_turn_w: float) -> np.ndarray | None:
+    """``(N, 7)`` metres and x, y, z, w quaternions of 9-vectors (:func:`dcmik_cli.units.pose9_to_metres`),
+    or ``None`` without the compiled kernels."""
+    kernels = ops()
+    if kernels is None:
+        return None
+    return kernels.pose_to_xyzquat(
+        torch.from_numpy(np.ascontiguousarray(pose)), float(scale), float(half_turn_w)
+    ).numpy()
+
+
 def chain_from_transforms(
     T_prev: np.ndarray, axes: np.ndarray, prismatic: np.ndarray, T_tail: np.ndarray, scale: float
 ) -> np.ndarray:

@@ -26,6 +26,7 @@ import numpy as np
 
 from dcmik_cli.errors import DcmikError
 
+FAST_ROWS = 64  # pose9_to_metres of up to this many rows takes fastkin's loop instead of numpy's passes
 HALF_TURN_W = 1e-6  # below this |w| a quaternion's sign is chosen by its largest component
 AXIS_TOL = 1e-6  # |z| - 1, |x| - 1 and z·x of a 9-wide pose must be within this
 POSE_FLAG = "--pose"
@@ -64,14 +65,11 @@ def normalise_quaternions(quat: Any, what: str = "quaternions") -> np.ndarray:
 def quat_to_matrix(quat: Any, what: str = "quaternions") -> np.ndarray:
     """Rotation matrices ``(N, 3, 3)`` of quaternions ``(N, 4)`` in x, y, z, w order (normalised first)."""
     x, y, z, w = normalise_quaternions(quat, what).T
-    return np.stack(
-        [
-            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], axis=-1),
-            np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], axis=-1),
-            np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], axis=-1),
-        ],
-        axis=-2,
-    )
+    R = np.empty((len(x), 3, 3))  # filled in place: a tenth of the cost of stacking rows (one pose per call)
+    R[:, 0, 0], R[:, 0, 1], R[:, 0, 2] = 1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)
+    R[:, 1, 0], R[:, 1, 1], R[:, 1, 2] = 2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)
+    R[:, 2, 0], R[:, 2, 1], R[:, 2, 2] = 2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)
+    return R
 
 
 def matrix_to_quat(R: Any) -> np.ndarray:
@@ -213,6 +211,12 @@ def pose9_to_metres(arm: Any, pose: Any) -> tuple[np.ndarray, np.ndarray]:
         a = a[None]
     if a.ndim != 2 or a.shape[1] != 9:
         raise DcmikError(f"poses must have 9 values per row, got shape {a.shape}")
+    if len(a) <= FAST_ROWS:  # one pose of a control loop: compiled where it can be, the same to rounding
+        from dcmik_cli import fastkin
+
+        out = fastkin.pose_to_xyzquat(a, _scale(arm), HALF_TURN_W)
+        if out is not None:
+            return out[:, :3], out[:, 3:]
     return a[:, :3] * _scale(arm), matrix_to_quat(axes_to_rotation(a))
 
 

@@ -149,3 +149,16 @@ def test_random_starts_are_the_loops(monkeypatch: pytest.MonkeyPatch) -> None:
     assert (fast.restart > 0).any()
     np.testing.assert_array_equal(fast.restart, ref.restart)
     np.testing.assert_allclose(fast.q, ref.q, rtol=0, atol=1e-7)
+
+
+def test_pose_to_xyzquat_matches_numpy() -> None:
+    """units.pose9_to_metres' compiled path for a few rows against its numpy path, half turns included."""
+    from dcmik_cli.units import HALF_TURN_W, axes_to_rotation, matrix_to_quat
+
+    arm = ARMS["panda"]()
+    _, poses = arm.random_targets(40, np.random.default_rng(8))
+    half = np.array([[0.1, 0.2, 0.3, 0, 0, -1, 1, 0, 0], [0.1, 0.2, 0.3, 0, 0, 1, -1, 0, 0]], dtype=np.float64)
+    poses = np.concatenate([poses, half])
+    out = fastkin.pose_to_xyzquat(poses, arm.scale, HALF_TURN_W)
+    np.testing.assert_allclose(out[:, :3], poses[:, :3] * arm.scale, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(out[:, 3:], matrix_to_quat(axes_to_rotation(poses)), rtol=0, atol=1e-12)

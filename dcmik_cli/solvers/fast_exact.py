@@ -55,14 +55,14 @@ def _settings(arm: Any, config: SolveConfig, constants: tuple[tuple[str, float],
     fparams = [config.damping, config.pos_tol, config.rot_tol, c["stall_gain"], c["stall_rel"], config.position_only]
     iparams = [
         config.lazy_restarts,
-        0,  # the number of targets, set per call
+        0,  # the number of targets: an argument of the call
         config.restarts + 1,
         config.iterations,
         config.patience,
         config.stall_iterations,
         config.seed,
         c["restart_stream"],
-        0,  # the first target's index, set per call
+        0,  # the first target's index: an argument of the call
         c["pad_limit"],
     ]
     return (
@@ -87,12 +87,20 @@ def exact_solve(
     limits in the kernel), restarts drawn from the loop's streams. ``constants``: the loop's
     ``stall_gain``, ``stall_rel``, ``restart_stream`` and ``pad_limit``."""
     free, weights, gains, fparams, iparams = _settings(arm, config, tuple(sorted(constants.items())))
-    iparams = iparams.clone()
-    iparams[1] = targets.shape[0]
-    iparams[8] = first_target
     lower, upper = _limits(arm)
     out = fastkin.ops().exact_solve(
-        fastkin.chain_tensor(arm), targets, base, lower, upper, free, weights, gains, fparams, iparams
+        fastkin.chain_tensor(arm),
+        targets,
+        base,
+        lower,
+        upper,
+        free,
+        weights,
+        gains,
+        fparams,
+        iparams,
+        targets.shape[0],
+        first_target,
     )
     q, pose, pos_err, rot_err, iterations, restart, queries, converged, stalled, curve, trace = (t.numpy() for t in out)
     if _full_turns(arm):  # as the loop does: whole turns moved to the equivalent nearest the start

@@ -149,6 +149,8 @@ def as_batch(x: Tensor | np.ndarray, width: int, rows: int | None, what: str) ->
         raise DcmikError(f"{what} has no rows")
     if rows is not None and t.shape[0] not in (1, rows):
         raise DcmikError(f"{what} has {t.shape[0]} rows; give one per target ({rows}) or a single row")
-    if not torch.isfinite(t).all():
+    # numpy's check of a CPU tensor costs a microsecond, torch's two dispatched operators ten or more
+    finite_ = np.isfinite(t.numpy()).all() if t.device.type == "cpu" else bool(torch.isfinite(t).all())
+    if not finite_:
         raise DcmikError(f"{what} has NaN or infinite values")
     return t
