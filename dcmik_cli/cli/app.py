@@ -22,7 +22,7 @@ from dcmik_cli.cli import eval as eval_cli
 from dcmik_cli.cli.common import console, err_console, report_error
 from dcmik_cli.cli.help import epilog
 from dcmik_cli.errors import DcmikError
-from dcmik_cli.io import interrupts_raise
+from dcmik_cli.io import end_process, interrupts_raise
 
 
 def package_version() -> str:
@@ -118,9 +118,14 @@ def main(argv: list[str] | None = None) -> None:
         _main(argv)
     except SystemExit as exc:
         code = exc.code
-        distributed.leave_process(code if isinstance(code, int) else (0 if code is None else 1))
+        status = code if isinstance(code, int) else (0 if code is None else 1)
+        distributed.leave_process(status)
+        if argv is None:  # the process's own entry point (tests call main([...]) in their process)
+            end_process(status)
         raise
     distributed.leave_process(0)  # one of several processes: no interpreter shutdown (it can abort)
+    if argv is None:
+        end_process(0)  # user code ran (a plant): its threads and atexit hooks do not outlive dcmik
 
 
 def _main(argv: list[str] | None) -> None:

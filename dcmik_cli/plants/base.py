@@ -31,12 +31,32 @@ def register_plant_kind(cls: P) -> P:
     return cls
 
 
+def as_numbers(raw: Any, what: str) -> np.ndarray:
+    """A plant's answer as a float64 array: a torch tensor is detached first (``requires_grad`` too);
+    complex values, and anything that is not numbers, are a :class:`DcmikError` naming ``what``."""
+    if isinstance(raw, np.ndarray) and raw.dtype == np.float64:
+        return raw
+    if isinstance(raw, Tensor):
+        raw = raw.detach().cpu().resolve_conj().resolve_neg()
+    try:
+        arr = np.asarray(raw)
+        if np.iscomplexobj(arr):
+            raise DcmikError(f"{what} returned complex values; poses are real numbers")
+        if arr.dtype.kind not in "biuf" and arr.dtype != object:
+            raise TypeError(arr.dtype)
+        return arr.astype(np.float64)
+    except DcmikError:
+        raise
+    except (TypeError, ValueError, RuntimeError, OverflowError, AttributeError) as exc:
+        why = str(exc).strip().splitlines()[0][:120] if str(exc).strip() else ""
+        raise DcmikError(
+            f"{what} returned {type(raw).__name__}, not an array of numbers" + (f" ({why})" if why else "")
+        ) from None
+
+
 def to_pose9(arm: Any, raw: Any, rows: int, name: str) -> np.ndarray:
     """The arm's 9-vectors ``(rows, 9)`` of a plant's answer ``(rows, 7)`` or ``(rows, 4, 4)`` in metres."""
-    try:
-        out = np.asarray(raw, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise DcmikError(f"plant {name} returned {type(raw).__name__}, not an array of numbers") from None
+    out = as_numbers(raw, f"plant {name}")
     expected = f"expected ({rows}, 7) [x, y, z, qx, qy, qz, qw] or ({rows}, 4, 4) for {rows} joint rows"
     if out.shape not in ((rows, 7), (rows, 4, 4)):
         raise DcmikError(f"plant {name} returned shape {out.shape}; {expected}")
