@@ -25,9 +25,9 @@ from dcmik_cli.limits import MAX_STEP_WIDTH
 from dcmik_cli.model import ModelConfig, PoseModel, parameter_count
 from dcmik_cli.recurrent import CELLS, Cell, register_cell
 from dcmik_cli.recurrent.rnn import RNN
-from dcmik_cli.schedules import SCHEDULES
+from dcmik_cli.schedules import SCHEDULES, Schedule, register_schedule
 from dcmik_cli.solvers import SOLVERS, Measured, SolveConfig, Solver, eval_methods, register_solver, solve
-from dcmik_cli.training import TrainConfig
+from dcmik_cli.training import TrainConfig, learning_rate, make_optimizer
 
 
 class JacobianTransposeSolver(Solver):
@@ -284,3 +284,36 @@ def test_every_arm_kinds_step_fits_the_models_one_bound() -> None:
     assert ModelConfig(step_width=MAX_STEP_WIDTH).step_width == MAX_STEP_WIDTH
     with pytest.raises(FieldError, match="step_width"):
         ModelConfig(step_width=MAX_STEP_WIDTH + 1)
+
+
+class ConstantSchedule(Schedule):
+    """A toy schedule: SGD at one learning rate for five epochs, the batch's mean gradient."""
+
+    name = "toy-constant"
+
+    @staticmethod
+    def epochs(config: TrainConfig) -> int:
+        return 5
+
+    @staticmethod
+    def learning_rate(config: TrainConfig, epoch: int, step: int, steps_per_epoch: int) -> float:
+        return 0.25 if config.lr is None else config.lr
+
+    @staticmethod
+    def optimizer(config: TrainConfig, params: list[torch.nn.Parameter], fused: bool) -> torch.optim.Optimizer:
+        return torch.optim.SGD(params, lr=0.25)
+
+
+def test_a_new_schedule_is_one_class() -> None:
+    register_schedule(ConstantSchedule)
+    try:
+        config = TrainConfig(schedule="toy-constant")
+        assert config.total_epochs == 5 and config.schedule_rules is ConstantSchedule
+        assert {learning_rate(config, e, s, 10) for e in range(5) for s in range(10)} == {0.25}
+        assert learning_rate(TrainConfig(schedule="toy-constant", lr=0.5), 0, 0, 10) == 0.5
+        optimizer = make_optimizer(config, PoseModel(ModelConfig(blocks=2, cells=2)))
+        assert isinstance(optimizer, torch.optim.SGD)
+    finally:
+        SCHEDULES.pop(ConstantSchedule.name)
+    with pytest.raises(FieldError, match="use one of default, paper"):
+        TrainConfig(schedule="toy-constant")
