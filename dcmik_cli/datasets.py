@@ -103,8 +103,10 @@ def read_meta(path: str | os.PathLike[str], required: bool = True) -> dict[str, 
         return None
     try:
         meta = json.loads(raw)
-    except json.JSONDecodeError:
+    except (json.JSONDecodeError, UnicodeDecodeError):
         raise DcmikError(f"{path} has corrupt 'dcmik' metadata") from None
+    except RecursionError:  # a few kilobytes of [[[[...]]]]
+        raise DcmikError(f"{path} has corrupt 'dcmik' metadata (nested too deeply)") from None
     if not isinstance(meta, dict):
         raise DcmikError(f"{path} has corrupt 'dcmik' metadata")
     return meta

@@ -33,6 +33,9 @@ MAX_BLOCKS = 10_000  # blocks per hidden layer
 MAX_CELLS = 1_000  # cells per block
 MAX_STEP_WIDTH = 3  # joint values per recurrent step: a universal joint's 3, the widest of any arm kind
 MAX_LIMIT = 1e6  # |joint limit| in rad or m: a larger value is a corrupt file, not an arm
+# |position| in metres (arm lengths for chains and inside the 9-vector): squared errors of 1e308 overflow,
+# and no arm reaches a thousand kilometres
+MAX_COORDINATE = 1e6
 MAX_URDF_CHARS = 50_000_000  # URDF text stored in an artefact's metadata
 MEMORY_ENV = "DCMIK_MEMORY_LIMIT"
 SMALL_NEED = 16 * 2**20  # bytes: check_memory takes a need below this as granted

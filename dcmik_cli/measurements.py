@@ -29,12 +29,14 @@ import numpy as np
 
 from dcmik_cli.arms.measured import MeasuredArm, measured_arm
 from dcmik_cli.errors import DcmikError, FieldError
+from dcmik_cli.limits import MAX_COORDINATE, MAX_LIMIT
 from dcmik_cli.units import poses_from_metres
 
 POSE_COLUMNS = ("x", "y", "z", "qx", "qy", "qz", "qw")
 SUFFIXES = (".csv", ".parquet")
 MIN_ROWS = 2
 QUAT_TOL = 1e-3  # |‖quaternion‖ − 1| above this is bad input
+MIN_ARM_LENGTH = 1e-6  # metres: positions are divided by the arm length
 
 
 @dataclass(frozen=True)
@@ -64,7 +66,19 @@ def parse_limits(text: str | None, dof: int, field: str) -> np.ndarray | None:
         raise FieldError(field, f"has {len(values)} values, the measurements have {dof} joints")
     if not np.isfinite(values).all():
         raise FieldError(field, f"must be finite numbers, got {text!r}")
+    if (np.abs(values) > MAX_LIMIT).any():
+        raise FieldError(field, f"has a limit beyond ±{MAX_LIMIT:g}, got {text!r}")
     return values
+
+
+def _check_magnitude(values: np.ndarray, names: list[str] | tuple[str, ...], bound: float, where: str) -> None:
+    """Refuse a value beyond ``±bound`` (more than float64 squares and sums survive), naming its column."""
+    big = np.abs(values) > bound
+    if big.any():
+        i, j = (int(v[0]) for v in np.nonzero(big))
+        raise DcmikError(
+            f"{where}: row {i} has {names[j]} = {values[i, j]:g}, beyond ±{bound:g} ({int(big.any(axis=1).sum())} rows)"
+        )
 
 
 def read_measurements(
@@ -101,7 +115,10 @@ def read_measurements(
     q = scalar_columns(table, joints, path, what)
     xyz = scalar_columns(table, POSE_COLUMNS[:3], path, what)
     quat = scalar_columns(table, POSE_COLUMNS[3:], path, what)
-    norm = np.linalg.norm(quat, axis=1)
+    _check_magnitude(q, joints, MAX_LIMIT, where)  # 1e308 or a uint64 of 2**63: not a joint value
+    _check_magnitude(xyz, POSE_COLUMNS[:3], MAX_COORDINATE, where)
+    with np.errstate(over="ignore"):  # (1e308, ...) has an infinite norm, refused below as not 1
+        norm = np.linalg.norm(quat, axis=1)
     bad = np.abs(norm - 1.0) > QUAT_TOL
     if bad.any():
         i = int(np.argmax(bad))
@@ -123,6 +140,8 @@ def read_measurements(
             raise DcmikError(f"{where}: every measured position is the base origin; give --arm-length")
     elif not (np.isfinite(arm_length) and arm_length > 0):
         raise FieldError("arm_length", f"must be positive, got {arm_length}")
+    elif not MIN_ARM_LENGTH <= arm_length <= MAX_COORDINATE:  # positions are divided by it
+        raise FieldError("arm_length", f"must lie in [{MIN_ARM_LENGTH:g}, {MAX_COORDINATE:g}] metres, got {arm_length}")
     arm = measured_arm(joints, lo, hi, float(arm_length), label=label or Path(path).stem)
     pose, _ = poses_from_metres(arm, xyz, quat, where)
     return Measurements(arm=arm, q=q, pose=pose, source=str(path))

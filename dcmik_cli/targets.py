@@ -139,6 +139,8 @@ def _load_json(path: Path, what: str) -> Any:
         return json.loads(path.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise DcmikError(f"{what} {path} is not a readable JSON file: {exc}".lstrip()) from None
+    except RecursionError:  # a few kilobytes of [[[[...]]]]
+        raise DcmikError(f"{what} {path} is not a readable JSON file: nested too deeply".lstrip()) from None
 
 
 def _json_rows(path: Path, what: str) -> list[dict[str, Any]]:

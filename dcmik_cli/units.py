@@ -25,19 +25,28 @@ from typing import Any
 import numpy as np
 
 from dcmik_cli.errors import DcmikError
+from dcmik_cli.limits import MAX_COORDINATE, MAX_LIMIT
 
 FAST_ROWS = 64  # pose9_to_metres of up to this many rows takes fastkin's loop instead of numpy's passes
 HALF_TURN_W = 1e-6  # below this |w| a quaternion's sign is chosen by its largest component
 AXIS_TOL = 1e-6  # |z| - 1, |x| - 1 and z·x of a 9-wide pose must be within this
+POSITION_NAMES = ("x", "y", "z")
+POSE9_NAMES = ("x", "y", "z", "z axis x", "z axis y", "z axis z", "x axis x", "x axis y", "x axis z")
 POSE_FLAG = "--pose"
 POSE_HELP = "X,Y,Z[,QX,QY,QZ,QW]: metres (arm lengths for chains) and a quaternion in x, y, z, w order"
 # the success tolerance of a position when none is given: 1 mm (1e-3 arm lengths of a chain, whose unit is its length)
 DEFAULT_POS_TOL_M = 1e-3
 
 
-def _rows(values: Any, width: int, what: str) -> np.ndarray:
-    """``values`` as a float64 ``(N, width)`` array (one row may be given as ``(width,)``), all finite."""
-    a = np.asarray(values, dtype=np.float64)
+def _rows(
+    values: Any, width: int, what: str, names: tuple[str, ...] | None = None, bound: float | None = None
+) -> np.ndarray:
+    """``values`` as a float64 ``(N, width)`` array (one row may be given as ``(width,)``), all finite
+    and, with ``bound``, within ``±bound`` (``names``: the columns, for the message)."""
+    try:
+        a = np.asarray(values, dtype=np.float64)
+    except (TypeError, ValueError, OverflowError):
+        raise DcmikError(f"{what} must be numbers, got {type(values).__name__}") from None
     if a.ndim == 1:
         a = a[None, :]
     if a.ndim != 2 or a.shape[1] != width:
@@ -47,6 +56,15 @@ def _rows(values: Any, width: int, what: str) -> np.ndarray:
     bad = ~np.isfinite(a).all(axis=1)
     if bad.any():
         raise DcmikError(f"{what}: row {int(np.argmax(bad))} has NaN or infinite values ({int(bad.sum())} rows)")
+    if bound is not None:
+        big = np.abs(a) > bound
+        if big.any():
+            i, j = (int(v[0]) for v in np.nonzero(big))
+            column = names[j] if names is not None else f"value {j + 1}"
+            raise DcmikError(
+                f"{what}: row {i} has {column} = {a[i, j]:g}, beyond ±{bound:g}, more than dcmik can compute "
+                f"with ({int(big.any(axis=1).sum())} rows)"
+            )
     return a
 
 
@@ -54,12 +72,18 @@ def _rows(values: Any, width: int, what: str) -> np.ndarray:
 def normalise_quaternions(quat: Any, what: str = "quaternions") -> np.ndarray:
     """Unit quaternions ``(N, 4)`` (x, y, z, w) from any non-zero finite ones; a zero one is bad input."""
     q = _rows(quat, 4, what)
-    norm = np.linalg.norm(q, axis=1)
+    # scaled by the largest component first: the norm of (1e308, 1e308, 1e308, 1e308) overflows to inf
+    # (and q / inf would be the zero quaternion, silently read as the identity)
+    big = np.abs(q).max(axis=1, keepdims=True)
+    unit = q / np.where(big > 0, big, 1.0)
+    inner = np.linalg.norm(unit, axis=1)
+    with np.errstate(over="ignore"):  # an infinite norm is fine here: only a tiny one is refused
+        norm = big[:, 0] * inner
     # A quaternion this short has no direction to normalise to: it is a typo, not a rotation.
     bad = norm < 1e-9
     if bad.any():
         raise DcmikError(f"{what}: row {int(np.argmax(bad))} is a zero quaternion (x, y, z, w = 0, 0, 0, 0)")
-    return q / norm[:, None]
+    return unit / inner[:, None]
 
 
 def quat_to_matrix(quat: Any, what: str = "quaternions") -> np.ndarray:
@@ -111,7 +135,7 @@ def matrix_to_quat(R: Any) -> np.ndarray:
 def rpy_to_matrix(rpy: Any, what: str = "roll, pitch, yaw") -> np.ndarray:
     """Rotations ``(N, 3, 3)`` of roll, pitch, yaw ``(N, 3)`` in radians: ``Rz(yaw) · Ry(pitch) · Rx(roll)``
     (the URDF ``rpy`` attribute and ROS's fixed-axis X-Y-Z convention)."""
-    roll, pitch, yaw = _rows(rpy, 3, what).T
+    roll, pitch, yaw = _rows(rpy, 3, what, ("roll", "pitch", "yaw"), MAX_LIMIT).T
     cr, sr, cp, sp, cy, sy = np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch), np.cos(yaw), np.sin(yaw)
     return np.stack(
         [
@@ -130,7 +154,7 @@ def check_pose9(pose: Any, what: str = "targets") -> np.ndarray:
     Returns it as float64. Metres written straight into the 9-vector still pass (only the position is
     scaled); a hand-made orientation that is not a rotation does not, so it cannot give a silent 0 %.
     """
-    p = _rows(pose, 9, what)
+    p = _rows(pose, 9, what, POSE9_NAMES, MAX_COORDINATE)
     z, x = p[:, 3:6], p[:, 6:9]
     dev = np.stack(
         [np.abs(np.linalg.norm(z, axis=1) - 1), np.abs(np.linalg.norm(x, axis=1) - 1), np.abs((z * x).sum(1))], axis=1
@@ -176,11 +200,13 @@ def _scale(arm: Any) -> float:
 
 def pose9_from_rotation(arm: Any, xyz: Any, R: Any, what: str = "targets") -> np.ndarray:
     """9-vectors ``(N, 9)`` of positions ``(N, 3)`` (metres; arm lengths for chains) and rotations."""
-    p = _rows(xyz, 3, what)
+    p = _rows(xyz, 3, what, POSITION_NAMES, MAX_COORDINATE)
     R = np.asarray(R, dtype=np.float64).reshape(-1, 3, 3)
     if len(R) != len(p):
         raise DcmikError(f"{what}: {len(p)} positions but {len(R)} orientations")
-    return np.concatenate([p / _scale(arm), rotation_to_axes(R)], axis=1)
+    pose = np.concatenate([p / _scale(arm), rotation_to_axes(R)], axis=1)
+    _rows(pose[:, :3], 3, f"{what} (in arm lengths)", POSITION_NAMES, MAX_COORDINATE)  # a tiny arm length
+    return pose
 
 
 def poses_from_metres(
@@ -192,7 +218,7 @@ def poses_from_metres(
     ``arm`` is an :class:`~dcmik_cli.arms.Arm` (its ``scale``) or the scale itself. Position-only rows
     carry the identity orientation, which the solver ignores for them.
     """
-    p = _rows(xyz, 3, what)
+    p = _rows(xyz, 3, what, POSITION_NAMES, MAX_COORDINATE)
     if quat is None:
         R = np.broadcast_to(np.eye(3), (len(p), 3, 3))
         only = np.ones(len(p), dtype=bool)
@@ -237,6 +263,8 @@ def parse_pose(text: str, flag: str = POSE_FLAG) -> np.ndarray:
         raise DcmikError(f"{flag} takes 3 or 7 numbers, not {len(values)}: {usage}")
     if not np.isfinite(values).all():
         raise DcmikError(f"{flag} has a NaN or infinite number: {usage}")
+    if (np.abs(values[:3]) > MAX_COORDINATE).any():
+        raise DcmikError(f"{flag} {text}: a position beyond ±{MAX_COORDINATE:g} is more than dcmik can compute with")
     if len(values) == 7 and math.sqrt(float((values[3:] ** 2).sum())) < 1e-9:
         raise DcmikError(f"{flag} has a zero quaternion (0,0,0,0 is no rotation; the identity is 0,0,0,1): {usage}")
     return values
