@@ -1,74 +1,109 @@
-# `make realarm` (issue 11): the Panda with a seeded calibration error as the "real" arm, seen only
-# through 2,000 measurements and as a plant in the loop; rows (a)-(e) of the issue, all judged on the
-# real arm. Every step is a file in out/realarm/ (a rerun skips what is done); the report goes to
-# reports/realarm/README.md with errors.png. RA_TARGETS=100 makes a quick run.
+# `make realarm` (issues 11 and 20): the Panda and four "real" arms that differ from it (plants:
+# geometric, transmission, compliance, all), each seen through N noisy measurements (the budget) and as
+# a plant in the loop. For every plant and budget: calibrate the URDF, train the residual DCMs, solve
+# with every method open loop and in the loop at two tolerances, judge every answer on the plant.
+# Every step is a file under out/realarm/ (a rerun skips what is done); the report goes to
+# reports/realarm/README.md. A smaller run: RA_CASES="geometric/3000 all/10000" RA_TARGETS=200.
 RA := out/realarm
 RA_REPORT := reports/realarm
 RA_PY := $(BIN)/python -m pipelines.realarm
+RA_NOMINAL := franka_panda/panda.urdf
+RA_EE := panda_hand
+RA_CASES ?= $(foreach p,geometric transmission compliance all,$(foreach n,1000 3000 10000,$(p)/$(n)))
 RA_TARGETS ?= 1000
-RA_MEASUREMENTS ?= 2000
 RA_RESTARTS ?= 4
 RA_ITERATIONS ?= 150
 RA_EPOCHS ?= 100
-# plant rows are the cost: restarts wake only when a target's first start stalls, and the learned solvers
-# take model-only steps between two measured poses (eq. 4's desired output held fixed)
-RA_FRUGAL := --lazy-restarts
-RA_PLANT := --plant $(RA)/real.urdf --plant-ee-link panda_hand
-RA_SOLVE = --targets $(RA)/targets.parquet --iterations $(RA_ITERATIONS) --restarts $(RA_RESTARTS) --seed 1 $(RA_FRUGAL)
+RA_FT_EPOCHS ?= 30
+RA_MEASURED_EPOCHS ?= 150
+# the residual is smooth and small: a small DCM, few epochs
+RA_RES_TRAIN ?= --blocks 16 --cells 2 --epochs 40
+RA_ROWS ?= exact-nominal exact-cal fd dcm-nominal dcm-finetuned dcm-measured res-nominal-lm res-nominal-gradient res-cal-lm res-cal-gradient
+RA_MODES ?= open loose tight
+
+RA_PLANTS := $(sort $(foreach c,$(RA_CASES),$(firstword $(subst /, ,$(c)))))
+RA_SOLVE = --iterations $(RA_ITERATIONS) --restarts $(RA_RESTARTS) --seed 1 --lazy-restarts
 RA_LM := --method lm --inner-steps 5
 RA_GRADIENT := --method gradient --eta 0.5 --metric-every 1 --inner-steps 10
+# open loop: no plant, the model (or URDF) alone, solved tighter than either tolerance; in the loop: the plant
+RA_MODE_open := --no-feedback --pos-tol-m 1e-5 --rot-tol 1e-4
+RA_MODE_loose := --pos-tol-m 0.00132 --rot-tol 0.01
+RA_MODE_tight := --pos-tol-m 0.0001 --rot-tol 0.001
+# which modes each row has (fd needs the plant; the rest answer open loop too)
+RA_MODES_fd := loose tight
+RA_PLANT_ROWS := exact-nominal fd dcm-nominal
 
 .PHONY: realarm
 realarm: $(RA_REPORT)/README.md
 	@echo
 	@echo "realarm report: $(RA_REPORT)/README.md"
 
-# the nominal model: the bench's recipe
+# the nominal model (the paper's DCM): the bench's recipe
 $(RA)/nominal-data.parquet: $(STAMP)
-	$(DCMIK) gen-data --urdf franka_panda/panda.urdf --ee-link panda_hand --samples 20000 --seed 0 --out $@
+	$(DCMIK) gen-data --urdf $(RA_NOMINAL) --ee-link $(RA_EE) --samples 20000 --seed 0 --out $@
 
 $(RA)/nominal-model.pt: $(RA)/nominal-data.parquet
 	$(call train_model,$@,--data $< --epochs $(RA_EPOCHS) --seed 0)
 
-# the real arm, its measurements (as a tracker gives them) and reachable targets of it
-$(RA)/real.urdf: pipelines/realarm.py $(STAMP)
+$(RA)/real.urdf: $(STAMP)
 	$(RA_PY) perturb --out $@
 
-$(RA)/measurements.csv: $(RA)/real.urdf
-	$(RA_PY) measure --real $< --samples $(RA_MEASUREMENTS) --out $@
+# $(1) solution file, $(2) plant folder, $(3) prerequisites, $(4) solve arguments, $(5) mode
+define ra_solve_rule
+$(1): $(2)/targets.csv $(3)
+	$$(DCMIK) solve $(4) --targets $(2)/targets.csv $$(RA_SOLVE) $$(RA_MODE_$(5)) $(if $(filter-out open,$(5)),--plant $(2)/plant.json --plant-ee-link $(RA_EE)) --out $$@
+endef
+# $(1) folder, $(2) row, $(3) plant folder, $(4) prerequisites, $(5) solve arguments
+ra_row = $(foreach m,$(filter $(or $(RA_MODES_$(2)),$(RA_MODES)),$(RA_MODES)),$(eval $(call ra_solve_rule,$(1)/$(2)-$(m).parquet,$(3),$(4),$(5),$(m))))
+ra_files = $(foreach m,$(filter $(or $(RA_MODES_$(2)),$(RA_MODES)),$(RA_MODES)),$(1)/$(2)-$(m).parquet)
 
-$(RA)/targets.parquet: $(RA)/real.urdf
-	$(RA_PY) targets --real $< --n $(RA_TARGETS) --out $@
+# --- per plant: the plant, its targets, and the rows that need no measurements
+define ra_plant
+$(RA)/$(1)/plant.json: $(RA)/real.urdf
+	$$(RA_PY) plant --kind $(1) --real $(RA)/real.urdf --out $$@
 
-# the measured arm: its length is the nominal URDF's, so the nominal model's outputs mean the same on it
-$(RA)/measured.parquet: $(RA)/measurements.csv
-	$(DCMIK) gen-data --measurements $< --arm-length $$($(RA_PY) scale) --out $@
+$(RA)/$(1)/targets.csv: $(RA)/$(1)/plant.json
+	$$(RA_PY) targets --plant $$< --n $$(RA_TARGETS) --out $$@
+endef
+$(foreach p,$(RA_PLANTS),$(eval $(call ra_plant,$(p))))
+$(foreach p,$(RA_PLANTS),$(call ra_row,$(RA)/$(p),exact-nominal,$(RA)/$(p),,--urdf $(RA_NOMINAL) --ee-link $(RA_EE) --method exact))
+$(foreach p,$(RA_PLANTS),$(call ra_row,$(RA)/$(p),fd,$(RA)/$(p),,--urdf $(RA_NOMINAL) --ee-link $(RA_EE) --method fd))
+$(foreach p,$(RA_PLANTS),$(call ra_row,$(RA)/$(p),dcm-nominal,$(RA)/$(p),$(RA)/nominal-model.pt,--model $(RA)/nominal-model.pt $(RA_LM)))
 
-$(RA)/finetuned-model.pt: $(RA)/measured.parquet $(RA)/nominal-model.pt
-	$(call train_model,$@,--data $< --init-from $(RA)/nominal-model.pt --epochs 30 --skip-stages 2 --seed 0)
+# --- per plant and budget: measurements, calibration, the trained models and their rows
+define ra_case
+$(RA)/$(1)/measurements.csv: $(RA)/$(2)/plant.json
+	$$(RA_PY) measure --plant $$< --samples $(3) --out $$@
 
-$(RA)/measured-model.pt: $(RA)/measured.parquet
-	$(call train_model,$@,--data $< --epochs 150 --seed 0)
+$(RA)/$(1)/measured.parquet: $(RA)/$(1)/measurements.csv
+	$$(DCMIK) gen-data --measurements $$< --arm-length $$$$($$(RA_PY) scale) --out $$@
 
-# the rows
-$(RA)/a-exact.parquet: $(RA)/targets.parquet
-	$(DCMIK) solve --urdf franka_panda/panda.urdf --ee-link panda_hand --method exact $(RA_SOLVE) --out $@
+$(RA)/$(1)/cal.urdf: $(RA)/$(1)/measurements.csv
+	$$(DCMIK) calibrate --urdf $(RA_NOMINAL) --ee-link $(RA_EE) --measurements $$< --report $(RA)/$(1)/cal.json --out $$@
 
-$(RA)/b-lm.parquet: $(RA)/targets.parquet $(RA)/nominal-model.pt
-	$(DCMIK) solve --model $(RA)/nominal-model.pt $(RA_LM) $(RA_PLANT) $(RA_SOLVE) --out $@
+$(RA)/$(1)/res-nominal.pt: $(RA)/$(1)/measured.parquet
+	$$(call train_model,$$@,--data $$< --prior $(RA_NOMINAL) --prior-ee-link $(RA_EE) $$(RA_RES_TRAIN) --seed 0)
 
-$(RA)/b-gradient.parquet: $(RA)/targets.parquet $(RA)/nominal-model.pt
-	$(DCMIK) solve --model $(RA)/nominal-model.pt $(RA_GRADIENT) $(RA_PLANT) $(RA_SOLVE) --out $@
+$(RA)/$(1)/res-cal.pt: $(RA)/$(1)/measured.parquet $(RA)/$(1)/cal.urdf
+	$$(call train_model,$$@,--data $$< --prior $(RA)/$(1)/cal.urdf --prior-ee-link $(RA_EE) $$(RA_RES_TRAIN) --seed 0)
 
-$(RA)/c-lm.parquet: $(RA)/targets.parquet $(RA)/finetuned-model.pt
-	$(DCMIK) solve --model $(RA)/finetuned-model.pt $(RA_LM) $(RA_PLANT) $(RA_SOLVE) --out $@
+$(RA)/$(1)/finetuned.pt: $(RA)/$(1)/measured.parquet $(RA)/nominal-model.pt
+	$$(call train_model,$$@,--data $$< --init-from $(RA)/nominal-model.pt --epochs $$(RA_FT_EPOCHS) --skip-stages 2 --seed 0)
 
-$(RA)/d-lm.parquet: $(RA)/targets.parquet $(RA)/measured-model.pt
-	$(DCMIK) solve --model $(RA)/measured-model.pt $(RA_LM) $(RA_PLANT) $(RA_SOLVE) --out $@
+$(RA)/$(1)/measured-model.pt: $(RA)/$(1)/measured.parquet
+	$$(call train_model,$$@,--data $$< --epochs $$(RA_MEASURED_EPOCHS) --seed 0)
+endef
+$(foreach c,$(RA_CASES),$(eval $(call ra_case,$(c),$(firstword $(subst /, ,$(c))),$(lastword $(subst /, ,$(c))))))
+ra_plant_of = $(RA)/$(firstword $(subst /, ,$(1)))
+$(foreach c,$(RA_CASES),$(call ra_row,$(RA)/$(c),exact-cal,$(call ra_plant_of,$(c)),$(RA)/$(c)/cal.urdf,--urdf $(RA)/$(c)/cal.urdf --ee-link $(RA_EE) --method exact))
+$(foreach c,$(RA_CASES),$(call ra_row,$(RA)/$(c),dcm-finetuned,$(call ra_plant_of,$(c)),$(RA)/$(c)/finetuned.pt,--model $(RA)/$(c)/finetuned.pt $(RA_LM)))
+$(foreach c,$(RA_CASES),$(call ra_row,$(RA)/$(c),dcm-measured,$(call ra_plant_of,$(c)),$(RA)/$(c)/measured-model.pt,--model $(RA)/$(c)/measured-model.pt $(RA_LM)))
+$(foreach c,$(RA_CASES),$(foreach r,nominal cal,$(call ra_row,$(RA)/$(c),res-$(r)-lm,$(call ra_plant_of,$(c)),$(RA)/$(c)/res-$(r).pt,--model $(RA)/$(c)/res-$(r).pt $(RA_LM))$(call ra_row,$(RA)/$(c),res-$(r)-gradient,$(call ra_plant_of,$(c)),$(RA)/$(c)/res-$(r).pt,--model $(RA)/$(c)/res-$(r).pt $(RA_GRADIENT))))
 
-$(RA)/e-fd.parquet: $(RA)/targets.parquet $(RA)/measured.parquet
-	$(DCMIK) solve --data $(RA)/measured.parquet --method fd $(RA_PLANT) $(RA_SOLVE) --out $@
+RA_ALL_FILES := $(foreach p,$(RA_PLANTS),$(foreach r,$(filter $(RA_PLANT_ROWS),$(RA_ROWS)),$(call ra_files,$(RA)/$(p),$(r)))) \
+	$(foreach c,$(RA_CASES),$(foreach r,$(filter-out $(RA_PLANT_ROWS),$(RA_ROWS)),$(call ra_files,$(RA)/$(c),$(r)))) \
+	$(foreach c,$(RA_CASES),$(RA)/$(c)/cal.urdf)
+RA_SETTINGS = $(RA_TARGETS) targets, cases $(RA_CASES), rows $(RA_ROWS), modes $(RA_MODES), nominal model $(RA_EPOCHS) epochs, fine-tuned $(RA_FT_EPOCHS), measurements-only $(RA_MEASURED_EPOCHS), residual $(RA_RES_TRAIN), $(RA_ITERATIONS) iterations and $(RA_RESTARTS) lazy restarts
 
-RA_ROWS := a-exact b-lm b-gradient c-lm d-lm e-fd
-$(RA_REPORT)/README.md: $(foreach r,$(RA_ROWS),$(RA)/$(r).parquet) pipelines/realarm.py
-	$(RA_PY) report --dir $(RA) --real $(RA)/real.urdf --out $(RA_REPORT)
+$(RA_REPORT)/README.md: $(RA_ALL_FILES) pipelines/realarm.py
+	$(RA_PY) report --dir $(RA) --cases $(RA_CASES) --settings "$(RA_SETTINGS)" --out $(RA_REPORT)

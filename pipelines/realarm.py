@@ -1,20 +1,29 @@
-"""``make realarm`` helpers (issue 11): the "real" Panda, its measurements and targets, the report.
+# ruff: noqa: E501 - the report's Markdown table rows and sentences read better unbroken
+"""``make realarm`` helpers (issues 11 and 20): arms that differ from their URDF, and which method wins.
 
-The real arm is PyBullet's Franka Panda with a seeded calibration error: every joint origin on the path
-base → ``panda_hand`` (fixed joints included) moved by ``SHIFT_M`` (1 mm) in a random direction and
-turned by ``TURN_DEG`` (0.15°) about a random axis. The user has the nominal URDF and measurements of
-the real arm; every row of the report is judged on the real arm (the plant).
+The nominal arm is PyBullet's Franka Panda (``panda_hand``). The *plants* (the real arms, each a
+``--plant PLANT.json`` of :mod:`dcmik_cli.plants.joint_errors`) are
+
+- ``geometric``: every joint origin on the path moved by ``SHIFT_M`` (1 mm) and turned by ``TURN_DEG``
+  (0.15°) about random directions (``real.urdf``, seed ``PERTURB_SEED``) — what a URDF can express;
+- ``transmission``: the nominal URDF, each joint's angle the commanded one plus harmonics 1-3 of it,
+  ``TRANSMISSION_DEG`` (0.05-0.2°) in all per joint;
+- ``compliance``: the nominal URDF, each joint giving way by ``COMPLIANCE`` (1e-4 rad/N·m) times its
+  gravity torque (PyBullet's inverse dynamics at rest);
+- ``all``: transmission and compliance on top of the geometric error.
+
+The user has the nominal URDF and ``N`` measurements (the budget) of the plant with tracker noise
+(``NOISE_POS`` 0.05 mm per axis, ``NOISE_ROT`` 0.3 mrad per axis). Every row of the report is judged
+on the plant (noise-free) in metres.
 
 Subcommands (``python -m pipelines.realarm SUB ...``):
 
-- ``perturb --out REAL.urdf``: write the perturbed URDF (fixed seed);
-- ``measure --real REAL.urdf --samples N --out FILE.csv``: measurements as a tracker would give them
-  (joint columns by name, then ``x, y, z, qx, qy, qz, qw`` in metres);
-- ``targets --real REAL.urdf --n N --out FILE.parquet``: reachable targets of the real arm (a 9-wide
-  ``pose`` column in the nominal arm's lengths);
-- ``scale``: print the nominal arm's length (the measured dataset's ``--arm-length``, so that the
-  nominal model's outputs mean the same on the measured arm);
-- ``report --dir OUT --real REAL.urdf --out REPORT_DIR``: the table and figure of every row.
+- ``perturb --out REAL.urdf``: the geometric twin (fixed seed);
+- ``plant --kind K --real REAL.urdf --out PLANT.json``: a plant file;
+- ``measure --plant PLANT.json --samples N --out FILE.csv``: noisy measurements, as a tracker gives them;
+- ``targets --plant PLANT.json --n N --out FILE.csv``: reachable targets of the plant (metres, quaternion);
+- ``scale``: the nominal arm's length (the measured datasets' ``--arm-length``);
+- ``report --dir OUT --cases P/N ... --out REPORT_DIR``: one table per plant and budget, and the goals.
 """
 
 from __future__ import annotations
@@ -33,10 +42,12 @@ NOMINAL = "franka_panda/panda.urdf"
 EE_LINK = "panda_hand"
 SHIFT_M = 1e-3
 TURN_DEG = 0.15
-PERTURB_SEED = 11
-MEASURE_SEED = 1
-TARGET_SEED = 2
-POS_TOL, ROT_TOL = 1e-3, 0.01
+TRANSMISSION_DEG = (0.05, 0.2)
+COMPLIANCE = 1e-4
+NOISE_POS, NOISE_ROT = 5e-5, 3e-4
+PERTURB_SEED, TRANSMISSION_SEED, MEASURE_SEED, NOISE_SEED, TARGET_SEED = 11, 12, 1, 3, 2
+TOLERANCES = {"loose": (1.32e-3, 0.01), "tight": (1e-4, 1e-3)}  # metres, radians
+PLANTS = ("geometric", "transmission", "compliance", "all")
 
 
 def nominal_arm() -> Any:
@@ -50,7 +61,7 @@ def _unit(v: np.ndarray) -> np.ndarray:
 
 
 def perturb(out: Path, seed: int = PERTURB_SEED) -> dict[str, Any]:
-    """Write the perturbed Panda to ``out``; returns what was moved (for the report)."""
+    """Write the geometric twin of the Panda to ``out``; returns what was moved (for the report)."""
     from scipy.spatial.transform import Rotation
 
     from dcmik_cli.arms import resolve_urdf_path
@@ -58,7 +69,6 @@ def perturb(out: Path, seed: int = PERTURB_SEED) -> dict[str, Any]:
     arm = nominal_arm()
     tree = ET.parse(resolve_urdf_path(NOMINAL))
     joints = {j.get("name"): j for j in tree.getroot().iter("joint")}
-    # the path base -> ee: walk up from the ee link through each joint's parent
     child_of = {j.find("child").get("link"): j for j in joints.values()}  # type: ignore[union-attr]
     path, link = [], EE_LINK
     while link in child_of:
@@ -89,220 +99,265 @@ def perturb(out: Path, seed: int = PERTURB_SEED) -> dict[str, Any]:
     }
 
 
-def real_plant(real: Path) -> Any:
+def plant_spec(kind: str, real: Path, seed: int = TRANSMISSION_SEED) -> dict[str, Any]:
+    """The JSON object of plant ``kind`` (see the module docstring)."""
+    from dcmik_cli.arms import resolve_urdf_path
+
+    if kind not in PLANTS:
+        raise SystemExit(f"unknown plant {kind!r}; one of {', '.join(PLANTS)}")
+    geometric = kind in ("geometric", "all")
+    spec: dict[str, Any] = {
+        "urdf": str(real.resolve()) if geometric else str(resolve_urdf_path(NOMINAL)),
+        "ee_link": EE_LINK,
+        "note": f"make realarm plant {kind!r}",
+    }
+    if kind in ("transmission", "all"):
+        rng = np.random.default_rng(seed)
+        transmission = {}
+        for name in nominal_arm().joint_names:
+            total = np.deg2rad(rng.uniform(*TRANSMISSION_DEG))  # the joint's error budget, split over 3 harmonics
+            share = rng.dirichlet(np.ones(3))
+            transmission[name] = [
+                [n, float(total * s), float(rng.uniform(0, 2 * np.pi))] for n, s in zip((1, 2, 3), share, strict=True)
+            ]
+        spec["transmission"] = transmission
+    if kind in ("compliance", "all"):
+        spec["compliance"] = COMPLIANCE
+    return spec
+
+
+def open_plant(plant: Path) -> Any:
     from dcmik_cli.plants import plant_from_spec
 
-    return plant_from_spec(str(real), nominal_arm(), EE_LINK)
+    return plant_from_spec(str(plant), nominal_arm(), EE_LINK)
 
 
-def measure(real: Path, samples: int, out: Path, seed: int = MEASURE_SEED) -> None:
-    """``samples`` uniform joint vectors of the real arm and its measured poses, as a CSV a tracker gives."""
+def _write_poses(path: Path, q: np.ndarray | None, pose: np.ndarray) -> None:
     import pyarrow as pa
     import pyarrow.csv as pacsv
 
-    arm = nominal_arm()
-    q = arm.sample_joints(samples, np.random.default_rng(seed))
-    with real_plant(real) as plant:
-        pose = np.asarray(plant.measure_metres(q))
-    cols = {name: q[:, j] for j, name in enumerate(arm.joint_names)}
+    cols = {} if q is None else {name: q[:, j] for j, name in enumerate(nominal_arm().joint_names)}
     cols.update({c: pose[:, k] for k, c in enumerate(("x", "y", "z", "qx", "qy", "qz", "qw"))})
-    out.parent.mkdir(parents=True, exist_ok=True)
-    pacsv.write_csv(pa.table(cols), out)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    pacsv.write_csv(pa.table(cols), path)
 
 
-def targets(real: Path, n: int, out: Path, seed: int = TARGET_SEED) -> None:
-    """``n`` reachable targets of the real arm: a Parquet ``pose`` column (nominal arm lengths)."""
-    from dcmik_cli.datasets import FORMAT_VERSION, write_parquet
+def measure(plant: Path, samples: int, out: Path, seed: int = MEASURE_SEED) -> None:
+    """``samples`` uniform joint vectors and the plant's poses with tracker noise, as a CSV."""
+    from scipy.spatial.transform import Rotation
 
-    arm = nominal_arm()
-    q = arm.sample_joints(n, np.random.default_rng(seed))
-    with real_plant(real) as plant:
-        pose = plant.poses(q)
-    write_parquet(out, [{"q": q, "pose": pose}], {"format": FORMAT_VERSION, "kind": "targets", "real": str(real)})
+    q = nominal_arm().sample_joints(samples, np.random.default_rng(seed))
+    with open_plant(plant) as p:
+        pose = np.asarray(p.measure_metres(q))
+    rng = np.random.default_rng([NOISE_SEED, samples])
+    pose[:, :3] += rng.normal(0.0, NOISE_POS, size=(samples, 3))
+    turn = Rotation.from_rotvec(rng.normal(0.0, NOISE_ROT, size=(samples, 3)))
+    pose[:, 3:] = (turn * Rotation.from_quat(pose[:, 3:])).as_quat()
+    _write_poses(out, q, pose)
+
+
+def targets(plant: Path, n: int, out: Path, seed: int = TARGET_SEED) -> None:
+    """``n`` reachable targets of the plant (its noise-free poses of uniform joints), metres and quaternions."""
+    q = nominal_arm().sample_joints(n, np.random.default_rng(seed))
+    with open_plant(plant) as p:
+        pose = np.asarray(p.measure_metres(q))
+    _write_poses(out, None, pose)
 
 
 # --- the report -------------------------------------------------------------------------------
-ROWS = [  # (row, label, solution file stem, what it is)
-    (
-        "a",
-        "exact, nominal URDF",
-        "a-exact",
-        "dcmik's exact solver on the nominal URDF, no plant: the calibration error",
-    ),
-    ("b", "lm, nominal model + plant", "b-lm", "damped Gauss-Newton on the nominal model, feedback from the real arm"),
-    (
-        "b",
-        "gradient, nominal model + plant",
-        "b-gradient",
-        "the paper's method on the nominal model, real-arm feedback",
-    ),
-    (
-        "c",
-        "lm, fine-tuned model + plant",
-        "c-lm",
-        "the nominal model fine-tuned on the measurements, real-arm feedback",
-    ),
-    (
-        "d",
-        "lm, measurements-only model + plant",
-        "d-lm",
-        "a model trained on the measurements alone, real-arm feedback",
-    ),
-    ("e", "fd on the plant", "e-fd", "model-free: damped Gauss-Newton on a finite-difference Jacobian of the real arm"),
+ROWS = [  # (stem, label, where the solution files are: "plant" (one per plant) or "budget")
+    ("exact-nominal", "exact, nominal URDF", "plant"),
+    ("exact-cal", "exact, calibrated URDF", "budget"),
+    ("fd", "fd (finite differences on the plant)", "plant"),
+    ("dcm-nominal", "DCM lm, nominal model (paper)", "plant"),
+    ("dcm-finetuned", "DCM lm, fine-tuned on the measurements", "budget"),
+    ("dcm-measured", "DCM lm, measurements only", "budget"),
+    ("res-nominal-lm", "residual DCM over nominal URDF, lm", "budget"),
+    ("res-nominal-gradient", "residual DCM over nominal URDF, gradient", "budget"),
+    ("res-cal-lm", "residual DCM over calibrated URDF, lm", "budget"),
+    ("res-cal-gradient", "residual DCM over calibrated URDF, gradient", "budget"),
 ]
 
 
-def judge_on_plant(solutions: Path, real: Path) -> dict[str, Any]:
-    """Success and errors of a solution file measured on the real arm (for row (a), solved without it)."""
-    import torch
+def judge(solutions: Path, plant: Any, target_csv: Path) -> dict[str, Any]:
+    """A solution file's answers measured on the plant: position (m) and rotation (rad) errors against the
+    targets, success at both tolerances, plant queries per target and seconds."""
+    import pyarrow.csv as pacsv
+    import pyarrow.parquet as pq
 
-    from dcmik_cli.kinematics import pose_errors
     from dcmik_cli.solutions import read_solutions
+    from dcmik_cli.units import quat_to_matrix
 
     s = read_solutions(solutions)
-    with real_plant(real) as plant:
-        u = plant.poses(s.q)
-    pe, re = pose_errors(torch.from_numpy(u), torch.from_numpy(s.target))
-    ok = (pe <= POS_TOL) & (re <= ROT_TOL)
-    return {"success": float(ok.double().mean()), "pos_err": pe.numpy(), "rot_err": re.numpy()}
-
-
-def report(folder: Path, real: Path, out: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from dcmik_cli.solutions import read_solutions
-
-    info = json.loads((folder / "perturbation.json").read_text())
-    results: list[dict[str, Any]] = []
-    for row, label, stem, what in ROWS:
-        path = folder / f"{stem}.parquet"
-        if not path.is_file():
-            continue
-        s = read_solutions(path)
-        meta = s.meta
-        if meta.get("judged_on") == "plant":
-            success, pe, re = float(s.converged.mean()), s.pos_err, s.rot_err
-            import pyarrow.parquet as pq
-
-            queries = pq.read_table(path, columns=["plant_queries"]).column(0).to_numpy()
-        else:
-            j = judge_on_plant(path, real)
-            success, pe, re, queries = j["success"], j["pos_err"], j["rot_err"], np.zeros(len(s.q))
-        results.append(
-            {
-                "row": row,
-                "label": label,
-                "what": what,
-                "stem": stem,
-                "success": success,
-                "queries_median": float(np.median(queries)),
-                "queries_p95": float(np.percentile(queries, 95)),
-                "queries_total": int(np.sum(queries)),
-                "pos_err_median": float(np.median(pe)),
-                "pos_err_p95": float(np.percentile(pe, 95)),
-                "rot_err_median": float(np.median(re)),
-                "seconds": float(meta["seconds"]),
-                "targets": len(s.q),
-                "solver": meta["solver"],
-                "model": meta.get("model"),
-                "pos_err": pe,
-            }
-        )
-    out.mkdir(parents=True, exist_ok=True)
-    scale = nominal_arm().scale
-    fig, ax = plt.subplots(figsize=(7, 4))
-    for r in results:
-        err = np.sort(np.asarray(r["pos_err"]) * scale * 1e3)
-        ax.plot(err, np.arange(1, len(err) + 1) / len(err), label=f"({r['row']}) {r['label']}")
-    ax.axvline(POS_TOL * scale * 1e3, color="k", ls="--", lw=0.8)
-    ax.set_xscale("log")
-    ax.set_xlabel("position error on the real arm (mm)")
-    ax.set_ylabel("fraction of targets")
-    ax.legend(fontsize=7)
-    ax.set_title("Panda with a 1 mm / 0.15° calibration error: error of the answer on the real arm")
-    fig.tight_layout()
-    fig.savefig(out / "errors.png", dpi=110)
-    plt.close(fig)
-    fd = next((r for r in results if r["row"] == "e"), None)
-    lines = [
-        "# Arms known only by measurement (`make realarm`, issue 11)",
-        "",
-        f"Generated by `pipelines/realarm.py` on {time.strftime('%Y-%m-%d %H:%M')} ({platform.machine()}, "
-        "2 shared CPU cores, loaded by other jobs: seconds are indicative only).",
-        "",
-        f"The *real* arm is PyBullet's Franka Panda with a seeded calibration error (seed {info['seed']}): every "
-        f"joint origin on the path to `panda_hand` ({', '.join(info['joints'])}) moved by {info['shift_m'] * 1e3:g} mm "
-        f"and turned by {info['turn_deg']:g}° about random directions (`out/realarm/real.urdf`). The user has the "
-        "nominal URDF and 2,000 measurements of the real arm (joint values and the measured end-effector pose). "
-        f"{results[0]['targets'] if results else 0:,} reachable targets of the real arm; every row is judged on "
-        f"the real arm at 1e-3 arm lengths ({POS_TOL * scale * 1e3:.2f} mm) and 0.01 rad. Plant queries: joint "
-        "rows passed to the real arm per target (all starts), what a real arm would be moved through.",
-        "",
-        "| row | solver | success | plant queries median | p95 | pos err median (mm) | pos err p95 (mm) | seconds |",
-        "|---|---|---|---|---|---|---|---|",
-    ]
-    for r in results:
-        lines.append(
-            f"| ({r['row']}) | {r['label']} | **{100 * r['success']:.1f} %** | {r['queries_median']:g} | "
-            f"{r['queries_p95']:g} | {r['pos_err_median'] * scale * 1e3:.3f} | {r['pos_err_p95'] * scale * 1e3:.3f} | "
-            f"{r['seconds']:.1f} |"
-        )
-    lines += ["", "![errors](errors.png)", "", "## Goals", ""]
-    for r in results:
-        if r["row"] not in ("b", "c"):
-            continue
-        ok_s = r["success"] >= 0.99
-        ratio = r["queries_median"] / fd["queries_median"] if fd and fd["queries_median"] else float("nan")
-        ok_q = ratio <= 0.2
-        lines.append(
-            f"- ({r['row']}) {r['label']}: success {100 * r['success']:.1f} % — **{'met' if ok_s else 'missed'}** "
-            f"(≥ 99 %); median plant queries {r['queries_median']:g} = {ratio:.2f} × fd's "
-            f"{fd['queries_median'] if fd else float('nan'):g} — **{'met' if ok_q else 'missed'}** (≤ 0.2)."
-        )
-    lines += ["", "## Rows", ""]
-    for r in results:
-        cfg = r["solver"]
-        keys = (
-            "method",
-            "iterations",
-            "restarts",
-            "eta",
-            "momentum",
-            "damping",
-            "feedback",
-            "metric_every",
-            "inner_steps",
-            "lazy_restarts",
-        )
-        lines.append(
-            f"- ({r['row']}) {r['what']}: "
-            + ", ".join(f"{k}={cfg[k]}" for k in keys if k in cfg)
-            + (f"; model `{r['model']}`" if r["model"] else "")
-        )
-    lines += [
-        "",
-        "## Reading",
-        "",
-        "- Row (a) is the calibration error as it is: the exact solver on the nominal URDF is sure of itself",
-        "  and lands millimetres from the target on the real arm.",
-        "- The learned rows are steered by the real arm's measured pose (eq. 4), so the nominal model's own",
-        "  bias drops out; what it must still get right is the direction of a step (its Jacobian). Plant rows",
-        "  are the cost: every row sets `--lazy-restarts` (a target's random restarts wake only when its first",
-        "  start stalls; `fd` runs with the same rule, so the yardstick is fair), and the learned solvers take",
-        "  `--inner-steps` model-only steps between two measured poses, towards eq. 4's desired output held",
-        "  fixed: the model, corrected by one measurement, stands in for the arm between measurements.",
-        "- An earlier run of this pipeline (a 30-epoch nominal model, restarts from the first iteration, one",
-        "  model step per measurement) reached 93.1 % for (b) lm at 62 median plant queries against fd's 174:",
-        "  the nominal model's accuracy (now 100 epochs) and the two settings above made the difference.",
-        "- Row (d) shows why the nominal model matters: 2,000 measurements alone do not teach the arm.",
-    ]
-    (out / "README.md").write_text("\n".join(lines) + "\n")
-    (out / "results.json").write_text(
-        json.dumps([{k: v for k, v in r.items() if k != "pos_err"} for r in results], indent=1)
+    got = np.asarray(plant.measure_metres(s.q))
+    t = pacsv.read_csv(target_csv)
+    want = np.stack([t.column(c).to_numpy() for c in ("x", "y", "z", "qx", "qy", "qz", "qw")], 1)
+    pos = np.linalg.norm(got[:, :3] - want[:, :3], axis=1)
+    diff = np.linalg.norm(quat_to_matrix(got[:, 3:]) - quat_to_matrix(want[:, 3:]), axis=(1, 2))
+    rot = 2.0 * np.arcsin(np.clip(diff / np.sqrt(8.0), 0.0, 1.0))
+    names = pq.read_schema(solutions).names
+    queries = (
+        pq.read_table(solutions, columns=["plant_queries"]).column(0).to_numpy()
+        if "plant_queries" in names
+        else np.zeros(len(pos))
     )
+    out = {
+        "pos_median_mm": float(np.median(pos) * 1e3),
+        "pos_p95_mm": float(np.percentile(pos, 95) * 1e3),
+        "rot_median_mrad": float(np.median(rot) * 1e3),
+        "queries_median": float(np.median(queries)),
+        "queries_p95": float(np.percentile(queries, 95)),
+        "seconds": float(s.meta.get("seconds", float("nan"))),
+        "targets": len(pos),
+    }
+    for name, (pt, rt) in TOLERANCES.items():
+        out[f"success_{name}"] = float(((pos <= pt) & (rot <= rt)).mean())
+    return out
+
+
+def case_results(folder: Path, plant_name: str, budget: str) -> dict[str, Any]:
+    """Every row's open-loop and in-loop results of one plant and budget (missing files are skipped)."""
+    plant_dir = folder / plant_name
+    rows = []
+    with open_plant(plant_dir / "plant.json") as plant:
+        for stem, label, level in ROWS:
+            where = plant_dir if level == "plant" else plant_dir / budget
+            row: dict[str, Any] = {"stem": stem, "label": label}
+            for mode in ("open", "loose", "tight"):
+                path = where / f"{stem}-{mode}.parquet"
+                if path.is_file():
+                    row[mode] = judge(path, plant, plant_dir / "targets.csv")
+            if len(row) > 2:
+                rows.append(row)
+    cal = plant_dir / budget / "cal.json"
+    return {
+        "plant": plant_name,
+        "budget": int(budget),
+        "rows": rows,
+        "calibration": json.loads(cal.read_text()) if cal.is_file() else None,
+    }
+
+
+def _cell(r: dict[str, Any] | None, key: str, fmt: str) -> str:
+    return "—" if r is None or key not in r else format(r[key], fmt)
+
+
+def table(case: dict[str, Any]) -> list[str]:
+    lines = [
+        f"### {case['plant']} plant, {case['budget']:,} measurements",
+        "",
+        "| method | open loop: pos err median / p95 (mm) | open ok 1.32 mm | open ok 0.1 mm | in loop 1.32 mm/0.01 rad: ok, queries median / p95, s | in loop 0.1 mm/0.001 rad: ok, queries median / p95, s |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in case["rows"]:
+        o = r.get("open")
+        open_err = "—" if o is None else f"{o['pos_median_mm']:.3f} / {o['pos_p95_mm']:.3f}"
+        cells = [r["label"], open_err, _pct(o, "success_loose"), _pct(o, "success_tight")]
+        for mode in ("loose", "tight"):
+            x = r.get(mode)
+            key = f"success_{mode}"
+            cells.append(
+                "—"
+                if x is None
+                else f"{100 * x[key]:.1f} %, {x['queries_median']:g} / {x['queries_p95']:g}, {x['seconds']:.1f}"
+            )
+        lines.append("| " + " | ".join(cells) + " |")
+    cal = case.get("calibration")
+    if cal:
+        b, a = cal["holdout_before"], cal["holdout_after"]
+        lines += [
+            "",
+            f"Calibration ({cal['fit_rows']:,} rows fitted, {cal['holdout_rows']:,} held out, {cal['parameters']} parameters, "
+            f"{cal['identifiable']} identifiable): held-out position error median {b['pos_median_mm']:.3f} → {a['pos_median_mm']:.3f} mm "
+            f"(p95 {b['pos_p95_mm']:.3f} → {a['pos_p95_mm']:.3f}), rotation {1e3 * b['rot_median_rad']:.3f} → {1e3 * a['rot_median_rad']:.3f} mrad; "
+            f"moved most: {', '.join(m['parameter'] + ' ' + format(m['value'] * 1e3, '+.3f') + (' mm' if m['unit'] == 'm' else ' mrad') for m in cal['moved'][:4])}.",
+        ]
+    return [*lines, ""]
+
+
+def _pct(r: dict[str, Any] | None, key: str) -> str:
+    return "—" if r is None else f"{100 * r[key]:.1f} %"
+
+
+def _row(case: dict[str, Any], stem: str) -> dict[str, Any]:
+    return next((r for r in case["rows"] if r["stem"] == stem), {})
+
+
+def goals(cases: list[dict[str, Any]]) -> list[str]:
+    """The issue's must-shows, each met / missed / not run, with the numbers."""
+    by = {(c["plant"], c["budget"]): c for c in cases}
+    out = ["## Goals (issue 20)", ""]
+
+    def verdict(ok: bool) -> str:
+        return "**met**" if ok else "**missed**"
+
+    g = by.get(("geometric", 3000))
+    if g and _row(g, "exact-cal").get("open"):
+        o = _row(g, "exact-cal")["open"]
+        out.append(
+            f"- geometric plant, 3,000 measurements: calibrated URDF open-loop median position error {o['pos_median_mm']:.4f} mm "
+            f"(≤ 0.05) {verdict(o['pos_median_mm'] <= 0.05)}; open-loop success at 1.32 mm / 0.01 rad {100 * o['success_loose']:.1f} % (≥ 99 %) "
+            f"{verdict(o['success_loose'] >= 0.99)}."
+        )
+        r = _row(g, "res-cal-lm").get("open")
+        if r:
+            ratio = r["pos_median_mm"] / o["pos_median_mm"]
+            out.append(
+                f"- geometric plant, 3,000 measurements: residual DCM over the calibrated URDF, open-loop median {r['pos_median_mm']:.4f} mm = "
+                f"{ratio:.2f} × the calibrated URDF's (≤ 1.5) {verdict(ratio <= 1.5)}."
+            )
+    else:
+        out.append("- geometric plant, 3,000 measurements: not run.")
+    a = by.get(("all", 10000))
+    if a and _row(a, "exact-cal").get("open") and _row(a, "res-cal-lm").get("open"):
+        c, r = _row(a, "exact-cal"), _row(a, "res-cal-lm")
+        ratio = r["open"]["pos_median_mm"] / c["open"]["pos_median_mm"]
+        out.append(
+            f"- transmission + compliance + geometric, 10,000 measurements: residual DCM over the calibrated URDF, open-loop median "
+            f"{r['open']['pos_median_mm']:.4f} mm = {ratio:.2f} × the calibrated URDF's {c['open']['pos_median_mm']:.4f} mm (≤ 1/3) {verdict(ratio <= 1 / 3)}."
+        )
+        t, tc, tn = r.get("tight"), c.get("tight"), _row(a, "exact-nominal").get("tight")
+        if t and tc and tn:
+            out.append(
+                f"- same plant, in the loop at 0.1 mm / 0.001 rad: residual DCM over calibrated (lm) {100 * t['success_tight']:.1f} % (≥ 99 %) "
+                f"{verdict(t['success_tight'] >= 0.99)}, median plant queries {t['queries_median']:g} vs exact+plant on the calibrated URDF "
+                f"{tc['queries_median']:g} (no higher) {verdict(t['queries_median'] <= tc['queries_median'])} and on the nominal URDF "
+                f"{tn['queries_median']:g} (at most half) {verdict(t['queries_median'] <= 0.5 * tn['queries_median'])}."
+            )
+    else:
+        out.append("- transmission + compliance + geometric, 10,000 measurements: not run.")
+    return [*out, ""]
+
+
+def report(folder: Path, cases: list[str], out: Path, settings: str) -> None:
+    results = []
+    for case in cases:
+        plant_name, budget = case.split("/")
+        results.append(case_results(folder, plant_name, budget))
+    info = json.loads((folder / "perturbation.json").read_text())
+    out.mkdir(parents=True, exist_ok=True)
+    lines = [
+        "# Arms that differ from their URDF: calibrate, learn the rest, and which method wins (`make realarm`, issues 11 and 20)",
+        "",
+        f"Generated by `pipelines/realarm.py` on {time.strftime('%Y-%m-%d %H:%M')} ({platform.machine()}, 2 CPU cores shared "
+        "with other engineers' jobs: seconds are indicative only). Settings of this run: " + settings + ".",
+        "",
+        f"The nominal arm is PyBullet's Franka Panda (`{NOMINAL}`, end effector `{EE_LINK}`). Plants: **geometric** — every origin "
+        f"on the path ({', '.join(info['joints'])}) moved by {info['shift_m'] * 1e3:g} mm and turned by {info['turn_deg']:g}° (seed {info['seed']}); "
+        f"**transmission** — the nominal URDF, each joint's angle the commanded one plus harmonics 1-3 of it, {TRANSMISSION_DEG[0]:g}-{TRANSMISSION_DEG[1]:g}° "
+        f"per joint; **compliance** — each joint gives way by {COMPLIANCE:g} rad/N·m × its gravity torque (PyBullet inverse dynamics at rest); "
+        "**all** — both on the geometric twin. The user has the nominal URDF and N measurements of the plant with tracker noise "
+        f"(σ {NOISE_POS * 1e3:g} mm, {NOISE_ROT * 1e3:g} mrad per axis). Every answer is judged on the plant (noise-free) at 1.32 mm / 0.01 rad "
+        "and at 0.1 mm / 0.001 rad: **open loop** is the answer of a solve that never queries the plant; **in the loop** the plant's "
+        "measured pose steers the solve (eq. 4), which stops at the tolerance; plant queries are joint rows passed to the plant per target "
+        "(all starts).",
+        "",
+    ]
+    for case in results:
+        lines += table(case)
+    lines += goals(results)
+    (out / "README.md").write_text("\n".join(lines) + "\n")
+    (out / "results.json").write_text(json.dumps(results, indent=1) + "\n")
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -310,31 +365,39 @@ def main(argv: list[str] | None = None) -> None:
     sub = ap.add_subparsers(dest="cmd", required=True)
     p = sub.add_parser("perturb")
     p.add_argument("--out", type=Path, required=True)
-    p = sub.add_parser("measure")
+    p = sub.add_parser("plant")
+    p.add_argument("--kind", choices=PLANTS, required=True)
     p.add_argument("--real", type=Path, required=True)
-    p.add_argument("--samples", type=int, default=2000)
+    p.add_argument("--out", type=Path, required=True)
+    p = sub.add_parser("measure")
+    p.add_argument("--plant", type=Path, required=True)
+    p.add_argument("--samples", type=int, required=True)
     p.add_argument("--out", type=Path, required=True)
     p = sub.add_parser("targets")
-    p.add_argument("--real", type=Path, required=True)
+    p.add_argument("--plant", type=Path, required=True)
     p.add_argument("--n", type=int, default=1000)
     p.add_argument("--out", type=Path, required=True)
     sub.add_parser("scale")
     p = sub.add_parser("report")
     p.add_argument("--dir", type=Path, required=True)
-    p.add_argument("--real", type=Path, required=True)
+    p.add_argument("--cases", nargs="+", required=True)
+    p.add_argument("--settings", default="")
     p.add_argument("--out", type=Path, required=True)
     a = ap.parse_args(argv)
     if a.cmd == "perturb":
         info = perturb(a.out)
         a.out.with_name("perturbation.json").write_text(json.dumps(info, indent=1))
+    elif a.cmd == "plant":
+        a.out.parent.mkdir(parents=True, exist_ok=True)
+        a.out.write_text(json.dumps(plant_spec(a.kind, a.real), indent=1) + "\n")
     elif a.cmd == "measure":
-        measure(a.real, a.samples, a.out)
+        measure(a.plant, a.samples, a.out)
     elif a.cmd == "targets":
-        targets(a.real, a.n, a.out)
+        targets(a.plant, a.n, a.out)
     elif a.cmd == "scale":
         print(repr(nominal_arm().scale))
     else:
-        report(a.dir, a.real, a.out)
+        report(a.dir, a.cases, a.out, a.settings)
 
 
 if __name__ == "__main__":

@@ -7,7 +7,8 @@ this package with one :class:`Plant` subclass decorated by :func:`register_plant
 here); :func:`plant_from_spec` picks the first kind whose :meth:`Plant.accepts` takes the spec:
 
 - ``PATH.urdf`` (:mod:`.urdf`): the URDF simulated in PyBullet, joints matched to the arm's by name;
-- ``FILE.py:FUNCTION`` (:mod:`.function`): user code, ``(B, dof)`` → ``(B, 7)`` or ``(B, 4, 4)`` metres.
+- ``FILE.py:FUNCTION`` (:mod:`.function`): user code, ``(B, dof)`` → ``(B, 7)`` or ``(B, 4, 4)`` metres;
+- ``PLANT.json`` (:mod:`.joint_errors`): a URDF whose joints have transmission error and compliance.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ from dcmik_cli.plants.base import PLANT_KINDS, Plant, register_plant_kind, to_po
 for _module in pkgutil.iter_modules(__path__):
     importlib.import_module(f"{__name__}.{_module.name}")
 
-SPEC_FORMS = "PATH.urdf (simulated in PyBullet) or FILE.py:FUNCTION (your code)"
+SPEC_FORMS = "PATH.urdf (simulated in PyBullet), PLANT.json (a URDF with joint errors) or FILE.py:FUNCTION (your code)"
 
 
 def plant_from_spec(spec: str, arm: Any, ee_link: str | None = None) -> Plant:
