@@ -1,24 +1,27 @@
 """A learned residual over a kinematic prior (``dcmik train --prior PRIOR.urdf``, issue 20).
 
-The model's pose is the prior's forward kinematics plus a learned correction, and so is its
-Jacobian::
+The model's pose is the prior's forward kinematics composed with a learned correction, and its
+Jacobian the prior's analytic one plus the correction's::
 
-    pose(q) = FK_prior(q) + net(q)          J(q) = J_prior(q) + J_net(q)
+    p(q) = p_prior(q) + Δp(q)      a(q) = a_prior(q) + δ(q) × a_prior(q)   (a: the z and x axes)
 
-where ``FK_prior`` is a URDF arm's (the nominal or the calibrated URDF; its analytic Jacobian,
-docs/design.md §6.4) and ``net`` is any cell's :class:`~dcmik_cli.model.PoseModel`, trained on
-``pose_measured − FK_prior(q)``.
+where the prior is a URDF arm's (the nominal or the calibrated URDF; its analytic Jacobian,
+docs/design.md §6.4) and ``(Δp, δ) = net(q)[:6]`` is any cell's :class:`~dcmik_cli.model.PoseModel`,
+trained on the measured pose's difference from the prior's: the position difference ``Δp`` (arm
+lengths) and the **rotation vector** ``δ = log(R_meas · R_priorᵀ)`` (radians, base frame).
 
-**The correction's representation** is the difference of the 9-vectors (docs/design.md §1.3): the
-position difference in arm lengths and the differences of the end-effector's z and x axes. For a small
-rotation ``δ`` between prior and arm (what a residual is: millimetres and milliradians) an axis ``a``
-moves by ``δ × a + O(|δ|²)``, so the axis differences *are* the small rotation vector, to second order
-(``|δ|²/2``: 6e-6 rad at 0.2°), while the model stays a sum: its Jacobian is exactly the prior's plus
-the network's, the network keeps its nine outputs, and the solvers, which work on the 9-vector,
-need no change. The network's output normalisation (``out_mean``/``out_std``, fitted on the
-residuals) scales every component to unit variance, so a correction of 1e-3 arm lengths is learned
-as well as a pose is. A correction that also re-orthonormalised the axes would buy nothing here: every
-consumer re-orthonormalises (:func:`~dcmik_cli.kinematics.pose_to_rotation`).
+**Why this representation.** A joint that misses its command by ``e_j(q)`` turns the end effector by
+``e_j`` about that joint's axis: the rotation vector is a sum of such terms, a smooth function of ``q``.
+The differences of the 9-vector's axes are that vector crossed with the end-effector's axes: a product
+with a factor that turns with every joint, a harder function to learn (on the Panda of ``make realarm``
+with transmission and compliance error, a network trained on the axis differences left 2.6 of the
+calibrated URDF's 3.5 mrad of rotation error). The correction is applied to
+first order (``a + δ × a``): for a residual of milliradians the frame it gives differs from
+``Exp(δ)·R_prior`` by ``|δ|²/2`` (6e-6 rad at 0.2°), every consumer re-orthonormalises the axes
+(:func:`~dcmik_cli.kinematics.pose_to_rotation`), and the Jacobian stays exact and cheap:
+``J_a = (I + [δ]×) J_a,prior − [a_prior]× J_δ``. The network keeps its nine outputs (the last three are
+trained to zero and unused), so every cell and the solvers need no change; its output normalisation
+(``out_mean``/``out_std``, fitted on the residuals) scales each component to unit variance.
 
 The checkpoint embeds the prior under ``"prior"`` (plain data: the URDF text, its links, the
 representation), so it stays one self-describing file loaded with ``weights_only=True``;
@@ -39,7 +42,7 @@ from torch import Tensor, nn
 from dcmik_cli.errors import DcmikError
 
 PRIOR_KEY = "prior"
-REPRESENTATION = "pose9-difference"
+REPRESENTATION = "position-and-rotation-vector"
 
 
 @dataclass(frozen=True)
@@ -124,18 +127,44 @@ def prior_from_json(d: Any, arm: Any, what: str) -> Prior:
     return _prior_of_arm(prior_arm, arm, f"{what}: the prior")
 
 
+def _skew(v: Tensor) -> Tensor:
+    x, y, z = v.unbind(-1)
+    o = torch.zeros_like(x)
+    return torch.stack([o, -z, y, z, o, -x, -y, x, o], -1).unflatten(-1, (3, 3))
+
+
+def compose(prior: Tensor, correction: Tensor) -> Tensor:
+    """The model pose ``(..., 9)``: ``prior (..., 9)`` moved by ``Δp`` and turned by ``δ`` (first order),
+    ``correction (..., ≥ 6)`` = ``[Δp, δ, ...]``."""
+    dp, delta = correction[..., :3], correction[..., 3:6]
+    z, x = prior[..., 3:6], prior[..., 6:9]
+    return torch.cat([prior[..., :3] + dp, z + torch.linalg.cross(delta, z), x + torch.linalg.cross(delta, x)], -1)
+
+
 def residual_targets(prior: Prior, q: np.ndarray, pose: np.ndarray) -> np.ndarray:
-    """``pose − FK_prior(q)`` ``(N, 9)``: what the network of a residual model learns."""
-    out = np.empty_like(pose)
-    with torch.no_grad():
-        for i in range(0, len(q), 65536):  # bounded temporaries on large datasets
-            out[i : i + 65536] = pose[i : i + 65536] - prior.pose9(torch.from_numpy(q[i : i + 65536])).numpy()
+    """``(N, 9)``: what the network of a residual model learns, ``[Δp, δ, 0, 0, 0]`` with ``δ`` the
+    rotation vector of ``R_meas · R_priorᵀ`` (base frame)."""
+    from dcmik_cli.kinematics import pose_to_rotation
+    from dcmik_cli.units import matrix_to_quat
+
+    out = np.zeros_like(pose)
+    for i in range(0, len(q), 65536):  # bounded temporaries on large datasets
+        with torch.no_grad():
+            ref = prior.pose9(torch.from_numpy(q[i : i + 65536]))
+            M = pose_to_rotation(torch.from_numpy(pose[i : i + 65536])) @ pose_to_rotation(ref).transpose(-1, -2)
+        quat = matrix_to_quat(M.numpy())  # w > 0: the short way round
+        v, w = quat[:, :3], quat[:, 3:]
+        sin_half = np.linalg.norm(v, axis=1, keepdims=True)
+        scale = np.where(sin_half > 1e-12, 2.0 * np.arctan2(sin_half, w) / np.maximum(sin_half, 1e-300), 2.0)
+        out[i : i + 65536, :3] = pose[i : i + 65536, :3] - ref[:, :3].numpy()
+        out[i : i + 65536, 3:6] = v * scale
     return out
 
 
 class ResidualModel(nn.Module):
-    """``q (..., dof) -> FK_prior(q) + net(q)``; ``jacobian`` is the prior's analytic one plus the
-    network's. Behaves as a :class:`~dcmik_cli.model.PoseModel` toward the solvers."""
+    """``q (..., dof) ->`` the prior's pose corrected by ``net(q)`` (:func:`compose`); ``jacobian`` is the
+    prior's analytic one plus the correction's. Behaves as a :class:`~dcmik_cli.model.PoseModel` toward
+    the solvers."""
 
     def __init__(self, net: nn.Module, prior: Prior) -> None:
         super().__init__()
@@ -149,13 +178,20 @@ class ResidualModel(nn.Module):
     def forward(self, q: Tensor) -> Tensor:
         """Pose estimates ``(..., 9)`` in ``q``'s floating dtype; differentiable w.r.t. ``q``."""
         out_dtype = q.dtype if q.is_floating_point() else torch.float32
-        return (self.prior.pose9(q) + self.net(q).to(torch.float64)).to(out_dtype)
+        return compose(self.prior.pose9(q), self.net(q).to(torch.float64)).to(out_dtype)
 
     def jacobian(self, q: Tensor, mode: str = "auto") -> tuple[Tensor, Tensor]:
-        """``(y (N, 9), J (N, 9, dof))`` float64: the network's one-pass Jacobian plus the prior's."""
+        """``(y (N, 9), J (N, 9, dof))`` float64: the prior's analytic Jacobian plus the correction's,
+        from the network's one-pass Jacobian (chain rule of :func:`compose`)."""
         y, J = self.net.jacobian(q, mode)
+        y, J = y.to(torch.float64), J.to(torch.float64)
         py, pJ = self.prior.jacobian(q.detach())
-        return py + y.to(torch.float64), pJ + J.to(torch.float64)
+        delta, J_delta = y[:, 3:6], J[:, 3:6]
+        turn = torch.eye(3, dtype=y.dtype, device=y.device) + _skew(delta)  # (N, 3, 3)
+        rows = [pJ[:, :3] + J[:, :3]]
+        for k in (3, 6):  # the z and x axes
+            rows.append(turn @ pJ[:, k : k + 3] - _skew(py[:, k : k + 3]) @ J_delta)
+        return compose(py, y), torch.cat(rows, 1)
 
     def parameter_count(self) -> int:
         return self.net.parameter_count()

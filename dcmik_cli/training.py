@@ -138,6 +138,7 @@ class Split:
     y_train: Tensor  # (n, 9) normalised poses
     u_val: Tensor
     pose_val: Tensor  # (m, 9) real poses
+    prior_val: Tensor | None = None  # (m, 9) a residual model's prior poses: errors are of the composed pose
 
 
 def split_indices(n: int, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -184,11 +185,15 @@ def make_split(
 
 
 @torch.no_grad()
-def validation_errors(model: PoseModel, u: Tensor, pose: Tensor) -> tuple[float, np.ndarray, np.ndarray]:
+def validation_errors(
+    model: PoseModel, u: Tensor, pose: Tensor, prior: Tensor | None = None
+) -> tuple[float, np.ndarray, np.ndarray]:
     """``(pose MSE, pos_err (m,), rot_err (m,))`` of the model on ``m`` validation rows ``u (m, T, w)``
     with true poses ``pose (m, 9)``: the MSE in real pose units (the mean over rows and the 9
     components), each row's position error in arm lengths and orientation error in radians
-    (:func:`~dcmik_cli.kinematics.pose_errors`, the predicted axes orthonormalised), in float64."""
+    (:func:`~dcmik_cli.kinematics.pose_errors`, the predicted axes orthonormalised), in float64. A
+    residual model's ``pose`` are corrections: both sides are composed with ``prior (m, 9)`` for the
+    errors (:func:`dcmik_cli.residual.compose`)."""
     was_training = model.training
     model.eval()
     total = torch.zeros((), dtype=torch.float64, device=u.device)
@@ -197,6 +202,11 @@ def validation_errors(model: PoseModel, u: Tensor, pose: Tensor) -> tuple[float,
         est = model.denormalise_output(model.core(u[i : i + EVAL_BATCH])).double()
         true = pose[i : i + EVAL_BATCH].double()
         total += ((est - true) ** 2).sum()
+        if prior is not None:
+            from dcmik_cli.residual import compose
+
+            ref = prior[i : i + EVAL_BATCH].double()
+            est, true = compose(ref, est), compose(ref, true)
         pe, re = pose_errors(est, true)
         pos.append(pe.cpu())
         rot.append(re.cpu())
@@ -354,6 +364,10 @@ def _prepare(data: str | os.PathLike[str], out: Path, config: TrainConfig, devic
             fit_normalisation(model, ds.q[train_idx], pose[train_idx])
     model.train()
     split = make_split(model, ds.q, pose, train_idx, val_idx, device)
+    if prior is not None:
+        with torch.no_grad():
+            prior_val = prior.pose9(torch.from_numpy(ds.q[val_idx])).to(device=device, dtype=torch.float32)
+        split = replace(split, prior_val=prior_val)
     optimizer = make_optimizer(config, model)
     if resume:
         check_optimizer_state(state["optimizer"], optimizer, out)  # hook (issue 13): bad shapes segfault
@@ -450,13 +464,14 @@ def _train_epoch(
 def _validation(run: _Run) -> tuple[float, dict[str, float]]:
     """The validation pose MSE of all ranks' validation rows (each rank scores its contiguous part) and,
     on rank 0, their :func:`error_summary` (empty on the other ranks)."""
-    u, pose = run.split.u_val, run.split.pose_val
+    u, pose, prior = run.split.u_val, run.split.pose_val, run.split.prior_val
     if distributed.world_size() == 1:
-        mse, pos_err, rot_err = validation_errors(run.model, u, pose)
+        mse, pos_err, rot_err = validation_errors(run.model, u, pose, prior)
         return mse, error_summary(pos_err, rot_err)
     part = distributed.shard(len(u))
     rows = part.stop - part.start
-    local, pos_err, rot_err = validation_errors(run.model, u[part], pose[part]) if rows else (0.0, [], [])
+    mine = None if prior is None else prior[part]
+    local, pos_err, rot_err = validation_errors(run.model, u[part], pose[part], mine) if rows else (0.0, [], [])
     errors = distributed.gather_rows({"pos": np.asarray(pos_err), "rot": np.asarray(rot_err)})
     summary = error_summary(errors["pos"], errors["rot"]) if errors is not None else {}
     return distributed.all_reduce_mean(local, rows), summary

@@ -20,7 +20,7 @@ from dcmik_cli.checkpoint import load_checkpoint, read_checkpoint_dict
 from dcmik_cli.datasets import read_dataset
 from dcmik_cli.kinematics import pose_errors
 from dcmik_cli.model import ModelConfig, PoseModel
-from dcmik_cli.residual import ResidualModel, load_prior
+from dcmik_cli.residual import ResidualModel, load_prior, residual_targets
 from dcmik_cli.solvers.ops import input_gradient, jacobian
 from dcmik_cli.units import matrix_to_quat
 
@@ -95,7 +95,11 @@ def test_pose_and_jacobian_against_finite_differences(files: dict, measured: Pat
         y = model(q)
         prior = model.prior.pose9(q)
         net = model.net(q)
-    assert torch.allclose(y, prior + net, atol=1e-12)
+    # the composition written out: position moved, both axes turned by the rotation vector (first order)
+    dp, d = net[:, :3], net[:, 3:6]
+    z, x = prior[:, 3:6], prior[:, 6:9]
+    want = torch.cat([prior[:, :3] + dp, z + torch.cross(d, z, dim=1), x + torch.cross(d, x, dim=1)], 1)
+    assert torch.allclose(y, want, atol=1e-12)
     # the prior in the measured arm's lengths: the nominal URDF's own FK, rescaled
     arm = files["arm"]
     with torch.no_grad():
@@ -119,6 +123,23 @@ def test_pose_and_jacobian_against_finite_differences(files: dict, measured: Pat
     assert torch.allclose(g, torch.einsum("bk,bkd->bd", w, fd), atol=1e-6)
 
 
+def test_residual_targets_round_trip(files: dict, measured: Path) -> None:
+    """The targets are the position difference and the rotation vector of R_meas R_priorᵀ: composed
+    back onto the prior they give the measured pose to second order in the rotation (|δ|²/2)."""
+    ds = read_dataset(measured)
+    prior = load_prior(files["nominal"], EE, ds.arm)
+    t = residual_targets(prior, ds.q[:200], ds.pose[:200])
+    assert np.abs(t[:, 6:]).max() == 0.0
+    angle = np.linalg.norm(t[:, 3:6], axis=1)
+    assert 1e-4 < angle.max() < 0.05
+    from dcmik_cli.residual import compose
+
+    with torch.no_grad():
+        back = compose(prior.pose9(torch.from_numpy(ds.q[:200])), torch.from_numpy(t))
+    pos, rot = pose_errors(back, torch.from_numpy(ds.pose[:200]))
+    assert float(pos.max()) < 1e-12 and float(rot.max()) < angle.max() ** 2
+
+
 def test_training_reduces_the_error_of_a_non_geometric_arm(files: dict, measured: Path, trained: Path) -> None:
     """A transmission error no URDF can express: the residual model is much closer to the arm than
     its prior, on rows it never trained on (the validation rows)."""
@@ -135,6 +156,10 @@ def test_training_reduces_the_error_of_a_non_geometric_arm(files: dict, measured
     before, after = float(e_prior.median()) * ARM_LENGTH * 1e3, float(e_model.median()) * ARM_LENGTH * 1e3
     print(f"median position error: prior {before:.3f} mm, residual model {after:.3f} mm")
     assert after < 0.5 * before
+    # the history's validation errors are of the whole pose (prior + net), as the solvers see it
+    last = ck.history[-1]
+    assert abs(last["val_pos_median"] * ARM_LENGTH * 1e3 - after) < 0.3 * after
+    assert last["val_rot_median"] < 0.02
 
 
 def test_checkpoint_embeds_the_prior_and_info_shows_it(
