@@ -14,6 +14,15 @@ naming the element, for:
   limits make uniform sampling produce NaN or meaningless values);
 - more than ``MAX_JOINTS`` joints.
 
+:func:`check_pybullet_limits` adds, for text handed to PyBullet (gen-data's poses, ``--plant
+PATH.urdf``), what PyBullet 3.2.7 was measured to survive (issue 22: each size bisected in its own
+process, a serial chain of inertial links): at most ``PYBULLET_MAX_JOINTS`` = 122 joints of any type
+(its poses agree with dcmik's and yourdfpy's to 1e-7 up to 122 joints, are silently wrong by 0.46 arm
+lengths at 123 — likely its 128 degrees of freedom less the base's 6 —, 128 fail with "getLinkState
+failed", 10,000 segfault) and names of joints and links of at most
+``PYBULLET_MAX_NAME`` = 1,024 bytes (a 2,047-byte joint name or a 4,096-byte link name segfaults;
+attributes and text elsewhere of 100 MB load).
+
 Malformed XML is refused too (strict parse, no entity expansion beyond what expat allows).
 """
 
@@ -108,3 +117,35 @@ def check_urdf_text(text: str, source: str = "<text>", joints: Iterable[str] | N
                     raise DcmikError(
                         f"URDF {source}: {_owner(elem, parents)} has lower limit above upper ({lo:g} > {hi:g})"
                     )
+
+
+PYBULLET_MAX_JOINTS = 122  # 123 give silently wrong poses, 128 fail, 10,000 segfault (see above)
+PYBULLET_MAX_NAME = 1024  # bytes of a joint or link name: 2,047 (joint) or 4,096 (link) segfault
+
+
+def _short(text: str, limit: int = 60) -> str:
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def check_pybullet_limits(text: str, source: str = "<text>") -> None:
+    """Refuse URDF text beyond what PyBullet survives (see the module docstring), before it sees it."""
+    source = _short(source)
+    try:
+        root = ET.fromstring(text.encode("utf-8"))
+    except ET.ParseError as exc:
+        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise DcmikError(f"cannot parse URDF {source}: {msg}") from None
+    joints = [e for e in root if e.tag == "joint"]
+    if len(joints) > PYBULLET_MAX_JOINTS:
+        raise DcmikError(
+            f"URDF {source} has {len(joints):,} joints; PyBullet, which computes its poses, handles at most "
+            f"{PYBULLET_MAX_JOINTS} (beyond, it fails or crashes)"
+        )
+    for elem in root.iter():
+        for attr in ("name", "link"):
+            value = elem.get(attr)
+            if value is not None and len(value.encode("utf-8")) > PYBULLET_MAX_NAME:
+                raise DcmikError(
+                    f"URDF {source}: a <{elem.tag} {attr}> of {len(value.encode('utf-8')):,} bytes "
+                    f"({_short(value, 20)!r}); PyBullet crashes on names over {PYBULLET_MAX_NAME:,} bytes"
+                )

@@ -24,7 +24,7 @@ import numpy as np
 
 from dcmik_cli.arms.base import Arm
 from dcmik_cli.errors import DcmikError
-from dcmik_cli.urdf_checks import check_urdf_text
+from dcmik_cli.urdf_checks import check_pybullet_limits, check_urdf_text
 
 
 @contextlib.contextmanager
@@ -97,6 +97,7 @@ class PyBulletArm:
         if getattr(arm, "urdf", None) is None:
             raise DcmikError("PyBullet poses need a URDF arm")
         check_urdf_text(arm.urdf, arm.name, arm.joint_names)  # before PyBullet: it crashes on some bad files
+        check_pybullet_limits(arm.urdf, arm.name)  # and on long chains and long names (issue 22)
         self.arm = arm
         with _quiet():
             self._client = pb.connect(pb.DIRECT)
