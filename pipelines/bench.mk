@@ -1,5 +1,6 @@
-# `make bench`: dcmik's IK solvers against pytorch_kinematics and PyBullet on the Franka Panda and the
-# 40-joint chain, training throughput and scaling (pipelines/bench.py). Writes reports/bench/bench.json
+# `make bench`: dcmik's IK solvers against roboticstoolbox, pinocchio, pytorch_kinematics and PyBullet on
+# the Franka Panda and the UR5, and on the 40-joint chain, single-call latency, training throughput and
+# scaling (pipelines/bench.py). Writes reports/bench/bench.json
 # and reports/bench/README.md; under ten minutes on two CPU cores including the Panda model it trains for
 # dcmik's learned solvers, cached in out/bench/ (a rerun skips it). The 40-joint learned rows need the
 # curriculum models chain5 -> 10 -> 20 -> 40 (a long first run, hours on two cores; cached the same way,
@@ -46,7 +47,13 @@ $(BENCH)/chain40-model.pt: $(BENCH)/chain40-data.parquet $(BENCH)/chain20-model.
 # the datasets are intermediate files of the models, but keep them (make would delete them otherwise)
 .SECONDARY: $(foreach n,5 10 20 40,$(BENCH)/chain$(n)-data.parquet)
 
-# pytorch_kinematics comes with the `test` extra that `make setup` installs.
-$(BENCH_REPORT)/bench.json: $(STAMP) $(BENCH)/panda-model.pt $(BENCH)/chain40-model.pt $(wildcard pipelines/bench*.py)
+# pytorch_kinematics comes with the `test` extra that `make setup` installs; roboticstoolbox-python, pin
+# and example-robot-data (the anchors and the UR5, pipelines/bench_anchors.py) with the `bench` extra.
+BENCH_STAMP := $(VENV)/.bench-installed
+$(BENCH_STAMP): $(STAMP) pyproject.toml
+	$(BIN)/python -m pip install --quiet -e ".[bench]"
+	touch $@
+
+$(BENCH_REPORT)/bench.json: $(STAMP) $(BENCH_STAMP) $(BENCH)/panda-model.pt $(BENCH)/chain40-model.pt $(wildcard pipelines/bench*.py)
 	$(BIN)/python -m pipelines.bench --out $(BENCH_REPORT) --panda-model $(BENCH)/panda-model.pt \
 		--chain-model $(BENCH)/chain40-model.pt $(BENCH_ARGS)

@@ -51,12 +51,15 @@ from dcmik_cli.arms import Arm, chain_arm, urdf_arm
 from dcmik_cli.io import atomic_path
 from dcmik_cli.model import ModelConfig, PoseModel
 from dcmik_cli.solvers import SolveConfig, solve
+from pipelines.bench_anchors import anchor_solvers, missing, ur5_arm
 from pipelines.bench_ddp import cpu_share, cpu_ticks
 from pipelines.bench_ddp import measure_fresh as ddp_measure
 from pipelines.bench_goals import analysis, goals
 from pipelines.bench_ik import (
     POS_TOL,
     ROT_TOL,
+    TIGHT_POS_M,
+    TIGHT_ROT,
     bench_solver,
     bench_solvers,
     dcmik_label,
@@ -66,6 +69,7 @@ from pipelines.bench_ik import (
     pk_solver,
     pybullet_solver,
 )
+from pipelines.bench_latency import latency_rows
 from pipelines.bench_profile import profile_solver, profile_training
 from pipelines.bench_report import render
 from pipelines.bench_settings import (
@@ -80,6 +84,7 @@ from pipelines.bench_settings import (
     SETTING_TARGETS,
     TARGET_SEED,
     TRAIN_ROUNDS,
+    UR5_SETTINGS,
     VALIDATION_SEED,
     tight_settings,
 )
@@ -331,7 +336,9 @@ def panda_part(args: argparse.Namespace, skip: set[str], panda: Arm, results: di
         (pk_solver(panda, panda.urdf or "", PANDA_EE, seed=0), args.runs),
         (pybullet_solver(panda, seed=0), args.pybullet_runs or args.runs),
     ]
-    for settings, with_others in ((PANDA_SETTINGS, others), (tight_settings(panda, PANDA_SETTINGS), [])):
+    tight_others = anchors(panda, args, results, "franka_panda", tight=True)
+    others += anchors(panda, args, results, "franka_panda", tight=False)
+    for settings, with_others in ((PANDA_SETTINGS, others), (tight_settings(panda, PANDA_SETTINGS), tight_others)):
         rows, skipped = ik_section(
             "franka_panda", panda, targets, settings, model, with_others, args.runs, args.run_budget
         )
@@ -348,6 +355,57 @@ def panda_part(args: argparse.Namespace, skip: set[str], panda: Arm, results: di
             "franka_panda", panda, PANDA_SETTINGS, model
         )
     return PandaRun(panda, targets, model)
+
+
+def anchors(arm: Arm, args: argparse.Namespace, results: dict[str, Any], label: str, tight: bool) -> list[Any]:
+    """roboticstoolbox and pinocchio (bench_anchors.py) at the bench's or the tight tolerances, or none
+    (recorded as skipped) where the bench extra is not installed."""
+    names = ["roboticstoolbox", "pinocchio"]
+    gone = [m for m in missing() if m != "example-robot-data"]
+    if gone:
+        results["skipped"] += skipped_rows(
+            label, [n + ("-tight" if tight else "") for n in names], f"{', '.join(gone)} not installed"
+        )
+        return []
+    return anchor_solvers(arm, args.runs, (TIGHT_POS_M / arm.scale, TIGHT_ROT) if tight else None)
+
+
+def ur5_part(args: argparse.Namespace, results: dict[str, Any]) -> Arm | None:
+    """example-robot-data's UR5 (``base_link`` -> ``tool0``): dcmik-exact and its tight row beside the
+    anchors, pytorch_kinematics and PyBullet; ``None`` (skipped) without example-robot-data."""
+    if "example-robot-data" in missing():
+        results["skipped"] += skipped_rows("ur5", ["all"], "example-robot-data not installed")
+        return None
+    ur5 = ur5_arm()
+    _, targets = make_targets(ur5, args.targets, TARGET_SEED)
+    others = [
+        (pk_solver(ur5, ur5.urdf or "", ur5.ee_link or "", seed=0), args.runs),
+        (pybullet_solver(ur5, seed=0), args.pybullet_runs or args.runs),
+        *anchors(ur5, args, results, "ur5", tight=False),
+    ]
+    tight_others = anchors(ur5, args, results, "ur5", tight=True)
+    for settings, with_others in ((UR5_SETTINGS, others), (tight_settings(ur5, UR5_SETTINGS), tight_others)):
+        rows, _ = ik_section("ur5", ur5, targets, settings, None, with_others, args.runs, args.run_budget)
+        results["ik"] += rows
+    results["skipped"] += skipped_rows("ur5", ["dcmik-lm", "dcmik-lm-tight"], "no learned UR5 model in the bench")
+    return ur5
+
+
+def latency_part(panda_run: PandaRun | None, ur5: Arm | None, results: dict[str, Any]) -> None:
+    """One target per call through each library's Python API (bench_latency.py)."""
+    with_anchors = not [m for m in missing() if m != "example-robot-data"]
+    for label, arm, model in (
+        ("franka_panda", panda_run.arm if panda_run else None, panda_run.model if panda_run else None),
+        ("ur5", ur5, None),
+    ):
+        if arm is None:
+            continue
+        settings = PANDA_SETTINGS if label == "franka_panda" else UR5_SETTINGS
+        dcmik = {"dcmik-exact": (settings["dcmik-exact"], None)}
+        if model is not None:
+            dcmik["dcmik-lm"] = (settings["dcmik-lm"], model)
+        log(f"{label}: single-call latency of {', '.join(dcmik)}{', roboticstoolbox, pinocchio' * with_anchors}")
+        results["latency"] += latency_rows(label, arm, dcmik, with_anchors, log=log)
 
 
 def chain_part(args: argparse.Namespace, skip: set[str], results: dict[str, Any]) -> list[str]:
@@ -441,7 +499,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument(
         "--skip",
         default="",
-        help="comma list of sections to skip: panda,chain,training,ddp,scaling,jacobian_every,settings,profile",
+        help="comma list of sections to skip: panda,ur5,latency,chain,training,ddp,scaling,jacobian_every,settings,"
+        "profile",
     )
     ap.add_argument("--note", default="", help="free text recorded with the machine (e.g. 'CPU shared')")
     return ap.parse_args(argv)
@@ -467,6 +526,7 @@ def main(argv: list[str] | None = None) -> int:
         "models": {},
         "ik": [],
         "skipped": [],
+        "latency": [],
         "fk_check": {},
         "training": [],
         "scaling": [],
@@ -475,6 +535,9 @@ def main(argv: list[str] | None = None) -> int:
 
     panda = urdf_arm(PANDA_URDF, PANDA_EE)
     panda_run = panda_part(args, skip, panda, results) if "panda" not in skip else None
+    ur5 = ur5_part(args, results) if "ur5" not in skip else None
+    if "latency" not in skip:
+        latency_part(panda_run, ur5, results)
     chain_skipped = chain_part(args, skip, results) if "chain" not in skip else []
     if "training" not in skip:
         results["training"] = training_part(args, skip)
@@ -515,6 +578,11 @@ def main(argv: list[str] | None = None) -> int:
         "franka_panda": {
             k: _settings(v) for k, v in {**PANDA_SETTINGS, **tight_settings(panda, PANDA_SETTINGS)}.items()
         },
+        **(
+            {"ur5": {k: _settings(v) for k, v in {**UR5_SETTINGS, **tight_settings(ur5, UR5_SETTINGS)}.items()}}
+            if ur5 is not None
+            else {}
+        ),
         "chain40": {k: _settings(v) for k, v in CHAIN_SETTINGS.items()},
     }
     results["dcmik_settings"] = settings

@@ -184,6 +184,37 @@ def render(res: dict[str, Any]) -> str:
                 ],
             )
             L.append("")
+    ur5 = [r for r in res["ik"] if r["arm"] == "ur5"]
+    if ur5:
+        ur5_scale = 1.3287439250059387
+        L += ["## IK on the UR5 (6 dof)", ""]
+        L += [
+            "example-robot-data's `ur_description/urdf/ur5_robot.urdf`, `base_link` -> `tool0`; one arm length "
+            f"= {ur5_scale:.4f} m, so the position threshold is {1e-3 * ur5_scale * 1e3:.2f} mm. roboticstoolbox and "
+            "pinocchio load the same URDF text and are checked against dcmik's kinematics first "
+            "(`pipelines/bench_anchors.py`).",
+            "",
+        ]
+        L += _ik_table(ur5, ur5_scale)
+        L += ["", "Settings:", "", *_settings_lines(ur5), ""]
+    latency = res.get("latency") or []
+    if latency:
+        L += ["## Single-call latency", ""]
+        L += [
+            "One target per call through each library's Python API (`dcmik_cli.api.IK.solve`, roboticstoolbox's "
+            "`ETS.ik_LM`, pinocchio's damped least-squares loop), CPU time (`time.process_time`) per call over "
+            f"{latency[0]['calls']} calls taken in turns; `near`: a known solution moved by a 0.05 rad random "
+            "offset, `random`: uniform within the limits (`pipelines/bench_latency.py`).",
+            "",
+        ]
+        L += _table(
+            ["arm", "solver", "start", "CPU ms per call", "success"],
+            [
+                [r["arm"], f"`{r['solver']}`", r["start"], f"{r['cpu_ms_per_call']:.3f}", f"{r['success']:.1%}"]
+                for r in latency
+            ],
+        )
+        L.append("")
     chain = [r for r in res["ik"] if r["arm"] == "chain40"]
     if chain:
         L += ["## IK on the 40-joint universal chain (120 dof)", ""]

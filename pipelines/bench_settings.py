@@ -54,9 +54,14 @@ LM_RESTARTS = {"lazy_restarts": True, "patience": 5}
 # targets, 3 restarts: K = 1 99.3 % vs K = 3 98.7 % at the same seconds (lazy restarts), so K = 1; the
 # bench measures the comparison again in every run (README).
 LM_JACOBIAN_EVERY = 1
+# exact on the Panda and the UR5 (issue 21): the compiled loop makes restart rows cheap, so 7 of them that
+# sleep until the first start stalls (5 iterations without a 10 % gain). On validation targets (1,000,
+# seed 77) this reached 100 % at both standards on both arms in about 0.2 s; the earlier setting (50
+# iterations, 3 eager restarts) 99.4 % / 98.7 % (Panda) and 98.6 % / 98.3 % (UR5).
+EXACT = {"iterations": 200, "restarts": 7, "lazy_restarts": True, "patience": 5}
 PANDA_SETTINGS = dcmik_settings(
     {
-        "exact": {"iterations": 50},
+        "exact": EXACT,
         "lm": {"iterations": 100, "jacobian_every": LM_JACOBIAN_EVERY, **LM_RESTARTS},
         "gradient": PANDA_GRADIENT,
         "fd": {"iterations": 50},
@@ -64,6 +69,7 @@ PANDA_SETTINGS = dcmik_settings(
     restarts=3,
     seed=1,
 )
+UR5_SETTINGS = {"dcmik-exact": SolveConfig(method="exact", seed=1, **EXACT)}  # no learned UR5 model yet
 CHAIN_ITERATIONS = 50  # issue 12: the 40-joint learned rows are judged "within 50 iterations"
 CHAIN_SETTINGS = dcmik_settings(
     {
@@ -128,4 +134,5 @@ def tight_settings(arm: Arm, settings: dict[str, SolveConfig]) -> dict[str, Solv
             **{**settings[dcmik_label(m)].to_json(), "lock": tuple(settings[dcmik_label(m)].lock), **tol}
         )
         for m in TIGHT_METHODS
+        if dcmik_label(m) in settings
     }

@@ -269,3 +269,42 @@ def test_the_chain_skip_reason_quotes_the_scaling_tables_training_speed() -> Non
     assert "1000 targets" in reason
     bare = bench.chain_skip_reason(cost, 1000, [{"joints": 20, "train_dcm_samples_per_s": 700.0}])
     assert "samples/s measured below" not in bare and "pretraining on shorter chains)" in bare
+
+
+def test_latency_rows_of_dcmik_through_the_api() -> None:
+    """The latency table's dcmik rows (pipelines/bench_latency.py) on a few calls: no bench extra needed."""
+    from pipelines.bench_latency import latency_rows
+
+    arm = urdf_arm(bench_settings.PANDA_URDF, bench_settings.PANDA_EE)
+    rows = latency_rows(
+        "franka_panda",
+        arm,
+        {"dcmik-exact": (bench_settings.PANDA_SETTINGS["dcmik-exact"], None)},
+        False,
+        calls=4,
+        warmup=1,
+    )
+    assert [(r["solver"], r["start"]) for r in rows] == [("dcmik-exact", "near"), ("dcmik-exact", "random")]
+    assert all(r["cpu_ms_per_call"] > 0 and r["calls"] == 4 for r in rows)
+    assert rows[0]["success"] == 1.0
+
+
+def test_anchors_solve_a_few_targets_on_the_panda_and_a_ur5() -> None:
+    """roboticstoolbox's ik_LM and pinocchio (the bench extra; skipped without it) load the arm, agree
+    with dcmik's kinematics (checked when they are built) and solve at the bench's and the tight standard."""
+    import pytest
+
+    pytest.importorskip("roboticstoolbox")
+    pytest.importorskip("pinocchio")
+    from pipelines.bench_anchors import anchor_solvers, ur5_arm, ur5_path
+    from pipelines.bench_ik import TIGHT_POS_M, TIGHT_ROT
+    from pipelines.bench_latency import latency_rows
+
+    ur5 = ur5_arm() if ur5_path() else urdf_arm(Path(__file__).parent / "data" / "ur5.urdf", ee_link="tool0")
+    for arm in (urdf_arm(bench_settings.PANDA_URDF, bench_settings.PANDA_EE), ur5):
+        _, targets = make_targets(arm, 3, seed=bench_settings.TARGET_SEED)
+        for tight in (None, (TIGHT_POS_M / arm.scale, TIGHT_ROT)):
+            for row, check in bench_solvers(anchor_solvers(arm, 1, tight), arm, targets, warmup=1):
+                assert check.outside_limits == 0 and row["success"] == 1.0, row
+    rows = latency_rows("ur5", ur5, {}, True, calls=2, warmup=1)
+    assert {r["solver"] for r in rows} == {"roboticstoolbox", "pinocchio"}
