@@ -28,9 +28,11 @@ from typing import Any
 import numpy as np
 import torch
 
+from dcmik_cli.application import Rig, SolveRequest, run_solve
 from dcmik_cli.arms import Arm, chain_arm, urdf_arm
 from dcmik_cli.errors import DcmikError
-from dcmik_cli.solvers import SolveConfig, SolveResult, solve
+from dcmik_cli.solvers import SolveConfig, SolveResult
+from dcmik_cli.targets import Targets
 from dcmik_cli.units import DEFAULT_POS_TOL_M, pose9_to_metres, poses_from_metres
 
 
@@ -136,12 +138,15 @@ class IK:
     ) -> IKSolution:
         """Solve ``poses`` (``(N, 3)`` or ``(N, 7)``, see the module docstring) in one batch.
 
-        ``method``: ``gradient`` | ``lm`` | ``exact`` (default ``gradient`` with a model, else
-        ``exact``). ``position_only`` defaults to ``True`` for 3-wide poses (a 7-wide pose's quaternion
-        is then ignored). ``start``: joints ``(dof,)`` or ``(N, dof)``, or a solution file of any format
-        (default the middle of the limits). ``pos_tol_m``: the success tolerance in metres (arm lengths
-        for chains; default 1 mm, or ``pos_tol`` in arm lengths). Other keywords are
-        :class:`~dcmik_cli.solvers.SolveConfig` fields, as the CLI flags (``eta``, ``lock``, ``rot_tol``...).
+        ``method``: any registered solver, ``gradient`` | ``lm`` | ``exact`` | ``fd`` (default ``gradient``
+        with a model, else ``exact``; a method without a model, ``fd`` say, measures the arm's own
+        kinematics). The settings are resolved as the command line resolves them
+        (:mod:`dcmik_cli.application`). ``position_only`` defaults to ``True`` for 3-wide poses (a
+        7-wide pose's quaternion is then ignored). ``start``: joints ``(dof,)`` or ``(N, dof)``, or a
+        solution file of any format (default the middle of the limits). ``pos_tol_m``: the success
+        tolerance in metres (arm lengths for chains; default 1 mm, or ``pos_tol`` in arm lengths).
+        Other keywords are :class:`~dcmik_cli.solvers.SolveConfig` fields (``eta``, ``lock``,
+        ``rot_tol``...).
         """
         p = _poses(poses)
         if position_only is None:
@@ -154,35 +159,18 @@ class IK:
         settings: dict[str, Any] = {"method": method, "restarts": restarts, "seed": seed, **options}
         if iterations is not None:
             settings["iterations"] = iterations
-        if pos_tol_m is not None:
-            settings["pos_tol"] = float(pos_tol_m) / self.arm.scale
-        elif "pos_tol" not in settings:  # 1 mm, as on the command line (1e-3 arm lengths of a chain)
-            settings["pos_tol"] = DEFAULT_POS_TOL_M / self.arm.scale
-        if "lock" in settings:
-            settings["lock"] = tuple(settings["lock"])
-        if position_only:
-            settings["position_only"] = True
+        lock = settings.pop("lock", None)
+        if pos_tol_m is None and "pos_tol" not in settings:  # 1 mm, as on the command line
+            pos_tol_m = DEFAULT_POS_TOL_M
         try:
             config = SolveConfig(**settings)
         except TypeError as exc:
             raise DcmikError(f"unknown solve option: {exc}") from None
-        if method != "exact" and self.model is None:
-            raise DcmikError(f"method {method!r} needs a learned model: use IK.from_model, or method='exact'")
-        q0 = None
-        if isinstance(start, (str, os.PathLike)):
-            from dcmik_cli.solutions import read_start
-
-            q0 = read_start(start, self.arm, len(pose9))
-        elif start is not None:
-            q0 = np.asarray(start, dtype=np.float64)
-        result = solve(
-            self.arm,
-            torch.from_numpy(pose9),
-            config,
-            model=None if method == "exact" else self.model,
-            start=None if q0 is None else torch.from_numpy(q0),
-            device=self.device,
-        )
+        targets = Targets(pose=pose9, position_only=np.full(len(pose9), bool(position_only)), source="poses")
+        request = SolveRequest(config, targets, start=start, lock=lock, pos_tol_m=pos_tol_m)
+        outcome = run_solve(Rig(self.arm, self.model), request, self.device)
+        assert outcome is not None  # one process
+        result = outcome.result
         xyz, quat = pose9_to_metres(self.arm, result.pose)
         return IKSolution(
             q=result.q,

@@ -43,7 +43,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from dcmik_cli.errors import DcmikError, FieldError
+from dcmik_cli.errors import DcmikError, FieldError, ref
 
 PARAMS_PER_JOINT = 6
 MIN_HOLDOUT_ROWS = 5
@@ -291,7 +291,7 @@ def read_measured_poses(path: Any, chain: CalibrationChain) -> MeasuredPoses:
         why = (f"has no column for joint {', '.join(missing)}" if missing else "") + ("; " if missing and extra else "")
         why += f"has column {', '.join(extra)}, not a movable joint of the path" if extra else ""
         raise DcmikError(
-            f"--measurements {path} {why} (the path {chain.base_link} -> {chain.ee_link} moves "
+            f"{ref('measurements')} {path} {why} (the path {chain.base_link} -> {chain.ee_link} moves "
             f"{', '.join(chain.joint_names)})"
         )
     order = [names.index(n) for n in chain.joint_names]

@@ -38,6 +38,7 @@ import torch
 
 from dcmik_cli.arms import Arm, check_arm_json
 from dcmik_cli.errors import DcmikError
+from dcmik_cli.errors import ref as field_ref
 from dcmik_cli.io import atomic_path
 from dcmik_cli.limits import MAX_BLOCKS, MAX_CELLS, MAX_STEP_WIDTH, check_memory, check_size
 from dcmik_cli.model import ModelConfig, PoseModel, parameter_count
@@ -277,7 +278,7 @@ def check_optimizer_state(saved: Any, optimizer: torch.optim.Optimizer, path: st
     """Refuse an optimizer state (``resume["optimizer"]``) that does not fit ``optimizer``: other
     parameter groups or indices, other hyperparameter names or types, state entries with other keys
     or tensors of another shape or dtype, or non-finite values. Call before ``load_state_dict``."""
-    bad = f"--resume: {path} has an unusable optimizer state"
+    bad = f"{field_ref('resume')}: {path} has an unusable optimizer state"
     if not isinstance(saved, dict) or not isinstance(saved.get("state"), dict):
         raise DcmikError(f"{bad} (not a dict with 'state' and 'param_groups')")
     groups = saved.get("param_groups")

@@ -38,7 +38,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from dcmik_cli.errors import DcmikError
+from dcmik_cli.errors import DcmikError, ref
 
 DEFAULT_TIMEOUT_S = 120.0
 TIMEOUT_ENV = "DCMIK_DIST_TIMEOUT"
@@ -105,7 +105,7 @@ def init_from_env(device: str | torch.device = "cpu") -> torch.device:
             count = torch.cuda.device_count()
             if local >= count:
                 raise DcmikError(
-                    f"--device cuda: process {rank_} has LOCAL_RANK {local}, but only {count} CUDA device(s) "
+                    f"{ref('device')} cuda: process {rank_} has LOCAL_RANK {local}, but only {count} CUDA device(s) "
                     "are visible; start at most that many processes per node"
                 )
             device = torch.device("cuda", local)

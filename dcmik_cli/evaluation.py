@@ -19,9 +19,10 @@ import numpy as np
 import torch
 
 from dcmik_cli import distributed
+from dcmik_cli.application import Rig, solve_sharded
 from dcmik_cli.arms import Arm
 from dcmik_cli.checkpoint import Checkpoint
-from dcmik_cli.errors import DcmikError, FieldError
+from dcmik_cli.errors import DcmikError, FieldError, ref
 from dcmik_cli.kinematics import pose_errors
 from dcmik_cli.solvers import SOLVERS, SolveConfig, SolveResult, eval_methods, solve
 
@@ -203,7 +204,7 @@ def evaluate(
     arm = checkpoint.arm
     rng = np.random.default_rng(config.seed)
     if plant is None and not arm.has_kinematics:
-        raise DcmikError(f"{arm.name} is known only by measurement: evaluating it needs a plant (--plant)")
+        raise DcmikError(f"{arm.name} is known only by measurement: evaluating it needs a plant ({ref('plant')})")
     if plant is None:
         q_true, targets = arm.random_targets(config.targets, rng)
     else:
@@ -221,22 +222,11 @@ def evaluate(
 
     methods = eval_methods()
     results: dict[str, SolveResult] = {}
-    # under torchrun every rank solves its share of the targets and rank 0 gathers them (the same
-    # answers as one process: a target's starts do not depend on its batch); the rest is rank 0's
-    part = distributed.shard(config.targets) if config.targets >= distributed.world_size() else slice(0, None)
+    # under torchrun every rank solves its share of the targets and rank 0 gathers them; the rest is rank 0's
+    rig = Rig(arm, checkpoint.model, model_path, plant, getattr(plant, "spec", None))
     for name in config.methods:
         cfg = replace(methods[name], iterations=config.iterations, seed=config.seed, restarts=config.restarts)
-        mine = solve(
-            checkpoint.arm,
-            torch.from_numpy(targets[part]),
-            cfg,
-            model=checkpoint.model,
-            start=torch.from_numpy(start[part]),
-            device=device,
-            pose_source=plant,
-            first_target=part.start or 0,
-        )
-        results[name] = distributed.gather_result(mine) if part != slice(0, None) else mine
+        results[name] = solve_sharded(rig, targets, cfg, start=start, source=plant, device=device)  # type: ignore[assignment]
     if not distributed.is_main():
         return None
 

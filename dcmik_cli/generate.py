@@ -17,7 +17,7 @@ import numpy as np
 
 from dcmik_cli.arms import Arm
 from dcmik_cli.datasets import dataset_meta, write_parquet
-from dcmik_cli.errors import DcmikError, FieldError
+from dcmik_cli.errors import DcmikError, FieldError, ref
 from dcmik_cli.io import check_output
 
 SAMPLER = "uniform"
@@ -60,8 +60,8 @@ def generate_dataset(
     """Draw ``config.samples`` uniform joint vectors within the arm's limits, compute their poses and
     write them to ``out`` (docs/design.md §2.1). Same seed and arguments give the same bytes of q and pose.
 
-    ``inputs`` are the files the dataset is made from (``{"--urdf": path}``): ``out`` may not be one."""
-    check_output(out, "--out", inputs or {})
+    ``inputs`` are the files the dataset is made from (``{ref("urdf"): path}``): ``out`` may not be one."""
+    check_output(out, ref("out"), inputs or {})
     start = time.perf_counter()
     rng = np.random.default_rng(config.seed)
     poses_of, close, pose_source = arm.dataset_poses()
@@ -80,7 +80,7 @@ def generate_dataset(
                 on_progress(n)
 
     try:
-        rows = write_parquet(out, batches(), dataset_meta(arm, generator), flag="--out", inputs=inputs or {})
+        rows = write_parquet(out, batches(), dataset_meta(arm, generator), flag=ref("out"), inputs=inputs or {})
     finally:
         close()
     return GenDataStats(rows=rows, dof=arm.dof, bytes=Path(out).stat().st_size, seconds=time.perf_counter() - start)

@@ -43,7 +43,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TypeVar
 
-from dcmik_cli.errors import DcmikError
+from dcmik_cli.errors import DcmikError, ref
+
+OUT = ref("out")  # the output a command writes (its --out flag)
 
 PathLike = str | os.PathLike[str]
 Inputs = Mapping[str, PathLike | None] | Iterable[PathLike | tuple[str, PathLike | None] | None]
@@ -105,7 +107,7 @@ def _existing_ancestor(folder: Path) -> Path:
     return cur
 
 
-def check_output(path: PathLike, flag: str = "--out", inputs: Inputs = ()) -> Path:
+def check_output(path: PathLike, flag: str = OUT, inputs: Inputs = ()) -> Path:
     """Refuse an output path that would destroy something or could not be written; returns it as a Path.
 
     ``inputs`` are the files the command reads: a mapping ``{flag: path}`` or an iterable of paths or

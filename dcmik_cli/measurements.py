@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 
 from dcmik_cli.arms.measured import MeasuredArm, measured_arm
-from dcmik_cli.errors import DcmikError, FieldError
+from dcmik_cli.errors import DcmikError, FieldError, ref
 from dcmik_cli.limits import MAX_COORDINATE, MAX_LIMIT
 from dcmik_cli.units import poses_from_metres
 
@@ -87,7 +87,7 @@ def read_measurements(
     upper: str | None = None,
     arm_length: float | None = None,
     label: str | None = None,
-    what: str = "--measurements",
+    what: str = ref("measurements"),
 ) -> Measurements:
     """Read a measurement file (see the module docstring); ``label`` names the arm (default: the file stem)."""
     from dcmik_cli.targets import read_table, scalar_columns
@@ -137,7 +137,7 @@ def read_measurements(
     if arm_length is None:
         arm_length = float(np.linalg.norm(xyz, axis=1).max())
         if arm_length <= 0:
-            raise DcmikError(f"{where}: every measured position is the base origin; give --arm-length")
+            raise DcmikError(f"{where}: every measured position is the base origin; give {ref('arm_length')}")
     elif not (np.isfinite(arm_length) and arm_length > 0):
         raise FieldError("arm_length", f"must be positive, got {arm_length}")
     elif not MIN_ARM_LENGTH <= arm_length <= MAX_COORDINATE:  # positions are divided by it
@@ -166,11 +166,11 @@ def check_init_arm(init_arm: Any, arm: Any, init_path: str | os.PathLike[str] | 
         return
     if tuple(init_arm.joint_names) != tuple(arm.joint_names):
         raise DcmikError(
-            f"--init-from {init_path} has joints {', '.join(init_arm.joint_names)}; the measured arm has "
+            f"{ref('init_from')} {init_path} has joints {', '.join(init_arm.joint_names)}; the measured arm has "
             f"{', '.join(arm.joint_names)} (same names in the same order needed)"
         )
     if abs(init_arm.scale / arm.scale - 1.0) > SCALE_RTOL:
         raise DcmikError(
-            f"--init-from {init_path} has arm length {init_arm.scale!r} m, the measured arm {arm.scale!r} m; "
-            f"write the measured dataset with gen-data --arm-length {init_arm.scale!r}"
+            f"{ref('init_from')} {init_path} has arm length {init_arm.scale!r} m, the measured arm {arm.scale!r} m; "
+            f"write the measured dataset with gen-data {ref('arm_length')} {init_arm.scale!r}"
         )

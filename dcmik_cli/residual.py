@@ -39,7 +39,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from dcmik_cli.errors import DcmikError
+from dcmik_cli.errors import DcmikError, ref, rename
 
 PRIOR_KEY = "prior"
 REPRESENTATION = "position-and-rotation-vector"
@@ -106,8 +106,8 @@ def load_prior(path: str | os.PathLike[str], ee_link: str | None, arm: Any, base
     try:
         prior_arm = urdf_arm(path, ee_link=ee_link, base_link=base_link)
     except DcmikError as exc:
-        raise DcmikError(f"--prior {path}: {str(exc).replace('--ee-link', '--prior-ee-link')}") from None
-    return _prior_of_arm(prior_arm, arm, f"--prior {path}")
+        raise DcmikError(f"{ref('prior')} {path}: {rename(exc.template, 'ee_link', 'prior_ee_link')}") from None
+    return _prior_of_arm(prior_arm, arm, f"{ref('prior')} {path}")
 
 
 def prior_from_json(d: Any, arm: Any, what: str) -> Prior:

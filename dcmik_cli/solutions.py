@@ -47,10 +47,12 @@ import numpy as np
 
 from dcmik_cli.arms import Arm
 from dcmik_cli.datasets import FORMAT_VERSION, read_arm, read_meta, read_vectors, write_parquet
-from dcmik_cli.errors import DcmikError
+from dcmik_cli.errors import DcmikError, ref
 from dcmik_cli.io import atomic_path
 from dcmik_cli.solvers import SolveConfig, SolveResult
 from dcmik_cli.units import check_pose9, pose9_to_metres
+
+START = ref("start")  # the start file (solve's --start)
 
 TRACE_ROWS_PER_GROUP = 200_000
 
@@ -79,7 +81,7 @@ SOLUTION_SUFFIXES = (".parquet", ".csv", ".json")
 START_SUFFIXES = SOLUTION_SUFFIXES
 
 
-def check_solution_path(path: str | os.PathLike[str], flag: str = "--out") -> str:
+def check_solution_path(path: str | os.PathLike[str], flag: str = ref("out")) -> str:
     """The format of a solution path (``"parquet"``, ``"csv"`` or ``"json"``) from its extension; any
     other extension, or a directory, is bad input. Call it before any work."""
     p = Path(path)
@@ -307,7 +309,7 @@ def read_targets(path: str | os.PathLike[str]) -> np.ndarray:
     """Target poses ``(N, 9)`` from the ``pose`` column of a Parquet file (a dataset, for instance),
     checked to be poses (:func:`~dcmik_cli.units.check_pose9`). Metres and quaternions, CSV files and
     the arm check: :func:`dcmik_cli.targets.read_targets`."""
-    return check_pose9(read_vectors(path, "pose", 9), f"--targets {path}")
+    return check_pose9(read_vectors(path, "pose", 9), f"{ref('targets')} {path}")
 
 
 def read_start(path: str | os.PathLike[str], arm: Arm, targets: int) -> np.ndarray:
@@ -321,21 +323,21 @@ def read_start(path: str | os.PathLike[str], arm: Arm, targets: int) -> np.ndarr
 
     suffix = Path(path).suffix.lower()
     if suffix not in START_SUFFIXES:
-        raise DcmikError(f"--start {path}: unknown extension {suffix or '(none)'!r}; use .parquet, .csv or .json")
+        raise DcmikError(f"{START} {path}: unknown extension {suffix or '(none)'!r}; use .parquet, .csv or .json")
     if suffix == ".parquet":
-        check_same_arm(arm, read_meta(path, required=False), path, "--start")
+        check_same_arm(arm, read_meta(path, required=False), path, START)
         q = read_vectors(path, "q", arm.dof)
     else:
-        table = read_table(path, "--start")
+        table = read_table(path, START)
         if suffix == ".json":
-            check_same_arm(arm, json_meta(path), path, "--start")
+            check_same_arm(arm, json_meta(path), path, START)
         missing = [name for name in arm.joint_names if name not in table.column_names]
         if missing:
             raise DcmikError(
-                f"--start {path} has no column for joint{'s' if len(missing) > 1 else ''} {', '.join(missing)} "
+                f"{START} {path} has no column for joint{'s' if len(missing) > 1 else ''} {', '.join(missing)} "
                 f"(one column per joint of {arm.name}: {', '.join(arm.joint_names)})"
             )
-        q = scalar_columns(table, arm.joint_names, path, "--start")
+        q = scalar_columns(table, arm.joint_names, path, START)
     if len(q) not in (1, targets):
-        raise DcmikError(f"--start {path} has {len(q)} rows; give one per target ({targets}) or a single row")
+        raise DcmikError(f"{START} {path} has {len(q)} rows; give one per target ({targets}) or a single row")
     return q

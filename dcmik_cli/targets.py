@@ -28,8 +28,9 @@ from typing import Any
 import numpy as np
 
 from dcmik_cli.arms import Arm
-from dcmik_cli.errors import DcmikError
+from dcmik_cli.errors import DcmikError, ref
 from dcmik_cli.units import (
+    POSE_FLAG,
     check_pose9,
     matrix_to_quat,
     normalise_quaternions,
@@ -38,6 +39,8 @@ from dcmik_cli.units import (
     poses_from_metres,
     rpy_to_matrix,
 )
+
+TARGETS = ref("targets")  # the targets file (solve's --targets)
 
 TARGET_SUFFIXES = (".parquet", ".csv")
 POSITION = ("x", "y", "z")
@@ -105,7 +108,7 @@ def _suffix(path: str | os.PathLike[str], allowed: Iterable[str], what: str) -> 
     return suffix
 
 
-def read_table(path: str | os.PathLike[str], what: str = "--targets") -> Any:
+def read_table(path: str | os.PathLike[str], what: str = TARGETS) -> Any:
     """A CSV or Parquet file as a ``pyarrow.Table``; unreadable, missing or empty files are bad input."""
     import pyarrow as pa
     import pyarrow.csv as pacsv
@@ -193,7 +196,7 @@ def _partial(cols: set[str], group: tuple[str, ...]) -> bool:
     return 0 < len(present) < len(group)
 
 
-def read_targets(path: str | os.PathLike[str], arm: Arm, what: str = "--targets") -> Targets:
+def read_targets(path: str | os.PathLike[str], arm: Arm, what: str = TARGETS) -> Targets:
     """Targets of ``arm`` from a CSV or Parquet file (see the module docstring for the layouts)."""
     from dcmik_cli.datasets import read_meta, read_vectors
 
@@ -232,7 +235,7 @@ def read_targets(path: str | os.PathLike[str], arm: Arm, what: str = "--targets"
     )
 
 
-def targets_from_poses(arm: Arm, texts: Iterable[str], flag: str = "--pose") -> Targets:
+def targets_from_poses(arm: Arm, texts: Iterable[str], flag: str = POSE_FLAG) -> Targets:
     """Targets of repeated ``--pose X,Y,Z[,QX,QY,QZ,QW]`` values (metres; arm lengths for chains).
 
     A 3-number pose is position-only; a 7-number one carries a quaternion (x, y, z, w, normalised).

@@ -49,7 +49,7 @@ from dcmik_cli.checkpoint import (
     save_checkpoint,
 )
 from dcmik_cli.datasets import read_dataset
-from dcmik_cli.errors import DcmikError, FieldError
+from dcmik_cli.errors import DcmikError, FieldError, ref
 from dcmik_cli.kinematics import pose_errors
 from dcmik_cli.model import CELLS, ModelConfig, PoseModel
 from dcmik_cli.schedules import PAPER_LRS, SCHEDULES, Schedule
@@ -299,13 +299,14 @@ def _resolve_architecture(
         )
     if init.step_width != arm.step_width:
         raise DcmikError(
-            f"--init-from {init_path} has step width {init.step_width}, the data's arm has {arm.step_width}"
+            f"{ref('init_from')} {init_path} has step width {init.step_width}, the data's arm has {arm.step_width}"
         )
     for name in ("cell", "blocks", "cells"):
         wanted = getattr(config, name)
         if wanted is not None and wanted != getattr(init, name):
             raise DcmikError(
-                f"--init-from {init_path} has {name} {getattr(init, name)!r}, but --{name} {wanted!r} was given"
+                f"{ref('init_from')} {init_path} has {name} {getattr(init, name)!r}, "
+                f"but {ref(name)} {wanted!r} was given"
             )
     return init
 
@@ -320,13 +321,13 @@ def _prepare(data: str | os.PathLike[str], out: Path, config: TrainConfig, devic
     if resume:
         d = read_checkpoint_dict(out) if out.is_file() else None
         if d is None:
-            raise DcmikError(f"--resume: no checkpoint at {out} to continue")
+            raise DcmikError(f"{ref('resume')}: no checkpoint at {out} to continue")
         state = d.get("resume")
         if not isinstance(state, dict) or "optimizer" not in state or "epoch" not in state:
-            raise DcmikError(f"--resume: {out} holds no training state to continue from")
+            raise DcmikError(f"{ref('resume')}: {out} holds no training state to continue from")
         stored = TrainConfig.from_json(d.get("train_config", {}))
         if d["arm"] != arm.to_json() or state.get("rows") != len(ds):
-            raise DcmikError(f"--resume: {data} is not the dataset that {out} was trained on")
+            raise DcmikError(f"{ref('resume')}: {data} is not the dataset that {out} was trained on")
         config = stored if config.epochs is None else replace(stored, epochs=config.epochs)
         global_batch = _global_batch(d.get("train_config", {}), stored)
         # The global batch (the schedule) stays; the per-process batch follows the process count.
@@ -374,7 +375,7 @@ def _prepare(data: str | os.PathLike[str], out: Path, config: TrainConfig, devic
         try:
             optimizer.load_state_dict(state["optimizer"])
         except (ValueError, KeyError, TypeError) as exc:
-            raise DcmikError(f"--resume: {out} has an unusable optimizer state ({exc})") from None
+            raise DcmikError(f"{ref('resume')}: {out} has an unusable optimizer state ({exc})") from None
     info: dict[str, Any] = {
         "data": str(data),
         "rows": len(ds),
@@ -392,12 +393,12 @@ def _prior(config: TrainConfig, arm: Arm, init: Any) -> Any:
     init_prior = getattr(init.model, "prior", None) if init is not None else None
     if config.prior is None:
         if config.prior_ee_link is not None:
-            raise FieldError("prior_ee_link", "applies to a prior URDF only (give --prior)")
+            raise FieldError("prior_ee_link", f"applies to a prior URDF only (give {ref('prior')})")
         return init_prior
     if init is not None and init_prior is None:
         raise DcmikError(
-            f"--init-from {config.init_from} models whole poses, not a residual over a prior; train the "
-            "residual from scratch (drop --init-from)"
+            f"{ref('init_from')} {config.init_from} models whole poses, not a residual over a prior; train the "
+            f"residual from scratch (drop {ref('init_from')})"
         )
     from dcmik_cli.residual import load_prior
 
@@ -527,7 +528,7 @@ def train_model(
                 kept = f"kept the last good checkpoint (epoch {done}) at {out}" if done else "nothing was saved"
                 raise TrainingDiverged(
                     f"training diverged in epoch {epoch + 1} (train loss {loss:.4g}, val MSE {val:.4g}); "
-                    f"{kept}; try a smaller --lr"
+                    f"{kept}; try a smaller {ref('lr')}"
                 )
             record = {
                 "epoch": epoch + 1,

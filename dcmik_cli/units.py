@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from dcmik_cli.errors import DcmikError
+from dcmik_cli.errors import DcmikError, ref
 from dcmik_cli.limits import MAX_COORDINATE, MAX_LIMIT
 
 FAST_ROWS = 64  # pose9_to_metres of up to this many rows takes fastkin's loop instead of numpy's passes
@@ -32,7 +32,7 @@ HALF_TURN_W = 1e-6  # below this |w| a quaternion's sign is chosen by its larges
 AXIS_TOL = 1e-6  # |z| - 1, |x| - 1 and z·x of a 9-wide pose must be within this
 POSITION_NAMES = ("x", "y", "z")
 POSE9_NAMES = ("x", "y", "z", "z axis x", "z axis y", "z axis z", "x axis x", "x axis y", "x axis z")
-POSE_FLAG = "--pose"
+POSE_FLAG = ref("pose")  # the targets a user types: the --pose flag on the command line
 POSE_HELP = "X,Y,Z[,QX,QY,QZ,QW]: metres (arm lengths for chains) and a quaternion in x, y, z, w order"
 # the success tolerance of a position when none is given: 1 mm (1e-3 arm lengths of a chain, whose unit is its length)
 DEFAULT_POS_TOL_M = 1e-3

@@ -125,7 +125,7 @@ def test_start_from_a_solution_file_and_from_a_model(tmp_path: Path) -> None:
         ([[0.5, 0.1, 0.4, 0, 0, 0, 0]], {}, "zero quaternion"),
         ([0.5, 0.1, np.nan], {}, "NaN"),
         ([0.5, 0.1, 0.4], {"position_only": False}, "no orientation"),
-        (TARGET, {"method": "gradient"}, "needs a learned model"),
+        (TARGET, {"method": "gradient"}, "^method gradient needs a model$"),  # a field, not a flag
         (TARGET, {"method": "newton"}, "method 'newton' is unknown"),
         (TARGET, {"bogus": 1}, "unknown solve option"),
     ],
@@ -143,3 +143,16 @@ def test_position_only() -> None:
     with PyBulletArm(ik.arm) as sim:
         ref = sim.poses(sol.q)
     assert np.linalg.norm(ref[0, :3] * ik.arm.scale - [0.5, 0.1, 0.4]) < 1e-3
+
+
+def test_fd_without_a_model_measures_the_arms_own_kinematics() -> None:
+    """A model-free method on an arm with kinematics: the arm is its own plant (the API refused fd
+    without a model when it tested ``method == "exact"``); the answer is checked by PyBullet."""
+    ik = IK.from_urdf("franka_panda/panda.urdf", ee_link="panda_hand")
+    q_goal = ik.arm.middle() + 0.3
+    xyz, quat = ik.fk(q_goal)
+    sol = ik.solve(np.concatenate([xyz, quat], axis=1), method="fd", iterations=100, pos_tol_m=1e-4)
+    assert sol.converged.all() and sol.result.plant_queries is not None and sol.result.plant_queries[0] > 7
+    with PyBulletArm(ik.arm) as sim:
+        ref = sim.poses(sol.q)
+    assert np.linalg.norm(ref[0, :3] * ik.arm.scale - xyz[0]) < 2e-4

@@ -227,8 +227,9 @@ def test_urdf_plant_matches_the_arm_by_joint_name(tmp_path: Path) -> None:
     torch.testing.assert_close(pose, arm.forward_kinematics(torch.from_numpy(q)), atol=1e-6, rtol=0)
     with pytest.raises(DcmikError, match="matched to"):
         plant_from_spec("data/arms/crustcrawler4.urdf", arm)
-    with pytest.raises(DcmikError, match="--plant-ee-link"):
+    with pytest.raises(DcmikError, match="unknown plant_ee_link 'nowhere'") as info:  # the field, not the flag
         plant_from_spec("franka_panda/panda.urdf", arm, ee_link="nowhere")
+    assert info.value.fields == ("plant", "plant_ee_link")  # the CLI names both by their flags
 
 
 @pytest.mark.parametrize(

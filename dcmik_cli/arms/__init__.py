@@ -24,7 +24,7 @@ from dcmik_cli.arms.urdf import (
     urdf_arm,
     urdf_arm_from_text,
 )
-from dcmik_cli.errors import DcmikError
+from dcmik_cli.errors import DcmikError, ref
 
 NOT_KINDS = ("pybullet",)  # modules of this package that register no kind
 for _module in pkgutil.iter_modules(__path__):
@@ -38,10 +38,10 @@ def build_arm(
     """The arm named by ``chain`` (joints of the paper's chain) or ``urdf`` (a path, with optional
     ``ee_link`` and ``base_link``): exactly one of the two."""
     if (chain is None) == (urdf is None):
-        raise DcmikError("give exactly one of --chain N and --urdf PATH")
+        raise DcmikError(f"give exactly one of {ref('chain')} N and {ref('urdf')} PATH")
     if chain is not None:
         if ee_link is not None or base_link is not None:
-            raise DcmikError("--ee-link and --base-link apply to --urdf arms only")
+            raise DcmikError(f"{ref('ee_link')} and {ref('base_link')} apply to {ref('urdf')} arms only")
         return chain_arm(chain)
     assert urdf is not None
     return urdf_arm(urdf, ee_link=ee_link, base_link=base_link)

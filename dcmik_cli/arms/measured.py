@@ -20,7 +20,7 @@ import numpy as np
 from torch import Tensor
 
 from dcmik_cli.arms.base import Arm, register_arm_kind
-from dcmik_cli.errors import DcmikError
+from dcmik_cli.errors import DcmikError, ref
 
 
 @register_arm_kind
@@ -40,7 +40,7 @@ class MeasuredArm(Arm):
     def _no_kinematics(self, what: str) -> NoReturn:
         raise DcmikError(
             f"{self.name} is known only by measurement: dcmik has no {what} for it; "
-            "give a plant (--plant) for its measured pose"
+            f"give a plant ({ref('plant')}) for its measured pose"
         )
 
     def frames(self, q: Tensor) -> tuple[Tensor, Tensor]:
@@ -50,7 +50,7 @@ class MeasuredArm(Arm):
         self._no_kinematics("Jacobian")
 
     def dataset_poses(self) -> tuple[Callable[[np.ndarray], np.ndarray], Callable[[], None], str]:
-        self._no_kinematics("poses to sample a dataset from (use gen-data --measurements)")
+        self._no_kinematics(f"poses to sample a dataset from (use gen-data {ref('measurements')})")
 
     def json_fields(self) -> dict[str, Any]:
         return {"label": self.label}

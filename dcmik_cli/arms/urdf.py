@@ -26,7 +26,7 @@ from torch import Tensor
 
 from dcmik_cli import fastkin
 from dcmik_cli.arms.base import Arm, geometric_jacobian, register_arm_kind
-from dcmik_cli.errors import DcmikError
+from dcmik_cli.errors import DcmikError, ref
 from dcmik_cli.limits import MAX_JOINTS, MAX_URDF_CHARS, check_size
 from dcmik_cli.urdf_checks import check_urdf_text
 
@@ -157,7 +157,7 @@ class UrdfArm(Arm):
         rows += [("arm length", f"{self.scale!r} m"), ("base link", self.base_link or "?")]
         rows.append(("end-effector link", self.ee_link or "?"))
         if self.urdf is not None:
-            rows.append(("end links (--ee-link)", ", ".join(leaf_links(self.urdf, self.base_link))))
+            rows.append((f"end links ({ref('ee_link')})", ", ".join(leaf_links(self.urdf, self.base_link))))
         return rows
 
     def json_fields(self) -> dict[str, Any]:
@@ -325,15 +325,15 @@ def urdf_arm_from_text(
             )
         if len(leaves) > 1:
             raise DcmikError(
-                f"{source} has several end links below {base!r}; choose one with --ee-link: {', '.join(leaves)}"
+                f"{source} has several end links below {base!r}; choose one with {ref('ee_link')}: {', '.join(leaves)}"
             )
         ee = leaves[0]
     else:
         ee = ee_link
     if ee not in links:
-        raise DcmikError(f"unknown --ee-link {ee!r} in {source}; links: {', '.join(links)}")
+        raise DcmikError(f"unknown {ref('ee_link')} {ee!r} in {source}; links: {', '.join(links)}")
     if ee not in below_base:
-        raise DcmikError(f"--ee-link {ee!r} is not below the base link {base!r} in {source}")
+        raise DcmikError(f"{ref('ee_link')} {ee!r} is not below the base link {base!r} in {source}")
 
     path = []  # joints from base to ee
     cur = ee

@@ -11,7 +11,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from dcmik_cli.errors import DcmikError, FieldError
+from dcmik_cli.errors import DcmikError, render
 
 # Piped output (make, CI logs) gets a fixed width so tables are not cut to rich's 80-column default.
 console = Console(width=None if sys.stdout.isatty() else 130)
@@ -24,8 +24,11 @@ def fail(message: str) -> NoReturn:
 
 
 def flag_of(field: str) -> str:
-    """The command-line flag of a library field: ``pos_tol`` → ``--pos-tol``."""
-    return FLAGS.get(field, "--" + field.replace("_", "-"))
+    """The command-line flag of a library field: ``pos_tol`` → ``--pos-tol``; a boolean field with its
+    value, ``feedback=False`` → ``--no-feedback`` (``feedback=True`` → ``--feedback``)."""
+    name, _, value = field.partition("=")
+    flag = FLAGS.get(name, "--" + name.replace("_", "-"))
+    return "--no-" + flag[2:] if value == "False" else flag
 
 
 # library fields whose flag is not their name with dashes
@@ -33,8 +36,8 @@ FLAGS: dict[str, str] = {}
 
 
 def report_error(exc: object) -> NoReturn:
-    """One line on stderr (a field error names its flag), exit status 2."""
-    message = exc.with_name(flag_of(exc.field)) if isinstance(exc, FieldError) else str(exc)
+    """One line on stderr (the fields a library error refers to named by their flags), exit status 2."""
+    message = exc.render(flag_of) if isinstance(exc, DcmikError) else str(exc)
     err_console.print(f"error: {message}", markup=False)
     raise SystemExit(2)
 
@@ -80,9 +83,9 @@ def summary_table(title: str, rows: Sequence[tuple[str, Any]]) -> Table:
     table = Table(title=title, show_header=False, title_justify="left", min_width=len(title))
     table.add_column("what", style="bold")
     table.add_column("value", justify="right")
-    for key, value in rows:
+    for key, value in rows:  # a library's row may name a setting (errors.ref): shown as its flag
         text = value if isinstance(value, str) else f"{value:,}" if isinstance(value, int) else f"{value:.4g}"
-        table.add_row(key, text)
+        table.add_row(render(key, flag_of), render(text, flag_of))
     return table
 
 

@@ -88,8 +88,8 @@ def _evaluate_all(
     model: list[Path], out: Path, config: Any, dev: Any, plant: str | None, plant_ee_link: str | None
 ) -> list[EvalOutcome] | None:
     """Every model evaluated and written (rank 0 writes; the other ranks of a torchrun job get ``None``)."""
+    from dcmik_cli.application import open_plant
     from dcmik_cli.checkpoint import load_checkpoint
-    from dcmik_cli.cli.measured import open_plant
     from dcmik_cli.evaluation import evaluate
     from dcmik_cli.report import model_keys, write_outcome
 

@@ -1,5 +1,6 @@
 """The command line of measured arms and plants (issue 11), called from small hooks in ``gen-data``,
-``solve`` and ``eval`` so that those modules stay as they are.
+``solve`` and ``eval`` so that those modules stay as they are (the plant, the pose source and the
+measured arm of a solve are resolved by :mod:`dcmik_cli.application`).
 
 - ``dcmik gen-data --measurements FILE [--lower L,...] [--upper U,...] [--arm-length M]``: a dataset of
   a ``measured`` arm (:mod:`dcmik_cli.measurements`).
@@ -53,87 +54,6 @@ def gen_measured(
             ],
         )
     )
-
-
-def open_plant(spec: str | None, ee_link: str | None, arm: Any) -> Any:
-    """The plant of ``--plant SPEC`` for ``arm``, or ``None``; ``--plant-ee-link`` needs ``--plant``."""
-    if spec is None:
-        if ee_link is not None:
-            fail("--plant-ee-link applies to --plant PATH.urdf only")
-        return None
-    from dcmik_cli.plants import plant_from_spec
-
-    return plant_from_spec(spec, arm, ee_link)
-
-
-def dataset_arm(path: Path) -> Any:
-    """``solve --data DATASET``: the arm of a dataset (a measured one, say) for a method without a model."""
-    from dcmik_cli.datasets import read_arm, read_meta
-
-    meta = read_meta(path)
-    assert meta is not None
-    return read_arm(meta, path)
-
-
-class ModelPoses:
-    """The open loop: the model's own prediction as the pose source of a measured arm without a plant
-    (``--no-feedback`` only); success is then judged on the model, and no plant is queried."""
-
-    def __init__(self, model: Any) -> None:
-        self.model = model
-
-    def __call__(self, q: Any) -> Any:
-        import torch
-
-        from dcmik_cli.solvers import model_dtype
-
-        with torch.no_grad():
-            return self.model(q.to(model_dtype(self.model))).to(torch.float64)
-
-
-def pose_source_for(arm: Any, method: str, config: Any, model: Any, plant: Any) -> tuple[Any, str]:
-    """``(pose source, judged on)`` of a solve; refuses what a measured arm cannot do, before any work.
-
-    ``judged on`` is ``"plant"``, ``"kinematics"`` (the arm's own) or ``"model"`` (the open loop).
-    """
-    from dcmik_cli.solvers import SOLVERS
-
-    cls = SOLVERS[method]
-    cls.check(arm, model)  # --method exact on a measured arm, a method without its model
-    if plant is not None:
-        return plant, "plant"
-    if arm.has_kinematics:
-        return None, "kinematics"
-    if not cls.needs_model:
-        fail(f"--method {method} on {arm.name}, an arm known only by measurement, needs --plant for its poses")
-    if config.feedback and cls.uses_feedback:
-        fail(
-            f"{arm.name} is known only by measurement: give --plant for the feedback, or --no-feedback to "
-            "solve on the model alone"
-        )
-    return ModelPoses(model), "model"
-
-
-def random_targets(arm: Any, n: int, rng: Any, plant: Any) -> Any:
-    """``(q, pose)`` of ``n`` uniform random joint vectors, their poses measured by the plant if given."""
-    if plant is None:
-        if not arm.has_kinematics:
-            fail(f"--random needs --plant on {arm.name}, an arm known only by measurement (or give --targets)")
-        return arm.random_targets(n, rng)
-    q = arm.sample_joints(n, rng)
-    return q, plant.poses(q)
-
-
-def plant_meta(spec: str | None, judged_on: str, result: Any, target_queries: int) -> dict[str, Any]:
-    """The solution metadata of the plant: what success was judged on and the plant rows it took."""
-    import numpy as np
-
-    if judged_on != "plant" and result.plant_queries is not None:
-        result.plant_queries = np.zeros_like(result.plant_queries)  # no plant was asked
-    meta: dict[str, Any] = {"judged_on": judged_on}
-    if spec is not None:
-        meta.update(plant=spec, plant_target_queries=int(target_queries))
-    return meta
 
 
 def plant_rows(judged_on: str, result: Any) -> list[tuple[str, Any]]:

@@ -2,35 +2,32 @@
 
 from __future__ import annotations
 
-import contextlib
-from dataclasses import replace
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import numpy as np
-import torch
 import typer
 from rich.table import Table
 
 from dcmik_cli import distributed
-from dcmik_cli.arms import Arm, build_arm
-from dcmik_cli.cli.common import ThreadsOption, console, fail, parse_device, progress, set_threads, summary_table
-from dcmik_cli.cli.measured import dataset_arm, open_plant, plant_meta, plant_rows, pose_source_for, random_targets
-from dcmik_cli.io import check_output, command_files
-from dcmik_cli.solutions import (
-    check_solution_path,
-    read_start,
-    solution_meta,
-    solution_outputs,
-    write_solutions,
-    write_trace,
+from dcmik_cli.application import ArmChoice, Progress, SolveOutcome, SolveRequest, TargetChoice, open_rig, run_solve
+from dcmik_cli.arms import Arm
+from dcmik_cli.cli.common import (
+    ThreadsOption,
+    console,
+    fail,
+    flag_of,
+    parse_device,
+    progress,
+    set_threads,
+    summary_table,
 )
-from dcmik_cli.solvers import SOLVERS, SolveConfig, SolveResult, largest_joint_step, parse_lock, solve_sequence
-from dcmik_cli.solvers import solve as solve_batch
-from dcmik_cli.targets import Targets, read_targets, targets_from_poses
+from dcmik_cli.cli.measured import plant_rows
+from dcmik_cli.errors import render
+from dcmik_cli.io import check_output, command_files
+from dcmik_cli.solutions import check_solution_path, solution_outputs, write_solutions, write_trace
+from dcmik_cli.solvers import SOLVERS, SolveConfig, largest_joint_step
 from dcmik_cli.units import DEFAULT_POS_TOL_M
-
-TARGET_STREAM = 0x7A5  # --random targets use their own random stream, apart from the solver's restarts
 
 
 @command_files(
@@ -146,11 +143,8 @@ def solve(
 ) -> None:
     """Solve target poses (a file, --pose flags or random ones) and write the solutions with their errors."""
     # --- check everything before any work or output ---
-    given = [name for name, value in (("--targets FILE", targets), ("--pose", pose), ("--random N", random)) if value]
-    if len(given) != 1:
-        fail("give exactly one of --targets FILE, --pose X,Y,Z[,QX,QY,QZ,QW] (repeatable) and --random N")
-    if random is not None and random < 1:
-        fail(f"--random must be at least 1, got {random}")
+    chosen = TargetChoice(targets=targets, pose=pose, random=random, seed=seed)
+    chosen.check()
     if trace_q and trace is None:
         fail("--trace-q needs --trace FILE")
     if trace is not None and trace.suffix.lower() != ".parquet":
@@ -167,16 +161,8 @@ def solve(
         fail("give --pos-tol (arm lengths) or --pos-tol-m (metres), not both")
     if pos_tol is None and pos_tol_m is None:  # 1 mm, whatever the arm's length (1e-3 arm lengths of a chain)
         pos_tol_m = DEFAULT_POS_TOL_M
-    explicit_arm = chain is not None or urdf is not None or data is not None
-    if explicit_arm:
-        if method in SOLVERS and SOLVERS[method].needs_model:
-            fail(f"--chain / --urdf name the arm of a solver without a model; --method {method} uses --model's")
-        if model is not None:
-            fail("give either --model or --chain / --urdf, not both")
-    elif model is None:
-        fail("--model is required (or --chain N / --urdf PATH with --method exact)")
-    if (ee_link is not None or base_link is not None) and urdf is None:
-        fail("--ee-link and --base-link apply to --urdf only")
+    arm_choice = ArmChoice(model=model, chain=chain, urdf=urdf, ee_link=ee_link, base_link=base_link, data=data)
+    arm_choice.check(method)
     dev = parse_device(device)
     set_threads(threads)
     config = SolveConfig(  # validates the settings before anything is loaded
@@ -202,161 +188,66 @@ def solve(
         inner_steps=inner_steps,
         jacobian_every=jacobian_every,
     )
+    request = SolveRequest(
+        config=config,
+        targets=chosen,
+        start=start,
+        position_only=position_only,
+        lock=lock,
+        pos_tol_m=pos_tol_m,
+        sequential=sequential,
+    )
 
     with distributed.ranks():  # rank 0 says an error; the others exit quietly
         dev = distributed.init_from_env(dev)
-        done = _solve_and_write(
+        rig = open_rig(arm_choice, dev, plant, plant_ee_link)
+        bar = _Bar()
+        try:  # the bar appears when the solve begins: an error before it leaves stdout empty
+            outcome = run_solve(rig, request, dev, bar)
+        finally:
+            bar.close()
+        if outcome is None:  # not rank 0: rank 0 writes the answer of every process
+            return
+        result, meta = outcome.result, outcome.meta
+        meta["targets_source"] = render(meta["targets_source"], flag_of)  # "--pose X,Y,Z ...", as typed
+        if trace is not None:  # first: a failing trace must not have replaced --out already
+            write_trace(trace, result, meta)
+        write_solutions(
             out,
-            model,
-            targets,
-            pose,
-            random,
-            position_only,
-            sequential,
-            pos_tol_m,
-            start,
-            trace,
-            lock,
-            chain,
-            urdf,
-            ee_link,
-            base_link,
-            seed,
-            config,
-            explicit_arm,
-            dev,
-            plant,
-            plant_ee_link,
-            data,
+            outcome.targets.pose,
+            result,
+            meta,
+            arm=rig.arm,
+            position_only=outcome.position_only,
+            target_given=outcome.targets.given,
         )
-    if done is not None:
-        _summary(*done)
+    _summary(out, outcome)
 
 
-def _solve_and_write(
-    out: Path,
-    model: Path | None,
-    targets: Path | None,
-    pose: list[str] | None,
-    random: int | None,
-    position_only: bool,
-    sequential: bool,
-    pos_tol_m: float | None,
-    start: Path | None,
-    trace: Path | None,
-    lock: str | None,
-    chain: int | None,
-    urdf: str | None,
-    ee_link: str | None,
-    base_link: str | None,
-    seed: int,
-    config: SolveConfig,
-    explicit_arm: bool,
-    dev: torch.device,
-    plant: str | None,
-    plant_ee_link: str | None,
-    data: Path | None,
-) -> tuple[Path, Arm, SolveConfig, SolveResult, bool, str] | None:
-    """Load, solve (this process's share of the targets under torchrun) and write; rank 0 returns
-    what the summary shows, the other ranks ``None``."""
-    net = None
-    if explicit_arm:
-        arm = build_arm(chain, urdf, ee_link, base_link) if data is None else dataset_arm(data)
-    else:
-        from dcmik_cli.checkpoint import load_checkpoint
+class _Bar(Progress):
+    """The solve's progress as a rich bar, shown from the moment the solve begins (rank 0 only)."""
 
-        assert model is not None
-        checkpoint = load_checkpoint(model, device=dev)
-        arm, net = checkpoint.arm, checkpoint.model
-    # plants and measured arms (issue 11): refused before any work
-    pose_source, judged_on = pose_source_for(arm, config.method, config, net, open_plant(plant, plant_ee_link, arm))
-    target_queries = 0
-    if targets is not None:
-        goal = read_targets(targets, arm)
-    elif pose:
-        goal = targets_from_poses(arm, pose)
-    else:
-        n = int(random or 0)
-        _, poses = random_targets(arm, n, np.random.default_rng([seed, TARGET_STREAM]), pose_source)
-        target_queries = getattr(pose_source, "queries", 0)
-        goal = Targets(pose=poses, position_only=np.zeros(n, dtype=bool), source=f"{n} random poses")
-    only = np.ones(len(goal), dtype=bool) if position_only else goal.position_only
-    if only.any() and not only.all():
-        fail("the targets mix positions with full poses; give every target an orientation, or use --position-only")
-    config = replace(
-        config,
-        lock=parse_lock(lock, arm.dof),
-        position_only=bool(only.all()),
-        pos_tol=config.pos_tol if pos_tol_m is None else pos_tol_m / arm.scale,
-    )
-    q0 = read_start(start, arm, 1 if sequential else len(goal)) if start is not None else None
-    if distributed.world_size() > 1:
-        if sequential:
-            fail("--sequential solves one target after the other: run it in one process, without torchrun")
-        if len(goal) < distributed.world_size():
-            fail(f"{len(goal)} targets for {distributed.world_size()} processes: give at least one per process")
-    part = distributed.shard(len(goal))
-    main = distributed.is_main()
+    def __init__(self) -> None:
+        self.bar: Any = None
+        self.task: Any = None
 
-    # --- solve ---
-    label = SOLVERS[config.method].label(config)
-    with progress() if main else contextlib.nullcontext() as bar:
-        if sequential:
-            task = bar.add_task(f"solve {arm.name} {label} in order", total=len(goal), status="")
-            result = solve_sequence(
-                arm,
-                torch.from_numpy(goal.pose),
-                config,
-                model=net,
-                start=None if q0 is None else torch.from_numpy(q0),
-                device=dev,
-                on_target=lambda i: bar.update(task, completed=i, status=f"target {i:,} of {len(goal):,}"),
-                pose_source=pose_source,
-            )
-        else:
-            task = bar.add_task(f"solve {arm.name} {label}", total=config.iterations, status="") if main else 0
+    def begin(self, description: str, total: int) -> None:
+        self.bar = progress()
+        self.bar.start()
+        self.task = self.bar.add_task(description, total=total, status="")
 
-            def on_iteration(tau: int, active: int) -> None:
-                bar.update(task, completed=tau, status=f"{active:,} rows searching")
+    def update(self, done: int, status: str) -> None:
+        self.bar.update(self.task, completed=done, status=status)
 
-            result = solve_batch(
-                arm,
-                torch.from_numpy(goal.pose[part]),
-                config,
-                model=net,
-                start=None if q0 is None else torch.from_numpy(q0 if len(q0) == 1 else q0[part]),
-                device=dev,
-                on_iteration=on_iteration if main else None,
-                first_target=part.start,
-                pose_source=pose_source,
-            )
-            result = distributed.gather_result(result)
-    if result is None:  # not rank 0: rank 0 writes the answer of every process
-        return None
-    meta = solution_meta(
-        arm,
-        config,
-        result,
-        str(model) if model is not None else None,
-        {
-            "targets_source": str(targets) if targets is not None else goal.source,
-            "device": str(dev),
-            "processes": distributed.world_size(),
-            "sequential": sequential,
-            "arm_length_m": arm.scale,
-            "units": UNITS,
-            **plant_meta(plant, judged_on, result, target_queries),
-        },
-    )
-    if trace is not None:  # first: a failing trace must not have replaced --out already
-        write_trace(trace, result, meta)
-    write_solutions(out, goal.pose, result, meta, arm=arm, position_only=only, target_given=goal.given)
-
-    return out, arm, config, result, sequential, judged_on
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.stop()
 
 
-def _summary(out: Path, arm: Arm, config: SolveConfig, result: SolveResult, sequential: bool, judged_on: str) -> None:
+def _summary(out: Path, outcome: SolveOutcome) -> None:
     """The summary table, and every joint value for a few targets."""
+    arm, config, result, judged_on = outcome.rig.arm, outcome.config, outcome.result, outcome.judged_on
+    sequential = bool(outcome.meta["sequential"])
     label = SOLVERS[config.method].label(config)
     n = len(result.q)
     metres = arm.unit == "m"
@@ -393,15 +284,6 @@ def _summary(out: Path, arm: Arm, config: SolveConfig, result: SolveResult, sequ
 
 
 JOINTS_SHOWN = 10  # up to this many targets, the summary lists every joint value
-UNITS = {
-    "q": "rad (m for prismatic joints)",
-    "target, pose": "9-vector: position / arm length, z axis, x axis (docs/design.md §1.3)",
-    "target_m, pose_m": "m (arm lengths for chains)",
-    "target_quat, quat": "x, y, z, w",
-    "pos_err": "arm lengths",
-    "pos_err_m": "m",
-    "rot_err": "rad",
-}
 
 
 def _joint_cells(arm: Arm, q: np.ndarray) -> list[list[str]]:

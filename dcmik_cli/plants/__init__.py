@@ -17,7 +17,7 @@ import importlib
 import pkgutil
 from typing import Any
 
-from dcmik_cli.errors import DcmikError
+from dcmik_cli.errors import DcmikError, ref
 from dcmik_cli.plants.base import PLANT_KINDS, Plant, register_plant_kind, to_pose9
 
 for _module in pkgutil.iter_modules(__path__):
@@ -31,7 +31,7 @@ def plant_from_spec(spec: str, arm: Any, ee_link: str | None = None) -> Plant:
     for cls in PLANT_KINDS.values():
         if cls.accepts(spec):
             return cls(spec, arm, ee_link)
-    raise DcmikError(f"--plant {spec!r} is not a plant; give {SPEC_FORMS}")
+    raise DcmikError(f"{ref('plant')} {spec!r} is not a plant; give {SPEC_FORMS}")
 
 
 __all__ = ["PLANT_KINDS", "SPEC_FORMS", "Plant", "plant_from_spec", "register_plant_kind", "to_pose9"]

@@ -36,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from dcmik_cli.errors import DcmikError
+from dcmik_cli.errors import DcmikError, ref
 from dcmik_cli.io import Interrupted, note_user_code
 from dcmik_cli.plants.base import Plant, as_numbers, register_plant_kind
 
@@ -122,22 +122,22 @@ class FunctionPlant(Plant):
     def __init__(self, spec: str, arm: Any, ee_link: str | None = None) -> None:
         super().__init__(spec, arm, ee_link)
         if ee_link is not None:
-            raise DcmikError("--plant-ee-link applies to --plant PATH.urdf only")
+            raise DcmikError(f"{ref('plant_ee_link')} applies to {ref('plant')} PATH.urdf only")
         match = SPEC.match(spec)
         assert match is not None
         path = Path(match["file"])
         if not path.is_file():
-            raise DcmikError(f"--plant {spec}: file not found: {path}")
+            raise DcmikError(f"{ref('plant')} {spec}: file not found: {path}")
         name = "dcmik_plant_" + hashlib.sha1(str(path.resolve()).encode()).hexdigest()[:12]
         module_spec = importlib.util.spec_from_file_location(name, path)
         if module_spec is None or module_spec.loader is None:
-            raise DcmikError(f"--plant {spec}: cannot import {path}")
+            raise DcmikError(f"{ref('plant')} {spec}: cannot import {path}")
         module = importlib.util.module_from_spec(module_spec)
-        with user_code(f"--plant {spec}: importing {path}"):
+        with user_code(f"{ref('plant')} {spec}: importing {path}"):
             module_spec.loader.exec_module(module)
             fn = getattr(module, match["function"], None)
             if fn is None or not callable(fn):
-                raise DcmikError(f"--plant {spec}: {path} has no function {match['function']!r}")
+                raise DcmikError(f"{ref('plant')} {spec}: {path} has no function {match['function']!r}")
         self.function = fn
 
     def measure_metres(self, q: np.ndarray) -> Any:

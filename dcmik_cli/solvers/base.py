@@ -26,7 +26,7 @@ import torch
 from torch import Tensor
 
 from dcmik_cli.arms import Arm
-from dcmik_cli.errors import DcmikError
+from dcmik_cli.errors import FieldError
 from dcmik_cli.kinematics import pose_errors
 from dcmik_cli.solvers.config import SolveConfig
 from dcmik_cli.solvers.ops import Model, jacobian
@@ -191,10 +191,10 @@ class Solver(ABC):
     def check(cls, arm: Arm, model: Model | None) -> None:
         """Refuse what this method cannot solve, before any work."""
         if cls.needs_model and model is None:
-            raise DcmikError(f"--method {cls.name} needs a model")
+            raise FieldError("method", f"{cls.name} needs a model")
         if cls.needs_kinematics and not arm.has_kinematics:
-            raise DcmikError(
-                f"--method {cls.name} needs the arm's kinematics, but {arm.name} is known only by measurement"
+            raise FieldError(
+                "method", f"{cls.name} needs the arm's kinematics, but {arm.name} is known only by measurement"
             )
 
     @classmethod

@@ -1,0 +1,437 @@
+"""The application layer (docs/design.md §6.6): what every front door does between its arguments and
+the solver loop, written once.
+
+``dcmik solve`` (:mod:`dcmik_cli.cli.solve`), ``dcmik eval`` (:mod:`dcmik_cli.evaluation`) and the
+Python API (:mod:`dcmik_cli.api`) all go through here:
+
+- :class:`ArmChoice` → :func:`open_rig`: the arm (a model's, a chain, a URDF or a dataset's), the model
+  and the plant, as one :class:`Rig`; :func:`pose_source` says what a method measures with and refuses
+  what a measured arm cannot do, before any work;
+- :class:`TargetChoice` → :func:`resolve_targets`: the target poses (a file, pose strings, random joints);
+- :func:`finish_config`: the settings that depend on the arm and the targets (locked joints, position-only
+  targets, a tolerance in metres);
+- :func:`solve_sharded`: the batched (or sequential) solve, split over the processes of a torchrun job
+  and gathered on rank 0;
+- :func:`solution_metadata`: what a solution file says about itself;
+- :func:`run_solve`: all of these for one :class:`SolveRequest`.
+
+Errors name the fields they refuse (:func:`~dcmik_cli.errors.ref`, :class:`~dcmik_cli.errors.FieldError`),
+never flags: the command line renders fields as its flags, the API leaves them as keyword names.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+from typing import Any
+
+import numpy as np
+import torch
+
+from dcmik_cli import distributed
+from dcmik_cli.arms import Arm, build_arm
+from dcmik_cli.errors import DcmikError, FieldError, ref
+from dcmik_cli.solvers import SOLVERS, PoseSource, SolveConfig, SolveResult, parse_lock, solve, solve_sequence
+from dcmik_cli.targets import Targets
+
+PathLike = str | os.PathLike[str]
+TARGET_STREAM = 0x7A5  # random targets use their own random stream, apart from the solver's restarts
+UNITS = {
+    "q": "rad (m for prismatic joints)",
+    "target, pose": "9-vector: position / arm length, z axis, x axis (docs/design.md §1.3)",
+    "target_m, pose_m": "m (arm lengths for chains)",
+    "target_quat, quat": "x, y, z, w",
+    "pos_err": "arm lengths",
+    "pos_err_m": "m",
+    "rot_err": "rad",
+}
+
+
+# --- the arm, its model and its plant ------------------------------------------------------------
+@dataclass(frozen=True)
+class ArmChoice:
+    """Where a solve's arm comes from: a ``model`` checkpoint (its arm and network), or, for a method
+    without a model, a ``chain`` of N joints, a ``urdf`` (with ``ee_link`` / ``base_link``) or the arm of a
+    dataset (``data``)."""
+
+    model: PathLike | None = None
+    chain: int | None = None
+    urdf: str | None = None
+    ee_link: str | None = None
+    base_link: str | None = None
+    data: PathLike | None = None
+
+    @property
+    def explicit(self) -> bool:
+        """Whether the arm is named without a model."""
+        return self.chain is not None or self.urdf is not None or self.data is not None
+
+    def check(self, method: str) -> None:
+        """Refuse a combination that names no arm, or two, for ``method``; before anything is loaded."""
+        if self.explicit:
+            if method in SOLVERS and SOLVERS[method].needs_model:
+                raise DcmikError(
+                    f"{ref('chain')} / {ref('urdf')} name the arm of a solver without a model; "
+                    f"{ref('method')} {method} uses {ref('model')}'s"
+                )
+            if self.model is not None:
+                raise DcmikError(f"give either {ref('model')} or {ref('chain')} / {ref('urdf')}, not both")
+        elif self.model is None:
+            raise DcmikError(
+                f"{ref('model')} is required (or {ref('chain')} N / {ref('urdf')} PATH with {ref('method')} exact)"
+            )
+        if (self.ee_link is not None or self.base_link is not None) and self.urdf is None:
+            raise DcmikError(f"{ref('ee_link')} and {ref('base_link')} apply to {ref('urdf')} only")
+
+
+@dataclass
+class Rig:
+    """What a solve runs on: the ``arm``, its learned ``model`` (if any, with the file it came from)
+    and the ``plant`` that measures poses (if any, with its spec)."""
+
+    arm: Arm
+    model: Any = None
+    model_path: str | None = None
+    plant: Any = None
+    plant_spec: str | None = None
+
+
+def open_plant(spec: str | None, ee_link: str | None, arm: Arm) -> Any:
+    """The plant of ``spec`` for ``arm``, or ``None``; its ``ee_link`` needs a spec."""
+    if spec is None:
+        if ee_link is not None:
+            raise DcmikError(f"{ref('plant_ee_link')} applies to {ref('plant')} PATH.urdf only")
+        return None
+    from dcmik_cli.plants import plant_from_spec
+
+    return plant_from_spec(spec, arm, ee_link)
+
+
+def dataset_arm(path: PathLike) -> Arm:
+    """The arm of a dataset (a measured one, say) for a method without a model."""
+    from dcmik_cli.datasets import read_arm, read_meta
+
+    meta = read_meta(path)
+    assert meta is not None
+    return read_arm(meta, path)
+
+
+def open_rig(choice: ArmChoice, device: Any = "cpu", plant: str | None = None, plant_ee_link: str | None = None) -> Rig:
+    """Load what ``choice`` names (a checkpoint with ``weights_only=True``) and open the ``plant``."""
+    model = None
+    if choice.explicit:
+        if choice.data is not None:
+            arm = dataset_arm(choice.data)
+        else:
+            arm = build_arm(choice.chain, choice.urdf, choice.ee_link, choice.base_link)
+    else:
+        from dcmik_cli.checkpoint import load_checkpoint
+
+        assert choice.model is not None
+        checkpoint = load_checkpoint(choice.model, device=device)
+        arm, model = checkpoint.arm, checkpoint.model
+    path = None if choice.model is None else str(choice.model)
+    return Rig(arm, model, path, open_plant(plant, plant_ee_link, arm), plant)
+
+
+class ModelPoses:
+    """The open loop: the model's own prediction as the pose source of a measured arm without a plant
+    (no feedback only); success is then judged on the model, and no plant is queried."""
+
+    def __init__(self, model: Any) -> None:
+        self.model = model
+
+    def __call__(self, q: torch.Tensor) -> torch.Tensor:
+        from dcmik_cli.solvers import model_dtype
+
+        with torch.no_grad():
+            return self.model(q.to(model_dtype(self.model))).to(torch.float64)
+
+
+def pose_source(rig: Rig, config: SolveConfig) -> tuple[PoseSource | None, str]:
+    """``(pose source, judged on)`` of a solve with ``config`` on ``rig``; refuses what its method cannot
+    do there (no model, an arm known only by measurement without a plant), before any work.
+
+    ``judged on`` is ``"plant"``, ``"kinematics"`` (the arm's own; the source is then ``None``, and a
+    model-free method such as ``fd`` measures the arm's own kinematics as its plant) or ``"model"`` (the
+    open loop of a measured arm).
+    """
+    cls = SOLVERS[config.method]
+    cls.check(rig.arm, rig.model)
+    if rig.plant is not None:
+        return rig.plant, "plant"
+    if rig.arm.has_kinematics:
+        return None, "kinematics"
+    arm = rig.arm.name
+    if not cls.needs_model:
+        raise DcmikError(
+            f"{ref('method')} {cls.name} on {arm}, an arm known only by measurement, needs {ref('plant')} for its poses"
+        )
+    if config.feedback and cls.uses_feedback:
+        raise DcmikError(
+            f"{arm} is known only by measurement: give {ref('plant')} for the feedback, or "
+            f"{ref('feedback=False')} to solve on the model alone"
+        )
+    return ModelPoses(rig.model), "model"
+
+
+# --- targets -------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class TargetChoice:
+    """Where the targets come from: exactly one of a ``targets`` file, ``pose`` strings
+    (``X,Y,Z[,QX,QY,QZ,QW]`` in metres; arm lengths for chains) and ``random`` N joint vectors' poses
+    (drawn from ``seed``)."""
+
+    targets: PathLike | None = None
+    pose: Sequence[str] | None = None
+    random: int | None = None
+    seed: int = 0
+
+    def check(self) -> None:
+        given = [v for v in (self.targets, self.pose, self.random) if v]
+        if len(given) != 1:
+            raise DcmikError(
+                f"give exactly one of {ref('targets')} FILE, {ref('pose')} X,Y,Z[,QX,QY,QZ,QW] (repeatable) "
+                f"and {ref('random')} N"
+            )
+        if self.random is not None and self.random < 1:
+            raise FieldError("random", f"must be at least 1, got {self.random}")
+
+
+def random_targets(arm: Arm, n: int, rng: np.random.Generator, plant: Any) -> tuple[np.ndarray, np.ndarray]:
+    """``(q, pose)`` of ``n`` uniform random joint vectors, their poses measured by the plant if given."""
+    if plant is None:
+        if not arm.has_kinematics:
+            raise DcmikError(
+                f"{ref('random')} needs {ref('plant')} on {arm.name}, an arm known only by measurement "
+                f"(or give {ref('targets')})"
+            )
+        return arm.random_targets(n, rng)
+    q = arm.sample_joints(n, rng)
+    return q, plant.poses(q)
+
+
+def resolve_targets(rig: Rig, choice: TargetChoice, source: PoseSource | None) -> tuple[Targets, int]:
+    """The targets of ``choice`` on ``rig``'s arm and the plant rows drawing them took."""
+    from dcmik_cli.targets import read_targets, targets_from_poses
+
+    choice.check()
+    if choice.targets is not None:
+        return read_targets(choice.targets, rig.arm), 0
+    if choice.pose:
+        return targets_from_poses(rig.arm, choice.pose), 0
+    n = int(choice.random or 0)
+    _, poses = random_targets(rig.arm, n, np.random.default_rng([choice.seed, TARGET_STREAM]), source)
+    queries = int(getattr(source, "queries", 0))
+    return Targets(pose=poses, position_only=np.zeros(n, dtype=bool), source=f"{n} random poses"), queries
+
+
+def finish_config(
+    config: SolveConfig,
+    arm: Arm,
+    position_only: np.ndarray,
+    lock: str | Sequence[int] | None = None,
+    pos_tol_m: float | None = None,
+) -> SolveConfig:
+    """``config`` completed by what depends on the arm and the targets: ``lock`` (``"0,3"`` or indices,
+    checked against the arm; ``None`` keeps ``config.lock``), ``position_only`` (per target: all or
+    none), ``pos_tol_m`` (metres, for ``pos_tol`` in arm lengths)."""
+    only = np.asarray(position_only, dtype=bool)
+    if only.any() and not only.all():
+        raise DcmikError(
+            "the targets mix positions with full poses; give every target an orientation, "
+            f"or use {ref('position_only')}"
+        )
+    if lock is None:
+        locked = tuple(config.lock)
+    elif isinstance(lock, str):
+        locked = parse_lock(lock, arm.dof)
+    else:
+        locked = tuple(lock)
+    return replace(
+        config,
+        lock=locked,
+        position_only=bool(only.all()),
+        pos_tol=config.pos_tol if pos_tol_m is None else float(pos_tol_m) / arm.scale,
+    )
+
+
+# --- the solve -----------------------------------------------------------------------------------
+class Progress:
+    """What a front door shows while a solve runs (the command line's bar); the default shows nothing."""
+
+    def begin(self, description: str, total: int) -> None:
+        """A task of ``total`` steps (iterations, or targets in order) begins."""
+
+    def update(self, done: int, status: str) -> None:
+        """``done`` steps are done; ``status`` says what is going on."""
+
+
+def check_processes(targets: int, sequential: bool) -> None:
+    """Refuse a solve that cannot be split over this torchrun job's processes."""
+    world = distributed.world_size()
+    if world > 1:
+        if sequential:
+            raise DcmikError(
+                f"{ref('sequential')} solves one target after the other: run it in one process, without torchrun"
+            )
+        if targets < world:
+            raise DcmikError(f"{targets} targets for {world} processes: give at least one per process")
+
+
+def solve_sharded(
+    rig: Rig,
+    targets: np.ndarray,
+    config: SolveConfig,
+    *,
+    start: np.ndarray | None = None,
+    source: PoseSource | None = None,
+    sequential: bool = False,
+    device: Any = "cpu",
+    progress: Progress | None = None,
+) -> SolveResult | None:
+    """Solve ``targets (N, 9)`` from ``start`` (``(N, dof)``, one row, or ``None``: the middle of the
+    limits): this process's share of the targets under torchrun, gathered on rank 0 (the answers of
+    one process: a target's starts do not depend on its batch), ``None`` on the other ranks; fewer
+    targets than processes are solved whole by every process. ``sequential``: in order, each target
+    from the previous answer (in one process: :func:`check_processes`)."""
+    bar = progress if progress is not None and distributed.is_main() else Progress()
+    label = SOLVERS[config.method].label(config)
+    if sequential:
+        bar.begin(f"solve {rig.arm.name} {label} in order", len(targets))
+        return solve_sequence(
+            rig.arm,
+            torch.from_numpy(targets),
+            config,
+            model=rig.model,
+            start=None if start is None else torch.from_numpy(start),
+            device=device,
+            on_target=lambda i: bar.update(i, f"target {i:,} of {len(targets):,}"),
+            pose_source=source,
+        )
+    part = distributed.shard(len(targets)) if len(targets) >= distributed.world_size() else slice(0, len(targets))
+    mine = None if start is None else start if start.ndim == 1 or len(start) == 1 else start[part]  # one row: all
+    bar.begin(f"solve {rig.arm.name} {label}", config.iterations)
+    result = solve(
+        rig.arm,
+        torch.from_numpy(targets[part]),
+        config,
+        model=rig.model,
+        start=None if mine is None else torch.from_numpy(mine),
+        device=device,
+        on_iteration=lambda tau, active: bar.update(tau, f"{active:,} rows searching"),
+        first_target=part.start,
+        pose_source=source,
+    )
+    return distributed.gather_result(result) if part != slice(0, len(targets)) else result
+
+
+def solution_metadata(
+    rig: Rig,
+    config: SolveConfig,
+    result: SolveResult,
+    targets: Targets,
+    judged_on: str,
+    extra: dict[str, Any],
+) -> dict[str, Any]:
+    """The ``dcmik`` metadata of a solution file: the arm, the settings, the model, where the targets
+    came from, the units, the plant (``extra``: ``device``, ``processes``, ``sequential`` and the like)."""
+    from dcmik_cli.solutions import solution_meta
+
+    extra = dict(extra)
+    plant: dict[str, Any] = {"judged_on": judged_on}
+    target_queries = int(extra.pop("plant_target_queries", 0))
+    if rig.plant_spec is not None:
+        plant.update(plant=rig.plant_spec, plant_target_queries=target_queries)
+    return solution_meta(
+        rig.arm,
+        config,
+        result,
+        rig.model_path,
+        {
+            "targets_source": targets.source,
+            **extra,
+            "arm_length_m": rig.arm.scale,
+            "units": UNITS,
+            **plant,
+        },
+    )
+
+
+@dataclass(frozen=True)
+class SolveRequest:
+    """One solve, in fields: the ``config`` as given, the ``targets`` (a choice, or resolved
+    :class:`Targets`), the ``start`` (a solution or dataset file, joints ``(dof,)`` / ``(N, dof)``, or
+    ``None``), ``position_only`` (all targets, whatever their orientation), ``lock`` and ``pos_tol_m``
+    (see :func:`finish_config`) and ``sequential`` (in order, each from the previous answer)."""
+
+    config: SolveConfig
+    targets: TargetChoice | Targets
+    start: PathLike | np.ndarray | None = None
+    position_only: bool = False
+    lock: str | Sequence[int] | None = None
+    pos_tol_m: float | None = None
+    sequential: bool = False
+
+
+@dataclass
+class SolveOutcome:
+    """What one solve gives its front door (rank 0): the finished ``config``, the ``targets``, the
+    ``result``, what success was ``judged_on``, the per-target ``position_only`` flags and the ``meta``."""
+
+    rig: Rig
+    config: SolveConfig
+    targets: Targets
+    result: SolveResult
+    judged_on: str
+    position_only: np.ndarray
+    meta: dict[str, Any]
+
+
+def read_start_joints(start: PathLike | np.ndarray | None, arm: Arm, rows: int) -> np.ndarray | None:
+    """A start of ``rows`` targets: a file (:func:`~dcmik_cli.solutions.read_start`), joints, or ``None``."""
+    if start is None:
+        return None
+    if isinstance(start, (str, os.PathLike)):
+        from dcmik_cli.solutions import read_start
+
+        return read_start(start, arm, rows)
+    return np.asarray(start, dtype=np.float64)
+
+
+def run_solve(
+    rig: Rig, request: SolveRequest, device: Any = "cpu", progress: Progress | None = None
+) -> SolveOutcome | None:
+    """Resolve ``request`` on ``rig`` and solve it (split over a torchrun job's processes): rank 0 gets
+    the outcome, the other ranks ``None``. Everything is checked before any work."""
+    config = request.config
+    source, judged_on = pose_source(rig, config)
+    if isinstance(request.targets, Targets):
+        goal, target_queries = request.targets, 0
+    else:
+        goal, target_queries = resolve_targets(rig, request.targets, source)
+    only = np.ones(len(goal), dtype=bool) if request.position_only else goal.position_only
+    config = finish_config(config, rig.arm, only, request.lock, request.pos_tol_m)
+    start = read_start_joints(request.start, rig.arm, 1 if request.sequential else len(goal))
+    check_processes(len(goal), request.sequential)
+    result = solve_sharded(
+        rig,
+        goal.pose,
+        config,
+        start=start,
+        source=source,
+        sequential=request.sequential,
+        device=device,
+        progress=progress,
+    )
+    if result is None:  # not rank 0: rank 0 has the answer of every process
+        return None
+    extra = {
+        "device": str(device),
+        "processes": distributed.world_size(),
+        "sequential": request.sequential,
+        "plant_target_queries": target_queries,
+    }
+    meta = solution_metadata(rig, config, result, goal, judged_on, extra)
+    return SolveOutcome(rig, config, goal, result, judged_on, only, meta)
