@@ -240,10 +240,12 @@ def test_parse_pose_good() -> None:
     ["0.5,0.1,0.4,1,0", "0.5,0.1", "", "a,b,c", "0.5,0.1,nan", "0.5,inf,0.4", "0.5,0.1,0.4,0,0,0,0", "1;2;3"],
 )
 def test_parse_pose_bad_is_one_line_naming_the_flag(text: str) -> None:
+    from dcmik_cli.cli.common import flag_of
+
     with pytest.raises(DcmikError) as info:
         parse_pose(text)
-    message = str(info.value)
-    assert message.startswith("--pose") and "\n" not in message
+    message = str(info.value)  # the library names the field; the command line, its flag
+    assert message.startswith("pose ") and info.value.render(flag_of).startswith("--pose ") and "\n" not in message
 
 
 def test_targets_from_repeated_poses(panda) -> None:
@@ -252,7 +254,7 @@ def test_targets_from_repeated_poses(panda) -> None:
     np.testing.assert_allclose(t.pose[:, :3] * panda.scale, [[0.5, 0.1, 0.4], [0.3, 0, 0.5], [0.4, 0.2, 0.3]])
     np.testing.assert_allclose(t.pose[0, 3:6], [0, 0, -1], atol=1e-15)  # gripper pointing down
     np.testing.assert_allclose(t.pose[2, 3:9], [0, 0, 1, 1, 0, 0], atol=1e-15)  # normalised identity
-    with pytest.raises(DcmikError, match="--pose"):
+    with pytest.raises(DcmikError, match=r"^pose "):
         targets_from_poses(panda, ["0.5,0.1,0.4", "0.5,0.1,0.4,1,0"])
 
 
@@ -380,7 +382,7 @@ def fake_result(arm, n: int, seed: int = 0) -> tuple[np.ndarray, SolveResult]:
 
 @pytest.mark.parametrize("bad", ["sol.txt", "sol", "sol.parquet.bak", "sol.xlsx"])
 def test_check_solution_path_refuses_other_extensions(tmp_path: Path, bad: str) -> None:
-    with pytest.raises(DcmikError, match="--out"):
+    with pytest.raises(DcmikError, match=r"^out "):
         check_solution_path(tmp_path / bad)
     assert check_solution_path(tmp_path / "a.CSV") == "csv" and check_solution_path(tmp_path / "a.json") == "json"
     (tmp_path / "d.parquet").mkdir()

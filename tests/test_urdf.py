@@ -514,7 +514,7 @@ def test_pybullet_load_error_says_why() -> None:
 
 def test_several_end_links_need_an_ee_link() -> None:
     """Without --ee-link a tree with several leaves is refused, listing them (no silent finger)."""
-    with pytest.raises(DcmikError, match="choose one with --ee-link") as info:
+    with pytest.raises(DcmikError, match="choose one with ee_link") as info:
         urdf_arm("franka_panda/panda.urdf")
     root = ET.fromstring(resolve_urdf_path("franka_panda/panda.urdf").read_text())
     parents = {j.find("parent").get("link") for j in root.findall("joint")}

@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from dcmik_cli.errors import DcmikError
+from dcmik_cli.errors import DcmikError, ref
 from dcmik_cli.plants.base import register_plant_kind
 from dcmik_cli.plants.urdf import UrdfPlant
 
@@ -55,7 +55,7 @@ class JointErrorPlant(UrdfPlant):
     def __init__(self, spec: str, arm: Any, ee_link: str | None = None) -> None:
         from dcmik_cli.arms.urdf import resolve_urdf_path
 
-        where = f"--plant {spec}"
+        where = f"{ref('plant')} {spec}"
         path = Path(spec)
         try:
             d = json.loads(path.read_text())
