@@ -7,9 +7,9 @@ Contract:
   constants are sanity bounds far above any real arm or network (the paper's largest arm has 40
   joints, its network 24 blocks of 3 cells); they only stop absurd values before any allocation.
 - :func:`check_memory` refuses work whose estimated size cannot fit in the memory available now
-  (``MemAvailable`` of ``/proc/meminfo``, bounded by the cgroup's ``memory.max``; on CUDA the free
-  device memory). ``DCMIK_MEMORY_LIMIT`` (bytes, or with a ``K``/``M``/``G`` suffix) caps that
-  figure further, for a shared machine or a test.
+  (``MemAvailable`` of ``/proc/meminfo``, bounded by the cgroup's ``memory.max`` and by the address
+  space left under ``ulimit -v``; on CUDA the free device memory). ``DCMIK_MEMORY_LIMIT`` (bytes,
+  or with a ``K``/``M``/``G`` suffix) caps that figure further, for a shared machine or a test.
 - :func:`check_arm_limits` refuses joint limits that are not finite, exceed ``MAX_LIMIT`` in size, or
   have ``lower > upper`` (:func:`dcmik_cli.arms.check_arm_json` checks a raw ``ARM`` object with them).
 
@@ -89,6 +89,29 @@ def _cgroup_free() -> int | None:
     return None
 
 
+def _address_space_free() -> int | None:
+    """Bytes of address space left under ``ulimit -v`` (``RLIMIT_AS``: the soft limit less this
+    process's ``VmSize``), or ``None`` where there is no limit. An allocation beyond it fails however
+    much RAM is free (torch's allocator then raises its own traceback)."""
+    try:
+        import resource
+
+        soft, _ = resource.getrlimit(resource.RLIMIT_AS)
+    except (ImportError, OSError, ValueError):
+        return None
+    if soft == resource.RLIM_INFINITY or soft < 0:
+        return None
+    used = 0
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmSize:"):
+                used = int(line.split()[1]) * 1024
+                break
+    except (OSError, ValueError, IndexError):
+        used = 0
+    return max(0, int(soft) - used)
+
+
 def available_memory(device: Any = None) -> int:
     """Bytes of memory free for new allocations now: host RAM, or the free memory of a CUDA device."""
     free: int | None = None
@@ -112,6 +135,9 @@ def available_memory(device: Any = None) -> int:
         cgroup = _cgroup_free()
         if cgroup is not None:
             free = min(free, cgroup)
+        address_space = _address_space_free()
+        if address_space is not None:
+            free = min(free, address_space)
     cap = os.environ.get(MEMORY_ENV)
     if cap:
         free = min(free, _parse_bytes(cap))

@@ -1,4 +1,4 @@
-"""Hostile input, third probe (issue 22), cases 5 and 6: absurd finite values, long names, deep metadata.
+"""Hostile input, third probe (issue 22), cases 5-7: absurd finite values, long names, deep metadata, ulimit -v.
 
 Case 5: a value float64 cannot compute with (1e308, a uint64 of 2**63) is refused where it enters,
 with the field named — it was written into a dataset that ``train`` then refused, gave numpy warnings
@@ -169,3 +169,41 @@ def test_deeply_nested_metadata_is_refused(tmp_path: Path, capsys: pytest.Captur
     ):
         err = refused(capsys, tmp_path, *args)
         assert "nested too deeply" in err, err
+
+
+# --- case 7: memory checks honour ulimit -v ------------------------------------------------------
+def test_available_memory_honours_the_address_space_limit(monkeypatch: pytest.MonkeyPatch) -> None:
+    import resource
+
+    from dcmik_cli import limits
+
+    unlimited = limits.available_memory()
+    monkeypatch.setattr(resource, "getrlimit", lambda which: (1 << 62, resource.RLIM_INFINITY))
+    vm = limits._address_space_free()
+    assert vm is not None and (1 << 62) - vm > 10 << 20  # this process's VmSize is taken off
+    monkeypatch.setattr(resource, "getrlimit", lambda which: (1, resource.RLIM_INFINITY))
+    assert limits.available_memory() == 0 < unlimited
+    with pytest.raises(DcmikError, match="needs about"):
+        limits.check_memory(limits.SMALL_NEED + 1, "--random 10")
+
+
+def test_cli_under_ulimit_v_is_refused_in_one_line(tmp_path: Path) -> None:
+    """Under a 2.5 GB address-space limit, 2,000,000 targets passed the RAM check (8.8 GB of 20 GB
+    free) and ended in numpy's MemoryError traceback."""
+    import resource
+    import subprocess
+
+    from cli_run import COMMAND, ENV, ROOT
+
+    def limit() -> None:  # in the child only
+        resource.setrlimit(resource.RLIMIT_AS, (2_500_000_000, resource.RLIM_INFINITY))
+
+    out = tmp_path / "s.parquet"
+    args = [*COMMAND, "solve", "--chain", "2", "--method", "exact", "--random", "2000000", "--iterations", "1"]
+    r = subprocess.run(
+        [*args, "--out", str(out)], env=ENV, cwd=ROOT, capture_output=True, text=True, preexec_fn=limit, timeout=300
+    )
+    assert r.returncode == 2, r.stderr[-2000:]
+    lines = r.stderr.splitlines()
+    assert len(lines) == 1 and "needs about" in lines[0] and "Traceback" not in r.stderr, r.stderr[-2000:]
+    assert list(tmp_path.iterdir()) == []
