@@ -31,9 +31,10 @@ import torch
 from dcmik_cli.application import Rig, SolveRequest, run_solve
 from dcmik_cli.arms import Arm, chain_arm, urdf_arm
 from dcmik_cli.errors import DcmikError
+from dcmik_cli.limits import check_device
 from dcmik_cli.solvers import SolveConfig, SolveResult
 from dcmik_cli.targets import Targets
-from dcmik_cli.units import DEFAULT_POS_TOL_M, pose9_to_metres, poses_from_metres
+from dcmik_cli.units import DEFAULT_POS_TOL_M, joint_rows, pose9_to_metres, poses_from_metres
 
 
 @dataclass(frozen=True)
@@ -80,7 +81,7 @@ class IK:
     def __init__(self, arm: Arm, model: torch.nn.Module | None = None, device: str | torch.device = "cpu") -> None:
         self.arm = arm
         self.model = model
-        self.device = torch.device(device)
+        self.device = check_device(device)  # "tpu": one DcmikError naming the argument
 
     @classmethod
     def from_model(cls, path: str | os.PathLike[str], device: str | torch.device = "cpu") -> IK:
@@ -88,7 +89,7 @@ class IK:
         by default, ``lm`` and ``exact`` on request."""
         from dcmik_cli.checkpoint import load_checkpoint
 
-        checkpoint = load_checkpoint(path, device=device)
+        checkpoint = load_checkpoint(path, device=check_device(device))
         return cls(checkpoint.arm, checkpoint.model, device)
 
     @classmethod
@@ -117,9 +118,7 @@ class IK:
 
     def fk(self, q: Any) -> tuple[np.ndarray, np.ndarray]:
         """``(xyz (N, 3) metres, quat (N, 4) x, y, z, w)`` of joints ``q (N, dof)`` by the true kinematics."""
-        qt = torch.as_tensor(np.asarray(q, dtype=np.float64))
-        if qt.ndim == 1:
-            qt = qt[None]
+        qt = torch.from_numpy(joint_rows(q, self.arm.dof, "q"))  # NaN, None, wrong rank: DcmikError
         with torch.no_grad():
             return pose9_to_metres(self.arm, self.arm.forward_kinematics(qt).numpy())
 

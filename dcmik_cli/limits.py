@@ -183,3 +183,25 @@ def check_arm_limits(lower: Sequence[Any], upper: Sequence[Any], what: str) -> N
                 raise DcmikError(f"{what}: {side} limit of joint {i} is {v:g}, beyond ±{MAX_LIMIT:g}")
         if lo > hi:
             raise DcmikError(f"{what}: joint {i} has lower limit {lo:g} above its upper limit {hi:g}")
+
+
+def check_device(device: Any, what: str = "device") -> Any:
+    """``device`` (a name such as ``"cpu"``/``"cuda:0"``, or a ``torch.device``) as a ``torch.device``
+    dcmik can run on; anything else — ``"tpu"``, a CUDA device on a machine without one, a number — is
+    a :class:`DcmikError` naming ``what``, not torch's own ``RuntimeError``."""
+    import torch
+
+    if not isinstance(device, (str, torch.device)):
+        raise DcmikError(f"{what} must be 'cpu' or 'cuda[:N]', got {type(device).__name__}")
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, ValueError):
+        raise DcmikError(f"unknown {what} {str(device)!r}; use 'cpu' or 'cuda[:N]'") from None
+    if dev.type not in ("cpu", "cuda"):
+        raise DcmikError(f"unsupported {what} {str(device)!r}; use 'cpu' or 'cuda[:N]'")
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise DcmikError(f"{what} {str(device)!r} asked for, but no CUDA device is available")
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise DcmikError(f"{what} {str(device)!r}: this machine has {torch.cuda.device_count()} CUDA device(s)")
+    return dev

@@ -68,6 +68,28 @@ def _rows(
     return a
 
 
+def joint_rows(q: Any, dof: int, what: str = "q") -> np.ndarray:
+    """Joint values as a float64 ``(N, dof)`` array (one row may be given as ``(dof,)``): ``None``, NaN,
+    infinite or absurd (beyond ±``MAX_LIMIT``) values, another width or rank are a :class:`DcmikError`
+    naming ``what`` (an API argument or a file's column)."""
+    try:
+        a = np.asarray(q, dtype=np.float64)
+    except (TypeError, ValueError, OverflowError):
+        raise DcmikError(f"{what} must be joint values (numbers), got {type(q).__name__}") from None
+    if a.ndim == 1:
+        a = a[None, :]
+    if a.ndim != 2 or a.shape[1] != dof:
+        raise DcmikError(f"{what} must be (N, {dof}) joint values (one row may be ({dof},)), got shape {a.shape}")
+    if len(a) == 0:
+        raise DcmikError(f"{what} has no rows")
+    bad = ~np.isfinite(a).all(axis=1)
+    if bad.any():
+        raise DcmikError(
+            f"{what}: row {int(np.argmax(bad))} has NaN, None or infinite joint values ({int(bad.sum())} rows)"
+        )
+    return _rows(a, dof, what, None, MAX_LIMIT)
+
+
 # --- quaternions -------------------------------------------------------------------------------
 def normalise_quaternions(quat: Any, what: str = "quaternions") -> np.ndarray:
     """Unit quaternions ``(N, 4)`` (x, y, z, w) from any non-zero finite ones; a zero one is bad input."""

@@ -1,0 +1,61 @@
+"""Hostile input, third probe (issue 22), case 8: the Python API refuses bad arguments by name.
+
+``IK.fk`` accepted NaN and ``None`` joints and returned NaN poses, spoke of "poses" for a 3-D array,
+and ``IK.from_model(..., device="tpu")`` raised torch's own ``RuntimeError``. Bad input to the API is a
+:class:`~dcmik_cli.errors.DcmikError` (a ``ValueError`` would do too) whose message names the argument.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from dcmik_cli.api import IK
+from dcmik_cli.errors import DcmikError
+
+
+@pytest.mark.parametrize(
+    ("q", "words"),
+    [
+        ([0.1, float("nan"), 0.0, 0.0, 0.0, 0.0], "NaN"),
+        ([0.1, None, 0.0, 0.0, 0.0, 0.0], "None"),
+        ([[0.0] * 6, [float("inf")] * 6], "row 1"),
+        (np.zeros((2, 3, 6)), "(N, 6)"),
+        (np.zeros((2, 5)), "(N, 6)"),
+        (np.zeros((0, 6)), "no rows"),
+        ("abc", "joint values"),
+        ({"a": 1}, "joint values"),
+        ([1e308] * 6, "beyond"),
+    ],
+)
+def test_fk_refuses_bad_joints_naming_q(q: Any, words: str) -> None:
+    ik = IK.from_chain(2)
+    with pytest.raises(DcmikError, match=r"^q\b") as info:
+        ik.fk(q)
+    assert words in str(info.value), str(info.value)
+    xyz, quat = ik.fk([0.1] * 6)  # good joints still work, one row or many
+    assert xyz.shape == (1, 3) and np.isfinite(quat).all()
+
+
+@pytest.mark.parametrize("device", ["tpu", "nonsense", 3, None])
+def test_devices_dcmik_cannot_run_on_are_refused_naming_the_argument(device: Any, tiny_chain_model: Path) -> None:
+    for make in (
+        lambda: IK.from_model(tiny_chain_model, device=device),
+        lambda: IK.from_chain(2, device=device),
+        lambda: IK.from_urdf("franka_panda/panda.urdf", ee_link="panda_hand", device=device),
+    ):
+        with pytest.raises(DcmikError, match="device"):
+            make()
+    assert IK.from_model(tiny_chain_model, device="cpu").model is not None
+
+
+def test_solve_refuses_bad_poses_and_starts() -> None:
+    ik = IK.from_chain(2)
+    for poses, words in (([0.1, None, 0.2], "poses"), ([[0.1, 0.2]], "poses"), (np.zeros((1, 2, 3)), "poses")):
+        with pytest.raises(DcmikError, match=words):
+            ik.solve(poses, iterations=3)
+    with pytest.raises(DcmikError, match="start"):
+        ik.solve([0.3, 0.2, 0.1], iterations=3, start=[float("nan")] * 6)
