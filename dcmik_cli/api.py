@@ -33,6 +33,7 @@ from dcmik_cli.arms import Arm, chain_arm, urdf_arm
 from dcmik_cli.errors import DcmikError
 from dcmik_cli.limits import check_device
 from dcmik_cli.solvers import SolveConfig, SolveResult
+from dcmik_cli.solvers.config import USER_LAZY_RESTARTS, USER_RESTARTS
 from dcmik_cli.targets import Targets
 from dcmik_cli.units import DEFAULT_POS_TOL_M, joint_rows, pose9_to_metres, poses_from_metres
 
@@ -128,7 +129,7 @@ class IK:
         *,
         method: str | None = None,
         position_only: bool | None = None,
-        restarts: int = 0,
+        restarts: int = USER_RESTARTS,
         iterations: int | None = None,
         seed: int = 0,
         start: Any = None,
@@ -144,6 +145,7 @@ class IK:
         7-wide pose's quaternion is then ignored). ``start``: joints ``(dof,)`` or ``(N, dof)``, or a
         solution file of any format (default the middle of the limits). ``pos_tol_m``: the success
         tolerance in metres (arm lengths for chains; default 1 mm, or ``pos_tol`` in arm lengths).
+        ``restarts``: 3 by default, lazy (``lazy_restarts=False`` runs them from the first iteration).
         Other keywords are :class:`~dcmik_cli.solvers.SolveConfig` fields (``eta``, ``lock``,
         ``rot_tol``...).
         """
@@ -155,7 +157,13 @@ class IK:
         pose9, _ = poses_from_metres(self.arm, p[:, :3], None if p.shape[1] == 3 else p[:, 3:], "poses")
         if method is None:
             method = "exact" if self.model is None else "gradient"
-        settings: dict[str, Any] = {"method": method, "restarts": restarts, "seed": seed, **options}
+        settings: dict[str, Any] = {
+            "method": method,
+            "restarts": restarts,
+            "lazy_restarts": USER_LAZY_RESTARTS,
+            "seed": seed,
+            **options,
+        }
         if iterations is not None:
             settings["iterations"] = iterations
         lock = settings.pop("lock", None)

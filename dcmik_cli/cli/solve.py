@@ -27,6 +27,7 @@ from dcmik_cli.errors import render
 from dcmik_cli.io import check_output, command_files
 from dcmik_cli.solutions import check_solution_path, solution_outputs, write_solutions, write_trace
 from dcmik_cli.solvers import SOLVERS, SolveConfig, largest_joint_step
+from dcmik_cli.solvers.config import USER_LAZY_RESTARTS, USER_RESTARTS
 from dcmik_cli.units import DEFAULT_POS_TOL_M
 
 
@@ -76,7 +77,9 @@ def solve(
         float, typer.Option("--step-cap", help="gradient: largest move of a joint per iteration, share of its range")
     ] = 0.05,
     lock: Annotated[str | None, typer.Option("--lock", help="joint indices J,... that keep their start value")] = None,
-    restarts: Annotated[int, typer.Option("--restarts", help="extra random starts per target; the best is kept")] = 0,
+    restarts: Annotated[
+        int, typer.Option("--restarts", help="extra random starts per target; the best is kept")
+    ] = USER_RESTARTS,
     start: Annotated[
         Path | None,
         typer.Option(
@@ -99,8 +102,12 @@ def solve(
         int, typer.Option("--patience", help="restart rows begin anew after K iterations without progress; 0: never")
     ] = 10,
     lazy_restarts: Annotated[
-        bool, typer.Option("--lazy-restarts", help="restart rows wait until the first start stalls (fewer plant rows)")
-    ] = False,
+        bool,
+        typer.Option(
+            "--lazy-restarts/--eager-restarts",
+            help="restart rows wait until the first start stalls (fewer plant rows), or run from the start",
+        ),
+    ] = USER_LAZY_RESTARTS,
     inner_steps: Annotated[
         int, typer.Option("--inner-steps", help="lm / gradient with feedback: model-only steps per measured pose")
     ] = 1,
