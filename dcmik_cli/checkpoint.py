@@ -322,7 +322,11 @@ def load_checkpoint(path: str | os.PathLike[str], device: Any = "cpu") -> Checkp
         raise DcmikError(f"{path}: the arm's step width does not match the model's")
     history = d.get("history", [])
     train_config = d.get("train_config", {})
-    if not isinstance(history, list) or not isinstance(train_config, dict):
+    if (
+        not isinstance(history, list)
+        or not all(isinstance(h, dict) for h in history)
+        or not isinstance(train_config, dict)
+    ):
         raise DcmikError(f"{path} is a malformed dcmik checkpoint (history / train_config)")
     extra = {k: v for k, v in d.items() if k not in _RESERVED}
     if "prior" in extra:  # a learned residual over a kinematic prior (issue 20): the model is their sum

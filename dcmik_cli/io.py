@@ -305,7 +305,9 @@ def _check_input(value: Any, flag: str) -> None:
     problems: list[OSError] = []
     for path in _spec_paths(value):
         try:
-            os.stat(path)
+            kind = _kind(os.stat(path).st_mode)
+            if kind is not None:  # a FIFO would block the reader; a directory is no file
+                raise DcmikError(f"{flag} {value} is {kind}; dcmik reads regular files")
             return
         except (FileNotFoundError, NotADirectoryError):
             continue

@@ -132,3 +132,21 @@ def test_urdf_out_of_every_arm_kind(
         else:
             assert code == 2 and err.count("\n") == 1 and "holds no URDF" in err, err
             assert not target.exists()
+
+
+def test_info_and_loading_survive_tampered_training_records(
+    artefacts: dict[tuple[str, str], Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Probed beyond the issue: a history entry that is not a record was an AttributeError traceback in
+    ``info``, a string where a count or a time was expected a ValueError."""
+    from dcmik_cli.checkpoint import load_checkpoint
+    from dcmik_cli.errors import DcmikError
+
+    d = torch.load(artefacts["chain", "model"], weights_only=True)
+    d["history"] = [*d["history"], 7, "x", {"val_mse": "abc"}, {"val_mse": 1.0, "seconds": "x", "epoch": [1]}]
+    d["train_config"].update(rows="abc", train_rows=None)
+    torch.save(d, tmp_path / "m.pt")
+    code, out, err = dcmik_in_process(capsys, "info", str(tmp_path / "m.pt"))
+    assert code == 0 and err == "" and "dataset rows" in out, err
+    with pytest.raises(DcmikError, match="malformed"):
+        load_checkpoint(tmp_path / "m.pt")

@@ -173,3 +173,14 @@ def test_writes_inside_a_command_are_checked_against_its_inputs(tmp_path: Path, 
         pass
     with atomic_path(tmp_path / "free.parquet") as tmp:  # outside a command (the API): no declaration needed
         tmp.write_bytes(b"ok")
+
+
+def test_inputs_that_are_not_regular_files_are_named(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Probed beyond the issue: a FIFO or a folder given as an input was "file not found"."""
+    os.mkfifo(tmp_path / "fifo.parquet")
+    (tmp_path / "folder.parquet").mkdir()
+    for name, kind in (("fifo.parquet", "a FIFO"), ("folder.parquet", "a directory")):
+        args = ["train", "--data", str(tmp_path / name), "--out", str(tmp_path / "m.pt")]
+        code, _, err = dcmik_in_process(capsys, *args)
+        assert code == 2 and f"--data {tmp_path / name} is {kind}" in err and err.count("\n") == 1, err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["fifo.parquet", "folder.parquet"]

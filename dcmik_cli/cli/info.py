@@ -106,13 +106,23 @@ def _csv(path: Path) -> tuple[Arm | None, list[tuple[str, Any]]]:
     ]
 
 
+def _finite(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def _count(value: Any) -> str:
+    return f"{value:,}" if isinstance(value, int) and not isinstance(value, bool) else str(value)[:40]
+
+
 def _checkpoint(path: Path) -> tuple[Arm, list[tuple[str, Any]]]:
     from dcmik_cli.checkpoint import read_checkpoint_dict
 
     d = read_checkpoint_dict(path)
     arm = Arm.from_json(d["arm"])
-    mc, tc = d["model_config"], d.get("train_config") or {}
-    history = d.get("history") or []
+    # what only info reads is shown as it is, never trusted to have the types training wrote (issue 22)
+    mc = d["model_config"] if isinstance(d.get("model_config"), dict) else {}
+    tc = d.get("train_config") if isinstance(d.get("train_config"), dict) else {}
+    history = [h for h in d.get("history") or [] if isinstance(h, dict)] if isinstance(d.get("history"), list) else []
     rows: list[tuple[str, Any]] = [("file", "dcmik model checkpoint")]
     rows.append(("cell", f"{mc.get('cell')} {mc.get('blocks')}x{mc.get('cells')} (blocks x cells per layer)"))
     if isinstance(d.get("parameters"), int):
@@ -124,12 +134,8 @@ def _checkpoint(path: Path) -> tuple[Arm, list[tuple[str, Any]]]:
         if "data" in tc:
             rows.append(("dataset", str(tc["data"])))
         if "rows" in tc:
-            rows.append(
-                (
-                    "dataset rows (train / val)",
-                    f"{tc['rows']:,} ({tc.get('train_rows', 0):,} / {tc.get('val_rows', 0):,})",
-                )
-            )
+            counts = (_count(tc["rows"]), _count(tc.get("train_rows", 0)), _count(tc.get("val_rows", 0)))
+            rows.append(("dataset rows (train / val)", "{} ({} / {})".format(*counts)))
         if tc.get("init_from"):
             rows.append(("initialised from", str(tc["init_from"])))
     prior = d.get("prior")
@@ -137,13 +143,14 @@ def _checkpoint(path: Path) -> tuple[Arm, list[tuple[str, Any]]]:
         robot = prior.get("robot") or "urdf"
         rows.append(("kinematic prior", f"{robot} URDF, {prior.get('base_link')} -> {prior.get('ee_link')} (embedded)"))
         rows.append(("model pose", f"prior FK + learned correction ({prior.get('representation')})"))
-    finite = [h for h in history if isinstance(h.get("val_mse"), (int, float)) and math.isfinite(h["val_mse"])]
+    finite = [h for h in history if _finite(h.get("val_mse"))]
     if finite:
         last, best = finite[-1], min(finite, key=lambda h: h["val_mse"])
         rows += validation_rows(arm, last, f"val (epoch {last.get('epoch')})")
         rows.append(("final val pose MSE", f"{last['val_mse']:.4g} (epoch {last.get('epoch')})"))
         rows.append(("best val pose MSE", f"{best['val_mse']:.4g} (epoch {best.get('epoch')})"))
-        rows.append(("training seconds", f"{sum(float(h.get('seconds', 0.0)) for h in history):.1f}"))
+        seconds = sum(h["seconds"] for h in history if _finite(h.get("seconds")))
+        rows.append(("training seconds", f"{seconds:.1f}"))
     return arm, rows
 
 
