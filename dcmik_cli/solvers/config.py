@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import dataclass, field, fields
 from numbers import Real
 from typing import Any
 
@@ -87,7 +87,8 @@ class SolveConfig:
 
     def to_json(self) -> dict[str, Any]:
         """The settings as a plain JSON object (solution metadata)."""
-        d = asdict(self)
+        # every field is a scalar or the lock tuple: no deep copy (asdict's cost a tenth of a solve's call)
+        d = {f.name: getattr(self, f.name) for f in fields(self)}
         d["lock"] = [int(j) for j in self.lock]
         return d
 
