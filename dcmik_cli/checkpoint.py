@@ -40,7 +40,16 @@ from dcmik_cli.arms import Arm, check_arm_json
 from dcmik_cli.errors import DcmikError
 from dcmik_cli.errors import ref as field_ref
 from dcmik_cli.io import atomic_path
-from dcmik_cli.limits import MAX_BLOCKS, MAX_CELLS, MAX_STEP_WIDTH, check_memory, check_size
+from dcmik_cli.limits import (
+    MAX_BLOCKS,
+    MAX_CELLS,
+    MAX_DEPTH,
+    MAX_DOF,
+    MAX_STEP_WIDTH,
+    MAX_WIDTH,
+    check_memory,
+    check_size,
+)
 from dcmik_cli.model import ModelConfig, PoseModel, parameter_count
 
 FORMAT_VERSION = 1
@@ -200,11 +209,14 @@ def _model_config(d: dict[str, Any], path: str | os.PathLike[str]) -> ModelConfi
     check_size(f"{path}: model_config 'blocks'", raw.get("blocks"), MAX_BLOCKS)
     check_size(f"{path}: model_config 'cells'", raw.get("cells"), MAX_CELLS)
     check_size(f"{path}: model_config 'step_width'", raw.get("step_width"), MAX_STEP_WIDTH)
+    check_size(f"{path}: model_config 'width'", raw.get("width", 0), MAX_WIDTH, minimum=0)
+    check_size(f"{path}: model_config 'depth'", raw.get("depth", 0), MAX_DEPTH, minimum=0)
+    angles = raw.get("angles", ())
+    if not isinstance(angles, (list, tuple)) or len(angles) > MAX_DOF or not all(isinstance(a, bool) for a in angles):
+        raise DcmikError(f"{path}: model_config 'angles' is not a list of at most {MAX_DOF:,} booleans")
     config = ModelConfig.from_json(raw)
     # float32 weights, plus the state dict being loaded and a float() copy
-    check_memory(
-        4 * 3 * parameter_count(config), f"the model in {path} ({config.blocks} blocks x {config.cells} cells)"
-    )
+    check_memory(4 * 3 * parameter_count(config), f"the model in {path} ({config.describe()})")
     return config
 
 

@@ -31,6 +31,8 @@ MAX_JOINTS = 10_000  # joints of an arm (a chain's universal joints, a URDF's mo
 MAX_DOF = 3 * MAX_JOINTS
 MAX_BLOCKS = 10_000  # blocks per hidden layer
 MAX_CELLS = 1_000  # cells per block
+MAX_WIDTH = 100_000  # units per layer of a feed-forward model
+MAX_DEPTH = 100  # hidden layers of a feed-forward model
 MAX_STEP_WIDTH = 3  # joint values per recurrent step: a universal joint's 3, the widest of any arm kind
 MAX_LIMIT = 1e6  # |joint limit| in rad or m: a larger value is a corrupt file, not an arm
 # |position| in metres (arm lengths for chains and inside the 9-vector): squared errors of 1e308 overflow,

@@ -11,7 +11,9 @@ layout are documented there), counts the parameters, and supplies the fast paths
 train through a fused engine with a hand-written backpropagation through time and compiled step
 kernels (:mod:`dcmik_cli.recurrent.fused`, :mod:`dcmik_cli.fastcell`). The autograd path stays
 available as :meth:`PoseModel.core_autograd` (any order of derivatives, ``torch.func``); both give the
-same outputs on the same weights (tested).
+same outputs on the same weights (tested). A feed-forward cell (``mlp``, the baseline of issue 25)
+reads the whole joint vector at once: it supplies its own autograd path, output width and Jacobian,
+and its configuration fixes the joint count (``ModelConfig.angles``).
 
 :meth:`PoseModel.jacobian` gives ``∂ pose / ∂q (N, 9, dof)`` from one forward pass: the nine output
 rows as one batched reverse sweep over the saved states, or, for short arms, the ``dof`` input
@@ -27,7 +29,7 @@ import torch
 from torch import Tensor, nn
 
 from dcmik_cli.errors import DcmikError, FieldError
-from dcmik_cli.limits import MAX_BLOCKS, MAX_CELLS, MAX_STEP_WIDTH
+from dcmik_cli.limits import MAX_BLOCKS, MAX_CELLS, MAX_DEPTH, MAX_STEP_WIDTH, MAX_WIDTH
 from dcmik_cli.recurrent import CELLS, POSE_DIM, Cell
 
 __all__ = ["CELLS", "POSE_DIM", "ModelConfig", "PoseModel", "parameter_count"]
@@ -37,10 +39,14 @@ __all__ = ["CELLS", "POSE_DIM", "ModelConfig", "PoseModel", "parameter_count"]
 class ModelConfig:
     """The architecture of a :class:`PoseModel`; the paper's is the default."""
 
-    cell: str = "dcm"  # "dcm" | "lstm" | "rnn"
+    cell: str = "dcm"  # "dcm" | "lstm" | "rnn" | "mlp"
     blocks: int = 24
     cells: int = 3
     step_width: int = 3
+    # feed-forward cells only (recurrent.mlp; 0 and () elsewhere, and left out of to_json there)
+    width: int = 0  # units per hidden layer
+    depth: int = 0  # hidden layers
+    angles: tuple[bool, ...] = ()  # one per joint value (its length is the model's joint count): sin/cos?
 
     def __post_init__(self) -> None:
         if self.cell not in CELLS:
@@ -51,6 +57,12 @@ class ModelConfig:
                 raise FieldError(name, f"must be a positive integer, got {value!r}")
             if value > most:
                 raise FieldError(name, f"is {value:,}, more than the {most:,} dcmik accepts")
+        for name, most in (("width", MAX_WIDTH), ("depth", MAX_DEPTH)):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= most:
+                raise FieldError(name, f"must be an integer in [0, {most:,}], got {value!r}")
+        if not isinstance(self.angles, tuple) or not all(isinstance(a, bool) for a in self.angles):
+            raise FieldError("angles", "must be a tuple of booleans")
 
     @property
     def hidden(self) -> int:
@@ -58,7 +70,12 @@ class ModelConfig:
         return self.blocks * self.cells
 
     def to_json(self) -> dict[str, Any]:
-        return asdict(self)
+        d = asdict(self)
+        return {k: v for k, v in d.items() if v or k not in ("width", "depth", "angles")}
+
+    def describe(self) -> str:
+        """The architecture in a few words, by its cell (``dcmik train``'s summary, ``dcmik info``)."""
+        return CELLS[self.cell].describe(self)
 
     @staticmethod
     def from_json(d: Any) -> ModelConfig:
@@ -70,6 +87,9 @@ class ModelConfig:
                 blocks=int(d["blocks"]),
                 cells=int(d["cells"]),
                 step_width=int(d["step_width"]),
+                width=int(d.get("width", 0)),
+                depth=int(d.get("depth", 0)),
+                angles=tuple(bool(a) for a in d.get("angles", ())),
             )
         except (KeyError, TypeError, ValueError) as exc:
             raise DcmikError(f"malformed model configuration: {exc!r}") from None
@@ -91,10 +111,10 @@ class PoseModel(nn.Module):
     def __init__(self, config: ModelConfig) -> None:
         super().__init__()
         self.config = config
-        w, H = config.step_width, config.hidden
+        w = config.step_width
         self.cell: Cell = CELLS[config.cell](config)  # the cell's strategy (dcmik_cli.recurrent)
         self.layer1, self.layer2 = self.cell.layers()
-        self.out = nn.Linear(H, POSE_DIM)
+        self.out = nn.Linear(self.cell.output_width(), POSE_DIM)
         with torch.no_grad():
             self.out.bias.zero_()
         self.register_buffer("in_mean", torch.zeros(w))
@@ -144,6 +164,9 @@ class PoseModel(nn.Module):
 
     def core_autograd(self, u: Tensor) -> Tensor:
         """:meth:`core` recorded op by op by autograd: any order of derivatives, ``torch.func``."""
+        own = self.cell.autograd_core(self, u)
+        if own is not None:  # a feed-forward cell
+            return own
         N, T, w = u.shape
         L1, L2 = self.layer1, self.layer2
         W1x, W1h = L1.weight[:w], L1.weight[w:]

@@ -51,6 +51,7 @@ from dcmik_cli.checkpoint import (
 from dcmik_cli.datasets import read_dataset
 from dcmik_cli.errors import DcmikError, FieldError, ref
 from dcmik_cli.kinematics import pose_errors
+from dcmik_cli.limits import MAX_WIDTH
 from dcmik_cli.model import CELLS, ModelConfig, PoseModel
 from dcmik_cli.schedules import PAPER_LRS, SCHEDULES, Schedule
 
@@ -64,6 +65,8 @@ class TrainConfig:
     cell: str | None = None  # dcm | lstm | rnn (None: init_from's cell, else dcm)
     blocks: int | None = None  # None: init_from's, else 24
     cells: int | None = None  # None: init_from's, else 3
+    width: int | str | None = None  # mlp: units per layer; None / "auto": the DCM's parameter count matched
+    depth: int | None = None  # mlp: hidden layers (None: init_from's, else 2)
     epochs: int | None = None  # None: paper 20 per stage, default 60
     schedule: str = "default"
     lr: float | None = None
@@ -82,7 +85,15 @@ class TrainConfig:
             raise FieldError("cell", f"{self.cell!r} is unknown; use one of {', '.join(CELLS)}")
         if self.schedule not in SCHEDULES:
             raise FieldError("schedule", f"{self.schedule!r} is unknown; use one of {', '.join(SCHEDULES)}")
-        for name in ("blocks", "cells", "epochs"):
+        if self.width is not None and self.width != "auto":
+            if isinstance(self.width, str):
+                if not self.width.isdigit():
+                    raise FieldError("width", f"must be a positive integer or auto, got {self.width!r}")
+                object.__setattr__(self, "width", int(self.width))  # the flag's text
+            check = self.width
+            if isinstance(check, bool) or not isinstance(check, int) or not 1 <= check <= MAX_WIDTH:
+                raise FieldError("width", f"must be auto or an integer in [1, {MAX_WIDTH:,}], got {check!r}")
+        for name in ("blocks", "cells", "epochs", "depth"):
             value = getattr(self, name)
             if value is not None and (isinstance(value, bool) or int(value) != value or value < 1):
                 raise FieldError(name, f"must be at least 1, got {value}")
@@ -291,19 +302,25 @@ def _resolve_architecture(
     config: TrainConfig, arm: Arm, init: ModelConfig | None, init_path: str | None
 ) -> ModelConfig:
     if init is None:
-        return ModelConfig(
+        mc = ModelConfig(
             cell=config.cell or "dcm",
             blocks=config.blocks or 24,
             cells=config.cells or 3,
             step_width=arm.step_width,
         )
+        return CELLS[mc.cell].configure(mc, config, arm)  # a feed-forward cell: width, depth, this arm's joints
     if init.step_width != arm.step_width:
         raise DcmikError(
             f"{ref('init_from')} {init_path} has step width {init.step_width}, the data's arm has {arm.step_width}"
         )
-    for name in ("cell", "blocks", "cells"):
+    if init.angles and init.angles != CELLS[init.cell].configure(init, config, arm).angles:
+        raise DcmikError(
+            f"the model to start from ({init_path}) is a feed-forward model of {len(init.angles)} joint values, "
+            f"of other types or number than the data's arm ({arm.dof}); it takes no curriculum"
+        )
+    for name in ("cell", "blocks", "cells", "width", "depth"):
         wanted = getattr(config, name)
-        if wanted is not None and wanted != getattr(init, name):
+        if wanted is not None and wanted != "auto" and wanted != getattr(init, name):
             raise DcmikError(
                 f"{ref('init_from')} {init_path} has {name} {getattr(init, name)!r}, "
                 f"but {ref(name)} {wanted!r} was given"
@@ -349,7 +366,9 @@ def _prepare(data: str | os.PathLike[str], out: Path, config: TrainConfig, devic
             check_init_arm(init.arm, arm, config.init_from)
         prior = _prior(config, arm, init)
         mc = _resolve_architecture(config, arm, init.config if init else None, config.init_from)
-        config = replace(config, cell=mc.cell, blocks=mc.blocks, cells=mc.cells)
+        config = replace(
+            config, cell=mc.cell, blocks=mc.blocks, cells=mc.cells, width=mc.width or None, depth=mc.depth or None
+        )
         model = PoseModel(mc).to(device)
         global_batch, recorded = config.batch_size * distributed.world_size(), False
     train_idx, val_idx = split_indices(len(ds), config.val_fraction, config.seed)

@@ -6,6 +6,11 @@
 # one start and with CELLS_RESTARTS random restarts; pipelines/cells_report.py writes the tables and
 # figures into reports/paper/ and a section of reports/paper/README.md.
 #
+# `mlp` (issue 25: the feed-forward baseline, the joints as one vector) may join CELLS_CELLS, as in
+#   make paper-cells CELLS_CELLS="dcm lstm rnn mlp"
+# its width is `--width auto` (the default): the parameter count of the arm's DCM (the same --blocks) matched;
+# it takes no curriculum (a fixed joint count), so every chain's mlp trains from scratch, the same epochs.
+#
 # The full run (the default variables) takes hours on two cores; a reduced one, for example
 #   make paper-cells CELLS_ARMS="chain5 crustcrawler4" CELLS_EPOCHS=20 CELLS_TARGETS=100
 # says what it ran in the section it writes.
@@ -46,11 +51,14 @@ $(CELLS)/data/chain%.parquet: $(STAMP)
 $(CELLS)/data/crustcrawler4.parquet: $(STAMP) $(CELLS_URDF_crustcrawler4)
 	$(DCMIK) gen-data --urdf $(CELLS_URDF_crustcrawler4) --samples $(CELLS_SAMPLES) --seed 0 --out $@
 
-# $(1): arm, $(2): cell. One model per (arm, cell); the curriculum's parent is the same cell's model.
+# $(1): arm, $(2): cell. One model per (arm, cell); the curriculum's parent is the same cell's model
+# (none for a feed-forward cell: CELLS_NO_CURRICULUM).
+CELLS_NO_CURRICULUM := mlp
+cells_prev = $(if $(filter $(2),$(CELLS_NO_CURRICULUM)),,$(CELLS_PREV_$(1)))
 define cells_model
-$(CELLS)/$(1)-$(2).pt: $(CELLS)/data/$(1).parquet $(if $(CELLS_PREV_$(1)),$(CELLS)/$(CELLS_PREV_$(1))-$(2).pt)
+$(CELLS)/$(1)-$(2).pt: $(CELLS)/data/$(1).parquet $(if $(call cells_prev,$(1),$(2)),$(CELLS)/$(call cells_prev,$(1),$(2))-$(2).pt)
 	$$(call train_model,$$@,$(CELLS_TRAIN) --cell $(2) --data $$< $(CELLS_WIDTH_$(1)) \
-		$(if $(CELLS_PREV_$(1)),--init-from $(CELLS)/$(CELLS_PREV_$(1))-$(2).pt --skip-stages 2))
+		$(if $(call cells_prev,$(1),$(2)),--init-from $(CELLS)/$(call cells_prev,$(1),$(2))-$(2).pt --skip-stages 2))
 endef
 $(foreach arm,chain5 chain10 chain20 chain40 crustcrawler4,\
 	$(foreach cell,$(CELLS_CELLS),$(eval $(call cells_model,$(arm),$(cell)))))

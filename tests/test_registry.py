@@ -252,14 +252,14 @@ def toy_cell() -> Iterator[type[Cell]]:
 
 
 def test_builtin_cells_and_schedules_come_from_their_registries() -> None:
-    assert list(CELLS) == ["dcm", "lstm", "rnn"]
+    assert list(CELLS) == ["dcm", "lstm", "rnn", "mlp"]
     assert list(SCHEDULES) == ["default", "paper"]
-    with pytest.raises(FieldError, match="use one of dcm, lstm, rnn"):
+    with pytest.raises(FieldError, match="use one of dcm, lstm, rnn, mlp"):
         ModelConfig(cell="gru")
 
 
 def test_a_new_cell_is_one_class(toy_cell: type[Cell], tmp_path: Path) -> None:
-    assert list(CELLS) == ["dcm", "lstm", "rnn", "toy-tanh"]  # ordered by rank
+    assert list(CELLS) == ["dcm", "lstm", "rnn", "mlp", "toy-tanh"]  # ordered by rank
     config = ModelConfig(cell="toy-tanh", blocks=3, cells=2, step_width=3)
     torch.manual_seed(0)
     model = PoseModel(config)
@@ -275,6 +275,26 @@ def test_a_new_cell_is_one_class(toy_cell: type[Cell], tmp_path: Path) -> None:
     save_checkpoint(path, model.float(), chain_arm(2), {}, [])
     again = load_checkpoint(path)
     assert again.config == config and isinstance(again.model.cell, ToyCell)
+    torch.testing.assert_close(again.model(q.float()), model(q.float()))
+
+
+def test_the_feed_forward_cell_is_one_registered_class(tmp_path: Path) -> None:
+    # the same pattern as a new cell: registry, config, Jacobian against autograd, checkpoint, --cell
+    from dcmik_cli.recurrent.mlp import MLP
+
+    assert CELLS["mlp"] is MLP
+    config = ModelConfig(cell="mlp", width=5, depth=2, angles=(True, False, True, True, True, True), step_width=3)
+    torch.manual_seed(0)
+    model = PoseModel(config).double()
+    assert isinstance(model.cell, MLP) and model.parameter_count() == parameter_count(config)
+    q = torch.randn(4, 6, dtype=torch.float64)
+    _, J = model.jacobian(q)
+    torch.testing.assert_close(J, torch.func.vmap(torch.func.jacrev(model))(q))
+    assert TrainConfig(cell="mlp").cell == "mlp"
+    path = tmp_path / "mlp.pt"
+    save_checkpoint(path, model.float(), chain_arm(2), {}, [])
+    again = load_checkpoint(path)
+    assert again.config == config and isinstance(again.model.cell, MLP)
     torch.testing.assert_close(again.model(q.float()), model(q.float()))
 
 

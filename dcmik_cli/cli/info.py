@@ -116,6 +116,7 @@ def _count(value: Any) -> str:
 
 def _checkpoint(path: Path) -> tuple[Arm, list[tuple[str, Any]]]:
     from dcmik_cli.checkpoint import read_checkpoint_dict
+    from dcmik_cli.model import ModelConfig
 
     d = read_checkpoint_dict(path)
     arm = Arm.from_json(d["arm"])
@@ -124,7 +125,11 @@ def _checkpoint(path: Path) -> tuple[Arm, list[tuple[str, Any]]]:
     tc = d.get("train_config") if isinstance(d.get("train_config"), dict) else {}
     history = [h for h in d.get("history") or [] if isinstance(h, dict)] if isinstance(d.get("history"), list) else []
     rows: list[tuple[str, Any]] = [("file", "dcmik model checkpoint")]
-    rows.append(("cell", f"{mc.get('cell')} {mc.get('blocks')}x{mc.get('cells')} (blocks x cells per layer)"))
+    try:
+        cell = ModelConfig.from_json(mc).describe()
+    except DcmikError:  # described as it is; loading it says what is wrong
+        cell = f"{mc.get('cell')} {mc.get('blocks')}x{mc.get('cells')} (blocks x cells per layer)"
+    rows.append(("cell", cell))
     if isinstance(d.get("parameters"), int):
         rows.append(("parameters", d["parameters"]))
     if tc:

@@ -33,7 +33,9 @@ from dcmik_cli.units import pose_error_text
 def train(
     data: Annotated[Path, typer.Option("--data", help="gen-data Parquet file")],
     out: Annotated[Path, typer.Option("--out", help="output model checkpoint (.pt)")],
-    cell: Annotated[str | None, typer.Option("--cell", help="dcm | lstm | rnn (default dcm, or --init-from's)")] = None,
+    cell: Annotated[
+        str | None, typer.Option("--cell", help="dcm | lstm | rnn | mlp (default dcm, or --init-from's)")
+    ] = None,
     epochs: Annotated[int | None, typer.Option("--epochs", help="epochs (default 60; paper 20 per stage)")] = None,
     schedule: Annotated[
         str, typer.Option("--schedule", help="default (Adam, cosine) | paper (SGD, stages)")
@@ -46,6 +48,11 @@ def train(
     lr: Annotated[float | None, typer.Option("--lr", help="peak / first-stage learning rate")] = None,
     blocks: Annotated[int | None, typer.Option("--blocks", help="blocks per hidden layer (default 24)")] = None,
     cells: Annotated[int | None, typer.Option("--cells", help="cells per block (default 3)")] = None,
+    width: Annotated[
+        str | None,
+        typer.Option("--width", help="mlp: units per layer, or auto (default: the DCM of --blocks x --cells' size)"),
+    ] = None,
+    depth: Annotated[int | None, typer.Option("--depth", help="mlp: hidden layers (default 2)")] = None,
     val_fraction: Annotated[float, typer.Option("--val-fraction", help="held-out validation fraction")] = 0.1,
     prior: Annotated[
         str | None,
@@ -71,6 +78,8 @@ def train(
             cell=cell,
             blocks=blocks,
             cells=cells,
+            width=width,
+            depth=depth,
             epochs=epochs,
             schedule=schedule,
             lr=lr,
@@ -154,7 +163,7 @@ def _train(data: Path, out: Path, config: TrainConfig, dev: Any, resume: bool) -
     new = hist[result.start_epoch :]
     rows: list[tuple[str, Any]] = [
         ("arm", result.arm.name),
-        ("cell", f"{result.model.config.cell} {result.model.config.blocks}x{result.model.config.cells}"),
+        ("cell", result.model.config.describe()),
         ("parameters", result.model.parameter_count()),
         ("schedule", result.config.schedule),
         ("train / val rows", f"{result.train_rows:,} / {result.val_rows:,}"),

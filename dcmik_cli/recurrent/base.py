@@ -12,7 +12,7 @@ model owns the rest: the normalisation, the shapes, the autograd path written on
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from typing import TYPE_CHECKING, ClassVar, TypeVar
+from typing import TYPE_CHECKING, Any, ClassVar, TypeVar
 
 from torch import Tensor, nn
 
@@ -48,6 +48,26 @@ class Cell(ABC):
     @abstractmethod
     def parameter_count(config: ModelConfig) -> int:
         """Trainable parameters of a model with this configuration (without building it)."""
+
+    @classmethod
+    def configure(cls, config: ModelConfig, settings: Any, arm: Any) -> ModelConfig:
+        """The configuration of this cell's model for ``arm`` from the training ``settings`` (a
+        :class:`~dcmik_cli.training.TrainConfig`); a recurrent cell takes any joint count: unchanged."""
+        return config
+
+    @staticmethod
+    def describe(config: ModelConfig) -> str:
+        """The architecture in a few words (``dcmik train``'s summary, ``dcmik info``)."""
+        return f"{config.cell} {config.blocks}x{config.cells} (blocks x cells per layer)"
+
+    def output_width(self) -> int:
+        """The units the model's output layer reads (layer 2's)."""
+        return self.config.hidden
+
+    def autograd_core(self, model: PoseModel, u: Tensor) -> Tensor | None:
+        """The cell's own autograd path for :meth:`PoseModel.core_autograd`, or ``None``: the model's
+        recurrent loop over the layers' ``step``."""
+        return None
 
     @abstractmethod
     def layers(self) -> tuple[nn.Module, nn.Module]:
