@@ -41,8 +41,9 @@ dof 120    71   885 ms   168 ms       226 ms         174 ms     2.3 ms
 =======  =====  =======  =======  =============  ============  =====
 
 and forward against reverse at width ~140, 40 rounds: dof 4 52/72 ms, dof 7 77/51, dof 9 96/61. The
-hand-written pass is the fastest at every size (autograd's nine products 1.3-3x slower), so
-``PoseModel.jacobian`` uses it; the gradient solver's input gradient is one autograd backward pass.
+hand-written pass is the fastest at every size (autograd's nine products 1.3-3.2x slower,
+``vmap(jacrev)`` 1.6-2.9x, but only 1.03x on 120 joints), so ``PoseModel.jacobian`` uses it; the
+gradient solver's input gradient is one autograd backward pass.
 """
 
 from __future__ import annotations
