@@ -15,7 +15,10 @@ length), quaternions in x, y, z, w order (ROS / scipy) and normalised; joints in
 prismatic joints), in the arm's ``joint_names`` order. A ``(3,)`` or ``(7,)`` list is one pose. The
 solver is :func:`dcmik_cli.solvers.solve` on the internal 9-vector (:mod:`dcmik_cli.units`), all poses
 and restarts in one batch; an :class:`IK` holds the arm (and model) so a loop pays no start-up. Bad
-input raises :class:`~dcmik_cli.errors.DcmikError`.
+input raises :class:`~dcmik_cli.errors.DcmikError`: a start outside the limits, a pose ten reaches
+away (a unit slip); a pose beyond the reach warns (:class:`ReachWarning`). ``tool=`` (x, y, z[, qx, qy,
+qz, qw], :mod:`dcmik_cli.tool`) makes every pose the tool frame's; :meth:`IK.jacobian` is the batched
+geometric Jacobian ``(N, 6, dof)``, linear (metres) then angular (radians) rows.
 """
 
 from __future__ import annotations
@@ -28,14 +31,17 @@ from typing import Any
 import numpy as np
 import torch
 
-from dcmik_cli.application import Rig, SolveRequest, run_solve
+from dcmik_cli.application import ReachWarning, Rig, SolveRequest, run_solve, with_tool_rig
 from dcmik_cli.arms import Arm, chain_arm, urdf_arm
 from dcmik_cli.errors import DcmikError
 from dcmik_cli.limits import check_device
 from dcmik_cli.solvers import SolveConfig, SolveResult
 from dcmik_cli.solvers.config import USER_LAZY_RESTARTS, USER_RESTARTS
+from dcmik_cli.starts import velocity_jacobian
 from dcmik_cli.targets import Targets
 from dcmik_cli.units import DEFAULT_POS_TOL_M, joint_rows, pose9_to_metres, poses_from_metres
+
+__all__ = ["IK", "IKSolution", "ReachWarning"]
 
 
 @dataclass(frozen=True)
@@ -79,19 +85,30 @@ def _poses(poses: Any) -> np.ndarray:
 class IK:
     """An arm (and optionally its learned forward model), ready to solve poses in people's units."""
 
-    def __init__(self, arm: Arm, model: torch.nn.Module | None = None, device: str | torch.device = "cpu") -> None:
-        self.arm = arm
-        self.model = model
+    def __init__(
+        self,
+        arm: Arm,
+        model: torch.nn.Module | None = None,
+        device: str | torch.device = "cpu",
+        tool: Any = None,
+        history: list[dict[str, Any]] | None = None,
+    ) -> None:
+        """``tool``: a tool frame fixed to the end link (:mod:`dcmik_cli.tool`: x, y, z metres in the end
+        link's frame[, qx, qy, qz, qw]); poses, :meth:`fk` and :meth:`jacobian` are then the tool frame's.
+        ``history``: the model's training record (its validation error, for the solve's guidance)."""
+        rig = with_tool_rig(Rig(arm, model, history=list(history or [])), tool)
+        self._rig = rig
+        self.arm, self.model, self.tool = rig.arm, rig.model, rig.tool
         self.device = check_device(device)  # "tpu": one DcmikError naming the argument
 
     @classmethod
-    def from_model(cls, path: str | os.PathLike[str], device: str | torch.device = "cpu") -> IK:
+    def from_model(cls, path: str | os.PathLike[str], device: str | torch.device = "cpu", tool: Any = None) -> IK:
         """The arm and model of a checkpoint (read with ``weights_only=True``); solves with ``gradient``
         by default, ``lm`` and ``exact`` on request."""
         from dcmik_cli.checkpoint import load_checkpoint
 
         checkpoint = load_checkpoint(path, device=check_device(device))
-        return cls(checkpoint.arm, checkpoint.model, device)
+        return cls(checkpoint.arm, checkpoint.model, device, tool, checkpoint.history)
 
     @classmethod
     def from_urdf(
@@ -100,9 +117,10 @@ class IK:
         ee_link: str | None = None,
         base_link: str | None = None,
         device: str | torch.device = "cpu",
+        tool: Any = None,
     ) -> IK:
-        """A URDF arm (a file, or a path in PyBullet's data folder) for the ``exact`` solver."""
-        return cls(urdf_arm(path, ee_link=ee_link, base_link=base_link), None, device)
+        """A URDF arm (a file, or a path in PyBullet's data folder) for the ``exact`` and ``fd`` solvers."""
+        return cls(urdf_arm(path, ee_link=ee_link, base_link=base_link), None, device, tool)
 
     @classmethod
     def from_chain(cls, joints: int, device: str | torch.device = "cpu") -> IK:
@@ -122,6 +140,25 @@ class IK:
         qt = torch.from_numpy(joint_rows(q, self.arm.dof, "q"))  # NaN, None, wrong rank: DcmikError
         with torch.no_grad():
             return pose9_to_metres(self.arm, self.arm.forward_kinematics(qt).numpy())
+
+    def jacobian(self, q: Any) -> np.ndarray:
+        """The geometric Jacobian ``(N, 6, dof)`` of the end effector (the tool frame, with a tool) at
+        joints ``q (N, dof)`` (or ``(dof,)``): rows 0-2 the linear velocity (metres per radian, or per
+        metre of a prismatic joint; arm lengths for chains), rows 3-5 the angular velocity (radians per
+        joint unit), both in the base frame, from the arm's true kinematics
+        (:func:`~dcmik_cli.starts.velocity_jacobian` in metres). An arm known only by measurement has none.
+        """
+        if not self.arm.has_kinematics:
+            raise DcmikError(f"{self.arm.name} is known only by measurement: it has no Jacobian")
+        qt = torch.as_tensor(np.asarray(q, dtype=np.float64))
+        if qt.ndim == 1:
+            qt = qt[None]
+        if qt.ndim != 2 or qt.shape[1] != self.dof:
+            raise DcmikError(f"q must be (N, {self.dof}) joint values, got shape {tuple(qt.shape)}")
+        with torch.no_grad():
+            J = velocity_jacobian(self.arm, qt)
+        J[:, :3] *= self.arm.scale
+        return J.numpy()
 
     def solve(
         self,
@@ -143,8 +180,10 @@ class IK:
         kinematics). The settings are resolved as the command line resolves them
         (:mod:`dcmik_cli.application`). ``position_only`` defaults to ``True`` for 3-wide poses (a
         7-wide pose's quaternion is then ignored). ``start``: joints ``(dof,)`` or ``(N, dof)``, or a
-        solution file of any format (default the middle of the limits). ``pos_tol_m``: the success
-        tolerance in metres (arm lengths for chains; default 1 mm, or ``pos_tol`` in arm lengths).
+        solution file of any format, within the limits (default :func:`~dcmik_cli.starts.default_start`).
+        A target beyond the reach warns (:class:`ReachWarning`); one ten reaches away raises.
+        ``pos_tol_m``: the success tolerance in metres (arm lengths for chains; default 1 mm, or
+        ``pos_tol`` in arm lengths).
         ``restarts``: 3 by default, lazy (``lazy_restarts=False`` runs them from the first iteration).
         Other keywords are :class:`~dcmik_cli.solvers.SolveConfig` fields (``eta``, ``lock``,
         ``rot_tol``...).
@@ -175,7 +214,7 @@ class IK:
             raise DcmikError(f"unknown solve option: {exc}") from None
         targets = Targets(pose=pose9, position_only=np.full(len(pose9), bool(position_only)), source="poses")
         request = SolveRequest(config, targets, start=start, lock=lock, pos_tol_m=pos_tol_m)
-        outcome = run_solve(Rig(self.arm, self.model), request, self.device)
+        outcome = run_solve(self._rig, request, self.device)
         assert outcome is not None  # one process
         result = outcome.result
         xyz, quat = pose9_to_metres(self.arm, result.pose)

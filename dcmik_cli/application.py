@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -95,6 +95,8 @@ class Rig:
     model_path: str | None = None
     plant: Any = None
     plant_spec: str | None = None
+    history: list[dict[str, Any]] = field(default_factory=list)  # the model's training record (its error)
+    tool: Any = None  # a tool frame fixed to the end link (dcmik_cli.tool): every pose is the tool's
 
 
 def open_plant(spec: str | None, ee_link: str | None, arm: Arm) -> Any:
@@ -130,9 +132,30 @@ def open_rig(choice: ArmChoice, device: Any = "cpu", plant: str | None = None, p
 
         assert choice.model is not None
         checkpoint = load_checkpoint(choice.model, device=device)
-        arm, model = checkpoint.arm, checkpoint.model
+        arm, model, history = checkpoint.arm, checkpoint.model, list(checkpoint.history)
     path = None if choice.model is None else str(choice.model)
-    return Rig(arm, model, path, open_plant(plant, plant_ee_link, arm), plant)
+    rig = Rig(arm, model, path, open_plant(plant, plant_ee_link, arm), plant)
+    if model is not None:
+        rig.history = history
+    return rig
+
+
+def with_tool_rig(rig: Rig, tool: Any) -> Rig:
+    """``rig`` whose every pose is the tool frame's (:mod:`dcmik_cli.tool`): the arm with the tool folded
+    into its tail, the model's and the plant's end-link poses mapped; ``None``: the rig itself."""
+    from dcmik_cli.tool import ToolModel, ToolSource, as_tool, with_tool
+
+    frame = as_tool(tool)
+    if frame is None:
+        return rig
+    scale = rig.arm.scale
+    return replace(
+        rig,
+        arm=with_tool(rig.arm, frame),
+        model=None if rig.model is None else ToolModel(rig.model, frame, scale),
+        plant=None if rig.plant is None else ToolSource(rig.plant, frame, scale),
+        tool=frame,
+    )
 
 
 class ModelPoses:
@@ -267,6 +290,68 @@ class Progress:
     def update(self, done: int, status: str) -> None:
         """``done`` steps are done; ``status`` says what is going on."""
 
+    def warn(self, message: str, category: type[Warning]) -> None:
+        """Guidance before the solve (a target out of reach, an uncorrected model): a Python warning by
+        default; the command line prints it as one line on stderr."""
+        import warnings
+
+        warnings.warn(message, category, stacklevel=4)
+
+
+class SolveWarning(UserWarning):
+    """A solve runs, but its answer may not be what was asked for (:func:`guidance`)."""
+
+
+class ReachWarning(SolveWarning):
+    """A target lies beyond the arm's reach: it is solved to its closest pose."""
+
+
+class ModelWarning(SolveWarning):
+    """The model's own error is far above the tolerance and nothing measured corrects it."""
+
+
+MODEL_WARN_RATIO = 10.0  # a model whose validation error is this many tolerances is no answer on its own
+
+
+def model_warning(rig: Rig, config: SolveConfig, judged_on: str) -> str | None:
+    """One line when the model's validation position error (median, its last epoch) is over ten times
+    the success tolerance and nothing measured corrects it: the solve is judged on the model itself (an
+    arm known only by measurement, no plant), or a method that feeds the measured pose back runs without
+    it. ``None`` otherwise, or for a model trained before the error was recorded."""
+    from dcmik_cli.units import length_text
+
+    method = SOLVERS[config.method]
+    if not method.needs_model or not rig.history:
+        return None
+    if not (judged_on == "model" or (method.uses_feedback and not config.feedback)):
+        return None
+    error = rig.history[-1].get("val_pos_median")
+    if not isinstance(error, (int, float)) or error <= MODEL_WARN_RATIO * config.pos_tol:
+        return None
+    why = "the solve is judged on the model" if judged_on == "model" else ref("feedback=False")
+    return (
+        f"the model's validation position error, {length_text(rig.arm, error)} (median), is "
+        f"{error / config.pos_tol:.0f} times the tolerance of {length_text(rig.arm, config.pos_tol)} and nothing "
+        f"measured corrects it ({why}): its answers are no better than the model"
+    )
+
+
+def guidance(
+    rig: Rig, targets: Targets, config: SolveConfig, judged_on: str, drawn: bool
+) -> list[tuple[str, type[Warning]]]:
+    """The warnings of a solve before it runs (``drawn``: random targets, reachable by construction);
+    a target ten reaches away is bad input (:func:`~dcmik_cli.targets.check_reach`)."""
+    from dcmik_cli.targets import check_reach
+
+    out: list[tuple[str, type[Warning]]] = []
+    far = None if drawn else check_reach(rig.arm, targets.pose, "the targets")
+    if far is not None:
+        out.append((far, ReachWarning))
+    weak = model_warning(rig, config, judged_on)
+    if weak is not None:
+        out.append((weak, ModelWarning))
+    return out
+
 
 def check_processes(targets: int, sequential: bool) -> None:
     """Refuse a solve that cannot be split over this torchrun job's processes."""
@@ -291,9 +376,10 @@ def solve_sharded(
     device: Any = "cpu",
     progress: Progress | None = None,
 ) -> SolveResult | None:
-    """Solve ``targets (N, 9)`` from ``start`` (``(N, dof)``, one row, or ``None``: the middle of the
-    limits): this process's share of the targets under torchrun, gathered on rank 0 (the answers of
-    one process: a target's starts do not depend on its batch), ``None`` on the other ranks; fewer
+    """Solve ``targets (N, 9)`` from ``start`` (``(N, dof)``, one row, or ``None``: the default start,
+    :func:`~dcmik_cli.starts.default_start`): this process's share of the targets under torchrun,
+    gathered on rank 0 (the answers of one process: a target's starts do not depend on its batch),
+    ``None`` on the other ranks; fewer
     targets than processes are solved whole by every process. ``sequential``: in order, each target
     from the previous answer (in one process: :func:`check_processes`)."""
     bar = progress if progress is not None and distributed.is_main() else Progress()
@@ -353,6 +439,7 @@ def solution_metadata(
             "targets_source": targets.source,
             **extra,
             "arm_length_m": rig.arm.scale,
+            "tool": None if rig.tool is None else rig.tool.to_json(),
             "units": UNITS,
             **plant,
         },
@@ -397,7 +484,11 @@ def read_start_joints(start: PathLike | np.ndarray | None, arm: Arm, rows: int) 
         from dcmik_cli.solutions import read_start
 
         return read_start(start, arm, rows)
-    return np.asarray(start, dtype=np.float64)
+    from dcmik_cli.solutions import check_start
+
+    q = np.asarray(start, dtype=np.float64)
+    check_start(arm, q[None] if q.ndim == 1 else q)  # a start in degrees: refused, not clamped
+    return q
 
 
 def run_solve(
@@ -415,6 +506,10 @@ def run_solve(
     config = finish_config(config, rig.arm, only, request.lock, request.pos_tol_m)
     start = read_start_joints(request.start, rig.arm, 1 if request.sequential else len(goal))
     check_processes(len(goal), request.sequential)
+    drawn = isinstance(request.targets, TargetChoice) and bool(request.targets.random)
+    for message, category in guidance(rig, goal, config, judged_on, drawn):  # one line each, before the work
+        if distributed.is_main():
+            (progress or Progress()).warn(message, category)
     result = solve_sharded(
         rig,
         goal.pose,

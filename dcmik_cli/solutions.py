@@ -340,4 +340,29 @@ def read_start(path: str | os.PathLike[str], arm: Arm, targets: int) -> np.ndarr
         q = scalar_columns(table, arm.joint_names, path, START)
     if len(q) not in (1, targets):
         raise DcmikError(f"{START} {path} has {len(q)} rows; give one per target ({targets}) or a single row")
+    return check_start(arm, q, f"{START} {path}")
+
+
+START_SLACK = 1e-9  # joint units: a start written from a solution at a limit may round past it
+
+
+def check_start(arm: Arm, q: np.ndarray, what: str = START) -> np.ndarray:
+    """Start joints ``q (R, dof)`` checked to lie within the arm's limits; the first joint outside is bad
+    input naming the row, the joint, its value and its limits (a start in degrees reads -90 "rad"). The
+    solver would otherwise project it onto the limits without a word."""
+    q = np.asarray(q, dtype=np.float64)
+    lo, hi = arm.limits()
+    if q.ndim != 2 or q.shape[1] != arm.dof:
+        raise DcmikError(f"{what}: expected {arm.dof} joint values per row, got shape {q.shape}")
+    if not np.isfinite(q).all():
+        raise DcmikError(f"{what}: row {int(np.argmax(~np.isfinite(q).all(axis=1)))} has NaN or infinite values")
+    outside = (q < lo - START_SLACK) | (q > hi + START_SLACK)
+    if outside.any():
+        row, j = (int(v) for v in np.argwhere(outside)[0])
+        unit = arm.joint_units[j]
+        hint = " (degrees? give radians)" if unit == "rad" and abs(q[row, j]) > 2 * np.pi else ""
+        raise DcmikError(
+            f"{what}: joint {arm.joint_names[j]} = {q[row, j]:.6g} {unit} (row {row}) is outside its limits "
+            f"[{lo[j]:.6g}, {hi[j]:.6g}] {unit}{hint}; {int(outside.any(axis=1).sum())} rows outside"
+        )
     return q

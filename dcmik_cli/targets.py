@@ -250,3 +250,41 @@ def targets_from_poses(arm: Arm, texts: Iterable[str], flag: str = POSE_FLAG) ->
     pose, _ = poses_from_metres(arm, xyz, quat, flag)
     source = " ".join(f"{flag} {t}" for t in texts)
     return Targets(pose=pose, position_only=only, source=source, given=_given(xyz, quat, flag))
+
+
+REACH_REFUSED = 10.0  # a target this many reaches from the base is a unit slip (millimetres for metres), not a goal
+
+
+def check_reach(arm: Arm, pose: np.ndarray, what: str = "targets") -> str | None:
+    """Refuse targets ``pose (N, 9)`` that lie more than ten times the arm's reach from its base (a unit
+    slip: millimetres given for metres); return one warning line for targets beyond the reach, or ``None``.
+
+    The reach is the arm length (``arm.scale``: the sum of the joint offsets from base to end effector,
+    plus a tool's offset), which no pose of the arm exceeds: a target beyond it is unreachable for
+    certain, and the solver returns its closest pose (the paper's unreachable case). Distances are from
+    the base link's origin.
+    """
+    tool = getattr(arm, "tool", None)  # a tool frame reaches its offset farther
+    limit = 1.0 + (float(np.linalg.norm(tool.xyz)) / arm.scale if tool is not None else 0.0)  # arm lengths
+    dist = np.linalg.norm(np.asarray(pose, dtype=np.float64)[:, :3], axis=1) / limit  # reaches
+    unit = "m" if arm.unit == "m" else "arm lengths"
+    reach = f"{limit * arm.scale:.4g} {unit}"
+
+    def far(i: int) -> str:
+        return f"{dist[i] * limit * arm.scale:.4g} {unit} from the base"
+
+    worst = int(np.argmax(dist))
+    if dist[worst] > REACH_REFUSED:
+        hint = "positions are metres (did you give millimetres?)" if unit == "m" else "positions are arm lengths"
+        raise DcmikError(
+            f"{what}: target {worst} is {far(worst)}, {dist[worst]:.3g} times the reach of {arm.name} ({reach}): {hint}"
+        )
+    beyond = dist > 1.0
+    if not beyond.any():
+        return None
+    count = f"{int(beyond.sum())} of {len(dist)} targets lie" if len(dist) > 1 else "the target lies"
+    return (
+        f"warning: {count} beyond the reach of {arm.name} ({reach}, the sum of its joint offsets): target "
+        f"{worst} is {far(worst)}, {(dist[worst] - 1.0) * limit * arm.scale:.3g} {unit} too far; each is solved to its "
+        "closest pose"
+    )

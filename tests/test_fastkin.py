@@ -13,6 +13,7 @@ from dcmik_cli import fastkin
 from dcmik_cli.arms import chain_arm, urdf_arm, urdf_arm_from_text
 from dcmik_cli.arms.pybullet import PyBulletArm
 from dcmik_cli.solvers import SolveConfig, solve
+from dcmik_cli.starts import default_start
 from tests.test_urdf import CRUSTCRAWLER, UNSEEN_URDF
 
 pytestmark = pytest.mark.skipif(fastkin.ops() is None, reason=f"no compiled kinematics: {fastkin.build_error()}")
@@ -102,7 +103,8 @@ def test_exact_solve_matches_the_loop(name: str, case: str, monkeypatch: pytest.
     arm = ARMS[name]()
     config = SolveConfig(method="exact", **{"iterations": 100, "seed": 5, **CASES[case]})
     q = arm.sample_joints(12, np.random.default_rng(3))
-    q[:, list(config.lock)] = arm.middle()[list(config.lock)]  # reachable with the locked joints where they start
+    # reachable with the locked joints where they start (the default start: the middle, or near it)
+    q[:, list(config.lock)] = default_start(arm)[list(config.lock)]
     targets = arm.forward_kinematics(torch.from_numpy(q))
     fast, ref = _both(monkeypatch, arm, targets, config)
     assert fast.converged.mean() > 0.5  # a real test: most targets are solved

@@ -294,3 +294,271 @@ def test_eval_gives_the_model_error_in_mm_and_degrees(ur5_model: tuple[Path, Pat
     metrics = json.loads((tmp_path / "ev" / "metrics.json").read_text())
     assert metrics["forward_pos_median"] > 0 and metrics["forward_rot_p95"] > 0
     assert " mm median" in (tmp_path / "ev" / "report.md").read_text()
+
+
+# --- 6. what every IK library has ---------------------------------------------------------------------
+@pytest.mark.parametrize(("urdf", "ee"), [(str(UR5), "tool0"), (PANDA, "panda_hand"), ("kuka_iiwa/model.urdf", None)])
+def test_api_jacobian_matches_finite_differences_in_metres_and_radians(urdf: str, ee: str | None) -> None:
+    """Linear rows against central differences of the positions (metres), angular rows against the
+    rotation vector of R(q + h) R(q - h)ᵀ / 2h (scipy), at random joints."""
+    from scipy.spatial.transform import Rotation
+
+    from dcmik_cli.api import IK
+
+    ik = IK.from_urdf(urdf, ee_link=ee)
+    lo, hi = ik.arm.limits()
+    q = np.random.default_rng(5).uniform(lo, hi, (6, ik.dof))
+    J = ik.jacobian(q)
+    assert J.shape == (6, 6, ik.dof)
+    h = 1e-6
+    for j in range(ik.dof):
+        step = np.zeros(ik.dof)
+        step[j] = h
+        (p_plus, q_plus), (p_minus, q_minus) = ik.fk(q + step), ik.fk(q - step)
+        np.testing.assert_allclose(J[:, :3, j], (p_plus - p_minus) / (2 * h), atol=1e-7)
+        turn = Rotation.from_quat(q_plus) * Rotation.from_quat(q_minus).inv()
+        np.testing.assert_allclose(J[:, 3:, j], turn.as_rotvec() / (2 * h), atol=1e-7)
+
+
+def test_api_fd_on_a_urdf_arm_uses_its_own_kinematics_as_the_plant() -> None:
+    from dcmik_cli.api import IK
+
+    ik = IK.from_urdf(PANDA, ee_link="panda_hand")
+    sol = ik.solve([0.5, 0.1, 0.4, 1, 0, 0, 0], method="fd", restarts=2)
+    assert sol.converged[0] and sol.pos_err_m[0] <= 1e-3
+    xyz, _ = ik.fk(sol.q)
+    np.testing.assert_allclose(xyz[0], [0.5, 0.1, 0.4], atol=1e-3)
+    assert sol.result.plant_queries[0] > 0  # the kinematics were asked as a plant is, and counted
+
+
+# --- 2. sanity checks on reach and units -------------------------------------------------------------
+def test_a_unit_slip_is_refused_saying_metres_are_expected(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    out = tmp_path / "sol.csv"
+    code, _, err = dcmik_in_process(
+        capsys, "solve", "--urdf", PANDA, "--ee-link", "panda_hand", "--method", "exact", "--pose", "400,100,300",
+        "--out", str(out),
+    )  # fmt: skip
+    assert code == 2 and not out.exists() and not list(tmp_path.iterdir())
+    assert err.count("\n") == 1 and "Traceback" not in err
+    assert "target 0 is 509.9 m from the base" in err and "metres (did you give millimetres?)" in err
+    from dcmik_cli.api import IK
+
+    with pytest.raises(DcmikError, match="millimetres"):
+        IK.from_urdf(PANDA, ee_link="panda_hand").solve([400, 100, 300])
+
+
+def test_a_target_beyond_reach_is_warned_and_solved_to_its_closest_pose(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    ur5 = urdf_arm(UR5, ee_link="tool0")
+    out = tmp_path / "sol.csv"
+    code, _, err = dcmik_in_process(
+        capsys, "solve", "--urdf", str(UR5), "--ee-link", "tool0", "--method", "exact", "--position-only",
+        "--pose", "1.5,0.2,0.3", "--pose", "0.3,0.2,0.4", "--restarts", "2", "--out", str(out),
+    )  # fmt: skip
+    assert code == 0, err
+    lines = [x for x in err.splitlines() if x.strip()]
+    assert len(lines) == 1 and lines[0].startswith("warning: 1 of 2 targets lie beyond the reach of ur5-tool0")
+    dist = math.dist((0, 0, 0), (1.5, 0.2, 0.3))
+    assert f"({ur5.scale:.4g} m, the sum of its joint offsets): target 0 is {dist:.4g} m from the base" in lines[0]
+    far, near = csv_rows(out)
+    assert not far["converged"] and near["converged"]
+    # the closest pose: no pose is nearer than the reach allows, and the arm is stretched toward it
+    assert dist - ur5.scale <= far["pos_err_m"] < dist - 0.8
+    assert np.dot([far["x"], far["y"], far["z"]], [1.5, 0.2, 0.3]) / dist > 0.8
+    from dcmik_cli.api import IK, ReachWarning
+
+    with pytest.warns(ReachWarning, match="beyond the reach"):
+        IK.from_urdf(UR5, ee_link="tool0").solve([1.5, 0.2, 0.3], iterations=5)
+
+
+def test_a_start_in_degrees_is_refused_naming_joint_value_and_limits(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    ur5 = urdf_arm(UR5, ee_link="tool0")
+    start = tmp_path / "start.csv"
+    start.write_text(",".join(ur5.joint_names) + "\n0,-90,45,0,0,0\n")
+    out = tmp_path / "sol.csv"
+    code, _, err = dcmik_in_process(
+        capsys, "solve", "--urdf", str(UR5), "--ee-link", "tool0", "--method", "exact", "--start", str(start),
+        "--pose", "0.3,0.2,0.4", "--out", str(out),
+    )  # fmt: skip
+    assert code == 2 and not out.exists()
+    assert err.count("\n") == 1
+    assert "joint shoulder_lift_joint = -90 rad (row 0) is outside its limits [-6.28319, 6.28319] rad" in err
+    assert "degrees? give radians" in err
+    from dcmik_cli.api import IK
+
+    with pytest.raises(DcmikError, match=r"elbow_joint = 3\.5 rad"):
+        IK.from_urdf(UR5, ee_link="tool0").solve([0.3, 0.2, 0.4], start=[0, 0, 3.5, 0, 0, 0])
+
+
+def test_solve_warns_when_an_uncorrected_model_is_far_worse_than_the_tolerance(
+    ur5_model: tuple[Path, Path, str], capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    from dcmik_cli.checkpoint import load_checkpoint
+
+    _, model, _ = ur5_model
+    ckpt = load_checkpoint(model)
+    mm = 1e3 * ckpt.arm.scale * ckpt.history[-1]["val_pos_median"]
+    assert mm > 10  # three epochs of a tiny model: far from 1 mm
+    args = ["solve", "--model", str(model), "--pose", "0.3,0.2,0.4", "--iterations", "2"]
+    code, _, err = dcmik_in_process(capsys, *args, "--no-feedback", "--out", str(tmp_path / "a.csv"))
+    assert code == 0, err
+    (line,) = [x for x in err.splitlines() if x.strip()]
+    assert line.startswith(f"warning: the model's validation position error, {mm:.3g} mm (median), is ")
+    assert "times the tolerance of 1 mm and nothing measured corrects it (--no-feedback)" in line
+    # with the feedback of eq. 4 the true kinematics correct the model: no warning
+    code, _, err = dcmik_in_process(capsys, *args, "--out", str(tmp_path / "b.csv"))
+    assert code == 0 and "warning" not in err, err
+
+
+def _pybullet_link_pose(urdf: str, names: tuple[str, ...], link: str, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(xyz (N, 3), quat (N, 4))`` of ``link``'s frame by PyBullet at joints ``q (N, dof)``."""
+    import pybullet_data
+
+    path = urdf if Path(urdf).is_file() else str(Path(pybullet_data.getDataPath()) / urdf)
+    client = pb.connect(pb.DIRECT)
+    try:
+        body = pb.loadURDF(path, useFixedBase=True, physicsClientId=client)
+        info = [
+            pb.getJointInfo(body, i, physicsClientId=client)
+            for i in range(pb.getNumJoints(body, physicsClientId=client))
+        ]
+        joint = {j[1].decode(): j[0] for j in info}
+        index = next(j[0] for j in info if j[12].decode() == link)
+        xyz, quat = [], []
+        for row in q:
+            for name, v in zip(names, row, strict=True):
+                pb.resetJointState(body, joint[name], float(v), physicsClientId=client)
+            state = pb.getLinkState(body, index, computeForwardKinematics=True, physicsClientId=client)
+            xyz.append(state[4])
+            quat.append(state[5])
+        return np.array(xyz), np.array(quat)
+    finally:
+        pb.disconnect(client)
+
+
+@pytest.mark.parametrize(
+    ("urdf", "ee", "tool", "link"),
+    [
+        (PANDA, "panda_hand", "0,0,0.105", "panda_grasptarget"),  # Panda's grasp target sits 0.105 m along z
+        (str(UR5), "wrist_3_link", f"0,0.0823,0,{-math.sqrt(0.5)!r},0,0,{math.sqrt(0.5)!r}", "tool0"),  # turned too
+    ],
+)
+def test_tool_frame_solves_for_the_link_pybullet_puts_at_that_offset(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path, urdf: str, ee: str, tool: str, link: str
+) -> None:
+    """Targets are poses of ``link`` (PyBullet, at random joints); the solve knows only ``ee`` and the
+    tool offset. The answer's ``link`` pose by PyBullet is the target."""
+    from scipy.spatial.transform import Rotation
+
+    from dcmik_cli.api import IK
+
+    arm = urdf_arm(urdf, ee_link=ee)
+    lo, hi = arm.limits()
+    q_true = np.random.default_rng(2).uniform(lo + 0.2 * (hi - lo), hi - 0.2 * (hi - lo), (3, arm.dof))
+    xyz, quat = _pybullet_link_pose(urdf, arm.joint_names, link, q_true)
+    out = tmp_path / "sol.csv"
+    poses = [a for p in np.hstack([xyz, quat]) for a in ("--pose", ",".join(repr(float(v)) for v in p))]
+    code, _, err = dcmik_in_process(
+        capsys, "solve", "--urdf", urdf, "--ee-link", ee, "--method", "exact", "--tool", tool, "--restarts", "4",
+        "--out", str(out), *poses,
+    )  # fmt: skip
+    assert code == 0, err
+    rows = csv_rows(out)
+    assert all(r["converged"] for r in rows)
+    q = np.array([[r[n] for n in arm.joint_names] for r in rows])
+    got_xyz, got_quat = _pybullet_link_pose(urdf, arm.joint_names, link, q)
+    np.testing.assert_allclose(got_xyz, xyz, atol=1.1e-3)  # within the 1 mm tolerance (PyBullet: float32)
+    angle = (Rotation.from_quat(got_quat) * Rotation.from_quat(quat).inv()).magnitude()
+    assert (angle < 0.0101).all()
+    meta_tool = [float(v) for v in tool.split(",")]
+    ik = IK.from_urdf(urdf, ee_link=ee, tool=meta_tool)  # the API: the same tool frame
+    fk_xyz, _ = ik.fk(q)
+    np.testing.assert_allclose(fk_xyz, got_xyz, atol=1e-5)
+    sol = ik.solve(np.hstack([xyz, quat]), method="exact", restarts=4)
+    assert sol.converged.all()
+
+
+def test_calibrate_with_a_tool_reads_measurements_of_the_tool_frame(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    """Measurements of the UR5's tool0 (PyBullet) calibrate the path to wrist_3_link given tool0's
+    offset as --tool: the nominal arm fits them already (held-out error ~0, the URDF unchanged); without
+    the tool the same file is 82 mm off before calibration."""
+    arm = urdf_arm(UR5, ee_link="wrist_3_link")
+    q = arm.sample_joints(60, np.random.default_rng(8))
+    xyz, quat = _pybullet_link_pose(str(UR5), arm.joint_names, "tool0", q)
+    m = tmp_path / "m.csv"
+    header = [*arm.joint_names, "x", "y", "z", "qx", "qy", "qz", "qw"]
+    m.write_text(
+        ",".join(header)
+        + "\n"
+        + "\n".join(",".join(repr(float(v)) for v in r) for r in np.hstack([q, xyz, quat]))
+        + "\n"
+    )
+    tool = f"0,0.0823,0,{-math.sqrt(0.5)!r},0,0,{math.sqrt(0.5)!r}"
+    reports = {}
+    for name, extra in (("tool", ["--tool", tool]), ("none", [])):
+        out, report = tmp_path / f"{name}.urdf", tmp_path / f"{name}.json"
+        code, _, err = dcmik_in_process(
+            capsys, "calibrate", "--urdf", str(UR5), "--ee-link", "wrist_3_link", "--measurements", str(m),
+            "--out", str(out), "--report", str(report), *extra,
+        )  # fmt: skip
+        assert code == 0, err
+        reports[name] = json.loads(report.read_text())
+    assert reports["tool"]["holdout_before"]["pos_median_mm"] < 0.01  # PyBullet's float32
+    assert reports["tool"]["measured_tool"]["xyz"] == [0.0, 0.0823, 0.0]
+    assert reports["none"]["holdout_before"]["pos_median_mm"] > 50
+
+
+# --- 1. silent failures from the defaults ------------------------------------------------------------
+def test_default_start_is_not_singular_where_the_middle_is() -> None:
+    from dcmik_cli.arms import chain_arm
+    from dcmik_cli.starts import default_start, manipulability
+
+    for urdf, ee in ((str(UR5), "tool0"), ("kuka_iiwa/model.urdf", None)):  # all zeros: stretched out
+        arm = urdf_arm(urdf, ee_link=ee)
+        mid, start = arm.middle(), default_start(arm)
+        m = manipulability(arm, torch.from_numpy(np.stack([mid, start]))).numpy()
+        assert m[0] < 1e-12 < 1e-3 < m[1], (arm.name, m)
+        lo, hi = arm.limits()
+        assert (np.abs(start - mid) <= 0.25 * (hi - lo) + 1e-12).all()  # still central
+        np.testing.assert_array_equal(default_start(arm), start)  # one fixed draw: every run alike
+    panda = urdf_arm(PANDA, ee_link="panda_hand")  # not singular at its middle: kept
+    np.testing.assert_array_equal(default_start(panda), panda.middle())
+    chain = chain_arm(3)  # the paper's protocol: the middle
+    np.testing.assert_array_equal(default_start(chain), chain.middle())
+
+
+def test_sequential_path_from_the_default_start_reaches_every_point(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    """A path whose first point the default start alone does not solve: the first point's restarts
+    solve it, and every later point follows from the answer before it."""
+    from dcmik_cli.solvers import SolveConfig, solve
+    from dcmik_cli.units import pose9_to_metres
+
+    ur5 = urdf_arm(UR5, ee_link="tool0")
+    q, _ = ur5.random_targets(40, np.random.default_rng(11))
+    path_q = q[11] + np.linspace(0.0, 0.3, 12)[:, None] * np.array([0.5, -0.4, 0.3, 0.2, -0.3, 0.4])
+    with torch.no_grad():
+        path = ur5.forward_kinematics(torch.from_numpy(path_q)).numpy()
+    config = SolveConfig(method="exact", pos_tol=1e-3 / ur5.scale)
+    alone = solve(ur5, torch.from_numpy(path[:1]), config)
+    assert not alone.converged[0]  # the premise: from the default start, no restarts, the first point fails
+    xyz, quat = pose9_to_metres(ur5, path)
+    targets = tmp_path / "path.csv"
+    rows = np.hstack([xyz, quat])
+    targets.write_text("x,y,z,qx,qy,qz,qw\n" + "\n".join(",".join(repr(float(v)) for v in r) for r in rows) + "\n")
+    out = tmp_path / "sol.csv"
+    code, _, err = dcmik_in_process(
+        capsys, "solve", "--urdf", str(UR5), "--ee-link", "tool0", "--method", "exact", "--sequential",
+        "--targets", str(targets), "--out", str(out),
+    )  # fmt: skip
+    assert code == 0, err
+    solved = csv_rows(out)
+    assert all(r["converged"] for r in solved), [r["pos_err_m"] for r in solved]
+    q_out = np.array([[r[n] for n in ur5.joint_names] for r in solved])
+    assert np.abs(np.diff(q_out, axis=0)).max() < 0.3  # one branch: small steps between neighbours

@@ -67,10 +67,13 @@ class UrdfArm(Arm):
     joint_specs: tuple[JointSpec, ...] = field(default=(), repr=False, compare=False)
     robot: str | None = field(default=None, compare=False)  # the URDF's <robot name>
     T_last_ee: Matrix4 | None = field(default=None, repr=False, compare=False)
+    # a tool frame folded into T_last_ee (dcmik_cli.tool.with_tool); compared, so that an arm with a
+    # tool is never mistaken for the bare one (the cached walk constants are keyed by the arm)
+    tool: Any = field(default=None, repr=False)
 
     @property
     def name(self) -> str:
-        return f"{self.robot or 'urdf'}-{self.ee_link}"
+        return f"{self.robot or 'urdf'}-{self.ee_link}" + ("+tool" if self.tool is not None else "")
 
     @property
     def joint_units(self) -> tuple[str, ...]:

@@ -15,6 +15,7 @@ import typer
 
 from dcmik_cli.cli.common import console, summary_table
 from dcmik_cli.io import atomic_path, check_output, command_files
+from dcmik_cli.tool import TOOL_HELP, parse_tool
 
 
 @command_files(inputs=["urdf", "measurements"], outputs=["out", "report"])
@@ -41,6 +42,7 @@ def calibrate(
         float, typer.Option("--prior-rot", help="prior std of an origin's turn or zero offset, radians")
     ] = 0.02,
     report: Annotated[Path | None, typer.Option("--report", help="also write the summary as JSON")] = None,
+    tool: Annotated[str | None, typer.Option("--tool", help=TOOL_HELP + "; the measurements are of this frame")] = None,
 ) -> None:
     """Calibrate a URDF to measurements: each joint's zero offset, each origin on the path, base and tool.
 
@@ -56,6 +58,7 @@ def calibrate(
     from dcmik_cli.calibration import calibrate as fit
     from dcmik_cli.errors import DcmikError
 
+    tool_frame = parse_tool(tool)
     inputs = {"--urdf": urdf, "--measurements": measurements}
     check_output(out, "--out", inputs)
     if report is not None:
@@ -78,6 +81,13 @@ def calibrate(
         raise DcmikError(f"cannot read URDF {urdf}: {exc}") from None
     chain = calibration_chain(text, ee_link, base_link, str(urdf))
     data = read_measured_poses(measurements, chain)
+    if tool_frame is not None:  # a tracker on a known tool: its poses back to the end link's
+        from dataclasses import replace
+
+        from dcmik_cli.tool import end_link_of
+
+        R, p = end_link_of(data.R, data.p, tool_frame)
+        data = replace(data, R=R, p=p)
     result = fit(chain, data, config)
     calibrated = calibrated_urdf(result)
     seconds = time.perf_counter() - t0
@@ -89,6 +99,7 @@ def calibrate(
         "parameters": chain.n_params,
         "identifiable": result.identifiable,
         "tool": chain.has_tool,
+        "measured_tool": None if tool_frame is None else tool_frame.to_json(),
         "fit_rows": result.fit_rows,
         "holdout_rows": result.holdout_rows,
         "iterations": result.iterations,

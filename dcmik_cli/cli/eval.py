@@ -17,6 +17,7 @@ from rich.table import Table
 from dcmik_cli import distributed
 from dcmik_cli.cli.common import DeviceOption, SeedOption, ThreadsOption, console, fail, parse_device, set_threads
 from dcmik_cli.io import command_files
+from dcmik_cli.tool import TOOL_HELP, parse_tool
 from dcmik_cli.units import pose_error_text
 
 if TYPE_CHECKING:
@@ -50,6 +51,7 @@ def eval_command(
     # plants (issue 11)
     plant: str | None = typer.Option(None, "--plant", help="judge on PATH.urdf (PyBullet) or FILE.py:FUNCTION"),
     plant_ee_link: str | None = typer.Option(None, "--plant-ee-link", help="with --plant PATH.urdf: its end effector"),
+    tool: str | None = typer.Option(None, "--tool", help=TOOL_HELP + "; targets and errors are the tool's"),
 ) -> None:
     """Solve the same reachable targets with every solver; write metrics.json, figures and report.md."""
     # Imported here so that `dcmik --help` and the other commands start without matplotlib.
@@ -63,11 +65,12 @@ def eval_command(
     )  # validates the settings before anything is loaded
     if out.exists() and not out.is_dir():  # found before the work, not at the end
         fail(f"--out {out} is a file; eval writes a folder")
+    tool_frame = parse_tool(tool)
     dev = parse_device(device)
     set_threads(threads)
     with distributed.ranks():  # rank 0 says an error; the others exit quietly
         dev = distributed.init_from_env(dev)
-        outcomes = _evaluate_all(model, out, config, dev, plant, plant_ee_link)
+        outcomes = _evaluate_all(model, out, config, dev, plant, plant_ee_link, tool_frame)
     if outcomes is None:  # not rank 0
         return
     report = out / "report.md"
@@ -85,7 +88,13 @@ def eval_command(
 
 
 def _evaluate_all(
-    model: list[Path], out: Path, config: Any, dev: Any, plant: str | None, plant_ee_link: str | None
+    model: list[Path],
+    out: Path,
+    config: Any,
+    dev: Any,
+    plant: str | None,
+    plant_ee_link: str | None,
+    tool: Any = None,
 ) -> list[EvalOutcome] | None:
     """Every model evaluated and written (rank 0 writes; the other ranks of a torchrun job get ``None``)."""
     from dcmik_cli.application import open_plant
@@ -95,6 +104,17 @@ def _evaluate_all(
 
     checkpoints = [load_checkpoint(path, device=dev) for path in model]  # all validated before any work
     plants = [open_plant(plant, plant_ee_link, c.arm) for c in checkpoints]  # issue 11: checked before any work
+    if tool is not None:  # the tool frame's poses everywhere: the arm's, the model's and the plant's
+        from dataclasses import replace
+
+        from dcmik_cli.tool import ToolModel, ToolSource, with_tool
+
+        checkpoints = [
+            replace(c, arm=with_tool(c.arm, tool), model=ToolModel(c.model, tool, c.arm.scale)) for c in checkpoints
+        ]
+        plants = [
+            None if s is None else ToolSource(s, tool, c.arm.scale) for s, c in zip(plants, checkpoints, strict=True)
+        ]
     keys = model_keys(model, [c.arm.name for c in checkpoints], [c.config.cell for c in checkpoints])
     outcomes = []
     for path, ckpt, source, (label, folder) in zip(model, checkpoints, plants, keys, strict=True):
@@ -103,6 +123,7 @@ def _evaluate_all(
         if outcome is None:
             continue
         outcome.metrics["label"] = label
+        outcome.metrics["tool"] = None if tool is None else tool.to_json()
         outcome.metrics["folder"] = "." if len(model) == 1 else folder
         write_outcome(outcome, out if len(model) == 1 else out / folder)
         outcomes.append(outcome)

@@ -10,11 +10,21 @@ import typer
 from rich.table import Table
 
 from dcmik_cli import distributed
-from dcmik_cli.application import ArmChoice, Progress, SolveOutcome, SolveRequest, TargetChoice, open_rig, run_solve
+from dcmik_cli.application import (
+    ArmChoice,
+    Progress,
+    SolveOutcome,
+    SolveRequest,
+    TargetChoice,
+    open_rig,
+    run_solve,
+    with_tool_rig,
+)
 from dcmik_cli.arms import Arm
 from dcmik_cli.cli.common import (
     ThreadsOption,
     console,
+    err_console,
     fail,
     flag_of,
     parse_device,
@@ -28,6 +38,7 @@ from dcmik_cli.io import check_output, command_files
 from dcmik_cli.solutions import check_solution_path, solution_outputs, write_solutions, write_trace
 from dcmik_cli.solvers import SOLVERS, SolveConfig, largest_joint_step
 from dcmik_cli.solvers.config import USER_LAZY_RESTARTS, USER_RESTARTS
+from dcmik_cli.tool import TOOL_HELP, parse_tool
 from dcmik_cli.units import DEFAULT_POS_TOL_M
 
 
@@ -85,7 +96,8 @@ def solve(
         typer.Option(
             "--start",
             help="start joints (radians; metres for prismatic): any solution file, a CSV or JSON with one column per "
-            "joint name, or a Parquet 'q' column; one row per target, or one for all",
+            "joint name, or a Parquet 'q' column; one row per target, or one for all (default: the middle of "
+            "the limits, or near it where the arm is singular there)",
         ),
     ] = None,
     trace: Annotated[
@@ -147,6 +159,7 @@ def solve(
     data: Annotated[
         Path | None, typer.Option("--data", help="methods without a model: the arm of this (measured) dataset")
     ] = None,
+    tool: Annotated[str | None, typer.Option("--tool", help=TOOL_HELP + "; targets are the tool's poses")] = None,
 ) -> None:
     """Solve target poses (a file, --pose flags or random ones) and write the solutions with their errors."""
     # --- check everything before any work or output ---
@@ -170,6 +183,7 @@ def solve(
         pos_tol_m = DEFAULT_POS_TOL_M
     arm_choice = ArmChoice(model=model, chain=chain, urdf=urdf, ee_link=ee_link, base_link=base_link, data=data)
     arm_choice.check(method)
+    tool_frame = parse_tool(tool)
     dev = parse_device(device)
     set_threads(threads)
     config = SolveConfig(  # validates the settings before anything is loaded
@@ -207,7 +221,7 @@ def solve(
 
     with distributed.ranks():  # rank 0 says an error; the others exit quietly
         dev = distributed.init_from_env(dev)
-        rig = open_rig(arm_choice, dev, plant, plant_ee_link)
+        rig = with_tool_rig(open_rig(arm_choice, dev, plant, plant_ee_link), tool_frame)  # --tool: the tool's poses
         bar = _Bar()
         try:  # the bar appears when the solve begins: an error before it leaves stdout empty
             outcome = run_solve(rig, request, dev, bar)
@@ -245,6 +259,9 @@ class _Bar(Progress):
 
     def update(self, done: int, status: str) -> None:
         self.bar.update(self.task, completed=done, status=status)
+
+    def warn(self, message: str, category: type[Warning]) -> None:
+        err_console.print(f"warning: {render(message, flag_of)}", markup=False)
 
     def close(self) -> None:
         if self.bar is not None:

@@ -1,7 +1,8 @@
 """The batched solve loop, written once for every method (docs/design.md §6.1).
 
 **Rows.** All targets and all their starts are one batch: row ``k·N + i`` is start ``k`` of target ``i``.
-Row ``i`` starts where asked (the middle of the limits by default) and runs the method as it is; the
+Row ``i`` starts where asked (by default :func:`~dcmik_cli.starts.default_start`: the middle of the
+limits, unless a URDF arm is singular there) and runs the method as it is; the
 ``restarts`` extra rows of each target start from uniform random joints (locked joints at the base
 start), and each of them begins again from new random joints when it stalls: its measured weighted
 error falls by less than 10 % in ``patience`` iterations.
@@ -46,9 +47,11 @@ from dcmik_cli.solvers.base import Measured, PoseSource, Problem, RowRecord
 from dcmik_cli.solvers.config import SolveConfig, SolveResult, check_lock
 from dcmik_cli.solvers.ops import Model, as_batch, feedback_gains, model_dtype, pose_weights
 from dcmik_cli.solvers.registry import SOLVERS
+from dcmik_cli.starts import default_start
 
 STALL_GAIN = 0.9  # a restart row stalls when its error stays above this fraction for `patience` iterations
 STALL_REL = 1e-3  # the stall stop: a row whose best error gains less than this fraction in `stall_iterations`
+FIRST_RESTARTS = 7  # the first point of a sequence: random restarts at least (8 starts)
 PAD_LIMIT = 100_000  # curves of solves that stop early are padded to `iterations + 1` up to this length
 
 # random restarts draw from their own stream of the seed, so that they never repeat the joint vectors
@@ -185,7 +188,7 @@ def solve(
 
     ``targets (N, 9)``; ``model``: any differentiable callable ``q (B, dof) -> pose (B, 9)`` (needed by
     the methods that step through it; a :class:`~dcmik_cli.model.PoseModel` on ``device``); ``start
-    (N, dof)`` or ``(dof,)``, default the middle of the limits, projected onto the limits;
+    (N, dof)`` or ``(dof,)``, default :func:`~dcmik_cli.starts.default_start`, projected onto the limits;
     ``pose_source``: where measured poses come from (default: the arm's own kinematics);
     ``first_target``: the index of ``targets[0]`` in a larger set split over processes (the random
     starts of target ``i`` are drawn for ``first_target + i``, so a split solve equals the whole).
@@ -209,7 +212,7 @@ def solve(
     check_memory(solve_bytes(arm, N * starts, config, model), solve_size(N, config), dev)
     if fast_exact.eligible(arm, config, dev, pose_source):  # this loop, compiled (fast_exact.py)
         constants = {"stall_gain": STALL_GAIN, "stall_rel": STALL_REL, "restart_stream": RESTART_STREAM}
-        base = z.new_tensor(arm.middle())[None] if start is None else as_batch(start, dof, N, "start")
+        base = z.new_tensor(default_start(arm))[None] if start is None else as_batch(start, dof, N, "start")
         result = fast_exact.exact_solve(arm, config, z, base, first_target, {**constants, "pad_limit": PAD_LIMIT}, t0)
         if on_iteration is not None:
             on_iteration(T, 0)
@@ -217,7 +220,7 @@ def solve(
     lower = torch.tensor(arm.lower, dtype=f64, device=dev)
     upper = torch.tensor(arm.upper, dtype=f64, device=dev)
 
-    base = torch.as_tensor(arm.middle(), dtype=f64) if start is None else as_batch(start, dof, N, "start")
+    base = torch.as_tensor(default_start(arm), dtype=f64) if start is None else as_batch(start, dof, N, "start")
     base = torch.minimum(torch.maximum(base.to(dev).expand(N, dof).clone(), lower), upper)
     free = torch.ones(dof, dtype=torch.bool, device=dev)
     free[list(config.lock)] = False
@@ -426,18 +429,23 @@ def solve_sequence(
 ) -> SolveResult:
     """Solve ``targets (N, 9)`` in order, each from the previous target's solution (a trajectory).
 
-    The first starts at ``start`` (one row, or the middle of the limits); every later one at the
-    answer before it, so consecutive solutions stay on one branch of the inverse kinematics. One
-    :func:`solve` per target: the order is the point. ``on_target(i)`` after each. The result has one
-    row per target, as from :func:`solve`; its curve is the mean of the targets' curves.
+    The first starts at ``start`` (one row, or :func:`~dcmik_cli.starts.default_start`) and has at
+    least ``FIRST_RESTARTS`` random restarts besides: a path whose first point fails starts every later
+    point from a miss (a UR5's 40-point line from its stretched-out start: 0 %). Every later point starts
+    at the answer before it, with ``config.restarts``, so consecutive solutions stay on one branch of the
+    inverse kinematics. One :func:`solve` per target: the order is the point. ``on_target(i)`` after
+    each. The result has one row per target, as from :func:`solve`; its curve is the mean of the
+    targets' curves.
     """
     t0 = time.perf_counter()
     z = as_batch(targets, POSE_DIM, None, "targets")
     first = None if start is None else as_batch(start, arm.dof, 1, "start")
+    opening = replace(config, restarts=max(config.restarts, FIRST_RESTARTS))
     results: list[SolveResult] = []
     for i in range(z.shape[0]):
         begin = first if not results else torch.from_numpy(results[-1].q)
-        results.append(solve(arm, z[i : i + 1], config, model, begin, device, pose_source=pose_source))
+        cfg = opening if not results else config
+        results.append(solve(arm, z[i : i + 1], cfg, model, begin, device, pose_source=pose_source))
         if on_target is not None:
             on_target(i + 1)
 

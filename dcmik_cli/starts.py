@@ -1,0 +1,80 @@
+"""The solver's default start (issue 23) and the arm measures it rests on: the velocity Jacobian and
+the manipulability. Pure torch and numpy on an arm's own kinematics (``arm.jacobian``); no IO.
+
+The middle of the limits is the paper's start, and a good one for most arms; a UR5's or an iiwa's
+symmetric ranges put it at all zeros, the arm stretched out straight, where the Jacobian loses rank.
+:func:`default_start` keeps the middle unless a URDF arm is singular there.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import TYPE_CHECKING
+
+import numpy as np
+import torch
+from torch import Tensor
+
+if TYPE_CHECKING:
+    from dcmik_cli.arms import Arm
+
+
+def velocity_jacobian(arm: Arm, q: Tensor) -> Tensor:
+    """The geometric Jacobian ``(N, 6, dof)`` of the end effector at ``q (N, dof)``, float64: rows 0-2
+    the linear velocity in arm lengths per joint unit, rows 3-5 the angular velocity, in the base frame.
+
+    From the arm's Jacobian of the 9-vector (``∂p/∂q``, ``∂z/∂q = ω × z``, ``∂x/∂q = ω × x``):
+    ``ω = z × ∂z/∂q + z (y · ∂x/∂q)``, with ``y = z × x``.
+    """
+    pose, J = arm.jacobian(q.to(torch.float64))  # (N, 9), (N, 9, dof)
+    z, x = pose[:, 3:6, None], pose[:, 6:9, None]
+    y = torch.linalg.cross(z, x, dim=1)
+    dz, dx = J[:, 3:6], J[:, 6:9]
+    omega = torch.linalg.cross(z.expand_as(dz), dz, dim=1) + z * (y * dx).sum(1, keepdim=True)
+    return torch.cat([J[:, :3], omega], dim=1)
+
+
+START_SEED = 0x57A27  # the seeded candidates of the default start: one fixed draw, so every run starts alike
+START_CANDIDATES = 256
+START_SPREAD = 0.5  # candidates lie within ±25 % of each joint's range around the middle
+SINGULAR_SHARE = 0.5  # a start less manipulable than half the arm's typical pose is (near) singular
+
+
+def manipulability(arm: Arm, q: Tensor) -> Tensor:
+    """Yoshikawa's measure ``sqrt(det(J Jᵀ))`` ``(N,)`` of the velocity Jacobian (arm lengths, radians)
+    at ``q (N, dof)``; ``sqrt(det(Jᵀ J))`` for arms of fewer than six joint values. 0: singular."""
+    J = velocity_jacobian(arm, q)
+    JJ = J @ J.transpose(1, 2) if arm.dof >= 6 else J.transpose(1, 2) @ J
+    return torch.sqrt(torch.clamp(torch.linalg.det(JJ), min=0.0))
+
+
+def default_start(arm: Arm) -> np.ndarray:
+    """The solver's start when none is given, ``(dof,)``: the middle of the limits, unless a URDF arm is
+    singular there; then the candidate nearest the middle, of a fixed seeded draw, that is not.
+
+    The middle of a UR5's or an iiwa's symmetric ranges is all zeros: the arm stretched out straight,
+    where its Jacobian loses rank and a step cannot turn toward some targets. "Singular" is a
+    manipulability (:func:`manipulability`) below half the arm's typical one, the median over the draw
+    (uniform within ±25 % of every range around the middle); "nearest" is in joint ranges. The paper's
+    chains keep the middle (its protocol), and so do arms known only by measurement (no Jacobian).
+    Deterministic; computed once per arm.
+    """
+    return _default_start(arm).copy()
+
+
+@functools.lru_cache(maxsize=64)
+def _default_start(arm: Arm) -> np.ndarray:
+    lo, hi = arm.limits()
+    mid = 0.5 * (lo + hi)
+    if arm.kind != "urdf" or not arm.has_kinematics:
+        return mid
+    span = np.where(hi > lo, hi - lo, 1.0)
+    offsets = START_SPREAD * np.random.default_rng(START_SEED).uniform(-0.5, 0.5, (START_CANDIDATES, arm.dof))
+    candidates = np.vstack([mid, mid + offsets * span])
+    with torch.no_grad():
+        m = manipulability(arm, torch.from_numpy(candidates)).numpy()
+    fine = m >= SINGULAR_SHARE * np.median(m[1:])
+    if fine[0]:
+        return mid
+    distance = np.where(fine, np.linalg.norm((candidates - mid) / span, axis=1), np.inf)
+    return candidates[int(np.argmin(distance))] if fine.any() else mid
