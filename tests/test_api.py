@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from dcmik_cli.api import IK
-from dcmik_cli.arms import chain_arm
+from dcmik_cli.arms import chain_arm, urdf_arm
 from dcmik_cli.arms.pybullet import PyBulletArm
 from dcmik_cli.checkpoint import save_checkpoint
 from dcmik_cli.errors import DcmikError
@@ -39,6 +39,12 @@ for point in line:
     q = ik.solve([*point, 1, 0, 0, 0], start=q, pos_tol_m=1e-4).q[0]
     path.append(q)
 print("largest joint step:", np.abs(np.diff(path, axis=0)).max(), "rad")
+
+# a tool frame fixed to the hand (0.105 m along its z axis: the Panda's grasp target), and the
+# Jacobian (N, 6, dof): linear rows in metres per radian, then angular rows
+grip = IK.from_urdf("franka_panda/panda.urdf", ee_link="panda_hand", tool=[0, 0, 0.105])
+J = grip.jacobian(sol.q)
+print("tool at", np.round(grip.fk(sol.q)[0][0], 4), "m; Jacobian", J.shape)
 """
 
 DOWN = np.array([0.0, 0.0, -1.0])
@@ -58,6 +64,11 @@ def test_readme_example(capsys: pytest.CaptureFixture[str]) -> None:
     assert np.arccos(np.clip(ref[:, 3:6] @ DOWN, -1, 1)).max() < 0.01
     assert np.abs(np.diff(namespace["path"], axis=0)).max() < 0.2
     assert sol.q.shape == (1, 7) and sol.joint_names[0] == "panda_joint1"
+    # the tool frame is where PyBullet puts the hand's grasp target, 0.105 m along its z axis
+    grasp = urdf_arm("franka_panda/panda.urdf", ee_link="panda_grasptarget")
+    with PyBulletArm(grasp) as sim:
+        np.testing.assert_allclose(namespace["grip"].fk(sol.q)[0], sim.poses(sol.q)[:, :3] * grasp.scale, atol=1e-5)
+    assert namespace["J"].shape == (1, 6, 7) and "Jacobian (1, 6, 7)" in out
 
 
 @pytest.mark.parametrize(

@@ -206,7 +206,9 @@ def test_sequential_line_keeps_joint_steps_small(
     steps, summaries = {}, {}
     for mode in ("batch", "sequential"):
         out = tmp_path / f"{mode}.csv"
-        extra = ["--sequential"] if mode == "sequential" else []
+        # the batch with restarts: from the default start alone 44 of 50 converge (issue 23's start, near the
+        # iiwa's singular middle); the point here is the branches, not the start
+        extra = ["--sequential"] if mode == "sequential" else ["--restarts", "3"]
         code, stdout, err = run(capsys, "--urdf", urdf, "--ee-link", ee, "--method", "exact",
                                 "--targets", str(targets), *extra, "--out", str(out))  # fmt: skip
         assert code == 0, err
