@@ -43,6 +43,8 @@ from dcmik_cli.units import DEFAULT_POS_TOL_M, joint_rows, pose9_to_metres, pose
 
 __all__ = ["IK", "IKSolution", "ReachWarning"]
 
+__all__ = ["IK", "IKSolution", "ReachWarning"]
+
 
 @dataclass(frozen=True)
 class IKSolution:

@@ -284,7 +284,7 @@ def check_reach(arm: Arm, pose: np.ndarray, what: str = "targets") -> str | None
         return None
     count = f"{int(beyond.sum())} of {len(dist)} targets lie" if len(dist) > 1 else "the target lies"
     return (
-        f"warning: {count} beyond the reach of {arm.name} ({reach}, the sum of its joint offsets): target "
+        f"{count} beyond the reach of {arm.name} ({reach}, the sum of its joint offsets): target "
         f"{worst} is {far(worst)}, {(dist[worst] - 1.0) * limit * arm.scale:.3g} {unit} too far; each is solved to its "
         "closest pose"
     )
