@@ -363,6 +363,7 @@ def test_a_target_beyond_reach_is_warned_and_solved_to_its_closest_pose(
     assert f"({ur5.scale:.4g} m, the sum of its joint offsets): target 0 is {dist:.4g} m from the base" in lines[0]
     far, near = csv_rows(out)
     assert not far["converged"] and near["converged"]
+    assert far["iterations"] < 500  # stopped when it stalled, not after every iteration
     # the closest pose: no pose is nearer than the reach allows, and the arm is stretched toward it
     assert dist - ur5.scale <= far["pos_err_m"] < dist - 0.8
     assert np.dot([far["x"], far["y"], far["z"]], [1.5, 0.2, 0.3]) / dist > 0.8
