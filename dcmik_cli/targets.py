@@ -206,6 +206,10 @@ def read_targets(path: str | os.PathLike[str], arm: Arm, what: str = TARGETS) ->
         check_same_arm(arm, read_meta(path, required=False), path, what)
     cols = set(table.column_names)
     where = f"{what} {path}"
+    names = list(table.column_names)
+    twice = sorted({n for n in names if names.count(n) > 1})
+    if twice:  # pyarrow cannot pick one: a KeyError traceback (issue 22, probed beyond)
+        raise DcmikError(f"{where}: column {twice[0]!r} appears more than once; every header must be unique")
     if set(POSITION) <= cols:
         for group in (QUATERNION, RPY):
             if _partial(cols, group):

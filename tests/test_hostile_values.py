@@ -207,3 +207,11 @@ def test_cli_under_ulimit_v_is_refused_in_one_line(tmp_path: Path) -> None:
     lines = r.stderr.splitlines()
     assert len(lines) == 1 and "needs about" in lines[0] and "Traceback" not in r.stderr, r.stderr[-2000:]
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_targets_file_with_a_column_twice_is_refused(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Probed beyond the issue: pyarrow's KeyError traceback ("Field "x" exists 2 times in schema")."""
+    (tmp_path / "t.csv").write_text("x,x,y,z\n0.1,0.1,0.2,0.3\n")
+    solve = ["solve", "--chain", "2", "--method", "exact", "--iterations", "3", "--out", str(tmp_path / "s.parquet")]
+    err = refused(capsys, tmp_path, *solve, "--targets", str(tmp_path / "t.csv"))
+    assert "column 'x' appears more than once" in err
