@@ -127,3 +127,72 @@ def test_a_field_reference_reads_as_the_field_in_the_library_and_as_the_flag_on_
     assert (
         error.render(flag_of) == "choose one with " + {"ee_link": "--ee-link", "feedback=False": "--no-feedback"}[field]
     )
+
+
+def test_a_new_solver_setting_is_one_field_in_one_file() -> None:
+    """A setting declared once, as a field of a config, becomes its command's option: flag, help (with
+    the methods that read it) and default come from the field, the value arrives in ``settings`` and
+    validates through the field's bound. Here a throwaway SolveConfig subclass adds ``extra_cap``."""
+    from dataclasses import dataclass
+
+    import typer
+    from typer.testing import CliRunner
+
+    from dcmik_cli.cli.common import setting_options
+    from dcmik_cli.errors import FieldError
+    from dcmik_cli.settings import positive, setting
+    from dcmik_cli.solvers import SolveConfig
+
+    @dataclass(frozen=True)
+    class Wider(SolveConfig):
+        extra_cap: float = setting(0.25, "a cap no solver has yet", check=positive, methods=("gradient",))
+
+    seen: list[Wider] = []
+
+    @setting_options(Wider)
+    def command(settings: dict, out: str = typer.Option("x", "--out")) -> None:
+        seen.append(Wider(**settings))
+
+    app = typer.Typer()
+    app.command()(command)
+    app.command("other")(lambda: None)
+    runner = CliRunner()
+    page = runner.invoke(app, ["command", "--help"], env={"COLUMNS": "200"}).output
+    assert "--extra-cap" in page and "gradient: a cap no solver has yet" in page and "0.25" in page
+    assert (
+        "--step-cap" in page and "--no-feedback" in page and "--eager-restarts" in page
+    )  # every field with a flag, from the same fields
+    assert runner.invoke(app, ["command", "--extra-cap", "0.5", "--iterations", "7"]).exit_code == 0
+    assert seen[-1].extra_cap == 0.5 and seen[-1].iterations == 7 and seen[-1].eta == SolveConfig().eta
+    with pytest.raises(FieldError, match="extra_cap must be positive"):
+        Wider(extra_cap=-1.0)
+
+
+def test_solve_has_an_option_for_every_solver_setting_with_its_default() -> None:
+    """dcmik solve's options are SolveConfig's fields: none is typed again in the command."""
+    from dataclasses import fields
+
+    import typer
+
+    from dcmik_cli.cli.app import app
+    from dcmik_cli.settings import described, flag_name
+    from dcmik_cli.solvers import SolveConfig
+
+    click_command = typer.main.get_command(app).commands["solve"]
+    options = {opt: p for p in click_command.params for opt in p.opts}
+    flagged = described(SolveConfig)
+    assert {f.name for f in flagged} >= {"iterations", "eta", "damping", "step_cap", "stall_iterations"}
+    for f in flagged:
+        assert options[flag_name(f)].default == f.metadata["user_default"], f.name
+    assert options["--restarts"].default == 3 and options["--lazy-restarts"].default is True  # issue 21's
+    unflagged = {f.name for f in fields(SolveConfig)} - {f.name for f in flagged}
+    assert unflagged == {"lock", "pos_tol", "trace", "position_only"}  # set from --lock J,..., --pos-tol[-m], ...
+
+
+def test_the_design_doc_names_every_solver_setting() -> None:
+    from dcmik_cli.settings import described, flag_name
+    from dcmik_cli.solvers import SolveConfig
+
+    section = (PACKAGE.parent / "docs" / "design.md").read_text().split("## 3. Command line")[1].split("\n## ")[0]
+    missing = [flag_name(f) for f in described(SolveConfig) if f"`{flag_name(f)}" not in section]
+    assert not missing, f"docs/design.md §3 does not list {missing}"

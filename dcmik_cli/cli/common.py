@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import functools
+import inspect
 import sys
-from collections.abc import Mapping, Sequence
-from typing import Any, NoReturn
+import typing
+from collections.abc import Callable, Mapping, Sequence
+from typing import Annotated, Any, NoReturn, TypeVar
 
 import typer
 from rich.console import Console
@@ -113,3 +116,56 @@ def validation_rows(arm: Any, record: Mapping[str, Any], what: str = "val") -> l
             " / ".join(f"{math.degrees(record[k]):.3g}" for k in keys[2:]),
         ),
     ]
+
+
+F = TypeVar("F", bound=Callable[..., Any])
+
+
+def setting_options(config_type: type, *, skip: Sequence[str] = ()) -> Callable[[F], F]:
+    """Decorator: a command's options made from the fields of ``config_type`` (docs/design.md §9.3).
+
+    Every field declared with :func:`dcmik_cli.settings.setting` and a flag (but those in ``skip``)
+    becomes one option: its flag, its help (prefixed by the methods that read it; field references
+    rendered as flags) and its default (the field's ``user_default``), from the field. They take the
+    place of the command's ``settings`` parameter, which receives them as a dict ``{field: value}``: a
+    new setting is one field in one file, and its flag appears on every command made from its config.
+    """
+    from dcmik_cli.settings import described, flag_name, help_text
+
+    hints = typing.get_type_hints(config_type)
+    chosen = [f for f in described(config_type) if f.name not in skip]
+
+    def decorate(command: F) -> F:
+        signature = inspect.signature(command, eval_str=True)  # the wrapper carries evaluated annotations
+        own = list(signature.parameters.values())
+        at = [p.name for p in own].index("settings")
+        extra = []
+        for f in chosen:
+            flag = flag_name(f)
+            off = f.metadata.get("negatable")  # True: --no-FLAG; a name: that name's flag
+            decls = [f"{flag}/{flag_of(off) if isinstance(off, str) else '--no-' + flag[2:]}"] if off else [flag]
+            option = typer.Option(*decls, help=render(help_text(f), flag_of))
+            annotation = Annotated[hints[f.name], option]
+            keyword, default = inspect.Parameter.KEYWORD_ONLY, f.metadata.get("user_default", f.default)
+            extra.append(inspect.Parameter(f.name, keyword, default=default, annotation=annotation))
+        names = [f.name for f in chosen]
+        clash = sorted(set(names) & {p.name for p in own})
+        if clash:
+            raise TypeError(
+                f"{command.__name__} has its own parameter {clash[0]}, also a field of {config_type.__name__}"
+            )
+
+        @functools.wraps(command)
+        def wrapper(*args: Any, **kwargs: Any) -> Any:
+            settings = {name: kwargs.pop(name) for name in names if name in kwargs}
+            return command(*args, settings=settings, **kwargs)
+
+        keyword = [p.replace(kind=inspect.Parameter.KEYWORD_ONLY) for p in own]
+        wrapper.__signature__ = signature.replace(parameters=[*keyword[:at], *extra, *keyword[at + 1 :]])  # type: ignore[attr-defined]
+        annotations = {p.name: p.annotation for p in (*own, *extra) if p.name != "settings"}
+        if signature.return_annotation is not inspect.Signature.empty:
+            annotations["return"] = signature.return_annotation
+        wrapper.__annotations__ = annotations
+        return wrapper  # type: ignore[return-value]
+
+    return decorate

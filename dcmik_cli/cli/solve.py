@@ -30,14 +30,15 @@ from dcmik_cli.cli.common import (
     parse_device,
     progress,
     set_threads,
+    setting_options,
     summary_table,
 )
 from dcmik_cli.cli.measured import plant_rows
 from dcmik_cli.errors import render
 from dcmik_cli.io import check_output, command_files
+from dcmik_cli.settings import default_of
 from dcmik_cli.solutions import check_solution_path, solution_outputs, write_solutions, write_trace
 from dcmik_cli.solvers import SOLVERS, SolveConfig, largest_joint_step
-from dcmik_cli.solvers.config import USER_LAZY_RESTARTS, USER_RESTARTS
 from dcmik_cli.tool import TOOL_HELP, parse_tool
 from dcmik_cli.units import DEFAULT_POS_TOL_M
 
@@ -46,6 +47,7 @@ from dcmik_cli.units import DEFAULT_POS_TOL_M
     inputs=["model", "targets", "start", "urdf", "data", "plant"],
     outputs=[("out", "--out", solution_outputs), "trace"],  # a .json solution: its NAME.meta.json too
 )
+@setting_options(SolveConfig)  # --method, --iterations, ...: one option per SolveConfig field with a flag
 def solve(
     out: Annotated[
         Path, typer.Option("--out", help="solution file: .parquet (full), .csv or .json (joints by name, metres)")
@@ -72,25 +74,8 @@ def solve(
     random: Annotated[
         int | None, typer.Option("--random", help="solve the poses of N uniform random joint vectors")
     ] = None,
-    method: Annotated[str, typer.Option("--method", help="the solver (filled in from the registry)")] = "gradient",
-    iterations: Annotated[int, typer.Option("--iterations", help="iterations per target")] = 500,
-    eta: Annotated[float, typer.Option("--eta", help="gradient: step size η")] = 0.2,
-    momentum: Annotated[float, typer.Option("--momentum", help="gradient: momentum μ")] = 0.5,
-    feedback: Annotated[
-        bool, typer.Option("--feedback/--no-feedback", help="correct the desired output with the true pose")
-    ] = True,
-    gamma_pos: Annotated[float, typer.Option("--gamma-pos", help="feedback weight γ of the position")] = 1.0,
-    gamma_rot: Annotated[float, typer.Option("--gamma-rot", help="feedback weight γ of the orientation")] = 1.0,
-    damping: Annotated[
-        float, typer.Option("--damping", help="lm / exact / fd: initial damping λ; gradient: the metric's ε")
-    ] = 1e-2,
-    step_cap: Annotated[
-        float, typer.Option("--step-cap", help="gradient: largest move of a joint per iteration, share of its range")
-    ] = 0.05,
+    settings: dict[str, Any] | None = None,  # the options made from SolveConfig's fields (setting_options)
     lock: Annotated[str | None, typer.Option("--lock", help="joint indices J,... that keep their start value")] = None,
-    restarts: Annotated[
-        int, typer.Option("--restarts", help="extra random starts per target; the best is kept")
-    ] = USER_RESTARTS,
     start: Annotated[
         Path | None,
         typer.Option(
@@ -103,29 +88,6 @@ def solve(
     trace: Annotated[
         Path | None, typer.Option("--trace", help="write errors per iteration and target to this Parquet")
     ] = None,
-    trace_q: Annotated[bool, typer.Option("--trace-q", help="also trace the joint values")] = False,
-    metric_every: Annotated[
-        int, typer.Option("--metric-every", help="gradient: refresh the loss metric every K iterations; 0 = plain loss")
-    ] = 10,
-    rot_weight: Annotated[
-        float, typer.Option("--rot-weight", help="weight of the orientation rows against the position rows")
-    ] = 0.5,
-    patience: Annotated[
-        int, typer.Option("--patience", help="restart rows begin anew after K iterations without progress; 0: never")
-    ] = 10,
-    lazy_restarts: Annotated[
-        bool,
-        typer.Option(
-            "--lazy-restarts/--eager-restarts",
-            help="restart rows wait until the first start stalls (fewer plant rows), or run from the start",
-        ),
-    ] = USER_LAZY_RESTARTS,
-    inner_steps: Annotated[
-        int, typer.Option("--inner-steps", help="lm / gradient with feedback: model-only steps per measured pose")
-    ] = 1,
-    jacobian_every: Annotated[
-        int, typer.Option("--jacobian-every", help="lm: fresh model Jacobian every K accepted steps (Broyden between)")
-    ] = 1,
     pos_tol: Annotated[
         float | None,
         typer.Option("--pos-tol", help="success: position error in arm lengths (instead of --pos-tol-m)"),
@@ -137,7 +99,6 @@ def solve(
             help=f"success: position error in metres (default {DEFAULT_POS_TOL_M:g} = 1 mm; chains: arm lengths)",
         ),
     ] = None,
-    rot_tol: Annotated[float, typer.Option("--rot-tol", help="success: orientation error (rad)")] = 0.01,
     chain: Annotated[
         int | None, typer.Option("--chain", help="exact only: solve for this chain instead of a model's arm")
     ] = None,
@@ -146,7 +107,6 @@ def solve(
     ] = None,
     ee_link: Annotated[str | None, typer.Option("--ee-link", help="with --urdf: end-effector link")] = None,
     base_link: Annotated[str | None, typer.Option("--base-link", help="with --urdf: base link")] = None,
-    seed: Annotated[int, typer.Option("--seed", help="random seed (targets, restarts)")] = 0,
     device: Annotated[str, typer.Option("--device", help="cpu or cuda")] = "cpu",
     threads: int = ThreadsOption,
     # plants and measured arms (issue 11)
@@ -163,9 +123,10 @@ def solve(
 ) -> None:
     """Solve target poses (a file, --pose flags or random ones) and write the solutions with their errors."""
     # --- check everything before any work or output ---
-    chosen = TargetChoice(targets=targets, pose=pose, random=random, seed=seed)
+    settings = dict(settings or {})
+    chosen = TargetChoice(targets=targets, pose=pose, random=random, seed=settings["seed"])
     chosen.check()
-    if trace_q and trace is None:
+    if settings["trace_q"] and trace is None:
         fail("--trace-q needs --trace FILE")
     if trace is not None and trace.suffix.lower() != ".parquet":
         fail(f"--trace {trace}: a trace is a .parquet file")
@@ -182,32 +143,14 @@ def solve(
     if pos_tol is None and pos_tol_m is None:  # 1 mm, whatever the arm's length (1e-3 arm lengths of a chain)
         pos_tol_m = DEFAULT_POS_TOL_M
     arm_choice = ArmChoice(model=model, chain=chain, urdf=urdf, ee_link=ee_link, base_link=base_link, data=data)
-    arm_choice.check(method)
+    arm_choice.check(settings["method"])
     tool_frame = parse_tool(tool)
     dev = parse_device(device)
     set_threads(threads)
     config = SolveConfig(  # validates the settings before anything is loaded
-        method=method,
-        iterations=iterations,
-        eta=eta,
-        momentum=momentum,
-        feedback=feedback,
-        gamma_pos=gamma_pos,
-        gamma_rot=gamma_rot,
-        damping=damping,
-        step_cap=step_cap,
-        restarts=restarts,
-        pos_tol=1e-3 if pos_tol is None else pos_tol,
-        rot_tol=rot_tol,
-        seed=seed,
+        **settings,
         trace=trace is not None,
-        trace_q=trace_q,
-        rot_weight=rot_weight,
-        metric_every=metric_every,
-        patience=patience,
-        lazy_restarts=lazy_restarts,
-        inner_steps=inner_steps,
-        jacobian_every=jacobian_every,
+        pos_tol=default_of(SolveConfig, "pos_tol") if pos_tol is None else pos_tol,
     )
     request = SolveRequest(
         config=config,

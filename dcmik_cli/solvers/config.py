@@ -8,15 +8,14 @@ reads only the fields it uses (docs/design.md §6).
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field, fields
-from numbers import Real
 from typing import Any
 
 import numpy as np
 
 from dcmik_cli.errors import DcmikError, FieldError
+from dcmik_cli.settings import at_least, non_negative, one_of, positive, setting, validate, within
 from dcmik_cli.solvers.registry import SOLVERS
 
 # What a user of the command line and the API gets without asking (issue 21): 3 restart rows per target
@@ -27,61 +26,81 @@ USER_RESTARTS = 3
 USER_LAZY_RESTARTS = True
 
 
+def _check_lock(name: str, lock: Any) -> None:
+    if any(isinstance(j, bool) or not isinstance(j, (int, np.integer)) for j in lock):
+        raise FieldError(name, f"must list joint indices, got {lock!r}")
+    if len(set(lock)) != len(lock):
+        raise FieldError(name, f"lists a joint twice: {','.join(map(str, lock))}")
+
+
+DAMPED = ("lm", "exact", "fd")
+GRADIENT = ("gradient",)
+
+
 @dataclass(frozen=True)
 class SolveConfig:
-    """Settings of one inverse solve (docs/design.md §6); validated on construction."""
+    """Settings of one inverse solve (docs/design.md §6); validated on construction.
 
-    method: str = "gradient"  # a name in dcmik_cli.solvers.SOLVERS
-    iterations: int = 500
-    eta: float = 0.2
-    momentum: float = 0.5
-    feedback: bool = True
-    gamma_pos: float = 1.0
-    gamma_rot: float = 1.0
-    damping: float = 1e-2  # lm / exact / fd: initial λ, adaptive per target; gradient: the metric's ε
-    step_cap: float = 0.05  # gradient: no joint moves by more than this fraction of its range per iteration
-    lock: tuple[int, ...] = ()
-    restarts: int = 0
-    pos_tol: float = 1e-3
-    rot_tol: float = 0.01
-    seed: int = 0
-    trace: bool = False
-    trace_q: bool = False
-    rot_weight: float = 0.5  # weight of the six orientation rows against the three position rows
-    metric_every: int = 10  # gradient: refresh period of the loss metric; 0 = the paper's plain loss
-    patience: int = 10  # restart rows begin again after this many iterations without progress; 0: never
-    position_only: bool = False  # orientation ignored in the solve and in success (targets of 3 numbers)
-    jacobian_every: int = 1  # lm: the model's Jacobian is taken every K accepted steps, Broyden-updated between
-    lazy_restarts: bool = False  # restart rows wait until their target's first start stalls (saves plant rows)
-    inner_steps: int = 1  # lm, gradient with feedback: model-only steps per measured pose (z̃ held fixed)
-    stall_iterations: int = 100  # a row whose best error gains < 0.1 % in this many iterations stops, stalled; 0: never
+    Every field is a :func:`~dcmik_cli.settings.setting`: its default, bound, help, flag and the methods
+    that read it are said here once, and ``dcmik solve``'s options are made from them (a field with
+    ``flag=None`` is set from something else: ``--trace FILE``, ``--lock J,...``, the targets)."""
+
+    method: str = setting("gradient", "the solver (filled in from the registry)", check=one_of(lambda: SOLVERS))
+    iterations: int = setting(500, "iterations per target", check=at_least(1))
+    eta: float = setting(0.2, "step size η", check=positive, methods=GRADIENT)
+    momentum: float = setting(0.5, "momentum μ", check=within(0, 1, low_open=False, high_open=True), methods=GRADIENT)
+    feedback: bool = setting(True, "correct the desired output with the true pose", negatable=True)
+    gamma_pos: float = setting(1.0, "feedback weight γ of the position", check=non_negative)
+    gamma_rot: float = setting(1.0, "feedback weight γ of the orientation", check=non_negative)
+    # lm / exact / fd: the initial λ, adaptive per target; gradient: the metric's ε
+    damping: float = setting(1e-2, "initial damping λ; gradient: the metric's ε", check=positive, methods=DAMPED)
+    # gradient: no joint moves by more than this fraction of its range per iteration
+    step_cap: float = setting(
+        0.05,
+        "largest move of a joint per iteration, share of its range",
+        check=within(0, 1, low_open=True, high_open=False),
+        methods=GRADIENT,
+    )
+    lock: tuple[int, ...] = setting((), "joint indices that keep their start value", check=_check_lock, flag=None)
+    restarts: int = setting(
+        0, "extra random starts per target; the best is kept", check=at_least(0), user_default=USER_RESTARTS
+    )
+    pos_tol: float = setting(1e-3, "success: position error in arm lengths", check=positive, flag=None)
+    rot_tol: float = setting(0.01, "success: orientation error (rad)", check=positive)
+    seed: int = setting(0, "random seed (targets, restarts)", check=at_least(0))
+    trace: bool = setting(False, "keep every iteration's errors of every target", flag=None)
+    trace_q: bool = setting(False, "also trace the joint values")
+    # the weight of the six orientation rows against the three position rows
+    rot_weight: float = setting(0.5, "weight of the orientation rows against the position rows", check=positive)
+    # gradient: the refresh period of the loss metric; 0 = the paper's plain loss
+    metric_every: int = setting(
+        10, "refresh the loss metric every K iterations; 0 = plain loss", check=at_least(0), methods=GRADIENT
+    )
+    patience: int = setting(
+        10, "restart rows begin anew after K iterations without progress; 0: never", check=at_least(0)
+    )
+    # orientation ignored in the solve and in success (targets of 3 numbers): set from the targets
+    position_only: bool = setting(False, "ignore orientation in the solve and in success", flag=None)
+    # lm: the model's Jacobian is taken every K accepted steps, Broyden-updated between
+    jacobian_every: int = setting(
+        1, "fresh model Jacobian every K accepted steps (Broyden between)", check=at_least(1), methods=("lm",)
+    )
+    lazy_restarts: bool = setting(
+        False,
+        "restart rows wait until the first start stalls (fewer plant rows), or run from the start",
+        negatable="eager_restarts",  # --lazy-restarts/--eager-restarts
+        user_default=USER_LAZY_RESTARTS,
+    )
+    # lm, gradient with feedback: model-only steps per measured pose (z̃ held fixed)
+    inner_steps: int = setting(
+        1, "with feedback: model-only steps per measured pose", check=at_least(1), methods=("lm", "gradient")
+    )
+    stall_iterations: int = setting(
+        100, "a row whose best error gains < 0.1 % in K iterations stops, stalled; 0: never", check=at_least(0)
+    )
 
     def __post_init__(self) -> None:
-        if self.method not in SOLVERS:
-            raise FieldError("method", f"{self.method!r} is unknown; use one of {', '.join(SOLVERS)}")
-        counts = (("iterations", 1), ("restarts", 0), ("metric_every", 0), ("patience", 0), ("seed", 0))
-        counts = (*counts, ("stall_iterations", 0))
-        for name, least in (*counts, ("jacobian_every", 1), ("inner_steps", 1)):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < least:
-                raise FieldError(name, f"must be an integer of at least {least}, got {value}")
-        for name in ("eta", "damping", "pos_tol", "rot_tol", "rot_weight"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, Real) or not (math.isfinite(value) and value > 0):
-                raise FieldError(name, f"must be positive, got {value}")
-        cap = self.step_cap
-        if isinstance(cap, bool) or not isinstance(cap, Real) or not (math.isfinite(cap) and 0.0 < cap <= 1.0):
-            raise FieldError("step_cap", f"must lie in (0, 1], got {cap}")
-        if not (isinstance(self.momentum, Real) and math.isfinite(self.momentum) and 0.0 <= self.momentum < 1.0):
-            raise FieldError("momentum", f"must lie in [0, 1), got {self.momentum}")
-        for name in ("gamma_pos", "gamma_rot"):
-            value = getattr(self, name)
-            if not (isinstance(value, Real) and math.isfinite(value) and value >= 0):
-                raise FieldError(name, f"must be non-negative, got {value}")
-        if any(isinstance(j, bool) or not isinstance(j, (int, np.integer)) for j in self.lock):
-            raise FieldError("lock", f"must list joint indices, got {self.lock!r}")
-        if len(set(self.lock)) != len(self.lock):
-            raise FieldError("lock", f"lists a joint twice: {','.join(map(str, self.lock))}")
+        validate(self)
         if self.trace_q and not self.trace:
             object.__setattr__(self, "trace", True)
 
