@@ -350,7 +350,7 @@ def report(folder: Path, cases: list[str], out: Path, settings: str) -> None:
         f"(σ {NOISE_POS * 1e3:g} mm, {NOISE_ROT * 1e3:g} mrad per axis). Every answer is judged on the plant (noise-free) at 1.32 mm / 0.01 rad "
         "and at 0.1 mm / 0.001 rad: **open loop** is the answer of a solve that never queries the plant; **in the loop** the plant's "
         "measured pose steers the solve (eq. 4), which stops at the tolerance; plant queries are joint rows passed to the plant per target "
-        "(all starts).",
+        "(all starts). A dash: not run (see the settings above); `fd` has no open loop.",
         "",
     ]
     for case in results:

@@ -28,7 +28,17 @@ Examples:
 Examples:
   dcmik solve --urdf franka_panda/panda.urdf --ee-link panda_hand --method exact --pose 0.5,0.1,0.4,1,0,0,0 --out a.csv
   dcmik solve --model model.pt --random 100 --restarts 2 --iterations 300 --out sol.parquet
-  (a targets CSV: columns x,y,z,qx,qy,qz,qw in metres; any solution file works as --start)""",
+  (a targets CSV: columns x,y,z,qx,qy,qz,qw in metres; any solution file works as --start)
+
+Which method for which arm (measured by make realarm: reports/realarm):
+  matches its URDF: --method exact on the URDF
+  geometric error, measurements: dcmik calibrate, then --method exact on
+    the calibrated URDF, open loop
+  + transmission or compliance: calibrate, train --prior CAL.urdf (a
+    residual DCM), --method lm; add --plant for 0.1 mm at fewest queries
+  a plant, no measurements: --method exact --plant on the nominal URDF
+    (fd is model-free: about 7x the plant queries)
+  no kinematic model: train the DCM on measurements, --method lm --plant""",
     "eval": """\
 Examples:
   dcmik eval --model model.pt --out eval --targets 100 --iterations 300
