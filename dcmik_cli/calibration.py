@@ -43,7 +43,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from dcmik_cli.errors import DcmikError, FieldError, ref
+from dcmik_cli.errors import DcmikError, FieldError, name_mismatch, ref
 
 PARAMS_PER_JOINT = 6
 MIN_HOLDOUT_ROWS = 5
@@ -285,11 +285,10 @@ def read_measured_poses(path: Any, chain: CalibrationChain) -> MeasuredPoses:
 
     m = read_measurements(path, arm_length=1.0)  # poses in metres: the 9-vector with scale 1
     names = list(m.arm.joint_names)
-    missing = [n for n in chain.joint_names if n not in names]
-    extra = [n for n in names if n not in chain.joint_names]
-    if missing or extra:
-        why = (f"has no column for joint {', '.join(missing)}" if missing else "") + ("; " if missing and extra else "")
-        why += f"has column {', '.join(extra)}, not a movable joint of the path" if extra else ""
+    why = name_mismatch(
+        list(chain.joint_names), names, "has no column for joint {}", "has column {}, not a movable joint of the path"
+    )
+    if why:
         raise DcmikError(
             f"{ref('measurements')} {path} {why} (the path {chain.base_link} -> {chain.ee_link} moves "
             f"{', '.join(chain.joint_names)})"

@@ -32,6 +32,17 @@ def render(text: str, name: Callable[[str], str] = str) -> str:
     return _REF.sub(lambda m: name(m[1]), text)
 
 
+def name_mismatch(wanted: list[str], given: list[str], missing: str, extra: str) -> str:
+    """Why two lists of joint names differ, as one clause ("" when they hold the same names): ``missing``
+    and ``extra`` are templates whose ``{}`` receives the names of ``wanted`` absent from ``given`` and of
+    ``given`` absent from ``wanted``."""
+    lost = [n for n in wanted if n not in given]
+    more = [n for n in given if n not in wanted]
+    parts = [missing.format(", ".join(lost))] if lost else []
+    parts += [extra.format(", ".join(more))] if more else []
+    return "; ".join(parts)
+
+
 class DcmikError(Exception):
     """Bad input from the user: a missing or corrupt file, an invalid option, a mismatched checkpoint."""
 

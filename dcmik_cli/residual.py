@@ -39,7 +39,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from dcmik_cli.errors import DcmikError, ref, rename
+from dcmik_cli.errors import DcmikError, name_mismatch, ref, rename
 
 PRIOR_KEY = "prior"
 REPRESENTATION = "position-and-rotation-vector"
@@ -87,11 +87,8 @@ class Prior:
 
 def _prior_of_arm(prior_arm: Any, arm: Any, what: str) -> Prior:
     ours, theirs = list(arm.joint_names), list(prior_arm.joint_names)
-    missing = [n for n in ours if n not in theirs]
-    extra = [n for n in theirs if n not in ours]
-    if missing or extra:
-        why = (f"has no joint {', '.join(missing)}" if missing else "") + ("; " if missing and extra else "")
-        why += f"moves joint {', '.join(extra)}, which the data's arm lacks" if extra else ""
+    why = name_mismatch(ours, theirs, "has no joint {}", "moves joint {}, which the data's arm lacks")
+    if why:
         raise DcmikError(
             f"{what} (path {prior_arm.base_link} -> {prior_arm.ee_link}) {why}; its joints are matched to "
             f"{arm.name}'s by name: {', '.join(ours)}"

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from dcmik_cli.errors import DcmikError, ref, rename
+from dcmik_cli.errors import DcmikError, name_mismatch, ref, rename
 from dcmik_cli.plants.base import Plant, register_plant_kind
 from dcmik_cli.units import pose9_to_metres
 
@@ -47,11 +47,8 @@ class UrdfPlant(Plant):
         except DcmikError as exc:
             raise DcmikError(f"{ref('plant')} {spec}: {rename(exc.template, 'ee_link', 'plant_ee_link')}") from None
         ours, theirs = list(arm.joint_names), list(plant_arm.joint_names)
-        missing = [n for n in ours if n not in theirs]
-        extra = [n for n in theirs if n not in ours]
-        if missing or extra:
-            why = (f"has no joint {', '.join(missing)}" if missing else "") + ("; " if missing and extra else "")
-            why += f"moves joint {', '.join(extra)}, which the arm lacks" if extra else ""
+        why = name_mismatch(ours, theirs, "has no joint {}", "moves joint {}, which the arm lacks")
+        if why:
             raise DcmikError(
                 f"{ref('plant')} {spec} (path {plant_arm.base_link} -> {plant_arm.ee_link}) {why}; its joints are "
                 f"matched to {arm.name}'s by name: {', '.join(ours)}"
