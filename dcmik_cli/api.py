@@ -39,7 +39,7 @@ from dcmik_cli.solvers import SolveConfig, SolveResult
 from dcmik_cli.solvers.config import USER_LAZY_RESTARTS, USER_RESTARTS
 from dcmik_cli.starts import velocity_jacobian
 from dcmik_cli.targets import Targets
-from dcmik_cli.units import DEFAULT_POS_TOL_M, joint_rows, pose9_to_metres, poses_from_metres
+from dcmik_cli.units import joint_rows, pose9_to_metres, poses_from_metres
 
 __all__ = ["IK", "IKSolution", "ReachWarning"]
 
@@ -207,15 +207,13 @@ class IK:
         }
         if iterations is not None:
             settings["iterations"] = iterations
-        lock = settings.pop("lock", None)
-        if pos_tol_m is None and "pos_tol" not in settings:  # 1 mm, as on the command line
-            pos_tol_m = DEFAULT_POS_TOL_M
+        lock, pos_tol = settings.pop("lock", None), settings.pop("pos_tol", None)  # resolved by the request
         try:
             config = SolveConfig(**settings)
         except TypeError as exc:
             raise DcmikError(f"unknown solve option: {exc}") from None
         targets = Targets(pose=pose9, position_only=np.full(len(pose9), bool(position_only)), source="poses")
-        request = SolveRequest(config, targets, start=start, lock=lock, pos_tol_m=pos_tol_m)
+        request = SolveRequest(config, targets, start=start, lock=lock, pos_tol_m=pos_tol_m, pos_tol=pos_tol)
         outcome = run_solve(self._rig, request, self.device)
         assert outcome is not None  # one process
         result = outcome.result

@@ -32,8 +32,10 @@ import torch
 from dcmik_cli import distributed
 from dcmik_cli.arms import Arm, build_arm
 from dcmik_cli.errors import DcmikError, FieldError, ref
+from dcmik_cli.settings import optional_positive
 from dcmik_cli.solvers import SOLVERS, PoseSource, SolveConfig, SolveResult, parse_lock, solve, solve_sequence
 from dcmik_cli.targets import Targets
+from dcmik_cli.units import DEFAULT_POS_TOL_M
 
 PathLike = str | os.PathLike[str]
 TARGET_STREAM = 0x7A5  # random targets use their own random stream, apart from the solver's restarts
@@ -256,10 +258,11 @@ def finish_config(
     position_only: np.ndarray,
     lock: str | Sequence[int] | None = None,
     pos_tol_m: float | None = None,
+    pos_tol: float | None = None,
 ) -> SolveConfig:
     """``config`` completed by what depends on the arm and the targets: ``lock`` (``"0,3"`` or indices,
     checked against the arm; ``None`` keeps ``config.lock``), ``position_only`` (per target: all or
-    none), ``pos_tol_m`` (metres, for ``pos_tol`` in arm lengths)."""
+    none) and the success tolerance (:func:`success_pos_tol`)."""
     only = np.asarray(position_only, dtype=bool)
     if only.any() and not only.all():
         raise DcmikError(
@@ -276,8 +279,26 @@ def finish_config(
         config,
         lock=locked,
         position_only=bool(only.all()),
-        pos_tol=config.pos_tol if pos_tol_m is None else float(pos_tol_m) / arm.scale,
+        pos_tol=success_pos_tol(arm, pos_tol, pos_tol_m),
     )
+
+
+def check_tolerance(pos_tol: float | None, pos_tol_m: float | None) -> None:
+    """At most one of ``pos_tol`` (arm lengths) and ``pos_tol_m`` (metres), each positive where given."""
+    if pos_tol is not None and pos_tol_m is not None:
+        raise DcmikError(f"give {ref('pos_tol')} (arm lengths) or {ref('pos_tol_m')} (metres), not both")
+    optional_positive("pos_tol", pos_tol)
+    optional_positive("pos_tol_m", pos_tol_m)
+
+
+def success_pos_tol(arm: Arm, pos_tol: float | None = None, pos_tol_m: float | None = None) -> float:
+    """The position tolerance of success in arm lengths: ``pos_tol`` (arm lengths) or ``pos_tol_m``
+    (metres) as given, else 1 mm whatever the arm's length (``DEFAULT_POS_TOL_M``; 1e-3 arm lengths of a
+    chain, whose unit is the arm length) — the one place this default is resolved, for every front door."""
+    check_tolerance(pos_tol, pos_tol_m)
+    if pos_tol is not None:
+        return float(pos_tol)
+    return float(DEFAULT_POS_TOL_M if pos_tol_m is None else pos_tol_m) / arm.scale
 
 
 # --- the solve -----------------------------------------------------------------------------------
@@ -450,8 +471,10 @@ def solution_metadata(
 class SolveRequest:
     """One solve, in fields: the ``config`` as given, the ``targets`` (a choice, or resolved
     :class:`Targets`), the ``start`` (a solution or dataset file, joints ``(dof,)`` / ``(N, dof)``, or
-    ``None``), ``position_only`` (all targets, whatever their orientation), ``lock`` and ``pos_tol_m``
-    (see :func:`finish_config`) and ``sequential`` (in order, each from the previous answer)."""
+    ``None``), ``position_only`` (all targets, whatever their orientation), ``lock``, the success
+    tolerance ``pos_tol`` (arm lengths) or ``pos_tol_m`` (metres; neither: 1 mm, see
+    :func:`success_pos_tol`; ``config.pos_tol`` is replaced by it) and ``sequential`` (in order, each
+    from the previous answer)."""
 
     config: SolveConfig
     targets: TargetChoice | Targets
@@ -460,6 +483,10 @@ class SolveRequest:
     lock: str | Sequence[int] | None = None
     pos_tol_m: float | None = None
     sequential: bool = False
+    pos_tol: float | None = None
+
+    def __post_init__(self) -> None:
+        check_tolerance(self.pos_tol, self.pos_tol_m)  # refused before any work
 
 
 @dataclass
@@ -503,7 +530,7 @@ def run_solve(
     else:
         goal, target_queries = resolve_targets(rig, request.targets, source)
     only = np.ones(len(goal), dtype=bool) if request.position_only else goal.position_only
-    config = finish_config(config, rig.arm, only, request.lock, request.pos_tol_m)
+    config = finish_config(config, rig.arm, only, request.lock, request.pos_tol_m, request.pos_tol)
     start = read_start_joints(request.start, rig.arm, 1 if request.sequential else len(goal))
     check_processes(len(goal), request.sequential)
     drawn = isinstance(request.targets, TargetChoice) and bool(request.targets.random)

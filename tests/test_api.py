@@ -139,12 +139,32 @@ def test_start_from_a_solution_file_and_from_a_model(tmp_path: Path) -> None:
         (TARGET, {"method": "gradient"}, "^method gradient needs a model$"),  # a field, not a flag
         (TARGET, {"method": "newton"}, "method 'newton' is unknown"),
         (TARGET, {"bogus": 1}, "unknown solve option"),
+        (TARGET, {"pos_tol": 1e-3, "pos_tol_m": 1e-3}, "^give pos_tol .arm lengths. or pos_tol_m .metres., not both$"),
+        (TARGET, {"pos_tol_m": -1e-3}, "^pos_tol_m must be positive"),
     ],
 )
 def test_bad_input(poses, kw: dict, match: str) -> None:
     ik = IK.from_chain(2)
     with pytest.raises(DcmikError, match=match):
         ik.solve(poses, **kw)
+
+
+def test_success_tolerance_is_one_mm_unless_given(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The API's default tolerance is the command line's, resolved once (application.success_pos_tol):
+    1 mm on a URDF arm (metres), 1e-3 arm lengths on a chain; ``pos_tol`` in arm lengths as given."""
+    import dcmik_cli.application as application
+
+    seen: list[SolveConfig] = []
+    real = application.solve
+    monkeypatch.setattr(
+        application, "solve", lambda arm, targets, config, **kw: seen.append(config) or real(arm, targets, config, **kw)
+    )
+    ik = IK.from_urdf("kuka_iiwa/model.urdf", ee_link="lbr_iiwa_link_7")
+    for kw, metres in (({}, 1e-3), ({"pos_tol_m": 2e-4}, 2e-4), ({"pos_tol": 0.01}, 0.01 * ik.arm.scale)):
+        ik.solve([0.5, 0.1, 0.4], method="exact", iterations=1, **kw)
+        assert seen[-1].pos_tol * ik.arm.scale == pytest.approx(metres, rel=1e-12)
+    IK.from_chain(2).solve([0.4, 0.1, 0.3], iterations=1)
+    assert seen[-1].pos_tol == pytest.approx(1e-3, rel=1e-12)  # arm lengths: a chain's unit
 
 
 def test_position_only() -> None:

@@ -36,7 +36,6 @@ from dcmik_cli.cli.common import (
 from dcmik_cli.cli.measured import plant_rows
 from dcmik_cli.errors import render
 from dcmik_cli.io import check_output, command_files
-from dcmik_cli.settings import default_of
 from dcmik_cli.solutions import check_solution_path, solution_outputs, write_solutions, write_trace
 from dcmik_cli.solvers import SOLVERS, SolveConfig, largest_joint_step
 from dcmik_cli.tool import TOOL_HELP, parse_tool
@@ -138,21 +137,13 @@ def solve(
         check_output(written, "--out", inputs)
     if trace is not None:
         check_output(trace, "--trace", {**inputs, "--out": out})
-    if pos_tol is not None and pos_tol_m is not None:
-        fail("give --pos-tol (arm lengths) or --pos-tol-m (metres), not both")
-    if pos_tol is None and pos_tol_m is None:  # 1 mm, whatever the arm's length (1e-3 arm lengths of a chain)
-        pos_tol_m = DEFAULT_POS_TOL_M
     arm_choice = ArmChoice(model=model, chain=chain, urdf=urdf, ee_link=ee_link, base_link=base_link, data=data)
     arm_choice.check(settings["method"])
     tool_frame = parse_tool(tool)
     dev = parse_device(device)
     set_threads(threads)
-    config = SolveConfig(  # validates the settings before anything is loaded
-        **settings,
-        trace=trace is not None,
-        pos_tol=default_of(SolveConfig, "pos_tol") if pos_tol is None else pos_tol,
-    )
-    request = SolveRequest(
+    config = SolveConfig(**settings, trace=trace is not None)  # validates the settings before anything is loaded
+    request = SolveRequest(  # the tolerance too: 1 mm unless --pos-tol or --pos-tol-m (application.success_pos_tol)
         config=config,
         targets=chosen,
         start=start,
@@ -160,6 +151,7 @@ def solve(
         lock=lock,
         pos_tol_m=pos_tol_m,
         sequential=sequential,
+        pos_tol=pos_tol,
     )
 
     with distributed.ranks():  # rank 0 says an error; the others exit quietly
