@@ -6,8 +6,10 @@
 # one start and with CELLS_RESTARTS random restarts; pipelines/cells_report.py writes the tables and
 # figures into reports/paper/ and a section of reports/paper/README.md.
 #
-# `mlp` (issue 25: the feed-forward baseline, the joints as one vector) may join CELLS_CELLS, as in
-#   make paper-cells CELLS_CELLS="dcm lstm rnn mlp"
+# `mlp` (issue 25: the feed-forward baseline, the joints as one vector) may join CELLS_CELLS; issue 25's run,
+# in its own folder so the DCM/LSTM/RNN run's stays, with the Panda (an arm of its own here):
+#   make paper-cells CELLS=out/recurrence CELLS_CELLS="dcm mlp" \
+#       CELLS_ARMS="chain5 crustcrawler4 panda chain10 chain20 chain40"
 # its width is `--width auto` (the default): the parameter count of the arm's DCM (the same --blocks) matched;
 # it takes no curriculum (a fixed joint count), so every chain's mlp trains from scratch, the same epochs.
 #
@@ -19,7 +21,8 @@
 # chain, the same total epochs) and `make paper-schedule` (the paper's SGD schedule against the
 # default at CURRICULUM/SCHEDULE epochs) are the other two experiments of issue 15, written the same
 # way; their sections go into the same README.
-CELLS := out/cells
+# CELLS: the run's folder (issue 25's dcm-against-mlp run keeps its own, so the DCM/LSTM/RNN table's stays)
+CELLS ?= out/cells
 CURRICULUM := out/curriculum
 SCHEDULE := out/schedule
 CELLS_SAMPLES ?= 20000
@@ -50,6 +53,9 @@ $(CELLS)/data/chain%.parquet: $(STAMP)
 	$(DCMIK) gen-data --chain $* --samples $(CELLS_SAMPLES) --seed 0 --out $@
 $(CELLS)/data/crustcrawler4.parquet: $(STAMP) $(CELLS_URDF_crustcrawler4)
 	$(DCMIK) gen-data --urdf $(CELLS_URDF_crustcrawler4) --samples $(CELLS_SAMPLES) --seed 0 --out $@
+# the Panda as in `make paper` and `make bench` (not in the default CELLS_ARMS; issue 25 adds it)
+$(CELLS)/data/panda.parquet: $(STAMP)
+	$(DCMIK) gen-data --urdf franka_panda/panda.urdf --ee-link panda_hand --samples $(CELLS_SAMPLES) --seed 0 --out $@
 
 # $(1): arm, $(2): cell. One model per (arm, cell); the curriculum's parent is the same cell's model
 # (none for a feed-forward cell: CELLS_NO_CURRICULUM).
@@ -60,31 +66,41 @@ $(CELLS)/$(1)-$(2).pt: $(CELLS)/data/$(1).parquet $(if $(call cells_prev,$(1),$(
 	$$(call train_model,$$@,$(CELLS_TRAIN) --cell $(2) --data $$< $(CELLS_WIDTH_$(1)) \
 		$(if $(call cells_prev,$(1),$(2)),--init-from $(CELLS)/$(call cells_prev,$(1),$(2))-$(2).pt --skip-stages 2))
 endef
-$(foreach arm,chain5 chain10 chain20 chain40 crustcrawler4,\
-	$(foreach cell,$(CELLS_CELLS),$(eval $(call cells_model,$(arm),$(cell)))))
+$(foreach arm,chain5 chain10 chain20 chain40 crustcrawler4 panda,\
+	$(foreach cell,dcm lstm rnn mlp,$(eval $(call cells_model,$(arm),$(cell)))))
 
+# CELLS_CELLS_<arm> (optional) replaces CELLS_CELLS for one arm, e.g. CELLS_CELLS=mlp CELLS_CELLS_panda="dcm mlp":
+# the cells retrained on that arm (the report sets the others against an earlier run's table, and says so)
+cells_of = $(or $(CELLS_CELLS_$(1)),$(CELLS_CELLS))
 # $(1): arm. Its cells evaluated together, from one start (with the difficult conditions) and with restarts.
 define cells_eval
-$(CELLS)/eval/$(1)/metrics.json: $(CELLS_CELLS:%=$(CELLS)/$(1)-%.pt)
-	$(DCMIK) eval $(CELLS_CELLS:%=--model $(CELLS)/$(1)-%.pt) --out $(CELLS)/eval/$(1) $(CELLS_EVAL)
-$(CELLS)/eval-restarts/$(1)/metrics.json: $(CELLS_CELLS:%=$(CELLS)/$(1)-%.pt)
-	$(DCMIK) eval $(CELLS_CELLS:%=--model $(CELLS)/$(1)-%.pt) --out $(CELLS)/eval-restarts/$(1) $(CELLS_EVAL) \
-		--restarts $(CELLS_RESTARTS) --no-conditions
+$(CELLS)/eval/$(1)/metrics.json: $(patsubst %,$(CELLS)/$(1)-%.pt,$(call cells_of,$(1)))
+	$(DCMIK) eval $(patsubst %,--model $(CELLS)/$(1)-%.pt,$(call cells_of,$(1))) --out $(CELLS)/eval/$(1) $(CELLS_EVAL)
+$(CELLS)/eval-restarts/$(1)/metrics.json: $(patsubst %,$(CELLS)/$(1)-%.pt,$(call cells_of,$(1)))
+	$(DCMIK) eval $(patsubst %,--model $(CELLS)/$(1)-%.pt,$(call cells_of,$(1))) --out $(CELLS)/eval-restarts/$(1) \
+		$(CELLS_EVAL) --restarts $(CELLS_RESTARTS) --no-conditions
 endef
 $(foreach arm,$(CELLS_ARMS),$(eval $(call cells_eval,$(arm))))
 
 CELLS_RESULTS := $(CELLS_ARMS:%=$(CELLS)/eval/%/metrics.json) $(CELLS_ARMS:%=$(CELLS)/eval-restarts/%/metrics.json)
-CELLS_COMMAND = make paper-cells CELLS_ARMS="$(CELLS_ARMS)" CELLS_CELLS="$(CELLS_CELLS)" CELLS_EPOCHS=$(CELLS_EPOCHS) \
-	CELLS_SAMPLES=$(CELLS_SAMPLES) CELLS_TARGETS=$(CELLS_TARGETS) CELLS_ITERATIONS=$(CELLS_ITERATIONS) \
-	CELLS_RESTARTS=$(CELLS_RESTARTS)
+# the section of reports/paper/README.md it writes: with mlp among the cells, issue 25's "Does recurrence
+# pay?" (the DCM against the MLP; an arm without a DCM of its own takes the cells section's DCM row),
+# otherwise the DCM/LSTM/RNN one
+CELLS_SECTION ?= $(if $(filter mlp,$(CELLS_CELLS)),recurrence,cells)
+CELLS_COMMAND = $(strip make paper-cells $(if $(filter-out out/cells,$(CELLS)),CELLS=$(CELLS) )CELLS_ARMS="$(CELLS_ARMS)" \
+	CELLS_CELLS="$(CELLS_CELLS)" $(foreach a,$(CELLS_ARMS),$(if $(CELLS_CELLS_$(a)),CELLS_CELLS_$(a)="$(CELLS_CELLS_$(a))" ))\
+	CELLS_EPOCHS=$(CELLS_EPOCHS) CELLS_SAMPLES=$(CELLS_SAMPLES) CELLS_TARGETS=$(CELLS_TARGETS) \
+	CELLS_ITERATIONS=$(CELLS_ITERATIONS) CELLS_RESTARTS=$(CELLS_RESTARTS))
+# the RNN's learning-rate check belongs to the runs that train the RNN
+CELLS_RNN_LR_MODEL = $(if $(filter rnn,$(CELLS_CELLS)),$(CELLS)/chain5-rnn-lr.pt)
 
 $(CELLS)/chain5-rnn-lr.pt: $(CELLS)/data/chain5.parquet
 	$(call train_model,$@,$(CELLS_TRAIN) --cell rnn --lr $(CELLS_RNN_LR) --data $<)
 
-paper-cells: $(CELLS_RESULTS) $(CELLS)/chain5-rnn-lr.pt pipelines/cells_report.py
-	$(BIN)/python -m pipelines.cells_report cells --root $(CELLS) --arms $(CELLS_ARMS) --cells $(CELLS_CELLS) \
-		--out reports/paper --epochs $(CELLS_EPOCHS) --command '$(CELLS_COMMAND)' \
-		--rnn-lr-model $(CELLS)/chain5-rnn-lr.pt
+paper-cells: $(CELLS_RESULTS) $(CELLS_RNN_LR_MODEL) pipelines/cells_report.py
+	$(BIN)/python -m pipelines.cells_report cells --section $(CELLS_SECTION) --root $(CELLS) --arms $(CELLS_ARMS) \
+		--cells $(CELLS_CELLS) --out reports/paper --epochs $(CELLS_EPOCHS) --samples $(CELLS_SAMPLES) \
+		--command '$(CELLS_COMMAND)' $(if $(CELLS_RNN_LR_MODEL),--rnn-lr-model $(CELLS_RNN_LR_MODEL))
 
 # --- curriculum, measured: chain 20 and 40 from scratch against from the next smaller chain ---------
 # Both get CURRICULUM_EPOCHS in total: the initialised model's parent chain counts towards it, so the

@@ -76,10 +76,28 @@ def trained(files: dict, measured: Path) -> Path:
     return out
 
 
+@pytest.fixture(scope="module")
+def trained_mlp(files: dict, measured: Path) -> Path:
+    """``train --cell mlp --prior``: the feed-forward network as the residual (issue 25)."""
+    from dcmik_cli.cli.app import main
+
+    out = files["folder"] / "r-mlp.pt"
+    args = ["train", "--data", str(measured), "--prior", str(files["nominal"]), "--prior-ee-link", EE]
+    try:
+        main([*args, "--cell", "mlp", "--width", "24", "--epochs", "12", "--out", str(out)])
+    except SystemExit as exc:
+        assert not exc.code
+    return out
+
+
 def _model(files: dict, measured: Path, cell: str) -> ResidualModel:
     ds = read_dataset(measured)
     torch.manual_seed(1)
-    net = PoseModel(ModelConfig(cell=cell, blocks=4, cells=2, step_width=1)).double()
+    if cell == "mlp":  # the feed-forward net (issue 25) over the same prior: angles and plain values mixed
+        config = ModelConfig(cell="mlp", width=7, depth=2, angles=(True, False, True, True, False), step_width=1)
+    else:
+        config = ModelConfig(cell=cell, blocks=4, cells=2, step_width=1)
+    net = PoseModel(config).double()
     with torch.no_grad():
         for p in net.parameters():
             p.normal_(0, 0.3)
@@ -87,7 +105,7 @@ def _model(files: dict, measured: Path, cell: str) -> ResidualModel:
     return ResidualModel(net, load_prior(files["nominal"], EE, ds.arm)), ds
 
 
-@pytest.mark.parametrize("cell", ["dcm", "rnn"])
+@pytest.mark.parametrize("cell", ["dcm", "rnn", "mlp"])
 def test_pose_and_jacobian_against_finite_differences(files: dict, measured: Path, cell: str) -> None:
     model, ds = _model(files, measured, cell)
     q = torch.from_numpy(ds.q[:6])
@@ -267,3 +285,39 @@ def test_tampered_prior_is_refused(trained: Path, tmp_path: Path, capsys: pytest
         )
         assert code == 2 and len(err.strip().splitlines()) == 1, err
         assert not (tmp_path / "s.csv").exists()
+
+
+def test_an_mlp_residual_trains_embeds_its_prior_and_solves(
+    files: dict, measured: Path, trained_mlp: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``--cell mlp`` with ``--prior``: a ResidualModel whose net is the MLP, closer to the
+    transmission-error arm than its prior on the validation rows, and taken by ``lm``."""
+    ck = load_checkpoint(trained_mlp)
+    assert isinstance(ck.model, ResidualModel) and ck.model.net.config.cell == "mlp"
+    assert ck.model.net.config.width == 24 and len(ck.model.net.config.angles) == 5
+    assert read_checkpoint_dict(trained_mlp)["prior"]["ee_link"] == EE
+    ds = read_dataset(measured)
+    from dcmik_cli.training import split_indices
+
+    _, val = split_indices(len(ds), 0.1, 0)
+    q, target = torch.from_numpy(ds.q[val]), torch.from_numpy(ds.pose[val])
+    with torch.no_grad():
+        e_prior, _ = pose_errors(ck.model.prior.pose9(q), target)
+        e_model, _ = pose_errors(ck.model(q.float()).double(), target)
+    assert float(e_model.median()) < 0.5 * float(e_prior.median())
+    # its Jacobian (the prior's plus the MLP's hand-written pass) against central differences
+    model = ck.model.double()
+    qd = q[:4]
+    eye = torch.eye(qd.shape[1], dtype=torch.float64)
+    eps = 1e-6
+    with torch.no_grad():
+        fd = torch.stack([(model(qd + eps * eye[k]) - model(qd - eps * eye[k])) / (2 * eps) for k in range(5)], -1)
+    _, J = jacobian(model, qd)
+    assert float((J - fd).abs().max()) < 1e-6 * max(1.0, float(fd.abs().max()))
+    out = tmp_path / "sol.parquet"
+    code, stdout, err = cli(
+        capsys, "solve", "--model", str(trained_mlp), "--method", "lm", "--targets", str(measured), "--no-feedback",
+        "--iterations", "30", "--out", str(out),
+    )  # fmt: skip
+    assert code == 0, err
+    assert "judged on" in stdout and out.is_file()
