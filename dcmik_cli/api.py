@@ -19,19 +19,34 @@ input raises :class:`~dcmik_cli.errors.DcmikError`: a start outside the limits, 
 away (a unit slip); a pose beyond the reach warns (:class:`ReachWarning`). ``tool=`` (x, y, z[, qx, qy,
 qz, qw], :mod:`dcmik_cli.tool`) makes every pose the tool frame's; :meth:`IK.jacobian` is the batched
 geometric Jacobian ``(N, 6, dof)``, linear (metres) then angular (radians) rows.
+
+A call pays for its own work only: for the compiled exact solve of up to :data:`FAST_ROWS` poses, the
+settings' fixed work is done once per :class:`IK` (:func:`~dcmik_cli.application.fast_solver`) and a call
+is one compiled call that also runs every check of the application layer's path, which takes over where a
+check would speak (docs/design.md §6.0); ``IKSolution.meta`` is built when asked.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import os
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import torch
 
-from dcmik_cli.application import ReachWarning, Rig, SolveRequest, run_solve, with_tool_rig
+from dcmik_cli import distributed
+from dcmik_cli.application import (
+    ReachWarning,
+    Rig,
+    SolveRequest,
+    fast_solver,
+    run_solve,
+    solution_metadata,
+    with_tool_rig,
+)
 from dcmik_cli.arms import Arm, chain_arm, urdf_arm
 from dcmik_cli.errors import DcmikError
 from dcmik_cli.limits import check_device
@@ -43,7 +58,8 @@ from dcmik_cli.units import joint_rows, pose9_to_metres, poses_from_metres
 
 __all__ = ["IK", "IKSolution", "ReachWarning"]
 
-__all__ = ["IK", "IKSolution", "ReachWarning"]
+FAST_ROWS = 64  # poses per call that take the per-call path (more: the batch path, whose overhead is theirs to share)
+_PLANS = 32  # settings kept per IK: a control loop uses one or two
 
 
 @dataclass(frozen=True)
@@ -54,7 +70,7 @@ class IKSolution:
     (metres; arm lengths for chains), ``rot_err (N,)`` radians (ignored by success when
     ``position_only``), the achieved ``xyz (N, 3)`` and ``quat (N, 4)`` (x, y, z, w; ``w > 0``, or a
     half turn's largest component positive) from the true kinematics, ``iterations (N,)``, the
-    ``joint_names`` and the raw ``result``.
+    ``joint_names`` and the raw ``result``; :attr:`meta` what a solution file would say of it.
     """
 
     q: np.ndarray
@@ -67,13 +83,24 @@ class IKSolution:
     joint_names: tuple[str, ...]
     position_only: bool
     result: SolveResult = dataclasses.field(repr=False)
+    _meta: Callable[[], dict[str, Any]] | None = dataclasses.field(default=None, repr=False, compare=False)
 
     def __len__(self) -> int:
         return len(self.q)
 
+    @property
+    def meta(self) -> dict[str, Any]:
+        """The solve's self-description, as a solution file's ``dcmik`` metadata
+        (:func:`~dcmik_cli.application.solution_metadata`: the arm, the finished settings, the units);
+        built when asked, so that a control loop does not pay for it."""
+        return {} if self._meta is None else self._meta()
+
 
 def _poses(poses: Any) -> np.ndarray:
-    a = np.asarray(poses, dtype=np.float64)
+    try:
+        a = np.asarray(poses, dtype=np.float64)
+    except (TypeError, ValueError, OverflowError):
+        raise DcmikError(f"poses must be numbers, got {type(poses).__name__}") from None
     if a.ndim == 1:
         a = a[None, :]
     if a.ndim != 2 or a.shape[1] not in (3, 7):
@@ -102,6 +129,7 @@ class IK:
         self._rig = rig
         self.arm, self.model, self.tool = rig.arm, rig.model, rig.tool
         self.device = check_device(device)  # "tpu": one DcmikError naming the argument
+        self._plans: dict[Any, Any] = {}  # settings -> fast_solver's fixed work (or None: the reference path)
 
     @classmethod
     def from_model(cls, path: str | os.PathLike[str], device: str | torch.device = "cpu", tool: Any = None) -> IK:
@@ -190,12 +218,24 @@ class IK:
         Other keywords are :class:`~dcmik_cli.solvers.SolveConfig` fields (``eta``, ``lock``,
         ``rot_tol``...).
         """
-        p = _poses(poses)
-        if position_only is None:
-            position_only = p.shape[1] == 3
-        if not position_only and p.shape[1] == 3:
-            raise DcmikError("poses of 3 numbers have no orientation; give x, y, z, qx, qy, qz, qw or position_only")
-        pose9, _ = poses_from_metres(self.arm, p[:, :3], None if p.shape[1] == 3 else p[:, 3:], "poses")
+        fast = self._fast_solve(poses, method, position_only, restarts, iterations, seed, start, pos_tol_m, options)
+        if fast is not None:
+            return fast
+        return self._reference_solve(
+            poses,
+            method=method,
+            position_only=position_only,
+            restarts=restarts,
+            iterations=iterations,
+            seed=seed,
+            start=start,
+            pos_tol_m=pos_tol_m,
+            **options,
+        )
+
+    def _settings(
+        self, method: str | None, restarts: int, iterations: int | None, seed: int, options: dict[str, Any]
+    ) -> dict[str, Any]:
         if method is None:
             method = "exact" if self.model is None else "gradient"
         settings: dict[str, Any] = {
@@ -207,6 +247,123 @@ class IK:
         }
         if iterations is not None:
             settings["iterations"] = iterations
+        return settings
+
+    def _fast_solve(
+        self,
+        poses: Any,
+        method: str | None,
+        position_only: bool | None,
+        restarts: int,
+        iterations: int | None,
+        seed: int,
+        start: Any,
+        pos_tol_m: float | None,
+        options: dict[str, Any],
+    ) -> IKSolution | None:
+        """The per-call path (issue 21): the settings' fixed work done once per :class:`IK`
+        (:func:`~dcmik_cli.application.fast_solver`), then one compiled call that also runs every check
+        of the reference path; ``None`` where that path must run (another method, many poses, a start
+        file, anything a check would refuse or warn about: the reference path then says it)."""
+        try:
+            p = np.asarray(poses, dtype=np.float64)
+            q0 = None if start is None or isinstance(start, (str, os.PathLike)) else np.asarray(start, dtype=np.float64)
+        except (TypeError, ValueError, OverflowError):
+            return None
+        if p.ndim == 1:
+            p = p[None]
+        if p.ndim != 2 or p.shape[1] not in (3, 7) or not 0 < len(p) <= FAST_ROWS:
+            return None
+        only = p.shape[1] == 3 if position_only is None else bool(position_only)
+        if start is not None:
+            if q0 is None:
+                return None
+            q0 = q0[None] if q0.ndim == 1 else q0
+            if q0.ndim != 2 or q0.shape[1] != self.arm.dof:
+                return None
+            q0 = q0 if q0.flags.c_contiguous and q0.flags.writeable else q0.copy()
+        if (not only and p.shape[1] == 3) or distributed.world_size() > 1:
+            return None
+        key = (method, only, restarts, iterations, seed, pos_tol_m, *sorted(options.items()))
+        try:
+            plan = self._plans[key]
+        except TypeError:  # an unhashable option (a list of locked joints): the reference path
+            return None
+        except KeyError:
+            plan = self._plan(key, method, only, restarts, iterations, seed, pos_tol_m, options)
+        if plan is None:
+            return None
+        done = plan(p if p.flags.c_contiguous and p.flags.writeable else p.copy(), q0)
+        if done is None:
+            return None
+        result, xyzquat, pose9 = done
+        rig, config, device = self._rig, plan.config, self.device
+
+        def meta() -> dict[str, Any]:
+            goal = Targets(pose=pose9, position_only=np.full(len(pose9), only), source="poses")
+            extra = {"device": str(device), "processes": 1, "sequential": False, "plant_target_queries": 0}
+            return solution_metadata(rig, config, result, goal, "kinematics", extra)
+
+        return IKSolution(
+            q=result.q,
+            converged=result.converged,
+            pos_err_m=result.pos_err * self.arm.scale,
+            rot_err=result.rot_err,
+            xyz=xyzquat[:, :3],
+            quat=xyzquat[:, 3:],
+            iterations=result.iterations,
+            joint_names=self.arm.joint_names,
+            position_only=only,
+            result=result,
+            _meta=meta,
+        )
+
+    def _plan(
+        self,
+        key: Any,
+        method: str | None,
+        only: bool,
+        restarts: int,
+        iterations: int | None,
+        seed: int,
+        pos_tol_m: float | None,
+        options: dict[str, Any],
+    ) -> Any:
+        settings = self._settings(method, restarts, iterations, seed, options)
+        lock, pos_tol = settings.pop("lock", None), settings.pop("pos_tol", None)  # resolved as the request does
+        try:
+            config = SolveConfig(**settings)
+        except (TypeError, DcmikError):  # the reference path says what is wrong
+            plan = None
+        else:
+            plan = fast_solver(self._rig, config, only, lock, (pos_tol, pos_tol_m), self.device, FAST_ROWS)
+        if len(self._plans) >= _PLANS:
+            self._plans.pop(next(iter(self._plans)))
+        self._plans[key] = plan
+        return plan
+
+    def _reference_solve(
+        self,
+        poses: Any,
+        *,
+        method: str | None = None,
+        position_only: bool | None = None,
+        restarts: int = USER_RESTARTS,
+        iterations: int | None = None,
+        seed: int = 0,
+        start: Any = None,
+        pos_tol_m: float | None = None,
+        **options: Any,
+    ) -> IKSolution:
+        """:meth:`solve` through the application layer (:func:`~dcmik_cli.application.run_solve`), as
+        the command line solves: every method, any number of poses, start files, torchrun."""
+        p = _poses(poses)
+        if position_only is None:
+            position_only = p.shape[1] == 3
+        if not position_only and p.shape[1] == 3:
+            raise DcmikError("poses of 3 numbers have no orientation; give x, y, z, qx, qy, qz, qw or position_only")
+        pose9, _ = poses_from_metres(self.arm, p[:, :3], None if p.shape[1] == 3 else p[:, 3:], "poses")
+        settings = self._settings(method, restarts, iterations, seed, options)
         lock, pos_tol = settings.pop("lock", None), settings.pop("pos_tol", None)  # resolved by the request
         try:
             config = SolveConfig(**settings)
@@ -229,4 +386,5 @@ class IK:
             joint_names=self.arm.joint_names,
             position_only=bool(position_only),
             result=result,
+            _meta=lambda: outcome.meta,
         )

@@ -557,3 +557,48 @@ def run_solve(
     }
     meta = solution_metadata(rig, config, result, goal, judged_on, extra)
     return SolveOutcome(rig, config, goal, result, judged_on, only, meta)
+
+
+# --- the API's per-call path ---------------------------------------------------------------------
+def fast_solver(
+    rig: Rig,
+    config: SolveConfig,
+    position_only: bool,
+    lock: str | Sequence[int] | None,
+    tolerance: tuple[float | None, float | None],
+    device: Any,
+    max_rows: int,
+) -> Any:
+    """The fixed work of :func:`run_solve` for one set of settings, done once (issue 21): a
+    :class:`~dcmik_cli.solvers.fast_exact.MetresSolve` of ``config`` finished as :func:`run_solve`
+    finishes it, for up to ``max_rows`` targets at a time, where its solve is the compiled exact one
+    (:func:`~dcmik_cli.solvers.fast_exact.eligible`) on the arm's own kinematics with no guidance to
+    give but the reach (which the kernel tests); ``None`` otherwise, and where :func:`run_solve` would
+    refuse the settings (it then says why); ``tolerance`` is ``(pos_tol, pos_tol_m)`` as a
+    :class:`SolveRequest` takes them. Its callers check per call that they run in one process."""
+    from dcmik_cli.limits import MAX_COORDINATE, check_memory
+    from dcmik_cli.solutions import START_SLACK
+    from dcmik_cli.solvers import fast_exact
+    from dcmik_cli.solvers.config import check_lock
+    from dcmik_cli.solvers.loop import solve_bytes, solve_size
+    from dcmik_cli.starts import default_start
+    from dcmik_cli.units import HALF_TURN_W
+
+    arm = rig.arm
+    try:
+        source, judged_on = pose_source(rig, config)
+        pos_tol, pos_tol_m = tolerance
+        config = finish_config(config, arm, np.array([bool(position_only)]), lock, pos_tol_m, pos_tol)
+        check_lock(tuple(config.lock), arm.dof)
+        rows = max_rows * (config.restarts + 1)
+        check_memory(solve_bytes(arm, rows, config, rig.model), solve_size(max_rows, config))
+    except DcmikError:
+        return None
+    if source is not None or judged_on != "kinematics" or not len(config.lock) < arm.dof:
+        return None
+    if not fast_exact.eligible(arm, config, torch.device(device), None) or model_warning(rig, config, judged_on):
+        return None
+    tool = getattr(arm, "tool", None)  # as check_reach: a tool frame reaches its offset farther
+    reach = 1.0 + (float(np.linalg.norm(tool.xyz)) / arm.scale if tool is not None else 0.0)
+    checks = (float(arm.scale), MAX_COORDINATE, reach, START_SLACK, HALF_TURN_W)
+    return fast_exact.MetresSolve(arm, config, default_start(arm), checks)

@@ -490,11 +490,98 @@ struct Target {
   }
 };
 
+// Where solve_targets writes the answers: q (N, dof), pose (N, 9), pos_err, rot_err (N,) and iterations,
+// restart, queries, converged, stalled (N,), each contiguous (segments of one buffer per dtype)
+struct Out {
+  double *q, *pose, *pe, *re;
+  int64_t *it, *rs, *qu, *co, *st;
+};
+
+// The layout of Out in two flat buffers, float64 (N * (dof + 11)) and int64 (N * 5)
+Out layout(double* f, int64_t* n, int64_t N, int64_t dof) {
+  return Out{f, f + N * dof, f + N * (dof + 9), f + N * (dof + 10), n, n + N, n + 2 * N, n + 3 * N, n + 4 * N};
+}
+
 // The exact solve of N targets with `starts` rows each (row k·N + i: start k of target i), from the
-// base starts (N or 1, dof) projected onto the limits (their values are the locked joints'). Returns
-// [q (N, dof), pose (N, 9), pos_err, rot_err (N,), iterations, restart, queries (N,) int64, converged,
-// stalled (N,) bool, curve (length,), trace (length, N)]: what loop.solve returns, the winner of each target first by
-// success, then by its error.
+// base starts (N or 1, dof) projected onto the limits (their values are the locked joints'), written
+// to `o`: the winner of each target first by success, then by its error. Returns each target's
+// best-so-far MSE per iteration.
+std::vector<std::vector<double>> solve_targets(const Settings& s, const double* cp, int64_t dof, const double* tp,
+                                               const double* bp, int64_t base_rows, const Out& o) {
+  const int64_t N = s.N, S = s.starts;
+  std::vector<std::vector<double>> curves(N);
+  at::parallel_for(0, N, 1, [&](int64_t i0, int64_t i1) {
+    Target t;
+    t.chain = cp, t.dof = dof, t.s = &s;
+    std::vector<Row> rows;
+    std::vector<int64_t> ran(1, 0);
+    std::vector<double> b(dof);
+    for (int64_t i = i0; i < i1; ++i) {
+      const double* bi = bp + dof * (base_rows == 1 ? 0 : i);
+      for (int64_t j = 0; j < dof; ++j) b[j] = std::min(std::max(bi[j], s.lower[j]), s.upper[j]);
+      t.z = tp + 9 * i, t.base = b.data(), t.index = i;
+      pose_rotation(t.z, t.Rz);
+      rows.assign(S, Row());
+      t.run(rows, ran[0]);
+      int64_t win = 0;
+      for (int64_t k = 1; k < S; ++k)
+        if (rows[k].bscore < rows[win].bscore) win = k;
+      const Row& r = rows[win];
+      std::copy(r.bq.begin(), r.bq.end(), o.q + dof * i);
+      kin_row(cp, dof, r.bq.data(), o.pose + 9 * i, nullptr);
+      o.pe[i] = r.bpos, o.re[i] = r.brot;
+      o.it[i] = r.iterations, o.rs[i] = win, o.co[i] = r.bconv, o.st[i] = r.stalled && !r.bconv;
+      int64_t qsum = 0;
+      for (const Row& x : rows) qsum += x.queries;
+      o.qu[i] = qsum;
+      // a lazy restart row that wins has no record before it woke: its target's first start shows there
+      std::vector<double>& c = curves[i];
+      c = r.hist;
+      for (size_t k = 0; k < c.size(); ++k)
+        if (std::isinf(c[k])) c[k] = rows[0].hist[k];
+    }
+  });
+  return curves;
+}
+
+// The length of the curves: iterations + 1 where that is at most pad_limit, else the longest run
+int64_t curve_length(const Settings& s, const std::vector<std::vector<double>>& curves) {
+  int64_t longest = 0;
+  for (const auto& c : curves) longest = std::max<int64_t>(longest, (int64_t)c.size());
+  return s.T + 1 <= s.pad_limit ? s.T + 1 : longest;
+}
+
+// each target's best-so-far MSE per iteration, its last value repeated (the loop's trace_mse), at
+// `tr` with row stride `ts`; the curve (their mean) at `cu` with stride `cs`
+void fill_trace(const std::vector<std::vector<double>>& curves, int64_t length, double* tr, int64_t ts, double* cu,
+                int64_t cs) {
+  const int64_t N = (int64_t)curves.size();
+  for (int64_t t = 0; t < length; ++t) {
+    double sum = 0.0;
+    for (int64_t i = 0; i < N; ++i) {
+      const std::vector<double>& c = curves[i];
+      const double v = c[std::min<int64_t>(t, (int64_t)c.size() - 1)];
+      tr[t * ts + i] = v, sum += v;
+    }
+    cu[t * cs] = sum / (double)N;
+  }
+}
+
+Settings make_settings(const at::Tensor& fp, const at::Tensor& ip, const at::Tensor& weights, const at::Tensor& gains,
+                       const at::Tensor& lower, const at::Tensor& upper, const at::Tensor& free_t, std::vector<double>& sw,
+                       int64_t n_targets, int64_t first_target) {
+  const double* f = fp.data_ptr<double>();
+  const int64_t* n = ip.data_ptr<int64_t>();
+  sw.assign(9, 0.0);
+  for (int k = 0; k < 9; ++k) sw[k] = std::sqrt(weights.data_ptr<double>()[k]);
+  return Settings{f[0], f[1], f[2], f[3], f[4], f[5] != 0.0, n[0] != 0, n_targets, n[2], n[3], n[4], n[5], n[6], n[7],
+                  first_target, n[9], weights.data_ptr<double>(), sw.data(), gains.data_ptr<double>(),
+                  lower.data_ptr<double>(), upper.data_ptr<double>(), free_t.data_ptr<bool>()};
+}
+
+// The exact solve of N targets (solve_targets). Returns [q (N, dof), pose (N, 9), pos_err, rot_err (N,),
+// iterations, restart, queries (N,) int64, converged, stalled (N,) bool, curve (length,), trace (length, N)]:
+// what loop.solve returns.
 std::vector<at::Tensor> exact_solve(const at::Tensor& chain_in, const at::Tensor& targets_in, const at::Tensor& base_in, const at::Tensor& lower_in, const at::Tensor& upper_in,
                                     const at::Tensor& free_in, const at::Tensor& weights_in, const at::Tensor& gains_in,
                                     const at::Tensor& fparams_in, const at::Tensor& iparams_in, int64_t n_targets,
@@ -505,88 +592,30 @@ std::vector<at::Tensor> exact_solve(const at::Tensor& chain_in, const at::Tensor
   const at::Tensor gains = gains_in.contiguous(), fp = fparams_in.contiguous(), ip = iparams_in.contiguous();
   check_chain(base, chain);
   const int64_t dof = base.size(1);
-  const double* f = fp.data_ptr<double>();
-  const int64_t* n = ip.data_ptr<int64_t>();
-  std::vector<double> sw(9);
-  for (int k = 0; k < 9; ++k) sw[k] = std::sqrt(weights.data_ptr<double>()[k]);
-  Settings s{f[0], f[1], f[2], f[3], f[4], f[5] != 0.0, n[0] != 0, n_targets, n[2], n[3], n[4], n[5], n[6], n[7],
-             first_target, n[9], weights.data_ptr<double>(), sw.data(), gains.data_ptr<double>(), lower.data_ptr<double>(),
-             upper.data_ptr<double>(), free_t.data_ptr<bool>()};
-  const int64_t N = s.N, S = s.starts;
+  std::vector<double> sw;
+  const Settings s = make_settings(fp, ip, weights, gains, lower, upper, free_t, sw, n_targets, first_target);
+  const int64_t N = s.N;
   TORCH_CHECK(targets.size(0) == N && (base.size(0) == N || base.size(0) == 1) && targets.size(1) == 9,
               "fastkin: bad solve shapes");
-  const int64_t base_rows = base.size(0);
   auto f64 = targets.options();
-  auto i64 = f64.dtype(at::kLong);
-  auto b8 = f64.dtype(at::kBool);
-  at::Tensor q_out = at::empty({N, dof}, f64), pose_out = at::empty({N, 9}, f64);
-  at::Tensor pe_out = at::empty({N}, f64), re_out = at::empty({N}, f64);
-  at::Tensor it_out = at::empty({N}, i64), restart_out = at::empty({N}, i64), queries_out = at::empty({N}, i64);
-  at::Tensor conv_out = at::empty({N}, b8), stalled_out = at::empty({N}, b8);
-  std::vector<std::vector<double>> curves(N);
-  std::vector<int64_t> ran(N, 0);
-  const double *tp = targets.data_ptr<double>(), *bp = base.data_ptr<double>();
-  const double* cp = chain.data_ptr<double>();
-  double *qo = q_out.data_ptr<double>(), *po = pose_out.data_ptr<double>();
-  double *peo = pe_out.data_ptr<double>(), *reo = re_out.data_ptr<double>();
-  int64_t *ito = it_out.data_ptr<int64_t>(), *rso = restart_out.data_ptr<int64_t>(),
-          *quo = queries_out.data_ptr<int64_t>();
-  bool *co = conv_out.data_ptr<bool>(), *so = stalled_out.data_ptr<bool>();
-  at::parallel_for(0, N, 1, [&](int64_t i0, int64_t i1) {
-    Target t;
-    t.chain = cp, t.dof = dof, t.s = &s;
-    std::vector<Row> rows;
-    std::vector<double> b(dof);
-    for (int64_t i = i0; i < i1; ++i) {
-      const double* bi = bp + dof * (base_rows == 1 ? 0 : i);
-      for (int64_t j = 0; j < dof; ++j) b[j] = std::min(std::max(bi[j], s.lower[j]), s.upper[j]);
-      t.z = tp + 9 * i, t.base = b.data(), t.index = i;
-      pose_rotation(t.z, t.Rz);
-      rows.assign(S, Row());
-      t.run(rows, ran[i]);
-      int64_t win = 0;
-      for (int64_t k = 1; k < S; ++k)
-        if (rows[k].bscore < rows[win].bscore) win = k;
-      const Row& r = rows[win];
-      std::copy(r.bq.begin(), r.bq.end(), qo + dof * i);
-      kin_row(cp, dof, r.bq.data(), po + 9 * i, nullptr);
-      peo[i] = r.bpos, reo[i] = r.brot, ito[i] = r.iterations, rso[i] = win, co[i] = r.bconv;
-      so[i] = r.stalled && !r.bconv;
-      int64_t qsum = 0;
-      for (const Row& x : rows) qsum += x.queries;
-      quo[i] = qsum;
-      // a lazy restart row that wins has no record before it woke: its target's first start shows there
-      std::vector<double>& c = curves[i];
-      c = r.hist;
-      for (size_t k = 0; k < c.size(); ++k)
-        if (std::isinf(c[k])) c[k] = rows[0].hist[k];
-    }
-  });
-  int64_t longest = 0;
-  for (int64_t i = 0; i < N; ++i) longest = std::max<int64_t>(longest, (int64_t)curves[i].size());
-  const int64_t length = s.T + 1 <= s.pad_limit ? s.T + 1 : longest;
-  // each target's best-so-far MSE per iteration, its last value repeated (the loop's trace_mse)
-  at::Tensor trace = at::empty({length, N}, f64);
-  double* tr = trace.data_ptr<double>();
-  for (int64_t i = 0; i < N; ++i) {
-    const std::vector<double>& c = curves[i];
-    for (int64_t t = 0; t < length; ++t) tr[t * N + i] = c[std::min<int64_t>(t, (int64_t)c.size() - 1)];
-  }
-  at::Tensor curve = trace.mean(1);
-  return {q_out, pose_out, pe_out, re_out, it_out, restart_out, queries_out, conv_out, stalled_out, curve, trace};
+  // one buffer per dtype, split into contiguous views (a tensor each would cost its allocation)
+  at::Tensor fbuf = at::empty({N * (dof + 11)}, f64), nbuf = at::empty({N * 5}, f64.dtype(at::kLong));
+  const auto curves = solve_targets(s, chain.data_ptr<double>(), dof, targets.data_ptr<double>(),
+                                    base.data_ptr<double>(), base.size(0),
+                                    layout(fbuf.data_ptr<double>(), nbuf.data_ptr<int64_t>(), N, dof));
+  const int64_t length = curve_length(s, curves);
+  at::Tensor trace = at::empty({length, N}, f64), curve = at::empty({length}, f64);
+  fill_trace(curves, length, trace.data_ptr<double>(), N, curve.data_ptr<double>(), 1);
+  return {fbuf.narrow(0, 0, N * dof).view({N, dof}), fbuf.narrow(0, N * dof, N * 9).view({N, 9}),
+          fbuf.narrow(0, N * (dof + 9), N), fbuf.narrow(0, N * (dof + 10), N), nbuf.narrow(0, 0, N),
+          nbuf.narrow(0, N, N), nbuf.narrow(0, 2 * N, N), nbuf.narrow(0, 3 * N, N).to(at::kBool),
+          nbuf.narrow(0, 4 * N, N).to(at::kBool), curve, trace};
 }
 
 // units.pose9_to_metres: [x, y, z (metres), qx, qy, qz, qw] of 9-vectors (N, 9): the rotation rebuilt
 // from the axes (z first), Shepperd's quaternion (the largest of the four roots), w > 0 or, for a half
 // turn (|w| <= half_turn_w), the largest component positive
-at::Tensor pose_to_xyzquat(const at::Tensor& pose_in, double scale, double half_turn_w) {
-  TORCH_CHECK(pose_in.scalar_type() == at::kDouble && pose_in.device().is_cpu(), "fastkin: CPU float64 only");
-  TORCH_CHECK(pose_in.dim() == 2 && pose_in.size(1) == 9, "fastkin: poses must be (N, 9)");
-  const at::Tensor pose = pose_in.contiguous();
-  const int64_t N = pose.size(0);
-  at::Tensor out = at::empty({N, 7}, pose.options());
-  const double* a = pose.data_ptr<double>();
-  double* o = out.data_ptr<double>();
+void xyzquat_rows(const double* a, int64_t N, double scale, double half_turn_w, double* o) {
   for (int64_t n = 0; n < N; ++n, a += 9, o += 7) {
     double z[3] = {a[3], a[4], a[5]}, x[3] = {a[6], a[7], a[8]}, y[3];
     const double nz = std::sqrt(z[0] * z[0] + z[1] * z[1] + z[2] * z[2]);
@@ -620,7 +649,108 @@ at::Tensor pose_to_xyzquat(const at::Tensor& pose_in, double scale, double half_
     o[0] = a[0] * scale, o[1] = a[1] * scale, o[2] = a[2] * scale;
     for (int i = 0; i < 4; ++i) o[3 + i] = q[i] * sign;
   }
+}
+
+at::Tensor pose_to_xyzquat(const at::Tensor& pose_in, double scale, double half_turn_w) {
+  TORCH_CHECK(pose_in.scalar_type() == at::kDouble && pose_in.device().is_cpu(), "fastkin: CPU float64 only");
+  TORCH_CHECK(pose_in.dim() == 2 && pose_in.size(1) == 9, "fastkin: poses must be (N, 9)");
+  const at::Tensor pose = pose_in.contiguous();
+  const int64_t N = pose.size(0);
+  at::Tensor out = at::empty({N, 7}, pose.options());
+  xyzquat_rows(pose.data_ptr<double>(), N, scale, half_turn_w, out.data_ptr<double>());
   return out;
+}
+
+
+// The API's one call per solve (fast_exact.MetresSolve): poses (N, 3 | 7) in metres and x, y, z, w
+// quaternions checked and made 9-vectors (units.poses_from_metres), solved (solve_targets), whole
+// turns moved to the equivalent nearest the start (kinematics.nearest_equivalent, where `turns`), the
+// achieved poses made metres and quaternions again (pose_to_xyzquat). `checks` = [scale, max
+// coordinate, reach (arm lengths), start slack, half-turn w]. Anything the reference path would refuse
+// or warn about (a non-finite or absurd number, a zero quaternion, a target beyond the reach, a start
+// outside the limits) returns an empty list: the caller then takes the reference path, which says why.
+// Otherwise three flat buffers: float64 [q (N, dof), pose (N, 9), pos_err (N), rot_err (N), xyzquat
+// (N, 7), targets (N, 9)], int64 [iterations, restart, queries, converged, stalled (N each)] and
+// float64 [curve (length), trace (length, N)].
+std::vector<at::Tensor> exact_solve_metres(const at::Tensor& chain_in, const at::Tensor& poses_in, const at::Tensor& base_in,
+                                           const at::Tensor& lower_in, const at::Tensor& upper_in, const at::Tensor& free_in,
+                                           const at::Tensor& weights_in, const at::Tensor& gains_in,
+                                           const at::Tensor& fparams_in, const at::Tensor& iparams_in,
+                                           const at::Tensor& turns_in, const at::Tensor& checks_in) {
+  TORCH_CHECK(poses_in.scalar_type() == at::kDouble && base_in.scalar_type() == at::kDouble, "fastkin: float64 only");
+  TORCH_CHECK(poses_in.dim() == 2 && (poses_in.size(1) == 3 || poses_in.size(1) == 7) && base_in.dim() == 2,
+              "fastkin: poses must be (N, 3) or (N, 7), starts (R, dof)");
+  const at::Tensor chain = chain_in.contiguous(), poses = poses_in.contiguous(), base = base_in.contiguous();
+  const at::Tensor lower = lower_in.contiguous(), upper = upper_in.contiguous(), checks = checks_in.contiguous();
+  const at::Tensor free_t = free_in.to(at::kBool).contiguous(), weights = weights_in.contiguous();
+  const at::Tensor gains = gains_in.contiguous(), fp = fparams_in.contiguous(), ip = iparams_in.contiguous();
+  const at::Tensor turns = turns_in.to(at::kBool).contiguous();
+  check_chain(base, chain);
+  const int64_t N = poses.size(0), W = poses.size(1), dof = base.size(1), R = base.size(0);
+  TORCH_CHECK(lower.numel() == dof && upper.numel() == dof && turns.numel() == dof, "fastkin: bad limits");
+  const double* c = checks.data_ptr<double>();
+  const double scale = c[0], max_coord = c[1], reach = c[2], slack = c[3], half_turn_w = c[4];
+  const double *lo = lower.data_ptr<double>(), *hi = upper.data_ptr<double>();
+  if (N == 0 || !(R == 1 || R == N)) return {};
+  const double* b = base.data_ptr<double>();
+  for (int64_t k = 0; k < R * dof; ++k) {
+    const int64_t j = k % dof;
+    if (!std::isfinite(b[k]) || b[k] < lo[j] - slack || b[k] > hi[j] + slack) return {};
+  }
+  auto f64 = poses.options();
+  at::Tensor fbuf = at::empty({N * (dof + 27)}, f64), nbuf = at::empty({N * 5}, f64.dtype(at::kLong));
+  double* fb = fbuf.data_ptr<double>();
+  double *xyzquat = fb + N * (dof + 11), *targets = fb + N * (dof + 18);
+  const double* a = poses.data_ptr<double>();
+  double* z = targets;
+  for (int64_t n = 0; n < N; ++n, a += W, z += 9) {
+    double r2 = 0.0;
+    for (int k = 0; k < 3; ++k) {
+      if (!std::isfinite(a[k]) || std::fabs(a[k]) > max_coord) return {};
+      z[k] = a[k] / scale;
+      if (std::fabs(z[k]) > max_coord) return {};
+      r2 += z[k] * z[k];
+    }
+    if (!(std::sqrt(r2) <= reach)) return {};
+    double x = 0.0, y = 0.0, qz = 0.0, w = 1.0;
+    if (W == 7) {
+      double big = 0.0;
+      for (int k = 3; k < 7; ++k) {
+        if (!std::isfinite(a[k])) return {};
+        big = std::max(big, std::fabs(a[k]));
+      }
+      // units.normalise_quaternions: scaled by the largest component first (no overflow)
+      const double sc = big > 0 ? big : 1.0;
+      const double u[4] = {a[3] / sc, a[4] / sc, a[5] / sc, a[6] / sc};
+      const double inner = std::sqrt(u[0] * u[0] + u[1] * u[1] + u[2] * u[2] + u[3] * u[3]);
+      if (!(big * inner >= 1e-9)) return {};
+      x = u[0] / inner, y = u[1] / inner, qz = u[2] / inner, w = u[3] / inner;
+    }
+    // units.quat_to_matrix's columns 2 (z axis) and 0 (x axis)
+    z[3] = 2 * (x * qz + y * w), z[4] = 2 * (y * qz - x * w), z[5] = 1 - 2 * (x * x + y * y);
+    z[6] = 1 - 2 * (y * y + qz * qz), z[7] = 2 * (x * y + qz * w), z[8] = 2 * (x * qz - y * w);
+  }
+  std::vector<double> sw;
+  const Settings s = make_settings(fp, ip, weights, gains, lower, upper, free_t, sw, N, 0);
+  const Out o = layout(fb, nbuf.data_ptr<int64_t>(), N, dof);
+  const auto curves = solve_targets(s, chain.data_ptr<double>(), dof, targets, b, R, o);
+  const int64_t length = curve_length(s, curves);
+  at::Tensor tbuf = at::empty({length * (N + 1)}, f64);
+  double* tb = tbuf.data_ptr<double>();
+  fill_trace(curves, length, tb + length, N, tb, 1);
+  const bool* tu = turns.data_ptr<bool>();
+  constexpr double TURN = 6.283185307179586;  // kinematics.TURN
+  for (int64_t n = 0; n < N; ++n)  // kinematics.nearest_equivalent, to the start projected onto the limits
+    for (int64_t j = 0; j < dof; ++j) {
+      if (!tu[j]) continue;
+      double& v = o.q[n * dof + j];
+      const double ref = std::min(std::max(b[(R == 1 ? 0 : n) * dof + j], lo[j]), hi[j]);
+      double e = v + TURN * std::nearbyint((ref - v) / TURN);
+      e = e - TURN * std::ceil(std::max(e - hi[j], 0.0) / TURN) + TURN * std::ceil(std::max(lo[j] - e, 0.0) / TURN);
+      if (e >= lo[j] - 1e-9 && e <= hi[j] + 1e-9) v = std::min(std::max(e, lo[j]), hi[j]);
+    }
+  xyzquat_rows(o.pose, N, scale, half_turn_w, xyzquat);
+  return {fbuf, nbuf, tbuf};
 }
 
 }  // namespace
@@ -632,6 +762,9 @@ TORCH_LIBRARY(dcmik_fastkin, m) {
   m.def(
       "exact_solve(Tensor chain, Tensor targets, Tensor base, Tensor lower, Tensor upper, Tensor free, "
       "Tensor weights, Tensor gains, Tensor fparams, Tensor iparams, int n_targets, int first_target) -> Tensor[]");
+  m.def(
+      "exact_solve_metres(Tensor chain, Tensor poses, Tensor base, Tensor lower, Tensor upper, Tensor free, "
+      "Tensor weights, Tensor gains, Tensor fparams, Tensor iparams, Tensor turns, Tensor checks) -> Tensor[]");
 }
 
 TORCH_LIBRARY_IMPL(dcmik_fastkin, CPU, m) {
@@ -639,4 +772,5 @@ TORCH_LIBRARY_IMPL(dcmik_fastkin, CPU, m) {
   m.impl("fk_jac", &fk_jac);
   m.impl("pose_to_xyzquat", &pose_to_xyzquat);
   m.impl("exact_solve", &exact_solve);
+  m.impl("exact_solve_metres", &exact_solve_metres);
 }

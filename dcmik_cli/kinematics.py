@@ -78,6 +78,13 @@ def pose_errors(pose: Tensor, target: Tensor) -> tuple[Tensor, Tensor]:
 TURN = 2.0 * math.pi
 
 
+def full_turn_joints(arm: Arm) -> tuple[bool, ...]:
+    """Per joint, whether it is revolute with a range of a full turn or more (``upper - lower ≥ 2π``)."""
+    return tuple(
+        unit == "rad" and h - l >= TURN - 1e-9 for unit, l, h in zip(arm.joint_units, arm.lower, arm.upper, strict=True)
+    )
+
+
 def nearest_equivalent(arm: Arm, q: Tensor, reference: Tensor) -> Tensor:
     """``q (..., dof)`` with every revolute joint whose range spans a full turn (``upper - lower ≥ 2π``)
     moved by whole turns to the equivalent angle within its limits nearest ``reference (..., dof)``.
@@ -86,18 +93,12 @@ def nearest_equivalent(arm: Arm, q: Tensor, reference: Tensor) -> Tensor:
     joints would otherwise come back as whatever value the search wandered to (+5.5 rad where -0.8
     rad is the same pose). Prismatic joints and joints of a smaller range are returned as they are.
     """
+    mask = full_turn_joints(arm)
+    if not any(mask):
+        return q
     lo = torch.tensor(arm.lower, dtype=q.dtype, device=q.device)
     hi = torch.tensor(arm.upper, dtype=q.dtype, device=q.device)
-    turns = torch.tensor(
-        [
-            unit == "rad" and h - l >= TURN - 1e-9
-            for unit, l, h in zip(arm.joint_units, arm.lower, arm.upper, strict=True)
-        ],
-        dtype=torch.bool,
-        device=q.device,
-    )
-    if not bool(turns.any()):
-        return q
+    turns = torch.tensor(mask, dtype=torch.bool, device=q.device)
     ref = reference.to(dtype=q.dtype, device=q.device).expand_as(q)
     c = q + TURN * torch.round((ref - q) / TURN)  # the nearest equivalent of all
     # outside the limits: the fewest whole turns back inside (a range of 2π or more has room)

@@ -149,22 +149,18 @@ def test_bad_input(poses, kw: dict, match: str) -> None:
         ik.solve(poses, **kw)
 
 
-def test_success_tolerance_is_one_mm_unless_given(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_success_tolerance_is_one_mm_unless_given() -> None:
     """The API's default tolerance is the command line's, resolved once (application.success_pos_tol):
-    1 mm on a URDF arm (metres), 1e-3 arm lengths on a chain; ``pos_tol`` in arm lengths as given."""
-    import dcmik_cli.application as application
-
-    seen: list[SolveConfig] = []
-    real = application.solve
-    monkeypatch.setattr(
-        application, "solve", lambda arm, targets, config, **kw: seen.append(config) or real(arm, targets, config, **kw)
-    )
+    1 mm on a URDF arm (metres), 1e-3 arm lengths on a chain; ``pos_tol`` in arm lengths as given. The
+    per-call path and the application layer's (``_reference_solve``) finish the settings alike."""
     ik = IK.from_urdf("kuka_iiwa/model.urdf", ee_link="lbr_iiwa_link_7")
     for kw, metres in (({}, 1e-3), ({"pos_tol_m": 2e-4}, 2e-4), ({"pos_tol": 0.01}, 0.01 * ik.arm.scale)):
-        ik.solve([0.5, 0.1, 0.4], method="exact", iterations=1, **kw)
-        assert seen[-1].pos_tol * ik.arm.scale == pytest.approx(metres, rel=1e-12)
-    IK.from_chain(2).solve([0.4, 0.1, 0.3], iterations=1)
-    assert seen[-1].pos_tol == pytest.approx(1e-3, rel=1e-12)  # arm lengths: a chain's unit
+        for ik_solve in (ik.solve, ik._reference_solve):
+            meta = ik_solve([0.5, 0.1, 0.4], method="exact", iterations=1, **kw).meta
+            assert meta["solver"]["pos_tol"] * ik.arm.scale == pytest.approx(metres, rel=1e-12)
+    chain = IK.from_chain(2)
+    for chain_solve in (chain.solve, chain._reference_solve):
+        assert chain_solve([0.4, 0.1, 0.3], iterations=1).meta["solver"]["pos_tol"] == pytest.approx(1e-3, rel=1e-12)
 
 
 def test_position_only() -> None:

@@ -96,11 +96,11 @@ def test_the_checks_catch_what_they_look_for() -> None:
 
 def _command_names() -> dict[Path, set[str]]:
     """The functions registered as CLI commands, by source file."""
-    from dcmik_cli.cli.app import app
+    from dcmik_cli.cli.app import COMMANDS, command_function
 
     out: dict[Path, set[str]] = {}
-    for command in app.registered_commands:
-        fn = inspect.unwrap(command.callback)
+    for name in COMMANDS:
+        fn = inspect.unwrap(command_function(name))
         out.setdefault(Path(inspect.getsourcefile(fn)).resolve(), set()).add(fn.__qualname__)
     return out
 

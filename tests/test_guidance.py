@@ -213,18 +213,12 @@ def test_default_position_tolerance_is_one_millimetre(
         meta = json.loads((tmp_path / "s.meta.json").read_text())
         assert meta["solver"]["pos_tol"] * scale == pytest.approx(1e-3, rel=1e-12)
     import dcmik_cli.api as api
-    import dcmik_cli.application as application  # the API solves through the application layer
 
-    seen = []
-    real = application.solve
-    monkeypatch.setattr(
-        application,
-        "solve",
-        lambda arm, targets, config, **kw: seen.append(config) or real(arm, targets, config, **kw),
-    )
     ik = api.IK.from_urdf(PANDA, ee_link="panda_hand")
-    ik.solve([0.5, 0.1, 0.4], iterations=1)
-    assert seen[-1].pos_tol * ik.arm.scale == pytest.approx(1e-3, rel=1e-12)
+    # the per-call path and the application layer's (another method) finish the settings alike
+    for method in ("exact", "fd"):
+        meta = ik.solve([0.5, 0.1, 0.4], iterations=1, method=method).meta
+        assert meta["solver"]["pos_tol"] * ik.arm.scale == pytest.approx(1e-3, rel=1e-12)
 
 
 # --- 3 and 4. training speaks in millimetres, one line per epoch in a log -------------------------

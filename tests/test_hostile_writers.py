@@ -17,7 +17,7 @@ import pytest
 import typer
 from cli_run import dcmik_in_process
 
-from dcmik_cli.cli.app import app
+from dcmik_cli.cli.app import COMMANDS, app, command_function
 from dcmik_cli.errors import DcmikError
 from dcmik_cli.io import atomic_path, command_files, files_of_command
 
@@ -31,7 +31,7 @@ VICTIM = b"precious input bytes"
 def _commands() -> dict[str, tuple[Any, Any]]:
     """command name -> (the registered function, its click command)."""
     group = typer.main.get_command(app)
-    registered = {info.name: info.callback for info in app.registered_commands}
+    registered = {name: command_function(name) for name in COMMANDS}
     return {name: (registered[name], cmd) for name, cmd in group.commands.items()}
 
 

@@ -18,7 +18,7 @@ import torch
 from torch import Tensor
 
 from dcmik_cli import fastkin
-from dcmik_cli.kinematics import nearest_equivalent
+from dcmik_cli.kinematics import full_turn_joints, nearest_equivalent
 from dcmik_cli.solvers.config import SolveConfig, SolveResult
 
 
@@ -32,8 +32,7 @@ def eligible(arm: Any, config: SolveConfig, device: torch.device, pose_source: A
 @functools.lru_cache(maxsize=64)
 def _full_turns(arm: Any) -> bool:
     """Whether a joint's range spans a full turn (:func:`~dcmik_cli.kinematics.nearest_equivalent`)."""
-    q = torch.zeros(1, arm.dof, dtype=torch.float64)
-    return nearest_equivalent(arm, q, q + 1.0) is not q
+    return any(full_turn_joints(arm))
 
 
 @functools.lru_cache(maxsize=64)
@@ -120,3 +119,67 @@ def exact_solve(
         plant_queries=queries,
         stalled=stalled,
     )
+
+
+class MetresSolve:
+    """One solve's fixed work, done once (:func:`dcmik_cli.application.fast_solver` makes it for the API):
+    the kernel's tensors for ``arm`` and a finished ``config``, so that a call converts its arrays and
+    makes one compiled call (``fastkin.cpp``'s ``exact_solve_metres``): poses in metres and quaternions
+    in, checked and solved, joints and achieved poses in metres and quaternions out.
+
+    ``checks`` are the reference path's refusals and warnings that the kernel tests (:mod:`dcmik_cli.units`'
+    finite and bounded numbers and non-zero quaternions, :func:`~dcmik_cli.targets.check_reach`'s reach,
+    :func:`~dcmik_cli.solutions.check_start`'s limits): where any would speak, the call returns ``None``
+    and the caller takes the reference path, which says it.
+    """
+
+    def __init__(self, arm: Any, config: SolveConfig, base: np.ndarray, checks: tuple[float, ...]) -> None:
+        from dcmik_cli.solvers.loop import PAD_LIMIT, RESTART_STREAM, STALL_GAIN, STALL_REL
+
+        constants = {"stall_gain": STALL_GAIN, "stall_rel": STALL_REL, "restart_stream": RESTART_STREAM}
+        free, weights, gains, fparams, iparams = _settings(
+            arm, config, tuple(sorted({**constants, "pad_limit": PAD_LIMIT}.items()))
+        )
+        lower, upper = _limits(arm)
+        self.arm, self.config, self.dof = arm, config, arm.dof
+        self.base = torch.as_tensor(np.asarray(base, dtype=np.float64).reshape(1, arm.dof))
+        self._call = fastkin.ops().exact_solve_metres
+        self._tensors = (fastkin.chain_tensor(arm), lower, upper, free, weights, gains, fparams, iparams)
+        self._tail = (torch.tensor(full_turn_joints(arm), dtype=torch.bool), torch.tensor(checks, dtype=torch.float64))
+
+    def __call__(self, poses: np.ndarray, start: np.ndarray | None) -> tuple[SolveResult, Any, Any] | None:
+        """``(result, xyzquat (N, 7), targets (N, 9))`` of ``poses (N, 3 | 7)`` (float64) from ``start``
+        (``(R, dof)`` float64, R = 1 or N; ``None``: the default start), or ``None`` where a check speaks."""
+        t0 = time.perf_counter()
+        base = self.base if start is None else torch.from_numpy(start)
+        out = self._call(self._tensors[0], torch.from_numpy(poses), base, *self._tensors[1:], *self._tail)
+        if not out:
+            return None
+        f, n, t = (x.numpy() for x in out)  # three flat buffers, split into contiguous views
+        N, d = len(poses), self.dof
+        a, b, c = N * d, N * (d + 9), N * (d + 11)
+        q, pose, pos_err, rot_err, xyzquat, targets = (
+            f[:a],
+            f[a:b],
+            f[b : b + N],
+            f[b + N : c],
+            f[c : c + 7 * N],
+            f[c + 7 * N :],
+        )
+        length = len(t) // (N + 1)
+        result = SolveResult(
+            q=q.reshape(N, d),
+            pose=pose.reshape(N, 9),
+            pos_err=pos_err,
+            rot_err=rot_err,
+            iterations=n[:N],
+            converged=n[3 * N : 4 * N].astype(bool),
+            mse_curve=t[:length],
+            trace_mse=t[length:].reshape(length, N),
+            seconds=time.perf_counter() - t0,
+            restart=n[N : 2 * N],
+            plant_queries=n[2 * N : 3 * N],
+            stalled=n[4 * N :].astype(bool),
+        )
+        xyzquat, targets = xyzquat.reshape(N, 7), targets.reshape(N, 9)
+        return result, xyzquat, targets

@@ -1,0 +1,72 @@
+"""Start-up (issue 21): what ``dcmik`` imports before it does anything. Structural, never timed: a fresh
+interpreter runs the command line and reports which heavy modules ended up in ``sys.modules``.
+
+``dcmik --version`` and the help need none of torch, PyBullet, matplotlib and pyarrow; a command's
+module (and what it needs) is imported when that command runs or shows its own help
+(:class:`~dcmik_cli.cli.app.LazyGroup`).
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from dcmik_cli.cli.app import COMMANDS, command_help, load_command
+
+HEAVY = ("torch", "pybullet", "matplotlib", "pyarrow")
+
+
+def _imports(*args: str) -> tuple[set[str], str]:
+    """``(the heavy modules imported, stdout)`` of ``dcmik ARGS`` in a fresh interpreter."""
+    code = (
+        "import json, sys\n"
+        "from dcmik_cli.cli.app import main\n"
+        "try:\n"
+        f"    main({list(args)!r})\n"
+        "except SystemExit:\n"
+        "    pass\n"
+        f"print(json.dumps([m for m in {HEAVY!r} if m in sys.modules]), file=sys.stderr)\n"
+    )
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    return set(json.loads(run.stderr.strip().splitlines()[-1])), run.stdout
+
+
+@pytest.mark.parametrize("args", [("--version",), ("--help",), ()])
+def test_version_and_help_import_nothing_heavy(args: tuple[str, ...]) -> None:
+    heavy, out = _imports(*args)
+    assert heavy == set(), f"dcmik {' '.join(args)} imported {sorted(heavy)}"
+    if args == ("--version",):
+        assert out.startswith("dcmik ")
+    else:
+        assert all(name in out for name in COMMANDS), out
+
+
+def test_python_m_dcmik_starts_light() -> None:
+    """``python -m dcmik_cli --version``: the module the console script's ``main`` lives in, run as users run it."""
+    code = (
+        "import runpy, sys\n"
+        "sys.argv = ['dcmik', '--version']\n"
+        "try:\n"
+        "    runpy.run_module('dcmik_cli', run_name='__main__')\n"
+        "except SystemExit as exc:\n"
+        "    assert exc.code in (0, None), exc.code\n"
+        f"print('HEAVY', *[m for m in {HEAVY!r} if m in sys.modules], file=sys.stderr)\n"
+    )
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr
+    assert run.stdout.startswith("dcmik "), run.stdout
+    assert [line.split()[1:] for line in run.stderr.splitlines() if line.startswith("HEAVY")] == [[]], run.stderr
+
+
+def test_a_command_that_runs_imports_what_it_needs() -> None:
+    heavy, out = _imports("solve", "--help")
+    assert "torch" in heavy and "--method" in out  # its options come from the solver's settings
+
+
+@pytest.mark.parametrize("name", list(COMMANDS))
+def test_the_root_help_lists_each_command_by_its_own_help(name: str) -> None:
+    assert command_help(name) == load_command(name).help
+    assert command_help(name).strip()
