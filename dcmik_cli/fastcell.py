@@ -77,13 +77,38 @@ def _build_lock(folder: Path) -> Iterator[None]:
             fcntl.flock(f, fcntl.LOCK_UN)
 
 
+def build_folder(name: str) -> Path:
+    """Where ``torch.utils.cpp_extension`` builds extension ``name`` (its ``_get_build_directory``),
+    worked out without importing it: it imports setuptools, a third of a second of every start-up that
+    only loads a library built before. tests/test_startup.py holds the two equal; a wrong answer would
+    cost only that import (:func:`load_extension` asks torch where this folder holds no finished build)."""
+    root = os.environ.get("TORCH_EXTENSIONS_DIR")
+    if root is None:
+        import torch._appdirs
+
+        hip, cuda = torch.version.hip, torch.version.cuda
+        accelerator = f"rocm{hip.replace('.', '')}" if hip else f"cu{cuda.replace('.', '')}" if cuda else "cpu"
+        python = f"py{sys.version_info.major}{sys.version_info.minor}{getattr(sys, 'abiflags', '')}"
+        cache = os.path.realpath(torch._appdirs.user_cache_dir(appname="torch_extensions"))
+        root = os.path.join(cache, f"{python}_{accelerator}")
+    return Path(root) / name
+
+
 def load_extension(prefix: str, source: Path, flags: list[str]) -> None:
     """Build (once per machine, source and flags) and load the torch extension ``source``; raises where
     it cannot (no compiler, a failed build). Shared by :mod:`dcmik_cli.fastkin`."""
-    from torch.utils.cpp_extension import _get_build_directory, load
-
     tag = hashlib.sha256(source.read_bytes() + " ".join(flags).encode()).hexdigest()[:12]
     name = f"{prefix}_{tag}"
+    folder = build_folder(name)
+    library, done = folder / f"{name}.so", folder / "dcmik.built"
+    if done.exists():  # built before: no need to ask torch's builder (and import setuptools) where
+        try:
+            torch.ops.load_library(str(library))
+            return
+        except OSError:  # deleted or damaged since: torch's builder below tries again
+            pass
+    from torch.utils.cpp_extension import _get_build_directory, load
+
     folder = Path(_get_build_directory(name, False))
     library, done = folder / f"{name}.so", folder / "dcmik.built"
     if done.exists():

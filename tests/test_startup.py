@@ -8,9 +8,11 @@ module (and what it needs) is imported when that command runs or shows its own h
 
 from __future__ import annotations
 
+import contextlib
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -70,3 +72,28 @@ def test_a_command_that_runs_imports_what_it_needs() -> None:
 def test_the_root_help_lists_each_command_by_its_own_help(name: str) -> None:
     assert command_help(name) == load_command(name).help
     assert command_help(name).strip()
+
+
+def test_the_compiled_kernels_load_without_torchs_extension_builder() -> None:
+    """A kernel built before loads without ``torch.utils.cpp_extension`` (it imports setuptools), from
+    the folder torch's builder would use."""
+    from torch.utils.cpp_extension import _get_build_directory
+
+    from dcmik_cli import fastcell, fastkin
+
+    if fastkin.ops() is None:
+        pytest.skip(f"the compiled kernels did not build: {fastkin.build_error()}")
+    name = "dcmik_fastkin_probe"
+    torch_folder = Path(_get_build_directory(name, False))  # made by torch's builder: removed again
+    with contextlib.suppress(OSError):
+        torch_folder.rmdir()
+    assert fastcell.build_folder(name) == torch_folder
+    code = (
+        "import sys\n"
+        "from dcmik_cli import fastkin\n"
+        "assert fastkin.ops() is not None, fastkin.build_error()\n"
+        "print('torch.utils.cpp_extension' in sys.modules)\n"
+    )
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr
+    assert run.stdout.split() == ["False"], run.stdout
