@@ -601,4 +601,4 @@ def fast_solver(
     tool = getattr(arm, "tool", None)  # as check_reach: a tool frame reaches its offset farther
     reach = 1.0 + (float(np.linalg.norm(tool.xyz)) / arm.scale if tool is not None else 0.0)
     checks = (float(arm.scale), MAX_COORDINATE, reach, START_SLACK, HALF_TURN_W)
-    return fast_exact.MetresSolve(arm, config, default_start(arm), checks)
+    return fast_exact.MetresSolve.make(arm, config, default_start(arm), checks)

@@ -94,9 +94,9 @@ def build_folder(name: str) -> Path:
     return Path(root) / name
 
 
-def load_extension(prefix: str, source: Path, flags: list[str]) -> None:
+def load_extension(prefix: str, source: Path, flags: list[str]) -> Path:
     """Build (once per machine, source and flags) and load the torch extension ``source``; raises where
-    it cannot (no compiler, a failed build). Shared by :mod:`dcmik_cli.fastkin`."""
+    it cannot (no compiler, a failed build). Shared by :mod:`dcmik_cli.fastkin`. Returns the library."""
     tag = hashlib.sha256(source.read_bytes() + " ".join(flags).encode()).hexdigest()[:12]
     name = f"{prefix}_{tag}"
     folder = build_folder(name)
@@ -104,7 +104,7 @@ def load_extension(prefix: str, source: Path, flags: list[str]) -> None:
     if done.exists():  # built before: no need to ask torch's builder (and import setuptools) where
         try:
             torch.ops.load_library(str(library))
-            return
+            return library
         except OSError:  # deleted or damaged since: torch's builder below tries again
             pass
     from torch.utils.cpp_extension import _get_build_directory, load
@@ -116,7 +116,7 @@ def load_extension(prefix: str, source: Path, flags: list[str]) -> None:
         # again, in every process, several at once under torchrun)
         try:
             torch.ops.load_library(str(library))
-            return
+            return library
         except OSError:  # deleted or damaged since: build it again
             done.unlink(missing_ok=True)
     # "dcmik.built" only once a build has loaded, so a library that a killed link left
@@ -134,6 +134,7 @@ def load_extension(prefix: str, source: Path, flags: list[str]) -> None:
                 verbose=False,
             )
             done.write_text(tag + "\n")
+    return library
 
 
 def enabled() -> bool:

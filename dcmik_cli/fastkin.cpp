@@ -662,98 +662,81 @@ at::Tensor pose_to_xyzquat(const at::Tensor& pose_in, double scale, double half_
 }
 
 
-// The API's one call per solve (fast_exact.MetresSolve): poses (N, 3 | 7) in metres and x, y, z, w
-// quaternions checked and made 9-vectors (units.poses_from_metres), solved (solve_targets), whole
-// turns moved to the equivalent nearest the start (kinematics.nearest_equivalent, where `turns`), the
-// achieved poses made metres and quaternions again (pose_to_xyzquat). `checks` = [scale, max
-// coordinate, reach (arm lengths), start slack, half-turn w]. Anything the reference path would refuse
-// or warn about (a non-finite or absurd number, a zero quaternion, a target beyond the reach, a start
-// outside the limits) returns an empty list: the caller then takes the reference path, which says why.
-// Otherwise three flat buffers: float64 [q (N, dof), pose (N, 9), pos_err (N), rot_err (N), xyzquat
-// (N, 7), targets (N, 9)], int64 [iterations, restart, queries, converged, stalled (N each)] and
-// float64 [curve (length), trace (length, N)].
-std::vector<at::Tensor> exact_solve_metres(const at::Tensor& chain_in, const at::Tensor& poses_in, const at::Tensor& base_in,
-                                           const at::Tensor& lower_in, const at::Tensor& upper_in, const at::Tensor& free_in,
-                                           const at::Tensor& weights_in, const at::Tensor& gains_in,
-                                           const at::Tensor& fparams_in, const at::Tensor& iparams_in,
-                                           const at::Tensor& turns_in, const at::Tensor& checks_in) {
-  TORCH_CHECK(poses_in.scalar_type() == at::kDouble && base_in.scalar_type() == at::kDouble, "fastkin: float64 only");
-  TORCH_CHECK(poses_in.dim() == 2 && (poses_in.size(1) == 3 || poses_in.size(1) == 7) && base_in.dim() == 2,
-              "fastkin: poses must be (N, 3) or (N, 7), starts (R, dof)");
-  const at::Tensor chain = chain_in.contiguous(), poses = poses_in.contiguous(), base = base_in.contiguous();
-  const at::Tensor lower = lower_in.contiguous(), upper = upper_in.contiguous(), checks = checks_in.contiguous();
-  const at::Tensor free_t = free_in.to(at::kBool).contiguous(), weights = weights_in.contiguous();
-  const at::Tensor gains = gains_in.contiguous(), fp = fparams_in.contiguous(), ip = iparams_in.contiguous();
-  const at::Tensor turns = turns_in.to(at::kBool).contiguous();
-  check_chain(base, chain);
-  const int64_t N = poses.size(0), W = poses.size(1), dof = base.size(1), R = base.size(0);
-  TORCH_CHECK(lower.numel() == dof && upper.numel() == dof && turns.numel() == dof, "fastkin: bad limits");
-  const double* c = checks.data_ptr<double>();
+}  // namespace
+
+// The API's one call per solve (fast_exact.MetresSolve, through ctypes: no dispatcher, no tensors):
+// poses (N, 3 | 7) in metres and x, y, z, w quaternions checked and made 9-vectors
+// (units.poses_from_metres), solved (solve_targets), whole turns moved to the equivalent nearest the
+// start (kinematics.nearest_equivalent, where `turns`), the achieved poses made metres and quaternions
+// again (pose_to_xyzquat). `base` (R, dof), R = 1 or N. `checks` = [scale, max coordinate, reach (arm
+// lengths), start slack, half-turn w]; fparams and iparams as exact_solve's. Writes float64 `fb` [q (N,
+// dof), pose (N, 9), pos_err (N), rot_err (N), xyzquat (N, 7), targets (N, 9)], int64 `nb` [iterations,
+// restart, queries, converged, stalled (N each)] and float64 `tb` [curve (tlen), trace (tlen, N)], tlen =
+// iterations + 1 (at most pad_limit). Returns 0; 1 where the reference path would refuse or warn (a
+// non-finite or absurd number, a zero quaternion, a target beyond the reach, a start outside the
+// limits: the caller then takes that path, which says why); 2 on shapes it cannot take.
+extern "C" __attribute__((visibility("default"))) int64_t dcmik_exact_solve_metres(const double* chain, int64_t dof, const double* poses, int64_t N, int64_t W,
+                                            const double* b, int64_t R, const double* lo, const double* hi,
+                                            const bool* free, const double* weights, const double* gains,
+                                            const double* f, const int64_t* n, const bool* turns, const double* c,
+                                            double* fb, int64_t* nb, double* tb, int64_t tlen) {
+  if (N <= 0 || dof <= 0 || !(W == 3 || W == 7) || !(R == 1 || R == N)) return 2;
   const double scale = c[0], max_coord = c[1], reach = c[2], slack = c[3], half_turn_w = c[4];
-  const double *lo = lower.data_ptr<double>(), *hi = upper.data_ptr<double>();
-  if (N == 0 || !(R == 1 || R == N)) return {};
-  const double* b = base.data_ptr<double>();
   for (int64_t k = 0; k < R * dof; ++k) {
     const int64_t j = k % dof;
-    if (!std::isfinite(b[k]) || b[k] < lo[j] - slack || b[k] > hi[j] + slack) return {};
+    if (!std::isfinite(b[k]) || b[k] < lo[j] - slack || b[k] > hi[j] + slack) return 1;
   }
-  auto f64 = poses.options();
-  at::Tensor fbuf = at::empty({N * (dof + 27)}, f64), nbuf = at::empty({N * 5}, f64.dtype(at::kLong));
-  double* fb = fbuf.data_ptr<double>();
   double *xyzquat = fb + N * (dof + 11), *targets = fb + N * (dof + 18);
-  const double* a = poses.data_ptr<double>();
+  const double* a = poses;
   double* z = targets;
-  for (int64_t n = 0; n < N; ++n, a += W, z += 9) {
+  for (int64_t i = 0; i < N; ++i, a += W, z += 9) {
     double r2 = 0.0;
     for (int k = 0; k < 3; ++k) {
-      if (!std::isfinite(a[k]) || std::fabs(a[k]) > max_coord) return {};
+      if (!std::isfinite(a[k]) || std::fabs(a[k]) > max_coord) return 1;
       z[k] = a[k] / scale;
-      if (std::fabs(z[k]) > max_coord) return {};
+      if (std::fabs(z[k]) > max_coord) return 1;
       r2 += z[k] * z[k];
     }
-    if (!(std::sqrt(r2) <= reach)) return {};
+    if (!(std::sqrt(r2) <= reach)) return 1;
     double x = 0.0, y = 0.0, qz = 0.0, w = 1.0;
     if (W == 7) {
       double big = 0.0;
       for (int k = 3; k < 7; ++k) {
-        if (!std::isfinite(a[k])) return {};
+        if (!std::isfinite(a[k])) return 1;
         big = std::max(big, std::fabs(a[k]));
       }
       // units.normalise_quaternions: scaled by the largest component first (no overflow)
       const double sc = big > 0 ? big : 1.0;
       const double u[4] = {a[3] / sc, a[4] / sc, a[5] / sc, a[6] / sc};
       const double inner = std::sqrt(u[0] * u[0] + u[1] * u[1] + u[2] * u[2] + u[3] * u[3]);
-      if (!(big * inner >= 1e-9)) return {};
+      if (!(big * inner >= 1e-9)) return 1;
       x = u[0] / inner, y = u[1] / inner, qz = u[2] / inner, w = u[3] / inner;
     }
     // units.quat_to_matrix's columns 2 (z axis) and 0 (x axis)
     z[3] = 2 * (x * qz + y * w), z[4] = 2 * (y * qz - x * w), z[5] = 1 - 2 * (x * x + y * y);
     z[6] = 1 - 2 * (y * y + qz * qz), z[7] = 2 * (x * y + qz * w), z[8] = 2 * (x * qz - y * w);
   }
-  std::vector<double> sw;
-  const Settings s = make_settings(fp, ip, weights, gains, lower, upper, free_t, sw, N, 0);
-  const Out o = layout(fb, nbuf.data_ptr<int64_t>(), N, dof);
-  const auto curves = solve_targets(s, chain.data_ptr<double>(), dof, targets, b, R, o);
-  const int64_t length = curve_length(s, curves);
-  at::Tensor tbuf = at::empty({length * (N + 1)}, f64);
-  double* tb = tbuf.data_ptr<double>();
-  fill_trace(curves, length, tb + length, N, tb, 1);
-  const bool* tu = turns.data_ptr<bool>();
+  std::vector<double> sw(9);
+  for (int k = 0; k < 9; ++k) sw[k] = std::sqrt(weights[k]);
+  const Settings s{f[0], f[1], f[2], f[3], f[4], f[5] != 0.0, n[0] != 0, N, n[2], n[3], n[4], n[5], n[6], n[7],
+                   0, n[9], weights, sw.data(), gains, lo, hi, free};
+  if (tlen != s.T + 1 || tlen > s.pad_limit) return 2;
+  const Out o = layout(fb, nb, N, dof);
+  const auto curves = solve_targets(s, chain, dof, targets, b, R, o);
+  fill_trace(curves, tlen, tb + tlen, N, tb, 1);
   constexpr double TURN = 6.283185307179586;  // kinematics.TURN
-  for (int64_t n = 0; n < N; ++n)  // kinematics.nearest_equivalent, to the start projected onto the limits
+  for (int64_t i = 0; i < N; ++i)  // kinematics.nearest_equivalent, to the start projected onto the limits
     for (int64_t j = 0; j < dof; ++j) {
-      if (!tu[j]) continue;
-      double& v = o.q[n * dof + j];
-      const double ref = std::min(std::max(b[(R == 1 ? 0 : n) * dof + j], lo[j]), hi[j]);
+      if (!turns[j]) continue;
+      double& v = o.q[i * dof + j];
+      const double ref = std::min(std::max(b[(R == 1 ? 0 : i) * dof + j], lo[j]), hi[j]);
       double e = v + TURN * std::nearbyint((ref - v) / TURN);
       e = e - TURN * std::ceil(std::max(e - hi[j], 0.0) / TURN) + TURN * std::ceil(std::max(lo[j] - e, 0.0) / TURN);
       if (e >= lo[j] - 1e-9 && e <= hi[j] + 1e-9) v = std::min(std::max(e, lo[j]), hi[j]);
     }
   xyzquat_rows(o.pose, N, scale, half_turn_w, xyzquat);
-  return {fbuf, nbuf, tbuf};
+  return 0;
 }
-
-}  // namespace
 
 TORCH_LIBRARY(dcmik_fastkin, m) {
   m.def("fk(Tensor q, Tensor chain) -> Tensor");
@@ -762,9 +745,6 @@ TORCH_LIBRARY(dcmik_fastkin, m) {
   m.def(
       "exact_solve(Tensor chain, Tensor targets, Tensor base, Tensor lower, Tensor upper, Tensor free, "
       "Tensor weights, Tensor gains, Tensor fparams, Tensor iparams, int n_targets, int first_target) -> Tensor[]");
-  m.def(
-      "exact_solve_metres(Tensor chain, Tensor poses, Tensor base, Tensor lower, Tensor upper, Tensor free, "
-      "Tensor weights, Tensor gains, Tensor fparams, Tensor iparams, Tensor turns, Tensor checks) -> Tensor[]");
 }
 
 TORCH_LIBRARY_IMPL(dcmik_fastkin, CPU, m) {
@@ -772,5 +752,4 @@ TORCH_LIBRARY_IMPL(dcmik_fastkin, CPU, m) {
   m.impl("fk_jac", &fk_jac);
   m.impl("pose_to_xyzquat", &pose_to_xyzquat);
   m.impl("exact_solve", &exact_solve);
-  m.impl("exact_solve_metres", &exact_solve_metres);
 }

@@ -43,12 +43,25 @@ def ops() -> Any | None:
         try:
             from dcmik_cli import fastcell
 
-            fastcell.load_extension("dcmik_fastkin", SOURCE, ["-O3", *fastcell.cpu_flags()])
+            _state["library"] = fastcell.load_extension("dcmik_fastkin", SOURCE, ["-O3", *fastcell.cpu_flags()])
             _state["ops"] = torch.ops.dcmik_fastkin
         except Exception as exc:  # no compiler, no headers, a failed build: pure torch remains
             text = str(exc).strip()
             _state["error"] = f"{type(exc).__name__}: {text.splitlines()[-1] if text else ''}"
     return _state["ops"]
+
+
+def c_function(name: str) -> Any | None:
+    """The library's plain C function ``name`` (``fastkin.cpp``'s ``extern "C"``), for :mod:`ctypes`:
+    a call without torch's dispatcher and tensors, for the API's per-call path; ``None`` without the
+    compiled kernels."""
+    if ops() is None:
+        return None
+    if "cdll" not in _state:
+        import ctypes
+
+        _state["cdll"] = ctypes.CDLL(str(_state["library"]))
+    return getattr(_state["cdll"], name)
 
 
 def build_error() -> str | None:

@@ -1,5 +1,5 @@
 """The API's per-call path (issue 21): ``IK.solve`` of a few poses with the exact method makes one
-compiled call (``fastkin.cpp``'s ``exact_solve_metres``) with the settings' fixed work done once per
+compiled call (``fastkin.cpp``'s ``dcmik_exact_solve_metres``) with the settings' fixed work done once per
 :class:`~dcmik_cli.api.IK`. Its reference is the application layer's path (``IK._reference_solve``,
 :func:`~dcmik_cli.application.run_solve`), which every other call takes: the same answers, the same
 refusals and warnings in the same words, the same metadata.

@@ -123,17 +123,21 @@ def exact_solve(
 
 class MetresSolve:
     """One solve's fixed work, done once (:func:`dcmik_cli.application.fast_solver` makes it for the API):
-    the kernel's tensors for ``arm`` and a finished ``config``, so that a call converts its arrays and
-    makes one compiled call (``fastkin.cpp``'s ``exact_solve_metres``): poses in metres and quaternions
-    in, checked and solved, joints and achieved poses in metres and quaternions out.
+    the kernel's arrays for ``arm`` and a finished ``config``, so that a call allocates its outputs and
+    makes one compiled call (``fastkin.cpp``'s ``dcmik_exact_solve_metres`` through :mod:`ctypes`: no
+    dispatcher, no tensors): poses in metres and quaternions in, checked and solved, joints and achieved
+    poses in metres and quaternions out.
 
     ``checks`` are the reference path's refusals and warnings that the kernel tests (:mod:`dcmik_cli.units`'
     finite and bounded numbers and non-zero quaternions, :func:`~dcmik_cli.targets.check_reach`'s reach,
     :func:`~dcmik_cli.solutions.check_start`'s limits): where any would speak, the call returns ``None``
-    and the caller takes the reference path, which says it.
+    and the caller takes the reference path, which says it. :func:`make` is ``None`` where the kernel
+    cannot run the settings (curves longer than the loop pads, no compiled library).
     """
 
-    def __init__(self, arm: Any, config: SolveConfig, base: np.ndarray, checks: tuple[float, ...]) -> None:
+    def __init__(self, arm: Any, config: SolveConfig, base: np.ndarray, checks: tuple[float, ...], kernel: Any) -> None:
+        import ctypes
+
         from dcmik_cli.solvers.loop import PAD_LIMIT, RESTART_STREAM, STALL_GAIN, STALL_REL
 
         constants = {"stall_gain": STALL_GAIN, "stall_rel": STALL_REL, "restart_stream": RESTART_STREAM}
@@ -142,31 +146,66 @@ class MetresSolve:
         )
         lower, upper = _limits(arm)
         self.arm, self.config, self.dof = arm, config, arm.dof
-        self.base = torch.as_tensor(np.asarray(base, dtype=np.float64).reshape(1, arm.dof))
-        self._call = fastkin.ops().exact_solve_metres
-        self._tensors = (fastkin.chain_tensor(arm), lower, upper, free, weights, gains, fparams, iparams)
-        self._tail = (torch.tensor(full_turn_joints(arm), dtype=torch.bool), torch.tensor(checks, dtype=torch.float64))
+        self.base = np.ascontiguousarray(np.asarray(base, dtype=np.float64).reshape(1, arm.dof))
+        self.length = config.iterations + 1  # the curves' length (make: at most PAD_LIMIT)
+        self._keep = [  # the fixed arrays, alive as long as their addresses are used
+            np.ascontiguousarray(t.numpy() if isinstance(t, Tensor) else t)
+            for t in (
+                fastkin.chain_tensor(arm),
+                lower,
+                upper,
+                free.to(torch.bool),
+                weights,
+                gains,
+                fparams,
+                iparams,
+                np.asarray(full_turn_joints(arm), dtype=np.bool_),
+                np.asarray(checks, dtype=np.float64),
+            )
+        ]
+        chain, lo, hi, fr, w, g, fp, ip, turns, ch = (a.ctypes.data for a in self._keep)
+        self._kernel = kernel
+        self._before = (chain, arm.dof)
+        self._fixed = (lo, hi, fr, w, g, fp, ip, turns, ch)
+        i64, ptr = ctypes.c_int64, ctypes.c_void_p
+        kernel.restype = i64
+        kernel.argtypes = [ptr, i64, ptr, i64, i64, ptr, i64, *[ptr] * 9, ptr, ptr, ptr, i64]
+
+    @classmethod
+    def make(cls, arm: Any, config: SolveConfig, base: np.ndarray, checks: tuple[float, ...]) -> MetresSolve | None:
+        from dcmik_cli.solvers.loop import PAD_LIMIT
+
+        kernel = fastkin.c_function("dcmik_exact_solve_metres")
+        if kernel is None or config.iterations + 1 > PAD_LIMIT:
+            return None
+        return cls(arm, config, base, checks, kernel)
 
     def __call__(self, poses: np.ndarray, start: np.ndarray | None) -> tuple[SolveResult, Any, Any] | None:
-        """``(result, xyzquat (N, 7), targets (N, 9))`` of ``poses (N, 3 | 7)`` (float64) from ``start``
-        (``(R, dof)`` float64, R = 1 or N; ``None``: the default start), or ``None`` where a check speaks."""
+        """``(result, xyzquat (N, 7), targets (N, 9))`` of ``poses (N, 3 | 7)`` (C-contiguous float64)
+        from ``start`` (``(R, dof)`` likewise, R = 1 or N; ``None``: the default start), or ``None`` where
+        a check speaks."""
         t0 = time.perf_counter()
-        base = self.base if start is None else torch.from_numpy(start)
-        out = self._call(self._tensors[0], torch.from_numpy(poses), base, *self._tensors[1:], *self._tail)
-        if not out:
-            return None
-        f, n, t = (x.numpy() for x in out)  # three flat buffers, split into contiguous views
-        N, d = len(poses), self.dof
-        a, b, c = N * d, N * (d + 9), N * (d + 11)
-        q, pose, pos_err, rot_err, xyzquat, targets = (
-            f[:a],
-            f[a:b],
-            f[b : b + N],
-            f[b + N : c],
-            f[c : c + 7 * N],
-            f[c + 7 * N :],
+        base = self.base if start is None else start
+        N, d, L = len(poses), self.dof, self.length
+        f, n, t = np.empty(N * (d + 27)), np.empty(N * 5, dtype=np.int64), np.empty(L * (N + 1))
+        rc = self._kernel(
+            *self._before,
+            poses.ctypes.data,
+            N,
+            poses.shape[1],
+            base.ctypes.data,
+            len(base),
+            *self._fixed,
+            f.ctypes.data,
+            n.ctypes.data,
+            t.ctypes.data,
+            L,
         )
-        length = len(t) // (N + 1)
+        if rc != 0:
+            return None
+        a, b, c = N * d, N * (d + 9), N * (d + 11)
+        q, pose, pos_err, rot_err = f[:a], f[a:b], f[b : b + N], f[b + N : c]
+        xyzquat, targets = f[c : c + 7 * N], f[c + 7 * N :]
         result = SolveResult(
             q=q.reshape(N, d),
             pose=pose.reshape(N, 9),
@@ -174,12 +213,11 @@ class MetresSolve:
             rot_err=rot_err,
             iterations=n[:N],
             converged=n[3 * N : 4 * N].astype(bool),
-            mse_curve=t[:length],
-            trace_mse=t[length:].reshape(length, N),
+            mse_curve=t[:L],
+            trace_mse=t[L:].reshape(L, N),
             seconds=time.perf_counter() - t0,
             restart=n[N : 2 * N],
             plant_queries=n[2 * N : 3 * N],
             stalled=n[4 * N :].astype(bool),
         )
-        xyzquat, targets = xyzquat.reshape(N, 7), targets.reshape(N, 9)
-        return result, xyzquat, targets
+        return result, xyzquat.reshape(N, 7), targets.reshape(N, 9)
