@@ -43,7 +43,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from dcmik_cli.errors import DcmikError, FieldError, name_mismatch, ref
+from dcmik_cli.errors import DcmikError, name_mismatch, ref
+from dcmik_cli.settings import at_least, positive, setting, share, validate
 
 PARAMS_PER_JOINT = 6
 MIN_HOLDOUT_ROWS = 5
@@ -53,26 +54,28 @@ UNCHANGED = 1e-12  # metres / radians: a joint whose parameters all stay below t
 
 @dataclass(frozen=True)
 class CalibrationConfig:
-    """The fit's settings; :meth:`check` refuses bad values as :class:`FieldError` (flag names on the CLI)."""
+    """The fit's settings, each a :func:`~dcmik_cli.settings.setting` from which ``dcmik calibrate``'s
+    option is made (docs/design.md §9.3); :meth:`check` refuses bad values as :class:`FieldError`."""
 
-    holdout: float = 0.2  # share of the rows kept out of the fit, to report the error on
-    seed: int = 0  # which rows are held out
-    iterations: int = 50  # Levenberg–Marquardt steps at most
-    pos_sigma: float = 5e-5  # m: the tracker's position noise (weights the residual)
-    rot_sigma: float = 3e-4  # rad: the tracker's rotation noise
-    prior_pos: float = 0.01  # m: prior standard deviation of an origin's shift from nominal
-    prior_rot: float = 0.02  # rad: prior standard deviation of an origin's turn and of a zero offset
-    rcond: float = 1e-10  # singular values below rcond × the largest are truncated in a step
+    # share of the rows kept out of the fit, to report the error on
+    holdout: float = setting(0.2, "share of the rows held out to report on", check=share)
+    seed: int = setting(0, "which rows are held out", check=at_least(0))
+    iterations: int = setting(50, "Levenberg-Marquardt steps at most", check=at_least(1))
+    # the tracker's noise weights the residual
+    pos_sigma: float = setting(5e-5, "tracker position noise, metres", check=positive)
+    rot_sigma: float = setting(3e-4, "tracker rotation noise, radians", check=positive)
+    prior_pos: float = setting(0.01, "prior std of an origin's shift from nominal, metres", check=positive)
+    prior_rot: float = setting(0.02, "prior std of an origin's turn or zero offset, radians", check=positive)
+    rcond: float = setting(
+        1e-10, "singular values below rcond × the largest are truncated in a step", check=positive, flag=None
+    )
+
+    def __post_init__(self) -> None:
+        validate(self)
 
     def check(self) -> None:
-        if not (0.0 < self.holdout < 1.0):
-            raise FieldError("holdout", f"must lie in (0, 1), got {self.holdout}")
-        if self.iterations < 1:
-            raise FieldError("iterations", f"must be at least 1, got {self.iterations}")
-        for name in ("pos_sigma", "rot_sigma", "prior_pos", "prior_rot", "rcond"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value > 0.0):
-                raise FieldError(name, f"must be a positive number, got {value}")
+        """Every field's bound (also run on construction)."""
+        validate(self)
 
 
 @dataclass(frozen=True)

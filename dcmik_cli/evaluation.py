@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field, replace
-from numbers import Integral
 from typing import Any
 
 import numpy as np
@@ -24,6 +23,7 @@ from dcmik_cli.arms import Arm
 from dcmik_cli.checkpoint import Checkpoint
 from dcmik_cli.errors import DcmikError, FieldError, ref
 from dcmik_cli.kinematics import pose_errors
+from dcmik_cli.settings import at_least, setting, validate
 from dcmik_cli.solvers import SOLVERS, SolveConfig, SolveResult, eval_methods, solve
 
 # The built-in rows of every table, side by side (a method registered later adds its own rows).
@@ -32,31 +32,40 @@ METHODS: dict[str, SolveConfig] = eval_methods()
 FIGURE_TARGETS = 3
 
 
-def _all_methods() -> tuple[str, ...]:
-    return tuple(eval_methods())
+def _methods_help() -> str:  # from the registry when the help is shown: a method registered later shows too
+    return f"comma-separated rows, default all: {', '.join(eval_methods())}"
+
+
+def _check_methods(name: str, value: Any) -> None:
+    known = eval_methods()
+    unknown = [m for m in value if m not in known]
+    if unknown or not value:
+        raise FieldError(name, f"{', '.join(unknown) or '(none)'} unknown; choose from {', '.join(known)}")
 
 
 @dataclass(frozen=True)
 class EvalConfig:
-    """Settings of one evaluation; validated on construction (fields, not flags)."""
+    """Settings of one evaluation; validated on construction (fields, not flags).
 
-    targets: int = 100
-    iterations: int = 500
-    seed: int = 0
-    forward_samples: int = 2000
-    methods: tuple[str, ...] = field(default_factory=_all_methods)
-    conditions: bool = True
-    restarts: int = 0  # the paper's protocol: one start per target
+    Every field is a :func:`~dcmik_cli.settings.setting` (default, bound, help, flag), and ``dcmik
+    eval``'s options are made from them (docs/design.md §9.3). ``methods`` is the rows' names, or a text
+    ``all`` / ``a,b`` (the flag's), parsed on construction."""
+
+    targets: int = setting(100, "random reachable targets", check=at_least(1))
+    iterations: int = setting(500, "solver iterations", check=at_least(1))
+    seed: int = setting(0, "random seed", check=at_least(0))
+    forward_samples: int = setting(2000, "fresh samples of the model's forward error", check=at_least(1), flag=None)
+    methods: tuple[str, ...] = setting("all", _methods_help, check=_check_methods, option_type=str)
+    conditions: bool = setting(True, "the paper's difficult cases", negatable=True)
+    # the paper's protocol: one start per target
+    restarts: int = setting(0, "extra random starts per target (paper: 0)", check=at_least(0))
 
     def __post_init__(self) -> None:
-        for name, least in (("targets", 1), ("iterations", 1), ("restarts", 0), ("seed", 0)):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, Integral) or value < least:
-                raise FieldError(name, f"must be at least {least}, got {value}")
-        known = eval_methods()
-        unknown = [m for m in self.methods if m not in known]
-        if unknown or not self.methods:
-            raise FieldError("methods", f"{', '.join(unknown) or '(none)'} unknown; choose from {', '.join(known)}")
+        if isinstance(self.methods, str):  # the flag's text: all, or comma-separated rows
+            text = self.methods.strip()
+            rows = tuple(eval_methods()) if text == "all" else tuple(m.strip() for m in text.split(",") if m.strip())
+            object.__setattr__(self, "methods", rows)
+        validate(self)
 
 
 @dataclass

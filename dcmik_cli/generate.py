@@ -17,25 +17,24 @@ import numpy as np
 
 from dcmik_cli.arms import Arm
 from dcmik_cli.datasets import dataset_meta, write_parquet
-from dcmik_cli.errors import DcmikError, FieldError, ref
+from dcmik_cli.errors import ref
 from dcmik_cli.io import check_output
+from dcmik_cli.settings import at_least, setting, validate
 
 SAMPLER = "uniform"
 
 
 @dataclass(frozen=True)
 class GenDataConfig:
-    samples: int
-    seed: int
-    chunk: int = 50_000  # rows per Parquet row group and per sampling batch
+    """Settings of one dataset; every field a :func:`~dcmik_cli.settings.setting`, from which ``dcmik
+    gen-data``'s ``--samples`` and ``--seed`` are made (docs/design.md §9.3)."""
+
+    samples: int = setting(20_000, "number of samples", check=at_least(1))
+    seed: int = setting(0, "random seed", check=at_least(0))
+    chunk: int = setting(50_000, "rows per Parquet row group and per sampling batch", check=at_least(1), flag=None)
 
     def __post_init__(self) -> None:
-        if isinstance(self.samples, bool) or not isinstance(self.samples, int) or self.samples < 1:
-            raise FieldError("samples", f"must be at least 1, got {self.samples}")
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
-            raise FieldError("seed", f"must be a non-negative integer, got {self.seed}")
-        if isinstance(self.chunk, bool) or not isinstance(self.chunk, int) or self.chunk < 1:
-            raise DcmikError("chunk must be at least 1")
+        validate(self)
 
 
 @dataclass(frozen=True)

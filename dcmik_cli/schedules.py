@@ -20,9 +20,11 @@ from __future__ import annotations
 
 import math
 from abc import ABC, abstractmethod
-from typing import TYPE_CHECKING, ClassVar, TypeVar
+from typing import TYPE_CHECKING, ClassVar
 
 import torch
+
+from dcmik_cli.registry import Registry
 
 if TYPE_CHECKING:
     from dcmik_cli.training import TrainConfig
@@ -36,20 +38,15 @@ DEFAULT_EPOCHS = 60
 DEFAULT_WARMUP = 0.03  # fraction of all steps
 DEFAULT_FINAL_LR_RATIO = 1e-3
 
-SCHEDULES: dict[str, type[Schedule]] = {}
-S_ = TypeVar("S_", bound="type[Schedule]")
-
-
-def register_schedule(cls: S_) -> S_:
-    """Class decorator: make ``cls`` the schedule ``cls.name`` of ``dcmik train --schedule``."""
-    SCHEDULES[cls.name] = cls
-    return cls
+SCHEDULES: Registry[Schedule] = Registry("schedule")  # name -> Schedule class, in registration order
+register_schedule = SCHEDULES.register  # class decorator: the schedule cls.name of dcmik train --schedule
 
 
 class Schedule(ABC):
     """One schedule's rules; stateless (everything comes from the :class:`TrainConfig`)."""
 
     name: ClassVar[str]
+    summary: ClassVar[str] = ""  # the optimizer and the rate's course in a few words (--schedule's help)
     sums_gradient: ClassVar[bool] = False  # a batch's gradient: the sum over its rows (else the mean)
     clip: ClassVar[float | None] = None  # gradient-norm clip after backward, if any
 
@@ -74,6 +71,7 @@ class Default(Schedule):
     """Adam, warm-up and cosine decay (see the module docstring)."""
 
     name = "default"
+    summary = "Adam, cosine"
     clip = DEFAULT_CLIP
 
     @staticmethod
@@ -103,6 +101,7 @@ class Paper(Schedule):
     """The paper's SGD stages (see the module docstring)."""
 
     name = "paper"
+    summary = "SGD, stages"
     sums_gradient = True
 
     @staticmethod

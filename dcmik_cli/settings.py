@@ -10,6 +10,8 @@ and validates itself with :func:`validate` (every field's ``check``, in field or
 (:func:`dcmik_cli.cli.common.setting_options`): the flag (``--eta``, or ``flag``), the help (prefixed by
 the methods, ``gradient: step size η``) and the default, so a new setting is one field in one file. A
 field declared with ``flag=None`` is set by its front door in some other way (a file, a parsed list).
+A help that lists a registry's names (``--cell dcm | lstm | ...``) is a function, called when the help
+is shown, so that it lists what is registered then.
 """
 
 from __future__ import annotations
@@ -28,21 +30,25 @@ AUTO = "auto"  # the flag is the field's name with dashes: step_cap -> --step-ca
 
 def setting(
     default: Any,
-    help: str,
+    help: str | Callable[[], str],
     *,
     check: Check | None = None,
     flag: str | None = AUTO,
     methods: tuple[str, ...] = (),
     negatable: bool | str = False,
     user_default: Any = MISSING,
+    option_type: Any = None,
 ) -> Any:
     """A config field: ``default``, its ``help`` (a field reference via ``errors.ref`` reads as a flag on
-    the command line), its ``check`` (a bound, see below), its ``flag`` (``None``: no generated option),
-    the ``methods`` that read it, for a boolean whether its flag has an off form (``True``:
-    ``--no-...``, or the name whose flag it is: ``"eager_restarts"``), and ``user_default``: what the
-    front doors (command line, API) give a user who does not ask, where it differs from ``default``."""
+    the command line; a function where it lists a registry), its ``check`` (a bound, see below), its
+    ``flag`` (``None``: no generated option), the ``methods`` that read it, for a boolean whether its
+    flag has an off form (``True``: ``--no-...``, or the name whose flag it is: ``"eager_restarts"``),
+    ``user_default``: what the front doors (command line, API) give a user who does not ask, where it
+    differs from ``default``, and ``option_type``: what the option parses where the field's type is not
+    one a command line reads (``width: int | str | None`` is read as text, ``12`` or ``auto``)."""
     metadata = {"help": help, "check": check, "flag": flag, "methods": methods, "negatable": negatable}
     metadata["user_default"] = default if user_default is MISSING else user_default
+    metadata["option_type"] = option_type
     return field(default=default, metadata=metadata)
 
 
@@ -68,7 +74,13 @@ def flag_name(f: Field[Any]) -> str:
 def help_text(f: Field[Any]) -> str:
     """The help of field ``f``, prefixed by the methods that read it (``gradient: step size η``)."""
     methods = f.metadata.get("methods") or ()
-    return (" / ".join(methods) + ": " if methods else "") + f.metadata["help"]
+    text = f.metadata["help"]
+    return (" / ".join(methods) + ": " if methods else "") + (text() if callable(text) else text)
+
+
+def live(f: Field[Any]) -> bool:
+    """Whether the help of field ``f`` is written when shown (it lists a registry)."""
+    return callable(f.metadata.get("help"))
 
 
 def default_of(config_type: type, name: str) -> Any:
@@ -86,6 +98,16 @@ def _real(value: Any) -> bool:
     return not isinstance(value, bool) and isinstance(value, Real) and math.isfinite(value)
 
 
+def integer_in(low: int, high: int) -> Check:
+    """An integer from ``low`` to ``high``, both included."""
+
+    def check(name: str, value: Any) -> None:
+        if not _integer(value) or not low <= value <= high:
+            raise FieldError(name, f"must lie in {low}..{high}, got {value}")
+
+    return check
+
+
 def at_least(least: int, optional: bool = False) -> Check:
     """An integer of at least ``least`` (``optional``: or ``None``)."""
 
@@ -93,7 +115,8 @@ def at_least(least: int, optional: bool = False) -> Check:
         if optional and value is None:
             return
         if not _integer(value) or value < least:
-            raise FieldError(name, f"must be an integer of at least {least}, got {value}")
+            what = "a non-negative integer" if least == 0 else f"an integer of at least {least}"
+            raise FieldError(name, f"must be {what}, got {value}")
 
     return check
 
@@ -129,10 +152,15 @@ def within(low: float, high: float, *, low_open: bool, high_open: bool) -> Check
     return check
 
 
-def one_of(choices: Callable[[], Any]) -> Check:
-    """A name among ``choices()`` (a registry, read when checked)."""
+share = within(0, 1, low_open=True, high_open=True)  # a share of a whole, strictly between 0 and 1
+
+
+def one_of(choices: Callable[[], Any], optional: bool = False) -> Check:
+    """A name among ``choices()`` (a registry, read when checked; ``optional``: or ``None``)."""
 
     def check(name: str, value: Any) -> None:
+        if optional and value is None:
+            return
         known = list(choices())
         if value not in known:
             raise FieldError(name, f"{value!r} is unknown; use one of {', '.join(known)}")

@@ -53,58 +53,65 @@ from dcmik_cli.errors import DcmikError, FieldError, ref
 from dcmik_cli.kinematics import pose_errors
 from dcmik_cli.limits import MAX_WIDTH
 from dcmik_cli.model import CELLS, ModelConfig, PoseModel
-from dcmik_cli.schedules import PAPER_LRS, SCHEDULES, Schedule
+from dcmik_cli.schedules import DEFAULT_EPOCHS, PAPER_LRS, PAPER_STAGE_EPOCHS, SCHEDULES, Schedule
+from dcmik_cli.settings import at_least, integer_in, one_of, optional_positive, setting, share, validate
 
 EVAL_BATCH = 8192
 
 
+def _cell_help() -> str:  # from the registries when the help is shown: a cell or schedule registered later too
+    return f"{CELLS.choices()} (default dcm, or {ref('init_from')}'s)"
+
+
+def _check_width(name: str, value: Any) -> None:
+    if value is None or value == "auto":
+        return
+    if isinstance(value, str):
+        raise FieldError(name, f"must be a positive integer or auto, got {value!r}")
+    if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= MAX_WIDTH:
+        raise FieldError(name, f"must be auto or an integer in [1, {MAX_WIDTH:,}], got {value!r}")
+
+
 @dataclass(frozen=True)
 class TrainConfig:
-    """Settings of one training run. ``None`` means: the schedule's or the ``init_from`` model's."""
+    """Settings of one training run. ``None`` means: the schedule's or the ``init_from`` model's.
 
-    cell: str | None = None  # dcm | lstm | rnn (None: init_from's cell, else dcm)
-    blocks: int | None = None  # None: init_from's, else 24
-    cells: int | None = None  # None: init_from's, else 3
-    width: int | str | None = None  # mlp: units per layer; None / "auto": the DCM's parameter count matched
-    depth: int | None = None  # mlp: hidden layers (None: init_from's, else 2)
-    epochs: int | None = None  # None: paper 20 per stage, default 60
-    schedule: str = "default"
-    lr: float | None = None
-    batch_size: int = 128
-    skip_stages: int = 0
-    val_fraction: float = 0.1
-    seed: int = 0
-    init_from: str | None = None
-    prior: str | None = None  # a URDF: learn the residual over its kinematics (issue 20, dcmik_cli.residual)
-    prior_ee_link: str | None = None  # the prior's end-effector link
+    Every field is a :func:`~dcmik_cli.settings.setting` (default, bound, help, flag), and ``dcmik
+    train``'s options are made from them (docs/design.md §9.3)."""
+
+    cell: str | None = setting(None, _cell_help, check=one_of(lambda: CELLS, optional=True))
+    blocks: int | None = setting(None, "blocks per hidden layer (default 24)", check=at_least(1, optional=True))
+    cells: int | None = setting(None, "cells per block (default 3)", check=at_least(1, optional=True))
+    # mlp: units per layer; None / "auto": the DCM's parameter count matched (the flag's text "12" -> 12)
+    width: int | str | None = setting(
+        None,
+        f"mlp: units per layer, or auto (default: the DCM of {ref('blocks')} x {ref('cells')}' size)",
+        check=_check_width,
+        option_type=str | None,
+    )
+    depth: int | None = setting(None, "mlp: hidden layers (default 2)", check=at_least(1, optional=True))
+    epochs: int | None = setting(
+        None,
+        f"epochs (default {DEFAULT_EPOCHS}; paper {PAPER_STAGE_EPOCHS} per stage)",
+        check=at_least(1, optional=True),
+    )
+    schedule: str = setting("default", lambda: SCHEDULES.choices(lambda s: s.summary), check=one_of(lambda: SCHEDULES))
+    lr: float | None = setting(None, "peak / first-stage learning rate", check=optional_positive)
+    batch_size: int = setting(128, "minibatch size per process (torchrun: × processes in all)", check=at_least(1))
+    skip_stages: int = setting(0, "skip the first K learning-rate stages", check=integer_in(0, len(PAPER_LRS) - 1))
+    val_fraction: float = setting(0.1, "held-out validation fraction", check=share)
+    seed: int = setting(0, "random seed", check=at_least(0))
+    init_from: str | None = setting(None, "start from this model (curriculum)", option_type=Path | None)
+    # a URDF: learn the residual over its kinematics (issue 20, dcmik_cli.residual)
+    prior: str | None = setting(None, "a URDF (nominal or calibrated): learn the residual over its kinematics")
+    prior_ee_link: str | None = setting(None, "the prior URDF's end-effector link")
 
     def __post_init__(self) -> None:
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
-            raise FieldError("seed", f"must be a non-negative integer, got {self.seed}")
-        if self.cell is not None and self.cell not in CELLS:
-            raise FieldError("cell", f"{self.cell!r} is unknown; use one of {', '.join(CELLS)}")
-        if self.schedule not in SCHEDULES:
-            raise FieldError("schedule", f"{self.schedule!r} is unknown; use one of {', '.join(SCHEDULES)}")
-        if self.width is not None and self.width != "auto":
-            if isinstance(self.width, str):
-                if not self.width.isdigit():
-                    raise FieldError("width", f"must be a positive integer or auto, got {self.width!r}")
-                object.__setattr__(self, "width", int(self.width))  # the flag's text
-            check = self.width
-            if isinstance(check, bool) or not isinstance(check, int) or not 1 <= check <= MAX_WIDTH:
-                raise FieldError("width", f"must be auto or an integer in [1, {MAX_WIDTH:,}], got {check!r}")
-        for name in ("blocks", "cells", "epochs", "depth"):
-            value = getattr(self, name)
-            if value is not None and (isinstance(value, bool) or int(value) != value or value < 1):
-                raise FieldError(name, f"must be at least 1, got {value}")
-        if isinstance(self.batch_size, bool) or int(self.batch_size) != self.batch_size or self.batch_size < 1:
-            raise FieldError("batch_size", f"must be at least 1, got {self.batch_size}")
-        if not (0 <= self.skip_stages < len(PAPER_LRS)):
-            raise FieldError("skip_stages", f"must lie in 0..{len(PAPER_LRS) - 1}, got {self.skip_stages}")
-        if not (0.0 < self.val_fraction < 1.0):
-            raise FieldError("val_fraction", f"must lie in (0, 1), got {self.val_fraction}")
-        if self.lr is not None and not (math.isfinite(self.lr) and self.lr > 0):
-            raise FieldError("lr", f"must be a positive number, got {self.lr}")
+        if isinstance(self.width, str) and self.width.isdigit():
+            object.__setattr__(self, "width", int(self.width))  # the flag's text
+        if isinstance(self.init_from, os.PathLike):
+            object.__setattr__(self, "init_from", os.fspath(self.init_from))
+        validate(self)
 
     @property
     def total_epochs(self) -> int:

@@ -8,6 +8,7 @@ import ast
 import inspect
 import re
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -196,3 +197,115 @@ def test_the_design_doc_names_every_solver_setting() -> None:
     section = (PACKAGE.parent / "docs" / "design.md").read_text().split("## 3. Command line")[1].split("\n## ")[0]
     missing = [flag_name(f) for f in described(SolveConfig) if f"`{flag_name(f)}" not in section]
     assert not missing, f"docs/design.md §3 does not list {missing}"
+
+
+# --- every config with command-line options is their one source (issue 24: solve, train, eval, ...) ---
+def _configs() -> list[tuple[str, type]]:
+    from dcmik_cli.calibration import CalibrationConfig
+    from dcmik_cli.evaluation import EvalConfig
+    from dcmik_cli.generate import GenDataConfig
+    from dcmik_cli.solvers import SolveConfig
+    from dcmik_cli.training import TrainConfig
+
+    return [
+        ("solve", SolveConfig),
+        ("train", TrainConfig),
+        ("eval", EvalConfig),
+        ("gen-data", GenDataConfig),
+        ("calibrate", CalibrationConfig),
+    ]
+
+
+COMMANDS = ["solve", "train", "eval", "gen-data", "calibrate"]
+
+
+@pytest.mark.parametrize("command", COMMANDS)
+def test_every_option_of_a_config_field_has_the_fields_flag_default_and_help(command: str) -> None:
+    import typer
+
+    from dcmik_cli.cli.app import app
+    from dcmik_cli.cli.common import fill_help, flag_of
+    from dcmik_cli.errors import render
+    from dcmik_cli.settings import described, flag_name, help_text
+
+    config = dict(_configs())[command]
+    click_command = fill_help(typer.main.get_command(app)).commands[command]
+    options = {p.name: p for p in click_command.params}
+    flagged = described(config)
+    assert len(flagged) >= 2
+    for f in flagged:
+        option = options[f.name]
+        assert flag_name(f) in option.opts, f.name
+        assert option.default == f.metadata["user_default"], f.name
+        assert option.help == render(help_text(f), flag_of), f.name
+
+
+@pytest.mark.parametrize("command", COMMANDS)
+def test_one_bound_per_field_and_no_default_typed_again_in_the_command(command: str) -> None:
+    """Each config validates itself from its fields' checks only (its ``__post_init__`` raises no
+    FieldError of its own), every field is a setting, and the command module types no option, nor
+    default, for a field with a flag."""
+    from dataclasses import fields
+
+    from dcmik_cli.settings import described, flag_name
+
+    config = dict(_configs())[command]
+    assert all("help" in f.metadata for f in fields(config)), config.__name__
+    assert "FieldError" not in inspect.getsource(config.__post_init__), config.__name__
+    declared = {  # every flag a typer.Option(...) of the command module declares
+        arg.value.split("/")[0]
+        for node in ast.walk(ast.parse((CLI / f"{command.replace('-', '_')}.py").read_text()))
+        if isinstance(node, ast.Call) and getattr(node.func, "attr", getattr(node.func, "id", None)) == "Option"
+        for arg in node.args
+        if isinstance(arg, ast.Constant) and isinstance(arg.value, str) and arg.value.startswith("--")
+    }
+    assert len(declared) >= 3  # the walk finds the hand-written ones (--out, --device, ...)
+    typed = sorted(declared & {flag_name(f) for f in described(config)})
+    assert not typed, f"cli/{command}.py types {typed} again"
+
+
+@pytest.mark.parametrize("command", ["train", "eval", "gen-data", "calibrate"])
+def test_a_new_setting_of_any_command_is_one_field(command: str) -> None:
+    """A throwaway subclass of each command's config adds a field: it becomes an option with the
+    field's flag, help and default, its value arrives in ``settings``, and its bound refuses."""
+    from dataclasses import dataclass
+
+    import typer
+    from typer.testing import CliRunner
+
+    from dcmik_cli.cli.common import setting_options
+    from dcmik_cli.errors import FieldError
+    from dcmik_cli.settings import at_least, setting
+
+    base = dict(_configs())[command]
+
+    @dataclass(frozen=True)
+    class Wider(base):  # type: ignore[misc, valid-type]
+        warm_laps: int = setting(4, "laps no command has yet", check=at_least(2))
+
+    seen: list[Any] = []
+
+    @setting_options(Wider)
+    def command_fn(settings: dict) -> None:
+        seen.append(Wider(**settings))
+
+    app = typer.Typer()
+    app.command()(command_fn)
+    app.command("other")(lambda: None)
+    runner = CliRunner()
+    page = runner.invoke(app, ["command-fn", "--help"], env={"COLUMNS": "200"}).output
+    assert "--warm-laps" in page and "laps no command has yet" in page and "4" in page
+    assert runner.invoke(app, ["command-fn", "--warm-laps", "5"]).exit_code == 0
+    assert seen[-1].warm_laps == 5 and seen[-1].seed == base().seed
+    with pytest.raises(FieldError, match="warm_laps must be an integer of at least 2"):
+        Wider(warm_laps=1)
+
+
+@pytest.mark.parametrize("command", COMMANDS)
+def test_the_design_doc_names_every_setting_of_every_command(command: str) -> None:
+    from dcmik_cli.settings import described, flag_name
+
+    config = dict(_configs())[command]
+    section = (PACKAGE.parent / "docs" / "design.md").read_text().split("## 3. Command line")[1].split("\n## ")[0]
+    missing = [flag_name(f) for f in described(config) if f"`{flag_name(f)}" not in section]
+    assert not missing, f"docs/design.md §3 does not list {missing} of {config.__name__}"

@@ -337,3 +337,52 @@ def test_a_new_schedule_is_one_class() -> None:
         SCHEDULES.pop(ConstantSchedule.name)
     with pytest.raises(FieldError, match="use one of default, paper"):
         TrainConfig(schedule="toy-constant")
+
+
+# --- one Registry class; every help that lists a registry is written from it when shown (issue 24) ---
+def _help(capsys: pytest.CaptureFixture[str], command: str) -> str:
+    main([command, "--help"])
+    return " ".join(capsys.readouterr().out.replace("│", " ").split())
+
+
+def test_every_registry_is_one_registry_class() -> None:
+    from dcmik_cli.plants import PLANT_KINDS
+    from dcmik_cli.registry import Registry
+
+    for registry in (SOLVERS, CELLS, SCHEDULES, ARM_KINDS, PLANT_KINDS):
+        assert isinstance(registry, Registry), registry
+    assert SCHEDULES.choices(lambda cls: cls.summary) == "default (Adam, cosine) | paper (SGD, stages)"
+    assert list(PLANT_KINDS) == ["urdf", "joint-errors", "function"]  # by rank: help and plant_from_spec's order
+
+
+def test_a_new_cell_and_schedule_appear_in_train_help(toy_cell: type[Cell], capsys: pytest.CaptureFixture[str]) -> None:
+    register_schedule(ConstantSchedule)
+    try:
+        page = _help(capsys, "train")
+    finally:
+        SCHEDULES.pop(ConstantSchedule.name)
+    assert "dcm | lstm | rnn | mlp | toy-tanh (default dcm, or --init-from's)" in page
+    assert "default (Adam, cosine) | paper (SGD, stages) | toy-constant" in page  # no summary: the name alone
+    assert "toy-constant" not in _help(capsys, "train")  # written when shown: gone with the entry
+
+
+def test_a_new_plant_kind_appears_in_the_plant_help(capsys: pytest.CaptureFixture[str]) -> None:
+    from dcmik_cli.plants import PLANT_KINDS, Plant, plant_forms, register_plant_kind
+
+    class CsvPlant(Plant):
+        kind, form, summary = "toy-csv", "POSES.csv", "recorded poses"
+
+        @classmethod
+        def accepts(cls, spec: str) -> bool:
+            return spec.endswith(".csv")
+
+        def measure_metres(self, q: np.ndarray) -> Any:
+            raise NotImplementedError
+
+    register_plant_kind(CsvPlant)
+    try:
+        assert plant_forms().endswith("FILE.py:FUNCTION (your code) or POSES.csv (recorded poses)")
+        assert "POSES.csv (recorded poses)" in _help(capsys, "solve")
+        assert "judge on PATH.urdf (simulated in PyBullet), PLANT.json" in _help(capsys, "eval")
+    finally:
+        PLANT_KINDS.pop(CsvPlant.kind)

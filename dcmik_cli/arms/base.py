@@ -17,7 +17,7 @@ import math
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, replace
-from typing import Any, ClassVar, TypeVar
+from typing import Any, ClassVar
 
 import numpy as np
 import torch
@@ -27,15 +27,10 @@ from dcmik_cli import fastkin
 from dcmik_cli.errors import DcmikError, FieldError
 from dcmik_cli.kinematics import encode_pose
 from dcmik_cli.limits import MAX_DOF, check_arm_limits, check_memory, check_size
+from dcmik_cli.registry import Registry
 
-ARM_KINDS: dict[str, type[Arm]] = {}
-A = TypeVar("A", bound="type[Arm]")
-
-
-def register_arm_kind(cls: A) -> A:
-    """Class decorator: make ``cls`` the arm of ``cls.kind`` in artefacts and on the command line."""
-    ARM_KINDS[cls.kind] = cls
-    return cls
+ARM_KINDS: Registry[Arm] = Registry("arm kind", key="kind")  # kind -> Arm class
+register_arm_kind = ARM_KINDS.register  # class decorator: the arm of cls.kind in artefacts and on the command line
 
 
 def check_arm_json(d: Any, what: str) -> None:

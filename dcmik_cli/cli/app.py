@@ -28,7 +28,7 @@ import typer
 import typer.core
 
 from dcmik_cli.allocator import keep_freed_memory
-from dcmik_cli.cli.common import console, err_console, report_error
+from dcmik_cli.cli.common import console, err_console, fill_help, report_error
 from dcmik_cli.cli.help import epilog
 from dcmik_cli.errors import DcmikError
 from dcmik_cli.io import end_process, interrupts_raise
@@ -70,13 +70,13 @@ def command_function(name: str) -> Any:
 
 
 def load_command(name: str) -> Any:
-    """The click command ``name`` of :data:`COMMANDS`, its module imported now, with the help manners
-    (:func:`tidy_help`) and the solver registry's help (:func:`_registry_help`)."""
+    """The click command ``name`` of :data:`COMMANDS`, its module imported now, with the helps that list
+    a registry written from it as it is now (:func:`~dcmik_cli.cli.common.fill_help`: ``--method``,
+    ``--cell``, ``--plant``...; a kind registered by a plug-in or a test shows up too) and the help
+    manners (:func:`tidy_help`)."""
     sub = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
     sub.command(name, epilog=epilog(name))(command_function(name))
-    command = tidy_help(typer.main.get_command(sub))
-    _registry_help(name, command)
-    return command
+    return tidy_help(fill_help(typer.main.get_command(sub)))
 
 
 @functools.cache
@@ -188,22 +188,6 @@ def tidy_help(command: Any) -> Any:
     for sub in commands.loaded.values() if isinstance(commands, _Commands) else commands.values():
         tidy_help(sub)
     return command
-
-
-def _registry_help(name: str, command: Any) -> None:
-    """Fill the solver options' help of command ``name`` from the registry, as it is when the command
-    loads (a method registered by a plug-in or a test shows up too)."""
-    if name not in ("solve", "eval"):
-        return
-    from dcmik_cli.solvers import SOLVERS, eval_methods
-
-    if name == "solve":
-        param, text = "method", "the solver — " + "; ".join(f"{n}: {cls.summary}" for n, cls in SOLVERS.items())
-    else:
-        param, text = "methods", f"comma-separated rows, default all: {', '.join(eval_methods())}"
-    for p in command.params:
-        if p.name == param:
-            p.help = text
 
 
 def main(argv: list[str] | None = None) -> None:

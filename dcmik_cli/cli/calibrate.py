@@ -9,16 +9,18 @@ from __future__ import annotations
 import json
 import time
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
-from dcmik_cli.cli.common import console, summary_table
+from dcmik_cli.calibration import CalibrationConfig
+from dcmik_cli.cli.common import console, setting_options, summary_table
 from dcmik_cli.io import atomic_path, check_output, command_files
 from dcmik_cli.tool import TOOL_HELP, parse_tool
 
 
 @command_files(inputs=["urdf", "measurements"], outputs=["out", "report"])
+@setting_options(CalibrationConfig)
 def calibrate(
     urdf: Annotated[str, typer.Option("--urdf", help="the nominal URDF (a file or a path in PyBullet's data)")],
     measurements: Annotated[
@@ -30,17 +32,7 @@ def calibrate(
     base_link: Annotated[
         str | None, typer.Option("--base-link", help="base link, the measurements' frame (default: URDF root)")
     ] = None,
-    holdout: Annotated[float, typer.Option("--holdout", help="share of the rows held out to report on")] = 0.2,
-    seed: Annotated[int, typer.Option("--seed", help="which rows are held out")] = 0,
-    iterations: Annotated[int, typer.Option("--iterations", help="Levenberg-Marquardt steps at most")] = 50,
-    pos_sigma: Annotated[float, typer.Option("--pos-sigma", help="tracker position noise, metres")] = 5e-5,
-    rot_sigma: Annotated[float, typer.Option("--rot-sigma", help="tracker rotation noise, radians")] = 3e-4,
-    prior_pos: Annotated[
-        float, typer.Option("--prior-pos", help="prior std of an origin's shift from nominal, metres")
-    ] = 0.01,
-    prior_rot: Annotated[
-        float, typer.Option("--prior-rot", help="prior std of an origin's turn or zero offset, radians")
-    ] = 0.02,
+    settings: dict[str, Any] | None = None,  # --holdout, --seed, ...: made from CalibrationConfig's fields
     report: Annotated[Path | None, typer.Option("--report", help="also write the summary as JSON")] = None,
     tool: Annotated[str | None, typer.Option("--tool", help=TOOL_HELP + "; the measurements are of this frame")] = None,
 ) -> None:
@@ -49,13 +41,12 @@ def calibrate(
     Damped Gauss-Newton with a small prior toward nominal (what the data cannot see stays nominal); a held-out share of the rows gives the pose error before and after. The output is the input text with only the changed <origin> elements rewritten (a zero offset is folded into its joint's origin rpy about the axis).
     """  # noqa: E501 - Typer keeps a docstring's line breaks: one line per paragraph
     from dcmik_cli.arms.urdf import resolve_urdf_path
+    from dcmik_cli.calibration import calibrate as fit
     from dcmik_cli.calibration import (
-        CalibrationConfig,
         calibrated_urdf,
         calibration_chain,
         read_measured_poses,
     )
-    from dcmik_cli.calibration import calibrate as fit
     from dcmik_cli.errors import DcmikError
 
     tool_frame = parse_tool(tool)
@@ -63,16 +54,7 @@ def calibrate(
     check_output(out, "--out", inputs)
     if report is not None:
         check_output(report, "--report", {**inputs, "--out": out})
-    config = CalibrationConfig(
-        holdout=holdout,
-        seed=seed,
-        iterations=iterations,
-        pos_sigma=pos_sigma,
-        rot_sigma=rot_sigma,
-        prior_pos=prior_pos,
-        prior_rot=prior_rot,
-    )
-    config.check()
+    config = CalibrationConfig(**(settings or {}))  # every field's bound, before any work
     t0 = time.perf_counter()
     path = resolve_urdf_path(urdf)
     try:

@@ -119,6 +119,38 @@ def validation_rows(arm: Any, record: Mapping[str, Any], what: str = "val") -> l
 
 
 F = TypeVar("F", bound=Callable[..., Any])
+_LIVE_HELP: dict[str, Callable[[], str]] = {}  # placeholder -> the function that writes the help when shown
+
+
+def live_help(text: Callable[[], str]) -> str:
+    """An option's help that lists a registry (``--cell``, ``--method``, ``--plant``...): a placeholder
+    that :func:`fill_help` replaces by ``text()`` when the help is shown, so that it lists what is
+    registered then (a kind a plug-in or a test registers too) and costs nothing otherwise."""
+    key = f"(help {len(_LIVE_HELP)} from the registry)"
+    _LIVE_HELP[key] = text
+    return key
+
+
+def plant_help(what: str) -> str:
+    """``--plant``'s help: ``what`` and the plant kinds' forms, from their registry when shown."""
+
+    def text() -> str:
+        from dcmik_cli.plants import plant_forms  # imported only when the help is shown
+
+        return f"{what} {plant_forms()}"
+
+    return live_help(text)
+
+
+def fill_help(command: Any) -> Any:
+    """Every :func:`live_help` of ``command`` and its subcommands written now (field references as flags)."""
+    for param in getattr(command, "params", ()):
+        if param.help in _LIVE_HELP:
+            param.help = render(_LIVE_HELP[param.help](), flag_of)
+    commands = getattr(command, "commands", {})
+    for sub in getattr(commands, "loaded", commands).values():  # a lazy group: the commands loaded so far
+        fill_help(sub)
+    return command
 
 
 def setting_options(config_type: type, *, skip: Sequence[str] = ()) -> Callable[[F], F]:
@@ -126,11 +158,12 @@ def setting_options(config_type: type, *, skip: Sequence[str] = ()) -> Callable[
 
     Every field declared with :func:`dcmik_cli.settings.setting` and a flag (but those in ``skip``)
     becomes one option: its flag, its help (prefixed by the methods that read it; field references
-    rendered as flags) and its default (the field's ``user_default``), from the field. They take the
+    rendered as flags; a registry's names filled in when shown, :func:`live_help`), its type (the
+    field's, or its ``option_type``) and its default (the field's ``user_default``), from the field. They take the
     place of the command's ``settings`` parameter, which receives them as a dict ``{field: value}``: a
     new setting is one field in one file, and its flag appears on every command made from its config.
     """
-    from dcmik_cli.settings import described, flag_name, help_text
+    from dcmik_cli.settings import described, flag_name, help_text, live
 
     hints = typing.get_type_hints(config_type)
     chosen = [f for f in described(config_type) if f.name not in skip]
@@ -144,8 +177,9 @@ def setting_options(config_type: type, *, skip: Sequence[str] = ()) -> Callable[
             flag = flag_name(f)
             off = f.metadata.get("negatable")  # True: --no-FLAG; a name: that name's flag
             decls = [f"{flag}/{flag_of(off) if isinstance(off, str) else '--no-' + flag[2:]}"] if off else [flag]
-            option = typer.Option(*decls, help=render(help_text(f), flag_of))
-            annotation = Annotated[hints[f.name], option]
+            text = live_help(functools.partial(help_text, f)) if live(f) else render(help_text(f), flag_of)
+            option = typer.Option(*decls, help=text)
+            annotation = Annotated[f.metadata.get("option_type") or hints[f.name], option]
             keyword, default = inspect.Parameter.KEYWORD_ONLY, f.metadata.get("user_default", f.default)
             extra.append(inspect.Parameter(f.name, keyword, default=default, annotation=annotation))
         names = [f.name for f in chosen]

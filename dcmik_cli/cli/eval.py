@@ -15,7 +15,17 @@ import typer
 from rich.table import Table
 
 from dcmik_cli import distributed
-from dcmik_cli.cli.common import DeviceOption, SeedOption, ThreadsOption, console, fail, parse_device, set_threads
+from dcmik_cli.cli.common import (
+    DeviceOption,
+    ThreadsOption,
+    console,
+    fail,
+    parse_device,
+    plant_help,
+    set_threads,
+    setting_options,
+)
+from dcmik_cli.evaluation import EvalConfig
 from dcmik_cli.io import command_files
 from dcmik_cli.tool import TOOL_HELP, parse_tool
 from dcmik_cli.units import pose_error_text
@@ -37,32 +47,23 @@ def _table(outcomes: list[EvalOutcome]) -> Table:
 
 
 @command_files(inputs=["model", "plant"], folders=["out"])
+@setting_options(EvalConfig)  # --targets, --iterations, --methods, ...: one option per EvalConfig field
 def eval_command(
     model: list[Path] = typer.Option(..., "--model", help="checkpoint; repeat to compare models, kept apart by file"),
     out: Path = typer.Option(..., "--out", help="output folder"),
-    targets: int = typer.Option(100, "--targets", help="random reachable targets"),
-    iterations: int = typer.Option(500, "--iterations", help="solver iterations"),
-    methods: str = typer.Option("all", "--methods", help="comma-separated solver rows (filled in from the registry)"),
-    conditions: bool = typer.Option(True, "--conditions/--no-conditions", help="the paper's difficult cases"),
-    restarts: int = typer.Option(0, "--restarts", help="extra random starts per target (paper: 0)"),
-    seed: int = SeedOption,
+    settings: dict[str, Any] | None = None,  # the options made from EvalConfig's fields (setting_options)
     device: str = DeviceOption,
     threads: int = ThreadsOption,
     # plants (issue 11)
-    plant: str | None = typer.Option(None, "--plant", help="judge on PATH.urdf (PyBullet) or FILE.py:FUNCTION"),
+    plant: str | None = typer.Option(None, "--plant", help=plant_help("judge on")),
     plant_ee_link: str | None = typer.Option(None, "--plant-ee-link", help="with --plant PATH.urdf: its end effector"),
     tool: str | None = typer.Option(None, "--tool", help=TOOL_HELP + "; targets and errors are the tool's"),
 ) -> None:
     """Solve the same reachable targets with every solver; write metrics.json, figures and report.md."""
     # Imported here so that `dcmik --help` and the other commands start without matplotlib.
-    from dcmik_cli.evaluation import EvalConfig
     from dcmik_cli.report import write_combined
-    from dcmik_cli.solvers import eval_methods
 
-    chosen = tuple(eval_methods()) if methods == "all" else tuple(m.strip() for m in methods.split(",") if m.strip())
-    config = EvalConfig(
-        targets=targets, iterations=iterations, seed=seed, methods=chosen, conditions=conditions, restarts=restarts
-    )  # validates the settings before anything is loaded
+    config = EvalConfig(**(settings or {}))  # validates the settings before anything is loaded
     if out.exists() and not out.is_dir():  # found before the work, not at the end
         fail(f"--out {out} is a file; eval writes a folder")
     tool_frame = parse_tool(tool)

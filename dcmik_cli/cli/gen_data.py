@@ -3,16 +3,18 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import typer
 
 from dcmik_cli.arms import build_arm
-from dcmik_cli.cli.common import SeedOption, console, progress, summary_table
+from dcmik_cli.cli.common import console, progress, setting_options, summary_table
 from dcmik_cli.generate import GenDataConfig, generate_dataset
 from dcmik_cli.io import check_output, command_files
 
 
 @command_files(inputs=["urdf", "measurements"], outputs=["out"])
+@setting_options(GenDataConfig)
 def gen_data(
     out: Path = typer.Option(..., "--out", help="output Parquet file"),
     chain: int | None = typer.Option(None, "--chain", help="universal-joint chain with N joints"),
@@ -21,8 +23,7 @@ def gen_data(
         None, "--ee-link", help="end-effector link (needed when the URDF has several end links)"
     ),
     base_link: str | None = typer.Option(None, "--base-link", help="base link (default: URDF root)"),
-    samples: int = typer.Option(20_000, "--samples", help="number of samples"),
-    seed: int = SeedOption,
+    settings: dict[str, Any] | None = None,  # --samples, --seed: made from GenDataConfig's fields
     angle_scale: float = typer.Option(1.0, "--angle-scale", help="shrink every joint range to S of its width"),
     # measured arms (issue 11)
     measurements: Path | None = typer.Option(
@@ -43,9 +44,9 @@ def gen_data(
     arm = build_arm(chain, urdf, ee_link, base_link)
     if angle_scale != 1.0:
         arm = arm.with_angle_scale(angle_scale)
-    config = GenDataConfig(samples=samples, seed=seed)
+    config = GenDataConfig(**(settings or {}))  # validated before any sample is drawn
     with progress() as bar:
-        task = bar.add_task(f"gen-data {arm.name}", total=samples, status="")
+        task = bar.add_task(f"gen-data {arm.name}", total=config.samples, status="")
         stats = generate_dataset(arm, config, out, on_progress=lambda n: bar.advance(task, n), inputs={"--urdf": urdf})
     console.print(
         summary_table(

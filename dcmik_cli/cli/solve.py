@@ -28,6 +28,7 @@ from dcmik_cli.cli.common import (
     fail,
     flag_of,
     parse_device,
+    plant_help,
     progress,
     set_threads,
     setting_options,
@@ -109,9 +110,7 @@ def solve(
     device: Annotated[str, typer.Option("--device", help="cpu or cuda")] = "cpu",
     threads: int = ThreadsOption,
     # plants and measured arms (issue 11)
-    plant: Annotated[
-        str | None, typer.Option("--plant", help="measured poses from PATH.urdf (PyBullet) or FILE.py:FUNCTION")
-    ] = None,
+    plant: Annotated[str | None, typer.Option("--plant", help=plant_help("measured poses from"))] = None,
     plant_ee_link: Annotated[
         str | None, typer.Option("--plant-ee-link", help="with --plant PATH.urdf: its end-effector link")
     ] = None,

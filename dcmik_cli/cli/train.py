@@ -21,6 +21,7 @@ from dcmik_cli.cli.common import (
     parse_device,
     progress,
     set_threads,
+    setting_options,
     summary_table,
     validation_rows,
 )
@@ -30,38 +31,11 @@ from dcmik_cli.units import pose_error_text
 
 
 @command_files(inputs=["data", "init_from", "prior"], outputs=["out"])
+@setting_options(TrainConfig)  # --cell, --epochs, ...: one option per TrainConfig field (dcmik_cli.settings)
 def train(
     data: Annotated[Path, typer.Option("--data", help="gen-data Parquet file")],
     out: Annotated[Path, typer.Option("--out", help="output model checkpoint (.pt)")],
-    cell: Annotated[
-        str | None, typer.Option("--cell", help="dcm | lstm | rnn | mlp (default dcm, or --init-from's)")
-    ] = None,
-    epochs: Annotated[int | None, typer.Option("--epochs", help="epochs (default 60; paper 20 per stage)")] = None,
-    schedule: Annotated[
-        str, typer.Option("--schedule", help="default (Adam, cosine) | paper (SGD, stages)")
-    ] = "default",
-    init_from: Annotated[Path | None, typer.Option("--init-from", help="start from this model (curriculum)")] = None,
-    skip_stages: Annotated[int, typer.Option("--skip-stages", help="skip the first K learning-rate stages")] = 0,
-    batch_size: Annotated[
-        int, typer.Option("--batch-size", help="minibatch size per process (torchrun: × processes in all)")
-    ] = 128,
-    lr: Annotated[float | None, typer.Option("--lr", help="peak / first-stage learning rate")] = None,
-    blocks: Annotated[int | None, typer.Option("--blocks", help="blocks per hidden layer (default 24)")] = None,
-    cells: Annotated[int | None, typer.Option("--cells", help="cells per block (default 3)")] = None,
-    width: Annotated[
-        str | None,
-        typer.Option("--width", help="mlp: units per layer, or auto (default: the DCM of --blocks x --cells' size)"),
-    ] = None,
-    depth: Annotated[int | None, typer.Option("--depth", help="mlp: hidden layers (default 2)")] = None,
-    val_fraction: Annotated[float, typer.Option("--val-fraction", help="held-out validation fraction")] = 0.1,
-    prior: Annotated[
-        str | None,
-        typer.Option("--prior", help="a URDF (nominal or calibrated): learn the residual over its kinematics"),
-    ] = None,
-    prior_ee_link: Annotated[
-        str | None, typer.Option("--prior-ee-link", help="the prior URDF's end-effector link")
-    ] = None,
-    seed: Annotated[int, typer.Option("--seed", help="random seed")] = 0,
+    settings: dict[str, Any] | None = None,  # the options made from TrainConfig's fields (setting_options)
     device: Annotated[str, typer.Option("--device", help="cpu or cuda")] = "cpu",
     threads: int = ThreadsOption,
     resume: Annotated[
@@ -70,27 +44,13 @@ def train(
     ] = False,
 ) -> None:
     """Train the forward model q -> pose; the checkpoint is saved after every epoch."""
+    settings = dict(settings or {})
     with distributed.ranks():  # bad input and divergence reach every rank alike: rank 0 says it
-        check_output(out, "--out", {"--data": data, "--init-from": init_from, "--prior": prior})  # before any work
+        inputs = {"--data": data, "--init-from": settings["init_from"], "--prior": settings["prior"]}
+        check_output(out, "--out", inputs)  # before any work
         dev = parse_device(device)
         set_threads(threads)
-        config = TrainConfig(
-            cell=cell,
-            blocks=blocks,
-            cells=cells,
-            width=width,
-            depth=depth,
-            epochs=epochs,
-            schedule=schedule,
-            lr=lr,
-            batch_size=batch_size,
-            skip_stages=skip_stages,
-            val_fraction=val_fraction,
-            seed=seed,
-            init_from=str(init_from) if init_from is not None else None,
-            prior=prior,
-            prior_ee_link=prior_ee_link,
-        )
+        config = TrainConfig(**settings)
         dev = distributed.init_from_env(dev)
         _train(data, out, config, dev, resume)
 

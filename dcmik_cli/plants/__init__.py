@@ -23,7 +23,12 @@ from dcmik_cli.plants.base import PLANT_KINDS, Plant, register_plant_kind, to_po
 for _module in pkgutil.iter_modules(__path__):
     importlib.import_module(f"{__name__}.{_module.name}")
 
-SPEC_FORMS = "PATH.urdf (simulated in PyBullet), PLANT.json (a URDF with joint errors) or FILE.py:FUNCTION (your code)"
+
+def plant_forms() -> str:
+    """The ``--plant`` values the registered kinds take, each with its summary, from the registry:
+    ``PATH.urdf (simulated in PyBullet), PLANT.json (a URDF with joint errors) or FILE.py:FUNCTION (your code)``."""
+    forms = [(cls.form or cls.kind) + (f" ({cls.summary})" if cls.summary else "") for cls in PLANT_KINDS.values()]
+    return " or ".join([", ".join(forms[:-1]), forms[-1]] if len(forms) > 1 else forms)
 
 
 def plant_from_spec(spec: str, arm: Any, ee_link: str | None = None) -> Plant:
@@ -31,7 +36,7 @@ def plant_from_spec(spec: str, arm: Any, ee_link: str | None = None) -> Plant:
     for cls in PLANT_KINDS.values():
         if cls.accepts(spec):
             return cls(spec, arm, ee_link)
-    raise DcmikError(f"{ref('plant')} {spec!r} is not a plant; give {SPEC_FORMS}")
+    raise DcmikError(f"{ref('plant')} {spec!r} is not a plant; give {plant_forms()}")
 
 
-__all__ = ["PLANT_KINDS", "SPEC_FORMS", "Plant", "plant_from_spec", "register_plant_kind", "to_pose9"]
+__all__ = ["PLANT_KINDS", "Plant", "plant_forms", "plant_from_spec", "register_plant_kind", "to_pose9"]

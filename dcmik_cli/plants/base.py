@@ -11,24 +11,20 @@ with :func:`to_pose9`: a wrong shape, a NaN, a zero quaternion or a matrix that 
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from typing import Any, ClassVar, TypeVar
+from typing import Any, ClassVar
 
 import numpy as np
 import torch
 from torch import Tensor
 
 from dcmik_cli.errors import DcmikError
+from dcmik_cli.registry import Registry
 from dcmik_cli.units import pose9_from_rotation, poses_from_metres
 
-PLANT_KINDS: dict[str, type[Plant]] = {}
-P = TypeVar("P", bound="type[Plant]")
+# kind -> Plant class, ordered by rank: help texts list them, and plant_from_spec asks them, in this order
+PLANT_KINDS: Registry[Plant] = Registry("plant kind", key="kind", ranked=True)
+register_plant_kind = PLANT_KINDS.register  # class decorator: the plant kind cls.kind of --plant
 ROTATION_TOL = 1e-5  # ‖RᵀR − I‖∞ of a returned matrix
-
-
-def register_plant_kind(cls: P) -> P:
-    """Class decorator: make ``cls`` the plant kind ``cls.kind`` of ``--plant``."""
-    PLANT_KINDS[cls.kind] = cls
-    return cls
 
 
 def as_numbers(raw: Any, what: str) -> np.ndarray:
@@ -81,6 +77,9 @@ class Plant(ABC):
     """A pose source that counts its rows (``queries``); use as a context manager or call :meth:`close`."""
 
     kind: ClassVar[str]
+    form: ClassVar[str] = ""  # the --plant value it takes, for help and messages: ``PATH.urdf`` (else its kind)
+    summary: ClassVar[str] = ""  # what it is, in a few words: ``simulated in PyBullet``
+    rank: ClassVar[int] = 100  # position in help texts and messages
 
     def __init__(self, spec: str, arm: Any, ee_link: str | None = None) -> None:
         self.spec = spec

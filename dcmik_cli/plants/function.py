@@ -114,6 +114,7 @@ class FunctionPlant(Plant):
     """A Python function of joint rows."""
 
     kind = "function"
+    form, summary, rank = "FILE.py:FUNCTION", "your code", 2
 
     @classmethod
     def accepts(cls, spec: str) -> bool:

@@ -47,6 +47,7 @@ class JointErrorPlant(UrdfPlant):
     """A URDF in PyBullet with transmission error and gravity compliance at its joints."""
 
     kind = "joint-errors"
+    form, summary, rank = "PLANT.json", "a URDF with joint errors", 1
 
     @classmethod
     def accepts(cls, spec: str) -> bool:

@@ -25,6 +25,7 @@ class UrdfPlant(Plant):
     """A URDF in its own PyBullet DIRECT client."""
 
     kind = "urdf"
+    form, summary, rank = "PATH.urdf", "simulated in PyBullet", 0
 
     @classmethod
     def accepts(cls, spec: str) -> bool:

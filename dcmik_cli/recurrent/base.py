@@ -12,27 +12,19 @@ model owns the rest: the normalisation, the shapes, the autograd path written on
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from typing import TYPE_CHECKING, Any, ClassVar, TypeVar
+from typing import TYPE_CHECKING, Any, ClassVar
 
 from torch import Tensor, nn
 
 from dcmik_cli.kinematics import POSE_DIM
+from dcmik_cli.registry import Registry
 
 if TYPE_CHECKING:
     from dcmik_cli.model import ModelConfig, PoseModel
 
-CELLS: dict[str, type[Cell]] = {}
-C_ = TypeVar("C_", bound="type[Cell]")
+CELLS: Registry[Cell] = Registry("cell", ranked=True)  # name -> Cell class, ordered by rank
+register_cell = CELLS.register  # class decorator: the cell cls.name of --cell
 __all__ = ["CELLS", "POSE_DIM", "Cell", "register_cell"]
-
-
-def register_cell(cls: C_) -> C_:
-    """Class decorator: make ``cls`` the cell ``cls.name`` of ``--cell`` (ordered by ``rank``)."""
-    CELLS[cls.name] = cls
-    ordered = sorted(CELLS.items(), key=lambda item: item[1].rank)  # stable: ties keep registry order
-    CELLS.clear()
-    CELLS.update(ordered)
-    return cls
 
 
 class Cell(ABC):

@@ -33,6 +33,10 @@ def _check_lock(name: str, lock: Any) -> None:
         raise FieldError(name, f"lists a joint twice: {','.join(map(str, lock))}")
 
 
+def _method_help() -> str:  # from the registry when the help is shown: a method registered later shows too
+    return "the solver — " + SOLVERS.choices(lambda cls: cls.summary, "; ", "{name}: {text}")
+
+
 DAMPED = ("lm", "exact", "fd")
 GRADIENT = ("gradient",)
 
@@ -45,7 +49,7 @@ class SolveConfig:
     that read it are said here once, and ``dcmik solve``'s options are made from them (a field with
     ``flag=None`` is set from something else: ``--trace FILE``, ``--lock J,...``, the targets)."""
 
-    method: str = setting("gradient", "the solver (filled in from the registry)", check=one_of(lambda: SOLVERS))
+    method: str = setting("gradient", _method_help, check=one_of(lambda: SOLVERS))
     iterations: int = setting(500, "iterations per target", check=at_least(1))
     eta: float = setting(0.2, "step size η", check=positive, methods=GRADIENT)
     momentum: float = setting(0.5, "momentum μ", check=within(0, 1, low_open=False, high_open=True), methods=GRADIENT)
