@@ -279,26 +279,20 @@ def finish_config(
         config,
         lock=locked,
         position_only=bool(only.all()),
-        pos_tol=success_pos_tol(arm, pos_tol, pos_tol_m),
+        pos_tol=success_pos_tol(arm.scale, pos_tol, pos_tol_m),
     )
 
 
-def check_tolerance(pos_tol: float | None, pos_tol_m: float | None) -> None:
-    """At most one of ``pos_tol`` (arm lengths) and ``pos_tol_m`` (metres), each positive where given."""
+def success_pos_tol(scale: float, pos_tol: float | None = None, pos_tol_m: float | None = None) -> float:
+    """The success tolerance in arm lengths (arm length ``scale``): ``pos_tol`` or ``pos_tol_m`` (metres),
+    at most one, or else 1 mm (1e-3 arm lengths of a chain): this default's one place, for every front door."""
     if pos_tol is not None and pos_tol_m is not None:
         raise DcmikError(f"give {ref('pos_tol')} (arm lengths) or {ref('pos_tol_m')} (metres), not both")
     optional_positive("pos_tol", pos_tol)
     optional_positive("pos_tol_m", pos_tol_m)
-
-
-def success_pos_tol(arm: Arm, pos_tol: float | None = None, pos_tol_m: float | None = None) -> float:
-    """The position tolerance of success in arm lengths: ``pos_tol`` (arm lengths) or ``pos_tol_m``
-    (metres) as given, else 1 mm whatever the arm's length (``DEFAULT_POS_TOL_M``; 1e-3 arm lengths of a
-    chain, whose unit is the arm length) — the one place this default is resolved, for every front door."""
-    check_tolerance(pos_tol, pos_tol_m)
     if pos_tol is not None:
         return float(pos_tol)
-    return float(DEFAULT_POS_TOL_M if pos_tol_m is None else pos_tol_m) / arm.scale
+    return float(DEFAULT_POS_TOL_M if pos_tol_m is None else pos_tol_m) / scale
 
 
 # --- the solve -----------------------------------------------------------------------------------
@@ -471,10 +465,8 @@ def solution_metadata(
 class SolveRequest:
     """One solve, in fields: the ``config`` as given, the ``targets`` (a choice, or resolved
     :class:`Targets`), the ``start`` (a solution or dataset file, joints ``(dof,)`` / ``(N, dof)``, or
-    ``None``), ``position_only`` (all targets, whatever their orientation), ``lock``, the success
-    tolerance ``pos_tol`` (arm lengths) or ``pos_tol_m`` (metres; neither: 1 mm, see
-    :func:`success_pos_tol`; ``config.pos_tol`` is replaced by it) and ``sequential`` (in order, each
-    from the previous answer)."""
+    ``None``), ``position_only`` (all targets, whatever their orientation), ``lock``, ``pos_tol`` or
+    ``pos_tol_m`` (:func:`success_pos_tol`, which replaces ``config.pos_tol``) and ``sequential``."""
 
     config: SolveConfig
     targets: TargetChoice | Targets
@@ -486,7 +478,7 @@ class SolveRequest:
     pos_tol: float | None = None
 
     def __post_init__(self) -> None:
-        check_tolerance(self.pos_tol, self.pos_tol_m)  # refused before any work
+        success_pos_tol(1.0, self.pos_tol, self.pos_tol_m)  # a bad tolerance is refused before any work
 
 
 @dataclass
