@@ -116,6 +116,14 @@ class SolveConfig:
         return d
 
 
+# The loop's constants (solvers/loop.py; solvers/fast_exact.py, the same loop compiled, reads them too)
+STALL_GAIN = 0.9  # a restart row stalls when its error stays above this fraction for `patience` iterations
+STALL_REL = 1e-3  # the stall stop: a row whose best error gains less than this fraction in `stall_iterations`
+PAD_LIMIT = 100_000  # curves of solves that stop early are padded to `iterations + 1` up to this length
+# random restarts draw from their own stream of the seed, so that they never repeat the joint vectors
+# of targets drawn with ``default_rng(seed)`` (which would hand the solver the answers)
+RESTART_STREAM = 0x5EED
+
 # How :meth:`SolveResult.concat` joins a field of several results (``dataclasses.field`` metadata "join"):
 ROWS = {"join": "rows"}  # one row per target, axis 0
 TRACE = {"join": "trace"}  # (iterations + 1, N, ...): targets on axis 1, time on axis 0

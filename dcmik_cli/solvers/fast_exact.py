@@ -19,7 +19,7 @@ from torch import Tensor
 
 from dcmik_cli import fastkin
 from dcmik_cli.kinematics import full_turn_joints, nearest_equivalent
-from dcmik_cli.solvers.config import SolveConfig, SolveResult
+from dcmik_cli.solvers.config import PAD_LIMIT, RESTART_STREAM, STALL_GAIN, STALL_REL, SolveConfig, SolveResult
 
 
 def eligible(arm: Any, config: SolveConfig, device: torch.device, pose_source: Any) -> bool:
@@ -138,8 +138,6 @@ class MetresSolve:
     def __init__(self, arm: Any, config: SolveConfig, base: np.ndarray, checks: tuple[float, ...], kernel: Any) -> None:
         import ctypes
 
-        from dcmik_cli.solvers.loop import PAD_LIMIT, RESTART_STREAM, STALL_GAIN, STALL_REL
-
         constants = {"stall_gain": STALL_GAIN, "stall_rel": STALL_REL, "restart_stream": RESTART_STREAM}
         free, weights, gains, fparams, iparams = _settings(
             arm, config, tuple(sorted({**constants, "pad_limit": PAD_LIMIT}.items()))
@@ -173,8 +171,6 @@ class MetresSolve:
 
     @classmethod
     def make(cls, arm: Any, config: SolveConfig, base: np.ndarray, checks: tuple[float, ...]) -> MetresSolve | None:
-        from dcmik_cli.solvers.loop import PAD_LIMIT
-
         kernel = fastkin.c_function("dcmik_exact_solve_metres")
         if kernel is None or config.iterations + 1 > PAD_LIMIT:
             return None

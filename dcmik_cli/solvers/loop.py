@@ -44,19 +44,20 @@ from dcmik_cli.kinematics import POSE_DIM, nearest_equivalent
 from dcmik_cli.limits import check_memory
 from dcmik_cli.solvers import fast_exact
 from dcmik_cli.solvers.base import Measured, PoseSource, Problem, RowRecord
-from dcmik_cli.solvers.config import SolveConfig, SolveResult, check_lock
+from dcmik_cli.solvers.config import (  # the loop's constants live with the config: fast_exact reads them too
+    PAD_LIMIT,
+    RESTART_STREAM,
+    STALL_GAIN,
+    STALL_REL,
+    SolveConfig,
+    SolveResult,
+    check_lock,
+)
 from dcmik_cli.solvers.ops import Model, as_batch, feedback_gains, model_dtype, pose_weights
 from dcmik_cli.solvers.registry import SOLVERS
 from dcmik_cli.starts import default_start
 
-STALL_GAIN = 0.9  # a restart row stalls when its error stays above this fraction for `patience` iterations
-STALL_REL = 1e-3  # the stall stop: a row whose best error gains less than this fraction in `stall_iterations`
 FIRST_RESTARTS = 7  # the first point of a sequence: random restarts at least (8 starts)
-PAD_LIMIT = 100_000  # curves of solves that stop early are padded to `iterations + 1` up to this length
-
-# random restarts draw from their own stream of the seed, so that they never repeat the joint vectors
-# of targets drawn with ``default_rng(seed)`` (which would hand the solver the answers)
-RESTART_STREAM = 0x5EED
 _MASK = np.uint64(0xFFFFFFFFFFFFFFFF)
 
 
