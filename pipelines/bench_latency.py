@@ -6,7 +6,8 @@ a shared host.
 Two kinds of start: ``near`` (a known solution moved by a small random offset, about what the previous
 cycle of a control loop hands over: a few iterations) and ``random`` (uniform within the limits).
 dcmik goes through :class:`dcmik_cli.api.IK` (``exact``, and ``lm`` with a learned model), with the
-bench's settings and its tolerances; roboticstoolbox and pinocchio as in :mod:`pipelines.bench_anchors`.
+bench's settings and its tolerances (``exact`` takes IK.solve's per-call path: one compiled call, the
+settings' fixed work done once per IK); roboticstoolbox and pinocchio as in :mod:`pipelines.bench_anchors`.
 Success is judged by the bench's one check (:func:`pipelines.bench_ik.evaluate`).
 """
 
