@@ -284,7 +284,9 @@ class IK:
             q0 = q0 if q0.flags.c_contiguous and q0.flags.writeable else q0.copy()
         if (not only and p.shape[1] == 3) or distributed.world_size() > 1:
             return None
-        key = (method, only, restarts, iterations, seed, pos_tol_m, *sorted(options.items()))
+        # with the values' types: 1 and 1.0 (or True) hash alike, and SolveConfig refuses a float seed
+        given = (("method", method), ("restarts", restarts), ("iterations", iterations), ("seed", seed))
+        key = (only, *((k, v, type(v)) for k, v in (*given, ("pos_tol_m", pos_tol_m), *sorted(options.items()))))
         try:
             plan = self._plans[key]
         except TypeError:  # an unhashable option (a list of locked joints): the reference path

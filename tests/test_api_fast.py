@@ -111,6 +111,16 @@ def test_settings_are_not_mixed_between_calls(panda: IK) -> None:
     assert panda.solve(poses, start=starts, iterations=1, pos_tol_m=0.5, rot_tol=3.0).converged[0]
 
 
+def test_a_value_of_another_type_is_checked_again(panda: IK) -> None:
+    """1 and 1.0 hash alike: the settings' fixed work is keyed by type too, so what the reference path
+    refuses (a float seed) is refused after a call that used the integer."""
+    assert panda.solve([0.5, 0.1, 0.4], iterations=5, seed=1).q.shape == (1, panda.dof)
+    with pytest.raises(DcmikError, match="seed"):
+        panda.solve([0.5, 0.1, 0.4], iterations=5, seed=1.0)
+    with pytest.raises(DcmikError, match="iterations"):
+        panda.solve([0.5, 0.1, 0.4], iterations=5.0, seed=1)
+
+
 def _error(call: Any) -> str:
     with pytest.raises(DcmikError) as info:
         call()
