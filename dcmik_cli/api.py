@@ -20,10 +20,11 @@ away (a unit slip); a pose beyond the reach warns (:class:`ReachWarning`). ``too
 qz, qw], :mod:`dcmik_cli.tool`) makes every pose the tool frame's; :meth:`IK.jacobian` is the batched
 geometric Jacobian ``(N, 6, dof)``, linear (metres) then angular (radians) rows.
 
-A call pays for its own work only: for the compiled exact solve of up to :data:`FAST_ROWS` poses, the
-settings' fixed work is done once per :class:`IK` (:func:`~dcmik_cli.application.fast_solver`) and a call
-is one compiled call that also runs every check of the application layer's path, which takes over where a
-check would speak (docs/design.md §6.0); ``IKSolution.meta`` is built when asked.
+A call pays for its own work only: for the compiled exact (or lm, with a gated model) solve of up to
+:data:`FAST_ROWS` poses, the settings' fixed work is done once per :class:`IK`
+(:func:`~dcmik_cli.application.fast_solver`) and a call is one compiled call that also runs every
+check of the application layer's path, which takes over where a check would speak (docs/design.md
+§6.0); ``IKSolution.meta`` is built when asked.
 """
 
 from __future__ import annotations

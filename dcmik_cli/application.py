@@ -563,8 +563,8 @@ def fast_solver(
 ) -> Any:
     """The fixed work of :func:`run_solve` for one set of settings, done once (issue 21): a
     :class:`~dcmik_cli.solvers.fast_exact.MetresSolve` of ``config`` finished as :func:`run_solve`
-    finishes it, for up to ``max_rows`` targets at a time, where its solve is the compiled exact one
-    (:func:`~dcmik_cli.solvers.fast_exact.eligible`) on the arm's own kinematics with no guidance to
+    finishes it, for up to ``max_rows`` targets at a time, where its solve is the compiled exact or lm
+    one (:func:`~dcmik_cli.solvers.fast_exact.eligible`) on the arm's own kinematics with no guidance to
     give but the reach (which the kernel tests); ``None`` otherwise, and where :func:`run_solve` would
     refuse the settings (it then says why); ``tolerance`` is ``(pos_tol, pos_tol_m)`` as a
     :class:`SolveRequest` takes them. Its callers check per call that they run in one process."""
@@ -588,9 +588,11 @@ def fast_solver(
         return None
     if source is not None or judged_on != "kinematics" or not len(config.lock) < arm.dof:
         return None
-    if not fast_exact.eligible(arm, config, torch.device(device), None) or model_warning(rig, config, judged_on):
+    if not fast_exact.eligible(arm, config, torch.device(device), None, rig.model, max_rows):
+        return None
+    if model_warning(rig, config, judged_on):
         return None
     tool = getattr(arm, "tool", None)  # as check_reach: a tool frame reaches its offset farther
     reach = 1.0 + (float(np.linalg.norm(tool.xyz)) / arm.scale if tool is not None else 0.0)
     checks = (float(arm.scale), MAX_COORDINATE, reach, START_SLACK, HALF_TURN_W)
-    return fast_exact.MetresSolve.make(arm, config, default_start(arm), checks)
+    return fast_exact.MetresSolve.make(arm, config, default_start(arm), checks, rig.model)

@@ -296,11 +296,70 @@ void step_tangent(const at::Tensor& da, const std::optional<at::Tensor>& dzp, co
   });
 }
 
+// The whole two-layer network's pose and forward-mode Jacobian in one call: fused.py's gated_forward
+// (save=True) followed by gated_tangents, the same operators in the same order (so the same bits),
+// without the ~60 Python dispatches per call between them (a small batch's cost). u (N, T, w)
+// normalised step inputs, inv_std (w,); returns y (N, 9) normalised and dY (9, T·w, N).
+std::vector<at::Tensor> gated_jacobian(const at::Tensor& u, const at::Tensor& W1, const at::Tensor& b1,
+                                       const at::Tensor& P1, const std::optional<at::Tensor>& V1, const at::Tensor& W2,
+                                       const at::Tensor& b2, const at::Tensor& P2, const std::optional<at::Tensor>& V2,
+                                       const at::Tensor& Wo, const at::Tensor& bo, const at::Tensor& inv_std) {
+  TORCH_CHECK(u.dim() == 3, "fastcell: u must be (N, T, w)");
+  const int64_t N = u.size(0), T = u.size(1), w = u.size(2);
+  const int64_t C = P1.size(1), B = P1.size(2), H = B * C, G = W1.size(1);
+  const auto opt = u.options();
+  at::Tensor Z[2], CS[2], TAU[2], HH[2];
+  for (int l = 0; l < 2; ++l) {
+    Z[l] = at::empty({T, C + 3, B, 1, N}, opt);
+    CS[l] = at::empty({T, 2, C, B, 1, N}, opt);
+    TAU[l] = at::empty({T, C, B, 1, N}, opt);
+    HH[l] = at::empty({T, H, N}, opt);
+  }
+  // layer 1's step-input part and bias for every step in one batched matmul: (T, G, N)
+  at::Tensor base1 = at::baddbmm(b1.view({1, -1, 1}), W1.narrow(0, 0, w).t().expand({T, -1, -1}), u.permute({1, 2, 0}));
+  at::Tensor W1h_t = W1.narrow(0, w, W1.size(0) - w).t(), W2_t = W2.t(), b2c = b2.view({-1, 1});
+  for (int64_t t = 0; t < T; ++t) {
+    at::Tensor a1 = t == 0 ? base1[t] : at::addmm(base1[t], W1h_t, HH[1][t - 1]);
+    step_forward(a1, t ? std::optional<at::Tensor>(Z[0][t - 1]) : std::nullopt, Z[0][t], CS[0][t], TAU[0][t], HH[0][t],
+                 P1, V1);
+    at::Tensor a2 = at::addmm(b2c, W2_t, HH[0][t]);
+    step_forward(a2, t ? std::optional<at::Tensor>(Z[1][t - 1]) : std::nullopt, Z[1][t], CS[1][t], TAU[1][t], HH[1][t],
+                 P2, V2);
+  }
+  at::Tensor y = at::addmm(bo.view({-1, 1}), Wo, HH[1][T - 1]).t();
+  // forward mode: direction j (joint value j) enters at its step; step t carries (t+1)·w directions
+  at::Tensor fresh = (W1.narrow(0, 0, w) * inv_std.unsqueeze(1)).t().unsqueeze(2).expand({G, w, N});
+  std::optional<at::Tensor> dz1, dz2;
+  at::Tensor dh2;
+  for (int64_t t = 0; t < T; ++t) {
+    at::Tensor da1;
+    if (t == 0) {
+      da1 = fresh.contiguous();
+    } else {
+      const int64_t Ap = dh2.size(1);
+      da1 = at::cat({at::matmul(W1h_t, dh2.view({-1, Ap * N})).view({G, Ap, N}), fresh}, 1);
+    }
+    const int64_t A = da1.size(1);
+    at::Tensor dz = at::empty({C + 3, B, A, N}, opt), dh = at::empty({H, A, N}, opt);
+    step_tangent(da1, dz1, Z[0][t], CS[0][t], TAU[0][t], P1, V1, dz, dh);
+    dz1 = dz;
+    at::Tensor da2 = at::matmul(W2_t, dh.view({-1, A * N})).view({G, A, N});
+    at::Tensor dz_ = at::empty({C + 3, B, A, N}, opt), dh_ = at::empty({H, A, N}, opt);
+    step_tangent(da2, dz2, Z[1][t], CS[1][t], TAU[1][t], P2, V2, dz_, dh_);
+    dz2 = dz_;
+    dh2 = dh_;
+  }
+  at::Tensor dY = at::matmul(Wo, dh2.view({dh2.size(0), -1})).view({9, -1, N});
+  return {y, dY};
+}
+
 }  // namespace
 
+#ifndef DCMIK_FASTCELL_KERNELS_ONLY  // fastkin.cpp includes the kernels alone
 TORCH_LIBRARY(dcmik_fastcell, m) {
   m.def("step_forward(Tensor(a!) a, Tensor? zp, Tensor(b!) z, Tensor(c!) cs, Tensor(d!) tau, Tensor(e!) h, Tensor P, Tensor? V) -> ()");
   m.def("step_tangent(Tensor da, Tensor? dzp, Tensor z, Tensor cs, Tensor tau, Tensor P, Tensor? V, Tensor(a!) dz, Tensor(b!) dh) -> ()");
+  m.def("gated_jacobian(Tensor u, Tensor W1, Tensor b1, Tensor P1, Tensor? V1, Tensor W2, Tensor b2, Tensor P2, Tensor? V2, Tensor Wo, Tensor bo, Tensor inv_std) -> Tensor[]");
   m.def("step_backward(Tensor dh, Tensor? dz, Tensor z, Tensor cs, Tensor tau, Tensor P, Tensor? V, Tensor(a!) da, Tensor(b!)? dzp) -> ()");
 }
 
@@ -308,4 +367,6 @@ TORCH_LIBRARY_IMPL(dcmik_fastcell, CPU, m) {
   m.impl("step_forward", &step_forward);
   m.impl("step_backward", &step_backward);
   m.impl("step_tangent", &step_tangent);
+  m.impl("gated_jacobian", &gated_jacobian);
 }
+#endif

@@ -94,10 +94,12 @@ def build_folder(name: str) -> Path:
     return Path(root) / name
 
 
-def load_extension(prefix: str, source: Path, flags: list[str]) -> Path:
-    """Build (once per machine, source and flags) and load the torch extension ``source``; raises where
-    it cannot (no compiler, a failed build). Shared by :mod:`dcmik_cli.fastkin`. Returns the library."""
-    tag = hashlib.sha256(source.read_bytes() + " ".join(flags).encode()).hexdigest()[:12]
+def load_extension(prefix: str, source: Path, flags: list[str], includes: tuple[Path, ...] = ()) -> Path:
+    """Build (once per machine, sources and flags) and load the torch extension ``source``, which may
+    ``#include`` the files ``includes`` beside it; raises where it cannot (no compiler, a failed build).
+    Shared by :mod:`dcmik_cli.fastkin`. Returns the library."""
+    text = source.read_bytes() + b"".join(p.read_bytes() for p in includes)
+    tag = hashlib.sha256(text + " ".join(flags).encode()).hexdigest()[:12]
     name = f"{prefix}_{tag}"
     folder = build_folder(name)
     library, done = folder / f"{name}.so", folder / "dcmik.built"

@@ -5,7 +5,9 @@
 // differences), and `exact_solve` runs what solvers/loop.py runs with solvers/damped.py's exact step
 // (the same rows, starts, random streams, freezing, restarts, stall stop and answers; tested against
 // it). What this file adds is speed: a row's kinematics is a few dozen flops on 3 x 3 matrices, which
-// torch spends hundreds of dispatched operators on.
+// torch spends hundreds of dispatched operators on. `lm_solve` is the same loop with lm's step, the
+// Jacobian a gated model's (GatedNet: model.py's forward-mode Jacobian, one row at a time, with
+// fastcell.cpp's step kernels; tested against it and finite differences via `net_jacobian`).
 //
 // An arm is a chain tensor (dof + 1, 16) float64: row i < dof is movable joint i, [R (9, row-major) |
 // t (3)] the constant transform from the previous joint's moving frame, [12:15] its axis in its own
@@ -16,10 +18,16 @@
 #include <ATen/Parallel.h>
 #include <torch/library.h>
 
+// the gated cells' step kernels (the learned linearisation of `lm_solve`), without their registration
+#define DCMIK_FASTCELL_KERNELS_ONLY
+#include "fastcell.cpp"
+#undef DCMIK_FASTCELL_KERNELS_ONLY
+
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
 #include <limits>
+#include <memory>
 #include <vector>
 
 namespace {
@@ -260,6 +268,165 @@ inline uint64_t mix(uint64_t x) {
   return x ^ (x >> 31);
 }
 
+// A gated model for GatedNet: the addresses of [W1, b1, P1, V1, W2, b2, P2, V2, Wo, bo, in_mean, in_std,
+// out_std] (model.py's layout; V null for the LSTM), B blocks of C cells, step width w, float32 or float64
+struct NetSpec {
+  const void* p[13];
+  int64_t B, C, w;
+  bool f32;
+};
+
+// lm's linearisation: a gated PoseModel's Jacobian at one joint vector (model.py's `jacobian` in
+// forward mode: fused.py's gated_forward and gated_tangents with one row), in the model's dtype T,
+// returned as float64 with non-finite entries zeroed (solvers/ops.py's `jacobian`). Plain loops over
+// the model's weights instead of torch operators: a row costs its flops, not hundreds of dispatches.
+struct Linearisation {
+  virtual ~Linearisation() = default;
+  virtual void jacobian(const double* q, double* J) = 0;  // q (dof,), J (9, dof) row-major
+};
+
+template <typename T>
+struct GatedNet : Linearisation {
+  int64_t w, B, C, H, G, steps, D;
+  const T *W1, *b1, *P1, *V1, *W2, *b2, *P2, *V2, *Wo, *in_mean, *in_std, *out_std;
+  std::vector<T> Z[2], CS[2], TAU[2], HB[2], a, u, x1, inv, da, dz[2][2], dh[2], zr, csr, taur, dzr;
+
+  GatedNet(const NetSpec& net, int64_t dof) {
+    auto p = [&](int i) -> const T* { return static_cast<const T*>(net.p[i]); };
+    W1 = p(0), b1 = p(1), P1 = p(2), V1 = p(3), W2 = p(4), b2 = p(5), P2 = p(6), V2 = p(7), Wo = p(8);
+    in_mean = p(10), in_std = p(11), out_std = p(12);
+    B = net.B, C = net.C, H = B * C, G = 3 * B + H, w = net.w;
+    steps = dof / w, D = dof;
+    for (int l = 0; l < 2; ++l) {
+      Z[l].resize(steps * (C + 3) * B), CS[l].resize(steps * 2 * C * B), TAU[l].resize(steps * C * B);
+      HB[l].resize(steps * H), dh[l].resize(H * D);
+      dz[l][0].resize((C + 3) * B * D), dz[l][1].resize((C + 3) * B * D);
+    }
+    a.resize(G), u.resize(D), x1.resize(w + H), inv.resize(w), da.resize(G * D);
+    zr.resize((C + 3) * B * D), csr.resize(2 * C * B * D), taur.resize(C * B * D), dzr.resize((C + 3) * B * D);
+    for (int64_t k = 0; k < w; ++k) inv[k] = T(1) / in_std[k];
+  }
+
+  static T sig(T x) { return T(1) / (T(1) + std::exp(-x)); }
+
+  // one gated step (fastcell.cpp's step_forward with N = 1): a (G) the preactivations, in place
+  void step(T* a_, const T* zp, T* z, T* cs, T* tau, T* h, const T* P, const T* V) const {
+    if (zp) links_prev<T>(a_, zp, P, V, B, C, 1);
+    for (int64_t i = 0; i < 2 * B; ++i) z[C * B + i] = sig(a_[i]);
+    for (int64_t i = 0; i < C * B; ++i) cs[i] = std::tanh(a_[3 * B + i]);
+    cell_state<T>(a_, z, cs, zp, P, V, B, C, 1);
+    for (int64_t i = 0; i < B; ++i) z[(C + 2) * B + i] = sig(a_[2 * B + i]);
+    for (int64_t i = 0; i < C * B; ++i) tau[i] = std::tanh(z[i]);
+    for (int64_t c = 0; c < C; ++c)
+      for (int64_t b = 0; b < B; ++b) h[c * B + b] = z[(C + 2) * B + b] * tau[c * B + b];
+  }
+
+  // out (G, A) = Wᵀ x for x (K, A), W (K, G) row-major: register tiles of V vectors of outputs by J
+  // directions, so each load of W feeds J multiply-adds and V·J independent sums hide the FMA latency
+  // (a matrix-vector loop would store every partial sum)
+  template <int V, int J>
+  int64_t tiles(const T* __restrict W, const T* __restrict x, int64_t K, int64_t A, T* __restrict out,
+                int64_t g0) const {
+    constexpr int L = 32 / sizeof(T), M = V * L;
+    for (; g0 + M <= G; g0 += M)
+      for (int64_t j0 = 0; j0 < A; j0 += J) {
+        const int64_t nj = std::min<int64_t>(J, A - j0);
+        T acc[J][M] = {};
+        for (int64_t k = 0; k < K; ++k) {
+          const T* __restrict r = W + k * G + g0;
+          T c[J];
+#pragma GCC unroll 8
+          for (int jj = 0; jj < J; ++jj) c[jj] = jj < nj ? x[k * A + j0 + jj] : T(0);
+#pragma GCC unroll 8
+          for (int jj = 0; jj < J; ++jj)
+#pragma GCC unroll 64
+            for (int l = 0; l < M; ++l) acc[jj][l] += r[l] * c[jj];
+        }
+        for (int jj = 0; jj < nj; ++jj)
+          for (int l = 0; l < M; ++l) out[(g0 + l) * A + j0 + jj] = acc[jj][l];
+      }
+    return g0;
+  }
+
+  void matT(const T* __restrict W, const T* __restrict x, int64_t K, int64_t A, T* __restrict out) const {
+    int64_t g0 = A == 1 ? tiles<4, 1>(W, x, K, A, out, 0) : tiles<2, 4>(W, x, K, A, out, 0);
+    g0 = tiles<1, 4>(W, x, K, A, out, g0);
+    for (; g0 < G; ++g0)
+      for (int64_t j = 0; j < A; ++j) {
+        T acc = T(0);
+        for (int64_t k = 0; k < K; ++k) acc += W[k * G + g0] * x[k * A + j];
+        out[g0 * A + j] = acc;
+      }
+  }
+
+  // layer l's tangent step t for the A directions in `da` (the first Ap carried in dzp (C+3, B, Ap)):
+  // fastcell's tangent_block with the directions as its batch axis (one call per block, not per block
+  // and direction), so the step's states are laid out once per direction and dzp's fresh columns are 0
+  void tangent(int l, int64_t t, int64_t A, int64_t Ap, const T* dzp, T* dz_out, T* dh_out, const T* P, const T* V) {
+    const int64_t zs = (C + 3) * B, cs = 2 * C * B, ts = C * B;
+    auto spread = [&](const T* src, int64_t rows, T* dst) {
+      for (int64_t r = 0; r < rows; ++r)
+        for (int64_t j = 0; j < A; ++j) dst[r * A + j] = src[r];
+    };
+    spread(&Z[l][t * zs], zs, zr.data());
+    spread(&CS[l][t * cs], cs, csr.data());
+    spread(&TAU[l][t * ts], ts, taur.data());
+    if (t)
+      for (int64_t r = 0; r < zs; ++r)
+        for (int64_t j = 0; j < A; ++j) dzr[r * A + j] = j < Ap ? dzp[r * Ap + j] : T(0);
+    for (int64_t b = 0; b < B; ++b)
+      tangent_block<T>(da.data(), t ? dzr.data() : nullptr, zr.data(), csr.data(), taur.data(), P, V, dz_out, dh_out, B,
+                       C, 1, t ? 1 : 0, A, b, 0);
+  }
+
+  void jacobian(const double* q, double* J) override {
+    for (int64_t j = 0; j < D; ++j) u[j] = (T(q[j]) - in_mean[j % w]) / in_std[j % w];
+    const int64_t zs = (C + 3) * B, cs = 2 * C * B, ts = C * B;
+    for (int64_t t = 0; t < steps; ++t) {
+      // layer 1 reads [u_t | h2_{t-1}] (zero at the first step)
+      std::copy(u.begin() + t * w, u.begin() + (t + 1) * w, x1.begin());
+      if (t) std::copy(HB[1].begin() + (t - 1) * H, HB[1].begin() + t * H, x1.begin() + w);
+      matT(W1, x1.data(), t ? w + H : w, 1, a.data());
+      for (int64_t g = 0; g < G; ++g) a[g] += b1[g];
+      step(a.data(), t ? &Z[0][(t - 1) * zs] : nullptr, &Z[0][t * zs], &CS[0][t * cs], &TAU[0][t * ts], &HB[0][t * H],
+           P1, V1);
+      matT(W2, &HB[0][t * H], H, 1, a.data());
+      for (int64_t g = 0; g < G; ++g) a[g] += b2[g];
+      step(a.data(), t ? &Z[1][(t - 1) * zs] : nullptr, &Z[1][t * zs], &CS[1][t * cs], &TAU[1][t * ts], &HB[1][t * H],
+           P2, V2);
+    }
+    // forward mode: step t carries the A = (t+1)·w directions that have entered by then
+    int cur = 0;
+    for (int64_t t = 0; t < steps; ++t) {
+      const int64_t Ap = t * w, A = Ap + w;
+      if (t) matT(W1 + w * G, dh[1].data(), H, Ap, da.data());  // (into the first Ap of A columns below)
+      if (t) {  // spread (G, Ap) to (G, A), the fresh directions last
+        for (int64_t g = G - 1; g >= 0; --g)
+          for (int64_t j = Ap - 1; j >= 0; --j) da[g * A + j] = da[g * Ap + j];
+      }
+      for (int64_t g = 0; g < G; ++g)
+        for (int64_t k = 0; k < w; ++k) da[g * A + Ap + k] = W1[k * G + g] * inv[k];
+      tangent(0, t, A, Ap, dz[0][1 - cur].data(), dz[0][cur].data(), dh[0].data(), P1, V1);
+      matT(W2, dh[0].data(), H, A, da.data());
+      tangent(1, t, A, Ap, dz[1][1 - cur].data(), dz[1][cur].data(), dh[1].data(), P2, V2);
+      cur = 1 - cur;
+    }
+    for (int64_t k = 0; k < 9; ++k)
+      for (int64_t j = 0; j < D; ++j) {
+        T acc = T(0);
+        for (int64_t h = 0; h < H; ++h) acc += Wo[k * H + h] * dh[1][h * D + j];
+        const double v = double(acc * out_std[k]);
+        J[k * D + j] = std::isfinite(v) ? v : 0.0;
+      }
+  }
+};
+
+std::unique_ptr<Linearisation> make_net(const NetSpec* net, int64_t dof) {
+  if (!net) return nullptr;
+  if (net->f32) return std::make_unique<GatedNet<float>>(*net, dof);
+  return std::make_unique<GatedNet<double>>(*net, dof);
+}
+
 struct Row {
   std::vector<double> q, J, bq, hist;
   double pose[9], err[9], bpose[9];
@@ -267,6 +434,7 @@ struct Row {
   double sobj = INF, lam = 0.0;                                // the solver's objective and λ
   double bpos = INF, brot = INF, bsq = INF, bscore = 0.0;      // the best pose so far
   bool conv = false, bconv = false, done = false, awake = true, stalled = false;
+  bool pending = false;  // lm: the Jacobian to be taken at q when the row next steps (damped.py's settle)
   double reference = INF, stall_ref = INF;
   int64_t since = 0, stall_since = 0, iterations = 0, queries = 0, attempts = 0;
 };
@@ -281,6 +449,7 @@ struct Target {
   int64_t index;
   std::vector<double> scratch, qc, Jc, delta;
   std::vector<char> use;
+  Linearisation* net = nullptr;  // lm: the learned model's Jacobian; exact (nullptr): the kinematics'
 
   double score(const Row& r) const {
     double e = r.pos_err + (s->position_only ? 0.0 : r.rot_err);
@@ -292,7 +461,7 @@ struct Target {
   // Problem.measure: the pose of q, its errors; the Jacobian with it (the exact linearisation)
   void measure(const double* q, double* pose, double* J, double& pe, double& re, bool& conv, double& sq,
                double& obj) {
-    kin_row(chain, dof, q, pose, J);
+    kin_row(chain, dof, q, pose, net ? nullptr : J);
     double d2 = 0.0;
     for (int k = 0; k < 3; ++k) d2 += (pose[k] - z[k]) * (pose[k] - z[k]);
     pe = std::sqrt(d2);
@@ -326,6 +495,7 @@ struct Target {
     r.q.assign(q, q + dof);
     r.queries += 1;
     measure(r.q.data(), r.pose, r.J.data(), r.pos_err, r.rot_err, r.conv, r.sq, r.obj);
+    r.pending = net != nullptr;
     reset_solver(r);
   }
 
@@ -352,6 +522,10 @@ struct Target {
 
   // DampedSolver.step (exact) for one row: the damped step within the limits, kept if it lowers the error
   void step(Row& r) {
+    if (r.pending) {  // lm: the model's Jacobian at the joints the row steps from
+      net->jacobian(r.q.data(), r.J.data());
+      r.pending = false;
+    }
     const bool* fr = s->free;
     for (int64_t j = 0; j < dof; ++j) use[j] = fr[j];
     damped_step(r.J.data(), r.err, s->sw, r.lam, use.data(), dof, delta.data(), scratch);
@@ -376,7 +550,8 @@ struct Target {
     const bool accept = (std::isfinite(sobj) && sobj < r.sobj) || conv;
     if (accept) {
       std::copy(qc.begin(), qc.end(), r.q.begin());
-      std::swap(r.J, Jc);
+      if (net) r.pending = true;  // taken afresh at the new joints (jacobian_every = 1)
+      else std::swap(r.J, Jc);
       std::copy(pose, pose + 9, r.pose);
       std::copy(err, err + 9, r.err);
       r.pos_err = pe, r.rot_err = re, r.conv = conv, r.sq = sq, r.obj = obj, r.sobj = sobj;
@@ -507,12 +682,14 @@ Out layout(double* f, int64_t* n, int64_t N, int64_t dof) {
 // to `o`: the winner of each target first by success, then by its error. Returns each target's
 // best-so-far MSE per iteration.
 std::vector<std::vector<double>> solve_targets(const Settings& s, const double* cp, int64_t dof, const double* tp,
-                                               const double* bp, int64_t base_rows, const Out& o) {
+                                               const double* bp, int64_t base_rows, const Out& o, const NetSpec* net = nullptr) {
   const int64_t N = s.N, S = s.starts;
   std::vector<std::vector<double>> curves(N);
   at::parallel_for(0, N, 1, [&](int64_t i0, int64_t i1) {
     Target t;
     t.chain = cp, t.dof = dof, t.s = &s;
+    const std::unique_ptr<Linearisation> model = make_net(net, dof);  // one per thread: its scratch buffers
+    t.net = model.get();
     std::vector<Row> rows;
     std::vector<int64_t> ran(1, 0);
     std::vector<double> b(dof);
@@ -582,7 +759,7 @@ Settings make_settings(const at::Tensor& fp, const at::Tensor& ip, const at::Ten
 // The exact solve of N targets (solve_targets). Returns [q (N, dof), pose (N, 9), pos_err, rot_err (N,),
 // iterations, restart, queries (N,) int64, converged, stalled (N,) bool, curve (length,), trace (length, N)]:
 // what loop.solve returns.
-std::vector<at::Tensor> exact_solve(const at::Tensor& chain_in, const at::Tensor& targets_in, const at::Tensor& base_in, const at::Tensor& lower_in, const at::Tensor& upper_in,
+std::vector<at::Tensor> damped_solve(const NetSpec* net, const at::Tensor& chain_in, const at::Tensor& targets_in, const at::Tensor& base_in, const at::Tensor& lower_in, const at::Tensor& upper_in,
                                     const at::Tensor& free_in, const at::Tensor& weights_in, const at::Tensor& gains_in,
                                     const at::Tensor& fparams_in, const at::Tensor& iparams_in, int64_t n_targets,
                                     int64_t first_target) {
@@ -602,7 +779,7 @@ std::vector<at::Tensor> exact_solve(const at::Tensor& chain_in, const at::Tensor
   at::Tensor fbuf = at::empty({N * (dof + 11)}, f64), nbuf = at::empty({N * 5}, f64.dtype(at::kLong));
   const auto curves = solve_targets(s, chain.data_ptr<double>(), dof, targets.data_ptr<double>(),
                                     base.data_ptr<double>(), base.size(0),
-                                    layout(fbuf.data_ptr<double>(), nbuf.data_ptr<int64_t>(), N, dof));
+                                    layout(fbuf.data_ptr<double>(), nbuf.data_ptr<int64_t>(), N, dof), net);
   const int64_t length = curve_length(s, curves);
   at::Tensor trace = at::empty({length, N}, f64), curve = at::empty({length}, f64);
   fill_trace(curves, length, trace.data_ptr<double>(), N, curve.data_ptr<double>(), 1);
@@ -662,8 +839,6 @@ at::Tensor pose_to_xyzquat(const at::Tensor& pose_in, double scale, double half_
 }
 
 
-}  // namespace
-
 // The API's one call per solve (fast_exact.MetresSolve, through ctypes: no dispatcher, no tensors):
 // poses (N, 3 | 7) in metres and x, y, z, w quaternions checked and made 9-vectors
 // (units.poses_from_metres), solved (solve_targets), whole turns moved to the equivalent nearest the
@@ -675,7 +850,7 @@ at::Tensor pose_to_xyzquat(const at::Tensor& pose_in, double scale, double half_
 // iterations + 1 (at most pad_limit). Returns 0; 1 where the reference path would refuse or warn (a
 // non-finite or absurd number, a zero quaternion, a target beyond the reach, a start outside the
 // limits: the caller then takes that path, which says why); 2 on shapes it cannot take.
-extern "C" __attribute__((visibility("default"))) int64_t dcmik_exact_solve_metres(const double* chain, int64_t dof, const double* poses, int64_t N, int64_t W,
+int64_t solve_metres(const NetSpec* net, const double* chain, int64_t dof, const double* poses, int64_t N, int64_t W,
                                             const double* b, int64_t R, const double* lo, const double* hi,
                                             const bool* free, const double* weights, const double* gains,
                                             const double* f, const int64_t* n, const bool* turns, const double* c,
@@ -722,7 +897,7 @@ extern "C" __attribute__((visibility("default"))) int64_t dcmik_exact_solve_metr
                    0, n[9], weights, sw.data(), gains, lo, hi, free};
   if (tlen != s.T + 1 || tlen > s.pad_limit) return 2;
   const Out o = layout(fb, nb, N, dof);
-  const auto curves = solve_targets(s, chain, dof, targets, b, R, o);
+  const auto curves = solve_targets(s, chain, dof, targets, b, R, o, net);
   fill_trace(curves, tlen, tb + tlen, N, tb, 1);
   constexpr double TURN = 6.283185307179586;  // kinematics.TURN
   for (int64_t i = 0; i < N; ++i)  // kinematics.nearest_equivalent, to the start projected onto the limits
@@ -738,6 +913,86 @@ extern "C" __attribute__((visibility("default"))) int64_t dcmik_exact_solve_metr
   return 0;
 }
 
+std::vector<at::Tensor> exact_solve(const at::Tensor& chain, const at::Tensor& targets, const at::Tensor& base,
+                                    const at::Tensor& lower, const at::Tensor& upper, const at::Tensor& free,
+                                    const at::Tensor& weights, const at::Tensor& gains, const at::Tensor& fparams,
+                                    const at::Tensor& iparams, int64_t n_targets, int64_t first_target) {
+  return damped_solve(nullptr, chain, targets, base, lower, upper, free, weights, gains, fparams, iparams, n_targets,
+                      first_target);
+}
+
+// lm_solve's model from its 13 tensors (each contiguous, kept alive by the caller meanwhile)
+NetSpec net_spec(const std::vector<at::Tensor>& net, int64_t dof) {
+  TORCH_CHECK(net.size() == 13, "fastkin: a gated model is 13 tensors");
+  const auto dt = net[0].scalar_type();
+  TORCH_CHECK(dt == at::kFloat || dt == at::kDouble, "fastkin: a float model");
+  NetSpec spec{};
+  for (int i = 0; i < 13; ++i) {
+    TORCH_CHECK(!net[i].numel() || (net[i].scalar_type() == dt && net[i].is_contiguous()), "fastkin: model tensors");
+    spec.p[i] = net[i].numel() ? net[i].data_ptr() : nullptr;
+  }
+  spec.C = net[2].size(1), spec.B = net[2].size(2), spec.w = net[10].numel(), spec.f32 = dt == at::kFloat;
+  TORCH_CHECK(net[0].size(1) == 3 * spec.B + spec.B * spec.C && dof % spec.w == 0, "fastkin: model shapes");
+  return spec;
+}
+
+std::vector<at::Tensor> contiguous(at::TensorList xs) {
+  std::vector<at::Tensor> out;
+  for (const at::Tensor& x : xs) out.push_back(x.contiguous());
+  return out;
+}
+
+// The lm solve (solvers/damped.py's lm step with feedback, jacobian_every = 1, one model step per
+// measurement): exact_solve's loop with the Jacobian of the gated model `net` in place of the
+// kinematics'; the measured pose stays the kinematics'.
+std::vector<at::Tensor> lm_solve(const at::Tensor& chain, const at::Tensor& targets, const at::Tensor& base,
+                                 const at::Tensor& lower, const at::Tensor& upper, const at::Tensor& free,
+                                 const at::Tensor& weights, const at::Tensor& gains, const at::Tensor& fparams,
+                                 const at::Tensor& iparams, int64_t n_targets, int64_t first_target,
+                                 at::TensorList net_in) {
+  const std::vector<at::Tensor> net = contiguous(net_in);
+  const NetSpec spec = net_spec(net, base.size(1));
+  return damped_solve(&spec, chain, targets, base, lower, upper, free, weights, gains, fparams, iparams, n_targets,
+                      first_target);
+}
+
+// lm_solve's Jacobian of the model `net` at the rows of q (N, dof) float64: J (N, 9, dof) float64 (for tests)
+at::Tensor net_jacobian(const at::Tensor& q_in, at::TensorList net_in) {
+  const at::Tensor q = q_in.to(at::kDouble).contiguous();
+  const int64_t N = q.size(0), dof = q.size(1);
+  const std::vector<at::Tensor> net = contiguous(net_in);
+  const NetSpec spec = net_spec(net, dof);
+  const std::unique_ptr<Linearisation> model = make_net(&spec, dof);
+  at::Tensor J = at::empty({N, 9, dof}, q.options());
+  for (int64_t i = 0; i < N; ++i) model->jacobian(q.data_ptr<double>() + i * dof, J.data_ptr<double>() + i * 9 * dof);
+  return J;
+}
+
+}  // namespace
+
+extern "C" __attribute__((visibility("default"))) int64_t dcmik_exact_solve_metres(
+    const double* chain, int64_t dof, const double* poses, int64_t N, int64_t W, const double* b, int64_t R,
+    const double* lo, const double* hi, const bool* free, const double* weights, const double* gains, const double* f,
+    const int64_t* n, const bool* turns, const double* c, double* fb, int64_t* nb, double* tb, int64_t tlen) {
+  return solve_metres(nullptr, chain, dof, poses, N, W, b, R, lo, hi, free, weights, gains, f, n, turns, c, fb, nb, tb,
+                      tlen);
+}
+
+// dcmik_exact_solve_metres with lm_solve's step: `net` the 13 addresses of NetSpec, `dims` [B, C, w,
+// float32 (1) or float64 (0)] (fast_exact.MetresSolve, lm)
+extern "C" __attribute__((visibility("default"))) int64_t dcmik_lm_solve_metres(
+    const double* chain, int64_t dof, const double* poses, int64_t N, int64_t W, const double* b, int64_t R,
+    const double* lo, const double* hi, const bool* free, const double* weights, const double* gains, const double* f,
+    const int64_t* n, const bool* turns, const double* c, double* fb, int64_t* nb, double* tb, int64_t tlen,
+    const void* const* net, const int64_t* dims) {
+  NetSpec spec{};
+  for (int i = 0; i < 13; ++i) spec.p[i] = net[i];
+  spec.B = dims[0], spec.C = dims[1], spec.w = dims[2], spec.f32 = dims[3] != 0;
+  if (spec.w <= 0 || dof % spec.w) return 2;
+  return solve_metres(&spec, chain, dof, poses, N, W, b, R, lo, hi, free, weights, gains, f, n, turns, c, fb, nb, tb,
+                      tlen);
+}
+
 TORCH_LIBRARY(dcmik_fastkin, m) {
   m.def("fk(Tensor q, Tensor chain) -> Tensor");
   m.def("fk_jac(Tensor q, Tensor chain) -> (Tensor, Tensor)");
@@ -745,6 +1000,11 @@ TORCH_LIBRARY(dcmik_fastkin, m) {
   m.def(
       "exact_solve(Tensor chain, Tensor targets, Tensor base, Tensor lower, Tensor upper, Tensor free, "
       "Tensor weights, Tensor gains, Tensor fparams, Tensor iparams, int n_targets, int first_target) -> Tensor[]");
+  m.def(
+      "lm_solve(Tensor chain, Tensor targets, Tensor base, Tensor lower, Tensor upper, Tensor free, "
+      "Tensor weights, Tensor gains, Tensor fparams, Tensor iparams, int n_targets, int first_target, "
+      "Tensor[] net) -> Tensor[]");
+  m.def("net_jacobian(Tensor q, Tensor[] net) -> Tensor");
 }
 
 TORCH_LIBRARY_IMPL(dcmik_fastkin, CPU, m) {
@@ -752,4 +1012,6 @@ TORCH_LIBRARY_IMPL(dcmik_fastkin, CPU, m) {
   m.impl("fk_jac", &fk_jac);
   m.impl("pose_to_xyzquat", &pose_to_xyzquat);
   m.impl("exact_solve", &exact_solve);
+  m.impl("lm_solve", &lm_solve);
+  m.impl("net_jacobian", &net_jacobian);
 }

@@ -43,7 +43,8 @@ def ops() -> Any | None:
         try:
             from dcmik_cli import fastcell
 
-            _state["library"] = fastcell.load_extension("dcmik_fastkin", SOURCE, ["-O3", *fastcell.cpu_flags()])
+            flags = ["-O3", *fastcell.cpu_flags()]
+            _state["library"] = fastcell.load_extension("dcmik_fastkin", SOURCE, flags, (fastcell.SOURCE,))
             _state["ops"] = torch.ops.dcmik_fastkin
         except Exception as exc:  # no compiler, no headers, a failed build: pure torch remains
             text = str(exc).strip()
@@ -70,7 +71,9 @@ def build_error() -> str | None:
 
 
 def source_tag() -> str:
-    return hashlib.sha256(SOURCE.read_bytes()).hexdigest()[:12]
+    from dcmik_cli import fastcell
+
+    return hashlib.sha256(SOURCE.read_bytes() + fastcell.SOURCE.read_bytes()).hexdigest()[:12]
 
 
 @functools.lru_cache(maxsize=64)

@@ -165,3 +165,26 @@ def test_a_target_beyond_the_reach_still_warns(panda: IK) -> None:
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # a reachable target: not a word
         panda.solve([0.5, 0.1, 0.4], iterations=5)
+
+
+def test_lm_with_a_gated_model_takes_one_compiled_call(monkeypatch: pytest.MonkeyPatch) -> None:
+    """``lm_solve_metres``: the same answers as the application layer (whose solve of a few targets is
+    the lm kernel, tests/test_fast_lm.py holds it to the Python loop) and the per-call path taken."""
+    import torch
+
+    from dcmik_cli.model import ModelConfig, PoseModel
+
+    torch.manual_seed(0)
+    arm = IK.from_urdf("franka_panda/panda.urdf", ee_link="panda_hand").arm
+    for cell in ("dcm", "lstm"):
+        ik = IK(arm, PoseModel(ModelConfig(cell=cell, blocks=5, cells=2, step_width=1)).eval())
+        poses, starts = _near(ik, 4, 6)
+        for kw in ({}, {"restarts": 2, "lazy_restarts": False, "iterations": 20}, {"position_only": True}):
+            _same(ik, poses, method="lm", start=starts, **kw)
+            _same(ik, poses[0], method="lm", start=starts[0], **kw)
+    with monkeypatch.context() as m:
+        _takes_fast_path(m)
+        sol = ik.solve(poses[0], method="lm", start=starts[0], iterations=5)
+        assert sol.q.shape == (1, arm.dof)
+    # settings the kernel does not run take the application layer: the same answers still
+    _same(ik, poses, method="lm", start=starts, jacobian_every=3, iterations=10)

@@ -18,6 +18,7 @@ from dcmik_cli.solvers import (
     Solver,
     SolveResult,
     damped_step,
+    fast_exact,
     input_gradient,
     jacobian,
     parse_lock,
@@ -492,6 +493,7 @@ def test_restarts_and_refreshes_share_one_jacobian_call_per_iteration(
 
     monkeypatch.setattr(PoseModel, "jacobian", counted)
     monkeypatch.setattr(solver, "after_iteration", ended)
+    monkeypatch.setattr(fast_exact, "eligible", lambda *a, **k: False)  # the Python loop's batching
     _, z = targets_of(chain3, 12, seed=5)
     config = SolveConfig(method=method, iterations=20, restarts=3, patience=2, metric_every=1, seed=2)
     result = solve(chain3, z, config, model=model)

@@ -31,7 +31,7 @@ import torch
 from torch import Tensor, nn
 
 from dcmik_cli.recurrent.base import POSE_DIM, Cell
-from dcmik_cli.recurrent.fused import FusedGated, gated_bptt, gated_forward, gated_tangents
+from dcmik_cli.recurrent.fused import FusedGated, fast_ops, gated_bptt, gated_forward, gated_tangents
 
 if TYPE_CHECKING:
     from dcmik_cli.model import ModelConfig, PoseModel
@@ -139,6 +139,11 @@ class GatedCell(Cell):
         B, C = self.config.blocks, self.config.cells
         N, T, w = u.shape
         params = self.params(model)
+        fast = fast_ops(u) if mode == "forward" else None
+        if fast is not None and u.is_contiguous():
+            # forward and tangents in one compiled call: the same operators as below, no Python between
+            yn, dY = fast.gated_jacobian(u, *params, 1.0 / model.in_std)
+            return yn, dY.permute(2, 0, 1) * model.out_std.unsqueeze(1)
         yn, saved = gated_forward(u, params, B, C, save=True)
         if mode == "reverse":
             seeds = model.out_std.unsqueeze(1) * model.out.weight  # (9, H): d y_k / d h2_{T-1}, every row

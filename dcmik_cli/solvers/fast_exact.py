@@ -1,10 +1,14 @@
-"""The exact solve in one compiled call (``fastkin.cpp``'s ``exact_solve``): what :func:`loop.solve`
-does with ``--method exact``, for every target and all its starts, without a Python loop.
+"""The exact and lm solves in one compiled call (``fastkin.cpp``'s ``exact_solve``, ``lm_solve``): what
+:func:`loop.solve` does with ``--method exact`` or ``lm``, for every target and all its starts,
+without a Python loop.
 
-It runs where the loop would only dispatch small torch operators around the arm's own kinematics:
-the ``exact`` method on the arm's kinematics (no plant), on the CPU, without traces, with compiled
-kinematics (:mod:`dcmik_cli.fastkin`). Everything else, and ``DCMIK_FASTKIN=0``, takes the loop, which
-is the reference: tests/test_fastkin.py holds the two to the same answers.
+They run where the loop would only dispatch small torch operators around the arm's own kinematics:
+on the arm's kinematics (no plant), on the CPU, without traces, with compiled kinematics
+(:mod:`dcmik_cli.fastkin`). ``lm`` besides needs a gated model (``dcm``, ``lstm``) whose Jacobian the
+loop takes in forward mode, with feedback, a fresh Jacobian every step (``jacobian_every = 1``) and one
+model step per measurement (``inner_steps = 1``): the kernel runs that model's equations itself, row
+by row. Everything else, and ``DCMIK_FASTKIN=0``, takes the loop, which is the reference:
+tests/test_fastkin.py holds the two to the same answers.
 """
 
 from __future__ import annotations
@@ -21,12 +25,43 @@ from dcmik_cli import fastkin
 from dcmik_cli.kinematics import full_turn_joints, nearest_equivalent
 from dcmik_cli.solvers.config import PAD_LIMIT, RESTART_STREAM, STALL_GAIN, STALL_REL, SolveConfig, SolveResult
 
+# lm: the kernel evaluates the model one row at a time, the loop all rows in one batched pass per
+# iteration; the loop's fixed cost per iteration is paid back past about this many targets (bench
+# settings, Panda, 1 thread: 64 targets 0.73 s kernel vs 0.99 s loop, 300 targets 3.7 s vs 2.4 s)
+LM_MAX_TARGETS = 128
 
-def eligible(arm: Any, config: SolveConfig, device: torch.device, pose_source: Any) -> bool:
-    """Whether :func:`exact_solve` can run this solve."""
-    if config.method != "exact" or pose_source is not None or config.trace or device.type != "cpu":
+
+def eligible(
+    arm: Any, config: SolveConfig, device: torch.device, pose_source: Any, model: Any = None, targets: int = 1
+) -> bool:
+    """Whether :func:`exact_solve` can run this solve (of ``targets`` targets)."""
+    if config.method not in ("exact", "lm") or pose_source is not None or config.trace or device.type != "cpu":
+        return False
+    if config.method == "lm" and (targets > LM_MAX_TARGETS or model_tensors(model, arm.dof, config) is None):
         return False
     return fastkin.ops() is not None and fastkin.chain_tensor(arm) is not None
+
+
+def model_tensors(model: Any, dof: int, config: SolveConfig) -> list[Tensor] | None:
+    """The kernel's description of an lm solve's model: ``[W1, b1, P1, V1, W2, b2, P2, V2, Wo, bo,
+    in_mean, in_std, out_std]`` (``V`` empty for the LSTM), or ``None`` where the loop must run it."""
+    from dcmik_cli.model import PoseModel
+    from dcmik_cli.recurrent.gated import GatedCell
+
+    if not isinstance(model, PoseModel) or not isinstance(model.cell, GatedCell):
+        return None
+    if not (config.feedback and config.jacobian_every == 1 and config.inner_steps == 1):
+        return None
+    if dof % model.config.step_width or model.jacobian_mode(dof) != "forward":
+        return None
+    params = [*model.cell.params(model), model.in_mean, model.in_std, model.out_std]
+    dtype = params[0].dtype  # type: ignore[union-attr]
+    if dtype not in (torch.float32, torch.float64):
+        return None
+    out = [torch.empty(0, dtype=dtype) if p is None else p.detach() for p in params]
+    if any(p.device.type != "cpu" or p.dtype != dtype for p in out):
+        return None
+    return out
 
 
 @functools.lru_cache(maxsize=64)
@@ -81,26 +116,20 @@ def exact_solve(
     first_target: int,
     constants: dict[str, float],
     t0: float,
+    model: Any = None,
 ) -> SolveResult:
     """The solve of ``targets (N, 9)`` from the base starts ``base (N or 1, dof)`` (projected onto the
     limits in the kernel), restarts drawn from the loop's streams. ``constants``: the loop's
-    ``stall_gain``, ``stall_rel``, ``restart_stream`` and ``pad_limit``."""
+    ``stall_gain``, ``stall_rel``, ``restart_stream`` and ``pad_limit``; ``model``: lm's (``eligible``)."""
     free, weights, gains, fparams, iparams = _settings(arm, config, tuple(sorted(constants.items())))
     lower, upper = _limits(arm)
-    out = fastkin.ops().exact_solve(
-        fastkin.chain_tensor(arm),
-        targets,
-        base,
-        lower,
-        upper,
-        free,
-        weights,
-        gains,
-        fparams,
-        iparams,
-        targets.shape[0],
-        first_target,
-    )
+    args = (fastkin.chain_tensor(arm), targets, base, lower, upper, free, weights, gains, fparams, iparams)
+    if config.method == "lm":
+        net = model_tensors(model, arm.dof, config)
+        assert net is not None
+        out = fastkin.ops().lm_solve(*args, targets.shape[0], first_target, net)
+    else:
+        out = fastkin.ops().exact_solve(*args, targets.shape[0], first_target)
     q, pose, pos_err, rot_err, iterations, restart, queries, converged, stalled, curve, trace = (t.numpy() for t in out)
     if _full_turns(arm):  # as the loop does: whole turns moved to the equivalent nearest the start
         start = torch.minimum(torch.maximum(base, lower), upper)
@@ -135,7 +164,9 @@ class MetresSolve:
     cannot run the settings (curves longer than the loop pads, no compiled library).
     """
 
-    def __init__(self, arm: Any, config: SolveConfig, base: np.ndarray, checks: tuple[float, ...], kernel: Any) -> None:
+    def __init__(
+        self, arm: Any, config: SolveConfig, base: np.ndarray, checks: tuple[float, ...], kernel: Any, model: Any = None
+    ) -> None:
         import ctypes
 
         constants = {"stall_gain": STALL_GAIN, "stall_rel": STALL_REL, "restart_stream": RESTART_STREAM}
@@ -167,14 +198,29 @@ class MetresSolve:
         self._fixed = (lo, hi, fr, w, g, fp, ip, turns, ch)
         i64, ptr = ctypes.c_int64, ctypes.c_void_p
         kernel.restype = i64
-        kernel.argtypes = [ptr, i64, ptr, i64, i64, ptr, i64, *[ptr] * 9, ptr, ptr, ptr, i64]
+        argtypes = [ptr, i64, ptr, i64, i64, ptr, i64, *[ptr] * 9, ptr, ptr, ptr, i64]
+        self._after: tuple[Any, ...] = ()
+        if config.method == "lm":  # dcmik_lm_solve_metres: the model's 13 arrays and [B, C, w, float32]
+            net = model_tensors(model, arm.dof, config)
+            assert net is not None
+            arrays = [np.ascontiguousarray(t.numpy()) for t in net]
+            self._keep += arrays
+            self._net = (ctypes.c_void_p * 13)(*[a.ctypes.data if a.size else None for a in arrays])
+            c = model.config
+            self._dims = np.array([c.blocks, c.cells, c.step_width, net[0].dtype == torch.float32], dtype=np.int64)
+            self._after = (ctypes.cast(self._net, ptr), self._dims.ctypes.data)
+            argtypes += [ptr, ptr]
+        kernel.argtypes = argtypes  # (one function object per name: set whole, never appended to)
 
     @classmethod
-    def make(cls, arm: Any, config: SolveConfig, base: np.ndarray, checks: tuple[float, ...]) -> MetresSolve | None:
-        kernel = fastkin.c_function("dcmik_exact_solve_metres")
+    def make(
+        cls, arm: Any, config: SolveConfig, base: np.ndarray, checks: tuple[float, ...], model: Any = None
+    ) -> MetresSolve | None:
+        """``model``: lm's (:func:`eligible`)."""
+        kernel = fastkin.c_function("dcmik_lm_solve_metres" if config.method == "lm" else "dcmik_exact_solve_metres")
         if kernel is None or config.iterations + 1 > PAD_LIMIT:
             return None
-        return cls(arm, config, base, checks, kernel)
+        return cls(arm, config, base, checks, kernel, model)
 
     def __call__(self, poses: np.ndarray, start: np.ndarray | None) -> tuple[SolveResult, Any, Any] | None:
         """``(result, xyzquat (N, 7), targets (N, 9))`` of ``poses (N, 3 | 7)`` (C-contiguous float64)
@@ -196,6 +242,7 @@ class MetresSolve:
             n.ctypes.data,
             t.ctypes.data,
             L,
+            *self._after,
         )
         if rc != 0:
             return None

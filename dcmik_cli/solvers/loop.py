@@ -211,10 +211,11 @@ def solve(
     z = as_batch(targets, POSE_DIM, None, "targets").to(dev)
     N, dof, starts, T = z.shape[0], arm.dof, config.restarts + 1, config.iterations
     check_memory(solve_bytes(arm, N * starts, config, model), solve_size(N, config), dev)
-    if fast_exact.eligible(arm, config, dev, pose_source):  # this loop, compiled (fast_exact.py)
+    if fast_exact.eligible(arm, config, dev, pose_source, model, N):  # this loop, compiled (fast_exact.py)
         constants = {"stall_gain": STALL_GAIN, "stall_rel": STALL_REL, "restart_stream": RESTART_STREAM}
         base = z.new_tensor(default_start(arm))[None] if start is None else as_batch(start, dof, N, "start")
-        result = fast_exact.exact_solve(arm, config, z, base, first_target, {**constants, "pad_limit": PAD_LIMIT}, t0)
+        constants["pad_limit"] = PAD_LIMIT
+        result = fast_exact.exact_solve(arm, config, z, base, first_target, constants, t0, model)
         if on_iteration is not None:
             on_iteration(T, 0)
         return result
