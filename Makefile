@@ -36,8 +36,9 @@ $(STAMP): pyproject.toml
 setup: $(STAMP)
 
 # lint first: the suite is the slow part, and an unformatted tree fails CI either way
+# two workers: the suite is mostly subprocesses and small trainings, so it halves on two cores
 test: lint
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n 2
 
 lint: $(STAMP)
 	$(BIN)/ruff check dcmik_cli tests pipelines

@@ -181,7 +181,9 @@ def test_helpers_and_a_rank_that_dies(data: Path, tmp_path: Path) -> None:
     assert len(lines) == 1, r.stderr
     assert "lost contact with another process" in lines[0] or "stopped by torchrun" in lines[0], lines
     died = float((tmp_path / "died").read_text())
-    assert ended - died < 15, f"rank 0 took {ended - died:.1f} s to stop after rank 1 died"
+    # half the collective timeout: ended by noticing the death, not by a collective timing out (a
+    # fixed 15 s failed on a host with load 10)
+    assert ended - died < TIMEOUT_S / 2, f"rank 0 took {ended - died:.1f} s to stop after rank 1 died"
     from dcmik_cli.checkpoint import load_checkpoint
 
     assert [h["epoch"] for h in load_checkpoint(out).history] == [1]
