@@ -115,8 +115,8 @@ def at_least(least: int, optional: bool = False) -> Check:
         if optional and value is None:
             return
         if not _integer(value) or value < least:
-            what = "a non-negative integer" if least == 0 else f"an integer of at least {least}"
-            raise FieldError(name, f"must be {what}, got {value}")
+            what = "a non-negative integer" if least == 0 else f"at least {least}" if _integer(value) else None
+            raise FieldError(name, f"must be {what or f'an integer of at least {least}'}, got {value!r}")
 
     return check
 

@@ -297,7 +297,7 @@ def test_a_new_setting_of_any_command_is_one_field(command: str) -> None:
     assert "--warm-laps" in page and "laps no command has yet" in page and "4" in page
     assert runner.invoke(app, ["command-fn", "--warm-laps", "5"]).exit_code == 0
     assert seen[-1].warm_laps == 5 and seen[-1].seed == base().seed
-    with pytest.raises(FieldError, match="warm_laps must be an integer of at least 2"):
+    with pytest.raises(FieldError, match="warm_laps must be at least 2, got 1"):
         Wider(warm_laps=1)
 
 
