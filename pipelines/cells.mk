@@ -57,6 +57,14 @@ $(CELLS)/data/crustcrawler4.parquet: $(STAMP) $(CELLS_URDF_crustcrawler4)
 $(CELLS)/data/panda.parquet: $(STAMP)
 	$(DCMIK) gen-data --urdf franka_panda/panda.urdf --ee-link panda_hand --samples $(CELLS_SAMPLES) --seed 0 --out $@
 
+# The MLP's peak learning rate and depth (empty: the schedule's default 3e-2, tuned for the gated cells,
+# and `--depth`'s 2), and the check that chose them: the chain5 MLP trained at the rates of
+# CELLS_MLP_LR_CHECK (depth 2) and at the depths of CELLS_MLP_DEPTH_CHECK (at CELLS_MLP_LR), the same
+# epochs, data and seed; the report sets them side by side (issue 25's run: 3e-3 and 4 were best)
+CELLS_MLP_LR ?= 3e-3
+CELLS_MLP_DEPTH ?= 4
+CELLS_MLP_LR_CHECK ?= 3e-2 3e-3 1e-3
+CELLS_MLP_DEPTH_CHECK ?= 3 4
 # $(1): arm, $(2): cell. One model per (arm, cell); the curriculum's parent is the same cell's model
 # (none for a feed-forward cell: CELLS_NO_CURRICULUM).
 CELLS_NO_CURRICULUM := mlp
@@ -64,7 +72,8 @@ cells_prev = $(if $(filter $(2),$(CELLS_NO_CURRICULUM)),,$(CELLS_PREV_$(1)))
 define cells_model
 $(CELLS)/$(1)-$(2).pt: $(CELLS)/data/$(1).parquet $(if $(call cells_prev,$(1),$(2)),$(CELLS)/$(call cells_prev,$(1),$(2))-$(2).pt)
 	$$(call train_model,$$@,$(CELLS_TRAIN) --cell $(2) --data $$< $(CELLS_WIDTH_$(1)) \
-		$(if $(call cells_prev,$(1),$(2)),--init-from $(CELLS)/$(call cells_prev,$(1),$(2))-$(2).pt --skip-stages 2))
+		$(if $(call cells_prev,$(1),$(2)),--init-from $(CELLS)/$(call cells_prev,$(1),$(2))-$(2).pt --skip-stages 2) \
+		$(if $(filter mlp,$(2)),$(if $(CELLS_MLP_LR),--lr $(CELLS_MLP_LR)) $(if $(CELLS_MLP_DEPTH),--depth $(CELLS_MLP_DEPTH))))
 endef
 $(foreach arm,chain5 chain10 chain20 chain40 crustcrawler4 panda,\
 	$(foreach cell,dcm lstm rnn mlp,$(eval $(call cells_model,$(arm),$(cell)))))
@@ -90,17 +99,26 @@ CELLS_SECTION ?= $(if $(filter mlp,$(CELLS_CELLS)),recurrence,cells)
 CELLS_COMMAND = $(strip make paper-cells $(if $(filter-out out/cells,$(CELLS)),CELLS=$(CELLS) )CELLS_ARMS="$(CELLS_ARMS)" \
 	CELLS_CELLS="$(CELLS_CELLS)" $(foreach a,$(CELLS_ARMS),$(if $(CELLS_CELLS_$(a)),CELLS_CELLS_$(a)="$(CELLS_CELLS_$(a))" ))\
 	CELLS_EPOCHS=$(CELLS_EPOCHS) CELLS_SAMPLES=$(CELLS_SAMPLES) CELLS_TARGETS=$(CELLS_TARGETS) \
-	CELLS_ITERATIONS=$(CELLS_ITERATIONS) CELLS_RESTARTS=$(CELLS_RESTARTS))
-# the RNN's learning-rate check belongs to the runs that train the RNN
+	CELLS_ITERATIONS=$(CELLS_ITERATIONS) CELLS_RESTARTS=$(CELLS_RESTARTS) $(if $(CELLS_MLP_LR),CELLS_MLP_LR=$(CELLS_MLP_LR)) \
+	$(if $(CELLS_MLP_DEPTH),CELLS_MLP_DEPTH=$(CELLS_MLP_DEPTH)))
+# the RNN's learning-rate check belongs to the runs that train the RNN, the MLP's to those of the MLP
 CELLS_RNN_LR_MODEL = $(if $(filter rnn,$(CELLS_CELLS)),$(CELLS)/chain5-rnn-lr.pt)
+CELLS_MLP_LR_MODELS = $(if $(filter mlp,$(CELLS_CELLS)),$(CELLS_MLP_LR_CHECK:%=$(CELLS)/lr/chain5-mlp-lr%.pt) \
+	$(CELLS_MLP_DEPTH_CHECK:%=$(CELLS)/lr/chain5-mlp-depth%$(if $(CELLS_MLP_LR),-lr$(CELLS_MLP_LR)).pt))
+
+$(CELLS)/lr/chain5-mlp-lr%.pt: $(CELLS)/data/chain5.parquet
+	$(call train_model,$@,$(CELLS_TRAIN) --cell mlp --lr $* --data $<)
+$(CELLS)/lr/chain5-mlp-depth%$(if $(CELLS_MLP_LR),-lr$(CELLS_MLP_LR)).pt: $(CELLS)/data/chain5.parquet
+	$(call train_model,$@,$(CELLS_TRAIN) --cell mlp --depth $* $(if $(CELLS_MLP_LR),--lr $(CELLS_MLP_LR)) --data $<)
 
 $(CELLS)/chain5-rnn-lr.pt: $(CELLS)/data/chain5.parquet
 	$(call train_model,$@,$(CELLS_TRAIN) --cell rnn --lr $(CELLS_RNN_LR) --data $<)
 
-paper-cells: $(CELLS_RESULTS) $(CELLS_RNN_LR_MODEL) pipelines/cells_report.py
+paper-cells: $(CELLS_RESULTS) $(CELLS_RNN_LR_MODEL) $(CELLS_MLP_LR_MODELS) pipelines/cells_report.py
 	$(BIN)/python -m pipelines.cells_report cells --section $(CELLS_SECTION) --root $(CELLS) --arms $(CELLS_ARMS) \
 		--cells $(CELLS_CELLS) --out reports/paper --epochs $(CELLS_EPOCHS) --samples $(CELLS_SAMPLES) \
-		--command '$(CELLS_COMMAND)' $(if $(CELLS_RNN_LR_MODEL),--rnn-lr-model $(CELLS_RNN_LR_MODEL))
+		--command '$(CELLS_COMMAND)' $(if $(CELLS_RNN_LR_MODEL),--rnn-lr-model $(CELLS_RNN_LR_MODEL)) \
+		$(if $(CELLS_MLP_LR_MODELS),--mlp-lr-models $(CELLS_MLP_LR_MODELS))
 
 # --- curriculum, measured: chain 20 and 40 from scratch against from the next smaller chain ---------
 # Both get CURRICULUM_EPOCHS in total: the initialised model's parent chain counts towards it, so the

@@ -26,6 +26,7 @@ import torch
 
 from dcmik_cli.checkpoint import load_checkpoint
 from dcmik_cli.io import atomic_path
+from dcmik_cli.schedules import DEFAULT_PEAK_LR
 from pipelines.paper_report import cpu_model
 
 CELL_ORDER = ("dcm", "lstm", "rnn")
@@ -384,6 +385,9 @@ def recurrence_row(d: dict[str, Any]) -> dict[str, Any]:
             ("lm", "restarts"): (rs.get("lm") or {}).get("success"),
         },
         "iters": {k: iters(one.get(k)) for k in ("gradient", "lm")},
+        "lr": tc.get("lr"),
+        "train_loss": d["train_loss"],
+        "epochs": d["epochs"],
         "seconds": {
             ("gradient", "one"): (one.get("gradient") or {}).get("seconds"),
             ("lm", "one"): (one.get("lm") or {}).get("seconds"),
@@ -539,9 +543,49 @@ def recurrence_section(args: argparse.Namespace) -> str:
         ok, why = recurrence_verdict(dcm, mlp)
         verdicts[arm] = (ok, why)
         lines.append(f"- {arm}: recurrence pays over a feed-forward network: " + per_arm_sentence(ok, why, dcm, mlp))
+    lines += mlp_learning_rate_check(data, args.mlp_lr_models)
     lines += ["", "### The paper's claims, with these numbers", ""]
     lines += recurrence_claims(data, verdicts)
     return "\n".join(lines) + "\n"
+
+
+def mlp_learning_rate_check(data: dict[str, dict[str, dict[str, Any]]], models: list[Path]) -> list[str]:
+    """The chain5 MLP at other peak learning rates and depths (``models``, the same epochs, data and
+    seed) against the rows' MLP: which setting the rows use, and what the others reach."""
+    row = data.get("chain5", {}).get("mlp")
+    found = [(training_facts(str(m)), m) for m in models if m.is_file()]
+    if row is None or not found:
+        return []
+
+    def rate(lr: float | None) -> str:
+        return f"{DEFAULT_PEAK_LR:g} (the schedule's default)" if lr is None else f"{lr:g}"
+
+    def setting(lr: float | None, depth: int | None) -> tuple[float, int]:
+        return (DEFAULT_PEAK_LR if lr is None else float(lr), int(depth or 2))
+
+    runs = [(setting(f["lr"], f["train_config"].get("depth")), f["train_config"].get("width"), f, m) for f, m in found]
+    runs.sort(key=lambda r: (r[0][1], -r[0][0]))
+    mine = setting(row["lr"], row["depth"])
+    best = min([(row["val_mse"], mine)] + [(f["val_mse"], st) for st, _, f, _ in runs])
+    text = (
+        f"The MLP's learning rate and depth, on chain5 ({row['epochs']} epochs each, the same data and seed, "
+        "the width matched to the DCM's parameter count at each depth): "
+        + "; ".join(
+            f"peak {st[0]:g}, depth {st[1]} (width {w}): validation MSE {f['val_mse']:.2e}, final training loss "
+            f"{f['train_loss']:.3f} (`{m}`)"
+            for st, w, f, m in runs
+        )
+        + f". The table's MLP rows use peak {rate(row['lr'])}, depth {mine[1]} (validation MSE {row['val_mse']:.2e} "
+        "on chain5)"
+    )
+    if best[1] == mine:
+        text += ": the best of these settings, the strongest feed-forward network tried."
+    else:
+        text += (
+            f": peak {best[1][0]:g}, depth {best[1][1]} reaches a lower one ({best[0]:.2e}), so the rows are not "
+            "the strongest feed-forward network tried."
+        )
+    return ["", text]
 
 
 def reproduction(data: dict[str, dict[str, dict[str, Any]]], earlier: dict[str, dict[str, Any]]) -> str:
@@ -713,6 +757,9 @@ def main() -> None:
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--command", required=True)
     parser.add_argument("--rnn-lr-model", type=Path, default=None, help="an RNN trained at a lower learning rate")
+    parser.add_argument(
+        "--mlp-lr-models", type=Path, nargs="*", default=[], help="the chain5 MLP at other peak learning rates"
+    )
     parser.add_argument("--samples", type=int, default=20000, help="the data's sample count (for the text)")
     parser.add_argument(
         "--section",
