@@ -314,3 +314,27 @@ def test_the_earlier_dcm_rows_are_read_from_the_cells_section(tmp_path: Path) ->
     assert rows["chain10"]["success"][("lm", "restarts")] == 0.99 and rows["chain10"]["iters"]["gradient"] == "44"
     # a chain's minutes include its curriculum parent's: an epoch's time is its own minutes over the epochs
     assert rows["chain5"]["per_epoch"] == pytest.approx(2.5) and rows["chain20"]["per_epoch"] == pytest.approx(4.4)
+
+
+def test_the_mlp_check_says_whether_the_rows_use_its_best_setting(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import pipelines.cells_report as report
+
+    def facts(lr: float | None, depth: int, mse: float) -> dict:
+        return {"lr": lr, "val_mse": mse, "train_loss": 0.1, "train_config": {"depth": depth, "width": 99}}
+
+    made = {"a.pt": facts(None, 2, 0.11), "b.pt": facts(3e-3, 2, 0.07), "c.pt": facts(3e-3, 4, 0.03)}
+    for name in made:
+        (tmp_path / name).write_bytes(b"")
+    monkeypatch.setattr(report, "training_facts", lambda path: made[Path(path).name])
+    models = [tmp_path / n for n in made]
+    row = {"lr": 3e-3, "depth": 4, "val_mse": 0.03, "epochs": 60}
+    text = " ".join(report.mlp_learning_rate_check({"chain5": {"mlp": row}}, models))
+    assert "peak 0.03, depth 2 (width 99): validation MSE 1.10e-01" in text  # the schedule's default rate
+    assert "the best of these settings" in text
+    worse = {"chain5": {"mlp": {**row, "depth": 2, "val_mse": 0.07}}}
+    assert "peak 0.003, depth 4 reaches a lower one (3.00e-02)" in " ".join(
+        report.mlp_learning_rate_check(worse, models)
+    )
+    assert report.mlp_learning_rate_check({"chain10": {"mlp": row}}, models) == []
