@@ -60,7 +60,8 @@ $(CELLS)/data/panda.parquet: $(STAMP)
 # The MLP's peak learning rate and depth (empty: the schedule's default 3e-2, tuned for the gated cells,
 # and `--depth`'s 2), and the check that chose them: the chain5 MLP trained at the rates of
 # CELLS_MLP_LR_CHECK (depth 2) and at the depths of CELLS_MLP_DEPTH_CHECK (at CELLS_MLP_LR), the same
-# epochs, data and seed; the report sets them side by side (issue 25's run: 3e-3 and 4 were best)
+# epochs, data and seed, on each arm of CELLS_MLP_CHECK_ARMS; the report sets them side by side (issue 25's
+# run: 3e-3 and 4 were best on chain5)
 CELLS_MLP_LR ?= 3e-3
 CELLS_MLP_DEPTH ?= 4
 CELLS_MLP_LR_CHECK ?= 3e-2 3e-3 1e-3
@@ -103,13 +104,19 @@ CELLS_COMMAND = $(strip make paper-cells $(if $(filter-out out/cells,$(CELLS)),C
 	$(if $(CELLS_MLP_DEPTH),CELLS_MLP_DEPTH=$(CELLS_MLP_DEPTH)))
 # the RNN's learning-rate check belongs to the runs that train the RNN, the MLP's to those of the MLP
 CELLS_RNN_LR_MODEL = $(if $(filter rnn,$(CELLS_CELLS)),$(CELLS)/chain5-rnn-lr.pt)
-CELLS_MLP_LR_MODELS = $(if $(filter mlp,$(CELLS_CELLS)),$(CELLS_MLP_LR_CHECK:%=$(CELLS)/lr/chain5-mlp-lr%.pt) \
-	$(CELLS_MLP_DEPTH_CHECK:%=$(CELLS)/lr/chain5-mlp-depth%$(if $(CELLS_MLP_LR),-lr$(CELLS_MLP_LR)).pt))
+CELLS_MLP_CHECK_ARMS ?= chain5 chain10
+CELLS_MLP_LR_MODELS = $(if $(filter mlp,$(CELLS_CELLS)),$(foreach a,$(CELLS_MLP_CHECK_ARMS),\
+	$(CELLS_MLP_LR_CHECK:%=$(CELLS)/lr/$(a)-mlp-lr%.pt) \
+	$(CELLS_MLP_DEPTH_CHECK:%=$(CELLS)/lr/$(a)-mlp-depth%$(if $(CELLS_MLP_LR),-lr$(CELLS_MLP_LR)).pt)))
 
-$(CELLS)/lr/chain5-mlp-lr%.pt: $(CELLS)/data/chain5.parquet
-	$(call train_model,$@,$(CELLS_TRAIN) --cell mlp --lr $* --data $<)
-$(CELLS)/lr/chain5-mlp-depth%$(if $(CELLS_MLP_LR),-lr$(CELLS_MLP_LR)).pt: $(CELLS)/data/chain5.parquet
-	$(call train_model,$@,$(CELLS_TRAIN) --cell mlp --depth $* $(if $(CELLS_MLP_LR),--lr $(CELLS_MLP_LR)) --data $<)
+define cells_mlp_check
+$(CELLS)/lr/$(1)-mlp-lr%.pt: $(CELLS)/data/$(1).parquet
+	$$(call train_model,$$@,$(CELLS_TRAIN) --cell mlp --lr $$* --data $$< $(CELLS_WIDTH_$(1)))
+$(CELLS)/lr/$(1)-mlp-depth%$(if $(CELLS_MLP_LR),-lr$(CELLS_MLP_LR)).pt: $(CELLS)/data/$(1).parquet
+	$$(call train_model,$$@,$(CELLS_TRAIN) --cell mlp --depth $$* $(if $(CELLS_MLP_LR),--lr $(CELLS_MLP_LR)) \
+		--data $$< $(CELLS_WIDTH_$(1)))
+endef
+$(foreach a,$(CELLS_MLP_CHECK_ARMS),$(eval $(call cells_mlp_check,$(a))))
 
 $(CELLS)/chain5-rnn-lr.pt: $(CELLS)/data/chain5.parquet
 	$(call train_model,$@,$(CELLS_TRAIN) --cell rnn --lr $(CELLS_RNN_LR) --data $<)

@@ -543,6 +543,16 @@ def recurrence_section(args: argparse.Namespace) -> str:
         ok, why = recurrence_verdict(dcm, mlp)
         verdicts[arm] = (ok, why)
         lines.append(f"- {arm}: recurrence pays over a feed-forward network: " + per_arm_sentence(ok, why, dcm, mlp))
+    stuck = {arm: c["mlp"]["train_loss"] for arm, c in data.items() if c.get("mlp", {}).get("train_loss", 0) > 0.5}
+    if stuck:
+        lines += [
+            "",
+            "The MLP did not learn at all on "
+            + ", ".join(f"{arm} (final training loss {loss:.2f})" for arm, loss in stuck.items())
+            + ": a training loss near 1 on targets normalised to variance 1 is the loss of predicting their mean. "
+            "There the verdict says that a feed-forward network of the DCM's size, at the setting below, does not "
+            f"learn the arm in {args.epochs} epochs, not how far any feed-forward network could get.",
+        ]
     lines += mlp_learning_rate_check(data, args.mlp_lr_models)
     lines += ["", "### The paper's claims, with these numbers", ""]
     lines += recurrence_claims(data, verdicts)
@@ -550,16 +560,19 @@ def recurrence_section(args: argparse.Namespace) -> str:
 
 
 def mlp_learning_rate_check(data: dict[str, dict[str, dict[str, Any]]], models: list[Path]) -> list[str]:
-    """The chain5 MLP at other peak learning rates and depths (``models``, the same epochs, data and
-    seed) against the rows' MLP: which setting the rows use, and what the others reach."""
-    row = data.get("chain5", {}).get("mlp")
-    found = [(training_facts(str(m)), m) for m in models if m.is_file()]
-    if row is None or not found:
-        return []
+    """Per arm, its MLP at other peak learning rates and depths (``models`` named ``<arm>-mlp-*.pt``,
+    the same epochs, data and seed) against the rows' MLP: which setting the rows use, what the others reach."""
+    out = []
+    for arm, cells in data.items():
+        row = cells.get("mlp")
+        mine = [m for m in models if m.name.startswith(f"{arm}-mlp-") and m.is_file()]
+        if row is None or not mine:
+            continue
+        out += ["", mlp_check_sentence(arm, row, [(training_facts(str(m)), m) for m in mine])]
+    return out
 
-    def rate(lr: float | None) -> str:
-        return f"{DEFAULT_PEAK_LR:g} (the schedule's default)" if lr is None else f"{lr:g}"
 
+def mlp_check_sentence(arm: str, row: dict[str, Any], found: list[tuple[dict[str, Any], Path]]) -> str:
     def setting(lr: float | None, depth: int | None) -> tuple[float, int]:
         return (DEFAULT_PEAK_LR if lr is None else float(lr), int(depth or 2))
 
@@ -567,25 +580,23 @@ def mlp_learning_rate_check(data: dict[str, dict[str, dict[str, Any]]], models: 
     runs.sort(key=lambda r: (r[0][1], -r[0][0]))
     mine = setting(row["lr"], row["depth"])
     best = min([(row["val_mse"], mine)] + [(f["val_mse"], st) for st, _, f, _ in runs])
+    rate = f"{DEFAULT_PEAK_LR:g} (the schedule's default)" if row["lr"] is None else f"{row['lr']:g}"
     text = (
-        f"The MLP's learning rate and depth, on chain5 ({row['epochs']} epochs each, the same data and seed, "
+        f"The MLP's learning rate and depth, on {arm} ({row['epochs']} epochs each, the same data and seed, "
         "the width matched to the DCM's parameter count at each depth): "
         + "; ".join(
             f"peak {st[0]:g}, depth {st[1]} (width {w}): validation MSE {f['val_mse']:.2e}, final training loss "
             f"{f['train_loss']:.3f} (`{m}`)"
             for st, w, f, m in runs
         )
-        + f". The table's MLP rows use peak {rate(row['lr'])}, depth {mine[1]} (validation MSE {row['val_mse']:.2e} "
-        "on chain5)"
+        + f". The table's MLP rows use peak {rate}, depth {mine[1]} (validation MSE {row['val_mse']:.2e} on {arm})"
     )
     if best[1] == mine:
-        text += ": the best of these settings, the strongest feed-forward network tried."
-    else:
-        text += (
-            f": peak {best[1][0]:g}, depth {best[1][1]} reaches a lower one ({best[0]:.2e}), so the rows are not "
-            "the strongest feed-forward network tried."
-        )
-    return ["", text]
+        return text + ": the best of these settings, the strongest feed-forward network tried."
+    return text + (
+        f": peak {best[1][0]:g}, depth {best[1][1]} reaches a lower one ({best[0]:.2e}), so on {arm} the rows are "
+        "not the strongest feed-forward network tried."
+    )
 
 
 def reproduction(data: dict[str, dict[str, dict[str, Any]]], earlier: dict[str, dict[str, Any]]) -> str:
@@ -758,7 +769,7 @@ def main() -> None:
     parser.add_argument("--command", required=True)
     parser.add_argument("--rnn-lr-model", type=Path, default=None, help="an RNN trained at a lower learning rate")
     parser.add_argument(
-        "--mlp-lr-models", type=Path, nargs="*", default=[], help="the chain5 MLP at other peak learning rates"
+        "--mlp-lr-models", type=Path, nargs="*", default=[], help="<arm>-mlp-*.pt: an MLP at other lr or depth"
     )
     parser.add_argument("--samples", type=int, default=20000, help="the data's sample count (for the text)")
     parser.add_argument(

@@ -324,7 +324,11 @@ def test_the_mlp_check_says_whether_the_rows_use_its_best_setting(
     def facts(lr: float | None, depth: int, mse: float) -> dict:
         return {"lr": lr, "val_mse": mse, "train_loss": 0.1, "train_config": {"depth": depth, "width": 99}}
 
-    made = {"a.pt": facts(None, 2, 0.11), "b.pt": facts(3e-3, 2, 0.07), "c.pt": facts(3e-3, 4, 0.03)}
+    made = {
+        "chain5-mlp-a.pt": facts(None, 2, 0.11),
+        "chain5-mlp-b.pt": facts(3e-3, 2, 0.07),
+        "chain5-mlp-c.pt": facts(3e-3, 4, 0.03),
+    }
     for name in made:
         (tmp_path / name).write_bytes(b"")
     monkeypatch.setattr(report, "training_facts", lambda path: made[Path(path).name])
@@ -334,7 +338,7 @@ def test_the_mlp_check_says_whether_the_rows_use_its_best_setting(
     assert "peak 0.03, depth 2 (width 99): validation MSE 1.10e-01" in text  # the schedule's default rate
     assert "the best of these settings" in text
     worse = {"chain5": {"mlp": {**row, "depth": 2, "val_mse": 0.07}}}
-    assert "peak 0.003, depth 4 reaches a lower one (3.00e-02)" in " ".join(
+    assert "peak 0.003, depth 4 reaches a lower one (3.00e-02), so on chain5" in " ".join(
         report.mlp_learning_rate_check(worse, models)
     )
     assert report.mlp_learning_rate_check({"chain10": {"mlp": row}}, models) == []
