@@ -241,17 +241,18 @@ def _path_joints(robot: Any, base: str, ee: str) -> list[Any]:
 
 def calibration_chain(text: str, ee_link: str | None, base_link: str | None, source: str) -> CalibrationChain:
     """The calibration parameters of a URDF's path (checked as every dcmik URDF is)."""
-    from dcmik_cli.arms.urdf import _parse_urdf, urdf_arm_from_text
+    from dcmik_cli.arms.urdf import urdf_arm_from_text
+    from dcmik_cli.arms.urdf_reader import read_urdf
 
     arm = urdf_arm_from_text(text, ee_link=ee_link, base_link=base_link, source=source)
-    robot = _parse_urdf(text, source)
+    robot = read_urdf(text, source)
     joints = []
     for j in _path_joints(robot, arm.base_link, arm.ee_link):
-        origin = np.eye(4) if j.origin is None else np.asarray(j.origin, dtype=np.float64)
+        origin = j.origin  # (4, 4), the identity where the URDF gives none
         if j.type == "fixed":
             axis, basis = np.zeros(3), np.eye(3)
         else:
-            raw = np.array([1.0, 0.0, 0.0]) if j.axis is None else np.asarray(j.axis, dtype=np.float64)
+            raw = j.axis  # (1, 0, 0) where the URDF gives none
             axis = raw if j.type == "prismatic" else raw / np.linalg.norm(raw)
             basis = _perpendicular_basis(raw)
         joints.append(PathJoint(j.name, j.type, origin, axis, basis))

@@ -8,6 +8,9 @@ Readers trust nothing in a file before checking it (issue 13): the arm descripti
 limits (:func:`dcmik_cli.arms.check_arm_json`) before an :class:`Arm` is built from it, and a
 column's row count, from the Parquet footer, against the memory available before it is decompressed
 (a few kilobytes of Parquet can hold millions of identical rows).
+
+pyarrow is imported by the functions that read or write Parquet, not with this module: a solve that
+writes JSON or CSV, or reads its targets from flags, never loads it (issue 21, tests/test_startup.py).
 """
 
 from __future__ import annotations
@@ -17,16 +20,18 @@ import os
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import pyarrow as pa
-import pyarrow.parquet as pq
 
 from dcmik_cli.arms import Arm, check_arm_json
 from dcmik_cli.errors import DcmikError
 from dcmik_cli.io import Inputs, atomic_path
 from dcmik_cli.limits import check_memory
+
+if TYPE_CHECKING:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
 
 FORMAT_VERSION = 1
 META_KEY = b"dcmik"
@@ -34,6 +39,8 @@ META_KEY = b"dcmik"
 
 def vector_array(values: np.ndarray) -> pa.FixedSizeListArray:
     """An ``(N, k)`` float array as a ``fixed_size_list<float64>[k]`` column."""
+    import pyarrow as pa
+
     values = np.ascontiguousarray(values, dtype=np.float64)
     if values.ndim != 2:
         raise ValueError(f"vector columns need shape (N, k), got {values.shape}")
@@ -41,6 +48,8 @@ def vector_array(values: np.ndarray) -> pa.FixedSizeListArray:
 
 
 def _to_arrow(name: str, values: np.ndarray) -> pa.Array:
+    import pyarrow as pa
+
     values = np.asarray(values)
     if values.ndim == 2:
         return vector_array(values)
@@ -62,6 +71,9 @@ def write_parquet(
     ``flag`` names the output in messages; ``path`` may not be one of ``inputs`` (see
     :func:`dcmik_cli.io.check_output`).
     """
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
     rows = 0
     try:
         with atomic_path(path, flag, inputs) as tmp:
@@ -85,6 +97,9 @@ def write_parquet(
 
 
 def _open(path: str | os.PathLike[str]) -> pq.ParquetFile:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
     p = Path(path)
     if not p.is_file():
         raise DcmikError(f"file not found: {path}")
@@ -125,6 +140,8 @@ def _check_rows(pf: pq.ParquetFile, path: str | os.PathLike[str], column: str) -
 
 def read_vectors(path: str | os.PathLike[str], column: str, width: int | None = None) -> np.ndarray:
     """A vector column as float64 ``(N, width)``; checks width and finiteness."""
+    import pyarrow as pa
+
     pf = _open(path)
     if column not in pf.schema_arrow.names:
         raise DcmikError(f"{path} has no column {column!r} (columns: {', '.join(pf.schema_arrow.names)})")

@@ -204,16 +204,17 @@ def write_solutions(
     cols = unit_columns(arm, targets, result, position_only, target_given)
     if result.plant_queries is not None and meta.get("plant"):  # issue 11
         cols["plant_queries"] = result.plant_queries.astype(np.int64)
-    import pyarrow as pa
-
     try:
         if fmt == "csv":
+            import pyarrow as pa
             import pyarrow.csv as pacsv
 
             with atomic_path(path) as tmp:
                 pacsv.write_csv(pa.table(cols), tmp)
         else:
-            rows = pa.table(cols).to_pylist()
+            # one flat object per row, Python numbers (what pyarrow's to_pylist gave, without loading it)
+            names, columns = list(cols), [c.tolist() for c in cols.values()]
+            rows = [dict(zip(names, row, strict=True)) for row in zip(*columns, strict=True)]
             # both written before either is renamed; the rows land first, their metadata right after
             with atomic_path(json_sidecar(path)) as tmp_meta, atomic_path(path) as tmp:
                 tmp_meta.write_text(json.dumps(dict(meta), indent=1, allow_nan=False))

@@ -3,7 +3,10 @@ interpreter runs the command line and reports which heavy modules ended up in ``
 
 ``dcmik --version`` and the help need none of torch, PyBullet, matplotlib and pyarrow; a command's
 module (and what it needs) is imported when that command runs or shows its own help
-(:class:`~dcmik_cli.cli.app.LazyGroup`).
+(:class:`~dcmik_cli.cli.app.LazyGroup`). A one-target exact solve of a URDF arm into JSON needs torch
+(its kernels load through it) and nothing of the rest: the URDF is read with the standard library
+(``arms/urdf_reader.py``, not yourdfpy with trimesh, scipy and networkx) and pyarrow loads only where
+Parquet is read or written.
 """
 
 from __future__ import annotations
@@ -19,10 +22,12 @@ import pytest
 from dcmik_cli.cli.app import COMMANDS, command_help, load_command
 
 HEAVY = ("torch", "pybullet", "matplotlib", "pyarrow")
+# what a one-target exact solve into JSON does without (yourdfpy and the mesh stack it drags in)
+NOT_FOR_A_SOLVE = ("pybullet", "matplotlib", "pyarrow", "yourdfpy", "trimesh", "scipy", "networkx", "lxml")
 
 
-def _imports(*args: str) -> tuple[set[str], str]:
-    """``(the heavy modules imported, stdout)`` of ``dcmik ARGS`` in a fresh interpreter."""
+def _imports(*args: str, heavy: tuple[str, ...] = HEAVY) -> tuple[set[str], str]:
+    """``(the modules of ``heavy`` imported, stdout)`` of ``dcmik ARGS`` in a fresh interpreter."""
     code = (
         "import json, sys\n"
         "from dcmik_cli.cli.app import main\n"
@@ -30,7 +35,7 @@ def _imports(*args: str) -> tuple[set[str], str]:
         f"    main({list(args)!r})\n"
         "except SystemExit:\n"
         "    pass\n"
-        f"print(json.dumps([m for m in {HEAVY!r} if m in sys.modules]), file=sys.stderr)\n"
+        f"print(json.dumps([m for m in {heavy!r} if m in sys.modules]), file=sys.stderr)\n"
     )
     run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     return set(json.loads(run.stderr.strip().splitlines()[-1])), run.stdout
@@ -66,6 +71,17 @@ def test_python_m_dcmik_starts_light() -> None:
 def test_a_command_that_runs_imports_what_it_needs() -> None:
     heavy, out = _imports("solve", "--help")
     assert "torch" in heavy and "--method" in out  # its options come from the solver's settings
+
+
+def test_a_one_target_exact_solve_into_json_imports_no_urdf_mesh_stack_and_no_pyarrow(tmp_path: Path) -> None:
+    """issue 21: the one-target solve of the README imports torch and none of ``NOT_FOR_A_SOLVE``."""
+    out = tmp_path / "s.json"
+    args = ["solve", "--urdf", "franka_panda/panda.urdf", "--ee-link", "panda_hand", "--method", "exact"]
+    imported, _ = _imports(*args, "--pose", "0.5,0.1,0.4", "--out", str(out), heavy=("torch", *NOT_FOR_A_SOLVE))
+    assert imported == {"torch"}, f"the solve imported {sorted(imported - {'torch'})}"
+    rows = json.loads(out.read_text())  # and it solved, into the JSON rows of docs/design.md §2.3
+    assert len(rows) == 1 and rows[0]["converged"] is True
+    assert (out.parent / "s.meta.json").is_file()
 
 
 @pytest.mark.parametrize("name", list(COMMANDS))

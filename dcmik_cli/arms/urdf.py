@@ -10,8 +10,6 @@ kinematics here agree with PyBullet and yourdfpy to better than 1e-6 (tests/test
 from __future__ import annotations
 
 import functools
-import io
-import logging
 import math
 import os
 import xml.etree.ElementTree as ET
@@ -26,6 +24,7 @@ from torch import Tensor
 
 from dcmik_cli import fastkin
 from dcmik_cli.arms.base import Arm, geometric_jacobian, register_arm_kind
+from dcmik_cli.arms.urdf_reader import read_urdf
 from dcmik_cli.errors import DcmikError, ref
 from dcmik_cli.limits import MAX_JOINTS, MAX_URDF_CHARS, check_size
 from dcmik_cli.urdf_checks import check_urdf_text
@@ -224,40 +223,6 @@ def urdf_arm(path: str | os.PathLike[str], ee_link: str | None = None, base_link
     return urdf_arm_from_text(text, ee_link=ee_link, base_link=base_link, source=str(path))
 
 
-def _parse_urdf(text: str, source: str) -> Any:
-    import xml.etree.ElementTree as ET
-
-    import yourdfpy
-
-    data = text.encode("utf-8")
-    # Parse strictly first: on malformed XML yourdfpy logs two lines to stderr and retries with a
-    # recovering parser that turns garbage or a truncated file into a half robot.
-    try:
-        ET.fromstring(data)
-    except ET.ParseError as exc:
-        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        raise DcmikError(f"cannot parse URDF {source}: {msg}") from None
-    logger = logging.getLogger("yourdfpy")  # parent of yourdfpy.urdf, which logs the warnings
-    saved_level = logger.level
-    logger.setLevel(logging.CRITICAL + 1)  # keep them off stderr: an error stays one line (docs/design.md §3)
-    try:
-        robot = yourdfpy.URDF.load(
-            io.BytesIO(data),
-            build_scene_graph=False,
-            build_collision_scene_graph=False,
-            load_meshes=False,
-            load_collision_meshes=False,
-        )
-    except Exception as exc:  # yourdfpy raises lxml, ValueError, AttributeError... on bad files
-        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        raise DcmikError(f"cannot parse URDF {source}: {msg}") from None
-    finally:
-        logger.setLevel(saved_level)
-    if robot is None or not robot.robot.links:
-        raise DcmikError(f"cannot parse URDF {source}: no links")
-    return robot.robot
-
-
 def end_links(links: Iterable[str], joints: Iterable[tuple[str, str, str]], base: str) -> list[str]:
     """The candidate end effectors below ``base``, in file order: leaf links (no joint's parent) with
     at least one movable joint on their path from ``base``.
@@ -286,8 +251,8 @@ def urdf_arm_from_text(
 ) -> UrdfArm:
     """Parse URDF text into a :class:`UrdfArm` (docs/design.md §1.2): the path base → end effector."""
     check_urdf_text(text, source)  # refuse what PyBullet or trimesh would crash or warn on (issue 13)
-    robot = _parse_urdf(text, source)
-    links = [link.name for link in robot.links]
+    robot = read_urdf(text, source)  # the standard library's parser, not yourdfpy's mesh stack (issue 21)
+    links = list(robot.links)
     known = set(links)
     for j in robot.joints:
         for role, name in (("parent", j.parent), ("child", j.child)):
@@ -352,14 +317,14 @@ def urdf_arm_from_text(
     pending = np.eye(4)
     scale = 0.0
     for joint in path:
-        origin = np.eye(4) if joint.origin is None else np.asarray(joint.origin, dtype=np.float64)
+        origin = joint.origin
         scale += float(np.linalg.norm(origin[:3, 3]))
         pending = pending @ origin
         if joint.type == "fixed":
             continue
         if joint.type not in MOVABLE_TYPES:
             raise DcmikError(f"joint {joint.name!r} in {source} has unsupported type {joint.type!r}")
-        axis = np.array([1.0, 0.0, 0.0]) if joint.axis is None else np.asarray(joint.axis, dtype=np.float64)
+        axis = joint.axis
         norm = float(np.linalg.norm(axis))
         if norm == 0.0 or not math.isfinite(norm):
             raise DcmikError(f"joint {joint.name!r} in {source} has a zero axis")
@@ -402,7 +367,7 @@ def urdf_arm_from_text(
         urdf=text,
         joint_specs=tuple(specs),
         T_last_ee=_as_matrix4(pending),
-        robot=getattr(robot, "name", None) or None,
+        robot=robot.name or None,
     )
 
 

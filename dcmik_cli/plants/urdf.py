@@ -35,10 +35,11 @@ class UrdfPlant(Plant):
         super().__init__(spec, arm, ee_link)
         from dcmik_cli.arms import urdf_arm
         from dcmik_cli.arms.pybullet import PyBulletArm
-        from dcmik_cli.arms.urdf import _parse_urdf, resolve_urdf_path
+        from dcmik_cli.arms.urdf import resolve_urdf_path
+        from dcmik_cli.arms.urdf_reader import read_urdf
 
         path = resolve_urdf_path(spec)
-        links = {link.name for link in _parse_urdf(path.read_text(), str(spec)).links}
+        links = set(read_urdf(path.read_text(), str(spec)).links)
         ee = ee_link
         if ee is None and getattr(arm, "ee_link", None) in links:
             ee = arm.ee_link
