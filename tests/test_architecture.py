@@ -169,6 +169,41 @@ def test_a_new_solver_setting_is_one_field_in_one_file() -> None:
         Wider(extra_cap=-1.0)
 
 
+def test_a_new_setting_of_exact_or_lm_is_not_ignored_by_their_compiled_loops() -> None:
+    """The compiled exact and lm loops (solvers/fast_exact.py) know a fixed set of fields: a setting added
+    since that exact (or every method) reads sends exact's solves to the loop, which reads it; one that
+    only gradient reads leaves them as they were."""
+    from dataclasses import dataclass, fields
+
+    import torch
+
+    from dcmik_cli.arms.chain import chain_arm
+    from dcmik_cli.settings import positive, setting
+    from dcmik_cli.solvers import SolveConfig, fast_exact
+
+    assert {f.name for f in fields(SolveConfig)} >= fast_exact.KERNEL_FIELDS  # none that no longer exists
+
+    @dataclass(frozen=True)
+    class DampedWider(SolveConfig):
+        damping_growth: float = setting(10.0, "a damping schedule no kernel has", check=positive, methods=("exact",))
+
+    @dataclass(frozen=True)
+    class EveryWider(SolveConfig):
+        extra_weight: float = setting(1.0, "a weight every method would read", check=positive)
+
+    @dataclass(frozen=True)
+    class GradientWider(SolveConfig):
+        extra_cap: float = setting(0.25, "a cap only gradient reads", check=positive, methods=("gradient",))
+
+    arm, cpu = chain_arm(3), torch.device("cpu")
+    base = fast_exact.eligible(arm, SolveConfig(method="exact"), cpu, None)
+    assert fast_exact.unknown_fields(SolveConfig, "exact") == fast_exact.unknown_fields(SolveConfig, "lm") == ()
+    assert fast_exact.unknown_fields(DampedWider, "exact") == ("damping_growth",)
+    assert not fast_exact.eligible(arm, DampedWider(method="exact"), cpu, None)
+    assert not fast_exact.eligible(arm, EveryWider(method="exact"), cpu, None)
+    assert fast_exact.eligible(arm, GradientWider(method="exact"), cpu, None) == base
+
+
 def test_solve_has_an_option_for_every_solver_setting_with_its_default() -> None:
     """dcmik solve's options are SolveConfig's fields: none is typed again in the command."""
     from dataclasses import fields

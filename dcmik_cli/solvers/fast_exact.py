@@ -13,6 +13,7 @@ tests/test_fastkin.py holds the two to the same answers.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import time
 from typing import Any
@@ -31,11 +32,34 @@ from dcmik_cli.solvers.config import PAD_LIMIT, RESTART_STREAM, STALL_GAIN, STAL
 LM_MAX_TARGETS = 128
 
 
+# The SolveConfig fields the kernels were written for: each is read by them, checked in `eligible`, or
+# read by neither loop for exact and lm. A field added since that exact or lm reads (its setting names
+# the method, or no method) is unknown here, and their solves take the loop, which reads every field:
+# a new setting stays one field (docs/design.md §9.3), never ignored; teaching the kernels one adds it.
+KERNEL_FIELDS = frozenset({
+    "method", "iterations", "eta", "momentum", "feedback", "gamma_pos", "gamma_rot", "damping", "step_cap", "lock",
+    "restarts", "pos_tol", "rot_tol", "seed", "trace", "trace_q", "rot_weight", "metric_every", "patience",
+    "position_only", "jacobian_every", "lazy_restarts", "inner_steps", "stall_iterations"
+})  # fmt: skip
+
+
+@functools.lru_cache(maxsize=64)
+def unknown_fields(config_type: type, method: str) -> tuple[str, ...]:
+    """The fields of ``config_type`` that ``method`` reads and the kernels do not know."""
+    return tuple(
+        f.name
+        for f in dataclasses.fields(config_type)
+        if f.name not in KERNEL_FIELDS and (not f.metadata.get("methods") or method in f.metadata["methods"])
+    )
+
+
 def eligible(
     arm: Any, config: SolveConfig, device: torch.device, pose_source: Any, model: Any = None, targets: int = 1
 ) -> bool:
     """Whether :func:`exact_solve` can run this solve (of ``targets`` targets)."""
     if config.method not in ("exact", "lm") or pose_source is not None or config.trace or device.type != "cpu":
+        return False
+    if unknown_fields(type(config), config.method):
         return False
     if config.method == "lm" and (targets > LM_MAX_TARGETS or model_tensors(model, arm.dof, config) is None):
         return False
