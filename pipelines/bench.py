@@ -74,6 +74,7 @@ from pipelines.bench_profile import profile_solver, profile_training
 from pipelines.bench_report import render
 from pipelines.bench_settings import (
     CHAIN_SETTINGS,
+    DEFAULT_SETTINGS,
     JACOBIAN_EVERY,
     JACOBIAN_EVERY_TARGETS,
     PANDA_EE,
@@ -338,7 +339,10 @@ def panda_part(args: argparse.Namespace, skip: set[str], panda: Arm, results: di
     ]
     tight_others = anchors(panda, args, results, "franka_panda", tight=True)
     others += anchors(panda, args, results, "franka_panda", tight=False)
-    for settings, with_others in ((PANDA_SETTINGS, others), (tight_settings(panda, PANDA_SETTINGS), tight_others)):
+    for settings, with_others in (
+        ({**PANDA_SETTINGS, **DEFAULT_SETTINGS}, others),
+        (tight_settings(panda, PANDA_SETTINGS), tight_others),
+    ):
         rows, skipped = ik_section(
             "franka_panda", panda, targets, settings, model, with_others, args.runs, args.run_budget
         )
@@ -384,7 +388,10 @@ def ur5_part(args: argparse.Namespace, results: dict[str, Any]) -> Arm | None:
         *anchors(ur5, args, results, "ur5", tight=False),
     ]
     tight_others = anchors(ur5, args, results, "ur5", tight=True)
-    for settings, with_others in ((UR5_SETTINGS, others), (tight_settings(ur5, UR5_SETTINGS), tight_others)):
+    for settings, with_others in (
+        ({**UR5_SETTINGS, **DEFAULT_SETTINGS}, others),
+        (tight_settings(ur5, UR5_SETTINGS), tight_others),
+    ):
         rows, _ = ik_section("ur5", ur5, targets, settings, None, with_others, args.runs, args.run_budget)
         results["ik"] += rows
     results["skipped"] += skipped_rows("ur5", ["dcmik-lm", "dcmik-lm-tight"], "no learned UR5 model in the bench")
@@ -576,10 +583,16 @@ def main(argv: list[str] | None = None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     settings = {
         "franka_panda": {
-            k: _settings(v) for k, v in {**PANDA_SETTINGS, **tight_settings(panda, PANDA_SETTINGS)}.items()
+            k: _settings(v)
+            for k, v in {**PANDA_SETTINGS, **DEFAULT_SETTINGS, **tight_settings(panda, PANDA_SETTINGS)}.items()
         },
         **(
-            {"ur5": {k: _settings(v) for k, v in {**UR5_SETTINGS, **tight_settings(ur5, UR5_SETTINGS)}.items()}}
+            {
+                "ur5": {
+                    k: _settings(v)
+                    for k, v in {**UR5_SETTINGS, **DEFAULT_SETTINGS, **tight_settings(ur5, UR5_SETTINGS)}.items()
+                }
+            }
             if ur5 is not None
             else {}
         ),

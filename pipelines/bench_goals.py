@@ -1,4 +1,4 @@
-"""The bench's goals (issue 12) and its plain-language analysis, both read from one run's results only.
+"""The bench's goals (issues 12 and 21) and its plain-language analysis, both read from one run's results only.
 
 :func:`goals` judges every goal met or missed with its numbers; :func:`analysis` reads the profiles and
 the goals. Both take the finished results of :func:`pipelines.bench.main` (what ``bench.json`` holds) and
@@ -10,11 +10,16 @@ from __future__ import annotations
 from typing import Any
 
 from pipelines.bench_report import STAGES as PROFILED_STAGES
-from pipelines.bench_settings import CHAIN_ITERATIONS, LM_JACOBIAN_EVERY
+from pipelines.bench_settings import CHAIN_ITERATIONS, DEFAULT_LABEL, LM_JACOBIAN_EVERY, tight_label
 
 
 def _goal(goal: str, met: bool, detail: str, **extra: Any) -> dict[str, Any]:
     return {"goal": goal, "met": bool(met), "detail": detail, **extra}
+
+
+def _percent(x: float) -> str:
+    """99 % as ``99%``, 99.9 % as ``99.9%``."""
+    return f"{x:.1%}".replace(".0%", "%")
 
 
 def _solve_goal(
@@ -22,7 +27,7 @@ def _solve_goal(
 ) -> dict[str, Any]:
     """``name`` ≥ ``success`` in at most ``factor`` × the seconds of ``ref`` (same arm, same targets)."""
     times = "" if factor == 1 else f"{factor:g}× "
-    goal = f"{where} `{name}` >= {success:.0%}{extra} in at most {times}`{ref}`'s seconds"
+    goal = f"{where} `{name}` >= {_percent(success)}{extra} in at most {times}`{ref}`'s seconds"
     r, pk = rows.get(name), rows.get(ref)
     if r is None or pk is None:
         return _goal(goal, False, f"not run ({name if r is None else ref} missing)")
@@ -89,6 +94,37 @@ def goals(results: dict[str, Any]) -> list[dict[str, Any]]:
         out.append(_goal(goal, ratio >= 1.6, detail))
     else:
         out.append(_goal(goal, False, "not run"))
+    return out + compiled_goals(results)
+
+
+def compiled_goals(results: dict[str, Any]) -> list[dict[str, Any]]:
+    """Issue 21's goals: dcmik against roboticstoolbox's compiled ``ik_LM`` on the same targets, the
+    single-call latency, and the default solve (``dcmik solve`` without ``--restarts``)."""
+    rtb, out = "roboticstoolbox", []
+    for arm, where in (("franka_panda", "Panda:"), ("ur5", "UR5:")):
+        rows = {r["solver"]: r for r in results.get("ik", []) if r["arm"] == arm}
+        out.append(_solve_goal(rows, "dcmik-exact", 0.999, rtb, 1.0, where))
+        out.append(_solve_goal(rows, tight_label("dcmik-exact"), 0.999, tight_label(rtb), 1.0, where))
+        if arm == "franka_panda":
+            out.append(_solve_goal(rows, "dcmik-lm", 0.99, rtb, 1.0, where))
+        r = rows.get(DEFAULT_LABEL)
+        goal = f"{where} `{DEFAULT_LABEL}` (SolveConfig's defaults: no `--restarts`) >= 99%"
+        out.append(_goal(goal, bool(r) and r["success"] >= 0.99, f"{r['success']:.1%}" if r else "not run"))
+    near = {(r["arm"], r["solver"]): r for r in results.get("latency", []) if r["start"] == "near"}
+    for arm, where in (("franka_panda", "Panda:"), ("ur5", "UR5:")):
+        r, ref = near.get((arm, "dcmik-exact")), near.get((arm, rtb))
+        goal = f"{where} `dcmik-exact` one call near a solution <= 0.2 ms of CPU and <= 5× `{rtb}`'s"
+        if r is None or ref is None:
+            out.append(_goal(goal, False, "not run"))
+        else:
+            ms, ratio = r["cpu_ms_per_call"], r["cpu_ms_per_call"] / max(ref["cpu_ms_per_call"], 1e-12)
+            detail = f"{ms:.3f} ms vs `{rtb}` {ref['cpu_ms_per_call']:.3f} ms = {ratio:.2f}×"
+            out.append(_goal(goal, ms <= 0.2 and ratio <= 5.0, detail))
+    r = near.get(("franka_panda", "dcmik-lm"))
+    goal = "Panda: `dcmik-lm` one call near a solution <= 2 ms of CPU"
+    out.append(
+        _goal(goal, bool(r) and r["cpu_ms_per_call"] <= 2.0, f"{r['cpu_ms_per_call']:.3f} ms" if r else "not run")
+    )
     return out
 
 

@@ -70,6 +70,10 @@ PANDA_SETTINGS = dcmik_settings(
     seed=1,
 )
 UR5_SETTINGS = {"dcmik-exact": SolveConfig(method="exact", seed=1, **EXACT)}  # no learned UR5 model yet
+# `dcmik solve --method exact` as a user runs it: every setting SolveConfig's default (issue 21: >= 99 %
+# without `--restarts`)
+DEFAULT_LABEL = "dcmik-exact-default"
+DEFAULT_SETTINGS = {DEFAULT_LABEL: SolveConfig(method="exact")}  # a row beside the Panda's and the UR5's
 CHAIN_ITERATIONS = 50  # issue 12: the 40-joint learned rows are judged "within 50 iterations"
 CHAIN_SETTINGS = dcmik_settings(
     {

@@ -228,7 +228,9 @@ def test_report_renders_every_section() -> None:
         ],
     }
     res["goals"] = bench_goals.goals(res)
-    assert [g["met"] for g in res["goals"]] == [True, False, True, False, True, False, True, False]
+    # issue 12's eight, then issue 21's (test below), all "not run" here: these rows lack roboticstoolbox
+    assert [g["met"] for g in res["goals"]][:8] == [True, False, True, False, True, False, True, False]
+    assert not any(g["met"] for g in res["goals"][8:])
     assert "3.00x" in res["goals"][5]["detail"] and "1.50x" in res["goals"][7]["detail"]
     text = render(res)
     for heading in ("IK on the Franka Panda", "40-joint universal chain", "Training throughput", "Scaling", "Goals"):
@@ -308,3 +310,36 @@ def test_anchors_solve_a_few_targets_on_the_panda_and_a_ur5() -> None:
                 assert check.outside_limits == 0 and row["success"] == 1.0, row
     rows = latency_rows("ur5", ur5, {}, True, calls=2, warmup=1)
     assert {r["solver"] for r in rows} == {"roboticstoolbox", "pinocchio"}
+
+
+def test_issue_21_goals_judge_roboticstoolbox_latency_and_the_default_solve() -> None:
+    rtb, tight = "roboticstoolbox", "roboticstoolbox-tight"
+    ik = [
+        _row("dcmik-exact", success=1.0, seconds=0.5),  # met: 100 % in half rtb's seconds
+        _row(rtb, seconds=1.0),
+        _row("dcmik-exact-tight", success=0.998, seconds=0.5),  # missed: 99.8 %
+        _row(tight, seconds=1.0),
+        _row("dcmik-lm", success=0.995, seconds=2.0),  # missed: twice rtb's seconds
+        _row(bench_settings.DEFAULT_LABEL, success=0.99),  # met
+        _row("dcmik-exact", "ur5", 1.0, 0.2),
+        _row(rtb, "ur5", 1.0, 0.3),
+        _row("dcmik-exact-tight", "ur5", 1.0, 0.4),  # missed: slower
+        _row(tight, "ur5", 1.0, 0.3),
+        _row(bench_settings.DEFAULT_LABEL, "ur5", success=0.985),  # missed
+    ]
+    latency = [
+        {"arm": arm, "solver": s, "start": start, "cpu_ms_per_call": ms, "success": 1.0}
+        for arm, s, start, ms in (
+            ("franka_panda", "dcmik-exact", "near", 0.19),  # met: <= 0.2 ms, 1.9x
+            ("franka_panda", rtb, "near", 0.1),
+            ("franka_panda", "dcmik-exact", "random", 9.0),  # not judged: random starts
+            ("franka_panda", "dcmik-lm", "near", 2.5),  # missed
+            ("ur5", "dcmik-exact", "near", 0.15),  # missed: 7.5x rtb
+            ("ur5", rtb, "near", 0.02),
+        )
+    ]
+    goals = bench_goals.compiled_goals({"ik": ik, "latency": latency})
+    assert [g["met"] for g in goals] == [True, False, False, True, True, False, False, True, False, False]
+    assert "99.9%" in goals[0]["goal"] and "99.8% in 0.50 s" in goals[1]["detail"]
+    assert "2.00× its seconds" in goals[2]["detail"] and "7.50×" in goals[8]["detail"]
+    assert "not run" in bench_goals.compiled_goals({})[0]["detail"]
