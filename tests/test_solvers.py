@@ -311,7 +311,12 @@ def test_a_solve_split_in_parts_and_concatenated_is_the_whole(chain3: Arm) -> No
         if f.name == "mse_curve":  # a weighted mean of the parts' means: equal to rounding
             np.testing.assert_allclose(b, a, rtol=1e-12, atol=0)
             np.testing.assert_allclose(b, whole.trace_mse.mean(axis=1), rtol=1e-12, atol=0)
-        else:
+        elif np.asarray(a).dtype.kind == "f":
+            # batched BLAS may round by batch size (MKL's bmm on an AMD host differs by 4e-15 between a
+            # batch of 7 and one of 3): the parts' joint values equal the whole's to rounding
+            assert np.asarray(b).shape == np.asarray(a).shape, f.name
+            np.testing.assert_allclose(b, a, rtol=1e-9, atol=1e-12, err_msg=f.name)
+        else:  # which rows converged, stalled, how long they ran: exactly the whole's
             np.testing.assert_array_equal(b, a, err_msg=f.name)
     assert joined.trace_mse is not None and joined.trace_mse.shape == (26, 7)
     back = joined.select(slice(3, 7))
