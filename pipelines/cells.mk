@@ -128,25 +128,30 @@ paper-cells: $(CELLS_RESULTS) $(CELLS_RNN_LR_MODEL) $(CELLS_MLP_LR_MODELS) pipel
 		$(if $(CELLS_MLP_LR_MODELS),--mlp-lr-models $(CELLS_MLP_LR_MODELS))
 
 # --- curriculum, measured: chain 20 and 40 from scratch against from the next smaller chain ---------
-# Both get CURRICULUM_EPOCHS in total: the initialised model's parent chain counts towards it, so the
-# scratch model trains CURRICULUM_EPOCHS on its own arm and the initialised one CURRICULUM_EPOCHS / 2 on
-# the smaller chain, then CURRICULUM_EPOCHS / 2 on its own.
+# The initialised chain is the paper's curriculum cut to CURRICULUM_EPOCHS / 2 per stage: chain10 from
+# scratch, chain20 from it, chain40 from that chain20; the scratch model of a chain trains as many epochs
+# as its initialised one and all its ancestors together (chain20: 2 stages = CURRICULUM_EPOCHS, chain40: 3
+# stages = 1.5 x CURRICULUM_EPOCHS). (chain40's parent was a chain20 trained CURRICULUM_EPOCHS / 2 from
+# scratch: it had not left the mean's plateau in 30 epochs, so the chain40 it started learned nothing.)
 CURRICULUM_EPOCHS ?= 60
 CURRICULUM_HALF = $(shell echo $$(( $(CURRICULUM_EPOCHS) / 2 )))
 CURRICULUM_CHAINS ?= 20 40
 CURRICULUM_TRAIN = --schedule $(CELLS_SCHEDULE) --seed 0
+CURRICULUM_STAGES_chain20 := 2
+CURRICULUM_STAGES_chain40 := 3
 
 $(CURRICULUM)/chain%-scratch.pt: $(CELLS)/data/chain%.parquet
-	$(call train_model,$@,$(CURRICULUM_TRAIN) --epochs $(CURRICULUM_EPOCHS) --data $<)
-# the parent: the chain of half the joints, CURRICULUM_EPOCHS / 2 from scratch
-$(CURRICULUM)/parent-chain%.pt: $(CELLS)/data/chain%.parquet
+	$(call train_model,$@,$(CURRICULUM_TRAIN) \
+		--epochs $$(( $(CURRICULUM_HALF) * $(CURRICULUM_STAGES_chain$*) )) --data $<)
+# the first stage: chain10, CURRICULUM_EPOCHS / 2 from scratch
+$(CURRICULUM)/parent-chain10.pt: $(CELLS)/data/chain10.parquet
 	$(call train_model,$@,$(CURRICULUM_TRAIN) --epochs $(CURRICULUM_HALF) --data $<)
 $(CURRICULUM)/chain20-init.pt: $(CELLS)/data/chain20.parquet $(CURRICULUM)/parent-chain10.pt
 	$(call train_model,$@,$(CURRICULUM_TRAIN) --epochs $(CURRICULUM_HALF) --data $< \
 		--init-from $(CURRICULUM)/parent-chain10.pt --skip-stages 2)
-$(CURRICULUM)/chain40-init.pt: $(CELLS)/data/chain40.parquet $(CURRICULUM)/parent-chain20.pt
+$(CURRICULUM)/chain40-init.pt: $(CELLS)/data/chain40.parquet $(CURRICULUM)/chain20-init.pt
 	$(call train_model,$@,$(CURRICULUM_TRAIN) --epochs $(CURRICULUM_HALF) --data $< \
-		--init-from $(CURRICULUM)/parent-chain20.pt --skip-stages 2)
+		--init-from $(CURRICULUM)/chain20-init.pt --skip-stages 2)
 $(CURRICULUM)/eval/chain%/metrics.json: $(CURRICULUM)/chain%-scratch.pt $(CURRICULUM)/chain%-init.pt
 	$(DCMIK) eval --model $(CURRICULUM)/chain$*-scratch.pt --model $(CURRICULUM)/chain$*-init.pt \
 		--out $(CURRICULUM)/eval/chain$* $(CELLS_EVAL) --no-conditions

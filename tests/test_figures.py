@@ -342,3 +342,35 @@ def test_the_mlp_check_says_whether_the_rows_use_its_best_setting(
         report.mlp_learning_rate_check(worse, models)
     )
     assert report.mlp_learning_rate_check({"chain10": {"mlp": row}}, models) == []
+
+
+def test_the_curriculum_section_counts_the_ancestors_epochs_and_names_a_model_that_did_not_learn(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import argparse
+
+    import pipelines.cells_report as report
+
+    made = {  # model -> (epochs with its ancestors, val MSE, final training loss)
+        "chain20-scratch.pt": (60, 1.1e-2, 0.03),
+        "chain20-init.pt": (60, 5.3e-3, 0.02),
+        "chain40-scratch.pt": (90, 2.28e-1, 0.98),
+        "chain40-init.pt": (60, 4.0e-3, 0.02),  # a parent left out of the count: not the same epochs
+    }
+
+    def facts(path: str) -> dict:
+        epochs, mse, loss = made[Path(path).name]
+        return {"epochs_with_parents": epochs, "val_mse": mse, "train_loss": loss, "seconds_with_parents": 60.0}
+
+    def models(path: Path) -> list[dict]:
+        arm = path.parent.name
+        return [{"model": f"{arm}-{k}.pt", "label": k, "forward_mse": 0.0, "methods": {}} for k in ("scratch", "init")]
+
+    monkeypatch.setattr(report, "training_facts", facts)
+    monkeypatch.setattr(report, "load_models", models)
+    args = argparse.Namespace(chains=["20", "40"], root=tmp_path, epochs=60, command="make paper-curriculum")
+    text = report.pair_section(args, "curriculum")
+    assert "| chain40 | scratch | 90 | 2.28e-01 |" in text and "| 0.980 |" in text
+    assert "On chain40, `chain40-scratch` did not learn" in text and "On chain20" not in text
+    assert "Not the same total epochs on chain40: 90 from scratch against 60" in text
+    assert "2.1x on chain20, 57.0x on chain40" in text and "**Confirmed**" in text
