@@ -9,6 +9,7 @@ chosen").
 
 from __future__ import annotations
 
+from dataclasses import fields
 from typing import Any
 
 from dcmik_cli.arms import Arm
@@ -70,10 +71,18 @@ PANDA_SETTINGS = dcmik_settings(
     seed=1,
 )
 UR5_SETTINGS = {"dcmik-exact": SolveConfig(method="exact", seed=1, **EXACT)}  # no learned UR5 model yet
-# `dcmik solve --method exact` as a user runs it: every setting SolveConfig's default (issue 21: >= 99 %
-# without `--restarts`)
+
+
+def user_config(method: str) -> SolveConfig:
+    """``method`` as ``dcmik solve`` and ``IK.solve`` run it for a user who sets nothing: every field at its
+    ``user_default`` (3 lazy restarts where SolveConfig's own default is one start)."""
+    given = {f.name: f.metadata["user_default"] for f in fields(SolveConfig) if "user_default" in f.metadata}
+    return SolveConfig(method=method, **{k: v for k, v in given.items() if k != "method"})
+
+
+# `dcmik solve --method exact` as a user runs it (issue 21: >= 99 % without `--restarts`)
 DEFAULT_LABEL = "dcmik-exact-default"
-DEFAULT_SETTINGS = {DEFAULT_LABEL: SolveConfig(method="exact")}  # a row beside the Panda's and the UR5's
+DEFAULT_SETTINGS = {DEFAULT_LABEL: user_config("exact")}  # a row beside the Panda's and the UR5's
 CHAIN_ITERATIONS = 50  # issue 12: the 40-joint learned rows are judged "within 50 iterations"
 CHAIN_SETTINGS = dcmik_settings(
     {

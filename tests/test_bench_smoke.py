@@ -343,3 +343,11 @@ def test_issue_21_goals_judge_roboticstoolbox_latency_and_the_default_solve() ->
     assert "99.9%" in goals[0]["goal"] and "99.8% in 0.50 s" in goals[1]["detail"]
     assert "2.00× its seconds" in goals[2]["detail"] and "7.50×" in goals[8]["detail"]
     assert "not run" in bench_goals.compiled_goals({})[0]["detail"]
+
+
+def test_the_default_row_is_what_a_user_gets_without_asking() -> None:
+    from dcmik_cli.solvers.config import USER_LAZY_RESTARTS, USER_RESTARTS
+
+    (config,) = bench_settings.DEFAULT_SETTINGS.values()
+    assert config == SolveConfig(method="exact", restarts=USER_RESTARTS, lazy_restarts=USER_LAZY_RESTARTS)
+    assert config != SolveConfig(method="exact")  # SolveConfig's own default is one start
