@@ -108,7 +108,7 @@ def compiled_goals(results: dict[str, Any]) -> list[dict[str, Any]]:
         if arm == "franka_panda":
             out.append(_solve_goal(rows, "dcmik-lm", 0.99, rtb, 1.0, where))
         r = rows.get(DEFAULT_LABEL)
-        goal = f"{where} `{DEFAULT_LABEL}` (SolveConfig's defaults: no `--restarts`) >= 99%"
+        goal = f"{where} `{DEFAULT_LABEL}` (`dcmik solve`'s and `IK.solve`'s defaults: no `--restarts`) >= 99%"
         out.append(_goal(goal, bool(r) and r["success"] >= 0.99, f"{r['success']:.1%}" if r else "not run"))
     near = {(r["arm"], r["solver"]): r for r in results.get("latency", []) if r["start"] == "near"}
     for arm, where in (("franka_panda", "Panda:"), ("ur5", "UR5:")):
