@@ -31,6 +31,8 @@ from pipelines.paper_report import cpu_model
 
 CELL_ORDER = ("dcm", "lstm", "rnn")
 # what each pair experiment covers with pipelines/cells.mk's defaults (a run without one of them says so)
+# a final training loss above this on targets normalised to variance 1 (the mean's loss is 1): did not learn
+NOT_LEARNED_LOSS = 0.5
 FULL = {"curriculum": ("chain20", "chain40"), "schedule": ("chain5", "chain10", "crustcrawler4")}
 
 
@@ -211,7 +213,7 @@ def learning_rate_check(data: dict[str, dict[str, dict[str, Any]]], model: Path 
     stuck = {
         arm: cells["rnn"]["train_loss"]
         for arm, cells in data.items()
-        if cells.get("rnn", {}).get("train_loss", 0) > 0.5
+        if cells.get("rnn", {}).get("train_loss", 0) > NOT_LEARNED_LOSS
     }
     if not stuck:
         return []
@@ -545,7 +547,11 @@ def recurrence_section(args: argparse.Namespace) -> str:
         ok, why = recurrence_verdict(dcm, mlp)
         verdicts[arm] = (ok, why)
         lines.append(f"- {arm}: recurrence pays over a feed-forward network: " + per_arm_sentence(ok, why, dcm, mlp))
-    stuck = {arm: c["mlp"]["train_loss"] for arm, c in data.items() if c.get("mlp", {}).get("train_loss", 0) > 0.5}
+    stuck = {
+        arm: c["mlp"]["train_loss"]
+        for arm, c in data.items()
+        if c.get("mlp", {}).get("train_loss", 0) > NOT_LEARNED_LOSS
+    }
     if stuck:
         lines += [
             "",
@@ -758,7 +764,7 @@ def pair_section(args: argparse.Namespace, kind: str) -> str:
                             f"  Not the same total epochs on {arm}: {by['scratch']['epochs_with_parents']} from "
                             f"scratch against {by['init']['epochs_with_parents']} with the curriculum."
                         )
-        stuck = [name for name, (_, f) in facts.items() if f["train_loss"] > 0.5]
+        stuck = [name for name, (_, f) in facts.items() if f["train_loss"] > NOT_LEARNED_LOSS]
         if stuck:
             verdicts.append(
                 f"  On {arm}, {', '.join(f'`{n}`' for n in stuck)} did not learn (final training loss above 0.5 on "
