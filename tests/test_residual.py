@@ -51,42 +51,40 @@ def files(tmp_path_factory: pytest.TempPathFactory) -> dict:
     return {"folder": folder, "nominal": nominal, "csv": folder / "m.csv", "arm": arm}
 
 
-@pytest.fixture(scope="module")
-def measured(files: dict) -> Path:
-    from dcmik_cli.cli.app import main  # capsys is function-scoped: the module's runs are called directly
+def _run(*args: str) -> None:
+    """One dcmik command in this process (capsys is function-scoped: the module's fixtures call it directly)."""
+    from dcmik_cli.cli.app import main
 
-    out = files["folder"] / "m.parquet"
     try:
-        main(["gen-data", "--measurements", str(files["csv"]), "--arm-length", str(ARM_LENGTH), "--out", str(out)])
+        main(list(args))
     except SystemExit as exc:
         assert not exc.code
+
+
+def _train(files: dict, measured: Path) -> list[str]:
+    """``dcmik train`` of a residual over the nominal URDF on the measured arm."""
+    return ["train", "--data", str(measured), "--prior", str(files["nominal"]), "--prior-ee-link", EE]
+
+
+@pytest.fixture(scope="module")
+def measured(files: dict) -> Path:
+    out = files["folder"] / "m.parquet"
+    _run("gen-data", "--measurements", str(files["csv"]), "--arm-length", str(ARM_LENGTH), "--out", str(out))
     return out
 
 
 @pytest.fixture(scope="module")
 def trained(files: dict, measured: Path) -> Path:
-    from dcmik_cli.cli.app import main
-
     out = files["folder"] / "r.pt"
-    args = ["train", "--data", str(measured), "--prior", str(files["nominal"]), "--prior-ee-link", EE]
-    try:
-        main([*args, "--blocks", "8", "--cells", "2", "--epochs", "12", "--out", str(out)])
-    except SystemExit as exc:
-        assert not exc.code
+    _run(*_train(files, measured), "--blocks", "8", "--cells", "2", "--epochs", "12", "--out", str(out))
     return out
 
 
 @pytest.fixture(scope="module")
 def trained_mlp(files: dict, measured: Path) -> Path:
     """``train --cell mlp --prior``: the feed-forward network as the residual (issue 25)."""
-    from dcmik_cli.cli.app import main
-
     out = files["folder"] / "r-mlp.pt"
-    args = ["train", "--data", str(measured), "--prior", str(files["nominal"]), "--prior-ee-link", EE]
-    try:
-        main([*args, "--cell", "mlp", "--width", "24", "--epochs", "12", "--out", str(out)])
-    except SystemExit as exc:
-        assert not exc.code
+    _run(*_train(files, measured), "--cell", "mlp", "--width", "24", "--epochs", "12", "--out", str(out))
     return out
 
 
