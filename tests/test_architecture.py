@@ -130,16 +130,33 @@ def test_a_field_reference_reads_as_the_field_in_the_library_and_as_the_flag_on_
     )
 
 
+def _command_of(config: type) -> tuple[Any, Any, list[Any]]:
+    """``(runner, app, seen)``: a throwaway typer app whose command ``command`` takes ``config``'s options
+    (``cli.common.setting_options``) beside a hand-written ``--out``, and appends every config it is
+    called with to ``seen``; a second command keeps the app a group, as dcmik's is."""
+    import typer
+    from typer.testing import CliRunner
+
+    from dcmik_cli.cli.common import setting_options
+
+    seen: list[Any] = []
+
+    @setting_options(config)
+    def command(settings: dict, out: str = typer.Option("x", "--out")) -> None:
+        seen.append(config(**settings))
+
+    app = typer.Typer()
+    app.command()(command)
+    app.command("other")(lambda: None)
+    return CliRunner(), app, seen
+
+
 def test_a_new_solver_setting_is_one_field_in_one_file() -> None:
     """A setting declared once, as a field of a config, becomes its command's option: flag, help (with
     the methods that read it) and default come from the field, the value arrives in ``settings`` and
     validates through the field's bound. Here a throwaway SolveConfig subclass adds ``extra_cap``."""
     from dataclasses import dataclass
 
-    import typer
-    from typer.testing import CliRunner
-
-    from dcmik_cli.cli.common import setting_options
     from dcmik_cli.errors import FieldError
     from dcmik_cli.settings import positive, setting
     from dcmik_cli.solvers import SolveConfig
@@ -148,16 +165,7 @@ def test_a_new_solver_setting_is_one_field_in_one_file() -> None:
     class Wider(SolveConfig):
         extra_cap: float = setting(0.25, "a cap no solver has yet", check=positive, methods=("gradient",))
 
-    seen: list[Wider] = []
-
-    @setting_options(Wider)
-    def command(settings: dict, out: str = typer.Option("x", "--out")) -> None:
-        seen.append(Wider(**settings))
-
-    app = typer.Typer()
-    app.command()(command)
-    app.command("other")(lambda: None)
-    runner = CliRunner()
+    runner, app, seen = _command_of(Wider)
     page = runner.invoke(app, ["command", "--help"], env={"COLUMNS": "200"}).output
     assert "--extra-cap" in page and "gradient: a cap no solver has yet" in page and "0.25" in page
     assert (
@@ -305,10 +313,6 @@ def test_a_new_setting_of_any_command_is_one_field(command: str) -> None:
     field's flag, help and default, its value arrives in ``settings``, and its bound refuses."""
     from dataclasses import dataclass
 
-    import typer
-    from typer.testing import CliRunner
-
-    from dcmik_cli.cli.common import setting_options
     from dcmik_cli.errors import FieldError
     from dcmik_cli.settings import at_least, setting
 
@@ -318,19 +322,10 @@ def test_a_new_setting_of_any_command_is_one_field(command: str) -> None:
     class Wider(base):  # type: ignore[misc, valid-type]
         warm_laps: int = setting(4, "laps no command has yet", check=at_least(2))
 
-    seen: list[Any] = []
-
-    @setting_options(Wider)
-    def command_fn(settings: dict) -> None:
-        seen.append(Wider(**settings))
-
-    app = typer.Typer()
-    app.command()(command_fn)
-    app.command("other")(lambda: None)
-    runner = CliRunner()
-    page = runner.invoke(app, ["command-fn", "--help"], env={"COLUMNS": "200"}).output
+    runner, app, seen = _command_of(Wider)
+    page = runner.invoke(app, ["command", "--help"], env={"COLUMNS": "200"}).output
     assert "--warm-laps" in page and "laps no command has yet" in page and "4" in page
-    assert runner.invoke(app, ["command-fn", "--warm-laps", "5"]).exit_code == 0
+    assert runner.invoke(app, ["command", "--warm-laps", "5"]).exit_code == 0
     assert seen[-1].warm_laps == 5 and seen[-1].seed == base().seed
     with pytest.raises(FieldError, match="warm_laps must be at least 2, got 1"):
         Wider(warm_laps=1)
