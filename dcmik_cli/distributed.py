@@ -36,9 +36,10 @@ from types import FrameType
 from typing import Any
 
 import numpy as np
-import torch
 
+from dcmik_cli import lazytorch
 from dcmik_cli.errors import DcmikError, ref
+from dcmik_cli.lazytorch import torch
 
 DEFAULT_TIMEOUT_S = 120.0
 TIMEOUT_ENV = "DCMIK_DIST_TIMEOUT"
@@ -88,14 +89,15 @@ def _on_sigterm(signum: int, frame: FrameType | None) -> None:
 def init_from_env(device: str | torch.device = "cpu") -> torch.device:
     """Join torchrun's process group (if any) and return the device this process trains/solves on.
 
-    One process (no ``WORLD_SIZE``, or ``WORLD_SIZE=1``): returns ``device`` unchanged, starts nothing.
+    One process (no ``WORLD_SIZE``, or ``WORLD_SIZE=1``): returns ``device`` as a ``torch.device`` (the name
+    ``"cpu"`` as it is, so that a solve without a model need not import torch), starts nothing.
     Several: gloo for ``cpu``, NCCL for ``cuda`` (a bare ``cuda`` becomes ``cuda:LOCAL_RANK``, made the
     current device). Calling it again returns the same device without re-joining.
     """
-    device = torch.device(device)
     world = _env_int("WORLD_SIZE")
     if world is None or world <= 1:
-        return device
+        return device if device == "cpu" else torch.device(device)  # "cpu" stays a name: no torch for it
+    device = torch.device(device)
     rank_, local = _env_int("RANK"), _env_int("LOCAL_RANK")
     if rank_ is None or not (0 <= rank_ < world):
         raise DcmikError(f"torchrun's RANK={os.environ.get('RANK')!r} does not fit WORLD_SIZE={world}")
@@ -150,21 +152,26 @@ def leave_process(code: int) -> None:
     os._exit(code)
 
 
+def _initialized() -> bool:
+    """Whether a process group is joined; never without torch loaded (no group then: nothing imports it)."""
+    return lazytorch.loaded() and torch.distributed.is_available() and torch.distributed.is_initialized()
+
+
 def is_distributed() -> bool:
     """Whether this process is one of several (a joined process group of more than one)."""
-    return torch.distributed.is_available() and torch.distributed.is_initialized() and world_size() > 1
+    return _initialized() and world_size() > 1
 
 
 def rank() -> int:
     """This process's rank (0 in one process)."""
-    if torch.distributed.is_available() and torch.distributed.is_initialized():
+    if _initialized():
         return torch.distributed.get_rank()
     return 0
 
 
 def world_size() -> int:
     """The number of processes (1 without torchrun)."""
-    if torch.distributed.is_available() and torch.distributed.is_initialized():
+    if _initialized():
         return torch.distributed.get_world_size()
     return 1
 
@@ -180,7 +187,7 @@ def reports_error(exc: BaseException) -> bool:
     reach every rank alike, so the others exit quietly (status 2) instead of repeating the line."""
     if isinstance(exc, PeerFailure):
         return True
-    if torch.distributed.is_available() and torch.distributed.is_initialized():
+    if _initialized():
         return is_main()
     try:
         return int(os.environ.get("RANK", "0") or 0) == 0
@@ -266,15 +273,18 @@ def shard(n: int) -> slice:
     return slice(n * r // w, n * (r + 1) // w)
 
 
-class _Core(torch.nn.Module):
+def _core(model: torch.nn.Module) -> torch.nn.Module:
     """``model.core`` as a module's ``forward``, which is what DistributedDataParallel wraps."""
 
-    def __init__(self, model: torch.nn.Module) -> None:
-        super().__init__()
-        self.model = model
+    class _Core(torch.nn.Module):
+        def __init__(self, model: torch.nn.Module) -> None:
+            super().__init__()
+            self.model = model
 
-    def forward(self, u: torch.Tensor) -> torch.Tensor:
-        return self.model.core(u)
+        def forward(self, u: torch.Tensor) -> torch.Tensor:
+            return self.model.core(u)
+
+    return _Core(model)
 
 
 def _no_buffer_sync() -> dict[str, bool]:
@@ -289,7 +299,7 @@ def data_parallel(model: torch.nn.Module, device: torch.device) -> torch.nn.Modu
     a collective (rank 0's weights are broadcast), so call it on every rank."""
     with peer_guard():
         return torch.nn.parallel.DistributedDataParallel(
-            _Core(model),
+            _core(model),
             device_ids=[device.index] if device.type == "cuda" else None,
             **_no_buffer_sync(),
         )
@@ -357,7 +367,7 @@ def all_reduce_mean(value: float, weight: float = 1.0) -> float:
 
 def shutdown() -> None:
     """Leave the process group (if joined) and restore the SIGTERM handler. Safe to call twice."""
-    if torch.distributed.is_available() and torch.distributed.is_initialized():
+    if _initialized():
         with contextlib.suppress(Exception):  # a broken group cannot be left politely; exit anyway
             torch.distributed.destroy_process_group()
     old = _state.pop("old_sigterm", None)

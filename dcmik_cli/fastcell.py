@@ -25,7 +25,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-import torch
+from dcmik_cli.lazytorch import torch
 
 SOURCE = Path(__file__).with_name("fastcell.cpp")
 _state: dict[str, Any] = {}
@@ -59,12 +59,13 @@ def _ninja_on_path() -> Iterator[None]:
 
 
 @contextlib.contextmanager
-def _build_lock(folder: Path) -> Iterator[None]:
+def build_lock(folder: Path) -> Iterator[None]:
     """One dcmik process builds at a time, under a lock the kernel drops when its holder dies.
 
     torch's builder has its own lock, a file it deletes when done: a build killed midway (Ctrl-C, a
     time limit) leaves that file behind, and every later build waits for it forever. Whoever holds
-    this lock knows any such file to be stale and removes it."""
+    this lock knows any such file to be stale and removes it. :mod:`dcmik_cli.fastkin`'s plain library
+    is built under it too."""
     import fcntl  # POSIX: elsewhere the ImportError leaves the pure-torch steps
 
     folder.mkdir(parents=True, exist_ok=True)
@@ -123,7 +124,7 @@ def load_extension(prefix: str, source: Path, flags: list[str], includes: tuple[
             done.unlink(missing_ok=True)
     # "dcmik.built" only once a build has loaded, so a library that a killed link left
     # half-written is never taken for a good one
-    with _ninja_on_path(), _build_lock(folder):
+    with _ninja_on_path(), build_lock(folder):
         if done.exists():  # another process built it meanwhile
             torch.ops.load_library(str(library))
         else:

@@ -14,6 +14,13 @@
 // frame, [15] 1 for a prismatic joint (moves by q times the axis), 0 for a revolute one (turns by q
 // about the axis); row dof is the fixed tail to the end effector [R | t] and [12] the arm length.
 // Poses are dcmik's 9-vector [p / scale | z axis | x axis]; J (9, dof) its geometric Jacobian.
+//
+// Built twice (fastkin.py): as the torch extension (the tensor ops below, registered with torch, and
+// lm's gated model), and with -DDCMIK_PLAIN as a plain shared library without torch's headers: the
+// `extern "C"` functions of the exact solve, the kinematics and the pose conversion on plain buffers,
+// which a process that never imports torch calls through ctypes (issue 21's start-up). The same
+// source and the same flags: the same answers, to the bit.
+#ifndef DCMIK_PLAIN
 #include <ATen/ATen.h>
 #include <ATen/Parallel.h>
 #include <torch/library.h>
@@ -22,6 +29,9 @@
 #define DCMIK_FASTCELL_KERNELS_ONLY
 #include "fastcell.cpp"
 #undef DCMIK_FASTCELL_KERNELS_ONLY
+#else
+#include <thread>
+#endif
 
 #include <algorithm>
 #include <cmath>
@@ -128,6 +138,26 @@ void kin_row(const double* chain, int64_t dof, const double* q, double* pose, do
   }
 }
 
+// `f(i0, i1)` over [0, N) in chunks: torch's threads (the extension), or `threads` std::threads (the
+// plain library); each row is independent of the others, so the chunks do not change any answer
+template <typename F>
+void parallel_rows(int64_t N, int64_t grain, int64_t threads, const F& f) {
+#ifndef DCMIK_PLAIN
+  (void)threads;
+  at::parallel_for(0, N, grain, f);
+#else
+  const int64_t n = std::max<int64_t>(1, std::min(threads, (N + grain - 1) / std::max<int64_t>(grain, 1)));
+  if (n <= 1) {
+    if (N > 0) f(0, N);
+    return;
+  }
+  std::vector<std::thread> pool;
+  for (int64_t t = 0; t < n; ++t) pool.emplace_back([&f, N, n, t] { f(N * t / n, N * (t + 1) / n); });
+  for (std::thread& th : pool) th.join();
+#endif
+}
+
+#ifndef DCMIK_PLAIN
 void check_chain(const at::Tensor& q, const at::Tensor& chain) {
   TORCH_CHECK(q.scalar_type() == at::kDouble && chain.scalar_type() == at::kDouble, "fastkin: float64 only");
   TORCH_CHECK(q.device().is_cpu() && chain.device().is_cpu(), "fastkin: CPU tensors only");
@@ -162,6 +192,7 @@ std::tuple<at::Tensor, at::Tensor> fk_jac(const at::Tensor& q_in, const at::Tens
   });
   return {pose, J};
 }
+#endif
 
 // --- the exact solve ---------------------------------------------------------------------------
 // Solves A x = b (n x n, row-major, overwritten) by Gaussian elimination with partial pivoting, as
@@ -285,6 +316,7 @@ struct Linearisation {
   virtual void jacobian(const double* q, double* J) = 0;  // q (dof,), J (9, dof) row-major
 };
 
+#ifndef DCMIK_PLAIN  // the plain library solves exact only: no learned model, no fastcell kernels
 template <typename T>
 struct GatedNet : Linearisation {
   int64_t w, B, C, H, G, steps, D;
@@ -421,10 +453,17 @@ struct GatedNet : Linearisation {
   }
 };
 
+#endif
+
 std::unique_ptr<Linearisation> make_net(const NetSpec* net, int64_t dof) {
   if (!net) return nullptr;
+#ifndef DCMIK_PLAIN
   if (net->f32) return std::make_unique<GatedNet<float>>(*net, dof);
   return std::make_unique<GatedNet<double>>(*net, dof);
+#else
+  (void)dof;
+  return nullptr;
+#endif
 }
 
 struct Row {
@@ -681,11 +720,13 @@ Out layout(double* f, int64_t* n, int64_t N, int64_t dof) {
 // base starts (N or 1, dof) projected onto the limits (their values are the locked joints'), written
 // to `o`: the winner of each target first by success, then by its error. Returns each target's
 // best-so-far MSE per iteration.
+// `threads`: the plain library's (the extension runs on torch's).
 std::vector<std::vector<double>> solve_targets(const Settings& s, const double* cp, int64_t dof, const double* tp,
-                                               const double* bp, int64_t base_rows, const Out& o, const NetSpec* net = nullptr) {
+                                               const double* bp, int64_t base_rows, const Out& o, const NetSpec* net = nullptr,
+                                               int64_t threads = 1) {
   const int64_t N = s.N, S = s.starts;
   std::vector<std::vector<double>> curves(N);
-  at::parallel_for(0, N, 1, [&](int64_t i0, int64_t i1) {
+  parallel_rows(N, 1, threads, [&](int64_t i0, int64_t i1) {
     Target t;
     t.chain = cp, t.dof = dof, t.s = &s;
     const std::unique_ptr<Linearisation> model = make_net(net, dof);  // one per thread: its scratch buffers
@@ -744,6 +785,7 @@ void fill_trace(const std::vector<std::vector<double>>& curves, int64_t length, 
   }
 }
 
+#ifndef DCMIK_PLAIN
 Settings make_settings(const at::Tensor& fp, const at::Tensor& ip, const at::Tensor& weights, const at::Tensor& gains,
                        const at::Tensor& lower, const at::Tensor& upper, const at::Tensor& free_t, std::vector<double>& sw,
                        int64_t n_targets, int64_t first_target) {
@@ -788,6 +830,7 @@ std::vector<at::Tensor> damped_solve(const NetSpec* net, const at::Tensor& chain
           nbuf.narrow(0, N, N), nbuf.narrow(0, 2 * N, N), nbuf.narrow(0, 3 * N, N).to(at::kBool),
           nbuf.narrow(0, 4 * N, N).to(at::kBool), curve, trace};
 }
+#endif
 
 // units.pose9_to_metres: [x, y, z (metres), qx, qy, qz, qw] of 9-vectors (N, 9): the rotation rebuilt
 // from the axes (z first), Shepperd's quaternion (the largest of the four roots), w > 0 or, for a half
@@ -828,6 +871,7 @@ void xyzquat_rows(const double* a, int64_t N, double scale, double half_turn_w, 
   }
 }
 
+#ifndef DCMIK_PLAIN
 at::Tensor pose_to_xyzquat(const at::Tensor& pose_in, double scale, double half_turn_w) {
   TORCH_CHECK(pose_in.scalar_type() == at::kDouble && pose_in.device().is_cpu(), "fastkin: CPU float64 only");
   TORCH_CHECK(pose_in.dim() == 2 && pose_in.size(1) == 9, "fastkin: poses must be (N, 9)");
@@ -837,6 +881,7 @@ at::Tensor pose_to_xyzquat(const at::Tensor& pose_in, double scale, double half_
   xyzquat_rows(pose.data_ptr<double>(), N, scale, half_turn_w, out.data_ptr<double>());
   return out;
 }
+#endif
 
 
 // The API's one call per solve (fast_exact.MetresSolve, through ctypes: no dispatcher, no tensors):
@@ -913,6 +958,28 @@ int64_t solve_metres(const NetSpec* net, const double* chain, int64_t dof, const
   return 0;
 }
 
+// The exact solve of N 9-vector targets `tp` (exact_solve's, on plain buffers: solve_targets with the
+// settings of fparams `f` and iparams `n`, the first target's index `first`), written as solve_metres
+// writes it: float64 `fb` [q (N, dof), pose (N, 9), pos_err, rot_err (N)], int64 `nb` [iterations,
+// restart, queries, converged, stalled (N each)], float64 `tb` [curve (tlen), trace (tlen, N)]; whole
+// turns are the caller's (fast_exact.plain_solve). Returns 0, or 2 on shapes it cannot take (tlen must
+// be iterations + 1, at most pad_limit: longer runs take the extension's exact_solve).
+int64_t solve_nine(const double* chain, int64_t dof, const double* tp, int64_t N, const double* b, int64_t R,
+                   const double* lo, const double* hi, const bool* free, const double* weights, const double* gains,
+                   const double* f, const int64_t* n, int64_t first, int64_t threads, double* fb, int64_t* nb,
+                   double* tb, int64_t tlen) {
+  if (N <= 0 || dof <= 0 || !(R == 1 || R == N) || threads < 1) return 2;
+  std::vector<double> sw(9);
+  for (int k = 0; k < 9; ++k) sw[k] = std::sqrt(weights[k]);
+  const Settings s{f[0], f[1], f[2], f[3], f[4], f[5] != 0.0, n[0] != 0, N, n[2], n[3], n[4], n[5], n[6], n[7],
+                   first, n[9], weights, sw.data(), gains, lo, hi, free};
+  if (tlen != s.T + 1 || tlen > s.pad_limit) return 2;
+  const auto curves = solve_targets(s, chain, dof, tp, b, R, layout(fb, nb, N, dof), nullptr, threads);
+  fill_trace(curves, tlen, tb + tlen, N, tb, 1);
+  return 0;
+}
+
+#ifndef DCMIK_PLAIN
 std::vector<at::Tensor> exact_solve(const at::Tensor& chain, const at::Tensor& targets, const at::Tensor& base,
                                     const at::Tensor& lower, const at::Tensor& upper, const at::Tensor& free,
                                     const at::Tensor& weights, const at::Tensor& gains, const at::Tensor& fparams,
@@ -967,6 +1034,7 @@ at::Tensor net_jacobian(const at::Tensor& q_in, at::TensorList net_in) {
   for (int64_t i = 0; i < N; ++i) model->jacobian(q.data_ptr<double>() + i * dof, J.data_ptr<double>() + i * 9 * dof);
   return J;
 }
+#endif
 
 }  // namespace
 
@@ -978,6 +1046,27 @@ extern "C" __attribute__((visibility("default"))) int64_t dcmik_exact_solve_metr
                       tlen);
 }
 
+// solve_nine (fast_exact.plain_solve: the application layer's exact solve without torch)
+extern "C" __attribute__((visibility("default"))) int64_t dcmik_exact_solve_nine(
+    const double* chain, int64_t dof, const double* targets, int64_t N, const double* b, int64_t R, const double* lo,
+    const double* hi, const bool* free, const double* weights, const double* gains, const double* f, const int64_t* n,
+    int64_t first, int64_t threads, double* fb, int64_t* nb, double* tb, int64_t tlen) {
+  return solve_nine(chain, dof, targets, N, b, R, lo, hi, free, weights, gains, f, n, first, threads, fb, nb, tb, tlen);
+}
+
+// fk_jac on plain buffers: pose (B, 9) and, where J is not null, J (B, 9, dof) of q (B, dof)
+extern "C" __attribute__((visibility("default"))) void dcmik_fk_jac(const double* chain, int64_t dof, const double* q,
+                                                                    int64_t B, double* pose, double* J) {
+  for (int64_t b = 0; b < B; ++b) kin_row(chain, dof, q + b * dof, pose + 9 * b, J ? J + 9 * dof * b : nullptr);
+}
+
+// pose_to_xyzquat on plain buffers: out (N, 7) of pose (N, 9)
+extern "C" __attribute__((visibility("default"))) void dcmik_pose_to_xyzquat(const double* pose, int64_t N, double scale,
+                                                                             double half_turn_w, double* out) {
+  xyzquat_rows(pose, N, scale, half_turn_w, out);
+}
+
+#ifndef DCMIK_PLAIN
 // dcmik_exact_solve_metres with lm_solve's step: `net` the 13 addresses of NetSpec, `dims` [B, C, w,
 // float32 (1) or float64 (0)] (fast_exact.MetresSolve, lm)
 extern "C" __attribute__((visibility("default"))) int64_t dcmik_lm_solve_metres(
@@ -993,6 +1082,9 @@ extern "C" __attribute__((visibility("default"))) int64_t dcmik_lm_solve_metres(
                       tlen);
 }
 
+#endif
+
+#ifndef DCMIK_PLAIN
 TORCH_LIBRARY(dcmik_fastkin, m) {
   m.def("fk(Tensor q, Tensor chain) -> Tensor");
   m.def("fk_jac(Tensor q, Tensor chain) -> (Tensor, Tensor)");
@@ -1015,3 +1107,4 @@ TORCH_LIBRARY_IMPL(dcmik_fastkin, CPU, m) {
   m.impl("lm_solve", &lm_solve);
   m.impl("net_jacobian", &net_jacobian);
 }
+#endif

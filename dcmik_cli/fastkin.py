@@ -10,6 +10,14 @@ microseconds, so one target's whole exact solve costs about as much as its Pytho
 Built like :mod:`dcmik_cli.fastcell` (``make setup`` builds both, torch's extension builder caches
 them). Pure torch runs instead on CUDA tensors, on other dtypes than float64, where autograd needs
 the graph, without a compiler, or with ``DCMIK_FASTKIN=0`` in the environment.
+
+The same source is built a second time as a plain shared library, without torch's headers
+(:func:`plain_library`: ``-DDCMIK_PLAIN``, the system C++ compiler, the extension's flags, cached under
+``DCMIK_CACHE_DIR`` or ``~/.cache/dcmik`` by the source's and the flags' hash): its ``extern "C"``
+functions (the exact solve of 9-vectors, the kinematics, the pose conversion) on numpy buffers, through
+:mod:`ctypes`, so that an exact solve without a model or a plant never imports torch (issue 21's
+start-up; :func:`dcmik_cli.solvers.fast_exact.plain_solve`). Where it cannot be built, or with
+``DCMIK_FASTKIN_PLAIN=0`` (or ``DCMIK_FASTKIN=0``), everything takes the extension as before.
 """
 
 from __future__ import annotations
@@ -17,14 +25,20 @@ from __future__ import annotations
 import functools
 import hashlib
 import os
+import shutil
+import subprocess
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import torch
-from torch import Tensor
+
+from dcmik_cli.lazytorch import torch
+
+if TYPE_CHECKING:
+    from torch import Tensor
 
 SOURCE = Path(__file__).with_name("fastkin.cpp")
+PLAIN_FLAGS = ["-DDCMIK_PLAIN", "-fPIC", "-std=c++20", "-O3"]  # the extension's (torch's builder adds -fPIC -std=c++20)
 _state: dict[str, Any] = {}
 
 
@@ -70,6 +84,95 @@ def build_error() -> str | None:
     return _state.get("error")
 
 
+def plain_enabled() -> bool:
+    """Whether the environment allows the plain library (``DCMIK_FASTKIN_PLAIN=0`` or ``DCMIK_FASTKIN=0``
+    turn it off: the exact solve then loads torch and its extension, as before the library existed)."""
+    return enabled() and os.environ.get("DCMIK_FASTKIN_PLAIN", "1") != "0"
+
+
+def plain_folder() -> Path:
+    """Where the plain library is built: ``DCMIK_CACHE_DIR``, else ``$XDG_CACHE_HOME/dcmik`` (``~/.cache/dcmik``)."""
+    root = os.environ.get("DCMIK_CACHE_DIR")
+    if not root:
+        root = os.path.join(os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "dcmik")
+    from dcmik_cli.fastcell import cpu_flags
+
+    flags = [*PLAIN_FLAGS, *cpu_flags()]
+    tag = hashlib.sha256(SOURCE.read_bytes() + " ".join(flags).encode()).hexdigest()[:12]
+    return Path(root) / f"dcmik_fastkin_plain_{tag}"
+
+
+def plain_library() -> Any | None:
+    """The plain library (:mod:`ctypes`), built on first use (``make setup`` builds it), or ``None`` where
+    it cannot be had (:func:`plain_error` says why). Tried once per process."""
+    if not plain_enabled():
+        return None
+    if "plain" not in _state:
+        _state["plain"] = None
+        try:
+            _state["plain"] = _load_plain()
+        except Exception as exc:  # no compiler, a failed build: the extension's path remains
+            text = str(exc).strip()
+            _state["plain_error"] = f"{type(exc).__name__}: {text.splitlines()[-1] if text else ''}"
+    return _state["plain"]
+
+
+def _load_plain() -> Any:
+    import ctypes
+
+    from dcmik_cli.fastcell import build_lock, cpu_flags
+
+    folder = plain_folder()
+    library, done = folder / "libdcmik_fastkin.so", folder / "dcmik.built"
+    if not done.exists():
+        with build_lock(folder):
+            if not done.exists():  # not built meanwhile by another process
+                compiler = os.environ.get("CXX") or shutil.which("c++") or "c++"  # as torch's builder
+                partial = folder / "libdcmik_fastkin.so.partial"
+                flags = [*PLAIN_FLAGS, *cpu_flags(), "-shared", "-pthread"]
+                run = subprocess.run(
+                    [compiler, *flags, str(SOURCE), "-o", str(partial)], capture_output=True, text=True, timeout=600
+                )
+                if run.returncode != 0:
+                    raise RuntimeError((run.stderr or run.stdout or f"{compiler} failed").strip()[-500:])
+                partial.replace(library)
+                done.write_text(folder.name + "\n")
+    lib = ctypes.CDLL(str(library))
+    i64, ptr, f64 = ctypes.c_int64, ctypes.c_void_p, ctypes.c_double
+    lib.dcmik_exact_solve_nine.restype = i64
+    lib.dcmik_exact_solve_nine.argtypes = [ptr, i64, ptr, i64, ptr, i64, *[ptr] * 7, i64, i64, ptr, ptr, ptr, i64]
+    lib.dcmik_fk_jac.restype = None
+    lib.dcmik_fk_jac.argtypes = [ptr, i64, ptr, i64, ptr, ptr]
+    lib.dcmik_pose_to_xyzquat.restype = None
+    lib.dcmik_pose_to_xyzquat.argtypes = [ptr, i64, f64, f64, ptr]
+    return lib
+
+
+def plain_error() -> str | None:
+    """Why :func:`plain_library` is ``None`` after it was tried (``None`` if it loaded or was not tried)."""
+    return _state.get("plain_error")
+
+
+@functools.lru_cache(maxsize=64)
+def chain_array(arm: Any) -> np.ndarray | None:
+    """The arm's serial chain as a C-contiguous float64 array (:func:`chain_tensor`'s numbers), or ``None``."""
+    chain = arm.serial_chain()
+    return None if chain is None else np.ascontiguousarray(chain, dtype=np.float64)
+
+
+def plain_fk_jac(arm: Any, q: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """:func:`fk_jac` of ``q (B, dof)`` on numpy arrays through the plain library, or ``None`` without it
+    (or for an arm without a serial chain)."""
+    lib, chain = plain_library(), chain_array(arm)
+    if lib is None or chain is None:
+        return None
+    q = np.ascontiguousarray(q, dtype=np.float64)
+    B, dof = q.shape
+    pose, J = np.empty((B, 9)), np.empty((B, 9, dof))
+    lib.dcmik_fk_jac(chain.ctypes.data, dof, q.ctypes.data, B, pose.ctypes.data, J.ctypes.data)
+    return pose, J
+
+
 def source_tag() -> str:
     from dcmik_cli import fastcell
 
@@ -108,7 +211,13 @@ def fk_jac(arm: Any, q: Tensor) -> tuple[Tensor, Tensor] | None:
 
 def pose_to_xyzquat(pose: np.ndarray, scale: float, half_turn_w: float) -> np.ndarray | None:
     """``(N, 7)`` metres and x, y, z, w quaternions of 9-vectors (:func:`dcmik_cli.units.pose9_to_metres`),
-    or ``None`` without the compiled kernels."""
+    or ``None`` without the compiled kernels (the plain library's where it loads, no torch needed)."""
+    lib = plain_library()
+    if lib is not None:
+        a = np.ascontiguousarray(pose, dtype=np.float64)
+        out = np.empty((len(a), 7))
+        lib.dcmik_pose_to_xyzquat(a.ctypes.data, len(a), float(scale), float(half_turn_w), out.ctypes.data)
+        return out
     kernels = ops()
     if kernels is None:
         return None
@@ -135,5 +244,7 @@ def chain_from_transforms(
     return out
 
 
-if __name__ == "__main__":  # `python -m dcmik_cli.fastkin`: build now (make setup), say what happened
+if __name__ == "__main__":  # `python -m dcmik_cli.fastkin`: build both now (make setup), say what happened
     print("dcmik fastkin:", "built" if ops() is not None else f"unavailable ({build_error() or 'DCMIK_FASTKIN=0'})")
+    plain = plain_library() is not None
+    print("dcmik fastkin plain:", "built" if plain else f"unavailable ({plain_error() or 'DCMIK_FASTKIN_PLAIN=0'})")

@@ -1,6 +1,6 @@
 """Batched, differentiable pose maths (docs/design.md §1.3): rotations, the 9-vector pose, pose errors,
 and joint angles moved by whole turns (:func:`nearest_equivalent`, which reads an arm's limits). Pure
-torch, no IO; nothing here computes an arm's kinematics.
+torch (and one numpy twin), no IO; nothing here computes an arm's kinematics.
 
 Every function takes tensors of shape ``(..., k)`` in any float dtype and device and returns tensors of
 the same dtype and device, so autograd gives Jacobians and the solvers run batched. The kinematics
@@ -13,10 +13,13 @@ from __future__ import annotations
 import math
 from typing import TYPE_CHECKING
 
-import torch
-from torch import Tensor
+import numpy as np
+
+from dcmik_cli.lazytorch import torch
 
 if TYPE_CHECKING:
+    from torch import Tensor
+
     from dcmik_cli.arms import Arm
 
 POSE_DIM = 9
@@ -106,3 +109,17 @@ def nearest_equivalent(arm: Arm, q: Tensor, reference: Tensor) -> Tensor:
     inside = (c >= lo - 1e-9) & (c <= hi + 1e-9)
     c = torch.minimum(torch.maximum(c, lo), hi)  # rounding of a value at a limit
     return torch.where(turns & inside, c, q)
+
+
+def nearest_equivalent_array(arm: Arm, q: np.ndarray, reference: np.ndarray) -> np.ndarray:
+    """:func:`nearest_equivalent` on float64 numpy arrays, operation for operation (the same bits)."""
+    mask = np.asarray(full_turn_joints(arm), dtype=bool)
+    if not mask.any():
+        return q
+    lo, hi = np.asarray(arm.lower, dtype=np.float64), np.asarray(arm.upper, dtype=np.float64)
+    ref = np.broadcast_to(np.asarray(reference, dtype=np.float64), q.shape)
+    c = q + TURN * np.round((ref - q) / TURN)  # numpy and torch both round half to even
+    c = c - TURN * np.ceil(np.maximum(c - hi, 0) / TURN) + TURN * np.ceil(np.maximum(lo - c, 0) / TURN)
+    inside = (c >= lo - 1e-9) & (c <= hi + 1e-9)
+    c = np.minimum(np.maximum(c, lo), hi)
+    return np.where(mask & inside, c, q)

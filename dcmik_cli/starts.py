@@ -1,5 +1,6 @@
 """The solver's default start (issue 23) and the arm measures it rests on: the velocity Jacobian and
-the manipulability. Pure torch and numpy on an arm's own kinematics (``arm.jacobian``); no IO.
+the manipulability. Pure torch and numpy on an arm's own kinematics (``arm.jacobian``, or the plain compiled library's
+without torch: :func:`manipulability_array`); no IO.
 
 The middle of the limits is the paper's start, and a good one for most arms; a UR5's or an iiwa's
 symmetric ranges put it at all zeros, the arm stretched out straight, where the Jacobian loses rank.
@@ -12,10 +13,12 @@ import functools
 from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
-from torch import Tensor
+
+from dcmik_cli.lazytorch import torch
 
 if TYPE_CHECKING:
+    from torch import Tensor
+
     from dcmik_cli.arms import Arm
 
 
@@ -48,6 +51,25 @@ def manipulability(arm: Arm, q: Tensor) -> Tensor:
     return torch.sqrt(torch.clamp(torch.linalg.det(JJ), min=0.0))
 
 
+def manipulability_array(arm: Arm, q: np.ndarray) -> np.ndarray | None:
+    """:func:`manipulability` of ``q (N, dof)`` on numpy, the kinematics from the plain compiled library
+    (:func:`dcmik_cli.fastkin.plain_fk_jac`: the extension's numbers), or ``None`` without it. The same
+    steps as :func:`velocity_jacobian` and :func:`manipulability`, equal to rounding."""
+    from dcmik_cli import fastkin
+
+    kin = fastkin.plain_fk_jac(arm, q)
+    if kin is None:
+        return None
+    pose, J = kin
+    z, x = pose[:, 3:6, None], pose[:, 6:9, None]
+    y = np.cross(z, x, axis=1)
+    dz, dx = J[:, 3:6], J[:, 6:9]
+    omega = np.cross(np.broadcast_to(z, dz.shape), dz, axis=1) + z * (y * dx).sum(1, keepdims=True)
+    V = np.concatenate([J[:, :3], omega], axis=1)
+    VV = V @ V.transpose(0, 2, 1) if arm.dof >= 6 else V.transpose(0, 2, 1) @ V
+    return np.sqrt(np.maximum(np.linalg.det(VV), 0.0))
+
+
 def default_start(arm: Arm) -> np.ndarray:
     """The solver's start when none is given, ``(dof,)``: the middle of the limits, unless a URDF arm is
     singular there; then the candidate nearest the middle, of a fixed seeded draw, that is not.
@@ -71,8 +93,10 @@ def _default_start(arm: Arm) -> np.ndarray:
     span = np.where(hi > lo, hi - lo, 1.0)
     offsets = START_SPREAD * np.random.default_rng(START_SEED).uniform(-0.5, 0.5, (START_CANDIDATES, arm.dof))
     candidates = np.vstack([mid, mid + offsets * span])
-    with torch.no_grad():
-        m = manipulability(arm, torch.from_numpy(candidates)).numpy()
+    m = manipulability_array(arm, candidates)  # the plain compiled kinematics, no torch, where they load
+    if m is None:
+        with torch.no_grad():
+            m = manipulability(arm, torch.from_numpy(candidates)).numpy()
     fine = m >= SINGULAR_SHARE * np.median(m[1:])
     if fine[0]:
         return mid

@@ -17,16 +17,18 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import torch
-from torch import Tensor
 
 from dcmik_cli.errors import DcmikError, ref
 from dcmik_cli.kinematics import pose_to_rotation
+from dcmik_cli.lazytorch import torch
 from dcmik_cli.solvers.ops import jacobian as solver_jacobian
 from dcmik_cli.units import normalise_quaternions, parse_pose, quat_to_matrix
+
+if TYPE_CHECKING:
+    from torch import Tensor
 
 TOOL_FLAG = ref("tool")  # the field: --tool on the command line, tool= in the API
 TOOL_HELP = "tool frame on the end link: X,Y,Z[,QX,QY,QZ,QW] metres in the end link's frame, quaternion x,y,z,w"
@@ -98,22 +100,36 @@ def with_tool(arm: Any, tool: Tool | None) -> Any:
     return dataclasses.replace(arm, T_last_ee=tuple(tuple(float(v) for v in row) for row in tail), tool=tool)
 
 
-class ToolModel(torch.nn.Module):
-    """A forward model of the end link as one of the tool frame: ``q (B, dof) -> tool_pose(model(q))``."""
+def _tool_model() -> type:
+    """:class:`ToolModel`, a ``torch.nn.Module``: made when first asked for (this module imports no torch)."""
 
-    def __init__(self, model: Any, tool: Tool, scale: float) -> None:
-        super().__init__()
-        self.model, self.tool, self.scale = model, tool, float(scale)
+    class ToolModel(torch.nn.Module):
+        """A forward model of the end link as one of the tool frame: ``q (B, dof) -> tool_pose(model(q))``."""
 
-    def forward(self, q: Tensor) -> Tensor:
-        return tool_pose(self.model(q), self.tool, self.scale)
+        def __init__(self, model: Any, tool: Tool, scale: float) -> None:
+            super().__init__()
+            self.model, self.tool, self.scale = model, tool, float(scale)
 
-    def jacobian(self, q: Tensor) -> tuple[Tensor, Tensor]:
-        """``(y (B, 9), J (B, 9, dof))`` by the chain rule through the model's own one-pass Jacobian:
-        ``J = ∂tool_pose/∂pose (B, 9, 9) · J_model``, the 9 × 9 factor by forward-mode autodiff."""
-        y, J = solver_jacobian(self.model, q, q.dtype)
-        G = torch.func.vmap(torch.func.jacfwd(lambda p: tool_pose(p, self.tool, self.scale)))(y)
-        return tool_pose(y, self.tool, self.scale), G @ J
+        def forward(self, q: Tensor) -> Tensor:
+            return tool_pose(self.model(q), self.tool, self.scale)
+
+        def jacobian(self, q: Tensor) -> tuple[Tensor, Tensor]:
+            """``(y (B, 9), J (B, 9, dof))`` by the chain rule through the model's own one-pass Jacobian:
+            ``J = ∂tool_pose/∂pose (B, 9, 9) · J_model``, the 9 × 9 factor by forward-mode autodiff."""
+            y, J = solver_jacobian(self.model, q, q.dtype)
+            G = torch.func.vmap(torch.func.jacfwd(lambda p: tool_pose(p, self.tool, self.scale)))(y)
+            return tool_pose(y, self.tool, self.scale), G @ J
+
+    ToolModel.__module__ = __name__
+    ToolModel.__qualname__ = "ToolModel"
+    return ToolModel
+
+
+def __getattr__(name: str) -> Any:  # PEP 562: ToolModel, made on first use
+    if name == "ToolModel":
+        globals()["ToolModel"] = cls = _tool_model()
+        return cls
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 class ToolSource:

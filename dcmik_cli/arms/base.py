@@ -17,17 +17,19 @@ import math
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, replace
-from typing import Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
-import torch
-from torch import Tensor
 
 from dcmik_cli import fastkin
 from dcmik_cli.errors import DcmikError, FieldError
 from dcmik_cli.kinematics import encode_pose
+from dcmik_cli.lazytorch import torch
 from dcmik_cli.limits import MAX_DOF, check_arm_limits, check_memory, check_size
 from dcmik_cli.registry import Registry
+
+if TYPE_CHECKING:
+    from torch import Tensor
 
 ARM_KINDS: Registry[Arm] = Registry("arm kind", key="kind")  # kind -> Arm class
 register_arm_kind = ARM_KINDS.register  # class decorator: the arm of cls.kind in artefacts and on the command line

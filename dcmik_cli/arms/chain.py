@@ -9,17 +9,19 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import torch
-from torch import Tensor
 
 from dcmik_cli import fastkin
 from dcmik_cli.arms.base import Arm, geometric_jacobian, register_arm_kind
 from dcmik_cli.errors import DcmikError, FieldError
 from dcmik_cli.kinematics import rot_x, rot_y, rot_z
+from dcmik_cli.lazytorch import torch
 from dcmik_cli.limits import MAX_JOINTS, check_size
+
+if TYPE_CHECKING:
+    from torch import Tensor
 
 CHAIN_LIMITS = ((-math.pi / 4, math.pi / 4), (-math.pi / 2, math.pi / 2), (-math.pi / 2, math.pi / 2))
 

@@ -14,13 +14,15 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, NoReturn
+from typing import TYPE_CHECKING, Any, NoReturn
 
 import numpy as np
-from torch import Tensor
 
 from dcmik_cli.arms.base import Arm, register_arm_kind
 from dcmik_cli.errors import DcmikError, ref
+
+if TYPE_CHECKING:
+    from torch import Tensor
 
 
 @register_arm_kind

@@ -16,18 +16,20 @@ import xml.etree.ElementTree as ET
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import torch
-from torch import Tensor
 
 from dcmik_cli import fastkin
 from dcmik_cli.arms.base import Arm, geometric_jacobian, register_arm_kind
 from dcmik_cli.arms.urdf_reader import read_urdf
 from dcmik_cli.errors import DcmikError, ref
+from dcmik_cli.lazytorch import torch
 from dcmik_cli.limits import MAX_JOINTS, MAX_URDF_CHARS, check_size
 from dcmik_cli.urdf_checks import check_urdf_text
+
+if TYPE_CHECKING:
+    from torch import Tensor
 
 MOVABLE_TYPES = ("revolute", "continuous", "prismatic")
 

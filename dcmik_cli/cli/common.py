@@ -46,7 +46,10 @@ def report_error(exc: object) -> NoReturn:
 
 
 def parse_device(name: str) -> Any:
-    """``cpu`` or ``cuda[:N]`` as a ``torch.device``, refused when CUDA is absent."""
+    """``cpu`` or ``cuda[:N]`` as a ``torch.device``, refused when CUDA is absent; ``cpu`` itself stays the
+    name ``"cpu"`` (every consumer takes a name too), so that a solve without a model imports no torch."""
+    if name == "cpu":
+        return name
     import torch
 
     try:
@@ -60,13 +63,20 @@ def parse_device(name: str) -> Any:
     return device
 
 
-def set_threads(threads: int) -> None:
+def set_threads(threads: int, lazy: bool = False) -> None:
     """torch's CPU threads. The networks' matrices are small: one thread is usually fastest, and on a
-    shared two-core machine two threads were measured 6-9x slower than one."""
-    import torch
-
+    shared two-core machine two threads were measured 6-9x slower than one. ``lazy`` (``dcmik solve``):
+    set when torch is first used through :mod:`dcmik_cli.lazytorch`, and the plain library's exact
+    solve runs on as many (:func:`dcmik_cli.lazytorch.num_threads`), so that it need not import torch."""
     if threads < 1:
         fail(f"--threads must be at least 1, got {threads}")
+    if lazy:
+        from dcmik_cli.lazytorch import set_num_threads
+
+        set_num_threads(threads)
+        return
+    import torch
+
     torch.set_num_threads(threads)
 
 

@@ -140,7 +140,7 @@ def solve(
     arm_choice.check(settings["method"])
     tool_frame = parse_tool(tool)
     dev = parse_device(device)
-    set_threads(threads)
+    set_threads(threads, lazy=True)  # torch's, when a step needs it; the plain exact solve's too
     config = SolveConfig(**settings, trace=trace is not None)  # validates the settings before anything is loaded
     request = SolveRequest(  # the tolerance too: 1 mm unless --pos-tol or --pos-tol-m (application.success_pos_tol)
         config=config,

@@ -11,15 +11,18 @@ with :func:`to_pose9`: a wrong shape, a NaN, a zero quaternion or a matrix that 
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from typing import Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
-import torch
-from torch import Tensor
 
+from dcmik_cli import lazytorch
 from dcmik_cli.errors import DcmikError
+from dcmik_cli.lazytorch import torch
 from dcmik_cli.registry import Registry
 from dcmik_cli.units import pose9_from_rotation, poses_from_metres
+
+if TYPE_CHECKING:
+    from torch import Tensor
 
 # kind -> Plant class, ordered by rank: help texts list them, and plant_from_spec asks them, in this order
 PLANT_KINDS: Registry[Plant] = Registry("plant kind", key="kind", ranked=True)
@@ -32,7 +35,7 @@ def as_numbers(raw: Any, what: str) -> np.ndarray:
     complex values, and anything that is not numbers, are a :class:`DcmikError` naming ``what``."""
     if isinstance(raw, np.ndarray) and raw.dtype == np.float64:
         return raw
-    if isinstance(raw, Tensor):
+    if lazytorch.loaded() and isinstance(raw, torch.Tensor):  # no torch loaded: no tensor either
         raw = raw.detach().cpu().resolve_conj().resolve_neg()
     try:
         arr = np.asarray(raw)

@@ -20,23 +20,24 @@ import math
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass, fields
-from typing import Any, ClassVar, TypeVar
-
-import torch
-from torch import Tensor
+from typing import TYPE_CHECKING, Any, ClassVar, TypeVar
 
 from dcmik_cli.arms import Arm
 from dcmik_cli.errors import FieldError
 from dcmik_cli.kinematics import pose_errors
+from dcmik_cli.lazytorch import torch
 from dcmik_cli.solvers.config import SolveConfig
 from dcmik_cli.solvers.ops import Model, jacobian
 from dcmik_cli.solvers.registry import SOLVERS
+
+if TYPE_CHECKING:
+    from torch import Tensor
 
 R = TypeVar("R", bound="RowRecord")
 
 # A pose source: joint values ``(R, dof)`` float64 → measured 9-vector poses ``(R, 9)`` float64 in arm
 # lengths (docs/design.md §1.3). ``None`` in a :class:`Problem` means the arm's own kinematics.
-PoseSource = Callable[[Tensor], Tensor]
+PoseSource = Callable[["Tensor"], "Tensor"]
 
 
 class RowRecord:

@@ -21,14 +21,15 @@ A step is kept only if it lowers the weighted error ``eᵀWe`` (or reaches the t
 
 from __future__ import annotations
 
-from typing import Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar
 
-import torch
-from torch import Tensor
-
+from dcmik_cli.lazytorch import torch
 from dcmik_cli.solvers.base import Measured, Solver, take_due
 from dcmik_cli.solvers.ops import damped_step, finite
 from dcmik_cli.solvers.registry import register_solver
+
+if TYPE_CHECKING:
+    from torch import Tensor
 
 LAMBDA_MIN, LAMBDA_MAX = 1e-9, 1e6
 LAMBDA_DOWN, LAMBDA_UP = 1.0 / 3.0, 10.0

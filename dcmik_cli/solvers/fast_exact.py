@@ -9,6 +9,12 @@ loop takes in forward mode, with feedback, a fresh Jacobian every step (``jacobi
 model step per measurement (``inner_steps = 1``): the kernel runs that model's equations itself, row
 by row. Everything else, and ``DCMIK_FASTKIN=0``, takes the loop, which is the reference:
 tests/test_fastkin.py holds the two to the same answers.
+
+:func:`plain_solve` is the exact solve of :func:`exact_solve` on numpy arrays through the plain library
+(:func:`dcmik_cli.fastkin.plain_library`), with :func:`dcmik_cli.solvers.loop.solve`'s checks before
+it: the application layer's solve where :func:`plain_eligible` (wherever :func:`eligible` sends an exact
+solve to the kernel), so that such a solve imports no torch; it declines (``None``) where the loop would
+pad its curves differently, and the loop then runs it.
 """
 
 from __future__ import annotations
@@ -16,15 +22,17 @@ from __future__ import annotations
 import dataclasses
 import functools
 import time
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import torch
-from torch import Tensor
 
 from dcmik_cli import fastkin
-from dcmik_cli.kinematics import full_turn_joints, nearest_equivalent
+from dcmik_cli.kinematics import full_turn_joints, nearest_equivalent, nearest_equivalent_array
+from dcmik_cli.lazytorch import torch
 from dcmik_cli.solvers.config import PAD_LIMIT, RESTART_STREAM, STALL_GAIN, STALL_REL, SolveConfig, SolveResult
+
+if TYPE_CHECKING:
+    from torch import Tensor
 
 # lm: the kernel evaluates the model one row at a time, the loop all rows in one batched pass per
 # iteration; the loop's fixed cost per iteration is paid back past about this many targets (bench
@@ -53,17 +61,35 @@ def unknown_fields(config_type: type, method: str) -> tuple[str, ...]:
     )
 
 
-def eligible(
-    arm: Any, config: SolveConfig, device: torch.device, pose_source: Any, model: Any = None, targets: int = 1
-) -> bool:
+def device_type(device: Any) -> str:
+    """``"cpu"`` or ``"cuda"`` of a ``torch.device`` or its name, without importing torch."""
+    return str(getattr(device, "type", device)).split(":")[0]
+
+
+def eligible(arm: Any, config: SolveConfig, device: Any, pose_source: Any, model: Any = None, targets: int = 1) -> bool:
     """Whether :func:`exact_solve` can run this solve (of ``targets`` targets)."""
-    if config.method not in ("exact", "lm") or pose_source is not None or config.trace or device.type != "cpu":
+    if not _kernel_settings(config, device, pose_source):
         return False
     if unknown_fields(type(config), config.method):
         return False
     if config.method == "lm" and (targets > LM_MAX_TARGETS or model_tensors(model, arm.dof, config) is None):
         return False
     return fastkin.ops() is not None and fastkin.chain_tensor(arm) is not None
+
+
+def _kernel_settings(config: SolveConfig, device: Any, pose_source: Any) -> bool:
+    """What :func:`eligible` and :func:`plain_eligible` ask of the settings alike."""
+    if config.method not in ("exact", "lm") or pose_source is not None or config.trace:
+        return False
+    return device_type(device) == "cpu" and not unknown_fields(type(config), config.method)
+
+
+def plain_eligible(arm: Any, config: SolveConfig, device: Any, pose_source: Any) -> bool:
+    """Whether :func:`plain_solve` runs this solve: an exact solve that :func:`eligible` would send to the
+    kernel, with the plain library in place of the extension (the same source and flags)."""
+    if config.method != "exact" or not _kernel_settings(config, device, pose_source):
+        return False
+    return fastkin.plain_library() is not None and fastkin.chain_array(arm) is not None
 
 
 def model_tensors(model: Any, dof: int, config: SolveConfig) -> list[Tensor] | None:
@@ -95,6 +121,12 @@ def _full_turns(arm: Any) -> bool:
 
 
 @functools.lru_cache(maxsize=64)
+def _limits_array(arm: Any) -> tuple[np.ndarray, np.ndarray]:
+    lo, hi = arm.limits()
+    return np.ascontiguousarray(lo, dtype=np.float64), np.ascontiguousarray(hi, dtype=np.float64)
+
+
+@functools.lru_cache(maxsize=64)
 def _limits(arm: Any) -> tuple[Tensor, Tensor]:
     lo, hi = arm.limits()
     return torch.as_tensor(lo, dtype=torch.float64), torch.as_tensor(hi, dtype=torch.float64)
@@ -102,9 +134,16 @@ def _limits(arm: Any) -> tuple[Tensor, Tensor]:
 
 @functools.lru_cache(maxsize=256)
 def _settings(arm: Any, config: SolveConfig, constants: tuple[tuple[str, float], ...]) -> tuple[Tensor, ...]:
-    """The kernel's per-call constants, made once per arm and settings (both frozen and hashable)."""
+    """The kernel's per-call constants as tensors (:func:`_settings_arrays`)."""
+    return tuple(torch.from_numpy(a) for a in _settings_arrays(arm, config, constants))
+
+
+@functools.lru_cache(maxsize=256)
+def _settings_arrays(arm: Any, config: SolveConfig, constants: tuple[tuple[str, float], ...]) -> tuple[np.ndarray, ...]:
+    """The kernel's per-call constants ``(free, weights, gains, fparams, iparams)``, C-contiguous arrays
+    made once per arm and settings (both frozen and hashable)."""
     c = dict(constants)
-    free = torch.ones(arm.dof, dtype=torch.bool)
+    free = np.ones(arm.dof, dtype=np.bool_)
     free[list(config.lock)] = False
     w = np.full(9, 0.0 if config.position_only else float(config.rot_weight))
     w[:3] = 1.0
@@ -125,10 +164,10 @@ def _settings(arm: Any, config: SolveConfig, constants: tuple[tuple[str, float],
     ]
     return (
         free,
-        torch.from_numpy(w),
-        torch.from_numpy(gains),
-        torch.tensor([float(v) for v in fparams], dtype=torch.float64),
-        torch.tensor([int(v) for v in iparams], dtype=torch.int64),
+        w,
+        gains,
+        np.array([float(v) for v in fparams], dtype=np.float64),
+        np.array([int(v) for v in iparams], dtype=np.int64),
     )
 
 
@@ -174,6 +213,88 @@ def exact_solve(
     )
 
 
+def plain_solve(
+    arm: Any,
+    config: SolveConfig,
+    targets: np.ndarray,
+    start: np.ndarray | None,
+    first_target: int = 0,
+    model: Any = None,
+) -> SolveResult | None:
+    """:func:`exact_solve` of ``targets (N, 9)`` from ``start`` (``(N, dof)``, one row or ``(dof,)``;
+    ``None``: :func:`~dcmik_cli.starts.default_start`) through the plain library, on numpy arrays, after
+    :func:`~dcmik_cli.solvers.loop.solve`'s checks (the same refusals, in its order); ``None`` where the
+    loop must run it (:func:`plain_eligible` is the caller's to ask). ``model``: a rig's, which exact does
+    not use (the loop's memory estimate counts it)."""
+    from dcmik_cli.errors import DcmikError, FieldError
+    from dcmik_cli.lazytorch import num_threads
+    from dcmik_cli.limits import check_memory
+    from dcmik_cli.solvers.config import check_lock
+    from dcmik_cli.solvers.loop import solve_bytes, solve_size
+    from dcmik_cli.solvers.ops import as_rows
+    from dcmik_cli.solvers.registry import SOLVERS
+    from dcmik_cli.starts import default_start
+
+    t0 = time.perf_counter()
+    SOLVERS[config.method].check(arm, model)
+    if not arm.has_kinematics:
+        raise DcmikError(
+            f"{arm.name} is known only by measurement: give a plant for the feedback, or solve without feedback"
+        )
+    check_lock(tuple(config.lock), arm.dof)
+    if not len(config.lock) < arm.dof:
+        raise FieldError("lock", f"locks all {arm.dof} joint values: nothing would move")
+    z = np.ascontiguousarray(as_rows(targets, 9, None, "targets"))
+    N, dof, T = z.shape[0], arm.dof, config.iterations
+    check_memory(solve_bytes(arm, N * (config.restarts + 1), config, model), solve_size(N, config), "cpu")
+    base = default_start(arm)[None] if start is None else as_rows(start, dof, N, "start")
+    base = np.ascontiguousarray(base)
+    L = T + 1
+    if L > PAD_LIMIT:
+        return None
+    constants = {"stall_gain": STALL_GAIN, "stall_rel": STALL_REL, "restart_stream": RESTART_STREAM}
+    free, weights, gains, fparams, iparams = _settings_arrays(
+        arm, config, tuple(sorted({**constants, "pad_limit": PAD_LIMIT}.items()))
+    )
+    lo, hi = _limits_array(arm)
+    f, n, t = np.empty(N * (dof + 11)), np.empty(N * 5, dtype=np.int64), np.empty(L * (N + 1))
+    rc = fastkin.plain_library().dcmik_exact_solve_nine(
+        fastkin.chain_array(arm).ctypes.data,
+        dof,
+        z.ctypes.data,
+        N,
+        base.ctypes.data,
+        len(base),
+        *(a.ctypes.data for a in (lo, hi, free, weights, gains, fparams, iparams)),
+        first_target,
+        num_threads(),
+        f.ctypes.data,
+        n.ctypes.data,
+        t.ctypes.data,
+        L,
+    )
+    if rc != 0:
+        return None
+    a, b = N * dof, N * (dof + 9)
+    q = f[:a].reshape(N, dof)
+    if _full_turns(arm):  # as exact_solve does: whole turns moved to the equivalent nearest the start
+        q = nearest_equivalent_array(arm, q, np.minimum(np.maximum(base, lo), hi))
+    return SolveResult(
+        q=q,
+        pose=f[a:b].reshape(N, 9),
+        pos_err=f[b : b + N],
+        rot_err=f[b + N : b + 2 * N],
+        iterations=n[:N],
+        converged=n[3 * N : 4 * N].astype(bool),
+        mse_curve=t[:L],
+        trace_mse=t[L:].reshape(L, N),
+        seconds=time.perf_counter() - t0,
+        restart=n[N : 2 * N],
+        plant_queries=n[2 * N : 3 * N],
+        stalled=n[4 * N :].astype(bool),
+    )
+
+
 class MetresSolve:
     """One solve's fixed work, done once (:func:`dcmik_cli.application.fast_solver` makes it for the API):
     the kernel's arrays for ``arm`` and a finished ``config``, so that a call allocates its outputs and
@@ -202,12 +323,12 @@ class MetresSolve:
         self.base = np.ascontiguousarray(np.asarray(base, dtype=np.float64).reshape(1, arm.dof))
         self.length = config.iterations + 1  # the curves' length (make: at most PAD_LIMIT)
         self._keep = [  # the fixed arrays, alive as long as their addresses are used
-            np.ascontiguousarray(t.numpy() if isinstance(t, Tensor) else t)
+            np.ascontiguousarray(t.numpy() if isinstance(t, torch.Tensor) else t)
             for t in (
                 fastkin.chain_tensor(arm),
                 lower,
                 upper,
-                free.to(torch.bool),
+                free.numpy(),
                 weights,
                 gains,
                 fparams,

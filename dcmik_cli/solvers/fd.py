@@ -18,13 +18,14 @@ measured dataset.
 
 from __future__ import annotations
 
-from typing import Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar
 
-import torch
-from torch import Tensor
-
+from dcmik_cli.lazytorch import torch
 from dcmik_cli.solvers.damped import DampedSolver
 from dcmik_cli.solvers.registry import register_solver
+
+if TYPE_CHECKING:
+    from torch import Tensor
 
 FD_STEP = 1e-4  # joint units (rad; metres for prismatic joints): PyBullet reports float32 poses (~1e-7 m)
 

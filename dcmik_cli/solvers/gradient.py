@@ -34,14 +34,15 @@ conditioning leave most targets short of 1e-3 within a few hundred iterations.
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar
 
-import torch
-from torch import Tensor
-
+from dcmik_cli.lazytorch import torch
 from dcmik_cli.solvers.base import Measured, Solver, take_due
 from dcmik_cli.solvers.ops import gradient_metric, input_gradient
 from dcmik_cli.solvers.registry import register_solver
+
+if TYPE_CHECKING:
+    from torch import Tensor
 
 
 @register_solver

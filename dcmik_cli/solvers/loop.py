@@ -33,14 +33,14 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, fields, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
-from torch import Tensor
 
 from dcmik_cli.arms import Arm
 from dcmik_cli.errors import DcmikError, FieldError
 from dcmik_cli.kinematics import POSE_DIM, nearest_equivalent
+from dcmik_cli.lazytorch import torch
 from dcmik_cli.limits import check_memory
 from dcmik_cli.solvers import fast_exact
 from dcmik_cli.solvers.base import Measured, PoseSource, Problem, RowRecord
@@ -56,6 +56,9 @@ from dcmik_cli.solvers.config import (  # the loop's constants live with the con
 from dcmik_cli.solvers.ops import Model, as_batch, feedback_gains, model_dtype, pose_weights
 from dcmik_cli.solvers.registry import SOLVERS
 from dcmik_cli.starts import default_start
+
+if TYPE_CHECKING:
+    from torch import Tensor
 
 FIRST_RESTARTS = 7  # the first point of a sequence: random restarts at least (8 starts)
 _MASK = np.uint64(0xFFFFFFFFFFFFFFFF)

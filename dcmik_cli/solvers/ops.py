@@ -9,25 +9,28 @@ singular row stands still instead of poisoning its batch.
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import torch
-from torch import Tensor
 
 from dcmik_cli.errors import DcmikError
 from dcmik_cli.kinematics import POSE_DIM
+from dcmik_cli.lazytorch import torch
+
+if TYPE_CHECKING:
+    from torch import Tensor
 
 POSE_DOF = 6  # degrees of freedom of a pose: the curvature normaliser of the gradient loss
 
-Model = Callable[[Tensor], Tensor]
+Model = Callable[["Tensor"], "Tensor"]
 
 
 def pose_weights(
-    rot_weight: float, dtype: torch.dtype = torch.float64, device: Any = "cpu", position_only: bool = False
+    rot_weight: float, dtype: torch.dtype | None = None, device: Any = "cpu", position_only: bool = False
 ) -> Tensor:
     """The row weights ``w`` (9,) of the pose error: 1 on the positions, ``rot_weight`` on the axes (0 for
-    position-only targets: their orientation is ignored)."""
+    position-only targets: their orientation is ignored); ``dtype`` ``None``: float64."""
+    dtype = torch.float64 if dtype is None else dtype
     w = torch.full((POSE_DIM,), 0.0 if position_only else float(rot_weight), dtype=dtype, device=device)
     w[:3] = 1.0
     return w
@@ -49,14 +52,16 @@ def model_dtype(model: Model) -> torch.dtype:
     return torch.float64
 
 
-def jacobian(fn: Model, q: Tensor, dtype: torch.dtype = torch.float64) -> tuple[Tensor, Tensor]:
-    """``(y (B, 9), J (B, 9, dof))`` of any differentiable ``fn`` at ``q (B, dof)``, float64.
+def jacobian(fn: Model, q: Tensor, dtype: torch.dtype | None = None) -> tuple[Tensor, Tensor]:
+    """``(y (B, 9), J (B, 9, dof))`` of any differentiable ``fn`` at ``q (B, dof)``, float64 (``dtype``:
+    the model's, ``None`` float64).
 
     A model with its own ``jacobian`` (a :class:`~dcmik_cli.model.PoseModel`: one pass for all nine
     rows) uses it. Any other callable: one forward and nine backward passes, one per pose component:
     nine batched vector–Jacobian products, which need nothing but first-order autograd from ``fn``
     (about twice as fast on CPU as one backward pass through a nine times replicated batch).
     """
+    dtype = torch.float64 if dtype is None else dtype
     one_pass = getattr(fn, "jacobian", None)
     if callable(one_pass):  # a PoseModel: all nine rows in one sweep (or forward-mode tangents)
         y, J = one_pass(q.detach().to(dtype))
@@ -139,18 +144,35 @@ def finite(x: Tensor) -> Tensor:
 
 
 def as_batch(x: Tensor | np.ndarray, width: int, rows: int | None, what: str) -> Tensor:
-    t = x if isinstance(x, Tensor) else torch.as_tensor(np.asarray(x, dtype=np.float64))
+    """``x`` as a float64 ``(rows or 1, width)`` tensor; a bad shape or a non-finite value is a
+    :class:`DcmikError` naming ``what`` (:func:`as_rows`, the same checks on numpy arrays)."""
+    t = x if isinstance(x, torch.Tensor) else torch.as_tensor(np.asarray(x, dtype=np.float64))
     t = t.detach().to(torch.float64)
     if t.ndim == 1:
         t = t[None, :]
-    if t.ndim != 2 or t.shape[1] != width:
-        raise DcmikError(f"{what} must have {width} values per row, got shape {tuple(t.shape)}")
-    if t.shape[0] == 0:
-        raise DcmikError(f"{what} has no rows")
-    if rows is not None and t.shape[0] not in (1, rows):
-        raise DcmikError(f"{what} has {t.shape[0]} rows; give one per target ({rows}) or a single row")
+    _check_rows(tuple(t.shape), width, rows, what)
     # numpy's check of a CPU tensor costs a microsecond, torch's two dispatched operators ten or more
     finite_ = np.isfinite(t.numpy()).all() if t.device.type == "cpu" else bool(torch.isfinite(t).all())
     if not finite_:
         raise DcmikError(f"{what} has NaN or infinite values")
     return t
+
+
+def as_rows(x: np.ndarray, width: int, rows: int | None, what: str) -> np.ndarray:
+    """:func:`as_batch` on numpy: ``x`` as a float64 ``(rows or 1, width)`` array, the same refusals."""
+    a = np.asarray(x, dtype=np.float64)
+    if a.ndim == 1:
+        a = a[None, :]
+    _check_rows(a.shape, width, rows, what)
+    if not np.isfinite(a).all():
+        raise DcmikError(f"{what} has NaN or infinite values")
+    return a
+
+
+def _check_rows(shape: tuple[int, ...], width: int, rows: int | None, what: str) -> None:
+    if len(shape) != 2 or shape[1] != width:
+        raise DcmikError(f"{what} must have {width} values per row, got shape {tuple(shape)}")
+    if shape[0] == 0:
+        raise DcmikError(f"{what} has no rows")
+    if rows is not None and shape[0] not in (1, rows):
+        raise DcmikError(f"{what} has {shape[0]} rows; give one per target ({rows}) or a single row")
