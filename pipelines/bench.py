@@ -89,6 +89,7 @@ from pipelines.bench_settings import (
     VALIDATION_SEED,
     tight_settings,
 )
+from pipelines.bench_startup import startup_rows
 from pipelines.bench_urdf import EE_LINK, chain_urdf, verify_chain_urdf
 
 REPO = Path(__file__).resolve().parents[1]  # the working directory of `python -m pipelines.bench_train`
@@ -506,8 +507,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument(
         "--skip",
         default="",
-        help="comma list of sections to skip: panda,ur5,latency,chain,training,ddp,scaling,jacobian_every,settings,"
-        "profile",
+        help="comma list of sections to skip: startup,panda,ur5,latency,chain,training,ddp,scaling,jacobian_every,"
+        "settings,profile",
     )
     ap.add_argument("--note", default="", help="free text recorded with the machine (e.g. 'CPU shared')")
     return ap.parse_args(argv)
@@ -534,12 +535,15 @@ def main(argv: list[str] | None = None) -> int:
         "ik": [],
         "skipped": [],
         "latency": [],
+        "startup": [],
         "fk_check": {},
         "training": [],
         "scaling": [],
         "profiles": {},
     }
 
+    if "startup" not in skip:  # first: fresh processes, before this one's work loads the machine
+        results["startup"] = startup_rows(log=log)
     panda = urdf_arm(PANDA_URDF, PANDA_EE)
     panda_run = panda_part(args, skip, panda, results) if "panda" not in skip else None
     ur5 = ur5_part(args, results) if "ur5" not in skip else None

@@ -11,6 +11,7 @@ from typing import Any
 
 from pipelines.bench_report import STAGES as PROFILED_STAGES
 from pipelines.bench_settings import CHAIN_ITERATIONS, DEFAULT_LABEL, LM_JACOBIAN_EVERY, tight_label
+from pipelines.bench_startup import STARTUP_GOAL_S
 
 
 def _goal(goal: str, met: bool, detail: str, **extra: Any) -> dict[str, Any]:
@@ -99,7 +100,7 @@ def goals(results: dict[str, Any]) -> list[dict[str, Any]]:
 
 def compiled_goals(results: dict[str, Any]) -> list[dict[str, Any]]:
     """Issue 21's goals: dcmik against roboticstoolbox's compiled ``ik_LM`` on the same targets, the
-    single-call latency, and the default solve (``dcmik solve`` without ``--restarts``)."""
+    single-call latency, the default solve (``dcmik solve`` without ``--restarts``) and the start-up."""
     rtb, out = "roboticstoolbox", []
     for arm, where in (("franka_panda", "Panda:"), ("ur5", "UR5:")):
         rows = {r["solver"]: r for r in results.get("ik", []) if r["arm"] == arm}
@@ -125,7 +126,21 @@ def compiled_goals(results: dict[str, Any]) -> list[dict[str, Any]]:
     out.append(
         _goal(goal, bool(r) and r["cpu_ms_per_call"] <= 2.0, f"{r['cpu_ms_per_call']:.3f} ms" if r else "not run")
     )
+    out.append(_startup_goal(results.get("startup") or []))
     return out
+
+
+def _startup_goal(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """start-up <= 1 s wall: ``dcmik --version`` and the one-target exact solve (pipelines/bench_startup.py)."""
+    goal = f"start-up <= {STARTUP_GOAL_S:g} s wall: `dcmik --version` and a one-target exact solve (fresh processes)"
+    if len(rows) < 2:
+        return _goal(goal, False, "not run")
+
+    def name(command: str) -> str:
+        return "the one-target exact solve" if command.startswith("dcmik solve") else f"`{command}`"
+
+    detail = "; ".join(f"{name(r['command'])} {r['wall_s']:.2f} s wall, {r['cpu_s']:.2f} s CPU" for r in rows)
+    return _goal(goal, all(r["wall_s"] <= STARTUP_GOAL_S for r in rows), detail + f" (median of {rows[0]['runs']})")
 
 
 def analysis(results: dict[str, Any]) -> list[str]:

@@ -215,6 +215,20 @@ def render(res: dict[str, Any]) -> str:
             ],
         )
         L.append("")
+    startup = res.get("startup") or []
+    if startup:
+        L += ["## Start-up", ""]
+        L += [
+            f"Each command in {startup[0]['runs']} fresh processes, one after the other (after one untimed run): the "
+            "median wall time around the process and its median CPU time, user + system "
+            "(`pipelines/bench_startup.py`).",
+            "",
+        ]
+        L += _table(
+            ["command", "wall s", "CPU s"],
+            [[f"`{r['command']}`", f"{r['wall_s']:.3f}", f"{r['cpu_s']:.3f}"] for r in startup],
+        )
+        L.append("")
     chain = [r for r in res["ik"] if r["arm"] == "chain40"]
     if chain:
         L += ["## IK on the 40-joint universal chain (120 dof)", ""]

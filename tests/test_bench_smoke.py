@@ -232,9 +232,11 @@ def test_report_renders_every_section() -> None:
     assert [g["met"] for g in res["goals"]][:8] == [True, False, True, False, True, False, True, False]
     assert not any(g["met"] for g in res["goals"][8:])
     assert "3.00x" in res["goals"][5]["detail"] and "1.50x" in res["goals"][7]["detail"]
+    res["startup"] = [{"command": "dcmik --version", "wall_s": 0.61, "cpu_s": 0.52, "runs": 5}]
     text = render(res)
     for heading in ("IK on the Franka Panda", "40-joint universal chain", "Training throughput", "Scaling", "Goals"):
         assert heading in text
+    assert "## Start-up" in text and "| `dcmik --version` | 0.610 | 0.520 |" in text
     assert "jacobian_every" in text and "× one process" in text and "judged at 1e-05 m, 1e-04 rad" in text
     assert "How the settings were chosen" in text and "**patience=5**" in text and "patience=10 |" in text
     assert "25% of CPU time stolen" in text and "2.20 busy cores, 10% stolen" in res["goals"][7]["detail"]
@@ -338,8 +340,15 @@ def test_issue_21_goals_judge_roboticstoolbox_latency_and_the_default_solve() ->
             ("ur5", rtb, "near", 0.02),
         )
     ]
-    goals = bench_goals.compiled_goals({"ik": ik, "latency": latency})
-    assert [g["met"] for g in goals] == [True, False, False, True, True, False, False, True, False, False]
+    startup = [
+        {"command": "dcmik --version", "wall_s": 0.6, "cpu_s": 0.5, "runs": 5},
+        {"command": "dcmik solve --urdf franka_panda/panda.urdf ...", "wall_s": 1.2, "cpu_s": 1.0, "runs": 5},
+    ]
+    goals = bench_goals.compiled_goals({"ik": ik, "latency": latency, "startup": startup})
+    assert [g["met"] for g in goals] == [True, False, False, True, True, False, False, True, False, False, False]
+    assert "one-target exact solve 1.20 s wall, 1.00 s CPU" in goals[10]["detail"]
+    startup[1]["wall_s"] = 0.9
+    assert bench_goals.compiled_goals({"startup": startup})[10]["met"]
     assert "99.9%" in goals[0]["goal"] and "99.8% in 0.50 s" in goals[1]["detail"]
     assert "2.00× its seconds" in goals[2]["detail"] and "7.50×" in goals[8]["detail"]
     assert "not run" in bench_goals.compiled_goals({})[0]["detail"]
@@ -351,3 +360,12 @@ def test_the_default_row_is_what_a_user_gets_without_asking() -> None:
     (config,) = bench_settings.DEFAULT_SETTINGS.values()
     assert config == SolveConfig(method="exact", restarts=USER_RESTARTS, lazy_restarts=USER_LAZY_RESTARTS)
     assert config != SolveConfig(method="exact")  # SolveConfig's own default is one start
+
+
+def test_startup_rows_time_fresh_processes() -> None:
+    """The start-up table's rows (pipelines/bench_startup.py) on one run of each command."""
+    from pipelines.bench_startup import startup_rows
+
+    rows = startup_rows(runs=1)
+    assert [r["command"].split()[:2] for r in rows] == [["dcmik", "--version"], ["dcmik", "solve"]]
+    assert all(r["wall_s"] > 0 and r["cpu_s"] > 0 and r["runs"] == 1 for r in rows)
