@@ -27,8 +27,9 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install --quiet "$(TORCH_PIN)"
 	$(BIN)/python -m pip install --quiet -e ".[test]"
 	# the gated cells' compiled step kernels (dcmik_cli/fastcell.py) and the compiled kinematics and exact
-	# solve (dcmik_cli/fastkin.py), built once here so that no timed
-	# run pays for it; where they cannot be built dcmik runs its pure-torch steps
+	# solve (dcmik_cli/fastkin.py: the torch extension and the plain C library of the torch-free exact
+	# solve), built once here so that no timed run pays for it; where they cannot be built dcmik runs
+	# its pure-torch steps
 	$(BIN)/python -m dcmik_cli.fastcell
 	$(BIN)/python -m dcmik_cli.fastkin
 	touch $@

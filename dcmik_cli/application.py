@@ -33,16 +33,8 @@ from dcmik_cli.arms import Arm, build_arm
 from dcmik_cli.errors import DcmikError, FieldError, ref
 from dcmik_cli.lazytorch import torch
 from dcmik_cli.settings import optional_positive
-from dcmik_cli.solvers import (
-    SOLVERS,
-    PoseSource,
-    SolveConfig,
-    SolveResult,
-    fast_exact,
-    parse_lock,
-    solve,
-    solve_sequence,
-)
+from dcmik_cli.solvers import SOLVERS, PoseSource, SolveConfig, SolveResult, parse_lock, solve, solve_sequence
+from dcmik_cli.solvers.plain import solve_plain
 from dcmik_cli.targets import Targets
 from dcmik_cli.units import DEFAULT_POS_TOL_M
 
@@ -154,19 +146,17 @@ def open_rig(choice: ArmChoice, device: Any = "cpu", plant: str | None = None, p
 def with_tool_rig(rig: Rig, tool: Any) -> Rig:
     """``rig`` whose every pose is the tool frame's (:mod:`dcmik_cli.tool`): the arm with the tool folded
     into its tail, the model's and the plant's end-link poses mapped; ``None``: the rig itself."""
-    from dcmik_cli.tool import as_tool
+    from dcmik_cli import tool as tools  # tools.ToolModel, a torch module, is made where it is used
 
-    frame = as_tool(tool)
+    frame = tools.as_tool(tool)
     if frame is None:
         return rig
-    from dcmik_cli.tool import ToolModel, ToolSource, with_tool  # ToolModel is a torch module
-
     scale = rig.arm.scale
     return replace(
         rig,
-        arm=with_tool(rig.arm, frame),
-        model=None if rig.model is None else ToolModel(rig.model, frame, scale),
-        plant=None if rig.plant is None else ToolSource(rig.plant, frame, scale),
+        arm=tools.with_tool(rig.arm, frame),
+        model=None if rig.model is None else tools.ToolModel(rig.model, frame, scale),
+        plant=None if rig.plant is None else tools.ToolSource(rig.plant, frame, scale),
         tool=frame,
     )
 
@@ -425,22 +415,17 @@ def solve_sharded(
     part = distributed.shard(len(targets)) if len(targets) >= distributed.world_size() else slice(0, len(targets))
     mine = None if start is None else start if start.ndim == 1 or len(start) == 1 else start[part]  # one row: all
     bar.begin(f"solve {rig.arm.name} {label}", config.iterations)
-    if fast_exact.plain_eligible(rig.arm, config, device, source):  # the compiled exact solve, without torch
-        plain = fast_exact.plain_solve(rig.arm, config, targets[part], mine, part.start, rig.model)
-        if plain is not None:
-            bar.update(config.iterations, "0 rows searching")  # as the loop reports its compiled solve
-            return distributed.gather_result(plain) if part != slice(0, len(targets)) else plain
-    result = solve(
-        rig.arm,
-        torch.from_numpy(targets[part]),
-        config,
-        model=rig.model,
-        start=None if mine is None else torch.from_numpy(mine),
-        device=device,
-        on_iteration=lambda tau, active: bar.update(tau, f"{active:,} rows searching"),
-        first_target=part.start,
-        pose_source=source,
-    )
+    kw: dict[str, Any] = {"model": rig.model, "device": device, "first_target": part.start, "pose_source": source}
+    kw["on_iteration"] = lambda tau, active: bar.update(tau, f"{active:,} rows searching")
+    result = solve_plain(rig.arm, targets[part], config, start=mine, **kw)  # compiled, no torch, where it can
+    if result is None:  # the loop, where solve_plain answers None (solvers/plain.py)
+        result = solve(
+            rig.arm,
+            torch.from_numpy(targets[part]),
+            config,
+            start=None if mine is None else torch.from_numpy(mine),
+            **kw,
+        )
     return distributed.gather_result(result) if part != slice(0, len(targets)) else result
 
 

@@ -10,11 +10,10 @@ model step per measurement (``inner_steps = 1``): the kernel runs that model's e
 by row. Everything else, and ``DCMIK_FASTKIN=0``, takes the loop, which is the reference:
 tests/test_fastkin.py holds the two to the same answers.
 
-:func:`plain_solve` is the exact solve of :func:`exact_solve` on numpy arrays through the plain library
-(:func:`dcmik_cli.fastkin.plain_library`), with :func:`dcmik_cli.solvers.loop.solve`'s checks before
-it: the application layer's solve where :func:`plain_eligible` (wherever :func:`eligible` sends an exact
-solve to the kernel), so that such a solve imports no torch; it declines (``None``) where the loop would
-pad its curves differently, and the loop then runs it.
+:func:`plain_kernel` is the exact solve of :func:`exact_solve` on numpy arrays through the plain library
+(:func:`dcmik_cli.fastkin.plain_library`), where :func:`plain_eligible` (wherever :func:`eligible` sends an
+exact solve to the kernel): :mod:`dcmik_cli.solvers.plain` runs it, after the loop's checks, so that such a
+solve imports no torch; it declines (``None``) where the loop would pad its curves differently.
 """
 
 from __future__ import annotations
@@ -85,7 +84,7 @@ def _kernel_settings(config: SolveConfig, device: Any, pose_source: Any) -> bool
 
 
 def plain_eligible(arm: Any, config: SolveConfig, device: Any, pose_source: Any) -> bool:
-    """Whether :func:`plain_solve` runs this solve: an exact solve that :func:`eligible` would send to the
+    """Whether :func:`plain_kernel` runs this solve: an exact solve that :func:`eligible` would send to the
     kernel, with the plain library in place of the extension (the same source and flags)."""
     if config.method != "exact" or not _kernel_settings(config, device, pose_source):
         return False
@@ -213,42 +212,15 @@ def exact_solve(
     )
 
 
-def plain_solve(
-    arm: Any,
-    config: SolveConfig,
-    targets: np.ndarray,
-    start: np.ndarray | None,
-    first_target: int = 0,
-    model: Any = None,
+def plain_kernel(
+    arm: Any, config: SolveConfig, targets: np.ndarray, base: np.ndarray, first_target: int, t0: float
 ) -> SolveResult | None:
-    """:func:`exact_solve` of ``targets (N, 9)`` from ``start`` (``(N, dof)``, one row or ``(dof,)``;
-    ``None``: :func:`~dcmik_cli.starts.default_start`) through the plain library, on numpy arrays, after
-    :func:`~dcmik_cli.solvers.loop.solve`'s checks (the same refusals, in its order); ``None`` where the
-    loop must run it (:func:`plain_eligible` is the caller's to ask). ``model``: a rig's, which exact does
-    not use (the loop's memory estimate counts it)."""
-    from dcmik_cli.errors import DcmikError, FieldError
+    """:func:`exact_solve` of ``targets (N, 9)`` from ``base (N or 1, dof)`` (C-contiguous float64) through
+    the plain library, on numpy arrays; ``None`` where the loop must run it (curves longer than it pads).
+    Checked first by :func:`dcmik_cli.solvers.plain.solve_plain`, as the loop checks."""
     from dcmik_cli.lazytorch import num_threads
-    from dcmik_cli.limits import check_memory
-    from dcmik_cli.solvers.config import check_lock
-    from dcmik_cli.solvers.loop import solve_bytes, solve_size
-    from dcmik_cli.solvers.ops import as_rows
-    from dcmik_cli.solvers.registry import SOLVERS
-    from dcmik_cli.starts import default_start
 
-    t0 = time.perf_counter()
-    SOLVERS[config.method].check(arm, model)
-    if not arm.has_kinematics:
-        raise DcmikError(
-            f"{arm.name} is known only by measurement: give a plant for the feedback, or solve without feedback"
-        )
-    check_lock(tuple(config.lock), arm.dof)
-    if not len(config.lock) < arm.dof:
-        raise FieldError("lock", f"locks all {arm.dof} joint values: nothing would move")
-    z = np.ascontiguousarray(as_rows(targets, 9, None, "targets"))
-    N, dof, T = z.shape[0], arm.dof, config.iterations
-    check_memory(solve_bytes(arm, N * (config.restarts + 1), config, model), solve_size(N, config), "cpu")
-    base = default_start(arm)[None] if start is None else as_rows(start, dof, N, "start")
-    base = np.ascontiguousarray(base)
+    z, (N, dof, T) = targets, (len(targets), arm.dof, config.iterations)
     L = T + 1
     if L > PAD_LIMIT:
         return None

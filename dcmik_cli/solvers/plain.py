@@ -1,0 +1,62 @@
+"""The compiled exact solve without torch (issue 21's start-up): what :func:`dcmik_cli.solvers.loop.solve`
+does, where it would hand an exact solve to its kernel (:func:`~dcmik_cli.solvers.fast_exact.eligible`), on
+numpy arrays and the plain compiled library (:func:`~dcmik_cli.solvers.fast_exact.plain_kernel`).
+
+:func:`solve_plain` makes the loop's checks first, in the loop's order and with its words (the method,
+the kinematics, the lock, the targets' and the start's shapes and values, the memory), then the kernel's
+solve; the application layer (:func:`dcmik_cli.application.solve_sharded`) calls it before the loop, which
+runs wherever it answers ``None``. tests/test_startup.py holds its files to the torch path's, byte for byte.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from dcmik_cli.errors import DcmikError, FieldError
+from dcmik_cli.limits import check_memory
+from dcmik_cli.solvers import fast_exact
+from dcmik_cli.solvers.config import SolveConfig, SolveResult, check_lock
+from dcmik_cli.solvers.loop import solve_bytes, solve_size
+from dcmik_cli.solvers.ops import as_rows
+from dcmik_cli.solvers.registry import SOLVERS
+from dcmik_cli.starts import default_start
+
+
+def solve_plain(
+    arm: Any,
+    targets: np.ndarray,
+    config: SolveConfig,
+    model: Any = None,
+    start: np.ndarray | None = None,
+    device: Any = "cpu",
+    on_iteration: Callable[[int, int], None] | None = None,
+    pose_source: Any = None,
+    first_target: int = 0,
+) -> SolveResult | None:
+    """:func:`~dcmik_cli.solvers.loop.solve`'s answer (its arguments, numpy ``targets (N, 9)`` and ``start``)
+    through the plain library, or ``None`` where the loop must run it: not :func:`fast_exact.plain_eligible`
+    (``model``, which exact does not use, counts in the memory estimate), or curves longer than it pads.
+    ``on_iteration`` is called once at the end, as the loop calls it after its compiled solve."""
+    if not fast_exact.plain_eligible(arm, config, device, pose_source):
+        return None
+    t0 = time.perf_counter()
+    SOLVERS[config.method].check(arm, model)
+    if not arm.has_kinematics:  # (a plant, which this path never has, would be the loop's business)
+        raise DcmikError(
+            f"{arm.name} is known only by measurement: give a plant for the feedback, or solve without feedback"
+        )
+    check_lock(tuple(config.lock), arm.dof)
+    if not len(config.lock) < arm.dof:
+        raise FieldError("lock", f"locks all {arm.dof} joint values: nothing would move")
+    z = np.ascontiguousarray(as_rows(targets, 9, None, "targets"))
+    N = len(z)
+    check_memory(solve_bytes(arm, N * (config.restarts + 1), config, model), solve_size(N, config), "cpu")
+    base = default_start(arm)[None] if start is None else as_rows(start, arm.dof, N, "start")
+    result = fast_exact.plain_kernel(arm, config, z, np.ascontiguousarray(base), first_target, t0)
+    if result is not None and on_iteration is not None:
+        on_iteration(config.iterations, 0)
+    return result
