@@ -164,3 +164,46 @@ def test_pose_to_xyzquat_matches_numpy() -> None:
     out = fastkin.pose_to_xyzquat(poses, arm.scale, HALF_TURN_W)
     np.testing.assert_allclose(out[:, :3], poses[:, :3] * arm.scale, rtol=0, atol=1e-15)
     np.testing.assert_allclose(out[:, 3:], matrix_to_quat(axes_to_rotation(poses)), rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("case", list(CASES))
+@pytest.mark.parametrize("name", ["panda", "ur5", "unseen-prismatic", "chain5"])
+def test_the_plain_library_solves_as_the_extension_bit_for_bit(name: str, case: str) -> None:
+    """The torch-free exact solve (solvers/plain.py, the plain library) against the loop's compiled call
+    (the torch extension): the same source and flags, so every field equal, whole turns (the UR5's ±2π
+    joints) and a per-target start included."""
+    from dcmik_cli.solvers.plain import solve_plain
+
+    if fastkin.plain_library() is None:
+        pytest.skip(f"the plain library did not build: {fastkin.plain_error()}")
+    arm = ARMS[name]()
+    config = SolveConfig(method="exact", **{"iterations": 100, "seed": 5, **CASES[case]})
+    rng = np.random.default_rng(4)
+    q = arm.sample_joints(12, rng)
+    q[:, list(config.lock)] = default_start(arm)[list(config.lock)]
+    targets = arm.forward_kinematics(torch.from_numpy(q)).numpy()
+    for start in (None, arm.sample_joints(12, rng)):
+        kernel = solve(arm, torch.from_numpy(targets), config, start=start, first_target=3)
+        plain = solve_plain(arm, targets, config, start=start, first_target=3)
+        assert plain is not None
+        for field in ("q", "pose", "pos_err", "rot_err", "iterations", "converged", "restart", "plant_queries"):
+            np.testing.assert_array_equal(getattr(plain, field), getattr(kernel, field), err_msg=field)
+        for field in ("stalled", "mse_curve", "trace_mse"):
+            np.testing.assert_array_equal(getattr(plain, field), getattr(kernel, field), err_msg=field)
+            assert getattr(plain, field).dtype == getattr(kernel, field).dtype
+
+
+def test_the_plain_librarys_kinematics_and_default_start_are_the_extensions() -> None:
+    from dcmik_cli.starts import manipulability, manipulability_array
+
+    if fastkin.plain_library() is None:
+        pytest.skip(f"the plain library did not build: {fastkin.plain_error()}")
+    for name in ("panda", "ur5", "chain5"):
+        arm = ARMS[name]()
+        q = arm.sample_joints(50, np.random.default_rng(6))
+        pose, J = fastkin.plain_fk_jac(arm, q)
+        ext_pose, ext_J = fastkin.ops().fk_jac(torch.from_numpy(q), fastkin.chain_tensor(arm))
+        np.testing.assert_array_equal(pose, ext_pose.numpy())
+        np.testing.assert_array_equal(J, ext_J.numpy())
+        m = manipulability(arm, torch.from_numpy(q)).numpy()
+        np.testing.assert_allclose(manipulability_array(arm, q), m, rtol=1e-10, atol=1e-14)
