@@ -124,7 +124,13 @@ def _load_plain() -> Any:
 
     folder = plain_folder()
     library, done = folder / "libdcmik_fastkin.so", folder / "dcmik.built"
-    if not done.exists():
+    lib = None
+    if done.exists():
+        try:
+            lib = ctypes.CDLL(str(library))
+        except OSError:  # deleted or damaged since: built again below
+            done.unlink(missing_ok=True)
+    if lib is None:
         with build_lock(folder):
             if not done.exists():  # not built meanwhile by another process
                 compiler = os.environ.get("CXX") or shutil.which("c++") or "c++"  # as torch's builder
@@ -135,9 +141,9 @@ def _load_plain() -> Any:
                 )
                 if run.returncode != 0:
                     raise RuntimeError((run.stderr or run.stdout or f"{compiler} failed").strip()[-500:])
-                partial.replace(library)
+                partial.replace(library)  # whole or not at all: a killed build leaves only the partial file
                 done.write_text(folder.name + "\n")
-    lib = ctypes.CDLL(str(library))
+        lib = ctypes.CDLL(str(library))
     i64, ptr, f64 = ctypes.c_int64, ctypes.c_void_p, ctypes.c_double
     lib.dcmik_exact_solve_nine.restype = i64
     lib.dcmik_exact_solve_nine.argtypes = [ptr, i64, ptr, i64, ptr, i64, *[ptr] * 7, i64, i64, ptr, ptr, ptr, i64]

@@ -28,8 +28,8 @@ class _Lazy(types.ModuleType):
     """A stand-in for the module ``name``: its first attribute lookup imports it."""
 
     def __getattr__(self, attr: str) -> Any:
-        if attr.startswith("__") and attr.endswith("__"):  # copy, pickle, inspect ask for these
-            raise AttributeError(attr)
+        if attr.startswith("__") and attr.endswith("__") and self.__name__ not in sys.modules:
+            raise AttributeError(attr)  # copy, pickle, inspect probe these: no reason to import torch
         module = importlib.import_module(self.__name__)
         if "threads" in _pending:
             module.set_num_threads(_pending.pop("threads"))

@@ -163,3 +163,20 @@ def test_the_compiled_kernels_load_without_torchs_extension_builder() -> None:
     run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert run.returncode == 0, run.stderr
     assert run.stdout.split() == ["False"], run.stdout
+
+
+def test_without_a_compiler_the_solve_takes_the_torch_path(tmp_path: Path) -> None:
+    """A plain library that cannot be built (no compiler, an empty cache) leaves today's path: the same
+    answer, torch imported; the failure is said by ``python -m dcmik_cli.fastkin`` (``make setup``)."""
+    import os
+
+    env = {**os.environ, "CXX": str(tmp_path / "no-compiler"), "DCMIK_CACHE_DIR": str(tmp_path / "cache")}
+    out = tmp_path / "s.json"
+    args = ["solve", "--urdf", "franka_panda/panda.urdf", "--ee-link", "panda_hand", "--method", "exact"]
+    imported, _ = _imports(*args, "--pose", "0.5,0.1,0.4,1,0,0,0", "--out", str(out), heavy=("torch",), env=env)
+    assert imported == {"torch"}
+    assert json.loads(out.read_text())[0]["converged"] is True
+    run = subprocess.run(
+        [sys.executable, "-m", "dcmik_cli.fastkin"], capture_output=True, text=True, timeout=300, env=env
+    )
+    assert "dcmik fastkin plain: unavailable (FileNotFoundError" in run.stdout, run.stdout
