@@ -110,5 +110,5 @@ def test_the_switch_reaches_a_running_process(monkeypatch: pytest.MonkeyPatch) -
 def test_a_build_killed_midway_does_not_block_the_next(tmp_path: Path) -> None:
     # torch's own lock file, left by a build that died: the next build removes it under dcmik's lock
     (tmp_path / "lock").write_text("")
-    with fastcell._build_lock(tmp_path):
+    with fastcell.build_lock(tmp_path):
         assert not (tmp_path / "lock").exists()
