@@ -69,8 +69,6 @@ def eligible(arm: Any, config: SolveConfig, device: Any, pose_source: Any, model
     """Whether :func:`exact_solve` can run this solve (of ``targets`` targets)."""
     if not _kernel_settings(config, device, pose_source):
         return False
-    if unknown_fields(type(config), config.method):
-        return False
     if config.method == "lm" and (targets > LM_MAX_TARGETS or model_tensors(model, arm.dof, config) is None):
         return False
     return fastkin.ops() is not None and fastkin.chain_tensor(arm) is not None
