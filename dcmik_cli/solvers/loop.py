@@ -177,6 +177,20 @@ def solve_bytes(arm: Arm, rows: int, config: SolveConfig, model: Model | None) -
     return rows * per_row
 
 
+def check_request(arm: Arm, config: SolveConfig, model: Model | None, pose_source: PoseSource | None) -> None:
+    """A solve's first checks, before its targets are read: the method's needs, kinematics or a plant for
+    the feedback, the lock. Raises :class:`DcmikError`; shared with :func:`dcmik_cli.solvers.plain.solve_plain`,
+    so both refuse alike and in the same order."""
+    SOLVERS[config.method].check(arm, model)
+    if pose_source is None and not arm.has_kinematics:
+        raise DcmikError(
+            f"{arm.name} is known only by measurement: give a plant for the feedback, or solve without feedback"
+        )
+    check_lock(tuple(config.lock), arm.dof)
+    if not len(config.lock) < arm.dof:
+        raise FieldError("lock", f"locks all {arm.dof} joint values: nothing would move")
+
+
 def solve(
     arm: Arm,
     targets: Tensor | np.ndarray,
@@ -203,14 +217,7 @@ def solve(
     dev = torch.device(device)
     f64 = torch.float64
     method = SOLVERS[config.method]
-    method.check(arm, model)
-    if pose_source is None and not arm.has_kinematics:
-        raise DcmikError(
-            f"{arm.name} is known only by measurement: give a plant for the feedback, or solve without feedback"
-        )
-    check_lock(tuple(config.lock), arm.dof)
-    if not len(config.lock) < arm.dof:
-        raise FieldError("lock", f"locks all {arm.dof} joint values: nothing would move")
+    check_request(arm, config, model, pose_source)
     z = as_batch(targets, POSE_DIM, None, "targets").to(dev)
     N, dof, starts, T = z.shape[0], arm.dof, config.restarts + 1, config.iterations
     check_memory(solve_bytes(arm, N * starts, config, model), solve_size(N, config), dev)

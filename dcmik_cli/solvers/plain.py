@@ -16,13 +16,11 @@ from typing import Any
 
 import numpy as np
 
-from dcmik_cli.errors import DcmikError, FieldError
 from dcmik_cli.limits import check_memory
 from dcmik_cli.solvers import fast_exact
-from dcmik_cli.solvers.config import SolveConfig, SolveResult, check_lock
-from dcmik_cli.solvers.loop import solve_bytes, solve_size
+from dcmik_cli.solvers.config import SolveConfig, SolveResult
+from dcmik_cli.solvers.loop import check_request, solve_bytes, solve_size
 from dcmik_cli.solvers.ops import as_rows
-from dcmik_cli.solvers.registry import SOLVERS
 from dcmik_cli.starts import default_start
 
 
@@ -44,14 +42,7 @@ def solve_plain(
     if not fast_exact.plain_eligible(arm, config, device, pose_source):
         return None
     t0 = time.perf_counter()
-    SOLVERS[config.method].check(arm, model)
-    if not arm.has_kinematics:  # (a plant, which this path never has, would be the loop's business)
-        raise DcmikError(
-            f"{arm.name} is known only by measurement: give a plant for the feedback, or solve without feedback"
-        )
-    check_lock(tuple(config.lock), arm.dof)
-    if not len(config.lock) < arm.dof:
-        raise FieldError("lock", f"locks all {arm.dof} joint values: nothing would move")
+    check_request(arm, config, model, pose_source)
     z = np.ascontiguousarray(as_rows(targets, 9, None, "targets"))
     N = len(z)
     check_memory(solve_bytes(arm, N * (config.restarts + 1), config, model), solve_size(N, config), "cpu")
