@@ -68,12 +68,14 @@ def pose_to_rotation(pose: Tensor) -> Tensor:
     return torch.stack([x, y, z], dim=-1)
 
 
-def pose_errors(pose: Tensor, target: Tensor) -> tuple[Tensor, Tensor]:
+def pose_errors(pose: Tensor, target: Tensor, target_rotation: Tensor | None = None) -> tuple[Tensor, Tensor]:
     """``(pos_err, rot_err)``, each ``(...,)``: Euclidean position error in arm lengths and the
-    geodesic angle between the two orientations in radians (docs/design.md §1.3)."""
+    geodesic angle between the two orientations in radians (docs/design.md §1.3). ``target_rotation``:
+    ``pose_to_rotation(target)`` where the caller keeps it (a solve's targets do not change)."""
     pos_err = torch.linalg.vector_norm(pose[..., :3] - target[..., :3], dim=-1)
     # 2 asin(|R1 - R2|_F / sqrt 8) is the geodesic angle and, unlike acos of the trace, exact near 0.
-    diff = torch.linalg.matrix_norm(pose_to_rotation(pose) - pose_to_rotation(target))
+    Rz = pose_to_rotation(target) if target_rotation is None else target_rotation
+    diff = torch.linalg.matrix_norm(pose_to_rotation(pose) - Rz)
     rot_err = 2.0 * torch.asin(torch.clamp(diff / math.sqrt(8.0), max=1.0))
     return pos_err, rot_err
 

@@ -10,6 +10,7 @@ symmetric ranges put it at all zeros, the arm stretched out straight, where the 
 from __future__ import annotations
 
 import functools
+from collections.abc import Callable
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -102,3 +103,27 @@ def _default_start(arm: Arm) -> np.ndarray:
         return mid
     distance = np.where(fine, np.linalg.norm((candidates - mid) / span, axis=1), np.inf)
     return candidates[int(np.argmin(distance))] if fine.any() else mid
+
+
+POOL_BLOCK = 1024  # targets ranked against the pool at a time (a (block, pool) distance matrix)
+
+
+def pool_starts(
+    pool_q: Tensor, model: Callable[[Tensor], Tensor], targets: Tensor, weights: Tensor, keep: int
+) -> Tensor:
+    """``(N, keep, dof)``: for each of ``targets (N, 9)``, the ``keep`` joint vectors of ``pool_q (M, dof)``
+    whose poses by ``model`` are nearest to it in the weighted error ``Σ w (z − y)²``, nearest first.
+
+    Only the learned model ranks them (the point of the learned solvers: no kinematic model), in one
+    batched forward pass; the pool is fixed by the caller (a seeded draw), so the answer of a target does
+    not depend on the other targets of its batch."""
+    with torch.no_grad():
+        y = model(pool_q).to(torch.float64)  # (M, 9)
+    y = torch.nan_to_num(y, nan=1e6, posinf=1e6, neginf=-1e6)
+    keep = min(keep, pool_q.shape[0])
+    yy = (weights * y * y).sum(-1)  # (M,)
+    out = []
+    for z in targets.split(POOL_BLOCK):
+        d = yy[None] - 2.0 * (z * weights) @ y.T  # Σ w (z − y)² less the row constant Σ w z²
+        out.append(pool_q[torch.topk(d, keep, dim=1, largest=False).indices])
+    return torch.cat(out)

@@ -150,6 +150,7 @@ DCMIK_SETTING_KEYS = {
         "restarts",
         "damping",
         "jacobian_every",
+        "start_pool",
         "feedback",
         "gamma_pos",
         "gamma_rot",

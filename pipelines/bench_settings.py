@@ -51,10 +51,16 @@ PANDA_GRADIENT = {
 # lm on the Panda: restart rows wait until their target's first start stalls, and a row stalls after 5
 # iterations without a 10 % gain (eager restarts ran four rows per target from the first iteration)
 LM_RESTARTS = {"lazy_restarts": True, "patience": 5}
-# lm on the Panda: a fresh Jacobian every accepted step (K = 1). With the 100-epoch Panda model, 300
-# targets, 3 restarts: K = 1 99.3 % vs K = 3 98.7 % at the same seconds (lazy restarts), so K = 1; the
-# bench measures the comparison again in every run (README).
-LM_JACOBIAN_EVERY = 1
+# lm on the Panda (issue 21): starts ranked by the learned model from a pool of 4,096 joint vectors
+# (`start_pool`: start 0 the nearest by the model's pose, restarts the next ones) and a fresh Jacobian
+# every 6 accepted steps, Broyden-updated from the measured pose between. From a start near its target the
+# secant stays good: on validation targets (1,000, seed 77, 1 thread, CPU seconds in one process) the
+# earlier setting (no pool, K = 1) reached 99.5 % in 3.45 s with 25.1 model Jacobians per target; pool
+# 4,096 with K = 4 / 6 / 8: 99.8 % 1.62 s / 99.9 % 1.41 s / 99.6 % 1.50 s (5.0 / 4.0 / 3.6 Jacobians),
+# pool 2,048 with K = 6 99.8 % 1.43 s. (Before the pool, K = 3 lost success: 98.7 % against K = 1's
+# 99.3 % on 300 targets.) The bench measures the comparison again in every run (README).
+LM_JACOBIAN_EVERY = 6
+LM_START_POOL = 4096
 # exact on the Panda and the UR5 (issue 21): the compiled loop makes restart rows cheap, so 7 of them that
 # sleep until the first start stalls (5 iterations without a 10 % gain). On validation targets (1,000,
 # seed 77) this reached 100 % at both standards on both arms in about 0.2 s; the earlier setting (50
@@ -63,7 +69,7 @@ EXACT = {"iterations": 200, "restarts": 7, "lazy_restarts": True, "patience": 5}
 PANDA_SETTINGS = dcmik_settings(
     {
         "exact": EXACT,
-        "lm": {"iterations": 100, "jacobian_every": LM_JACOBIAN_EVERY, **LM_RESTARTS},
+        "lm": {"iterations": 100, "jacobian_every": LM_JACOBIAN_EVERY, "start_pool": LM_START_POOL, **LM_RESTARTS},
         "gradient": PANDA_GRADIENT,
         "fd": {"iterations": 50},
     },
@@ -104,6 +110,8 @@ SETTING_CHOICES: dict[str, tuple[tuple[str, dict[str, Any]], ...]] = {
         ("lm", {"lazy_restarts": False, "patience": 10}),
         ("lm", {"lazy_restarts": True, "patience": 10}),
         ("lm", {"lazy_restarts": True, "patience": 5}),
+        ("lm", {"start_pool": 0, "jacobian_every": 1}),  # the earlier setting: the loop's starts, K = 1
+        ("lm", {"jacobian_every": 1}),  # the pool alone
         # GRADIENT, the earlier setting: a metric kept for 10 iterations, the default ε and cap, eager restarts
         (
             "gradient",
@@ -129,7 +137,7 @@ SETTING_CHOICES: dict[str, tuple[tuple[str, dict[str, Any]], ...]] = {
 }
 SETTING_TARGETS = {"franka_panda": 300, "chain40": 200}
 TIGHT_METHODS = ("exact", "lm")  # the tight-tolerance rows (Panda)
-JACOBIAN_EVERY = (1, 3, 5)  # lm's Jacobian refresh periods compared on the Panda
+JACOBIAN_EVERY = (1, 3, LM_JACOBIAN_EVERY)  # lm's Jacobian refresh periods compared on the Panda
 JACOBIAN_EVERY_TARGETS = 200
 
 

@@ -100,6 +100,23 @@ def test_paper_width_float32_batch_of_odd_size(pure) -> None:
 
 
 @needs_kernels
+def test_a_jacobian_in_row_blocks_is_one_call(monkeypatch: pytest.MonkeyPatch) -> None:
+    # the compiled forward-mode Jacobian runs JACOBIAN_BLOCK rows at a time (their tangents stay in the
+    # cache); a row's result does not depend on the other rows': the blocks give one call's results
+    from dcmik_cli.recurrent import gated
+
+    m = model("dcm", torch.float32, step_width=1, blocks=24, cells=3)
+    q = torch.randn(3 * gated.JACOBIAN_BLOCK + 5, 7)
+    edges = [b.shape[0] for b in gated._row_blocks(q[:, :, None])]
+    assert sum(edges) == q.shape[0] and edges == [*[gated.JACOBIAN_BLOCK] * 2, gated.JACOBIAN_BLOCK + 5]
+    y, J = m.jacobian(q, "forward")
+    monkeypatch.setattr(gated, "JACOBIAN_BLOCK", 10**9)
+    y1, J1 = m.jacobian(q, "forward")
+    torch.testing.assert_close(y, y1, rtol=1e-6, atol=1e-7)
+    torch.testing.assert_close(J, J1, rtol=1e-6, atol=1e-6 * float(J1.abs().max()))
+
+
+@needs_kernels
 def test_the_switch_reaches_a_running_process(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("DCMIK_FASTCELL", "0")
     assert not fastcell.enabled() and fastcell.ops() is None

@@ -24,6 +24,7 @@ fused engine (:mod:`dcmik_cli.recurrent.fused`) for training and Jacobians.
 
 from __future__ import annotations
 
+import itertools
 import math
 from typing import TYPE_CHECKING, ClassVar
 
@@ -141,8 +142,13 @@ class GatedCell(Cell):
         params = self.params(model)
         fast = fast_ops(u) if mode == "forward" else None
         if fast is not None and u.is_contiguous():
-            # forward and tangents in one compiled call: the same operators as below, no Python between
-            yn, dY = fast.gated_jacobian(u, *params, 1.0 / model.in_std)
+            # forward and tangents in one compiled call: the same operators as below, no Python between;
+            # in blocks of rows whose tangents stay in the cache (one row's results do not depend on
+            # the others': the same bits as one call)
+            inv = 1.0 / model.in_std
+            blocks = [fast.gated_jacobian(b, *params, inv) for b in _row_blocks(u)]
+            yn = blocks[0][0] if len(blocks) == 1 else torch.cat([b[0] for b in blocks])
+            dY = blocks[0][1] if len(blocks) == 1 else torch.cat([b[1] for b in blocks], dim=2)
             return yn, dY.permute(2, 0, 1) * model.out_std.unsqueeze(1)
         yn, saved = gated_forward(u, params, B, C, save=True)
         if mode == "reverse":
@@ -155,3 +161,15 @@ class GatedCell(Cell):
             dY = gated_tangents(u, params, saved, 1.0 / model.in_std, B, C)  # (9, D, N)
             J = dY.permute(2, 0, 1) * model.out_std.unsqueeze(1)
         return yn, J
+
+
+# forward-mode Jacobians of this many rows at a time: the tangents of a block stay in the cache (Panda
+# model, 24x3, 1 thread: 1,000 rows in one call 117 µs a row, in blocks of 128 about 85)
+JACOBIAN_BLOCK = 128
+
+
+def _row_blocks(u: Tensor) -> list[Tensor]:
+    """``u (N, T, w)`` in contiguous blocks of ``JACOBIAN_BLOCK`` rows, the last one up to twice that."""
+    N = u.shape[0]
+    edges = [*range(0, max(N // JACOBIAN_BLOCK, 1) * JACOBIAN_BLOCK, JACOBIAN_BLOCK), N]
+    return [u[a:b] for a, b in itertools.pairwise(edges)]

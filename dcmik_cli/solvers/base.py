@@ -16,6 +16,7 @@ Adding a method is one module with one class decorated by
 
 from __future__ import annotations
 
+import functools
 import math
 from abc import ABC, abstractmethod
 from collections.abc import Callable
@@ -24,7 +25,7 @@ from typing import TYPE_CHECKING, Any, ClassVar, TypeVar
 
 from dcmik_cli.arms import Arm
 from dcmik_cli.errors import FieldError
-from dcmik_cli.kinematics import pose_errors
+from dcmik_cli.kinematics import pose_errors, pose_to_rotation
 from dcmik_cli.lazytorch import torch
 from dcmik_cli.solvers.config import SolveConfig
 from dcmik_cli.solvers.ops import Model, jacobian
@@ -97,6 +98,11 @@ class Problem:
     queries: Tensor  # (B,) int64: joint rows each row has passed to the pose source
     pose_source: PoseSource | None = None  # None: the arm's own kinematics
 
+    @functools.cached_property
+    def target_rotations(self) -> Tensor:
+        """``(B, 3, 3)`` the rotation of every row's target (:func:`pose_errors` of each measurement)."""
+        return pose_to_rotation(self.targets)
+
     @property
     def pose_dof(self) -> int:
         """Degrees of freedom of the targets: 6, or 3 for position-only targets."""
@@ -136,7 +142,7 @@ class Problem:
             with torch.no_grad():
                 u = self.arm.forward_kinematics(q)
         z = self.targets[rows]
-        pe, re = pose_errors(u, z)
+        pe, re = pose_errors(u, z, self.target_rotations[rows])
         pe, re = torch.nan_to_num(pe, nan=math.inf), torch.nan_to_num(re, nan=math.inf)
         rot_ok = re <= self.config.rot_tol
         if self.config.position_only:

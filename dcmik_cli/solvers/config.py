@@ -99,6 +99,14 @@ class SolveConfig:
     inner_steps: int = setting(
         1, "with feedback: model-only steps per measured pose", check=at_least(1), methods=("lm", "gradient")
     )
+    # lm: the starts ranked by the learned model (starts.pool_starts): start 0 (where none is given) and the
+    # restarts from the nearest of this many fixed uniform joint vectors by the model's pose
+    start_pool: int = setting(
+        0,
+        "start from the nearest of this many joint vectors by the model's pose, restarts from the next; 0: off",
+        check=at_least(0),
+        methods=("lm",),
+    )
     stall_iterations: int = setting(
         100, "a row whose best error gains < 0.1 % in K iterations stops, stalled; 0: never", check=at_least(0)
     )
@@ -123,6 +131,7 @@ PAD_LIMIT = 100_000  # curves of solves that stop early are padded to `iteration
 # random restarts draw from their own stream of the seed, so that they never repeat the joint vectors
 # of targets drawn with ``default_rng(seed)`` (which would hand the solver the answers)
 RESTART_STREAM = 0x5EED
+POOL_STREAM = 0x9001  # the start pool's joint vectors (`start_pool`): a stream of their own
 
 # How :meth:`SolveResult.concat` joins a field of several results (``dataclasses.field`` metadata "join"):
 ROWS = {"join": "rows"}  # one row per target, axis 0

@@ -5,10 +5,10 @@ without a Python loop.
 They run where the loop would only dispatch small torch operators around the arm's own kinematics:
 on the arm's kinematics (no plant), on the CPU, without traces, with compiled kinematics
 (:mod:`dcmik_cli.fastkin`). ``lm`` besides needs a gated model (``dcm``, ``lstm``) whose Jacobian the
-loop takes in forward mode, with feedback, a fresh Jacobian every step (``jacobian_every = 1``) and one
-model step per measurement (``inner_steps = 1``): the kernel runs that model's equations itself, row
-by row. Everything else, and ``DCMIK_FASTKIN=0``, takes the loop, which is the reference:
-tests/test_fastkin.py holds the two to the same answers.
+loop takes in forward mode, with feedback, a fresh Jacobian every step (``jacobian_every = 1``), one
+model step per measurement (``inner_steps = 1``) and no start pool (``start_pool = 0``): the kernel runs
+that model's equations itself, row by row. Everything else, and ``DCMIK_FASTKIN=0``, takes the loop, which
+is the reference: tests/test_fastkin.py holds the two to the same answers.
 
 :func:`plain_kernel` is the exact solve of :func:`exact_solve` on numpy arrays through the plain library
 (:func:`dcmik_cli.fastkin.plain_library`), where :func:`plain_eligible` (wherever :func:`eligible` sends an
@@ -46,7 +46,7 @@ LM_MAX_TARGETS = 128
 KERNEL_FIELDS = frozenset({
     "method", "iterations", "eta", "momentum", "feedback", "gamma_pos", "gamma_rot", "damping", "step_cap", "lock",
     "restarts", "pos_tol", "rot_tol", "seed", "trace", "trace_q", "rot_weight", "metric_every", "patience",
-    "position_only", "jacobian_every", "lazy_restarts", "inner_steps", "stall_iterations"
+    "position_only", "jacobian_every", "lazy_restarts", "inner_steps", "stall_iterations", "start_pool"
 })  # fmt: skip
 
 
@@ -97,7 +97,7 @@ def model_tensors(model: Any, dof: int, config: SolveConfig) -> list[Tensor] | N
 
     if not isinstance(model, PoseModel) or not isinstance(model.cell, GatedCell):
         return None
-    if not (config.feedback and config.jacobian_every == 1 and config.inner_steps == 1):
+    if not (config.feedback and config.jacobian_every == 1 and config.inner_steps == 1 and not config.start_pool):
         return None
     if dof % model.config.step_width or model.jacobian_mode(dof) != "forward":
         return None

@@ -46,6 +46,7 @@ from dcmik_cli.solvers import fast_exact
 from dcmik_cli.solvers.base import Measured, PoseSource, Problem, RowRecord
 from dcmik_cli.solvers.config import (  # the loop's constants live with the config: fast_exact reads them too
     PAD_LIMIT,
+    POOL_STREAM,
     RESTART_STREAM,
     STALL_GAIN,
     STALL_REL,
@@ -55,7 +56,9 @@ from dcmik_cli.solvers.config import (  # the loop's constants live with the con
 )
 from dcmik_cli.solvers.ops import Model, as_batch, feedback_gains, model_dtype, pose_weights
 from dcmik_cli.solvers.registry import SOLVERS
-from dcmik_cli.starts import default_start
+from dcmik_cli.starts import default_start, pool_starts
+
+POOL_DRAWS = 3  # start_pool: each restart row begins from the ranked pool this many times, then at random
 
 if TYPE_CHECKING:
     from torch import Tensor
@@ -239,19 +242,37 @@ def solve(
     B = N * starts
     attempts = np.zeros(B, dtype=np.int64)  # how often each row has begun (its random stream's counter)
     lo_np, hi_np = arm.limits()
+    weights = pose_weights(config.rot_weight, f64, dev, config.position_only)
+    ranked, pooled = None, np.zeros(B, dtype=np.int64)  # start_pool: each target's ranked pool, draws taken
+    if config.start_pool and config.method == "lm" and model is not None:
+        m = np.arange(config.start_pool)
+        u = counter_uniform([np.full(len(m), config.seed), np.full(len(m), POOL_STREAM), m], dof)
+        pool_q = torch.as_tensor(lo_np + u * (hi_np - lo_np), dtype=f64, device=dev)
+        pool_q[:, ~free] = base[0, ~free]
+        ranked = pool_starts(pool_q, model, z, weights, 1 + POOL_DRAWS * config.restarts)
+        if start is None:
+            base = ranked[:, 0].clone()
+        ranked[:, :, ~free] = base[:, None, ~free]
 
-    def random_starts(rows: Tensor) -> Tensor:
-        """Uniform random joints for ``rows``; locked joints keep their base start."""
+    def random_starts(rows: Tensor, begins: bool = True) -> Tensor:
+        """Uniform random joints for ``rows`` (or their next members of the ranked pool); locked joints
+        keep their base start. ``begins``: the rows begin there (a lazy row's first draw does not)."""
         r = rows.cpu().numpy()
         attempts[r] += 1
         seed = np.full(len(r), config.seed)
         u = counter_uniform([seed, seed * 0 + RESTART_STREAM, first_target + r % N, r // N, attempts[r]], dof)
         qs = torch.as_tensor(lo_np + u * (hi_np - lo_np), dtype=f64, device=dev)
         qs[:, ~free] = base[rows % N][:, ~free]
+        if ranked is not None and begins:
+            k = r // N - (0 if start is None else 1) + config.restarts * pooled[r]
+            take = k < ranked.shape[1]
+            if take.any():
+                qs[torch.as_tensor(take)] = ranked[torch.as_tensor(r[take] % N), torch.as_tensor(k[take])]
+            pooled[r] += 1
         return qs
 
     all_rows = torch.arange(B, device=dev)
-    q = torch.cat([base, random_starts(all_rows[N:])]) if starts > 1 else base.clone()
+    q = torch.cat([base, random_starts(all_rows[N:], not config.lazy_restarts)]) if starts > 1 else base.clone()
     target_of = all_rows % N
     is_restart = all_rows >= N
 
@@ -265,7 +286,7 @@ def solve(
         upper=upper,
         free=free,
         locked_values=q[:, ~free].clone(),  # (B, locked): equal to the base start in every row
-        weights=pose_weights(config.rot_weight, f64, dev, config.position_only),
+        weights=weights,
         gains=feedback_gains(config.gamma_pos, config.gamma_rot, f64, dev),
         queries=torch.zeros(B, dtype=torch.long, device=dev),
         pose_source=pose_source,

@@ -1,0 +1,104 @@
+"""lm's start pool (``SolveConfig.start_pool``, docs/design.md §6.1): starts ranked by the learned model."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from dcmik_cli.arms import Arm, chain_arm
+from dcmik_cli.solvers import SolveConfig, fast_exact, pose_weights, solve
+from dcmik_cli.solvers.config import POOL_STREAM
+from dcmik_cli.solvers.loop import POOL_DRAWS, counter_uniform
+from dcmik_cli.starts import pool_starts
+
+
+@pytest.fixture(scope="module")
+def chain3() -> Arm:
+    return chain_arm(3)
+
+
+def fk(arm: Arm):  # the true kinematics as the "model": the pool's ranking is what is tested
+    return lambda q: arm.forward_kinematics(q)
+
+
+def targets(arm: Arm, n: int, seed: int) -> torch.Tensor:
+    q = arm.sample_joints(n, np.random.default_rng(seed))
+    with torch.no_grad():
+        return arm.forward_kinematics(torch.from_numpy(q))
+
+
+def pool_of(arm: Arm, size: int, seed: int) -> torch.Tensor:
+    """The loop's pool: ``size`` uniform joint vectors of the seed's pool stream."""
+    lo, hi = arm.limits()
+    m = np.arange(size)
+    u = counter_uniform([np.full(size, seed), np.full(size, POOL_STREAM), m], arm.dof)
+    return torch.as_tensor(lo + u * (hi - lo))
+
+
+def test_pool_starts_are_the_nearest_by_the_models_weighted_pose(chain3: Arm) -> None:
+    z = targets(chain3, 5, seed=1)
+    pool = pool_of(chain3, 300, seed=2)
+    w = pose_weights(0.5)
+    got = pool_starts(pool, fk(chain3), z, w, 4)
+    with torch.no_grad():
+        y = chain3.forward_kinematics(pool)
+    d = (w * (z[:, None] - y[None]) ** 2).sum(-1)  # (5, 300), brute force
+    want = pool[torch.argsort(d, dim=1)[:, :4]]
+    torch.testing.assert_close(got, want, rtol=0, atol=0)
+
+
+def test_the_first_measured_rows_are_the_pools_ranked_members(chain3: Arm) -> None:
+    # eager restarts: every row is measured at the start, start 0 at the nearest member, restart k at the
+    # k-th next; with a given start, start 0 stays there and the restarts take the members from the first
+    z = targets(chain3, 3, seed=4)
+    config = SolveConfig(method="lm", iterations=3, restarts=2, start_pool=200, seed=5)
+    ranked = pool_starts(pool_of(chain3, 200, seed=5), fk(chain3), z, pose_weights(0.5), 1 + POOL_DRAWS * 2)
+    for start in (None, chain3.middle()):
+        seen: list[torch.Tensor] = []
+
+        def source(q: torch.Tensor, seen: list[torch.Tensor] = seen) -> torch.Tensor:
+            seen.append(q.clone())
+            return chain3.forward_kinematics(q)
+
+        solve(chain3, z, config, model=fk(chain3), start=start, pose_source=source)
+        first = seen[0].view(3, 3, chain3.dof)  # (starts, targets, dof)
+        offset = 0 if start is None else -1
+        for k in range(3):
+            if start is not None and k == 0:
+                np.testing.assert_allclose(first[0].numpy(), np.tile(chain3.middle(), (3, 1)))
+                continue
+            torch.testing.assert_close(first[k], ranked[:, k + offset], rtol=0, atol=0)
+
+
+def test_a_pooled_solve_split_in_parts_is_the_whole(chain3: Arm) -> None:
+    z = targets(chain3, 7, seed=6)
+    config = SolveConfig(method="lm", iterations=30, restarts=2, lazy_restarts=True, patience=2, start_pool=128)
+    whole = solve(chain3, z, config, model=fk(chain3))
+    parts = [solve(chain3, z[a:b], config, model=fk(chain3), first_target=a) for a, b in ((0, 3), (3, 7))]
+    np.testing.assert_allclose(np.concatenate([p.q for p in parts]), whole.q, rtol=1e-9, atol=1e-12)
+    np.testing.assert_array_equal(np.concatenate([p.iterations for p in parts]), whole.iterations)
+
+
+def test_the_pool_starts_nearer_and_leaves_other_methods_alone(chain3: Arm) -> None:
+    z = targets(chain3, 40, seed=8)
+    plain = SolveConfig(method="lm", iterations=60, restarts=1, seed=1)
+    pooled = replace(plain, start_pool=512)
+    a, b = solve(chain3, z, plain, model=fk(chain3)), solve(chain3, z, pooled, model=fk(chain3))
+    assert b.converged.mean() >= a.converged.mean()
+    assert b.plant_queries.sum() < a.plant_queries.sum()  # nearer starts: fewer measured rows
+    # exact reads no model: the field changes nothing there
+    e0 = solve(chain3, z, replace(plain, method="exact"))
+    e1 = solve(chain3, z, replace(pooled, method="exact"), model=fk(chain3))
+    np.testing.assert_array_equal(e0.q, e1.q)
+
+
+def test_the_lm_kernel_declines_a_start_pool(chain3: Arm) -> None:
+    from dcmik_cli.model import ModelConfig, PoseModel
+
+    model = PoseModel(ModelConfig(cell="dcm", blocks=2, cells=2))
+    config = SolveConfig(method="lm", start_pool=64)
+    assert fast_exact.model_tensors(model, chain3.dof, config) is None
+    assert not fast_exact.eligible(chain3, config, torch.device("cpu"), None, model, 1)
