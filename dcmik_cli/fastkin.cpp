@@ -287,6 +287,12 @@ struct Settings {
   int64_t N, starts, T, patience, stall_after, seed, stream, first_target, pad_limit;
   const double *w, *sw, *gain, *lower, *upper;
   const bool* free;
+  // lm: a fresh Jacobian every `jacobian_every` accepted steps, Broyden between (damped.py's
+  // update_jacobian); the start pool (loop.py's start_pool): `keep` ranked joint vectors per target
+  // (N, keep, dof), restart k's a-th beginning from member k - `pool_offset` + (starts - 1) a
+  int64_t jacobian_every = 1;
+  const double* pool = nullptr;
+  int64_t keep = 0, pool_offset = 0;
 };
 
 constexpr double LAMBDA_MIN = 1e-9, LAMBDA_MAX = 1e6, LAMBDA_DOWN = 1.0 / 3.0, LAMBDA_UP = 10.0;
@@ -474,6 +480,7 @@ struct Row {
   double bpos = INF, brot = INF, bsq = INF, bscore = 0.0;      // the best pose so far
   bool conv = false, bconv = false, done = false, awake = true, stalled = false;
   bool pending = false;  // lm: the Jacobian to be taken at q when the row next steps (damped.py's settle)
+  int64_t steps_since = 0, pooled = 0;  // lm: accepted steps since J was taken; beginnings from the pool
   double reference = INF, stall_ref = INF;
   int64_t since = 0, stall_since = 0, iterations = 0, queries = 0, attempts = 0;
 };
@@ -485,6 +492,7 @@ struct Target {
   const double* z;  // (9,)
   double Rz[9];
   const double* base;  // (dof,)
+  const double* ranked = nullptr;  // lm's start pool: this target's (keep, dof) ranked members
   int64_t index;
   std::vector<double> scratch, qc, Jc, delta;
   std::vector<char> use;
@@ -535,6 +543,7 @@ struct Target {
     r.queries += 1;
     measure(r.q.data(), r.pose, r.J.data(), r.pos_err, r.rot_err, r.conv, r.sq, r.obj);
     r.pending = net != nullptr;
+    r.steps_since = 0;
     reset_solver(r);
   }
 
@@ -547,7 +556,8 @@ struct Target {
     }
   }
 
-  void random_start(Row& r, int64_t k) {
+  // `begins`: the row begins there (a lazy row's first draw does not: it takes no pool member)
+  void random_start(Row& r, int64_t k, bool begins = true) {
     r.attempts += 1;
     const uint64_t keys[5] = {(uint64_t)s->seed, (uint64_t)s->stream, (uint64_t)(s->first_target + index),
                               (uint64_t)k, (uint64_t)r.attempts};
@@ -556,6 +566,38 @@ struct Target {
     for (int64_t j = 0; j < dof; ++j) {
       const double u = (double)(mix(h ^ mix((uint64_t)j)) >> 11) * (1.0 / 9007199254740992.0);
       qc[j] = s->free[j] ? s->lower[j] + u * (s->upper[j] - s->lower[j]) : base[j];
+    }
+    if (s->pool && begins) from_pool(r, k);
+  }
+
+  // the start pool's next member for restart row k, where it has one (out of line: the exact solve's
+  // code, and so its rounding, stays as it was)
+  __attribute__((noinline)) void from_pool(Row& r, int64_t k) {
+    const int64_t m = k - s->pool_offset + (s->starts - 1) * r.pooled;
+    if (m < s->keep) std::copy(ranked + m * dof, ranked + (m + 1) * dof, qc.begin());
+    r.pooled += 1;
+  }
+
+  // lm's accepted step from r.q to qc (measured pose `pose`): a fresh Jacobian due, or Broyden's update
+  __attribute__((noinline)) void lm_accept(Row& r, const double* pose) {
+    if (++r.steps_since >= s->jacobian_every) r.pending = true, r.steps_since = 0;  // taken at the new joints
+    else broyden(r, pose);
+  }
+
+  // damped.py's update_jacobian between fresh ones: Broyden's J += (du - J dq) dqᵀ / dqᵀdq, from the
+  // accepted step dq = qc - q and the measured change du = pose - r.pose; non-finite entries 0
+  __attribute__((noinline)) void broyden(Row& r, const double* pose) {
+    double dq[64], nrm = 0.0;
+    for (int64_t j = 0; j < dof; ++j) dq[j] = qc[j] - r.q[j], nrm += dq[j] * dq[j];
+    nrm = std::max(nrm, 1e-300);
+    for (int k = 0; k < 9; ++k) {
+      double jd = 0.0;
+      for (int64_t j = 0; j < dof; ++j) jd += r.J[k * dof + j] * dq[j];
+      const double m = (pose[k] - r.pose[k]) - jd;
+      for (int64_t j = 0; j < dof; ++j) {
+        const double v = r.J[k * dof + j] + m * dq[j] / nrm;
+        r.J[k * dof + j] = std::isfinite(v) ? v : 0.0;
+      }
     }
   }
 
@@ -588,9 +630,9 @@ struct Target {
     }
     const bool accept = (std::isfinite(sobj) && sobj < r.sobj) || conv;
     if (accept) {
+      if (net) lm_accept(r, pose);
       std::copy(qc.begin(), qc.end(), r.q.begin());
-      if (net) r.pending = true;  // taken afresh at the new joints (jacobian_every = 1)
-      else std::swap(r.J, Jc);
+      if (!net) std::swap(r.J, Jc);
       std::copy(pose, pose + 9, r.pose);
       std::copy(err, err + 9, r.err);
       r.pos_err = pe, r.rot_err = re, r.conv = conv, r.sq = sq, r.obj = obj, r.sobj = sobj;
@@ -617,7 +659,7 @@ struct Target {
       r.awake = !(s->lazy && k > 0);
       // start 0 at the base start, the others at their first random draw
       if (k == 0) std::copy(base, base + dof, qc.begin());
-      else random_start(r, k);
+      else random_start(r, k, !(s->lazy && k > 0));
       if (r.awake) {
         begin(r, qc.data());
       } else {
@@ -738,6 +780,7 @@ std::vector<std::vector<double>> solve_targets(const Settings& s, const double* 
       const double* bi = bp + dof * (base_rows == 1 ? 0 : i);
       for (int64_t j = 0; j < dof; ++j) b[j] = std::min(std::max(bi[j], s.lower[j]), s.upper[j]);
       t.z = tp + 9 * i, t.base = b.data(), t.index = i;
+      t.ranked = s.pool ? s.pool + i * s.keep * dof : nullptr;
       pose_rotation(t.z, t.Rz);
       rows.assign(S, Row());
       t.run(rows, ran[0]);
@@ -793,9 +836,11 @@ Settings make_settings(const at::Tensor& fp, const at::Tensor& ip, const at::Ten
   const int64_t* n = ip.data_ptr<int64_t>();
   sw.assign(9, 0.0);
   for (int k = 0; k < 9; ++k) sw[k] = std::sqrt(weights.data_ptr<double>()[k]);
-  return Settings{f[0], f[1], f[2], f[3], f[4], f[5] != 0.0, n[0] != 0, n_targets, n[2], n[3], n[4], n[5], n[6], n[7],
-                  first_target, n[9], weights.data_ptr<double>(), sw.data(), gains.data_ptr<double>(),
-                  lower.data_ptr<double>(), upper.data_ptr<double>(), free_t.data_ptr<bool>()};
+  Settings s{f[0], f[1], f[2], f[3], f[4], f[5] != 0.0, n[0] != 0, n_targets, n[2], n[3], n[4], n[5], n[6], n[7],
+             first_target, n[9], weights.data_ptr<double>(), sw.data(), gains.data_ptr<double>(),
+             lower.data_ptr<double>(), upper.data_ptr<double>(), free_t.data_ptr<bool>()};
+  if (ip.numel() > 10) s.jacobian_every = std::max<int64_t>(n[10], 1);
+  return s;
 }
 
 // The exact solve of N targets (solve_targets). Returns [q (N, dof), pose (N, 9), pos_err, rot_err (N,),
@@ -804,7 +849,7 @@ Settings make_settings(const at::Tensor& fp, const at::Tensor& ip, const at::Ten
 std::vector<at::Tensor> damped_solve(const NetSpec* net, const at::Tensor& chain_in, const at::Tensor& targets_in, const at::Tensor& base_in, const at::Tensor& lower_in, const at::Tensor& upper_in,
                                     const at::Tensor& free_in, const at::Tensor& weights_in, const at::Tensor& gains_in,
                                     const at::Tensor& fparams_in, const at::Tensor& iparams_in, int64_t n_targets,
-                                    int64_t first_target) {
+                                    int64_t first_target, const at::Tensor* pool = nullptr, int64_t pool_offset = 0) {
   const at::Tensor chain = chain_in.contiguous(), targets = targets_in.contiguous();
   const at::Tensor base = base_in.contiguous(), lower = lower_in.contiguous(), upper = upper_in.contiguous();
   const at::Tensor free_t = free_in.to(at::kBool).contiguous(), weights = weights_in.contiguous();
@@ -812,10 +857,16 @@ std::vector<at::Tensor> damped_solve(const NetSpec* net, const at::Tensor& chain
   check_chain(base, chain);
   const int64_t dof = base.size(1);
   std::vector<double> sw;
-  const Settings s = make_settings(fp, ip, weights, gains, lower, upper, free_t, sw, n_targets, first_target);
+  Settings s = make_settings(fp, ip, weights, gains, lower, upper, free_t, sw, n_targets, first_target);
   const int64_t N = s.N;
   TORCH_CHECK(targets.size(0) == N && (base.size(0) == N || base.size(0) == 1) && targets.size(1) == 9,
               "fastkin: bad solve shapes");
+  if (pool && pool->numel()) {  // lm's start pool: (N, keep, dof) float64, contiguous
+    TORCH_CHECK(pool->dim() == 3 && pool->size(0) == N && pool->size(2) == dof && pool->is_contiguous() &&
+                    pool->scalar_type() == at::kDouble,
+                "fastkin: bad start pool");
+    s.pool = pool->data_ptr<double>(), s.keep = pool->size(1), s.pool_offset = pool_offset;
+  }
   auto f64 = targets.options();
   // one buffer per dtype, split into contiguous views (a tensor each would cost its allocation)
   at::Tensor fbuf = at::empty({N * (dof + 11)}, f64), nbuf = at::empty({N * 5}, f64.dtype(at::kLong));
@@ -1009,18 +1060,20 @@ std::vector<at::Tensor> contiguous(at::TensorList xs) {
   return out;
 }
 
-// The lm solve (solvers/damped.py's lm step with feedback, jacobian_every = 1, one model step per
-// measurement): exact_solve's loop with the Jacobian of the gated model `net` in place of the
-// kinematics'; the measured pose stays the kinematics'.
+// The lm solve (solvers/damped.py's lm step with feedback, a fresh Jacobian every iparams[10] accepted
+// steps and Broyden's update between, one model step per measurement): exact_solve's loop with the
+// Jacobian of the gated model `net` in place of the kinematics'; the measured pose stays the
+// kinematics'. `pool` (N, keep, dof): the start pool's ranked members (loop.py's start_pool), or none.
 std::vector<at::Tensor> lm_solve(const at::Tensor& chain, const at::Tensor& targets, const at::Tensor& base,
                                  const at::Tensor& lower, const at::Tensor& upper, const at::Tensor& free,
                                  const at::Tensor& weights, const at::Tensor& gains, const at::Tensor& fparams,
                                  const at::Tensor& iparams, int64_t n_targets, int64_t first_target,
-                                 at::TensorList net_in) {
+                                 at::TensorList net_in, const std::optional<at::Tensor>& pool_in, int64_t pool_offset) {
   const std::vector<at::Tensor> net = contiguous(net_in);
   const NetSpec spec = net_spec(net, base.size(1));
+  const at::Tensor pool = pool_in ? pool_in->to(at::kDouble).contiguous() : at::Tensor();
   return damped_solve(&spec, chain, targets, base, lower, upper, free, weights, gains, fparams, iparams, n_targets,
-                      first_target);
+                      first_target, pool_in ? &pool : nullptr, pool_offset);
 }
 
 // lm_solve's Jacobian of the model `net` at the rows of q (N, dof) float64: J (N, 9, dof) float64 (for tests)
@@ -1095,7 +1148,7 @@ TORCH_LIBRARY(dcmik_fastkin, m) {
   m.def(
       "lm_solve(Tensor chain, Tensor targets, Tensor base, Tensor lower, Tensor upper, Tensor free, "
       "Tensor weights, Tensor gains, Tensor fparams, Tensor iparams, int n_targets, int first_target, "
-      "Tensor[] net) -> Tensor[]");
+      "Tensor[] net, Tensor? pool=None, int pool_offset=0) -> Tensor[]");
   m.def("net_jacobian(Tensor q, Tensor[] net) -> Tensor");
 }
 

@@ -77,13 +77,39 @@ def test_lm_solve_matches_the_loop(tiny_chain_model, monkeypatch) -> None:
     assert fast.mse_curve.shape == ref.mse_curve.shape and fast.trace_mse.shape == ref.trace_mse.shape
 
 
+def test_lm_with_broyden_updates_and_a_start_pool_matches_the_loop(tiny_chain_model, monkeypatch) -> None:
+    # the kernel takes jacobian_every > 1 (Broyden's update from the measured pose between fresh
+    # Jacobians) and the loop's ranked start pool, and past LM_MAX_TARGETS where its Jacobians are few
+    ck = load_checkpoint(tiny_chain_model)
+    arm, model = ck.arm, ck.model
+    _, targets = arm.random_targets(40, np.random.default_rng(1))
+    cpu = torch.device("cpu")
+    for change in ({"jacobian_every": 3}, {"start_pool": 256}, {"jacobian_every": 6, "start_pool": 256}):
+        config = SolveConfig(method="lm", iterations=60, restarts=3, lazy_restarts=True, patience=5, seed=2, **change)
+        assert fast_exact.eligible(arm, config, cpu, None, model, 40), change
+        fast = solve(arm, targets, config, model=model)
+        with monkeypatch.context() as m:
+            m.setattr(fast_exact, "eligible", lambda *a, **k: False)
+            ref = solve(arm, targets, config, model=model)
+        assert ref.converged.mean() > 0.5, change
+        np.testing.assert_array_equal(fast.converged, ref.converged, err_msg=str(change))
+        same = (fast.iterations == ref.iterations) & (fast.restart == ref.restart)
+        assert same[ref.converged].mean() > 0.9, change
+        np.testing.assert_allclose(fast.q[same], ref.q[same], rtol=0, atol=1e-3, err_msg=str(change))
+        assert abs(int(fast.plant_queries.sum()) - int(ref.plant_queries.sum())) <= 0.05 * ref.plant_queries.sum()
+    many = fast_exact.LM_MAX_TARGETS + 1
+    few = SolveConfig(method="lm", jacobian_every=fast_exact.LM_KERNEL_EVERY)
+    assert fast_exact.eligible(arm, few, cpu, None, model, many)
+    assert not fast_exact.eligible(arm, dataclasses.replace(few, jacobian_every=1), cpu, None, model, many)
+
+
 def test_lm_runs_in_the_loop_where_the_kernel_does_not_apply() -> None:
     arm = urdf_arm("franka_panda/panda.urdf", ee_link="panda_hand")
     cpu = torch.device("cpu")
     model = _model("dcm", 7, 1)
     lm = SolveConfig(method="lm")
     assert fast_exact.eligible(arm, lm, cpu, None, model)
-    for change in ({"jacobian_every": 3}, {"feedback": False}, {"inner_steps": 2}, {"trace": True}):
+    for change in ({"feedback": False}, {"inner_steps": 2}, {"trace": True}):
         assert not fast_exact.eligible(arm, dataclasses.replace(lm, **change), cpu, None, model), change
     assert not fast_exact.eligible(arm, lm, cpu, object(), model)  # a plant measures the pose
     assert not fast_exact.eligible(arm, lm, cpu, None, _model("rnn", 7, 1))  # not a gated cell

@@ -5,10 +5,11 @@ without a Python loop.
 They run where the loop would only dispatch small torch operators around the arm's own kinematics:
 on the arm's kinematics (no plant), on the CPU, without traces, with compiled kinematics
 (:mod:`dcmik_cli.fastkin`). ``lm`` besides needs a gated model (``dcm``, ``lstm``) whose Jacobian the
-loop takes in forward mode, with feedback, a fresh Jacobian every step (``jacobian_every = 1``), one
-model step per measurement (``inner_steps = 1``) and no start pool (``start_pool = 0``): the kernel runs
-that model's equations itself, row by row. Everything else, and ``DCMIK_FASTKIN=0``, takes the loop, which
-is the reference: tests/test_fastkin.py holds the two to the same answers.
+loop takes in forward mode, with feedback and one model step per measurement (``inner_steps = 1``),
+any ``jacobian_every`` and ``start_pool`` (the loop ranks the pool; the API's per-call path takes
+neither): the kernel runs that model's equations itself, row by row. Everything else, and
+``DCMIK_FASTKIN=0``, takes the loop, which is the reference: tests/test_fastkin.py and
+tests/test_fast_lm.py hold the two to the same answers.
 
 :func:`plain_kernel` is the exact solve of :func:`exact_solve` on numpy arrays through the plain library
 (:func:`dcmik_cli.fastkin.plain_library`), where :func:`plain_eligible` (wherever :func:`eligible` sends an
@@ -37,6 +38,11 @@ if TYPE_CHECKING:
 # iteration; the loop's fixed cost per iteration is paid back past about this many targets (bench
 # settings, Panda, 1 thread: 64 targets 0.73 s kernel vs 0.99 s loop, 300 targets 3.7 s vs 2.4 s)
 LM_MAX_TARGETS = 128
+# ... unless its Jacobians are few: taken afresh at most every this many accepted steps (Broyden between),
+# the loop's fixed cost per iteration outweighs the kernel's row-at-a-time Jacobians at any size (bench
+# settings with a start pool of 4,096, Panda, 1,000 validation targets, 1 thread, CPU s: K = 6 kernel
+# 1.15 vs loop 1.45; K = 3 1.64 vs 1.51; K = 2 2.35 vs 1.85)
+LM_KERNEL_EVERY = 5
 
 
 # The SolveConfig fields the kernels were written for: each is read by them, checked in `eligible`, or
@@ -69,7 +75,8 @@ def eligible(arm: Any, config: SolveConfig, device: Any, pose_source: Any, model
     """Whether :func:`exact_solve` can run this solve (of ``targets`` targets)."""
     if not _kernel_settings(config, device, pose_source):
         return False
-    if config.method == "lm" and (targets > LM_MAX_TARGETS or model_tensors(model, arm.dof, config) is None):
+    few = targets <= LM_MAX_TARGETS or config.jacobian_every >= LM_KERNEL_EVERY
+    if config.method == "lm" and (not few or model_tensors(model, arm.dof, config) is None):
         return False
     return fastkin.ops() is not None and fastkin.chain_tensor(arm) is not None
 
@@ -97,7 +104,7 @@ def model_tensors(model: Any, dof: int, config: SolveConfig) -> list[Tensor] | N
 
     if not isinstance(model, PoseModel) or not isinstance(model.cell, GatedCell):
         return None
-    if not (config.feedback and config.jacobian_every == 1 and config.inner_steps == 1 and not config.start_pool):
+    if not (config.feedback and config.inner_steps == 1):
         return None
     if dof % model.config.step_width or model.jacobian_mode(dof) != "forward":
         return None
@@ -158,6 +165,7 @@ def _settings_arrays(arm: Any, config: SolveConfig, constants: tuple[tuple[str, 
         c["restart_stream"],
         0,  # the first target's index: an argument of the call
         c["pad_limit"],
+        config.jacobian_every,  # lm (the API's per-call path reads the first ten)
     ]
     return (
         free,
@@ -177,17 +185,21 @@ def exact_solve(
     constants: dict[str, float],
     t0: float,
     model: Any = None,
+    pool: Tensor | None = None,
+    pool_offset: int = 0,
 ) -> SolveResult:
     """The solve of ``targets (N, 9)`` from the base starts ``base (N or 1, dof)`` (projected onto the
     limits in the kernel), restarts drawn from the loop's streams. ``constants``: the loop's
-    ``stall_gain``, ``stall_rel``, ``restart_stream`` and ``pad_limit``; ``model``: lm's (``eligible``)."""
+    ``stall_gain``, ``stall_rel``, ``restart_stream`` and ``pad_limit``; ``model``: lm's (``eligible``);
+    ``pool``: lm's ranked start pool ``(N, keep, dof)`` (the loop's ``start_pool``), restart ``k``'s
+    ``a``-th beginning from member ``k - pool_offset + restarts · a``."""
     free, weights, gains, fparams, iparams = _settings(arm, config, tuple(sorted(constants.items())))
     lower, upper = _limits(arm)
     args = (fastkin.chain_tensor(arm), targets, base, lower, upper, free, weights, gains, fparams, iparams)
     if config.method == "lm":
         net = model_tensors(model, arm.dof, config)
         assert net is not None
-        out = fastkin.ops().lm_solve(*args, targets.shape[0], first_target, net)
+        out = fastkin.ops().lm_solve(*args, targets.shape[0], first_target, net, pool, pool_offset)
     else:
         out = fastkin.ops().exact_solve(*args, targets.shape[0], first_target)
     q, pose, pos_err, rot_err, iterations, restart, queries, converged, stalled, curve, trace = (t.numpy() for t in out)
@@ -334,6 +346,8 @@ class MetresSolve:
         """``model``: lm's (:func:`eligible`)."""
         kernel = fastkin.c_function("dcmik_lm_solve_metres" if config.method == "lm" else "dcmik_exact_solve_metres")
         if kernel is None or config.iterations + 1 > PAD_LIMIT:
+            return None
+        if config.method == "lm" and (config.jacobian_every != 1 or config.start_pool):  # the loop's own
             return None
         return cls(arm, config, base, checks, kernel, model)
 

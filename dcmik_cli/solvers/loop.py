@@ -228,7 +228,11 @@ def solve(
         constants = {"stall_gain": STALL_GAIN, "stall_rel": STALL_REL, "restart_stream": RESTART_STREAM}
         base = z.new_tensor(default_start(arm))[None] if start is None else as_batch(start, dof, N, "start")
         constants["pad_limit"] = PAD_LIMIT
-        result = fast_exact.exact_solve(arm, config, z, base, first_target, constants, t0, model)
+        ranked = start_pool(arm, config, model, z, base, start is not None)
+        if ranked is not None and start is None:
+            base = ranked[:, 0].clone()
+        offset = 0 if start is None else 1
+        result = fast_exact.exact_solve(arm, config, z, base, first_target, constants, t0, model, ranked, offset)
         if on_iteration is not None:
             on_iteration(T, 0)
         return result
@@ -243,16 +247,10 @@ def solve(
     attempts = np.zeros(B, dtype=np.int64)  # how often each row has begun (its random stream's counter)
     lo_np, hi_np = arm.limits()
     weights = pose_weights(config.rot_weight, f64, dev, config.position_only)
-    ranked, pooled = None, np.zeros(B, dtype=np.int64)  # start_pool: each target's ranked pool, draws taken
-    if config.start_pool and config.method == "lm" and model is not None:
-        m = np.arange(config.start_pool)
-        u = counter_uniform([np.full(len(m), config.seed), np.full(len(m), POOL_STREAM), m], dof)
-        pool_q = torch.as_tensor(lo_np + u * (hi_np - lo_np), dtype=f64, device=dev)
-        pool_q[:, ~free] = base[0, ~free]
-        ranked = pool_starts(pool_q, model, z, weights, 1 + POOL_DRAWS * config.restarts)
-        if start is None:
-            base = ranked[:, 0].clone()
-        ranked[:, :, ~free] = base[:, None, ~free]
+    ranked = start_pool(arm, config, model, z, base, start is not None)  # each target's ranked pool
+    pooled = np.zeros(B, dtype=np.int64)  # the beginnings each row took from it
+    if ranked is not None and start is None:
+        base = ranked[:, 0].clone()
 
     def random_starts(rows: Tensor, begins: bool = True) -> Tensor:
         """Uniform random joints for ``rows`` (or their next members of the ranked pool); locked joints
@@ -412,6 +410,31 @@ def solve(
         plant_queries=problem.queries.view(starts, N).sum(0).cpu().numpy().astype(np.int64),
         stalled=(state.stalled[sel] & ~best.converged[sel]).cpu().numpy(),
     )
+
+
+def start_pool(
+    arm: Arm, config: SolveConfig, model: Model | None, z: Tensor, base: Tensor, given: bool
+) -> Tensor | None:
+    """lm's ranked start pool ``(N, keep, dof)`` (``config.start_pool``), or ``None``: the pool's joint
+    vectors (a fixed draw of the seed's pool stream, locked joints at ``base``'s) nearest to each of the
+    targets ``z (N, 9)`` by the model's pose (:func:`~dcmik_cli.starts.pool_starts`), enough for start 0
+    (unless ``given``) and ``POOL_DRAWS`` beginnings of every restart row."""
+    if not (config.start_pool and config.method == "lm" and model is not None):
+        return None
+    f64, dev, N = torch.float64, z.device, z.shape[0]
+    lo, hi = arm.limits()
+    free = np.ones(arm.dof, dtype=bool)
+    free[list(config.lock)] = False
+    lower, upper = torch.as_tensor(lo, dtype=f64, device=dev), torch.as_tensor(hi, dtype=f64, device=dev)
+    base = torch.minimum(torch.maximum(base.to(device=dev, dtype=f64).expand(N, arm.dof), lower), upper)
+    m = np.arange(config.start_pool)
+    u = counter_uniform([np.full(len(m), config.seed), np.full(len(m), POOL_STREAM), m], arm.dof)
+    pool_q = torch.as_tensor(lo + u * (hi - lo), dtype=f64, device=dev)
+    pool_q[:, ~free] = base[0, ~free]
+    weights = pose_weights(config.rot_weight, f64, dev, config.position_only)
+    ranked = pool_starts(pool_q, model, z, weights, (0 if given else 1) + POOL_DRAWS * config.restarts)
+    ranked[:, :, ~free] = base[:, None, ~free]
+    return ranked.contiguous()
 
 
 def best_error(best: Best, config: SolveConfig) -> Tensor:
