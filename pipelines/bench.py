@@ -32,6 +32,7 @@ rows; :func:`main` alone assembles ``bench.json``.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime as dt
 import json
 import os
@@ -77,6 +78,7 @@ from pipelines.bench_settings import (
     DEFAULT_SETTINGS,
     JACOBIAN_EVERY,
     JACOBIAN_EVERY_TARGETS,
+    LATENCY_LM,
     PANDA_EE,
     PANDA_SETTINGS,
     PANDA_URDF,
@@ -411,7 +413,7 @@ def latency_part(panda_run: PandaRun | None, ur5: Arm | None, results: dict[str,
         settings = PANDA_SETTINGS if label == "franka_panda" else UR5_SETTINGS
         dcmik = {"dcmik-exact": (settings["dcmik-exact"], None)}
         if model is not None:
-            dcmik["dcmik-lm"] = (settings["dcmik-lm"], model)
+            dcmik["dcmik-lm"] = (dataclasses.replace(settings["dcmik-lm"], **LATENCY_LM), model)
         log(f"{label}: single-call latency of {', '.join(dcmik)}{', roboticstoolbox, pinocchio' * with_anchors}")
         results["latency"] += latency_rows(label, arm, dcmik, with_anchors, log=log)
 

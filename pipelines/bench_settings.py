@@ -76,6 +76,11 @@ PANDA_SETTINGS = dcmik_settings(
     restarts=3,
     seed=1,
 )
+# one call near a known solution (the latency table): the lm row's settings without its start pool and
+# Broyden updates, which pay for a batch from far starts: per call the pool would put 4,096 joint
+# vectors through the model (about 0.1 s) for a start that is given, and the API's compiled one call
+# per solve takes neither (fast_exact.MetresSolve)
+LATENCY_LM = {"start_pool": 0, "jacobian_every": 1}
 UR5_SETTINGS = {"dcmik-exact": SolveConfig(method="exact", seed=1, **EXACT)}  # no learned UR5 model yet
 
 
