@@ -328,6 +328,10 @@ struct GatedNet : Linearisation {
   int64_t w, B, C, H, G, steps, D;
   const T *W1, *b1, *P1, *V1, *W2, *b2, *P2, *V2, *Wo, *in_mean, *in_std, *out_std;
   std::vector<T> Z[2], CS[2], TAU[2], HB[2], a, u, x1, inv, da, dz[2][2], dh[2], zr, csr, taur, dzr;
+  // arms of at most L joint values: every direction in one lane of L from the first step (zero until it
+  // enters), so each tangent operation is one vector operation (tangent_lanes)
+  static constexpr int64_t L = 8;
+  std::vector<T> da8, dz8[2][2], dh8[2];
 
   GatedNet(const NetSpec& net, int64_t dof) {
     auto p = [&](int i) -> const T* { return static_cast<const T*>(net.p[i]); };
@@ -341,20 +345,29 @@ struct GatedNet : Linearisation {
       dz[l][0].resize((C + 3) * B * D), dz[l][1].resize((C + 3) * B * D);
     }
     a.resize(G), u.resize(D), x1.resize(w + H), inv.resize(w), da.resize(G * D);
+    if (D <= L) {
+      da8.resize(G * L);
+      for (int l = 0; l < 2; ++l) dh8[l].resize(H * L), dz8[l][0].resize((C + 3) * B * L), dz8[l][1].resize((C + 3) * B * L);
+    }
     zr.resize((C + 3) * B * D), csr.resize(2 * C * B * D), taur.resize(C * B * D), dzr.resize((C + 3) * B * D);
     for (int64_t k = 0; k < w; ++k) inv[k] = T(1) / in_std[k];
   }
 
   static T sig(T x) { return T(1) / (T(1) + std::exp(-x)); }
+  // tanh from one exp where that is as exact as libm's (|x| >= 1/2: no cancellation; ±1 past the
+  // exponent's range), libm's tanh nearer 0 (tanhf, through expm1f, was a fifth of a row's Jacobian)
+  static T tanh_(T x) {
+    return std::abs(x) >= T(0.5) ? T(1) - T(2) / (std::exp(T(2) * x) + T(1)) : std::tanh(x);
+  }
 
   // one gated step (fastcell.cpp's step_forward with N = 1): a (G) the preactivations, in place
   void step(T* a_, const T* zp, T* z, T* cs, T* tau, T* h, const T* P, const T* V) const {
     if (zp) links_prev<T>(a_, zp, P, V, B, C, 1);
     for (int64_t i = 0; i < 2 * B; ++i) z[C * B + i] = sig(a_[i]);
-    for (int64_t i = 0; i < C * B; ++i) cs[i] = std::tanh(a_[3 * B + i]);
+    for (int64_t i = 0; i < C * B; ++i) cs[i] = tanh_(a_[3 * B + i]);
     cell_state<T>(a_, z, cs, zp, P, V, B, C, 1);
     for (int64_t i = 0; i < B; ++i) z[(C + 2) * B + i] = sig(a_[2 * B + i]);
-    for (int64_t i = 0; i < C * B; ++i) tau[i] = std::tanh(z[i]);
+    for (int64_t i = 0; i < C * B; ++i) tau[i] = tanh_(z[i]);
     for (int64_t c = 0; c < C; ++c)
       for (int64_t b = 0; b < B; ++b) h[c * B + b] = z[(C + 2) * B + b] * tau[c * B + b];
   }
@@ -417,6 +430,89 @@ struct GatedNet : Linearisation {
                        C, 1, t ? 1 : 0, A, b, 0);
   }
 
+  // layer l's tangent step t for all L lanes of da8 (tangent_block's equations, one block at a time,
+  // the step's states as scalars): dz (C+3, B, L) and dh (H, L) out; dzp the previous step's (t > 0)
+  __attribute__((noinline)) void tangent_lanes(int l, int64_t t, const T* __restrict dzp, T* __restrict dz, T* __restrict dh, const T* P,
+                     const T* V) const {
+    const T* __restrict Zt = &Z[l][t * (C + 3) * B];
+    const T* __restrict CSt = &CS[l][t * 2 * C * B];
+    const T* __restrict TAUt = &TAU[l][t * C * B];
+    const T* __restrict d = da8.data();
+    for (int64_t b = 0; b < B; ++b) {
+      const T zi = Zt[C * B + b], zf = Zt[(C + 1) * B + b], zo = Zt[(C + 2) * B + b];
+      T* __restrict di = dz + (C * B + b) * L;
+      T* __restrict df = dz + ((C + 1) * B + b) * L;
+      T* __restrict dom = dz + ((C + 2) * B + b) * L;
+      for (int64_t n = 0; n < L; ++n) di[n] = d[b * L + n], df[n] = d[(B + b) * L + n], dom[n] = d[(2 * B + b) * L + n];
+      if (dzp) {  // add_links_of_prev: s_{t-1}'s tangent through the peepholes, the gates' through the links
+        for (int64_t c = 0; c < C; ++c) {
+          const T pi = P[c * B + b], pf = P[(C + c) * B + b];
+          const T* __restrict sp = dzp + (c * B + b) * L;
+          for (int64_t n = 0; n < L; ++n) di[n] += pi * sp[n], df[n] += pf * sp[n];
+        }
+        if (V) {
+          for (int64_t j = 0; j < 3; ++j) {
+            const T vi = V[j * B + b], vf = V[(3 + j) * B + b];
+            const T* __restrict g = dzp + ((C + j) * B + b) * L;
+            for (int64_t n = 0; n < L; ++n) di[n] += vi * g[n], df[n] += vf * g[n];
+          }
+          const T vo = V[8 * B + b];
+          const T* __restrict g = dzp + ((C + 2) * B + b) * L;
+          for (int64_t n = 0; n < L; ++n) dom[n] += vo * g[n];
+        }
+      }
+      for (int64_t n = 0; n < L; ++n) di[n] *= zi * (T(1) - zi), df[n] *= zf * (T(1) - zf);
+      for (int64_t c = 0; c < C; ++c) {
+        const T po = P[(2 * C + c) * B + b], cn = CSt[c * B + b], sprev = CSt[(C + c) * B + b];
+        const T gain = zi * (T(1) - cn * cn);
+        const T* __restrict dac = d + ((3 + c) * B + b) * L;
+        const T* __restrict dsp = dzp ? dzp + (c * B + b) * L : nullptr;
+        T* __restrict ds = dz + (c * B + b) * L;
+        for (int64_t n = 0; n < L; ++n) {
+          T v = dac[n] * gain + di[n] * cn;
+          if (dzp) v += df[n] * sprev + zf * dsp[n];
+          ds[n] = v;
+          dom[n] += po * v;
+        }
+      }
+      if (V) {
+        const T vi = V[6 * B + b], vf = V[7 * B + b];
+        for (int64_t n = 0; n < L; ++n) dom[n] += vi * di[n] + vf * df[n];
+      }
+      for (int64_t n = 0; n < L; ++n) dom[n] *= zo * (T(1) - zo);
+      for (int64_t c = 0; c < C; ++c) {
+        const T tau = TAUt[c * B + b], keep = zo * (T(1) - tau * tau);
+        const T* __restrict ds = dz + (c * B + b) * L;
+        T* __restrict out = dh + (c * B + b) * L;
+        for (int64_t n = 0; n < L; ++n) out[n] = dom[n] * tau + keep * ds[n];
+      }
+    }
+  }
+
+  // the tangents of an arm of at most L joint values, all in lanes (after the forward pass)
+  __attribute__((noinline)) void tangents_in_lanes(double* J) {
+    int cur = 0;
+    for (int64_t t = 0; t < steps; ++t) {
+      if (t) matT(W1 + w * G, dh8[1].data(), H, L, da8.data());  // directions yet to enter are 0
+      else std::fill(da8.begin(), da8.end(), T(0));
+      for (int64_t g = 0; g < G; ++g)
+        for (int64_t k = 0; k < w; ++k) da8[g * L + t * w + k] = W1[k * G + g] * inv[k];
+      tangent_lanes(0, t, t ? dz8[0][1 - cur].data() : nullptr, dz8[0][cur].data(), dh8[0].data(), P1, V1);
+      matT(W2, dh8[0].data(), H, L, da8.data());
+      tangent_lanes(1, t, t ? dz8[1][1 - cur].data() : nullptr, dz8[1][cur].data(), dh8[1].data(), P2, V2);
+      cur = 1 - cur;
+    }
+    for (int64_t k = 0; k < 9; ++k) {
+      T acc[L] = {};
+      for (int64_t h = 0; h < H; ++h)
+        for (int64_t n = 0; n < L; ++n) acc[n] += Wo[k * H + h] * dh8[1][h * L + n];
+      for (int64_t j = 0; j < D; ++j) {
+        const double v = double(acc[j] * out_std[k]);
+        J[k * D + j] = std::isfinite(v) ? v : 0.0;
+      }
+    }
+  }
+
   void jacobian(const double* q, double* J) override {
     for (int64_t j = 0; j < D; ++j) u[j] = (T(q[j]) - in_mean[j % w]) / in_std[j % w];
     const int64_t zs = (C + 3) * B, cs = 2 * C * B, ts = C * B;
@@ -433,6 +529,7 @@ struct GatedNet : Linearisation {
       step(a.data(), t ? &Z[1][(t - 1) * zs] : nullptr, &Z[1][t * zs], &CS[1][t * cs], &TAU[1][t * ts], &HB[1][t * H],
            P2, V2);
     }
+    if (D <= L) return tangents_in_lanes(J);
     // forward mode: step t carries the A = (t+1)·w directions that have entered by then
     int cur = 0;
     for (int64_t t = 0; t < steps; ++t) {
