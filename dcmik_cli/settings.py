@@ -108,8 +108,12 @@ def integer_in(low: int, high: int) -> Check:
     return check
 
 
+# the largest integer setting: the compiled kernels hold counts, seeds and iterations (+ 1) in int64
+MAX_INTEGER = 10**18
+
+
 def at_least(least: int, optional: bool = False) -> Check:
-    """An integer of at least ``least`` (``optional``: or ``None``)."""
+    """An integer of at least ``least`` and at most :data:`MAX_INTEGER` (``optional``: or ``None``)."""
 
     def check(name: str, value: Any) -> None:
         if optional and value is None:
@@ -117,6 +121,8 @@ def at_least(least: int, optional: bool = False) -> Check:
         if not _integer(value) or value < least:
             what = "a non-negative integer" if least == 0 else f"at least {least}" if _integer(value) else None
             raise FieldError(name, f"must be {what or f'an integer of at least {least}'}, got {value!r}")
+        if value > MAX_INTEGER:  # an OverflowError's traceback where the kernels take it, else
+            raise FieldError(name, f"must be at most {MAX_INTEGER:,}, got {value}")
 
     return check
 

@@ -287,7 +287,7 @@ def parse_pose(text: str, flag: str = POSE_FLAG) -> np.ndarray:
         raise DcmikError(f"{flag} has a NaN or infinite number: {usage}")
     if (np.abs(values[:3]) > MAX_COORDINATE).any():
         raise DcmikError(f"{flag} {text}: a position beyond ±{MAX_COORDINATE:g} is more than dcmik can compute with")
-    if len(values) == 7 and math.sqrt(float((values[3:] ** 2).sum())) < 1e-9:
+    if len(values) == 7 and math.hypot(*values[3:]) < 1e-9:  # hypot: no overflow warning at 1e308
         raise DcmikError(f"{flag} has a zero quaternion (0,0,0,0 is no rotation; the identity is 0,0,0,1): {usage}")
     return values
 

@@ -70,6 +70,8 @@ def set_threads(threads: int, lazy: bool = False) -> None:
     solve runs on as many (:func:`dcmik_cli.lazytorch.num_threads`), so that it need not import torch."""
     if threads < 1:
         fail(f"--threads must be at least 1, got {threads}")
+    if threads > MAX_THREADS:  # torch's OpenMP pool crashed (SIGSEGV) at --threads 100000
+        fail(f"--threads must be at most {MAX_THREADS}, got {threads}")
     if lazy:
         from dcmik_cli.lazytorch import set_num_threads
 
@@ -103,6 +105,7 @@ def summary_table(title: str, rows: Sequence[tuple[str, Any]]) -> Table:
 
 
 DeviceOption = typer.Option("cpu", "--device", help="cpu or cuda")
+MAX_THREADS = 1024  # far above any CPU count dcmik is run on: a larger one is a typo
 ThreadsOption = typer.Option(1, "--threads", help="CPU threads (small matrices: 1 is usually fastest)")
 SeedOption = typer.Option(0, "--seed", help="random seed")
 

@@ -1,0 +1,47 @@
+"""A hostile user of the torch-free exact solve (solvers/plain.py): values the torch path and the plain
+one both mishandled, each refused in one line before any work, the same on both paths."""
+
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+
+import pytest
+
+from dcmik_cli.units import parse_pose
+from tests.cli_run import dcmik_in_process
+
+SOLVE = ("solve", "--urdf", "franka_panda/panda.urdf", "--ee-link", "panda_hand", "--method", "exact")
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        # torch.set_num_threads(100000) crashed the torch path (SIGSEGV, no message); the plain one ran
+        (("--threads", "100000"), "--threads must be at most 1024, got 100000"),
+        # an OverflowError's traceback from the kernels' int64 settings, on both paths
+        (("--seed", "99999999999999999999"), "--seed must be at most 1,000,000,000,000,000,000"),
+        (("--iterations", str(2**63)), "--iterations must be at most 1,000,000,000,000,000,000"),
+        (("--stall-iterations", str(2**64)), "--stall-iterations must be at most"),
+    ],
+)
+@pytest.mark.parametrize("plain", ["1", "0"])
+def test_integers_beyond_the_kernels_are_refused_before_the_solve(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch, extra, message, plain
+) -> None:
+    monkeypatch.setenv("DCMIK_FASTKIN_PLAIN", plain)
+    out = tmp_path / "s.json"
+    code, stdout, err = dcmik_in_process(capsys, *SOLVE, "--pose", "0.5,0.1,0.4", *extra, "--out", str(out))
+    assert code == 2 and "Traceback" not in err
+    assert err.strip().splitlines() == [err.strip()] and message in err, err
+    assert stdout == "" and list(tmp_path.iterdir()) == []
+
+
+def test_a_huge_quaternion_is_normalised_without_a_numpy_warning() -> None:
+    """``--pose 0.5,0.1,0.4,1e308,1e308,0,0`` printed numpy's 'overflow encountered in square' (two lines of
+    source) on stderr before solving."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert parse_pose("0.5,0.1,0.4,1e308,1e308,0,0")[3] == 1e308
+        with pytest.raises(Exception, match="zero quaternion"):
+            parse_pose("0.5,0.1,0.4,1e-300,0,0,0")
