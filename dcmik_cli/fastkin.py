@@ -40,6 +40,7 @@ if TYPE_CHECKING:
 SOURCE = Path(__file__).with_name("fastkin.cpp")
 PLAIN_FLAGS = ["-DDCMIK_PLAIN", "-fPIC", "-std=c++20", "-O3"]  # the extension's (torch's builder adds -fPIC -std=c++20)
 _state: dict[str, Any] = {}
+PLAIN_FUNCTIONS = ("dcmik_exact_solve_nine", "dcmik_fk_jac", "dcmik_pose_to_xyzquat")  # what _load_plain binds
 
 
 def enabled() -> bool:
@@ -128,7 +129,10 @@ def _load_plain() -> Any:
     if done.exists():
         try:
             lib = ctypes.CDLL(str(library))
+            if not all(hasattr(lib, name) for name in PLAIN_FUNCTIONS):
+                raise OSError(f"{library} lacks the plain library's functions")  # another library copied there
         except OSError:  # deleted or damaged since: built again below
+            lib = None
             done.unlink(missing_ok=True)
     if lib is None:
         with build_lock(folder):
@@ -141,9 +145,12 @@ def _load_plain() -> Any:
                 )
                 if run.returncode != 0:
                     raise RuntimeError((run.stderr or run.stdout or f"{compiler} failed").strip()[-500:])
+                # loaded by the new name: a bad library dlopened at `library` would be handed back again
+                lib = ctypes.CDLL(str(partial))
                 partial.replace(library)  # whole or not at all: a killed build leaves only the partial file
                 done.write_text(folder.name + "\n")
-        lib = ctypes.CDLL(str(library))
+        if lib is None:  # built meanwhile by another process
+            lib = ctypes.CDLL(str(library))
     i64, ptr, f64 = ctypes.c_int64, ctypes.c_void_p, ctypes.c_double
     lib.dcmik_exact_solve_nine.restype = i64
     lib.dcmik_exact_solve_nine.argtypes = [ptr, i64, ptr, i64, ptr, i64, *[ptr] * 7, i64, i64, ptr, ptr, ptr, i64]

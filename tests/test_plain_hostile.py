@@ -45,3 +45,44 @@ def test_a_huge_quaternion_is_normalised_without_a_numpy_warning() -> None:
         assert parse_pose("0.5,0.1,0.4,1e308,1e308,0,0")[3] == 1e308
         with pytest.raises(Exception, match="zero quaternion"):
             parse_pose("0.5,0.1,0.4,1e-300,0,0,0")
+
+
+@pytest.mark.parametrize("damage", ["garbage", "another library"])
+def test_a_damaged_cached_plain_library_is_built_again_and_used(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, damage: str
+) -> None:
+    """A cached library that loads but is not the plain library (another ``.so`` copied over it) kept the
+    solve on the torch path in every later process (``undefined symbol``): it is built again, like an
+    unloadable one, and the new build is used at once (dlopen hands back a library already opened under
+    the same name). The "compiler" here copies the real build, so that no compile runs."""
+    import os
+    import shutil
+    import stat
+
+    from dcmik_cli import fastkin
+
+    real = fastkin.plain_library()
+    if real is None:
+        pytest.skip(f"the plain compiled library did not build: {fastkin.plain_error()}")
+    built = fastkin.plain_folder() / "libdcmik_fastkin.so"
+    compiler = tmp_path / "cxx"
+    compiler.write_text(f'#!/bin/sh\nfor a; do last="$a"; done\ncp "{built}" "$last"\n')
+    compiler.chmod(compiler.stat().st_mode | stat.S_IXUSR)
+    monkeypatch.setenv("DCMIK_CACHE_DIR", str(tmp_path / "cache"))
+    monkeypatch.setenv("CXX", str(compiler))
+    folder = fastkin.plain_folder()
+    shutil.copytree(built.parent, folder)
+    libm = next((p for p in ("/lib/x86_64-linux-gnu/libm.so.6", "/usr/lib/libm.so.6") if os.path.exists(p)), None)
+    if damage == "garbage":
+        (folder / "libdcmik_fastkin.so").write_text("not a library\n")
+    elif libm is None:
+        pytest.skip("no libm to copy over the library")
+    else:
+        shutil.copy(libm, folder / "libdcmik_fastkin.so")
+    monkeypatch.delitem(fastkin._state, "plain")
+    monkeypatch.delitem(fastkin._state, "plain_error", raising=False)
+    lib = fastkin.plain_library()
+    assert lib is not None, fastkin.plain_error()
+    assert all(hasattr(lib, name) for name in fastkin.PLAIN_FUNCTIONS)
+    assert (folder / "libdcmik_fastkin.so").read_bytes() == built.read_bytes()
+    assert (folder / "dcmik.built").is_file()
