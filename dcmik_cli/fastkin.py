@@ -118,6 +118,22 @@ def plain_library() -> Any | None:
     return _state["plain"]
 
 
+def _digest(path: Path) -> str:
+    """The sha256 of a file (64 KB: a tenth of a millisecond)."""
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _whole_elf(path: Path) -> bool:
+    """Whether a 64-bit little-endian ELF file reaches the end of its section headers (the linker writes
+    them last), or is some other file, left to dlopen: the check of a library built before its marker held
+    the digest."""
+    head = path.read_bytes()
+    if head[:6] != b"\x7fELF\x02\x01" or len(head) < 64:
+        return True
+    shoff, shentsize, shnum = int.from_bytes(head[40:48], "little"), head[58] | head[59] << 8, head[60] | head[61] << 8
+    return len(head) >= shoff + shentsize * shnum
+
+
 def _load_plain() -> Any:
     import ctypes
 
@@ -128,6 +144,9 @@ def _load_plain() -> Any:
     lib = None
     if done.exists():
         try:
+            digest = done.read_text().split()[1:]  # none in a marker written before the digest was
+            if (digest and digest != [_digest(library)]) or not _whole_elf(library):  # a truncated library
+                raise OSError(f"{library} is not the library built there")  # dies of SIGBUS in dlopen
             lib = ctypes.CDLL(str(library))
             if not all(hasattr(lib, name) for name in PLAIN_FUNCTIONS):
                 raise OSError(f"{library} lacks the plain library's functions")  # another library copied there
@@ -147,8 +166,9 @@ def _load_plain() -> Any:
                     raise RuntimeError((run.stderr or run.stdout or f"{compiler} failed").strip()[-500:])
                 # loaded by the new name: a bad library dlopened at `library` would be handed back again
                 lib = ctypes.CDLL(str(partial))
+                digest = _digest(partial)
                 partial.replace(library)  # whole or not at all: a killed build leaves only the partial file
-                done.write_text(folder.name + "\n")
+                done.write_text(f"{folder.name} {digest}\n")  # what a later load checks the library against
         if lib is None:  # built meanwhile by another process
             lib = ctypes.CDLL(str(library))
     i64, ptr, f64 = ctypes.c_int64, ctypes.c_void_p, ctypes.c_double

@@ -47,14 +47,20 @@ def test_a_huge_quaternion_is_normalised_without_a_numpy_warning() -> None:
             parse_pose("0.5,0.1,0.4,1e-300,0,0,0")
 
 
-@pytest.mark.parametrize("damage", ["garbage", "another library"])
+DAMAGES = ["garbage", "another library", "truncated", "a loadable prefix", "truncated, an old marker"]
+
+
+@pytest.mark.parametrize("damage", DAMAGES)
 def test_a_damaged_cached_plain_library_is_built_again_and_used(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, damage: str
 ) -> None:
-    """A cached library that loads but is not the plain library (another ``.so`` copied over it) kept the
-    solve on the torch path in every later process (``undefined symbol``): it is built again, like an
-    unloadable one, and the new build is used at once (dlopen hands back a library already opened under
-    the same name). The "compiler" here copies the real build, so that no compile runs."""
+    """A cached library is checked against the sha256 its build wrote into ``dcmik.built`` before it is
+    opened: a truncated one killed the solve in dlopen (SIGBUS: no message, no file, and ``make setup``'s
+    ``python -m dcmik_cli.fastkin`` died too); another ``.so`` copied over it kept every later solve on
+    the torch path (``undefined symbol``). Each is built again, and the new build used at once (dlopen
+    hands back a library already opened under the same name). The "compiler" here copies the real build,
+    so that no compile runs."""
+    import hashlib
     import os
     import shutil
     import stat
@@ -72,9 +78,17 @@ def test_a_damaged_cached_plain_library_is_built_again_and_used(
     monkeypatch.setenv("CXX", str(compiler))
     folder = fastkin.plain_folder()
     shutil.copytree(built.parent, folder)
+    digest = hashlib.sha256(built.read_bytes()).hexdigest()
+    (folder / "dcmik.built").write_text(f"{folder.name} {digest}\n")  # as a build writes it
     libm = next((p for p in ("/lib/x86_64-linux-gnu/libm.so.6", "/usr/lib/libm.so.6") if os.path.exists(p)), None)
     if damage == "garbage":
         (folder / "libdcmik_fastkin.so").write_text("not a library\n")
+    elif damage.startswith("truncated"):  # dlopen mapped past its end: SIGBUS, no message, nothing written
+        (folder / "libdcmik_fastkin.so").write_bytes(built.read_bytes()[:1000])
+        if damage.endswith("marker"):  # written before the digest was: the ELF's own length is checked
+            (folder / "dcmik.built").write_text(f"{folder.name}\n")
+    elif damage == "a loadable prefix":  # loads and solves today: still not what was built
+        (folder / "libdcmik_fastkin.so").write_bytes(built.read_bytes()[:-4000])
     elif libm is None:
         pytest.skip("no libm to copy over the library")
     else:
@@ -85,4 +99,4 @@ def test_a_damaged_cached_plain_library_is_built_again_and_used(
     assert lib is not None, fastkin.plain_error()
     assert all(hasattr(lib, name) for name in fastkin.PLAIN_FUNCTIONS)
     assert (folder / "libdcmik_fastkin.so").read_bytes() == built.read_bytes()
-    assert (folder / "dcmik.built").is_file()
+    assert (folder / "dcmik.built").read_text().split() == [folder.name, digest]
