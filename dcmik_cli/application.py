@@ -34,7 +34,7 @@ from dcmik_cli.errors import DcmikError, FieldError, ref
 from dcmik_cli.lazytorch import torch
 from dcmik_cli.settings import optional_positive
 from dcmik_cli.solvers import SOLVERS, PoseSource, SolveConfig, SolveResult, parse_lock, solve, solve_sequence
-from dcmik_cli.solvers.plain import solve_plain
+from dcmik_cli.solvers.plain import check_solve, solve_plain
 from dcmik_cli.targets import Targets
 from dcmik_cli.units import DEFAULT_POS_TOL_M
 
@@ -395,12 +395,12 @@ def solve_sharded(
     """Solve ``targets (N, 9)`` from ``start`` (``(N, dof)``, one row, or ``None``: the default start,
     :func:`~dcmik_cli.starts.default_start`): this process's share of the targets under torchrun,
     gathered on rank 0 (the answers of one process: a target's starts do not depend on its batch),
-    ``None`` on the other ranks; fewer
-    targets than processes are solved whole by every process. ``sequential``: in order, each target
-    from the previous answer (in one process: :func:`check_processes`)."""
+    ``None`` on the other ranks; fewer targets than processes are solved whole by every process.
+    ``sequential``: in order, each target from the previous answer (one process: :func:`check_processes`)."""
     bar = progress if progress is not None and distributed.is_main() else Progress()
     label = SOLVERS[config.method].label(config)
     if sequential:
+        check_solve(rig.arm, config, rig.model, source, None, device)  # a refusal before the bar: stdout empty
         bar.begin(f"solve {rig.arm.name} {label} in order", len(targets))
         return solve_sequence(
             rig.arm,
@@ -414,6 +414,7 @@ def solve_sharded(
         )
     part = distributed.shard(len(targets)) if len(targets) >= distributed.world_size() else slice(0, len(targets))
     mine = None if start is None else start if start.ndim == 1 or len(start) == 1 else start[part]  # one row: all
+    check_solve(rig.arm, config, rig.model, source, part.stop - part.start, device)
     bar.begin(f"solve {rig.arm.name} {label}", config.iterations)
     kw: dict[str, Any] = {"model": rig.model, "device": device, "first_target": part.start, "pose_source": source}
     kw["on_iteration"] = lambda tau, active: bar.update(tau, f"{active:,} rows searching")

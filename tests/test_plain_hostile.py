@@ -100,3 +100,22 @@ def test_a_damaged_cached_plain_library_is_built_again_and_used(
     assert all(hasattr(lib, name) for name in fastkin.PLAIN_FUNCTIONS)
     assert (folder / "libdcmik_fastkin.so").read_bytes() == built.read_bytes()
     assert (folder / "dcmik.built").read_text().split() == [folder.name, digest]
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        (("--lock", "0,1,2,3,4,5,6"), "--lock locks all 7 joint values: nothing would move"),
+        (("--lock", "0,1,2,3,4,5,6", "--sequential"), "--lock locks all 7 joint values: nothing would move"),
+        (("--restarts", "1000000000"), "1 targets × 1000000001 starts needs about"),
+    ],
+)
+def test_a_refused_solve_draws_no_progress_bar(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], extra: tuple[str, ...], message: str
+) -> None:
+    """The lock and the memory were checked inside the solve, after the bar began: a refusal left the bar's
+    line ('solve panda-panda_hand exact 0/500') on stdout, on both paths."""
+    out = tmp_path / "s.json"
+    code, stdout, err = dcmik_in_process(capsys, *SOLVE, "--pose", "0.5,0.1,0.4", *extra, "--out", str(out))
+    assert (code, stdout) == (2, "") and message in err and len(err.strip().splitlines()) == 1, (stdout, err)
+    assert list(tmp_path.iterdir()) == []

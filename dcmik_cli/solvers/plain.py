@@ -24,6 +24,16 @@ from dcmik_cli.solvers.ops import as_rows
 from dcmik_cli.starts import default_start
 
 
+def check_solve(arm: Any, config: SolveConfig, model: Any, pose_source: Any, targets: int | None, device: Any) -> None:
+    """What a solve of ``targets`` targets refuses before it reads them (``None``: the memory left to each
+    solve of a sequence): :func:`~dcmik_cli.solvers.loop.check_request`, then the memory. The application
+    layer asks it before its progress bar is drawn, so that a refusal leaves stdout empty."""
+    check_request(arm, config, model, pose_source)
+    if targets is not None:
+        rows = targets * (config.restarts + 1)
+        check_memory(solve_bytes(arm, rows, config, model), solve_size(targets, config), device)
+
+
 def solve_plain(
     arm: Any,
     targets: np.ndarray,
