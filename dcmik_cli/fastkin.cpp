@@ -356,9 +356,34 @@ struct GatedNet : Linearisation {
   static T sig(T x) { return T(1) / (T(1) + std::exp(-x)); }
   // tanh from one exp where that is as exact as libm's (|x| >= 1/2: no cancellation; ±1 past the
   // exponent's range), libm's tanh nearer 0 (tanhf, through expm1f, was a fifth of a row's Jacobian)
+  // float32 nearer 0: a rational 13/6 minimax fit (Eigen's ptanh_float; within 4 ulp of tanh on |x| < 1/2,
+  // where libm's tanhf went through expm1f at about a tenth of a row's Jacobian)
   static T tanh_(T x) {
-    return std::abs(x) >= T(0.5) ? T(1) - T(2) / (std::exp(T(2) * x) + T(1)) : std::tanh(x);
+    if (std::abs(x) >= T(0.5)) return T(1) - T(2) / (std::exp(T(2) * x) + T(1));
+    if constexpr (sizeof(T) == 4) return tanh_small(x);
+    return std::tanh(x);
   }
+  static float tanh_small(float x) {
+    const float x2 = x * x;
+    float p = -2.76076847742355e-16f;
+    p = p * x2 + 2.00018790482477e-13f;
+    p = p * x2 + -8.60467152213735e-11f;
+    p = p * x2 + 5.12229709037114e-08f;
+    p = p * x2 + 1.48572235717979e-05f;
+    p = p * x2 + 6.37261928875436e-04f;
+    p = p * x2 + 4.89352455891786e-03f;
+    float q = 1.19825839466702e-06f;
+    q = q * x2 + 1.18534705686654e-04f;
+    q = q * x2 + 2.26843463243900e-03f;
+    q = q * x2 + 4.89352518554385e-03f;
+    return x * p / q;
+  }
+
+  // L lanes of T as one vector (GCC's vector extensions: one instruction per operation; loads and
+  // stores unaligned), for tangent_lanes
+  typedef T lanes __attribute__((vector_size(sizeof(T) * L), aligned(sizeof(T)), __may_alias__));
+  static lanes ld(const T* p) { return *reinterpret_cast<const lanes*>(p); }
+  static void st(T* p, lanes v) { *reinterpret_cast<lanes*>(p) = v; }
 
   // one gated step (fastcell.cpp's step_forward with N = 1): a (G) the preactivations, in place
   void step(T* a_, const T* zp, T* z, T* cs, T* tau, T* h, const T* P, const T* V) const {
@@ -410,6 +435,38 @@ struct GatedNet : Linearisation {
       }
   }
 
+  // matT for x (K, L), out (G, L) (the lanes' tangents): tiles of 3 vectors of outputs by 4 lanes, written
+  // out explicitly and out of line, so that the code does not hang on the compiler's inlining choices
+  typedef T vec __attribute__((vector_size(32), aligned(sizeof(T)), __may_alias__));
+  __attribute__((noinline)) void matT_lanes(const T* __restrict W, const T* __restrict x, int64_t K,
+                                             T* __restrict out) const {
+    constexpr int NV = 32 / sizeof(T), V = 3, J = 4, M = V * NV;
+    int64_t g0 = 0;
+    for (; g0 + M <= G; g0 += M)
+      for (int j0 = 0; j0 < L; j0 += J) {
+        vec acc[V][J] = {};
+        for (int64_t k = 0; k < K; ++k) {
+          const T* __restrict r = W + k * G + g0;
+          const vec w0 = *reinterpret_cast<const vec*>(r), w1 = *reinterpret_cast<const vec*>(r + NV),
+                    w2 = *reinterpret_cast<const vec*>(r + 2 * NV);
+#pragma GCC unroll 4
+          for (int jj = 0; jj < J; ++jj) {
+            const T c = x[k * L + j0 + jj];
+            acc[0][jj] += w0 * c, acc[1][jj] += w1 * c, acc[2][jj] += w2 * c;
+          }
+        }
+        for (int v = 0; v < V; ++v)
+          for (int jj = 0; jj < J; ++jj)
+            for (int l = 0; l < NV; ++l) out[(g0 + v * NV + l) * L + j0 + jj] = acc[v][jj][l];
+      }
+    for (; g0 < G; ++g0)
+      for (int64_t j = 0; j < L; ++j) {
+        T acc = T(0);
+        for (int64_t k = 0; k < K; ++k) acc += W[k * G + g0] * x[k * L + j];
+        out[g0 * L + j] = acc;
+      }
+  }
+
   // layer l's tangent step t for the A directions in `da` (the first Ap carried in dzp (C+3, B, Ap)):
   // fastcell's tangent_block with the directions as its batch axis (one call per block, not per block
   // and direction), so the step's states are laid out once per direction and dzp's fresh columns are 0
@@ -432,59 +489,43 @@ struct GatedNet : Linearisation {
 
   // layer l's tangent step t for all L lanes of da8 (tangent_block's equations, one block at a time,
   // the step's states as scalars): dz (C+3, B, L) and dh (H, L) out; dzp the previous step's (t > 0)
-  __attribute__((noinline)) void tangent_lanes(int l, int64_t t, const T* __restrict dzp, T* __restrict dz, T* __restrict dh, const T* P,
-                     const T* V) const {
+  __attribute__((noinline)) void tangent_lanes(int l, int64_t t, const T* __restrict dzp, T* __restrict dz,
+                                                T* __restrict dh, const T* P, const T* V) const {
     const T* __restrict Zt = &Z[l][t * (C + 3) * B];
     const T* __restrict CSt = &CS[l][t * 2 * C * B];
     const T* __restrict TAUt = &TAU[l][t * C * B];
     const T* __restrict d = da8.data();
     for (int64_t b = 0; b < B; ++b) {
       const T zi = Zt[C * B + b], zf = Zt[(C + 1) * B + b], zo = Zt[(C + 2) * B + b];
-      T* __restrict di = dz + (C * B + b) * L;
-      T* __restrict df = dz + ((C + 1) * B + b) * L;
-      T* __restrict dom = dz + ((C + 2) * B + b) * L;
-      for (int64_t n = 0; n < L; ++n) di[n] = d[b * L + n], df[n] = d[(B + b) * L + n], dom[n] = d[(2 * B + b) * L + n];
+      lanes di = ld(d + b * L), df = ld(d + (B + b) * L), dom = ld(d + (2 * B + b) * L);
       if (dzp) {  // add_links_of_prev: s_{t-1}'s tangent through the peepholes, the gates' through the links
         for (int64_t c = 0; c < C; ++c) {
-          const T pi = P[c * B + b], pf = P[(C + c) * B + b];
-          const T* __restrict sp = dzp + (c * B + b) * L;
-          for (int64_t n = 0; n < L; ++n) di[n] += pi * sp[n], df[n] += pf * sp[n];
+          const lanes sp = ld(dzp + (c * B + b) * L);
+          di += P[c * B + b] * sp, df += P[(C + c) * B + b] * sp;
         }
         if (V) {
           for (int64_t j = 0; j < 3; ++j) {
-            const T vi = V[j * B + b], vf = V[(3 + j) * B + b];
-            const T* __restrict g = dzp + ((C + j) * B + b) * L;
-            for (int64_t n = 0; n < L; ++n) di[n] += vi * g[n], df[n] += vf * g[n];
+            const lanes g = ld(dzp + ((C + j) * B + b) * L);
+            di += V[j * B + b] * g, df += V[(3 + j) * B + b] * g;
           }
-          const T vo = V[8 * B + b];
-          const T* __restrict g = dzp + ((C + 2) * B + b) * L;
-          for (int64_t n = 0; n < L; ++n) dom[n] += vo * g[n];
+          dom += V[8 * B + b] * ld(dzp + ((C + 2) * B + b) * L);
         }
       }
-      for (int64_t n = 0; n < L; ++n) di[n] *= zi * (T(1) - zi), df[n] *= zf * (T(1) - zf);
+      di *= zi * (T(1) - zi), df *= zf * (T(1) - zf);
       for (int64_t c = 0; c < C; ++c) {
         const T po = P[(2 * C + c) * B + b], cn = CSt[c * B + b], sprev = CSt[(C + c) * B + b];
         const T gain = zi * (T(1) - cn * cn);
-        const T* __restrict dac = d + ((3 + c) * B + b) * L;
-        const T* __restrict dsp = dzp ? dzp + (c * B + b) * L : nullptr;
-        T* __restrict ds = dz + (c * B + b) * L;
-        for (int64_t n = 0; n < L; ++n) {
-          T v = dac[n] * gain + di[n] * cn;
-          if (dzp) v += df[n] * sprev + zf * dsp[n];
-          ds[n] = v;
-          dom[n] += po * v;
-        }
+        lanes v = ld(d + ((3 + c) * B + b) * L) * gain + di * cn;
+        if (dzp) v += df * sprev + zf * ld(dzp + (c * B + b) * L);
+        st(dz + (c * B + b) * L, v);
+        dom += po * v;
       }
-      if (V) {
-        const T vi = V[6 * B + b], vf = V[7 * B + b];
-        for (int64_t n = 0; n < L; ++n) dom[n] += vi * di[n] + vf * df[n];
-      }
-      for (int64_t n = 0; n < L; ++n) dom[n] *= zo * (T(1) - zo);
+      if (V) dom += V[6 * B + b] * di + V[7 * B + b] * df;
+      dom *= zo * (T(1) - zo);
+      st(dz + (C * B + b) * L, di), st(dz + ((C + 1) * B + b) * L, df), st(dz + ((C + 2) * B + b) * L, dom);
       for (int64_t c = 0; c < C; ++c) {
         const T tau = TAUt[c * B + b], keep = zo * (T(1) - tau * tau);
-        const T* __restrict ds = dz + (c * B + b) * L;
-        T* __restrict out = dh + (c * B + b) * L;
-        for (int64_t n = 0; n < L; ++n) out[n] = dom[n] * tau + keep * ds[n];
+        st(dh + (c * B + b) * L, dom * tau + keep * ld(dz + (c * B + b) * L));
       }
     }
   }
@@ -493,19 +534,18 @@ struct GatedNet : Linearisation {
   __attribute__((noinline)) void tangents_in_lanes(double* J) {
     int cur = 0;
     for (int64_t t = 0; t < steps; ++t) {
-      if (t) matT(W1 + w * G, dh8[1].data(), H, L, da8.data());  // directions yet to enter are 0
+      if (t) matT_lanes(W1 + w * G, dh8[1].data(), H, da8.data());  // directions yet to enter are 0
       else std::fill(da8.begin(), da8.end(), T(0));
       for (int64_t g = 0; g < G; ++g)
         for (int64_t k = 0; k < w; ++k) da8[g * L + t * w + k] = W1[k * G + g] * inv[k];
       tangent_lanes(0, t, t ? dz8[0][1 - cur].data() : nullptr, dz8[0][cur].data(), dh8[0].data(), P1, V1);
-      matT(W2, dh8[0].data(), H, L, da8.data());
+      matT_lanes(W2, dh8[0].data(), H, da8.data());
       tangent_lanes(1, t, t ? dz8[1][1 - cur].data() : nullptr, dz8[1][cur].data(), dh8[1].data(), P2, V2);
       cur = 1 - cur;
     }
     for (int64_t k = 0; k < 9; ++k) {
-      T acc[L] = {};
-      for (int64_t h = 0; h < H; ++h)
-        for (int64_t n = 0; n < L; ++n) acc[n] += Wo[k * H + h] * dh8[1][h * L + n];
+      lanes acc = {};
+      for (int64_t h = 0; h < H; ++h) acc += Wo[k * H + h] * ld(&dh8[1][h * L]);
       for (int64_t j = 0; j < D; ++j) {
         const double v = double(acc[j] * out_std[k]);
         J[k * D + j] = std::isfinite(v) ? v : 0.0;
