@@ -105,7 +105,9 @@ def _default_start(arm: Arm) -> np.ndarray:
     return candidates[int(np.argmin(distance))] if fine.any() else mid
 
 
-POOL_BLOCK = 1024  # targets ranked against the pool at a time (a (block, pool) distance matrix)
+# targets ranked against the pool at a time: a (block, pool) distance matrix small enough to stay in the
+# cache and off fresh pages (1,024 x 4,096 float64 was 32 MB of page faults per call)
+POOL_BLOCK = 256
 
 
 def pool_starts(
@@ -124,6 +126,6 @@ def pool_starts(
     yy = (weights * y * y).sum(-1)  # (M,)
     out = []
     for z in targets.split(POOL_BLOCK):
-        d = yy[None] - 2.0 * (z * weights) @ y.T  # Σ w (z − y)² less the row constant Σ w z²
+        d = torch.addmm(yy, z * weights, y.T, alpha=-2.0)  # Σ w (z − y)² less the row constant Σ w z²
         out.append(pool_q[torch.topk(d, keep, dim=1, largest=False).indices])
     return torch.cat(out)
