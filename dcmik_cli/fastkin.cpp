@@ -436,15 +436,22 @@ struct GatedNet : Linearisation {
   }
 
   // matT for x (K, L), out (G, L) (the lanes' tangents): tiles of 3 vectors of outputs by 4 lanes, written
-  // out explicitly and out of line, so that the code does not hang on the compiler's inlining choices
+  // out explicitly and out of line, so that the code does not hang on the compiler's inlining choices.
+  // Only x's first `active` lanes can be non-zero (the directions that have entered): tiles of lanes past
+  // them are 0 without their products (half the lanes' work over a 7-step arm)
   typedef T vec __attribute__((vector_size(32), aligned(sizeof(T)), __may_alias__));
   __attribute__((noinline)) void matT_lanes(const T* __restrict W, const T* __restrict x, int64_t K,
-                                             T* __restrict out) const {
+                                             T* __restrict out, int64_t active) const {
     constexpr int NV = 32 / sizeof(T), V = 3, J = 4, M = V * NV;
     int64_t g0 = 0;
     for (; g0 + M <= G; g0 += M)
       for (int j0 = 0; j0 < L; j0 += J) {
         vec acc[V][J] = {};
+        if (j0 >= active) {
+          for (int64_t g = g0; g < g0 + M; ++g)
+            for (int jj = 0; jj < J; ++jj) out[g * L + j0 + jj] = T(0);
+          continue;
+        }
         for (int64_t k = 0; k < K; ++k) {
           const T* __restrict r = W + k * G + g0;
           const vec w0 = *reinterpret_cast<const vec*>(r), w1 = *reinterpret_cast<const vec*>(r + NV),
@@ -534,12 +541,12 @@ struct GatedNet : Linearisation {
   __attribute__((noinline)) void tangents_in_lanes(double* J) {
     int cur = 0;
     for (int64_t t = 0; t < steps; ++t) {
-      if (t) matT_lanes(W1 + w * G, dh8[1].data(), H, da8.data());  // directions yet to enter are 0
+      if (t) matT_lanes(W1 + w * G, dh8[1].data(), H, da8.data(), t * w);  // directions yet to enter are 0
       else std::fill(da8.begin(), da8.end(), T(0));
       for (int64_t g = 0; g < G; ++g)
         for (int64_t k = 0; k < w; ++k) da8[g * L + t * w + k] = W1[k * G + g] * inv[k];
       tangent_lanes(0, t, t ? dz8[0][1 - cur].data() : nullptr, dz8[0][cur].data(), dh8[0].data(), P1, V1);
-      matT_lanes(W2, dh8[0].data(), H, da8.data());
+      matT_lanes(W2, dh8[0].data(), H, da8.data(), (t + 1) * w);
       tangent_lanes(1, t, t ? dz8[1][1 - cur].data() : nullptr, dz8[1][cur].data(), dh8[1].data(), P2, V2);
       cur = 1 - cur;
     }
