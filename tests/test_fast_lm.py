@@ -56,6 +56,23 @@ def test_kernel_jacobian_matches_the_model(cell: str, dof: int, w: int, dtype: t
             np.testing.assert_allclose(J[:, :, j].numpy(), fd.detach().numpy(), rtol=0, atol=1e-6 * scale)
 
 
+def test_kernel_jacobian_of_a_panda_sized_model() -> None:
+    """The lanes' path at the bench model's shape (24 blocks of 3 cells, 7 steps of 1 joint value, float32):
+    every tile of matT_lanes, the tiles skipped before their directions enter, the float32 tanh."""
+    torch.manual_seed(1)
+    model = PoseModel(ModelConfig(cell="dcm", blocks=24, cells=3, step_width=1)).eval()
+    with torch.no_grad():
+        model.set_normalisation(torch.full((1,), 0.2), torch.full((1,), 1.5), torch.randn(9) * 0.1, torch.rand(9) + 0.5)
+    q = torch.rand(16, 7, dtype=torch.float64) * 5 - 2.5
+    net = fast_exact.model_tensors(model, 7, SolveConfig(method="lm"))
+    assert net is not None
+    J = fastkin.ops().net_jacobian(q, net)
+    _, J_model = model.jacobian(q, "forward")
+    scale = J_model.abs().max().item()
+    assert scale > 1e-3
+    np.testing.assert_allclose(J.numpy(), J_model.double().numpy(), rtol=0, atol=2e-5 * scale)
+
+
 def test_lm_solve_matches_the_loop(tiny_chain_model, monkeypatch) -> None:
     ck = load_checkpoint(tiny_chain_model)
     arm, model = ck.arm, ck.model
