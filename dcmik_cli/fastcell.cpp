@@ -19,6 +19,7 @@
 // (C+3 or C, B, Ap, N) those of z_{t-1} for the first Ap <= A directions (the others enter at this
 // step), dz (C+3, B, A, N) and dh (C·B, A, N) out.
 #include <ATen/ATen.h>
+#include <ATen/Parallel.h>
 #include <torch/library.h>
 
 namespace {
@@ -353,6 +354,128 @@ std::vector<at::Tensor> gated_jacobian(const at::Tensor& u, const at::Tensor& W1
   return {y, dY};
 }
 
+#ifndef DCMIK_FASTCELL_KERNELS_ONLY
+// The pool's forward pass (loop.py's start_pool): PoseModel.forward of the gated model `net` at the rows
+// of q (N, dof) float64, (N, 9) float64 out (`out_mean` the model's buffer). fused.py's gated_forward in
+// blocks of rows whose step buffers stay in the cache (step_forward's equations, the two layers' products
+// one addmm each), no Python between. Not in fastkin.cpp's build (which includes this file for its kernels):
+// its exact solver's code stays as it was, bit for bit.
+constexpr int64_t FORWARD_BLOCK = 128;
+
+// y = tanh(k x) (k = 1) or its sigmoid (k = 1/2: σ(x) = (1 + tanh(x/2)) / 2) over n values; float32 as one
+// vectorisable loop of Eigen's 13/6 rational fit on x clamped to ±7.9053 (within 6 ulp of tanh, 3.4e-7),
+// float64 through libm (σ as 1 / (1 + exp(-x)))
+template <typename T>
+__attribute__((noinline)) void activate(const T* __restrict x, T* __restrict y, int64_t n, bool sigmoid) {
+  if constexpr (sizeof(T) == 8) {
+    for (int64_t i = 0; i < n; ++i) y[i] = sigmoid ? T(1) / (T(1) + std::exp(-x[i])) : std::tanh(x[i]);
+  } else {  // in explicit 8-lane vectors (GCC did not vectorise the scalar loop), the tail through a copy
+    typedef float v8 __attribute__((vector_size(32), aligned(4), __may_alias__));
+    const float k = sigmoid ? 0.5f : 1.0f, lim = 7.90531110763549805f;
+    auto one = [&](v8 v) -> v8 {
+      v = k * v;
+      v = v < -lim ? -lim : v;
+      v = v > lim ? lim : v;
+      const v8 x2 = v * v;
+      v8 p = x2 * -2.76076847742355e-16f + 2.00018790482477e-13f;
+      p = p * x2 + -8.60467152213735e-11f;
+      p = p * x2 + 5.12229709037114e-08f;
+      p = p * x2 + 1.48572235717979e-05f;
+      p = p * x2 + 6.37261928875436e-04f;
+      p = p * x2 + 4.89352455891786e-03f;
+      v8 q = x2 * 1.19825839466702e-06f + 1.18534705686654e-04f;
+      q = q * x2 + 2.26843463243900e-03f;
+      q = q * x2 + 4.89352518554385e-03f;
+      const v8 t = v * p / q;
+      return sigmoid ? 0.5f + 0.5f * t : t;
+    };
+    int64_t i = 0;
+    for (; i + 8 <= n; i += 8) *reinterpret_cast<v8*>(y + i) = one(*reinterpret_cast<const v8*>(x + i));
+    if (i < n) {
+      v8 tail = {};
+      for (int64_t j = i; j < n; ++j) tail[j - i] = x[j];
+      tail = one(tail);
+      for (int64_t j = i; j < n; ++j) y[j] = tail[j - i];
+    }
+  }
+}
+
+// step_forward for N rows on plain buffers, the activations by `activate`
+template <typename T>
+__attribute__((noinline)) void step_rows(T* a, const T* zp, T* z, T* cs, T* tau, T* h, const T* P, const T* V,
+                                         int64_t B, int64_t C, int64_t N) {
+  if (zp) links_prev<T>(a, zp, P, V, B, C, N);
+  activate<T>(a, z + C * B * N, 2 * B * N, true);  // ι, φ
+  activate<T>(a + 3 * B * N, cs, C * B * N, false);  // cell inputs
+  cell_state<T>(a, z, cs, zp, P, V, B, C, N);
+  activate<T>(a + 2 * B * N, z + (C + 2) * B * N, B * N, true);  // ω
+  activate<T>(z, tau, C * B * N, false);
+  const T* o = z + (C + 2) * B * N;
+  for (int64_t c = 0; c < C; ++c)
+    for (int64_t b = 0; b < B; ++b)
+      for (int64_t n = 0; n < N; ++n) h[(c * B + b) * N + n] = o[b * N + n] * tau[(c * B + b) * N + n];
+}
+
+template <typename T>
+__attribute__((noinline)) void forward_block(const std::vector<at::Tensor>& net, const at::Tensor& out_mean,
+                                             const at::Tensor& q, int64_t w, at::Tensor y) {
+  const int64_t R = q.size(0), steps = q.size(1) / w, C = net[2].size(1), B = net[2].size(2), H = B * C;
+  const int64_t G = 3 * B + H;
+  const at::Tensor &W1 = net[0], &W2 = net[4];
+  const T* P[2] = {net[2].data_ptr<T>(), net[6].data_ptr<T>()};
+  const T* V[2] = {net[3].numel() ? net[3].data_ptr<T>() : nullptr, net[7].numel() ? net[7].data_ptr<T>() : nullptr};
+  const at::Tensor b1 = net[1].view({G, 1}), b2 = net[5].view({G, 1}), W1t = W1.t(), W2t = W2.t();
+  const auto opt = W1.options();
+  // (steps, w, R): the normalised step inputs, each step's (w, R) the top of layer 1's input
+  const at::Tensor u = ((q.to(W1.scalar_type()).view({R, steps, w}) - net[10]) / net[11]).permute({1, 2, 0});
+  at::Tensor x1 = at::empty({w + H, R}, opt), a = at::empty({G, R}, opt), h1 = at::empty({H, R}, opt);
+  at::Tensor zb = at::empty({2, 2, (C + 3) * B * R}, opt), cs = at::empty({2 * C * B * R}, opt);
+  at::Tensor tau = at::empty({C * B * R}, opt);
+  at::Tensor h2 = x1.narrow(0, w, H);  // layer 2's output: layer 1's input at the next step
+  T *A = a.data_ptr<T>(), *CS = cs.data_ptr<T>(), *TAU = tau.data_ptr<T>();
+  auto zs = [&](int l, int64_t t) { return zb.data_ptr<T>() + (l * 2 + t % 2) * (C + 3) * B * R; };
+  for (int64_t t = 0; t < steps; ++t) {
+    x1.narrow(0, 0, w).copy_(u[t]);
+    if (t) at::addmm_out(a, b1, W1t, x1);
+    else at::addmm_out(a, b1, W1t.narrow(1, 0, w), x1.narrow(0, 0, w));
+    step_rows<T>(A, t ? zs(0, t - 1) : nullptr, zs(0, t), CS, TAU, h1.data_ptr<T>(), P[0], V[0], B, C, R);
+    at::addmm_out(a, b2, W2t, h1);
+    step_rows<T>(A, t ? zs(1, t - 1) : nullptr, zs(1, t), CS, TAU, h2.data_ptr<T>(), P[1], V[1], B, C, R);
+  }
+  // PoseModel.out, then the denormalisation, in the model's dtype; float64 out
+  const at::Tensor yn = at::addmm(net[9], h2.t(), net[8].t());
+  y.copy_(yn * net[12] + out_mean);
+}
+
+// (N, 9) float64: the gated model `net` ([W1, b1, P1, V1, W2, b2, P2, V2, Wo, bo, in_mean, in_std,
+// out_std], fast_exact.model_tensors' list: V empty for the LSTM)'s poses at q (N, dof) (loop.py's start pool)
+at::Tensor gated_forward_rows(const at::Tensor& q_in, at::TensorList net_in, const at::Tensor& out_mean_in) {
+  TORCH_CHECK(net_in.size() == 13, "fastcell: a gated model is 13 tensors");
+  const auto dt = net_in[0].scalar_type();
+  TORCH_CHECK(dt == at::kFloat || dt == at::kDouble, "fastcell: a float model");
+  std::vector<at::Tensor> net;
+  for (const at::Tensor& x : net_in) {
+    TORCH_CHECK(!x.numel() || (x.scalar_type() == dt && x.device().is_cpu()), "fastcell: model tensors");
+    net.push_back(x.contiguous());
+  }
+  const at::Tensor q = q_in.to(at::kDouble).contiguous();
+  const int64_t N = q.size(0), dof = q.size(1), w = net[10].numel();
+  TORCH_CHECK(w > 0 && dof % w == 0 && net[0].size(1) == 3 * net[2].size(2) + net[2].size(1) * net[2].size(2),
+              "fastcell: model shapes");
+  const at::Tensor out_mean = out_mean_in.to(dt).contiguous();
+  at::Tensor y = at::empty({N, 9}, q.options());
+  const int64_t blocks = (N + FORWARD_BLOCK - 1) / FORWARD_BLOCK;
+  at::parallel_for(0, blocks, 1, [&](int64_t k0, int64_t k1) {
+    for (int64_t k = k0; k < k1; ++k) {
+      const int64_t r0 = k * FORWARD_BLOCK, R = std::min(FORWARD_BLOCK, N - r0);
+      if (dt == at::kFloat) forward_block<float>(net, out_mean, q.narrow(0, r0, R), w, y.narrow(0, r0, R));
+      else forward_block<double>(net, out_mean, q.narrow(0, r0, R), w, y.narrow(0, r0, R));
+    }
+  });
+  return y;
+}
+#endif
+
 }  // namespace
 
 #ifndef DCMIK_FASTCELL_KERNELS_ONLY  // fastkin.cpp includes the kernels alone
@@ -360,6 +483,7 @@ TORCH_LIBRARY(dcmik_fastcell, m) {
   m.def("step_forward(Tensor(a!) a, Tensor? zp, Tensor(b!) z, Tensor(c!) cs, Tensor(d!) tau, Tensor(e!) h, Tensor P, Tensor? V) -> ()");
   m.def("step_tangent(Tensor da, Tensor? dzp, Tensor z, Tensor cs, Tensor tau, Tensor P, Tensor? V, Tensor(a!) dz, Tensor(b!) dh) -> ()");
   m.def("gated_jacobian(Tensor u, Tensor W1, Tensor b1, Tensor P1, Tensor? V1, Tensor W2, Tensor b2, Tensor P2, Tensor? V2, Tensor Wo, Tensor bo, Tensor inv_std) -> Tensor[]");
+  m.def("gated_forward_rows(Tensor q, Tensor[] net, Tensor out_mean) -> Tensor");
   m.def("step_backward(Tensor dh, Tensor? dz, Tensor z, Tensor cs, Tensor tau, Tensor P, Tensor? V, Tensor(a!) da, Tensor(b!)? dzp) -> ()");
 }
 
@@ -368,5 +492,6 @@ TORCH_LIBRARY_IMPL(dcmik_fastcell, CPU, m) {
   m.impl("step_backward", &step_backward);
   m.impl("step_tangent", &step_tangent);
   m.impl("gated_jacobian", &gated_jacobian);
+  m.impl("gated_forward_rows", &gated_forward_rows);
 }
 #endif

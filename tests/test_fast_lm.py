@@ -73,6 +73,34 @@ def test_kernel_jacobian_of_a_panda_sized_model() -> None:
     np.testing.assert_allclose(J.numpy(), J_model.double().numpy(), rtol=0, atol=2e-5 * scale)
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize(
+    "cell, dof, w, blocks, cells",
+    [("dcm", 7, 1, 5, 2), ("lstm", 7, 1, 5, 2), ("dcm", 6, 3, 5, 2), ("dcm", 7, 1, 24, 3)],
+)
+def test_kernel_forward_matches_the_model(
+    cell: str, dof: int, w: int, blocks: int, cells: int, dtype: torch.dtype
+) -> None:
+    """The start pool's compiled forward pass (gated_forward_rows): PoseModel.forward within float32
+    rounding (its activations a rational fit), in blocks of 128 rows and a short last one."""
+    torch.manual_seed(2)
+    model = PoseModel(ModelConfig(cell=cell, blocks=blocks, cells=cells, step_width=w)).to(dtype).eval()
+    with torch.no_grad():
+        model.set_normalisation(torch.full((w,), 0.1), torch.full((w,), 1.7), torch.randn(9) * 0.1, torch.rand(9) + 0.5)
+    q = torch.rand(301, dof, dtype=torch.float64) * 6 - 3
+    forward = fast_exact.pool_forward(model, dof)
+    assert forward is not None
+    y = forward(q)
+    with torch.no_grad():
+        ref = model(q)
+    assert y.dtype == torch.float64 and y.shape == (301, 9)
+    scale = ref.abs().max().item()
+    np.testing.assert_allclose(y.numpy(), ref.numpy(), rtol=0, atol=(1e-5 if dtype == torch.float32 else 1e-12) * scale)
+    np.testing.assert_array_equal(forward(q).numpy(), y.numpy())  # the same pool, the same poses
+    np.testing.assert_allclose(forward(q[:5]).numpy(), y[:5].numpy(), rtol=0, atol=1e-5 * scale)
+    assert fast_exact.pool_forward(_model("rnn", 7, 1), 7) is None  # not a gated cell: the model's own pass
+
+
 def test_lm_solve_matches_the_loop(tiny_chain_model, monkeypatch) -> None:
     ck = load_checkpoint(tiny_chain_model)
     arm, model = ck.arm, ck.model

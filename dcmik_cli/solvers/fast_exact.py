@@ -32,6 +32,8 @@ from dcmik_cli.lazytorch import torch
 from dcmik_cli.solvers.config import PAD_LIMIT, RESTART_STREAM, STALL_GAIN, STALL_REL, SolveConfig, SolveResult
 
 if TYPE_CHECKING:
+    from collections.abc import Callable
+
     from torch import Tensor
 
 # lm: the kernel evaluates the model one row at a time, the loop all rows in one batched pass per
@@ -99,15 +101,36 @@ def plain_eligible(arm: Any, config: SolveConfig, device: Any, pose_source: Any)
 def model_tensors(model: Any, dof: int, config: SolveConfig) -> list[Tensor] | None:
     """The kernel's description of an lm solve's model: ``[W1, b1, P1, V1, W2, b2, P2, V2, Wo, bo,
     in_mean, in_std, out_std]`` (``V`` empty for the LSTM), or ``None`` where the loop must run it."""
+    if not (config.feedback and config.inner_steps == 1):
+        return None
+    if not _gated(model) or dof % model.config.step_width or model.jacobian_mode(dof) != "forward":
+        return None
+    return _net_tensors(model)
+
+
+def _gated(model: Any) -> bool:
     from dcmik_cli.model import PoseModel
     from dcmik_cli.recurrent.gated import GatedCell
 
-    if not isinstance(model, PoseModel) or not isinstance(model.cell, GatedCell):
+    return isinstance(model, PoseModel) and isinstance(model.cell, GatedCell)
+
+
+def pool_forward(model: Any, dof: int) -> Callable[[Tensor], Tensor] | None:
+    """``model``'s forward pass ``q (M, dof) -> (M, 9)`` float64 through fastcell's kernel (``gated_forward_rows``:
+    PoseModel.forward within float32 rounding, in cached blocks of rows, the activations a rational fit),
+    for lm's start pool; ``None`` where the model's own pass must run it (no kernel, not a gated CPU model)."""
+    from dcmik_cli import fastcell
+
+    if not _gated(model) or dof % model.config.step_width or fastcell.ops() is None:
         return None
-    if not (config.feedback and config.inner_steps == 1):
+    net = _net_tensors(model)
+    if net is None or model.out_mean.device.type != "cpu":
         return None
-    if dof % model.config.step_width or model.jacobian_mode(dof) != "forward":
-        return None
+    out_mean = model.out_mean.detach()
+    return lambda q: fastcell.ops().gated_forward_rows(q, net, out_mean)
+
+
+def _net_tensors(model: Any) -> list[Tensor] | None:
     params = [*model.cell.params(model), model.in_mean, model.in_std, model.out_std]
     dtype = params[0].dtype  # type: ignore[union-attr]
     if dtype not in (torch.float32, torch.float64):

@@ -432,7 +432,9 @@ def start_pool(
     pool_q = torch.as_tensor(lo + u * (hi - lo), dtype=f64, device=dev)
     pool_q[:, ~free] = base[0, ~free]
     weights = pose_weights(config.rot_weight, f64, dev, config.position_only)
-    ranked = pool_starts(pool_q, model, z, weights, (0 if given else 1) + POOL_DRAWS * config.restarts)
+    compiled = fast_exact.pool_forward(model, arm.dof) if dev.type == "cpu" else None
+    keep = (0 if given else 1) + POOL_DRAWS * config.restarts
+    ranked = pool_starts(pool_q, compiled or model, z, weights, keep)
     ranked[:, :, ~free] = base[:, None, ~free]
     return ranked.contiguous()
 
