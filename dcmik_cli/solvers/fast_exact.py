@@ -280,12 +280,20 @@ def plain_kernel(
     )
     if rc != 0:
         return None
-    a, b = N * dof, N * (dof + 9)
-    q = f[:a].reshape(N, dof)
+    result = buffers_result(f, n, t, N, dof, L, t0)
     if _full_turns(arm):  # as exact_solve does: whole turns moved to the equivalent nearest the start
-        q = nearest_equivalent_array(arm, q, np.minimum(np.maximum(base, lo), hi))
+        result.q = nearest_equivalent_array(arm, result.q, np.minimum(np.maximum(base, lo), hi))
+    return result
+
+
+def buffers_result(f: np.ndarray, n: np.ndarray, t: np.ndarray, N: int, dof: int, L: int, t0: float) -> SolveResult:
+    """The plain C solves' outputs as a :class:`SolveResult` (views, no copies): ``f`` float64 = ``q (N, dof)``,
+    ``pose (N, 9)``, ``pos_err (N)``, ``rot_err (N)``, then whatever the caller asked for besides; ``n`` int64 =
+    iterations, restart, plant queries, converged, stalled (``N`` each); ``t`` = the curve (``L``), then each
+    target's (``L, N``)."""
+    a, b = N * dof, N * (dof + 9)
     return SolveResult(
-        q=q,
+        q=f[:a].reshape(N, dof),
         pose=f[a:b].reshape(N, 9),
         pos_err=f[b : b + N],
         rot_err=f[b + N : b + 2 * N],
@@ -296,7 +304,7 @@ def plain_kernel(
         seconds=time.perf_counter() - t0,
         restart=n[N : 2 * N],
         plant_queries=n[2 * N : 3 * N],
-        stalled=n[4 * N :].astype(bool),
+        stalled=n[4 * N : 5 * N].astype(bool),
     )
 
 
@@ -398,21 +406,6 @@ class MetresSolve:
         )
         if rc != 0:
             return None
-        a, b, c = N * d, N * (d + 9), N * (d + 11)
-        q, pose, pos_err, rot_err = f[:a], f[a:b], f[b : b + N], f[b + N : c]
+        c = N * (d + 11)
         xyzquat, targets = f[c : c + 7 * N], f[c + 7 * N :]
-        result = SolveResult(
-            q=q.reshape(N, d),
-            pose=pose.reshape(N, 9),
-            pos_err=pos_err,
-            rot_err=rot_err,
-            iterations=n[:N],
-            converged=n[3 * N : 4 * N].astype(bool),
-            mse_curve=t[:L],
-            trace_mse=t[L:].reshape(L, N),
-            seconds=time.perf_counter() - t0,
-            restart=n[N : 2 * N],
-            plant_queries=n[2 * N : 3 * N],
-            stalled=n[4 * N :].astype(bool),
-        )
-        return result, xyzquat.reshape(N, 7), targets.reshape(N, 9)
+        return buffers_result(f, n, t, N, d, L, t0), xyzquat.reshape(N, 7), targets.reshape(N, 9)
