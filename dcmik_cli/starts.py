@@ -25,17 +25,28 @@ if TYPE_CHECKING:
 
 def velocity_jacobian(arm: Arm, q: Tensor) -> Tensor:
     """The geometric Jacobian ``(N, 6, dof)`` of the end effector at ``q (N, dof)``, float64: rows 0-2
-    the linear velocity in arm lengths per joint unit, rows 3-5 the angular velocity, in the base frame.
-
-    From the arm's Jacobian of the 9-vector (``∂p/∂q``, ``∂z/∂q = ω × z``, ``∂x/∂q = ω × x``):
-    ``ω = z × ∂z/∂q + z (y · ∂x/∂q)``, with ``y = z × x``.
-    """
+    the linear velocity in arm lengths per joint unit, rows 3-5 the angular velocity, in the base frame
+    (:func:`velocity_of` on the arm's Jacobian of the 9-vector)."""
     pose, J = arm.jacobian(q.to(torch.float64))  # (N, 9), (N, 9, dof)
+    return torch.from_numpy(velocity_of(pose.detach().cpu().numpy(), J.detach().cpu().numpy())).to(q.device)
+
+
+def velocity_of(pose: np.ndarray, J: np.ndarray) -> np.ndarray:
+    """The geometric Jacobian ``(N, 6, dof)`` from the 9-vector pose ``(N, 9)`` and its Jacobian ``(N, 9,
+    dof)`` (``∂p/∂q``, ``∂z/∂q = ω × z``, ``∂x/∂q = ω × x``): ``ω = z × ∂z/∂q + z (y · ∂x/∂q)``, with
+    ``y = z × x``."""
     z, x = pose[:, 3:6, None], pose[:, 6:9, None]
-    y = torch.linalg.cross(z, x, dim=1)
+    y = np.cross(z, x, axis=1)
     dz, dx = J[:, 3:6], J[:, 6:9]
-    omega = torch.linalg.cross(z.expand_as(dz), dz, dim=1) + z * (y * dx).sum(1, keepdim=True)
-    return torch.cat([J[:, :3], omega], dim=1)
+    omega = np.cross(np.broadcast_to(z, dz.shape), dz, axis=1) + z * (y * dx).sum(1, keepdims=True)
+    return np.concatenate([J[:, :3], omega], axis=1)
+
+
+def manipulability_of(V: np.ndarray) -> np.ndarray:
+    """Yoshikawa's measure ``sqrt(det(V Vᵀ))`` ``(N,)`` of velocity Jacobians ``V (N, 6, dof)``;
+    ``sqrt(det(Vᵀ V))`` for fewer than six joint values. 0: singular."""
+    VV = V @ V.transpose(0, 2, 1) if V.shape[2] >= 6 else V.transpose(0, 2, 1) @ V
+    return np.sqrt(np.maximum(np.linalg.det(VV), 0.0))
 
 
 START_SEED = 0x57A27  # the seeded candidates of the default start: one fixed draw, so every run starts alike
@@ -45,30 +56,18 @@ SINGULAR_SHARE = 0.5  # a start less manipulable than half the arm's typical pos
 
 
 def manipulability(arm: Arm, q: Tensor) -> Tensor:
-    """Yoshikawa's measure ``sqrt(det(J Jᵀ))`` ``(N,)`` of the velocity Jacobian (arm lengths, radians)
-    at ``q (N, dof)``; ``sqrt(det(Jᵀ J))`` for arms of fewer than six joint values. 0: singular."""
-    J = velocity_jacobian(arm, q)
-    JJ = J @ J.transpose(1, 2) if arm.dof >= 6 else J.transpose(1, 2) @ J
-    return torch.sqrt(torch.clamp(torch.linalg.det(JJ), min=0.0))
+    """Yoshikawa's measure ``(N,)`` (:func:`manipulability_of`) of the velocity Jacobian (arm lengths,
+    radians) at ``q (N, dof)``."""
+    return torch.from_numpy(manipulability_of(velocity_jacobian(arm, q).cpu().numpy())).to(q.device)
 
 
 def manipulability_array(arm: Arm, q: np.ndarray) -> np.ndarray | None:
     """:func:`manipulability` of ``q (N, dof)`` on numpy, the kinematics from the plain compiled library
-    (:func:`dcmik_cli.fastkin.plain_fk_jac`: the extension's numbers), or ``None`` without it. The same
-    steps as :func:`velocity_jacobian` and :func:`manipulability`, equal to rounding."""
+    (:func:`dcmik_cli.fastkin.plain_fk_jac`: the extension's numbers), or ``None`` without it."""
     from dcmik_cli import fastkin
 
     kin = fastkin.plain_fk_jac(arm, q)
-    if kin is None:
-        return None
-    pose, J = kin
-    z, x = pose[:, 3:6, None], pose[:, 6:9, None]
-    y = np.cross(z, x, axis=1)
-    dz, dx = J[:, 3:6], J[:, 6:9]
-    omega = np.cross(np.broadcast_to(z, dz.shape), dz, axis=1) + z * (y * dx).sum(1, keepdims=True)
-    V = np.concatenate([J[:, :3], omega], axis=1)
-    VV = V @ V.transpose(0, 2, 1) if arm.dof >= 6 else V.transpose(0, 2, 1) @ V
-    return np.sqrt(np.maximum(np.linalg.det(VV), 0.0))
+    return None if kin is None else manipulability_of(velocity_of(*kin))
 
 
 def default_start(arm: Arm) -> np.ndarray:
