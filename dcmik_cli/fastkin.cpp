@@ -1157,7 +1157,7 @@ int64_t solve_metres(const NetSpec* net, const double* chain, int64_t dof, const
 // settings of fparams `f` and iparams `n`, the first target's index `first`), written as solve_metres
 // writes it: float64 `fb` [q (N, dof), pose (N, 9), pos_err, rot_err (N)], int64 `nb` [iterations,
 // restart, queries, converged, stalled (N each)], float64 `tb` [curve (tlen), trace (tlen, N)]; whole
-// turns are the caller's (fast_exact.plain_solve). Returns 0, or 2 on shapes it cannot take (tlen must
+// turns are the caller's (fast_exact.plain_kernel). Returns 0, or 2 on shapes it cannot take (tlen must
 // be iterations + 1, at most pad_limit: longer runs take the extension's exact_solve).
 int64_t solve_nine(const double* chain, int64_t dof, const double* tp, int64_t N, const double* b, int64_t R,
                    const double* lo, const double* hi, const bool* free, const double* weights, const double* gains,
@@ -1243,7 +1243,7 @@ extern "C" __attribute__((visibility("default"))) int64_t dcmik_exact_solve_metr
                       tlen);
 }
 
-// solve_nine (fast_exact.plain_solve: the application layer's exact solve without torch)
+// solve_nine (fast_exact.plain_kernel: the application layer's exact solve without torch)
 extern "C" __attribute__((visibility("default"))) int64_t dcmik_exact_solve_nine(
     const double* chain, int64_t dof, const double* targets, int64_t N, const double* b, int64_t R, const double* lo,
     const double* hi, const bool* free, const double* weights, const double* gains, const double* f, const int64_t* n,

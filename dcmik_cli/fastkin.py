@@ -16,7 +16,7 @@ The same source is built a second time as a plain shared library, without torch'
 ``DCMIK_CACHE_DIR`` or ``~/.cache/dcmik`` by the source's and the flags' hash): its ``extern "C"``
 functions (the exact solve of 9-vectors, the kinematics, the pose conversion) on numpy buffers, through
 :mod:`ctypes`, so that an exact solve without a model or a plant never imports torch (issue 21's
-start-up; :func:`dcmik_cli.solvers.fast_exact.plain_solve`). Where it cannot be built, or with
+start-up; :func:`dcmik_cli.solvers.fast_exact.plain_kernel`). Where it cannot be built, or with
 ``DCMIK_FASTKIN_PLAIN=0`` (or ``DCMIK_FASTKIN=0``), everything takes the extension as before.
 """
 
@@ -216,8 +216,8 @@ def source_tag() -> str:
 def chain_tensor(arm: Any) -> Tensor | None:
     """The arm's serial chain as the kernels take it, ``(dof + 1, 16)`` float64 (``fastkin.cpp``), made
     once per arm (arms are frozen and hashable); ``None`` for an arm without one."""
-    chain = arm.serial_chain()
-    return None if chain is None else torch.from_numpy(np.ascontiguousarray(chain, dtype=np.float64))
+    chain = chain_array(arm)
+    return None if chain is None else torch.from_numpy(chain)
 
 
 def usable(arm: Any, q: Tensor) -> Tensor | None:
