@@ -160,23 +160,23 @@ def _limits(arm: Any) -> tuple[Tensor, Tensor]:
 
 
 @functools.lru_cache(maxsize=256)
-def _settings(arm: Any, config: SolveConfig, constants: tuple[tuple[str, float], ...]) -> tuple[Tensor, ...]:
+def _settings(arm: Any, config: SolveConfig) -> tuple[Tensor, ...]:
     """The kernel's per-call constants as tensors (:func:`_settings_arrays`)."""
-    return tuple(torch.from_numpy(a) for a in _settings_arrays(arm, config, constants))
+    return tuple(torch.from_numpy(a) for a in _settings_arrays(arm, config))
 
 
 @functools.lru_cache(maxsize=256)
-def _settings_arrays(arm: Any, config: SolveConfig, constants: tuple[tuple[str, float], ...]) -> tuple[np.ndarray, ...]:
+def _settings_arrays(arm: Any, config: SolveConfig) -> tuple[np.ndarray, ...]:
     """The kernel's per-call constants ``(free, weights, gains, fparams, iparams)``, C-contiguous arrays
-    made once per arm and settings (both frozen and hashable)."""
-    c = dict(constants)
+    made once per arm and settings (both frozen and hashable), with the loop's own constants (the stall
+    stop's ``STALL_GAIN`` and ``STALL_REL``, ``RESTART_STREAM``, ``PAD_LIMIT``)."""
     free = np.ones(arm.dof, dtype=np.bool_)
     free[list(config.lock)] = False
     w = np.full(9, 0.0 if config.position_only else float(config.rot_weight))
     w[:3] = 1.0
     gains = np.full(9, float(config.gamma_rot))
     gains[:3] = config.gamma_pos
-    fparams = [config.damping, config.pos_tol, config.rot_tol, c["stall_gain"], c["stall_rel"], config.position_only]
+    fparams = [config.damping, config.pos_tol, config.rot_tol, STALL_GAIN, STALL_REL, config.position_only]
     iparams = [
         config.lazy_restarts,
         0,  # the number of targets: an argument of the call
@@ -185,9 +185,9 @@ def _settings_arrays(arm: Any, config: SolveConfig, constants: tuple[tuple[str, 
         config.patience,
         config.stall_iterations,
         config.seed,
-        c["restart_stream"],
+        RESTART_STREAM,
         0,  # the first target's index: an argument of the call
-        c["pad_limit"],
+        PAD_LIMIT,
         config.jacobian_every,  # lm (the API's per-call path reads the first ten)
     ]
     return (
@@ -205,18 +205,16 @@ def exact_solve(
     targets: Tensor,
     base: Tensor,
     first_target: int,
-    constants: dict[str, float],
     t0: float,
     model: Any = None,
     pool: Tensor | None = None,
     pool_offset: int = 0,
 ) -> SolveResult:
     """The solve of ``targets (N, 9)`` from the base starts ``base (N or 1, dof)`` (projected onto the
-    limits in the kernel), restarts drawn from the loop's streams. ``constants``: the loop's
-    ``stall_gain``, ``stall_rel``, ``restart_stream`` and ``pad_limit``; ``model``: lm's (``eligible``);
+    limits in the kernel), restarts drawn from the loop's streams; ``model``: lm's (``eligible``);
     ``pool``: lm's ranked start pool ``(N, keep, dof)`` (the loop's ``start_pool``), restart ``k``'s
     ``a``-th beginning from member ``k - pool_offset + restarts · a``."""
-    free, weights, gains, fparams, iparams = _settings(arm, config, tuple(sorted(constants.items())))
+    free, weights, gains, fparams, iparams = _settings(arm, config)
     lower, upper = _limits(arm)
     args = (fastkin.chain_tensor(arm), targets, base, lower, upper, free, weights, gains, fparams, iparams)
     if config.method == "lm":
@@ -257,10 +255,7 @@ def plain_kernel(
     L = T + 1
     if L > PAD_LIMIT:
         return None
-    constants = {"stall_gain": STALL_GAIN, "stall_rel": STALL_REL, "restart_stream": RESTART_STREAM}
-    free, weights, gains, fparams, iparams = _settings_arrays(
-        arm, config, tuple(sorted({**constants, "pad_limit": PAD_LIMIT}.items()))
-    )
+    free, weights, gains, fparams, iparams = _settings_arrays(arm, config)
     lo, hi = _limits_array(arm)
     f, n, t = np.empty(N * (dof + 11)), np.empty(N * 5, dtype=np.int64), np.empty(L * (N + 1))
     rc = fastkin.plain_library().dcmik_exact_solve_nine(
@@ -327,10 +322,7 @@ class MetresSolve:
     ) -> None:
         import ctypes
 
-        constants = {"stall_gain": STALL_GAIN, "stall_rel": STALL_REL, "restart_stream": RESTART_STREAM}
-        free, weights, gains, fparams, iparams = _settings(
-            arm, config, tuple(sorted({**constants, "pad_limit": PAD_LIMIT}.items()))
-        )
+        free, weights, gains, fparams, iparams = _settings(arm, config)
         lower, upper = _limits(arm)
         self.arm, self.config, self.dof = arm, config, arm.dof
         self.base = np.ascontiguousarray(np.asarray(base, dtype=np.float64).reshape(1, arm.dof))

@@ -225,14 +225,12 @@ def solve(
     N, dof, starts, T = z.shape[0], arm.dof, config.restarts + 1, config.iterations
     check_memory(solve_bytes(arm, N * starts, config, model), solve_size(N, config), dev)
     if fast_exact.eligible(arm, config, dev, pose_source, model, N):  # this loop, compiled (fast_exact.py)
-        constants = {"stall_gain": STALL_GAIN, "stall_rel": STALL_REL, "restart_stream": RESTART_STREAM}
         base = z.new_tensor(default_start(arm))[None] if start is None else as_batch(start, dof, N, "start")
-        constants["pad_limit"] = PAD_LIMIT
         ranked = start_pool(arm, config, model, z, base, start is not None)
         if ranked is not None and start is None:
             base = ranked[:, 0].clone()
         offset = 0 if start is None else 1
-        result = fast_exact.exact_solve(arm, config, z, base, first_target, constants, t0, model, ranked, offset)
+        result = fast_exact.exact_solve(arm, config, z, base, first_target, t0, model, ranked, offset)
         if on_iteration is not None:
             on_iteration(T, 0)
         return result
