@@ -354,14 +354,7 @@ std::vector<at::Tensor> gated_jacobian(const at::Tensor& u, const at::Tensor& W1
   return {y, dY};
 }
 
-#ifndef DCMIK_FASTCELL_KERNELS_ONLY
-// The pool's forward pass (loop.py's start_pool): PoseModel.forward of the gated model `net` at the rows
-// of q (N, dof) float64, (N, 9) float64 out (`out_mean` the model's buffer). fused.py's gated_forward in
-// blocks of rows whose step buffers stay in the cache (step_forward's equations, the two layers' products
-// one addmm each), no Python between. Not in fastkin.cpp's build (which includes this file for its kernels):
-// its exact solver's code stays as it was, bit for bit.
-constexpr int64_t FORWARD_BLOCK = 128;
-
+// (shared with fastkin.cpp's GatedNet, which includes the kernels alone)
 // y = tanh(k x) (k = 1) or its sigmoid (k = 1/2: σ(x) = (1 + tanh(x/2)) / 2) over n values; float32 as one
 // vectorisable loop of Eigen's 13/6 rational fit on x clamped to ±7.9053 (within 6 ulp of tanh, 3.4e-7),
 // float64 through libm (σ as 1 / (1 + exp(-x)))
@@ -415,6 +408,14 @@ __attribute__((noinline)) void step_rows(T* a, const T* zp, T* z, T* cs, T* tau,
     for (int64_t b = 0; b < B; ++b)
       for (int64_t n = 0; n < N; ++n) h[(c * B + b) * N + n] = o[b * N + n] * tau[(c * B + b) * N + n];
 }
+
+#ifndef DCMIK_FASTCELL_KERNELS_ONLY
+// The pool's forward pass (loop.py's start_pool): PoseModel.forward of the gated model `net` at the rows
+// of q (N, dof) float64, (N, 9) float64 out (`out_mean` the model's buffer). fused.py's gated_forward in
+// blocks of rows whose step buffers stay in the cache (step_forward's equations, the two layers' products
+// one addmm each), no Python between. Not in fastkin.cpp's build (which includes this file for its kernels):
+// its exact solver's code stays as it was, bit for bit.
+constexpr int64_t FORWARD_BLOCK = 128;
 
 template <typename T>
 __attribute__((noinline)) void forward_block(const std::vector<at::Tensor>& net, const at::Tensor& out_mean,
@@ -474,6 +475,59 @@ at::Tensor gated_forward_rows(const at::Tensor& q_in, at::TensorList net_in, con
   });
   return y;
 }
+
+// The pool's ranking (starts.pool_starts): for each target z (N, 9), the indices of the `keep` poses of
+// y (M, 9) nearest in Σ w (z − y)², nearest first, as its addmm (yy − 2 (z w)·yᵀ, the row constant Σ w z²
+// left out) and topk, without the (N, M) distance matrix: each target scans y's columns, 4 at a time, and
+// inserts into its short sorted list only what beats the list's last (ties: the earlier member first)
+typedef double v4d __attribute__((vector_size(32), aligned(8), __may_alias__));
+
+at::Tensor pool_rank(const at::Tensor& y_in, const at::Tensor& z_in, const at::Tensor& w_in, int64_t keep) {
+  TORCH_CHECK(y_in.dim() == 2 && y_in.size(1) == 9 && z_in.dim() == 2 && z_in.size(1) == 9 && w_in.numel() == 9,
+              "fastcell: pool_rank shapes");
+  const at::Tensor yT = y_in.to(at::kDouble).t().contiguous(), z = z_in.to(at::kDouble).contiguous();
+  const at::Tensor w = w_in.to(at::kDouble).contiguous();
+  const int64_t M = yT.size(1), N = z.size(0);
+  keep = std::max<int64_t>(0, std::min(keep, M));
+  const double *Y = yT.data_ptr<double>(), *Z = z.data_ptr<double>(), *Wt = w.data_ptr<double>();
+  std::vector<double> yy(M, 0.0);
+  for (int64_t k = 0; k < 9; ++k)
+    for (int64_t m = 0; m < M; ++m) yy[m] += Wt[k] * Y[k * M + m] * Y[k * M + m];
+  at::Tensor out = at::empty({N, keep}, z.options().dtype(at::kLong));
+  int64_t* O = out.data_ptr<int64_t>();
+  at::parallel_for(0, N, 16, [&](int64_t n0, int64_t n1) {
+    std::vector<double> bd(keep + 1);
+    std::vector<int64_t> bi(keep + 1);
+    for (int64_t n = n0; n < n1; ++n) {
+      double zw[9];
+      for (int64_t k = 0; k < 9; ++k) zw[k] = Z[n * 9 + k] * Wt[k];
+      int64_t filled = 0;
+      double worst = std::numeric_limits<double>::infinity();  // the list's last, once it is full
+      auto offer = [&](double v, int64_t m) {
+        if (keep == 0 || !(v < worst || filled < keep)) return;
+        int64_t j = filled < keep ? filled++ : keep - 1;
+        for (; j > 0 && v < bd[j - 1]; --j) bd[j] = bd[j - 1], bi[j] = bi[j - 1];
+        bd[j] = v, bi[j] = m;
+        if (filled == keep) worst = bd[keep - 1];
+      };
+      int64_t m = 0;
+      for (; m + 4 <= M; m += 4) {  // 4 members at a time, their 9 products in registers
+        v4d acc = {};
+        for (int64_t k = 0; k < 9; ++k) acc += zw[k] * *reinterpret_cast<const v4d*>(Y + k * M + m);
+        const v4d v = *reinterpret_cast<const v4d*>(&yy[m]) - 2.0 * acc;
+        if (filled == keep && !(v[0] < worst || v[1] < worst || v[2] < worst || v[3] < worst)) continue;
+        for (int l = 0; l < 4; ++l) offer(v[l], m + l);
+      }
+      for (; m < M; ++m) {
+        double acc = 0.0;
+        for (int64_t k = 0; k < 9; ++k) acc += zw[k] * Y[k * M + m];
+        offer(yy[m] - 2.0 * acc, m);
+      }
+      std::copy(bi.begin(), bi.begin() + keep, O + n * keep);
+    }
+  });
+  return out;
+}
 #endif
 
 }  // namespace
@@ -484,6 +538,7 @@ TORCH_LIBRARY(dcmik_fastcell, m) {
   m.def("step_tangent(Tensor da, Tensor? dzp, Tensor z, Tensor cs, Tensor tau, Tensor P, Tensor? V, Tensor(a!) dz, Tensor(b!) dh) -> ()");
   m.def("gated_jacobian(Tensor u, Tensor W1, Tensor b1, Tensor P1, Tensor? V1, Tensor W2, Tensor b2, Tensor P2, Tensor? V2, Tensor Wo, Tensor bo, Tensor inv_std) -> Tensor[]");
   m.def("gated_forward_rows(Tensor q, Tensor[] net, Tensor out_mean) -> Tensor");
+  m.def("pool_rank(Tensor y, Tensor z, Tensor w, int keep) -> Tensor");
   m.def("step_backward(Tensor dh, Tensor? dz, Tensor z, Tensor cs, Tensor tau, Tensor P, Tensor? V, Tensor(a!) da, Tensor(b!)? dzp) -> ()");
 }
 
@@ -493,5 +548,6 @@ TORCH_LIBRARY_IMPL(dcmik_fastcell, CPU, m) {
   m.impl("step_tangent", &step_tangent);
   m.impl("gated_jacobian", &gated_jacobian);
   m.impl("gated_forward_rows", &gated_forward_rows);
+  m.impl("pool_rank", &pool_rank);
 }
 #endif

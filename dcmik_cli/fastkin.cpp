@@ -328,8 +328,9 @@ struct GatedNet : Linearisation {
   int64_t w, B, C, H, G, steps, D;
   const T *W1, *b1, *P1, *V1, *W2, *b2, *P2, *V2, *Wo, *in_mean, *in_std, *out_std;
   std::vector<T> Z[2], CS[2], TAU[2], HB[2], a, u, x1, inv, da, dz[2][2], dh[2], zr, csr, taur, dzr;
-  // arms of at most L joint values: every direction in one lane of L from the first step (zero until it
-  // enters), so each tangent operation is one vector operation (tangent_lanes)
+  // arms of at most L joint values: direction j in lane j of lane-major buffers (da8 (L, G), dz8 (L, (C+3)·B),
+  // dh8 (L, H)), each lane's units contiguous, so the tangent steps are vector operations over units
+  // (tangent_lanes) and the products store whole vectors (matT_lanes)
   static constexpr int64_t L = 8;
   std::vector<T> da8, dz8[2][2], dh8[2];
 
@@ -351,50 +352,13 @@ struct GatedNet : Linearisation {
     }
     zr.resize((C + 3) * B * D), csr.resize(2 * C * B * D), taur.resize(C * B * D), dzr.resize((C + 3) * B * D);
     for (int64_t k = 0; k < w; ++k) inv[k] = T(1) / in_std[k];
+    W1p = pack(W1, w + H), W2p = pack(W2, H);
   }
 
-  static T sig(T x) { return T(1) / (T(1) + std::exp(-x)); }
-  // tanh from one exp where that is as exact as libm's (|x| >= 1/2: no cancellation; ±1 past the
-  // exponent's range), libm's tanh nearer 0 (tanhf, through expm1f, was a fifth of a row's Jacobian)
-  // float32 nearer 0: a rational 13/6 minimax fit (Eigen's ptanh_float; within 4 ulp of tanh on |x| < 1/2,
-  // where libm's tanhf went through expm1f at about a tenth of a row's Jacobian)
-  static T tanh_(T x) {
-    if (std::abs(x) >= T(0.5)) return T(1) - T(2) / (std::exp(T(2) * x) + T(1));
-    if constexpr (sizeof(T) == 4) return tanh_small(x);
-    return std::tanh(x);
-  }
-  static float tanh_small(float x) {
-    const float x2 = x * x;
-    float p = -2.76076847742355e-16f;
-    p = p * x2 + 2.00018790482477e-13f;
-    p = p * x2 + -8.60467152213735e-11f;
-    p = p * x2 + 5.12229709037114e-08f;
-    p = p * x2 + 1.48572235717979e-05f;
-    p = p * x2 + 6.37261928875436e-04f;
-    p = p * x2 + 4.89352455891786e-03f;
-    float q = 1.19825839466702e-06f;
-    q = q * x2 + 1.18534705686654e-04f;
-    q = q * x2 + 2.26843463243900e-03f;
-    q = q * x2 + 4.89352518554385e-03f;
-    return x * p / q;
-  }
-
-  // L lanes of T as one vector (GCC's vector extensions: one instruction per operation; loads and
-  // stores unaligned), for tangent_lanes
-  typedef T lanes __attribute__((vector_size(sizeof(T) * L), aligned(sizeof(T)), __may_alias__));
-  static lanes ld(const T* p) { return *reinterpret_cast<const lanes*>(p); }
-  static void st(T* p, lanes v) { *reinterpret_cast<lanes*>(p) = v; }
-
-  // one gated step (fastcell.cpp's step_forward with N = 1): a (G) the preactivations, in place
+  // one gated step (fastcell.cpp's step_rows with N = 1: its activations in 8-lane vectors, where one
+  // scalar exp per gate was a third of a row's Jacobian): a (G) the preactivations, in place
   void step(T* a_, const T* zp, T* z, T* cs, T* tau, T* h, const T* P, const T* V) const {
-    if (zp) links_prev<T>(a_, zp, P, V, B, C, 1);
-    for (int64_t i = 0; i < 2 * B; ++i) z[C * B + i] = sig(a_[i]);
-    for (int64_t i = 0; i < C * B; ++i) cs[i] = tanh_(a_[3 * B + i]);
-    cell_state<T>(a_, z, cs, zp, P, V, B, C, 1);
-    for (int64_t i = 0; i < B; ++i) z[(C + 2) * B + i] = sig(a_[2 * B + i]);
-    for (int64_t i = 0; i < C * B; ++i) tau[i] = tanh_(z[i]);
-    for (int64_t c = 0; c < C; ++c)
-      for (int64_t b = 0; b < B; ++b) h[c * B + b] = z[(C + 2) * B + b] * tau[c * B + b];
+    step_rows<T>(a_, zp, z, cs, tau, h, P, V, B, C, 1);
   }
 
   // out (G, A) = Wᵀ x for x (K, A), W (K, G) row-major: register tiles of V vectors of outputs by J
@@ -435,43 +399,112 @@ struct GatedNet : Linearisation {
       }
   }
 
-  // matT for x (K, L), out (G, L) (the lanes' tangents): tiles of 3 vectors of outputs by 4 lanes, written
-  // out explicitly and out of line, so that the code does not hang on the compiler's inlining choices.
-  // Only x's first `active` lanes can be non-zero (the directions that have entered): tiles of lanes past
-  // them are 0 without their products (half the lanes' work over a 7-step arm)
   typedef T vec __attribute__((vector_size(32), aligned(sizeof(T)), __may_alias__));
-  __attribute__((noinline)) void matT_lanes(const T* __restrict W, const T* __restrict x, int64_t K,
-                                             T* __restrict out, int64_t active) const {
-    constexpr int NV = 32 / sizeof(T), V = 3, J = 4, M = V * NV;
-    int64_t g0 = 0;
-    for (; g0 + M <= G; g0 += M)
-      for (int j0 = 0; j0 < L; j0 += J) {
-        vec acc[V][J] = {};
-        if (j0 >= active) {
-          for (int64_t g = g0; g < g0 + M; ++g)
-            for (int jj = 0; jj < J; ++jj) out[g * L + j0 + jj] = T(0);
-          continue;
-        }
-        for (int64_t k = 0; k < K; ++k) {
-          const T* __restrict r = W + k * G + g0;
-          const vec w0 = *reinterpret_cast<const vec*>(r), w1 = *reinterpret_cast<const vec*>(r + NV),
-                    w2 = *reinterpret_cast<const vec*>(r + 2 * NV);
+  static constexpr int NV = 32 / sizeof(T), PW = 3 * NV;
+
+  // A weight matrix W (K, G) row-major, packed for the products below: tile i (outputs i·PW .. i·PW + PW)
+  // is K rows of PW contiguous values, so a tile's loads run through memory in order (down W's column
+  // strip, a row of W apart, they stalled on the cache); the outputs past the last whole tile stay in W
+  struct Packed {
+    std::vector<T> p;
+    const T* W;
+    int64_t K, tiles;
+  };
+  Packed pack(const T* W, int64_t K) const {
+    Packed P{std::vector<T>(G / PW * K * PW), W, K, G / PW};
+    for (int64_t i = 0; i < P.tiles; ++i)
+      for (int64_t k = 0; k < K; ++k)
+        for (int64_t l = 0; l < PW; ++l) P.p[(i * K + k) * PW + l] = W[k * G + i * PW + l];
+    return P;
+  }
+  Packed W1p, W2p;
+
+  // out (G) = Wᵀ x over W's rows k0 .. k0 + K, the forward pass's product: S tiles at once (3·S independent
+  // sums hide the multiply-add latency) from tile i0; returns the tile where it ended
+  template <int S>
+  int64_t vec_tiles(const Packed& P, int64_t k0, int64_t K, const T* __restrict x, T* __restrict out, int64_t i0) const {
+    for (; i0 + S <= P.tiles; i0 += S) {
+      vec acc[3 * S] = {};
+      for (int64_t k = 0; k < K; ++k) {
+        const T c = x[k];
 #pragma GCC unroll 4
-          for (int jj = 0; jj < J; ++jj) {
-            const T c = x[k * L + j0 + jj];
-            acc[0][jj] += w0 * c, acc[1][jj] += w1 * c, acc[2][jj] += w2 * c;
+        for (int s = 0; s < S; ++s) {
+          const T* __restrict r = P.p.data() + ((i0 + s) * P.K + k0 + k) * PW;
+#pragma GCC unroll 3
+          for (int v = 0; v < 3; ++v) acc[3 * s + v] += *reinterpret_cast<const vec*>(r + v * NV) * c;
+        }
+      }
+      for (int v = 0; v < 3 * S; ++v) *reinterpret_cast<vec*>(out + i0 * PW + v * NV) = acc[v];
+    }
+    return i0;
+  }
+
+  __attribute__((noinline)) void matvec(const Packed& P, int64_t k0, int64_t K, const T* __restrict x,
+                                         T* __restrict out) const {
+    int64_t i0 = vec_tiles<3>(P, k0, K, x, out, 0);
+    vec_tiles<1>(P, k0, K, x, out, i0);
+    for (int64_t g = P.tiles * PW; g < G; ++g) {
+      T acc = T(0);
+      for (int64_t k = 0; k < K; ++k) acc += P.W[(k0 + k) * G + g] * x[k];
+      out[g] = acc;
+    }
+  }
+
+  // lanes j0 .. j0+J of out (L, G) = (W over its rows k0 .. k0 + K)ᵀ x for x (L, K) at lane stride xs: S tiles
+  // by the J lanes at once, so each load of W feeds J multiply-adds and 3·S·J independent sums hide their
+  // latency, from tile i0; returns the tile where it ended
+  template <int S, int J>
+  int64_t lane_tiles(const Packed& P, int64_t k0, int64_t K, const T* __restrict x, int64_t xs, T* __restrict out,
+                     int64_t i0, int j0) const {
+    for (; i0 + S <= P.tiles; i0 += S) {
+      vec acc[3 * S][J] = {};
+      for (int64_t k = 0; k < K; ++k) {
+        T c[J];
+#pragma GCC unroll 4
+        for (int jj = 0; jj < J; ++jj) c[jj] = x[(j0 + jj) * xs + k];
+#pragma GCC unroll 4
+        for (int s = 0; s < S; ++s) {
+          const T* __restrict r = P.p.data() + ((i0 + s) * P.K + k0 + k) * PW;
+#pragma GCC unroll 3
+          for (int v = 0; v < 3; ++v) {
+            const vec wv = *reinterpret_cast<const vec*>(r + v * NV);
+#pragma GCC unroll 4
+            for (int jj = 0; jj < J; ++jj) acc[3 * s + v][jj] += wv * c[jj];
           }
         }
-        for (int v = 0; v < V; ++v)
-          for (int jj = 0; jj < J; ++jj)
-            for (int l = 0; l < NV; ++l) out[(g0 + v * NV + l) * L + j0 + jj] = acc[v][jj][l];
       }
-    for (; g0 < G; ++g0)
-      for (int64_t j = 0; j < L; ++j) {
+      for (int v = 0; v < 3 * S; ++v)
+        for (int jj = 0; jj < J; ++jj) *reinterpret_cast<vec*>(out + (j0 + jj) * G + i0 * PW + v * NV) = acc[v][jj];
+    }
+    return i0;
+  }
+
+  template <int S, int J>
+  void lane_block(const Packed& P, int64_t k0, int64_t K, const T* __restrict x, int64_t xs, T* __restrict out,
+                  int j0) const {
+    const int64_t i0 = lane_tiles<S, J>(P, k0, K, x, xs, out, 0, j0);
+    if (S > 1) lane_tiles<1, J>(P, k0, K, x, xs, out, i0, j0);
+    for (int64_t g = P.tiles * PW; g < G; ++g)
+      for (int jj = 0; jj < J; ++jj) {
         T acc = T(0);
-        for (int64_t k = 0; k < K; ++k) acc += W[k * G + g0] * x[k * L + j];
-        out[g0 * L + j] = acc;
+        for (int64_t k = 0; k < K; ++k) acc += P.W[(k0 + k) * G + g] * x[(j0 + jj) * xs + k];
+        out[(j0 + jj) * G + g] = acc;
       }
+  }
+
+  // the first `active` lanes of out (L, G) = (W over its rows k0 .. k0 + K)ᵀ x, x (L, K) at lane stride xs: the
+  // lanes' tangents (the directions that have entered; the others are never read), written out explicitly
+  // and out of line, so that the code does not hang on the compiler's inlining choices. In blocks of 3 lanes
+  // by one tile or 2 lanes by two (blocks of 4 by one need 17 vector registers of AVX2's 16: a spilled sum
+  // held every iteration up)
+  __attribute__((noinline)) void matT_lanes(const Packed& P, int64_t k0, int64_t K, const T* __restrict x, int64_t xs,
+                                             T* __restrict out, int64_t active) const {
+    for (int j0 = 0; j0 < active;) {
+      const int64_t r = active - j0;
+      if (r >= 3 && r != 4) lane_block<1, 3>(P, k0, K, x, xs, out, j0), j0 += 3;
+      else if (r >= 2) lane_block<2, 2>(P, k0, K, x, xs, out, j0), j0 += 2;
+      else lane_block<2, 1>(P, k0, K, x, xs, out, j0), j0 += 1;
+    }
   }
 
   // layer l's tangent step t for the A directions in `da` (the first Ap carried in dzp (C+3, B, Ap)):
@@ -494,70 +527,102 @@ struct GatedNet : Linearisation {
                        C, 1, t ? 1 : 0, A, b, 0);
   }
 
-  // layer l's tangent step t for all L lanes of da8 (tangent_block's equations, one block at a time,
-  // the step's states as scalars): dz (C+3, B, L) and dh (H, L) out; dzp the previous step's (t > 0)
-  __attribute__((noinline)) void tangent_lanes(int l, int64_t t, const T* __restrict dzp, T* __restrict dz,
-                                                T* __restrict dh, const T* P, const T* V) const {
-    const T* __restrict Zt = &Z[l][t * (C + 3) * B];
-    const T* __restrict CSt = &CS[l][t * 2 * C * B];
-    const T* __restrict TAUt = &TAU[l][t * C * B];
-    const T* __restrict d = da8.data();
-    for (int64_t b = 0; b < B; ++b) {
-      const T zi = Zt[C * B + b], zf = Zt[(C + 1) * B + b], zo = Zt[(C + 2) * B + b];
-      lanes di = ld(d + b * L), df = ld(d + (B + b) * L), dom = ld(d + (2 * B + b) * L);
-      if (dzp) {  // add_links_of_prev: s_{t-1}'s tangent through the peepholes, the gates' through the links
-        for (int64_t c = 0; c < C; ++c) {
-          const lanes sp = ld(dzp + (c * B + b) * L);
-          di += P[c * B + b] * sp, df += P[(C + c) * B + b] * sp;
-        }
-        if (V) {
-          for (int64_t j = 0; j < 3; ++j) {
-            const lanes g = ld(dzp + ((C + j) * B + b) * L);
-            di += V[j * B + b] * g, df += V[(3 + j) * B + b] * g;
-          }
-          dom += V[8 * B + b] * ld(dzp + ((C + 2) * B + b) * L);
-        }
-      }
-      di *= zi * (T(1) - zi), df *= zf * (T(1) - zf);
+  // X: a vector of NV units or one unit (T), for tangent_units
+  template <typename X>
+  static X ldx(const T* p) {
+    if constexpr (sizeof(X) == sizeof(T)) return *p;
+    else return *reinterpret_cast<const X*>(p);
+  }
+  template <typename X>
+  static void stx(T* p, X v) {
+    if constexpr (sizeof(X) == sizeof(T)) *p = v;
+    else *reinterpret_cast<X*>(p) = v;
+  }
+
+  // tangent_block's equations for one direction at the units b .. b + |X| of every block row: d (G) that
+  // direction's preactivation tangents, dzp ((C+3)·B) its z tangents at the previous step (null where
+  // there are none: the first step, or the direction enters now); dz ((C+3)·B) and dh (H) out
+  template <typename X>
+  void tangent_units(int64_t b, const T* __restrict Zt, const T* __restrict CSt, const T* __restrict TAUt,
+                     const T* __restrict d, const T* __restrict dzp, T* __restrict dz, T* __restrict dh,
+                     const T* __restrict P, const T* __restrict V) const {
+    const X zi = ldx<X>(Zt + C * B + b), zf = ldx<X>(Zt + (C + 1) * B + b), zo = ldx<X>(Zt + (C + 2) * B + b);
+    X di = ldx<X>(d + b), df = ldx<X>(d + B + b), dom = ldx<X>(d + 2 * B + b);
+    if (dzp) {  // add_links_of_prev: s_{t-1}'s tangent through the peepholes, the gates' through the links
       for (int64_t c = 0; c < C; ++c) {
-        const T po = P[(2 * C + c) * B + b], cn = CSt[c * B + b], sprev = CSt[(C + c) * B + b];
-        const T gain = zi * (T(1) - cn * cn);
-        lanes v = ld(d + ((3 + c) * B + b) * L) * gain + di * cn;
-        if (dzp) v += df * sprev + zf * ld(dzp + (c * B + b) * L);
-        st(dz + (c * B + b) * L, v);
-        dom += po * v;
+        const X sp = ldx<X>(dzp + c * B + b);
+        di += ldx<X>(P + c * B + b) * sp, df += ldx<X>(P + (C + c) * B + b) * sp;
       }
-      if (V) dom += V[6 * B + b] * di + V[7 * B + b] * df;
-      dom *= zo * (T(1) - zo);
-      st(dz + (C * B + b) * L, di), st(dz + ((C + 1) * B + b) * L, df), st(dz + ((C + 2) * B + b) * L, dom);
-      for (int64_t c = 0; c < C; ++c) {
-        const T tau = TAUt[c * B + b], keep = zo * (T(1) - tau * tau);
-        st(dh + (c * B + b) * L, dom * tau + keep * ld(dz + (c * B + b) * L));
+      if (V) {
+        for (int64_t j = 0; j < 3; ++j) {
+          const X g = ldx<X>(dzp + (C + j) * B + b);
+          di += ldx<X>(V + j * B + b) * g, df += ldx<X>(V + (3 + j) * B + b) * g;
+        }
+        dom += ldx<X>(V + 8 * B + b) * ldx<X>(dzp + (C + 2) * B + b);
       }
+    }
+    di *= zi * (T(1) - zi), df *= zf * (T(1) - zf);
+    for (int64_t c = 0; c < C; ++c) {
+      const X cn = ldx<X>(CSt + c * B + b), gain = zi * (T(1) - cn * cn);
+      // φ's tangent reaches s through s_{t-1} (0 at the first step) also for a direction that enters now
+      X v = ldx<X>(d + (3 + c) * B + b) * gain + di * cn + df * ldx<X>(CSt + (C + c) * B + b);
+      if (dzp) v += zf * ldx<X>(dzp + c * B + b);
+      stx<X>(dz + c * B + b, v);
+      dom += ldx<X>(P + (2 * C + c) * B + b) * v;
+    }
+    if (V) dom += ldx<X>(V + 6 * B + b) * di + ldx<X>(V + 7 * B + b) * df;
+    dom *= zo * (T(1) - zo);
+    stx<X>(dz + C * B + b, di), stx<X>(dz + (C + 1) * B + b, df), stx<X>(dz + (C + 2) * B + b, dom);
+    for (int64_t c = 0; c < C; ++c) {
+      const X tau = ldx<X>(TAUt + c * B + b);
+      stx<X>(dh + c * B + b, dom * tau + zo * (T(1) - tau * tau) * ldx<X>(dz + c * B + b));
     }
   }
 
-  // the tangents of an arm of at most L joint values, all in lanes (after the forward pass)
+  // layer l's tangent step t for the first `now` directions of da8, the first `carried` of them carried
+  // in dzp from the previous step (the others enter now): dz (L, (C+3)·B) and dh (L, H) out. Vectors run
+  // over a direction's units (its state's layout), so only the directions that have entered cost work
+  __attribute__((noinline)) void tangent_lanes(int l, int64_t t, int64_t now, int64_t carried, const T* __restrict dzp,
+                                                T* __restrict dz, T* __restrict dh, const T* P, const T* V) const {
+    const int64_t zs = (C + 3) * B;
+    const T* Zt = &Z[l][t * zs];
+    const T* CSt = &CS[l][t * 2 * C * B];
+    const T* TAUt = &TAU[l][t * C * B];
+    for (int64_t j = 0; j < now; ++j) {
+      const T* d = da8.data() + j * G;
+      const T* p = j < carried ? dzp + j * zs : nullptr;
+      T *z = dz + j * zs, *h = dh + j * H;
+      int64_t b = 0;
+      for (; b + NV <= B; b += NV) tangent_units<vec>(b, Zt, CSt, TAUt, d, p, z, h, P, V);
+      for (; b < B; ++b) tangent_units<T>(b, Zt, CSt, TAUt, d, p, z, h, P, V);
+    }
+  }
+
+  // the tangents of an arm of at most L joint values, direction j in lane j (after the forward pass)
   __attribute__((noinline)) void tangents_in_lanes(double* J) {
     int cur = 0;
     for (int64_t t = 0; t < steps; ++t) {
-      if (t) matT_lanes(W1 + w * G, dh8[1].data(), H, da8.data(), t * w);  // directions yet to enter are 0
-      else std::fill(da8.begin(), da8.end(), T(0));
-      for (int64_t g = 0; g < G; ++g)
-        for (int64_t k = 0; k < w; ++k) da8[g * L + t * w + k] = W1[k * G + g] * inv[k];
-      tangent_lanes(0, t, t ? dz8[0][1 - cur].data() : nullptr, dz8[0][cur].data(), dh8[0].data(), P1, V1);
-      matT_lanes(W2, dh8[0].data(), H, da8.data(), (t + 1) * w);
-      tangent_lanes(1, t, t ? dz8[1][1 - cur].data() : nullptr, dz8[1][cur].data(), dh8[1].data(), P2, V2);
+      const int64_t carried = t * w, now = (t + 1) * w;
+      if (t) matT_lanes(W1p, w, H, dh8[1].data(), H, da8.data(), carried);
+      for (int64_t k = 0; k < w; ++k)  // the directions entering now: layer 1's input, through W1's first rows
+        for (int64_t g = 0; g < G; ++g) da8[(carried + k) * G + g] = W1[k * G + g] * inv[k];
+      tangent_lanes(0, t, now, carried, dz8[0][1 - cur].data(), dz8[0][cur].data(), dh8[0].data(), P1, V1);
+      matT_lanes(W2p, 0, H, dh8[0].data(), H, da8.data(), now);
+      tangent_lanes(1, t, now, carried, dz8[1][1 - cur].data(), dz8[1][cur].data(), dh8[1].data(), P2, V2);
       cur = 1 - cur;
     }
-    for (int64_t k = 0; k < 9; ++k) {
-      lanes acc = {};
-      for (int64_t h = 0; h < H; ++h) acc += Wo[k * H + h] * ld(&dh8[1][h * L]);
+    for (int64_t k = 0; k < 9; ++k)
       for (int64_t j = 0; j < D; ++j) {
-        const double v = double(acc[j] * out_std[k]);
+        const T *wo = Wo + k * H, *dh = &dh8[1][j * H];
+        vec acc = {};
+        int64_t h = 0;
+        for (; h + NV <= H; h += NV) acc += ldx<vec>(wo + h) * ldx<vec>(dh + h);
+        T sum = T(0);
+        for (int l = 0; l < NV; ++l) sum += acc[l];
+        for (; h < H; ++h) sum += wo[h] * dh[h];
+        const double v = double(sum * out_std[k]);
         J[k * D + j] = std::isfinite(v) ? v : 0.0;
       }
-    }
   }
 
   void jacobian(const double* q, double* J) override {
@@ -567,11 +632,11 @@ struct GatedNet : Linearisation {
       // layer 1 reads [u_t | h2_{t-1}] (zero at the first step)
       std::copy(u.begin() + t * w, u.begin() + (t + 1) * w, x1.begin());
       if (t) std::copy(HB[1].begin() + (t - 1) * H, HB[1].begin() + t * H, x1.begin() + w);
-      matT(W1, x1.data(), t ? w + H : w, 1, a.data());
+      matvec(W1p, 0, t ? w + H : w, x1.data(), a.data());
       for (int64_t g = 0; g < G; ++g) a[g] += b1[g];
       step(a.data(), t ? &Z[0][(t - 1) * zs] : nullptr, &Z[0][t * zs], &CS[0][t * cs], &TAU[0][t * ts], &HB[0][t * H],
            P1, V1);
-      matT(W2, &HB[0][t * H], H, 1, a.data());
+      matvec(W2p, 0, H, &HB[0][t * H], a.data());
       for (int64_t g = 0; g < G; ++g) a[g] += b2[g];
       step(a.data(), t ? &Z[1][(t - 1) * zs] : nullptr, &Z[1][t * zs], &CS[1][t * cs], &TAU[1][t * ts], &HB[1][t * H],
            P2, V2);
@@ -745,8 +810,10 @@ struct Target {
     }
   }
 
-  // DampedSolver.step (exact) for one row: the damped step within the limits, kept if it lowers the error
-  void step(Row& r) {
+  // DampedSolver.step (exact) for one row: the damped step within the limits, kept if it lowers the error.
+  // Always inlined into run, in both builds: the plain library and the extension inline it differently
+  // otherwise (as the rest of the file grows), and the fused multiply-adds, so the last bits, follow
+  __attribute__((always_inline)) inline void step(Row& r) {
     if (r.pending) {  // lm: the model's Jacobian at the joints the row steps from
       net->jacobian(r.q.data(), r.J.data());
       r.pending = false;

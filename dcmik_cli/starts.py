@@ -110,18 +110,27 @@ POOL_BLOCK = 256
 
 
 def pool_starts(
-    pool_q: Tensor, model: Callable[[Tensor], Tensor], targets: Tensor, weights: Tensor, keep: int
+    pool_q: Tensor,
+    model: Callable[[Tensor], Tensor],
+    targets: Tensor,
+    weights: Tensor,
+    keep: int,
+    rank: Callable[[Tensor, Tensor, Tensor, int], Tensor] | None = None,
 ) -> Tensor:
     """``(N, keep, dof)``: for each of ``targets (N, 9)``, the ``keep`` joint vectors of ``pool_q (M, dof)``
     whose poses by ``model`` are nearest to it in the weighted error ``Σ w (z − y)²``, nearest first.
 
     Only the learned model ranks them (the point of the learned solvers: no kinematic model), in one
     batched forward pass; the pool is fixed by the caller (a seeded draw), so the answer of a target does
-    not depend on the other targets of its batch."""
+    not depend on the other targets of its batch. ``rank(y, targets, weights, keep) -> (N, keep)`` indices,
+    where given, ranks in place of the distance matrix and topk below (a compiled scan: the same order,
+    ties aside)."""
     with torch.no_grad():
         y = model(pool_q).to(torch.float64)  # (M, 9)
     y = torch.nan_to_num(y, nan=1e6, posinf=1e6, neginf=-1e6)
     keep = min(keep, pool_q.shape[0])
+    if rank is not None:
+        return pool_q[rank(y, targets, weights, keep)]
     yy = (weights * y * y).sum(-1)  # (M,)
     out = []
     for z in targets.split(POOL_BLOCK):

@@ -38,16 +38,47 @@ def pool_of(arm: Arm, size: int, seed: int) -> torch.Tensor:
     return torch.as_tensor(lo + u * (hi - lo))
 
 
-def test_pool_starts_are_the_nearest_by_the_models_weighted_pose(chain3: Arm) -> None:
+@pytest.mark.parametrize("compiled", [False, True], ids=["topk", "compiled"])
+def test_pool_starts_are_the_nearest_by_the_models_weighted_pose(chain3: Arm, compiled: bool) -> None:
+    rank = fast_exact.pool_rank() if compiled else None
+    if compiled and rank is None:
+        pytest.skip("no compiled kernels")
     z = targets(chain3, 5, seed=1)
     pool = pool_of(chain3, 300, seed=2)
     w = pose_weights(0.5)
-    got = pool_starts(pool, fk(chain3), z, w, 4)
+    got = pool_starts(pool, fk(chain3), z, w, 4, rank)
     with torch.no_grad():
         y = chain3.forward_kinematics(pool)
     d = (w * (z[:, None] - y[None]) ** 2).sum(-1)  # (5, 300), brute force
     want = pool[torch.argsort(d, dim=1)[:, :4]]
     torch.testing.assert_close(got, want, rtol=0, atol=0)
+
+
+def test_the_compiled_ranking_is_a_stable_sort_of_the_weighted_distance() -> None:
+    # fastcell's pool_rank against a brute-force stable sort: pool sizes that are not a multiple of its
+    # 4-member vectors, keep 1, keep past the pool, and exact ties (repeated poses: the earlier member first)
+    rank = fast_exact.pool_rank()
+    if rank is None:
+        pytest.skip("no compiled kernels")
+    g = torch.Generator().manual_seed(3)
+    w = pose_weights(0.3)
+    for M, keep in ((1, 1), (7, 3), (13, 13), (301, 1), (301, 10), (4096, 10)):
+        y = torch.randn(M, 9, generator=g, dtype=torch.float64)
+        y[M // 2 :: 3] = y[0].clone()  # ties
+        z = torch.randn(40, 9, generator=g, dtype=torch.float64)
+        z[0] = y[0]
+        d = (w * (z[:, None] - y[None]) ** 2).sum(-1)
+        want = torch.argsort(d, dim=1, stable=True)[:, : min(keep, M)]
+        got = rank(y, z, w, min(keep, M))
+        assert got.dtype == torch.int64 and got.shape == want.shape, (M, keep)
+        # the distance matrix's rounding (yy − 2 z·y against Σ w (z − y)²) can order near-equal members
+        # either way: what must agree is the distances of the members chosen
+        dg = d.gather(1, got)
+        torch.testing.assert_close(dg, d.gather(1, want), rtol=0, atol=1e-12)
+        tie = dg[:, 1:] == dg[:, :-1]
+        assert (got[:, 1:] > got[:, :-1])[tie].all(), (M, keep)
+        if M > 3 and keep > 1:
+            assert tie[0].any()  # the test has ties to order
 
 
 def test_the_first_measured_rows_are_the_pools_ranked_members(chain3: Arm) -> None:

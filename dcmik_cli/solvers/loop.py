@@ -431,8 +431,9 @@ def start_pool(
     pool_q[:, ~free] = base[0, ~free]
     weights = pose_weights(config.rot_weight, f64, dev, config.position_only)
     compiled = fast_exact.pool_forward(model, arm.dof) if dev.type == "cpu" else None
+    rank = fast_exact.pool_rank() if dev.type == "cpu" else None
     keep = (0 if given else 1) + POOL_DRAWS * config.restarts
-    ranked = pool_starts(pool_q, compiled or model, z, weights, keep)
+    ranked = pool_starts(pool_q, compiled or model, z, weights, keep, rank)
     ranked[:, :, ~free] = base[:, None, ~free]
     return ranked.contiguous()
 
