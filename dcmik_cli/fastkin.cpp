@@ -355,10 +355,59 @@ struct GatedNet : Linearisation {
     W1p = pack(W1, w + H), W2p = pack(W2, H);
   }
 
-  // one gated step (fastcell.cpp's step_rows with N = 1: its activations in 8-lane vectors, where one
-  // scalar exp per gate was a third of a row's Jacobian): a (G) the preactivations, in place
-  void step(T* a_, const T* zp, T* z, T* cs, T* tau, T* h, const T* P, const T* V) const {
-    step_rows<T>(a_, zp, z, cs, tau, h, P, V, B, C, 1);
+  // fastcell.cpp's links_prev and cell_state for one row at the units b .. b + |X| of every block row
+  template <typename X>
+  void links_units(int64_t b, T* __restrict a, const T* __restrict zp, const T* __restrict P,
+                   const T* __restrict V) const {
+    X ai = ldx<X>(a + b), af = ldx<X>(a + B + b);
+    for (int64_t c = 0; c < C; ++c) {
+      const X sp = ldx<X>(zp + c * B + b);
+      ai += ldx<X>(P + c * B + b) * sp, af += ldx<X>(P + (C + c) * B + b) * sp;
+    }
+    if (V) {
+      for (int64_t j = 0; j < 3; ++j) {
+        const X g = ldx<X>(zp + (C + j) * B + b);
+        ai += ldx<X>(V + j * B + b) * g, af += ldx<X>(V + (3 + j) * B + b) * g;
+      }
+      stx<X>(a + 2 * B + b, ldx<X>(a + 2 * B + b) + ldx<X>(V + 8 * B + b) * ldx<X>(zp + (C + 2) * B + b));
+    }
+    stx<X>(a + b, ai), stx<X>(a + B + b, af);
+  }
+  template <typename X>
+  void cell_units(int64_t b, T* __restrict a, T* __restrict z, T* __restrict cs, const T* __restrict zp,
+                  const T* __restrict P, const T* __restrict V) const {
+    const X gi = ldx<X>(z + C * B + b), gf = ldx<X>(z + (C + 1) * B + b);
+    X ao = ldx<X>(a + 2 * B + b);
+    for (int64_t c = 0; c < C; ++c) {
+      const X sp = zp ? ldx<X>(zp + c * B + b) : X{};
+      const X s = zp ? gi * ldx<X>(cs + c * B + b) + gf * sp : gi * ldx<X>(cs + c * B + b);
+      stx<X>(cs + (C + c) * B + b, sp), stx<X>(z + c * B + b, s);
+      ao += ldx<X>(P + (2 * C + c) * B + b) * s;
+    }
+    if (V) ao += ldx<X>(V + 6 * B + b) * gi + ldx<X>(V + 7 * B + b) * gf;
+    stx<X>(a + 2 * B + b, ao);
+  }
+
+  // one gated step (fastcell.cpp's step_rows with N = 1, the elementwise work in vectors over the units:
+  // the scalar exp per gate had been a third of a row's Jacobian, step_rows' loops over one row a sixth):
+  // a (G) the preactivations, in place
+  __attribute__((noinline)) void step(T* a_, const T* zp, T* z, T* cs, T* tau, T* h, const T* P, const T* V) const {
+    int64_t b = 0;
+    if (zp) {
+      for (; b + NV <= B; b += NV) links_units<vec>(b, a_, zp, P, V);
+      for (; b < B; ++b) links_units<T>(b, a_, zp, P, V);
+    }
+    activate<T>(a_, z + C * B, 2 * B, true);  // ι, φ
+    activate<T>(a_ + 3 * B, cs, C * B, false);  // cell inputs
+    for (b = 0; b + NV <= B; b += NV) cell_units<vec>(b, a_, z, cs, zp, P, V);
+    for (; b < B; ++b) cell_units<T>(b, a_, z, cs, zp, P, V);
+    activate<T>(a_ + 2 * B, z + (C + 2) * B, B, true);  // ω
+    activate<T>(z, tau, C * B, false);
+    for (int64_t c = 0; c < C; ++c) {
+      for (b = 0; b + NV <= B; b += NV)
+        stx<vec>(h + c * B + b, ldx<vec>(z + (C + 2) * B + b) * ldx<vec>(tau + c * B + b));
+      for (; b < B; ++b) h[c * B + b] = z[(C + 2) * B + b] * tau[c * B + b];
+    }
   }
 
   // out (G, A) = Wᵀ x for x (K, A), W (K, G) row-major: register tiles of V vectors of outputs by J
