@@ -29,7 +29,7 @@ def _model(cell: str, dof: int, step_width: int, dtype: torch.dtype = torch.floa
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-@pytest.mark.parametrize("cell, dof, w", [("dcm", 7, 1), ("lstm", 7, 1), ("dcm", 6, 3)])
+@pytest.mark.parametrize("cell, dof, w", [("dcm", 7, 1), ("lstm", 7, 1), ("dcm", 6, 3), ("dcm", 8, 2)])
 def test_kernel_jacobian_matches_the_model(cell: str, dof: int, w: int, dtype: torch.dtype, monkeypatch) -> None:
     model = _model(cell, dof, w, dtype)
     q = torch.randn(6, dof, dtype=torch.float64)
