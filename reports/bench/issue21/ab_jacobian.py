@@ -57,7 +57,8 @@ print(f"max |J_A - J_B| {(J['A'] - J['B']).abs().max().item():.2e} (largest entr
 for label in "AB":
     use(label)
     r = solve(arm, targets, config, model=model)
-    print(f"{label}: lm success {evaluate(arm, r.q, targets).success_rate:.4f}, mean iterations {r.iterations.mean():.2f}")
+    success = evaluate(arm, r.q, targets).success_rate
+    print(f"{label}: lm success {success:.4f}, mean iterations {r.iterations.mean():.2f}")
 jac: dict[str, list[float]] = {"A": [], "B": []}
 for turn in range(150):
     for label in "AB" if turn % 2 else "BA":
@@ -80,5 +81,5 @@ def quartiles(xs: list[float]) -> str:
 
 for label in "AB":
     print(f"{label}: row Jacobian us {quartiles(jac[label])} | 1,000-target lm solve CPU s {quartiles(lm[label])}")
-print(f"B/A per pair: row Jacobian {quartiles([b / a for a, b in zip(jac['A'], jac['B'])])}")
-print(f"B/A per pair: lm solve {quartiles([b / a for a, b in zip(lm['A'], lm['B'])])}")
+print(f"B/A per pair: row Jacobian {quartiles([b / a for a, b in zip(jac['A'], jac['B'], strict=True)])}")
+print(f"B/A per pair: lm solve {quartiles([b / a for a, b in zip(lm['A'], lm['B'], strict=True)])}")
