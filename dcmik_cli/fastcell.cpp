@@ -504,6 +504,9 @@ at::Tensor pool_rank(const at::Tensor& y_in, const at::Tensor& z_in, const at::T
       int64_t filled = 0;
       double worst = std::numeric_limits<double>::infinity();  // the list's last, once it is full
       auto offer = [&](double v, int64_t m) {
+        // NaN (inf − inf of overflowed products) ranks last, as in topk; left as it is, it stopped every
+        // later member from moving past it in the list, and as the list's last it closed the list
+        if (v != v) v = std::numeric_limits<double>::infinity();
         if (keep == 0 || !(v < worst || filled < keep)) return;
         int64_t j = filled < keep ? filled++ : keep - 1;
         for (; j > 0 && v < bd[j - 1]; --j) bd[j] = bd[j - 1], bi[j] = bi[j - 1];

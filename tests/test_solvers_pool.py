@@ -81,6 +81,26 @@ def test_the_compiled_ranking_is_a_stable_sort_of_the_weighted_distance() -> Non
             assert tie[0].any()  # the test has ties to order
 
 
+def test_the_compiled_ranking_puts_a_nan_distance_last() -> None:
+    # a finite target so far out that a member's products overflow to inf − inf: that member's distance
+    # is NaN, and it must rank last (as in topk), neither first nor closing the list to the nearer members
+    rank = fast_exact.pool_rank()
+    if rank is None:
+        pytest.skip("no compiled kernels")
+    w = torch.ones(9, dtype=torch.float64)
+    z = torch.zeros(1, 9, dtype=torch.float64)
+    z[0, :2] = 1e308
+    for nan_member in (0, 3, 11):
+        y = torch.zeros(12, 9, dtype=torch.float64)
+        y[:, 0] = torch.linspace(1e-3, 1e-2, 12)  # member 11 the nearest, then 10, 9, ...
+        y[nan_member, :2] = torch.tensor([2.0, -2.0])
+        d = torch.addmm((w * y * y).sum(-1), z * w, y.T, alpha=-2.0)
+        assert d[0, nan_member].isnan()
+        want = [m for m in range(11, -1, -1) if m != nan_member]
+        assert rank(y, z, w, 4)[0].tolist() == want[:4], nan_member
+        assert rank(y, z, w, 12)[0].tolist() == [*want, nan_member], nan_member
+
+
 def test_the_first_measured_rows_are_the_pools_ranked_members(chain3: Arm) -> None:
     # eager restarts: every row is measured at the start, start 0 at the nearest member, restart k at the
     # k-th next; with a given start, start 0 stays there and the restarts take the members from the first
