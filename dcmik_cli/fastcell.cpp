@@ -354,10 +354,9 @@ std::vector<at::Tensor> gated_jacobian(const at::Tensor& u, const at::Tensor& W1
   return {y, dY};
 }
 
-// (shared with fastkin.cpp's GatedNet, which includes the kernels alone)
 // y = tanh(k x) (k = 1) or its sigmoid (k = 1/2: σ(x) = (1 + tanh(x/2)) / 2) over n values; float32 as one
 // vectorisable loop of Eigen's 13/6 rational fit on x clamped to ±7.9053 (within 6 ulp of tanh, 3.4e-7),
-// float64 through libm (σ as 1 / (1 + exp(-x)))
+// float64 through libm (σ as 1 / (1 + exp(-x))). Also fastkin.cpp GatedNet's, which includes the kernels alone
 template <typename T>
 __attribute__((noinline)) void activate(const T* __restrict x, T* __restrict y, int64_t n, bool sigmoid) {
   if constexpr (sizeof(T) == 8) {
@@ -393,6 +392,14 @@ __attribute__((noinline)) void activate(const T* __restrict x, T* __restrict y, 
   }
 }
 
+#ifndef DCMIK_FASTCELL_KERNELS_ONLY
+// The pool's forward pass (loop.py's start_pool): PoseModel.forward of the gated model `net` at the rows
+// of q (N, dof) float64, (N, 9) float64 out (`out_mean` the model's buffer). fused.py's gated_forward in
+// blocks of rows whose step buffers stay in the cache (step_forward's equations, the two layers' products
+// one addmm each), no Python between. Not in fastkin.cpp's build (which includes this file for its kernels):
+// its exact solver's code stays as it was, bit for bit.
+constexpr int64_t FORWARD_BLOCK = 128;
+
 // step_forward for N rows on plain buffers, the activations by `activate`
 template <typename T>
 __attribute__((noinline)) void step_rows(T* a, const T* zp, T* z, T* cs, T* tau, T* h, const T* P, const T* V,
@@ -408,14 +415,6 @@ __attribute__((noinline)) void step_rows(T* a, const T* zp, T* z, T* cs, T* tau,
     for (int64_t b = 0; b < B; ++b)
       for (int64_t n = 0; n < N; ++n) h[(c * B + b) * N + n] = o[b * N + n] * tau[(c * B + b) * N + n];
 }
-
-#ifndef DCMIK_FASTCELL_KERNELS_ONLY
-// The pool's forward pass (loop.py's start_pool): PoseModel.forward of the gated model `net` at the rows
-// of q (N, dof) float64, (N, 9) float64 out (`out_mean` the model's buffer). fused.py's gated_forward in
-// blocks of rows whose step buffers stay in the cache (step_forward's equations, the two layers' products
-// one addmm each), no Python between. Not in fastkin.cpp's build (which includes this file for its kernels):
-// its exact solver's code stays as it was, bit for bit.
-constexpr int64_t FORWARD_BLOCK = 128;
 
 template <typename T>
 __attribute__((noinline)) void forward_block(const std::vector<at::Tensor>& net, const at::Tensor& out_mean,

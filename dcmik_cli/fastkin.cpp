@@ -355,23 +355,32 @@ struct GatedNet : Linearisation {
     W1p = pack(W1, w + H), W2p = pack(W2, H);
   }
 
+  // fastcell.cpp's add_links_of_prev at the units b .. b + |X| of every block row: ι and φ gain s_{t-1}
+  // through the peepholes and, with links, the three gates of t-1; ω gains ω_{t-1}. `prev` ((C+3)·B) is
+  // the previous step's z, or its tangent: the forward pass adds to the preactivations, the tangent pass
+  // to their tangents
+  template <typename X>
+  void add_links(int64_t b, const T* __restrict prev, const T* __restrict P, const T* __restrict V, X& ai, X& af,
+                 X& ao) const {
+    for (int64_t c = 0; c < C; ++c) {
+      const X sp = ldx<X>(prev + c * B + b);
+      ai += ldx<X>(P + c * B + b) * sp, af += ldx<X>(P + (C + c) * B + b) * sp;
+    }
+    if (!V) return;
+    for (int64_t j = 0; j < 3; ++j) {
+      const X g = ldx<X>(prev + (C + j) * B + b);
+      ai += ldx<X>(V + j * B + b) * g, af += ldx<X>(V + (3 + j) * B + b) * g;
+    }
+    ao += ldx<X>(V + 8 * B + b) * ldx<X>(prev + (C + 2) * B + b);
+  }
+
   // fastcell.cpp's links_prev and cell_state for one row at the units b .. b + |X| of every block row
   template <typename X>
   void links_units(int64_t b, T* __restrict a, const T* __restrict zp, const T* __restrict P,
                    const T* __restrict V) const {
-    X ai = ldx<X>(a + b), af = ldx<X>(a + B + b);
-    for (int64_t c = 0; c < C; ++c) {
-      const X sp = ldx<X>(zp + c * B + b);
-      ai += ldx<X>(P + c * B + b) * sp, af += ldx<X>(P + (C + c) * B + b) * sp;
-    }
-    if (V) {
-      for (int64_t j = 0; j < 3; ++j) {
-        const X g = ldx<X>(zp + (C + j) * B + b);
-        ai += ldx<X>(V + j * B + b) * g, af += ldx<X>(V + (3 + j) * B + b) * g;
-      }
-      stx<X>(a + 2 * B + b, ldx<X>(a + 2 * B + b) + ldx<X>(V + 8 * B + b) * ldx<X>(zp + (C + 2) * B + b));
-    }
-    stx<X>(a + b, ai), stx<X>(a + B + b, af);
+    X ai = ldx<X>(a + b), af = ldx<X>(a + B + b), ao = ldx<X>(a + 2 * B + b);
+    add_links<X>(b, zp, P, V, ai, af, ao);
+    stx<X>(a + b, ai), stx<X>(a + B + b, af), stx<X>(a + 2 * B + b, ao);
   }
   template <typename X>
   void cell_units(int64_t b, T* __restrict a, T* __restrict z, T* __restrict cs, const T* __restrict zp,
@@ -597,19 +606,7 @@ struct GatedNet : Linearisation {
                      const T* __restrict P, const T* __restrict V) const {
     const X zi = ldx<X>(Zt + C * B + b), zf = ldx<X>(Zt + (C + 1) * B + b), zo = ldx<X>(Zt + (C + 2) * B + b);
     X di = ldx<X>(d + b), df = ldx<X>(d + B + b), dom = ldx<X>(d + 2 * B + b);
-    if (dzp) {  // add_links_of_prev: s_{t-1}'s tangent through the peepholes, the gates' through the links
-      for (int64_t c = 0; c < C; ++c) {
-        const X sp = ldx<X>(dzp + c * B + b);
-        di += ldx<X>(P + c * B + b) * sp, df += ldx<X>(P + (C + c) * B + b) * sp;
-      }
-      if (V) {
-        for (int64_t j = 0; j < 3; ++j) {
-          const X g = ldx<X>(dzp + (C + j) * B + b);
-          di += ldx<X>(V + j * B + b) * g, df += ldx<X>(V + (3 + j) * B + b) * g;
-        }
-        dom += ldx<X>(V + 8 * B + b) * ldx<X>(dzp + (C + 2) * B + b);
-      }
-    }
+    if (dzp) add_links<X>(b, dzp, P, V, di, df, dom);
     di *= zi * (T(1) - zi), df *= zf * (T(1) - zf);
     for (int64_t c = 0; c < C; ++c) {
       const X cn = ldx<X>(CSt + c * B + b), gain = zi * (T(1) - cn * cn);
