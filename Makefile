@@ -17,15 +17,16 @@ define train_model
 	mv $(1).partial.pt $(1)
 endef
 
-.PHONY: setup test lint demo paper bench realarm clean help
+.PHONY: setup test lint lock demo paper bench realarm clean help
 help:
-	@echo "make setup | test | lint | demo | paper | bench | clean"
+	@echo "make setup | test | lint | lock | demo | paper | bench | clean"
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet "$(TORCH_PIN)"
-	$(BIN)/python -m pip install --quiet -e ".[test]"
+	# the lock: the versions the suite was tested with (refresh it on purpose: make lock)
+	$(BIN)/python -m pip install --quiet -c constraints.txt -e ".[test,bench]"
 	# the gated cells' compiled step kernels (dcmik_cli/fastcell.py) and the compiled kinematics and exact
 	# solve (dcmik_cli/fastkin.py: the torch extension and the plain C library of the torch-free exact
 	# solve), built once here so that no timed run pays for it; where they cannot be built dcmik runs
@@ -44,6 +45,19 @@ test: lint
 lint: $(STAMP)
 	$(BIN)/ruff check dcmik_cli tests pipelines
 	$(BIN)/ruff format --check dcmik_cli tests pipelines
+
+# a new lock: the newest releases that pyproject.toml's ranges admit, in a scratch venv; run `make test`
+# on it before committing constraints.txt
+lock:
+	rm -rf .lock-venv
+	$(PYTHON) -m venv .lock-venv
+	.lock-venv/bin/python -m pip install --quiet --upgrade pip
+	.lock-venv/bin/python -m pip install --quiet "$(TORCH_PIN)"
+	.lock-venv/bin/python -m pip install --quiet -e ".[test,bench]"
+	{ sed -n '1,3p' constraints.txt; .lock-venv/bin/python -m pip freeze --exclude-editable \
+	  | grep -v '^-e' | sed -E 's/^(torch==[^+]*)\+.*/\1/'; } > constraints.txt.new
+	mv constraints.txt.new constraints.txt
+	rm -rf .lock-venv
 
 clean:
 	rm -rf out runs reports/demo

@@ -47,13 +47,6 @@ $(BENCH)/chain40-model.pt: $(BENCH)/chain40-data.parquet $(BENCH)/chain20-model.
 # the datasets are intermediate files of the models, but keep them (make would delete them otherwise)
 .SECONDARY: $(foreach n,5 10 20 40,$(BENCH)/chain$(n)-data.parquet)
 
-# pytorch_kinematics comes with the `test` extra that `make setup` installs; roboticstoolbox-python, pin
-# and example-robot-data (the anchors and the UR5, pipelines/bench_anchors.py) with the `bench` extra.
-BENCH_STAMP := $(VENV)/.bench-installed
-$(BENCH_STAMP): $(STAMP) pyproject.toml
-	$(BIN)/python -m pip install --quiet -e ".[bench]"
-	touch $@
-
-$(BENCH_REPORT)/bench.json: $(STAMP) $(BENCH_STAMP) $(BENCH)/panda-model.pt $(BENCH)/chain40-model.pt $(wildcard pipelines/bench*.py)
+$(BENCH_REPORT)/bench.json: $(STAMP) $(BENCH)/panda-model.pt $(BENCH)/chain40-model.pt $(wildcard pipelines/bench*.py)
 	$(BIN)/python -m pipelines.bench --out $(BENCH_REPORT) --panda-model $(BENCH)/panda-model.pt \
 		--chain-model $(BENCH)/chain40-model.pt $(BENCH_ARGS)

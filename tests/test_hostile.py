@@ -419,9 +419,16 @@ def test_a_tiny_parquet_of_many_rows_is_refused_before_it_is_read(
     n = 1_000_000
     bomb = tmp_path / "bomb.parquet"
     pq.write_table(pa.table({"pose": vector_array(np.tile(np.arange(9.0), (n, 1)))}), bomb, compression="zstd")
-    assert bomb.stat().st_size < 100_000  # 72 MB of float64 in a few kilobytes
+    # the file's size depends on the installed pyarrow's encoder, so the test does not assert it; what
+    # it asserts is that the refusal comes from the row count in the footer, before any column is read
+    assert bomb.stat().st_size < 72_000_000 // 10  # far smaller than what it unpacks to, on any pyarrow
     assert read_vectors(bomb, "pose", 9).shape == (n, 9)  # fits without a cap
     monkeypatch.setenv(MEMORY_ENV, "50M")
+
+    def no_read(*args: Any, **kwargs: Any) -> None:
+        raise AssertionError("the column was read before its size was checked")
+
+    monkeypatch.setattr(pq.ParquetFile, "read", no_read)
     with pytest.raises(DcmikError, match=r"1,000,000 rows\) needs about 216.0 MB in memory, but only 52.4 MB"):
         read_vectors(bomb, "pose", 9)
 
