@@ -98,45 +98,50 @@ def build_folder(name: str) -> Path:
 def load_extension(prefix: str, source: Path, flags: list[str], includes: tuple[Path, ...] = ()) -> Path:
     """Build (once per machine, sources and flags) and load the torch extension ``source``, which may
     ``#include`` the files ``includes`` beside it; raises where it cannot (no compiler, a failed build).
-    Shared by :mod:`dcmik_cli.fastkin`. Returns the library."""
+    Shared by :mod:`dcmik_cli.fastkin`. Returns the library.
+
+    A library is opened only where its bytes are the ones its build recorded
+    (:func:`dcmik_cli.kernelcache.trusted`): a truncated or otherwise damaged one is relinked (from its
+    object files), and built from its sources where that fails, never opened (it would kill the process)."""
+    from dcmik_cli import kernelcache
+
     text = source.read_bytes() + b"".join(p.read_bytes() for p in includes)
     tag = hashlib.sha256(text + " ".join(flags).encode()).hexdigest()[:12]
     name = f"{prefix}_{tag}"
     folder = build_folder(name)
-    library, done = folder / f"{name}.so", folder / "dcmik.built"
-    if done.exists():  # built before: no need to ask torch's builder (and import setuptools) where
-        try:
-            torch.ops.load_library(str(library))
-            return library
-        except OSError:  # deleted or damaged since: torch's builder below tries again
-            pass
+    library, done = folder / f"{name}.so", folder / kernelcache.MARKER
+    if kernelcache.trusted(library, done):  # built before: no need to ask torch's builder (setuptools)
+        torch.ops.load_library(str(library))
+        return library
     from torch.utils.cpp_extension import _get_build_directory, load
 
     folder = Path(_get_build_directory(name, False))
-    library, done = folder / f"{name}.so", folder / "dcmik.built"
-    if done.exists():
-        # built before: load it as it is (torch's loader would run ninja in the shared folder
-        # again, in every process, several at once under torchrun)
-        try:
+    library, done = folder / f"{name}.so", folder / kernelcache.MARKER
+
+    def build() -> None:
+        load(
+            name=name,
+            sources=[str(source)],
+            extra_cflags=flags,
+            build_directory=str(folder),
+            is_python_module=False,
+            verbose=False,
+        )
+
+    # the marker only once a build has loaded, so a library that a killed link left half-written is never
+    # taken for a good one; torch's loader is not asked to load a library built before (it would run ninja
+    # in the shared folder again, in every process, several at once under torchrun)
+    with _ninja_on_path(), build_lock(folder):
+        if kernelcache.trusted(library, done):  # built before, or by another process meanwhile
             torch.ops.load_library(str(library))
             return library
-        except OSError:  # deleted or damaged since: build it again
-            done.unlink(missing_ok=True)
-    # "dcmik.built" only once a build has loaded, so a library that a killed link left
-    # half-written is never taken for a good one
-    with _ninja_on_path(), build_lock(folder):
-        if done.exists():  # another process built it meanwhile
-            torch.ops.load_library(str(library))
-        else:
-            load(
-                name=name,
-                sources=[str(source)],
-                extra_cflags=flags,
-                build_directory=str(folder),
-                is_python_module=False,
-                verbose=False,
-            )
-            done.write_text(tag + "\n")
+        kernelcache.clear(folder, ("*.so",))  # damaged or unrecorded: ninja relinks it from the objects
+        try:
+            build()
+        except Exception:  # the objects damaged too: from the sources
+            kernelcache.clear(folder, ("*.so", "*.o", ".ninja_deps", ".ninja_log"))
+            build()
+        kernelcache.write_marker(done, name, library)
     return library
 
 
@@ -155,7 +160,7 @@ def ops() -> Any | None:
         try:
             # no fused multiply-add contraction: the vector loop body and its scalar tail must round alike,
             # so a row gets the same bits whatever its position in the batch (tested)
-            load_extension("dcmik_fastcell", SOURCE, ["-O3", "-ffp-contract=off", *cpu_flags()])
+            _state["library"] = load_extension("dcmik_fastcell", SOURCE, ["-O3", "-ffp-contract=off", *cpu_flags()])
             _state["ops"] = torch.ops.dcmik_fastcell
         except Exception as exc:  # no compiler, no headers, a failed build: the pure-torch steps remain
             _state["error"] = f"{type(exc).__name__}: {str(exc).strip().splitlines()[-1] if str(exc).strip() else ''}"

@@ -118,44 +118,29 @@ def plain_library() -> Any | None:
     return _state["plain"]
 
 
-def _digest(path: Path) -> str:
-    """The sha256 of a file (64 KB: a tenth of a millisecond)."""
-    return hashlib.sha256(path.read_bytes()).hexdigest()
-
-
-def _whole_elf(path: Path) -> bool:
-    """Whether a 64-bit little-endian ELF file reaches the end of its section headers (the linker writes
-    them last), or is some other file, left to dlopen: the check of a library built before its marker held
-    the digest."""
-    head = path.read_bytes()
-    if head[:6] != b"\x7fELF\x02\x01" or len(head) < 64:
-        return True
-    shoff, shentsize, shnum = int.from_bytes(head[40:48], "little"), head[58] | head[59] << 8, head[60] | head[61] << 8
-    return len(head) >= shoff + shentsize * shnum
-
-
 def _load_plain() -> Any:
+    """Open the cached plain library where it is the one built there (:func:`dcmik_cli.kernelcache.trusted`:
+    the marker's sha256, checked before ``dlopen``, which dies of SIGBUS on a truncated file and of SIGSEGV
+    on damaged code), else build it again and open the new build."""
     import ctypes
 
+    from dcmik_cli import kernelcache
     from dcmik_cli.fastcell import build_lock, cpu_flags
 
     folder = plain_folder()
-    library, done = folder / "libdcmik_fastkin.so", folder / "dcmik.built"
+    library, done = folder / "libdcmik_fastkin.so", folder / kernelcache.MARKER
     lib = None
-    if done.exists():
+    if kernelcache.trusted(library, done):
         try:
-            digest = done.read_text().split()[1:]  # none in a marker written before the digest was
-            if (digest and digest != [_digest(library)]) or not _whole_elf(library):  # a truncated library
-                raise OSError(f"{library} is not the library built there")  # dies of SIGBUS in dlopen
             lib = ctypes.CDLL(str(library))
             if not all(hasattr(lib, name) for name in PLAIN_FUNCTIONS):
-                raise OSError(f"{library} lacks the plain library's functions")  # another library copied there
-        except OSError:  # deleted or damaged since: built again below
+                raise OSError(f"{library} lacks the plain library's functions")
+        except OSError:  # deleted since: built again below
             lib = None
-            done.unlink(missing_ok=True)
     if lib is None:
         with build_lock(folder):
-            if not done.exists():  # not built meanwhile by another process
+            if not kernelcache.trusted(library, done):  # not built meanwhile
+                done.unlink(missing_ok=True)
                 compiler = os.environ.get("CXX") or shutil.which("c++") or "c++"  # as torch's builder
                 partial = folder / "libdcmik_fastkin.so.partial"
                 flags = [*PLAIN_FLAGS, *cpu_flags(), "-shared", "-pthread"]
@@ -166,9 +151,10 @@ def _load_plain() -> Any:
                     raise RuntimeError((run.stderr or run.stdout or f"{compiler} failed").strip()[-500:])
                 # loaded by the new name: a bad library dlopened at `library` would be handed back again
                 lib = ctypes.CDLL(str(partial))
-                digest = _digest(partial)
+                if not all(hasattr(lib, name) for name in PLAIN_FUNCTIONS):
+                    raise RuntimeError(f"{compiler} built a library without the plain library's functions")
                 partial.replace(library)  # whole or not at all: a killed build leaves only the partial file
-                done.write_text(f"{folder.name} {digest}\n")  # what a later load checks the library against
+                kernelcache.write_marker(done, folder.name, library)  # what a later load checks it against
         if lib is None:  # built meanwhile by another process
             lib = ctypes.CDLL(str(library))
     i64, ptr, f64 = ctypes.c_int64, ctypes.c_void_p, ctypes.c_double

@@ -47,7 +47,15 @@ def test_a_huge_quaternion_is_normalised_without_a_numpy_warning() -> None:
             parse_pose("0.5,0.1,0.4,1e-300,0,0,0")
 
 
-DAMAGES = ["garbage", "another library", "truncated", "a loadable prefix", "truncated, an old marker"]
+DAMAGES = [
+    "garbage",
+    "another library",
+    "truncated",
+    "a loadable prefix",
+    "truncated, an old marker",
+    "garbage in its code, an old marker",  # opens and resolves its functions, dies in the solve (SIGILL)
+    "no marker",
+]
 
 
 @pytest.mark.parametrize("damage", DAMAGES)
@@ -85,8 +93,14 @@ def test_a_damaged_cached_plain_library_is_built_again_and_used(
         (folder / "libdcmik_fastkin.so").write_text("not a library\n")
     elif damage.startswith("truncated"):  # dlopen mapped past its end: SIGBUS, no message, nothing written
         (folder / "libdcmik_fastkin.so").write_bytes(built.read_bytes()[:1000])
-        if damage.endswith("marker"):  # written before the digest was: the ELF's own length is checked
+        if damage.endswith("an old marker"):  # written before the digest was: built again
             (folder / "dcmik.built").write_text(f"{folder.name}\n")
+    elif damage.startswith("garbage in its code"):
+        data = built.read_bytes()
+        (folder / "libdcmik_fastkin.so").write_bytes(data[:4096] + b"\xff" * (len(data) - 8192) + data[-4096:])
+        (folder / "dcmik.built").write_text(f"{folder.name}\n")
+    elif damage == "no marker":
+        (folder / "dcmik.built").unlink()
     elif damage == "a loadable prefix":  # loads and solves today: still not what was built
         (folder / "libdcmik_fastkin.so").write_bytes(built.read_bytes()[:-4000])
     elif libm is None:
