@@ -102,15 +102,15 @@ class Rig:
     tool: Any = None  # a tool frame fixed to the end link (dcmik_cli.tool): every pose is the tool's
 
 
-def open_plant(spec: str | None, ee_link: str | None, arm: Arm) -> Any:
-    """The plant of ``spec`` for ``arm``, or ``None``; its ``ee_link`` needs a spec."""
+def open_plant(spec: str | None, ee_link: str | None, arm: Arm, timeout: float | None = None) -> Any:
+    """The plant of ``spec`` for ``arm``, or ``None``; its ``ee_link`` needs a spec (``timeout``: PlantConfig's)."""
     if spec is None:
         if ee_link is not None:
             raise DcmikError(f"{ref('plant_ee_link')} applies to {ref('plant')} PATH.urdf only")
         return None
     from dcmik_cli.plants import plant_from_spec
 
-    return plant_from_spec(spec, arm, ee_link)
+    return plant_from_spec(spec, arm, ee_link, timeout)
 
 
 def dataset_arm(path: PathLike) -> Arm:

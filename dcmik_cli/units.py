@@ -36,6 +36,7 @@ POSE_FLAG = ref("pose")  # the targets a user types: the --pose flag on the comm
 POSE_HELP = "X,Y,Z[,QX,QY,QZ,QW]: metres (arm lengths for chains) and a quaternion in x, y, z, w order"
 # the success tolerance of a position when none is given: 1 mm (1e-3 arm lengths of a chain, whose unit is its length)
 DEFAULT_POS_TOL_M = 1e-3
+QUAT_TOL = 1e-3  # |‖quaternion‖ − 1| above this in a measured pose (a file's, a plant's) is bad input
 
 
 def _rows(

@@ -166,7 +166,7 @@ def fill_help(command: Any) -> Any:
     return command
 
 
-def setting_options(config_type: type, *, skip: Sequence[str] = ()) -> Callable[[F], F]:
+def setting_options(config_type: type, *, skip: Sequence[str] = (), into: str = "settings") -> Callable[[F], F]:
     """Decorator: a command's options made from the fields of ``config_type`` (docs/design.md §9.3).
 
     Every field declared with :func:`dcmik_cli.settings.setting` and a flag (but those in ``skip``)
@@ -175,6 +175,8 @@ def setting_options(config_type: type, *, skip: Sequence[str] = ()) -> Callable[
     field's, or its ``option_type``) and its default (the field's ``user_default``), from the field. They take the
     place of the command's ``settings`` parameter, which receives them as a dict ``{field: value}``: a
     new setting is one field in one file, and its flag appears on every command made from its config.
+    A command made from a second config names the parameter that receives it with ``into``
+    (``@setting_options(PlantConfig, into="plant_settings")``).
     """
     from dcmik_cli.settings import described, flag_name, help_text, live
 
@@ -184,7 +186,7 @@ def setting_options(config_type: type, *, skip: Sequence[str] = ()) -> Callable[
     def decorate(command: F) -> F:
         signature = inspect.signature(command, eval_str=True)  # the wrapper carries evaluated annotations
         own = list(signature.parameters.values())
-        at = [p.name for p in own].index("settings")
+        at = [p.name for p in own].index(into)
         extra = []
         for f in chosen:
             flag = flag_name(f)
@@ -205,14 +207,45 @@ def setting_options(config_type: type, *, skip: Sequence[str] = ()) -> Callable[
         @functools.wraps(command)
         def wrapper(*args: Any, **kwargs: Any) -> Any:
             settings = {name: kwargs.pop(name) for name in names if name in kwargs}
-            return command(*args, settings=settings, **kwargs)
+            return command(*args, **{into: settings}, **kwargs)
 
         keyword = [p.replace(kind=inspect.Parameter.KEYWORD_ONLY) for p in own]
         wrapper.__signature__ = signature.replace(parameters=[*keyword[:at], *extra, *keyword[at + 1 :]])  # type: ignore[attr-defined]
-        annotations = {p.name: p.annotation for p in (*own, *extra) if p.name != "settings"}
+        annotations = {p.name: p.annotation for p in (*own, *extra) if p.name != into}
         if signature.return_annotation is not inspect.Signature.empty:
             annotations["return"] = signature.return_annotation
         wrapper.__annotations__ = annotations
         return wrapper  # type: ignore[return-value]
 
     return decorate
+
+
+def repeated_option(command: Any, args: Sequence[str]) -> str | None:
+    """Why ``args`` of the (Typer) group ``command`` give one of its single-valued options twice
+    (``--tool A --tool B``: the parser would keep B and drop A without a word), or ``None``. Options that
+    repeat (``--pose``, ``--model``) and flags are not counted; ``--`` ends the options."""
+    sub = getattr(command, "commands", {}).get(args[0]) if args else None
+    if sub is None:
+        return None
+    valued: dict[str, str] = {}  # every spelling of a valued option -> its first spelling
+    takes_value: set[str] = set()
+    for param in getattr(sub, "params", ()):
+        if getattr(param, "param_type_name", "") != "option" or getattr(param, "is_flag", False):
+            continue
+        names = [*param.opts, *getattr(param, "secondary_opts", ())]
+        takes_value.update(names)
+        if not getattr(param, "multiple", False):
+            valued.update({n: param.opts[0] for n in names})
+    seen: set[str] = set()
+    i = 1
+    while i < len(args):
+        token = args[i]
+        if token == "--":
+            break
+        name = token.split("=", 1)[0] if token.startswith("--") else token
+        if name in valued:
+            if valued[name] in seen:
+                return f"{valued[name]} is given twice; give it once (a second one would replace the first)"
+            seen.add(valued[name])
+        i += 2 if name in takes_value and "=" not in token else 1
+    return None

@@ -27,6 +27,7 @@ from dcmik_cli.cli.common import (
 )
 from dcmik_cli.evaluation import EvalConfig
 from dcmik_cli.io import command_files
+from dcmik_cli.plants.base import PlantConfig
 from dcmik_cli.tool import TOOL_HELP, parse_tool
 from dcmik_cli.units import pose_error_text
 
@@ -48,10 +49,12 @@ def _table(outcomes: list[EvalOutcome]) -> Table:
 
 @command_files(inputs=["model", "plant"], folders=["out"])
 @setting_options(EvalConfig)  # --targets, --iterations, --methods, ...: one option per EvalConfig field
+@setting_options(PlantConfig, into="plant_settings")  # --plant-timeout
 def eval_command(
     model: list[Path] = typer.Option(..., "--model", help="checkpoint; repeat to compare models, kept apart by file"),
     out: Path = typer.Option(..., "--out", help="output folder"),
     settings: dict[str, Any] | None = None,  # the options made from EvalConfig's fields (setting_options)
+    plant_settings: dict[str, Any] | None = None,  # PlantConfig's
     device: str = DeviceOption,
     threads: int = ThreadsOption,
     # plants (issue 11)
@@ -64,6 +67,7 @@ def eval_command(
     from dcmik_cli.report import write_combined
 
     config = EvalConfig(**(settings or {}))  # validates the settings before anything is loaded
+    timeout = PlantConfig(**(plant_settings or {})).plant_timeout
     if out.exists() and not out.is_dir():  # found before the work, not at the end
         fail(f"--out {out} is a file; eval writes a folder")
     tool_frame = parse_tool(tool)
@@ -71,7 +75,7 @@ def eval_command(
     set_threads(threads)
     with distributed.ranks():  # rank 0 says an error; the others exit quietly
         dev = distributed.init_from_env(dev)
-        outcomes = _evaluate_all(model, out, config, dev, plant, plant_ee_link, tool_frame)
+        outcomes = _evaluate_all(model, out, config, dev, plant, plant_ee_link, tool_frame, timeout)
     if outcomes is None:  # not rank 0
         return
     report = out / "report.md"
@@ -96,6 +100,7 @@ def _evaluate_all(
     plant: str | None,
     plant_ee_link: str | None,
     tool: Any = None,
+    plant_timeout: float | None = None,
 ) -> list[EvalOutcome] | None:
     """Every model evaluated and written (rank 0 writes; the other ranks of a torchrun job get ``None``)."""
     from dcmik_cli.application import open_plant
@@ -104,7 +109,9 @@ def _evaluate_all(
     from dcmik_cli.report import model_keys, write_outcome
 
     checkpoints = [load_checkpoint(path, device=dev) for path in model]  # all validated before any work
-    plants = [open_plant(plant, plant_ee_link, c.arm) for c in checkpoints]  # issue 11: checked before any work
+    plants = [
+        open_plant(plant, plant_ee_link, c.arm, plant_timeout) for c in checkpoints
+    ]  # issue 11: checked before any work
     if tool is not None:  # the tool frame's poses everywhere: the arm's, the model's and the plant's
         from dataclasses import replace
 

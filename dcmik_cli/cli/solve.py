@@ -16,6 +16,7 @@ from dcmik_cli.application import (
     SolveOutcome,
     SolveRequest,
     TargetChoice,
+    open_plant,
     open_rig,
     run_solve,
     with_tool_rig,
@@ -37,6 +38,7 @@ from dcmik_cli.cli.common import (
 from dcmik_cli.cli.measured import plant_rows
 from dcmik_cli.errors import render
 from dcmik_cli.io import check_output, command_files
+from dcmik_cli.plants.base import PlantConfig
 from dcmik_cli.solutions import check_solution_path, solution_outputs, write_solutions, write_trace
 from dcmik_cli.solvers import SOLVERS, SolveConfig, largest_joint_step
 from dcmik_cli.tool import TOOL_HELP, parse_tool
@@ -48,6 +50,7 @@ from dcmik_cli.units import DEFAULT_POS_TOL_M
     outputs=[("out", "--out", solution_outputs), "trace"],  # a .json solution: its NAME.meta.json too
 )
 @setting_options(SolveConfig)  # --method, --iterations, ...: one option per SolveConfig field with a flag
+@setting_options(PlantConfig, into="plant_settings")  # --plant-timeout
 def solve(
     out: Annotated[
         Path, typer.Option("--out", help="solution file: .parquet (full), .csv or .json (joints by name, metres)")
@@ -75,6 +78,7 @@ def solve(
         int | None, typer.Option("--random", help="solve the poses of N uniform random joint vectors")
     ] = None,
     settings: dict[str, Any] | None = None,  # the options made from SolveConfig's fields (setting_options)
+    plant_settings: dict[str, Any] | None = None,  # PlantConfig's
     lock: Annotated[str | None, typer.Option("--lock", help="joint indices J,... that keep their start value")] = None,
     start: Annotated[
         Path | None,
@@ -122,6 +126,7 @@ def solve(
     """Solve target poses (a file, --pose flags or random ones) and write the solutions with their errors."""
     # --- check everything before any work or output ---
     settings = dict(settings or {})
+    plant_config = PlantConfig(**(plant_settings or {}))
     chosen = TargetChoice(targets=targets, pose=pose, random=random, seed=settings["seed"])
     chosen.check()
     if settings["trace_q"] and trace is None:
@@ -155,7 +160,9 @@ def solve(
 
     with distributed.ranks():  # rank 0 says an error; the others exit quietly
         dev = distributed.init_from_env(dev)
-        rig = with_tool_rig(open_rig(arm_choice, dev, plant, plant_ee_link), tool_frame)  # --tool: the tool's poses
+        rig = open_rig(arm_choice, dev)  # then its plant, which may take --plant-timeout seconds to import
+        rig.plant, rig.plant_spec = open_plant(plant, plant_ee_link, rig.arm, plant_config.plant_timeout), plant
+        rig = with_tool_rig(rig, tool_frame)  # --tool: the tool's poses
         bar = _Bar()
         try:  # the bar appears when the solve begins: an error before it leaves stdout empty
             outcome = run_solve(rig, request, dev, bar)

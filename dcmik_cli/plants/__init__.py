@@ -18,7 +18,7 @@ import pkgutil
 from typing import Any
 
 from dcmik_cli.errors import DcmikError, ref
-from dcmik_cli.plants.base import PLANT_KINDS, Plant, register_plant_kind, to_pose9
+from dcmik_cli.plants.base import PLANT_KINDS, Plant, PlantConfig, register_plant_kind, to_pose9
 
 for _module in pkgutil.iter_modules(__path__):
     importlib.import_module(f"{__name__}.{_module.name}")
@@ -31,12 +31,13 @@ def plant_forms() -> str:
     return " or ".join([", ".join(forms[:-1]), forms[-1]] if len(forms) > 1 else forms)
 
 
-def plant_from_spec(spec: str, arm: Any, ee_link: str | None = None) -> Plant:
-    """The plant of ``--plant SPEC`` for the model's ``arm`` (``ee_link``: ``--plant-ee-link``)."""
+def plant_from_spec(spec: str, arm: Any, ee_link: str | None = None, timeout: float | None = None) -> Plant:
+    """The plant of ``--plant SPEC`` for the model's ``arm`` (``ee_link``: ``--plant-ee-link``; ``timeout``:
+    :attr:`PlantConfig.plant_timeout`, for the kinds that run user code)."""
     for cls in PLANT_KINDS.values():
         if cls.accepts(spec):
-            return cls(spec, arm, ee_link)
+            return cls(spec, arm, ee_link, timeout)
     raise DcmikError(f"{ref('plant')} {spec!r} is not a plant; give {plant_forms()}")
 
 
-__all__ = ["PLANT_KINDS", "Plant", "plant_forms", "plant_from_spec", "register_plant_kind", "to_pose9"]
+__all__ = ["PLANT_KINDS", "Plant", "PlantConfig", "plant_forms", "plant_from_spec", "register_plant_kind", "to_pose9"]

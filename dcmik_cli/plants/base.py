@@ -4,22 +4,25 @@ A :class:`Plant` subclass implements :meth:`Plant.measure_metres`: float64 joint
 arm's joint order → ``(B, 7)`` ``[x, y, z, qx, qy, qz, qw]`` (metres, base frame, quaternion x, y, z,
 w) or ``(B, 4, 4)`` homogeneous matrices. Calling the plant (:meth:`Plant.__call__`, the loop's pose
 source) counts the rows, asks :meth:`measure_metres` once for the whole batch and converts its answer
-with :func:`to_pose9`: a wrong shape, a NaN, a zero quaternion or a matrix that is no rotation is one
+with :func:`to_pose9`: a wrong shape, a NaN, a quaternion off unit length by more than
+:data:`~dcmik_cli.units.QUAT_TOL` (as in a measurement file) or a matrix that is no rotation is one
 :class:`~dcmik_cli.errors.DcmikError` line naming the plant, never a silent wrong pose.
 """
 
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 
 from dcmik_cli import lazytorch
-from dcmik_cli.errors import DcmikError
+from dcmik_cli.errors import DcmikError, ref
 from dcmik_cli.lazytorch import torch
 from dcmik_cli.registry import Registry
-from dcmik_cli.units import pose9_from_rotation, poses_from_metres
+from dcmik_cli.settings import setting, validate, within
+from dcmik_cli.units import QUAT_TOL, pose9_from_rotation, poses_from_metres
 
 if TYPE_CHECKING:
     from torch import Tensor
@@ -27,6 +30,7 @@ if TYPE_CHECKING:
 # kind -> Plant class, ordered by rank: help texts list them, and plant_from_spec asks them, in this order
 PLANT_KINDS: Registry[Plant] = Registry("plant kind", key="kind", ranked=True)
 register_plant_kind = PLANT_KINDS.register  # class decorator: the plant kind cls.kind of --plant
+DEFAULT_TIMEOUT_S = 60.0  # a real arm's move and measurement fit in it; a hung tracker costs a minute
 ROTATION_TOL = 1e-5  # ‖RᵀR − I‖∞ of a returned matrix
 
 
@@ -65,6 +69,15 @@ def to_pose9(arm: Any, raw: Any, rows: int, name: str) -> np.ndarray:
         raise DcmikError(f"plant {name} returned NaN or infinite values in row {i} ({int((~finite).sum())} rows)")
     what = f"plant {name}"
     if out.ndim == 2:
+        with np.errstate(over="ignore"):  # (1e308, ...) has an infinite norm, refused below as not 1
+            norm = np.linalg.norm(out[:, 3:], axis=1)
+        bad = np.abs(norm - 1.0) > QUAT_TOL  # as a measurement file's: a wrong order or unit, not noise
+        if bad.any():
+            i = int(np.argmax(bad))
+            raise DcmikError(
+                f"plant {name} returned a quaternion of norm {norm[i]:.4g} in row {i} ({int(bad.sum())} rows); "
+                f"qx, qy, qz, qw must be a unit quaternion (to {QUAT_TOL:g})"
+            )
         pose, _ = poses_from_metres(arm, out[:, :3], out[:, 3:], what)
         return pose
     R = out[:, :3, :3]
@@ -76,6 +89,24 @@ def to_pose9(arm: Any, raw: Any, rows: int, name: str) -> np.ndarray:
     return pose9_from_rotation(arm, out[:, :3, 3], R, what)
 
 
+MAX_TIMEOUT_S = 86_400.0  # a day: beyond it, a number typed in the wrong unit
+
+
+@dataclass(frozen=True)
+class PlantConfig:
+    """How dcmik runs a plant (the options of every command that takes ``--plant``)."""
+
+    plant_timeout: float = setting(
+        DEFAULT_TIMEOUT_S,
+        f"seconds a {ref('plant')} FILE.py:FUNCTION may take to import or answer one batch; then it is "
+        "stopped and the command fails",
+        check=within(0.0, MAX_TIMEOUT_S, low_open=True, high_open=False),
+    )
+
+    def __post_init__(self) -> None:
+        validate(self)
+
+
 class Plant(ABC):
     """A pose source that counts its rows (``queries``); use as a context manager or call :meth:`close`."""
 
@@ -84,7 +115,7 @@ class Plant(ABC):
     summary: ClassVar[str] = ""  # what it is, in a few words: ``simulated in PyBullet``
     rank: ClassVar[int] = 100  # position in help texts and messages
 
-    def __init__(self, spec: str, arm: Any, ee_link: str | None = None) -> None:
+    def __init__(self, spec: str, arm: Any, ee_link: str | None = None, timeout: float | None = None) -> None:
         self.spec = spec
         self.arm = arm
         self.queries = 0  # joint rows passed to the plant so far

@@ -6,8 +6,11 @@ arm's joint order (a copy: the plant may write into it). It returns ``(B, 7)`` `
 qw]`` in metres or ``(B, 4, 4)`` homogeneous matrices. An import that fails, a function that raises,
 returns the wrong shape or NaN is one :class:`~dcmik_cli.errors.DcmikError` line.
 
-User code is trusted to run, not to break dcmik's promises (issue 22). The import, the call and the
-conversion of the answer to numbers (``__array__`` is user code too) run in :func:`user_code`:
+User code is trusted to run, not to break dcmik's promises. It runs in a process of its own
+(:mod:`dcmik_cli.plants.child`: an ``os._exit``, a crash or a hang there is one line, exit status 2,
+after ``--plant-timeout`` seconds for a hang), with ``FILE.py``'s folder first on its import path.
+There the import, the call and the conversion of the answer to numbers (``__array__`` is user code
+too) run in :func:`dcmik_cli.plants.child.user_code`:
 
 - anything raised — ``SystemExit`` (``sys.exit``, ``exit()``), ``KeyboardInterrupt`` raised by the code
   (a real Ctrl-C or SIGTERM still interrupts), ``GeneratorExit``, an exception whose ``__str__`` raises —
@@ -23,95 +26,23 @@ conversion of the answer to numbers (``__array__`` is user code too) run in :fun
 
 from __future__ import annotations
 
-import contextlib
-import hashlib
-import importlib.util
-import os
 import re
-import signal
-import sys
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from dcmik_cli.errors import DcmikError, ref
-from dcmik_cli.io import Interrupted, note_user_code
-from dcmik_cli.plants.base import Plant, as_numbers, register_plant_kind
+from dcmik_cli.io import note_user_code
+from dcmik_cli.plants.base import Plant, register_plant_kind
+from dcmik_cli.plants.child import open_child
 
 SPEC = re.compile(r"^(?P<file>.+\.py):(?P<function>[A-Za-z_][A-Za-z0-9_]*)$")
 
 
-_PRINTABLE = re.compile(r"[^\x20-\x7e\u00a0-\uffff]")
-
-
-def _safe(text_of: Any, limit: int = 200) -> str:
-    """``text_of()`` as one printable line, or a note where user code's ``__str__``/``__repr__`` fails."""
-    try:
-        text = str(text_of())
-    except BaseException:
-        return "(its message cannot be printed)"
-    lines = text.strip().splitlines()
-    return _PRINTABLE.sub("?", lines[0])[:limit] if lines else ""
-
-
-def _first_line(exc: BaseException) -> str:
-    """What user code did, in words, e.g. ``ValueError: bad q`` or ``called sys.exit(2)``."""
-    name = _safe(lambda: type(exc).__name__)
-    if isinstance(exc, SystemExit):
-        code = _safe(lambda: repr(exc.code))
-        return f"SystemExit: the code called sys.exit({'' if exc.code is None else code}) instead of returning"
-    if isinstance(exc, KeyboardInterrupt):
-        return f"{name} (raised by the code, not by Ctrl-C)"
-    text = _safe(lambda: exc)
-    return f"{name}: {text}" if text else name
-
-
-def _user_interrupt(exc: BaseException) -> bool:
-    """Whether a ``KeyboardInterrupt`` came from user code rather than from a signal: under the CLI a
-    real SIGINT/SIGTERM raises :class:`~dcmik_cli.io.Interrupted`; elsewhere (the API) one cannot tell."""
-    if isinstance(exc, Interrupted):
-        return False
-    return signal.getsignal(signal.SIGINT) is not signal.default_int_handler
-
-
-@contextlib.contextmanager
-def user_code(what: str) -> Iterator[None]:
-    """Run user code: whatever it raises is one :class:`DcmikError` (``what`` raised ...), and the
-    working folder and standard streams are as before afterwards (see the module docstring)."""
-    note_user_code()
-    cwd = os.getcwd()
-    streams = (sys.stdout, sys.stderr)
-    argv = list(sys.argv)
-    try:
-        yield
-    except DcmikError:
-        raise
-    except KeyboardInterrupt as exc:
-        if not _user_interrupt(exc):
-            raise
-        raise DcmikError(f"{what} raised {_first_line(exc)}") from None
-    except BaseException as exc:
-        raise DcmikError(f"{what} raised {_first_line(exc)}") from None
-    finally:
-        with contextlib.suppress(OSError):
-            if os.getcwd() != cwd:
-                os.chdir(cwd)
-        sys.argv[:] = argv
-        sys.stdout, sys.stderr = (_usable(s, fd) for s, fd in zip(streams, (1, 2), strict=True))
-
-
-def _usable(stream: Any, fd: int) -> Any:
-    """``stream`` if it is still open, else a new text stream on the same file descriptor."""
-    if stream is not None and not getattr(stream, "closed", True):
-        return stream
-    return open(fd, "w", encoding="utf-8", errors="backslashreplace", buffering=1, closefd=False)
-
-
 @register_plant_kind
 class FunctionPlant(Plant):
-    """A Python function of joint rows."""
+    """A Python function of joint rows, called in a process of its own (:mod:`dcmik_cli.plants.child`)."""
 
     kind = "function"
     form, summary, rank = "FILE.py:FUNCTION", "your code", 2
@@ -120,8 +51,8 @@ class FunctionPlant(Plant):
     def accepts(cls, spec: str) -> bool:
         return SPEC.match(spec) is not None
 
-    def __init__(self, spec: str, arm: Any, ee_link: str | None = None) -> None:
-        super().__init__(spec, arm, ee_link)
+    def __init__(self, spec: str, arm: Any, ee_link: str | None = None, timeout: float | None = None) -> None:
+        super().__init__(spec, arm, ee_link, timeout)
         if ee_link is not None:
             raise DcmikError(f"{ref('plant_ee_link')} applies to {ref('plant')} PATH.urdf only")
         match = SPEC.match(spec)
@@ -129,19 +60,11 @@ class FunctionPlant(Plant):
         path = Path(match["file"])
         if not path.is_file():
             raise DcmikError(f"{ref('plant')} {spec}: file not found: {path}")
-        name = "dcmik_plant_" + hashlib.sha1(str(path.resolve()).encode()).hexdigest()[:12]
-        module_spec = importlib.util.spec_from_file_location(name, path)
-        if module_spec is None or module_spec.loader is None:
-            raise DcmikError(f"{ref('plant')} {spec}: cannot import {path}")
-        module = importlib.util.module_from_spec(module_spec)
-        with user_code(f"{ref('plant')} {spec}: importing {path}"):
-            module_spec.loader.exec_module(module)
-            fn = getattr(module, match["function"], None)
-            if fn is None or not callable(fn):
-                raise DcmikError(f"{ref('plant')} {spec}: {path} has no function {match['function']!r}")
-        self.function = fn
+        note_user_code()
+        self.child = open_child(path, match["function"], spec, timeout)
 
     def measure_metres(self, q: np.ndarray) -> Any:
-        with user_code(f"plant {self.spec}"):
-            raw = self.function(q)
-            return as_numbers(raw, f"plant {self.spec}")  # __array__ and friends are user code too
+        return self.child.measure(q)
+
+    def close(self) -> None:
+        self.child.close()

@@ -53,7 +53,7 @@ class JointErrorPlant(UrdfPlant):
     def accepts(cls, spec: str) -> bool:
         return spec.lower().endswith(".json")
 
-    def __init__(self, spec: str, arm: Any, ee_link: str | None = None) -> None:
+    def __init__(self, spec: str, arm: Any, ee_link: str | None = None, timeout: float | None = None) -> None:
         from dcmik_cli.arms.urdf import resolve_urdf_path
 
         where = f"{ref('plant')} {spec}"
@@ -75,7 +75,14 @@ class JointErrorPlant(UrdfPlant):
         ee = ee_link if ee_link is not None else d.get("ee_link")
         if ee is not None and not isinstance(ee, str):
             raise DcmikError(f"{where}: ee_link must be a link name")
-        super().__init__(str(resolve_urdf_path(urdf)), arm, ee)
+        try:  # the URDF's errors name the file that named it, and --plant
+            resolved = resolve_urdf_path(urdf)
+        except DcmikError as exc:
+            raise DcmikError(f'{where}: its "urdf" {d["urdf"]!r}: {exc.template}') from None
+        try:
+            super().__init__(str(resolved), arm, ee, timeout)
+        except DcmikError as exc:
+            raise DcmikError(exc.template if spec in exc.template else f"{where}: {exc.template}") from None
         self.spec = spec
         names = list(arm.joint_names)
         # transmission: per joint, arrays of harmonic numbers, amplitudes and phases

@@ -31,15 +31,20 @@ class UrdfPlant(Plant):
     def accepts(cls, spec: str) -> bool:
         return spec.lower().endswith(".urdf")
 
-    def __init__(self, spec: str, arm: Any, ee_link: str | None = None) -> None:
-        super().__init__(spec, arm, ee_link)
+    def __init__(self, spec: str, arm: Any, ee_link: str | None = None, timeout: float | None = None) -> None:
+        super().__init__(spec, arm, ee_link, timeout)
         from dcmik_cli.arms import urdf_arm
         from dcmik_cli.arms.pybullet import PyBulletArm
         from dcmik_cli.arms.urdf import resolve_urdf_path
         from dcmik_cli.arms.urdf_reader import read_urdf
 
-        path = resolve_urdf_path(spec)
-        links = set(read_urdf(path.read_text(), str(spec)).links)
+        try:  # a URDF that is missing or no URDF: one line naming --plant
+            path = resolve_urdf_path(spec)
+            links = set(read_urdf(path.read_text(), str(spec)).links)
+        except DcmikError as exc:
+            raise DcmikError(f"{ref('plant')} {spec}: {exc.template}") from None
+        except (OSError, UnicodeDecodeError) as exc:
+            raise DcmikError(f"{ref('plant')} {spec}: cannot read it ({type(exc).__name__})") from None
         ee = ee_link
         if ee is None and getattr(arm, "ee_link", None) in links:
             ee = arm.ee_link
