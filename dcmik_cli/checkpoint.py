@@ -37,7 +37,7 @@ from typing import Any
 import torch
 
 from dcmik_cli.arms import Arm, check_arm_json
-from dcmik_cli.errors import DcmikError
+from dcmik_cli.errors import DcmikError, FieldError
 from dcmik_cli.errors import ref as field_ref
 from dcmik_cli.io import atomic_path
 from dcmik_cli.limits import (
@@ -214,7 +214,12 @@ def _model_config(d: dict[str, Any], path: str | os.PathLike[str]) -> ModelConfi
     angles = raw.get("angles", ())
     if not isinstance(angles, (list, tuple)) or len(angles) > MAX_DOF or not all(isinstance(a, bool) for a in angles):
         raise DcmikError(f"{path}: model_config 'angles' is not a list of at most {MAX_DOF:,} booleans")
-    config = ModelConfig.from_json(raw)
+    try:
+        config = ModelConfig.from_json(raw)
+    except FieldError as exc:  # a stored field, not a flag of the command that reads the file
+        raise DcmikError(
+            f"{path}: model_config {exc.with_name(repr(exc.field))} (another dcmik's file, or edited)"
+        ) from None
     # float32 weights, plus the state dict being loaded and a float() copy
     check_memory(4 * 3 * parameter_count(config), f"the model in {path} ({config.describe()})")
     return config

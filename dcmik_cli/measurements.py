@@ -14,7 +14,10 @@ The arm (:class:`~dcmik_cli.arms.measured.MeasuredArm`) takes its limits from ``
 9-vector ``[p / arm_length, z axis, x axis]`` through :mod:`dcmik_cli.units`.
 
 Bad input — another extension, a missing pose column, duplicate headers, no joint column, fewer than
-``MIN_ROWS`` rows, an empty or NaN cell, a zero or non-unit quaternion, limits that do not fit — is
+``MIN_ROWS`` rows, an empty or NaN cell, a zero or non-unit quaternion, limits that do not fit or
+``lower`` above ``upper``, a joint column that never changes (a zero-width joint), a position farther than
+``MAX_REACH_M`` from the base (millimetres), a given arm length far from the farthest point
+(:func:`check_arm_length`) — is
 one :class:`~dcmik_cli.errors.DcmikError` (fields of the limits and length are :class:`FieldError`).
 """
 
@@ -30,13 +33,14 @@ import numpy as np
 from dcmik_cli.arms.measured import MeasuredArm, measured_arm
 from dcmik_cli.errors import DcmikError, FieldError, ref
 from dcmik_cli.limits import MAX_COORDINATE, MAX_LIMIT
-from dcmik_cli.units import poses_from_metres
+from dcmik_cli.units import QUAT_TOL, poses_from_metres
 
 POSE_COLUMNS = ("x", "y", "z", "qx", "qy", "qz", "qw")
 SUFFIXES = (".csv", ".parquet")
 MIN_ROWS = 2
-QUAT_TOL = 1e-3  # |‖quaternion‖ − 1| above this is bad input
 MIN_ARM_LENGTH = 1e-6  # metres: positions are divided by the arm length
+MAX_REACH_M = 20.0  # metres from the base: beyond any arm (the largest reach about 5 m), millimetres taken for metres
+REACH_FACTOR = 100.0  # a given arm length is at most this many times the farthest measured point
 
 
 @dataclass(frozen=True)
@@ -128,14 +132,31 @@ def read_measurements(
         )
     lo = parse_limits(lower, len(joints), "lower")
     hi = parse_limits(upper, len(joints), "upper")
+    if lo is not None and hi is not None and (lo > hi).any():
+        j = int(np.argmax(lo > hi))
+        raise FieldError("lower", f"{lo[j]:g} is above {ref('upper')} {hi[j]:g} for joint {joints[j]}")
+    still = q.min(axis=0) == q.max(axis=0)  # lower = upper, a zero-width joint: nothing to learn of it
+    if still.any():
+        j, n = int(np.argmax(still)), int(still.sum())
+        others = f" ({n} such columns)" if n > 1 else ""
+        raise DcmikError(
+            f"{where}: column {joints[j]} is {q[0, j]:g} in every row{others}; a joint "
+            f"that never moves cannot be learned: drop the column, or measure the arm with it moving"
+        )
     lo = q.min(axis=0) if lo is None else lo
     hi = q.max(axis=0) if hi is None else hi
     outside = (q < lo - 1e-12) | (q > hi + 1e-12)
     if outside.any():
         i, j = (int(v[0]) for v in np.nonzero(outside))
         raise DcmikError(f"{where}: row {i} has {joints[j]} = {q[i, j]:g}, outside the limits [{lo[j]:g}, {hi[j]:g}]")
+    farthest = float(np.linalg.norm(xyz, axis=1).max())
+    if farthest > MAX_REACH_M:
+        raise DcmikError(
+            f"{where}: a measured position lies {farthest:.4g} m from the base, beyond any arm's "
+            f"{MAX_REACH_M:g} m: x, y, z must be metres (millimetres? divide them by 1000)"
+        )
     if arm_length is None:
-        arm_length = float(np.linalg.norm(xyz, axis=1).max())
+        arm_length = farthest
         if arm_length <= 0:
             raise DcmikError(f"{where}: every measured position is the base origin; give {ref('arm_length')}")
     elif not (np.isfinite(arm_length) and arm_length > 0):
@@ -145,6 +166,21 @@ def read_measurements(
     arm = measured_arm(joints, lo, hi, float(arm_length), label=label or Path(path).stem)
     pose, _ = poses_from_metres(arm, xyz, quat, where)
     return Measurements(arm=arm, q=q, pose=pose, source=str(path))
+
+
+def check_arm_length(m: Measurements, arm_length: float | None) -> None:
+    """``gen-data --arm-length L``: a scale near the arm's reach, so its farthest measured point lies between
+    ``L / REACH_FACTOR`` and ``2 L``. A length in the wrong unit (0.01 for points 0.98 m out, or millimetres)
+    puts every pose many arm lengths out, or a thousandth of one, which no model of the 9-vectors learns."""
+    if arm_length is None:
+        return
+    farthest = float(np.linalg.norm(m.pose[:, :3], axis=1).max()) * m.arm.scale
+    if not arm_length / REACH_FACTOR <= farthest <= 2 * arm_length:
+        raise FieldError(
+            "arm_length",
+            f"is {arm_length:g} m, but the farthest measured point of {m.source} is {farthest:.4g} m from the "
+            f"base; give a length near the arm's reach, in metres (the default: that farthest point)",
+        )
 
 
 def write_measured_dataset(m: Measurements, out: str | os.PathLike[str]) -> int:

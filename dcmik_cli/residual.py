@@ -57,6 +57,10 @@ class Prior:
     def _q(self, q: Tensor) -> Tensor:
         return q.to(torch.float64)[..., list(self.perm)]
 
+    def check_data(self, q: np.ndarray, pose: np.ndarray, data_arm: Any, what: str) -> None:
+        """:func:`check_data_fits_prior` of a dataset's ``q`` and ``pose`` (its ``data_arm``'s lengths)."""
+        check_data_fits_prior(self, q, pose, data_arm, what)
+
     def pose9(self, q: Tensor) -> Tensor:
         """The prior's 9-vector pose ``(..., 9)`` in the model arm's lengths, float64, differentiable."""
         from dcmik_cli.kinematics import encode_pose
@@ -75,6 +79,8 @@ class Prior:
         return pose, out
 
     def to_json(self) -> dict[str, Any]:
+        from dcmik_cli.arms.urdf import urdf_digest
+
         return {
             "kind": "urdf",
             "urdf": self.arm.urdf,
@@ -82,6 +88,7 @@ class Prior:
             "base_link": self.arm.base_link,
             "robot": self.arm.robot,
             "representation": REPRESENTATION,
+            "urdf_sha256": urdf_digest(self.arm.urdf),
         }
 
 
@@ -94,6 +101,40 @@ def _prior_of_arm(prior_arm: Any, arm: Any, what: str) -> Prior:
             f"{arm.name}'s by name: {', '.join(ours)}"
         )
     return Prior(arm=prior_arm, perm=tuple(ours.index(n) for n in theirs), scale=float(arm.scale))
+
+
+LIMIT_TOL = 0.05  # a measured joint value may pass the prior's limit by this share of its range (or 0.01)
+REACH_TOL = 0.2  # a measured point may lie this share beyond the prior's reach (a calibration's drift)
+
+
+def check_data_fits_prior(prior: Prior, q: np.ndarray, pose: np.ndarray, data_arm: Any, what: str) -> None:
+    """Refuse data that is not in the prior's units (``train --prior``): a joint value beyond the prior's
+    limits (degrees for radians; a continuous joint has none), or a measured point beyond the prior's
+    reach (millimetres for metres). Trained on, either gave a model half a metre off with no word."""
+    specs = getattr(prior.arm, "joint_specs", None)
+    lo, hi = prior.arm.limits()
+    cols = np.asarray(q, dtype=np.float64)[:, list(prior.perm)]  # the prior's joint order
+    slack = np.maximum(LIMIT_TOL * (hi - lo), 0.01)
+    bounded = np.array([s.type != "continuous" for s in specs]) if specs is not None else np.ones(len(lo), bool)
+    outside = ((cols < (lo - slack)) | (cols > (hi + slack))) & bounded
+    if outside.any():
+        i, j = (int(v[0]) for v in np.nonzero(outside))
+        unit = prior.arm.joint_units[j] if hasattr(prior.arm, "joint_units") else "rad"
+        hint = "radians expected, not degrees" if unit == "rad" else "metres expected, not millimetres"
+        raise DcmikError(
+            f"{what}: joint {prior.arm.joint_names[j]} is {cols[i, j]:g} in row {i} ({int(outside.any(axis=1).sum())} "
+            f"rows), outside {ref('prior')}'s limits [{lo[j]:g}, {hi[j]:g}] {unit}: {hint}"
+        )
+    travel = 0.0
+    if specs is not None:
+        travel = sum(max(abs(a), abs(b)) for s, a, b in zip(specs, lo, hi, strict=True) if s.type == "prismatic")
+    reach = float(prior.arm.scale) + travel
+    farthest = float(np.linalg.norm(np.asarray(pose)[:, :3], axis=1).max()) * float(data_arm.scale)
+    if farthest > reach * (1 + REACH_TOL):
+        raise DcmikError(
+            f"{what}: a measured point lies {farthest:.4g} m from the base, beyond {ref('prior')}'s reach of "
+            f"{reach:.4g} m: positions must be metres (millimetres?), on the prior's arm"
+        )
 
 
 def load_prior(path: str | os.PathLike[str], ee_link: str | None, arm: Any, base_link: str | None = None) -> Prior:
@@ -110,6 +151,7 @@ def load_prior(path: str | os.PathLike[str], ee_link: str | None, arm: Any, base
 def prior_from_json(d: Any, arm: Any, what: str) -> Prior:
     """The prior stored in a checkpoint (checked: plain text, a URDF dcmik reads, the arm's joints)."""
     from dcmik_cli.arms import urdf_arm_from_text
+    from dcmik_cli.arms.urdf import check_urdf_digest
     from dcmik_cli.limits import MAX_URDF_CHARS, check_size
 
     if not isinstance(d, dict) or d.get("kind") != "urdf" or not isinstance(d.get("urdf"), str):
@@ -117,6 +159,7 @@ def prior_from_json(d: Any, arm: Any, what: str) -> Prior:
     if d.get("representation") != REPRESENTATION:
         raise DcmikError(f"{what}: unknown residual representation {d.get('representation')!r}")
     check_size(f"{what}: length of the prior's URDF", len(d["urdf"]), MAX_URDF_CHARS)
+    check_urdf_digest(d, what, "the prior's URDF")
     for key in ("ee_link", "base_link"):
         if d.get(key) is not None and not isinstance(d[key], str):
             raise DcmikError(f"{what}: malformed kinematic prior ({key})")

@@ -350,7 +350,7 @@ def _prepare(data: str | os.PathLike[str], out: Path, config: TrainConfig, devic
         if not isinstance(state, dict) or "optimizer" not in state or "epoch" not in state:
             raise DcmikError(f"{ref('resume')}: {out} holds no training state to continue from")
         stored = TrainConfig.from_json(d.get("train_config", {}))
-        if d["arm"] != arm.to_json() or state.get("rows") != len(ds):
+        if not arm.same_json(d["arm"]) or state.get("rows") != len(ds):
             raise DcmikError(f"{ref('resume')}: {data} is not the dataset that {out} was trained on")
         config = stored if config.epochs is None else replace(stored, epochs=config.epochs)
         global_batch = _global_batch(d.get("train_config", {}), stored)
@@ -372,6 +372,8 @@ def _prepare(data: str | os.PathLike[str], out: Path, config: TrainConfig, devic
 
             check_init_arm(init.arm, arm, config.init_from)
         prior = _prior(config, arm, init)
+        if prior is not None:  # the data in the prior's units: radians within its limits, metres within its reach
+            prior.check_data(ds.q, ds.pose, arm, f"{ref('data')} {data}")
         mc = _resolve_architecture(config, arm, init.config if init else None, config.init_from)
         config = replace(
             config, cell=mc.cell, blocks=mc.blocks, cells=mc.cells, width=mc.width or None, depth=mc.depth or None

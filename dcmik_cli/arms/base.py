@@ -33,6 +33,7 @@ if TYPE_CHECKING:
 
 ARM_KINDS: Registry[Arm] = Registry("arm kind", key="kind")  # kind -> Arm class
 register_arm_kind = ARM_KINDS.register  # class decorator: the arm of cls.kind in artefacts and on the command line
+ADDED_KEYS = ("urdf_sha256",)  # ARM keys that a file written by an older dcmik lacks (Arm.same_json)
 
 
 def check_arm_json(d: Any, what: str) -> None:
@@ -222,6 +223,12 @@ class Arm(ABC):
         }
         d.update(self.json_fields())
         return d
+
+    def same_json(self, d: Mapping[str, Any]) -> bool:
+        """Whether ``d`` is this arm's :meth:`to_json`, or was, as written before a key was added to it
+        (an older file's, without a stored URDF's ``urdf_sha256``)."""
+        mine = self.to_json()
+        return dict(d) == {k: v for k, v in mine.items() if k in d or k not in ADDED_KEYS}
 
     @staticmethod
     def from_json(d: dict[str, Any]) -> Arm:

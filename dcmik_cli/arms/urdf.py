@@ -10,10 +10,11 @@ kinematics here agree with PyBullet and yourdfpy to better than 1e-6 (tests/test
 from __future__ import annotations
 
 import functools
+import hashlib
 import math
 import os
 import xml.etree.ElementTree as ET
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -165,7 +166,8 @@ class UrdfArm(Arm):
         return rows
 
     def json_fields(self) -> dict[str, Any]:
-        return {"base_link": self.base_link, "ee_link": self.ee_link, "urdf": self.urdf}
+        d = {"base_link": self.base_link, "ee_link": self.ee_link, "urdf": self.urdf}
+        return d if self.urdf is None else {**d, "urdf_sha256": urdf_digest(self.urdf)}
 
     @classmethod
     def from_json_fields(cls, d: dict[str, Any]) -> Arm:
@@ -178,6 +180,26 @@ class UrdfArm(Arm):
         if not isinstance(text, str):
             raise DcmikError(f"{what}: the arm description holds no URDF text")
         check_size(f"{what}: length of the stored URDF", len(text), MAX_URDF_CHARS)
+        check_urdf_digest(d, what, "the stored URDF")
+
+
+def urdf_digest(text: str) -> str:
+    """The sha256 of a URDF's text, stored beside it in every artefact (``urdf_sha256``)."""
+    return hashlib.sha256(text.encode("utf-8", "surrogatepass")).hexdigest()
+
+
+def check_urdf_digest(d: Mapping[str, Any], what: str, name: str) -> None:
+    """Refuse a stored URDF (``d["urdf"]``) that is not the text its ``urdf_sha256`` was made of: edited
+    by hand after the file was written, its model no longer its arm's. A file written before the digest
+    was stored has none, and is not checked."""
+    digest = d.get("urdf_sha256")
+    if digest is None:
+        return
+    if not isinstance(digest, str) or digest != urdf_digest(d["urdf"]):
+        raise DcmikError(
+            f"{what}: {name} is not the text it was written with (its sha256 differs from urdf_sha256: "
+            "edited after the file was written?); write the file again from the URDF"
+        )
 
 
 # --- URDF arms ---------------------------------------------------------------------------------

@@ -28,7 +28,7 @@ import typer
 import typer.core
 
 from dcmik_cli.allocator import keep_freed_memory
-from dcmik_cli.cli.common import console, err_console, fill_help, report_error
+from dcmik_cli.cli.common import console, err_console, fill_help, repeated_option, report_error
 from dcmik_cli.cli.help import epilog
 from dcmik_cli.errors import DcmikError
 from dcmik_cli.io import end_process, interrupts_raise
@@ -219,10 +219,13 @@ def _main(argv: list[str] | None) -> None:
     args = list(argv if argv is not None else sys.argv[1:])
     if not args:  # bare `dcmik`: the help, on stdout, and success
         args = ["--help"]
+    twice = None if "--help" in args else repeated_option(command, args)
     # SIGTERM (a `timeout`, a CI cancel) and Ctrl-C raise KeyboardInterrupt, so temporary files are
     # removed; Typer turns it into exit code 130 silently, hence the list of signals received.
     with interrupts_raise((signal.SIGINT, signal.SIGTERM)) as received:
         try:
+            if twice is not None:
+                raise DcmikError(twice)
             rv = command.main(args=args, prog_name="dcmik", standalone_mode=False)
         except DcmikError as exc:
             report_error(exc)

@@ -16,6 +16,7 @@ from dcmik_cli.io import check_output, command_files
 @command_files(inputs=["urdf", "measurements"], outputs=["out"])
 @setting_options(GenDataConfig)
 def gen_data(
+    ctx: typer.Context,
     out: Path = typer.Option(..., "--out", help="output Parquet file"),
     chain: int | None = typer.Option(None, "--chain", help="universal-joint chain with N joints"),
     urdf: str | None = typer.Option(None, "--urdf", help="URDF file, or a path in PyBullet's data folder"),
@@ -38,9 +39,10 @@ def gen_data(
     """Sample joint vectors uniformly within the limits and write them with their true poses."""
     check_output(out, "--out", {"--urdf": urdf, "--measurements": measurements})  # before the work
     if measurements is not None or lower is not None or upper is not None or arm_length is not None:
-        from dcmik_cli.cli.measured import gen_measured
+        from dcmik_cli.cli.measured import gen_measured, given_settings
 
-        return gen_measured(out, measurements, lower, upper, arm_length, chain, urdf, angle_scale)
+        given = given_settings(ctx, settings or {})  # --samples, --seed: typed, not defaults
+        return gen_measured(out, measurements, lower, upper, arm_length, chain, urdf, angle_scale, given)
     arm = build_arm(chain, urdf, ee_link, base_link)
     if angle_scale != 1.0:
         arm = arm.with_angle_scale(angle_scale)

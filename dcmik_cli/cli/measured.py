@@ -16,6 +16,13 @@ from typing import Any
 from dcmik_cli.cli.common import console, fail, summary_table
 
 
+def given_settings(ctx: Any, settings: dict[str, Any]) -> tuple[str, ...]:
+    """The flags of ``settings`` typed on the command line of ``ctx`` (a ``typer.Context``), not left at
+    their defaults, e.g. ``("--samples",)``."""
+    typed = [n for n in settings if getattr(ctx.get_parameter_source(n), "name", "DEFAULT") != "DEFAULT"]
+    return tuple("--" + n.replace("_", "-") for n in typed)
+
+
 def gen_measured(
     out: Path,
     measurements: Path | None,
@@ -25,11 +32,19 @@ def gen_measured(
     chain: int | None,
     urdf: str | None,
     angle_scale: float,
+    given: tuple[str, ...] = (),
 ) -> None:
-    """``gen-data --measurements``: read, check and write before printing anything."""
+    """``gen-data --measurements``: read, check and write before printing anything (``given``: the sampling
+    flags typed, which do not apply: every measured row is written, in file order)."""
     import time
 
-    from dcmik_cli.measurements import read_measurements, write_measured_dataset
+    from dcmik_cli.measurements import check_arm_length, read_measurements, write_measured_dataset
+
+    if given:
+        fail(
+            f"{' and '.join(given)} do{'es' if len(given) == 1 else ''} not apply to --measurements: every "
+            "measured row is written, in file order (select rows in the file)"
+        )
 
     if measurements is None:
         fail("--lower, --upper and --arm-length apply to --measurements FILE only")
@@ -39,6 +54,7 @@ def gen_measured(
         fail("--angle-scale does not apply to --measurements (give --lower / --upper)")
     t0 = time.perf_counter()
     m = read_measurements(measurements, lower, upper, arm_length)
+    check_arm_length(m, arm_length)
     rows = write_measured_dataset(m, out)
     console.print(
         summary_table(

@@ -8,6 +8,7 @@ the summary and writes the checkpoint, and an error that every rank meets is pri
 from __future__ import annotations
 
 import contextlib
+import signal
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -107,15 +108,17 @@ def _train(data: Path, out: Path, config: TrainConfig, dev: Any, resume: bool) -
                 on_batch=on_batch if main else None,
             )
     except TrainingInterrupted as exc:
+        # 128 + the signal, as every other command: 143 for SIGTERM (the CLI's handler raised Interrupted)
+        status = 128 + int(getattr(exc.__context__, "signum", signal.SIGINT))
         if not main:
-            raise SystemExit(130) from None
+            raise SystemExit(status) from None
         if exc.epoch:
             err_console.print(
                 f"interrupted: saved epoch {exc.epoch} to {exc.path}; continue with --resume", markup=False
             )
         else:
             err_console.print("interrupted before the first epoch finished; nothing saved", markup=False)
-        raise SystemExit(130) from None
+        raise SystemExit(status) from None
 
     if not main:
         return
