@@ -37,6 +37,7 @@ from __future__ import annotations
 import math
 import re
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -44,7 +45,8 @@ import torch
 from torch import Tensor
 
 from dcmik_cli.errors import DcmikError, name_mismatch, ref
-from dcmik_cli.settings import at_least, positive, setting, share, validate
+from dcmik_cli.kinematics import axis_angle_rotation, exp_so3, skew
+from dcmik_cli.settings import at_least, integer_in, one_of, positive, setting, share, validate
 
 PARAMS_PER_JOINT = 6
 MIN_HOLDOUT_ROWS = 5
@@ -60,15 +62,29 @@ class CalibrationConfig:
     # share of the rows kept out of the fit, to report the error on
     holdout: float = setting(0.2, "share of the rows held out to report on", check=share)
     seed: int = setting(0, "which rows are held out", check=at_least(0))
-    iterations: int = setting(50, "Levenberg-Marquardt steps at most", check=at_least(1))
+    iterations: int = setting(100, "model evaluations of each least-squares fit at most", check=at_least(1))
     # the tracker's noise weights the residual
     pos_sigma: float = setting(5e-5, "tracker position noise, metres", check=positive)
     rot_sigma: float = setting(3e-4, "tracker rotation noise, radians", check=positive)
     prior_pos: float = setting(0.01, "prior std of an origin's shift from nominal, metres", check=positive)
     prior_rot: float = setting(0.02, "prior std of an origin's turn or zero offset, radians", check=positive)
-    rcond: float = setting(
-        1e-10, "singular values below rcond × the largest are truncated in a step", check=positive, flag=None
+    # the joints' physics (dcmik_cli.joint_terms) and how they are chosen
+    terms: str = setting(
+        "physical",
+        "physical: geometry plus the joint terms that lower the held-out error; geometric: origins only",
+        check=one_of(lambda: ("physical", "geometric")),
     )
+    harmonics: int = setting(3, "transmission harmonics of each joint's angle tried", check=integer_in(1, 8))
+    prior_transmission: float = setting(0.01, "prior std of a transmission harmonic, radians", check=positive)
+    prior_compliance: float = setting(1e-3, "prior std of a joint's compliance, rad/N·m", check=positive)
+    prior_payload_mass: float = setting(2.0, "prior std of the payload's mass, kg", check=positive)
+    min_gain: float = setting(0.02, "a term group is kept if it lowers the held-out error by this share", check=share)
+    loss: str = setting(
+        "soft_l1",
+        "robust loss of the least-squares fit (linear: plain least squares)",
+        check=one_of(lambda: ("linear", "soft_l1", "huber", "cauchy", "arctan")),
+    )
+    f_scale: float = setting(3.0, "where the robust loss turns linear, in noise sigmas", check=positive)
 
     def __post_init__(self) -> None:
         validate(self)
@@ -100,19 +116,6 @@ def _perpendicular_basis(axis: np.ndarray) -> np.ndarray:
     b1 = np.cross(a, helper)
     b1 /= np.linalg.norm(b1)
     return np.stack([b1, np.cross(a, b1), a])
-
-
-def _skew(w: Tensor) -> Tensor:
-    x, y, z = w.unbind(-1)
-    o = torch.zeros_like(x)
-    return torch.stack([o, -z, y, z, o, -x, -y, x, o], -1).unflatten(-1, (3, 3))
-
-
-def _rodrigues(axis: Tensor, angle: Tensor) -> Tensor:
-    """Rotations ``(..., 3, 3)`` by ``angle (...)`` about the unit ``axis (3,)``."""
-    K = _skew(axis)
-    s, c = torch.sin(angle)[..., None, None], torch.cos(angle)[..., None, None]
-    return torch.eye(3, dtype=axis.dtype) + s * K + (1.0 - c) * (K @ K)
 
 
 @dataclass(frozen=True)
@@ -187,12 +190,17 @@ class CalibrationChain:
         parameters ``theta (P,)``."""
         return self.walk(self.origins(theta), q)
 
-    def walk(self, origins: list[tuple[Tensor, Tensor, Tensor]], q: Tensor) -> tuple[Tensor, Tensor]:
-        """The end effector of :meth:`end_effector` from the path's origins (each shared or one per row)."""
+    def walk(
+        self, origins: list[tuple[Tensor, Tensor, Tensor]], q: Tensor, movable_frames: bool = False
+    ) -> tuple[Tensor, Tensor]:
+        """The end effector of :meth:`end_effector` from the path's origins (each shared or one per row);
+        with ``movable_frames`` instead the frames after every movable joint, ``(N, dof, 3, 3)``,
+        ``(N, dof, 3)`` (the gravity torque's, :mod:`dcmik_cli.joint_terms`)."""
         n = q.shape[0]
         R = torch.eye(3, dtype=q.dtype).expand(n, 3, 3)
         p = torch.zeros(n, 3, dtype=q.dtype)
         i = 0
+        Rs, ps = [], []
         for j, (Ro, po, offset) in zip(self.joints, origins, strict=True):
             p = p + (R @ po[..., None])[..., 0]
             R = R @ Ro
@@ -202,8 +210,12 @@ class CalibrationChain:
                 if j.type == "prismatic":
                     p = p + value[:, None] * (R @ axis)
                 else:
-                    R = R @ _rodrigues(axis, value)
+                    R = R @ axis_angle_rotation(axis, value)
                 i += 1
+                Rs.append(R)
+                ps.append(p)
+        if movable_frames:
+            return torch.stack(Rs, 1), torch.stack(ps, 1)
         return R, p
 
     def flat_origins(self, theta: Tensor) -> Tensor:
@@ -217,17 +229,6 @@ class CalibrationChain:
             (parts[..., k, :9].unflatten(-1, (3, 3)), parts[..., k, 9:12], parts[..., k, 12])
             for k in range(len(self.joints))
         ]
-
-
-def exp_so3(omega: Tensor) -> Tensor:
-    """Rotations ``(..., 3, 3)`` of rotation vectors ``(..., 3)``, smooth (and differentiable) at zero."""
-    t2 = (omega * omega).sum(-1)
-    small = t2 < 1e-8
-    t = torch.sqrt(torch.where(small, torch.ones_like(t2), t2))
-    a = torch.where(small, 1.0 - t2 / 6.0, torch.sin(t) / t)
-    b = torch.where(small, 0.5 - t2 / 24.0, (1.0 - torch.cos(t)) / torch.where(small, torch.ones_like(t2), t2))
-    K = _skew(omega)
-    return torch.eye(3, dtype=omega.dtype) + a[..., None, None] * K + b[..., None, None] * (K @ K)
 
 
 def _path_joints(robot: Any, base: str, ee: str) -> list[Any]:
@@ -349,136 +350,6 @@ def error_summary(pos: np.ndarray, rot: np.ndarray) -> dict[str, float]:
     }
 
 
-@dataclass
-class CalibrationResult:
-    """The fitted parameters and what they did."""
-
-    chain: CalibrationChain
-    theta: np.ndarray  # (P,) in metres and radians
-    fit_rows: int
-    holdout_rows: int
-    iterations: int
-    before: dict[str, float]  # held-out errors, nominal URDF
-    after: dict[str, float]  # held-out errors, calibrated
-    fit_after: dict[str, float]  # errors on the fitted rows, calibrated
-    identifiable: int  # directions the data determine (singular values above 1 of the whitened Jacobian)
-    prior: np.ndarray  # (P,) the prior standard deviations (m, rad)
-
-    def moved(self, top: int = 8) -> list[dict[str, Any]]:
-        """The parameters that moved most relative to their prior's width, largest first."""
-        rot = self.chain.is_rotation()
-        labels = self.chain.labels()
-        order = np.argsort(-np.abs(self.theta) / self.prior)
-        out = []
-        for i in order[:top]:
-            k = int(i) // PARAMS_PER_JOINT
-            out.append(
-                {
-                    "parameter": labels[i],
-                    "role": self.chain.role(k),
-                    "value": float(self.theta[i]),
-                    "unit": "rad" if rot[i] else "m",
-                }
-            )
-        return out
-
-
-def calibrate(
-    chain: CalibrationChain, data: MeasuredPoses, config: CalibrationConfig | None = None
-) -> CalibrationResult:
-    """Fit the chain's parameters to ``data`` (see the module docstring); raises :class:`DcmikError` on
-    too few rows or a fit that does not stay finite."""
-    config = config or CalibrationConfig()
-    config.check()
-    need = min_rows(chain, config.holdout)
-    if len(data) < need:
-        raise DcmikError(
-            f"calibrating {chain.n_params} parameters of the path {chain.base_link} -> {chain.ee_link} needs at "
-            f"least {need} measured rows ({config.holdout:g} of them held out); got {len(data)}"
-        )
-    fit_idx, hold_idx = split_rows(len(data), config.holdout, config.seed)
-    fit, held = data.take(fit_idx), data.take(hold_idx)
-    rot = chain.is_rotation()
-    prior = torch.from_numpy(np.where(rot, config.prior_rot, config.prior_pos))
-    q = torch.from_numpy(fit.q)
-    R_meas, p_meas = torch.from_numpy(fit.R), torch.from_numpy(fit.p)
-
-    def rows(u: Tensor) -> Tensor:
-        """``(N, 6)`` whitened residuals of the fitted rows at ``u (P,)``."""
-        R, p = chain.end_effector(u * prior, q)
-        return torch.cat([(p - p_meas) / config.pos_sigma, rotation_residual(R, R_meas) / config.rot_sigma], 1)
-
-    def residual(u: Tensor) -> Tensor:
-        with torch.no_grad():
-            return torch.cat([rows(u).reshape(-1), u])  # the last: the prior, in its own units
-
-    def jacobian(u: Tensor) -> Tensor:
-        """``(6 N + P, P)`` by autograd: the parameters → origins map differentiated whole (small),
-        then six backward passes through the chain (one per residual component) over a per-row copy
-        of the origins, linear in the parameters about ``u`` (exact at ``u``)."""
-        theta = u * prior
-        D = torch.func.jacrev(chain.flat_origins)(theta) * prior  # (13 K, P): d origins / d u
-        per_row = torch.zeros(len(q), chain.n_params, dtype=u.dtype, requires_grad=True)
-        flat = chain.flat_origins(theta).detach() + per_row @ D.T
-        R, p = chain.walk(chain.unflat_origins(flat), q)
-        r = torch.cat([(p - p_meas) / config.pos_sigma, rotation_residual(R, R_meas) / config.rot_sigma], 1)
-        cols = [torch.autograd.grad(r[:, c].sum(), per_row, retain_graph=c < 5)[0] for c in range(6)]
-        J = torch.stack(cols, 1).reshape(-1, chain.n_params)
-        return torch.cat([J, torch.eye(chain.n_params, dtype=J.dtype)])
-
-    u = torch.zeros(chain.n_params, dtype=torch.float64)
-    r = residual(u)
-    cost = float(r @ r)
-    mu: float | None = None
-    steps = 0
-    identifiable = 0
-    for steps in range(1, config.iterations + 1):
-        J = jacobian(u)
-        U, S, Vh = torch.linalg.svd(J, full_matrices=False)
-        if steps == 1:  # at nominal: how many directions the data alone determine
-            identifiable = int((torch.linalg.svdvals(J[: -chain.n_params]) > 1.0).sum())
-        if mu is None:
-            mu = 1e-6 * float(S[0]) ** 2
-        keep = config.rcond * S[0] < S
-        g = U.T @ r
-        improved = False
-        cost_new = cost
-        step = torch.zeros_like(u)
-        r_new = r
-        for _ in range(30):
-            filt = torch.where(keep, S / (S * S + mu), torch.zeros_like(S))
-            step = -(Vh.T @ (filt * g))
-            r_new = residual(u + step)
-            cost_new = float(r_new @ r_new)
-            if math.isfinite(cost_new) and cost_new <= cost:
-                improved = True
-                break
-            mu *= 4.0
-        if not improved:
-            break
-        decrease = cost - cost_new
-        u, r, cost = u + step, r_new, cost_new
-        mu = max(mu / 3.0, 1e-12 * float(S[0]) ** 2)
-        if decrease <= 1e-14 * max(cost, 1.0) or float(step.abs().max()) < 1e-12:
-            break
-    theta = (u * prior).numpy()
-    if not np.isfinite(theta).all():
-        raise DcmikError("calibration diverged (non-finite parameters); check the measurements' units (metres)")
-    zero = np.zeros_like(theta)
-    return CalibrationResult(
-        chain=chain,
-        theta=theta,
-        fit_rows=len(fit),
-        holdout_rows=len(held),
-        iterations=steps,
-        before=error_summary(*pose_errors_metres(chain, zero, held)),
-        after=error_summary(*pose_errors_metres(chain, theta, held)),
-        fit_after=error_summary(*pose_errors_metres(chain, theta, fit)),
-        identifiable=identifiable,
-        prior=prior.numpy(),
-    )
-
-
 # --- writing the URDF ----------------------------------------------------------------------------
 def matrix_to_rpy(R: np.ndarray) -> np.ndarray:
     """Roll, pitch, yaw (radians) of one rotation, ``R = Rz(yaw)·Ry(pitch)·Rx(roll)`` (URDF's ``rpy``)."""
@@ -501,7 +372,7 @@ def calibrated_origins(chain: CalibrationChain, theta: np.ndarray) -> dict[str, 
         if j.type == "prismatic":
             p = p + off * (R @ j.axis)
         elif j.movable:
-            c, s, K = math.cos(off), math.sin(off), _skew(torch.from_numpy(j.axis)).numpy()
+            c, s, K = math.cos(off), math.sin(off), skew(torch.from_numpy(j.axis)).numpy()
             R = R @ (np.eye(3) + s * K + (1.0 - c) * (K @ K))
         out[j.name] = (p, matrix_to_rpy(R))
     return out
@@ -550,23 +421,94 @@ def rewrite_origins(text: str, origins: dict[str, tuple[np.ndarray, np.ndarray]]
     return text
 
 
-def calibrated_urdf(result: CalibrationResult) -> str:
-    """The calibrated URDF text, checked: parsed again by dcmik, it reproduces the fitted chain."""
+def calibrated_urdf(chain: CalibrationChain, theta: np.ndarray) -> str:
+    """The calibrated URDF text of the geometric parameters ``theta (P,)``, checked: parsed again by
+    dcmik, it reproduces the fitted chain."""
     from dcmik_cli.arms.urdf import urdf_arm_from_text
 
-    chain = result.chain
-    theta = np.where(np.abs(result.theta) < UNCHANGED, 0.0, result.theta)
-    result = CalibrationResult(**{**result.__dict__, "theta": theta})
+    theta = np.where(np.abs(theta) < UNCHANGED, 0.0, theta)
     text = rewrite_origins(chain.urdf, calibrated_origins(chain, theta))
     arm = urdf_arm_from_text(text, ee_link=chain.ee_link, base_link=chain.base_link, source="the calibrated URDF")
     lo, hi = arm.limits()
     q = torch.from_numpy(lo + np.random.default_rng(0).random((64, arm.dof)) * (hi - lo))
     with torch.no_grad():
-        R_want, p_want = chain.end_effector(torch.from_numpy(result.theta), q)
+        R_want, p_want = chain.end_effector(torch.from_numpy(theta), q)
         R_got, p_got = arm.end_effector(q)
     off = max(float((p_got * arm.scale - p_want).abs().max()), float((R_got - R_want).abs().max()))
     if not off <= WRITE_CHECK_TOL:
         raise DcmikError(
             f"the calibrated URDF does not reproduce the fit (off by {off:.3g}); the input is not rewritable"
         )
+    return text
+
+
+# --- what a measurement file must look like before a fit ------------------------------------------
+LIMIT_SLACK = 0.05  # radians (metres for prismatic joints) beyond a URDF limit still taken as measured
+REACH_SLACK = 1.25  # a measured point this many times the arm's reach from the base is not in metres
+MAX_FIT_ROWS = 20_000  # rows fitted at most (a seeded sample beyond): the Jacobian's memory is bounded
+
+
+def read_measured_files(paths: list[Any], chain: CalibrationChain) -> MeasuredPoses:
+    """Several measurement files (a planned set and the moves logged since) as one, in file order."""
+    parts = [read_measured_poses(p, chain) for p in paths]
+    return MeasuredPoses(*(np.concatenate([getattr(m, k) for m in parts]) for k in ("q", "R", "p")))
+
+
+def check_measured(data: MeasuredPoses, chain: CalibrationChain, where: str) -> None:
+    """Refuse measurements that cannot be of this arm in dcmik's units (one line each): a joint value
+    outside the URDF's limits (degrees?), a point beyond the arm's reach (millimetres?), a joint or pose
+    column that never changes (a joint the data cannot calibrate, a stuck tracker)."""
+    from dcmik_cli.arms.urdf import urdf_arm_from_text
+
+    arm = urdf_arm_from_text(chain.urdf, ee_link=chain.ee_link, base_link=chain.base_link)
+    lo, hi = arm.limits()
+    for j, name in enumerate(chain.joint_names):
+        col = data.q[:, j]
+        if col.min() < lo[j] - LIMIT_SLACK or col.max() > hi[j] + LIMIT_SLACK:
+            bad = col.min() if col.min() < lo[j] - LIMIT_SLACK else col.max()
+            raise DcmikError(
+                f"{where}: joint {name} = {bad:g} lies outside the URDF's limits [{lo[j]:g}, {hi[j]:g}]; joint "
+                "values are radians (metres for prismatic joints), not degrees"
+            )
+        if np.ptp(col) == 0.0:
+            raise DcmikError(
+                f"{where}: joint {name} never moves (always {col[0]:g}); its parameters cannot be calibrated"
+            )
+    reach = arm.scale  # the sum of the path's origin lengths: no point of the arm is farther from the base
+    far = float(np.linalg.norm(data.p, axis=1).max())
+    if far > REACH_SLACK * reach + 0.05:
+        raise DcmikError(
+            f"{where}: a measured position is {far:g} from the base, beyond the arm's reach ({reach:.4g} m); "
+            "positions are metres, not millimetres"
+        )
+    for k, c in enumerate("xyz"):
+        if np.ptp(data.p[:, k]) == 0.0:
+            raise DcmikError(f"{where}: pose column {c} never changes; the tracker did not measure")
+    if np.ptp(data.R.reshape(len(data), 9), axis=0).max() == 0.0:
+        raise DcmikError(f"{where}: the measured orientation never changes; the tracker did not measure")
+
+
+def relocate_meshes(text: str, source_dir: Path, out_dir: Path) -> str:
+    """``text`` with every relative ``<mesh filename>`` rewritten to resolve from ``out_dir`` as it did
+    from ``source_dir`` (a calibrated URDF written elsewhere still finds its meshes); ``package://``,
+    ``file://`` and absolute names stay."""
+    import os
+
+    src, dst = source_dir.resolve(), out_dir.resolve()
+    if src == dst:
+        return text
+    masked = _masked(text)
+    edits = []
+    for m in re.finditer(r"<mesh\b[^>]*?\sfilename\s*=\s*([\"'])(.*?)\1", masked, re.S):
+        name = text[m.start(2) : m.end(2)]
+        if "://" in name or os.path.isabs(name) or not name:
+            continue
+        target = src / name
+        try:
+            new = os.path.relpath(target, dst)
+        except ValueError:  # another drive
+            new = str(target)
+        edits.append((m.start(2), m.end(2), new))
+    for a, b, new in sorted(edits, reverse=True):
+        text = text[:a] + new + text[b:]
     return text

@@ -51,6 +51,24 @@ def axis_angle_rotation(axis: Tensor, angle: Tensor) -> Tensor:
     return eye + s * K + (1.0 - c) * (K @ K)
 
 
+def skew(w: Tensor) -> Tensor:
+    """The cross-product matrices ``(..., 3, 3)`` of vectors ``w (..., 3)``: ``skew(w) @ v = w × v``."""
+    x, y, z = w.unbind(-1)
+    o = torch.zeros_like(x)
+    return torch.stack([o, -z, y, z, o, -x, -y, x, o], -1).unflatten(-1, (3, 3))
+
+
+def exp_so3(omega: Tensor) -> Tensor:
+    """Rotations ``(..., 3, 3)`` of rotation vectors ``(..., 3)``, smooth (and differentiable) at zero."""
+    t2 = (omega * omega).sum(-1)
+    small = t2 < 1e-8
+    t = torch.sqrt(torch.where(small, torch.ones_like(t2), t2))
+    a = torch.where(small, 1.0 - t2 / 6.0, torch.sin(t) / t)
+    b = torch.where(small, 0.5 - t2 / 24.0, (1.0 - torch.cos(t)) / torch.where(small, torch.ones_like(t2), t2))
+    K = skew(omega)
+    return torch.eye(3, dtype=omega.dtype) + a[..., None, None] * K + b[..., None, None] * (K @ K)
+
+
 def encode_pose(R_base_ee: Tensor, p_base_ee: Tensor) -> Tensor:
     """The 9-vector pose of docs/design.md §1.3: ``[p (3), z axis (3), x axis (3)]``, shape ``(..., 9)``."""
     return torch.cat([p_base_ee, R_base_ee[..., :, 2], R_base_ee[..., :, 0]], dim=-1)

@@ -40,6 +40,7 @@ import torch
 from torch import Tensor, nn
 
 from dcmik_cli.errors import DcmikError, name_mismatch, ref, rename
+from dcmik_cli.kinematics import skew
 
 PRIOR_KEY = "prior"
 REPRESENTATION = "position-and-rotation-vector"
@@ -124,12 +125,6 @@ def prior_from_json(d: Any, arm: Any, what: str) -> Prior:
     return _prior_of_arm(prior_arm, arm, f"{what}: the prior")
 
 
-def _skew(v: Tensor) -> Tensor:
-    x, y, z = v.unbind(-1)
-    o = torch.zeros_like(x)
-    return torch.stack([o, -z, y, z, o, -x, -y, x, o], -1).unflatten(-1, (3, 3))
-
-
 def compose(prior: Tensor, correction: Tensor) -> Tensor:
     """The model pose ``(..., 9)``: ``prior (..., 9)`` moved by ``Δp`` and turned by ``δ`` (first order),
     ``correction (..., ≥ 6)`` = ``[Δp, δ, ...]``."""
@@ -184,10 +179,10 @@ class ResidualModel(nn.Module):
         y, J = y.to(torch.float64), J.to(torch.float64)
         py, pJ = self.prior.jacobian(q.detach())
         delta, J_delta = y[:, 3:6], J[:, 3:6]
-        turn = torch.eye(3, dtype=y.dtype, device=y.device) + _skew(delta)  # (N, 3, 3)
+        turn = torch.eye(3, dtype=y.dtype, device=y.device) + skew(delta)  # (N, 3, 3)
         rows = [pJ[:, :3] + J[:, :3]]
         for k in (3, 6):  # the z and x axes
-            rows.append(turn @ pJ[:, k : k + 3] - _skew(py[:, k : k + 3]) @ J_delta)
+            rows.append(turn @ pJ[:, k : k + 3] - skew(py[:, k : k + 3]) @ J_delta)
         return compose(py, y), torch.cat(rows, 1)
 
     def parameter_count(self) -> int:

@@ -21,11 +21,11 @@ from dcmik_cli.arms import urdf_arm, urdf_arm_from_text
 from dcmik_cli.calibration import (
     CalibrationConfig,
     MeasuredPoses,
-    calibrate,
     calibrated_urdf,
     calibration_chain,
     rewrite_origins,
 )
+from dcmik_cli.calibration_fit import fit
 from dcmik_cli.errors import DcmikError
 from dcmik_cli.units import axes_to_rotation, matrix_to_quat
 
@@ -118,7 +118,7 @@ def test_recovers_seeded_origin_and_offset_errors(case: dict, calibrated: dict) 
     r = calibrated["report"]
     assert r["holdout_before"]["pos_median_mm"] > 1.0
     assert r["holdout_after"]["pos_p95_mm"] < 1e-3 and r["holdout_after"]["rot_p95_rad"] < 1e-6
-    assert r["parameters"] == 6 * 7 and r["tool"] is True  # j1 f_mid j2 j3 j4 j5 f_tool
+    assert r["geometric_parameters"] == 6 * 7 and r["tool"] is True  # j1 f_mid j2 j3 j4 j5 f_tool
     assert r["moved"][0]["unit"] in ("m", "rad")
 
 
@@ -183,18 +183,18 @@ def test_what_the_data_cannot_see_stays_nominal(case: dict) -> None:
     with torch.no_grad():
         R, p = chain.end_effector(truth, q)
     data = MeasuredPoses(q.numpy(), R.numpy(), p.numpy())
-    result = calibrate(chain, data, CalibrationConfig(holdout=0.2))
+    result = fit(chain, data, CalibrationConfig(holdout=0.2, terms="geometric"))
 
     def f(theta: torch.Tensor) -> torch.Tensor:
         R, p = chain.end_effector(theta, q)
         return torch.cat([p.reshape(-1), R.reshape(-1)])
 
     J = torch.func.jacrev(f)(torch.zeros(chain.n_params, dtype=torch.float64))
-    prior = torch.from_numpy(result.prior)
+    prior = torch.from_numpy(result.prior[: chain.n_params])
     _, S, Vh = torch.linalg.svd(J * prior, full_matrices=True)  # in the prior's units, as the fit
     null = Vh[int((1e-8 * S[0] < S).sum()) :]
     assert len(null) >= 6  # this arm has unidentifiable combinations
-    fitted, seeded = null @ (torch.from_numpy(result.theta) / prior), null @ (truth / prior)
+    fitted, seeded = null @ (torch.from_numpy(result.geometry) / prior), null @ (truth / prior)
     print(f"null-space components: fitted {float(fitted.abs().max()):.3g}, truth {float(seeded.abs().max()):.3g}")
     assert float(fitted.abs().max()) < 1e-2 * float(seeded.abs().max())
 
@@ -224,7 +224,7 @@ def _bad(capsys: pytest.CaptureFixture[str], out: Path, *args: str) -> str:
 
 def test_bad_inputs(case: dict, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     nominal, m = str(case["nominal"]), str(case["measurements"])
-    q = np.zeros((40, 5))
+    q = case["arm"].sample_joints(40, np.random.default_rng(3))
     pose = np.tile([0.1, 0.0, 0.3, 0.0, 0.0, 0.0, 1.0], (40, 1))
     out = tmp_path / "out" / "cal.urdf"
     out.parent.mkdir()
@@ -284,7 +284,7 @@ def test_library_refuses_too_few_rows() -> None:
     chain = calibration_chain(UNSEEN_URDF, EE, None, "unseen")
     data = MeasuredPoses(np.zeros((3, 5)), np.tile(np.eye(3), (3, 1, 1)), np.zeros((3, 3)))
     with pytest.raises(DcmikError, match="needs at least"):
-        calibrate(chain, data)
+        fit(chain, data)
 
 
 def test_calibrated_urdf_round_trips_the_fit() -> None:
@@ -295,8 +295,8 @@ def test_calibrated_urdf_round_trips_the_fit() -> None:
     truth = torch.from_numpy(rng.normal(0, 1e-3, chain.n_params))
     with torch.no_grad():
         R, p = chain.end_effector(truth, q)
-    result = calibrate(chain, MeasuredPoses(q.numpy(), R.numpy(), p.numpy()))
-    arm = urdf_arm_from_text(calibrated_urdf(result), ee_link=EE)
+    result = fit(chain, MeasuredPoses(q.numpy(), R.numpy(), p.numpy()), CalibrationConfig(terms="geometric"))
+    arm = urdf_arm_from_text(calibrated_urdf(chain, result.geometry), ee_link=EE)
     with torch.no_grad():
         R2, p2 = arm.end_effector(q)
     assert float((p2 * arm.scale - p).abs().max()) < 1e-6 and float((R2 - R).abs().max()) < 1e-6

@@ -11,6 +11,7 @@ PyBullet's C module costs every command that does not need it.
 from __future__ import annotations
 
 import importlib
+import os
 import pkgutil
 
 from dcmik_cli.arms.base import ARM_KINDS, Arm, check_arm_json, geometric_jacobian, register_arm_kind
@@ -21,15 +22,25 @@ from dcmik_cli.arms.urdf import (
     UrdfArm,
     pybullet_data_path,
     resolve_urdf_path,
-    urdf_arm,
     urdf_arm_from_text,
 )
+from dcmik_cli.arms.urdf import urdf_arm as urdf_file_arm
 from dcmik_cli.errors import DcmikError, ref
 
 NOT_KINDS = ("pybullet",)  # modules of this package that register no kind
 for _module in pkgutil.iter_modules(__path__):
     if _module.name not in NOT_KINDS:
         importlib.import_module(f"{__name__}.{_module.name}")
+
+
+def urdf_arm(path: str | os.PathLike[str], ee_link: str | None = None, base_link: str | None = None) -> UrdfArm:
+    """``--urdf PATH``: a URDF file (or a PyBullet data path), or a calibrated arm's ``.json``
+    (:mod:`dcmik_cli.arms.calibrated`: its URDF plus its joints' terms)."""
+    if str(path).lower().endswith(".json"):
+        from dcmik_cli.arms.calibrated import calibrated_arm
+
+        return calibrated_arm(path, ee_link=ee_link, base_link=base_link)
+    return urdf_file_arm(path, ee_link=ee_link, base_link=base_link)
 
 
 def build_arm(

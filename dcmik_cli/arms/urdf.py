@@ -216,7 +216,8 @@ def leaf_links(urdf_text: str, base: str | None = None) -> list[str]:
 
 
 def urdf_arm(path: str | os.PathLike[str], ee_link: str | None = None, base_link: str | None = None) -> UrdfArm:
-    """Parse a URDF file (or a PyBullet data path) into a :class:`UrdfArm`."""
+    """Parse a URDF file (or a PyBullet data path) into a :class:`UrdfArm` (``dcmik_cli.arms.urdf_arm``
+    also reads a calibrated arm's ``.json``)."""
     resolved = resolve_urdf_path(path)
     try:
         text = resolved.read_text()

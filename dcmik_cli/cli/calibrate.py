@@ -1,7 +1,11 @@
-"""``dcmik calibrate``: fit a URDF's joint origins and zero offsets to measured poses (issue 20).
+"""``dcmik calibrate``: fit a URDF's joint origins, zero offsets and joints' physics to measured poses.
 
-The library is :mod:`dcmik_cli.calibration`; this layer reads the files, maps its fields to flags,
-prints the summary and writes the calibrated URDF (and ``--report`` JSON) only when everything worked.
+The library is :mod:`dcmik_cli.calibration` (the chain, the checks, the URDF writer) and
+:mod:`dcmik_cli.calibration_fit` (the fit); this layer reads the files, maps the config's fields to
+flags, prints the summary and writes only when everything worked: ``--out X.urdf`` the geometric
+calibration (origins only, what a URDF can say), ``--out X.json`` the calibrated arm — the jointly
+fitted geometry as ``X.urdf`` beside it and its non-geometric terms in the ``--plant PLANT.json``
+format, which ``--urdf``, ``--prior`` and ``--plant`` read back.
 """
 
 from __future__ import annotations
@@ -18,16 +22,25 @@ from dcmik_cli.cli.common import console, setting_options, summary_table
 from dcmik_cli.io import atomic_path, check_output, command_files
 from dcmik_cli.tool import TOOL_HELP, parse_tool
 
+OUT_HELP = "the calibrated URDF (.urdf: geometry only) or arm (.json: geometry + joint terms, URDF beside it)"
 
-@command_files(inputs=["urdf", "measurements"], outputs=["out", "report"])
+
+def _written(out: Path) -> list[Path]:
+    return [out, out.with_suffix(".urdf")] if out.suffix.lower() == ".json" else [out]
+
+
+@command_files(inputs=["urdf", "measurements"], outputs=[("out", "--out", _written), "report"])
 @setting_options(CalibrationConfig)
 def calibrate(
     urdf: Annotated[str, typer.Option("--urdf", help="the nominal URDF (a file or a path in PyBullet's data)")],
     measurements: Annotated[
-        Path,
-        typer.Option("--measurements", help="CSV/Parquet: a column per movable joint (by name) + x,y,z,qx,qy,qz,qw"),
+        list[Path],
+        typer.Option(
+            "--measurements",
+            help="CSV/Parquet: a column per movable joint (by name) + x,y,z,qx,qy,qz,qw; repeat for several files",
+        ),
     ],
-    out: Annotated[Path, typer.Option("--out", help="the calibrated URDF to write")],
+    out: Annotated[Path, typer.Option("--out", help=OUT_HELP)],
     ee_link: Annotated[str | None, typer.Option("--ee-link", help="end-effector link (the measured frame)")] = None,
     base_link: Annotated[
         str | None, typer.Option("--base-link", help="base link, the measurements' frame (default: URDF root)")
@@ -36,80 +49,122 @@ def calibrate(
     report: Annotated[Path | None, typer.Option("--report", help="also write the summary as JSON")] = None,
     tool: Annotated[str | None, typer.Option("--tool", help=TOOL_HELP + "; the measurements are of this frame")] = None,
 ) -> None:
-    """Calibrate a URDF to measurements: each joint's zero offset, each origin on the path, base and tool.
+    """Calibrate a URDF to measurements: each joint's zero offset, each origin on the path, base and tool, and (with --out X.json) the joints' transmission error, compliance under gravity and payload.
 
-    Damped Gauss-Newton with a small prior toward nominal (what the data cannot see stays nominal); a held-out share of the rows gives the pose error before and after. The output is the input text with only the changed <origin> elements rewritten (a zero offset is folded into its joint's origin rpy about the axis).
+    One robust least-squares fit (scipy) of geometry and joint terms together, with a small prior toward nominal (what the data cannot see stays nominal); each group of joint terms is kept only where it lowers the error on a held-out share of the rows, which also gives the pose error before and after. A .urdf output is the geometric calibration: the input text with only the changed <origin> elements rewritten (a zero offset folded into its joint's origin rpy about the axis), relative mesh paths rewritten to resolve from the output's folder.
     """  # noqa: E501 - Typer keeps a docstring's line breaks: one line per paragraph
+    from dataclasses import replace
+
     from dcmik_cli.arms.urdf import resolve_urdf_path
-    from dcmik_cli.calibration import calibrate as fit
     from dcmik_cli.calibration import (
         calibrated_urdf,
         calibration_chain,
-        read_measured_poses,
+        check_measured,
+        read_measured_files,
+        relocate_meshes,
     )
+    from dcmik_cli.calibration_fit import check_rows, fit
     from dcmik_cli.errors import DcmikError
 
     tool_frame = parse_tool(tool)
-    inputs = {"--urdf": urdf, "--measurements": measurements}
-    check_output(out, "--out", inputs)
+    if out.suffix.lower() not in (".urdf", ".json"):
+        raise DcmikError(f"--out {out}: give a .urdf (the geometric calibration) or a .json (the calibrated arm)")
+    path = resolve_urdf_path(urdf)  # the file read: an output over it is refused even when named by a data path
+    inputs: dict[str, Any] = {"--urdf": path, **{f"--measurements {m}": m for m in measurements}}
+    for written in _written(out):
+        check_output(written, "--out", inputs)
     if report is not None:
         check_output(report, "--report", {**inputs, "--out": out})
     config = CalibrationConfig(**(settings or {}))  # every field's bound, before any work
+    if out.suffix.lower() == ".urdf":
+        config = replace(config, terms="geometric")  # a URDF holds origins only: fit what it can say
     t0 = time.perf_counter()
-    path = resolve_urdf_path(urdf)
     try:
         text = path.read_text()
     except (OSError, UnicodeDecodeError) as exc:
         raise DcmikError(f"cannot read URDF {urdf}: {exc}") from None
     chain = calibration_chain(text, ee_link, base_link, str(urdf))
-    data = read_measured_poses(measurements, chain)
+    data = read_measured_files(list(measurements), chain)
     if tool_frame is not None:  # a tracker on a known tool: its poses back to the end link's
-        from dataclasses import replace
-
         from dcmik_cli.tool import end_link_of
 
         R, p = end_link_of(data.R, data.p, tool_frame)
         data = replace(data, R=R, p=p)
+    check_rows(chain, data, config)
+    check_measured(data, chain, "--measurements " + ", ".join(str(m) for m in measurements))
     result = fit(chain, data, config)
-    calibrated = calibrated_urdf(result)
+    # worse than the nominal URDF on the held-out rows (beyond a tenth of the noise): not this arm's data
+    if not result.after["pos_median_mm"] <= result.before["pos_median_mm"] + 0.1 * config.pos_sigma * 1e3:
+        b, a = result.before["pos_median_mm"], result.after["pos_median_mm"]
+        raise DcmikError(
+            f"calibration made the held-out poses worse ({b:.4g} -> {a:.4g} mm median): the measurements do not fit "
+            "this arm (quaternions in x, y, z, w order? the right --ee-link and --base-link?); nothing written"
+        )
+    urdf_out = out.with_suffix(".urdf")
+    calibrated = relocate_meshes(calibrated_urdf(chain, result.geometry), path.parent, urdf_out.absolute().parent)
     seconds = time.perf_counter() - t0
     summary = {
         "urdf": str(urdf),
-        "measurements": str(measurements),
+        "measurements": [str(m) for m in measurements],
         "base_link": chain.base_link,
         "ee_link": chain.ee_link,
-        "parameters": chain.n_params,
+        "parameters": len(result.theta),
+        "geometric_parameters": chain.n_params,
         "identifiable": result.identifiable,
         "tool": chain.has_tool,
         "measured_tool": None if tool_frame is None else tool_frame.to_json(),
+        "rows": len(data),
         "fit_rows": result.fit_rows,
         "holdout_rows": result.holdout_rows,
-        "iterations": result.iterations,
+        "evaluations": result.evaluations,
+        "terms_kept": result.kept,
+        "stages": result.stages,
         "holdout_before": result.before,
+        "holdout_geometric": result.geometric,
         "holdout_after": result.after,
         "fit_after": result.fit_after,
         "moved": result.moved(),
+        "units": {"position": "m (errors mm)", "rotation": "rad", "compliance": "rad/N·m", "payload": "kg, m"},
         "config": config.__dict__,
         "seconds": seconds,
     }
     with atomic_path(out, "--out", inputs) as tmp:
-        tmp.write_text(calibrated)
+        if out.suffix.lower() == ".json":
+            spec = {
+                "urdf": urdf_out.name,
+                "ee_link": chain.ee_link,
+                **result.terms.to_spec(),
+                "note": f"dcmik calibrate of {urdf} to {len(data)} measured poses",
+                "calibration": {k: summary[k] for k in summary if k not in ("moved",)},
+            }
+            with atomic_path(urdf_out, "--out", inputs) as tmp_urdf:
+                tmp_urdf.write_text(calibrated)
+            tmp.write_text(json.dumps(spec, indent=1) + "\n")
+        else:
+            tmp.write_text(calibrated)
         if report is not None:
             with atomic_path(report, "--report", inputs) as tmp_report:
                 tmp_report.write_text(json.dumps(summary, indent=1) + "\n")
-    b, a = result.before, result.after
+    b, g, a = result.before, result.geometric, result.after
     rows = [
         ("path", f"{chain.base_link} -> {chain.ee_link} ({len(chain.joint_names)} movable joints)"),
-        ("parameters", f"{chain.n_params} ({result.identifiable} identifiable from the data)"),
+        ("parameters", f"{chain.n_params} geometric ({result.identifiable} identifiable with the terms kept)"),
+        ("joint terms kept", ", ".join(result.kept) or "none"),
         ("rows fitted / held out", f"{result.fit_rows:,} / {result.holdout_rows:,}"),
-        ("iterations", result.iterations),
-        ("held-out pos err median (mm)", f"{b['pos_median_mm']:.4g} -> {a['pos_median_mm']:.4g}"),
-        ("held-out pos err p95 (mm)", f"{b['pos_p95_mm']:.4g} -> {a['pos_p95_mm']:.4g}"),
-        ("held-out rot err median (rad)", f"{b['rot_median_rad']:.3g} -> {a['rot_median_rad']:.3g}"),
-        ("held-out rot err p95 (rad)", f"{b['rot_p95_rad']:.3g} -> {a['rot_p95_rad']:.3g}"),
+        ("model evaluations", result.evaluations),
     ]
+    stage = "nominal -> geometric -> with joint terms" if config.terms != "geometric" else "nominal -> calibrated"
+    for key, label, unit, k in (
+        ("pos_median_mm", "pos err median", "mm", 1.0),
+        ("pos_p95_mm", "pos err p95", "mm", 1.0),
+        ("rot_median_rad", "rot err median", "mrad", 1e3),
+        ("rot_p95_rad", "rot err p95", "mrad", 1e3),
+    ):
+        values = [b[key] * k, g[key] * k] + ([a[key] * k] if config.terms != "geometric" else [])
+        rows.append((f"held-out {label} ({unit})", " -> ".join(f"{v:.4g}" for v in values)))
+    rows.append(("held-out stages", stage))
     for m in result.moved(5):
         value = f"{m['value'] * 1e3:+.4g} mm" if m["unit"] == "m" else f"{m['value'] * 1e3:+.4g} mrad"
         rows.append((f"moved: {m['parameter']}" + (f" ({m['role']})" if m["role"] != "joint" else ""), value))
     rows.append(("seconds", seconds))
-    console.print(summary_table(f"calibrated URDF {out}", rows))
+    console.print(summary_table(f"calibrated {'arm' if out.suffix.lower() == '.json' else 'URDF'} {out}", rows))

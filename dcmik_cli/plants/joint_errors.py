@@ -13,8 +13,15 @@ The file (JSON object)::
     {"urdf": "real.urdf",                     # relative to the JSON file, absolute, or in PyBullet's data
      "ee_link": "panda_hand",                 # optional (--plant-ee-link wins)
      "transmission": {"joint1": [[1, 0.001, 0.3], [2, 0.0005, 1.2]], ...},   # [n, amplitude rad, phase rad]
+     "coupled": {"joint3": [["joint2", 1, 0.0004, 0.1]]},  # [other joint, n, amplitude, phase]: θ_3 += A sin(n q_2 + φ)
      "compliance": 1e-4,                      # rad per N·m, every movable joint; or {"joint2": 1e-4, ...}
-     "gravity": 9.81}                         # m/s², along −z of the URDF root (default 9.81)
+     "payload": {"mass": 1.5, "centre": [0, 0, 0.1]},   # kg, metres in the end-effector link's frame
+     "gravity": 9.81,                         # m/s², along −z of the URDF root (default 9.81)
+     "calibration": {...}}                    # provenance, when `dcmik calibrate --out X.json` wrote it
+
+The compliance acts on the torque of the URDF's own masses (PyBullet's inverse dynamics) plus the
+payload's (:func:`dcmik_cli.joint_terms.gravity_torque` on the real arm's frames). The file is read by
+:func:`dcmik_cli.joint_terms.read_spec`, the same reader as the calibrated arm's (``--urdf X.json``).
 
 Everything else is the URDF plant's (:mod:`.urdf`): joints matched by name, PyBullet poses, counted rows.
 A file that is not such an object, names an unknown joint or gives a non-finite number is one line.
@@ -22,24 +29,14 @@ A file that is not such an object, names an unknown joint or gives a non-finite 
 
 from __future__ import annotations
 
-import json
-import math
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from dcmik_cli.errors import DcmikError, ref
+from dcmik_cli.errors import ref
 from dcmik_cli.plants.base import register_plant_kind
 from dcmik_cli.plants.urdf import UrdfPlant
-
-KEYS = {"urdf", "ee_link", "transmission", "compliance", "gravity", "note"}
-
-
-def _number(value: Any, what: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise DcmikError(f"{what} must be a finite number, got {value!r}")
-    return float(value)
 
 
 @register_plant_kind
@@ -55,52 +52,26 @@ class JointErrorPlant(UrdfPlant):
 
     def __init__(self, spec: str, arm: Any, ee_link: str | None = None) -> None:
         from dcmik_cli.arms.urdf import resolve_urdf_path
+        from dcmik_cli.joint_terms import mass_model, read_spec, terms_from_keys
 
         where = f"{ref('plant')} {spec}"
         path = Path(spec)
-        try:
-            d = json.loads(path.read_text())
-        except FileNotFoundError:
-            raise DcmikError(f"{where}: file not found") from None
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise DcmikError(f"{where}: not a readable JSON file ({str(exc).splitlines()[0][:120]})") from None
-        if not isinstance(d, dict) or not isinstance(d.get("urdf"), str):
-            raise DcmikError(f'{where}: expected a JSON object with "urdf" (and "transmission", "compliance")')
-        unknown = sorted(set(d) - KEYS)
-        if unknown:
-            raise DcmikError(f"{where}: unknown key {unknown[0]!r}; known: {', '.join(sorted(KEYS))}")
+        d = read_spec(path, where)
         urdf = Path(d["urdf"])
         if not urdf.is_absolute() and (path.parent / urdf).is_file():
             urdf = path.parent / urdf
         ee = ee_link if ee_link is not None else d.get("ee_link")
-        if ee is not None and not isinstance(ee, str):
-            raise DcmikError(f"{where}: ee_link must be a link name")
         super().__init__(str(resolve_urdf_path(urdf)), arm, ee)
         self.spec = spec
-        names = list(arm.joint_names)
-        # transmission: per joint, arrays of harmonic numbers, amplitudes and phases
-        self.harmonics: list[tuple[int, np.ndarray, np.ndarray, np.ndarray]] = []
-        transmission = d.get("transmission", {})
-        if not isinstance(transmission, dict):
-            raise DcmikError(f"{where}: transmission must map joint names to [[n, amplitude, phase], ...]")
-        for joint, terms in transmission.items():
-            if joint not in names:
-                raise DcmikError(f"{where}: transmission names joint {joint!r}, not one of {', '.join(names)}")
-            if not isinstance(terms, list) or not all(isinstance(t, list) and len(t) == 3 for t in terms):
-                raise DcmikError(f"{where}: transmission of {joint} must be a list of [n, amplitude, phase]")
-            values = np.array([[_number(v, f"{where}: transmission of {joint}") for v in t] for t in terms])
-            if len(values):
-                self.harmonics.append((names.index(joint), values[:, 0], values[:, 1], values[:, 2]))
-        compliance = d.get("compliance", 0.0)
-        self.compliance = np.zeros(len(names))
-        if isinstance(compliance, dict):
-            for joint, value in compliance.items():
-                if joint not in names:
-                    raise DcmikError(f"{where}: compliance names joint {joint!r}, not one of {', '.join(names)}")
-                self.compliance[names.index(joint)] = _number(value, f"{where}: compliance of {joint}")
-        else:
-            self.compliance[:] = _number(compliance, f"{where}: compliance")
-        self.gravity = _number(d.get("gravity", 9.81), f"{where}: gravity")
+        terms = terms_from_keys(d, tuple(arm.joint_names), where)
+        self.terms = terms
+        self.compliance = terms.compliance
+        self.gravity = terms.gravity
+        # the payload's torque (the URDF's own masses are PyBullet's): the real arm's frames, no link mass
+        model = mass_model(self.plant_arm.urdf, self.plant_arm.base_link, self.plant_arm.ee_link)
+        self._payload_model = type(model)(
+            np.zeros_like(model.mass), np.zeros_like(model.moment), model.tail, model.axes, model.prismatic
+        )
         if self.compliance.any():
             self._gravity_setup()
 
@@ -132,13 +103,27 @@ class JointErrorPlant(UrdfPlant):
             out[n] = [tau[s] for s in self._slot]
         return out
 
+    def payload_torque(self, theta: np.ndarray) -> np.ndarray:
+        """``(B, dof)`` N·m: the torque that holds the payload still at ``theta``."""
+        import torch
+
+        from dcmik_cli.joint_terms import gravity_torque
+
+        t = self.terms
+        if not (t.payload_mass or t.payload_moment.any()):
+            return np.zeros_like(theta)
+        with torch.no_grad():
+            R, p = self.plant_arm.frames(torch.as_tensor(theta, dtype=torch.float64))
+            tau = gravity_torque(
+                self._payload_model, R[:, :-1], p[:, :-1], t.payload_mass, torch.from_numpy(t.payload_moment), t.gravity
+            )
+        return tau.numpy()
+
     def joint_angles(self, q: np.ndarray) -> np.ndarray:
         """The angles the joints really take for commanded ``q (B, dof)``."""
-        theta = np.array(q, dtype=np.float64, copy=True)
-        for j, n, amp, phase in self.harmonics:
-            theta[:, j] += (amp * np.sin(n * q[:, j, None] + phase)).sum(axis=1)
+        theta = np.asarray(q, dtype=np.float64) + self.terms.error(q)
         if self.compliance.any():
-            theta -= self.compliance * self.gravity_torque(theta)
+            theta = theta - self.compliance * (self.gravity_torque(theta) + self.payload_torque(theta))
         return theta
 
     def measure_metres(self, q: np.ndarray) -> Any:
