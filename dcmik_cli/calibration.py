@@ -490,8 +490,9 @@ def check_measured(data: MeasuredPoses, chain: CalibrationChain, where: str) -> 
 
 def relocate_meshes(text: str, source_dir: Path, out_dir: Path) -> str:
     """``text`` with every relative ``<mesh filename>`` rewritten to resolve from ``out_dir`` as it did
-    from ``source_dir`` (a calibrated URDF written elsewhere still finds its meshes); ``package://``,
-    ``file://`` and absolute names stay."""
+    from ``source_dir`` (a calibrated URDF written elsewhere still finds its meshes). A ``package://X``
+    whose ``X`` lies beside the input (PyBullet resolves it so: the Panda's meshes) becomes that relative
+    path too; other ``package://``, ``file://`` and absolute names stay."""
     import os
 
     src, dst = source_dir.resolve(), out_dir.resolve()
@@ -501,6 +502,8 @@ def relocate_meshes(text: str, source_dir: Path, out_dir: Path) -> str:
     edits = []
     for m in re.finditer(r"<mesh\b[^>]*?\sfilename\s*=\s*([\"'])(.*?)\1", masked, re.S):
         name = text[m.start(2) : m.end(2)]
+        if name.startswith("package://") and (src / name[len("package://") :]).is_file():
+            name = name[len("package://") :]
         if "://" in name or os.path.isabs(name) or not name:
             continue
         target = src / name

@@ -76,7 +76,7 @@ class Prior:
         return pose, out
 
     def to_json(self) -> dict[str, Any]:
-        return {
+        d = {
             "kind": "urdf",
             "urdf": self.arm.urdf,
             "ee_link": self.arm.ee_link,
@@ -84,6 +84,10 @@ class Prior:
             "robot": self.arm.robot,
             "representation": REPRESENTATION,
         }
+        terms = self.arm.json_fields().get("terms")
+        if terms is not None:  # a calibrated arm (calibrate --out X.json): its joints' terms travel too
+            d["terms"] = terms
+        return d
 
 
 def _prior_of_arm(prior_arm: Any, arm: Any, what: str) -> Prior:
@@ -122,6 +126,10 @@ def prior_from_json(d: Any, arm: Any, what: str) -> Prior:
         if d.get(key) is not None and not isinstance(d[key], str):
             raise DcmikError(f"{what}: malformed kinematic prior ({key})")
     prior_arm = urdf_arm_from_text(d["urdf"], ee_link=d.get("ee_link"), base_link=d.get("base_link"), source=what)
+    if "terms" in d:
+        from dcmik_cli.arms.calibrated import with_terms
+
+        prior_arm = with_terms(prior_arm, d["terms"], f"{what}: the prior's joint terms")
     return _prior_of_arm(prior_arm, arm, f"{what}: the prior")
 
 

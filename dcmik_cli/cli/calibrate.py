@@ -22,6 +22,14 @@ from dcmik_cli.cli.common import console, setting_options, summary_table
 from dcmik_cli.io import atomic_path, check_output, command_files
 from dcmik_cli.tool import TOOL_HELP, parse_tool
 
+UNFIT_ROT = 0.1  # rad: a held-out median rotation error left after calibration that no real arm has
+UNFIT_POS_MM = 50.0  # mm: the same for positions
+
+
+def _err(e: dict) -> str:
+    return f"{e['pos_median_mm']:.4g} mm, {e['rot_median_rad']:.3g} rad"
+
+
 OUT_HELP = "the calibrated URDF (.urdf: geometry only) or arm (.json: geometry + joint terms, URDF beside it)"
 
 
@@ -93,12 +101,16 @@ def calibrate(
     check_rows(chain, data, config)
     check_measured(data, chain, "--measurements " + ", ".join(str(m) for m in measurements))
     result = fit(chain, data, config)
-    # worse than the nominal URDF on the held-out rows (beyond a tenth of the noise): not this arm's data
-    if not result.after["pos_median_mm"] <= result.before["pos_median_mm"] + 0.1 * config.pos_sigma * 1e3:
-        b, a = result.before["pos_median_mm"], result.after["pos_median_mm"]
+    # worse than the nominal URDF on the held-out rows (beyond a tenth of the noise), or still degrees
+    # and centimetres off where calibration leaves a fraction of a millimetre: not this arm's data
+    b, a = result.before, result.after
+    worse = a["pos_median_mm"] > b["pos_median_mm"] + 0.1 * config.pos_sigma * 1e3
+    if worse or a["rot_median_rad"] > UNFIT_ROT or a["pos_median_mm"] > UNFIT_POS_MM:
         raise DcmikError(
-            f"calibration made the held-out poses worse ({b:.4g} -> {a:.4g} mm median): the measurements do not fit "
-            "this arm (quaternions in x, y, z, w order? the right --ee-link and --base-link?); nothing written"
+            f"the measurements do not fit this arm: held-out error {_err(b)} median before calibration, "
+            f"{_err(a)} after "
+            "(worse, or far from a real arm's; quaternions in x, y, z, w order? the right --ee-link and "
+            "--base-link?); nothing written"
         )
     urdf_out = out.with_suffix(".urdf")
     calibrated = relocate_meshes(calibrated_urdf(chain, result.geometry), path.parent, urdf_out.absolute().parent)
