@@ -40,6 +40,7 @@ import torch
 from torch import Tensor, nn
 
 from dcmik_cli.errors import DcmikError, name_mismatch, ref, rename
+from dcmik_cli.kinematics import skew
 
 PRIOR_KEY = "prior"
 REPRESENTATION = "position-and-rotation-vector"
@@ -81,7 +82,7 @@ class Prior:
     def to_json(self) -> dict[str, Any]:
         from dcmik_cli.arms.urdf import urdf_digest
 
-        return {
+        d = {
             "kind": "urdf",
             "urdf": self.arm.urdf,
             "ee_link": self.arm.ee_link,
@@ -90,6 +91,10 @@ class Prior:
             "representation": REPRESENTATION,
             "urdf_sha256": urdf_digest(self.arm.urdf),
         }
+        terms = self.arm.json_fields().get("terms")
+        if terms is not None:  # a calibrated arm (calibrate --out X.json): its joints' terms travel too
+            d["terms"] = terms
+        return d
 
 
 def _prior_of_arm(prior_arm: Any, arm: Any, what: str) -> Prior:
@@ -164,13 +169,11 @@ def prior_from_json(d: Any, arm: Any, what: str) -> Prior:
         if d.get(key) is not None and not isinstance(d[key], str):
             raise DcmikError(f"{what}: malformed kinematic prior ({key})")
     prior_arm = urdf_arm_from_text(d["urdf"], ee_link=d.get("ee_link"), base_link=d.get("base_link"), source=what)
+    if "terms" in d:
+        from dcmik_cli.arms.calibrated import with_terms
+
+        prior_arm = with_terms(prior_arm, d["terms"], f"{what}: the prior's joint terms")
     return _prior_of_arm(prior_arm, arm, f"{what}: the prior")
-
-
-def _skew(v: Tensor) -> Tensor:
-    x, y, z = v.unbind(-1)
-    o = torch.zeros_like(x)
-    return torch.stack([o, -z, y, z, o, -x, -y, x, o], -1).unflatten(-1, (3, 3))
 
 
 def compose(prior: Tensor, correction: Tensor) -> Tensor:
@@ -227,10 +230,10 @@ class ResidualModel(nn.Module):
         y, J = y.to(torch.float64), J.to(torch.float64)
         py, pJ = self.prior.jacobian(q.detach())
         delta, J_delta = y[:, 3:6], J[:, 3:6]
-        turn = torch.eye(3, dtype=y.dtype, device=y.device) + _skew(delta)  # (N, 3, 3)
+        turn = torch.eye(3, dtype=y.dtype, device=y.device) + skew(delta)  # (N, 3, 3)
         rows = [pJ[:, :3] + J[:, :3]]
         for k in (3, 6):  # the z and x axes
-            rows.append(turn @ pJ[:, k : k + 3] - _skew(py[:, k : k + 3]) @ J_delta)
+            rows.append(turn @ pJ[:, k : k + 3] - skew(py[:, k : k + 3]) @ J_delta)
         return compose(py, y), torch.cat(rows, 1)
 
     def parameter_count(self) -> int:
