@@ -249,7 +249,7 @@ def test_hostile_measurements_are_refused(
     q, pose = case["q"].copy(), case["pose"].copy()
     message = {
         "degrees": "outside the URDF's limits",
-        "millimetres": "beyond the arm's reach",
+        "millimetres": "millimetres",  # the reader refuses it first, with the hint
         "wxyz": "do not fit this arm",
         "stuck joint": "never moves",
         "copies": "distinct",
