@@ -50,15 +50,20 @@ from dcmik_cli.application import (
 )
 from dcmik_cli.arms import Arm, chain_arm, urdf_arm
 from dcmik_cli.errors import DcmikError
+from dcmik_cli.lazytorch import set_num_threads
 from dcmik_cli.limits import check_device
+from dcmik_cli.plants.base import Plant
 from dcmik_cli.solvers import SolveConfig, SolveResult
 from dcmik_cli.solvers.config import USER_LAZY_RESTARTS, USER_RESTARTS
+from dcmik_cli.solvers.model_first import ModelPoses
 from dcmik_cli.starts import velocity_jacobian
 from dcmik_cli.targets import Targets
 from dcmik_cli.units import joint_rows, pose9_to_metres, poses_from_metres
 
 __all__ = ["IK", "IKSolution", "ReachWarning"]
 
+DEFAULT_THREADS = 1  # torch's CPU threads an IK sets (the command line's --threads default)
+MAX_THREADS = 1024  # the bound of the command line's --threads
 FAST_ROWS = 64  # poses per call that take the per-call path (more: the batch path, whose overhead is theirs to share)
 _PLANS = 32  # settings kept per IK: a control loop uses one or two
 
@@ -97,6 +102,27 @@ class IKSolution:
         return {} if self._meta is None else self._meta()
 
 
+class CallablePlant(Plant):
+    """A plant of the API: a Python callable of joint rows (``IK.solve(plant=...)``), run as user code."""
+
+    kind = "callable"
+
+    @classmethod
+    def accepts(cls, spec: str) -> bool:
+        return False  # given as an object, never as a spec
+
+    def __init__(self, function: Callable[[np.ndarray], Any], name: str, arm: Arm) -> None:
+        super().__init__(f"python:{name}", arm)
+        self.function = function
+
+    def measure_metres(self, q: np.ndarray) -> Any:
+        from dcmik_cli.plants.base import as_numbers
+        from dcmik_cli.plants.function import user_code
+
+        with user_code(f"plant {self.spec}"):
+            return as_numbers(self.function(q), f"plant {self.spec}")
+
+
 def _poses(poses: Any) -> np.ndarray:
     try:
         a = np.asarray(poses, dtype=np.float64)
@@ -122,10 +148,18 @@ class IK:
         device: str | torch.device = "cpu",
         tool: Any = None,
         history: list[dict[str, Any]] | None = None,
+        threads: int | None = DEFAULT_THREADS,
     ) -> None:
         """``tool``: a tool frame fixed to the end link (:mod:`dcmik_cli.tool`: x, y, z metres in the end
         link's frame[, qx, qy, qz, qw]); poses, :meth:`fk` and :meth:`jacobian` are then the tool frame's.
-        ``history``: the model's training record (its validation error, for the solve's guidance)."""
+        ``history``: the model's training record (its validation error, for the solve's guidance).
+        ``threads``: torch's CPU thread count for this process, set here (default 1, as ``dcmik solve
+        --threads``: the networks' matrices are small, and torch's default of one thread per core ran a
+        residual lm solve 6x slower on two shared cores); ``None`` leaves torch's as it is."""
+        if threads is not None:
+            if not 1 <= int(threads) <= MAX_THREADS:
+                raise DcmikError(f"threads must be 1 to {MAX_THREADS}, got {threads}")
+            set_num_threads(int(threads))
         rig = with_tool_rig(Rig(arm, model, history=list(history or [])), tool)
         self._rig = rig
         self.arm, self.model, self.tool = rig.arm, rig.model, rig.tool
@@ -167,8 +201,12 @@ class IK:
         return self.arm.dof
 
     def fk(self, q: Any) -> tuple[np.ndarray, np.ndarray]:
-        """``(xyz (N, 3) metres, quat (N, 4) x, y, z, w)`` of joints ``q (N, dof)`` by the true kinematics."""
+        """``(xyz (N, 3) metres, quat (N, 4) x, y, z, w)`` of joints ``q (N, dof)`` by the true kinematics;
+        of an arm known only by measurement (a measured or residual model's), the model's own pose (a
+        residual's prior and its correction), as its solves without a plant see it."""
         qt = torch.from_numpy(joint_rows(q, self.arm.dof, "q"))  # NaN, None, wrong rank: DcmikError
+        if not self.arm.has_kinematics and self.model is not None:
+            return pose9_to_metres(self.arm, ModelPoses(self.model)(qt).numpy())
         with torch.no_grad():
             return pose9_to_metres(self.arm, self.arm.forward_kinematics(qt).numpy())
 
@@ -202,9 +240,17 @@ class IK:
         seed: int = 0,
         start: Any = None,
         pos_tol_m: float | None = None,
+        plant: Callable[[np.ndarray], Any] | None = None,
         **options: Any,
     ) -> IKSolution:
         """Solve ``poses`` (``(N, 3)`` or ``(N, 7)``, see the module docstring) in one batch.
+
+        ``plant``: the real arm, a callable of the ``--plant FILE.py:FUNCTION`` kind — joints ``(B, dof)``
+        float64 → ``(B, 7)`` x, y, z (metres), qx, qy, qz, qw or ``(B, 4, 4)`` — called batched; success is
+        judged on its poses, the answers' ``xyz``/``quat`` are its measurements, and ``plant_policy``
+        (default ``"model-first"``: search on the model, move the plant only to its answers, at most
+        ``max_moves`` times; docs/design.md §6.6) and ``max_moves`` are options like the others.
+        ``result.plant_queries`` counts its rows per pose, ``result.out_of_moves`` the poses still off.
 
         ``method``: any registered solver, ``gradient`` | ``lm`` | ``exact`` | ``fd`` (default ``gradient``
         with a model, else ``exact``; a method without a model, ``fd`` say, measures the arm's own
@@ -219,11 +265,13 @@ class IK:
         Other keywords are :class:`~dcmik_cli.solvers.SolveConfig` fields (``eta``, ``lock``,
         ``rot_tol``...).
         """
-        fast = self._fast_solve(poses, method, position_only, restarts, iterations, seed, start, pos_tol_m, options)
-        if fast is not None:
-            return fast
+        if plant is None:
+            fast = self._fast_solve(poses, method, position_only, restarts, iterations, seed, start, pos_tol_m, options)
+            if fast is not None:
+                return fast
         return self._reference_solve(
             poses,
+            plant=plant,
             method=method,
             position_only=position_only,
             restarts=restarts,
@@ -233,6 +281,18 @@ class IK:
             pos_tol_m=pos_tol_m,
             **options,
         )
+
+    def _with_plant(self, plant: Callable[[np.ndarray], Any]) -> Rig:
+        """This IK's rig with ``plant`` (a callable, see :meth:`solve`) as the arm that measures poses."""
+        if not callable(plant):
+            raise DcmikError(f"plant must be a callable of joints (B, {self.dof}) -> poses (B, 7), got {plant!r}")
+        from dcmik_cli import tool as tools
+
+        name = getattr(plant, "__qualname__", None) or type(plant).__name__
+        source: Any = CallablePlant(plant, name, self._rig.arm)
+        if self.tool is not None:  # the callable measures the end link: its poses become the tool's
+            source = tools.ToolSource(source, self.tool, self.arm.scale)
+        return dataclasses.replace(self._rig, plant=source, plant_spec=f"python:{name}")
 
     def _settings(
         self, method: str | None, restarts: int, iterations: int | None, seed: int, options: dict[str, Any]
@@ -356,6 +416,7 @@ class IK:
         seed: int = 0,
         start: Any = None,
         pos_tol_m: float | None = None,
+        plant: Callable[[np.ndarray], Any] | None = None,
         **options: Any,
     ) -> IKSolution:
         """:meth:`solve` through the application layer (:func:`~dcmik_cli.application.run_solve`), as
@@ -374,7 +435,8 @@ class IK:
             raise DcmikError(f"unknown solve option: {exc}") from None
         targets = Targets(pose=pose9, position_only=np.full(len(pose9), bool(position_only)), source="poses")
         request = SolveRequest(config, targets, start=start, lock=lock, pos_tol_m=pos_tol_m, pos_tol=pos_tol)
-        outcome = run_solve(self._rig, request, self.device)
+        rig = self._rig if plant is None else self._with_plant(plant)
+        outcome = run_solve(rig, request, self.device)
         assert outcome is not None  # one process
         result = outcome.result
         xyz, quat = pose9_to_metres(self.arm, result.pose)

@@ -34,6 +34,7 @@ from dcmik_cli.errors import DcmikError, FieldError, ref
 from dcmik_cli.lazytorch import torch
 from dcmik_cli.settings import optional_positive
 from dcmik_cli.solvers import SOLVERS, PoseSource, SolveConfig, SolveResult, parse_lock, solve, solve_sequence
+from dcmik_cli.solvers.model_first import ModelPoses, model_first_sequence, policy, solve_model_first
 from dcmik_cli.solvers.plain import check_solve, solve_plain
 from dcmik_cli.targets import Targets
 from dcmik_cli.units import DEFAULT_POS_TOL_M
@@ -159,20 +160,6 @@ def with_tool_rig(rig: Rig, tool: Any) -> Rig:
         plant=None if rig.plant is None else tools.ToolSource(rig.plant, frame, scale),
         tool=frame,
     )
-
-
-class ModelPoses:
-    """The open loop: the model's own prediction as the pose source of a measured arm without a plant
-    (no feedback only); success is then judged on the model, and no plant is queried."""
-
-    def __init__(self, model: Any) -> None:
-        self.model = model
-
-    def __call__(self, q: torch.Tensor) -> torch.Tensor:
-        from dcmik_cli.solvers import model_dtype
-
-        with torch.no_grad():
-            return self.model(q.to(model_dtype(self.model))).to(torch.float64)
 
 
 def pose_source(rig: Rig, config: SolveConfig) -> tuple[PoseSource | None, str]:
@@ -399,6 +386,11 @@ def solve_sharded(
     ``sequential``: in order, each target from the previous answer (one process: :func:`check_processes`)."""
     bar = progress if progress is not None and distributed.is_main() else Progress()
     label = SOLVERS[config.method].label(config)
+    first = source is not None and policy(rig.arm, config, rig.plant) == "model-first"  # §6.6
+    if sequential and first:
+        bar.begin(f"solve {rig.arm.name} {label} model-first in order", len(targets))
+        done = lambda i: bar.update(i, f"target {i:,} of {len(targets):,}")  # noqa: E731
+        return model_first_sequence(rig.arm, targets, config, source, rig.model, start, device, done)
     if sequential:
         check_solve(rig.arm, config, rig.model, source, None, device)  # a refusal before the bar: stdout empty
         bar.begin(f"solve {rig.arm.name} {label} in order", len(targets))
@@ -415,6 +407,11 @@ def solve_sharded(
     part = distributed.shard(len(targets)) if len(targets) >= distributed.world_size() else slice(0, len(targets))
     mine = None if start is None else start if start.ndim == 1 or len(start) == 1 else start[part]  # one row: all
     check_solve(rig.arm, config, rig.model, source, part.stop - part.start, device)
+    if first:  # the search on the model, the plant moved to its answers (solvers/model_first.py)
+        bar.begin(f"solve {rig.arm.name} {label} model-first", config.max_moves)
+        moved = lambda m, left: bar.update(m, f"move {m} of {config.max_moves}: {left:,} targets off")  # noqa: E731
+        result = solve_model_first(rig.arm, targets[part], config, source, rig.model, mine, device, moved)
+        return distributed.gather_result(result) if part != slice(0, len(targets)) else result
     bar.begin(f"solve {rig.arm.name} {label}", config.iterations)
     kw: dict[str, Any] = {"model": rig.model, "device": device, "first_target": part.start, "pose_source": source}
     kw["on_iteration"] = lambda tau, active: bar.update(tau, f"{active:,} rows searching")
@@ -447,6 +444,7 @@ def solution_metadata(
     target_queries = int(extra.pop("plant_target_queries", 0))
     if rig.plant_spec is not None:
         plant.update(plant=rig.plant_spec, plant_target_queries=target_queries)
+        plant["plant_policy"] = policy(rig.arm, config, rig.plant)  # what ran: fd without kinematics, per-step
     return solution_meta(
         rig.arm,
         config,

@@ -174,3 +174,80 @@ def check_init_arm(init_arm: Any, arm: Any, init_path: str | os.PathLike[str] | 
             f"{ref('init_from')} {init_path} has arm length {init_arm.scale!r} m, the measured arm {arm.scale!r} m; "
             f"write the measured dataset with gen-data {ref('arm_length')} {init_arm.scale!r}"
         )
+
+
+# --- the move log (``dcmik solve --measurements-out``, issue 31) -----------------------------------
+class MoveLog:
+    """A pose source (a plant) that records every joint row it is asked for and the pose it measured:
+    on a real arm every plant query is a move, and every move a measurement for the next calibration
+    (:func:`append_measurements`). ``queries`` and the plant's other attributes are the plant's."""
+
+    def __init__(self, source: Any) -> None:
+        self.source = source
+        self.q: list[np.ndarray] = []
+        self.pose: list[np.ndarray] = []
+
+    def __call__(self, q: Any) -> Any:
+        pose = self.source(q)
+        self.q.append(q.detach().cpu().numpy().astype(np.float64, copy=True))
+        self.pose.append(pose.detach().cpu().numpy().astype(np.float64, copy=True))
+        return pose
+
+    def poses(self, q: np.ndarray) -> np.ndarray:
+        pose = self.source.poses(q)
+        self.q.append(np.array(q, dtype=np.float64).reshape(len(pose), -1))
+        self.pose.append(np.array(pose, dtype=np.float64))
+        return pose
+
+    def rows(self, dof: int) -> tuple[np.ndarray, np.ndarray]:
+        """``(q (M, dof), pose (M, 9))``: every move so far, in order."""
+        if not self.q:
+            return np.zeros((0, dof)), np.zeros((0, 9))
+        return np.concatenate(self.q), np.concatenate(self.pose)
+
+    def __getattr__(self, name: str) -> Any:  # queries, spec, close, ... of the plant
+        return getattr(self.source, name)
+
+
+def check_move_log(path: str | os.PathLike[str], joint_names: tuple[str, ...], flag: str) -> None:
+    """Refuse, before any work, a move log that :func:`append_measurements` could not append to: not
+    ``.csv``, or an existing file whose header is not ``joint_names`` then ``x, y, z, qx, qy, qz, qw``."""
+    from dcmik_cli.io import check_output
+
+    target = check_output(path, flag)
+    if target.suffix.lower() != ".csv":
+        raise DcmikError(f"{flag} {path}: a move log is a .csv measurement file")
+    if not target.exists() or target.stat().st_size == 0:
+        return
+    with open(target, encoding="utf-8", errors="replace") as f:
+        header = f.readline().strip()
+    want = ",".join(f'"{c}"' for c in (*joint_names, *POSE_COLUMNS))
+    if header.replace('"', "") != want.replace('"', ""):
+        raise DcmikError(
+            f"{flag} {path} exists with other columns ({header[:80]!r}); a move log of this arm has "
+            f"{', '.join(joint_names)}, {', '.join(POSE_COLUMNS)}: give a new file"
+        )
+
+
+def append_measurements(
+    path: str | os.PathLike[str], joint_names: tuple[str, ...], q: np.ndarray, xyz: np.ndarray, quat: np.ndarray
+) -> int:
+    """Append rows (joints ``q (M, dof)``, measured ``xyz (M, 3)`` metres and ``quat (M, 4)`` x, y, z, w)
+    to the measurement file ``path`` (CSV, the format :func:`read_measurements` reads), atomically: the
+    rows already there are kept, the file is replaced whole. Returns the rows appended."""
+    import pyarrow as pa
+    import pyarrow.csv as pacsv
+
+    from dcmik_cli.io import atomic_path
+
+    cols = {name: q[:, j] for j, name in enumerate(joint_names)}
+    cols.update({c: v for c, v in zip(POSE_COLUMNS, np.concatenate([xyz, quat], 1).T, strict=True)})
+    old = Path(path).read_bytes() if Path(path).is_file() and Path(path).stat().st_size else b""
+    with atomic_path(path, ref("measurements_out")) as tmp:
+        with open(tmp, "wb") as f:
+            f.write(old)
+        sink = pa.BufferOutputStream()
+        pacsv.write_csv(pa.table(cols), sink, pacsv.WriteOptions(include_header=not old))
+        with open(tmp, "ab") as f:
+            f.write(sink.getvalue().to_pybytes())
+    return len(q)

@@ -27,7 +27,8 @@ The target columns (``target_m``, ``target_quat`` and their CSV / JSON twins) ar
 solution joins back to its input rows by value; otherwise they are derived from the 9-vector (``w > 0``).
 
 With a plant (``--plant``, issue 11) every row also carries ``plant_queries`` (the joint rows its solve, all
-starts, passed to the plant) and the metadata ``plant_queries``, their total.
+starts, passed to the plant) and the metadata ``plant_queries``, their total; under the model-first policy
+(docs/design.md §6.6) also ``out_of_moves`` (bool: still off after ``max_moves`` moves) and its count.
 
 Any of the three works as ``--start`` (:func:`read_start`): the ``q`` column of a Parquet, the joint
 columns by name of a CSV or JSON. A trace file has one row per iteration and target: ``iteration``,
@@ -73,6 +74,8 @@ def solution_meta(
     }
     if result.plant_queries is not None and (extra or {}).get("plant"):  # issue 11: plant rows, all targets
         meta["plant_queries"] = int(np.sum(result.plant_queries))
+        if result.out_of_moves is not None:
+            meta["out_of_moves"] = int(np.sum(result.out_of_moves))
     meta.update(extra or {})
     return meta
 
@@ -186,6 +189,8 @@ def write_solutions(
             batch["stalled"] = result.stalled.astype(bool)
         if result.plant_queries is not None and meta.get("plant"):  # issue 11
             batch["plant_queries"] = result.plant_queries.astype(np.int64)
+        if result.out_of_moves is not None:  # model-first: still off after max_moves moves
+            batch["out_of_moves"] = result.out_of_moves.astype(bool)
         if arm is not None:
             (t_xyz, t_quat) = _target_metres(arm, targets, target_given)
             (a_xyz, a_quat) = pose9_to_metres(arm, result.pose)
@@ -204,6 +209,8 @@ def write_solutions(
     cols = unit_columns(arm, targets, result, position_only, target_given)
     if result.plant_queries is not None and meta.get("plant"):  # issue 11
         cols["plant_queries"] = result.plant_queries.astype(np.int64)
+    if result.out_of_moves is not None:  # model-first: still off after max_moves moves
+        cols["out_of_moves"] = result.out_of_moves.astype(bool)
     try:
         if fmt == "csv":
             import pyarrow as pa

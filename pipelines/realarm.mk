@@ -1,9 +1,11 @@
-# `make realarm` (issues 11 and 20): the Panda and four "real" arms that differ from it (plants:
+# `make realarm` (issues 11, 20 and 31): the Panda and four "real" arms that differ from it (plants:
 # geometric, transmission, compliance, all), each seen through N noisy measurements (the budget) and as
 # a plant in the loop. For every plant and budget: calibrate the URDF, train the residual DCMs, solve
 # with every method open loop and in the loop at two tolerances, judge every answer on the plant.
 # Every step is a file under out/realarm/ (a rerun skips what is done); the report goes to
-# reports/realarm/README.md. A smaller run: RA_CASES="geometric/3000 all/10000" RA_TARGETS=200.
+# reports/realarm/README.md. A smaller run: RA_CASES="geometric/3000 all/10000" RA_TARGETS=200. Issue 31's
+# moves per target (both plant policies, default settings): RA_CASES=all/1000 RA_TARGETS=200 RA_MODES=open
+# RA_ROWS="exact-nominal exact-cal res-nominal-lm res-cal-lm res-cal-gradient".
 RA := out/realarm
 RA_REPORT := reports/realarm
 RA_PY := $(BIN)/python -m pipelines.realarm
@@ -26,6 +28,7 @@ RA_SOLVE = --iterations $(RA_ITERATIONS) --restarts $(RA_RESTARTS) --seed 1 --la
 RA_LM := --method lm --inner-steps 5
 RA_GRADIENT := --method gradient --eta 0.5 --metric-every 1 --inner-steps 10
 # open loop: no plant, the model (or URDF) alone, solved tighter than either tolerance; in the loop: the plant
+# at every step (issue 20's table: --plant-policy per-step, the paper's eq. 4; issue 31's moves rows below)
 RA_MODE_open := --no-feedback --pos-tol-m 1e-5 --rot-tol 1e-4
 RA_MODE_loose := --pos-tol-m 0.00132 --rot-tol 0.01
 RA_MODE_tight := --pos-tol-m 0.0001 --rot-tol 0.001
@@ -51,7 +54,7 @@ $(RA)/real.urdf: $(STAMP)
 # $(1) solution file, $(2) plant folder, $(3) prerequisites, $(4) solve arguments, $(5) mode
 define ra_solve_rule
 $(1): $(2)/targets.csv $(3)
-	$$(DCMIK) solve $(4) --targets $(2)/targets.csv $$(RA_SOLVE) $$(RA_MODE_$(5)) $(if $(filter-out open,$(5)),--plant $(2)/plant.json --plant-ee-link $(RA_EE)) --out $$@
+	$$(DCMIK) solve $(4) --targets $(2)/targets.csv $$(RA_SOLVE) $$(RA_MODE_$(5)) $(if $(filter-out open,$(5)),--plant-policy per-step --plant $(2)/plant.json --plant-ee-link $(RA_EE)) --out $$@
 endef
 # $(1) folder, $(2) row, $(3) plant folder, $(4) prerequisites, $(5) solve arguments
 ra_row = $(foreach m,$(filter $(or $(RA_MODES_$(2)),$(RA_MODES)),$(RA_MODES)),$(eval $(call ra_solve_rule,$(1)/$(2)-$(m).parquet,$(3),$(4),$(5),$(m))))
@@ -100,10 +103,30 @@ $(foreach c,$(RA_CASES),$(call ra_row,$(RA)/$(c),dcm-finetuned,$(call ra_plant_o
 $(foreach c,$(RA_CASES),$(call ra_row,$(RA)/$(c),dcm-measured,$(call ra_plant_of,$(c)),$(RA)/$(c)/measured-model.pt,--model $(RA)/$(c)/measured-model.pt $(RA_LM)))
 $(foreach c,$(RA_CASES),$(foreach r,nominal cal,$(call ra_row,$(RA)/$(c),res-$(r)-lm,$(call ra_plant_of,$(c)),$(RA)/$(c)/res-$(r).pt,--model $(RA)/$(c)/res-$(r).pt $(RA_LM))$(call ra_row,$(RA)/$(c),res-$(r)-gradient,$(call ra_plant_of,$(c)),$(RA)/$(c)/res-$(r).pt,--model $(RA)/$(c)/res-$(r).pt $(RA_GRADIENT))))
 
-RA_ALL_FILES := $(foreach p,$(RA_PLANTS),$(foreach r,$(filter $(RA_PLANT_ROWS),$(RA_ROWS)),$(call ra_files,$(RA)/$(p),$(r)))) \
+# --- moves per target (issue 31): each row with both plant policies at 0.1 mm / 0.001 rad, default settings
+# (no restart or iteration flags): model-first searches on the model and moves the plant to its answers only
+RA_POLICIES ?= model-first per-step
+RA_MOVE_ROWS ?= exact-nominal exact-cal fd res-nominal-lm res-cal-lm res-cal-gradient
+RA_MOVES_GRADIENT := --method gradient --eta 0.5 --metric-every 1
+# $(1) solution file, $(2) plant folder, $(3) prerequisites, $(4) solve arguments, $(5) policy
+define ra_moves_rule
+$(1): $(2)/targets.csv $(3)
+	$$(DCMIK) solve $(4) --targets $(2)/targets.csv $$(RA_MODE_tight) --plant-policy $(5) --plant $(2)/plant.json --plant-ee-link $(RA_EE) --out $$@
+endef
+ra_moves = $(if $(filter $(2),$(RA_MOVE_ROWS)),$(foreach p,$(RA_POLICIES),$(eval $(call ra_moves_rule,$(1)/$(2)-moves-$(p).parquet,$(3),$(4),$(5),$(p)))))
+ra_moves_files = $(if $(filter $(2),$(RA_MOVE_ROWS)),$(foreach p,$(RA_POLICIES),$(1)/$(2)-moves-$(p).parquet))
+$(foreach p,$(RA_PLANTS),$(call ra_moves,$(RA)/$(p),exact-nominal,$(RA)/$(p),,--urdf $(RA_NOMINAL) --ee-link $(RA_EE) --method exact))
+$(foreach p,$(RA_PLANTS),$(call ra_moves,$(RA)/$(p),fd,$(RA)/$(p),,--urdf $(RA_NOMINAL) --ee-link $(RA_EE) --method fd))
+$(foreach c,$(RA_CASES),$(call ra_moves,$(RA)/$(c),exact-cal,$(call ra_plant_of,$(c)),$(RA)/$(c)/cal.urdf,--urdf $(RA)/$(c)/cal.urdf --ee-link $(RA_EE) --method exact))
+$(foreach c,$(RA_CASES),$(foreach r,nominal cal,$(call ra_moves,$(RA)/$(c),res-$(r)-lm,$(call ra_plant_of,$(c)),$(RA)/$(c)/res-$(r).pt,--model $(RA)/$(c)/res-$(r).pt --method lm)))
+$(foreach c,$(RA_CASES),$(call ra_moves,$(RA)/$(c),res-cal-gradient,$(call ra_plant_of,$(c)),$(RA)/$(c)/res-cal.pt,--model $(RA)/$(c)/res-cal.pt $(RA_MOVES_GRADIENT)))
+RA_MOVES_FILES := $(foreach p,$(RA_PLANTS),$(foreach r,exact-nominal fd,$(call ra_moves_files,$(RA)/$(p),$(r)))) \
+	$(foreach c,$(RA_CASES),$(foreach r,exact-cal res-nominal-lm res-cal-lm res-cal-gradient,$(call ra_moves_files,$(RA)/$(c),$(r))))
+
+RA_ALL_FILES := $(RA_MOVES_FILES) $(foreach p,$(RA_PLANTS),$(foreach r,$(filter $(RA_PLANT_ROWS),$(RA_ROWS)),$(call ra_files,$(RA)/$(p),$(r)))) \
 	$(foreach c,$(RA_CASES),$(foreach r,$(filter-out $(RA_PLANT_ROWS),$(RA_ROWS)),$(call ra_files,$(RA)/$(c),$(r)))) \
 	$(foreach c,$(RA_CASES),$(RA)/$(c)/cal.urdf)
-RA_SETTINGS = $(RA_TARGETS) targets, cases $(RA_CASES), rows $(RA_ROWS), modes $(RA_MODES), nominal model $(RA_EPOCHS) epochs, fine-tuned $(RA_FT_EPOCHS), measurements-only $(RA_MEASURED_EPOCHS), residual $(RA_RES_TRAIN), $(RA_ITERATIONS) iterations and $(RA_RESTARTS) lazy restarts
+RA_SETTINGS = $(RA_TARGETS) targets, cases $(RA_CASES), rows $(RA_ROWS), modes $(RA_MODES), moves rows $(RA_MOVE_ROWS) with policies $(RA_POLICIES) (default settings), nominal model $(RA_EPOCHS) epochs, fine-tuned $(RA_FT_EPOCHS), measurements-only $(RA_MEASURED_EPOCHS), residual $(RA_RES_TRAIN), $(RA_ITERATIONS) iterations and $(RA_RESTARTS) lazy restarts
 
 $(RA_REPORT)/README.md: $(RA_ALL_FILES) pipelines/realarm.py
 	$(RA_PY) report --dir $(RA) --cases $(RA_CASES) --settings "$(RA_SETTINGS)" --out $(RA_REPORT)

@@ -179,6 +179,18 @@ ROWS = [  # (stem, label, where the solution files are: "plant" (one per plant) 
 ]
 
 
+# issue 31: moves per target, each row with both plant policies at 0.1 mm / 0.001 rad and default settings
+MOVE_ROWS = [
+    ("exact-nominal", "exact, nominal URDF", "plant"),
+    ("exact-cal", "exact, calibrated URDF", "budget"),
+    ("res-nominal-lm", "residual DCM over nominal URDF, lm", "budget"),
+    ("res-cal-lm", "residual DCM over calibrated URDF, lm", "budget"),
+    ("res-cal-gradient", "residual DCM over calibrated URDF, gradient", "budget"),
+    ("fd", "fd (finite differences on the plant; model-first: on the nominal URDF)", "plant"),
+]
+POLICIES = ("model-first", "per-step")
+
+
 def judge(solutions: Path, plant: Any, target_csv: Path) -> dict[str, Any]:
     """A solution file's answers measured on the plant: position (m) and rotation (rad) errors against the
     targets, success at both tolerances, plant queries per target and seconds."""
@@ -201,7 +213,17 @@ def judge(solutions: Path, plant: Any, target_csv: Path) -> dict[str, Any]:
         if "plant_queries" in names
         else np.zeros(len(pos))
     )
+    out_of_moves = (
+        pq.read_table(solutions, columns=["out_of_moves"]).column(0).to_numpy(zero_copy_only=False)
+        if "out_of_moves" in names
+        else None
+    )
     out = {
+        "queries_max": int(np.max(queries)) if len(queries) else 0,
+        "queries_total": int(np.sum(queries)),
+        "plant_queries_meta": s.meta.get("plant_queries"),  # the plant's own count, as the solve wrote it
+        "plant_policy": s.meta.get("plant_policy"),
+        "out_of_moves": None if out_of_moves is None else int(np.sum(out_of_moves)),
         "pos_median_mm": float(np.median(pos) * 1e3),
         "pos_p95_mm": float(np.percentile(pos, 95) * 1e3),
         "rot_median_mrad": float(np.median(rot) * 1e3),
@@ -229,8 +251,20 @@ def case_results(folder: Path, plant_name: str, budget: str) -> dict[str, Any]:
                     row[mode] = judge(path, plant, plant_dir / "targets.csv")
             if len(row) > 2:
                 rows.append(row)
+    moves = []
+    with open_plant(plant_dir / "plant.json") as plant:
+        for stem, label, level in MOVE_ROWS:
+            where = plant_dir if level == "plant" else plant_dir / budget
+            row = {"stem": stem, "label": label}
+            for policy in POLICIES:
+                path = where / f"{stem}-moves-{policy}.parquet"
+                if path.is_file():
+                    row[policy] = judge(path, plant, plant_dir / "targets.csv")
+            if len(row) > 2:
+                moves.append(row)
     cal = plant_dir / budget / "cal.json"
     return {
+        "moves": moves,
         "plant": plant_name,
         "budget": int(budget),
         "rows": rows,
@@ -273,6 +307,64 @@ def table(case: dict[str, Any]) -> list[str]:
             f"moved most: {', '.join(m['parameter'] + ' ' + format(m['value'] * 1e3, '+.3f') + (' mm' if m['unit'] == 'm' else ' mrad') for m in cal['moved'][:4])}.",
         ]
     return [*lines, ""]
+
+
+def moves_table(case: dict[str, Any]) -> list[str]:
+    """Issue 31's table of one plant and budget: success and moves per target, both policies."""
+    if not case.get("moves"):
+        return []
+    lines = [
+        f"#### Moves per target: {case['plant']} plant, {case['budget']:,} measurements, 0.1 mm / 0.001 rad, default settings",
+        "",
+        "| method | policy | success | moves median / p95 / max | total (per target) | out of moves | plant's own count | s |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in case["moves"]:
+        for policy in POLICIES:
+            x = r.get(policy)
+            if x is None:
+                continue
+            per = x["queries_total"] / max(x["targets"], 1)
+            out = "—" if x["out_of_moves"] is None else f"{x['out_of_moves']}"
+            lines.append(
+                f"| {r['label']} | {x.get('plant_policy') or policy} | {100 * x['success_tight']:.1f} % | "
+                f"{x['queries_median']:g} / {x['queries_p95']:g} / {x['queries_max']} | {x['queries_total']:,} ({per:.2f}) | "
+                f"{out} | {x['plant_queries_meta']} | {x['seconds']:.1f} |"
+            )
+    return [*lines, ""]
+
+
+def moves_goals(cases: list[dict[str, Any]]) -> list[str]:
+    """Issue 31's must-shows on the transmission + compliance + geometric plant, met / missed / not run."""
+    out = ["## Goals (issue 31)", ""]
+    found = False
+    for case in cases:
+        if case["plant"] != "all":
+            continue
+        for stem in ("exact-cal", "res-cal-lm"):
+            row = next((r for r in case.get("moves", []) if r["stem"] == stem), None)
+            x = None if row is None else row.get("model-first")
+            if x is None:
+                continue
+            found = True
+            per = x["queries_total"] / max(x["targets"], 1)
+            ok = (
+                x["success_tight"] >= 0.995
+                and x["queries_median"] <= 2
+                and x["queries_p95"] <= 3
+                and x["queries_max"] <= 10
+                and per <= 2.5
+            )
+            same = x["plant_queries_meta"] == x["queries_total"]
+            out.append(
+                f"- {case['budget']:,} measurements, {row['label']}, model-first, default settings: {100 * x['success_tight']:.1f} % "
+                f"(≥ 99.5 %), moves median {x['queries_median']:g} (≤ 2) / p95 {x['queries_p95']:g} (≤ 3) / max {x['queries_max']} (≤ 10), "
+                f"{per:.2f} per target (≤ 2.5): {'**met**' if ok else '**missed**'}; the plant's own count {x['plant_queries_meta']} "
+                f"= the solution's plant_queries {x['queries_total']}: {'**met**' if same else '**missed**'}."
+            )
+    if not found:
+        out.append("- transmission + compliance + geometric plant: not run.")
+    return [*out, ""]
 
 
 def _pct(r: dict[str, Any] | None, key: str) -> str:
@@ -355,6 +447,8 @@ def report(folder: Path, cases: list[str], out: Path, settings: str) -> None:
     ]
     for case in results:
         lines += table(case)
+        lines += moves_table(case)
+    lines += moves_goals(results)
     lines += goals(results)
     (out / "README.md").write_text("\n".join(lines) + "\n")
     (out / "results.json").write_text(json.dumps(results, indent=1) + "\n")

@@ -24,7 +24,7 @@ from dcmik_cli.io import atomic_path, command_files, files_of_command
 # An option that names a file: a Path, or a text option whose name or help speaks of files and paths.
 PATHISH = re.compile(r"\bfile\b|\bFILE\b|\bPATH\b|\bpath\b|\.(urdf|py|parquet|csv|json|pt)\b")
 FILE_NAMES = re.compile(r"(^|_)(out|file|path|urdf|plant|prior|data|model|targets|start|trace|measurements)($|_)")
-NOT_FILES = {"plant_ee_link"}  # "with --plant PATH.urdf: its end-effector link": a link name
+NOT_FILES = {"plant_ee_link", "plant_policy"}  # a link name ("with --plant PATH.urdf: its end-effector link"); a choice
 VICTIM = b"precious input bytes"
 
 

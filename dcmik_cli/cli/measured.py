@@ -70,4 +70,6 @@ def plant_rows(judged_on: str, result: Any) -> list[tuple[str, Any]]:
         ("plant queries", int(pq.sum())),
         ("plant queries median", f"{np.median(pq):g}"),
         ("plant queries p95", f"{np.percentile(pq, 95):g}"),
+        ("plant queries max", int(pq.max()) if len(pq) else 0),
+        *([] if result.out_of_moves is None else [("out of moves", int(result.out_of_moves.sum()))]),
     ]

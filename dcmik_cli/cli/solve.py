@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -37,15 +38,16 @@ from dcmik_cli.cli.common import (
 from dcmik_cli.cli.measured import plant_rows
 from dcmik_cli.errors import render
 from dcmik_cli.io import check_output, command_files
+from dcmik_cli.measurements import MoveLog, append_measurements, check_move_log
 from dcmik_cli.solutions import check_solution_path, solution_outputs, write_solutions, write_trace
 from dcmik_cli.solvers import SOLVERS, SolveConfig, largest_joint_step
 from dcmik_cli.tool import TOOL_HELP, parse_tool
-from dcmik_cli.units import DEFAULT_POS_TOL_M
+from dcmik_cli.units import DEFAULT_POS_TOL_M, pose9_to_metres
 
 
 @command_files(
     inputs=["model", "targets", "start", "urdf", "data", "plant"],
-    outputs=[("out", "--out", solution_outputs), "trace"],  # a .json solution: its NAME.meta.json too
+    outputs=[("out", "--out", solution_outputs), "trace", "measurements_out"],  # a .json: its NAME.meta.json too
 )
 @setting_options(SolveConfig)  # --method, --iterations, ...: one option per SolveConfig field with a flag
 def solve(
@@ -118,6 +120,14 @@ def solve(
         Path | None, typer.Option("--data", help="methods without a model: the arm of this (measured) dataset")
     ] = None,
     tool: Annotated[str | None, typer.Option("--tool", help=TOOL_HELP + "; targets are the tool's poses")] = None,
+    measurements_out: Annotated[
+        Path | None,
+        typer.Option(
+            "--measurements-out",
+            help="with --plant: append every move (joint values, measured pose) to this CSV measurement file, "
+            "as calibrate --measurements and gen-data --measurements read it",
+        ),
+    ] = None,
 ) -> None:
     """Solve target poses (a file, --pose flags or random ones) and write the solutions with their errors."""
     # --- check everything before any work or output ---
@@ -136,6 +146,8 @@ def solve(
         check_output(written, "--out", inputs)
     if trace is not None:
         check_output(trace, "--trace", {**inputs, "--out": out})
+    if measurements_out is not None and plant is None:
+        fail("--measurements-out records the moves of --plant: give --plant")
     arm_choice = ArmChoice(model=model, chain=chain, urdf=urdf, ee_link=ee_link, base_link=base_link, data=data)
     arm_choice.check(settings["method"])
     tool_frame = parse_tool(tool)
@@ -156,6 +168,11 @@ def solve(
     with distributed.ranks():  # rank 0 says an error; the others exit quietly
         dev = distributed.init_from_env(dev)
         rig = with_tool_rig(open_rig(arm_choice, dev, plant, plant_ee_link), tool_frame)  # --tool: the tool's poses
+        if measurements_out is not None:  # every move of the plant, recorded (tool frames with --tool)
+            if distributed.world_size() > 1:
+                fail("--measurements-out records one process's moves: run it without torchrun")
+            check_move_log(measurements_out, rig.arm.joint_names, "--measurements-out")
+            rig = replace(rig, plant=MoveLog(rig.plant))
         bar = _Bar()
         try:  # the bar appears when the solve begins: an error before it leaves stdout empty
             outcome = run_solve(rig, request, dev, bar)
@@ -176,6 +193,9 @@ def solve(
             position_only=outcome.position_only,
             target_given=outcome.targets.given,
         )
+        if measurements_out is not None:
+            q_moved, pose_moved = rig.plant.rows(rig.arm.dof)
+            append_measurements(measurements_out, rig.arm.joint_names, q_moved, *pose9_to_metres(rig.arm, pose_moved))
     _summary(out, outcome)
 
 

@@ -38,6 +38,7 @@ def _method_help() -> str:  # from the registry when the help is shown: a method
 
 
 DAMPED = ("lm", "exact", "fd")
+PLANT_POLICIES = ("model-first", "per-step")  # SolveConfig.plant_policy (solvers/model_first.py)
 GRADIENT = ("gradient",)
 
 
@@ -110,6 +111,19 @@ class SolveConfig:
     stall_iterations: int = setting(
         100, "a row whose best error gains < 0.1 % in K iterations stops, stalled; 0: never", check=at_least(0)
     )
+    # with a plant (docs/design.md §6.6): model-first searches on the model and moves the plant only to its
+    # answers, re-aimed by the measured error; per-step measures the plant at every search step (eq. 4)
+    plant_policy: str = setting(
+        "model-first",
+        "with a plant: search on the model and move the plant to its answers (model-first), "
+        "or measure the plant at every search step, the paper's eq. 4 (per-step)",
+        check=one_of(lambda: PLANT_POLICIES),
+    )
+    max_moves: int = setting(
+        10,
+        "model-first: plant moves per target at most; a target still off then is reported as out of moves",
+        check=at_least(1),
+    )
 
     def __post_init__(self) -> None:
         validate(self)
@@ -172,6 +186,9 @@ class SolveResult:
     # (N,) bool: the target's search stopped because no start's best error improved any more (the stall
     # stop, ``stall_iterations``), not because it succeeded or ran out of iterations
     stalled: np.ndarray | None = field(default=None, metadata=ROWS)
+    # (N,) bool: under the model-first policy (solvers/model_first.py), the target was still off after
+    # ``max_moves`` moves of the plant; None without it
+    out_of_moves: np.ndarray | None = field(default=None, metadata=ROWS)
 
     @property
     def success_rate(self) -> float:

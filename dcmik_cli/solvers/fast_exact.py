@@ -54,7 +54,8 @@ LM_KERNEL_EVERY = 5
 KERNEL_FIELDS = frozenset({
     "method", "iterations", "eta", "momentum", "feedback", "gamma_pos", "gamma_rot", "damping", "step_cap", "lock",
     "restarts", "pos_tol", "rot_tol", "seed", "trace", "trace_q", "rot_weight", "metric_every", "patience",
-    "position_only", "jacobian_every", "lazy_restarts", "inner_steps", "stall_iterations", "start_pool"
+    "position_only", "jacobian_every", "lazy_restarts", "inner_steps", "stall_iterations", "start_pool",
+    "plant_policy", "max_moves",  # read by the policy around the loop (model_first.py), never with a plant inside
 })  # fmt: skip
 
 

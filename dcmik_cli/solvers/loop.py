@@ -204,6 +204,7 @@ def solve(
     on_iteration: Callable[[int, int], None] | None = None,
     pose_source: PoseSource | None = None,
     first_target: int = 0,
+    target_keys: np.ndarray | None = None,
 ) -> SolveResult:
     """Solve the inverse kinematics of every target pose in one batch (docs/design.md §6).
 
@@ -212,7 +213,9 @@ def solve(
     (N, dof)`` or ``(dof,)``, default :func:`~dcmik_cli.starts.default_start`, projected onto the limits;
     ``pose_source``: where measured poses come from (default: the arm's own kinematics);
     ``first_target``: the index of ``targets[0]`` in a larger set split over processes (the random
-    starts of target ``i`` are drawn for ``first_target + i``, so a split solve equals the whole).
+    starts of target ``i`` are drawn for ``first_target + i``, so a split solve equals the whole);
+    ``target_keys (N,)``: the keys of the targets' random streams in place of their indices (a target
+    keyed by itself draws the same starts in any batch: :func:`~dcmik_cli.solvers.model_first.target_keys`).
     ``on_iteration(τ, active_rows)`` is called after every iteration (progress bars). Raises
     :class:`DcmikError` on bad input.
     """
@@ -224,7 +227,8 @@ def solve(
     z = as_batch(targets, POSE_DIM, None, "targets").to(dev)
     N, dof, starts, T = z.shape[0], arm.dof, config.restarts + 1, config.iterations
     check_memory(solve_bytes(arm, N * starts, config, model), solve_size(N, config), dev)
-    if fast_exact.eligible(arm, config, dev, pose_source, model, N):  # this loop, compiled (fast_exact.py)
+    compiled = target_keys is None and fast_exact.eligible(arm, config, dev, pose_source, model, N)
+    if compiled:  # this loop, compiled (fast_exact.py), whose streams are keyed by the targets' indices
         base = z.new_tensor(default_start(arm))[None] if start is None else as_batch(start, dof, N, "start")
         ranked = start_pool(arm, config, model, z, base, start is not None)
         if ranked is not None and start is None:
@@ -247,6 +251,7 @@ def solve(
     weights = pose_weights(config.rot_weight, f64, dev, config.position_only)
     ranked = start_pool(arm, config, model, z, base, start is not None)  # each target's ranked pool
     pooled = np.zeros(B, dtype=np.int64)  # the beginnings each row took from it
+    keys = first_target + np.arange(N) if target_keys is None else np.asarray(target_keys).astype(np.uint64)
     if ranked is not None and start is None:
         base = ranked[:, 0].clone()
 
@@ -256,7 +261,7 @@ def solve(
         r = rows.cpu().numpy()
         attempts[r] += 1
         seed = np.full(len(r), config.seed)
-        u = counter_uniform([seed, seed * 0 + RESTART_STREAM, first_target + r % N, r // N, attempts[r]], dof)
+        u = counter_uniform([seed, seed * 0 + RESTART_STREAM, keys[r % N], r // N, attempts[r]], dof)
         qs = torch.as_tensor(lo_np + u * (hi_np - lo_np), dtype=f64, device=dev)
         qs[:, ~free] = base[rows % N][:, ~free]
         if ranked is not None and begins:
