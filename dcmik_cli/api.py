@@ -154,8 +154,8 @@ class IK:
         link's frame[, qx, qy, qz, qw]); poses, :meth:`fk` and :meth:`jacobian` are then the tool frame's.
         ``history``: the model's training record (its validation error, for the solve's guidance).
         ``threads``: torch's CPU thread count for this process, set here (default 1, as ``dcmik solve
-        --threads``: the networks' matrices are small, and torch's default of one thread per core ran a
-        residual lm solve 6x slower on two shared cores); ``None`` leaves torch's as it is."""
+        --threads``: the networks' matrices are small, and one thread is usually fastest,
+        :func:`dcmik_cli.cli.common.set_threads`); ``None`` leaves torch's as it is."""
         if threads is not None:
             if not 1 <= int(threads) <= MAX_THREADS:
                 raise DcmikError(f"threads must be 1 to {MAX_THREADS}, got {threads}")

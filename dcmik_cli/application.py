@@ -34,7 +34,7 @@ from dcmik_cli.errors import DcmikError, FieldError, ref
 from dcmik_cli.lazytorch import torch
 from dcmik_cli.settings import optional_positive
 from dcmik_cli.solvers import SOLVERS, PoseSource, SolveConfig, SolveResult, parse_lock, solve, solve_sequence
-from dcmik_cli.solvers.model_first import ModelPoses, model_first_sequence, policy, solve_model_first
+from dcmik_cli.solvers.model_first import ModelPoses, model_first_sequence, policy, solve_model_first, target_keys
 from dcmik_cli.solvers.plain import check_solve, solve_plain
 from dcmik_cli.targets import Targets
 from dcmik_cli.units import DEFAULT_POS_TOL_M
@@ -417,13 +417,9 @@ def solve_sharded(
     kw["on_iteration"] = lambda tau, active: bar.update(tau, f"{active:,} rows searching")
     result = solve_plain(rig.arm, targets[part], config, start=mine, **kw)  # compiled, no torch, where it can
     if result is None:  # the loop, where solve_plain answers None (solvers/plain.py)
-        result = solve(
-            rig.arm,
-            torch.from_numpy(targets[part]),
-            config,
-            start=None if mine is None else torch.from_numpy(mine),
-            **kw,
-        )
+        keys = None if rig.plant is None else target_keys(targets[part], config.seed)  # a plant: batch-free streams
+        begin = None if mine is None else torch.from_numpy(mine)
+        result = solve(rig.arm, torch.from_numpy(targets[part]), config, start=begin, target_keys=keys, **kw)
     return distributed.gather_result(result) if part != slice(0, len(targets)) else result
 
 
@@ -445,6 +441,7 @@ def solution_metadata(
     if rig.plant_spec is not None:
         plant.update(plant=rig.plant_spec, plant_target_queries=target_queries)
         plant["plant_policy"] = policy(rig.arm, config, rig.plant)  # what ran: fd without kinematics, per-step
+        plant["plant_rows"] = int(getattr(rig.plant, "queries", -1))  # the plant's own count, its targets' included
     return solution_meta(
         rig.arm,
         config,

@@ -176,7 +176,7 @@ def check_init_arm(init_arm: Any, arm: Any, init_path: str | os.PathLike[str] | 
         )
 
 
-# --- the move log (``dcmik solve --measurements-out``, issue 31) -----------------------------------
+# --- the move log (``dcmik solve --measurements-out``) -----------------------------------------
 class MoveLog:
     """A pose source (a plant) that records every joint row it is asked for and the pose it measured:
     on a real arm every plant query is a move, and every move a measurement for the next calibration

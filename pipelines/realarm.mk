@@ -1,11 +1,11 @@
-# `make realarm` (issues 11, 20 and 31): the Panda and four "real" arms that differ from it (plants:
+# `make realarm` (issues 11 and 20, and moves per target): the Panda and four "real" arms that differ from it (plants:
 # geometric, transmission, compliance, all), each seen through N noisy measurements (the budget) and as
 # a plant in the loop. For every plant and budget: calibrate the URDF, train the residual DCMs, solve
 # with every method open loop and in the loop at two tolerances, judge every answer on the plant.
 # Every step is a file under out/realarm/ (a rerun skips what is done); the report goes to
-# reports/realarm/README.md. A smaller run: RA_CASES="geometric/3000 all/10000" RA_TARGETS=200. Issue 31's
-# moves per target (both plant policies, default settings): RA_CASES=all/1000 RA_TARGETS=200 RA_MODES=open
-# RA_ROWS="exact-nominal exact-cal res-nominal-lm res-cal-lm res-cal-gradient".
+# reports/realarm/README.md. A smaller run: RA_CASES="geometric/3000 all/10000" RA_TARGETS=200. The
+# moves per target alone (both plant policies, default settings; reports/realarm/moves.md):
+# make realarm-moves RA_CASES=all/1000 RA_TARGETS=200.
 RA := out/realarm
 RA_REPORT := reports/realarm
 RA_PY := $(BIN)/python -m pipelines.realarm
@@ -28,7 +28,7 @@ RA_SOLVE = --iterations $(RA_ITERATIONS) --restarts $(RA_RESTARTS) --seed 1 --la
 RA_LM := --method lm --inner-steps 5
 RA_GRADIENT := --method gradient --eta 0.5 --metric-every 1 --inner-steps 10
 # open loop: no plant, the model (or URDF) alone, solved tighter than either tolerance; in the loop: the plant
-# at every step (issue 20's table: --plant-policy per-step, the paper's eq. 4; issue 31's moves rows below)
+# at every step (issue 20's table: --plant-policy per-step, the paper's eq. 4; the moves rows below)
 RA_MODE_open := --no-feedback --pos-tol-m 1e-5 --rot-tol 1e-4
 RA_MODE_loose := --pos-tol-m 0.00132 --rot-tol 0.01
 RA_MODE_tight := --pos-tol-m 0.0001 --rot-tol 0.001
@@ -103,7 +103,7 @@ $(foreach c,$(RA_CASES),$(call ra_row,$(RA)/$(c),dcm-finetuned,$(call ra_plant_o
 $(foreach c,$(RA_CASES),$(call ra_row,$(RA)/$(c),dcm-measured,$(call ra_plant_of,$(c)),$(RA)/$(c)/measured-model.pt,--model $(RA)/$(c)/measured-model.pt $(RA_LM)))
 $(foreach c,$(RA_CASES),$(foreach r,nominal cal,$(call ra_row,$(RA)/$(c),res-$(r)-lm,$(call ra_plant_of,$(c)),$(RA)/$(c)/res-$(r).pt,--model $(RA)/$(c)/res-$(r).pt $(RA_LM))$(call ra_row,$(RA)/$(c),res-$(r)-gradient,$(call ra_plant_of,$(c)),$(RA)/$(c)/res-$(r).pt,--model $(RA)/$(c)/res-$(r).pt $(RA_GRADIENT))))
 
-# --- moves per target (issue 31): each row with both plant policies at 0.1 mm / 0.001 rad, default settings
+# --- moves per target: each row with both plant policies at 0.1 mm / 0.001 rad, default settings
 # (no restart or iteration flags): model-first searches on the model and moves the plant to its answers only
 RA_POLICIES ?= model-first per-step
 RA_MOVE_ROWS ?= exact-nominal exact-cal fd res-nominal-lm res-cal-lm res-cal-gradient
@@ -130,3 +130,12 @@ RA_SETTINGS = $(RA_TARGETS) targets, cases $(RA_CASES), rows $(RA_ROWS), modes $
 
 $(RA_REPORT)/README.md: $(RA_ALL_FILES) pipelines/realarm.py
 	$(RA_PY) report --dir $(RA) --cases $(RA_CASES) --settings "$(RA_SETTINGS)" --out $(RA_REPORT)
+
+# the moves tables alone (both plant policies, default settings), without the other rows' models and solves
+RA_MOVES_SETTINGS = $(RA_TARGETS) targets, cases $(RA_CASES), rows $(RA_MOVE_ROWS), policies $(RA_POLICIES), residual $(RA_RES_TRAIN)
+.PHONY: realarm-moves
+realarm-moves: $(RA_REPORT)/moves.md
+	@echo "realarm moves report: $(RA_REPORT)/moves.md"
+
+$(RA_REPORT)/moves.md: $(RA_MOVES_FILES) pipelines/realarm.py
+	$(RA_PY) report --moves-only --dir $(RA) --cases $(RA_CASES) --settings "$(RA_MOVES_SETTINGS)" --out $(RA_REPORT)

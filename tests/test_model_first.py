@@ -4,6 +4,8 @@ move made it worse), out of moves, batch independence, and per-step still the pa
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -12,7 +14,7 @@ from dcmik_cli.application import Rig, SolveRequest, run_solve
 from dcmik_cli.arms import urdf_arm
 from dcmik_cli.kinematics import pose_errors, pose_to_rotation
 from dcmik_cli.solvers import SolveConfig, solve
-from dcmik_cli.solvers.model_first import reaim, solve_model_first
+from dcmik_cli.solvers.model_first import reaim, solve_model_first, target_keys
 from dcmik_cli.targets import Targets
 
 BIAS = np.array([0.01, -0.02, 0.015, 0.01, -0.01, 0.02, 0.01])  # rad: the "real" Panda's joints miss their command
@@ -28,6 +30,10 @@ class Plant:
     def __init__(self, arm, joints=None) -> None:
         self.arm, self.rows, self.calls = arm, 0, 0
         self.joints = joints or (lambda q: q + torch.as_tensor(BIAS, dtype=q.dtype))
+
+    @property
+    def queries(self) -> int:  # what a Plant calls its own count
+        return self.rows
 
     def __call__(self, q: torch.Tensor) -> torch.Tensor:
         self.rows += len(q)
@@ -78,6 +84,17 @@ def test_a_target_gets_the_same_joints_alone_or_in_any_batch() -> None:
         # the same starts and moves; the joints to the last bits of batched float64 products (1e-15)
         assert alone.plant_queries[0] == whole.plant_queries[i] and alone.restart[0] == whole.restart[i]
         assert np.allclose(alone.q[0], whole.q[i], rtol=0, atol=1e-12)
+    # per-step too: a plant's solve keys the streams by the targets (through the application layer)
+    per_step = replace(config, plant_policy="per-step", restarts=3)
+    goal = Targets(pose=z.numpy(), position_only=np.zeros(len(z), dtype=bool), source="test")
+    batch = run_solve(Rig(arm, plant=Plant(arm), plant_spec="t"), SolveRequest(per_step, goal, pos_tol=1e-5))
+    assert batch is not None
+    i = int(np.argmax(batch.result.restart))  # a target a random restart solved: its draws are what is keyed
+    assert batch.result.restart[i] > 0 and i > 0
+    one = Targets(pose=z[i : i + 1].numpy(), position_only=np.zeros(1, dtype=bool), source="test")
+    single = run_solve(Rig(arm, plant=Plant(arm), plant_spec="t"), SolveRequest(per_step, one, pos_tol=1e-5))
+    assert single is not None and batch.result.plant_queries[i] == single.result.plant_queries[0]
+    assert np.allclose(batch.result.q[i], single.result.q[0], rtol=0, atol=1e-12)
     reordered = solve_model_first(arm, z.flip(0), config, Plant(arm))
     assert np.array_equal(reordered.plant_queries[::-1], whole.plant_queries)
     assert np.allclose(reordered.q[::-1], whole.q, rtol=0, atol=1e-12)
@@ -130,11 +147,26 @@ def test_the_application_runs_the_policy_asked_for(policy: str) -> None:
     goal = Targets(pose=z.numpy(), position_only=np.zeros(8, dtype=bool), source="test")
     outcome = run_solve(Rig(arm, plant=plant, plant_spec="test"), SolveRequest(config, goal, pos_tol=1e-4))
     assert outcome is not None and outcome.meta["plant_policy"] == policy
-    assert outcome.meta["plant_queries"] == plant.rows
+    assert outcome.meta["plant_queries"] == plant.rows == outcome.meta["plant_rows"]
     if policy == "per-step":  # the paper's loop, as it was: the loop itself with the plant at every step
-        direct = solve(arm, z, outcome.config, pose_source=Plant(arm))
+        keys = target_keys(z.numpy(), config.seed)  # with a plant, each target's streams keyed by itself
+        direct = solve(arm, z, outcome.config, pose_source=Plant(arm), target_keys=keys)
         assert np.array_equal(direct.q, outcome.result.q)
         assert np.array_equal(direct.plant_queries, outcome.result.plant_queries)
         assert outcome.result.out_of_moves is None
     else:
         assert outcome.result.out_of_moves is not None and outcome.result.plant_queries.max() <= 4
+
+
+def test_a_path_in_order_moves_each_point_from_the_answer_before() -> None:
+    from dcmik_cli.solvers.model_first import model_first_sequence
+
+    arm = panda()
+    plant = Plant(arm)
+    q = torch.as_tensor(arm.sample_joints(1, np.random.default_rng(9))).repeat(4, 1)
+    q[:, 0] += torch.linspace(0.0, 0.06, 4, dtype=q.dtype)  # a short path: the first joint sweeps
+    z = plant(q)
+    plant.rows = plant.calls = 0
+    result = model_first_sequence(arm, z.numpy(), CONFIG, plant)
+    assert result.converged.all() and plant.rows == int(result.plant_queries.sum())
+    assert np.abs(np.diff(result.q, axis=0)).max() < 0.1  # one branch of the inverse kinematics along the path

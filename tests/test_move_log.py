@@ -110,3 +110,51 @@ def test_a_bad_move_log_is_refused_before_any_move(
         assert code == 2 and fragment in err and err.count("\n") == 1, err
         assert not out.exists() and other.read_text() == before
         assert not plant.with_suffix(".count").exists()  # nothing was moved
+
+
+WRONG = """
+import numpy as np
+import torch
+from dcmik_cli.arms import urdf_arm
+from dcmik_cli.units import pose9_to_metres
+
+ARM = urdf_arm("franka_panda/panda.urdf", ee_link="panda_hand")
+
+def mirrored(q):  # not the URDF's arm at all: every joint turns the other way, in reverse order
+    pose = ARM.forward_kinematics(torch.from_numpy(np.ascontiguousarray(q[:, ::-1]))).numpy()
+    xyz, quat = pose9_to_metres(ARM, pose)
+    return np.concatenate([xyz, quat], 1)
+"""
+
+
+def test_a_badly_wrong_model_runs_out_of_moves_and_says_so(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    import pyarrow.parquet as pq
+
+    from dcmik_cli.datasets import read_meta
+
+    wrong = tmp_path / "wrong.py"
+    wrong.write_text(WRONG)
+    out = tmp_path / "s.parquet"
+    args = ["solve", "--urdf", "franka_panda/panda.urdf", "--ee-link", "panda_hand", "--method", "exact"]
+    args += [
+        "--plant",
+        f"{wrong}:mirrored",
+        "--random",
+        "6",
+        "--max-moves",
+        "3",
+        "--iterations",
+        "60",
+        "--out",
+        str(out),
+    ]
+    code, stdout, err = cli(capsys, *args)
+    assert code == 0, err
+    table = pq.read_table(out)
+    off = table.column("out_of_moves").to_numpy(zero_copy_only=False)
+    queries = table.column("plant_queries").to_numpy()
+    converged = table.column("converged").to_numpy(zero_copy_only=False)
+    assert off.any() and not converged[off].any() and (queries[off] == 3).all()  # stopped at --max-moves
+    meta = read_meta(out)
+    assert meta is not None and meta["out_of_moves"] == int(off.sum()) and meta["plant_policy"] == "model-first"
+    assert "out of moves" in stdout

@@ -37,8 +37,16 @@ Which method for which arm (measured by make realarm: reports/realarm):
   + transmission or compliance: calibrate, train --prior CAL.urdf (a
     residual DCM), --method lm; add --plant for 0.1 mm at fewest queries
   a plant, no measurements: --method exact --plant on the nominal URDF
-    (fd is model-free: about 7x the plant queries)
-  no kinematic model: train the DCM on measurements, --method lm --plant""",
+  no kinematic model: train the DCM on measurements, --method lm --plant
+
+With --plant (reports/realarm/moves.md: a Panda with transmission error,
+compliance and 1 mm origin errors, 200 targets at 0.1 mm / 0.001 rad,
+default settings): --plant-policy model-first (the default) searches on the
+model and moves the arm only to its answers: exact on the calibrated URDF
+and lm on the residual DCM 100 % in 2 moves median, 3 at most (2.0 per
+target); per-step (the paper's eq. 4, a measurement every step) took 11
+median, 389-538 at most. --max-moves caps the moves per target (default
+10); --measurements-out FILE.csv keeps every move for the next calibrate.""",
     "eval": """\
 Examples:
   dcmik eval --model model.pt --out eval --targets 100 --iterations 300
