@@ -179,6 +179,18 @@ ROWS = [  # (stem, label, where the solution files are: "plant" (one per plant) 
 ]
 
 
+# moves per target: each row with both plant policies at 0.1 mm / 0.001 rad and default settings
+MOVE_ROWS = [
+    ("exact-nominal", "exact, nominal URDF", "plant"),
+    ("exact-cal", "exact, calibrated URDF", "budget"),
+    ("res-nominal-lm", "residual DCM over nominal URDF, lm", "budget"),
+    ("res-cal-lm", "residual DCM over calibrated URDF, lm", "budget"),
+    ("res-cal-gradient", "residual DCM over calibrated URDF, gradient", "budget"),
+    ("fd", "fd (finite differences on the plant; model-first: on the nominal URDF)", "plant"),
+]
+POLICIES = ("model-first", "per-step")
+
+
 def judge(solutions: Path, plant: Any, target_csv: Path) -> dict[str, Any]:
     """A solution file's answers measured on the plant: position (m) and rotation (rad) errors against the
     targets, success at both tolerances, plant queries per target and seconds."""
@@ -201,7 +213,20 @@ def judge(solutions: Path, plant: Any, target_csv: Path) -> dict[str, Any]:
         if "plant_queries" in names
         else np.zeros(len(pos))
     )
+    out_of_moves = (
+        pq.read_table(solutions, columns=["out_of_moves"]).column(0).to_numpy(zero_copy_only=False)
+        if "out_of_moves" in names
+        else None
+    )
     out = {
+        "queries_max": int(np.max(queries)) if len(queries) else 0,
+        "queries_total": int(np.sum(queries)),
+        # the plant's own count of the rows it was asked for (less any targets it measured), as the solve wrote it
+        "plant_queries_meta": None
+        if s.meta.get("plant_rows") is None
+        else int(s.meta["plant_rows"]) - int(s.meta.get("plant_target_queries") or 0),
+        "plant_policy": s.meta.get("plant_policy"),
+        "out_of_moves": None if out_of_moves is None else int(np.sum(out_of_moves)),
         "pos_median_mm": float(np.median(pos) * 1e3),
         "pos_p95_mm": float(np.percentile(pos, 95) * 1e3),
         "rot_median_mrad": float(np.median(rot) * 1e3),
@@ -229,8 +254,20 @@ def case_results(folder: Path, plant_name: str, budget: str) -> dict[str, Any]:
                     row[mode] = judge(path, plant, plant_dir / "targets.csv")
             if len(row) > 2:
                 rows.append(row)
+    moves = []
+    with open_plant(plant_dir / "plant.json") as plant:
+        for stem, label, level in MOVE_ROWS:
+            where = plant_dir if level == "plant" else plant_dir / budget
+            row = {"stem": stem, "label": label}
+            for policy in POLICIES:
+                path = where / f"{stem}-moves-{policy}.parquet"
+                if path.is_file():
+                    row[policy] = judge(path, plant, plant_dir / "targets.csv")
+            if len(row) > 2:
+                moves.append(row)
     cal = plant_dir / budget / "cal.json"
     return {
+        "moves": moves,
         "plant": plant_name,
         "budget": int(budget),
         "rows": rows,
@@ -273,6 +310,64 @@ def table(case: dict[str, Any]) -> list[str]:
             f"moved most: {', '.join(m['parameter'] + ' ' + format(m['value'] * 1e3, '+.3f') + (' mm' if m['unit'] == 'm' else ' mrad') for m in cal['moved'][:4])}.",
         ]
     return [*lines, ""]
+
+
+def moves_table(case: dict[str, Any]) -> list[str]:
+    """The moves table of one plant and budget: success and moves per target, both policies."""
+    if not case.get("moves"):
+        return []
+    lines = [
+        f"#### Moves per target: {case['plant']} plant, {case['budget']:,} measurements, 0.1 mm / 0.001 rad, default settings",
+        "",
+        "| method | policy | success | moves median / p95 / max | total (per target) | out of moves | plant's own count | s |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in case["moves"]:
+        for policy in POLICIES:
+            x = r.get(policy)
+            if x is None:
+                continue
+            per = x["queries_total"] / max(x["targets"], 1)
+            out = "—" if x["out_of_moves"] is None else f"{x['out_of_moves']}"
+            lines.append(
+                f"| {r['label']} | {x.get('plant_policy') or policy} | {100 * x['success_tight']:.1f} % | "
+                f"{x['queries_median']:g} / {x['queries_p95']:g} / {x['queries_max']} | {x['queries_total']:,} ({per:.2f}) | "
+                f"{out} | {x['plant_queries_meta']} | {x['seconds']:.1f} |"
+            )
+    return [*lines, ""]
+
+
+def moves_goals(cases: list[dict[str, Any]]) -> list[str]:
+    """The moves goals on the transmission + compliance + geometric plant, met / missed / not run."""
+    out = ["## Goals: moves per target", ""]
+    found = False
+    for case in cases:
+        if case["plant"] != "all":
+            continue
+        for stem in ("exact-cal", "res-cal-lm"):
+            row = next((r for r in case.get("moves", []) if r["stem"] == stem), None)
+            x = None if row is None else row.get("model-first")
+            if x is None:
+                continue
+            found = True
+            per = x["queries_total"] / max(x["targets"], 1)
+            ok = (
+                x["success_tight"] >= 0.995
+                and x["queries_median"] <= 2
+                and x["queries_p95"] <= 3
+                and x["queries_max"] <= 10
+                and per <= 2.5
+            )
+            same = x["plant_queries_meta"] == x["queries_total"]
+            out.append(
+                f"- {case['budget']:,} measurements, {row['label']}, model-first, default settings: {100 * x['success_tight']:.1f} % "
+                f"(≥ 99.5 %), moves median {x['queries_median']:g} (≤ 2) / p95 {x['queries_p95']:g} (≤ 3) / max {x['queries_max']} (≤ 10), "
+                f"{per:.2f} per target (≤ 2.5): {'**met**' if ok else '**missed**'}; the plant's own count {x['plant_queries_meta']} "
+                f"= the solution's plant_queries {x['queries_total']}: {'**met**' if same else '**missed**'}."
+            )
+    if not found:
+        out.append("- transmission + compliance + geometric plant: not run.")
+    return [*out, ""]
 
 
 def _pct(r: dict[str, Any] | None, key: str) -> str:
@@ -329,6 +424,45 @@ def goals(cases: list[dict[str, Any]]) -> list[str]:
     return [*out, ""]
 
 
+MOVES_TEXT = (
+    "**Moves per target.** Each row solves the plant's 200 reachable targets at 0.1 mm / 0.001 rad with the default settings (no restart "
+    "or iteration flags: 3 restarts, 500 iterations, 10 moves at most) under both plant policies: **model-first** (the default with a "
+    "plant) searches on the model — the learned residual, or the nominal / calibrated URDF's kinematics for `exact` and `fd` — and moves "
+    "the plant only to each unsolved target's best model answer, re-aimed by the measured error (docs/design.md §6.6); **per-step** is the "
+    "paper's loop, a measured pose at every search step (eq. 4; its restarts lazy). Moves are plant queries (joint rows passed to the "
+    "plant) per target; *the plant's own count* is the total of rows the plant itself counted (`Plant.queries`, the solution metadata's `plant_rows`), against the sum of the solution's per-target `plant_queries`; the success "
+    "column is re-measured on the plant from the answers' joints. Seconds: model-first's are mostly its searches on the model, run "
+    "by the reference loop (the compiled exact kernel keys its random streams by a target's index, not by the target), so they exceed "
+    "per-step's on this simulated plant, whose query costs a millisecond; on an arm whose move costs seconds the moves dominate."
+)
+
+
+def moves_report(folder: Path, cases: list[str], out: Path, settings: str) -> None:
+    """``reports/realarm/moves.md`` (and ``moves.json``): the moves tables and goals alone (``make realarm-moves``)."""
+    results = [case_results(folder, *case.split("/")) for case in cases]
+    out.mkdir(parents=True, exist_ok=True)
+    lines = [
+        "# A real arm in few moves: search on the model, move the arm only to answers (`make realarm-moves`)",
+        "",
+        f"Generated by `pipelines/realarm.py` on {time.strftime('%Y-%m-%d %H:%M')} ({platform.machine()}, 2 CPU cores shared "
+        "with other engineers' jobs: seconds are indicative only). Settings of this run: "
+        + settings
+        + ". The plants and "
+        "budgets are those of [README.md](README.md) (`all`: transmission error and compliance under gravity on top of 1 mm / 0.15° "
+        "origin errors; the calibrated URDF and the residual DCMs fitted to N noisy measurements).",
+        "",
+        MOVES_TEXT,
+        "",
+    ]
+    for case in results:
+        lines += moves_table(case)
+    lines += moves_goals(results)
+    (out / "moves.md").write_text("\n".join(lines) + "\n")
+    (out / "moves.json").write_text(
+        json.dumps([{k: c[k] for k in ("plant", "budget", "moves")} for c in results], indent=1) + "\n"
+    )
+
+
 def report(folder: Path, cases: list[str], out: Path, settings: str) -> None:
     results = []
     for case in cases:
@@ -355,6 +489,8 @@ def report(folder: Path, cases: list[str], out: Path, settings: str) -> None:
     ]
     for case in results:
         lines += table(case)
+        lines += moves_table(case)
+    lines += moves_goals(results)
     lines += goals(results)
     (out / "README.md").write_text("\n".join(lines) + "\n")
     (out / "results.json").write_text(json.dumps(results, indent=1) + "\n")
@@ -383,6 +519,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--cases", nargs="+", required=True)
     p.add_argument("--settings", default="")
     p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--moves-only", action="store_true", help="the moves tables alone, to OUT/moves.md")
     a = ap.parse_args(argv)
     if a.cmd == "perturb":
         info = perturb(a.out)
@@ -396,6 +533,8 @@ def main(argv: list[str] | None = None) -> None:
         targets(a.plant, a.n, a.out)
     elif a.cmd == "scale":
         print(repr(nominal_arm().scale))
+    elif a.moves_only:
+        moves_report(a.dir, a.cases, a.out, a.settings)
     else:
         report(a.dir, a.cases, a.out, a.settings)
 
