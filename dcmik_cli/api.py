@@ -117,7 +117,7 @@ class CallablePlant(Plant):
 
     def measure_metres(self, q: np.ndarray) -> Any:
         from dcmik_cli.plants.base import as_numbers
-        from dcmik_cli.plants.function import user_code
+        from dcmik_cli.plants.child import user_code  # in this process: a callable cannot go to a child
 
         with user_code(f"plant {self.spec}"):
             return as_numbers(self.function(q), f"plant {self.spec}")
