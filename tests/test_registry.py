@@ -300,7 +300,8 @@ def test_the_feed_forward_cell_is_one_registered_class(tmp_path: Path) -> None:
 
 def test_every_arm_kinds_step_fits_the_models_one_bound() -> None:
     # ModelConfig and the checkpoint check read the same bound (limits.MAX_STEP_WIDTH)
-    assert max(cls.step_width for cls in ARM_KINDS.values()) <= MAX_STEP_WIDTH
+    # a kind whose step width is each arm's (a soft arm's tendons per segment) states its largest
+    assert max(getattr(cls, "max_step_width", cls.step_width) for cls in ARM_KINDS.values()) <= MAX_STEP_WIDTH
     assert ModelConfig(step_width=MAX_STEP_WIDTH).step_width == MAX_STEP_WIDTH
     with pytest.raises(FieldError, match="step_width"):
         ModelConfig(step_width=MAX_STEP_WIDTH + 1)
@@ -352,7 +353,8 @@ def test_every_registry_is_one_registry_class() -> None:
     for registry in (SOLVERS, CELLS, SCHEDULES, ARM_KINDS, PLANT_KINDS):
         assert isinstance(registry, Registry), registry
     assert SCHEDULES.choices(lambda cls: cls.summary) == "default (Adam, cosine) | paper (SGD, stages)"
-    assert list(PLANT_KINDS) == ["urdf", "joint-errors", "function"]  # by rank: help and plant_from_spec's order
+    # by rank: help and plant_from_spec's order
+    assert list(PLANT_KINDS) == ["urdf", "soft", "joint-errors", "function"]
 
 
 def test_a_new_cell_and_schedule_appear_in_train_help(toy_cell: type[Cell], capsys: pytest.CaptureFixture[str]) -> None:
@@ -383,6 +385,8 @@ def test_a_new_plant_kind_appears_in_the_plant_help(capsys: pytest.CaptureFixtur
     try:
         assert plant_forms().endswith("FILE.py:FUNCTION (your code) or POSES.csv (recorded poses)")
         assert "POSES.csv (recorded poses)" in _help(capsys, "solve")
-        assert "judge on PATH.urdf (simulated in PyBullet), PLANT.json" in _help(capsys, "eval")
+        assert "judge on PATH.urdf (simulated in PyBullet), SPEC.json (a soft arm's Cosserat rod), PLANT.json" in _help(
+            capsys, "eval"
+        )
     finally:
         PLANT_KINDS.pop(CsvPlant.kind)

@@ -1,4 +1,5 @@
-"""``dcmik gen-data``: a dataset of (joint values, pose) pairs for a chain or a URDF arm."""
+"""``dcmik gen-data``: a dataset of (joint values, pose) pairs for a chain, a URDF arm or a soft arm
+(``--soft SPEC.json``: tendon tensions in newtons, tip poses from its Cosserat rod)."""
 
 from __future__ import annotations
 
@@ -7,13 +8,13 @@ from typing import Any
 
 import typer
 
-from dcmik_cli.arms import build_arm
-from dcmik_cli.cli.common import console, progress, setting_options, summary_table
+from dcmik_cli.arms import Arm, build_arm
+from dcmik_cli.cli.common import console, fail, progress, setting_options, summary_table
 from dcmik_cli.generate import GenDataConfig, generate_dataset
 from dcmik_cli.io import check_output, command_files
 
 
-@command_files(inputs=["urdf", "measurements"], outputs=["out"])
+@command_files(inputs=["urdf", "measurements", "soft"], outputs=["out"])
 @setting_options(GenDataConfig)
 def gen_data(
     out: Path = typer.Option(..., "--out", help="output Parquet file"),
@@ -23,6 +24,9 @@ def gen_data(
         None, "--ee-link", help="end-effector link (needed when the URDF has several end links)"
     ),
     base_link: str | None = typer.Option(None, "--base-link", help="base link (default: URDF root)"),
+    soft: Path | None = typer.Option(
+        None, "--soft", help="a soft arm's spec (JSON): tendon tensions in newtons, poses from its Cosserat rod"
+    ),
     settings: dict[str, Any] | None = None,  # --samples, --seed: made from GenDataConfig's fields
     angle_scale: float = typer.Option(1.0, "--angle-scale", help="shrink every joint range to S of its width"),
     # measured arms (issue 11)
@@ -36,18 +40,30 @@ def gen_data(
     ),
 ) -> None:
     """Sample joint vectors uniformly within the limits and write them with their true poses."""
-    check_output(out, "--out", {"--urdf": urdf, "--measurements": measurements})  # before the work
+    check_output(out, "--out", {"--urdf": urdf, "--measurements": measurements, "--soft": soft})  # before the work
     if measurements is not None or lower is not None or upper is not None or arm_length is not None:
         from dcmik_cli.cli.measured import gen_measured
 
+        if soft is not None:
+            fail("give either --soft SPEC.json or --measurements FILE, not both")
+
         return gen_measured(out, measurements, lower, upper, arm_length, chain, urdf, angle_scale)
-    arm = build_arm(chain, urdf, ee_link, base_link)
+    if soft is not None:
+        if chain is not None or urdf is not None or ee_link is not None or base_link is not None:
+            fail("give either --soft SPEC.json or --chain / --urdf, not both")
+        from dcmik_cli.arms.soft import soft_arm_from_file
+
+        arm: Arm = soft_arm_from_file(soft)
+    else:
+        arm = build_arm(chain, urdf, ee_link, base_link)
     if angle_scale != 1.0:
         arm = arm.with_angle_scale(angle_scale)
     config = GenDataConfig(**(settings or {}))  # validated before any sample is drawn
     with progress() as bar:
         task = bar.add_task(f"gen-data {arm.name}", total=config.samples, status="")
-        stats = generate_dataset(arm, config, out, on_progress=lambda n: bar.advance(task, n), inputs={"--urdf": urdf})
+        stats = generate_dataset(
+            arm, config, out, on_progress=lambda n: bar.advance(task, n), inputs={"--urdf": urdf, "--soft": soft}
+        )
     console.print(
         summary_table(
             f"dataset {out}",

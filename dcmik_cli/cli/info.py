@@ -10,8 +10,9 @@ generator, for a solution file its solver and success. ``--urdf-out PATH`` write
 URDF text back out, atomically; an arm without one (a chain) is bad input.
 
 Formats by extension: ``.pt`` checkpoint, ``.parquet`` (any dcmik Parquet), ``.json`` solution,
-``.csv`` (rows and columns only: a CSV carries no arm), anything else a URDF (a file or a path in
-PyBullet's data folder).
+``.csv`` (rows and columns only: a CSV carries no arm), a ``.json`` whose object has ``segments`` a
+soft arm's spec (its rod, tendons and the sag under its weight with slack tendons), anything else a
+URDF (a file or a path in PyBullet's data folder).
 """
 
 from __future__ import annotations
@@ -37,8 +38,9 @@ def joint_table(arm: Arm) -> Table:
     table.add_column("upper", justify="right")
     table.add_column("unit")
     for i, (name, kind, lo, hi) in enumerate(zip(arm.joint_names, arm.joint_types, arm.lower, arm.upper, strict=True)):
-        if kind == "prismatic":
-            table.add_row(str(i), name, kind, f"{lo:.4g}", f"{hi:.4g}", "m")
+        unit = arm.joint_units[i]
+        if unit != "rad":  # metres of a prismatic joint, newtons of a tendon
+            table.add_row(str(i), name, kind, f"{lo:.4g}", f"{hi:.4g}", unit)
         else:
             table.add_row(str(i), name, kind, f"{math.degrees(lo):.2f}", f"{math.degrees(hi):.2f}", "deg")
     return table
@@ -159,6 +161,25 @@ def _checkpoint(path: Path) -> tuple[Arm, list[tuple[str, Any]]]:
     return arm, rows
 
 
+def _soft(path: Path) -> tuple[Arm, list[tuple[str, Any]]]:
+    """A soft arm's spec: its arm and its rod at rest with slack tendons (the sag under its weight)."""
+    import numpy as np
+
+    from dcmik_cli.arms.soft import soft_arm_from_file
+    from dcmik_cli.cosserat import tip_frames
+
+    arm = soft_arm_from_file(path)
+    p, _ = tip_frames(arm.spec, np.asarray(arm.lower)[None])
+    g = np.asarray(arm.spec.gravity)
+    down = g / np.linalg.norm(g) if np.linalg.norm(g) > 0 else np.zeros(3)
+    sag = float(p[0] @ down)
+    return arm, [
+        ("file", f"soft arm spec {path}"),
+        ("tip at rest (lowest tensions)", f"({', '.join(f'{1e3 * v:.1f}' for v in p[0])}) mm"),
+        ("sag under its weight", f"{1e3 * sag:.1f} mm ({100 * sag / arm.scale:.1f} % of its length)"),
+    ]
+
+
 def _urdf(path: str, ee_link: str | None, base_link: str | None) -> tuple[Arm, list[tuple[str, Any]]]:
     return urdf_arm(path, ee_link=ee_link, base_link=base_link), [("file", f"URDF {resolve_urdf_path(path)}")]
 
@@ -173,6 +194,11 @@ def describe(
             raise DcmikError("--ee-link and --base-link apply to URDF files only")
         if not Path(path).is_file():
             raise DcmikError(f"file not found: {path}")
+        if suffix == ".json":
+            from dcmik_cli.soft_spec import is_soft_spec_file
+
+            if is_soft_spec_file(path):
+                return _soft(Path(path))
         reader = {".pt": _checkpoint, ".parquet": _parquet, ".json": _json, ".csv": _csv}[suffix]
         return reader(Path(path))
     return _urdf(path, ee_link, base_link)
@@ -181,7 +207,11 @@ def describe(
 @command_files(inputs=[("file", "FILE")], outputs=["urdf_out"])
 def info(
     file: Annotated[
-        str, typer.Argument(metavar="FILE", help="dataset / solution (.parquet, .json, .csv), model (.pt) or URDF")
+        str,
+        typer.Argument(
+            metavar="FILE",
+            help="dataset / solution (.parquet, .json, .csv), model (.pt), URDF or soft-arm spec (.json)",
+        ),
     ],
     urdf_out: Annotated[
         Path | None, typer.Option("--urdf-out", help="write the arm's embedded URDF text to this file")
