@@ -41,7 +41,7 @@ from dcmik_cli.units import DEFAULT_POS_TOL_M
 PathLike = str | os.PathLike[str]
 TARGET_STREAM = 0x7A5  # random targets use their own random stream, apart from the solver's restarts
 UNITS = {
-    "q": "rad (m for prismatic joints)",
+    "q": "rad (m for prismatic joints, N for a soft arm's tendons)",
     "target, pose": "9-vector: position / arm length, z axis, x axis (docs/design.md §1.3)",
     "target_m, pose_m": "m (arm lengths for chains)",
     "target_quat, quat": "x, y, z, w",
@@ -114,12 +114,12 @@ def open_plant(spec: str | None, ee_link: str | None, arm: Arm) -> Any:
 
 
 def dataset_arm(path: PathLike) -> Arm:
-    """The arm of a dataset (a measured one, say) for a method without a model."""
+    """The arm of a dataset (a measured one, say) or of a plant's spec (a soft arm's), for fd and the like."""
     from dcmik_cli.datasets import read_arm, read_meta
+    from dcmik_cli.plants import plant_arm
 
-    meta = read_meta(path)
-    assert meta is not None
-    return read_arm(meta, path)
+    arm = plant_arm(str(path))
+    return arm if arm is not None else read_arm(read_meta(path) or {}, path)
 
 
 def open_rig(choice: ArmChoice, device: Any = "cpu", plant: str | None = None, plant_ee_link: str | None = None) -> Rig:

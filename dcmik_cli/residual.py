@@ -97,8 +97,17 @@ def _prior_of_arm(prior_arm: Any, arm: Any, what: str) -> Prior:
 
 
 def load_prior(path: str | os.PathLike[str], ee_link: str | None, arm: Any, base_link: str | None = None) -> Prior:
-    """``--prior PATH.urdf [--prior-ee-link LINK]`` for a dataset of ``arm``."""
+    """``--prior PATH.urdf [--prior-ee-link LINK]`` for a dataset of ``arm``; a soft arm's spec (``SPEC.json``)
+    is its PCC model (:mod:`dcmik_cli.soft_prior`)."""
     from dcmik_cli.arms import urdf_arm
+    from dcmik_cli.soft_spec import is_soft_spec_file
+
+    if is_soft_spec_file(path):
+        from dcmik_cli.soft_prior import load_pcc_prior
+
+        if ee_link is not None:
+            raise DcmikError(f"{ref('prior_ee_link')} applies to a prior URDF only, not the soft arm spec {path}")
+        return load_pcc_prior(path, arm, f"{ref('prior')} {path}", REPRESENTATION)  # type: ignore[return-value]
 
     try:
         prior_arm = urdf_arm(path, ee_link=ee_link, base_link=base_link)
@@ -112,6 +121,10 @@ def prior_from_json(d: Any, arm: Any, what: str) -> Prior:
     from dcmik_cli.arms import urdf_arm_from_text
     from dcmik_cli.limits import MAX_URDF_CHARS, check_size
 
+    if isinstance(d, dict) and d.get("kind") == "pcc" and d.get("representation") == REPRESENTATION:
+        from dcmik_cli.soft_prior import pcc_prior_from_json
+
+        return pcc_prior_from_json(d, arm, what, REPRESENTATION)  # type: ignore[return-value]
     if not isinstance(d, dict) or d.get("kind") != "urdf" or not isinstance(d.get("urdf"), str):
         raise DcmikError(f"{what}: malformed kinematic prior (no URDF text)")
     if d.get("representation") != REPRESENTATION:

@@ -148,7 +148,12 @@ def _checkpoint(path: Path) -> tuple[Arm, list[tuple[str, Any]]]:
     prior = d.get("prior")
     if isinstance(prior, dict):  # a residual over a kinematic prior (issue 20)
         robot = prior.get("robot") or "urdf"
-        rows.append(("kinematic prior", f"{robot} URDF, {prior.get('base_link')} -> {prior.get('ee_link')} (embedded)"))
+        if prior.get("kind") == "pcc":  # a soft arm's piecewise-constant-curvature model
+            rows.append(("kinematic prior", "PCC model of the soft arm's spec (embedded)"))
+        else:
+            rows.append(
+                ("kinematic prior", f"{robot} URDF, {prior.get('base_link')} -> {prior.get('ee_link')} (embedded)")
+            )
         rows.append(("model pose", f"prior FK + learned correction ({prior.get('representation')})"))
     finite = [h for h in history if _finite(h.get("val_mse"))]
     if finite:

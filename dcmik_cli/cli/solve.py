@@ -136,6 +136,11 @@ def solve(
         check_output(written, "--out", inputs)
     if trace is not None:
         check_output(trace, "--trace", {**inputs, "--out": out})
+    if model is None and chain is None and urdf is None and data is None and plant is not None:
+        from dcmik_cli.plants import plant_arm
+
+        if plant_arm(plant) is not None:  # a soft arm's spec: the arm of a model-free method (fd)
+            data = Path(plant)
     arm_choice = ArmChoice(model=model, chain=chain, urdf=urdf, ee_link=ee_link, base_link=base_link, data=data)
     arm_choice.check(settings["method"])
     tool_frame = parse_tool(tool)
@@ -248,8 +253,8 @@ def _joint_cells(arm: Arm, q: np.ndarray) -> list[list[str]]:
     """The text of every joint value ``q (N, dof)``: one list per joint, one string per target."""
     cells = []
     for j, unit in enumerate(arm.joint_units):
-        if unit == "m":
-            cells.append([f"{v:+.4f} m" for v in q[:, j]])
+        if unit != "rad":  # metres of a prismatic joint, newtons of a soft arm's tendon
+            cells.append([f"{v:+.4f} {unit}" for v in q[:, j]])
         else:
             cells.append([f"{v:+.4f} rad {np.degrees(v):+8.2f}°" for v in q[:, j]])
     return cells

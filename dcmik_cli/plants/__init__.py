@@ -8,6 +8,8 @@ here); :func:`plant_from_spec` picks the first kind whose :meth:`Plant.accepts` 
 
 - ``PATH.urdf`` (:mod:`.urdf`): the URDF simulated in PyBullet, joints matched to the arm's by name;
 - ``FILE.py:FUNCTION`` (:mod:`.function`): user code, ``(B, dof)`` → ``(B, 7)`` or ``(B, 4, 4)`` metres;
+- ``SPEC.json`` (:mod:`.soft`): a soft arm's spec, its Cosserat rod at rest (the spec's own arm, so
+  ``fd`` needs no other: :func:`plant_arm`);
 - ``PLANT.json`` (:mod:`.joint_errors`): a URDF whose joints have transmission error and compliance.
 """
 
@@ -31,6 +33,15 @@ def plant_forms() -> str:
     return " or ".join([", ".join(forms[:-1]), forms[-1]] if len(forms) > 1 else forms)
 
 
+def plant_arm(spec: str) -> Any:
+    """The arm that ``spec`` describes when its plant kind knows one (a soft arm's spec), else ``None``:
+    a model-free method (``fd``) on that plant then needs no other arm."""
+    for cls in PLANT_KINDS.values():
+        if cls.accepts(spec):
+            return cls.arm_of(spec)
+    return None
+
+
 def plant_from_spec(spec: str, arm: Any, ee_link: str | None = None) -> Plant:
     """The plant of ``--plant SPEC`` for the model's ``arm`` (``ee_link``: ``--plant-ee-link``)."""
     for cls in PLANT_KINDS.values():
@@ -39,4 +50,4 @@ def plant_from_spec(spec: str, arm: Any, ee_link: str | None = None) -> Plant:
     raise DcmikError(f"{ref('plant')} {spec!r} is not a plant; give {plant_forms()}")
 
 
-__all__ = ["PLANT_KINDS", "Plant", "plant_forms", "plant_from_spec", "register_plant_kind", "to_pose9"]
+__all__ = ["PLANT_KINDS", "Plant", "plant_arm", "plant_forms", "plant_from_spec", "register_plant_kind", "to_pose9"]

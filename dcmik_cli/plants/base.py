@@ -94,6 +94,11 @@ class Plant(ABC):
     def accepts(cls, spec: str) -> bool:
         """Whether ``spec`` (the ``--plant`` value) names a plant of this kind."""
 
+    @classmethod
+    def arm_of(cls, spec: str) -> Any:
+        """The arm ``spec`` describes on its own (a soft arm's spec), or ``None`` (the model names it)."""
+        return None
+
     @abstractmethod
     def measure_metres(self, q: np.ndarray) -> Any:
         """``q (B, dof)`` float64 → ``(B, 7)`` or ``(B, 4, 4)`` in metres (see the module docstring)."""

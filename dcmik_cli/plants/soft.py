@@ -31,6 +31,13 @@ class SoftPlant(Plant):
 
         return is_soft_spec_file(spec)
 
+    @classmethod
+    def arm_of(cls, spec: str) -> Any:
+        from dcmik_cli.arms.soft import soft_arm
+        from dcmik_cli.soft_spec import read_spec
+
+        return soft_arm(read_spec(spec, f"{ref('plant')} {spec}"))
+
     def __init__(self, spec: str, arm: Any, ee_link: str | None = None) -> None:
         super().__init__(spec, arm, ee_link)
         from dcmik_cli.cosserat import rod_tables
