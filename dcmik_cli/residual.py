@@ -118,23 +118,34 @@ def check_data_fits_prior(prior: Prior, q: np.ndarray, pose: np.ndarray, data_ar
     reach (millimetres for metres). Trained on, either gave a model half a metre off with no word."""
     specs = getattr(prior.arm, "joint_specs", None)
     lo, hi = prior.arm.limits()
-    cols = np.asarray(q, dtype=np.float64)[:, list(prior.perm)]  # the prior's joint order
-    slack = np.maximum(LIMIT_TOL * (hi - lo), 0.01)
     bounded = np.array([s.type != "continuous" for s in specs]) if specs is not None else np.ones(len(lo), bool)
-    outside = ((cols < (lo - slack)) | (cols > (hi + slack))) & bounded
-    if outside.any():
-        i, j = (int(v[0]) for v in np.nonzero(outside))
-        unit = prior.arm.joint_units[j] if hasattr(prior.arm, "joint_units") else "rad"
-        hint = "radians expected, not degrees" if unit == "rad" else "metres expected, not millimetres"
-        raise DcmikError(
-            f"{what}: joint {prior.arm.joint_names[j]} is {cols[i, j]:g} in row {i} ({int(outside.any(axis=1).sum())} "
-            f"rows), outside {ref('prior')}'s limits [{lo[j]:g}, {hi[j]:g}] {unit}: {hint}"
-        )
     travel = 0.0
     if specs is not None:
         travel = sum(max(abs(a), abs(b)) for s, a, b in zip(specs, lo, hi, strict=True) if s.type == "prismatic")
-    reach = float(prior.arm.scale) + travel
-    farthest = float(np.linalg.norm(np.asarray(pose)[:, :3], axis=1).max()) * float(data_arm.scale)
+    units = list(getattr(prior.arm, "joint_units", ["rad"] * len(lo)))
+    cols = np.asarray(q, dtype=np.float64)[:, list(prior.perm)]  # the prior's joint order
+    limits = (list(prior.arm.joint_names), lo, hi, bounded, units)
+    check_fits(cols, limits, float(prior.arm.scale) + travel, pose, float(data_arm.scale), what)
+
+
+UNIT_HINT = {"rad": "radians expected, not degrees", "m": "metres expected, not millimetres"}
+
+
+def check_fits(cols: np.ndarray, limits: tuple, reach: float, pose: np.ndarray, scale: float, what: str) -> None:
+    """The checks of :func:`check_data_fits_prior`: ``cols`` ``(N, dof)`` in the prior's joint order
+    against ``limits`` (names, lower, upper, bounded, units), the measured points ``pose[:, :3]`` (times
+    ``scale`` m) against ``reach`` m."""
+    names, lo, hi, bounded, units = limits
+    slack = np.maximum(LIMIT_TOL * (hi - lo), 0.01)
+    outside = ((cols < (lo - slack)) | (cols > (hi + slack))) & bounded
+    if outside.any():
+        i, j = (int(v[0]) for v in np.nonzero(outside))
+        hint = UNIT_HINT.get(units[j], f"{units[j]} expected")
+        raise DcmikError(
+            f"{what}: joint {names[j]} is {cols[i, j]:g} in row {i} ({int(outside.any(axis=1).sum())} "
+            f"rows), outside {ref('prior')}'s limits [{lo[j]:g}, {hi[j]:g}] {units[j]}: {hint}"
+        )
+    farthest = float(np.linalg.norm(np.asarray(pose)[:, :3], axis=1).max()) * scale
     if farthest > reach * (1 + REACH_TOL):
         raise DcmikError(
             f"{what}: a measured point lies {farthest:.4g} m from the base, beyond {ref('prior')}'s reach of "

@@ -47,6 +47,19 @@ class PccPrior:
         J = torch.func.vmap(torch.func.jacfwd(self.pose9))(q)
         return self.pose9(q), J
 
+    def check_data(self, q: Any, pose: Any, data_arm: Any, what: str) -> None:
+        """Refuse a dataset whose tensions lie beyond the spec's limits or whose tip lies beyond the
+        rod's length (another unit, another arm): :func:`dcmik_cli.residual.check_fits`."""
+        import numpy as np
+
+        from dcmik_cli.residual import check_fits
+
+        lo, hi = self.spec.limits()
+        names = list(self.spec.joint_names)
+        limits = (names, lo, hi, np.ones(len(names), bool), ["N"] * len(names))
+        cols = np.asarray(q, dtype=np.float64)[:, list(self.perm)]
+        check_fits(cols, limits, float(self.spec.length), pose, float(data_arm.scale), what)
+
     def to_json(self) -> dict[str, Any]:
         return {"kind": PRIOR_KIND, "spec": self.spec.to_json(), "representation": self.representation}
 
