@@ -27,12 +27,12 @@ $(STAMP): pyproject.toml constraints.txt
 	$(BIN)/python -m pip install --quiet "$(TORCH_PIN)"
 	# the lock: the versions the suite was tested with (refresh it on purpose: make lock)
 	$(BIN)/python -m pip install --quiet -c constraints.txt -e ".[test,bench]"
-	# the gated cells' compiled step kernels (dcmik_cli/fastcell.py) and the compiled kinematics and exact
-	# solve (dcmik_cli/fastkin.py: the torch extension and the plain C library of the torch-free exact
+	# the gated cells' compiled step kernels (dcmik_cli/kernels/fastcell.py) and the compiled kinematics and exact
+	# solve (dcmik_cli/kernels/fastkin.py: the torch extension and the plain C library of the torch-free exact
 	# solve), built once here so that no timed run pays for it; where they cannot be built dcmik runs
 	# its pure-torch steps
-	$(BIN)/python -m dcmik_cli.fastcell
-	$(BIN)/python -m dcmik_cli.fastkin
+	$(BIN)/python -m dcmik_cli.kernels.fastcell
+	$(BIN)/python -m dcmik_cli.kernels.fastkin
 	touch $@
 
 setup: $(STAMP)

@@ -1,6 +1,6 @@
 """torch, imported where it is first used (issue 21's start-up): ``from dcmik_cli.lazytorch import torch``.
 
-A one-target exact solve needs numpy and the plain compiled library (:mod:`dcmik_cli.fastkin`), not
+A one-target exact solve needs numpy and the plain compiled library (:mod:`dcmik_cli.kernels.fastkin`), not
 torch, whose import alone costs seconds; yet the modules it passes through (the arms, the solvers'
 registry, the application layer) run torch wherever a model, a plant or the loop is involved. They
 import :data:`torch` from here: a module object that imports the real torch on its first attribute

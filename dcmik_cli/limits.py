@@ -11,7 +11,7 @@ Contract:
   space left under ``ulimit -v``; on CUDA the free device memory). ``DCMIK_MEMORY_LIMIT`` (bytes,
   or with a ``K``/``M``/``G`` suffix) caps that figure further, for a shared machine or a test.
 - :func:`check_arm_limits` refuses joint limits that are not finite, exceed ``MAX_LIMIT`` in size, or
-  have ``lower > upper`` (:func:`dcmik_cli.arms.check_arm_json` checks a raw ``ARM`` object with them).
+  have ``lower > upper`` (:func:`dcmik_cli.geometry.arms.check_arm_json` checks a raw ``ARM`` object with them).
 
 Every refusal is a :class:`DcmikError` whose message names the flag or field, so the CLI prints one
 line and exits with status 2.

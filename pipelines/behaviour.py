@@ -292,7 +292,7 @@ def refusal_cases(models: Path) -> list[tuple[str, list[str], list[str]]]:
 def api_cases(models: Path) -> list[tuple[str, Any]]:
     import numpy as np
 
-    from dcmik_cli.api import IK
+    from dcmik_cli.application.api import IK
 
     panda = pybullet_panda()
     poses = np.array([[0.5, 0.1, 0.4, 1, 0, 0, 0], [0.4, -0.2, 0.5, 0, 1, 0, 0]], dtype=float)

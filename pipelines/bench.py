@@ -47,11 +47,11 @@ from typing import Any
 import numpy as np
 import torch
 
-from dcmik_cli.allocator import keep_freed_memory
-from dcmik_cli.arms import Arm, chain_arm, urdf_arm
+from dcmik_cli.application.allocator import keep_freed_memory
+from dcmik_cli.geometry.arms import Arm, chain_arm, urdf_arm
 from dcmik_cli.io import atomic_path
-from dcmik_cli.model import ModelConfig, PoseModel
-from dcmik_cli.solvers import SolveConfig, solve
+from dcmik_cli.learning.model import ModelConfig, PoseModel
+from dcmik_cli.solving.solvers import SolveConfig, solve
 from pipelines.bench_anchors import anchor_solvers, missing, ur5_arm
 from pipelines.bench_ddp import cpu_share, cpu_ticks
 from pipelines.bench_ddp import measure_fresh as ddp_measure
@@ -103,12 +103,12 @@ def log(msg: str) -> None:
 
 # --- the machine -------------------------------------------------------------------------------
 def fastcell_state() -> str:
-    """Whether the model's compiled step kernels ran in this process (dcmik_cli/fastcell.py): every
+    """Whether the model's compiled step kernels ran in this process (dcmik_cli/kernels/fastcell.py): every
     learned row and the training rows depend on it."""
-    from dcmik_cli import fastcell
+    from dcmik_cli.kernels import fastcell
 
     if fastcell.ops() is not None:
-        return "compiled (dcmik_cli/fastcell.cpp)"
+        return "compiled (dcmik_cli/kernels/fastcell.cpp)"
     return f"pure-torch steps ({fastcell.build_error() or 'DCMIK_FASTCELL=0'})"
 
 
@@ -155,7 +155,7 @@ def load_model(path: Path | None, arm: Arm) -> tuple[Any, dict[str, Any] | None]
     """The checkpoint's model and a summary of its training, or ``(None, None)`` without one."""
     if path is None:
         return None, None
-    from dcmik_cli.checkpoint import load_checkpoint
+    from dcmik_cli.learning.checkpoint import load_checkpoint
 
     ck = load_checkpoint(path)
     if ck.arm.dof != arm.dof or tuple(ck.arm.joint_names) != tuple(arm.joint_names):
@@ -520,7 +520,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     began = time.perf_counter()
     ticks = cpu_ticks()
-    keep_freed_memory()  # as `dcmik` does (dcmik_cli.allocator)
+    keep_freed_memory()  # as `dcmik` does (dcmik_cli.application.allocator)
     torch.set_num_threads(args.threads)
     skip = {s for s in args.skip.split(",") if s}
     results: dict[str, Any] = {
@@ -528,7 +528,7 @@ def main(argv: list[str] | None = None) -> int:
         "criterion": {
             "pos_err_max_arm_lengths": POS_TOL,
             "rot_err_max_rad": ROT_TOL,
-            "check": "dcmik_cli.kinematics.pose_errors on dcmik's FK of every solver's q",
+            "check": "dcmik_cli.geometry.kinematics.pose_errors on dcmik's FK of every solver's q",
         },
         "targets": {"count": args.targets, "seed": TARGET_SEED, "sampler": "uniform within the joint limits"},
         "runs": args.runs,

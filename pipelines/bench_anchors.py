@@ -28,8 +28,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from dcmik_cli.arms import Arm, urdf_arm
-from dcmik_cli.arms.pybullet import strip_geometry
+from dcmik_cli.geometry.arms import Arm, urdf_arm
+from dcmik_cli.geometry.arms.pybullet import strip_geometry
 from pipelines.bench_ik import POS_TOL, ROT_TOL, Solver, target_frames
 
 UR5_FILE = "ur_description/urdf/ur5_robot.urdf"  # in example-robot-data's robots folder

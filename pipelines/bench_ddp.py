@@ -58,7 +58,7 @@ def _command(processes: int, data: Path, out: Path, epochs: int, batch: int, thr
 
 def probe_rate(joints: int, batch: int, threads: int, steps: int = 4) -> float:
     """Training samples/s of one process, from a few steps here: sizes the dataset to ``seconds``."""
-    from dcmik_cli.model import ModelConfig, PoseModel
+    from dcmik_cli.learning.model import ModelConfig, PoseModel
 
     previous = torch.get_num_threads()
     torch.set_num_threads(threads)
@@ -181,8 +181,8 @@ def measure(
     ``per_process`` it is each process's batch instead (the global batch grows with the processes, as DDP
     scales: ``--batch-size`` is per process).
     """
-    from dcmik_cli.arms import chain_arm
-    from dcmik_cli.generate import GenDataConfig, generate_dataset
+    from dcmik_cli.data.generate import GenDataConfig, generate_dataset
+    from dcmik_cli.geometry.arms import chain_arm
 
     for n in processes:
         if n < 1 or (batch % n and not per_process):

@@ -2,7 +2,7 @@
 
 Every solver gets the same targets in dcmik's pose encoding (docs/design.md §1.3: position in arm lengths,
 base frame) and returns joint vectors ``q (N, dof)``; :func:`evaluate` puts every ``q`` through
-dcmik's own forward kinematics and :func:`dcmik_cli.kinematics.pose_errors`, so a solver's own
+dcmik's own forward kinematics and :func:`dcmik_cli.geometry.kinematics.pose_errors`, so a solver's own
 convergence flags never count. Targets are converted to each library's units and frames here:
 
 - pytorch_kinematics: metres in the chain's root frame (the arm's base link), orientation as a
@@ -22,9 +22,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from dcmik_cli.arms import Arm
-from dcmik_cli.kinematics import pose_errors, pose_to_rotation
-from dcmik_cli.solvers import SOLVERS, SolveConfig, solve
+from dcmik_cli.geometry.arms import Arm
+from dcmik_cli.geometry.kinematics import pose_errors, pose_to_rotation
+from dcmik_cli.solving.solvers import SOLVERS, SolveConfig, solve
 
 POS_TOL = 1e-3  # arm lengths (docs/design.md §4)
 ROT_TOL = 0.01  # radians
@@ -127,7 +127,7 @@ class Solver:
 
 
 def dcmik_solvers() -> tuple[str, ...]:
-    """dcmik's solver methods, in the registry's order (:data:`dcmik_cli.solvers.SOLVERS`): the one list
+    """dcmik's solver methods, in the registry's order (:data:`dcmik_cli.solving.solvers.SOLVERS`): the one list
     the bench runs and reports."""
     return tuple(SOLVERS)
 
@@ -176,7 +176,7 @@ DCMIK_SETTING_KEYS = {
 
 
 def dcmik_solver(name: str, arm: Arm, config: SolveConfig, model: Any = None) -> Solver:
-    """dcmik's own solver (one of :func:`dcmik_solvers`) through :func:`dcmik_cli.solvers.solve`, judged at
+    """dcmik's own solver (one of :func:`dcmik_solvers`) through :func:`dcmik_cli.solving.solvers.solve`, judged at
     the tolerances it solves to (``config.pos_tol``, ``config.rot_tol``)."""
 
     def run(targets: torch.Tensor) -> np.ndarray:
@@ -206,7 +206,7 @@ def pk_solver(
     import pytorch_kinematics as pk
     from pytorch_kinematics.transforms import rotation_conversions
 
-    from dcmik_cli.arms.pybullet import strip_geometry
+    from dcmik_cli.geometry.arms.pybullet import strip_geometry
     from pipelines.bench_urdf import build_pk_chain
 
     chain = build_pk_chain(strip_links(strip_geometry(urdf_text)), ee_link, dtype=dtype)
@@ -280,7 +280,7 @@ def pybullet_solver(
     and with that result as the rest pose (a fixed rest pose pulls the null-space solution off the
     target); a start ends when PyBullet's own link frame meets the success threshold. The first start
     is the middle of the limits, up to ``restarts`` more are uniform random (seeded); the best is kept."""
-    from dcmik_cli.arms.pybullet import PyBulletArm, pb
+    from dcmik_cli.geometry.arms.pybullet import PyBulletArm, pb
 
     def run(targets: torch.Tensor) -> np.ndarray:
         R, p = target_frames(arm, targets)

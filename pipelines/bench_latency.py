@@ -5,7 +5,7 @@ a shared host.
 
 Two kinds of start: ``near`` (a known solution moved by a small random offset, about what the previous
 cycle of a control loop hands over: a few iterations) and ``random`` (uniform within the limits).
-dcmik goes through :class:`dcmik_cli.api.IK` (``exact``, and ``lm`` with a learned model), with the
+dcmik goes through :class:`dcmik_cli.application.api.IK` (``exact``, and ``lm`` with a learned model), with the
 bench's settings and its tolerances (``exact`` takes IK.solve's per-call path: one compiled call, the
 settings' fixed work done once per IK); roboticstoolbox and pinocchio as in :mod:`pipelines.bench_anchors`.
 Success is judged by the bench's one check (:func:`pipelines.bench_ik.evaluate`).
@@ -20,9 +20,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from dcmik_cli.arms import Arm
-from dcmik_cli.solvers import SolveConfig
-from dcmik_cli.units import pose9_to_metres
+from dcmik_cli.geometry.arms import Arm
+from dcmik_cli.geometry.units import pose9_to_metres
+from dcmik_cli.solving.solvers import SolveConfig
 from pipelines.bench_ik import POS_TOL, ROT_TOL, evaluate, make_targets
 
 NEAR_OFFSET = 0.05  # rad (or m): the standard deviation of the near start's offset from a solution
@@ -40,7 +40,7 @@ def _starts(arm: Arm, q_true: np.ndarray, kind: str, rng: np.random.Generator) -
 
 def dcmik_calls(arm: Arm, config: SolveConfig, model: Any, targets: torch.Tensor, starts: np.ndarray) -> OneCall:
     """``IK.solve`` of one pose per call, the bench's settings and tolerances."""
-    from dcmik_cli.api import IK
+    from dcmik_cli.application.api import IK
 
     ik = IK(arm, model)
     xyz, quat = pose9_to_metres(arm, targets.numpy())

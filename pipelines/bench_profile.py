@@ -15,9 +15,9 @@ from typing import Any
 
 import torch
 
-from dcmik_cli.arms import Arm
-from dcmik_cli.model import ModelConfig, PoseModel
-from dcmik_cli.solvers import SolveConfig, solve
+from dcmik_cli.geometry.arms import Arm
+from dcmik_cli.learning.model import ModelConfig, PoseModel
+from dcmik_cli.solving.solvers import SolveConfig, solve
 from pipelines.bench_ik import dcmik_label
 from pipelines.bench_report import STAGES as PROFILED_STAGES
 from pipelines.bench_train import TorchLSTM

@@ -138,7 +138,7 @@ def render(res: dict[str, Any]) -> str:
         f"{c['pos_err_max_arm_lengths']:g} arm lengths **and** orientation error ≤ "
         f"{c['rot_err_max_rad']:g} rad, "
         "judged for every solver by the same check: the solver's returned joint vector is put through "
-        "dcmik's forward kinematics and `dcmik_cli.kinematics.pose_errors` (a solver's own convergence "
+        "dcmik's forward kinematics and `dcmik_cli.geometry.kinematics.pose_errors` (a solver's own convergence "
         "flag never counts). "
         f"Targets: {t['count']} poses of joint vectors drawn uniformly within the limits (seed {t['seed']}, "
         "so none is a training sample), the same for every solver, so every target is reachable. "
@@ -201,7 +201,7 @@ def render(res: dict[str, Any]) -> str:
     if latency:
         L += ["## Single-call latency", ""]
         L += [
-            "One target per call through each library's Python API (`dcmik_cli.api.IK.solve`, roboticstoolbox's "
+            "One target per call through each library's Python API (`dcmik_cli.application.api.IK.solve`, roboticstoolbox's "
             "`ETS.ik_LM`, pinocchio's damped least-squares loop), CPU time (`time.process_time`) per call over "
             f"{latency[0]['calls']} calls taken in turns; `near`: a known solution moved by a 0.05 rad random "
             "offset, `random`: uniform within the limits (`pipelines/bench_latency.py`).",
@@ -484,8 +484,8 @@ def render(res: dict[str, Any]) -> str:
         "without null space it leaves the joint limits; the loop therefore passes the limits with the "
         "current joints as rest pose and clips after each call; restarts as listed.",
         "- dcmik's solvers run every start of every target as one batch: a target stops all its rows as "
-        "soon as any of its starts meets the tolerance (`dcmik_cli.solvers`). Their seconds include "
-        "everything `dcmik_cli.solvers.solve` does (setup, restarts, the final true-pose check).",
+        "soon as any of its starts meets the tolerance (`dcmik_cli.solving.solvers`). Their seconds include "
+        "everything `dcmik_cli.solving.solvers.solve` does (setup, restarts, the final true-pose check).",
         "- The machine is a virtual one whose host runs other guests: the CPU time they take from it is its "
         "steal time (the machine table's *CPU during the run*, and per torchrun run in its table), and it "
         "varies over minutes. Every solver and model of this run was timed under the same conditions in "

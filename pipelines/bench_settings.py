@@ -12,8 +12,8 @@ from __future__ import annotations
 from dataclasses import fields
 from typing import Any
 
-from dcmik_cli.arms import Arm
-from dcmik_cli.solvers import SolveConfig
+from dcmik_cli.geometry.arms import Arm
+from dcmik_cli.solving.solvers import SolveConfig
 from pipelines.bench_ik import TIGHT_POS_M, TIGHT_ROT, dcmik_label, dcmik_solvers
 
 PANDA_URDF = "franka_panda/panda.urdf"

@@ -21,9 +21,9 @@ import time
 import torch
 from torch import nn
 
-from dcmik_cli import fastcell
-from dcmik_cli.allocator import keep_freed_memory
-from dcmik_cli.model import ModelConfig, PoseModel
+from dcmik_cli.application.allocator import keep_freed_memory
+from dcmik_cli.kernels import fastcell
+from dcmik_cli.learning.model import ModelConfig, PoseModel
 
 
 class TorchLSTM(nn.Module):
@@ -111,7 +111,8 @@ def main() -> None:
             "device": str(device),
             "clock": args.clock,
             "params": sum(p.numel() for p in model.parameters()),
-            "fastcell": fastcell.ops() is not None,  # the gated cells' compiled steps ran (dcmik_cli/fastcell.py)
+            "fastcell": fastcell.ops()
+            is not None,  # the gated cells' compiled steps ran (dcmik_cli/kernels/fastcell.py)
         }
         print(json.dumps(row), flush=True)
 

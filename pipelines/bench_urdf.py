@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dcmik_cli.arms import Arm, chain_arm, urdf_arm_from_text
+from dcmik_cli.geometry.arms import Arm, chain_arm, urdf_arm_from_text
 from dcmik_cli.io import atomic_path
 
 AXES = (("a", "0 0 1"), ("b", "0 1 0"), ("c", "1 0 0"))

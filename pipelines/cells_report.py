@@ -24,9 +24,9 @@ from typing import Any
 
 import torch
 
-from dcmik_cli.checkpoint import load_checkpoint
 from dcmik_cli.io import atomic_path
-from dcmik_cli.schedules import DEFAULT_PEAK_LR
+from dcmik_cli.learning.checkpoint import load_checkpoint
+from dcmik_cli.learning.schedules import DEFAULT_PEAK_LR
 from pipelines.paper_report import cpu_model
 
 CELL_ORDER = ("dcm", "lstm", "rnn")
@@ -464,7 +464,7 @@ def recurrence_section(args: argparse.Namespace) -> str:
         "other engineers' work (tests, training, `make bench`) shared the two cores the whole run, so times are "
         "ratios measured on a loaded machine, not absolute figures.",
         "",
-        "`mlp` (`dcmik train --cell mlp`, dcmik_cli/recurrent/mlp.py) reads the whole joint vector at once: "
+        "`mlp` (`dcmik train --cell mlp`, dcmik_cli/learning/recurrent/mlp.py) reads the whole joint vector at once: "
         "(sin q, cos q) of every joint angle, `--depth` tanh layers of `--width` units and a linear layer to "
         "the pose; `--width auto` (the default) matches the parameter count of the DCM of the same `--blocks` "
         "(24 x 3, 20 x 3 on crustcrawler4), so the width differs per arm (the input layer grows with the joints). "

@@ -15,9 +15,9 @@ from pathlib import Path
 
 import torch
 
-from dcmik_cli.checkpoint import load_checkpoint
+from dcmik_cli.application.report import methods_table, slug
 from dcmik_cli.io import atomic_path
-from dcmik_cli.report import methods_table, slug
+from dcmik_cli.learning.checkpoint import load_checkpoint
 
 # a section of README.md between `<!-- kind:begin -->` and `<!-- kind:end -->` belongs to another pipeline
 KEPT_SECTION = re.compile(r"<!-- (\w+):begin -->.*?<!-- \1:end -->\n?", re.S)

@@ -3,7 +3,7 @@
 Prints ``torch.profiler`` tables (self CPU time, operator counts) of a DCM (or LSTM / RNN / torch-lstm)
 training step (forward + backward of the MSE loss, as in ``pipelines/bench_train.py``), and with
 ``--jacobian`` the per-call time of :meth:`PoseModel.jacobian` (both paths) against the nine-pass
-autograd :func:`dcmik_cli.solvers.jacobian` on Panda-sized (dof 7, step width 1) and 40-joint-chain
+autograd :func:`dcmik_cli.solving.solvers.jacobian` on Panda-sized (dof 7, step width 1) and 40-joint-chain
 (dof 120) inputs.
 
     python pipelines/profile_model.py --joints 20 --batch 128 --threads 1 --rows 25
@@ -18,7 +18,7 @@ import time
 import torch
 from torch.profiler import ProfilerActivity, profile
 
-from dcmik_cli.model import ModelConfig, PoseModel
+from dcmik_cli.learning.model import ModelConfig, PoseModel
 
 
 def train_step_profile(args: argparse.Namespace) -> None:
@@ -57,7 +57,7 @@ def _time(fn, reps: int) -> float:
 
 
 def jacobian_timing(args: argparse.Namespace) -> None:
-    from dcmik_cli.solvers import jacobian as nine_pass
+    from dcmik_cli.solving.solvers import jacobian as nine_pass
 
     for name, steps, width in (("panda (dof 7)", 7, 1), ("chain40 (dof 120)", 40, 3)):
         torch.manual_seed(0)

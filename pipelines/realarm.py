@@ -2,7 +2,7 @@
 """``make realarm`` helpers (issues 11 and 20): arms that differ from their URDF, and which method wins.
 
 The nominal arm is PyBullet's Franka Panda (``panda_hand``). The *plants* (the real arms, each a
-``--plant PLANT.json`` of :mod:`dcmik_cli.plants.joint_errors`) are
+``--plant PLANT.json`` of :mod:`dcmik_cli.solving.plants.joint_errors`) are
 
 - ``geometric``: every joint origin on the path moved by ``SHIFT_M`` (1 mm) and turned by ``TURN_DEG``
   (0.15°) about random directions (``real.urdf``, seed ``PERTURB_SEED``) — what a URDF can express;
@@ -51,7 +51,7 @@ PLANTS = ("geometric", "transmission", "compliance", "all")
 
 
 def nominal_arm() -> Any:
-    from dcmik_cli.arms import urdf_arm
+    from dcmik_cli.geometry.arms import urdf_arm
 
     return urdf_arm(NOMINAL, ee_link=EE_LINK)
 
@@ -64,7 +64,7 @@ def perturb(out: Path, seed: int = PERTURB_SEED) -> dict[str, Any]:
     """Write the geometric twin of the Panda to ``out``; returns what was moved (for the report)."""
     from scipy.spatial.transform import Rotation
 
-    from dcmik_cli.arms import resolve_urdf_path
+    from dcmik_cli.geometry.arms import resolve_urdf_path
 
     arm = nominal_arm()
     tree = ET.parse(resolve_urdf_path(NOMINAL))
@@ -101,7 +101,7 @@ def perturb(out: Path, seed: int = PERTURB_SEED) -> dict[str, Any]:
 
 def plant_spec(kind: str, real: Path, seed: int = TRANSMISSION_SEED) -> dict[str, Any]:
     """The JSON object of plant ``kind`` (see the module docstring)."""
-    from dcmik_cli.arms import resolve_urdf_path
+    from dcmik_cli.geometry.arms import resolve_urdf_path
 
     if kind not in PLANTS:
         raise SystemExit(f"unknown plant {kind!r}; one of {', '.join(PLANTS)}")
@@ -127,7 +127,7 @@ def plant_spec(kind: str, real: Path, seed: int = TRANSMISSION_SEED) -> dict[str
 
 
 def open_plant(plant: Path) -> Any:
-    from dcmik_cli.plants import plant_from_spec
+    from dcmik_cli.solving.plants import plant_from_spec
 
     return plant_from_spec(str(plant), nominal_arm(), EE_LINK)
 
@@ -197,8 +197,8 @@ def judge(solutions: Path, plant: Any, target_csv: Path) -> dict[str, Any]:
     import pyarrow.csv as pacsv
     import pyarrow.parquet as pq
 
-    from dcmik_cli.solutions import read_solutions
-    from dcmik_cli.units import quat_to_matrix
+    from dcmik_cli.geometry.units import quat_to_matrix
+    from dcmik_cli.solving.solutions import read_solutions
 
     s = read_solutions(solutions)
     got = np.asarray(plant.measure_metres(s.q))

@@ -15,9 +15,9 @@ torch.set_num_threads(1)
 @pytest.fixture(scope="session")
 def tiny_chain_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A small DCM trained for a few epochs on a 2-joint chain: enough to be better than chance."""
-    from dcmik_cli.arms import chain_arm
-    from dcmik_cli.generate import GenDataConfig, generate_dataset
-    from dcmik_cli.training import TrainConfig, train_model
+    from dcmik_cli.data.generate import GenDataConfig, generate_dataset
+    from dcmik_cli.geometry.arms import chain_arm
+    from dcmik_cli.learning.training import TrainConfig, train_model
 
     folder = tmp_path_factory.mktemp("tiny-chain")
     data = folder / "data.parquet"

@@ -1,9 +1,9 @@
 """PyElastica's answer for a soft arm: the same Cosserat rod, relaxed dynamically to rest (tests only).
 
-The rod of a spec (:mod:`dcmik_cli.soft_spec`) as a PyElastica ``CosseratRod`` clamped at its base
+The rod of a spec (:mod:`dcmik_cli.geometry.soft_spec`) as a PyElastica ``CosseratRod`` clamped at its base
 (``OneEndFixedBC``), loaded by ``GravityForces`` and the payload as ``EndpointForces``, damped by
 ``AnalyticalLinearDamper`` and stepped with ``PositionVerlet`` until it rests. The tendons enter as
-what they are in the rod's balance (:mod:`dcmik_cli.cosserat`): a tendon of tension ``T`` at offset
+what they are in the rod's balance (:mod:`dcmik_cli.geometry.cosserat`): a tendon of tension ``T`` at offset
 ``r`` adds the body couple ``T (e3 × r)`` and the axial compression ``T`` wherever it runs, i.e. it
 shifts the rod's unstressed curvature by ``B⁻¹ T (e3 × r)`` and its unstressed axial strain by
 ``−T / (E A)`` (PyElastica's ``rest_kappa`` and ``rest_sigma``); where a tendon ends between two
@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from dcmik_cli.soft_spec import SoftSpec
+from dcmik_cli.geometry.soft_spec import SoftSpec
 
 
 def elastica_centre_line(

@@ -1,4 +1,4 @@
-"""dcmik_cli.allocator: a training step's freed buffers are reused, not faulted in afresh (the kernel's
+"""dcmik_cli.application.allocator: a training step's freed buffers are reused, not faulted in afresh (the kernel's
 count of minor page faults, in a fresh process)."""
 
 from __future__ import annotations
@@ -13,9 +13,9 @@ import resource, sys
 import torch
 torch.set_num_threads(1)
 if sys.argv[1] == "keep":
-    from dcmik_cli.allocator import keep_freed_memory
+    from dcmik_cli.application.allocator import keep_freed_memory
     assert keep_freed_memory() and keep_freed_memory()  # idempotent
-from dcmik_cli.model import ModelConfig, PoseModel
+from dcmik_cli.learning.model import ModelConfig, PoseModel
 torch.manual_seed(0)
 model = PoseModel(ModelConfig(step_width=3)).train()
 u, y = torch.randn(256, 20, 3), torch.randn(256, 9)

@@ -10,20 +10,20 @@ import numpy as np
 import pytest
 import torch
 
-from dcmik_cli.api import IK
-from dcmik_cli.arms import chain_arm, urdf_arm
-from dcmik_cli.arms.pybullet import PyBulletArm
-from dcmik_cli.checkpoint import save_checkpoint
+from dcmik_cli.application.api import IK
 from dcmik_cli.errors import DcmikError
-from dcmik_cli.model import ModelConfig, PoseModel
-from dcmik_cli.solutions import solution_meta, write_solutions
-from dcmik_cli.solvers import SolveConfig, solve
-from dcmik_cli.units import poses_from_metres
+from dcmik_cli.geometry.arms import chain_arm, urdf_arm
+from dcmik_cli.geometry.arms.pybullet import PyBulletArm
+from dcmik_cli.geometry.units import poses_from_metres
+from dcmik_cli.learning.checkpoint import save_checkpoint
+from dcmik_cli.learning.model import ModelConfig, PoseModel
+from dcmik_cli.solving.solutions import solution_meta, write_solutions
+from dcmik_cli.solving.solvers import SolveConfig, solve
 
 # The README's "Python API" example, executed verbatim by test_readme_example.
 README_EXAMPLE = """\
 import numpy as np
-from dcmik_cli.api import IK
+from dcmik_cli.application.api import IK
 
 ik = IK.from_urdf("franka_panda/panda.urdf", ee_link="panda_hand")  # load once
 # x, y, z in metres, then the quaternion qx, qy, qz, qw: (1, 0, 0, 0) is the hand pointing down

@@ -1,7 +1,7 @@
 """The API's per-call path (issue 21): ``IK.solve`` of a few poses with the exact method makes one
 compiled call (``fastkin.cpp``'s ``dcmik_exact_solve_metres``) with the settings' fixed work done once per
-:class:`~dcmik_cli.api.IK`. Its reference is the application layer's path (``IK._reference_solve``,
-:func:`~dcmik_cli.application.run_solve`), which every other call takes: the same answers, the same
+:class:`~dcmik_cli.application.api.IK`. Its reference is the application layer's path (``IK._reference_solve``,
+:func:`~dcmik_cli.application.service.run_solve`), which every other call takes: the same answers, the same
 refusals and warnings in the same words, the same metadata.
 """
 
@@ -14,9 +14,10 @@ from typing import Any
 import numpy as np
 import pytest
 
-from dcmik_cli import api, fastkin
-from dcmik_cli.api import IK, ReachWarning
+from dcmik_cli.application.api import IK, ReachWarning
+from dcmik_cli.application.service import api
 from dcmik_cli.errors import DcmikError
+from dcmik_cli.kernels import fastkin
 
 pytestmark = pytest.mark.skipif(fastkin.ops() is None, reason="the compiled kernels did not build")
 
@@ -172,7 +173,7 @@ def test_lm_with_a_gated_model_takes_one_compiled_call(monkeypatch: pytest.Monke
     the lm kernel, tests/test_fast_lm.py holds it to the Python loop) and the per-call path taken."""
     import torch
 
-    from dcmik_cli.model import ModelConfig, PoseModel
+    from dcmik_cli.learning.model import ModelConfig, PoseModel
 
     torch.manual_seed(0)
     arm = IK.from_urdf("franka_panda/panda.urdf", ee_link="panda_hand").arm

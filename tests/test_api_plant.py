@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 import torch
 
-from dcmik_cli.api import IK
-from dcmik_cli.arms import chain_arm, urdf_arm
+from dcmik_cli.application.api import IK
 from dcmik_cli.errors import DcmikError
-from dcmik_cli.units import pose9_to_metres
+from dcmik_cli.geometry.arms import chain_arm, urdf_arm
+from dcmik_cli.geometry.units import pose9_to_metres
 
 OFFSET = np.array([0.01, -0.01, 0.02, 0.01, -0.02, 0.01, 0.01])  # rad
 
@@ -65,9 +65,9 @@ def test_a_plant_that_is_not_callable_or_raises_is_one_error() -> None:
 
 
 def test_fk_of_a_measured_model_is_the_models_own_pose(tmp_path: Path) -> None:
-    from dcmik_cli.arms.measured import measured_arm
-    from dcmik_cli.checkpoint import load_checkpoint, save_checkpoint
-    from dcmik_cli.model import ModelConfig, PoseModel
+    from dcmik_cli.geometry.arms.measured import measured_arm
+    from dcmik_cli.learning.checkpoint import load_checkpoint, save_checkpoint
+    from dcmik_cli.learning.model import ModelConfig, PoseModel
 
     chain = chain_arm(2)
     arm = measured_arm(chain.joint_names, chain.lower, chain.upper, 1.0, label="real-chain")

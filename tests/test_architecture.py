@@ -159,7 +159,7 @@ def test_a_new_solver_setting_is_one_field_in_one_file() -> None:
 
     from dcmik_cli.errors import FieldError
     from dcmik_cli.settings import positive, setting
-    from dcmik_cli.solvers import SolveConfig
+    from dcmik_cli.solving.solvers import SolveConfig
 
     @dataclass(frozen=True)
     class Wider(SolveConfig):
@@ -185,9 +185,9 @@ def test_a_new_setting_of_exact_or_lm_is_not_ignored_by_their_compiled_loops() -
 
     import torch
 
-    from dcmik_cli.arms.chain import chain_arm
+    from dcmik_cli.geometry.arms.chain import chain_arm
     from dcmik_cli.settings import positive, setting
-    from dcmik_cli.solvers import SolveConfig, fast_exact
+    from dcmik_cli.solving.solvers import SolveConfig, fast_exact
 
     assert {f.name for f in fields(SolveConfig)} >= fast_exact.KERNEL_FIELDS  # none that no longer exists
 
@@ -220,7 +220,7 @@ def test_solve_has_an_option_for_every_solver_setting_with_its_default() -> None
 
     from dcmik_cli.cli.app import app
     from dcmik_cli.settings import described, flag_name
-    from dcmik_cli.solvers import SolveConfig
+    from dcmik_cli.solving.solvers import SolveConfig
 
     click_command = typer.main.get_command(app).commands["solve"]
     options = {opt: p for p in click_command.params for opt in p.opts}
@@ -235,7 +235,7 @@ def test_solve_has_an_option_for_every_solver_setting_with_its_default() -> None
 
 def test_the_design_doc_names_every_solver_setting() -> None:
     from dcmik_cli.settings import described, flag_name
-    from dcmik_cli.solvers import SolveConfig
+    from dcmik_cli.solving.solvers import SolveConfig
 
     section = (PACKAGE.parent / "docs" / "design.md").read_text().split("## 3. Command line")[1].split("\n## ")[0]
     missing = [flag_name(f) for f in described(SolveConfig) if f"`{flag_name(f)}" not in section]
@@ -244,11 +244,11 @@ def test_the_design_doc_names_every_solver_setting() -> None:
 
 # --- every config with command-line options is their one source (issue 24: solve, train, eval, ...) ---
 def _configs() -> list[tuple[str, type]]:
-    from dcmik_cli.calibration import CalibrationConfig
-    from dcmik_cli.evaluation import EvalConfig
-    from dcmik_cli.generate import GenDataConfig
-    from dcmik_cli.solvers import SolveConfig
-    from dcmik_cli.training import TrainConfig
+    from dcmik_cli.application.evaluation import EvalConfig
+    from dcmik_cli.calibration.calibrate import CalibrationConfig
+    from dcmik_cli.data.generate import GenDataConfig
+    from dcmik_cli.learning.training import TrainConfig
+    from dcmik_cli.solving.solvers import SolveConfig
 
     return [
         ("solve", SolveConfig),

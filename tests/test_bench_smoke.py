@@ -9,8 +9,8 @@ import numpy as np
 import pytorch_kinematics  # noqa: F401  (the bench's reference; a missing `test` extra fails here, never skips)
 from scipy.spatial.transform import Rotation
 
-from dcmik_cli.arms import chain_arm, urdf_arm
-from dcmik_cli.solvers import SOLVERS, SolveConfig
+from dcmik_cli.geometry.arms import chain_arm, urdf_arm
+from dcmik_cli.solving.solvers import SOLVERS, SolveConfig
 from pipelines import bench, bench_goals, bench_settings
 from pipelines.bench_ik import (
     Solver,
@@ -250,7 +250,7 @@ def test_bench_writes_its_files(tmp_path: Path) -> None:
 
 
 def test_pybullet_ids_name_the_arms_joints_and_links() -> None:
-    from dcmik_cli.arms.pybullet import PyBulletArm, pb
+    from dcmik_cli.geometry.arms.pybullet import PyBulletArm, pb
 
     arm = urdf_arm(bench_settings.PANDA_URDF, bench_settings.PANDA_EE)
     with PyBulletArm(arm) as sim:
@@ -355,7 +355,7 @@ def test_issue_21_goals_judge_roboticstoolbox_latency_and_the_default_solve() ->
 
 
 def test_the_default_row_is_what_a_user_gets_without_asking() -> None:
-    from dcmik_cli.solvers.config import USER_LAZY_RESTARTS, USER_RESTARTS
+    from dcmik_cli.solving.solvers.config import USER_LAZY_RESTARTS, USER_RESTARTS
 
     (config,) = bench_settings.DEFAULT_SETTINGS.values()
     assert config == SolveConfig(method="exact", restarts=USER_RESTARTS, lazy_restarts=USER_LAZY_RESTARTS)

@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 from cli_run import dcmik_process
 
-from dcmik_cli.arms import chain_arm
-from dcmik_cli.solvers import SolveConfig, solve
+from dcmik_cli.geometry.arms import chain_arm
+from dcmik_cli.solving.solvers import SolveConfig, solve
 
 
 def dcmik(*args: str) -> subprocess.CompletedProcess[str]:

@@ -17,17 +17,17 @@ import torch
 from cli_run import dcmik_in_process as cli
 from test_urdf import UNSEEN_URDF, pybullet_direct_poses, yourdfpy_poses
 
-from dcmik_cli.arms import urdf_arm, urdf_arm_from_text
-from dcmik_cli.calibration import (
+from dcmik_cli.calibration.calibrate import (
     CalibrationConfig,
     MeasuredPoses,
     calibrated_urdf,
     calibration_chain,
     rewrite_origins,
 )
-from dcmik_cli.calibration_fit import fit
+from dcmik_cli.calibration.fit import fit
 from dcmik_cli.errors import DcmikError
-from dcmik_cli.units import axes_to_rotation, matrix_to_quat
+from dcmik_cli.geometry.arms import urdf_arm, urdf_arm_from_text
+from dcmik_cli.geometry.units import axes_to_rotation, matrix_to_quat
 
 EE = "tool"
 JOINTS = ["j1", "j2", "j3", "j4", "j5"]
@@ -106,7 +106,7 @@ def test_recovers_seeded_origin_and_offset_errors(case: dict, calibrated: dict) 
     with torch.no_grad():
         R, p = cal.end_effector(torch.from_numpy(q))
         _R0, p0 = case["arm"].end_effector(torch.from_numpy(q))
-    from dcmik_cli.units import quat_to_matrix
+    from dcmik_cli.geometry.units import quat_to_matrix
 
     R_true = quat_to_matrix(truth[:, 3:])
     pos = np.linalg.norm(p.numpy() * cal.scale - truth[:, :3], axis=1)

@@ -17,11 +17,11 @@ import pytest
 import torch
 from cli_run import dcmik_in_process as cli
 
-from dcmik_cli.arms import resolve_urdf_path, urdf_arm
-from dcmik_cli.calibration import CalibrationConfig, calibration_chain, read_measured_poses, rotation_residual
-from dcmik_cli.calibration_fit import physical_model
-from dcmik_cli.joint_terms import gravity_torque, mass_model
-from dcmik_cli.plants import plant_from_spec
+from dcmik_cli.calibration.calibrate import CalibrationConfig, calibration_chain, read_measured_poses, rotation_residual
+from dcmik_cli.calibration.fit import physical_model
+from dcmik_cli.geometry.arms import resolve_urdf_path, urdf_arm
+from dcmik_cli.geometry.joint_terms import gravity_torque, mass_model
+from dcmik_cli.solving.plants import plant_from_spec
 
 PANDA = "franka_panda/panda.urdf"
 EE = "panda_hand"
@@ -189,9 +189,9 @@ def test_the_json_arm_is_read_back_by_plant_and_urdf(case: dict, cal_json: Path)
 def test_the_json_arm_is_read_back_by_every_command(
     case: dict, cal_json: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    from dcmik_cli.checkpoint import load_checkpoint
-    from dcmik_cli.datasets import read_dataset
-    from dcmik_cli.solutions import read_solutions
+    from dcmik_cli.data.datasets import read_dataset
+    from dcmik_cli.learning.checkpoint import load_checkpoint
+    from dcmik_cli.solving.solutions import read_solutions
 
     arm = case["arm"]
     data = tmp_path / "d.parquet"

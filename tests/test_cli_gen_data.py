@@ -103,7 +103,7 @@ GOOD = {
 FORK_HELPER = r"""
 import json, os, sys, traceback
 from dcmik_cli.cli.app import main
-import dcmik_cli.arms.pybullet, yourdfpy  # imported once here rather than in every child
+import dcmik_cli.geometry.arms.pybullet, yourdfpy  # imported once here rather than in every child
 
 # one throwaway run so that typer's and rich's lazy imports happen here, not in every child
 saved = os.dup(1), os.dup(2)

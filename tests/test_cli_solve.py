@@ -12,11 +12,11 @@ import pytest
 import torch
 from cli_run import dcmik_in_process
 
-from dcmik_cli.arms import chain_arm
-from dcmik_cli.checkpoint import save_checkpoint
-from dcmik_cli.datasets import write_parquet
-from dcmik_cli.model import ModelConfig, PoseModel
-from dcmik_cli.solutions import read_solutions
+from dcmik_cli.data.datasets import write_parquet
+from dcmik_cli.geometry.arms import chain_arm
+from dcmik_cli.learning.checkpoint import save_checkpoint
+from dcmik_cli.learning.model import ModelConfig, PoseModel
+from dcmik_cli.solving.solutions import read_solutions
 
 
 def run(capsys: pytest.CaptureFixture[str], *args: str) -> tuple[int, str, str]:

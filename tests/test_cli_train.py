@@ -15,10 +15,10 @@ import pytest
 import torch
 from cli_run import ROOT, dcmik_process, dcmik_spawn
 
-from dcmik_cli.arms import chain_arm, urdf_arm
-from dcmik_cli.checkpoint import load_checkpoint, save_checkpoint
-from dcmik_cli.generate import GenDataConfig, generate_dataset
-from dcmik_cli.model import ModelConfig, PoseModel
+from dcmik_cli.data.generate import GenDataConfig, generate_dataset
+from dcmik_cli.geometry.arms import chain_arm, urdf_arm
+from dcmik_cli.learning.checkpoint import load_checkpoint, save_checkpoint
+from dcmik_cli.learning.model import ModelConfig, PoseModel
 
 TINY = ["--blocks", "3", "--cells", "2", "--batch-size", "32"]
 

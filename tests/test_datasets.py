@@ -13,12 +13,12 @@ import pyarrow.parquet as pq
 import pytest
 import torch
 
-from dcmik_cli.arms import Arm, chain_arm, urdf_arm
-from dcmik_cli.arms.pybullet import PyBulletArm
 from dcmik_cli.cli.app import main
-from dcmik_cli.datasets import read_dataset
+from dcmik_cli.data.datasets import read_dataset
+from dcmik_cli.data.generate import GenDataConfig, generate_dataset
 from dcmik_cli.errors import DcmikError
-from dcmik_cli.generate import GenDataConfig, generate_dataset
+from dcmik_cli.geometry.arms import Arm, chain_arm, urdf_arm
+from dcmik_cli.geometry.arms.pybullet import PyBulletArm
 
 REPO = Path(__file__).resolve().parents[1]
 CRUSTCRAWLER = REPO / "data" / "arms" / "crustcrawler4.urdf"

@@ -2,7 +2,7 @@
 
 Each test starts ``python -m torch.distributed.run --standalone --nproc-per-node 2`` in a subprocess,
 either on ``-m dcmik_cli`` itself or on this file as a worker script (``__main__`` below), which
-checks the helpers of :mod:`dcmik_cli.distributed` against one-process references, or makes one rank
+checks the helpers of :mod:`dcmik_cli.learning.distributed` against one-process references, or makes one rank
 misbehave (die, or see a NaN) before it runs the real ``dcmik train`` entry point. References: the
 same training in one process (this pytest process), numpy.
 """
@@ -57,8 +57,8 @@ def max_weight_diff(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> f
 
 @pytest.fixture(scope="module")
 def data(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from dcmik_cli.arms import chain_arm
-    from dcmik_cli.generate import GenDataConfig, generate_dataset
+    from dcmik_cli.data.generate import GenDataConfig, generate_dataset
+    from dcmik_cli.geometry.arms import chain_arm
 
     path = tmp_path_factory.mktemp("dist") / "chain2.parquet"
     generate_dataset(chain_arm(2), GenDataConfig(samples=1000, seed=0), path)
@@ -67,8 +67,8 @@ def data(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.mark.slow
 def test_two_processes_train_the_weights_of_one_with_the_same_global_batch(data: Path, tmp_path: Path) -> None:
-    from dcmik_cli.checkpoint import load_checkpoint
-    from dcmik_cli.training import TrainConfig, train_model
+    from dcmik_cli.learning.checkpoint import load_checkpoint
+    from dcmik_cli.learning.training import TrainConfig, train_model
 
     two = tmp_path / "two.pt"
     r = torchrun(
@@ -98,7 +98,7 @@ def test_two_processes_train_the_weights_of_one_with_the_same_global_batch(data:
 @pytest.mark.slow
 def test_two_process_solve_equals_one_process(tiny_chain_model: Path, tmp_path: Path) -> None:
     """Targets split over 2 processes, gathered by rank 0 into one file: the one-process answer."""
-    from dcmik_cli.solutions import read_solutions
+    from dcmik_cli.solving.solutions import read_solutions
 
     args = ["--model", str(tiny_chain_model), "--random", "9", "--seed", "4", "--restarts", "2"]
     for method, iterations in (("exact", "40"), ("lm", "15")):
@@ -184,7 +184,7 @@ def test_helpers_and_a_rank_that_dies(data: Path, tmp_path: Path) -> None:
     # half the collective timeout: ended by noticing the death, not by a collective timing out (a
     # fixed 15 s failed on a host with load 10)
     assert ended - died < TIMEOUT_S / 2, f"rank 0 took {ended - died:.1f} s to stop after rank 1 died"
-    from dcmik_cli.checkpoint import load_checkpoint
+    from dcmik_cli.learning.checkpoint import load_checkpoint
 
     assert [h["epoch"] for h in load_checkpoint(out).history] == [1]
 
@@ -194,8 +194,8 @@ def test_resume_under_two_processes_and_a_nan_on_one_rank_stops_both(data: Path,
     """A one-process run (batch 64) cut after epoch 1 is resumed by 2 processes (per-process batch 32,
     the same global batch); rank 1 alone sees a NaN loss in epoch 3. Both ranks stop with the
     diverged error (printed once), epoch 2's checkpoint equals the one-process epoch 2."""
-    from dcmik_cli.checkpoint import load_checkpoint
-    from dcmik_cli.training import TrainConfig, TrainingInterrupted, train_model
+    from dcmik_cli.learning.checkpoint import load_checkpoint
+    from dcmik_cli.learning.training import TrainConfig, TrainingInterrupted, train_model
 
     cfg = TrainConfig(epochs=3, batch_size=64, seed=1, blocks=4, cells=2)
 
@@ -228,7 +228,7 @@ def test_resume_under_two_processes_and_a_nan_on_one_rank_stops_both(data: Path,
 
 
 def _helpers(folder: Path) -> None:
-    from dcmik_cli import distributed
+    from dcmik_cli.learning import distributed
 
     distributed.init_from_env("cpu")
     rank = distributed.rank()
@@ -265,7 +265,7 @@ def _helpers(folder: Path) -> None:
 
 
 def _die_in_epoch_2(folder: Path) -> None:
-    from dcmik_cli import distributed, training
+    from dcmik_cli.learning import distributed, training
 
     real = training._train_epoch
 
@@ -279,7 +279,7 @@ def _die_in_epoch_2(folder: Path) -> None:
 
 
 def _nan_on_rank_1_in_epoch_3() -> None:
-    from dcmik_cli import distributed, training
+    from dcmik_cli.learning import distributed, training
 
     real = training._train_epoch
 

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 import torch
 
-from dcmik_cli.checkpoint import load_checkpoint
-from dcmik_cli.evaluation import METHODS, EvalConfig, evaluate
-from dcmik_cli.kinematics import pose_errors
+from dcmik_cli.application.evaluation import METHODS, EvalConfig, evaluate
+from dcmik_cli.geometry.kinematics import pose_errors
+from dcmik_cli.learning.checkpoint import load_checkpoint
 
 pytestmark = pytest.mark.slow
 

@@ -1,4 +1,4 @@
-"""The lm solve in one compiled call (``fastkin.cpp``'s ``lm_solve``, :mod:`dcmik_cli.solvers.fast_exact`):
+"""The lm solve in one compiled call (``fastkin.cpp``'s ``lm_solve``, :mod:`dcmik_cli.solving.solvers.fast_exact`):
 its model Jacobian against the model's own (pure torch and the compiled steps) and finite differences,
 its answers against the Python loop it replaces, and where it runs."""
 
@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 import torch
 
-from dcmik_cli import fastkin
-from dcmik_cli.arms import urdf_arm
-from dcmik_cli.checkpoint import load_checkpoint
-from dcmik_cli.model import ModelConfig, PoseModel
-from dcmik_cli.solvers import SolveConfig, fast_exact, solve
+from dcmik_cli.geometry.arms import urdf_arm
+from dcmik_cli.kernels import fastkin
+from dcmik_cli.learning.checkpoint import load_checkpoint
+from dcmik_cli.learning.model import ModelConfig, PoseModel
+from dcmik_cli.solving.solvers import SolveConfig, fast_exact, solve
 
 pytestmark = pytest.mark.skipif(fastkin.ops() is None, reason=f"no compiled kinematics: {fastkin.build_error()}")
 
@@ -38,7 +38,7 @@ def test_kernel_jacobian_matches_the_model(cell: str, dof: int, w: int, dtype: t
     J = fastkin.ops().net_jacobian(q, net)
     _, J_model = model.jacobian(q, "forward")  # the compiled steps
     monkeypatch.setenv("DCMIK_FASTCELL", "0")
-    from dcmik_cli import fastcell
+    from dcmik_cli.kernels import fastcell
 
     monkeypatch.setattr(fastcell, "_state", {})
     _, J_pure = model.jacobian(q, "forward")  # the pure-torch steps

@@ -1,4 +1,4 @@
-"""The compiled step kernels (dcmik_cli/fastcell.py) against the pure-torch steps they replace.
+"""The compiled step kernels (dcmik_cli/kernels/fastcell.py) against the pure-torch steps they replace.
 
 The rest of the suite (hand-written equations, gradcheck, Jacobians against autograd and central
 differences) runs through the kernels wherever they build; here each result is also compared with
@@ -12,9 +12,9 @@ from pathlib import Path
 import pytest
 import torch
 
-from dcmik_cli import fastcell
-from dcmik_cli.model import ModelConfig, PoseModel
-from dcmik_cli.recurrent.fused import fast_ops
+from dcmik_cli.kernels import fastcell
+from dcmik_cli.learning.model import ModelConfig, PoseModel
+from dcmik_cli.learning.recurrent.fused import fast_ops
 
 
 @pytest.fixture
@@ -103,7 +103,7 @@ def test_paper_width_float32_batch_of_odd_size(pure) -> None:
 def test_a_jacobian_in_row_blocks_is_one_call(monkeypatch: pytest.MonkeyPatch) -> None:
     # the compiled forward-mode Jacobian runs JACOBIAN_BLOCK rows at a time (their tangents stay in the
     # cache); a row's result does not depend on the other rows': the blocks give one call's results
-    from dcmik_cli.recurrent import gated
+    from dcmik_cli.learning.recurrent import gated
 
     m = model("dcm", torch.float32, step_width=1, blocks=24, cells=3)
     q = torch.randn(3 * gated.JACOBIAN_BLOCK + 5, 7)

@@ -1,4 +1,4 @@
-"""The compiled kinematics and exact solve (dcmik_cli/fastkin.py) against their references: the arms'
+"""The compiled kinematics and exact solve (dcmik_cli/kernels/fastkin.py) against their references: the arms'
 pure-torch kinematics, PyBullet, finite differences, and solvers/loop.py's pure-torch exact solve."""
 
 from __future__ import annotations
@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 import torch
 
-from dcmik_cli import fastkin
-from dcmik_cli.arms import chain_arm, urdf_arm, urdf_arm_from_text
-from dcmik_cli.arms.pybullet import PyBulletArm
-from dcmik_cli.solvers import SolveConfig, solve
-from dcmik_cli.starts import default_start
+from dcmik_cli.geometry.arms import chain_arm, urdf_arm, urdf_arm_from_text
+from dcmik_cli.geometry.arms.pybullet import PyBulletArm
+from dcmik_cli.kernels import fastkin
+from dcmik_cli.solving.solvers import SolveConfig, solve
+from dcmik_cli.solving.starts import default_start
 from tests.test_urdf import CRUSTCRAWLER, UNSEEN_URDF
 
 pytestmark = pytest.mark.skipif(fastkin.ops() is None, reason=f"no compiled kinematics: {fastkin.build_error()}")
@@ -155,7 +155,7 @@ def test_random_starts_are_the_loops(monkeypatch: pytest.MonkeyPatch) -> None:
 
 def test_pose_to_xyzquat_matches_numpy() -> None:
     """units.pose9_to_metres' compiled path for a few rows against its numpy path, half turns included."""
-    from dcmik_cli.units import HALF_TURN_W, axes_to_rotation, matrix_to_quat
+    from dcmik_cli.geometry.units import HALF_TURN_W, axes_to_rotation, matrix_to_quat
 
     arm = ARMS["panda"]()
     _, poses = arm.random_targets(40, np.random.default_rng(8))
@@ -172,7 +172,7 @@ def test_the_plain_library_solves_as_the_extension_bit_for_bit(name: str, case: 
     """The torch-free exact solve (solvers/plain.py, the plain library) against the loop's compiled call
     (the torch extension): the same source and flags, so every field equal, whole turns (the UR5's ±2π
     joints) and a per-target start included."""
-    from dcmik_cli.solvers.plain import solve_plain
+    from dcmik_cli.solving.solvers.plain import solve_plain
 
     if fastkin.plain_library() is None:
         pytest.skip(f"the plain library did not build: {fastkin.plain_error()}")
@@ -194,7 +194,7 @@ def test_the_plain_library_solves_as_the_extension_bit_for_bit(name: str, case: 
 
 
 def test_the_plain_librarys_kinematics_and_default_start_are_the_extensions() -> None:
-    from dcmik_cli.starts import manipulability, manipulability_array
+    from dcmik_cli.solving.starts import manipulability, manipulability_array
 
     if fastkin.plain_library() is None:
         pytest.skip(f"the plain library did not build: {fastkin.plain_error()}")

@@ -20,11 +20,11 @@ import pytest
 import torch
 import yourdfpy
 
-from dcmik_cli.arms import chain_arm, resolve_urdf_path, urdf_arm
-from dcmik_cli.evaluation import summarise
-from dcmik_cli.figures import FAILED, REACHED, make_convergence_figure, make_reach_figure
-from dcmik_cli.report import model_keys
-from dcmik_cli.solvers import SolveConfig, solve
+from dcmik_cli.application.evaluation import summarise
+from dcmik_cli.application.figures import FAILED, REACHED, make_convergence_figure, make_reach_figure
+from dcmik_cli.application.report import model_keys
+from dcmik_cli.geometry.arms import chain_arm, resolve_urdf_path, urdf_arm
+from dcmik_cli.solving.solvers import SolveConfig, solve
 
 CRUST = "data/arms/crustcrawler4.urdf"
 
@@ -189,7 +189,7 @@ def test_model_keys_keep_every_model_apart() -> None:
 @pytest.fixture(scope="module")
 def tiny_lstm_model(tiny_chain_model: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     """An LSTM of the same 2-joint chain as ``tiny_chain_model``, in a file of the same name."""
-    from dcmik_cli.training import TrainConfig, train_model
+    from dcmik_cli.learning.training import TrainConfig, train_model
 
     folder = tmp_path_factory.mktemp("tiny-lstm")
     model = folder / "model.pt"

@@ -21,10 +21,10 @@ import pytest
 import torch
 from cli_run import dcmik_in_process, dcmik_process
 
-from dcmik_cli.arms import urdf_arm
-from dcmik_cli.arms.measured import measured_arm
 from dcmik_cli.errors import DcmikError
-from dcmik_cli.kinematics import nearest_equivalent
+from dcmik_cli.geometry.arms import urdf_arm
+from dcmik_cli.geometry.arms.measured import measured_arm
+from dcmik_cli.geometry.kinematics import nearest_equivalent
 
 UR5 = Path(__file__).parent / "data" / "ur5.urdf"
 PANDA = "franka_panda/panda.urdf"
@@ -179,7 +179,7 @@ def test_ur5_side_link_base_is_no_end_link(capsys: pytest.CaptureFixture[str]) -
 
 
 def test_arm_length_printed_in_full_and_compared_to_1e9(capsys: pytest.CaptureFixture[str]) -> None:
-    from dcmik_cli.measurements import check_init_arm
+    from dcmik_cli.data.measurements import check_init_arm
 
     code, out, err = dcmik_in_process(capsys, "info", str(UR5), "--ee-link", "tool0")
     assert code == 0, err
@@ -212,7 +212,7 @@ def test_default_position_tolerance_is_one_millimetre(
         assert code == 0, err
         meta = json.loads((tmp_path / "s.meta.json").read_text())
         assert meta["solver"]["pos_tol"] * scale == pytest.approx(1e-3, rel=1e-12)
-    import dcmik_cli.api as api
+    import dcmik_cli.application.api as api
 
     ik = api.IK.from_urdf(PANDA, ee_link="panda_hand")
     # the per-call path and the application layer's (another method) finish the settings alike
@@ -255,9 +255,9 @@ def test_training_summary_and_info_give_the_validation_error_in_mm_and_degrees(
 ) -> None:
     """The millimetres shown are numpy's: the model's predictions on the validation rows against the
     dataset's poses, position error × arm length."""
-    from dcmik_cli.checkpoint import load_checkpoint
-    from dcmik_cli.datasets import read_dataset
-    from dcmik_cli.training import split_indices
+    from dcmik_cli.data.datasets import read_dataset
+    from dcmik_cli.learning.checkpoint import load_checkpoint
+    from dcmik_cli.learning.training import split_indices
 
     data, model, stdout = ur5_model
     ckpt = load_checkpoint(model)
@@ -297,7 +297,7 @@ def test_api_jacobian_matches_finite_differences_in_metres_and_radians(urdf: str
     rotation vector of R(q + h) R(q - h)ᵀ / 2h (scipy), at random joints."""
     from scipy.spatial.transform import Rotation
 
-    from dcmik_cli.api import IK
+    from dcmik_cli.application.api import IK
 
     ik = IK.from_urdf(urdf, ee_link=ee)
     lo, hi = ik.arm.limits()
@@ -315,7 +315,7 @@ def test_api_jacobian_matches_finite_differences_in_metres_and_radians(urdf: str
 
 
 def test_api_fd_on_a_urdf_arm_uses_its_own_kinematics_as_the_plant() -> None:
-    from dcmik_cli.api import IK
+    from dcmik_cli.application.api import IK
 
     ik = IK.from_urdf(PANDA, ee_link="panda_hand")
     sol = ik.solve([0.5, 0.1, 0.4, 1, 0, 0, 0], method="fd", restarts=2)
@@ -335,7 +335,7 @@ def test_a_unit_slip_is_refused_saying_metres_are_expected(capsys: pytest.Captur
     assert code == 2 and not out.exists() and not list(tmp_path.iterdir())
     assert err.count("\n") == 1 and "Traceback" not in err
     assert "target 0 is 509.9 m from the base" in err and "metres (did you give millimetres?)" in err
-    from dcmik_cli.api import IK
+    from dcmik_cli.application.api import IK
 
     with pytest.raises(DcmikError, match="millimetres"):
         IK.from_urdf(PANDA, ee_link="panda_hand").solve([400, 100, 300])
@@ -361,7 +361,7 @@ def test_a_target_beyond_reach_is_warned_and_solved_to_its_closest_pose(
     # the closest pose: no pose is nearer than the reach allows, and the arm is stretched toward it
     assert dist - ur5.scale <= far["pos_err_m"] < dist - 0.8
     assert np.dot([far["x"], far["y"], far["z"]], [1.5, 0.2, 0.3]) / dist > 0.8
-    from dcmik_cli.api import IK, ReachWarning
+    from dcmik_cli.application.api import IK, ReachWarning
 
     with pytest.warns(ReachWarning, match="beyond the reach"):
         IK.from_urdf(UR5, ee_link="tool0").solve([1.5, 0.2, 0.3], iterations=5)
@@ -382,7 +382,7 @@ def test_a_start_in_degrees_is_refused_naming_joint_value_and_limits(
     assert err.count("\n") == 1
     assert "joint shoulder_lift_joint = -90 rad (row 0) is outside its limits [-6.28319, 6.28319] rad" in err
     assert "degrees? give radians" in err
-    from dcmik_cli.api import IK
+    from dcmik_cli.application.api import IK
 
     with pytest.raises(DcmikError, match=r"elbow_joint = 3\.5 rad"):
         IK.from_urdf(UR5, ee_link="tool0").solve([0.3, 0.2, 0.4], start=[0, 0, 3.5, 0, 0, 0])
@@ -391,7 +391,7 @@ def test_a_start_in_degrees_is_refused_naming_joint_value_and_limits(
 def test_solve_warns_when_an_uncorrected_model_is_far_worse_than_the_tolerance(
     ur5_model: tuple[Path, Path, str], capsys: pytest.CaptureFixture[str], tmp_path: Path
 ) -> None:
-    from dcmik_cli.checkpoint import load_checkpoint
+    from dcmik_cli.learning.checkpoint import load_checkpoint
 
     _, model, _ = ur5_model
     ckpt = load_checkpoint(model)
@@ -448,7 +448,7 @@ def test_tool_frame_solves_for_the_link_pybullet_puts_at_that_offset(
     tool offset. The answer's ``link`` pose by PyBullet is the target."""
     from scipy.spatial.transform import Rotation
 
-    from dcmik_cli.api import IK
+    from dcmik_cli.application.api import IK
 
     arm = urdf_arm(urdf, ee_link=ee)
     lo, hi = arm.limits()
@@ -510,8 +510,8 @@ def test_calibrate_with_a_tool_reads_measurements_of_the_tool_frame(
 
 # --- 1. silent failures from the defaults ------------------------------------------------------------
 def test_default_start_is_not_singular_where_the_middle_is() -> None:
-    from dcmik_cli.arms import chain_arm
-    from dcmik_cli.starts import default_start, manipulability
+    from dcmik_cli.geometry.arms import chain_arm
+    from dcmik_cli.solving.starts import default_start, manipulability
 
     for urdf, ee in ((str(UR5), "tool0"), ("kuka_iiwa/model.urdf", None)):  # all zeros: stretched out
         arm = urdf_arm(urdf, ee_link=ee)
@@ -532,8 +532,8 @@ def test_sequential_path_from_the_default_start_reaches_every_point(
 ) -> None:
     """A path whose first point the default start alone does not solve: the first point's restarts
     solve it, and every later point follows from the answer before it."""
-    from dcmik_cli.solvers import SolveConfig, solve
-    from dcmik_cli.units import pose9_to_metres
+    from dcmik_cli.geometry.units import pose9_to_metres
+    from dcmik_cli.solving.solvers import SolveConfig, solve
 
     ur5 = urdf_arm(UR5, ee_link="tool0")
     q, _ = ur5.random_targets(40, np.random.default_rng(11))

@@ -22,16 +22,16 @@ import pytest
 import torch
 from cli_run import ROOT, dcmik_process, dcmik_spawn
 
-from dcmik_cli.arms import chain_arm, urdf_arm, urdf_arm_from_text
-from dcmik_cli.arms.pybullet import PyBulletArm
-from dcmik_cli.checkpoint import check_optimizer_state, load_checkpoint, model_from_dict, read_checkpoint_dict
-from dcmik_cli.datasets import read_dataset, read_vectors, vector_array
+from dcmik_cli.data.datasets import read_dataset, read_vectors, vector_array
+from dcmik_cli.data.generate import GenDataConfig, generate_dataset
 from dcmik_cli.errors import DcmikError
-from dcmik_cli.generate import GenDataConfig, generate_dataset
+from dcmik_cli.geometry.arms import chain_arm, urdf_arm, urdf_arm_from_text
+from dcmik_cli.geometry.arms.pybullet import PyBulletArm
+from dcmik_cli.geometry.urdf_checks import check_urdf_text
 from dcmik_cli.io import Interrupted, atomic_path, check_output, interrupts_raise
+from dcmik_cli.learning.checkpoint import check_optimizer_state, load_checkpoint, model_from_dict, read_checkpoint_dict
+from dcmik_cli.learning.training import TrainConfig, make_optimizer, train_model
 from dcmik_cli.limits import MEMORY_ENV, check_arm_limits, check_memory, check_size
-from dcmik_cli.training import TrainConfig, make_optimizer, train_model
-from dcmik_cli.urdf_checks import check_urdf_text
 
 URDF = ROOT / "data/arms/crustcrawler4.urdf"
 

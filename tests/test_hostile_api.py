@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from dcmik_cli.api import IK
+from dcmik_cli.application.api import IK
 from dcmik_cli.errors import DcmikError
 
 

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from dcmik_cli import fastcell, fastkin, kernelcache
+from dcmik_cli.kernels import fastcell, fastkin, kernelcache
 
 ROOT = Path(__file__).resolve().parents[1]
 

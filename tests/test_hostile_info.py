@@ -21,8 +21,8 @@ import pytest
 import torch
 from cli_run import ROOT, dcmik_in_process
 
-from dcmik_cli.arms import ARM_KINDS, Arm, chain_arm, urdf_arm
-from dcmik_cli.units import pose9_to_metres
+from dcmik_cli.geometry.arms import ARM_KINDS, Arm, chain_arm, urdf_arm
+from dcmik_cli.geometry.units import pose9_to_metres
 
 URDF = ROOT / "data/arms/crustcrawler4.urdf"
 TRAIN = ("--blocks", "2", "--cells", "2", "--epochs", "1", "--batch-size", "32")
@@ -139,8 +139,8 @@ def test_info_and_loading_survive_tampered_training_records(
 ) -> None:
     """Probed beyond the issue: a history entry that is not a record was an AttributeError traceback in
     ``info``, a string where a count or a time was expected a ValueError."""
-    from dcmik_cli.checkpoint import load_checkpoint
     from dcmik_cli.errors import DcmikError
+    from dcmik_cli.learning.checkpoint import load_checkpoint
 
     d = torch.load(artefacts["chain", "model"], weights_only=True)
     d["history"] = [*d["history"], 7, "x", {"val_mse": "abc"}, {"val_mse": 1.0, "seconds": "x", "epoch": [1]}]

@@ -3,7 +3,7 @@ or name files that are missing; and a plant that imports a module beside it.
 
 A ``FILE.py:FUNCTION`` plant ran inside dcmik: ``os._exit(0)`` ended dcmik with exit status 0, no output
 and no message; a segfault ended it with 139; a plant that never answered hung it. It now runs in a
-process of its own (:mod:`dcmik_cli.plants.child`): each of these is one line and exit status 2, nothing
+process of its own (:mod:`dcmik_cli.solving.plants.child`): each of these is one line and exit status 2, nothing
 written, and the plant's process gone afterwards. A quaternion of norm 5 was taken (normalised) where a
 measurement file refuses anything 0.001 off unit. These run in this process: what escapes the plant would
 end pytest itself.
@@ -23,15 +23,15 @@ import numpy as np
 import pytest
 from cli_run import COMMAND, ENV, ROOT, dcmik_in_process
 
-from dcmik_cli.arms import chain_arm
 from dcmik_cli.errors import DcmikError
-from dcmik_cli.plants import PLANT_KINDS, plant_from_spec, to_pose9
+from dcmik_cli.geometry.arms import chain_arm
+from dcmik_cli.solving.plants import PLANT_KINDS, plant_from_spec, to_pose9
 
 HELPER = """
 import numpy as np
 import torch
-from dcmik_cli.arms import chain_arm
-from dcmik_cli.units import pose9_to_metres
+from dcmik_cli.geometry.arms import chain_arm
+from dcmik_cli.geometry.units import pose9_to_metres
 
 ARM = chain_arm(2)
 

@@ -25,8 +25,8 @@ COMMON = """
 import os, sys, threading, time
 import numpy as np
 import torch
-from dcmik_cli.arms import chain_arm
-from dcmik_cli.units import pose9_to_metres
+from dcmik_cli.geometry.arms import chain_arm
+from dcmik_cli.geometry.units import pose9_to_metres
 
 ARM = chain_arm(2)
 

@@ -18,10 +18,10 @@ import pytest
 import torch
 from cli_run import dcmik_spawn
 
-from dcmik_cli.arms import urdf_arm_from_text
-from dcmik_cli.arms.pybullet import PyBulletArm
 from dcmik_cli.errors import DcmikError
-from dcmik_cli.urdf_checks import PYBULLET_MAX_JOINTS, PYBULLET_MAX_NAME, check_pybullet_limits
+from dcmik_cli.geometry.arms import urdf_arm_from_text
+from dcmik_cli.geometry.arms.pybullet import PyBulletArm
+from dcmik_cli.geometry.urdf_checks import PYBULLET_MAX_JOINTS, PYBULLET_MAX_NAME, check_pybullet_limits
 
 INERTIAL = '<inertial><mass value="1"/><inertia ixx="0.01" ixy="0" ixz="0" iyy="0.01" iyz="0" izz="0.01"/></inertial>'
 

@@ -130,8 +130,8 @@ def test_an_embedded_urdf_edited_by_hand_is_refused(
 
 
 def test_sigterm_ends_train_with_143_as_every_command(tmp_path: Path, tiny_chain_model: Path) -> None:
-    from dcmik_cli.arms import chain_arm
-    from dcmik_cli.generate import GenDataConfig, generate_dataset
+    from dcmik_cli.data.generate import GenDataConfig, generate_dataset
+    from dcmik_cli.geometry.arms import chain_arm
 
     data, out = tmp_path / "d.parquet", tmp_path / "m.pt"
     generate_dataset(chain_arm(2), GenDataConfig(samples=2000, seed=0), data)

@@ -20,11 +20,11 @@ import torch
 from cli_run import dcmik_in_process
 from test_urdf import UNSEEN_URDF
 
-from dcmik_cli.arms import urdf_arm_from_text
-from dcmik_cli.arms.measured import measured_arm
+from dcmik_cli.data.measurements import Measurements, read_measurements, write_measured_dataset
 from dcmik_cli.errors import DcmikError
-from dcmik_cli.measurements import Measurements, read_measurements, write_measured_dataset
-from dcmik_cli.units import matrix_to_quat, poses_from_metres
+from dcmik_cli.geometry.arms import urdf_arm_from_text
+from dcmik_cli.geometry.arms.measured import measured_arm
+from dcmik_cli.geometry.units import matrix_to_quat, poses_from_metres
 
 EE = "tool"
 ARM = urdf_arm_from_text(UNSEEN_URDF, ee_link=EE)

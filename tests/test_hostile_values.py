@@ -21,11 +21,11 @@ import pytest
 import torch
 from cli_run import dcmik_in_process
 
-from dcmik_cli.api import IK
-from dcmik_cli.arms import chain_arm
-from dcmik_cli.datasets import dataset_meta, write_parquet
+from dcmik_cli.application.api import IK
+from dcmik_cli.data.datasets import dataset_meta, write_parquet
 from dcmik_cli.errors import DcmikError
-from dcmik_cli.units import normalise_quaternions, pose9_to_metres, quat_to_matrix
+from dcmik_cli.geometry.arms import chain_arm
+from dcmik_cli.geometry.units import normalise_quaternions, pose9_to_metres, quat_to_matrix
 
 POSE = ("x", "y", "z", "qx", "qy", "qz", "qw")
 

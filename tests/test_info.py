@@ -18,14 +18,14 @@ import torch
 import yourdfpy
 from cli_run import dcmik_in_process as run
 
-from dcmik_cli.arms import chain_arm, resolve_urdf_path, urdf_arm, urdf_arm_from_text
-from dcmik_cli.checkpoint import save_checkpoint
 from dcmik_cli.cli.app import app, tidy_help
 from dcmik_cli.cli.help import EXAMPLES
-from dcmik_cli.datasets import dataset_meta, write_parquet
-from dcmik_cli.model import ModelConfig, PoseModel
-from dcmik_cli.solutions import solution_meta, write_solutions
-from dcmik_cli.solvers import SolveConfig, solve
+from dcmik_cli.data.datasets import dataset_meta, write_parquet
+from dcmik_cli.geometry.arms import chain_arm, resolve_urdf_path, urdf_arm, urdf_arm_from_text
+from dcmik_cli.learning.checkpoint import save_checkpoint
+from dcmik_cli.learning.model import ModelConfig, PoseModel
+from dcmik_cli.solving.solutions import solution_meta, write_solutions
+from dcmik_cli.solving.solvers import SolveConfig, solve
 
 
 def xml_limits(urdf_text: str) -> dict[str, tuple[str, float, float]]:

@@ -12,10 +12,10 @@ import pybullet as pb
 import pytest
 import torch
 
-from dcmik_cli.arms import resolve_urdf_path, urdf_arm
 from dcmik_cli.errors import DcmikError
-from dcmik_cli.plants import plant_from_spec
-from dcmik_cli.units import quat_to_matrix
+from dcmik_cli.geometry.arms import resolve_urdf_path, urdf_arm
+from dcmik_cli.geometry.units import quat_to_matrix
+from dcmik_cli.solving.plants import plant_from_spec
 
 PANDA, EE = "franka_panda/panda.urdf", "panda_hand"
 

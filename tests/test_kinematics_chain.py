@@ -2,7 +2,7 @@
 
 The reference here is a plain numpy implementation of §1.1 written in this file from the design text
 alone, with 4x4 homogeneous matrices (F_j = F_{j-1} · Rot(Rz(a) Ry(b) Rx(c)) · Trans(0, 0, 1/n)), so it
-shares no code with dcmik_cli.kinematics.
+shares no code with dcmik_cli.geometry.kinematics.
 """
 
 from __future__ import annotations
@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 import torch
 
-from dcmik_cli.arms import chain_arm
 from dcmik_cli.errors import DcmikError
-from dcmik_cli.kinematics import pose_errors
+from dcmik_cli.geometry.arms import chain_arm
+from dcmik_cli.geometry.kinematics import pose_errors
 
 # --- independent reference ----------------------------------------------------------------------
 

@@ -12,11 +12,11 @@ import pytest
 import torch
 from cli_run import dcmik_in_process as cli
 
-from dcmik_cli.arms import Arm, chain_arm
-from dcmik_cli.arms.measured import MeasuredArm, measured_arm
-from dcmik_cli.datasets import read_dataset
+from dcmik_cli.data.datasets import read_dataset
 from dcmik_cli.errors import DcmikError
-from dcmik_cli.units import pose9_to_metres
+from dcmik_cli.geometry.arms import Arm, chain_arm
+from dcmik_cli.geometry.arms.measured import MeasuredArm, measured_arm
+from dcmik_cli.geometry.units import pose9_to_metres
 
 POSE = ("x", "y", "z", "qx", "qy", "qz", "qw")
 
@@ -144,9 +144,9 @@ def test_bad_measurement_options(tmp_path: Path, capsys: pytest.CaptureFixture[s
 
 def test_init_from_nominal_onto_measured_twin(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """The curriculum mechanism from a simulated arm to its measured twin: same joints, same length."""
-    from dcmik_cli.arms import urdf_arm
-    from dcmik_cli.generate import GenDataConfig, generate_dataset
-    from dcmik_cli.training import TrainConfig, train_model
+    from dcmik_cli.data.generate import GenDataConfig, generate_dataset
+    from dcmik_cli.geometry.arms import urdf_arm
+    from dcmik_cli.learning.training import TrainConfig, train_model
 
     arm = urdf_arm("franka_panda/panda.urdf", ee_link="panda_hand")
     nominal_data = tmp_path / "nominal.parquet"
@@ -170,7 +170,7 @@ def test_init_from_nominal_onto_measured_twin(tmp_path: Path, capsys: pytest.Cap
         )
         if ok:
             assert code == 0, err
-            from dcmik_cli.checkpoint import load_checkpoint
+            from dcmik_cli.learning.checkpoint import load_checkpoint
 
             assert load_checkpoint(out).arm.kind == "measured"
         else:

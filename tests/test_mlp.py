@@ -10,16 +10,16 @@ import pytest
 import torch
 from cli_run import dcmik_in_process
 
-from dcmik_cli.arms import chain_arm
-from dcmik_cli.checkpoint import load_checkpoint, read_checkpoint_dict
-from dcmik_cli.datasets import read_dataset, write_parquet
+from dcmik_cli.data.datasets import read_dataset, write_parquet
+from dcmik_cli.data.generate import GenDataConfig, generate_dataset
 from dcmik_cli.errors import DcmikError, FieldError
-from dcmik_cli.generate import GenDataConfig, generate_dataset
-from dcmik_cli.model import ModelConfig, PoseModel, parameter_count
-from dcmik_cli.recurrent.mlp import angle_mask, matched_width, mlp_parameter_count
-from dcmik_cli.solutions import read_solutions
-from dcmik_cli.solvers.ops import input_gradient
-from dcmik_cli.training import TrainConfig, _resolve_architecture, train_model
+from dcmik_cli.geometry.arms import chain_arm
+from dcmik_cli.learning.checkpoint import load_checkpoint, read_checkpoint_dict
+from dcmik_cli.learning.model import ModelConfig, PoseModel, parameter_count
+from dcmik_cli.learning.recurrent.mlp import angle_mask, matched_width, mlp_parameter_count
+from dcmik_cli.learning.training import TrainConfig, _resolve_architecture, train_model
+from dcmik_cli.solving.solutions import read_solutions
+from dcmik_cli.solving.solvers.ops import input_gradient
 
 # mixed joints: angles (sin/cos) and plain values; step widths 1 and 3
 CASES = [((True, False, True, True, True, False), 3), ((True,) * 7, 1), ((False, True, False), 1)]

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from dcmik_cli.errors import DcmikError
-from dcmik_cli.model import ModelConfig, PoseModel, parameter_count
+from dcmik_cli.learning.model import ModelConfig, PoseModel, parameter_count
 
 # --- a hand-written reference of docs/design.md §5, one block and one sample at a time ----------------------
 
@@ -313,7 +313,7 @@ def test_jacobian_matches_central_differences(cell: str) -> None:
 def test_jacobian_reverse_and_forward_agree(cell: str) -> None:
     """Both paths on a longer arm (12 steps), a batch of 6: against each other, and against the solvers'
     nine-pass float64 Jacobian through the fused BPTT."""
-    from dcmik_cli.solvers import jacobian as solver_jacobian
+    from dcmik_cli.solving.solvers import jacobian as solver_jacobian
 
     model = normalised(tiny(cell, seed=2, blocks=4, cells=3), 3)
     q = torch.randn(6, 36, dtype=torch.float64)

@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 import torch
 
-from dcmik_cli.application import Rig, SolveRequest, run_solve
-from dcmik_cli.arms import urdf_arm
-from dcmik_cli.kinematics import pose_errors, pose_to_rotation
-from dcmik_cli.solvers import SolveConfig, solve
-from dcmik_cli.solvers.model_first import reaim, solve_model_first, target_keys
-from dcmik_cli.targets import Targets
+from dcmik_cli.application.service import Rig, SolveRequest, run_solve
+from dcmik_cli.data.targets import Targets
+from dcmik_cli.geometry.arms import urdf_arm
+from dcmik_cli.geometry.kinematics import pose_errors, pose_to_rotation
+from dcmik_cli.solving.solvers import SolveConfig, solve
+from dcmik_cli.solving.solvers.model_first import reaim, solve_model_first, target_keys
 
 BIAS = np.array([0.01, -0.02, 0.015, 0.01, -0.01, 0.02, 0.01])  # rad: the "real" Panda's joints miss their command
 
@@ -159,7 +159,7 @@ def test_the_application_runs_the_policy_asked_for(policy: str) -> None:
 
 
 def test_a_path_in_order_moves_each_point_from_the_answer_before() -> None:
-    from dcmik_cli.solvers.model_first import model_first_sequence
+    from dcmik_cli.solving.solvers.model_first import model_first_sequence
 
     arm = panda()
     plant = Plant(arm)

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from cli_run import dcmik_in_process as cli
 
-from dcmik_cli.measurements import read_measurements
+from dcmik_cli.data.measurements import read_measurements
 
 OFFSET = [0.004, -0.003, 0.005, 0.002, -0.004, 0.003, 0.002]  # rad: the "real" Panda's joint zeros
 
@@ -19,8 +19,8 @@ PLANT = f"""
 from pathlib import Path
 import numpy as np
 import torch
-from dcmik_cli.arms import urdf_arm
-from dcmik_cli.units import pose9_to_metres
+from dcmik_cli.geometry.arms import urdf_arm
+from dcmik_cli.geometry.units import pose9_to_metres
 
 ARM = urdf_arm("franka_panda/panda.urdf", ee_link="panda_hand")
 LOG = Path(__file__).with_suffix(".count")
@@ -63,7 +63,7 @@ def test_every_move_is_a_measurement_that_calibrate_reads(
     # the log is the plant's truth: each row's pose is the plant's pose of its joints
     import torch
 
-    from dcmik_cli.arms import urdf_arm
+    from dcmik_cli.geometry.arms import urdf_arm
 
     arm = urdf_arm("franka_panda/panda.urdf", ee_link="panda_hand")
     with torch.no_grad():
@@ -115,8 +115,8 @@ def test_a_bad_move_log_is_refused_before_any_move(
 WRONG = """
 import numpy as np
 import torch
-from dcmik_cli.arms import urdf_arm
-from dcmik_cli.units import pose9_to_metres
+from dcmik_cli.geometry.arms import urdf_arm
+from dcmik_cli.geometry.units import pose9_to_metres
 
 ARM = urdf_arm("franka_panda/panda.urdf", ee_link="panda_hand")
 
@@ -130,7 +130,7 @@ def mirrored(q):  # not the URDF's arm at all: every joint turns the other way, 
 def test_a_badly_wrong_model_runs_out_of_moves_and_says_so(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     import pyarrow.parquet as pq
 
-    from dcmik_cli.datasets import read_meta
+    from dcmik_cli.data.datasets import read_meta
 
     wrong = tmp_path / "wrong.py"
     wrong.write_text(WRONG)

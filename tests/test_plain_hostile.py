@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from dcmik_cli.units import parse_pose
+from dcmik_cli.geometry.units import parse_pose
 from tests.cli_run import dcmik_in_process
 
 SOLVE = ("solve", "--urdf", "franka_panda/panda.urdf", "--ee-link", "panda_hand", "--method", "exact")
@@ -64,7 +64,7 @@ def test_a_damaged_cached_plain_library_is_built_again_and_used(
 ) -> None:
     """A cached library is checked against the sha256 its build wrote into ``dcmik.built`` before it is
     opened: a truncated one killed the solve in dlopen (SIGBUS: no message, no file, and ``make setup``'s
-    ``python -m dcmik_cli.fastkin`` died too); another ``.so`` copied over it kept every later solve on
+    ``python -m dcmik_cli.kernels.fastkin`` died too); another ``.so`` copied over it kept every later solve on
     the torch path (``undefined symbol``). Each is built again, and the new build used at once (dlopen
     hands back a library already opened under the same name). The "compiler" here copies the real build,
     so that no compile runs."""
@@ -73,7 +73,7 @@ def test_a_damaged_cached_plain_library_is_built_again_and_used(
     import shutil
     import stat
 
-    from dcmik_cli import fastkin
+    from dcmik_cli.kernels import fastkin
 
     real = fastkin.plain_library()
     if real is None:

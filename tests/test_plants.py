@@ -12,13 +12,13 @@ import pytest
 import torch
 from cli_run import dcmik_in_process as cli
 
-from dcmik_cli.arms import chain_arm, urdf_arm
-from dcmik_cli.datasets import FORMAT_VERSION, read_meta, write_parquet
+from dcmik_cli.data.datasets import FORMAT_VERSION, read_meta, write_parquet
 from dcmik_cli.errors import DcmikError
-from dcmik_cli.kinematics import pose_errors
-from dcmik_cli.plants import plant_from_spec
-from dcmik_cli.solvers import Problem, SolveConfig, feedback_gains, pose_weights, solve
-from dcmik_cli.solvers.fd import FiniteDifferenceSolver
+from dcmik_cli.geometry.arms import chain_arm, urdf_arm
+from dcmik_cli.geometry.kinematics import pose_errors
+from dcmik_cli.solving.plants import plant_from_spec
+from dcmik_cli.solving.solvers import Problem, SolveConfig, feedback_gains, pose_weights, solve
+from dcmik_cli.solving.solvers.fd import FiniteDifferenceSolver
 
 BIAS = 0.05  # rad on every joint: the "real" chain's calibration error
 
@@ -28,8 +28,8 @@ PLANT = f"""
 from pathlib import Path
 import numpy as np
 import torch
-from dcmik_cli.arms import chain_arm
-from dcmik_cli.units import pose9_to_metres
+from dcmik_cli.geometry.arms import chain_arm
+from dcmik_cli.geometry.units import pose9_to_metres
 
 ARM = chain_arm(2)
 LOG = Path(__file__).with_suffix(".count")
@@ -291,9 +291,9 @@ def test_plant_that_fails_to_import(tmp_path: Path, capsys: pytest.CaptureFixtur
 
 def test_measured_arm_rules(plant_file: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """A model of a measured arm: --no-feedback alone without a plant; exact refused; fd needs a plant."""
-    from dcmik_cli.arms.measured import measured_arm
-    from dcmik_cli.checkpoint import save_checkpoint
-    from dcmik_cli.model import ModelConfig, PoseModel
+    from dcmik_cli.geometry.arms.measured import measured_arm
+    from dcmik_cli.learning.checkpoint import save_checkpoint
+    from dcmik_cli.learning.model import ModelConfig, PoseModel
 
     chain = chain_arm(2)
     arm = measured_arm(chain.joint_names, chain.lower, chain.upper, 1.0, label="real-chain")
@@ -317,7 +317,7 @@ def test_measured_arm_rules(plant_file: Path, tmp_path: Path, capsys: pytest.Cap
     assert code == 0, err
     # the arm of a measured dataset serves fd without any model
     data = tmp_path / "d.parquet"
-    from dcmik_cli.datasets import dataset_meta
+    from dcmik_cli.data.datasets import dataset_meta
 
     write_parquet(data, [{"q": np.zeros((2, 6)), "pose": real_targets(2)}], dataset_meta(arm, {}))
     code, _, err = cli(

@@ -14,20 +14,20 @@ import pytest
 import torch
 from torch import Tensor
 
-from dcmik_cli.arms import ARM_KINDS, Arm, chain_arm, geometric_jacobian, register_arm_kind
-from dcmik_cli.checkpoint import load_checkpoint, save_checkpoint
+from dcmik_cli.application.figures import reach_figure
 from dcmik_cli.cli.app import main
-from dcmik_cli.datasets import read_dataset
+from dcmik_cli.data.datasets import read_dataset
+from dcmik_cli.data.generate import GenDataConfig, generate_dataset
 from dcmik_cli.errors import FieldError
-from dcmik_cli.figures import reach_figure
-from dcmik_cli.generate import GenDataConfig, generate_dataset
+from dcmik_cli.geometry.arms import ARM_KINDS, Arm, chain_arm, geometric_jacobian, register_arm_kind
+from dcmik_cli.learning.checkpoint import load_checkpoint, save_checkpoint
+from dcmik_cli.learning.model import ModelConfig, PoseModel, parameter_count
+from dcmik_cli.learning.recurrent import CELLS, Cell, register_cell
+from dcmik_cli.learning.recurrent.rnn import RNN
+from dcmik_cli.learning.schedules import SCHEDULES, Schedule, register_schedule
+from dcmik_cli.learning.training import TrainConfig, learning_rate, make_optimizer
 from dcmik_cli.limits import MAX_STEP_WIDTH
-from dcmik_cli.model import ModelConfig, PoseModel, parameter_count
-from dcmik_cli.recurrent import CELLS, Cell, register_cell
-from dcmik_cli.recurrent.rnn import RNN
-from dcmik_cli.schedules import SCHEDULES, Schedule, register_schedule
-from dcmik_cli.solvers import SOLVERS, Measured, SolveConfig, Solver, eval_methods, register_solver, solve
-from dcmik_cli.training import TrainConfig, learning_rate, make_optimizer
+from dcmik_cli.solving.solvers import SOLVERS, Measured, SolveConfig, Solver, eval_methods, register_solver, solve
 
 
 class JacobianTransposeSolver(Solver):
@@ -280,7 +280,7 @@ def test_a_new_cell_is_one_class(toy_cell: type[Cell], tmp_path: Path) -> None:
 
 def test_the_feed_forward_cell_is_one_registered_class(tmp_path: Path) -> None:
     # the same pattern as a new cell: registry, config, Jacobian against autograd, checkpoint, --cell
-    from dcmik_cli.recurrent.mlp import MLP
+    from dcmik_cli.learning.recurrent.mlp import MLP
 
     assert CELLS["mlp"] is MLP
     config = ModelConfig(cell="mlp", width=5, depth=2, angles=(True, False, True, True, True, True), step_width=3)
@@ -347,8 +347,8 @@ def _help(capsys: pytest.CaptureFixture[str], command: str) -> str:
 
 
 def test_every_registry_is_one_registry_class() -> None:
-    from dcmik_cli.plants import PLANT_KINDS
     from dcmik_cli.registry import Registry
+    from dcmik_cli.solving.plants import PLANT_KINDS
 
     for registry in (SOLVERS, CELLS, SCHEDULES, ARM_KINDS, PLANT_KINDS):
         assert isinstance(registry, Registry), registry
@@ -369,7 +369,7 @@ def test_a_new_cell_and_schedule_appear_in_train_help(toy_cell: type[Cell], caps
 
 
 def test_a_new_plant_kind_appears_in_the_plant_help(capsys: pytest.CaptureFixture[str]) -> None:
-    from dcmik_cli.plants import PLANT_KINDS, Plant, plant_forms, register_plant_kind
+    from dcmik_cli.solving.plants import PLANT_KINDS, Plant, plant_forms, register_plant_kind
 
     class CsvPlant(Plant):
         kind, form, summary = "toy-csv", "POSES.csv", "recorded poses"

@@ -15,14 +15,14 @@ import torch
 from cli_run import dcmik_in_process as cli
 from test_urdf import UNSEEN_URDF
 
-from dcmik_cli.arms import urdf_arm_from_text
-from dcmik_cli.checkpoint import load_checkpoint, read_checkpoint_dict
-from dcmik_cli.datasets import read_dataset
-from dcmik_cli.kinematics import pose_errors
-from dcmik_cli.model import ModelConfig, PoseModel
-from dcmik_cli.residual import ResidualModel, load_prior, residual_targets
-from dcmik_cli.solvers.ops import input_gradient, jacobian
-from dcmik_cli.units import matrix_to_quat
+from dcmik_cli.data.datasets import read_dataset
+from dcmik_cli.geometry.arms import urdf_arm_from_text
+from dcmik_cli.geometry.kinematics import pose_errors
+from dcmik_cli.geometry.units import matrix_to_quat
+from dcmik_cli.learning.checkpoint import load_checkpoint, read_checkpoint_dict
+from dcmik_cli.learning.model import ModelConfig, PoseModel
+from dcmik_cli.learning.residual import ResidualModel, load_prior, residual_targets
+from dcmik_cli.solving.solvers.ops import input_gradient, jacobian
 
 EE = "tool"
 ARM_LENGTH = 0.6  # the measured arm's length: not the prior's (0.85 m), so the rescaling is exercised
@@ -148,7 +148,7 @@ def test_residual_targets_round_trip(files: dict, measured: Path) -> None:
     assert np.abs(t[:, 6:]).max() == 0.0
     angle = np.linalg.norm(t[:, 3:6], axis=1)
     assert 1e-4 < angle.max() < 0.05
-    from dcmik_cli.residual import compose
+    from dcmik_cli.learning.residual import compose
 
     with torch.no_grad():
         back = compose(prior.pose9(torch.from_numpy(ds.q[:200])), torch.from_numpy(t))
@@ -162,7 +162,7 @@ def test_training_reduces_the_error_of_a_non_geometric_arm(files: dict, measured
     ck = load_checkpoint(trained)
     assert isinstance(ck.model, ResidualModel)
     ds = read_dataset(measured)
-    from dcmik_cli.training import split_indices
+    from dcmik_cli.learning.training import split_indices
 
     _, val = split_indices(len(ds), 0.1, 0)
     q, target = torch.from_numpy(ds.q[val]), torch.from_numpy(ds.pose[val])
@@ -203,7 +203,7 @@ def test_solvers_take_the_residual_model(
     real = tmp_path / "real.py"
     real.write_text(
         "import numpy as np, torch\n"
-        "from dcmik_cli.arms import urdf_arm_from_text\n"
+        "from dcmik_cli.geometry.arms import urdf_arm_from_text\n"
         f"ARM = urdf_arm_from_text({UNSEEN_URDF!r}, ee_link='tool')\n"
         "def real(q):\n"
         "    q = q[:, [1, 2, 0, 4, 3]]\n"
@@ -295,7 +295,7 @@ def test_an_mlp_residual_trains_embeds_its_prior_and_solves(
     assert ck.model.net.config.width == 24 and len(ck.model.net.config.angles) == 5
     assert read_checkpoint_dict(trained_mlp)["prior"]["ee_link"] == EE
     ds = read_dataset(measured)
-    from dcmik_cli.training import split_indices
+    from dcmik_cli.learning.training import split_indices
 
     _, val = split_indices(len(ds), 0.1, 0)
     q, target = torch.from_numpy(ds.q[val]), torch.from_numpy(ds.pose[val])

@@ -16,11 +16,11 @@ import pyarrow.parquet as pq
 import pytest
 from cli_run import dcmik_in_process as cli
 
-from dcmik_cli.arms import Arm
-from dcmik_cli.arms.soft import SoftArm
-from dcmik_cli.cosserat import tip_frames
-from dcmik_cli.datasets import read_dataset
-from dcmik_cli.soft_spec import read_spec
+from dcmik_cli.data.datasets import read_dataset
+from dcmik_cli.geometry.arms import Arm
+from dcmik_cli.geometry.arms.soft import SoftArm
+from dcmik_cli.geometry.cosserat import tip_frames
+from dcmik_cli.geometry.soft_spec import read_spec
 
 SPEC = "data/soft/tendon3.json"
 TINY = ("--blocks", "4", "--cells", "2", "--epochs", "2")

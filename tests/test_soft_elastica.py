@@ -16,8 +16,8 @@ import dataclasses
 import numpy as np
 import pytest
 
-from dcmik_cli.cosserat import tip_frames
-from dcmik_cli.soft_spec import read_spec
+from dcmik_cli.geometry.cosserat import tip_frames
+from dcmik_cli.geometry.soft_spec import read_spec
 from tests.elastica_reference import elastica_centre_line
 
 TOLERANCE_M = 4e-3

@@ -19,10 +19,10 @@ import numpy as np
 import pytest
 import torch
 
-from dcmik_cli.cosserat import SHEAR_FACTOR, centre_lines, tip_frames
 from dcmik_cli.errors import DcmikError
-from dcmik_cli.pcc import PccModel
-from dcmik_cli.soft_spec import read_spec, spec_from_json
+from dcmik_cli.geometry.cosserat import SHEAR_FACTOR, centre_lines, tip_frames
+from dcmik_cli.geometry.pcc import PccModel
+from dcmik_cli.geometry.soft_spec import read_spec, spec_from_json
 
 
 def tendon3_json() -> dict:

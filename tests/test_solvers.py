@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 import torch
 
-from dcmik_cli.arms import Arm, chain_arm, urdf_arm, urdf_arm_from_text
 from dcmik_cli.errors import DcmikError
-from dcmik_cli.kinematics import pose_errors
-from dcmik_cli.model import ModelConfig, PoseModel
-from dcmik_cli.solvers import (
+from dcmik_cli.geometry.arms import Arm, chain_arm, urdf_arm, urdf_arm_from_text
+from dcmik_cli.geometry.kinematics import pose_errors
+from dcmik_cli.learning.model import ModelConfig, PoseModel
+from dcmik_cli.solving.solvers import (
     SOLVERS,
     SolveConfig,
     Solver,
@@ -364,7 +364,7 @@ def test_exact_solves_99_percent_of_random_targets(which: str, chain3: Arm, pand
     # success judged on the returned joints alone, not on the solver's own flags or errors: their true
     # pose (PyBullet for the Panda), the errors in numpy, the thresholds of docs/design.md §4
     if which == "panda":
-        from dcmik_cli.arms.pybullet import PyBulletArm
+        from dcmik_cli.geometry.arms.pybullet import PyBulletArm
 
         with PyBulletArm(arm) as sim:
             pose = sim.poses(r.q)
@@ -399,7 +399,7 @@ def test_gradient_read_off_the_refresh_jacobian_equals_back_propagation(
 ) -> None:
     """After a metric refresh the step's gradient is ``Jᵀ M (y − z̃)`` from the refresh; it must be the
     gradient a forward and backward pass gives at the same joints (float64: to rounding)."""
-    from dcmik_cli.solvers import gradient as gradient_module
+    from dcmik_cli.solving.solvers import gradient as gradient_module
 
     model = true_model(chain3)  # float64 and well conditioned: the steps stay below the step cap
     _, z = targets_of(chain3, 12, seed=8)

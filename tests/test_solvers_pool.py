@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 import torch
 
-from dcmik_cli.arms import Arm, chain_arm
-from dcmik_cli.solvers import SolveConfig, fast_exact, pose_weights, solve
-from dcmik_cli.solvers.config import POOL_STREAM
-from dcmik_cli.solvers.loop import POOL_DRAWS, counter_uniform
-from dcmik_cli.starts import pool_starts
+from dcmik_cli.geometry.arms import Arm, chain_arm
+from dcmik_cli.solving.solvers import SolveConfig, fast_exact, pose_weights, solve
+from dcmik_cli.solving.solvers.config import POOL_STREAM
+from dcmik_cli.solving.solvers.loop import POOL_DRAWS, counter_uniform
+from dcmik_cli.solving.starts import pool_starts
 
 
 @pytest.fixture(scope="module")
@@ -148,7 +148,7 @@ def test_the_pool_starts_nearer_and_leaves_other_methods_alone(chain3: Arm) -> N
 
 def test_the_apis_per_call_kernel_declines_a_start_pool_and_broyden_updates(chain3: Arm) -> None:
     # the compiled loop (fast_exact.exact_solve) takes both; the API's one call per solve takes neither
-    from dcmik_cli.model import ModelConfig, PoseModel
+    from dcmik_cli.learning.model import ModelConfig, PoseModel
 
     model = PoseModel(ModelConfig(cell="dcm", blocks=2, cells=2, step_width=1))
     for change in ({"start_pool": 64}, {"jacobian_every": 3}):

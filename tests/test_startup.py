@@ -6,7 +6,7 @@ module (and what it needs) is imported when that command runs or shows its own h
 (:class:`~dcmik_cli.cli.app.LazyGroup`). A one-target exact solve of a URDF arm into JSON needs none of
 them either: the URDF is read with the standard library (``arms/urdf_reader.py``, not yourdfpy with
 trimesh, scipy and networkx), pyarrow loads only where Parquet is read or written, and the exact solve
-runs in the plain compiled library (:func:`dcmik_cli.fastkin.plain_library`, through ctypes) with torch
+runs in the plain compiled library (:func:`dcmik_cli.kernels.fastkin.plain_library`, through ctypes) with torch
 imported nowhere on its way (:mod:`dcmik_cli.lazytorch`); it writes what the torch path writes, byte
 for byte but the wall time.
 """
@@ -81,7 +81,7 @@ def test_a_one_target_exact_solve_into_json_imports_no_torch_no_urdf_mesh_stack_
     tmp_path: Path,
 ) -> None:
     """issue 21: the one-target solve of the README imports neither torch nor any of ``NOT_FOR_A_SOLVE``."""
-    from dcmik_cli import fastkin
+    from dcmik_cli.kernels import fastkin
 
     if fastkin.plain_library() is None:
         pytest.skip(f"the plain compiled library did not build: {fastkin.plain_error()}")
@@ -108,7 +108,7 @@ def test_the_solve_without_torch_writes_what_the_torch_path_writes(tmp_path: Pat
     torch."""
     import os
 
-    from dcmik_cli import fastkin
+    from dcmik_cli.kernels import fastkin
 
     if fastkin.plain_library() is None or fastkin.ops() is None:
         pytest.skip(f"the compiled kernels did not build: {fastkin.plain_error() or fastkin.build_error()}")
@@ -145,7 +145,7 @@ def test_the_compiled_kernels_load_without_torchs_extension_builder() -> None:
     the folder torch's builder would use."""
     from torch.utils.cpp_extension import _get_build_directory
 
-    from dcmik_cli import fastcell, fastkin
+    from dcmik_cli.kernels import fastcell, fastkin
 
     if fastkin.ops() is None:
         pytest.skip(f"the compiled kernels did not build: {fastkin.build_error()}")
@@ -156,7 +156,7 @@ def test_the_compiled_kernels_load_without_torchs_extension_builder() -> None:
     assert fastcell.build_folder(name) == torch_folder
     code = (
         "import sys\n"
-        "from dcmik_cli import fastkin\n"
+        "from dcmik_cli.kernels import fastkin\n"
         "assert fastkin.ops() is not None, fastkin.build_error()\n"
         "print('torch.utils.cpp_extension' in sys.modules)\n"
     )
@@ -167,7 +167,7 @@ def test_the_compiled_kernels_load_without_torchs_extension_builder() -> None:
 
 def test_without_a_compiler_the_solve_takes_the_torch_path(tmp_path: Path) -> None:
     """A plain library that cannot be built (no compiler, an empty cache) leaves today's path: the same
-    answer, torch imported; the failure is said by ``python -m dcmik_cli.fastkin`` (``make setup``)."""
+    answer, torch imported; the failure is said by ``python -m dcmik_cli.kernels.fastkin`` (``make setup``)."""
     import os
 
     env = {**os.environ, "CXX": str(tmp_path / "no-compiler"), "DCMIK_CACHE_DIR": str(tmp_path / "cache")}
@@ -177,6 +177,6 @@ def test_without_a_compiler_the_solve_takes_the_torch_path(tmp_path: Path) -> No
     assert imported == {"torch"}
     assert json.loads(out.read_text())[0]["converged"] is True
     run = subprocess.run(
-        [sys.executable, "-m", "dcmik_cli.fastkin"], capture_output=True, text=True, timeout=300, env=env
+        [sys.executable, "-m", "dcmik_cli.kernels.fastkin"], capture_output=True, text=True, timeout=300, env=env
     )
     assert "dcmik fastkin plain: unavailable (FileNotFoundError" in run.stdout, run.stdout

@@ -4,8 +4,8 @@ The import graph is read from the source with ``ast`` (independent of what happe
 the test runs): every ``import`` and ``from ... import`` of a ``dcmik_cli`` module, at module level or
 inside a function (a lazy import still closes a circle at run time), except under ``if TYPE_CHECKING:``
 (annotations only, never executed). An edge goes to the most specific module named: ``from
-dcmik_cli.arms import Arm`` is an edge to the package ``dcmik_cli.arms``, ``from dcmik_cli import
-distributed`` one to the module ``dcmik_cli.distributed``.
+dcmik_cli.geometry.arms import Arm`` is an edge to the package ``dcmik_cli.geometry.arms``, ``from dcmik_cli import
+distributed`` one to the module ``dcmik_cli.learning.distributed``.
 """
 
 from __future__ import annotations
@@ -114,9 +114,11 @@ def test_no_module_is_longer_than_600_lines() -> None:
 def test_no_import_circle() -> None:
     modules = _modules()
     graph = {name: _imports(name, path, modules) for name, path in modules.items()}
-    assert "dcmik_cli.arms.base" in graph["dcmik_cli.arms.chain"]  # the walk sees imports
-    assert "dcmik_cli.arms.pybullet" in graph["dcmik_cli.arms.urdf"]  # ... and lazy ones
-    assert "dcmik_cli.model" not in graph["dcmik_cli.recurrent.base"]  # ... but not TYPE_CHECKING ones
+    assert "dcmik_cli.geometry.arms.base" in graph["dcmik_cli.geometry.arms.chain"]  # the walk sees imports
+    assert "dcmik_cli.geometry.arms.pybullet" in graph["dcmik_cli.geometry.arms.urdf"]  # ... and lazy ones
+    assert (
+        "dcmik_cli.learning.model" not in graph["dcmik_cli.learning.recurrent.base"]
+    )  # ... but not TYPE_CHECKING ones
     assert _cycles(graph) == []
 
 

@@ -9,14 +9,14 @@ import numpy as np
 import pytest
 import torch
 
-from dcmik_cli import schedules, training
-from dcmik_cli.arms import chain_arm
-from dcmik_cli.checkpoint import load_checkpoint, save_checkpoint
-from dcmik_cli.datasets import read_dataset
+from dcmik_cli.data.datasets import read_dataset
+from dcmik_cli.data.generate import GenDataConfig, generate_dataset
 from dcmik_cli.errors import DcmikError
-from dcmik_cli.generate import GenDataConfig, generate_dataset
-from dcmik_cli.model import ModelConfig, PoseModel
-from dcmik_cli.training import (
+from dcmik_cli.geometry.arms import chain_arm
+from dcmik_cli.learning import schedules, training
+from dcmik_cli.learning.checkpoint import load_checkpoint, save_checkpoint
+from dcmik_cli.learning.model import ModelConfig, PoseModel
+from dcmik_cli.learning.training import (
     TrainConfig,
     TrainingDiverged,
     TrainingInterrupted,
@@ -253,7 +253,7 @@ def test_init_from_must_match_cell_and_step_width(data: dict[int, Path], tmp_pat
     # a one-value-per-step model (a URDF arm's) cannot start a chain model
     ck = load_checkpoint(small)
     urdf_like = PoseModel(ModelConfig(blocks=4, cells=2, step_width=1))
-    from dcmik_cli.arms import urdf_arm
+    from dcmik_cli.geometry.arms import urdf_arm
 
     arm = urdf_arm(Path(__file__).parents[1] / "data" / "arms" / "crustcrawler4.urdf")
     one = tmp_path / "one.pt"

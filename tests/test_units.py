@@ -1,7 +1,7 @@
 """Units around the internal pose (issue 10): quaternions, roll/pitch/yaw, metres, target files,
 solution files in three formats.
 
-References are independent of :mod:`dcmik_cli.units`: quaternion → matrix through Rodrigues'
+References are independent of :mod:`dcmik_cli.geometry.units`: quaternion → matrix through Rodrigues'
 axis-angle formula, roll/pitch/yaw through explicit products of elementary rotations, and PyBullet's
 ``getQuaternionFromEuler`` / ``getMatrixFromQuaternion`` (pure functions, no physics client) and its
 link states (a DIRECT client loading the Panda itself). scipy is not installed.
@@ -22,15 +22,13 @@ import pybullet_data
 import pytest
 import torch
 
-from dcmik_cli.arms import chain_arm, urdf_arm
-from dcmik_cli.arms.pybullet import PyBulletArm
-from dcmik_cli.datasets import dataset_meta, write_parquet
+from dcmik_cli.data.datasets import dataset_meta, write_parquet
+from dcmik_cli.data.targets import read_targets, targets_from_poses
 from dcmik_cli.errors import DcmikError
-from dcmik_cli.kinematics import pose_errors
-from dcmik_cli.solutions import check_solution_path, read_solutions, read_start, solution_meta, write_solutions
-from dcmik_cli.solvers import SolveConfig, SolveResult
-from dcmik_cli.targets import read_targets, targets_from_poses
-from dcmik_cli.units import (
+from dcmik_cli.geometry.arms import chain_arm, urdf_arm
+from dcmik_cli.geometry.arms.pybullet import PyBulletArm
+from dcmik_cli.geometry.kinematics import pose_errors
+from dcmik_cli.geometry.units import (
     axes_to_rotation,
     check_pose9,
     matrix_to_quat,
@@ -40,6 +38,8 @@ from dcmik_cli.units import (
     quat_to_matrix,
     rpy_to_matrix,
 )
+from dcmik_cli.solving.solutions import check_solution_path, read_solutions, read_start, solution_meta, write_solutions
+from dcmik_cli.solving.solvers import SolveConfig, SolveResult
 
 RNG = np.random.default_rng(10)
 

@@ -19,10 +19,10 @@ import pytest
 import torch
 import yourdfpy
 
-from dcmik_cli.arms import Arm, resolve_urdf_path, urdf_arm, urdf_arm_from_text
-from dcmik_cli.arms.pybullet import PyBulletArm
 from dcmik_cli.cli.app import main
 from dcmik_cli.errors import DcmikError
+from dcmik_cli.geometry.arms import Arm, resolve_urdf_path, urdf_arm, urdf_arm_from_text
+from dcmik_cli.geometry.arms.pybullet import PyBulletArm
 
 REPO = Path(__file__).resolve().parents[1]
 CRUSTCRAWLER = str(REPO / "data" / "arms" / "crustcrawler4.urdf")

@@ -1,4 +1,4 @@
-"""The standard-library URDF reader (``dcmik_cli/arms/urdf_reader.py``, issue 21) against yourdfpy, the
+"""The standard-library URDF reader (``dcmik_cli/geometry/arms/urdf_reader.py``, issue 21) against yourdfpy, the
 parser it replaced and the tests' independent reference: the same robot (name, links, and every joint's
 type, parent, child, origin, axis, limit and mimic, bit for bit) or the same refusal in the same words,
 on every URDF the tests and the benches use (every file of PyBullet's data folder, dcmik's own arm, the
@@ -20,9 +20,9 @@ import yourdfpy
 from test_hostile_pybullet import chain_urdf
 from test_urdf import CRUSTCRAWLER, UNSEEN_URDF
 
-from dcmik_cli.arms import pybullet_data_path, urdf_arm_from_text
-from dcmik_cli.arms.urdf_reader import read_urdf
 from dcmik_cli.errors import DcmikError
+from dcmik_cli.geometry.arms import pybullet_data_path, urdf_arm_from_text
+from dcmik_cli.geometry.arms.urdf_reader import read_urdf
 from pipelines.bench_anchors import ur5_path
 from pipelines.bench_urdf import chain_urdf as bench_chain_urdf
 

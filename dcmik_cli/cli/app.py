@@ -27,7 +27,7 @@ from typing import Annotated, Any
 import typer
 import typer.core
 
-from dcmik_cli.allocator import keep_freed_memory
+from dcmik_cli.application.allocator import keep_freed_memory
 from dcmik_cli.cli.common import console, err_console, fill_help, repeated_option, report_error
 from dcmik_cli.cli.help import epilog
 from dcmik_cli.errors import DcmikError
@@ -207,8 +207,8 @@ def main(argv: list[str] | None = None) -> None:
 
 
 def _leave_process(status: int) -> None:
-    """:func:`dcmik_cli.distributed.leave_process`, where a command imported it (torch comes with it)."""
-    distributed = sys.modules.get("dcmik_cli.distributed")
+    """:func:`dcmik_cli.learning.distributed.leave_process`, where a command imported it (torch comes with it)."""
+    distributed = sys.modules.get("dcmik_cli.learning.distributed")
     if distributed is not None:
         distributed.leave_process(status)
 

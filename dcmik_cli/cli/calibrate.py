@@ -1,7 +1,7 @@
 """``dcmik calibrate``: fit a URDF's joint origins, zero offsets and joints' physics to measured poses.
 
-The library is :mod:`dcmik_cli.calibration` (the chain, the checks, the URDF writer) and
-:mod:`dcmik_cli.calibration_fit` (the fit); this layer reads the files, maps the config's fields to
+The library is :mod:`dcmik_cli.calibration.calibrate` (the chain, the checks, the URDF writer) and
+:mod:`dcmik_cli.calibration.fit` (the fit); this layer reads the files, maps the config's fields to
 flags, prints the summary and writes only when everything worked: ``--out X.urdf`` the geometric
 calibration (origins only, what a URDF can say), ``--out X.json`` the calibrated arm — the jointly
 fitted geometry as ``X.urdf`` beside it and its non-geometric terms in the ``--plant PLANT.json``
@@ -17,10 +17,10 @@ from typing import Annotated, Any
 
 import typer
 
-from dcmik_cli.calibration import CalibrationConfig
+from dcmik_cli.calibration.calibrate import CalibrationConfig
 from dcmik_cli.cli.common import console, setting_options, summary_table
 from dcmik_cli.io import atomic_path, check_output, command_files
-from dcmik_cli.tool import TOOL_HELP, parse_tool
+from dcmik_cli.solving.tool import TOOL_HELP, parse_tool
 
 UNFIT_ROT = 0.1  # rad: a held-out median rotation error left after calibration that no real arm has
 UNFIT_POS_MM = 50.0  # mm: the same for positions
@@ -63,16 +63,16 @@ def calibrate(
     """  # noqa: E501 - Typer keeps a docstring's line breaks: one line per paragraph
     from dataclasses import replace
 
-    from dcmik_cli.arms.urdf import resolve_urdf_path
-    from dcmik_cli.calibration import (
+    from dcmik_cli.calibration.calibrate import (
         calibrated_urdf,
         calibration_chain,
         check_measured,
         read_measured_files,
         relocate_meshes,
     )
-    from dcmik_cli.calibration_fit import check_rows, fit
+    from dcmik_cli.calibration.fit import check_rows, fit
     from dcmik_cli.errors import DcmikError
+    from dcmik_cli.geometry.arms.urdf import resolve_urdf_path
 
     tool_frame = parse_tool(tool)
     if out.suffix.lower() not in (".urdf", ".json"):
@@ -94,7 +94,7 @@ def calibrate(
     chain = calibration_chain(text, ee_link, base_link, str(urdf))
     data = read_measured_files(list(measurements), chain)
     if tool_frame is not None:  # a tracker on a known tool: its poses back to the end link's
-        from dcmik_cli.tool import end_link_of
+        from dcmik_cli.solving.tool import end_link_of
 
         R, p = end_link_of(data.R, data.p, tool_frame)
         data = replace(data, R=R, p=p)

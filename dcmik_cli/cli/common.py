@@ -112,11 +112,11 @@ SeedOption = typer.Option(0, "--seed", help="random seed")
 
 def validation_rows(arm: Any, record: Mapping[str, Any], what: str = "val") -> list[tuple[str, str]]:
     """Summary rows of a model's validation pose error (a history record with the keys of
-    :func:`dcmik_cli.training.error_summary`): position median / p95 in mm (arm lengths for chains),
+    :func:`dcmik_cli.learning.training.error_summary`): position median / p95 in mm (arm lengths for chains),
     orientation in degrees. None for a checkpoint trained before they were recorded."""
     import math
 
-    from dcmik_cli.units import length_text
+    from dcmik_cli.geometry.units import length_text
 
     keys = ("val_pos_median", "val_pos_p95", "val_rot_median", "val_rot_p95")
     if not all(isinstance(record.get(k), (int, float)) for k in keys):
@@ -148,7 +148,7 @@ def plant_help(what: str) -> str:
     """``--plant``'s help: ``what`` and the plant kinds' forms, from their registry when shown."""
 
     def text() -> str:
-        from dcmik_cli.plants import plant_forms  # imported only when the help is shown
+        from dcmik_cli.solving.plants import plant_forms  # imported only when the help is shown
 
         return f"{what} {plant_forms()}"
 

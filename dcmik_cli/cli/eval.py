@@ -2,7 +2,7 @@
 
 Several ``--model``s are kept apart by their file (two cells of one arm are two models): each has a
 label ``arm (cell, file)`` in the table, the combined plot and ``metrics.json``, and its own folder
-named after the file's stem, de-duplicated (:func:`dcmik_cli.report.model_keys`).
+named after the file's stem, de-duplicated (:func:`dcmik_cli.application.report.model_keys`).
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING, Any
 import typer
 from rich.table import Table
 
-from dcmik_cli import distributed
+from dcmik_cli.application.evaluation import EvalConfig
 from dcmik_cli.cli.common import (
     DeviceOption,
     ThreadsOption,
@@ -25,18 +25,18 @@ from dcmik_cli.cli.common import (
     set_threads,
     setting_options,
 )
-from dcmik_cli.evaluation import EvalConfig
+from dcmik_cli.geometry.units import pose_error_text
 from dcmik_cli.io import command_files
-from dcmik_cli.plants.base import PlantConfig
-from dcmik_cli.tool import TOOL_HELP, parse_tool
-from dcmik_cli.units import pose_error_text
+from dcmik_cli.learning import distributed
+from dcmik_cli.solving.plants.base import PlantConfig
+from dcmik_cli.solving.tool import TOOL_HELP, parse_tool
 
 if TYPE_CHECKING:
-    from dcmik_cli.evaluation import EvalOutcome
+    from dcmik_cli.application.evaluation import EvalOutcome
 
 
 def _table(outcomes: list[EvalOutcome]) -> Table:
-    from dcmik_cli.report import summary_cells
+    from dcmik_cli.application.report import summary_cells
 
     table = Table(title="dcmik eval", title_justify="left")
     for col in ("model", "solver", "success", "pos err med", "pos err p95", "rot err med", "iters med", "seconds"):
@@ -64,7 +64,7 @@ def eval_command(
 ) -> None:
     """Solve the same reachable targets with every solver; write metrics.json, figures and report.md."""
     # Imported here so that `dcmik --help` and the other commands start without matplotlib.
-    from dcmik_cli.report import write_combined
+    from dcmik_cli.application.report import write_combined
 
     config = EvalConfig(**(settings or {}))  # validates the settings before anything is loaded
     timeout = PlantConfig(**(plant_settings or {})).plant_timeout
@@ -103,10 +103,10 @@ def _evaluate_all(
     plant_timeout: float | None = None,
 ) -> list[EvalOutcome] | None:
     """Every model evaluated and written (rank 0 writes; the other ranks of a torchrun job get ``None``)."""
-    from dcmik_cli.application import open_plant
-    from dcmik_cli.checkpoint import load_checkpoint
-    from dcmik_cli.evaluation import evaluate
-    from dcmik_cli.report import model_keys, write_outcome
+    from dcmik_cli.application.evaluation import evaluate
+    from dcmik_cli.application.report import model_keys, write_outcome
+    from dcmik_cli.application.service import open_plant
+    from dcmik_cli.learning.checkpoint import load_checkpoint
 
     checkpoints = [load_checkpoint(path, device=dev) for path in model]  # all validated before any work
     plants = [
@@ -115,7 +115,7 @@ def _evaluate_all(
     if tool is not None:  # the tool frame's poses everywhere: the arm's, the model's and the plant's
         from dataclasses import replace
 
-        from dcmik_cli.tool import ToolModel, ToolSource, with_tool
+        from dcmik_cli.solving.tool import ToolModel, ToolSource, with_tool
 
         checkpoints = [
             replace(c, arm=with_tool(c.arm, tool), model=ToolModel(c.model, tool, c.arm.scale)) for c in checkpoints

@@ -8,9 +8,9 @@ from typing import Any
 
 import typer
 
-from dcmik_cli.arms import Arm, build_arm
 from dcmik_cli.cli.common import console, fail, progress, setting_options, summary_table
-from dcmik_cli.generate import GenDataConfig, generate_dataset
+from dcmik_cli.data.generate import GenDataConfig, generate_dataset
+from dcmik_cli.geometry.arms import Arm, build_arm
 from dcmik_cli.io import check_output, command_files
 
 
@@ -52,7 +52,7 @@ def gen_data(
     if soft is not None:
         if chain is not None or urdf is not None or ee_link is not None or base_link is not None:
             fail("give either --soft SPEC.json or --chain / --urdf, not both")
-        from dcmik_cli.arms.soft import soft_arm_from_file
+        from dcmik_cli.geometry.arms.soft import soft_arm_from_file
 
         arm: Arm = soft_arm_from_file(soft)
     else:

@@ -5,7 +5,7 @@ prismatic joints), the arm length in metres in full (the unit of the 9-vector's 
 and end-effector links and, for a URDF, the end links (the candidate end effectors: leaf links that a
 movable joint moves). For a model checkpoint also the training facts (cell, blocks × cells,
 parameters, epochs, validation pose error in mm and degrees, dataset rows), read only through
-:func:`dcmik_cli.checkpoint.read_checkpoint_dict` (``weights_only=True``); for a dataset its
+:func:`dcmik_cli.learning.checkpoint.read_checkpoint_dict` (``weights_only=True``); for a dataset its
 generator, for a solution file its solver and success. ``--urdf-out PATH`` writes the arm's embedded
 URDF text back out, atomically; an arm without one (a chain) is bad input.
 
@@ -24,9 +24,9 @@ from typing import Annotated, Any
 import typer
 from rich.table import Table
 
-from dcmik_cli.arms import Arm, resolve_urdf_path, urdf_arm
 from dcmik_cli.cli.common import console, fail, summary_table, validation_rows
 from dcmik_cli.errors import DcmikError
+from dcmik_cli.geometry.arms import Arm, resolve_urdf_path, urdf_arm
 from dcmik_cli.io import atomic_path, command_files
 
 
@@ -57,7 +57,7 @@ def arm_rows(arm: Arm) -> list[tuple[str, Any]]:
 def _parquet(path: Path) -> tuple[Arm | None, list[tuple[str, Any]]]:
     import pyarrow.parquet as pq
 
-    from dcmik_cli.datasets import read_arm, read_meta
+    from dcmik_cli.data.datasets import read_arm, read_meta
 
     meta = read_meta(path)
     assert meta is not None
@@ -86,8 +86,8 @@ def _solver_rows(meta: dict[str, Any]) -> list[tuple[str, Any]]:
 
 
 def _json(path: Path) -> tuple[Arm | None, list[tuple[str, Any]]]:
-    from dcmik_cli.datasets import read_arm
-    from dcmik_cli.targets import _json_rows, json_meta
+    from dcmik_cli.data.datasets import read_arm
+    from dcmik_cli.data.targets import _json_rows, json_meta
 
     meta = json_meta(path)
     rows_data = _json_rows(path, "info")
@@ -99,7 +99,7 @@ def _json(path: Path) -> tuple[Arm | None, list[tuple[str, Any]]]:
 
 
 def _csv(path: Path) -> tuple[Arm | None, list[tuple[str, Any]]]:
-    from dcmik_cli.targets import read_table
+    from dcmik_cli.data.targets import read_table
 
     table = read_table(path, "info")
     return None, [
@@ -117,8 +117,8 @@ def _count(value: Any) -> str:
 
 
 def _checkpoint(path: Path) -> tuple[Arm, list[tuple[str, Any]]]:
-    from dcmik_cli.checkpoint import read_checkpoint_dict
-    from dcmik_cli.model import ModelConfig
+    from dcmik_cli.learning.checkpoint import read_checkpoint_dict
+    from dcmik_cli.learning.model import ModelConfig
 
     d = read_checkpoint_dict(path)
     arm = Arm.from_json(d["arm"])
@@ -170,8 +170,8 @@ def _soft(path: Path) -> tuple[Arm, list[tuple[str, Any]]]:
     """A soft arm's spec: its arm and its rod at rest with slack tendons (the sag under its weight)."""
     import numpy as np
 
-    from dcmik_cli.arms.soft import soft_arm_from_file
-    from dcmik_cli.cosserat import tip_frames
+    from dcmik_cli.geometry.arms.soft import soft_arm_from_file
+    from dcmik_cli.geometry.cosserat import tip_frames
 
     arm = soft_arm_from_file(path)
     p, _ = tip_frames(arm.spec, np.asarray(arm.lower)[None])
@@ -200,7 +200,7 @@ def describe(
         if not Path(path).is_file():
             raise DcmikError(f"file not found: {path}")
         if suffix == ".json":
-            from dcmik_cli.soft_spec import is_soft_spec_file
+            from dcmik_cli.geometry.soft_spec import is_soft_spec_file
 
             if is_soft_spec_file(path):
                 return _soft(Path(path))

@@ -1,11 +1,11 @@
 """The command line of measured arms and plants (issue 11), called from small hooks in ``gen-data``,
 ``solve`` and ``eval`` so that those modules stay as they are (the plant, the pose source and the
-measured arm of a solve are resolved by :mod:`dcmik_cli.application`).
+measured arm of a solve are resolved by :mod:`dcmik_cli.application.service`).
 
 - ``dcmik gen-data --measurements FILE [--lower L,...] [--upper U,...] [--arm-length M]``: a dataset of
-  a ``measured`` arm (:mod:`dcmik_cli.measurements`).
+  a ``measured`` arm (:mod:`dcmik_cli.data.measurements`).
 - ``--plant SPEC [--plant-ee-link LINK]`` of ``solve`` and ``eval``: the pose source of the loop
-  (:mod:`dcmik_cli.plants`).
+  (:mod:`dcmik_cli.solving.plants`).
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ def gen_measured(
     flags typed, which do not apply: every measured row is written, in file order)."""
     import time
 
-    from dcmik_cli.measurements import check_arm_length, read_measurements, write_measured_dataset
+    from dcmik_cli.data.measurements import check_arm_length, read_measurements, write_measured_dataset
 
     if given:
         fail(

@@ -10,8 +10,7 @@ import numpy as np
 import typer
 from rich.table import Table
 
-from dcmik_cli import distributed
-from dcmik_cli.application import (
+from dcmik_cli.application.service import (
     ArmChoice,
     Progress,
     SolveOutcome,
@@ -22,7 +21,6 @@ from dcmik_cli.application import (
     run_solve,
     with_tool_rig,
 )
-from dcmik_cli.arms import Arm
 from dcmik_cli.cli.common import (
     ThreadsOption,
     console,
@@ -37,14 +35,16 @@ from dcmik_cli.cli.common import (
     summary_table,
 )
 from dcmik_cli.cli.measured import plant_rows
+from dcmik_cli.data.measurements import MoveLog, append_measurements, check_move_log
 from dcmik_cli.errors import render
+from dcmik_cli.geometry.arms import Arm
+from dcmik_cli.geometry.units import DEFAULT_POS_TOL_M, pose9_to_metres
 from dcmik_cli.io import check_output, command_files
-from dcmik_cli.measurements import MoveLog, append_measurements, check_move_log
-from dcmik_cli.plants.base import PlantConfig
-from dcmik_cli.solutions import check_solution_path, solution_outputs, write_solutions, write_trace
-from dcmik_cli.solvers import SOLVERS, SolveConfig, largest_joint_step
-from dcmik_cli.tool import TOOL_HELP, parse_tool
-from dcmik_cli.units import DEFAULT_POS_TOL_M, pose9_to_metres
+from dcmik_cli.learning import distributed
+from dcmik_cli.solving.plants.base import PlantConfig
+from dcmik_cli.solving.solutions import check_solution_path, solution_outputs, write_solutions, write_trace
+from dcmik_cli.solving.solvers import SOLVERS, SolveConfig, largest_joint_step
+from dcmik_cli.solving.tool import TOOL_HELP, parse_tool
 
 
 @command_files(
@@ -154,7 +154,7 @@ def solve(
     if measurements_out is not None and plant is None:
         fail("--measurements-out records the moves of --plant: give --plant")
     if model is None and chain is None and urdf is None and data is None and plant is not None:
-        from dcmik_cli.plants import plant_arm
+        from dcmik_cli.solving.plants import plant_arm
 
         if plant_arm(plant) is not None:  # a soft arm's spec: the arm of a model-free method (fd)
             data = Path(plant)

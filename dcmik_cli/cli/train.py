@@ -14,7 +14,6 @@ from typing import Annotated, Any
 
 import typer
 
-from dcmik_cli import distributed
 from dcmik_cli.cli.common import (
     ThreadsOption,
     console,
@@ -26,9 +25,10 @@ from dcmik_cli.cli.common import (
     summary_table,
     validation_rows,
 )
+from dcmik_cli.geometry.units import pose_error_text
 from dcmik_cli.io import check_output, command_files
-from dcmik_cli.training import TrainConfig, TrainingInterrupted, train_model
-from dcmik_cli.units import pose_error_text
+from dcmik_cli.learning import distributed
+from dcmik_cli.learning.training import TrainConfig, TrainingInterrupted, train_model
 
 
 @command_files(inputs=["data", "init_from", "prior"], outputs=["out"])

@@ -2,12 +2,12 @@
 200 rows a call) and the bench's 1,000 Panda lm targets (bench settings), on make bench's Panda model.
 
 Each folder holds a ``fastkin.cpp`` and the ``fastcell.cpp`` it includes; the script builds each under
-its own library name (``dcmik_fastkin_A`` / ``_B``) and points ``dcmik_cli.fastkin`` at one or the other
+its own library name (``dcmik_fastkin_A`` / ``_B``) and points ``dcmik_cli.kernels.fastkin`` at one or the other
 between calls, so both meet the same spells of a shared host (separate processes disagreed by 50 %).
 The rest of dcmik (the pool's fastcell kernels included) is the checkout's. Run from the repository root:
 
-    mkdir -p /tmp/srcA && git show c1571e8:dcmik_cli/fastkin.cpp > /tmp/srcA/fastkin.cpp \\
-      && git show c1571e8:dcmik_cli/fastcell.cpp > /tmp/srcA/fastcell.cpp
+    mkdir -p /tmp/srcA && git show c1571e8:dcmik_cli/kernels/fastkin.cpp > /tmp/srcA/fastkin.cpp \\
+      && git show c1571e8:dcmik_cli/kernels/fastcell.cpp > /tmp/srcA/fastcell.cpp
     OMP_NUM_THREADS=1 PYTHONPATH=. .venv/bin/python reports/bench/issue21/ab_jacobian.py /tmp/srcA dcmik_cli
 """
 
@@ -18,9 +18,10 @@ from pathlib import Path
 
 import torch
 
-from dcmik_cli import fastcell, fastkin
-from dcmik_cli.arms import urdf_arm
-from dcmik_cli.solvers import SolveConfig, fast_exact, solve
+from dcmik_cli.kernels import fastcell
+from dcmik_cli.kernels import fastkin
+from dcmik_cli.geometry.arms import urdf_arm
+from dcmik_cli.solving.solvers import SolveConfig, fast_exact, solve
 from pipelines.bench import load_model
 from pipelines.bench_ik import evaluate, make_targets
 from pipelines.bench_settings import PANDA_EE, PANDA_SETTINGS, PANDA_URDF, TARGET_SEED

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import torch
 
-from dcmik_cli.arms import urdf_arm
+from dcmik_cli.geometry.arms import urdf_arm
 from pipelines.bench_anchors import rtb_solver, ur5_arm
 from pipelines.bench_ik import TIGHT_POS_M, TIGHT_ROT, bench_solvers, dcmik_solver, make_targets
 from pipelines.bench_latency import latency_rows

@@ -15,8 +15,8 @@ from pathlib import Path
 
 import torch
 
-from dcmik_cli.arms import urdf_arm
-from dcmik_cli.solvers import fast_exact
+from dcmik_cli.geometry.arms import urdf_arm
+from dcmik_cli.solving.solvers import fast_exact
 from pipelines.bench import load_model
 from pipelines.bench_anchors import rtb_solver
 from pipelines.bench_ik import bench_solvers, dcmik_solver, make_targets

@@ -15,8 +15,8 @@ from pathlib import Path
 import torch
 
 import pipelines.bench_latency as bench
-from dcmik_cli.api import IK
-from dcmik_cli.arms import urdf_arm
+from dcmik_cli.application.api import IK
+from dcmik_cli.geometry.arms import urdf_arm
 from pipelines.bench_anchors import ur5_arm
 from pipelines.bench_settings import PANDA_SETTINGS, UR5_SETTINGS
 

@@ -1,5 +1,5 @@
 """One Panda target per call near a solution (a 0.05 rad offset), 100 calls: CPU ms per call of
-``dcmik_cli.solvers.solve`` (the core) and of ``IK.solve`` (min of 3 rounds), then, with an argument
+``dcmik_cli.solving.solvers.solve`` (the core) and of ``IK.solve`` (min of 3 rounds), then, with an argument
 (a pstats sort key), IK.solve's cProfile. Run from the repository root:
 
     OMP_NUM_THREADS=1 .venv/bin/python reports/bench/issue21/profile_call.py tottime
@@ -13,9 +13,9 @@ import time
 import numpy as np
 import torch
 
-from dcmik_cli.api import IK
-from dcmik_cli.arms import urdf_arm
-from dcmik_cli.solvers import SolveConfig, solve
+from dcmik_cli.application.api import IK
+from dcmik_cli.geometry.arms import urdf_arm
+from dcmik_cli.solving.solvers import SolveConfig, solve
 
 torch.set_num_threads(1)
 arm = urdf_arm("franka_panda/panda.urdf", ee_link="panda_hand")

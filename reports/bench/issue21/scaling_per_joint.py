@@ -7,7 +7,7 @@ the bench's 40 -> 80 joints ratio (goal <= 2.2x) has anything superlinear in it.
 
 import torch
 
-from dcmik_cli.arms import chain_arm
+from dcmik_cli.geometry.arms import chain_arm
 from pipelines.bench import TARGET_SEED, seconds_per_iteration
 from pipelines.bench_ik import make_targets
 

@@ -1,0 +1,412 @@
+"""The exact and lm solves in one compiled call (``fastkin.cpp``'s ``exact_solve``, ``lm_solve``): what
+:func:`loop.solve` does with ``--method exact`` or ``lm``, for every target and all its starts,
+without a Python loop.
+
+They run where the loop would only dispatch small torch operators around the arm's own kinematics:
+on the arm's kinematics (no plant), on the CPU, without traces, with compiled kinematics
+(:mod:`dcmik_cli.kernels.fastkin`). ``lm`` besides needs a gated model (``dcm``, ``lstm``) whose Jacobian the
+loop takes in forward mode, with feedback and one model step per measurement (``inner_steps = 1``),
+any ``jacobian_every`` and ``start_pool`` (the loop ranks the pool; the API's per-call path takes
+neither): the kernel runs that model's equations itself, row by row. Everything else, and
+``DCMIK_FASTKIN=0``, takes the loop, which is the reference: tests/test_fastkin.py and
+tests/test_fast_lm.py hold the two to the same answers.
+
+:func:`plain_kernel` is the exact solve of :func:`exact_solve` on numpy arrays through the plain library
+(:func:`dcmik_cli.kernels.fastkin.plain_library`), where :func:`plain_eligible` (wherever :func:`eligible` sends an
+exact solve to the kernel): :mod:`dcmik_cli.solving.solvers.plain` runs it, after the loop's checks, so that such a
+solve imports no torch; it declines (``None``) where the loop would pad its curves differently.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import time
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from dcmik_cli.geometry.kinematics import full_turn_joints, nearest_equivalent, nearest_equivalent_array
+from dcmik_cli.kernels import fastkin
+from dcmik_cli.lazytorch import torch
+from dcmik_cli.solving.solvers.config import PAD_LIMIT, RESTART_STREAM, STALL_GAIN, STALL_REL, SolveConfig, SolveResult
+
+if TYPE_CHECKING:
+    from collections.abc import Callable
+
+    from torch import Tensor
+
+# lm: the kernel evaluates the model one row at a time, the loop all rows in one batched pass per
+# iteration; the loop's fixed cost per iteration is paid back past about this many targets (bench
+# settings, Panda, 1 thread: 64 targets 0.73 s kernel vs 0.99 s loop, 300 targets 3.7 s vs 2.4 s)
+LM_MAX_TARGETS = 128
+# ... unless its Jacobians are few: taken afresh at most every this many accepted steps (Broyden between),
+# the loop's fixed cost per iteration outweighs the kernel's row-at-a-time Jacobians at any size (bench
+# settings with a start pool of 4,096, Panda, 1,000 validation targets, 1 thread, CPU s: K = 6 kernel
+# 1.15 vs loop 1.45; K = 3 1.64 vs 1.51; K = 2 2.35 vs 1.85)
+LM_KERNEL_EVERY = 5
+
+
+# The SolveConfig fields the kernels were written for: each is read by them, checked in `eligible`, or
+# read by neither loop for exact and lm. A field added since that exact or lm reads (its setting names
+# the method, or no method) is unknown here, and their solves take the loop, which reads every field:
+# a new setting stays one field (docs/design.md §9.3), never ignored; teaching the kernels one adds it.
+KERNEL_FIELDS = frozenset({
+    "method", "iterations", "eta", "momentum", "feedback", "gamma_pos", "gamma_rot", "damping", "step_cap", "lock",
+    "restarts", "pos_tol", "rot_tol", "seed", "trace", "trace_q", "rot_weight", "metric_every", "patience",
+    "position_only", "jacobian_every", "lazy_restarts", "inner_steps", "stall_iterations", "start_pool",
+    "plant_policy", "max_moves",  # read by the policy around the loop (model_first.py), never with a plant inside
+})  # fmt: skip
+
+
+@functools.lru_cache(maxsize=64)
+def unknown_fields(config_type: type, method: str) -> tuple[str, ...]:
+    """The fields of ``config_type`` that ``method`` reads and the kernels do not know."""
+    return tuple(
+        f.name
+        for f in dataclasses.fields(config_type)
+        if f.name not in KERNEL_FIELDS and (not f.metadata.get("methods") or method in f.metadata["methods"])
+    )
+
+
+def device_type(device: Any) -> str:
+    """``"cpu"`` or ``"cuda"`` of a ``torch.device`` or its name, without importing torch."""
+    return str(getattr(device, "type", device)).split(":")[0]
+
+
+def eligible(arm: Any, config: SolveConfig, device: Any, pose_source: Any, model: Any = None, targets: int = 1) -> bool:
+    """Whether :func:`exact_solve` can run this solve (of ``targets`` targets)."""
+    if not _kernel_settings(config, device, pose_source):
+        return False
+    few = targets <= LM_MAX_TARGETS or config.jacobian_every >= LM_KERNEL_EVERY
+    if config.method == "lm" and (not few or model_tensors(model, arm.dof, config) is None):
+        return False
+    return fastkin.ops() is not None and fastkin.chain_tensor(arm) is not None
+
+
+def _kernel_settings(config: SolveConfig, device: Any, pose_source: Any) -> bool:
+    """What :func:`eligible` and :func:`plain_eligible` ask of the settings alike."""
+    if config.method not in ("exact", "lm") or pose_source is not None or config.trace:
+        return False
+    return device_type(device) == "cpu" and not unknown_fields(type(config), config.method)
+
+
+def plain_eligible(arm: Any, config: SolveConfig, device: Any, pose_source: Any) -> bool:
+    """Whether :func:`plain_kernel` runs this solve: an exact solve that :func:`eligible` would send to the
+    kernel, with the plain library in place of the extension (the same source and flags)."""
+    if config.method != "exact" or not _kernel_settings(config, device, pose_source):
+        return False
+    return fastkin.plain_library() is not None and fastkin.chain_array(arm) is not None
+
+
+def model_tensors(model: Any, dof: int, config: SolveConfig) -> list[Tensor] | None:
+    """The kernel's description of an lm solve's model: ``[W1, b1, P1, V1, W2, b2, P2, V2, Wo, bo,
+    in_mean, in_std, out_std]`` (``V`` empty for the LSTM), or ``None`` where the loop must run it."""
+    if not (config.feedback and config.inner_steps == 1):
+        return None
+    if not _gated(model) or dof % model.config.step_width or model.jacobian_mode(dof) != "forward":
+        return None
+    return _net_tensors(model)
+
+
+def _gated(model: Any) -> bool:
+    from dcmik_cli.learning.model import PoseModel
+    from dcmik_cli.learning.recurrent.gated import GatedCell
+
+    return isinstance(model, PoseModel) and isinstance(model.cell, GatedCell)
+
+
+def pool_forward(model: Any, dof: int) -> Callable[[Tensor], Tensor] | None:
+    """``model``'s forward pass ``q (M, dof) -> (M, 9)`` float64 through fastcell's kernel (``gated_forward_rows``:
+    PoseModel.forward within float32 rounding, in cached blocks of rows, the activations a rational fit),
+    for lm's start pool; ``None`` where the model's own pass must run it (no kernel, not a gated CPU model)."""
+    from dcmik_cli.kernels import fastcell
+
+    if not _gated(model) or dof % model.config.step_width or fastcell.ops() is None:
+        return None
+    net = _net_tensors(model)
+    if net is None or model.out_mean.device.type != "cpu":
+        return None
+    out_mean = model.out_mean.detach()
+    return lambda q: fastcell.ops().gated_forward_rows(q, net, out_mean)
+
+
+def pool_rank() -> Callable[[Tensor, Tensor, Tensor, int], Tensor] | None:
+    """fastcell's ranking of lm's start pool (``pool_rank``: :func:`~dcmik_cli.solving.starts.pool_starts`'
+    ``rank``, CPU tensors), or ``None`` without the kernels (the distance matrix and topk then rank it)."""
+    from dcmik_cli.kernels import fastcell
+
+    return None if fastcell.ops() is None else fastcell.ops().pool_rank
+
+
+def _net_tensors(model: Any) -> list[Tensor] | None:
+    params = [*model.cell.params(model), model.in_mean, model.in_std, model.out_std]
+    dtype = params[0].dtype  # type: ignore[union-attr]
+    if dtype not in (torch.float32, torch.float64):
+        return None
+    out = [torch.empty(0, dtype=dtype) if p is None else p.detach() for p in params]
+    if any(p.device.type != "cpu" or p.dtype != dtype for p in out):
+        return None
+    return out
+
+
+@functools.lru_cache(maxsize=64)
+def _full_turns(arm: Any) -> bool:
+    """Whether a joint's range spans a full turn (:func:`~dcmik_cli.geometry.kinematics.nearest_equivalent`)."""
+    return any(full_turn_joints(arm))
+
+
+@functools.lru_cache(maxsize=64)
+def _limits_array(arm: Any) -> tuple[np.ndarray, np.ndarray]:
+    lo, hi = arm.limits()
+    return np.ascontiguousarray(lo, dtype=np.float64), np.ascontiguousarray(hi, dtype=np.float64)
+
+
+@functools.lru_cache(maxsize=64)
+def _limits(arm: Any) -> tuple[Tensor, Tensor]:
+    lo, hi = arm.limits()
+    return torch.as_tensor(lo, dtype=torch.float64), torch.as_tensor(hi, dtype=torch.float64)
+
+
+@functools.lru_cache(maxsize=256)
+def _settings(arm: Any, config: SolveConfig) -> tuple[Tensor, ...]:
+    """The kernel's per-call constants as tensors (:func:`_settings_arrays`)."""
+    return tuple(torch.from_numpy(a) for a in _settings_arrays(arm, config))
+
+
+@functools.lru_cache(maxsize=256)
+def _settings_arrays(arm: Any, config: SolveConfig) -> tuple[np.ndarray, ...]:
+    """The kernel's per-call constants ``(free, weights, gains, fparams, iparams)``, C-contiguous arrays
+    made once per arm and settings (both frozen and hashable), with the loop's own constants (the stall
+    stop's ``STALL_GAIN`` and ``STALL_REL``, ``RESTART_STREAM``, ``PAD_LIMIT``)."""
+    free = np.ones(arm.dof, dtype=np.bool_)
+    free[list(config.lock)] = False
+    w = np.full(9, 0.0 if config.position_only else float(config.rot_weight))
+    w[:3] = 1.0
+    gains = np.full(9, float(config.gamma_rot))
+    gains[:3] = config.gamma_pos
+    fparams = [config.damping, config.pos_tol, config.rot_tol, STALL_GAIN, STALL_REL, config.position_only]
+    iparams = [
+        config.lazy_restarts,
+        0,  # the number of targets: an argument of the call
+        config.restarts + 1,
+        config.iterations,
+        config.patience,
+        config.stall_iterations,
+        config.seed,
+        RESTART_STREAM,
+        0,  # the first target's index: an argument of the call
+        PAD_LIMIT,
+        config.jacobian_every,  # lm (the API's per-call path reads the first ten)
+    ]
+    return (
+        free,
+        w,
+        gains,
+        np.array([float(v) for v in fparams], dtype=np.float64),
+        np.array([int(v) for v in iparams], dtype=np.int64),
+    )
+
+
+def exact_solve(
+    arm: Any,
+    config: SolveConfig,
+    targets: Tensor,
+    base: Tensor,
+    first_target: int,
+    t0: float,
+    model: Any = None,
+    pool: Tensor | None = None,
+    pool_offset: int = 0,
+) -> SolveResult:
+    """The solve of ``targets (N, 9)`` from the base starts ``base (N or 1, dof)`` (projected onto the
+    limits in the kernel), restarts drawn from the loop's streams; ``model``: lm's (``eligible``);
+    ``pool``: lm's ranked start pool ``(N, keep, dof)`` (the loop's ``start_pool``), restart ``k``'s
+    ``a``-th beginning from member ``k - pool_offset + restarts · a``."""
+    free, weights, gains, fparams, iparams = _settings(arm, config)
+    lower, upper = _limits(arm)
+    args = (fastkin.chain_tensor(arm), targets, base, lower, upper, free, weights, gains, fparams, iparams)
+    if config.method == "lm":
+        net = model_tensors(model, arm.dof, config)
+        assert net is not None
+        out = fastkin.ops().lm_solve(*args, targets.shape[0], first_target, net, pool, pool_offset)
+    else:
+        out = fastkin.ops().exact_solve(*args, targets.shape[0], first_target)
+    q, pose, pos_err, rot_err, iterations, restart, queries, converged, stalled, curve, trace = (t.numpy() for t in out)
+    if _full_turns(arm):  # as the loop does: whole turns moved to the equivalent nearest the start
+        start = torch.minimum(torch.maximum(base, lower), upper)
+        q = nearest_equivalent(arm, torch.from_numpy(q), start).numpy()
+    return SolveResult(
+        q=q,
+        pose=pose,
+        pos_err=pos_err,
+        rot_err=rot_err,
+        iterations=iterations,
+        converged=converged,
+        mse_curve=curve,
+        trace_mse=trace,
+        seconds=time.perf_counter() - t0,
+        restart=restart,
+        plant_queries=queries,
+        stalled=stalled,
+    )
+
+
+def plain_kernel(
+    arm: Any, config: SolveConfig, targets: np.ndarray, base: np.ndarray, first_target: int, t0: float
+) -> SolveResult | None:
+    """:func:`exact_solve` of ``targets (N, 9)`` from ``base (N or 1, dof)`` (C-contiguous float64) through
+    the plain library, on numpy arrays; ``None`` where the loop must run it (curves longer than it pads).
+    Checked first by :func:`dcmik_cli.solving.solvers.plain.solve_plain`, as the loop checks."""
+    from dcmik_cli.lazytorch import num_threads
+
+    z, (N, dof, T) = targets, (len(targets), arm.dof, config.iterations)
+    L = T + 1
+    if L > PAD_LIMIT:
+        return None
+    free, weights, gains, fparams, iparams = _settings_arrays(arm, config)
+    lo, hi = _limits_array(arm)
+    f, n, t = np.empty(N * (dof + 11)), np.empty(N * 5, dtype=np.int64), np.empty(L * (N + 1))
+    rc = fastkin.plain_library().dcmik_exact_solve_nine(
+        fastkin.chain_array(arm).ctypes.data,
+        dof,
+        z.ctypes.data,
+        N,
+        base.ctypes.data,
+        len(base),
+        *(a.ctypes.data for a in (lo, hi, free, weights, gains, fparams, iparams)),
+        first_target,
+        num_threads(),
+        f.ctypes.data,
+        n.ctypes.data,
+        t.ctypes.data,
+        L,
+    )
+    if rc != 0:
+        return None
+    result = buffers_result(f, n, t, N, dof, L, t0)
+    if _full_turns(arm):  # as exact_solve does: whole turns moved to the equivalent nearest the start
+        result.q = nearest_equivalent_array(arm, result.q, np.minimum(np.maximum(base, lo), hi))
+    return result
+
+
+def buffers_result(f: np.ndarray, n: np.ndarray, t: np.ndarray, N: int, dof: int, L: int, t0: float) -> SolveResult:
+    """The plain C solves' outputs as a :class:`SolveResult` (views, no copies): ``f`` float64 = ``q (N, dof)``,
+    ``pose (N, 9)``, ``pos_err (N)``, ``rot_err (N)``, then whatever the caller asked for besides; ``n`` int64 =
+    iterations, restart, plant queries, converged, stalled (``N`` each); ``t`` = the curve (``L``), then each
+    target's (``L, N``)."""
+    a, b = N * dof, N * (dof + 9)
+    return SolveResult(
+        q=f[:a].reshape(N, dof),
+        pose=f[a:b].reshape(N, 9),
+        pos_err=f[b : b + N],
+        rot_err=f[b + N : b + 2 * N],
+        iterations=n[:N],
+        converged=n[3 * N : 4 * N].astype(bool),
+        mse_curve=t[:L],
+        trace_mse=t[L:].reshape(L, N),
+        seconds=time.perf_counter() - t0,
+        restart=n[N : 2 * N],
+        plant_queries=n[2 * N : 3 * N],
+        stalled=n[4 * N : 5 * N].astype(bool),
+    )
+
+
+class MetresSolve:
+    """One solve's fixed work, done once (:func:`dcmik_cli.application.service.fast_solver` makes it for the API):
+    the kernel's arrays for ``arm`` and a finished ``config``, so that a call allocates its outputs and
+    makes one compiled call (``fastkin.cpp``'s ``dcmik_exact_solve_metres`` through :mod:`ctypes`: no
+    dispatcher, no tensors): poses in metres and quaternions in, checked and solved, joints and achieved
+    poses in metres and quaternions out.
+
+    ``checks`` are the reference path's refusals and warnings that the kernel tests (:mod:`dcmik_cli.geometry.units`'
+    finite and bounded numbers and non-zero quaternions, :func:`~dcmik_cli.data.targets.check_reach`'s reach,
+    :func:`~dcmik_cli.solving.solutions.check_start`'s limits): where any would speak, the call returns ``None``
+    and the caller takes the reference path, which says it. :func:`make` is ``None`` where the kernel
+    cannot run the settings (curves longer than the loop pads, no compiled library).
+    """
+
+    def __init__(
+        self, arm: Any, config: SolveConfig, base: np.ndarray, checks: tuple[float, ...], kernel: Any, model: Any = None
+    ) -> None:
+        import ctypes
+
+        free, weights, gains, fparams, iparams = _settings(arm, config)
+        lower, upper = _limits(arm)
+        self.arm, self.config, self.dof = arm, config, arm.dof
+        self.base = np.ascontiguousarray(np.asarray(base, dtype=np.float64).reshape(1, arm.dof))
+        self.length = config.iterations + 1  # the curves' length (make: at most PAD_LIMIT)
+        self._keep = [  # the fixed arrays, alive as long as their addresses are used
+            np.ascontiguousarray(t.numpy() if isinstance(t, torch.Tensor) else t)
+            for t in (
+                fastkin.chain_tensor(arm),
+                lower,
+                upper,
+                free.numpy(),
+                weights,
+                gains,
+                fparams,
+                iparams,
+                np.asarray(full_turn_joints(arm), dtype=np.bool_),
+                np.asarray(checks, dtype=np.float64),
+            )
+        ]
+        chain, lo, hi, fr, w, g, fp, ip, turns, ch = (a.ctypes.data for a in self._keep)
+        self._kernel = kernel
+        self._before = (chain, arm.dof)
+        self._fixed = (lo, hi, fr, w, g, fp, ip, turns, ch)
+        i64, ptr = ctypes.c_int64, ctypes.c_void_p
+        kernel.restype = i64
+        argtypes = [ptr, i64, ptr, i64, i64, ptr, i64, *[ptr] * 9, ptr, ptr, ptr, i64]
+        self._after: tuple[Any, ...] = ()
+        if config.method == "lm":  # dcmik_lm_solve_metres: the model's 13 arrays and [B, C, w, float32]
+            net = model_tensors(model, arm.dof, config)
+            assert net is not None
+            arrays = [np.ascontiguousarray(t.numpy()) for t in net]
+            self._keep += arrays
+            self._net = (ctypes.c_void_p * 13)(*[a.ctypes.data if a.size else None for a in arrays])
+            c = model.config
+            self._dims = np.array([c.blocks, c.cells, c.step_width, net[0].dtype == torch.float32], dtype=np.int64)
+            self._after = (ctypes.cast(self._net, ptr), self._dims.ctypes.data)
+            argtypes += [ptr, ptr]
+        kernel.argtypes = argtypes  # (one function object per name: set whole, never appended to)
+
+    @classmethod
+    def make(
+        cls, arm: Any, config: SolveConfig, base: np.ndarray, checks: tuple[float, ...], model: Any = None
+    ) -> MetresSolve | None:
+        """``model``: lm's (:func:`eligible`)."""
+        kernel = fastkin.c_function("dcmik_lm_solve_metres" if config.method == "lm" else "dcmik_exact_solve_metres")
+        if kernel is None or config.iterations + 1 > PAD_LIMIT:
+            return None
+        if config.method == "lm" and (config.jacobian_every != 1 or config.start_pool):  # the loop's own
+            return None
+        return cls(arm, config, base, checks, kernel, model)
+
+    def __call__(self, poses: np.ndarray, start: np.ndarray | None) -> tuple[SolveResult, Any, Any] | None:
+        """``(result, xyzquat (N, 7), targets (N, 9))`` of ``poses (N, 3 | 7)`` (C-contiguous float64)
+        from ``start`` (``(R, dof)`` likewise, R = 1 or N; ``None``: the default start), or ``None`` where
+        a check speaks."""
+        t0 = time.perf_counter()
+        base = self.base if start is None else start
+        N, d, L = len(poses), self.dof, self.length
+        f, n, t = np.empty(N * (d + 27)), np.empty(N * 5, dtype=np.int64), np.empty(L * (N + 1))
+        rc = self._kernel(
+            *self._before,
+            poses.ctypes.data,
+            N,
+            poses.shape[1],
+            base.ctypes.data,
+            len(base),
+            *self._fixed,
+            f.ctypes.data,
+            n.ctypes.data,
+            t.ctypes.data,
+            L,
+            *self._after,
+        )
+        if rc != 0:
+            return None
+        c = N * (d + 11)
+        xyzquat, targets = f[c : c + 7 * N], f[c + 7 * N :]
+        return buffers_result(f, n, t, N, d, L, t0), xyzquat.reshape(N, 7), targets.reshape(N, 9)

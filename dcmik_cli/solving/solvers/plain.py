@@ -1,0 +1,63 @@
+"""The compiled exact solve without torch (issue 21's start-up): what :func:`dcmik_cli.solving.solvers.loop.solve`
+does, where it would hand an exact solve to its kernel (:func:`~dcmik_cli.solving.solvers.fast_exact.eligible`), on
+numpy arrays and the plain compiled library (:func:`~dcmik_cli.solving.solvers.fast_exact.plain_kernel`).
+
+:func:`solve_plain` makes the loop's checks first, in the loop's order and with its words (the method,
+the kinematics, the lock, the targets' and the start's shapes and values, the memory), then the kernel's
+solve; the application layer (:func:`dcmik_cli.application.service.solve_sharded`) calls it before the loop, which
+runs wherever it answers ``None``. tests/test_startup.py holds its files to the torch path's, byte for byte.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from dcmik_cli.limits import check_memory
+from dcmik_cli.solving.solvers import fast_exact
+from dcmik_cli.solving.solvers.config import SolveConfig, SolveResult
+from dcmik_cli.solving.solvers.loop import check_request, solve_bytes, solve_size
+from dcmik_cli.solving.solvers.ops import as_rows
+from dcmik_cli.solving.starts import default_start
+
+
+def check_solve(arm: Any, config: SolveConfig, model: Any, pose_source: Any, targets: int | None, device: Any) -> None:
+    """What a solve of ``targets`` targets refuses before it reads them (``None``: the memory left to each
+    solve of a sequence): :func:`~dcmik_cli.solving.solvers.loop.check_request`, then the memory. The application
+    layer asks it before its progress bar is drawn, so that a refusal leaves stdout empty."""
+    check_request(arm, config, model, pose_source)
+    if targets is not None:
+        rows = targets * (config.restarts + 1)
+        check_memory(solve_bytes(arm, rows, config, model), solve_size(targets, config), device)
+
+
+def solve_plain(
+    arm: Any,
+    targets: np.ndarray,
+    config: SolveConfig,
+    model: Any = None,
+    start: np.ndarray | None = None,
+    device: Any = "cpu",
+    on_iteration: Callable[[int, int], None] | None = None,
+    pose_source: Any = None,
+    first_target: int = 0,
+) -> SolveResult | None:
+    """:func:`~dcmik_cli.solving.solvers.loop.solve`'s answer (its arguments, numpy ``targets (N, 9)`` and ``start``)
+    through the plain library, or ``None`` where the loop must run it: not :func:`fast_exact.plain_eligible`
+    (``model``, which exact does not use, counts in the memory estimate), or curves longer than it pads.
+    ``on_iteration`` is called once at the end, as the loop calls it after its compiled solve."""
+    if not fast_exact.plain_eligible(arm, config, device, pose_source):
+        return None
+    t0 = time.perf_counter()
+    check_request(arm, config, model, pose_source)
+    z = np.ascontiguousarray(as_rows(targets, 9, None, "targets"))
+    N = len(z)
+    check_memory(solve_bytes(arm, N * (config.restarts + 1), config, model), solve_size(N, config), "cpu")
+    base = default_start(arm)[None] if start is None else as_rows(start, arm.dof, N, "start")
+    result = fast_exact.plain_kernel(arm, config, z, np.ascontiguousarray(base), first_target, t0)
+    if result is not None and on_iteration is not None:
+        on_iteration(config.iterations, 0)
+    return result
