@@ -201,7 +201,7 @@ def render(res: dict[str, Any]) -> str:
     if latency:
         L += ["## Single-call latency", ""]
         L += [
-            "One target per call through each library's Python API (`dcmik_cli.application.api.IK.solve`, roboticstoolbox's "
+            "One target per call through each library's Python API (`dcmik_cli.IK.solve`, roboticstoolbox's "
             "`ETS.ik_LM`, pinocchio's damped least-squares loop), CPU time (`time.process_time`) per call over "
             f"{latency[0]['calls']} calls taken in turns; `near`: a known solution moved by a 0.05 rad random "
             "offset, `random`: uniform within the limits (`pipelines/bench_latency.py`).",

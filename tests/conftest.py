@@ -7,9 +7,15 @@ from pathlib import Path
 
 import pytest
 import torch
+from kernels import need
 
 # The networks' and solvers' ops are small: one thread is fastest, and far faster on shared cores.
 torch.set_num_threads(1)
+
+
+def pytest_runtest_setup(item: pytest.Item) -> None:
+    for mark in item.iter_markers("kernels"):  # pytest.mark.kernels(available, why): see tests/kernels.py
+        need(*mark.args)
 
 
 @pytest.fixture(scope="session")

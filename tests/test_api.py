@@ -23,7 +23,7 @@ from dcmik_cli.solving.solvers import SolveConfig, solve
 # The README's "Python API" example, executed verbatim by test_readme_example.
 README_EXAMPLE = """\
 import numpy as np
-from dcmik_cli.application.api import IK
+from dcmik_cli import IK
 
 ik = IK.from_urdf("franka_panda/panda.urdf", ee_link="panda_hand")  # load once
 # x, y, z in metres, then the quaternion qx, qy, qz, qw: (1, 0, 0, 0) is the hand pointing down

@@ -14,12 +14,12 @@ from typing import Any
 import numpy as np
 import pytest
 
+from dcmik_cli.application import api
 from dcmik_cli.application.api import IK, ReachWarning
-from dcmik_cli.application.service import api
 from dcmik_cli.errors import DcmikError
 from dcmik_cli.kernels import fastkin
 
-pytestmark = pytest.mark.skipif(fastkin.ops() is None, reason="the compiled kernels did not build")
+pytestmark = pytest.mark.kernels(fastkin.ops() is not None, "the compiled kernels did not build")
 
 UR5 = Path(__file__).parent / "data" / "ur5.urdf"
 FIELDS = ("q", "converged", "pos_err_m", "rot_err", "xyz", "quat", "iterations")
@@ -40,9 +40,22 @@ def _near(ik: IK, n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
     return np.concatenate([xyz, quat], axis=1), np.clip(q + rng.normal(0.0, 0.05, q.shape), lo, hi)
 
 
-def _same(ik: IK, poses: Any, **kw: Any) -> api.IKSolution:
-    """The per-call path's answer, checked against the application layer's for the same call."""
-    fast = ik.solve(poses, **kw)
+def _same(ik: IK, poses: Any, fast_path: bool = True, **kw: Any) -> api.IKSolution:
+    """The per-call path's answer, checked against the application layer's for the same call; the call
+    must have taken the per-call path (a declined call would be compared with itself), or, with
+    ``fast_path=False``, must have declined it."""
+    real, calls = api.run_solve, []
+
+    def counted(*args: Any, **kwargs: Any) -> Any:
+        calls.append(1)
+        return real(*args, **kwargs)
+
+    api.run_solve = counted
+    try:
+        fast = ik.solve(poses, **kw)
+    finally:
+        api.run_solve = real
+    assert (calls == []) == fast_path, f"per-call path {'declined' if calls else 'taken'}: {sorted(kw)}"
     ref = ik._reference_solve(poses, **kw)
     for name in FIELDS:
         np.testing.assert_allclose(getattr(fast, name), getattr(ref, name), rtol=0, atol=1e-9, err_msg=name)
@@ -188,4 +201,4 @@ def test_lm_with_a_gated_model_takes_one_compiled_call(monkeypatch: pytest.Monke
         sol = ik.solve(poses[0], method="lm", start=starts[0], iterations=5)
         assert sol.q.shape == (1, arm.dof)
     # settings the kernel does not run take the application layer: the same answers still
-    _same(ik, poses, method="lm", start=starts, jacobian_every=3, iterations=10)
+    _same(ik, poses, False, method="lm", start=starts, jacobian_every=3, iterations=10)

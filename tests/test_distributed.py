@@ -163,10 +163,9 @@ def test_two_process_eval_equals_one_process(tiny_chain_model: Path, tmp_path: P
 @pytest.mark.slow
 def test_helpers_and_a_rank_that_dies(data: Path, tmp_path: Path) -> None:
     """shard / gather_rows / all_reduce_mean / barrier against numpy; then rank 1 dies in epoch 2 of a
-    training: rank 0 ends within seconds with one error line, and epoch 1's checkpoint stays."""
+    training: rank 0 notices and ends with one error line, and epoch 1's checkpoint stays."""
     out = tmp_path / "m.pt"
     r = torchrun(str(HERE), "helpers-then-die", str(tmp_path), str(data), str(out))
-    ended = time.time()
     results = json.loads((tmp_path / "helpers.json").read_text())
     for n in (0, 1, 5, 7):
         parts = [results["shard"][str(n)][r] for r in range(2)]
@@ -180,10 +179,9 @@ def test_helpers_and_a_rank_that_dies(data: Path, tmp_path: Path) -> None:
     lines = error_lines(r.stderr)
     assert len(lines) == 1, r.stderr
     assert "lost contact with another process" in lines[0] or "stopped by torchrun" in lines[0], lines
-    died = float((tmp_path / "died").read_text())
-    # half the collective timeout: ended by noticing the death, not by a collective timing out (a
-    # fixed 15 s failed on a host with load 10)
-    assert ended - died < TIMEOUT_S / 2, f"rank 0 took {ended - died:.1f} s to stop after rank 1 died"
+    # ended by noticing the death, not by a collective timing out (that message says "no answer within
+    # N s"): what the process saw, not a clock, which a loaded host stretches
+    assert (tmp_path / "died").exists() and "no answer within" not in lines[0], lines
     from dcmik_cli.learning.checkpoint import load_checkpoint
 
     assert [h["epoch"] for h in load_checkpoint(out).history] == [1]

@@ -16,7 +16,7 @@ from dcmik_cli.learning.checkpoint import load_checkpoint
 from dcmik_cli.learning.model import ModelConfig, PoseModel
 from dcmik_cli.solving.solvers import SolveConfig, fast_exact, solve
 
-pytestmark = pytest.mark.skipif(fastkin.ops() is None, reason=f"no compiled kinematics: {fastkin.build_error()}")
+pytestmark = pytest.mark.kernels(fastkin.ops() is not None, f"no compiled kinematics: {fastkin.build_error()}")
 
 
 def _model(cell: str, dof: int, step_width: int, dtype: torch.dtype = torch.float32) -> PoseModel:

@@ -55,7 +55,7 @@ def test_kernels_build_where_a_compiler_is() -> None:
     assert fast_ops(torch.zeros(1, dtype=torch.float16)) is None  # other dtypes: the pure-torch steps
 
 
-needs_kernels = pytest.mark.skipif(fastcell.ops() is None, reason="compiled kernels unavailable")
+needs_kernels = pytest.mark.kernels(fastcell.ops() is not None, "the compiled cell kernels did not build")
 
 
 @needs_kernels

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from kernels import need
 
 from dcmik_cli.geometry.arms import chain_arm, urdf_arm, urdf_arm_from_text
 from dcmik_cli.geometry.arms.pybullet import PyBulletArm
@@ -16,7 +17,7 @@ from dcmik_cli.solving.solvers import SolveConfig, solve
 from dcmik_cli.solving.starts import default_start
 from tests.test_urdf import CRUSTCRAWLER, UNSEEN_URDF
 
-pytestmark = pytest.mark.skipif(fastkin.ops() is None, reason=f"no compiled kinematics: {fastkin.build_error()}")
+pytestmark = pytest.mark.kernels(fastkin.ops() is not None, f"no compiled kinematics: {fastkin.build_error()}")
 
 ARMS = {
     "panda": lambda: urdf_arm("franka_panda/panda.urdf", ee_link="panda_hand"),
@@ -174,8 +175,7 @@ def test_the_plain_library_solves_as_the_extension_bit_for_bit(name: str, case: 
     joints) and a per-target start included."""
     from dcmik_cli.solving.solvers.plain import solve_plain
 
-    if fastkin.plain_library() is None:
-        pytest.skip(f"the plain library did not build: {fastkin.plain_error()}")
+    need(fastkin.plain_library() is not None, f"the plain library did not build: {fastkin.plain_error()}")
     arm = ARMS[name]()
     config = SolveConfig(method="exact", **{"iterations": 100, "seed": 5, **CASES[case]})
     rng = np.random.default_rng(4)
@@ -196,8 +196,7 @@ def test_the_plain_library_solves_as_the_extension_bit_for_bit(name: str, case: 
 def test_the_plain_librarys_kinematics_and_default_start_are_the_extensions() -> None:
     from dcmik_cli.solving.starts import manipulability, manipulability_array
 
-    if fastkin.plain_library() is None:
-        pytest.skip(f"the plain library did not build: {fastkin.plain_error()}")
+    need(fastkin.plain_library() is not None, f"the plain library did not build: {fastkin.plain_error()}")
     for name in ("panda", "ur5", "chain5"):
         arm = ARMS[name]()
         q = arm.sample_joints(50, np.random.default_rng(6))

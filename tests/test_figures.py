@@ -242,7 +242,7 @@ def test_eval_of_two_models_of_one_arm_writes_two_folders_and_two_curves(
 
 
 def test_report_sections_are_replaced_in_place_and_kept_by_the_paper_report(tmp_path: Path) -> None:
-    from pipelines.cells_report import replace_section
+    from pipelines.cells_common import replace_section
     from pipelines.paper_report import KEPT_SECTION
 
     readme = tmp_path / "README.md"

@@ -7,6 +7,7 @@ import warnings
 from pathlib import Path
 
 import pytest
+from kernels import need
 
 from dcmik_cli.geometry.units import parse_pose
 from tests.cli_run import dcmik_in_process
@@ -76,8 +77,7 @@ def test_a_damaged_cached_plain_library_is_built_again_and_used(
     from dcmik_cli.kernels import fastkin
 
     real = fastkin.plain_library()
-    if real is None:
-        pytest.skip(f"the plain compiled library did not build: {fastkin.plain_error()}")
+    need(real is not None, f"the plain compiled library did not build: {fastkin.plain_error()}")
     built = fastkin.plain_folder() / "libdcmik_fastkin.so"
     compiler = tmp_path / "cxx"
     compiler.write_text(f'#!/bin/sh\nfor a; do last="$a"; done\ncp "{built}" "$last"\n')

@@ -20,6 +20,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from kernels import need
 
 from dcmik_cli.cli.app import COMMANDS, command_help, load_command
 
@@ -83,8 +84,7 @@ def test_a_one_target_exact_solve_into_json_imports_no_torch_no_urdf_mesh_stack_
     """issue 21: the one-target solve of the README imports neither torch nor any of ``NOT_FOR_A_SOLVE``."""
     from dcmik_cli.kernels import fastkin
 
-    if fastkin.plain_library() is None:
-        pytest.skip(f"the plain compiled library did not build: {fastkin.plain_error()}")
+    need(fastkin.plain_library() is not None, f"the plain compiled library did not build: {fastkin.plain_error()}")
     out = tmp_path / "s.json"
     args = ["solve", "--urdf", "franka_panda/panda.urdf", "--ee-link", "panda_hand", "--method", "exact"]
     imported, _ = _imports(*args, "--pose", "0.5,0.1,0.4", "--out", str(out), heavy=("torch", *NOT_FOR_A_SOLVE))
@@ -110,8 +110,10 @@ def test_the_solve_without_torch_writes_what_the_torch_path_writes(tmp_path: Pat
 
     from dcmik_cli.kernels import fastkin
 
-    if fastkin.plain_library() is None or fastkin.ops() is None:
-        pytest.skip(f"the compiled kernels did not build: {fastkin.plain_error() or fastkin.build_error()}")
+    need(
+        not (fastkin.plain_library() is None or fastkin.ops() is None),
+        f"the compiled kernels did not build: {fastkin.plain_error() or fastkin.build_error()}",
+    )
     args = ["solve", "--urdf", "franka_panda/panda.urdf", "--ee-link", "panda_hand", "--method", "exact", *extra]
     seen = {}
     for name, plain in (("plain", "1"), ("torch", "0")):
@@ -147,8 +149,7 @@ def test_the_compiled_kernels_load_without_torchs_extension_builder() -> None:
 
     from dcmik_cli.kernels import fastcell, fastkin
 
-    if fastkin.ops() is None:
-        pytest.skip(f"the compiled kernels did not build: {fastkin.build_error()}")
+    need(fastkin.ops() is not None, f"the compiled kernels did not build: {fastkin.build_error()}")
     name = "dcmik_fastkin_probe"
     torch_folder = Path(_get_build_directory(name, False))  # made by torch's builder: removed again
     with contextlib.suppress(OSError):

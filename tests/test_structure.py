@@ -1,11 +1,13 @@
-"""The code's shape (docs/design.md §9): no module of ``dcmik_cli`` over 600 lines, and no import circle.
+"""The code's shape (docs/design.md §9): no module of ``dcmik_cli`` over 600 lines, folders that are
+layers whose imports only go down, at most eight modules at the package's top, and no import circle.
 
 The import graph is read from the source with ``ast`` (independent of what happens to be imported when
-the test runs): every ``import`` and ``from ... import`` of a ``dcmik_cli`` module, at module level or
-inside a function (a lazy import still closes a circle at run time), except under ``if TYPE_CHECKING:``
-(annotations only, never executed). An edge goes to the most specific module named: ``from
-dcmik_cli.geometry.arms import Arm`` is an edge to the package ``dcmik_cli.geometry.arms``, ``from dcmik_cli import
-distributed`` one to the module ``dcmik_cli.learning.distributed``.
+the test runs): every ``import`` and ``from ... import`` of a ``dcmik_cli`` module, at module level,
+inside a function (a lazy import still closes a circle at run time) or under ``if TYPE_CHECKING:`` (an
+annotation that needs a module above is a dependency all the same). An edge goes to the most specific
+module named: ``from dcmik_cli.geometry.arms import Arm`` is an edge to the package
+``dcmik_cli.geometry.arms``, ``from dcmik_cli.learning import distributed`` one to the module
+``dcmik_cli.learning.distributed``.
 """
 
 from __future__ import annotations
@@ -13,8 +15,13 @@ from __future__ import annotations
 import ast
 from pathlib import Path
 
+import pytest
+
 PACKAGE = Path(__file__).resolve().parents[1] / "dcmik_cli"
 MAX_LINES = 600
+# the layers, lowest first; the modules at the package's top are the core below them all
+LAYERS = ("kernels", "geometry", "data", "calibration", "learning", "solving", "application", "cli")
+MAX_TOP_MODULES = 8
 
 
 def _modules() -> dict[str, Path]:
@@ -34,8 +41,9 @@ def _is_type_checking(node: ast.If) -> bool:
     )
 
 
-def _imports(name: str, path: Path, modules: dict[str, Path]) -> set[str]:
-    """The ``dcmik_cli`` modules that ``name`` imports at run time."""
+def _imports(name: str, path: Path, modules: dict[str, Path], type_checking: bool = True) -> set[str]:
+    """The ``dcmik_cli`` modules that ``name`` imports (those under ``if TYPE_CHECKING:`` too, unless
+    ``type_checking`` is false)."""
     package = name if path.name == "__init__.py" else name.rpartition(".")[0]
     found: set[str] = set()
 
@@ -47,7 +55,7 @@ def _imports(name: str, path: Path, modules: dict[str, Path]) -> set[str]:
                 found.add(mod)
 
     def visit(node: ast.AST) -> None:
-        if isinstance(node, ast.If) and _is_type_checking(node):
+        if not type_checking and isinstance(node, ast.If) and _is_type_checking(node):
             for child in node.orelse:
                 visit(child)
             return
@@ -67,6 +75,9 @@ def _imports(name: str, path: Path, modules: dict[str, Path]) -> set[str]:
 
     visit(ast.parse(path.read_text(), filename=str(path)))
     found.discard(name)
+    # the package itself is no edge: Python loads it before any of its modules, whatever they import
+    # from it (``__version__``), and its one import (the lazy ``IK``) runs only when asked for
+    found.discard("dcmik_cli")
     return found
 
 
@@ -108,20 +119,71 @@ def _cycles(graph: dict[str, set[str]]) -> list[list[str]]:
 def test_no_module_is_longer_than_600_lines() -> None:
     lengths = {name: len(path.read_text().splitlines()) for name, path in _modules().items()}
     assert len(lengths) > 50  # the walk found the package
+    pipelines = {p.name: len(p.read_text().splitlines()) for p in (PACKAGE.parent / "pipelines").glob("*.py")}
+    assert len(pipelines) > 10  # ... and the pipelines' scripts, held to the same cap
+    lengths.update(pipelines)
     assert {n: k for n, k in lengths.items() if k > MAX_LINES} == {}
 
 
-def test_no_import_circle() -> None:
+def _graph() -> dict[str, set[str]]:
     modules = _modules()
-    graph = {name: _imports(name, path, modules) for name, path in modules.items()}
+    return {name: _imports(name, path, modules) for name, path in modules.items()}
+
+
+def layer_of(module: str) -> int:
+    """A module's height: 0 for the core at the package's top, 1.. for the layers, and above them all the
+    package's faces: ``__main__`` (the command) and the package itself (its lazy ``IK``)."""
+    parts = module.split(".")
+    if parts[1:2] == ["__main__"] or len(parts) == 1:
+        return len(LAYERS) + 1
+    return LAYERS.index(parts[1]) + 1 if len(parts) > 1 and parts[1] in LAYERS else 0
+
+
+def upward_imports(graph: dict[str, set[str]]) -> list[tuple[str, str]]:
+    return sorted((a, b) for a, deps in graph.items() for b in deps if layer_of(b) > layer_of(a))
+
+
+def test_no_import_circle() -> None:
+    graph = _graph()
     assert "dcmik_cli.geometry.arms.base" in graph["dcmik_cli.geometry.arms.chain"]  # the walk sees imports
     assert "dcmik_cli.geometry.arms.pybullet" in graph["dcmik_cli.geometry.arms.urdf"]  # ... and lazy ones
-    assert (
-        "dcmik_cli.learning.model" not in graph["dcmik_cli.learning.recurrent.base"]
-    )  # ... but not TYPE_CHECKING ones
+    modules = _modules()
+    runtime = _imports("dcmik_cli.solving.starts", modules["dcmik_cli.solving.starts"], modules, type_checking=False)
+    assert "dcmik_cli.geometry.arms" in graph["dcmik_cli.solving.starts"]  # ... and annotations' imports
+    assert "dcmik_cli.geometry.arms" not in runtime  # (there under TYPE_CHECKING only)
     assert _cycles(graph) == []
+
+
+def test_folders_are_layers_whose_imports_go_down() -> None:
+    graph = _graph()
+    folders = {p.name for p in PACKAGE.iterdir() if p.is_dir() and (p / "__init__.py").exists()}
+    assert folders == set(LAYERS)  # every folder at the top is a layer, every layer a folder
+    for layer in LAYERS:  # each states its contract
+        assert ast.get_docstring(ast.parse((PACKAGE / layer / "__init__.py").read_text())), layer
+    assert all(layer_of(m) > 0 for m in graph if m.count(".") > 1)
+    assert upward_imports(graph) == []
+    top = sorted(p.stem for p in PACKAGE.glob("*.py"))
+    assert len(top) <= MAX_TOP_MODULES, top
+
+
+def test_the_layer_check_finds_an_upward_import() -> None:
+    graph = {"dcmik_cli.geometry.kinematics": {"dcmik_cli.learning.model", "dcmik_cli.errors"}}
+    assert upward_imports(graph) == [("dcmik_cli.geometry.kinematics", "dcmik_cli.learning.model")]
+    assert layer_of("dcmik_cli.errors") == 0 < layer_of("dcmik_cli.kernels.fastkin") < layer_of("dcmik_cli.cli.app")
 
 
 def test_the_cycle_finder_finds_a_circle() -> None:
     graph = {"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}
     assert _cycles(graph) == [["a", "b", "c"]]
+
+
+def test_a_kernel_that_did_not_build_fails_where_kernels_are_required(monkeypatch: pytest.MonkeyPatch) -> None:
+    import kernels
+
+    monkeypatch.setattr(kernels, "REQUIRED", True)  # CI: a broken build must not pass as skips
+    with pytest.raises(pytest.fail.Exception, match="kernels are required"):
+        kernels.need(False, "no compiled kinematics")
+    monkeypatch.setattr(kernels, "REQUIRED", False)
+    with pytest.raises(pytest.skip.Exception, match="no compiled kinematics"):
+        kernels.need(False, "no compiled kinematics")
+    kernels.need(True, "built")

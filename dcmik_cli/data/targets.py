@@ -3,7 +3,8 @@
 :func:`read_targets` reads
 
 - **Parquet with a 9-wide ``pose`` column** (a dataset, a solution file, a hand-made targets file): the
-  internal vector of docs/design.md §1.3, position in arm lengths; checked with :func:`~dcmik_cli.geometry.units.check_pose9`.
+  internal vector of docs/design.md §1.3, position in arm lengths; checked with
+  :func:`~dcmik_cli.geometry.units.check_pose9`.
 - **CSV or Parquet with scalar columns ``x, y, z``** in metres for URDF arms (arm lengths for chains),
   and optionally ``qx, qy, qz, qw`` (a quaternion, x, y, z, w order, normalised) *or* ``roll, pitch,
   yaw`` (radians, ``Rz(yaw) · Ry(pitch) · Rx(roll)``). Without an orientation every row is a

@@ -11,7 +11,8 @@ themselves belong to each arm kind (:mod:`dcmik_cli.geometry.arms`: ``arm.forwar
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
@@ -20,9 +21,16 @@ from dcmik_cli.lazytorch import torch
 if TYPE_CHECKING:
     from torch import Tensor
 
-    from dcmik_cli.geometry.arms import Arm
-
 POSE_DIM = 9
+
+
+class JointRanges(Protocol):
+    """What the whole-turn helpers read of an arm (every :class:`~dcmik_cli.geometry.arms.Arm` is one):
+    declared here so that pose maths never imports the arms, which build their poses with it."""
+
+    joint_units: Sequence[str]
+    lower: Sequence[float]
+    upper: Sequence[float]
 
 
 def rot_x(t: Tensor) -> Tensor:
@@ -101,14 +109,14 @@ def pose_errors(pose: Tensor, target: Tensor, target_rotation: Tensor | None = N
 TURN = 2.0 * math.pi
 
 
-def full_turn_joints(arm: Arm) -> tuple[bool, ...]:
+def full_turn_joints(arm: JointRanges) -> tuple[bool, ...]:
     """Per joint, whether it is revolute with a range of a full turn or more (``upper - lower ≥ 2π``)."""
     return tuple(
         unit == "rad" and h - l >= TURN - 1e-9 for unit, l, h in zip(arm.joint_units, arm.lower, arm.upper, strict=True)
     )
 
 
-def nearest_equivalent(arm: Arm, q: Tensor, reference: Tensor) -> Tensor:
+def nearest_equivalent(arm: JointRanges, q: Tensor, reference: Tensor) -> Tensor:
     """``q (..., dof)`` with every revolute joint whose range spans a full turn (``upper - lower ≥ 2π``)
     moved by whole turns to the equivalent angle within its limits nearest ``reference (..., dof)``.
 
@@ -131,7 +139,7 @@ def nearest_equivalent(arm: Arm, q: Tensor, reference: Tensor) -> Tensor:
     return torch.where(turns & inside, c, q)
 
 
-def nearest_equivalent_array(arm: Arm, q: np.ndarray, reference: np.ndarray) -> np.ndarray:
+def nearest_equivalent_array(arm: JointRanges, q: np.ndarray, reference: np.ndarray) -> np.ndarray:
     """:func:`nearest_equivalent` on float64 numpy arrays, operation for operation (the same bits)."""
     mask = np.asarray(full_turn_joints(arm), dtype=bool)
     if not mask.any():

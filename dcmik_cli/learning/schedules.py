@@ -20,14 +20,25 @@ from __future__ import annotations
 
 import math
 from abc import ABC, abstractmethod
-from typing import TYPE_CHECKING, ClassVar
+from typing import ClassVar, Protocol
 
 import torch
 
 from dcmik_cli.registry import Registry
 
-if TYPE_CHECKING:
-    from dcmik_cli.learning.training import TrainConfig
+
+class TrainConfig(Protocol):
+    """The fields of :class:`dcmik_cli.learning.training.TrainConfig` a schedule reads (declared here: the
+    training loop imports the schedules, never the other way round)."""
+
+    epochs: int | None
+
+    @property
+    def total_epochs(self) -> int: ...
+
+    lr: float | None
+    skip_stages: int
+
 
 PAPER_LRS = (1e-2, 5e-3, 1e-3, 5e-4, 1e-4, 5e-5, 1e-5)
 PAPER_STAGE_EPOCHS = 20

@@ -35,7 +35,7 @@ from dcmik_cli.learning.recurrent.base import POSE_DIM, Cell
 from dcmik_cli.learning.recurrent.fused import FusedGated, fast_ops, gated_bptt, gated_forward, gated_tangents
 
 if TYPE_CHECKING:
-    from dcmik_cli.learning.model import ModelConfig, PoseModel
+    from dcmik_cli.learning.recurrent.base import CellConfig, CellModel
 
 
 class _GatedLayer(nn.Module):
@@ -110,7 +110,7 @@ class GatedCell(Cell):
     gate_links: ClassVar[bool]
 
     @classmethod
-    def parameter_count(cls, config: ModelConfig) -> int:  # type: ignore[override]
+    def parameter_count(cls, config: CellConfig) -> int:  # type: ignore[override]
         B, C, w = config.blocks, config.cells, config.step_width
         H = B * C
         G = 3 * B + H  # three gates per block, one input per cell
@@ -124,11 +124,11 @@ class GatedCell(Cell):
             _GatedLayer(c.hidden, c.blocks, c.cells, self.gate_links),
         )
 
-    def params(self, model: PoseModel) -> tuple[Tensor | None, ...]:
+    def params(self, model: CellModel) -> tuple[Tensor | None, ...]:
         L1, L2 = model.layer1, model.layer2
         return (L1.weight, L1.bias, L1.peep, L1.v, L2.weight, L2.bias, L2.peep, L2.v, model.out.weight, model.out.bias)
 
-    def fused_core(self, model: PoseModel, u: Tensor) -> Tensor | None:
+    def fused_core(self, model: CellModel, u: Tensor) -> Tensor | None:
         B, C = self.config.blocks, self.config.cells
         params = self.params(model)
         if torch.is_grad_enabled() and (u.requires_grad or any(p is not None and p.requires_grad for p in params)):
@@ -136,7 +136,7 @@ class GatedCell(Cell):
         with torch.no_grad():
             return gated_forward(u, params, B, C, save=False)[0]
 
-    def jacobian(self, model: PoseModel, u: Tensor, mode: str) -> tuple[Tensor, Tensor]:
+    def jacobian(self, model: CellModel, u: Tensor, mode: str) -> tuple[Tensor, Tensor]:
         B, C = self.config.blocks, self.config.cells
         N, T, w = u.shape
         params = self.params(model)

@@ -59,7 +59,7 @@ from dcmik_cli.errors import FieldError
 from dcmik_cli.learning.recurrent.base import CELLS, POSE_DIM, Cell, register_cell
 
 if TYPE_CHECKING:
-    from dcmik_cli.learning.model import ModelConfig, PoseModel
+    from dcmik_cli.learning.recurrent.base import CellConfig, CellModel
 
 DEFAULT_DEPTH = 2
 ANGLE_TYPES = ("revolute", "continuous")  # URDF joint types; a chain's joints are "universal (z|y|x)"
@@ -106,7 +106,7 @@ class MLP(Cell):
     name = "mlp"
     rank = 3
 
-    def __init__(self, config: ModelConfig) -> None:
+    def __init__(self, config: CellConfig) -> None:
         super().__init__(config)
         if not config.angles:
             raise FieldError("angles", "must list the joint values of an mlp (it takes a fixed joint count)")
@@ -118,15 +118,15 @@ class MLP(Cell):
         self.value_idx = [i for i, a in enumerate(config.angles) if not a]
 
     @staticmethod
-    def features(config: ModelConfig) -> int:
+    def features(config: CellConfig) -> int:
         return len(config.angles) + sum(config.angles)
 
     @staticmethod
-    def parameter_count(config: ModelConfig) -> int:
+    def parameter_count(config: CellConfig) -> int:
         return mlp_parameter_count(MLP.features(config), config.width, config.depth)
 
     @classmethod
-    def configure(cls, config: ModelConfig, settings: Any, arm: Any) -> ModelConfig:
+    def configure(cls, config: CellConfig, settings: Any, arm: Any) -> CellConfig:
         """The mlp for ``arm``'s joints: ``settings.width`` (``None``/``"auto"``: :func:`matched_width`
         to the DCM of ``config``'s blocks × cells) and ``settings.depth`` (``None``: 2)."""
         depth = int(settings.depth or DEFAULT_DEPTH)
@@ -138,7 +138,7 @@ class MLP(Cell):
         return replace(config, width=int(width), depth=depth, angles=angles)
 
     @staticmethod
-    def describe(config: ModelConfig) -> str:
+    def describe(config: CellConfig) -> str:
         n, k = len(config.angles), sum(config.angles)
         return (
             f"mlp {config.depth}x{config.width} (layers x units; {n} joint values, {k} as sin/cos, {n - k} normalised)"
@@ -152,7 +152,7 @@ class MLP(Cell):
         W = c.width
         return _Dense(self.features(c), W), _Dense(W, W, layers=c.depth - 1, stack=True)
 
-    def params(self, model: PoseModel) -> tuple[Tensor, ...]:
+    def params(self, model: CellModel) -> tuple[Tensor, ...]:
         L1, L2 = model.layer1, model.layer2
         return (L1.weight, L1.bias, L2.weight, L2.bias, model.out.weight, model.out.bias)
 
@@ -162,7 +162,7 @@ class MLP(Cell):
         return 5 + self.config.step_width
 
     # --- the network ---------------------------------------------------------------------------
-    def _joint_values(self, model: PoseModel, u: Tensor) -> tuple[Tensor, Tensor]:
+    def _joint_values(self, model: CellModel, u: Tensor) -> tuple[Tensor, Tensor]:
         """``(x (N, dof) normalised, q (N, n_angles) the angles in radians)`` of ``u (N, T, w)``."""
         N, T, w = u.shape
         dof = len(self.config.angles)
@@ -173,7 +173,7 @@ class MLP(Cell):
         std, mean = model.in_std.repeat(T)[idx], model.in_mean.repeat(T)[idx]
         return x, x[:, idx] * std + mean
 
-    def _forward(self, model: PoseModel, u: Tensor) -> tuple[Tensor, list[Tensor], Tensor]:
+    def _forward(self, model: CellModel, u: Tensor) -> tuple[Tensor, list[Tensor], Tensor]:
         """``(y_normalised (N, 9), [h_1, ..., h_depth] (N, W), angles (N, n_angles))``."""
         W1, b1, W2, b2, Wo, bo = self.params(model)
         x, q = self._joint_values(model, u)
@@ -184,10 +184,10 @@ class MLP(Cell):
             hs.append(torch.tanh(torch.addmm(b2[layer], hs[-1], W2[layer])))
         return torch.addmm(bo, hs[-1], Wo.t()), hs, q
 
-    def autograd_core(self, model: PoseModel, u: Tensor) -> Tensor:
+    def autograd_core(self, model: CellModel, u: Tensor) -> Tensor:
         return self._forward(model, u)[0]
 
-    def jacobian(self, model: PoseModel, u: Tensor, mode: str) -> tuple[Tensor, Tensor]:
+    def jacobian(self, model: CellModel, u: Tensor, mode: str) -> tuple[Tensor, Tensor]:
         W1, _, W2, _, Wo, _ = self.params(model)
         N, T, _ = u.shape
         yn, hs, q = self._forward(model, u)

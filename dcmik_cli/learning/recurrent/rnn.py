@@ -16,7 +16,7 @@ from torch import Tensor, nn
 from dcmik_cli.learning.recurrent.base import POSE_DIM, Cell, register_cell
 
 if TYPE_CHECKING:
-    from dcmik_cli.learning.model import ModelConfig, PoseModel
+    from dcmik_cli.learning.recurrent.base import CellConfig, CellModel
 
 
 def _rnn_forward(u: Tensor, params: tuple[Tensor, ...]) -> tuple[Tensor, Tensor, Tensor]:
@@ -91,7 +91,7 @@ class RNN(Cell):
     rank = 2
 
     @staticmethod
-    def parameter_count(config: ModelConfig) -> int:
+    def parameter_count(config: CellConfig) -> int:
         w, H = config.step_width, config.hidden
         return (w + H) * H + H + H * H + H + POSE_DIM * H + POSE_DIM
 
@@ -99,11 +99,11 @@ class RNN(Cell):
         c = self.config
         return _TanhLayer(c.step_width + c.hidden, c.hidden), _TanhLayer(c.hidden, c.hidden)
 
-    def params(self, model: PoseModel) -> tuple[Tensor, ...]:
+    def params(self, model: CellModel) -> tuple[Tensor, ...]:
         L1, L2 = model.layer1, model.layer2
         return (L1.weight, L1.bias, L2.weight, L2.bias, model.out.weight, model.out.bias)
 
-    def jacobian(self, model: PoseModel, u: Tensor, mode: str) -> tuple[Tensor, Tensor]:
+    def jacobian(self, model: CellModel, u: Tensor, mode: str) -> tuple[Tensor, Tensor]:
         N, T, w = u.shape
         params = self.params(model)
         inv_std = 1.0 / model.in_std

@@ -8,12 +8,11 @@ other.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from typing import Any
 
 from dcmik_cli.registry import Registry
 
-if TYPE_CHECKING:
-    from dcmik_cli.solving.solvers.base import Solver
-
-SOLVERS: Registry[Solver] = Registry("method", ranked=True)  # name -> Solver class, ordered by rank
+# name -> Solver class (solvers.base), ordered by rank; typed loosely, since naming the base class here
+# would make the registry and the contract that registers into it import each other
+SOLVERS: Registry[Any] = Registry("method", ranked=True)
 register_solver = SOLVERS.register  # class decorator: the method cls.name of dcmik solve, eval and the bench
