@@ -271,12 +271,8 @@ def end_links(links: Iterable[str], joints: Iterable[tuple[str, str, str]], base
     return [name for name in links if moved.get(name) and name not in children]
 
 
-def urdf_arm_from_text(
-    text: str, ee_link: str | None = None, base_link: str | None = None, source: str = "<text>"
-) -> UrdfArm:
-    """Parse URDF text into a :class:`UrdfArm` (docs/design.md §1.2): the path base → end effector."""
-    check_urdf_text(text, source)  # refuse what PyBullet or trimesh would crash or warn on (issue 13)
-    robot = read_urdf(text, source)  # the standard library's parser, not yourdfpy's mesh stack (issue 21)
+def _tree(robot: Any, source: str) -> tuple[list[str], dict[str, Any], dict[str, list[str]], str]:
+    """``(links, joint_by_child, children, root)`` of a parsed URDF, refusing what is not a tree."""
     links = list(robot.links)
     known = set(links)
     for j in robot.joints:
@@ -293,21 +289,23 @@ def urdf_arm_from_text(
     roots = [name for name in links if name not in joint_by_child]
     if len(roots) != 1:
         raise DcmikError(f"cannot parse URDF {source}: expected one root link, found {len(roots)}")
-    root = roots[0]
-    base = base_link or root
-    if base not in links:
-        raise DcmikError(f"unknown base link {base!r} in {source}; links: {', '.join(links)}")
+    return links, joint_by_child, children, roots[0]
 
-    def depth_from(link: str) -> dict[str, int]:
-        depths, stack = {link: 0}, [link]
-        while stack:
-            cur = stack.pop()
-            for child in children.get(cur, []):
-                depths[child] = depths[cur] + 1
-                stack.append(child)
-        return depths
 
-    below_base = depth_from(base)
+def _below(children: dict[str, list[str]], link: str) -> set[str]:
+    """``link`` and every link below it."""
+    found, stack = {link}, [link]
+    while stack:
+        for child in children.get(stack.pop(), []):
+            found.add(child)
+            stack.append(child)
+    return found
+
+
+def _end_link(
+    robot: Any, links: list[str], children: dict[str, list[str]], base: str, ee_link: str | None, source: str
+) -> str:
+    """The end effector: ``ee_link``, or the only leaf below the base; checked to lie below it."""
     if ee_link is None:
         # the only leaf below the base; several leaves (a hand with two fingers) are a choice the user
         # makes: guessing one would solve for the wrong link without a word
@@ -325,8 +323,53 @@ def urdf_arm_from_text(
         ee = ee_link
     if ee not in links:
         raise DcmikError(f"unknown {ref('ee_link')} {ee!r} in {source}; links: {', '.join(links)}")
-    if ee not in below_base:
+    if ee not in _below(children, base):
         raise DcmikError(f"{ref('ee_link')} {ee!r} is not below the base link {base!r} in {source}")
+    return ee
+
+
+def _joint_axis_and_limits(joint: Any, source: str) -> tuple[np.ndarray, float, float]:
+    """A movable joint's axis (unit for rotations) and its limits, refusing what PyBullet would not load."""
+    if joint.type not in MOVABLE_TYPES:
+        raise DcmikError(f"joint {joint.name!r} in {source} has unsupported type {joint.type!r}")
+    axis = joint.axis
+    norm = float(np.linalg.norm(axis))
+    if norm == 0.0 or not math.isfinite(norm):
+        raise DcmikError(f"joint {joint.name!r} in {source} has a zero axis")
+    if joint.type != "prismatic":
+        # Rotation axes are normalised (as PyBullet and yourdfpy do); a prismatic joint moves by
+        # q times the axis as written, which is what PyBullet and yourdfpy do with a non-unit axis.
+        axis = axis / norm
+    limit = joint.limit
+    if joint.type == "continuous":
+        lo, hi = -math.pi, math.pi
+    elif limit is None:  # required by the URDF spec; PyBullet refuses to load such a file
+        raise DcmikError(
+            f"{joint.type} joint {joint.name!r} in {source} has no <limit> element"
+            + ("; use type continuous for an unlimited joint" if joint.type == "revolute" else "")
+        )
+    elif limit.lower is None or limit.upper is None:
+        if joint.type == "prismatic":
+            raise DcmikError(f"prismatic joint {joint.name!r} in {source} has no limits")
+        lo, hi = -math.pi, math.pi
+    else:
+        lo, hi = float(limit.lower), float(limit.upper)
+    if not (lo <= hi):
+        raise DcmikError(f"joint {joint.name!r} in {source} has lower limit above upper")
+    return axis, lo, hi
+
+
+def urdf_arm_from_text(
+    text: str, ee_link: str | None = None, base_link: str | None = None, source: str = "<text>"
+) -> UrdfArm:
+    """Parse URDF text into a :class:`UrdfArm` (docs/design.md §1.2): the path base → end effector."""
+    check_urdf_text(text, source)  # refuse what PyBullet or trimesh would crash or warn on (issue 13)
+    robot = read_urdf(text, source)  # the standard library's parser, not yourdfpy's mesh stack (issue 21)
+    links, joint_by_child, children, root = _tree(robot, source)
+    base = base_link or root
+    if base not in links:
+        raise DcmikError(f"unknown base link {base!r} in {source}; links: {', '.join(links)}")
+    ee = _end_link(robot, links, children, base, ee_link, source)
 
     path = []  # joints from base to ee
     cur = ee
@@ -341,38 +384,13 @@ def urdf_arm_from_text(
     upper: list[float] = []
     pending = np.eye(4)
     scale = 0.0
-    for joint in path:
+    for joint in path:  # fixed joints fold into the next movable joint's origin
         origin = joint.origin
         scale += float(np.linalg.norm(origin[:3, 3]))
         pending = pending @ origin
         if joint.type == "fixed":
             continue
-        if joint.type not in MOVABLE_TYPES:
-            raise DcmikError(f"joint {joint.name!r} in {source} has unsupported type {joint.type!r}")
-        axis = joint.axis
-        norm = float(np.linalg.norm(axis))
-        if norm == 0.0 or not math.isfinite(norm):
-            raise DcmikError(f"joint {joint.name!r} in {source} has a zero axis")
-        if joint.type != "prismatic":
-            # Rotation axes are normalised (as PyBullet and yourdfpy do); a prismatic joint moves by
-            # q times the axis as written, which is what PyBullet and yourdfpy do with a non-unit axis.
-            axis = axis / norm
-        limit = joint.limit
-        if joint.type == "continuous":
-            lo, hi = -math.pi, math.pi
-        elif limit is None:  # required by the URDF spec; PyBullet refuses to load such a file
-            raise DcmikError(
-                f"{joint.type} joint {joint.name!r} in {source} has no <limit> element"
-                + ("; use type continuous for an unlimited joint" if joint.type == "revolute" else "")
-            )
-        elif limit.lower is None or limit.upper is None:
-            if joint.type == "prismatic":
-                raise DcmikError(f"prismatic joint {joint.name!r} in {source} has no limits")
-            lo, hi = -math.pi, math.pi
-        else:
-            lo, hi = float(limit.lower), float(limit.upper)
-        if not (lo <= hi):
-            raise DcmikError(f"joint {joint.name!r} in {source} has lower limit above upper")
+        axis, lo, hi = _joint_axis_and_limits(joint, source)
         specs.append(JointSpec(joint.name, joint.type, (axis[0], axis[1], axis[2]), _as_matrix4(pending)))
         lower.append(lo)
         upper.append(hi)
