@@ -278,7 +278,7 @@ def _ik(g1: float, l1: float, gr: float = 1.0, lr: float = 1.0) -> dict:
 
 
 def test_recurrence_pays_only_beyond_the_margin_and_without_losing_ik() -> None:
-    from pipelines.cells_report import MARGIN, recurrence_verdict
+    from pipelines.cells_recurrence import MARGIN, recurrence_verdict
 
     dcm = {"val_mse": 1e-3, "success": _ik(0.96, 0.90)}
     ok, why = recurrence_verdict(dcm, {"val_mse": 3e-3, "success": _ik(0.95, 0.91)})
@@ -292,7 +292,8 @@ def test_recurrence_pays_only_beyond_the_margin_and_without_losing_ik() -> None:
 
 
 def test_the_earlier_dcm_rows_are_read_from_the_cells_section(tmp_path: Path) -> None:
-    from pipelines.cells_report import earlier_dcm_rows, replace_section
+    from pipelines.cells_common import replace_section
+    from pipelines.cells_recurrence import earlier_dcm_rows
 
     readme = tmp_path / "README.md"
     table = [
@@ -319,7 +320,7 @@ def test_the_earlier_dcm_rows_are_read_from_the_cells_section(tmp_path: Path) ->
 def test_the_mlp_check_says_whether_the_rows_use_its_best_setting(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    import pipelines.cells_report as report
+    import pipelines.cells_recurrence as report
 
     def facts(lr: float | None, depth: int, mse: float) -> dict:
         return {"lr": lr, "val_mse": mse, "train_loss": 0.1, "train_config": {"depth": depth, "width": 99}}
@@ -349,7 +350,7 @@ def test_the_curriculum_section_counts_the_ancestors_epochs_and_names_a_model_th
 ) -> None:
     import argparse
 
-    import pipelines.cells_report as report
+    import pipelines.cells_recurrence as report
 
     made = {  # model -> (epochs with its ancestors, val MSE, final training loss)
         "chain20-scratch.pt": (60, 1.1e-2, 0.03),

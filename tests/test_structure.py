@@ -34,6 +34,15 @@ def _modules() -> dict[str, Path]:
     return out
 
 
+def _root_names() -> set[str]:
+    """What ``dcmik_cli`` itself offers besides its modules: its ``__all__``."""
+    tree = ast.parse((PACKAGE / "__init__.py").read_text())
+    for node in tree.body:
+        if isinstance(node, ast.Assign) and any(getattr(t, "id", None) == "__all__" for t in node.targets):
+            return set(ast.literal_eval(node.value))
+    return set()
+
+
 def _is_type_checking(node: ast.If) -> bool:
     t = node.test
     return (isinstance(t, ast.Name) and t.id == "TYPE_CHECKING") or (
@@ -43,16 +52,26 @@ def _is_type_checking(node: ast.If) -> bool:
 
 def _imports(name: str, path: Path, modules: dict[str, Path], type_checking: bool = True) -> set[str]:
     """The ``dcmik_cli`` modules that ``name`` imports (those under ``if TYPE_CHECKING:`` too, unless
-    ``type_checking`` is false)."""
-    package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+    ``type_checking`` is false); ``<missing X>`` for a name that is no module of the package."""
+    return _imports_source(name, path.read_text(), path.name == "__init__.py", modules, type_checking)
+
+
+def _imports_source(
+    name: str, source: str, is_package: bool, modules: dict[str, Path], type_checking: bool = True
+) -> set[str]:
+    package = name if is_package else name.rpartition(".")[0]
     found: set[str] = set()
 
     def target(mod: str, names: list[str]) -> None:
         for n in names:  # `from pkg import submodule` imports the submodule
             if f"{mod}.{n}" in modules:
                 found.add(f"{mod}.{n}")
+            elif mod == "dcmik_cli" and n not in _root_names():  # neither a module nor the package's own
+                found.add(f"<missing dcmik_cli.{n}>")
             elif mod in modules:
                 found.add(mod)
+            else:  # a module that is not in the package (a stale path) would be found elsewhere or fail
+                found.add(f"<missing {mod}>")
 
     def visit(node: ast.AST) -> None:
         if not type_checking and isinstance(node, ast.If) and _is_type_checking(node):
@@ -60,7 +79,9 @@ def _imports(name: str, path: Path, modules: dict[str, Path], type_checking: boo
                 visit(child)
             return
         if isinstance(node, ast.Import):
-            found.update(a.name for a in node.names if a.name in modules)
+            for a in node.names:
+                if a.name.split(".")[0] == "dcmik_cli":
+                    found.add(a.name if a.name in modules else f"<missing {a.name}>")
         elif isinstance(node, ast.ImportFrom):
             if node.level:
                 base = package.split(".")
@@ -73,7 +94,7 @@ def _imports(name: str, path: Path, modules: dict[str, Path], type_checking: boo
         for child in ast.iter_child_nodes(node):
             visit(child)
 
-    visit(ast.parse(path.read_text(), filename=str(path)))
+    visit(ast.parse(source))
     found.discard(name)
     # the package itself is no edge: Python loads it before any of its modules, whatever they import
     # from it (``__version__``), and its one import (the lazy ``IK``) runs only when asked for
@@ -141,6 +162,16 @@ def layer_of(module: str) -> int:
 
 def upward_imports(graph: dict[str, set[str]]) -> list[tuple[str, str]]:
     return sorted((a, b) for a, deps in graph.items() for b in deps if layer_of(b) > layer_of(a))
+
+
+def test_every_import_names_a_module_of_the_package() -> None:
+    missing = sorted({(name, m) for name, deps in _graph().items() for m in deps if m.startswith("<missing")})
+    assert missing == []
+    modules = _modules()
+    # a planted stale path is caught (the package resolves ``tool``, which moved, nowhere of its own)
+    source = "from dcmik_cli import lazytorch\nfrom dcmik_cli import tool as tools  # moved\nimport dcmik_cli.arms\n"
+    deps = _imports_source("dcmik_cli.geometry.x", source, False, modules)
+    assert deps == {"dcmik_cli.lazytorch", "<missing dcmik_cli.tool>", "<missing dcmik_cli.arms>"}
 
 
 def test_no_import_circle() -> None:
