@@ -350,7 +350,7 @@ def test_the_curriculum_section_counts_the_ancestors_epochs_and_names_a_model_th
 ) -> None:
     import argparse
 
-    import pipelines.cells_recurrence as report
+    import pipelines.cells_report as report
 
     made = {  # model -> (epochs with its ancestors, val MSE, final training loss)
         "chain20-scratch.pt": (60, 1.1e-2, 0.03),
