@@ -25,7 +25,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from dcmik_cli.errors import DcmikError
+from dcmik_cli.errors import DcmikError, ref
 
 MAX_JOINTS = 10_000  # joints of an arm (a chain's universal joints, a URDF's movable joints)
 MAX_DOF = 3 * MAX_JOINTS
@@ -207,3 +207,32 @@ def check_device(device: Any, what: str = "device") -> Any:
         if dev.index is not None and dev.index >= torch.cuda.device_count():
             raise DcmikError(f"{what} {str(device)!r}: this machine has {torch.cuda.device_count()} CUDA device(s)")
     return dev
+
+
+LIMIT_TOL = 0.05  # a measured joint value may pass the prior's limit by this share of its range (or 0.01)
+REACH_TOL = 0.2  # a measured point may lie this share beyond the prior's reach (a calibration's drift)
+UNIT_HINT = {"rad": "radians expected, not degrees", "m": "metres expected, not millimetres"}
+
+
+def check_fits(cols: Any, limits: tuple, reach: float, pose: Any, scale: float, what: str) -> None:
+    """The checks of :func:`check_data_fits_prior`: ``cols`` ``(N, dof)`` in the prior's joint order
+    against ``limits`` (names, lower, upper, bounded, units), the measured points ``pose[:, :3]`` (times
+    ``scale`` m) against ``reach`` m."""
+    import numpy as np
+
+    names, lo, hi, bounded, units = limits
+    slack = np.maximum(LIMIT_TOL * (hi - lo), 0.01)
+    outside = ((cols < (lo - slack)) | (cols > (hi + slack))) & bounded
+    if outside.any():
+        i, j = (int(v[0]) for v in np.nonzero(outside))
+        hint = UNIT_HINT.get(units[j], f"{units[j]} expected")
+        raise DcmikError(
+            f"{what}: joint {names[j]} is {cols[i, j]:g} in row {i} ({int(outside.any(axis=1).sum())} "
+            f"rows), outside {ref('prior')}'s limits [{lo[j]:g}, {hi[j]:g}] {units[j]}: {hint}"
+        )
+    farthest = float(np.linalg.norm(np.asarray(pose)[:, :3], axis=1).max()) * scale
+    if farthest > reach * (1 + REACH_TOL):
+        raise DcmikError(
+            f"{what}: a measured point lies {farthest:.4g} m from the base, beyond {ref('prior')}'s reach of "
+            f"{reach:.4g} m: positions must be metres (millimetres?), on the prior's arm"
+        )

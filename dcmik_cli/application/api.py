@@ -22,7 +22,7 @@ geometric Jacobian ``(N, 6, dof)``, linear (metres) then angular (radians) rows.
 
 A call pays for its own work only: for the compiled exact (or lm, with a gated model) solve of up to
 :data:`FAST_ROWS` poses, the settings' fixed work is done once per :class:`IK`
-(:func:`~dcmik_cli.application.service.fast_solver`) and a call is one compiled call that also runs every
+(:func:`~dcmik_cli.application.percall.fast_solver`) and a call is one compiled call that also runs every
 check of the application layer's path, which takes over where a check would speak (docs/design.md
 §6.0); ``IKSolution.meta`` is built when asked.
 """
@@ -38,11 +38,11 @@ from typing import Any
 import numpy as np
 import torch
 
+from dcmik_cli.application.percall import fast_solver
 from dcmik_cli.application.service import (
     ReachWarning,
     Rig,
     SolveRequest,
-    fast_solver,
     run_solve,
     solution_metadata,
     with_tool_rig,
@@ -323,7 +323,7 @@ class IK:
         options: dict[str, Any],
     ) -> IKSolution | None:
         """The per-call path (issue 21): the settings' fixed work done once per :class:`IK`
-        (:func:`~dcmik_cli.application.service.fast_solver`), then one compiled call that also runs every check
+        (:func:`~dcmik_cli.application.percall.fast_solver`), then one compiled call that also runs every check
         of the reference path; ``None`` where that path must run (another method, many poses, a start
         file, anything a check would refuse or warn about: the reference path then says it)."""
         try:

@@ -129,8 +129,8 @@ def dataset_arm(path: PathLike) -> Arm:
     return arm if arm is not None else read_arm(read_meta(path) or {}, path)
 
 
-def open_rig(choice: ArmChoice, device: Any = "cpu", plant: str | None = None, plant_ee_link: str | None = None) -> Rig:
-    """Load what ``choice`` names (a checkpoint with ``weights_only=True``) and open the ``plant``."""
+def open_rig(choice: ArmChoice, device: Any = "cpu") -> Rig:
+    """Load what ``choice`` names (a checkpoint with ``weights_only=True``); its plant is :func:`open_plant`'s."""
     model = None
     if choice.explicit:
         if choice.data is not None:
@@ -144,7 +144,7 @@ def open_rig(choice: ArmChoice, device: Any = "cpu", plant: str | None = None, p
         checkpoint = load_checkpoint(choice.model, device=device)
         arm, model, history = checkpoint.arm, checkpoint.model, list(checkpoint.history)
     path = None if choice.model is None else str(choice.model)
-    rig = Rig(arm, model, path, open_plant(plant, plant_ee_link, arm), plant)
+    rig = Rig(arm, model, path)
     if model is not None:
         rig.history = history
     return rig
@@ -555,47 +555,3 @@ def run_solve(
 
 
 # --- the API's per-call path ---------------------------------------------------------------------
-def fast_solver(
-    rig: Rig,
-    config: SolveConfig,
-    position_only: bool,
-    lock: str | Sequence[int] | None,
-    tolerance: tuple[float | None, float | None],
-    device: Any,
-    max_rows: int,
-) -> Any:
-    """The fixed work of :func:`run_solve` for one set of settings, done once (issue 21): a
-    :class:`~dcmik_cli.solving.solvers.fast_exact.MetresSolve` of ``config`` finished as :func:`run_solve`
-    finishes it, for up to ``max_rows`` targets at a time, where its solve is the compiled exact or lm
-    one (:func:`~dcmik_cli.solving.solvers.fast_exact.eligible`) on the arm's own kinematics with no guidance to
-    give but the reach (which the kernel tests); ``None`` otherwise, and where :func:`run_solve` would
-    refuse the settings (it then says why); ``tolerance`` is ``(pos_tol, pos_tol_m)`` as a
-    :class:`SolveRequest` takes them. Its callers check per call that they run in one process."""
-    from dcmik_cli.geometry.units import HALF_TURN_W
-    from dcmik_cli.limits import MAX_COORDINATE, check_memory
-    from dcmik_cli.solving.solutions import START_SLACK
-    from dcmik_cli.solving.solvers import fast_exact
-    from dcmik_cli.solving.solvers.config import check_lock
-    from dcmik_cli.solving.solvers.loop import solve_bytes, solve_size
-    from dcmik_cli.solving.starts import default_start
-
-    arm = rig.arm
-    try:
-        source, judged_on = pose_source(rig, config)
-        pos_tol, pos_tol_m = tolerance
-        config = finish_config(config, arm, np.array([bool(position_only)]), lock, pos_tol_m, pos_tol)
-        check_lock(tuple(config.lock), arm.dof)
-        rows = max_rows * (config.restarts + 1)
-        check_memory(solve_bytes(arm, rows, config, rig.model), solve_size(max_rows, config))
-    except DcmikError:
-        return None
-    if source is not None or judged_on != "kinematics" or not len(config.lock) < arm.dof:
-        return None
-    if not fast_exact.eligible(arm, config, torch.device(device), None, rig.model, max_rows):
-        return None
-    if model_warning(rig, config, judged_on):
-        return None
-    tool = getattr(arm, "tool", None)  # as check_reach: a tool frame reaches its offset farther
-    reach = 1.0 + (float(np.linalg.norm(tool.xyz)) / arm.scale if tool is not None else 0.0)
-    checks = (float(arm.scale), MAX_COORDINATE, reach, START_SLACK, HALF_TURN_W)
-    return fast_exact.MetresSolve.make(arm, config, default_start(arm), checks, rig.model)

@@ -41,6 +41,7 @@ from torch import Tensor, nn
 
 from dcmik_cli.errors import DcmikError, name_mismatch, ref, rename
 from dcmik_cli.geometry.kinematics import skew
+from dcmik_cli.limits import check_fits
 
 PRIOR_KEY = "prior"
 REPRESENTATION = "position-and-rotation-vector"
@@ -108,10 +109,6 @@ def _prior_of_arm(prior_arm: Any, arm: Any, what: str) -> Prior:
     return Prior(arm=prior_arm, perm=tuple(ours.index(n) for n in theirs), scale=float(arm.scale))
 
 
-LIMIT_TOL = 0.05  # a measured joint value may pass the prior's limit by this share of its range (or 0.01)
-REACH_TOL = 0.2  # a measured point may lie this share beyond the prior's reach (a calibration's drift)
-
-
 def check_data_fits_prior(prior: Prior, q: np.ndarray, pose: np.ndarray, data_arm: Any, what: str) -> None:
     """Refuse data that is not in the prior's units (``train --prior``): a joint value beyond the prior's
     limits (degrees for radians; a continuous joint has none), or a measured point beyond the prior's
@@ -126,31 +123,6 @@ def check_data_fits_prior(prior: Prior, q: np.ndarray, pose: np.ndarray, data_ar
     cols = np.asarray(q, dtype=np.float64)[:, list(prior.perm)]  # the prior's joint order
     limits = (list(prior.arm.joint_names), lo, hi, bounded, units)
     check_fits(cols, limits, float(prior.arm.scale) + travel, pose, float(data_arm.scale), what)
-
-
-UNIT_HINT = {"rad": "radians expected, not degrees", "m": "metres expected, not millimetres"}
-
-
-def check_fits(cols: np.ndarray, limits: tuple, reach: float, pose: np.ndarray, scale: float, what: str) -> None:
-    """The checks of :func:`check_data_fits_prior`: ``cols`` ``(N, dof)`` in the prior's joint order
-    against ``limits`` (names, lower, upper, bounded, units), the measured points ``pose[:, :3]`` (times
-    ``scale`` m) against ``reach`` m."""
-    names, lo, hi, bounded, units = limits
-    slack = np.maximum(LIMIT_TOL * (hi - lo), 0.01)
-    outside = ((cols < (lo - slack)) | (cols > (hi + slack))) & bounded
-    if outside.any():
-        i, j = (int(v[0]) for v in np.nonzero(outside))
-        hint = UNIT_HINT.get(units[j], f"{units[j]} expected")
-        raise DcmikError(
-            f"{what}: joint {names[j]} is {cols[i, j]:g} in row {i} ({int(outside.any(axis=1).sum())} "
-            f"rows), outside {ref('prior')}'s limits [{lo[j]:g}, {hi[j]:g}] {units[j]}: {hint}"
-        )
-    farthest = float(np.linalg.norm(np.asarray(pose)[:, :3], axis=1).max()) * scale
-    if farthest > reach * (1 + REACH_TOL):
-        raise DcmikError(
-            f"{what}: a measured point lies {farthest:.4g} m from the base, beyond {ref('prior')}'s reach of "
-            f"{reach:.4g} m: positions must be metres (millimetres?), on the prior's arm"
-        )
 
 
 def load_prior(path: str | os.PathLike[str], ee_link: str | None, arm: Any, base_link: str | None = None) -> Prior:

@@ -49,10 +49,10 @@ class PccPrior:
 
     def check_data(self, q: Any, pose: Any, data_arm: Any, what: str) -> None:
         """Refuse a dataset whose tensions lie beyond the spec's limits or whose tip lies beyond the
-        rod's length (another unit, another arm): :func:`dcmik_cli.learning.residual.check_fits`."""
+        rod's length (another unit, another arm): :func:`dcmik_cli.limits.check_fits`."""
         import numpy as np
 
-        from dcmik_cli.learning.residual import check_fits
+        from dcmik_cli.limits import check_fits
 
         lo, hi = self.spec.limits()
         names = list(self.spec.joint_names)

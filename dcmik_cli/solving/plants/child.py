@@ -9,10 +9,10 @@ parent waits at most ``timeout`` seconds for each answer (``--plant-timeout``) a
 dies, or does not answer in time, is one :class:`~dcmik_cli.errors.DcmikError` line naming ``--plant``
 (the child killed, nothing written), never a crash of dcmik or a hang.
 
-The child keeps the in-process rules (:func:`user_code`, listed in :mod:`dcmik_cli.solving.plants.function`): anything user code
-raises (``SystemExit`` too) is one line; its answer is converted to float64 numbers there (``__array__``
-is user code); ``os.chdir``, closed streams and threads stay in the child. Ctrl-C and SIGTERM are the
-parent's to handle: the child ignores SIGINT, and dies with its parent (``PR_SET_PDEATHSIG`` on Linux,
+The child keeps the in-process rules (:func:`user_code`, listed in :mod:`dcmik_cli.solving.plants.function`):
+anything user code raises (``SystemExit`` too) is one line; its answer is converted to float64 numbers there
+(``__array__`` is user code); ``os.chdir``, closed streams and threads stay in the child. Ctrl-C and SIGTERM
+are the parent's to handle: the child ignores SIGINT, and dies with its parent (``PR_SET_PDEATHSIG`` on Linux,
 else at the end of its request pipe).
 
 Protocol, :mod:`multiprocessing.connection` messages on two pipes: the parent sends each batch as

@@ -313,7 +313,7 @@ def buffers_result(f: np.ndarray, n: np.ndarray, t: np.ndarray, N: int, dof: int
 
 
 class MetresSolve:
-    """One solve's fixed work, done once (:func:`dcmik_cli.application.service.fast_solver` makes it for the API):
+    """One solve's fixed work, done once (:func:`dcmik_cli.application.percall.fast_solver` makes it for the API):
     the kernel's arrays for ``arm`` and a finished ``config``, so that a call allocates its outputs and
     makes one compiled call (``fastkin.cpp``'s ``dcmik_exact_solve_metres`` through :mod:`ctypes`: no
     dispatcher, no tensors): poses in metres and quaternions in, checked and solved, joints and achieved

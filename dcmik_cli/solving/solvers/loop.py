@@ -54,6 +54,7 @@ from dcmik_cli.solving.solvers.config import (  # the loop's constants live with
     SolveResult,
     check_lock,
 )
+from dcmik_cli.solving.solvers.engines import choose
 from dcmik_cli.solving.solvers.ops import Model, as_batch, feedback_gains, model_dtype, pose_weights
 from dcmik_cli.solving.solvers.registry import SOLVERS
 from dcmik_cli.solving.starts import default_start, pool_starts
@@ -227,7 +228,8 @@ def solve(
     z = as_batch(targets, POSE_DIM, None, "targets").to(dev)
     N, dof, starts, T = z.shape[0], arm.dof, config.restarts + 1, config.iterations
     check_memory(solve_bytes(arm, N * starts, config, model), solve_size(N, config), dev)
-    compiled = target_keys is None and fast_exact.eligible(arm, config, dev, pose_source, model, N)
+    keyed = target_keys is not None
+    compiled = choose(arm, config, dev, pose_source, model, N, keyed=keyed, plain=False) == "compiled"
     if compiled:  # this loop, compiled (fast_exact.py), whose streams are keyed by the targets' indices
         base = z.new_tensor(default_start(arm))[None] if start is None else as_batch(start, dof, N, "start")
         ranked = start_pool(arm, config, model, z, base, start is not None)

@@ -19,6 +19,7 @@ import numpy as np
 from dcmik_cli.limits import check_memory
 from dcmik_cli.solving.solvers import fast_exact
 from dcmik_cli.solving.solvers.config import SolveConfig, SolveResult
+from dcmik_cli.solving.solvers.engines import choose
 from dcmik_cli.solving.solvers.loop import check_request, solve_bytes, solve_size
 from dcmik_cli.solving.solvers.ops import as_rows
 from dcmik_cli.solving.starts import default_start
@@ -45,11 +46,12 @@ def solve_plain(
     pose_source: Any = None,
     first_target: int = 0,
 ) -> SolveResult | None:
-    """:func:`~dcmik_cli.solving.solvers.loop.solve`'s answer (its arguments, numpy ``targets (N, 9)`` and ``start``)
-    through the plain library, or ``None`` where the loop must run it: not :func:`fast_exact.plain_eligible`
-    (``model``, which exact does not use, counts in the memory estimate), or curves longer than it pads.
+    """:func:`~dcmik_cli.solving.solvers.loop.solve`'s answer (its arguments, numpy ``targets (N, 9)``
+    and ``start``) through the plain library, or ``None`` where the loop must run it: not the ``plain``
+    engine of :func:`~dcmik_cli.solving.solvers.engines.choose` (``model``, which exact does not use,
+    counts in the memory estimate), or curves longer than it pads.
     ``on_iteration`` is called once at the end, as the loop calls it after its compiled solve."""
-    if not fast_exact.plain_eligible(arm, config, device, pose_source):
+    if choose(arm, config, device, pose_source) != "plain":  # the one engine choice (solving/solvers/engines.py)
         return None
     t0 = time.perf_counter()
     check_request(arm, config, model, pose_source)

@@ -1,0 +1,63 @@
+"""The API's per-call path: the fixed work of a solve done once per set of settings, so that one call
+near a seed is one compiled call (:class:`~dcmik_cli.solving.solvers.fast_exact.MetresSolve`), with
+every check :func:`~dcmik_cli.application.service.run_solve` makes, where the engine is the compiled one
+(:func:`~dcmik_cli.solving.solvers.engines.choose`)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from dcmik_cli.application.service import Rig, finish_config, model_warning, pose_source
+from dcmik_cli.errors import DcmikError
+from dcmik_cli.lazytorch import torch
+from dcmik_cli.solving.solvers import SolveConfig
+
+
+def fast_solver(
+    rig: Rig,
+    config: SolveConfig,
+    position_only: bool,
+    lock: str | Sequence[int] | None,
+    tolerance: tuple[float | None, float | None],
+    device: Any,
+    max_rows: int,
+) -> Any:
+    """The fixed work of :func:`run_solve` for one set of settings, done once (issue 21): a
+    :class:`~dcmik_cli.solving.solvers.fast_exact.MetresSolve` of ``config`` finished as :func:`run_solve`
+    finishes it, for up to ``max_rows`` targets at a time, where its engine is the compiled one
+    (:func:`~dcmik_cli.solving.solvers.engines.choose`) on the arm's own kinematics with no guidance to
+    give but the reach (which the kernel tests); ``None`` otherwise, and where :func:`run_solve` would
+    refuse the settings (it then says why); ``tolerance`` is ``(pos_tol, pos_tol_m)`` as a
+    :class:`SolveRequest` takes them. Its callers check per call that they run in one process."""
+    from dcmik_cli.geometry.units import HALF_TURN_W
+    from dcmik_cli.limits import MAX_COORDINATE, check_memory
+    from dcmik_cli.solving.solutions import START_SLACK
+    from dcmik_cli.solving.solvers import fast_exact
+    from dcmik_cli.solving.solvers.config import check_lock
+    from dcmik_cli.solving.solvers.engines import choose
+    from dcmik_cli.solving.solvers.loop import solve_bytes, solve_size
+    from dcmik_cli.solving.starts import default_start
+
+    arm = rig.arm
+    try:
+        source, judged_on = pose_source(rig, config)
+        pos_tol, pos_tol_m = tolerance
+        config = finish_config(config, arm, np.array([bool(position_only)]), lock, pos_tol_m, pos_tol)
+        check_lock(tuple(config.lock), arm.dof)
+        rows = max_rows * (config.restarts + 1)
+        check_memory(solve_bytes(arm, rows, config, rig.model), solve_size(max_rows, config))
+    except DcmikError:
+        return None
+    if source is not None or judged_on != "kinematics" or not len(config.lock) < arm.dof:
+        return None
+    if choose(arm, config, torch.device(device), None, rig.model, max_rows, plain=False) != "compiled":
+        return None
+    if model_warning(rig, config, judged_on):
+        return None
+    tool = getattr(arm, "tool", None)  # as check_reach: a tool frame reaches its offset farther
+    reach = 1.0 + (float(np.linalg.norm(tool.xyz)) / arm.scale if tool is not None else 0.0)
+    checks = (float(arm.scale), MAX_COORDINATE, reach, START_SLACK, HALF_TURN_W)
+    return fast_exact.MetresSolve.make(arm, config, default_start(arm), checks, rig.model)

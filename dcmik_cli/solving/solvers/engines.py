@@ -1,0 +1,45 @@
+"""Which engine runs a solve: the one place where it is decided, asked by every front door.
+
+The engines, fastest first; each gives the answers of the one below it bit for bit where it runs:
+
+- ``plain``: the exact solve in fastkin's plain C library, without torch (:mod:`~dcmik_cli.solving.solvers.plain`):
+  method ``exact`` on a serial chain, CPU, no plant and no trace, every setting one the kernel reads;
+- ``compiled``: the exact and lm loops in one call of fastkin's torch extension
+  (:func:`~dcmik_cli.solving.solvers.fast_exact.exact_solve`, and the API's per-call
+  :class:`~dcmik_cli.solving.solvers.fast_exact.MetresSolve`): the same, lm with a gated model for few targets;
+- ``loop``: the reference loop (:mod:`~dcmik_cli.solving.solvers.loop`): every method, plants, traces, CUDA,
+  and targets whose random streams are keyed by their own pose (a plant in the loop).
+
+:func:`choose` names the engine; ``plain=False`` asks which of the torch engines runs (the loop's own
+question, where the plain library was already passed over or is not wanted).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from dcmik_cli.solving.solvers import fast_exact
+
+ENGINES = ("plain", "compiled", "loop")
+
+
+def choose(
+    arm: Any,
+    config: Any,
+    device: Any = "cpu",
+    pose_source: Any = None,
+    model: Any = None,
+    targets: int = 1,
+    *,
+    keyed: bool = False,
+    plain: bool = True,
+) -> str:
+    """The engine (one of :data:`ENGINES`) that solves ``targets`` targets of ``arm`` with ``config``;
+    ``keyed``: the targets' streams are keyed by their poses (only the loop does that)."""
+    if keyed:
+        return "loop"
+    if plain and fast_exact.plain_eligible(arm, config, device, pose_source):
+        return "plain"
+    if fast_exact.eligible(arm, config, device, pose_source, model, targets):
+        return "compiled"
+    return "loop"
