@@ -26,7 +26,7 @@ $(STAMP): pyproject.toml constraints.txt
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet "$(TORCH_PIN)"
 	# the lock: the versions the suite was tested with (refresh it on purpose: make lock)
-	$(BIN)/python -m pip install --quiet -c constraints.txt -e ".[test,bench]"
+	$(BIN)/python -m pip install --quiet -c constraints.txt -e ".[test,bench,export]"
 	# the gated cells' compiled step kernels (dcmik_cli/kernels/fastcell.py) and the compiled kinematics and exact
 	# solve (dcmik_cli/kernels/fastkin.py: the torch extension and the plain C library of the torch-free exact
 	# solve), built once here so that no timed run pays for it; where they cannot be built dcmik runs
@@ -53,7 +53,7 @@ lock:
 	$(PYTHON) -m venv .lock-venv
 	.lock-venv/bin/python -m pip install --quiet --upgrade pip
 	.lock-venv/bin/python -m pip install --quiet "$(TORCH_PIN)"
-	.lock-venv/bin/python -m pip install --quiet -e ".[test,bench]"
+	.lock-venv/bin/python -m pip install --quiet -e ".[test,bench,export]"
 	{ sed -n '1,3p' constraints.txt; .lock-venv/bin/python -m pip freeze --exclude-editable \
 	  | grep -v '^-e' | sed -E 's/^(torch==[^+]*)\+.*/\1/'; } > constraints.txt.new
 	mv constraints.txt.new constraints.txt

@@ -60,6 +60,7 @@ COMMANDS = {
     "eval": ("eval", "eval_command"),
     "info": ("info", "info"),
     "calibrate": ("calibrate", "calibrate"),
+    "export": ("export", "export"),
 }
 
 

@@ -56,6 +56,10 @@ Examples:
   dcmik calibrate --urdf franka_panda/panda.urdf --ee-link panda_hand --measurements tracker.csv --out panda-cal.urdf
   dcmik calibrate --urdf ur5.urdf --ee-link tool0 --measurements m.parquet --holdout 0.3 --out ur5-cal.urdf
   (measurements: a column per movable joint, by name, and x,y,z,qx,qy,qz,qw in metres)""",
+    "export": """\
+Examples:
+  dcmik export --model panda-dcm.pt --out panda-dcm.safetensors   (then: dcmik solve --model panda-dcm.safetensors)
+  dcmik export --model panda-dcm.pt --out panda-dcm.onnx   (inputs q (batch, dof); outputs position, quaternion)""",
     "info": """\
 Examples:
   dcmik info model.pt

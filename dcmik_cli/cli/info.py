@@ -9,10 +9,10 @@ parameters, epochs, validation pose error in mm and degrees, dataset rows), read
 generator, for a solution file its solver and success. ``--urdf-out PATH`` writes the arm's embedded
 URDF text back out, atomically; an arm without one (a chain) is bad input.
 
-Formats by extension: ``.pt`` checkpoint, ``.parquet`` (any dcmik Parquet), ``.json`` solution,
-``.csv`` (rows and columns only: a CSV carries no arm), a ``.json`` whose object has ``segments`` a
-soft arm's spec (its rod, tendons and the sag under its weight with slack tendons), anything else a
-URDF (a file or a path in PyBullet's data folder).
+Formats by extension: ``.pt`` checkpoint (or ``.safetensors``, an exported one), ``.parquet`` (any
+dcmik Parquet), ``.json`` solution, ``.csv`` (rows and columns only: a CSV carries no arm), a ``.json``
+whose object has ``segments`` a soft arm's spec (its rod, tendons and the sag under its weight with
+slack tendons), anything else a URDF (a file or a path in PyBullet's data folder).
 """
 
 from __future__ import annotations
@@ -194,7 +194,7 @@ def describe(
 ) -> tuple[Arm | None, list[tuple[str, Any]]]:
     """``(arm or None, rows of facts)`` of any file ``dcmik info`` reads; raises :class:`DcmikError`."""
     suffix = Path(path).suffix.lower()
-    if suffix in (".pt", ".parquet", ".json", ".csv"):
+    if suffix in (".pt", ".safetensors", ".parquet", ".json", ".csv"):
         if ee_link is not None or base_link is not None:
             raise DcmikError("--ee-link and --base-link apply to URDF files only")
         if not Path(path).is_file():
@@ -204,7 +204,8 @@ def describe(
 
             if is_soft_spec_file(path):
                 return _soft(Path(path))
-        reader = {".pt": _checkpoint, ".parquet": _parquet, ".json": _json, ".csv": _csv}[suffix]
+        readers = {".pt": _checkpoint, ".safetensors": _checkpoint, ".parquet": _parquet, ".json": _json, ".csv": _csv}
+        reader = readers[suffix]
         return reader(Path(path))
     return _urdf(path, ee_link, base_link)
 
@@ -215,7 +216,7 @@ def info(
         str,
         typer.Argument(
             metavar="FILE",
-            help="dataset / solution (.parquet, .json, .csv), model (.pt), URDF or soft-arm spec (.json)",
+            help="dataset / solution (.parquet, .json, .csv), model (.pt, .safetensors), URDF or soft-arm spec (.json)",
         ),
     ],
     urdf_out: Annotated[

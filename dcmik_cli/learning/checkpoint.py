@@ -40,6 +40,7 @@ from dcmik_cli.errors import DcmikError, FieldError
 from dcmik_cli.errors import ref as field_ref
 from dcmik_cli.geometry.arms import Arm, check_arm_json
 from dcmik_cli.io import atomic_path
+from dcmik_cli.learning.exported import is_safetensors, read_exported_dict
 from dcmik_cli.learning.model import ModelConfig, PoseModel, parameter_count
 from dcmik_cli.limits import (
     MAX_BLOCKS,
@@ -167,28 +168,34 @@ def _check_resume_fields(state: Any, path: str | os.PathLike[str]) -> None:
         raise DcmikError(f"{path}: malformed optimizer state in the training state")
 
 
-def read_checkpoint_dict(path: str | os.PathLike[str]) -> dict[str, Any]:
-    """The raw checkpoint object, loaded with ``weights_only=True`` and checked for its kind, sizes
-    and limits (nothing is built from it yet)."""
-    p = Path(path)
-    if not p.is_file():
-        raise DcmikError(f"checkpoint not found: {path}")
+def _read_pt(p: Path) -> Any:
     # torch.save writes a zip archive; anything else (a Parquet file, an old-style pickle) is refused
     # here, before torch prints warnings about it or advises loading it unsafely.
     if not zipfile.is_zipfile(p):
-        raise DcmikError(f"refusing to load {path}: it is not a checkpoint (not a torch.save zip archive)")
-    check_memory(2 * p.stat().st_size, f"checkpoint {path}")
+        raise DcmikError(f"refusing to load {p}: it is not a checkpoint (not a torch.save zip archive)")
+    check_memory(2 * p.stat().st_size, f"checkpoint {p}")
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            d = torch.load(p, map_location="cpu", weights_only=True)
+            return torch.load(p, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
         raise DcmikError(
-            f"refusing to load {path}: it is not a plain-data dcmik checkpoint ({_refusal_reason(exc)})"
+            f"refusing to load {p}: it is not a plain-data dcmik checkpoint ({_refusal_reason(exc)})"
         ) from None
     except Exception as exc:  # torch raises RuntimeError, EOFError, zipfile errors... on corrupt files
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise DcmikError(f"{path} is not a readable dcmik checkpoint: {first[:160]}") from None
+        raise DcmikError(f"{p} is not a readable dcmik checkpoint: {first[:160]}") from None
+
+
+def read_checkpoint_dict(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """The raw checkpoint object of a ``.pt`` (loaded with ``weights_only=True``) or of an exported
+    ``.safetensors`` (:mod:`dcmik_cli.learning.exported`), checked for its kind, sizes and limits (nothing
+    is built from it yet)."""
+    p = Path(path)
+    if not p.is_file():
+        raise DcmikError(f"checkpoint not found: {path}")
+    # an exported model (dcmik export) has no pickle at all; a .pt is loaded with weights_only
+    d = read_exported_dict(p) if is_safetensors(p) else _read_pt(p)
     if not isinstance(d, dict) or d.get("kind") != KIND:
         raise DcmikError(f"{path} is not a dcmik model checkpoint")
     if d.get("format") != FORMAT_VERSION:

@@ -104,7 +104,9 @@ class UrdfArm(Arm):
         false). A revolute joint's origin rotation and Rodrigues' formula are folded into three
         constant matrices, ``T·Rot(a, θ) = A + sin θ · B + (1 − cos θ) · C`` with ``A = T``, ``B = T·K``,
         ``C = T·K²`` (``K`` the axis' cross-product matrix): one product per joint and row."""
-        T_prev, axes, T_tail, folded = _walk_constants(self, q.dtype, q.device)
+        # a tracer's tensor (torch.export's fake ones) must not fill the cache that real calls read
+        walk = _walk_constants if type(q) is torch.Tensor else _walk_constants.__wrapped__
+        T_prev, axes, T_tail, folded = walk(self, q.dtype, q.device)
         batch = q.shape[:-1]
         R = torch.eye(3, dtype=q.dtype, device=q.device).expand(*batch, 3, 3)
         p = torch.zeros(*batch, 3, dtype=q.dtype, device=q.device)
