@@ -1,4 +1,4 @@
-"""torch, imported where it is first used (issue 21's start-up): ``from dcmik_cli.lazytorch import torch``.
+"""torch, imported where it is first used (start-up): ``from dcmik_cli.lazytorch import torch``.
 
 A one-target exact solve needs numpy and the plain compiled library (:mod:`dcmik_cli.kernels.fastkin`), not
 torch, whose import alone costs seconds; yet the modules it passes through (the arms, the solvers'

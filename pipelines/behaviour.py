@@ -1,4 +1,4 @@
-"""Behaviour before and after a refactor (issue 24's must-show: the same columns and metadata for a set of
+"""Behaviour before and after a refactor (must-show: the same columns and metadata for a set of
 solves, wall time aside): record what a fixed set of ``dcmik`` commands and API calls write, at two
 commits, and diff the records.
 
@@ -13,7 +13,7 @@ a sequence, a plant, .parquet / .json / .csv outputs and traces, two ``dcmik eva
 output's columns (name, type), its metadata (flattened keys and values: a .json's ``NAME.meta.json`` or,
 in the older layout, its inline ``dcmik``) and its values, the exit status and the printed lines; keys
 and lines of wall time (seconds) are left out. Use the same MODELS and WORK paths at both commits
-(metadata names them; checkpoints are format 1 since before issue 24). ``diff`` prints, per case,
+(metadata names them; checkpoints are format 1 since long before). ``diff`` prints, per case,
 columns added, removed or retyped, metadata keys added, removed or changed, and per column how many
 values differ and by how much at most; ``--text`` also diffs the printed lines. ``BEHAVIOUR_ONLY=a,b``
 records only the cases named. Paths are split at spaces: MODELS, WORK and PyBullet's data folder must
@@ -126,7 +126,7 @@ def read_json(path: Path) -> dict[str, Any]:
     elif isinstance(data, list):
         rows, layout = data, "records"
         sidecar = path.with_name(path.stem + ".meta.json")
-        if sidecar.exists():  # the metadata beside it (issue 23): compared as the older inline "dcmik"
+        if sidecar.exists():  # the metadata beside it: compared as the older inline "dcmik"
             meta = json.loads(sidecar.read_text())
             meta = meta.get("dcmik", meta) if isinstance(meta, dict) else meta
             layout = "records+meta.json"

@@ -21,7 +21,7 @@ Sections (every figure of the report is measured by this one process, after a wa
    2 processes (torchrun, ``bench_ddp.py``; rows with a ``processes`` field).
 4. Scaling over chains of 5 … 80 joints: solve seconds per iteration (1000 targets) of ``exact`` and
    ``gradient`` and training samples/s.
-5. The goals of issue 12 (:func:`pipelines.bench_goals.goals`, each met or missed with its numbers), and
+5. The bench's goals (:func:`pipelines.bench_goals.goals`, each met or missed with its numbers), and
    profiles of the learned solvers and of a training step (:mod:`pipelines.bench_profile`).
 
 The settings live in :mod:`pipelines.bench_settings`, the goals and the analysis in

@@ -1,4 +1,4 @@
-"""The strongest IK a user would pick where the kinematics are known, for `make bench` (issue 21):
+"""The strongest IK a user would pick where the kinematics are known, for `make bench`:
 roboticstoolbox-python's compiled ``ik_LM`` and pinocchio's damped least squares, and the UR5 of
 example-robot-data. They come with the ``bench`` extra (``pip install -e .[bench]``); where they are
 missing, :func:`missing` says which, and the bench records the rows as skipped. Nothing downloads.

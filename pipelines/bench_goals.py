@@ -1,4 +1,4 @@
-"""The bench's goals (issues 12 and 21) and its plain-language analysis, both read from one run's results only.
+"""The bench's goals and its plain-language analysis, both read from one run's results only.
 
 :func:`goals` judges every goal met or missed with its numbers; :func:`analysis` reads the profiles and
 the goals. Both take the finished results of :func:`pipelines.bench.main` (what ``bench.json`` holds) and
@@ -42,7 +42,7 @@ def _solve_goal(
 
 
 def goals(results: dict[str, Any]) -> list[dict[str, Any]]:
-    """Issue 12's goals, every one met or missed with its numbers, all from this run."""
+    """goals, every one met or missed with its numbers, all from this run."""
     ik = results.get("ik", [])
     panda = {r["solver"]: r for r in ik if r["arm"] == "franka_panda"}
     chain = {r["solver"]: r for r in ik if r["arm"] == "chain40"}
@@ -99,7 +99,7 @@ def goals(results: dict[str, Any]) -> list[dict[str, Any]]:
 
 
 def compiled_goals(results: dict[str, Any]) -> list[dict[str, Any]]:
-    """Issue 21's goals: dcmik against roboticstoolbox's compiled ``ik_LM`` on the same targets, the
+    """goals: dcmik against roboticstoolbox's compiled ``ik_LM`` on the same targets, the
     single-call latency, the default solve (``dcmik solve`` without ``--restarts``) and the start-up."""
     rtb, out = "roboticstoolbox", []
     for arm, where in (("franka_panda", "Panda:"), ("ur5", "UR5:")):

@@ -1,4 +1,4 @@
-"""Single-call latency for `make bench` (issue 21): one target per call through each library's Python
+"""Single-call latency for `make bench`: one target per call through each library's Python
 API, as code that calls IK in a control loop does, timed in CPU time (``time.process_time``) over
 ``calls`` calls after a warm-up; the solvers take turns call by call, so each meets the same spells of
 a shared host.

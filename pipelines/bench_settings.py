@@ -51,7 +51,7 @@ PANDA_GRADIENT = {
 # lm on the Panda: restart rows wait until their target's first start stalls, and a row stalls after 5
 # iterations without a 10 % gain (eager restarts ran four rows per target from the first iteration)
 LM_RESTARTS = {"lazy_restarts": True, "patience": 5}
-# lm on the Panda (issue 21): starts ranked by the learned model from a pool of 4,096 joint vectors
+# lm on the Panda: starts ranked by the learned model from a pool of 4,096 joint vectors
 # (`start_pool`: start 0 the nearest by the model's pose, restarts the next ones) and a fresh Jacobian
 # every 6 accepted steps, Broyden-updated from the measured pose between. From a start near its target the
 # secant stays good: on validation targets (1,000, seed 77, 1 thread, CPU seconds in one process) the
@@ -61,7 +61,7 @@ LM_RESTARTS = {"lazy_restarts": True, "patience": 5}
 # 99.3 % on 300 targets.) The bench measures the comparison again in every run (README).
 LM_JACOBIAN_EVERY = 6
 LM_START_POOL = 4096
-# exact on the Panda and the UR5 (issue 21): the compiled loop makes restart rows cheap, so 7 of them that
+# exact on the Panda and the UR5: the compiled loop makes restart rows cheap, so 7 of them that
 # sleep until the first start stalls (5 iterations without a 10 % gain). On validation targets (1,000,
 # seed 77) this reached 100 % at both standards on both arms in about 0.2 s; the earlier setting (50
 # iterations, 3 eager restarts) 99.4 % / 98.7 % (Panda) and 98.6 % / 98.3 % (UR5).
@@ -91,10 +91,10 @@ def user_config(method: str) -> SolveConfig:
     return SolveConfig(method=method, **{k: v for k, v in given.items() if k != "method"})
 
 
-# `dcmik solve --method exact` as a user runs it (issue 21: >= 99 % without `--restarts`)
+# `dcmik solve --method exact` as a user runs it (>= 99 % without `--restarts`)
 DEFAULT_LABEL = "dcmik-exact-default"
 DEFAULT_SETTINGS = {DEFAULT_LABEL: user_config("exact")}  # a row beside the Panda's and the UR5's
-CHAIN_ITERATIONS = 50  # issue 12: the 40-joint learned rows are judged "within 50 iterations"
+CHAIN_ITERATIONS = 50  # the 40-joint learned rows are judged "within 50 iterations"
 CHAIN_SETTINGS = dcmik_settings(
     {
         "exact": {"iterations": CHAIN_ITERATIONS},

@@ -1,4 +1,4 @@
-"""Start-up for `make bench` (issue 21 item 4): what a user waits for before ``dcmik`` answers, in fresh
+"""Start-up for `make bench` ( item 4): what a user waits for before ``dcmik`` answers, in fresh
 processes. Two commands: ``dcmik --version`` and the README's one-target exact solve of PyBullet's Panda
 into JSON (no model, no plant: it imports no torch). Each runs ``runs`` times, one after the other, each
 in a new interpreter; a row is the median wall time (``time.perf_counter`` around the process) and the
@@ -21,7 +21,7 @@ from typing import Any
 from pipelines.bench_settings import PANDA_EE, PANDA_URDF
 
 STARTUP_RUNS = 5
-STARTUP_GOAL_S = 1.0  # issue 21: both commands start in at most a second of wall time on an idle machine
+STARTUP_GOAL_S = 1.0  # both commands start in at most a second of wall time on an idle machine
 ONE_TARGET = ("--method", "exact", "--pose", "0.4,0.1,0.5,1,0,0,0")
 
 

@@ -1,4 +1,4 @@
-# `make paper-cells`: the paper's claims about its cell, tested (issue 15). DCM, LSTM and RNN of the
+# `make paper-cells`: the paper's claims about its cell, tested. DCM, LSTM and RNN of the
 # paper's width (two layers of 24 blocks x 3 cells; 20 blocks on crustcrawler4, as in `make paper`)
 # on every arm of CELLS_ARMS, the same CELLS_EPOCHS for every cell, chains of 10 joints and more
 # initialised from the next smaller chain of the same cell (the paper's curriculum). Each arm's three
@@ -6,7 +6,7 @@
 # one start and with CELLS_RESTARTS random restarts; pipelines/cells_report.py writes the tables and
 # figures into reports/paper/ and a section of reports/paper/README.md.
 #
-# `mlp` (issue 25: the feed-forward baseline, the joints as one vector) may join CELLS_CELLS; issue 25's run,
+# `mlp` (the feed-forward baseline, the joints as one vector) may join CELLS_CELLS; run,
 # in its own folder so the DCM/LSTM/RNN run's stays, with the Panda (an arm of its own here):
 #   make paper-cells CELLS=out/recurrence CELLS_CELLS="dcm mlp" \
 #       CELLS_ARMS="chain5 crustcrawler4 panda chain10 chain20 chain40"
@@ -19,9 +19,9 @@
 #
 # `make paper-curriculum` (chain 20 and 40 from scratch against initialised from the next smaller
 # chain, the same total epochs) and `make paper-schedule` (the paper's SGD schedule against the
-# default at CURRICULUM/SCHEDULE epochs) are the other two experiments of issue 15, written the same
+# default at CURRICULUM/SCHEDULE epochs) are the other two experiments, written the same
 # way; their sections go into the same README.
-# CELLS: the run's folder (issue 25's dcm-against-mlp run keeps its own, so the DCM/LSTM/RNN table's stays)
+# CELLS: the run's folder (dcm-against-mlp run keeps its own, so the DCM/LSTM/RNN table's stays)
 CELLS ?= out/cells
 CURRICULUM := out/curriculum
 SCHEDULE := out/schedule
@@ -53,14 +53,14 @@ $(CELLS)/data/chain%.parquet: $(STAMP)
 	$(DCMIK) gen-data --chain $* --samples $(CELLS_SAMPLES) --seed 0 --out $@
 $(CELLS)/data/crustcrawler4.parquet: $(STAMP) $(CELLS_URDF_crustcrawler4)
 	$(DCMIK) gen-data --urdf $(CELLS_URDF_crustcrawler4) --samples $(CELLS_SAMPLES) --seed 0 --out $@
-# the Panda as in `make paper` and `make bench` (not in the default CELLS_ARMS; issue 25 adds it)
+# the Panda as in `make paper` and `make bench` (not in the default CELLS_ARMS)
 $(CELLS)/data/panda.parquet: $(STAMP)
 	$(DCMIK) gen-data --urdf franka_panda/panda.urdf --ee-link panda_hand --samples $(CELLS_SAMPLES) --seed 0 --out $@
 
 # The MLP's peak learning rate and depth (empty: the schedule's default 3e-2, tuned for the gated cells,
 # and `--depth`'s 2), and the check that chose them: the chain5 MLP trained at the rates of
 # CELLS_MLP_LR_CHECK (depth 2) and at the depths of CELLS_MLP_DEPTH_CHECK (at CELLS_MLP_LR), the same
-# epochs, data and seed, on each arm of CELLS_MLP_CHECK_ARMS; the report sets them side by side (issue 25's
+# epochs, data and seed, on each arm of CELLS_MLP_CHECK_ARMS; the report sets them side by side ('s
 # run: 3e-3 and 4 were best on chain5)
 CELLS_MLP_LR ?= 3e-3
 CELLS_MLP_DEPTH ?= 4
@@ -93,7 +93,7 @@ endef
 $(foreach arm,$(CELLS_ARMS),$(eval $(call cells_eval,$(arm))))
 
 CELLS_RESULTS := $(CELLS_ARMS:%=$(CELLS)/eval/%/metrics.json) $(CELLS_ARMS:%=$(CELLS)/eval-restarts/%/metrics.json)
-# the section of reports/paper/README.md it writes: with mlp among the cells, issue 25's "Does recurrence
+# the section of reports/paper/README.md it writes: with mlp among the cells, "Does recurrence
 # pay?" (the DCM against the MLP; an arm without a DCM of its own takes the cells section's DCM row),
 # otherwise the DCM/LSTM/RNN one
 CELLS_SECTION ?= $(if $(filter mlp,$(CELLS_CELLS)),recurrence,cells)

@@ -1,4 +1,4 @@
-# `make realarm` (issues 11 and 20, and moves per target): the Panda and four "real" arms that differ from it (plants:
+# `make realarm` (and moves per target): the Panda and four "real" arms that differ from it (plants:
 # geometric, transmission, compliance, all), each seen through N noisy measurements (the budget) and as
 # a plant in the loop. For every plant and budget: calibrate the URDF, train the residual DCMs, solve
 # with every method open loop and in the loop at two tolerances, judge every answer on the plant.
@@ -28,7 +28,7 @@ RA_SOLVE = --iterations $(RA_ITERATIONS) --restarts $(RA_RESTARTS) --seed 1 --la
 RA_LM := --method lm --inner-steps 5
 RA_GRADIENT := --method gradient --eta 0.5 --metric-every 1 --inner-steps 10
 # open loop: no plant, the model (or URDF) alone, solved tighter than either tolerance; in the loop: the plant
-# at every step (issue 20's table: --plant-policy per-step, the paper's eq. 4; the moves rows below)
+# at every step (table: --plant-policy per-step, the paper's eq. 4; the moves rows below)
 RA_MODE_open := --no-feedback --pos-tol-m 1e-5 --rot-tol 1e-4
 RA_MODE_loose := --pos-tol-m 0.00132 --rot-tol 0.01
 RA_MODE_tight := --pos-tol-m 0.0001 --rot-tol 0.001

@@ -1,4 +1,4 @@
-"""A Python API for code that calls inverse kinematics in a loop (issue 10): load once, solve often.
+"""A Python API for code that calls inverse kinematics in a loop: load once, solve often.
 
 ::
 
@@ -322,7 +322,7 @@ class IK:
         pos_tol_m: float | None,
         options: dict[str, Any],
     ) -> IKSolution | None:
-        """The per-call path (issue 21): the settings' fixed work done once per :class:`IK`
+        """The per-call path: the settings' fixed work done once per :class:`IK`
         (:func:`~dcmik_cli.application.percall.fast_solver`), then one compiled call that also runs every check
         of the reference path; ``None`` where that path must run (another method, many poses, a start
         file, anything a check would refuse or warn about: the reference path then says it)."""

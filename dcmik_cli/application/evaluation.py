@@ -98,7 +98,7 @@ def forward_errors(
     """The model's error on fresh uniform samples of its arm: ``forward_mse`` (the pose MSE, mean over
     the 9 components) and the position (arm lengths) and orientation (radians) error, median and p95
     (``forward_pos_median``, ``forward_pos_p95``, ``forward_rot_median``, ``forward_rot_p95``). The
-    truth is the plant's measured pose where a plant is given (issue 11)."""
+    truth is the plant's measured pose where a plant is given."""
     arm = checkpoint.arm
     q = torch.from_numpy(arm.sample_joints(samples, np.random.default_rng(seed)))
     with torch.no_grad():
@@ -127,7 +127,7 @@ def summarise(result: SolveResult) -> dict[str, Any]:
     return {
         "success": float(np.mean(result.converged)),
         "mse": [float(v) for v in result.mse_curve],  # the mean over targets
-        # the typical target beside the mean, which a few missed targets rule (issue 15)
+        # the typical target beside the mean, which a few missed targets rule
         "mse_median": None if result.trace_mse is None else [float(v) for v in np.median(result.trace_mse, axis=1)],
         "targets": len(result.converged),
         "pos_err_median": float(np.median(result.pos_err)),
@@ -136,7 +136,7 @@ def summarise(result: SolveResult) -> dict[str, Any]:
         "rot_err_p95": float(np.percentile(result.rot_err, 95)),
         "iterations_median": float(np.median(result.iterations)),
         "seconds": float(result.seconds),
-        # issue 11: pose-source rows per target (all starts), the yardstick of a real arm
+        # pose-source rows per target (all starts), the yardstick of a real arm
         "plant_queries_median": None if queries is None else float(np.median(queries)),
         "plant_queries_p95": None if queries is None else float(np.percentile(queries, 95)),
     }
@@ -207,7 +207,7 @@ def evaluate(
     """Solve ``config.targets`` reachable targets with every method from the same starts (split over
     the processes of a torchrun job; then only rank 0 gets the outcome, the others ``None``).
 
-    ``plant`` (issue 11): targets, feedback, success and the forward MSE come from its measured pose;
+    ``plant``: targets, feedback, success and the forward MSE come from its measured pose;
     an arm known only by measurement needs one, and skips the methods that need its kinematics.
     """
     arm = checkpoint.arm

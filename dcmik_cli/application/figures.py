@@ -1,7 +1,7 @@
 """Figures of an evaluation, drawn so that a reader can check them: the paper's Fig. 3 (pose MSE over
 iterations) and Fig. 4 (the arm moving to its target), and the same for each difficult condition.
 
-Contract (issue 15):
+Contract:
 
 - **Convergence** (:func:`convergence_figure`): per curve (a solver, or a model) the mean *and* the
   median over targets of each target's pose MSE (the 9-vector against its target, true kinematics), on

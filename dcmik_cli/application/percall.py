@@ -25,7 +25,7 @@ def fast_solver(
     device: Any,
     max_rows: int,
 ) -> Any:
-    """The fixed work of :func:`run_solve` for one set of settings, done once (issue 21): a
+    """The fixed work of :func:`run_solve` for one set of settings, done once: a
     :class:`~dcmik_cli.solving.solvers.fast_exact.MetresSolve` of ``config`` finished as :func:`run_solve`
     finishes it, for up to ``max_rows`` targets at a time, where its engine is the compiled one
     (:func:`~dcmik_cli.solving.solvers.engines.choose`) on the arm's own kinematics with no guidance to

@@ -1,4 +1,4 @@
-"""Geometric kinematic calibration of a URDF from measured poses (``dcmik calibrate``, issue 20).
+"""Geometric kinematic calibration of a URDF from measured poses (``dcmik calibrate``).
 
 The parameters (docs/design.md §1.6): every joint on the URDF path base link → end-effector link,
 fixed or movable, carries a 6-vector that changes its ``<origin>``; a movable joint's vector holds its

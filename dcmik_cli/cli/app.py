@@ -1,11 +1,11 @@
 """The ``dcmik`` Typer application and its entry point.
 
-CLI manners (issue 10): ``dcmik --version``; bare ``dcmik`` prints the help and exits 0; flags that take
+CLI manners: ``dcmik --version``; bare ``dcmik`` prints the help and exits 0; flags that take
 no value show no ``<bool>`` type in the help, and an option whose help text already says its default
 (``(default ...)``) does not repeat it as ``[default: ...]``. Each command's ``--help`` ends with the pose
 layout and examples of :mod:`dcmik_cli.cli.help`.
 
-Start-up (issue 21): a command's module is imported only when that command runs or shows its own help
+Start-up: a command's module is imported only when that command runs or shows its own help
 (:class:`LazyGroup`), so ``dcmik --version`` and ``dcmik --help`` import neither torch nor pyarrow,
 pybullet or matplotlib; the root help lists each command by its function's docstring, read from the
 module's source without importing it.

@@ -57,7 +57,7 @@ def eval_command(
     plant_settings: dict[str, Any] | None = None,  # PlantConfig's
     device: str = DeviceOption,
     threads: int = ThreadsOption,
-    # plants (issue 11)
+    # plants
     plant: str | None = typer.Option(None, "--plant", help=plant_help("judge on")),
     plant_ee_link: str | None = typer.Option(None, "--plant-ee-link", help="with --plant PATH.urdf: its end effector"),
     tool: str | None = typer.Option(None, "--tool", help=TOOL_HELP + "; targets and errors are the tool's"),
@@ -109,9 +109,7 @@ def _evaluate_all(
     from dcmik_cli.learning.checkpoint import load_checkpoint
 
     checkpoints = [load_checkpoint(path, device=dev) for path in model]  # all validated before any work
-    plants = [
-        open_plant(plant, plant_ee_link, c.arm, plant_timeout) for c in checkpoints
-    ]  # issue 11: checked before any work
+    plants = [open_plant(plant, plant_ee_link, c.arm, plant_timeout) for c in checkpoints]  # checked before any work
     if tool is not None:  # the tool frame's poses everywhere: the arm's, the model's and the plant's
         from dataclasses import replace
 

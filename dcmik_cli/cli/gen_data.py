@@ -30,7 +30,7 @@ def gen_data(
     ),
     settings: dict[str, Any] | None = None,  # --samples, --seed: made from GenDataConfig's fields
     angle_scale: float = typer.Option(1.0, "--angle-scale", help="shrink every joint range to S of its width"),
-    # measured arms (issue 11)
+    # measured arms
     measurements: Path | None = typer.Option(
         None, "--measurements", help="CSV/Parquet: joint columns + measured x,y,z,qx,qy,qz,qw (metres)"
     ),

@@ -1,4 +1,4 @@
-"""Help texts shared by every command: the pose layout and two real examples per command (issue 10).
+"""Help texts shared by every command: the pose layout and two real examples per command.
 
 ``EXAMPLES[name]`` is plain text; :func:`epilog` gives the text to pass as a Typer command's
 ``epilog=`` (the pose layout, then the examples, escaped for Rich markup so that ``[x, y, z]`` shows

@@ -1,4 +1,4 @@
-"""``dcmik info FILE``: what arm (and what training) a dataset, model, solution or URDF holds (issue 10).
+"""``dcmik info FILE``: what arm (and what training) a dataset, model, solution or URDF holds.
 
 For any arm: its name and kind, dof, every joint with its type and limits (degrees; metres for
 prismatic joints), the arm length in metres in full (the unit of the 9-vector's position), the base
@@ -122,7 +122,7 @@ def _checkpoint(path: Path) -> tuple[Arm, list[tuple[str, Any]]]:
 
     d = read_checkpoint_dict(path)
     arm = Arm.from_json(d["arm"])
-    # what only info reads is shown as it is, never trusted to have the types training wrote (issue 22)
+    # what only info reads is shown as it is, never trusted to have the types training wrote
     mc = d["model_config"] if isinstance(d.get("model_config"), dict) else {}
     tc = d.get("train_config") if isinstance(d.get("train_config"), dict) else {}
     history = [h for h in d.get("history") or [] if isinstance(h, dict)] if isinstance(d.get("history"), list) else []
@@ -146,7 +146,7 @@ def _checkpoint(path: Path) -> tuple[Arm, list[tuple[str, Any]]]:
         if tc.get("init_from"):
             rows.append(("initialised from", str(tc["init_from"])))
     prior = d.get("prior")
-    if isinstance(prior, dict):  # a residual over a kinematic prior (issue 20)
+    if isinstance(prior, dict):  # a residual over a kinematic prior
         robot = prior.get("robot") or "urdf"
         if prior.get("kind") == "pcc":  # a soft arm's piecewise-constant-curvature model
             rows.append(("kinematic prior", "PCC model of the soft arm's spec (embedded)"))

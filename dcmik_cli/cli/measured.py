@@ -1,4 +1,4 @@
-"""The command line of measured arms and plants (issue 11), called from small hooks in ``gen-data``,
+"""The command line of measured arms and plants, called from small hooks in ``gen-data``,
 ``solve`` and ``eval`` so that those modules stay as they are (the plant, the pose source and the
 measured arm of a solve are resolved by :mod:`dcmik_cli.application.service`).
 

@@ -115,7 +115,7 @@ def solve(
     base_link: Annotated[str | None, typer.Option("--base-link", help="with --urdf: base link")] = None,
     device: Annotated[str, typer.Option("--device", help="cpu or cuda")] = "cpu",
     threads: int = ThreadsOption,
-    # plants and measured arms (issue 11)
+    # plants and measured arms
     plant: Annotated[str | None, typer.Option("--plant", help=plant_help("measured poses from"))] = None,
     plant_ee_link: Annotated[
         str | None, typer.Option("--plant-ee-link", help="with --plant PATH.urdf: its end-effector link")

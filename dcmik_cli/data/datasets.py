@@ -4,13 +4,13 @@ Vector columns are ``fixed_size_list<float64>[k]``; the schema metadata key ``dc
 object describing the file (the arm, the generator or solver and its settings). Writers stream row
 groups and write atomically; readers turn every kind of bad file into a :class:`DcmikError`.
 
-Readers trust nothing in a file before checking it (issue 13): the arm description's sizes and joint
+Readers trust nothing in a file before checking it: the arm description's sizes and joint
 limits (:func:`dcmik_cli.geometry.arms.check_arm_json`) before an :class:`Arm` is built from it, and a
 column's row count, from the Parquet footer, against the memory available before it is decompressed
 (a few kilobytes of Parquet can hold millions of identical rows).
 
 pyarrow is imported by the functions that read or write Parquet, not with this module: a solve that
-writes JSON or CSV, or reads its targets from flags, never loads it (issue 21, tests/test_startup.py).
+writes JSON or CSV, or reads its targets from flags, never loads it (tests/test_startup.py).
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Measurement files → datasets of a ``measured`` arm (``dcmik gen-data --measurements``, issue 11).
+"""Measurement files → datasets of a ``measured`` arm (``dcmik gen-data --measurements``).
 
 A measurement file is CSV or Parquet, one row per measured configuration:
 
@@ -195,7 +195,7 @@ SCALE_RTOL = 1e-9  # arm lengths of a model and its measured twin agree to this 
 
 
 def check_init_arm(init_arm: Any, arm: Any, init_path: str | os.PathLike[str] | None) -> None:
-    """``train --init-from`` onto a measured dataset (issue 11): the model (a nominal URDF's, say) must
+    """``train --init-from`` onto a measured dataset: the model (a nominal URDF's, say) must
     have the same joints, by name and order, and the same arm length, because its outputs are 9-vectors
     in that length; anything else is a :class:`DcmikError` naming the fix. Other arms: no check here."""
     if getattr(arm, "kind", None) != "measured":

@@ -1,4 +1,4 @@
-"""Target poses for ``dcmik solve`` from files and ``--pose`` flags, in the internal 9-vector (issue 10).
+"""Target poses for ``dcmik solve`` from files and ``--pose`` flags, in the internal 9-vector.
 
 :func:`read_targets` reads
 
@@ -209,7 +209,7 @@ def read_targets(path: str | os.PathLike[str], arm: Arm, what: str = TARGETS) ->
     where = f"{what} {path}"
     names = list(table.column_names)
     twice = sorted({n for n in names if names.count(n) > 1})
-    if twice:  # pyarrow cannot pick one: a KeyError traceback (issue 22, probed beyond)
+    if twice:  # pyarrow cannot pick one: a KeyError traceback (probed beyond)
         raise DcmikError(f"{where}: column {twice[0]!r} appears more than once; every header must be unique")
     if set(POSITION) <= cols:
         for group in (QUATERNION, RPY):

@@ -1,4 +1,4 @@
-"""A roboticist's units around the internal pose: metres, quaternions, roll/pitch/yaw (issue 10).
+"""A roboticist's units around the internal pose: metres, quaternions, roll/pitch/yaw.
 
 The solver core and every dataset speak the internal 9-vector of docs/design.md §1.3,
 ``[p / scale (3), z axis (3), x axis (3)]``: the end-effector position divided by ``arm.scale`` (the arm

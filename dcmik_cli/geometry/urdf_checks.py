@@ -15,7 +15,7 @@ naming the element, for:
 - more than ``MAX_JOINTS`` joints.
 
 :func:`check_pybullet_limits` adds, for text handed to PyBullet (gen-data's poses, ``--plant
-PATH.urdf``), what PyBullet 3.2.7 was measured to survive (issue 22: each size bisected in its own
+PATH.urdf``), what PyBullet 3.2.7 was measured to survive (each size bisected in its own
 process, a serial chain of inertial links): at most ``PYBULLET_MAX_JOINTS`` = 122 joints of any type
 (its poses agree with dcmik's and yourdfpy's to 1e-7 up to 122 joints, are silently wrong by 0.46 arm
 lengths at 123 — likely its 128 degrees of freedom less the base's 6 —, 128 fail with "getLinkState

@@ -18,7 +18,7 @@
 // Built twice (fastkin.py): as the torch extension (the tensor ops below, registered with torch, and
 // lm's gated model), and with -DDCMIK_PLAIN as a plain shared library without torch's headers: the
 // `extern "C"` functions of the exact solve, the kinematics and the pose conversion on plain buffers,
-// which a process that never imports torch calls through ctypes (issue 21's start-up). The same
+// which a process that never imports torch calls through ctypes (start-up). The same
 // source and the same flags: the same answers, to the bit.
 #ifndef DCMIK_PLAIN
 #include <ATen/ATen.h>

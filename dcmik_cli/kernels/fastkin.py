@@ -15,7 +15,7 @@ The same source is built a second time as a plain shared library, without torch'
 (:func:`plain_library`: ``-DDCMIK_PLAIN``, the system C++ compiler, the extension's flags, cached under
 ``DCMIK_CACHE_DIR`` or ``~/.cache/dcmik`` by the source's and the flags' hash): its ``extern "C"``
 functions (the exact solve of 9-vectors, the kinematics, the pose conversion) on numpy buffers, through
-:mod:`ctypes`, so that an exact solve without a model or a plant never imports torch (issue 21's
+:mod:`ctypes`, so that an exact solve without a model or a plant never imports torch ('s
 start-up; :func:`dcmik_cli.solving.solvers.fast_exact.plain_kernel`). Where it cannot be built, or with
 ``DCMIK_FASTKIN_PLAIN=0`` (or ``DCMIK_FASTKIN=0``), everything takes the extension as before.
 """

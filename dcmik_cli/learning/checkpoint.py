@@ -12,7 +12,7 @@ for people and other tools. It is read with ``torch.load(weights_only=True)``, s
 executes code when read; anything else (a pickle with code, a foreign file) is refused with a
 :class:`DcmikError`. Training adds an ``extra["resume"]`` entry (optimizer state and epoch).
 
-Nothing read from a file is trusted before it is checked (issue 13): a file that is not a zip
+Nothing read from a file is trusted before it is checked: a file that is not a zip
 archive is "not a checkpoint" before torch sees it; torch's warnings and its advice to reload with
 ``weights_only=False`` never reach the user; the sizes in ``model_config`` and ``arm`` are bounded
 (:mod:`dcmik_cli.limits`) and the model's memory estimated before it is built; the arm's limits must be
@@ -353,7 +353,7 @@ def load_checkpoint(path: str | os.PathLike[str], device: Any = "cpu") -> Checkp
     ):
         raise DcmikError(f"{path} is a malformed dcmik checkpoint (history / train_config)")
     extra = {k: v for k, v in d.items() if k not in _RESERVED}
-    if "prior" in extra:  # a learned residual over a kinematic prior (issue 20): the model is their sum
+    if "prior" in extra:  # a learned residual over a kinematic prior: the model is their sum
         from dcmik_cli.learning.residual import ResidualModel, prior_from_json
 
         model = ResidualModel(model, prior_from_json(extra["prior"], arm, str(path))).eval()  # type: ignore[assignment]

@@ -11,7 +11,7 @@ layout are documented there), counts the parameters, and supplies the fast paths
 train through a fused engine with a hand-written backpropagation through time and compiled step
 kernels (:mod:`dcmik_cli.learning.recurrent.fused`, :mod:`dcmik_cli.kernels.fastcell`). The autograd path stays
 available as :meth:`PoseModel.core_autograd` (any order of derivatives, ``torch.func``); both give the
-same outputs on the same weights (tested). A feed-forward cell (``mlp``, the baseline of issue 25)
+same outputs on the same weights (tested). A feed-forward cell (``mlp``, the feed-forward baseline)
 reads the whole joint vector at once: it supplies its own autograd path, output width and Jacobian,
 and its configuration fixes the joint count (``ModelConfig.angles``).
 

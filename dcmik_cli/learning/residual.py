@@ -1,4 +1,4 @@
-"""A learned residual over a kinematic prior (``dcmik train --prior PRIOR.urdf``, issue 20).
+"""A learned residual over a kinematic prior (``dcmik train --prior PRIOR.urdf``).
 
 The model's pose is the prior's forward kinematics composed with a learned correction, and its
 Jacobian the prior's analytic one plus the correction's::

@@ -102,7 +102,7 @@ class TrainConfig:
     val_fraction: float = setting(0.1, "held-out validation fraction", check=share)
     seed: int = setting(0, "random seed", check=at_least(0))
     init_from: str | None = setting(None, "start from this model (curriculum)", option_type=Path | None)
-    # a URDF: learn the residual over its kinematics (issue 20, dcmik_cli.learning.residual)
+    # a URDF: learn the residual over its kinematics (dcmik_cli.learning.residual)
     prior: str | None = setting(None, "a URDF (nominal or calibrated): learn the residual over its kinematics")
     prior_ee_link: str | None = setting(None, "the prior URDF's end-effector link")
 
@@ -367,7 +367,7 @@ def _prepare(data: str | os.PathLike[str], out: Path, config: TrainConfig, devic
     else:
         torch.manual_seed(config.seed)
         init = load_checkpoint(config.init_from, device) if config.init_from else None
-        if init is not None:  # issue 11: a nominal model onto its measured twin
+        if init is not None:  # a nominal model onto its measured twin
             from dcmik_cli.data.measurements import check_init_arm
 
             check_init_arm(init.arm, arm, config.init_from)
@@ -399,7 +399,7 @@ def _prepare(data: str | os.PathLike[str], out: Path, config: TrainConfig, devic
         split = replace(split, prior_val=prior_val)
     optimizer = make_optimizer(config, model)
     if resume:
-        check_optimizer_state(state["optimizer"], optimizer, out)  # hook (issue 13): bad shapes segfault
+        check_optimizer_state(state["optimizer"], optimizer, out)  # hook: bad shapes segfault
         try:
             optimizer.load_state_dict(state["optimizer"])
         except (ValueError, KeyError, TypeError) as exc:

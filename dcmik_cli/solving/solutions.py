@@ -7,7 +7,7 @@ A solution file has one row per target. Its format follows the ``--out`` extensi
     ``target (9)``, ``q (dof)``, ``pose (9)`` (the true forward kinematics of ``q``), ``pos_err`` (arm
     lengths), ``rot_err`` (rad), ``iterations``, ``converged`` and ``stalled`` (bool: no start's best
     error improved any more, docs/design.md §6.1). Written with the ``arm``
-    (:func:`write_solutions`'s keyword; the units interface of issue 10), it also holds, in people's
+    (:func:`write_solutions`'s keyword; the units interface), it also holds, in people's
     units, ``target_m (3)`` and ``pose_m (3)`` (positions in metres; arm lengths for chains),
     ``target_quat (4)`` and ``quat (4)`` (x, y, z, w; ``w > 0`` or, for a half turn, the largest
     component positive), ``pos_err_m`` (= ``pos_err × scale``) and, when given, ``position_only``
@@ -26,7 +26,7 @@ The target columns (``target_m``, ``target_quat`` and their CSV / JSON twins) ar
 (the quaternion normalised, never sign-flipped) when the caller passes them (``target_given``), so a
 solution joins back to its input rows by value; otherwise they are derived from the 9-vector (``w > 0``).
 
-With a plant (``--plant``, issue 11) every row also carries ``plant_queries`` (the joint rows its solve, all
+With a plant (``--plant``) every row also carries ``plant_queries`` (the joint rows its solve, all
 starts, passed to the plant) and the metadata ``plant_queries``, their total; under the model-first policy
 (docs/design.md §6.6) also ``out_of_moves`` (bool: still off after ``max_moves`` moves) and its count.
 
@@ -72,7 +72,7 @@ def solution_meta(
         "targets": len(result.q),
         "success_rate": result.success_rate,
     }
-    if result.plant_queries is not None and (extra or {}).get("plant"):  # issue 11: plant rows, all targets
+    if result.plant_queries is not None and (extra or {}).get("plant"):  # plant rows, all targets
         meta["plant_queries"] = int(np.sum(result.plant_queries))
         if result.out_of_moves is not None:
             meta["out_of_moves"] = int(np.sum(result.out_of_moves))
@@ -187,7 +187,7 @@ def write_solutions(
         }
         if result.stalled is not None:  # the stall stop ended the search (docs/design.md §6.1)
             batch["stalled"] = result.stalled.astype(bool)
-        if result.plant_queries is not None and meta.get("plant"):  # issue 11
+        if result.plant_queries is not None and meta.get("plant"):  #
             batch["plant_queries"] = result.plant_queries.astype(np.int64)
         if result.out_of_moves is not None:  # model-first: still off after max_moves moves
             batch["out_of_moves"] = result.out_of_moves.astype(bool)
@@ -207,7 +207,7 @@ def write_solutions(
     if arm is None:
         arm = read_arm(meta, "the solution metadata")
     cols = unit_columns(arm, targets, result, position_only, target_given)
-    if result.plant_queries is not None and meta.get("plant"):  # issue 11
+    if result.plant_queries is not None and meta.get("plant"):  #
         cols["plant_queries"] = result.plant_queries.astype(np.int64)
     if result.out_of_moves is not None:  # model-first: still off after max_moves moves
         cols["out_of_moves"] = result.out_of_moves.astype(bool)

@@ -1,4 +1,4 @@
-"""The solver's default start (issue 23) and the arm measures it rests on: the velocity Jacobian and
+"""The solver's default start and the arm measures it rests on: the velocity Jacobian and
 the manipulability. Pure torch and numpy on an arm's own kinematics (``arm.jacobian``, or the plain compiled library's
 without torch: :func:`manipulability_array`); no IO.
 

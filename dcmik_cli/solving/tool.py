@@ -1,4 +1,4 @@
-"""A tool frame fixed to the end link, without editing the URDF (issue 23): ``--tool X,Y,Z[,QX,QY,QZ,QW]``.
+"""A tool frame fixed to the end link, without editing the URDF: ``--tool X,Y,Z[,QX,QY,QZ,QW]``.
 
 The tool is the transform ``T_tool`` from the end-effector link's frame to the tool frame: a position in
 metres in the end link's frame (arm lengths for chains) and a quaternion (x, y, z, w; default the

@@ -1,4 +1,4 @@
-"""Arms known only by measurement (issue 11): joint names, limits and an arm length, no kinematics.
+"""Arms known only by measurement: joint names, limits and an arm length, no kinematics.
 
 A ``measured`` arm is what ``dcmik gen-data --measurements FILE`` makes of a table of measured joint
 values and end-effector poses (:mod:`dcmik_cli.data.measurements`). dcmik cannot compute its pose: it has

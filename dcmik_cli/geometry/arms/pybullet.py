@@ -97,7 +97,7 @@ class PyBulletArm:
         if getattr(arm, "urdf", None) is None:
             raise DcmikError("PyBullet poses need a URDF arm")
         check_urdf_text(arm.urdf, arm.name, arm.joint_names)  # before PyBullet: it crashes on some bad files
-        check_pybullet_limits(arm.urdf, arm.name)  # and on long chains and long names (issue 22)
+        check_pybullet_limits(arm.urdf, arm.name)  # and on long chains and long names
         self.arm = arm
         with _quiet():
             self._client = pb.connect(pb.DIRECT)

@@ -365,8 +365,8 @@ def urdf_arm_from_text(
     text: str, ee_link: str | None = None, base_link: str | None = None, source: str = "<text>"
 ) -> UrdfArm:
     """Parse URDF text into a :class:`UrdfArm` (docs/design.md §1.2): the path base → end effector."""
-    check_urdf_text(text, source)  # refuse what PyBullet or trimesh would crash or warn on (issue 13)
-    robot = read_urdf(text, source)  # the standard library's parser, not yourdfpy's mesh stack (issue 21)
+    check_urdf_text(text, source)  # refuse what PyBullet or trimesh would crash or warn on
+    robot = read_urdf(text, source)  # the standard library's parser, not yourdfpy's mesh stack
     links, joint_by_child, children, root = _tree(robot, source)
     base = base_link or root
     if base not in links:

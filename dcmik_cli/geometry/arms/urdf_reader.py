@@ -4,7 +4,7 @@
 joints (name, type, parent and child link, origin, axis, limit, whether it mimics another), with the
 URDF defaults (an origin without ``xyz``/``rpy``, or none at all, is the identity; an axis without
 ``xyz``, or none, is ``(1, 0, 0)``; a limit's missing bounds are ``None``). It replaces yourdfpy, which
-drags trimesh, scipy and networkx into every start-up (issue 21), and reads what yourdfpy reads the
+drags trimesh, scipy and networkx into every start-up, and reads what yourdfpy reads the
 way yourdfpy reads it: ``<link>``, ``<joint>`` and ``<material>`` children of the root, in file order,
 the origin as ``compose_matrix(translate=xyz, angles=rpy)`` (static x-y-z Euler angles, the same
 products to the last bit). It refuses what yourdfpy's parser refuses, with the same words (a missing

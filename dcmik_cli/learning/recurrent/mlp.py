@@ -1,4 +1,4 @@
-"""``--cell mlp``: a feed-forward network that reads the whole joint vector at once (issue 25).
+"""``--cell mlp``: a feed-forward network that reads the whole joint vector at once.
 
 The baseline that asks whether the paper's one-joint-per-step recurrence pays. The input is the
 arm's ``dof`` joint values as one vector, so a model is made for one joint count (no curriculum

@@ -1,4 +1,4 @@
-"""Plants: the arm whose measured pose feeds eq. 4 in place of dcmik's own kinematics (issue 11).
+"""Plants: the arm whose measured pose feeds eq. 4 in place of dcmik's own kinematics.
 
 A plant is a :data:`~dcmik_cli.solving.solvers.PoseSource` that counts the joint rows it is asked about: called
 with ``q (R, dof)`` float64 in the model's arm's joint order, it returns the measured 9-vector poses

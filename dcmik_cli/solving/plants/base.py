@@ -1,4 +1,4 @@
-"""The plant contract (issue 11): measured poses of joint rows, counted, in the arm's 9-vector.
+"""The plant contract: measured poses of joint rows, counted, in the arm's 9-vector.
 
 A :class:`Plant` subclass implements :meth:`Plant.measure_metres`: float64 joints ``(B, dof)`` in the
 arm's joint order → ``(B, 7)`` ``[x, y, z, qx, qy, qz, qw]`` (metres, base frame, quaternion x, y, z,

@@ -1,4 +1,4 @@
-"""``--plant FILE.py:FUNCTION``: the measured pose from user code (issue 11).
+"""``--plant FILE.py:FUNCTION``: the measured pose from user code.
 
 ``FILE.py`` is imported from its path (not from ``sys.path``) under a private module name, and
 ``FUNCTION`` is called once per batch with a float64 numpy array ``(B, dof)`` of joint values in the

@@ -1,4 +1,4 @@
-"""``--plant PLANT.json``: a URDF whose joints do not go where they are told (issue 20).
+"""``--plant PLANT.json``: a URDF whose joints do not go where they are told.
 
 Errors no URDF can express, on top of whatever geometry the URDF has (a perturbed twin, say):
 

@@ -1,4 +1,4 @@
-"""``--plant SPEC.json``: a soft arm's tip pose from its static Cosserat-rod equilibrium (issue 35).
+"""``--plant SPEC.json``: a soft arm's tip pose from its static Cosserat-rod equilibrium.
 
 The spec (:mod:`dcmik_cli.geometry.soft_spec`, a JSON object with ``segments``) is the *real* soft arm: the
 simulator (:mod:`dcmik_cli.geometry.cosserat`) gives the tip pose of every commanded row of tensions, the whole

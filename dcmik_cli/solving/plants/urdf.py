@@ -1,4 +1,4 @@
-"""``--plant PATH.urdf``: the measured pose of a URDF simulated in PyBullet (issue 11).
+"""``--plant PATH.urdf``: the measured pose of a URDF simulated in PyBullet.
 
 The plant URDF is the *real* arm (a calibrated or perturbed twin of the model's arm). Its path runs
 from its root (or the model arm's base link, where the plant has it) to ``--plant-ee-link`` (default:

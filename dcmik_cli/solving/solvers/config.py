@@ -18,7 +18,7 @@ from dcmik_cli.errors import DcmikError, FieldError
 from dcmik_cli.settings import at_least, non_negative, one_of, positive, setting, validate, within
 from dcmik_cli.solving.solvers.registry import SOLVERS
 
-# What a user of the command line and the API gets without asking (issue 21): 3 restart rows per target
+# What a user of the command line and the API gets without asking: 3 restart rows per target
 # that sleep until its first start stalls, so a target its first start solves costs what it did without
 # them (1,000 random targets, exact, 500 iterations: Panda 79.9 % -> 100 %, UR5 86.5 % -> 100 %).
 # SolveConfig's own defaults stay one start, the loop's plain contract (tests and `dcmik eval` rely on it).

@@ -1,4 +1,4 @@
-"""``fd``: the model-free baseline for a black-box arm (issue 11) — damped Gauss–Newton on a
+"""``fd``: the model-free baseline for a black-box arm — damped Gauss–Newton on a
 finite-difference Jacobian of the measured pose.
 
 The step, damping schedule, limit handling and acceptance rule are :mod:`dcmik_cli.solving.solvers.damped`'s

@@ -1,4 +1,4 @@
-"""The compiled exact solve without torch (issue 21's start-up): what :func:`dcmik_cli.solving.solvers.loop.solve`
+"""The compiled exact solve without torch (start-up): what :func:`dcmik_cli.solving.solvers.loop.solve`
 does, where it would hand an exact solve to its kernel (:func:`~dcmik_cli.solving.solvers.fast_exact.eligible`), on
 numpy arrays and the plain compiled library (:func:`~dcmik_cli.solving.solvers.fast_exact.plain_kernel`).
 

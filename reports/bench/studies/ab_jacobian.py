@@ -8,7 +8,7 @@ The rest of dcmik (the pool's fastcell kernels included) is the checkout's. Run 
 
     mkdir -p /tmp/srcA && git show c1571e8:dcmik_cli/kernels/fastkin.cpp > /tmp/srcA/fastkin.cpp \\
       && git show c1571e8:dcmik_cli/kernels/fastcell.cpp > /tmp/srcA/fastcell.cpp
-    OMP_NUM_THREADS=1 PYTHONPATH=. .venv/bin/python reports/bench/issue21/ab_jacobian.py /tmp/srcA dcmik_cli
+    OMP_NUM_THREADS=1 PYTHONPATH=. .venv/bin/python reports/bench/studies/ab_jacobian.py /tmp/srcA dcmik_cli
 """
 
 import shutil

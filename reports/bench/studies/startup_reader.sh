@@ -1,5 +1,5 @@
 #!/bin/bash
-# Start-up before and after the standard-library URDF reader and the lazy pyarrow (issue 21 item 4), in
+# Start-up before and after the standard-library URDF reader and the lazy pyarrow, in
 # turns, 3 runs each (wall and CPU by /usr/bin/time), under nice -n 19 with one OpenMP thread.
 # BEFORE: a folder holding the dcmik_cli of the commit before, e.g.
 #   git archive 525d09b dcmik_cli | tar -x -C /tmp/before

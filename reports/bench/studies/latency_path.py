@@ -1,10 +1,10 @@
-"""Issue 21 item 2 (the API's per-call path): the bench's latency table (pipelines.bench_latency.latency_rows:
+"""The API's per-call path: the bench's latency table (pipelines.bench_latency.latency_rows:
 one target per call through each library's Python API, 100 calls, CPU time, solvers in turns call by call)
 for the Panda and the UR5 with, in the same run, ``dcmik-exact (application path)``: the same calls through
 ``IK._reference_solve`` (application.run_solve), which is what ``IK.solve`` did before the per-call path.
 Run from the repository root; writes latency_path.json beside this file:
 
-    OMP_NUM_THREADS=1 PYTHONPATH=. .venv/bin/python reports/bench/issue21/latency_path.py
+    OMP_NUM_THREADS=1 PYTHONPATH=. .venv/bin/python reports/bench/studies/latency_path.py
 """
 
 import json

@@ -1,9 +1,9 @@
-"""Issue 21's focused measurements (a full `make bench` could not finish on the shared host in time):
+"""focused measurements (a full `make bench` could not finish on the shared host in time):
 dcmik-exact against roboticstoolbox's ik_LM on 1,000 targets of the Panda and the UR5 at both
 standards, taken in turns (pipelines.bench_ik.bench_solvers), then the single-call latency table
 (pipelines.bench_latency) with pinocchio. Run from the repository root:
 
-    OMP_NUM_THREADS=1 PYTHONPATH=. .venv/bin/python reports/bench/issue21/focused.py
+    OMP_NUM_THREADS=1 PYTHONPATH=. .venv/bin/python reports/bench/studies/focused.py
 """
 
 import json

@@ -2,7 +2,7 @@
 scaling measure, ``pipelines.bench.seconds_per_iteration``, 1,000 targets), two passes in one process: whether
 the bench's 40 -> 80 joints ratio (goal <= 2.2x) has anything superlinear in it. Run from the repository root:
 
-    OMP_NUM_THREADS=1 PYTHONPATH=. .venv/bin/python reports/bench/issue21/scaling_per_joint.py
+    OMP_NUM_THREADS=1 PYTHONPATH=. .venv/bin/python reports/bench/studies/scaling_per_joint.py
 """
 
 import torch

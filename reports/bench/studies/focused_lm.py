@@ -1,11 +1,11 @@
-"""Issue 21's dcmik-lm measurements on the Panda (make bench's 100-epoch model, `dcmik train --epochs 100
+"""dcmik-lm measurements on the Panda (make bench's 100-epoch model, `dcmik train --epochs 100
 --seed 0` on `dcmik gen-data --samples 20000 --seed 0`), beside roboticstoolbox, taken in turns; then
 the single-call latency of dcmik-lm with its loop in one compiled call (``fastkin.cpp``'s ``lm_solve``,
 the default for up to ``fast_exact.LM_MAX_TARGETS`` targets) and, as before it, through the Python
 loop, each beside dcmik-exact, roboticstoolbox and pinocchio. Run from the repository root after
 training out/bench/panda-model.pt:
 
-    OMP_NUM_THREADS=1 PYTHONPATH=. .venv/bin/python reports/bench/issue21/focused_lm.py
+    OMP_NUM_THREADS=1 PYTHONPATH=. .venv/bin/python reports/bench/studies/focused_lm.py
 """
 
 import json

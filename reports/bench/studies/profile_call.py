@@ -2,7 +2,7 @@
 ``dcmik_cli.solving.solvers.solve`` (the core) and of ``IK.solve`` (min of 3 rounds), then, with an argument
 (a pstats sort key), IK.solve's cProfile. Run from the repository root:
 
-    OMP_NUM_THREADS=1 .venv/bin/python reports/bench/issue21/profile_call.py tottime
+    OMP_NUM_THREADS=1 .venv/bin/python reports/bench/studies/profile_call.py tottime
 """
 
 import cProfile
