@@ -397,8 +397,11 @@ def record(models: Path, work: Path, dest: Path) -> None:
         print(name, r["exit"], flush=True)
     kernels = {}
     for mod in ("fastcell", "fastkin"):
-        try:
-            m = __import__(f"dcmik_cli.{mod}", fromlist=["x"])
+        try:  # the kernels' folder, or the package's top at commits before the layers
+            try:
+                m = __import__(f"dcmik_cli.kernels.{mod}", fromlist=["x"])
+            except ImportError:
+                m = __import__(f"dcmik_cli.{mod}", fromlist=["x"])
             kernels[mod] = (m.ops() is not None) if hasattr(m, "ops") else "no ops()"
         except Exception as exc:
             kernels[mod] = f"{type(exc).__name__}"

@@ -481,7 +481,7 @@ def test_calibrate_with_a_tool_reads_measurements_of_the_tool_frame(
 ) -> None:
     """Measurements of the UR5's tool0 (PyBullet) calibrate the path to wrist_3_link given tool0's
     offset as --tool: the nominal arm fits them already (held-out error ~0, the URDF unchanged); without
-    the tool the same file is 82 mm off before calibration."""
+    the tool the same file is 82 mm off before calibration and a quarter turn after: refused."""
     arm = urdf_arm(UR5, ee_link="wrist_3_link")
     q = arm.sample_joints(60, np.random.default_rng(8))
     xyz, quat = _pybullet_link_pose(str(UR5), arm.joint_names, "tool0", q)
@@ -494,18 +494,18 @@ def test_calibrate_with_a_tool_reads_measurements_of_the_tool_frame(
         + "\n"
     )
     tool = f"0,0.0823,0,{-math.sqrt(0.5)!r},0,0,{math.sqrt(0.5)!r}"
-    reports = {}
-    for name, extra in (("tool", ["--tool", tool]), ("none", [])):
-        out, report = tmp_path / f"{name}.urdf", tmp_path / f"{name}.json"
-        code, _, err = dcmik_in_process(
-            capsys, "calibrate", "--urdf", str(UR5), "--ee-link", "wrist_3_link", "--measurements", str(m),
-            "--out", str(out), "--report", str(report), *extra,
-        )  # fmt: skip
-        assert code == 0, err
-        reports[name] = json.loads(report.read_text())
-    assert reports["tool"]["holdout_before"]["pos_median_mm"] < 0.01  # PyBullet's float32
-    assert reports["tool"]["measured_tool"]["xyz"] == [0.0, 0.0823, 0.0]
-    assert reports["none"]["holdout_before"]["pos_median_mm"] > 50
+    out, report = tmp_path / "tool.urdf", tmp_path / "tool.json"
+    args = ["calibrate", "--urdf", str(UR5), "--ee-link", "wrist_3_link", "--measurements", str(m)]
+    code, _, err = dcmik_in_process(capsys, *args, "--out", str(out), "--report", str(report), "--tool", tool)
+    assert code == 0, err
+    done = json.loads(report.read_text())
+    assert done["holdout_before"]["pos_median_mm"] < 0.01  # PyBullet's float32
+    assert done["measured_tool"]["xyz"] == [0.0, 0.0823, 0.0]
+    # without the tool the same file is the wrong frame: 82 mm and a quarter turn off, refused
+    out, report = tmp_path / "none.urdf", tmp_path / "none.json"
+    code, _, err = dcmik_in_process(capsys, *args, "--out", str(out), "--report", str(report))
+    assert code == 2 and "do not fit this arm" in err and "82.3 mm" in err, err
+    assert not out.exists() and not report.exists()
 
 
 # --- 1. silent failures from the defaults ------------------------------------------------------------

@@ -17,7 +17,8 @@ from pathlib import Path
 
 import pytest
 
-from dcmik_cli.kernels import fastcell, fastkin, kernelcache
+from dcmik_cli.kernels import cache as kernelcache
+from dcmik_cli.kernels import fastcell, fastkin
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -57,7 +58,7 @@ def _env(**extra: str) -> dict[str, str]:
 def _build(module: str, env: dict[str, str]) -> subprocess.CompletedProcess[str]:
     """``python -m dcmik_cli.MODULE`` (make setup's build) as its own process: a crash fails the test."""
     return subprocess.run(
-        [sys.executable, "-m", f"dcmik_cli.{module}"], capture_output=True, text=True, timeout=900, env=env
+        [sys.executable, "-m", f"dcmik_cli.kernels.{module}"], capture_output=True, text=True, timeout=900, env=env
     )
 
 

@@ -10,6 +10,7 @@ a maker below.
 
 from __future__ import annotations
 
+import json
 import re
 from collections.abc import Callable
 from pathlib import Path
@@ -43,11 +44,25 @@ GEN_DATA: dict[str, Callable[[Path], list[str]]] = {
     "chain": lambda folder: ["--chain", "2", "--samples", "60"],
     "urdf": lambda folder: ["--urdf", str(URDF), "--samples", "60"],
     "measured": lambda folder: ["--measurements", str(_measurement_file(folder))],
+    "calibrated-urdf": lambda folder: ["--urdf", str(_calibrated_file(folder)), "--samples", "60"],
+    "soft": lambda folder: ["--soft", str(ROOT / "data/soft/tendon3.json"), "--samples", "60"],
 }
 
 
+def _calibrated_file(folder: Path) -> Path:
+    """A calibrated arm as ``calibrate --out X.json`` writes it: the URDF and its joints' terms."""
+    path = folder / "calibrated.json"
+    terms = {"transmission": {"shoulder_pitch": [[1, 0.002, 0.3]]}, "compliance": {"elbow_pitch": 0.01}}
+    path.write_text(json.dumps({"urdf": str(URDF), **terms}))
+    return path
+
+
 def _arm_of(kind: str) -> Arm:
-    return {"chain": chain_arm(2), "urdf": urdf_arm(URDF)}.get(kind)  # type: ignore[return-value]
+    if kind == "soft":
+        from dcmik_cli.geometry.arms.soft import soft_arm_from_file
+
+        return soft_arm_from_file(ROOT / "data/soft/tendon3.json")
+    return {"chain": chain_arm(2), "urdf": urdf_arm(URDF), "calibrated-urdf": urdf_arm(URDF)}.get(kind)  # type: ignore[return-value]
 
 
 @pytest.fixture(scope="module")
@@ -65,7 +80,8 @@ def artefacts(tmp_path_factory: pytest.TempPathFactory) -> dict[tuple[str, str],
             code, err = _run(capsys, *args)
             assert code == 0, (kind, args, err)
         out[kind, "dataset"], out[kind, "model"] = data, model
-        goal = ["--random", "3"] if kind != "measured" else ["--targets", str(data), "--no-feedback"]
+        model_only = ["--targets", str(data), "--no-feedback"]  # arms without kinematics: on the model alone
+        goal = model_only if kind in ("measured", "soft") else ["--random", "3"]
         for fmt in ("parquet", "csv", "json"):
             solution = folder / f"{kind}-solution.{fmt}"
             args = ["solve", "--model", str(model), *goal, "--iterations", "2", "--out", str(solution)]
@@ -126,7 +142,7 @@ def test_urdf_out_of_every_arm_kind(
     for artefact in ("dataset", "model"):
         target = tmp_path / f"{kind}-{artefact}.urdf"
         code, _, err = dcmik_in_process(capsys, "info", str(artefacts[kind, artefact]), "--urdf-out", str(target))
-        if kind == "urdf":
+        if kind in ("urdf", "calibrated-urdf"):  # a calibrated arm holds its geometry as a URDF
             assert code == 0, err
             assert urdf_arm(target).joint_names == urdf_arm(URDF).joint_names
         else:

@@ -166,7 +166,8 @@ def test_every_answer_of_every_plant_kind_is_checked_to_be_a_unit_quaternion() -
     near = good.copy()
     near[:, 3:] *= 1.0009
     assert np.allclose(to_pose9(arm, near, 3, "p"), to_pose9(arm, good, 3, "p"))
-    assert set(PLANT_KINDS) == {"urdf", "joint-errors", "function"}  # a new kind: add its case below
+    # a new kind: add its case below (a soft arm's spec names no other file: no missing-file case)
+    assert set(PLANT_KINDS) == {"urdf", "joint-errors", "function", "soft"}
 
 
 @pytest.mark.parametrize("kind", ["urdf", "joint-errors", "function"])

@@ -307,6 +307,9 @@ def test_a_solve_split_in_parts_and_concatenated_is_the_whole(chain3: Arm) -> No
             assert joined.seconds == max(p.seconds for p in parts)
             continue
         a, b = getattr(whole, f.name), getattr(joined, f.name)
+        if f.name == "out_of_moves":  # a plant's model-first rounds only (test_model_first.py)
+            assert a is None and b is None
+            continue
         assert a is not None and b is not None, f.name
         if f.name == "mse_curve":  # a weighted mean of the parts' means: equal to rounding
             np.testing.assert_allclose(b, a, rtol=1e-12, atol=0)

@@ -241,8 +241,9 @@ def resolve_targets(rig: Rig, choice: TargetChoice, source: PoseSource | None) -
     if choice.pose:
         return targets_from_poses(rig.arm, choice.pose), 0
     n = int(choice.random or 0)
-    _, poses = random_targets(rig.arm, n, np.random.default_rng([choice.seed, TARGET_STREAM]), source)
-    queries = int(getattr(source, "queries", 0))
+    # drawn on the plant where there is one, else the arm's kinematics: never the model's own guess
+    _, poses = random_targets(rig.arm, n, np.random.default_rng([choice.seed, TARGET_STREAM]), rig.plant)
+    queries = int(getattr(rig.plant, "queries", 0))
     return Targets(pose=poses, position_only=np.zeros(n, dtype=bool), source=f"{n} random poses"), queries
 
 

@@ -205,7 +205,7 @@ def is_soft_spec_file(path: str | Path) -> bool:
         if p.stat().st_size > MAX_SPEC_BYTES:
             return False
         d = json.loads(p.read_text())
-    except (OSError, UnicodeDecodeError, ValueError):
+    except (OSError, UnicodeDecodeError, ValueError, RecursionError):
         return False
     return isinstance(d, dict) and "segments" in d
 
@@ -220,6 +220,8 @@ def read_spec(path: str | Path, where: str | None = None) -> SoftSpec:
         d = json.loads(p.read_text())
     except FileNotFoundError:
         raise DcmikError(f"{where}: file not found") from None
+    except RecursionError:
+        raise DcmikError(f"{where}: nested too deeply; not a soft-arm spec") from None
     except (OSError, UnicodeDecodeError, ValueError) as exc:
         raise DcmikError(f"{where}: not a readable JSON file ({str(exc).splitlines()[0][:120]})") from None
     return spec_from_json(d, where)

@@ -103,7 +103,7 @@ def load_extension(prefix: str, source: Path, flags: list[str], includes: tuple[
     A library is opened only where its bytes are the ones its build recorded
     (:func:`dcmik_cli.kernels.cache.trusted`): a truncated or otherwise damaged one is relinked (from its
     object files), and built from its sources where that fails, never opened (it would kill the process)."""
-    from dcmik_cli.kernels import kernelcache
+    from dcmik_cli.kernels import cache as kernelcache
 
     text = source.read_bytes() + b"".join(p.read_bytes() for p in includes)
     tag = hashlib.sha256(text + " ".join(flags).encode()).hexdigest()[:12]

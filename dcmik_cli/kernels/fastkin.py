@@ -124,7 +124,7 @@ def _load_plain() -> Any:
     on damaged code), else build it again and open the new build."""
     import ctypes
 
-    from dcmik_cli.kernels import kernelcache
+    from dcmik_cli.kernels import cache as kernelcache
     from dcmik_cli.kernels.fastcell import build_lock, cpu_flags
 
     folder = plain_folder()
