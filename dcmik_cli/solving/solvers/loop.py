@@ -222,16 +222,14 @@ def solve(
     """
     t0 = time.perf_counter()
     dev = torch.device(device)
-    f64 = torch.float64
-    method = SOLVERS[config.method]
     check_request(arm, config, model, pose_source)
     z = as_batch(targets, POSE_DIM, None, "targets").to(dev)
-    N, dof, starts, T = z.shape[0], arm.dof, config.restarts + 1, config.iterations
-    check_memory(solve_bytes(arm, N * starts, config, model), solve_size(N, config), dev)
+    N, T = z.shape[0], config.iterations
+    check_memory(solve_bytes(arm, N * (config.restarts + 1), config, model), solve_size(N, config), dev)
     keyed = target_keys is not None
-    compiled = choose(arm, config, dev, pose_source, model, N, keyed=keyed, plain=False) == "compiled"
-    if compiled:  # this loop, compiled (fast_exact.py), whose streams are keyed by the targets' indices
-        base = z.new_tensor(default_start(arm))[None] if start is None else as_batch(start, dof, N, "start")
+    if choose(arm, config, dev, pose_source, model, N, keyed=keyed, plain=False) == "compiled":
+        # this loop, compiled (fast_exact.py), whose streams are keyed by the targets' indices
+        base = z.new_tensor(default_start(arm))[None] if start is None else as_batch(start, arm.dof, N, "start")
         ranked = start_pool(arm, config, model, z, base, start is not None)
         if ranked is not None and start is None:
             base = ranked[:, 0].clone()
@@ -240,181 +238,212 @@ def solve(
         if on_iteration is not None:
             on_iteration(T, 0)
         return result
-    lower = torch.tensor(arm.lower, dtype=f64, device=dev)
-    upper = torch.tensor(arm.upper, dtype=f64, device=dev)
-
-    base = torch.as_tensor(default_start(arm), dtype=f64) if start is None else as_batch(start, dof, N, "start")
-    base = torch.minimum(torch.maximum(base.to(dev).expand(N, dof).clone(), lower), upper)
-    free = torch.ones(dof, dtype=torch.bool, device=dev)
-    free[list(config.lock)] = False
-    B = N * starts
-    attempts = np.zeros(B, dtype=np.int64)  # how often each row has begun (its random stream's counter)
-    lo_np, hi_np = arm.limits()
-    weights = pose_weights(config.rot_weight, f64, dev, config.position_only)
-    ranked = start_pool(arm, config, model, z, base, start is not None)  # each target's ranked pool
-    pooled = np.zeros(B, dtype=np.int64)  # the beginnings each row took from it
     keys = first_target + np.arange(N) if target_keys is None else np.asarray(target_keys).astype(np.uint64)
-    if ranked is not None and start is None:
-        base = ranked[:, 0].clone()
+    run = _Run(arm, config, model, z, start, pose_source, keys)
+    for tau in range(1, T + 1):
+        if not run.iterate(tau):
+            break
+        if on_iteration is not None:
+            on_iteration(tau, int((~run.state.done & run.awake).sum()))
+    if len(run.history.sq) < T + 1 and on_iteration is not None:  # every target froze early
+        on_iteration(T, 0)
+    return run.result(t0)
 
-    def random_starts(rows: Tensor, begins: bool = True) -> Tensor:
+
+class _Run:
+    """One solve of the loop in progress (:func:`solve` drives it): the rows (each target's first start,
+    then its restarts), their random streams, the solver and its :class:`LoopState`, the history."""
+
+    def __init__(
+        self, arm: Arm, config: SolveConfig, model: Model | None, z: Tensor, start: Tensor | np.ndarray | None,
+        pose_source: PoseSource | None, keys: np.ndarray,
+    ) -> None:  # fmt: skip
+        dev, f64 = z.device, torch.float64
+        N, dof, starts = z.shape[0], arm.dof, config.restarts + 1
+        self.arm, self.config, self.pose_source, self.keys = arm, config, pose_source, keys
+        self.N, self.dof, self.starts, self.dev, self.has_start = N, dof, starts, dev, start is not None
+        lower = torch.tensor(arm.lower, dtype=f64, device=dev)
+        upper = torch.tensor(arm.upper, dtype=f64, device=dev)
+        base = torch.as_tensor(default_start(arm), dtype=f64) if start is None else as_batch(start, dof, N, "start")
+        self.base = torch.minimum(torch.maximum(base.to(dev).expand(N, dof).clone(), lower), upper)
+        self.free = torch.ones(dof, dtype=torch.bool, device=dev)
+        self.free[list(config.lock)] = False
+        B = N * starts
+        self.attempts = np.zeros(B, dtype=np.int64)  # how often each row has begun (its random stream's counter)
+        self.lo_np, self.hi_np = arm.limits()
+        self.ranked = start_pool(arm, config, model, z, self.base, start is not None)  # each target's ranked pool
+        self.pooled = np.zeros(B, dtype=np.int64)  # the beginnings each row took from it
+        if self.ranked is not None and start is None:
+            self.base = self.ranked[:, 0].clone()
+        self.all_rows = torch.arange(B, device=dev)
+        restarts = self.random_starts(self.all_rows[N:], not config.lazy_restarts) if starts > 1 else None
+        q = torch.cat([self.base, restarts]) if restarts is not None else self.base.clone()
+        self.target_of = self.all_rows % N
+        self.is_restart = self.all_rows >= N
+        self.problem = Problem(
+            arm=arm,
+            config=config,
+            model=model,
+            model_dtype=model_dtype(model) if model is not None else f64,
+            targets=z.repeat(starts, 1),
+            lower=lower,
+            upper=upper,
+            free=self.free,
+            locked_values=q[:, ~self.free].clone(),  # (B, locked): equal to the base start in every row
+            weights=pose_weights(config.rot_weight, f64, dev, config.position_only),
+            gains=feedback_gains(config.gamma_pos, config.gamma_rot, f64, dev),
+            queries=torch.zeros(B, dtype=torch.long, device=dev),
+            pose_source=pose_source,
+        )
+        self.solver = SOLVERS[config.method](self.problem)
+        # lazy restarts: a target's restart rows sleep until its first start stalls (a plant is asked
+        # nothing for targets the first start solves); asleep rows are neither measured nor stepped
+        self.awake = ~self.is_restart if config.lazy_restarts else torch.ones(B, dtype=torch.bool, device=dev)
+        now = _asleep(B, dof, dev)
+        woke = self.all_rows[self.awake]
+        first = self.problem.measure(q[woke], woke)
+        now.assign(woke, first)
+        zeros = torch.zeros(B, dtype=torch.long, device=dev)
+        self.state = LoopState(
+            q=q,
+            now=now,
+            reference=now.objective.clone(),
+            since=zeros.clone(),
+            iterations=zeros.clone(),
+            done=torch.zeros(B, dtype=torch.bool, device=dev),
+            best=Best.of(q, now, self.problem.score(now)).clone(),
+            stall_ref=torch.zeros(B, dtype=f64, device=dev),
+            stall_since=zeros.clone(),
+            stalled=torch.zeros(B, dtype=torch.bool, device=dev),
+        )
+        self.state.stall_ref = best_error(self.state.best, config)
+        self.solver.reset(woke, q[woke].clone(), first)
+        self.history = History(config)
+        self.freeze()
+        self.history.record(self.state.best)
+
+    def random_starts(self, rows: Tensor, begins: bool = True) -> Tensor:
         """Uniform random joints for ``rows`` (or their next members of the ranked pool); locked joints
         keep their base start. ``begins``: the rows begin there (a lazy row's first draw does not)."""
+        config, N = self.config, self.N
         r = rows.cpu().numpy()
-        attempts[r] += 1
+        self.attempts[r] += 1
         seed = np.full(len(r), config.seed)
-        u = counter_uniform([seed, seed * 0 + RESTART_STREAM, keys[r % N], r // N, attempts[r]], dof)
-        qs = torch.as_tensor(lo_np + u * (hi_np - lo_np), dtype=f64, device=dev)
-        qs[:, ~free] = base[rows % N][:, ~free]
-        if ranked is not None and begins:
-            k = r // N - (0 if start is None else 1) + config.restarts * pooled[r]
-            take = k < ranked.shape[1]
+        u = counter_uniform([seed, seed * 0 + RESTART_STREAM, self.keys[r % N], r // N, self.attempts[r]], self.dof)
+        qs = torch.as_tensor(self.lo_np + u * (self.hi_np - self.lo_np), dtype=torch.float64, device=self.dev)
+        qs[:, ~self.free] = self.base[rows % N][:, ~self.free]
+        if self.ranked is not None and begins:
+            k = r // N - (1 if self.has_start else 0) + config.restarts * self.pooled[r]
+            take = k < self.ranked.shape[1]
             if take.any():
-                qs[torch.as_tensor(take)] = ranked[torch.as_tensor(r[take] % N), torch.as_tensor(k[take])]
-            pooled[r] += 1
+                qs[torch.as_tensor(take)] = self.ranked[torch.as_tensor(r[take] % N), torch.as_tensor(k[take])]
+            self.pooled[r] += 1
         return qs
 
-    all_rows = torch.arange(B, device=dev)
-    q = torch.cat([base, random_starts(all_rows[N:], not config.lazy_restarts)]) if starts > 1 else base.clone()
-    target_of = all_rows % N
-    is_restart = all_rows >= N
-
-    problem = Problem(
-        arm=arm,
-        config=config,
-        model=model,
-        model_dtype=model_dtype(model) if model is not None else f64,
-        targets=z.repeat(starts, 1),
-        lower=lower,
-        upper=upper,
-        free=free,
-        locked_values=q[:, ~free].clone(),  # (B, locked): equal to the base start in every row
-        weights=weights,
-        gains=feedback_gains(config.gamma_pos, config.gamma_rot, f64, dev),
-        queries=torch.zeros(B, dtype=torch.long, device=dev),
-        pose_source=pose_source,
-    )
-    solver = method(problem)
-
-    # lazy restarts: a target's restart rows sleep until its first start stalls (a plant is asked
-    # nothing for targets the first start solves); asleep rows are neither measured nor stepped
-    awake = ~is_restart if config.lazy_restarts else torch.ones(B, dtype=torch.bool, device=dev)
-    now = _asleep(B, dof, dev)
-    woke = all_rows[awake]
-    first = problem.measure(q[woke], woke)
-    now.assign(woke, first)
-    state = LoopState(
-        q=q,
-        now=now,
-        reference=now.objective.clone(),
-        since=torch.zeros(B, dtype=torch.long, device=dev),
-        iterations=torch.zeros(B, dtype=torch.long, device=dev),
-        done=torch.zeros(B, dtype=torch.bool, device=dev),
-        best=Best.of(q, now, problem.score(now)).clone(),
-        stall_ref=torch.zeros(B, dtype=f64, device=dev),
-        stall_since=torch.zeros(B, dtype=torch.long, device=dev),
-        stalled=torch.zeros(B, dtype=torch.bool, device=dev),
-    )
-    state.stall_ref = best_error(state.best, config)
-    solver.reset(woke, q[woke].clone(), first)
-    history = History(config)
-
-    def freeze() -> None:
-        solved = torch.zeros(N, dtype=torch.bool, device=dev)
-        solved[target_of[state.now.converged]] = True
+    def freeze(self) -> None:
+        state = self.state
+        solved = torch.zeros(self.N, dtype=torch.bool, device=self.dev)
+        solved[self.target_of[state.now.converged]] = True
         # a solved target stops all its rows: the answer is a success whichever row found it
-        state.done = state.done | state.now.converged | solved[target_of]
+        state.done = state.done | state.now.converged | solved[self.target_of]
 
-    def begin_again(rows: Tensor) -> None:
+    def begin_again(self, rows: Tensor) -> None:
         """Stalled restart rows begin again from new random joints."""
-        state.keep_best(rows, problem)
-        fresh = random_starts(rows)
-        measured = problem.measure(fresh, rows)
+        state = self.state
+        state.keep_best(rows, self.problem)
+        fresh = self.random_starts(rows)
+        measured = self.problem.measure(fresh, rows)
         state.store(rows, fresh, measured)
         state.reference[rows], state.since[rows] = measured.objective, 0
-        solver.reset(rows, fresh, measured)
+        self.solver.reset(rows, fresh, measured)
 
-    freeze()
-    history.record(state.best)
-    for tau in range(1, T + 1):
-        rows = (~state.done & awake).nonzero()[:, 0]
+    def iterate(self, tau: int) -> bool:
+        """Iteration ``tau`` of every searching row; ``False`` where none was left to search."""
+        state, config = self.state, self.config
+        rows = (~state.done & self.awake).nonzero()[:, 0]
         if rows.numel() == 0:
-            break
-        q_new, measured = solver.step(rows, state.q[rows], state.now.select(rows))
+            return False
+        q_new, measured = self.solver.step(rows, state.q[rows], state.now.select(rows))
         state.store(rows, q_new, measured)
         state.iterations[rows] = tau
-        state.keep_best(rows, problem)
-        freeze()
-        if config.restarts and config.patience and tau < T:
-            active = rows[~state.done[rows]]
-            gained = state.now.objective[active] < STALL_GAIN * state.reference[active]
-            state.reference[active[gained]] = state.now.objective[active[gained]]
-            state.since[active] = torch.where(gained, 0, state.since[active] + 1)
-            stalled = active[is_restart[active] & (state.since[active] >= config.patience)]
-            if config.lazy_restarts:  # a stalled first start wakes its target's restart rows
-                first_stalled = active[~is_restart[active] & (state.since[active] >= config.patience)]
-                sleepers = torch.zeros(N, dtype=torch.bool, device=dev)
-                sleepers[target_of[first_stalled]] = True
-                waking = all_rows[sleepers[target_of] & ~awake & ~state.done]
-                awake[waking] = True
-                stalled = torch.cat([stalled, waking])
-            if stalled.numel():
-                begin_again(stalled)
-                freeze()
+        state.keep_best(rows, self.problem)
+        self.freeze()
+        if config.restarts and config.patience and tau < config.iterations:
+            self.restart_stalled(rows)
         if config.stall_iterations:
-            stall_stop(state, config, awake, target_of, N)
+            stall_stop(state, config, self.awake, self.target_of, self.N)
         active = rows[~state.done[rows]]
-        solver.after_iteration(tau, active, state.q[active])
-        history.record(state.best)
-        if on_iteration is not None:
-            on_iteration(tau, int((~state.done & awake).sum()))
-    if len(history.sq) < T + 1 and on_iteration is not None:  # every target froze early
-        on_iteration(T, 0)
+        self.solver.after_iteration(tau, active, state.q[active])
+        self.history.record(state.best)
+        return True
 
-    state.keep_best(all_rows, problem)
-    best = state.best
-    winner = best.score.view(starts, N).argmin(dim=0)  # (N,): success first, then the error that counts
-    sel = winner * N + torch.arange(N, device=dev)
-    # a joint of a full turn or more answers with the equivalent angle nearest the start (one pose)
-    q_out = nearest_equivalent(arm, best.q[sel], base)
-    length = T + 1 if T + 1 <= PAD_LIMIT else len(history.sq)
+    def restart_stalled(self, rows: Tensor) -> None:
+        """Restart rows that gained too little for ``patience`` iterations begin again; with lazy
+        restarts, a first start that stalls wakes its target's restart rows."""
+        state, config, N, is_restart = self.state, self.config, self.N, self.is_restart
+        active = rows[~state.done[rows]]
+        gained = state.now.objective[active] < STALL_GAIN * state.reference[active]
+        state.reference[active[gained]] = state.now.objective[active[gained]]
+        state.since[active] = torch.where(gained, 0, state.since[active] + 1)
+        stalled = active[is_restart[active] & (state.since[active] >= config.patience)]
+        if config.lazy_restarts:  # a stalled first start wakes its target's restart rows
+            first_stalled = active[~is_restart[active] & (state.since[active] >= config.patience)]
+            sleepers = torch.zeros(N, dtype=torch.bool, device=self.dev)
+            sleepers[self.target_of[first_stalled]] = True
+            waking = self.all_rows[sleepers[self.target_of] & ~self.awake & ~state.done]
+            self.awake[waking] = True
+            stalled = torch.cat([stalled, waking])
+        if stalled.numel():
+            self.begin_again(stalled)
+            self.freeze()
 
-    # a lazy restart row that wins has no record before it woke: it shows its target's first start there
-    asleep_then = torch.isinf(History.stacked(history.sq, sel, length))  # (length, N)
-    first_rows = torch.arange(N, device=dev)
+    def result(self, t0: float) -> SolveResult:
+        """Each target's best row: its joints (the equivalent angles nearest the start), pose and records."""
+        state, config, N, starts, dev = self.state, self.config, self.N, self.starts, self.dev
+        state.keep_best(self.all_rows, self.problem)
+        best, history = state.best, self.history
+        winner = best.score.view(starts, N).argmin(dim=0)  # (N,): success first, then the error that counts
+        sel = winner * N + torch.arange(N, device=dev)
+        # a joint of a full turn or more answers with the equivalent angle nearest the start (one pose)
+        q_out = nearest_equivalent(self.arm, best.q[sel], self.base)
+        T = config.iterations
+        length = T + 1 if T + 1 <= PAD_LIMIT else len(history.sq)
+        # a lazy restart row that wins has no record before it woke: it shows its target's first start there
+        asleep_then = torch.isinf(History.stacked(history.sq, sel, length))  # (length, N)
+        first_rows = torch.arange(N, device=dev)
 
-    def records_of(records: list[Tensor]) -> Tensor:
-        x = History.stacked(records, sel, length)
-        if not config.lazy_restarts:
-            return x
-        mask = asleep_then.reshape(*asleep_then.shape, *([1] * (x.ndim - 2)))
-        return torch.where(mask, History.stacked(records, first_rows, length), x)
+        def records_of(records: list[Tensor]) -> Tensor:
+            x = History.stacked(records, sel, length)
+            if not config.lazy_restarts:
+                return x
+            mask = asleep_then.reshape(*asleep_then.shape, *([1] * (x.ndim - 2)))
+            return torch.where(mask, History.stacked(records, first_rows, length), x)
 
-    def trace(records: list[Tensor] | None) -> np.ndarray | None:
-        return None if records is None else records_of(records).cpu().numpy()
+        def trace(records: list[Tensor] | None) -> np.ndarray | None:
+            return None if records is None else records_of(records).cpu().numpy()
 
-    if pose_source is None:
-        with torch.no_grad():
-            pose_out = arm.forward_kinematics(q_out)
-    else:  # the pose the plant measured there: asking it again would move a real arm once more
-        pose_out = best.pose[sel]
-    return SolveResult(
-        q=q_out.cpu().numpy(),
-        pose=pose_out.cpu().numpy(),
-        pos_err=best.pos_err[sel].cpu().numpy(),
-        rot_err=best.rot_err[sel].cpu().numpy(),
-        iterations=state.iterations[sel].cpu().numpy().astype(np.int64),
-        converged=best.converged[sel].cpu().numpy().astype(bool),
-        mse_curve=records_of(history.sq).mean(dim=1).cpu().numpy(),
-        trace_mse=trace(history.sq),
-        trace_pos_err=trace(history.pos_err),
-        trace_rot_err=trace(history.rot_err),
-        trace_q=trace(history.q),
-        seconds=time.perf_counter() - t0,
-        restart=winner.cpu().numpy().astype(np.int64),
-        plant_queries=problem.queries.view(starts, N).sum(0).cpu().numpy().astype(np.int64),
-        stalled=(state.stalled[sel] & ~best.converged[sel]).cpu().numpy(),
-    )
+        if self.pose_source is None:
+            with torch.no_grad():
+                pose_out = self.arm.forward_kinematics(q_out)
+        else:  # the pose the plant measured there: asking it again would move a real arm once more
+            pose_out = best.pose[sel]
+        return SolveResult(
+            q=q_out.cpu().numpy(),
+            pose=pose_out.cpu().numpy(),
+            pos_err=best.pos_err[sel].cpu().numpy(),
+            rot_err=best.rot_err[sel].cpu().numpy(),
+            iterations=state.iterations[sel].cpu().numpy().astype(np.int64),
+            converged=best.converged[sel].cpu().numpy().astype(bool),
+            mse_curve=records_of(history.sq).mean(dim=1).cpu().numpy(),
+            trace_mse=trace(history.sq),
+            trace_pos_err=trace(history.pos_err),
+            trace_rot_err=trace(history.rot_err),
+            trace_q=trace(history.q),
+            seconds=time.perf_counter() - t0,
+            restart=winner.cpu().numpy().astype(np.int64),
+            plant_queries=self.problem.queries.view(starts, N).sum(0).cpu().numpy().astype(np.int64),
+            stalled=(state.stalled[sel] & ~best.converged[sel]).cpu().numpy(),
+        )
 
 
 def start_pool(
