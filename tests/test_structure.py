@@ -19,6 +19,7 @@ import pytest
 
 PACKAGE = Path(__file__).resolve().parents[1] / "dcmik_cli"
 MAX_LINES = 600
+MAX_BODY = 100  # a function's body, its docstring aside
 # the layers, lowest first; the modules at the package's top are the core below them all
 LAYERS = ("kernels", "geometry", "data", "calibration", "learning", "solving", "application", "cli")
 MAX_TOP_MODULES = 8
@@ -135,6 +136,22 @@ def _cycles(graph: dict[str, set[str]]) -> list[list[str]]:
         if v not in index:
             strong(v)
     return out
+
+
+def _body_lines(node: ast.FunctionDef | ast.AsyncFunctionDef) -> int:
+    body = node.body
+    documented = isinstance(body[0], ast.Expr) and isinstance(body[0].value, ast.Constant) and len(body) > 1
+    first = body[1] if documented else body[0]
+    return (node.end_lineno or first.lineno) - first.lineno + 1
+
+
+def test_no_function_body_is_longer_than_100_lines() -> None:
+    long = {}
+    for name, path in _modules().items():
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef) and _body_lines(node) > MAX_BODY:
+                long[f"{name}.{node.name}"] = _body_lines(node)
+    assert long == {}
 
 
 def test_no_module_is_longer_than_600_lines() -> None:

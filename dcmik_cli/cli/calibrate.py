@@ -19,6 +19,7 @@ import typer
 
 from dcmik_cli.calibration.calibrate import CalibrationConfig
 from dcmik_cli.cli.common import console, setting_options, summary_table
+from dcmik_cli.errors import DcmikError
 from dcmik_cli.io import atomic_path, check_output, command_files
 from dcmik_cli.solving.tool import TOOL_HELP, parse_tool
 
@@ -71,7 +72,6 @@ def calibrate(
         relocate_meshes,
     )
     from dcmik_cli.calibration.fit import check_rows, fit
-    from dcmik_cli.errors import DcmikError
     from dcmik_cli.geometry.arms.urdf import resolve_urdf_path
 
     tool_frame = parse_tool(tool)
@@ -101,17 +101,7 @@ def calibrate(
     check_rows(chain, data, config)
     check_measured(data, chain, "--measurements " + ", ".join(str(m) for m in measurements))
     result = fit(chain, data, config)
-    # worse than the nominal URDF on the held-out rows (beyond a tenth of the noise), or still degrees
-    # and centimetres off where calibration leaves a fraction of a millimetre: not this arm's data
-    b, a = result.before, result.after
-    worse = a["pos_median_mm"] > b["pos_median_mm"] + 0.1 * config.pos_sigma * 1e3
-    if worse or a["rot_median_rad"] > UNFIT_ROT or a["pos_median_mm"] > UNFIT_POS_MM:
-        raise DcmikError(
-            f"the measurements do not fit this arm: held-out error {_err(b)} median before calibration, "
-            f"{_err(a)} after "
-            "(worse, or far from a real arm's; quaternions in x, y, z, w order? the right --ee-link and "
-            "--base-link?); nothing written"
-        )
+    _check_fit(result, config)
     urdf_out = out.with_suffix(".urdf")
     calibrated = relocate_meshes(calibrated_urdf(chain, result.geometry), path.parent, urdf_out.absolute().parent)
     seconds = time.perf_counter() - t0
@@ -157,6 +147,26 @@ def calibrate(
         if report is not None:
             with atomic_path(report, "--report", inputs) as tmp_report:
                 tmp_report.write_text(json.dumps(summary, indent=1) + "\n")
+    _print_summary(out, chain, result, config, seconds)
+
+
+def _check_fit(result: Any, config: CalibrationConfig) -> None:
+    """Refuse a fit that is not of this arm's data (nothing is written then)."""
+    # worse than the nominal URDF on the held-out rows (beyond a tenth of the noise), or still degrees
+    # and centimetres off where calibration leaves a fraction of a millimetre: not this arm's data
+    b, a = result.before, result.after
+    worse = a["pos_median_mm"] > b["pos_median_mm"] + 0.1 * config.pos_sigma * 1e3
+    if worse or a["rot_median_rad"] > UNFIT_ROT or a["pos_median_mm"] > UNFIT_POS_MM:
+        raise DcmikError(
+            f"the measurements do not fit this arm: held-out error {_err(b)} median before calibration, "
+            f"{_err(a)} after "
+            "(worse, or far from a real arm's; quaternions in x, y, z, w order? the right --ee-link and "
+            "--base-link?); nothing written"
+        )
+
+
+def _print_summary(out: Path, chain: Any, result: Any, config: CalibrationConfig, seconds: float) -> None:
+    """The command's table: the path, the parameters, the held-out errors of each stage, what moved."""
     b, g, a = result.before, result.geometric, result.after
     rows = [
         ("path", f"{chain.base_link} -> {chain.ee_link} ({len(chain.joint_names)} movable joints)"),
