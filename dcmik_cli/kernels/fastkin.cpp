@@ -1348,20 +1348,47 @@ at::Tensor net_jacobian(const at::Tensor& q_in, at::TensorList net_in) {
 
 }  // namespace
 
-extern "C" __attribute__((visibility("default"))) int64_t dcmik_exact_solve_metres(
-    const double* chain, int64_t dof, const double* poses, int64_t N, int64_t W, const double* b, int64_t R,
-    const double* lo, const double* hi, const bool* free, const double* weights, const double* gains, const double* f,
-    const int64_t* n, const bool* turns, const double* c, double* fb, int64_t* nb, double* tb, int64_t tlen) {
-  return solve_metres(nullptr, chain, dof, poses, N, W, b, R, lo, hi, free, weights, gains, f, n, turns, c, fb, nb, tb,
-                      tlen);
+// The arguments of the solves' C entry points, one struct (fastkin.py's SolveArgs mirrors it field for
+// field, in this order): the chain, the targets (W = 9: nine-vectors; 3 or 7: metres and quaternions), the
+// starts, the settings' arrays, the outputs; `turns`, `c` the metres solves' only, `first`, `threads` the
+// nine-vector solve's, `net`, `dims` lm's (the 13 addresses of NetSpec and [B, C, w, float32 (1) or 0]).
+struct DcmikSolveArgs {
+  const double* chain;
+  int64_t dof;
+  const double* targets;
+  int64_t N;
+  int64_t W;
+  const double* b;
+  int64_t R;
+  const double* lo;
+  const double* hi;
+  const bool* free;
+  const double* weights;
+  const double* gains;
+  const double* f;
+  const int64_t* n;
+  const bool* turns;
+  const double* c;
+  int64_t first;
+  int64_t threads;
+  double* fb;
+  int64_t* nb;
+  double* tb;
+  int64_t tlen;
+  const void* const* net;
+  const int64_t* dims;
+};
+
+// the exact solve of poses in metres (fast_exact.MetresSolve, exact)
+extern "C" __attribute__((visibility("default"))) int64_t dcmik_exact_solve_metres(const DcmikSolveArgs* a) {
+  return solve_metres(nullptr, a->chain, a->dof, a->targets, a->N, a->W, a->b, a->R, a->lo, a->hi, a->free,
+                      a->weights, a->gains, a->f, a->n, a->turns, a->c, a->fb, a->nb, a->tb, a->tlen);
 }
 
 // solve_nine (fast_exact.plain_kernel: the application layer's exact solve without torch)
-extern "C" __attribute__((visibility("default"))) int64_t dcmik_exact_solve_nine(
-    const double* chain, int64_t dof, const double* targets, int64_t N, const double* b, int64_t R, const double* lo,
-    const double* hi, const bool* free, const double* weights, const double* gains, const double* f, const int64_t* n,
-    int64_t first, int64_t threads, double* fb, int64_t* nb, double* tb, int64_t tlen) {
-  return solve_nine(chain, dof, targets, N, b, R, lo, hi, free, weights, gains, f, n, first, threads, fb, nb, tb, tlen);
+extern "C" __attribute__((visibility("default"))) int64_t dcmik_exact_solve_nine(const DcmikSolveArgs* a) {
+  return solve_nine(a->chain, a->dof, a->targets, a->N, a->b, a->R, a->lo, a->hi, a->free, a->weights, a->gains, a->f,
+                    a->n, a->first, a->threads, a->fb, a->nb, a->tb, a->tlen);
 }
 
 // fk_jac on plain buffers: pose (B, 9) and, where J is not null, J (B, 9, dof) of q (B, dof)
@@ -1377,19 +1404,14 @@ extern "C" __attribute__((visibility("default"))) void dcmik_pose_to_xyzquat(con
 }
 
 #ifndef DCMIK_PLAIN
-// dcmik_exact_solve_metres with lm_solve's step: `net` the 13 addresses of NetSpec, `dims` [B, C, w,
-// float32 (1) or float64 (0)] (fast_exact.MetresSolve, lm)
-extern "C" __attribute__((visibility("default"))) int64_t dcmik_lm_solve_metres(
-    const double* chain, int64_t dof, const double* poses, int64_t N, int64_t W, const double* b, int64_t R,
-    const double* lo, const double* hi, const bool* free, const double* weights, const double* gains, const double* f,
-    const int64_t* n, const bool* turns, const double* c, double* fb, int64_t* nb, double* tb, int64_t tlen,
-    const void* const* net, const int64_t* dims) {
+// dcmik_exact_solve_metres with lm_solve's step (fast_exact.MetresSolve, lm)
+extern "C" __attribute__((visibility("default"))) int64_t dcmik_lm_solve_metres(const DcmikSolveArgs* a) {
   NetSpec spec{};
-  for (int i = 0; i < 13; ++i) spec.p[i] = net[i];
-  spec.B = dims[0], spec.C = dims[1], spec.w = dims[2], spec.f32 = dims[3] != 0;
-  if (spec.w <= 0 || dof % spec.w) return 2;
-  return solve_metres(&spec, chain, dof, poses, N, W, b, R, lo, hi, free, weights, gains, f, n, turns, c, fb, nb, tb,
-                      tlen);
+  for (int i = 0; i < 13; ++i) spec.p[i] = a->net[i];
+  spec.B = a->dims[0], spec.C = a->dims[1], spec.w = a->dims[2], spec.f32 = a->dims[3] != 0;
+  if (spec.w <= 0 || a->dof % spec.w) return 2;
+  return solve_metres(&spec, a->chain, a->dof, a->targets, a->N, a->W, a->b, a->R, a->lo, a->hi, a->free, a->weights,
+                      a->gains, a->f, a->n, a->turns, a->c, a->fb, a->nb, a->tb, a->tlen);
 }
 
 #endif

@@ -22,6 +22,7 @@ start-up; :func:`dcmik_cli.solving.solvers.fast_exact.plain_kernel`). Where it c
 
 from __future__ import annotations
 
+import ctypes
 import functools
 import hashlib
 import os
@@ -41,6 +42,28 @@ SOURCE = Path(__file__).with_name("fastkin.cpp")
 PLAIN_FLAGS = ["-DDCMIK_PLAIN", "-fPIC", "-std=c++20", "-O3"]  # the extension's (torch's builder adds -fPIC -std=c++20)
 _state: dict[str, Any] = {}
 PLAIN_FUNCTIONS = ("dcmik_exact_solve_nine", "dcmik_fk_jac", "dcmik_pose_to_xyzquat")  # what _load_plain binds
+
+_P, _I = ctypes.c_void_p, ctypes.c_int64
+
+
+class SolveArgs(ctypes.Structure):
+    """``fastkin.cpp``'s ``DcmikSolveArgs``, field for field: the one argument (by reference) of the solves'
+    C entry points (``dcmik_exact_solve_nine``, ``dcmik_exact_solve_metres``, ``dcmik_lm_solve_metres``).
+    Addresses are the arrays' ``.ctypes.data``: the caller keeps the arrays alive through the call."""
+
+    _fields_ = [
+        ("chain", _P), ("dof", _I), ("targets", _P), ("N", _I), ("W", _I), ("b", _P), ("R", _I),
+        ("lo", _P), ("hi", _P), ("free", _P), ("weights", _P), ("gains", _P), ("f", _P), ("n", _P),
+        ("turns", _P), ("c", _P), ("first", _I), ("threads", _I),
+        ("fb", _P), ("nb", _P), ("tb", _P), ("tlen", _I), ("net", _P), ("dims", _P),
+    ]  # fmt: skip
+
+
+def bind_solve(function: Any) -> Any:
+    """``function`` (a solve's C entry point) typed: ``int64 (const SolveArgs*)``."""
+    function.restype = ctypes.c_int64
+    function.argtypes = [ctypes.POINTER(SolveArgs)]
+    return function
 
 
 def enabled() -> bool:
@@ -158,8 +181,7 @@ def _load_plain() -> Any:
         if lib is None:  # built meanwhile by another process
             lib = ctypes.CDLL(str(library))
     i64, ptr, f64 = ctypes.c_int64, ctypes.c_void_p, ctypes.c_double
-    lib.dcmik_exact_solve_nine.restype = i64
-    lib.dcmik_exact_solve_nine.argtypes = [ptr, i64, ptr, i64, ptr, i64, *[ptr] * 7, i64, i64, ptr, ptr, ptr, i64]
+    bind_solve(lib.dcmik_exact_solve_nine)
     lib.dcmik_fk_jac.restype = None
     lib.dcmik_fk_jac.argtypes = [ptr, i64, ptr, i64, ptr, ptr]
     lib.dcmik_pose_to_xyzquat.restype = None

@@ -19,6 +19,7 @@ solve imports no torch; it declines (``None``) where the loop would pad its curv
 
 from __future__ import annotations
 
+import ctypes
 import dataclasses
 import functools
 import time
@@ -267,21 +268,15 @@ def plain_kernel(
     free, weights, gains, fparams, iparams = _settings_arrays(arm, config)
     lo, hi = _limits_array(arm)
     f, n, t = np.empty(N * (dof + 11)), np.empty(N * 5, dtype=np.int64), np.empty(L * (N + 1))
-    rc = fastkin.plain_library().dcmik_exact_solve_nine(
-        fastkin.chain_array(arm).ctypes.data,
-        dof,
-        z.ctypes.data,
-        N,
-        base.ctypes.data,
-        len(base),
-        *(a.ctypes.data for a in (lo, hi, free, weights, gains, fparams, iparams)),
-        first_target,
-        num_threads(),
-        f.ctypes.data,
-        n.ctypes.data,
-        t.ctypes.data,
-        L,
-    )
+    chain = fastkin.chain_array(arm)
+    settings = (lo, hi, free, weights, gains, fparams, iparams)
+    lo_p, hi_p, free_p, w_p, g_p, f_p, n_p = (a.ctypes.data for a in settings)
+    args = fastkin.SolveArgs(
+        chain=chain.ctypes.data, dof=dof, targets=z.ctypes.data, N=N, W=9, b=base.ctypes.data, R=len(base),
+        lo=lo_p, hi=hi_p, free=free_p, weights=w_p, gains=g_p, f=f_p, n=n_p, first=first_target,
+        threads=num_threads(), fb=f.ctypes.data, nb=n.ctypes.data, tb=t.ctypes.data, tlen=L,
+    )  # fmt: skip
+    rc = fastkin.plain_library().dcmik_exact_solve_nine(ctypes.byref(args))
     if rc != 0:
         return None
     result = buffers_result(f, n, t, N, dof, L, t0)
@@ -352,13 +347,11 @@ class MetresSolve:
             )
         ]
         chain, lo, hi, fr, w, g, fp, ip, turns, ch = (a.ctypes.data for a in self._keep)
-        self._kernel = kernel
-        self._before = (chain, arm.dof)
-        self._fixed = (lo, hi, fr, w, g, fp, ip, turns, ch)
-        i64, ptr = ctypes.c_int64, ctypes.c_void_p
-        kernel.restype = i64
-        argtypes = [ptr, i64, ptr, i64, i64, ptr, i64, *[ptr] * 9, ptr, ptr, ptr, i64]
-        self._after: tuple[Any, ...] = ()
+        self._kernel = fastkin.bind_solve(kernel)
+        # the fixed fields, once; a call copies them and adds its own (a copy per call: calls may overlap)
+        self._args = fastkin.SolveArgs(
+            chain=chain, dof=arm.dof, lo=lo, hi=hi, free=fr, weights=w, gains=g, f=fp, n=ip, turns=turns, c=ch
+        )
         if config.method == "lm":  # dcmik_lm_solve_metres: the model's 13 arrays and [B, C, w, float32]
             net = model_tensors(model, arm.dof, config)
             assert net is not None
@@ -367,9 +360,7 @@ class MetresSolve:
             self._net = (ctypes.c_void_p * 13)(*[a.ctypes.data if a.size else None for a in arrays])
             c = model.config
             self._dims = np.array([c.blocks, c.cells, c.step_width, net[0].dtype == torch.float32], dtype=np.int64)
-            self._after = (ctypes.cast(self._net, ptr), self._dims.ctypes.data)
-            argtypes += [ptr, ptr]
-        kernel.argtypes = argtypes  # (one function object per name: set whole, never appended to)
+            self._args.net, self._args.dims = ctypes.addressof(self._net), self._dims.ctypes.data
 
     @classmethod
     def make(
@@ -391,20 +382,10 @@ class MetresSolve:
         base = self.base if start is None else start
         N, d, L = len(poses), self.dof, self.length
         f, n, t = np.empty(N * (d + 27)), np.empty(N * 5, dtype=np.int64), np.empty(L * (N + 1))
-        rc = self._kernel(
-            *self._before,
-            poses.ctypes.data,
-            N,
-            poses.shape[1],
-            base.ctypes.data,
-            len(base),
-            *self._fixed,
-            f.ctypes.data,
-            n.ctypes.data,
-            t.ctypes.data,
-            L,
-            *self._after,
-        )
+        args = fastkin.SolveArgs.from_buffer_copy(self._args)
+        args.targets, args.N, args.W, args.b, args.R = poses.ctypes.data, N, poses.shape[1], base.ctypes.data, len(base)
+        args.fb, args.nb, args.tb, args.tlen = f.ctypes.data, n.ctypes.data, t.ctypes.data, L
+        rc = self._kernel(ctypes.byref(args))
         if rc != 0:
             return None
         c = N * (d + 11)
