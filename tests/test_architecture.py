@@ -246,6 +246,7 @@ def test_the_design_doc_names_every_solver_setting() -> None:
 def _configs() -> list[tuple[str, type]]:
     from dcmik_cli.application.evaluation import EvalConfig
     from dcmik_cli.calibration.calibrate import CalibrationConfig
+    from dcmik_cli.calibration.planning import PlanConfig
     from dcmik_cli.data.generate import GenDataConfig
     from dcmik_cli.learning.training import TrainConfig
     from dcmik_cli.solving.solvers import SolveConfig
@@ -256,10 +257,11 @@ def _configs() -> list[tuple[str, type]]:
         ("eval", EvalConfig),
         ("gen-data", GenDataConfig),
         ("calibrate", CalibrationConfig),
+        ("plan-poses", PlanConfig),
     ]
 
 
-COMMANDS = ["solve", "train", "eval", "gen-data", "calibrate"]
+COMMANDS = ["solve", "train", "eval", "gen-data", "calibrate", "plan-poses"]
 
 
 @pytest.mark.parametrize("command", COMMANDS)

@@ -60,6 +60,7 @@ COMMANDS = {
     "eval": ("eval", "eval_command"),
     "info": ("info", "info"),
     "calibrate": ("calibrate", "calibrate"),
+    "plan-poses": ("plan_poses", "plan_poses"),
     "export": ("export", "export"),
 }
 

@@ -56,6 +56,11 @@ Examples:
   dcmik calibrate --urdf franka_panda/panda.urdf --ee-link panda_hand --measurements tracker.csv --out panda-cal.urdf
   dcmik calibrate --urdf ur5.urdf --ee-link tool0 --measurements m.parquet --holdout 0.3 --out ur5-cal.urdf
   (measurements: a column per movable joint, by name, and x,y,z,qx,qy,qz,qw in metres)""",
+    "plan-poses": """\
+Examples:
+  dcmik plan-poses --urdf franka_panda/panda.urdf --ee-link panda_hand --count 100 --seed 0 --out poses.csv
+  dcmik plan-poses --urdf ur5.urdf --ee-link tool0 --count 60 --candidates 5000 --out ur5-poses.csv
+  (measure the arm at each row, add x,y,z,qx,qy,qz,qw, then: dcmik calibrate --measurements poses.csv)""",
     "export": """\
 Examples:
   dcmik export --model panda-dcm.pt --out panda-dcm.safetensors   (then: dcmik solve --model panda-dcm.safetensors)
