@@ -21,7 +21,7 @@ from dcmik_cli.geometry.kinematics import pose_errors
 from dcmik_cli.geometry.units import matrix_to_quat
 from dcmik_cli.learning.checkpoint import load_checkpoint, read_checkpoint_dict
 from dcmik_cli.learning.model import ModelConfig, PoseModel
-from dcmik_cli.learning.residual import ResidualModel, load_prior, residual_targets
+from dcmik_cli.learning.residual import ResidualModel, in_arm_lengths, load_prior, residual_targets
 from dcmik_cli.solving.solvers.ops import input_gradient, jacobian
 
 EE = "tool"
@@ -165,16 +165,18 @@ def test_training_reduces_the_error_of_a_non_geometric_arm(files: dict, measured
     from dcmik_cli.learning.training import split_indices
 
     _, val = split_indices(len(ds), 0.1, 0)
-    q, target = torch.from_numpy(ds.q[val]), torch.from_numpy(ds.pose[val])
+    # the model's arm is the prior's length (its reach), the dataset's the measured arm's
+    q, target = torch.from_numpy(ds.q[val]), torch.from_numpy(in_arm_lengths(ds.pose[val], ds.arm, ck.arm))
     with torch.no_grad():
         e_prior, _ = pose_errors(ck.model.prior.pose9(q), target)
         e_model, _ = pose_errors(ck.model(q.float()).double(), target)
-    before, after = float(e_prior.median()) * ARM_LENGTH * 1e3, float(e_model.median()) * ARM_LENGTH * 1e3
+    before, after = float(e_prior.median()) * ck.arm.scale * 1e3, float(e_model.median()) * ck.arm.scale * 1e3
     print(f"median position error: prior {before:.3f} mm, residual model {after:.3f} mm")
     assert after < 0.5 * before
-    # the history's validation errors are of the whole pose (prior + net), as the solvers see it
-    last = ck.history[-1]
-    assert abs(last["val_pos_median"] * ARM_LENGTH * 1e3 - after) < 0.3 * after
+    # the history's validation errors are of the whole pose (prior + net), as the solvers see it: the
+    # epoch whose weights were kept
+    last = ck.history[read_checkpoint_dict(trained)["train_config"]["early_stopping"]["best_epoch"] - 1]
+    assert abs(last["val_pos_median"] * ck.arm.scale * 1e3 - after) < 0.01 * after
     assert last["val_rot_median"] < 0.02
 
 
@@ -298,7 +300,7 @@ def test_an_mlp_residual_trains_embeds_its_prior_and_solves(
     from dcmik_cli.learning.training import split_indices
 
     _, val = split_indices(len(ds), 0.1, 0)
-    q, target = torch.from_numpy(ds.q[val]), torch.from_numpy(ds.pose[val])
+    q, target = torch.from_numpy(ds.q[val]), torch.from_numpy(in_arm_lengths(ds.pose[val], ds.arm, ck.arm))
     with torch.no_grad():
         e_prior, _ = pose_errors(ck.model.prior.pose9(q), target)
         e_model, _ = pose_errors(ck.model(q.float()).double(), target)

@@ -161,6 +161,14 @@ def _checkpoint(path: Path) -> tuple[Arm, list[tuple[str, Any]]]:
         rows += validation_rows(arm, last, f"val (epoch {last.get('epoch')})")
         rows.append(("final val pose MSE", f"{last['val_mse']:.4g} (epoch {last.get('epoch')})"))
         rows.append(("best val pose MSE", f"{best['val_mse']:.4g} (epoch {best.get('epoch')})"))
+        stopping = tc.get("early_stopping") if isinstance(tc, dict) else None
+        if isinstance(stopping, dict):  # a residual's run: which criterion chose the weights kept
+            from dcmik_cli.learning.stopping import stop_line
+
+            try:
+                rows.append(("early stopping", stop_line(stopping)))
+            except (KeyError, TypeError, ValueError):
+                rows.append(("early stopping", "malformed record"))
         seconds = sum(h["seconds"] for h in history if _finite(h.get("seconds")))
         rows.append(("training seconds", f"{seconds:.1f}"))
     return arm, rows

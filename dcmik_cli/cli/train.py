@@ -62,7 +62,9 @@ def epoch_line(arm: Any, rec: dict[str, Any], total: int) -> str:
     return (
         f"epoch {rec['epoch']}/{total}  loss {rec['train_loss']:.4g}  val "
         + (error if error is not None else f"MSE {rec['val_mse']:.4g}")
-        + f"  (MSE {rec['val_mse']:.3g})  {rec['seconds']:.1f} s"
+        + f"  (MSE {rec['val_mse']:.3g})"
+        + (f"  score {rec['val_score']:.4g} mm+mrad" if "val_score" in rec else "")
+        + f"  {rec['seconds']:.1f} s"
     )
 
 
@@ -141,12 +143,17 @@ def _train(data: Path, out: Path, config: TrainConfig, dev: Any, resume: bool) -
     rows += [("epochs", len(hist))]
     if hist:
         best = min(hist, key=lambda r: r["val_mse"])
-        rows += validation_rows(result.arm, hist[-1])
+        kept = (result.early_stopping or {}).get("best_epoch") or len(hist)  # the weights saved
+        rows += validation_rows(result.arm, hist[kept - 1], "val" if kept == len(hist) else f"val (epoch {kept}, kept)")
         rows += [
             ("final train loss (normalised)", hist[-1]["train_loss"]),
             ("final val pose MSE", hist[-1]["val_mse"]),
             ("best val pose MSE", f"{best['val_mse']:.4g} (epoch {best['epoch']})"),
         ]
+    if result.early_stopping is not None:  # a residual: stopped on the held-out mm + mrad, best weights kept
+        from dcmik_cli.learning.stopping import stop_line
+
+        rows.append(("early stopping", stop_line(result.early_stopping)))
     if new:
         rows += [
             ("seconds", result.seconds),

@@ -145,6 +145,49 @@ def load_prior(path: str | os.PathLike[str], ee_link: str | None, arm: Any, base
     return _prior_of_arm(prior_arm, arm, f"{ref('prior')} {path}")
 
 
+def prior_of_run(config: Any, arm: Any, init: Any) -> Any:
+    """The kinematic prior of a new training run (a ``TrainConfig``): ``config.prior``'s URDF, or the
+    ``init_from`` model's own; a model of whole poses cannot be fine-tuned into a residual (its outputs
+    mean something else)."""
+    from dcmik_cli.errors import FieldError
+
+    init_prior = getattr(init.model, "prior", None) if init is not None else None
+    if config.prior is None:
+        if config.prior_ee_link is not None:
+            raise FieldError("prior_ee_link", f"applies to a prior URDF only (give {ref('prior')})")
+        return init_prior
+    if init is not None and init_prior is None:
+        raise DcmikError(
+            f"{ref('init_from')} {config.init_from} models whole poses, not a residual over a prior; train the "
+            f"residual from scratch (drop {ref('init_from')})"
+        )
+    return load_prior(config.prior, config.prior_ee_link, arm)
+
+
+def residual_arm(arm: Any, prior: Any) -> tuple[Any, Any]:
+    """``(model arm, prior)`` of a residual trained on ``arm``'s data: a measured arm (named after its
+    file, its length the farthest measured point or ``--arm-length``) becomes one with the same joints
+    and limits and the URDF prior's **name and reach** (its arm length, the sum of its joint offsets), the
+    prior rescaled into it; any other arm or prior is returned as it is."""
+    from dataclasses import replace
+
+    if not isinstance(prior, Prior) or getattr(arm, "kind", None) != "measured":
+        return arm, prior
+    from dcmik_cli.geometry.arms.measured import measured_arm
+
+    model_arm = measured_arm(arm.joint_names, arm.lower, arm.upper, float(prior.arm.scale), label=prior.arm.name)
+    return model_arm, replace(prior, scale=model_arm.scale)
+
+
+def in_arm_lengths(pose: np.ndarray, data_arm: Any, arm: Any) -> np.ndarray:
+    """A dataset's 9-vector poses of ``data_arm`` in ``arm``'s lengths (itself when they are the same)."""
+    if float(data_arm.scale) == float(arm.scale):
+        return pose
+    out = pose.copy()
+    out[:, :3] *= float(data_arm.scale) / float(arm.scale)
+    return out
+
+
 def prior_from_json(d: Any, arm: Any, what: str) -> Prior:
     """The prior stored in a checkpoint (checked: plain text, a URDF dcmik reads, the arm's joints)."""
     from dcmik_cli.geometry.arms import urdf_arm_from_text

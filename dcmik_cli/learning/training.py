@@ -52,7 +52,9 @@ from dcmik_cli.learning.checkpoint import (
     save_checkpoint,
 )
 from dcmik_cli.learning.model import CELLS, ModelConfig, PoseModel
+from dcmik_cli.learning.residual import in_arm_lengths, prior_of_run, residual_arm, residual_targets
 from dcmik_cli.learning.schedules import DEFAULT_EPOCHS, PAPER_LRS, PAPER_STAGE_EPOCHS, SCHEDULES, Schedule
+from dcmik_cli.learning.stopping import early_stop_of
 from dcmik_cli.limits import MAX_WIDTH
 from dcmik_cli.settings import at_least, integer_in, one_of, optional_positive, setting, share, validate
 
@@ -278,6 +280,7 @@ class TrainResult:
     val_rows: int
     processes: int = 1  # torchrun's world size of this call
     global_batch: int = 0  # rows per optimizer step over all processes (config.batch_size × processes)
+    early_stopping: dict[str, Any] | None = None  # a residual's (learning/stopping.py): criterion, best epoch
 
 
 @dataclass
@@ -350,6 +353,11 @@ def _prepare(data: str | os.PathLike[str], out: Path, config: TrainConfig, devic
         if not isinstance(state, dict) or "optimizer" not in state or "epoch" not in state:
             raise DcmikError(f"{ref('resume')}: {out} holds no training state to continue from")
         stored = TrainConfig.from_json(d.get("train_config", {}))
+        if "prior" in d:  # a residual's arm: the prior's name and reach (or, written before, the data's)
+            from dcmik_cli.learning.residual import prior_from_json
+
+            prior = prior_from_json(d["prior"], ds.arm, str(out))
+            arm, prior = residual_arm(ds.arm, prior) if not ds.arm.same_json(d["arm"]) else (ds.arm, prior)
         if not arm.same_json(d["arm"]) or state.get("rows") != len(ds):
             raise DcmikError(f"{ref('resume')}: {data} is not the dataset that {out} was trained on")
         config = stored if config.epochs is None else replace(stored, epochs=config.epochs)
@@ -358,22 +366,19 @@ def _prepare(data: str | os.PathLike[str], out: Path, config: TrainConfig, devic
         config = replace(config, batch_size=max(1, math.ceil(global_batch / distributed.world_size())))
         recorded = "global_batch" in d.get("train_config", {})
         model = model_from_dict(d, out, device).train()
-        if "prior" in d:
-            from dcmik_cli.learning.residual import prior_from_json
-
-            prior = prior_from_json(d["prior"], arm, str(out))
         history = list(d.get("history", []))
         start_epoch = int(state["epoch"])
     else:
         torch.manual_seed(config.seed)
         init = load_checkpoint(config.init_from, device) if config.init_from else None
+        prior = prior_of_run(config, arm, init)
+        if prior is not None:  # the data in the prior's units: radians within its limits, metres within its reach
+            prior.check_data(ds.q, ds.pose, arm, f"{ref('data')} {data}")
+            arm, prior = residual_arm(arm, prior)  # a measured arm takes the prior's name and reach
         if init is not None:  # a nominal model onto its measured twin
             from dcmik_cli.data.measurements import check_init_arm
 
             check_init_arm(init.arm, arm, config.init_from)
-        prior = _prior(config, arm, init)
-        if prior is not None:  # the data in the prior's units: radians within its limits, metres within its reach
-            prior.check_data(ds.q, ds.pose, arm, f"{ref('data')} {data}")
         mc = _resolve_architecture(config, arm, init.config if init else None, config.init_from)
         config = replace(
             config, cell=mc.cell, blocks=mc.blocks, cells=mc.cells, width=mc.width or None, depth=mc.depth or None
@@ -382,10 +387,8 @@ def _prepare(data: str | os.PathLike[str], out: Path, config: TrainConfig, devic
         global_batch, recorded = config.batch_size * distributed.world_size(), False
     train_idx, val_idx = split_indices(len(ds), config.val_fraction, config.seed)
     pose = ds.pose
-    if prior is not None:  # the network learns what the prior's kinematics miss
-        from dcmik_cli.learning.residual import residual_targets
-
-        pose = residual_targets(prior, ds.q, ds.pose)
+    if prior is not None:  # the network learns what the prior's kinematics miss, in the model arm's lengths
+        pose = residual_targets(prior, ds.q, in_arm_lengths(ds.pose, ds.arm, arm))
     if not resume:
         if init is not None:
             model.load_state_dict(getattr(init.model, "net", init.model).state_dict())  # weights and normalisation
@@ -413,24 +416,6 @@ def _prepare(data: str | os.PathLike[str], out: Path, config: TrainConfig, devic
     if distributed.world_size() > 1 or recorded:  # one process records exactly what it always did
         info.update(processes=distributed.world_size(), global_batch=global_batch)
     return _Run(config, model, arm, optimizer, split, history, start_epoch, info, global_batch, prior=prior)
-
-
-def _prior(config: TrainConfig, arm: Arm, init: Any) -> Any:
-    """The kinematic prior of a new run: ``config.prior``'s URDF, or the ``init_from`` model's own; a
-    model of whole poses cannot be fine-tuned into a residual (its outputs mean something else)."""
-    init_prior = getattr(init.model, "prior", None) if init is not None else None
-    if config.prior is None:
-        if config.prior_ee_link is not None:
-            raise FieldError("prior_ee_link", f"applies to a prior URDF only (give {ref('prior')})")
-        return init_prior
-    if init is not None and init_prior is None:
-        raise DcmikError(
-            f"{ref('init_from')} {config.init_from} models whole poses, not a residual over a prior; train the "
-            f"residual from scratch (drop {ref('init_from')})"
-        )
-    from dcmik_cli.learning.residual import load_prior
-
-    return load_prior(config.prior, config.prior_ee_link, arm)
 
 
 def _train_epoch(
@@ -545,6 +530,7 @@ def train_model(
     began = time.perf_counter()
     done = run.start_epoch
     local_rows = distributed.local_rows(len(run.split.u_train), run.global_batch)
+    stop = early_stop_of(run)  # a residual's: on the held-out mm + mrad (learning/stopping.py)
     try:
         for epoch in range(run.start_epoch, config.total_epochs):
             epoch_start = time.perf_counter()
@@ -567,6 +553,9 @@ def train_model(
                 "seconds": time.perf_counter() - epoch_start,
                 "samples_per_s": len(run.split.u_train) / max(seconds, 1e-9),
             }
+            if stop is not None:
+                record["val_score"] = stop.update(run.model, epoch + 1, errors)
+                train_config["early_stopping"] = stop.summary()
             run.history.append(record)
             if distributed.is_main():
                 save_checkpoint(
@@ -580,6 +569,11 @@ def train_model(
             done = epoch + 1
             if on_epoch is not None:
                 on_epoch(record)
+            if stop is not None and stop.done():
+                break
+        if stop is not None and stop.restore(run.model) and distributed.is_main():  # the best epoch's weights
+            extra = {"resume": _resume_state(run, done), **_prior_extra(run)}
+            save_checkpoint(out, run.model, run.arm, train_config, run.history, extra=extra)
     except KeyboardInterrupt:
         raise TrainingInterrupted(done, out) from None
     run.model.eval()
@@ -595,4 +589,5 @@ def train_model(
         val_rows=run.info["val_rows"],
         processes=world,
         global_batch=run.global_batch,
+        early_stopping=None if stop is None else stop.summary(),
     )
