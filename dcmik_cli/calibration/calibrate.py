@@ -14,13 +14,13 @@ vector spans a full rigid motion of the path: it is the **base** transform. The 
 end-effector link hangs on a fixed joint (``panda_hand`` on ``panda_hand_joint``), is the **tool**
 transform; after a movable last joint a tool could only be written as a new link, so there is none.
 
-The fit is maximum a posteriori by damped Gauss–Newton (Levenberg–Marquardt): the residual of each
-measured row is the position difference over ``pos_sigma`` and the rotation difference (the vector of
+The fit (:mod:`dcmik_cli.calibration.fit`: ``scipy.optimize.least_squares`` under a robust loss, the
+geometry and the joints' terms together) is maximum a posteriori: the residual of each measured row is
+the position difference over ``pos_sigma`` and the rotation difference (the vector of
 ``R_measᵀ·R_model``'s skew part) over ``rot_sigma``, and a Tikhonov prior pulls every parameter toward
 its nominal value with standard deviations ``prior_pos`` and ``prior_rot``. A combination of
 parameters that the data cannot see (a shift along a revolute axis, traded with the next origin's)
-then stays at its nominal value, and one it sees well is unbiased to far below the noise; each step is
-solved by an SVD of the whitened Jacobian, directions below ``rcond`` truncated. Derivatives are
+then stays at its nominal value, and one it sees well is unbiased to far below the noise. Derivatives are
 autograd through :meth:`CalibrationChain.end_effector`, the same walk as
 :class:`~dcmik_cli.geometry.arms.urdf.UrdfArm`'s (checked against it and PyBullet in tests/test_calibrate.py).
 

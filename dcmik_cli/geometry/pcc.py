@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from dcmik_cli.geometry.kinematics import skew
 from dcmik_cli.geometry.soft_spec import SoftSpec
 from dcmik_cli.lazytorch import torch
 
@@ -47,18 +48,6 @@ def curvature_map(spec: SoftSpec) -> np.ndarray:
     return crosses[:, :, None] * e3_cross_r[None, :, :] / k[:, None, :]
 
 
-def _hat(w: Tensor) -> Tensor:
-    zero = torch.zeros_like(w[..., 0])
-    return torch.stack(
-        [
-            torch.stack([zero, -w[..., 2], w[..., 1]], -1),
-            torch.stack([w[..., 2], zero, -w[..., 0]], -1),
-            torch.stack([-w[..., 1], w[..., 0], zero], -1),
-        ],
-        dim=-2,
-    )
-
-
 def arc(w: Tensor, length: Tensor) -> tuple[Tensor, Tensor]:
     """The rotation ``(..., 3, 3)`` and translation ``(..., 3)`` of an arc of ``length`` with the
     rotation vector ``w = length · u (..., 3)`` (Rodrigues and SE(3)'s left Jacobian, Taylor near 0)."""
@@ -69,7 +58,7 @@ def arc(w: Tensor, length: Tensor) -> tuple[Tensor, Tensor]:
     a = torch.where(small, 1 - t2 / 6, torch.sin(t) / t)  # sin θ / θ
     b = torch.where(small, 0.5 - t2 / 24, (1 - torch.cos(t)) / t2s)  # (1 − cos θ) / θ²
     c = torch.where(small, 1 / 6 - t2 / 120, (t - torch.sin(t)) / (t2s * t))  # (θ − sin θ) / θ³
-    W = _hat(w)
+    W = skew(w)
     W2 = W @ W
     eye = torch.eye(3, dtype=w.dtype, device=w.device)
     R = eye + a[..., None, None] * W + b[..., None, None] * W2
