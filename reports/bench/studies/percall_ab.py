@@ -4,29 +4,32 @@ two checkouts in turns, e.g. before and after the C entry points took one struct
     PYTHONPATH=CHECKOUT .venv/bin/python reports/bench/studies/percall_ab.py
 """
 
-import sys, time, json
-import numpy as np, torch
-torch.set_num_threads(1)
+import json
+import time
+
+import numpy as np
+import torch
+
 from dcmik_cli.application.api import IK
 from dcmik_cli.geometry.arms import urdf_arm
+from dcmik_cli.geometry.units import pose9_to_metres
+
+torch.set_num_threads(1)
 arm = urdf_arm("franka_panda/panda.urdf", ee_link="panda_hand")
 ik = IK(arm)
 rng = np.random.default_rng(0)
 q = arm.sample_joints(200, rng)
-from dcmik_cli.geometry.units import pose9_to_metres
 with torch.no_grad():
-    p9 = arm.forward_kinematics(torch.as_tensor(q)).numpy()
-xyz, quat = pose9_to_metres(arm, p9)
+    xyz, quat = pose9_to_metres(arm, arm.forward_kinematics(torch.as_tensor(q)).numpy())
 poses = np.hstack([xyz, quat])
-seeds = q + 0.05 * rng.standard_normal(q.shape)
-seeds = np.clip(seeds, arm.lower, arm.upper)
-for i in range(20):
+seeds = np.clip(q + 0.05 * rng.standard_normal(q.shape), arm.lower, arm.upper)
+for i in range(20):  # warm-up: the settings' fixed work, the library loaded
     ik.solve(poses[i], start=seeds[i], method="exact")
 ts = []
-for rep in range(5):
+for _ in range(5):
     for i in range(200):
         t = time.process_time()
         ik.solve(poses[i], start=seeds[i], method="exact")
         ts.append(time.process_time() - t)
-ts = np.array(ts) * 1e3
-print(json.dumps({"median_ms": float(np.median(ts)), "p10_ms": float(np.percentile(ts, 10))}))
+ms = np.array(ts) * 1e3
+print(json.dumps({"median_ms": float(np.median(ms)), "p10_ms": float(np.percentile(ms, 10))}))
