@@ -17,9 +17,9 @@ define train_model
 	mv $(1).partial.pt $(1)
 endef
 
-.PHONY: setup test lint lock demo paper bench realarm clean help
+.PHONY: setup test lint lock demo paper bench realarm soft clean help
 help:
-	@echo "make setup | test | lint | lock | demo | paper | bench | clean"
+	@echo "make setup | test | lint | lock | demo | paper | bench | realarm | soft | clean"
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -67,3 +67,4 @@ include pipelines/paper.mk
 -include pipelines/bench.mk
 -include pipelines/realarm.mk
 -include pipelines/cells.mk
+-include pipelines/soft.mk

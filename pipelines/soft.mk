@@ -1,0 +1,103 @@
+# `make soft`: soft continuum arms (a tendon-driven Cosserat rod, no URDF) learned from samples. For every
+# arm of SOFT_ARMS (specs in data/soft/): training, held-out and target data from the rod's equilibrium
+# (gen-data --soft); the DCM (the long arm with a curriculum over segments: a DCM of its first
+# SOFT_PREFIX_<arm> segments, then --init-from it on the whole arm); the residual DCM over PCC
+# (train --prior SPEC.json); the open-loop tip error of PCC, the DCM and the residual on the held-out
+# samples; position targets solved at 1 mm with the rod as the plant, both plant policies, each model and
+# fd; the figures and reports/soft/README.md. Every step is a file under out/soft/ (a rerun skips what is
+# done). A smaller run: make soft SOFT_SAMPLES=5000 SOFT_EPOCHS=20 SOFT_RES_EPOCHS=20 SOFT_TARGETS=50.
+SOFT := out/soft
+SOFT_REPORT := reports/soft
+SOFT_PY := $(BIN)/python -m pipelines.soft_report
+SOFT_ARMS ?= tendon3 trunk10
+SOFT_SAMPLES ?= 20000
+SOFT_HELD ?= 2000
+SOFT_TARGETS ?= 200
+SOFT_EPOCHS ?= 100
+SOFT_RES_EPOCHS ?= 100
+SOFT_PREFIX_EPOCHS ?= 60
+# the curriculum: segments of the first stage per arm (none: the DCM is trained on the whole arm at once)
+SOFT_PREFIX_trunk10 ?= 5
+# the solver of the models' rows (the paper's gradient by default) and its settings; fd has its own
+SOFT_SOLVE ?= --method gradient
+SOFT_POLICIES ?= model-first per-step
+SOFT_LOOP := --position-only --pos-tol-m 0.001 --seed 1
+
+# gen-data's summary table (rows, seconds) goes to a log beside the file; the report reads it
+# $(1) output, $(2) spec, $(3) samples, $(4) seed
+define soft_gen
+	mkdir -p $(dir $(1))
+	set -o pipefail; $(DCMIK) gen-data --soft $(2) --samples $(3) --seed $(4) --out $(1) 2>&1 | tee $(1).log
+endef
+
+# --- per arm: $(1) the arm's name
+define soft_arm
+$(SOFT)/$(1)/train.parquet: data/soft/$(1).json $(STAMP)
+	$$(call soft_gen,$$@,$$<,$$(SOFT_SAMPLES),0)
+
+$(SOFT)/$(1)/held.parquet: data/soft/$(1).json $(STAMP)
+	$$(call soft_gen,$$@,$$<,$$(SOFT_HELD),1)
+
+$(SOFT)/$(1)/targets.parquet: data/soft/$(1).json $(STAMP)
+	$$(call soft_gen,$$@,$$<,$$(SOFT_TARGETS),2)
+
+$(SOFT)/$(1)/res.pt: $(SOFT)/$(1)/train.parquet
+	$$(call train_model,$$@,--data $$< --prior data/soft/$(1).json --epochs $$(SOFT_RES_EPOCHS) --seed 0)
+
+$(SOFT)/$(1)/openloop.json: $(SOFT)/$(1)/held.parquet $(SOFT)/$(1)/dcm.pt $(SOFT)/$(1)/res.pt pipelines/soft_report.py
+	$$(SOFT_PY) openloop data/soft/$(1).json $$< --model dcm=$(SOFT)/$(1)/dcm.pt --model res=$(SOFT)/$(1)/res.pt --out $$@
+
+$(SOFT)/$(1)/loop-fd.parquet: $(SOFT)/$(1)/targets.parquet $(SOFT)/$(1)/held.parquet
+	$$(DCMIK) solve --method fd --data $(SOFT)/$(1)/held.parquet --targets $$< --plant data/soft/$(1).json $$(SOFT_LOOP) --out $$@
+
+$(SOFT_REPORT)/$(1)-reach.png: $(SOFT)/$(1)/loop-dcm-model-first.parquet pipelines/soft_report.py
+	$$(SOFT_PY) figure data/soft/$(1).json $$< --targets 4 --out $$@
+endef
+
+# the DCM: from scratch, or from the DCM of the arm's first K segments (the curriculum)
+define soft_dcm_plain
+$(SOFT)/$(1)/dcm.pt: $(SOFT)/$(1)/train.parquet
+	$$(call train_model,$$@,--data $$< --epochs $$(SOFT_EPOCHS) --seed 0)
+endef
+define soft_dcm_curriculum
+$(SOFT)/$(1)/prefix.json: data/soft/$(1).json pipelines/soft_report.py
+	$$(SOFT_PY) prefix $$< $(2) --out $$@
+
+$(SOFT)/$(1)/prefix-train.parquet: $(SOFT)/$(1)/prefix.json $(STAMP)
+	$$(call soft_gen,$$@,$$<,$$(SOFT_SAMPLES),0)
+
+$(SOFT)/$(1)/prefix-dcm.pt: $(SOFT)/$(1)/prefix-train.parquet
+	$$(call train_model,$$@,--data $$< --epochs $$(SOFT_PREFIX_EPOCHS) --seed 0)
+
+$(SOFT)/$(1)/dcm.pt: $(SOFT)/$(1)/train.parquet $(SOFT)/$(1)/prefix-dcm.pt
+	$$(call train_model,$$@,--data $$< --init-from $(SOFT)/$(1)/prefix-dcm.pt --epochs $$(SOFT_EPOCHS) --seed 0)
+endef
+
+# $(1) arm, $(2) model, $(3) policy
+define soft_loop
+$(SOFT)/$(1)/loop-$(2)-$(3).parquet: $(SOFT)/$(1)/targets.parquet $(SOFT)/$(1)/$(2).pt
+	$$(DCMIK) solve --model $(SOFT)/$(1)/$(2).pt --targets $$< --plant data/soft/$(1).json --plant-policy $(3) $$(SOFT_SOLVE) $$(SOFT_LOOP) --out $$@
+endef
+
+$(foreach a,$(SOFT_ARMS),$(eval $(call soft_arm,$(a))))
+$(foreach a,$(SOFT_ARMS),$(eval $(if $(SOFT_PREFIX_$(a)),$(call soft_dcm_curriculum,$(a),$(SOFT_PREFIX_$(a))),$(call soft_dcm_plain,$(a)))))
+$(foreach a,$(SOFT_ARMS),$(foreach m,dcm res,$(foreach p,$(SOFT_POLICIES),$(eval $(call soft_loop,$(a),$(m),$(p))))))
+
+SOFT_MODELS = $(foreach a,$(SOFT_ARMS),$(if $(SOFT_PREFIX_$(a)),$(SOFT)/$(a)/prefix-dcm.pt) $(SOFT)/$(a)/dcm.pt $(SOFT)/$(a)/res.pt)
+SOFT_FILES = $(foreach a,$(SOFT_ARMS),$(SOFT)/$(a)/openloop.json $(SOFT)/$(a)/loop-fd.parquet \
+	$(foreach m,dcm res,$(foreach p,$(SOFT_POLICIES),$(SOFT)/$(a)/loop-$(m)-$(p).parquet)) $(SOFT_REPORT)/$(a)-reach.png)
+SOFT_SETTINGS = arms $(SOFT_ARMS); $(SOFT_SAMPLES) training samples (seed 0), $(SOFT_HELD) held-out (seed 1), \
+	$(SOFT_TARGETS) targets (seed 2) per arm; DCM $(SOFT_EPOCHS) epochs, residual over PCC $(SOFT_RES_EPOCHS), \
+	curriculum $(foreach a,$(SOFT_ARMS),$(if $(SOFT_PREFIX_$(a)),$(a): first $(SOFT_PREFIX_$(a)) segments $(SOFT_PREFIX_EPOCHS) epochs)); \
+	models solved with `$(SOFT_SOLVE)`, policies $(SOFT_POLICIES); `$(SOFT_LOOP)`
+
+$(SOFT_REPORT)/curves.png: $(SOFT_MODELS) pipelines/soft_report.py
+	$(SOFT_PY) curves $(foreach f,$(SOFT_MODELS),--model $(patsubst $(SOFT)/%.pt,%,$(f))=$(f)) --out $@
+
+$(SOFT_REPORT)/README.md: $(SOFT_FILES) $(SOFT_REPORT)/curves.png pipelines/soft_report.py
+	$(SOFT_PY) report --dir $(SOFT) --arms $(SOFT_ARMS) --settings "$(SOFT_SETTINGS)" --out $(SOFT_REPORT)
+
+.PHONY: soft
+soft: $(SOFT_REPORT)/README.md
+	@echo
+	@echo "soft report: $(SOFT_REPORT)/README.md"
