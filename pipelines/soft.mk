@@ -1,7 +1,8 @@
 # `make soft`: soft continuum arms (a tendon-driven Cosserat rod, no URDF) learned from samples. For every
 # arm of SOFT_ARMS (specs in data/soft/): training, held-out and target data from the rod's equilibrium
 # (gen-data --soft); the DCM (the long arm with a curriculum over segments: a DCM of its first
-# SOFT_PREFIX_<arm> segments, then --init-from it on the whole arm); the residual DCM over PCC
+# SOFT_PREFIX_<arm> segments, then --init-from it on the whole arm, and for comparison the same DCM from
+# scratch); the residual DCM over PCC
 # (train --prior SPEC.json); the open-loop tip error of PCC, the DCM and the residual on the held-out
 # samples; position targets solved at 1 mm with the rod as the plant, both plant policies, each model and
 # fd; the figures and reports/soft/README.md. Every step is a file under out/soft/ (a rerun skips what is
@@ -44,8 +45,8 @@ $(SOFT)/$(1)/targets.parquet: data/soft/$(1).json $(STAMP)
 $(SOFT)/$(1)/res.pt: $(SOFT)/$(1)/train.parquet
 	$$(call train_model,$$@,--data $$< --prior data/soft/$(1).json --epochs $$(SOFT_RES_EPOCHS) --seed 0)
 
-$(SOFT)/$(1)/openloop.json: $(SOFT)/$(1)/held.parquet $(SOFT)/$(1)/dcm.pt $(SOFT)/$(1)/res.pt pipelines/soft_report.py
-	$$(SOFT_PY) openloop data/soft/$(1).json $$< --model dcm=$(SOFT)/$(1)/dcm.pt --model res=$(SOFT)/$(1)/res.pt --out $$@
+$(SOFT)/$(1)/openloop.json: $(SOFT)/$(1)/held.parquet $(SOFT)/$(1)/dcm.pt $(SOFT)/$(1)/res.pt $(if $(SOFT_PREFIX_$(1)),$(SOFT)/$(1)/scratch-dcm.pt) pipelines/soft_report.py
+	$$(SOFT_PY) openloop data/soft/$(1).json $$< --model dcm=$(SOFT)/$(1)/dcm.pt --model res=$(SOFT)/$(1)/res.pt $(if $(SOFT_PREFIX_$(1)),--model scratch=$(SOFT)/$(1)/scratch-dcm.pt) --out $$@
 
 $(SOFT)/$(1)/loop-fd.parquet: $(SOFT)/$(1)/targets.parquet $(SOFT)/$(1)/held.parquet
 	$$(DCMIK) solve --method fd --data $(SOFT)/$(1)/held.parquet --targets $$< --plant data/soft/$(1).json $$(SOFT_LOOP) --out $$@
@@ -60,7 +61,7 @@ $(SOFT)/$(1)/dcm.pt: $(SOFT)/$(1)/train.parquet
 	$$(call train_model,$$@,--data $$< --epochs $$(SOFT_EPOCHS) --seed 0)
 endef
 define soft_dcm_curriculum
-$(SOFT)/$(1)/prefix.json: data/soft/$(1).json pipelines/soft_report.py
+$(SOFT)/$(1)/prefix.json: data/soft/$(1).json
 	$$(SOFT_PY) prefix $$< $(2) --out $$@
 
 $(SOFT)/$(1)/prefix-train.parquet: $(SOFT)/$(1)/prefix.json $(STAMP)
@@ -69,8 +70,16 @@ $(SOFT)/$(1)/prefix-train.parquet: $(SOFT)/$(1)/prefix.json $(STAMP)
 $(SOFT)/$(1)/prefix-dcm.pt: $(SOFT)/$(1)/prefix-train.parquet
 	$$(call train_model,$$@,--data $$< --epochs $$(SOFT_PREFIX_EPOCHS) --seed 0)
 
-$(SOFT)/$(1)/dcm.pt: $(SOFT)/$(1)/train.parquet $(SOFT)/$(1)/prefix-dcm.pt
-	$$(call train_model,$$@,--data $$< --init-from $(SOFT)/$(1)/prefix-dcm.pt --epochs $$(SOFT_EPOCHS) --seed 0)
+# the hand-over: the prefix DCM's output normalisation refitted to the whole arm's tips (soft_report.py refit)
+$(SOFT)/$(1)/prefix-init.pt: $(SOFT)/$(1)/prefix-dcm.pt $(SOFT)/$(1)/train.parquet
+	$$(SOFT_PY) refit $$^ --out $$@
+
+$(SOFT)/$(1)/dcm.pt: $(SOFT)/$(1)/train.parquet $(SOFT)/$(1)/prefix-init.pt
+	$$(call train_model,$$@,--data $$< --init-from $(SOFT)/$(1)/prefix-init.pt --epochs $$(SOFT_EPOCHS) --seed 0)
+
+# the control: the same DCM, the same epochs on the whole arm, from scratch (does the curriculum pay?)
+$(SOFT)/$(1)/scratch-dcm.pt: $(SOFT)/$(1)/train.parquet
+	$$(call train_model,$$@,--data $$< --epochs $$(SOFT_EPOCHS) --seed 0)
 endef
 
 # $(1) arm, $(2) model, $(3) policy
@@ -83,19 +92,28 @@ $(foreach a,$(SOFT_ARMS),$(eval $(call soft_arm,$(a))))
 $(foreach a,$(SOFT_ARMS),$(eval $(if $(SOFT_PREFIX_$(a)),$(call soft_dcm_curriculum,$(a),$(SOFT_PREFIX_$(a))),$(call soft_dcm_plain,$(a)))))
 $(foreach a,$(SOFT_ARMS),$(foreach m,dcm res,$(foreach p,$(SOFT_POLICIES),$(eval $(call soft_loop,$(a),$(m),$(p))))))
 
-SOFT_MODELS = $(foreach a,$(SOFT_ARMS),$(if $(SOFT_PREFIX_$(a)),$(SOFT)/$(a)/prefix-dcm.pt) $(SOFT)/$(a)/dcm.pt $(SOFT)/$(a)/res.pt)
+SOFT_MODELS = $(foreach a,$(SOFT_ARMS),$(if $(SOFT_PREFIX_$(a)),$(SOFT)/$(a)/prefix-dcm.pt $(SOFT)/$(a)/scratch-dcm.pt) $(SOFT)/$(a)/dcm.pt $(SOFT)/$(a)/res.pt)
 SOFT_FILES = $(foreach a,$(SOFT_ARMS),$(SOFT)/$(a)/openloop.json $(SOFT)/$(a)/loop-fd.parquet \
 	$(foreach m,dcm res,$(foreach p,$(SOFT_POLICIES),$(SOFT)/$(a)/loop-$(m)-$(p).parquet)) $(SOFT_REPORT)/$(a)-reach.png)
 SOFT_SETTINGS = arms $(SOFT_ARMS); $(SOFT_SAMPLES) training samples (seed 0), $(SOFT_HELD) held-out (seed 1), \
 	$(SOFT_TARGETS) targets (seed 2) per arm; DCM $(SOFT_EPOCHS) epochs, residual over PCC $(SOFT_RES_EPOCHS), \
 	curriculum $(foreach a,$(SOFT_ARMS),$(if $(SOFT_PREFIX_$(a)),$(a): first $(SOFT_PREFIX_$(a)) segments $(SOFT_PREFIX_EPOCHS) epochs)); \
-	models solved with `$(SOFT_SOLVE)`, policies $(SOFT_POLICIES); `$(SOFT_LOOP)`
+	models solved with $(SOFT_SOLVE), policies $(SOFT_POLICIES); every solve $(SOFT_LOOP)
+
+# the commands of one arm's rules (ARM: the arm's name), "|" between them, listed in the report
+SOFT_COMMANDS = dcmik gen-data --soft data/soft/ARM.json --samples $(SOFT_SAMPLES) --seed 0 --out train.parquet (held-out: --samples $(SOFT_HELD) --seed 1; targets: --samples $(SOFT_TARGETS) --seed 2) \
+	| python -m pipelines.soft_report prefix data/soft/ARM.json K --out prefix.json; dcmik gen-data --soft prefix.json --samples $(SOFT_SAMPLES) --seed 0; dcmik train --data prefix-train.parquet --epochs $(SOFT_PREFIX_EPOCHS) --seed 0 --out prefix-dcm.pt; python -m pipelines.soft_report refit prefix-dcm.pt train.parquet --out prefix-init.pt (the curriculum arms: $(foreach a,$(SOFT_ARMS),$(if $(SOFT_PREFIX_$(a)),$(a) K=$(SOFT_PREFIX_$(a))))) \
+	| dcmik train --data train.parquet --epochs $(SOFT_EPOCHS) --seed 0 [--init-from prefix-init.pt] --out dcm.pt \
+	| dcmik train --data train.parquet --prior data/soft/ARM.json --epochs $(SOFT_RES_EPOCHS) --seed 0 --out res.pt \
+	| python -m pipelines.soft_report openloop data/soft/ARM.json held.parquet --model dcm=dcm.pt --model res=res.pt \
+	| dcmik solve --model {dcm,res}.pt --targets targets.parquet --plant data/soft/ARM.json --plant-policy {$(SOFT_POLICIES)} $(SOFT_SOLVE) $(SOFT_LOOP) \
+	| dcmik solve --method fd --data held.parquet --targets targets.parquet --plant data/soft/ARM.json $(SOFT_LOOP)
 
 $(SOFT_REPORT)/curves.png: $(SOFT_MODELS) pipelines/soft_report.py
 	$(SOFT_PY) curves $(foreach f,$(SOFT_MODELS),--model $(patsubst $(SOFT)/%.pt,%,$(f))=$(f)) --out $@
 
 $(SOFT_REPORT)/README.md: $(SOFT_FILES) $(SOFT_REPORT)/curves.png pipelines/soft_report.py
-	$(SOFT_PY) report --dir $(SOFT) --arms $(SOFT_ARMS) --settings "$(SOFT_SETTINGS)" --out $(SOFT_REPORT)
+	$(SOFT_PY) report --dir $(SOFT) --arms $(SOFT_ARMS) --settings "$(SOFT_SETTINGS)" --commands "$(SOFT_COMMANDS)" --out $(SOFT_REPORT)
 
 .PHONY: soft
 soft: $(SOFT_REPORT)/README.md

@@ -4,6 +4,8 @@
 Subcommands (``python -m pipelines.soft_report SUB ...``; each writes one file, the make rules call them):
 
 - ``prefix SPEC K --out F.json``: the spec of the first ``K`` segments (the curriculum stage of a long arm);
+- ``refit INIT.pt DATA.parquet --out F.pt``: the prefix DCM with its output normalisation refitted to the
+  whole arm's training rows (the curriculum's hand-over to ``train --init-from``);
 - ``openloop SPEC HELD.parquet --model NAME=M.pt ... --out F.json``: the forward models' tip error on
   held-out samples (the rod's equilibrium is the truth): PCC (the spec's closed form) and each model;
 - ``figure SPEC SOLUTION.parquet --out F.png``: the rod reaching its targets (the paper's Fig. 4: the
@@ -30,7 +32,13 @@ import numpy as np
 TOL_MM = 1.0
 MODELS = ("dcm", "res")  # the DCM (the paper's), the residual DCM over PCC
 POLICIES = ("model-first", "per-step")
-ROW_NAMES = {"pcc": "PCC", "dcm": "DCM", "res": "residual over PCC", "fd": "fd (model-free)"}
+ROW_NAMES = {
+    "pcc": "PCC",
+    "dcm": "DCM",
+    "res": "residual over PCC",
+    "fd": "fd (model-free)",
+    "scratch": "DCM from scratch",
+}
 
 
 def _models(pairs: list[str]) -> list[tuple[str, str]]:
@@ -50,6 +58,32 @@ def prefix(spec: Path, k: int, out: Path) -> None:
     d["note"] = f"the first {k} segments of {spec}: the curriculum stage of its DCM"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(d, indent=1) + "\n")
+
+
+def refit(init: Path, data: Path, out: Path, val_fraction: float = 0.1, seed: int = 0) -> None:
+    """The curriculum's hand-over: the prefix DCM with its *output* normalisation refitted to the whole arm's
+    training rows (the rows ``train --seed SEED`` trains on). ``train --init-from`` keeps a model's
+    normalisation, fitted on the prefix's tips in the prefix's length; the whole arm's tips, in its own length,
+    spread 2.5 to 10 times wider per component, so the kept one weighs the components wrongly and starts the
+    outputs far off. The recurrent weights and the input normalisation (tensions in newtons, same units) stay."""
+    import torch
+
+    from dcmik_cli.data.datasets import read_dataset
+    from dcmik_cli.learning.checkpoint import load_checkpoint, save_checkpoint
+    from dcmik_cli.learning.training import split_indices
+
+    ck = load_checkpoint(init)
+    ds = read_dataset(data)
+    if ck.arm.step_width != ds.arm.step_width or getattr(ck.model, "prior", None) is not None:
+        raise SystemExit(f"refit: {init} is not a plain DCM of {data}'s step width")
+    train_idx, _ = split_indices(len(ds), val_fraction, seed)
+    pose = ds.pose[train_idx]
+    m = ck.model
+    m.set_normalisation(
+        m.in_mean.clone(), m.in_std.clone(), torch.from_numpy(pose.mean(axis=0)), torch.from_numpy(pose.std(axis=0))
+    )
+    config = {**ck.train_config, "refit_output_on": str(data)}
+    save_checkpoint(out, m, ck.arm, config, ck.history)
 
 
 def _errors(p: np.ndarray, truth: np.ndarray, seconds: float) -> dict[str, float]:
@@ -101,13 +135,19 @@ def figure(spec_path: Path, solution: Path, n: int, out: Path) -> None:
 
     spec = read_spec(spec_path)
     t = pq.read_table(solution).to_pydict()
-    n = min(n, len(t["q"]))
-    q = np.array(t["q"][:n])
+    # the targets shown: n of the farther-deflected half, spread around the clamp's axis
+    tm = np.array(t["target_m"])
+    far = np.flatnonzero(np.hypot(tm[:, 0], tm[:, 1]) >= np.median(np.hypot(tm[:, 0], tm[:, 1])))
+    far = far[np.argsort(np.arctan2(tm[far, 1], tm[far, 0]))]
+    pick = far[np.linspace(0, len(far) - 1, min(n, len(far))).round().astype(int)]
+    n = len(pick)
+    t = {k: [v[i] for i in pick] for k, v in t.items()}
+    q = np.array(t["q"])
     lo, hi = spec.limits()
     start = centre_lines(spec, (0.5 * (lo + hi))[None])[0] * 1e3
     lines = centre_lines(spec, q) * 1e3
-    target = np.array(t["target_m"][:n]) * 1e3
-    err = np.array(t["pos_err_m"][:n]) * 1e3
+    target = np.array(t["target_m"]) * 1e3
+    err = np.array(t["pos_err_m"]) * 1e3
     fig, axes = plt.subplots(1, n, figsize=(3.3 * n, 3.8), subplot_kw={"projection": "3d"})
     span = 0.6 * spec.length * 1e3
     for k, ax in enumerate(np.atleast_1d(axes)):
@@ -238,7 +278,7 @@ def _arm_results(folder: Path, arm: str) -> dict[str, Any]:
         for p in POLICIES:
             r["loop"][f"{m}/{p}"] = _solution(d / f"loop-{m}-{p}.parquet")
     r["loop"]["fd"] = _solution(d / "loop-fd.parquet")
-    r["models"] = {n: _history(d / f"{n}.pt") for n in ("prefix-dcm", "dcm", "res")}
+    r["models"] = {n: _history(d / f"{n}.pt") for n in ("prefix-dcm", "dcm", "scratch-dcm", "res")}
     r["gen"] = {n: _gen_seconds(d / f"{n}.parquet.log") for n in ("train", "held", "targets", "prefix-train")}
     return r
 
@@ -285,6 +325,15 @@ def goals(results: dict[str, dict[str, Any]]) -> list[str]:
                 f"({pre['epochs']} epochs, val median {pre['val_median_mm']:.2f} mm) initialises the full arm's "
                 f"({dcm['epochs']} epochs, val median {dcm['val_median_mm']:.2f} mm)."
             )
+        ol = tr["openloop"]
+        if ol is not None and "scratch" in ol["rows"] and "dcm" in ol["rows"]:
+            c, f = ol["rows"]["dcm"], ol["rows"]["scratch"]
+            lines.append(
+                f"- the curriculum against the same DCM trained from scratch for the same epochs on the whole arm, "
+                f"held-out tip error median / p95: {c['median_mm']:.3f} / {c['p95_mm']:.3f} mm against "
+                f"{f['median_mm']:.3f} / {f['p95_mm']:.3f} mm (the curriculum's stage adds {pre['epochs'] if pre else '?'} epochs on the "
+                "five-segment prefix, which are cheaper: five recurrent steps instead of ten)."
+            )
         for m in MODELS:
             s = tr["loop"].get(f"{m}/model-first")
             if s is not None:
@@ -295,7 +344,7 @@ def goals(results: dict[str, dict[str, Any]]) -> list[str]:
     return [*lines, ""]
 
 
-def report(folder: Path, arms: list[str], settings: str, out: Path) -> None:
+def report(folder: Path, arms: list[str], settings: str, out: Path, commands: str = "") -> None:
     results = {a: _arm_results(folder, a) for a in arms}
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
     machine = f"{platform.machine()}, {platform.processor() or 'CPU'}, {os.cpu_count()} cores shared with other engineers' jobs"
@@ -314,7 +363,11 @@ def report(folder: Path, arms: list[str], settings: str, out: Path) -> None:
         "per recurrent step; the residual is a DCM trained on what PCC misses (`train --prior SPEC.json`). The long",
         "arm's DCM is trained with a curriculum over segments: a DCM of the spec's first segments",
         "(`pipelines.soft_report prefix`), then `train --init-from` it on the whole arm (dcmik has no `--curriculum`",
-        "flag; `--init-from` takes a model of the same cell and step width and any joint count).",
+        "flag; `--init-from` takes a model of the same cell and step width and any joint count). `--init-from` keeps",
+        "the model's normalisation, fitted on the prefix's tips in the prefix's length; the whole arm's tips spread",
+        "2.5 to 10 times wider per component, so the hand-over (`pipelines.soft_report refit`) first refits the",
+        "prefix DCM's *output* normalisation to the whole arm's training rows (weights and input normalisation kept).",
+        "The DCM from scratch (same epochs, whole arm) is the control.",
         "",
         "**Targets are positions only.** The tendons run parallel to the rod, so they bend it and never twist it: the",
         "tip's roll about its tangent is not actuated, and tendon3's nine tensions give only six bending curvatures, so",
@@ -322,6 +375,12 @@ def report(folder: Path, arms: list[str], settings: str, out: Path) -> None:
         "is asked for its tip's position; every target below is the tip of random tensions (reachable), held out from",
         "training, solved with `--position-only` at 1 mm and judged on the rod's equilibrium at the returned tensions.",
         "",
+    ]
+    if commands:
+        lines += ["The commands, per arm (`make soft`; files under `" + f"{folder}/ARM/" + "`):", ""]
+        lines += [f"- `{c.strip()}`" for c in commands.split("|") if c.strip()]
+        lines += [""]
+    lines += [
         "## Data",
         "",
         "| arm | file | rows | seconds (gen-data) | rows/s |",
@@ -345,22 +404,22 @@ def report(folder: Path, arms: list[str], settings: str, out: Path) -> None:
         "",
         "## Open loop: the forward model's tip error on held-out samples",
         "",
-        "| arm | samples | PCC median / p95 (mm) | DCM median / p95 (mm) | residual over PCC median / p95 (mm) | PCC / DCM |",
-        "|---|---|---|---|---|---|",
+        "| arm | samples | PCC median / p95 (mm) | DCM median / p95 (mm) | residual over PCC median / p95 (mm) | PCC / DCM | DCM from scratch median / p95 (mm) |",
+        "|---|---|---|---|---|---|---|",
     ]
     for a, r in results.items():
         ol = r["openloop"]
         if ol is None:
-            lines.append(f"| {a} | not run | | | | |")
+            lines.append(f"| {a} | not run | | | | | |")
             continue
         rows = ol["rows"]
         cell = {
             k: f"{_f(rows[k]['median_mm'], '.3f')} / {_f(rows[k]['p95_mm'], '.3f')}" if k in rows else "—"
-            for k in ("pcc", "dcm", "res")
+            for k in ("pcc", "dcm", "res", "scratch")
         }
         ratio = rows["pcc"]["median_mm"] / rows["dcm"]["median_mm"] if "dcm" in rows else None
         lines.append(
-            f"| {a} | {ol['samples']:,} | {cell['pcc']} | {cell['dcm']} | {cell['res']} | {_f(ratio, '.0f')}× |"
+            f"| {a} | {ol['samples']:,} | {cell['pcc']} | {cell['dcm']} | {cell['res']} | {_f(ratio, '.0f')}× | {cell['scratch']} |"
         )
     lines += [
         "",
@@ -393,7 +452,7 @@ def report(folder: Path, arms: list[str], settings: str, out: Path) -> None:
         "",
         "![training curves](curves.png)",
         "",
-        "| arm | model | training rows | epochs | initialised from | val tip error median / p95 (mm) | seconds |",
+        "| arm | model | dataset rows (10 % held for validation) | epochs | initialised from | val tip error median / p95 (mm) | seconds |",
         "|---|---|---|---|---|---|---|",
     ]
     for a, r in results.items():
@@ -434,6 +493,10 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("spec", type=Path)
     p.add_argument("k", type=int)
     p.add_argument("--out", type=Path, required=True)
+    p = sub.add_parser("refit")
+    p.add_argument("init", type=Path)
+    p.add_argument("data", type=Path)
+    p.add_argument("--out", type=Path, required=True)
     p = sub.add_parser("openloop")
     p.add_argument("spec", type=Path)
     p.add_argument("held", type=Path)
@@ -451,10 +514,13 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--dir", type=Path, required=True)
     p.add_argument("--arms", nargs="+", required=True)
     p.add_argument("--settings", default="")
+    p.add_argument("--commands", default="", help="the rules' commands, '|' between them")
     p.add_argument("--out", type=Path, required=True)
     a = ap.parse_args(argv)
     if a.cmd == "prefix":
         prefix(a.spec, a.k, a.out)
+    elif a.cmd == "refit":
+        refit(a.init, a.data, a.out)
     elif a.cmd == "openloop":
         openloop(a.spec, a.held, a.model, a.out)
     elif a.cmd == "figure":
@@ -462,7 +528,7 @@ def main(argv: list[str] | None = None) -> None:
     elif a.cmd == "curves":
         curves(a.model, a.out)
     else:
-        report(a.dir, a.arms, a.settings, a.out)
+        report(a.dir, a.arms, a.settings, a.out, a.commands)
 
 
 if __name__ == "__main__":

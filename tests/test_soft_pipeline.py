@@ -1,5 +1,6 @@
-"""`make soft`'s helpers (pipelines/soft_report.py): the prefix spec of the curriculum over segments, a DCM
-of the prefix continued on the whole arm (train --init-from), the open-loop tip errors against the rod, and
+"""`make soft`'s helpers (pipelines/soft_report.py): the prefix spec of the curriculum over segments, the
+hand-over (the prefix DCM's output normalisation refitted to the whole arm), a DCM of the prefix continued on
+the whole arm (train --init-from), the open-loop tip errors against the rod, and
 the report read from the files a run leaves (rows not run say so, never a number)."""
 
 from __future__ import annotations
@@ -53,26 +54,35 @@ def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     _cli(["gen-data", "--soft", str(SPEC), "--samples", "64", "--seed", "0", "--out", str(a / "train.parquet")])
     _cli(["gen-data", "--soft", str(SPEC), "--samples", "40", "--seed", "1", "--out", str(a / "held.parquet")])
     _cli(["train", "--data", str(a / "p.parquet"), "--out", str(a / "prefix-dcm.pt"), *TINY])
-    _cli(
-        [
-            "train",
-            "--data",
-            str(a / "train.parquet"),
-            "--out",
-            str(a / "dcm.pt"),
-            "--init-from",
-            str(a / "prefix-dcm.pt"),
-        ]
-    )
+    soft_report.refit(a / "prefix-dcm.pt", a / "train.parquet", a / "prefix-init.pt")
+    init = ["--init-from", str(a / "prefix-init.pt")]
+    _cli(["train", "--data", str(a / "train.parquet"), "--out", str(a / "dcm.pt"), *init])
     _cli(["train", "--data", str(a / "train.parquet"), "--out", str(a / "res.pt"), "--prior", str(SPEC), *TINY])
     return d
+
+
+def test_refit_takes_the_whole_arms_output_normalisation_and_keeps_the_rest(run_dir: Path) -> None:
+    import torch
+
+    from dcmik_cli.learning.training import split_indices
+
+    a = run_dir / "tendon3"
+    pre, init = load_checkpoint(a / "prefix-dcm.pt").model, load_checkpoint(a / "prefix-init.pt").model
+    ds = read_dataset(a / "train.parquet")
+    rows = ds.pose[split_indices(len(ds), 0.1, 0)[0]]
+    np.testing.assert_allclose(init.out_mean.numpy(), rows.mean(axis=0), atol=1e-6)
+    np.testing.assert_allclose(init.out_std.numpy(), rows.std(axis=0), rtol=1e-5)
+    assert not np.allclose(pre.out_std.numpy(), init.out_std.numpy())  # the prefix's tips spread otherwise
+    for k, v in pre.state_dict().items():
+        if not k.startswith("out_"):
+            assert torch.equal(v, init.state_dict()[k]), k
 
 
 def test_the_prefix_model_continues_on_the_whole_arm(run_dir: Path) -> None:
     a = run_dir / "tendon3"
     pre, full = load_checkpoint(a / "prefix-dcm.pt"), load_checkpoint(a / "dcm.pt")
     assert pre.arm.dof == 3 and full.arm.dof == 9
-    assert full.train_config["init_from"] == str(a / "prefix-dcm.pt")
+    assert full.train_config["init_from"] == str(a / "prefix-init.pt")
     assert (full.config.blocks, full.config.cells) == (4, 2)  # the architecture is the prefix model's
 
 
