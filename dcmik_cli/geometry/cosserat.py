@@ -26,7 +26,8 @@ gravity-free shape. Everything is batched over samples in numpy float64: no loop
 Without gravity and payload the tendons' couples are constant along each segment and the solution is
 the piecewise-constant-curvature arc (:mod:`dcmik_cli.geometry.pcc`), shortened by the axial strain. The solver
 is checked against the closed-form cantilever sag ``w L⁴ / (8 E I)`` and against PyElastica, the same
-rod relaxed dynamically to rest (tests/test_cosserat.py; agreement in docs/design.md §1.7).
+rod relaxed dynamically to rest (tests/test_soft_rod.py, tests/test_soft_elastica.py; agreement in
+docs/design.md §1.7).
 """
 
 from __future__ import annotations

@@ -9,7 +9,7 @@ and the segments are composed base to tip, ``F_k = F_{k-1} · Exp(L_k u_k)`` wit
 SE(3) (rotation ``Exp(L_k [u_k]×)``, translation ``L_k V(L_k u_k) e3``). It ignores what the Cosserat
 rod (:mod:`dcmik_cli.geometry.cosserat`) adds: gravity, the payload, the axial and shear strain. Batched torch,
 differentiable, in any float dtype: the baseline row of the soft report and the kinematic prior of a
-residual model (``train --prior SPEC.json``). tests/test_pcc.py holds it to the closed-form arc.
+residual model (``train --prior SPEC.json``). tests/test_soft_rod.py holds it to the closed-form arc.
 """
 
 from __future__ import annotations
