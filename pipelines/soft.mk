@@ -1,14 +1,15 @@
 # `make soft`: soft continuum arms (a tendon-driven Cosserat rod, no URDF) learned from samples. For every
 # arm of SOFT_ARMS (specs in data/soft/): training, held-out and target data from the rod's equilibrium
-# (gen-data --soft); the DCM (the long arm with a curriculum over segments: a DCM of its first
-# SOFT_PREFIX_<arm> segments, then --init-from it on the whole arm, and for comparison the same DCM from
-# scratch); the residual DCM over PCC
-# (train --prior SPEC.json); the open-loop tip error of PCC, the DCM and the residual on the held-out
-# samples; position targets solved at 1 mm with the rod as the plant, both plant policies, each model and
-# fd; the figures and reports/soft/README.md. Every step is a file under out/soft/ (a rerun skips what is
-# done). A smaller run: make soft SOFT_SAMPLES=5000 SOFT_EPOCHS=20 SOFT_RES_EPOCHS=20 SOFT_TARGETS=50.
-SOFT := out/soft
-SOFT_REPORT := reports/soft
+# (gen-data --soft); the DCM (a long arm with a curriculum over segments: a DCM of its first
+# SOFT_PREFIX_<arm> segments, its output normalisation refitted to the whole arm, then --init-from it on the
+# whole arm; and the same DCM from scratch for comparison); the residual DCM over PCC (train --prior
+# SPEC.json); the open-loop tip error of PCC and the models on the held-out samples; position targets solved
+# at 1 mm with the rod as the plant, both plant policies, each model and fd; the figures and
+# reports/soft/README.md. Every step is a file under out/soft/: a rerun skips what is done whatever the
+# knobs say, so a smaller run goes to folders of its own:
+# make soft SOFT=out/soft-small SOFT_REPORT=reports/soft-small SOFT_SAMPLES=5000 SOFT_EPOCHS=20 SOFT_RES_EPOCHS=20 SOFT_TARGETS=50
+SOFT ?= out/soft
+SOFT_REPORT ?= reports/soft
 SOFT_PY := $(BIN)/python -m pipelines.soft_report
 SOFT_ARMS ?= tendon3 trunk10
 SOFT_SAMPLES ?= 20000

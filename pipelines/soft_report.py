@@ -302,7 +302,7 @@ def goals(results: dict[str, dict[str, Any]]) -> list[str]:
             pcc, dcm = ol["rows"]["pcc"]["median_mm"], ol["rows"]["dcm"]["median_mm"]
             lines.append(
                 f"- {_verdict(dcm <= pcc / 5)} — tendon3, open loop: the DCM's median tip error {dcm:.3f} mm is "
-                f"1/{pcc / dcm:.0f} of PCC's {pcc:.2f} mm (goal ≤ 1/5)."
+                f"1/{pcc / dcm:.1f} of PCC's {pcc:.2f} mm (goal ≤ 1/5)."
             )
         mf, fd = t3["loop"].get("dcm/model-first"), t3["loop"].get("fd")
         if mf is not None:
@@ -314,7 +314,7 @@ def goals(results: dict[str, dict[str, Any]]) -> list[str]:
             if fd is not None:
                 ratio = fd["moves_median"] / max(mf["moves_median"], 1e-12)
                 lines.append(
-                    f"- {_verdict(ratio >= 10)} — tendon3: {ratio:.0f}× fewer moves than `fd` (median "
+                    f"- {_verdict(ratio >= 10)} — tendon3: {ratio:.1f}× fewer moves than `fd` (median "
                     f"{mf['moves_median']:g} against {fd['moves_median']:g}; goal ≥ 10×)."
                 )
         ps = t3["loop"].get("dcm/per-step")
