@@ -1,6 +1,6 @@
 """Static equilibrium of a soft arm's Cosserat rod under tendon tensions, gravity and a tip payload.
 
-The rod (docs/design.md §1.7) is a Cosserat rod clamped at the base: centre line ``p(s)``, material
+The rod (docs/design.md §1.8) is a Cosserat rod clamped at the base: centre line ``p(s)``, material
 frame ``R(s)`` (its third column the tangent direction), arc length ``s ∈ [0, L]``. With ``n(s)`` and
 ``m(s)`` the force and moment the part beyond ``s`` exerts on the part before it (base frame), the
 external loads (the rod's weight ``ρ A g`` per metre and the payload ``m_p g`` at the tip) give::
@@ -26,7 +26,8 @@ gravity-free shape. Everything is batched over samples in numpy float64: no loop
 Without gravity and payload the tendons' couples are constant along each segment and the solution is
 the piecewise-constant-curvature arc (:mod:`dcmik_cli.geometry.pcc`), shortened by the axial strain. The solver
 is checked against the closed-form cantilever sag ``w L⁴ / (8 E I)`` and against PyElastica, the same
-rod relaxed dynamically to rest (tests/test_cosserat.py; agreement in docs/design.md §1.7).
+rod relaxed dynamically to rest (tests/test_soft_rod.py, tests/test_soft_elastica.py; agreement in
+docs/design.md §1.8).
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The JSON spec of a tendon-driven soft continuum arm (docs/design.md §1.7), read strictly.
+"""The JSON spec of a tendon-driven soft continuum arm (docs/design.md §1.8), read strictly.
 
 A soft arm is a slender elastic rod clamped at its base, leaving the base frame along its ``+z`` axis,
 made of ``segments`` laid end to end. Each segment is a uniform solid circular rod (``length``,

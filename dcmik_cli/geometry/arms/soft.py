@@ -1,4 +1,4 @@
-"""Soft continuum arms (``soft``, docs/design.md §1.7): a tendon-driven Cosserat rod, no URDF.
+"""Soft continuum arms (``soft``, docs/design.md §1.8): a tendon-driven Cosserat rod, no URDF.
 
 The arm's joint values are its tendons' tensions in newtons (``s{k}_t{j}``: tendon ``j`` of segment
 ``k``), its limits the spec's tension limits, one recurrent step per segment (``step_width`` = tendons
