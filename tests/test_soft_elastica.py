@@ -6,7 +6,7 @@ tips agree to within 4 mm (1.3 % of the 0.3 m arm; 0.7 to 3.0 mm measured) on te
 one tendon per segment at its limit, at random tensions and with a tip payload; the gap is
 PyElastica's discretisation (it halves with every doubling of its elements without gravity) and its
 finite-strain bending law (stiffer by ``1/ε³`` under the tendons' 1 % compression). docs/design.md
-§1.7 states the measured numbers.
+§1.8 states the measured numbers.
 """
 
 from __future__ import annotations
