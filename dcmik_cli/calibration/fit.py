@@ -19,8 +19,10 @@ zero from below, and the Jacobian passed in, by forward-mode autograd through th
 joint), ``payload`` (mass and first moment), ``harmonic 1..H`` (sin and cos of ``n q_j`` per joint),
 ``coupled`` (first harmonic of each neighbour's angle) — is added in turn, the whole model refitted,
 and kept only where the held-out rows' error (the mean whitened row error, its worst 2 % trimmed) falls
-by more than ``min_gain``. The held-out rows choose the terms and report the result; they are never
-fitted.
+by more than ``min_gain``. A second sweep tries each dropped group once more, against the error left once
+the others are in: a share of a large error is hard to win early (a 2 kg payload seen through the
+compliance, tried before the transmission harmonics, lowered the score by 1.96 % where 2 % were asked).
+The held-out rows choose the terms and report the result; they are never fitted.
 """
 
 from __future__ import annotations
@@ -434,19 +436,23 @@ def _fit(chain: CalibrationChain, data: MeasuredPoses, config: CalibrationConfig
     geometric = error_summary(*model_errors(model, theta, held))
     stages: list[dict[str, Any]] = [{"terms": "geometry", "held_out_score": best, "kept": True}]
     kept: list[str] = []
-    for group in candidate_groups(config):
-        if group == "payload" and "compliance" not in kept:
-            stages.append({"terms": group, "held_out_score": None, "kept": False, "why": "no compliance kept"})
-            continue
-        trial_active = np.concatenate([active, layout.group(group)])
-        trial, n = _solve(model, train, theta, trial_active, width, config)
-        evaluations += n
-        score = held_out_score(*model_errors(model, trial, held), config)
-        keep = score < best * (1.0 - config.min_gain)
-        stages.append({"terms": group, "held_out_score": score, "kept": keep})
-        if keep:
-            theta, active, best = trial, trial_active, score
-            kept.append(group)
+    for sweep in (1, 2):  # the second sweep tries again each group the first dropped, against what is left
+        for group in candidate_groups(config):
+            if group in kept:
+                continue
+            if group == "payload" and "compliance" not in kept:
+                if sweep == 1:
+                    stages.append({"terms": group, "held_out_score": None, "kept": False, "why": "no compliance kept"})
+                continue
+            trial_active = np.concatenate([active, layout.group(group)])
+            trial, n = _solve(model, train, theta, trial_active, width, config)
+            evaluations += n
+            score = held_out_score(*model_errors(model, trial, held), config)
+            keep = score < best * (1.0 - config.min_gain)
+            stages.append({"terms": group, "held_out_score": score, "kept": keep, "sweep": sweep})
+            if keep:
+                theta, active, best = trial, trial_active, score
+                kept.append(group)
     # identifiable directions: singular values above 1 of the whitened data Jacobian of what was kept
     J = model.jacobian(
         torch.from_numpy(theta),

@@ -31,8 +31,10 @@ def gen_data(
     settings: dict[str, Any] | None = None,  # --samples, --seed: made from GenDataConfig's fields
     angle_scale: float = typer.Option(1.0, "--angle-scale", help="shrink every joint range to S of its width"),
     # measured arms
-    measurements: Path | None = typer.Option(
-        None, "--measurements", help="CSV/Parquet: joint columns + measured x,y,z,qx,qy,qz,qw (metres)"
+    measurements: list[Path] | None = typer.Option(
+        None,
+        "--measurements",
+        help="CSV/Parquet: joint columns + measured x,y,z,qx,qy,qz,qw (metres); repeat for several files (one arm)",
     ),
     lower: str | None = typer.Option(None, "--lower", help="with --measurements: lower limits L,..."),
     upper: str | None = typer.Option(None, "--upper", help="with --measurements: upper limits U,..."),
@@ -41,7 +43,9 @@ def gen_data(
     ),
 ) -> None:
     """Sample joint vectors uniformly within the limits and write them with their true poses."""
-    check_output(out, "--out", {"--urdf": urdf, "--measurements": measurements, "--soft": soft})  # before the work
+    measurements = list(measurements) if measurements else None
+    files = {f"--measurements {m}": m for m in measurements or []}
+    check_output(out, "--out", {"--urdf": urdf, **files, "--soft": soft})  # before the work
     if measurements is not None or lower is not None or upper is not None or arm_length is not None:
         from dcmik_cli.cli.measured import gen_measured, given_settings
 

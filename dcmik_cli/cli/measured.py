@@ -2,7 +2,7 @@
 ``solve`` and ``eval`` so that those modules stay as they are (the plant, the pose source and the
 measured arm of a solve are resolved by :mod:`dcmik_cli.application.service`).
 
-- ``dcmik gen-data --measurements FILE [--lower L,...] [--upper U,...] [--arm-length M]``: a dataset of
+- ``dcmik gen-data --measurements FILE [FILE ...] [--lower L,...] [--upper U,...] [--arm-length M]``: a dataset of
   a ``measured`` arm (:mod:`dcmik_cli.data.measurements`).
 - ``--plant SPEC [--plant-ee-link LINK]`` of ``solve`` and ``eval``: the pose source of the loop
   (:mod:`dcmik_cli.solving.plants`).
@@ -25,7 +25,7 @@ def given_settings(ctx: Any, settings: dict[str, Any]) -> tuple[str, ...]:
 
 def gen_measured(
     out: Path,
-    measurements: Path | None,
+    measurements: list[Path] | None,
     lower: str | None,
     upper: str | None,
     arm_length: float | None,
@@ -35,7 +35,8 @@ def gen_measured(
     given: tuple[str, ...] = (),
 ) -> None:
     """``gen-data --measurements``: read, check and write before printing anything (``given``: the sampling
-    flags typed, which do not apply: every measured row is written, in file order)."""
+    flags typed, which do not apply: every measured row is written, in file order; several files are
+    one dataset, their rows in the order given)."""
     import time
 
     from dcmik_cli.data.measurements import check_arm_length, read_measurements, write_measured_dataset

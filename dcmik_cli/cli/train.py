@@ -143,8 +143,15 @@ def _train(data: Path, out: Path, config: TrainConfig, dev: Any, resume: bool) -
     rows += [("epochs", len(hist))]
     if hist:
         best = min(hist, key=lambda r: r["val_mse"])
-        kept = (result.early_stopping or {}).get("best_epoch") or len(hist)  # the weights saved
-        rows += validation_rows(result.arm, hist[kept - 1], "val" if kept == len(hist) else f"val (epoch {kept}, kept)")
+        stopping = result.early_stopping or {}
+        kept = stopping.get("best_epoch")
+        if kept == 0 and stopping.get("prior_errors"):  # no epoch beat the prior: it is what was saved
+            rows += validation_rows(result.arm, stopping["prior_errors"], "val (the prior alone, kept)")
+        else:
+            kept = kept or len(hist)  # the weights saved
+            rows += validation_rows(
+                result.arm, hist[kept - 1], "val" if kept == len(hist) else f"val (epoch {kept}, kept)"
+            )
         rows += [
             ("final train loss (normalised)", hist[-1]["train_loss"]),
             ("final val pose MSE", hist[-1]["val_mse"]),

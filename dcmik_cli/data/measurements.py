@@ -85,15 +85,8 @@ def _check_magnitude(values: np.ndarray, names: list[str] | tuple[str, ...], bou
         )
 
 
-def read_measurements(
-    path: str | os.PathLike[str],
-    lower: str | None = None,
-    upper: str | None = None,
-    arm_length: float | None = None,
-    label: str | None = None,
-    what: str = ref("measurements"),
-) -> Measurements:
-    """Read a measurement file (see the module docstring); ``label`` names the arm (default: the file stem)."""
+def _read_rows(path: Any, what: str) -> tuple[list[str], np.ndarray, np.ndarray, np.ndarray]:
+    """One measurement file's joint names and ``q``, ``xyz``, ``quat`` rows, each cell checked."""
     from dcmik_cli.data.targets import read_table, scalar_columns
 
     suffix = Path(path).suffix.lower()
@@ -114,8 +107,8 @@ def read_measurements(
     joints = [n for n in names if n not in POSE_COLUMNS]
     if not joints:
         raise DcmikError(f"{where} has no joint columns (every column other than {', '.join(POSE_COLUMNS)})")
-    if table.num_rows < MIN_ROWS:
-        raise DcmikError(f"{where} has {table.num_rows} row; a measured arm needs at least {MIN_ROWS}")
+    if table.num_rows < 1:
+        raise DcmikError(f"{where} has no rows")
     q = scalar_columns(table, joints, path, what)
     xyz = scalar_columns(table, POSE_COLUMNS[:3], path, what)
     quat = scalar_columns(table, POSE_COLUMNS[3:], path, what)
@@ -130,6 +123,44 @@ def read_measurements(
             f"{where}: row {i} has a quaternion of norm {norm[i]:.4g} ({int(bad.sum())} rows); "
             f"qx, qy, qz, qw must be a unit quaternion (to {QUAT_TOL:g})"
         )
+    return joints, q, xyz, quat
+
+
+def _read_files(paths: list[Any], what: str) -> tuple[list[str], np.ndarray, np.ndarray, np.ndarray]:
+    """Several measurement files as one, in file order; every file's joints those of the first (by
+    name, any column order)."""
+    parts = [_read_rows(p, what) for p in paths]
+    joints = parts[0][0]
+    for path, (names, *_rest) in zip(paths[1:], parts[1:], strict=True):
+        if sorted(names) != sorted(joints):
+            raise DcmikError(
+                f"{what} {path} has joint columns {', '.join(names)}; {paths[0]} has {', '.join(joints)} "
+                "(the files of one arm need the same joints)"
+            )
+    q = np.concatenate([part[1][:, [part[0].index(n) for n in joints]] for part in parts])
+    xyz = np.concatenate([part[2] for part in parts])
+    quat = np.concatenate([part[3] for part in parts])
+    return joints, q, xyz, quat
+
+
+def read_measurements(
+    path: str | os.PathLike[str] | list[Any],
+    lower: str | None = None,
+    upper: str | None = None,
+    arm_length: float | None = None,
+    label: str | None = None,
+    what: str = ref("measurements"),
+) -> Measurements:
+    """Read a measurement file (see the module docstring), or several as one (a list: a planned set and
+    the moves logged since, rows in file order, joints matched by name); ``label`` names the arm
+    (default: the first file's stem)."""
+    paths = list(path) if isinstance(path, (list, tuple)) else [path]
+    if not paths:
+        raise DcmikError(f"{what}: no measurement file given")
+    joints, q, xyz, quat = _read_files(paths, what)
+    where = f"{what} {', '.join(str(p) for p in paths)}"
+    if len(q) < MIN_ROWS:
+        raise DcmikError(f"{where} has {len(q)} row; a measured arm needs at least {MIN_ROWS}")
     lo = parse_limits(lower, len(joints), "lower")
     hi = parse_limits(upper, len(joints), "upper")
     if lo is not None and hi is not None and (lo > hi).any():
@@ -163,9 +194,9 @@ def read_measurements(
         raise FieldError("arm_length", f"must be positive, got {arm_length}")
     elif not MIN_ARM_LENGTH <= arm_length <= MAX_COORDINATE:  # positions are divided by it
         raise FieldError("arm_length", f"must lie in [{MIN_ARM_LENGTH:g}, {MAX_COORDINATE:g}] metres, got {arm_length}")
-    arm = measured_arm(joints, lo, hi, float(arm_length), label=label or Path(path).stem)
+    arm = measured_arm(joints, lo, hi, float(arm_length), label=label or Path(paths[0]).stem)
     pose, _ = poses_from_metres(arm, xyz, quat, where)
-    return Measurements(arm=arm, q=q, pose=pose, source=str(path))
+    return Measurements(arm=arm, q=q, pose=pose, source=", ".join(str(p) for p in paths))
 
 
 def check_arm_length(m: Measurements, arm_length: float | None) -> None:

@@ -11,6 +11,17 @@ the weights of its best epoch; ``train_config["early_stopping"]`` says the crite
 best epoch and its score and the epochs run (``dcmik train``'s summary and ``dcmik info`` show it). Other
 models train as before: every epoch, the last one's weights kept.
 
+**Epoch 0 is the prior alone.** Before the first epoch the same rows score the prior with no correction
+(:func:`zero_correction`: the network's output layer zero, its bias the negated normalised mean, so its
+correction is exactly nothing), and that is the score to beat: a residual whose every epoch is worse on
+the held-out rows than its prior (a calibrated arm already at the tracker's noise, say, where the network
+can only learn the noise) is saved as the prior itself. An epoch is a candidate only where it beats the
+prior **row by row**: the mean over the validation rows of its per-row score (mm + mrad) less the prior's
+is below zero by more than :data:`PRIOR_MARGIN_SE` standard errors of that paired difference — on a few
+dozen noisy rows a lower median alone is often luck (on a calibrated Panda at the noise floor, 50
+validation rows chose a first epoch 4 % worse than the prior on rows it never saw). The first epoch's
+record carries the prior's score (``val_prior_score``), and the summary the prior's errors.
+
 Under torchrun the errors are rank 0's (it gathers every validation row), and the score reaches every
 rank, so all stop in the same epoch. A resumed run takes its best score from the history and the
 checkpoint's weights as the best so far.
@@ -23,9 +34,12 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
+
 from dcmik_cli.learning import distributed
 
 RESIDUAL_PATIENCE = 10  # epochs without a lower held-out score before a residual's run stops
+PRIOR_MARGIN_SE = 2.0  # an epoch beats the prior alone by this many standard errors of the paired row difference
 CRITERION = "held-out position error median (mm) + rotation error median (mrad)"
 
 
@@ -39,6 +53,9 @@ class EarlyStop:
     best_epoch: int = 0
     epochs: int = 0
     best_state: dict[str, Any] | None = field(default=None, repr=False)
+    prior_score: float | None = None  # epoch 0's: the prior alone
+    prior_errors: dict[str, float] | None = None
+    prior_rows: np.ndarray | None = field(default=None, repr=False)  # per-row mm + mrad of the prior alone
 
     def score(self, errors: dict[str, float]) -> float:
         """mm + mrad of one epoch's validation :func:`~dcmik_cli.learning.training.error_summary`."""
@@ -46,14 +63,52 @@ class EarlyStop:
             return math.nan
         return errors["val_pos_median"] * self.metres * 1e3 + errors["val_rot_median"] * 1e3
 
-    def update(self, model: Any, epoch: int, errors: dict[str, float]) -> float:
-        """Record ``epoch``'s score (rank 0's, on every rank); keep the weights when it is the best."""
+    def row_scores(self, rows: dict[str, np.ndarray]) -> np.ndarray:
+        """Per-row mm + mrad of the validation's per-row errors (arm lengths and radians)."""
+        return np.asarray(rows["pos"]) * self.metres * 1e3 + np.asarray(rows["rot"]) * 1e3
+
+    def beats_prior(self, rows: dict[str, np.ndarray] | None) -> bool:
+        """Whether these per-row errors are below the prior alone's by more than :data:`PRIOR_MARGIN_SE`
+        standard errors of the paired difference (no prior scored, or no rows: yes)."""
+        if self.prior_rows is None or rows is None or len(self.prior_rows) != len(rows["pos"]):
+            return True
+        d = self.row_scores(rows) - self.prior_rows
+        se = float(np.std(d, ddof=1) / math.sqrt(len(d))) if len(d) > 1 else 0.0
+        return bool(np.mean(d) + PRIOR_MARGIN_SE * se < 0.0)
+
+    def update(
+        self, model: Any, epoch: int, errors: dict[str, float], rows: dict[str, np.ndarray] | None = None
+    ) -> float:
+        """Record ``epoch``'s score (rank 0's, on every rank); keep the weights when it is the best and
+        beats the prior alone row by row (``rows``: rank 0's per-row errors)."""
         main = distributed.is_main()
         value = distributed.all_reduce_mean(self.score(errors) if main else 0.0, 1.0 if main else 0.0)
+        beats = distributed.all_reduce_mean(float(main and self.beats_prior(rows)), 1.0 if main else 0.0) > 0.5
         self.epochs = epoch
-        if value < self.best_score:
+        if value < self.best_score and beats:
             self.best_score, self.best_epoch = value, epoch
             self.best_state = copy.deepcopy(model.state_dict())
+        return value
+
+    def baseline(self, model: Any, validate: Any) -> float:
+        """Score the prior alone (``model`` with :func:`zero_correction`; ``validate()`` the validation's
+        :func:`~dcmik_cli.learning.training.error_summary` and per-row errors) as epoch 0, the best so far;
+        ``model`` is left as it was."""
+        initial = copy.deepcopy(model.state_dict())
+        zero = zero_correction(model)
+        model.load_state_dict(zero)
+        try:
+            errors, rows = validate()
+        finally:
+            model.load_state_dict(initial)
+        main = distributed.is_main()
+        value = distributed.all_reduce_mean(self.score(errors) if main else 0.0, 1.0 if main else 0.0)
+        self.prior_score = value
+        if main:
+            self.prior_errors = dict(errors)
+            self.prior_rows = None if rows is None else self.row_scores(rows)
+        if value < self.best_score:
+            self.best_score, self.best_epoch, self.best_state = value, 0, zero
         return value
 
     def done(self) -> bool:
@@ -69,14 +124,28 @@ class EarlyStop:
 
     def summary(self) -> dict[str, Any]:
         """``train_config["early_stopping"]``."""
-        return {
+        out = {
             "criterion": CRITERION,
             "patience": self.patience,
             "best_epoch": self.best_epoch,
             "best_score": self.best_score,
             "epochs_run": self.epochs,
-            "weights": f"epoch {self.best_epoch}",
+            "weights": f"epoch {self.best_epoch}" if self.best_epoch else "the prior alone (no epoch beat it)",
         }
+        if self.prior_score is not None:
+            out["prior_score"] = self.prior_score
+            out["prior_errors"] = self.prior_errors
+        return out
+
+
+def zero_correction(model: Any) -> dict[str, Any]:
+    """The state of a residual's network (a :class:`~dcmik_cli.learning.model.PoseModel`) whose output is
+    exactly zero, its normalisation kept: the output layer's weights zero and its bias ``-out_mean / out_std``
+    (training can go on from it: the layer's gradient is not zero)."""
+    state = copy.deepcopy(model.state_dict())
+    state["out.weight"].zero_()
+    state["out.bias"].copy_(-state["out_mean"] / state["out_std"])
+    return state
 
 
 def early_stop_of(run: Any) -> EarlyStop | None:
@@ -91,13 +160,26 @@ def early_stop_of(run: Any) -> EarlyStop | None:
         best = min(scored, key=lambda h: h["val_score"])
         stop.best_score, stop.best_epoch = float(best["val_score"]), int(best["epoch"])
         stop.best_state = copy.deepcopy(run.model.state_dict())
+        prior = [h["val_prior_score"] for h in run.history if isinstance(h.get("val_prior_score"), (int, float))]
+        if prior:
+            stop.prior_score = float(prior[0])
+            if stop.prior_score < stop.best_score:  # the checkpoint holds the prior alone
+                stop.best_score, stop.best_epoch = stop.prior_score, 0
     stop.epochs = run.start_epoch
     return stop
 
 
 def stop_line(summary: dict[str, Any]) -> str:
     """One line for the training log and ``dcmik info``: the criterion, the best epoch and the epochs run."""
+    prior = summary.get("prior_score")
+    against = "" if prior is None else f" (the prior alone: {prior:.4g})"
+    if not summary["best_epoch"]:
+        return (
+            f"{summary['criterion']}: no epoch of {summary['epochs_run']} run beat the prior alone{against} "
+            f"(patience {summary['patience']}); kept: the prior, a zero correction"
+        )
     return (
         f"{summary['criterion']}: best {summary['best_score']:.4g} at epoch {summary['best_epoch']} of "
-        f"{summary['epochs_run']} run (patience {summary['patience']}); weights of epoch {summary['best_epoch']}"
+        f"{summary['epochs_run']} run{against} (patience {summary['patience']}); "
+        f"weights of epoch {summary['best_epoch']}"
     )

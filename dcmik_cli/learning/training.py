@@ -475,20 +475,21 @@ def _train_epoch(
     return float(total) / max(seen, 1), lr, time.perf_counter() - start
 
 
-def _validation(run: _Run) -> tuple[float, dict[str, float]]:
+def _validation(run: _Run) -> tuple[float, dict[str, float], dict[str, np.ndarray] | None]:
     """The validation pose MSE of all ranks' validation rows (each rank scores its contiguous part) and,
-    on rank 0, their :func:`error_summary` (empty on the other ranks)."""
+    on rank 0, their :func:`error_summary` and per-row errors ``{"pos", "rot"}`` (empty and ``None`` on the
+    other ranks)."""
     u, pose, prior = run.split.u_val, run.split.pose_val, run.split.prior_val
     if distributed.world_size() == 1:
         mse, pos_err, rot_err = validation_errors(run.model, u, pose, prior)
-        return mse, error_summary(pos_err, rot_err)
+        return mse, error_summary(pos_err, rot_err), {"pos": np.asarray(pos_err), "rot": np.asarray(rot_err)}
     part = distributed.shard(len(u))
     rows = part.stop - part.start
     mine = None if prior is None else prior[part]
     local, pos_err, rot_err = validation_errors(run.model, u[part], pose[part], mine) if rows else (0.0, [], [])
     errors = distributed.gather_rows({"pos": np.asarray(pos_err), "rot": np.asarray(rot_err)})
     summary = error_summary(errors["pos"], errors["rot"]) if errors is not None else {}
-    return distributed.all_reduce_mean(local, rows), summary
+    return distributed.all_reduce_mean(local, rows), summary, errors
 
 
 def _prior_extra(run: _Run) -> dict[str, Any]:
@@ -531,13 +532,15 @@ def train_model(
     done = run.start_epoch
     local_rows = distributed.local_rows(len(run.split.u_train), run.global_batch)
     stop = early_stop_of(run)  # a residual's: on the held-out mm + mrad (learning/stopping.py)
+    if stop is not None and run.start_epoch == 0:  # epoch 0: the prior alone, the score to beat
+        stop.baseline(run.model, lambda: _validation(run)[1:])
     try:
         for epoch in range(run.start_epoch, config.total_epochs):
             epoch_start = time.perf_counter()
             with distributed.peer_guard():
                 loss, lr, seconds = _train_epoch(run, epoch, on_batch)
                 loss = distributed.all_reduce_mean(loss, local_rows)  # every rank: the same loss
-                val, errors = _validation(run) if math.isfinite(loss) else (math.nan, {})
+                val, errors, val_rows = _validation(run) if math.isfinite(loss) else (math.nan, {}, None)
             if not (math.isfinite(loss) and math.isfinite(val)):
                 kept = f"kept the last good checkpoint (epoch {done}) at {out}" if done else "nothing was saved"
                 raise TrainingDiverged(
@@ -554,7 +557,9 @@ def train_model(
                 "samples_per_s": len(run.split.u_train) / max(seconds, 1e-9),
             }
             if stop is not None:
-                record["val_score"] = stop.update(run.model, epoch + 1, errors)
+                if epoch == 0 and stop.prior_score is not None:
+                    record["val_prior_score"] = stop.prior_score
+                record["val_score"] = stop.update(run.model, epoch + 1, errors, val_rows)
                 train_config["early_stopping"] = stop.summary()
             run.history.append(record)
             if distributed.is_main():
