@@ -135,8 +135,9 @@ def test_an_epoch_beats_the_prior_only_by_more_than_two_standard_errors() -> Non
 
 
 def test_calibrate_tries_each_dropped_group_once_more(case: dict) -> None:
-    """On an arm whose only error is geometric (every joint's zero 2 mrad off) every joint term is dropped;
-    the second sweep tries each of them again (payload only after a kept compliance) and keeps none."""
+    """On an arm whose only error is geometric (every joint's zero 2 mrad off) every joint term is dropped
+    and nothing changes between the sweeps: the second tries none of them again (the same fits); with a
+    group kept in the first sweep, the second tries the groups dropped before it."""
     import json
 
     q = case["q"][:150]
@@ -150,6 +151,36 @@ def test_calibrate_tries_each_dropped_group_once_more(case: dict) -> None:
     )  # fmt: skip
     stages = json.loads(report.read_text())["stages"]
     dropped = [s["terms"] for s in stages if s.get("sweep") == 1 and not s["kept"]]
+    assert dropped and not any(s["kept"] for s in stages[1:])
+    assert not [s for s in stages if s.get("sweep") == 2]
+    # a second harmonic in every joint: harmonic 1 is dropped before harmonic 2 is kept, then tried again
+    bent = q + 0.003 * np.sin(2 * q)
+    measured = _write(case["folder"] / "harmonic.csv", names, q, _poses(case["arm"], bent + 0.002, 5e-5, 6))
+    _run(
+        "calibrate", "--urdf", str(case["nominal"]), "--ee-link", EE, "--measurements", str(measured),
+        "--harmonics", "2", "--out", str(out), "--report", str(report),
+    )  # fmt: skip
+    stages = json.loads(report.read_text())["stages"]
+    assert next(s for s in stages if s["terms"] == "harmonic 2")["kept"]
+    first = [s for s in stages if s.get("sweep") == 1]
+    kept_after = [any(t["kept"] for t in first[k + 1 :]) for k in range(len(first))]
+    retried = [s["terms"] for s, later in zip(first, kept_after, strict=True) if not s["kept"] and later]
     again = [s["terms"] for s in stages if s.get("sweep") == 2]
-    assert dropped and again == dropped
-    assert not any(s["kept"] for s in stages[1:])
+    assert retried and again == retried, stages  # dropped before a kept group: tried again; after it: not
+
+
+def test_a_fit_worse_in_position_but_better_in_rotation_is_of_this_arm() -> None:
+    """``calibrate`` refuses a fit worse than nominal on the held-out rows, not one that trades 0.3 mm of
+    position for half the rotation error (few rows of an arm whose joints err much)."""
+    from types import SimpleNamespace
+
+    from dcmik_cli.calibration.calibrate import CalibrationConfig
+    from dcmik_cli.cli.calibrate import _check_fit
+    from dcmik_cli.errors import DcmikError
+
+    before = {"pos_median_mm": 3.795, "rot_median_rad": 0.0112}
+    traded = SimpleNamespace(before=before, after={"pos_median_mm": 4.128, "rot_median_rad": 0.00493})
+    _check_fit(traded, CalibrationConfig())
+    worse = SimpleNamespace(before=before, after={"pos_median_mm": 4.128, "rot_median_rad": 0.0113})
+    with pytest.raises(DcmikError, match="do not fit this arm"):
+        _check_fit(worse, CalibrationConfig())

@@ -20,8 +20,9 @@ joint), ``payload`` (mass and first moment), ``harmonic 1..H`` (sin and cos of `
 ``coupled`` (first harmonic of each neighbour's angle) — is added in turn, the whole model refitted,
 and kept only where the held-out rows' error (the mean whitened row error, its worst 2 % trimmed) falls
 by more than ``min_gain``. A second sweep tries each dropped group once more, against the error left once
-the others are in: a share of a large error is hard to win early (a 2 kg payload seen through the
-compliance, tried before the transmission harmonics, lowered the score by 1.96 % where 2 % were asked).
+the others are in (not one tried after the last group kept: that trial would be the same fit); a share of
+a large error is hard to win early (a 2 kg payload seen through the compliance, tried before the
+transmission harmonics, lowered the score by 1.96 % where 2 % were asked).
 The held-out rows choose the terms and report the result; they are never fitted.
 """
 
@@ -436,9 +437,10 @@ def _fit(chain: CalibrationChain, data: MeasuredPoses, config: CalibrationConfig
     geometric = error_summary(*model_errors(model, theta, held))
     stages: list[dict[str, Any]] = [{"terms": "geometry", "held_out_score": best, "kept": True}]
     kept: list[str] = []
+    tried_with: dict[str, int] = {}  # how many groups were kept when each group was last tried
     for sweep in (1, 2):  # the second sweep tries again each group the first dropped, against what is left
         for group in candidate_groups(config):
-            if group in kept:
+            if group in kept or tried_with.get(group) == len(kept):  # kept, or its trial would be the same fit
                 continue
             if group == "payload" and "compliance" not in kept:
                 if sweep == 1:
@@ -449,6 +451,7 @@ def _fit(chain: CalibrationChain, data: MeasuredPoses, config: CalibrationConfig
             evaluations += n
             score = held_out_score(*model_errors(model, trial, held), config)
             keep = score < best * (1.0 - config.min_gain)
+            tried_with[group] = len(kept)
             stages.append({"terms": group, "held_out_score": score, "kept": keep, "sweep": sweep})
             if keep:
                 theta, active, best = trial, trial_active, score

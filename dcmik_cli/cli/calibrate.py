@@ -152,10 +152,14 @@ def calibrate(
 
 def _check_fit(result: Any, config: CalibrationConfig) -> None:
     """Refuse a fit that is not of this arm's data (nothing is written then)."""
-    # worse than the nominal URDF on the held-out rows (beyond a tenth of the noise), or still degrees
-    # and centimetres off where calibration leaves a fraction of a millimetre: not this arm's data
+    # worse than the nominal URDF on the held-out rows (beyond a tenth of the noise) in position without
+    # being better in rotation, or still degrees and centimetres off where calibration leaves a fraction of
+    # a millimetre: not this arm's data (a geometric fit of few rows of an arm whose joints err much, say
+    # 40 rows of a payload on compliant joints, can trade a little position for half the rotation error)
     b, a = result.before, result.after
-    worse = a["pos_median_mm"] > b["pos_median_mm"] + 0.1 * config.pos_sigma * 1e3
+    worse = a["pos_median_mm"] > b["pos_median_mm"] + 0.1 * config.pos_sigma * 1e3 and (
+        a["rot_median_rad"] > b["rot_median_rad"] - 0.1 * config.rot_sigma
+    )
     if worse or a["rot_median_rad"] > UNFIT_ROT or a["pos_median_mm"] > UNFIT_POS_MM:
         raise DcmikError(
             f"the measurements do not fit this arm: held-out error {_err(b)} median before calibration, "
