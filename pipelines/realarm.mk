@@ -139,3 +139,22 @@ realarm-moves: $(RA_REPORT)/moves.md
 
 $(RA_REPORT)/moves.md: $(RA_MOVES_FILES) pipelines/realarm.py
 	$(RA_PY) report --moves-only --dir $(RA) --cases $(RA_CASES) --settings "$(RA_MOVES_SETTINGS)" --out $(RA_REPORT)
+
+# --- calibrate, then learn the rest (reports/realarm/learning.md, pipelines/learning_study.py): for every plant
+# (all: make realarm's; payload: a tip payload, coupled transmission, per-joint compliance, terms outside the
+# fit), design (planned: dcmik plan-poses; random) and size, the default commands (calibrate --out geo.urdf,
+# calibrate --out cal.json, gen-data --measurements, train --prior cal.json) judged open loop on 200 unseen
+# joint vectors; then planned 100 plus the moves solve --measurements-out logged, refitted on every file; and
+# random 1000 measured without noise (floor: what is left is the models' error, not the tracker's).
+# Every step is a file under out/learn/ (a rerun skips what is done). Smaller: RL_SIZES="100 500".
+RL := out/learn
+RL_PLANTS ?= all payload
+RL_SIZES ?= 50 100 300 500 1000 3000
+RL_DESIGNS ?= planned random
+RL_PY := $(BIN)/python -m pipelines.learning_study --out-dir $(RL)
+
+.PHONY: realarm-learning
+realarm-learning: $(STAMP)
+	$(foreach p,$(RL_PLANTS),$(RL_PY) cells --plant $(p) --sizes $(RL_SIZES) --designs $(RL_DESIGNS) && $(RL_PY) moves --plant $(p) && $(RL_PY) floor --plant $(p) && ) true
+	$(RL_PY) report --out $(RA_REPORT)/learning.md --command "make realarm-learning RL_PLANTS='$(RL_PLANTS)' RL_SIZES='$(RL_SIZES)' RL_DESIGNS='$(RL_DESIGNS)'"
+	@echo "realarm learning report: $(RA_REPORT)/learning.md"
