@@ -263,17 +263,20 @@ def findings(rows_by_plant: dict[str, list[dict[str, Any]]]) -> list[str]:
         "- **Why the residual adds nothing here.** On `all` the calibration's model is the plant's (harmonics 1-3, compliance under gravity, "
         "geometry): what it leaves falls with the poses as the noise averages out (the table above), with nothing systematic for a network. "
         "On `payload` the floor near 0.1 mm that more poses do not lower is the terms outside the calibration's model (the 4th harmonics, the "
-        "2nd harmonic of a neighbour): the noise-free twin of a cell (above) leaves the same error as the noisy one, so it is not the tracker's. "
+        "2nd harmonic of a neighbour): the noise-free twin of a cell (the table after the learning curve) leaves the same error as the noisy one, so it is not the tracker's. "
         "It is a smooth function of the seven joints that the default residual DCM (24 × 3, patience 10) does not learn from these rows: "
         "its validation score falls too slowly to beat the prior alone row by row within its patience, and the training keeps the prior "
         "(never worse than it on the must-show cells; the cells where an epoch was kept on 5-30 validation rows are listed above).",
+        "- **Planned poses** (`plan-poses`: D-optimal for the *geometric* parameters) beat random ones for the joint terms only at the "
+        "smallest sizes of the `all` plant; from 100 poses on, and on `payload` at every size, random poses calibrate the joint terms as "
+        "well or better (the numbers per size above): the plan does not weigh the transmission, compliance and payload parameters.",
         "- **Logged moves** lower the error as they are added, by the same commands on several files: see the last section.",
         "",
     ]
     return out
 
 
-def write_report(folder: Path, out: Path, command: str) -> None:
+def write_report(folder: Path, out: Path, command: str, note: str = "") -> None:
     rows_by_plant = {p: _rows(folder, p) for p in ls.PLANTS if (folder / p / "plant.json").is_file()}
     lines = [
         "# Calibrate, then learn the rest: open-loop error against the poses measured (`make realarm-learning`)",
@@ -282,7 +285,7 @@ def write_report(folder: Path, out: Path, command: str) -> None:
         "another engineer's training job: seconds are indicative only). Nominal arm: PyBullet's Franka Panda (`franka_panda/panda.urdf`, "
         f"`panda_hand`). Tracker noise σ {realarm.NOISE_POS * 1e3:g} mm and {realarm.NOISE_ROT * 1e3:g} mrad per axis on every measured pose. "
         f"Open loop: the model's (or calibrated arm's) pose at {ls.TEST_POSES} random joint vectors no fit saw, against the plant's "
-        "noise-free pose at the same joints.",
+        "noise-free pose at the same joints." + (f" {note}" if note else ""),
         "",
         "## The plants and their error sources",
         "",
@@ -303,7 +306,18 @@ def write_report(folder: Path, out: Path, command: str) -> None:
     lines += ["", "The residual against its prior over every cell of the learning curve:", ""]
     lines += prior_summary(rows_by_plant)
     lines += findings(rows_by_plant)
+    plans = sorted(
+        (int(f.stem.split("-")[1]), json.loads(f.read_text())["seconds"])
+        for f in (folder / "plans").glob("planned-*.json")
+    )
     lines += ["## The learning curve", ""]
+    if plans:
+        lines += [
+            "Seconds of `plan-poses` (once, shared by the plants): "
+            + ", ".join(f"{n:,} poses {t:.0f} s" for n, t in plans)
+            + ".",
+            "",
+        ]
     for plant, rows in rows_by_plant.items():
         lines += [f"### {plant} plant", ""]
         lines += curve_table(rows)

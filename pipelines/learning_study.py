@@ -349,6 +349,7 @@ def main(argv: list[str] | None = None) -> None:
     p = sub.add_parser("report")
     p.add_argument("--out", type=Path, default=Path("reports/realarm/learning.md"))
     p.add_argument("--command", default="make realarm-learning")
+    p.add_argument("--note", default="", help="a sentence on how this run was made, after the header")
     a = ap.parse_args(argv)
     if a.cmd == "cells":
         for n in a.sizes:
@@ -363,7 +364,7 @@ def main(argv: list[str] | None = None) -> None:
     else:
         from pipelines.learning_report import write_report
 
-        write_report(a.out_dir, a.out, a.command)
+        write_report(a.out_dir, a.out, a.command, a.note)
 
 
 if __name__ == "__main__":
