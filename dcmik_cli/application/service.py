@@ -231,7 +231,7 @@ def random_targets(arm: Arm, n: int, rng: np.random.Generator, plant: Any) -> tu
     return q, plant.poses(q)
 
 
-def resolve_targets(rig: Rig, choice: TargetChoice, source: PoseSource | None) -> tuple[Targets, int]:
+def resolve_targets(rig: Rig, choice: TargetChoice) -> tuple[Targets, int]:
     """The targets of ``choice`` on ``rig``'s arm and the plant rows drawing them took."""
     from dcmik_cli.data.targets import read_targets, targets_from_poses
 
@@ -524,7 +524,7 @@ def run_solve(
     if isinstance(request.targets, Targets):
         goal, target_queries = request.targets, 0
     else:
-        goal, target_queries = resolve_targets(rig, request.targets, source)
+        goal, target_queries = resolve_targets(rig, request.targets)
     only = np.ones(len(goal), dtype=bool) if request.position_only else goal.position_only
     config = finish_config(config, rig.arm, only, request.lock, request.pos_tol_m, request.pos_tol)
     start = read_start_joints(request.start, rig.arm, 1 if request.sequential else len(goal))
