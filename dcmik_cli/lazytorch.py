@@ -45,8 +45,8 @@ else:
 
 
 def loaded() -> bool:
-    """Whether torch is imported in this process (by anyone)."""
-    return "torch" in sys.modules
+    """Whether torch is imported in this process (by anyone; a ``None`` entry blocks its import instead)."""
+    return sys.modules.get("torch") is not None
 
 
 def set_num_threads(threads: int) -> None:

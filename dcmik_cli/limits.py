@@ -190,7 +190,12 @@ def check_arm_limits(lower: Sequence[Any], upper: Sequence[Any], what: str) -> N
 def check_device(device: Any, what: str = "device") -> Any:
     """``device`` (a name such as ``"cpu"``/``"cuda:0"``, or a ``torch.device``) as a ``torch.device``
     dcmik can run on; anything else — ``"tpu"``, a CUDA device on a machine without one, a number — is
-    a :class:`DcmikError` naming ``what``, not torch's own ``RuntimeError``."""
+    a :class:`DcmikError` naming ``what``, not torch's own ``RuntimeError``. ``"cpu"`` stays the name where
+    torch is not loaded (an exported model's solve needs none: its import alone costs seconds)."""
+    from dcmik_cli.lazytorch import loaded
+
+    if isinstance(device, str) and device == "cpu" and not loaded():
+        return device
     import torch
 
     if not isinstance(device, (str, torch.device)):

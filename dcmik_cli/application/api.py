@@ -36,7 +36,6 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-import torch
 
 from dcmik_cli.application.percall import fast_solver
 from dcmik_cli.application.service import (
@@ -51,8 +50,9 @@ from dcmik_cli.data.targets import Targets
 from dcmik_cli.errors import DcmikError
 from dcmik_cli.geometry.arms import Arm, chain_arm, urdf_arm
 from dcmik_cli.geometry.units import joint_rows, pose9_to_metres, poses_from_metres
-from dcmik_cli.lazytorch import set_num_threads
+from dcmik_cli.lazytorch import set_num_threads, torch
 from dcmik_cli.learning import distributed
+from dcmik_cli.learning.exported_net import load_model, torch_model
 from dcmik_cli.limits import check_device
 from dcmik_cli.solving.plants.base import Plant
 from dcmik_cli.solving.solvers import SolveConfig, SolveResult
@@ -162,7 +162,7 @@ class IK:
             set_num_threads(int(threads))
         rig = with_tool_rig(Rig(arm, model, history=list(history or [])), tool)
         self._rig = rig
-        self.arm, self.model, self.tool = rig.arm, rig.model, rig.tool
+        self.arm, self.tool = rig.arm, rig.tool
         self.device = check_device(device)  # "tpu": one DcmikError naming the argument
         self._plans: dict[Any, Any] = {}  # settings -> fast_solver's fixed work (or None: the reference path)
 
@@ -170,10 +170,13 @@ class IK:
     def from_model(cls, path: str | os.PathLike[str], device: str | torch.device = "cpu", tool: Any = None) -> IK:
         """The arm and model of a checkpoint (read with ``weights_only=True``); solves with ``gradient``
         by default, ``lm`` and ``exact`` on request."""
-        from dcmik_cli.learning.checkpoint import load_checkpoint
+        arm, model, history = load_model(path, device=check_device(device))  # an exported one without torch
+        return cls(arm, model, device, tool, history)
 
-        checkpoint = load_checkpoint(path, device=check_device(device))
-        return cls(checkpoint.arm, checkpoint.model, device, tool, checkpoint.history)
+    @property
+    def model(self) -> torch.nn.Module | None:
+        """The learned forward model (a torch module; an exported file's is loaded when first asked)."""
+        return torch_model(self._rig.model)
 
     @classmethod
     def from_urdf(
@@ -298,7 +301,7 @@ class IK:
         self, method: str | None, restarts: int, iterations: int | None, seed: int, options: dict[str, Any]
     ) -> dict[str, Any]:
         if method is None:
-            method = "exact" if self.model is None else "gradient"
+            method = "exact" if self._rig.model is None else "gradient"
         settings: dict[str, Any] = {
             "method": method,
             "restarts": restarts,

@@ -1,7 +1,8 @@
 """The API's per-call path: the fixed work of a solve done once per set of settings, so that one call
 near a seed is one compiled call (:class:`~dcmik_cli.solving.solvers.fast_exact.MetresSolve`), with
 every check :func:`~dcmik_cli.application.service.run_solve` makes, where the engine is the compiled one
-(:func:`~dcmik_cli.solving.solvers.engines.choose`)."""
+(:func:`~dcmik_cli.solving.solvers.engines.choose`), or, for an exported model read without torch, the plain one
+(:class:`~dcmik_cli.solving.solvers.plain.PlainMetresSolve`)."""
 
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ import numpy as np
 from dcmik_cli.application.service import Rig, finish_config, model_warning, pose_source
 from dcmik_cli.errors import DcmikError
 from dcmik_cli.lazytorch import torch
+from dcmik_cli.learning.exported_net import ExportedNet
 from dcmik_cli.solving.solvers import SolveConfig
 
 
@@ -53,11 +55,18 @@ def fast_solver(
         return None
     if source is not None or judged_on != "kinematics" or not len(config.lock) < arm.dof:
         return None
-    if choose(arm, config, torch.device(device), None, rig.model, max_rows, plain=False) != "compiled":
+    exported = isinstance(rig.model, ExportedNet)  # its solve in the plain library, torch never imported
+    if exported and choose(arm, config, device, None, rig.model, max_rows) != "plain":
+        return None
+    if not exported and choose(arm, config, torch.device(device), None, rig.model, max_rows, plain=False) != "compiled":
         return None
     if model_warning(rig, config, judged_on):
         return None
     tool = getattr(arm, "tool", None)  # as check_reach: a tool frame reaches its offset farther
     reach = 1.0 + (float(np.linalg.norm(tool.xyz)) / arm.scale if tool is not None else 0.0)
     checks = (float(arm.scale), MAX_COORDINATE, reach, START_SLACK, HALF_TURN_W)
+    if exported:
+        from dcmik_cli.solving.solvers.plain import PlainMetresSolve
+
+        return PlainMetresSolve.make(arm, config, default_start(arm), checks, rig.model)
     return fast_exact.MetresSolve.make(arm, config, default_start(arm), checks, rig.model)

@@ -34,6 +34,7 @@ from dcmik_cli.geometry.arms import Arm, build_arm
 from dcmik_cli.geometry.units import DEFAULT_POS_TOL_M
 from dcmik_cli.lazytorch import torch
 from dcmik_cli.learning import distributed
+from dcmik_cli.learning.exported_net import load_model, torch_model
 from dcmik_cli.settings import optional_positive
 from dcmik_cli.solving.solvers import SOLVERS, PoseSource, SolveConfig, SolveResult, parse_lock, solve, solve_sequence
 from dcmik_cli.solving.solvers.model_first import (
@@ -137,12 +138,9 @@ def open_rig(choice: ArmChoice, device: Any = "cpu") -> Rig:
             arm = dataset_arm(choice.data)
         else:
             arm = build_arm(choice.chain, choice.urdf, choice.ee_link, choice.base_link)
-    else:
-        from dcmik_cli.learning.checkpoint import load_checkpoint
-
+    else:  # an exported gated model without torch (learning/exported_net.py), else the checkpoint's
         assert choice.model is not None
-        checkpoint = load_checkpoint(choice.model, device=device)
-        arm, model, history = checkpoint.arm, checkpoint.model, list(checkpoint.history)
+        arm, model, history = load_model(choice.model, device=device)
     path = None if choice.model is None else str(choice.model)
     rig = Rig(arm, model, path)
     if model is not None:
@@ -162,7 +160,7 @@ def with_tool_rig(rig: Rig, tool: Any) -> Rig:
     return replace(
         rig,
         arm=tools.with_tool(rig.arm, frame),
-        model=None if rig.model is None else tools.ToolModel(rig.model, frame, scale),
+        model=None if rig.model is None else tools.ToolModel(torch_model(rig.model), frame, scale),
         plant=None if rig.plant is None else tools.ToolSource(rig.plant, frame, scale),
         tool=frame,
     )
@@ -192,7 +190,7 @@ def pose_source(rig: Rig, config: SolveConfig) -> tuple[PoseSource | None, str]:
             f"{arm} is known only by measurement: give {ref('plant')} for the feedback, or "
             f"{ref('feedback=False')} to solve on the model alone"
         )
-    return ModelPoses(rig.model), "model"
+    return ModelPoses(torch_model(rig.model)), "model"
 
 
 # --- targets -------------------------------------------------------------------------------------
@@ -397,7 +395,7 @@ def solve_sharded(
     if sequential and first:
         bar.begin(f"solve {rig.arm.name} {label} model-first in order", len(targets))
         done = lambda i: bar.update(i, f"target {i:,} of {len(targets):,}")  # noqa: E731
-        return model_first_sequence(rig.arm, targets, config, source, rig.model, start, device, done)
+        return model_first_sequence(rig.arm, targets, config, source, torch_model(rig.model), start, device, done)
     if sequential:
         check_solve(rig.arm, config, rig.model, source, None, device)  # a refusal before the bar: stdout empty
         bar.begin(f"solve {rig.arm.name} {label} in order", len(targets))
@@ -405,7 +403,7 @@ def solve_sharded(
             rig.arm,
             torch.from_numpy(targets),
             config,
-            model=rig.model,
+            model=torch_model(rig.model),
             start=None if start is None else torch.from_numpy(start),
             device=device,
             on_target=lambda i: bar.update(i, f"target {i:,} of {len(targets):,}"),
@@ -417,13 +415,15 @@ def solve_sharded(
     if first:  # the search on the model, the plant moved to its answers (solvers/model_first.py)
         bar.begin(f"solve {rig.arm.name} {label} model-first", config.max_moves)
         moved = lambda m, left: bar.update(m, f"move {m} of {config.max_moves}: {left:,} targets off")  # noqa: E731
-        result = solve_model_first(rig.arm, targets[part], config, source, rig.model, mine, device, moved)
+        model = torch_model(rig.model)
+        result = solve_model_first(rig.arm, targets[part], config, source, model, mine, device, moved)
         return distributed.gather_result(result) if part != slice(0, len(targets)) else result
     bar.begin(f"solve {rig.arm.name} {label}", config.iterations)
     kw: dict[str, Any] = {"model": rig.model, "device": device, "first_target": part.start, "pose_source": source}
     kw["on_iteration"] = lambda tau, active: bar.update(tau, f"{active:,} rows searching")
     result = solve_plain(rig.arm, targets[part], config, start=mine, **kw)  # compiled, no torch, where it can
-    if result is None:  # the loop, where solve_plain answers None (solvers/plain.py)
+    if result is None:  # the loop, where solve_plain answers None (solvers/plain.py), with the torch model
+        kw["model"] = torch_model(rig.model)
         keys = None if rig.plant is None else target_keys(targets[part], config.seed)  # a plant: batch-free streams
         begin = None if mine is None else torch.from_numpy(mine)
         result = solve(rig.arm, torch.from_numpy(targets[part]), config, start=begin, target_keys=keys, **kw)

@@ -57,7 +57,9 @@ def solve(
     out: Annotated[
         Path, typer.Option("--out", help="solution file: .parquet (full), .csv or .json (joints by name, metres)")
     ],
-    model: Annotated[Path | None, typer.Option("--model", help="model checkpoint (.pt)")] = None,
+    model: Annotated[
+        Path | None, typer.Option("--model", help="model checkpoint (.pt) or exported model (.safetensors)")
+    ] = None,
     targets: Annotated[
         Path | None,
         typer.Option(

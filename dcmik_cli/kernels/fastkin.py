@@ -214,6 +214,18 @@ def plain_fk_jac(arm: Any, q: np.ndarray) -> tuple[np.ndarray, np.ndarray] | Non
     return pose, J
 
 
+def plain_fk(arm: Any, q: np.ndarray) -> np.ndarray | None:
+    """:func:`fk` of ``q (B, dof)`` (the pose alone) on numpy arrays through the plain library, or ``None``
+    without it (or for an arm without a serial chain): the same rows as the extension's ``fk``."""
+    lib, chain = plain_library(), chain_array(arm)
+    if lib is None or chain is None:
+        return None
+    q = np.ascontiguousarray(q, dtype=np.float64)
+    pose = np.empty((len(q), 9))
+    lib.dcmik_fk_jac(chain.ctypes.data, q.shape[1], q.ctypes.data, len(q), pose.ctypes.data, None)
+    return pose
+
+
 def source_tag() -> str:
     from dcmik_cli.kernels import fastcell
 

@@ -41,6 +41,7 @@ from dcmik_cli.errors import ref as field_ref
 from dcmik_cli.geometry.arms import Arm, check_arm_json
 from dcmik_cli.io import atomic_path
 from dcmik_cli.learning.exported import is_safetensors, read_exported_dict
+from dcmik_cli.learning.exported_net import FORMAT_VERSION, KIND
 from dcmik_cli.learning.model import ModelConfig, PoseModel, parameter_count
 from dcmik_cli.limits import (
     MAX_BLOCKS,
@@ -53,8 +54,6 @@ from dcmik_cli.limits import (
     check_size,
 )
 
-FORMAT_VERSION = 1
-KIND = "dcmik-model"
 _RESERVED = (
     "format",
     "kind",

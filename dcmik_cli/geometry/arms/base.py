@@ -193,6 +193,9 @@ class Arm(ABC):
         targets of ``dcmik solve --random``, ``dcmik eval`` and the bench."""
         check_memory(8.0 * n * (3 * self.dof + 4 * 9), f"{n:,} random targets")  # q, poses and the FK's temporaries
         q = self.sample_joints(n, rng)
+        pose = fastkin.plain_fk(self, q) if self.has_kinematics and len(q) else None  # fk.s rows, without torch
+        if pose is not None:
+            return q, pose
         with torch.no_grad():
             return q, self.forward_kinematics(torch.from_numpy(q)).numpy()
 

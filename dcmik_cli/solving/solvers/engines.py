@@ -2,8 +2,11 @@
 
 The engines, fastest first; each gives the answers of the one below it bit for bit where it runs:
 
-- ``plain``: the exact solve in fastkin's plain C library, without torch (:mod:`~dcmik_cli.solving.solvers.plain`):
-  method ``exact`` on a serial chain, CPU, no plant and no trace, every setting one the kernel reads;
+- ``plain``: the exact and lm solves in fastkin's plain C library, without torch
+  (:mod:`~dcmik_cli.solving.solvers.plain`): method ``exact`` on a serial chain, CPU, no plant and no trace,
+  every setting one the kernel reads; ``lm`` likewise with an exported model read without torch
+  (:class:`~dcmik_cli.learning.exported_net.ExportedNet`) where ``compiled`` would take its torch model
+  (:func:`~dcmik_cli.solving.solvers.fast_exact.plain_net`; no start pool);
 - ``compiled``: the exact and lm loops in one call of fastkin's torch extension
   (:func:`~dcmik_cli.solving.solvers.fast_exact.exact_solve`, and the API's per-call
   :class:`~dcmik_cli.solving.solvers.fast_exact.MetresSolve`): the same, lm with a gated model for few targets;
@@ -38,7 +41,7 @@ def choose(
     ``keyed``: the targets' streams are keyed by their poses (only the loop does that)."""
     if keyed:
         return "loop"
-    if plain and fast_exact.plain_eligible(arm, config, device, pose_source):
+    if plain and fast_exact.plain_eligible(arm, config, device, pose_source, model, targets):
         return "plain"
     if fast_exact.eligible(arm, config, device, pose_source, model, targets):
         return "compiled"

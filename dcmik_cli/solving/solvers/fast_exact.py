@@ -92,12 +92,33 @@ def _kernel_settings(config: SolveConfig, device: Any, pose_source: Any) -> bool
     return device_type(device) == "cpu" and not unknown_fields(type(config), config.method)
 
 
-def plain_eligible(arm: Any, config: SolveConfig, device: Any, pose_source: Any) -> bool:
-    """Whether :func:`plain_kernel` runs this solve: an exact solve that :func:`eligible` would send to the
-    kernel, with the plain library in place of the extension (the same source and flags)."""
-    if config.method != "exact" or not _kernel_settings(config, device, pose_source):
+def plain_eligible(
+    arm: Any, config: SolveConfig, device: Any, pose_source: Any, model: Any = None, targets: int = 1
+) -> bool:
+    """Whether :func:`plain_kernel` runs this solve: a solve that :func:`eligible` would send to the kernel,
+    with the plain library in place of the extension (the same source and flags): exact, or lm with an
+    exported model (:func:`plain_net`)."""
+    if not _kernel_settings(config, device, pose_source):
+        return False
+    if config.method == "lm" and plain_net(model, arm.dof, config, targets) is None:
         return False
     return fastkin.plain_library() is not None and fastkin.chain_array(arm) is not None
+
+
+def plain_net(model: Any, dof: int, config: SolveConfig, targets: int = 1) -> Any:
+    """The exported model (:class:`~dcmik_cli.learning.exported_net.ExportedNet`) whose lm solve of ``targets``
+    targets :func:`plain_kernel` runs, or ``None``: where :func:`eligible` sends the torch model's to the
+    kernel (:func:`model_tensors`' rules, the same count of targets), without a start pool (the loop ranks
+    it with the torch model), and with a plain library that has the lm solve."""
+    from dcmik_cli.learning.exported_net import ExportedNet
+
+    if not isinstance(model, ExportedNet) or not (config.feedback and config.inner_steps == 1):
+        return None
+    few = targets <= LM_MAX_TARGETS or config.jacobian_every >= LM_KERNEL_EVERY
+    if not few or config.start_pool or dof % model.step_width or model.jacobian_mode(dof) != "forward":
+        return None
+    lib = fastkin.plain_library()
+    return model if lib is not None and hasattr(lib, "dcmik_lm_solve_nine") else None
 
 
 def model_tensors(model: Any, dof: int, config: SolveConfig) -> list[Tensor] | None:
@@ -254,11 +275,18 @@ def exact_solve(
 
 
 def plain_kernel(
-    arm: Any, config: SolveConfig, targets: np.ndarray, base: np.ndarray, first_target: int, t0: float
+    arm: Any,
+    config: SolveConfig,
+    targets: np.ndarray,
+    base: np.ndarray,
+    first_target: int,
+    t0: float,
+    model: Any = None,
 ) -> SolveResult | None:
     """:func:`exact_solve` of ``targets (N, 9)`` from ``base (N or 1, dof)`` (C-contiguous float64) through
     the plain library, on numpy arrays; ``None`` where the loop must run it (curves longer than it pads).
-    Checked first by :func:`dcmik_cli.solving.solvers.plain.solve_plain`, as the loop checks."""
+    ``model``: lm's, an exported one (:func:`plain_net`). Checked first by
+    :func:`dcmik_cli.solving.solvers.plain.solve_plain`, as the loop checks."""
     from dcmik_cli.lazytorch import num_threads
 
     z, (N, dof, T) = targets, (len(targets), arm.dof, config.iterations)
@@ -276,7 +304,14 @@ def plain_kernel(
         lo=lo_p, hi=hi_p, free=free_p, weights=w_p, gains=g_p, f=f_p, n=n_p, first=first_target,
         threads=num_threads(), fb=f.ctypes.data, nb=n.ctypes.data, tb=t.ctypes.data, tlen=L,
     )  # fmt: skip
-    rc = fastkin.plain_library().dcmik_exact_solve_nine(ctypes.byref(args))
+    lib = fastkin.plain_library()
+    if config.method == "lm":  # dcmik_lm_solve_nine: the model's 13 arrays (NULL for an empty V) and its dims
+        net = (ctypes.c_void_p * 13)(*[a.ctypes.data if a.size else None for a in model.net])
+        dims = model.dims
+        args.net, args.dims = ctypes.addressof(net), dims.ctypes.data
+        rc = fastkin.bind_solve(lib.dcmik_lm_solve_nine)(ctypes.byref(args))
+    else:
+        rc = lib.dcmik_exact_solve_nine(ctypes.byref(args))
     if rc != 0:
         return None
     result = buffers_result(f, n, t, N, dof, L, t0)

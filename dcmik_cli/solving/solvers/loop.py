@@ -176,7 +176,10 @@ def solve_bytes(arm: Arm, rows: int, config: SolveConfig, model: Model | None) -
     dof, f = arm.dof, 8.0
     per_row = f * (40 * dof + 9 * 9 + 9 * dof * 3 + 64)
     if model is not None:
-        hidden = sum(p.numel() for p in getattr(model, "parameters", lambda: [])()) ** 0.5  # ~ layer width
+        weights = getattr(model, "weights", None)  # an exported model's count (learning/exported_net.py)
+        if not isinstance(weights, int):
+            weights = sum(p.numel() for p in getattr(model, "parameters", lambda: [])())
+        hidden = weights**0.5  # ~ layer width
         per_row += 4.0 * 40 * arm.steps * max(hidden, 64) * 2
     return rows * per_row
 

@@ -1,6 +1,8 @@
-"""The compiled exact solve without torch (start-up): what :func:`dcmik_cli.solving.solvers.loop.solve`
-does, where it would hand an exact solve to its kernel (:func:`~dcmik_cli.solving.solvers.fast_exact.eligible`), on
-numpy arrays and the plain compiled library (:func:`~dcmik_cli.solving.solvers.fast_exact.plain_kernel`).
+"""The compiled exact and lm solves without torch (start-up): what :func:`dcmik_cli.solving.solvers.loop.solve`
+does, where it would hand an exact solve, or an lm solve with its model, to its kernel
+(:func:`~dcmik_cli.solving.solvers.fast_exact.eligible`), on numpy arrays and the plain compiled library
+(:func:`~dcmik_cli.solving.solvers.fast_exact.plain_kernel`); lm's model is an exported one read without torch
+(:class:`~dcmik_cli.learning.exported_net.ExportedNet`, :func:`~dcmik_cli.solving.solvers.fast_exact.plain_net`).
 
 :func:`solve_plain` makes the loop's checks first, in the loop's order and with its words (the method,
 the kinematics, the lock, the targets' and the start's shapes and values, the memory), then the kernel's
@@ -51,7 +53,8 @@ def solve_plain(
     engine of :func:`~dcmik_cli.solving.solvers.engines.choose` (``model``, which exact does not use,
     counts in the memory estimate), or curves longer than it pads.
     ``on_iteration`` is called once at the end, as the loop calls it after its compiled solve."""
-    if choose(arm, config, device, pose_source) != "plain":  # the one engine choice (solving/solvers/engines.py)
+    rows = len(targets) if np.ndim(targets) == 2 else 1
+    if choose(arm, config, device, pose_source, model, rows) != "plain":  # the one engine choice (engines.py)
         return None
     t0 = time.perf_counter()
     check_request(arm, config, model, pose_source)
@@ -59,7 +62,60 @@ def solve_plain(
     N = len(z)
     check_memory(solve_bytes(arm, N * (config.restarts + 1), config, model), solve_size(N, config), "cpu")
     base = default_start(arm)[None] if start is None else as_rows(start, arm.dof, N, "start")
-    result = fast_exact.plain_kernel(arm, config, z, np.ascontiguousarray(base), first_target, t0)
+    result = fast_exact.plain_kernel(arm, config, z, np.ascontiguousarray(base), first_target, t0, model)
     if result is not None and on_iteration is not None:
         on_iteration(config.iterations, 0)
     return result
+
+
+class PlainMetresSolve(fast_exact.MetresSolve):
+    """:class:`~dcmik_cli.solving.solvers.fast_exact.MetresSolve` through the plain library, for the API's per-call
+    path with an exported model (:func:`dcmik_cli.application.percall.fast_solver`): the same fixed fields from numpy
+    arrays (the same numbers as the torch ones: ``_settings_arrays``, the limits, the exported model's 13
+    arrays), the plain library's ``dcmik_lm_solve_metres`` (or ``dcmik_exact_solve_metres``); a call is the
+    parent's, torch never imported."""
+
+    def __init__(
+        self, arm: Any, config: SolveConfig, base: np.ndarray, checks: tuple[float, ...], kernel: Any, model: Any = None
+    ) -> None:
+        import ctypes
+
+        from dcmik_cli.geometry.kinematics import full_turn_joints
+        from dcmik_cli.kernels import fastkin
+
+        free, weights, gains, fparams, iparams = fast_exact._settings_arrays(arm, config)
+        lower, upper = fast_exact._limits_array(arm)
+        self.arm, self.config, self.dof = arm, config, arm.dof
+        self.base = np.ascontiguousarray(np.asarray(base, dtype=np.float64).reshape(1, arm.dof))
+        self.length = config.iterations + 1
+        fixed = (fastkin.chain_array(arm), lower, upper, free, weights, gains, fparams, iparams)
+        self._keep = [np.ascontiguousarray(a) for a in fixed]
+        self._keep += [np.asarray(full_turn_joints(arm), dtype=np.bool_), np.asarray(checks, dtype=np.float64)]
+        chain, lo, hi, fr, w, g, fp, ip, turns, ch = (a.ctypes.data for a in self._keep)
+        self._kernel = fastkin.bind_solve(kernel)
+        self._args = fastkin.SolveArgs(
+            chain=chain, dof=arm.dof, lo=lo, hi=hi, free=fr, weights=w, gains=g, f=fp, n=ip, turns=turns, c=ch
+        )
+        if config.method == "lm":  # the exported model's arrays, as MetresSolve passes the torch model's
+            self._keep += list(model.net)
+            self._net = (ctypes.c_void_p * 13)(*[a.ctypes.data if a.size else None for a in model.net])
+            self._dims = model.dims
+            self._args.net, self._args.dims = ctypes.addressof(self._net), self._dims.ctypes.data
+
+    @classmethod
+    def make(
+        cls, arm: Any, config: SolveConfig, base: np.ndarray, checks: tuple[float, ...], model: Any = None
+    ) -> PlainMetresSolve | None:
+        """``model``: lm's, an exported one (:func:`~dcmik_cli.solving.solvers.fast_exact.plain_net`); ``None``
+        where the plain library lacks the call or the parent's ``make`` would decline."""
+        from dcmik_cli.kernels import fastkin
+        from dcmik_cli.solving.solvers.config import PAD_LIMIT
+
+        lib = fastkin.plain_library()
+        name = "dcmik_lm_solve_metres" if config.method == "lm" else "dcmik_exact_solve_metres"
+        kernel = getattr(lib, name, None) if lib is not None else None
+        if kernel is None or config.iterations + 1 > PAD_LIMIT:
+            return None
+        if config.method == "lm" and (config.jacobian_every != 1 or config.start_pool):  # as MetresSolve.make
+            return None
+        return cls(arm, config, base, checks, kernel, model)
