@@ -28,6 +28,7 @@ from typing import Any
 from dcmik_cli.lazytorch import torch
 
 SOURCE = Path(__file__).with_name("fastcell.cpp")
+KERNELS = SOURCE.with_name("gated_kernels.h")  # what it includes from beside it (fastkin.cpp too)
 _state: dict[str, Any] = {}
 
 
@@ -160,7 +161,9 @@ def ops() -> Any | None:
         try:
             # no fused multiply-add contraction: the vector loop body and its scalar tail must round alike,
             # so a row gets the same bits whatever its position in the batch (tested)
-            _state["library"] = load_extension("dcmik_fastcell", SOURCE, ["-O3", "-ffp-contract=off", *cpu_flags()])
+            _state["library"] = load_extension(
+                "dcmik_fastcell", SOURCE, ["-O3", "-ffp-contract=off", *cpu_flags()], (KERNELS,)
+            )
             _state["ops"] = torch.ops.dcmik_fastcell
         except Exception as exc:  # no compiler, no headers, a failed build: the pure-torch steps remain
             _state["error"] = f"{type(exc).__name__}: {str(exc).strip().splitlines()[-1] if str(exc).strip() else ''}"

@@ -6,8 +6,8 @@
 // (the same rows, starts, random streams, freezing, restarts, stall stop and answers; tested against
 // it). What this file adds is speed: a row's kinematics is a few dozen flops on 3 x 3 matrices, which
 // torch spends hundreds of dispatched operators on. `lm_solve` is the same loop with lm's step, the
-// Jacobian a gated model's (GatedNet: model.py's forward-mode Jacobian, one row at a time, with
-// fastcell.cpp's step kernels; tested against it and finite differences via `net_jacobian`).
+// Jacobian a gated model's (GatedNet: model.py's forward-mode Jacobian, one row at a time, with the
+// step kernels of gated_kernels.h, fastcell.cpp's; tested against it and finite differences via `net_jacobian`).
 //
 // An arm is a chain tensor (dof + 1, 16) float64: row i < dof is movable joint i, [R (9, row-major) |
 // t (3)] the constant transform from the previous joint's moving frame, [12:15] its axis in its own
@@ -15,22 +15,16 @@
 // about the axis); row dof is the fixed tail to the end effector [R | t] and [12] the arm length.
 // Poses are dcmik's 9-vector [p / scale | z axis | x axis]; J (9, dof) its geometric Jacobian.
 //
-// Built twice (fastkin.py): as the torch extension (the tensor ops below, registered with torch, and
-// lm's gated model), and with -DDCMIK_PLAIN as a plain shared library without torch's headers: the
-// `extern "C"` functions of the exact solve, the kinematics and the pose conversion on plain buffers,
-// which a process that never imports torch calls through ctypes (start-up). The same
-// source and the same flags: the same answers, to the bit.
+// Built twice (fastkin.py): as the torch extension (the tensor ops at the end, registered with torch), and
+// with -DDCMIK_PLAIN as a plain shared library without torch's headers (the end left out, rows on
+// std::threads instead of torch's): the `extern "C"` functions of dcmik.h, the exact and lm solves, the
+// kinematics and the pose conversion on plain buffers, which a process that never imports torch calls
+// through ctypes (start-up) and a C program links against (with dcmik_model.cpp's model files). The same
+// source and the same flags: the same answers, to the bit (tests/test_fastkin.py, tests/test_plain_lm.py).
 #ifndef DCMIK_PLAIN
 #include <ATen/ATen.h>
 #include <ATen/Parallel.h>
 #include <torch/library.h>
-
-// the gated cells' step kernels (the learned linearisation of `lm_solve`), without their registration
-#define DCMIK_FASTCELL_KERNELS_ONLY
-#include "fastcell.cpp"
-#undef DCMIK_FASTCELL_KERNELS_ONLY
-#else
-#include <thread>
 #endif
 
 #include <algorithm>
@@ -38,7 +32,11 @@
 #include <cstdint>
 #include <limits>
 #include <memory>
+#include <thread>
 #include <vector>
+
+#include "dcmik.h"           // DcmikSolveArgs and the C entry points' declarations
+#include "gated_kernels.h"  // the gated cells' step kernels (GatedNet's, fastcell.cpp's too)
 
 namespace {
 
@@ -157,42 +155,6 @@ void parallel_rows(int64_t N, int64_t grain, int64_t threads, const F& f) {
 #endif
 }
 
-#ifndef DCMIK_PLAIN
-void check_chain(const at::Tensor& q, const at::Tensor& chain) {
-  TORCH_CHECK(q.scalar_type() == at::kDouble && chain.scalar_type() == at::kDouble, "fastkin: float64 only");
-  TORCH_CHECK(q.device().is_cpu() && chain.device().is_cpu(), "fastkin: CPU tensors only");
-  TORCH_CHECK(chain.dim() == 2 && chain.size(1) == W && chain.size(0) == q.size(-1) + 1, "fastkin: bad chain");
-}
-
-at::Tensor fk(const at::Tensor& q_in, const at::Tensor& chain_in) {
-  check_chain(q_in, chain_in);
-  const at::Tensor q = q_in.contiguous(), chain = chain_in.contiguous();
-  const int64_t dof = q.size(-1), B = q.numel() / std::max<int64_t>(dof, 1);
-  auto sizes = q.sizes().vec();
-  sizes.back() = 9;
-  at::Tensor pose = at::empty(sizes, q.options());
-  const double *qp = q.data_ptr<double>(), *c = chain.data_ptr<double>();
-  double* out = pose.data_ptr<double>();
-  at::parallel_for(0, B, 256, [&](int64_t b0, int64_t b1) {
-    for (int64_t b = b0; b < b1; ++b) kin_row(c, dof, qp + b * dof, out + 9 * b, nullptr);
-  });
-  return pose;
-}
-
-std::tuple<at::Tensor, at::Tensor> fk_jac(const at::Tensor& q_in, const at::Tensor& chain_in) {
-  check_chain(q_in, chain_in);
-  TORCH_CHECK(q_in.dim() == 2, "fastkin: q must be (B, dof)");
-  const at::Tensor q = q_in.contiguous(), chain = chain_in.contiguous();
-  const int64_t B = q.size(0), dof = q.size(1);
-  at::Tensor pose = at::empty({B, 9}, q.options()), J = at::empty({B, 9, dof}, q.options());
-  const double *qp = q.data_ptr<double>(), *c = chain.data_ptr<double>();
-  double *po = pose.data_ptr<double>(), *Jo = J.data_ptr<double>();
-  at::parallel_for(0, B, 64, [&](int64_t b0, int64_t b1) {
-    for (int64_t b = b0; b < b1; ++b) kin_row(c, dof, qp + b * dof, po + 9 * b, Jo + 9 * dof * b);
-  });
-  return {pose, J};
-}
-#endif
 
 // --- the exact solve ---------------------------------------------------------------------------
 // Solves A x = b (n x n, row-major, overwritten) by Gaussian elimination with partial pivoting, as
@@ -322,7 +284,6 @@ struct Linearisation {
   virtual void jacobian(const double* q, double* J) = 0;  // q (dof,), J (9, dof) row-major
 };
 
-#ifndef DCMIK_PLAIN  // the plain library solves exact only: no learned model, no fastcell kernels
 template <typename T>
 struct GatedNet : Linearisation {
   int64_t w, B, C, H, G, steps, D;
@@ -714,17 +675,10 @@ struct GatedNet : Linearisation {
   }
 };
 
-#endif
-
 std::unique_ptr<Linearisation> make_net(const NetSpec* net, int64_t dof) {
   if (!net) return nullptr;
-#ifndef DCMIK_PLAIN
   if (net->f32) return std::make_unique<GatedNet<float>>(*net, dof);
   return std::make_unique<GatedNet<double>>(*net, dof);
-#else
-  (void)dof;
-  return nullptr;
-#endif
 }
 
 struct Row {
@@ -1062,13 +1016,6 @@ std::vector<std::vector<double>> solve_targets(const Settings& s, const double* 
   return curves;
 }
 
-// The length of the curves: iterations + 1 where that is at most pad_limit, else the longest run
-int64_t curve_length(const Settings& s, const std::vector<std::vector<double>>& curves) {
-  int64_t longest = 0;
-  for (const auto& c : curves) longest = std::max<int64_t>(longest, (int64_t)c.size());
-  return s.T + 1 <= s.pad_limit ? s.T + 1 : longest;
-}
-
 // each target's best-so-far MSE per iteration, its last value repeated (the loop's trace_mse), at
 // `tr` with row stride `ts`; the curve (their mean) at `cu` with stride `cs`
 void fill_trace(const std::vector<std::vector<double>>& curves, int64_t length, double* tr, int64_t ts, double* cu,
@@ -1085,60 +1032,6 @@ void fill_trace(const std::vector<std::vector<double>>& curves, int64_t length, 
   }
 }
 
-#ifndef DCMIK_PLAIN
-Settings make_settings(const at::Tensor& fp, const at::Tensor& ip, const at::Tensor& weights, const at::Tensor& gains,
-                       const at::Tensor& lower, const at::Tensor& upper, const at::Tensor& free_t, std::vector<double>& sw,
-                       int64_t n_targets, int64_t first_target) {
-  const double* f = fp.data_ptr<double>();
-  const int64_t* n = ip.data_ptr<int64_t>();
-  sw.assign(9, 0.0);
-  for (int k = 0; k < 9; ++k) sw[k] = std::sqrt(weights.data_ptr<double>()[k]);
-  Settings s{f[0], f[1], f[2], f[3], f[4], f[5] != 0.0, n[0] != 0, n_targets, n[2], n[3], n[4], n[5], n[6], n[7],
-             first_target, n[9], weights.data_ptr<double>(), sw.data(), gains.data_ptr<double>(),
-             lower.data_ptr<double>(), upper.data_ptr<double>(), free_t.data_ptr<bool>()};
-  if (ip.numel() > 10) s.jacobian_every = std::max<int64_t>(n[10], 1);
-  return s;
-}
-
-// The exact solve of N targets (solve_targets). Returns [q (N, dof), pose (N, 9), pos_err, rot_err (N,),
-// iterations, restart, queries (N,) int64, converged, stalled (N,) bool, curve (length,), trace (length, N)]:
-// what loop.solve returns.
-std::vector<at::Tensor> damped_solve(const NetSpec* net, const at::Tensor& chain_in, const at::Tensor& targets_in, const at::Tensor& base_in, const at::Tensor& lower_in, const at::Tensor& upper_in,
-                                    const at::Tensor& free_in, const at::Tensor& weights_in, const at::Tensor& gains_in,
-                                    const at::Tensor& fparams_in, const at::Tensor& iparams_in, int64_t n_targets,
-                                    int64_t first_target, const at::Tensor* pool = nullptr, int64_t pool_offset = 0) {
-  const at::Tensor chain = chain_in.contiguous(), targets = targets_in.contiguous();
-  const at::Tensor base = base_in.contiguous(), lower = lower_in.contiguous(), upper = upper_in.contiguous();
-  const at::Tensor free_t = free_in.to(at::kBool).contiguous(), weights = weights_in.contiguous();
-  const at::Tensor gains = gains_in.contiguous(), fp = fparams_in.contiguous(), ip = iparams_in.contiguous();
-  check_chain(base, chain);
-  const int64_t dof = base.size(1);
-  std::vector<double> sw;
-  Settings s = make_settings(fp, ip, weights, gains, lower, upper, free_t, sw, n_targets, first_target);
-  const int64_t N = s.N;
-  TORCH_CHECK(targets.size(0) == N && (base.size(0) == N || base.size(0) == 1) && targets.size(1) == 9,
-              "fastkin: bad solve shapes");
-  if (pool && pool->numel()) {  // lm's start pool: (N, keep, dof) float64, contiguous
-    TORCH_CHECK(pool->dim() == 3 && pool->size(0) == N && pool->size(2) == dof && pool->is_contiguous() &&
-                    pool->scalar_type() == at::kDouble,
-                "fastkin: bad start pool");
-    s.pool = pool->data_ptr<double>(), s.keep = pool->size(1), s.pool_offset = pool_offset;
-  }
-  auto f64 = targets.options();
-  // one buffer per dtype, split into contiguous views (a tensor each would cost its allocation)
-  at::Tensor fbuf = at::empty({N * (dof + 11)}, f64), nbuf = at::empty({N * 5}, f64.dtype(at::kLong));
-  const auto curves = solve_targets(s, chain.data_ptr<double>(), dof, targets.data_ptr<double>(),
-                                    base.data_ptr<double>(), base.size(0),
-                                    layout(fbuf.data_ptr<double>(), nbuf.data_ptr<int64_t>(), N, dof), net);
-  const int64_t length = curve_length(s, curves);
-  at::Tensor trace = at::empty({length, N}, f64), curve = at::empty({length}, f64);
-  fill_trace(curves, length, trace.data_ptr<double>(), N, curve.data_ptr<double>(), 1);
-  return {fbuf.narrow(0, 0, N * dof).view({N, dof}), fbuf.narrow(0, N * dof, N * 9).view({N, 9}),
-          fbuf.narrow(0, N * (dof + 9), N), fbuf.narrow(0, N * (dof + 10), N), nbuf.narrow(0, 0, N),
-          nbuf.narrow(0, N, N), nbuf.narrow(0, 2 * N, N), nbuf.narrow(0, 3 * N, N).to(at::kBool),
-          nbuf.narrow(0, 4 * N, N).to(at::kBool), curve, trace};
-}
-#endif
 
 // units.pose9_to_metres: [x, y, z (metres), qx, qy, qz, qw] of 9-vectors (N, 9): the rotation rebuilt
 // from the axes (z first), Shepperd's quaternion (the largest of the four roots), w > 0 or, for a half
@@ -1179,18 +1072,22 @@ void xyzquat_rows(const double* a, int64_t N, double scale, double half_turn_w, 
   }
 }
 
-#ifndef DCMIK_PLAIN
-at::Tensor pose_to_xyzquat(const at::Tensor& pose_in, double scale, double half_turn_w) {
-  TORCH_CHECK(pose_in.scalar_type() == at::kDouble && pose_in.device().is_cpu(), "fastkin: CPU float64 only");
-  TORCH_CHECK(pose_in.dim() == 2 && pose_in.size(1) == 9, "fastkin: poses must be (N, 9)");
-  const at::Tensor pose = pose_in.contiguous();
-  const int64_t N = pose.size(0);
-  at::Tensor out = at::empty({N, 7}, pose.options());
-  xyzquat_rows(pose.data_ptr<double>(), N, scale, half_turn_w, out.data_ptr<double>());
-  return out;
-}
-#endif
 
+
+// The settings of the plain buffers' solves: fparams `f` = [damping, pos_tol, rot_tol, stall gain, stall rel,
+// position_only], iparams `n` = [lazy, (unused), starts, iterations, patience, stall_after, seed, stream,
+// (unused), pad_limit] and, for lm (`lm`), n[10] = jacobian_every (fast_exact._settings_arrays); `sw` holds
+// the square roots of the weights for the settings' lifetime
+Settings plain_settings(const double* f, const int64_t* n, int64_t N, int64_t first, const double* weights,
+                        const double* gains, const double* lo, const double* hi, const bool* free, bool lm,
+                        std::vector<double>& sw) {
+  sw.assign(9, 0.0);
+  for (int k = 0; k < 9; ++k) sw[k] = std::sqrt(weights[k]);
+  Settings s{f[0], f[1], f[2], f[3], f[4], f[5] != 0.0, n[0] != 0, N, n[2], n[3], n[4], n[5], n[6], n[7],
+             first, n[9], weights, sw.data(), gains, lo, hi, free};
+  if (lm) s.jacobian_every = std::max<int64_t>(n[10], 1);
+  return s;
+}
 
 // The API's one call per solve (fast_exact.MetresSolve, through ctypes: no dispatcher, no tensors):
 // poses (N, 3 | 7) in metres and x, y, z, w quaternions checked and made 9-vectors
@@ -1244,10 +1141,8 @@ int64_t solve_metres(const NetSpec* net, const double* chain, int64_t dof, const
     z[3] = 2 * (x * qz + y * w), z[4] = 2 * (y * qz - x * w), z[5] = 1 - 2 * (x * x + y * y);
     z[6] = 1 - 2 * (y * y + qz * qz), z[7] = 2 * (x * y + qz * w), z[8] = 2 * (x * qz - y * w);
   }
-  std::vector<double> sw(9);
-  for (int k = 0; k < 9; ++k) sw[k] = std::sqrt(weights[k]);
-  const Settings s{f[0], f[1], f[2], f[3], f[4], f[5] != 0.0, n[0] != 0, N, n[2], n[3], n[4], n[5], n[6], n[7],
-                   0, n[9], weights, sw.data(), gains, lo, hi, free};
+  std::vector<double> sw;
+  const Settings s = plain_settings(f, n, N, 0, weights, gains, lo, hi, free, net != nullptr, sw);
   if (tlen != s.T + 1 || tlen > s.pad_limit) return 2;
   const Out o = layout(fb, nb, N, dof);
   const auto curves = solve_targets(s, chain, dof, targets, b, R, o, net);
@@ -1266,28 +1161,189 @@ int64_t solve_metres(const NetSpec* net, const double* chain, int64_t dof, const
   return 0;
 }
 
-// The exact solve of N 9-vector targets `tp` (exact_solve's, on plain buffers: solve_targets with the
-// settings of fparams `f` and iparams `n`, the first target's index `first`), written as solve_metres
+// The exact solve (`net` null) or lm solve (`net` the model: lm_solve's without a start pool) of N 9-vector
+// targets `tp` (exact_solve's, on plain buffers: solve_targets with the settings of fparams `f` and iparams
+// `n`, the first target's index `first`, on `threads` threads), written as solve_metres
 // writes it: float64 `fb` [q (N, dof), pose (N, 9), pos_err, rot_err (N)], int64 `nb` [iterations,
 // restart, queries, converged, stalled (N each)], float64 `tb` [curve (tlen), trace (tlen, N)]; whole
 // turns are the caller's (fast_exact.plain_kernel). Returns 0, or 2 on shapes it cannot take (tlen must
 // be iterations + 1, at most pad_limit: longer runs take the extension's exact_solve).
-int64_t solve_nine(const double* chain, int64_t dof, const double* tp, int64_t N, const double* b, int64_t R,
-                   const double* lo, const double* hi, const bool* free, const double* weights, const double* gains,
-                   const double* f, const int64_t* n, int64_t first, int64_t threads, double* fb, int64_t* nb,
-                   double* tb, int64_t tlen) {
+int64_t solve_nine(const NetSpec* net, const double* chain, int64_t dof, const double* tp, int64_t N, const double* b,
+                   int64_t R, const double* lo, const double* hi, const bool* free, const double* weights,
+                   const double* gains, const double* f, const int64_t* n, int64_t first, int64_t threads, double* fb,
+                   int64_t* nb, double* tb, int64_t tlen) {
   if (N <= 0 || dof <= 0 || !(R == 1 || R == N) || threads < 1) return 2;
-  std::vector<double> sw(9);
-  for (int k = 0; k < 9; ++k) sw[k] = std::sqrt(weights[k]);
-  const Settings s{f[0], f[1], f[2], f[3], f[4], f[5] != 0.0, n[0] != 0, N, n[2], n[3], n[4], n[5], n[6], n[7],
-                   first, n[9], weights, sw.data(), gains, lo, hi, free};
+  std::vector<double> sw;
+  const Settings s = plain_settings(f, n, N, first, weights, gains, lo, hi, free, net != nullptr, sw);
   if (tlen != s.T + 1 || tlen > s.pad_limit) return 2;
-  const auto curves = solve_targets(s, chain, dof, tp, b, R, layout(fb, nb, N, dof), nullptr, threads);
+  const auto curves = solve_targets(s, chain, dof, tp, b, R, layout(fb, nb, N, dof), net, threads);
   fill_trace(curves, tlen, tb + tlen, N, tb, 1);
   return 0;
 }
 
+// lm's model from a DcmikSolveArgs' `net` (13 addresses, V null for the LSTM) and `dims` [B, C, w, float32],
+// or false where they cannot describe one for `dof` joint values
+bool net_of(const DcmikSolveArgs* a, NetSpec& spec) {
+  if (!a->net || !a->dims) return false;
+  for (int i = 0; i < 13; ++i) {
+    spec.p[i] = a->net[i];
+    if (!spec.p[i] && i != 3 && i != 7) return false;
+  }
+  spec.B = a->dims[0], spec.C = a->dims[1], spec.w = a->dims[2], spec.f32 = a->dims[3] != 0;
+  return spec.B > 0 && spec.C > 0 && spec.w > 0 && a->dof % spec.w == 0;
+}
+
+}  // namespace
+
+// the exact solve of poses in metres (fast_exact.MetresSolve, exact)
+extern "C" __attribute__((visibility("default"))) int64_t dcmik_exact_solve_metres(const DcmikSolveArgs* a) {
+  return solve_metres(nullptr, a->chain, a->dof, a->targets, a->N, a->W, a->b, a->R, a->lo, a->hi, a->free,
+                      a->weights, a->gains, a->f, a->n, a->turns, a->c, a->fb, a->nb, a->tb, a->tlen);
+}
+
+// solve_nine (fast_exact.plain_kernel: the application layer's exact solve without torch)
+extern "C" __attribute__((visibility("default"))) int64_t dcmik_exact_solve_nine(const DcmikSolveArgs* a) {
+  return solve_nine(nullptr, a->chain, a->dof, a->targets, a->N, a->b, a->R, a->lo, a->hi, a->free, a->weights,
+                    a->gains, a->f, a->n, a->first, a->threads, a->fb, a->nb, a->tb, a->tlen);
+}
+
+// dcmik_exact_solve_metres with lm_solve's step (fast_exact.MetresSolve, lm; dcmik_model_solve)
+extern "C" __attribute__((visibility("default"))) int64_t dcmik_lm_solve_metres(const DcmikSolveArgs* a) {
+  NetSpec spec{};
+  if (!net_of(a, spec)) return 2;
+  return solve_metres(&spec, a->chain, a->dof, a->targets, a->N, a->W, a->b, a->R, a->lo, a->hi, a->free, a->weights,
+                      a->gains, a->f, a->n, a->turns, a->c, a->fb, a->nb, a->tb, a->tlen);
+}
+
+// dcmik_exact_solve_nine with lm_solve's step (the torch-free lm solve of 9-vectors)
+extern "C" __attribute__((visibility("default"))) int64_t dcmik_lm_solve_nine(const DcmikSolveArgs* a) {
+  NetSpec spec{};
+  if (!net_of(a, spec)) return 2;
+  return solve_nine(&spec, a->chain, a->dof, a->targets, a->N, a->b, a->R, a->lo, a->hi, a->free, a->weights,
+                    a->gains, a->f, a->n, a->first, a->threads, a->fb, a->nb, a->tb, a->tlen);
+}
+
+// fk_jac on plain buffers: pose (B, 9) and, where J is not null, J (B, 9, dof) of q (B, dof)
+extern "C" __attribute__((visibility("default"))) void dcmik_fk_jac(const double* chain, int64_t dof, const double* q,
+                                                                    int64_t B, double* pose, double* J) {
+  for (int64_t b = 0; b < B; ++b) kin_row(chain, dof, q + b * dof, pose + 9 * b, J ? J + 9 * dof * b : nullptr);
+}
+
+// pose_to_xyzquat on plain buffers: out (N, 7) of pose (N, 9)
+extern "C" __attribute__((visibility("default"))) void dcmik_pose_to_xyzquat(const double* pose, int64_t N, double scale,
+                                                                             double half_turn_w, double* out) {
+  xyzquat_rows(pose, N, scale, half_turn_w, out);
+}
+
+// --- the torch extension's tensor ops (not in the plain library) ----------------------------------
 #ifndef DCMIK_PLAIN
+namespace {
+
+// The length of the curves: iterations + 1 where that is at most pad_limit, else the longest run
+int64_t curve_length(const Settings& s, const std::vector<std::vector<double>>& curves) {
+  int64_t longest = 0;
+  for (const auto& c : curves) longest = std::max<int64_t>(longest, (int64_t)c.size());
+  return s.T + 1 <= s.pad_limit ? s.T + 1 : longest;
+}
+
+void check_chain(const at::Tensor& q, const at::Tensor& chain) {
+  TORCH_CHECK(q.scalar_type() == at::kDouble && chain.scalar_type() == at::kDouble, "fastkin: float64 only");
+  TORCH_CHECK(q.device().is_cpu() && chain.device().is_cpu(), "fastkin: CPU tensors only");
+  TORCH_CHECK(chain.dim() == 2 && chain.size(1) == W && chain.size(0) == q.size(-1) + 1, "fastkin: bad chain");
+}
+
+at::Tensor fk(const at::Tensor& q_in, const at::Tensor& chain_in) {
+  check_chain(q_in, chain_in);
+  const at::Tensor q = q_in.contiguous(), chain = chain_in.contiguous();
+  const int64_t dof = q.size(-1), B = q.numel() / std::max<int64_t>(dof, 1);
+  auto sizes = q.sizes().vec();
+  sizes.back() = 9;
+  at::Tensor pose = at::empty(sizes, q.options());
+  const double *qp = q.data_ptr<double>(), *c = chain.data_ptr<double>();
+  double* out = pose.data_ptr<double>();
+  at::parallel_for(0, B, 256, [&](int64_t b0, int64_t b1) {
+    for (int64_t b = b0; b < b1; ++b) kin_row(c, dof, qp + b * dof, out + 9 * b, nullptr);
+  });
+  return pose;
+}
+
+std::tuple<at::Tensor, at::Tensor> fk_jac(const at::Tensor& q_in, const at::Tensor& chain_in) {
+  check_chain(q_in, chain_in);
+  TORCH_CHECK(q_in.dim() == 2, "fastkin: q must be (B, dof)");
+  const at::Tensor q = q_in.contiguous(), chain = chain_in.contiguous();
+  const int64_t B = q.size(0), dof = q.size(1);
+  at::Tensor pose = at::empty({B, 9}, q.options()), J = at::empty({B, 9, dof}, q.options());
+  const double *qp = q.data_ptr<double>(), *c = chain.data_ptr<double>();
+  double *po = pose.data_ptr<double>(), *Jo = J.data_ptr<double>();
+  at::parallel_for(0, B, 64, [&](int64_t b0, int64_t b1) {
+    for (int64_t b = b0; b < b1; ++b) kin_row(c, dof, qp + b * dof, po + 9 * b, Jo + 9 * dof * b);
+  });
+  return {pose, J};
+}
+
+Settings make_settings(const at::Tensor& fp, const at::Tensor& ip, const at::Tensor& weights, const at::Tensor& gains,
+                       const at::Tensor& lower, const at::Tensor& upper, const at::Tensor& free_t, std::vector<double>& sw,
+                       int64_t n_targets, int64_t first_target) {
+  const double* f = fp.data_ptr<double>();
+  const int64_t* n = ip.data_ptr<int64_t>();
+  sw.assign(9, 0.0);
+  for (int k = 0; k < 9; ++k) sw[k] = std::sqrt(weights.data_ptr<double>()[k]);
+  Settings s{f[0], f[1], f[2], f[3], f[4], f[5] != 0.0, n[0] != 0, n_targets, n[2], n[3], n[4], n[5], n[6], n[7],
+             first_target, n[9], weights.data_ptr<double>(), sw.data(), gains.data_ptr<double>(),
+             lower.data_ptr<double>(), upper.data_ptr<double>(), free_t.data_ptr<bool>()};
+  if (ip.numel() > 10) s.jacobian_every = std::max<int64_t>(n[10], 1);
+  return s;
+}
+
+// The exact solve of N targets (solve_targets). Returns [q (N, dof), pose (N, 9), pos_err, rot_err (N,),
+// iterations, restart, queries (N,) int64, converged, stalled (N,) bool, curve (length,), trace (length, N)]:
+// what loop.solve returns.
+std::vector<at::Tensor> damped_solve(const NetSpec* net, const at::Tensor& chain_in, const at::Tensor& targets_in, const at::Tensor& base_in, const at::Tensor& lower_in, const at::Tensor& upper_in,
+                                    const at::Tensor& free_in, const at::Tensor& weights_in, const at::Tensor& gains_in,
+                                    const at::Tensor& fparams_in, const at::Tensor& iparams_in, int64_t n_targets,
+                                    int64_t first_target, const at::Tensor* pool = nullptr, int64_t pool_offset = 0) {
+  const at::Tensor chain = chain_in.contiguous(), targets = targets_in.contiguous();
+  const at::Tensor base = base_in.contiguous(), lower = lower_in.contiguous(), upper = upper_in.contiguous();
+  const at::Tensor free_t = free_in.to(at::kBool).contiguous(), weights = weights_in.contiguous();
+  const at::Tensor gains = gains_in.contiguous(), fp = fparams_in.contiguous(), ip = iparams_in.contiguous();
+  check_chain(base, chain);
+  const int64_t dof = base.size(1);
+  std::vector<double> sw;
+  Settings s = make_settings(fp, ip, weights, gains, lower, upper, free_t, sw, n_targets, first_target);
+  const int64_t N = s.N;
+  TORCH_CHECK(targets.size(0) == N && (base.size(0) == N || base.size(0) == 1) && targets.size(1) == 9,
+              "fastkin: bad solve shapes");
+  if (pool && pool->numel()) {  // lm's start pool: (N, keep, dof) float64, contiguous
+    TORCH_CHECK(pool->dim() == 3 && pool->size(0) == N && pool->size(2) == dof && pool->is_contiguous() &&
+                    pool->scalar_type() == at::kDouble,
+                "fastkin: bad start pool");
+    s.pool = pool->data_ptr<double>(), s.keep = pool->size(1), s.pool_offset = pool_offset;
+  }
+  auto f64 = targets.options();
+  // one buffer per dtype, split into contiguous views (a tensor each would cost its allocation)
+  at::Tensor fbuf = at::empty({N * (dof + 11)}, f64), nbuf = at::empty({N * 5}, f64.dtype(at::kLong));
+  const auto curves = solve_targets(s, chain.data_ptr<double>(), dof, targets.data_ptr<double>(),
+                                    base.data_ptr<double>(), base.size(0),
+                                    layout(fbuf.data_ptr<double>(), nbuf.data_ptr<int64_t>(), N, dof), net);
+  const int64_t length = curve_length(s, curves);
+  at::Tensor trace = at::empty({length, N}, f64), curve = at::empty({length}, f64);
+  fill_trace(curves, length, trace.data_ptr<double>(), N, curve.data_ptr<double>(), 1);
+  return {fbuf.narrow(0, 0, N * dof).view({N, dof}), fbuf.narrow(0, N * dof, N * 9).view({N, 9}),
+          fbuf.narrow(0, N * (dof + 9), N), fbuf.narrow(0, N * (dof + 10), N), nbuf.narrow(0, 0, N),
+          nbuf.narrow(0, N, N), nbuf.narrow(0, 2 * N, N), nbuf.narrow(0, 3 * N, N).to(at::kBool),
+          nbuf.narrow(0, 4 * N, N).to(at::kBool), curve, trace};
+}
+
+at::Tensor pose_to_xyzquat(const at::Tensor& pose_in, double scale, double half_turn_w) {
+  TORCH_CHECK(pose_in.scalar_type() == at::kDouble && pose_in.device().is_cpu(), "fastkin: CPU float64 only");
+  TORCH_CHECK(pose_in.dim() == 2 && pose_in.size(1) == 9, "fastkin: poses must be (N, 9)");
+  const at::Tensor pose = pose_in.contiguous();
+  const int64_t N = pose.size(0);
+  at::Tensor out = at::empty({N, 7}, pose.options());
+  xyzquat_rows(pose.data_ptr<double>(), N, scale, half_turn_w, out.data_ptr<double>());
+  return out;
+}
+
 std::vector<at::Tensor> exact_solve(const at::Tensor& chain, const at::Tensor& targets, const at::Tensor& base,
                                     const at::Tensor& lower, const at::Tensor& upper, const at::Tensor& free,
                                     const at::Tensor& weights, const at::Tensor& gains, const at::Tensor& fparams,
@@ -1344,79 +1400,9 @@ at::Tensor net_jacobian(const at::Tensor& q_in, at::TensorList net_in) {
   for (int64_t i = 0; i < N; ++i) model->jacobian(q.data_ptr<double>() + i * dof, J.data_ptr<double>() + i * 9 * dof);
   return J;
 }
-#endif
 
 }  // namespace
 
-// The arguments of the solves' C entry points, one struct (fastkin.py's SolveArgs mirrors it field for
-// field, in this order): the chain, the targets (W = 9: nine-vectors; 3 or 7: metres and quaternions), the
-// starts, the settings' arrays, the outputs; `turns`, `c` the metres solves' only, `first`, `threads` the
-// nine-vector solve's, `net`, `dims` lm's (the 13 addresses of NetSpec and [B, C, w, float32 (1) or 0]).
-struct DcmikSolveArgs {
-  const double* chain;
-  int64_t dof;
-  const double* targets;
-  int64_t N;
-  int64_t W;
-  const double* b;
-  int64_t R;
-  const double* lo;
-  const double* hi;
-  const bool* free;
-  const double* weights;
-  const double* gains;
-  const double* f;
-  const int64_t* n;
-  const bool* turns;
-  const double* c;
-  int64_t first;
-  int64_t threads;
-  double* fb;
-  int64_t* nb;
-  double* tb;
-  int64_t tlen;
-  const void* const* net;
-  const int64_t* dims;
-};
-
-// the exact solve of poses in metres (fast_exact.MetresSolve, exact)
-extern "C" __attribute__((visibility("default"))) int64_t dcmik_exact_solve_metres(const DcmikSolveArgs* a) {
-  return solve_metres(nullptr, a->chain, a->dof, a->targets, a->N, a->W, a->b, a->R, a->lo, a->hi, a->free,
-                      a->weights, a->gains, a->f, a->n, a->turns, a->c, a->fb, a->nb, a->tb, a->tlen);
-}
-
-// solve_nine (fast_exact.plain_kernel: the application layer's exact solve without torch)
-extern "C" __attribute__((visibility("default"))) int64_t dcmik_exact_solve_nine(const DcmikSolveArgs* a) {
-  return solve_nine(a->chain, a->dof, a->targets, a->N, a->b, a->R, a->lo, a->hi, a->free, a->weights, a->gains, a->f,
-                    a->n, a->first, a->threads, a->fb, a->nb, a->tb, a->tlen);
-}
-
-// fk_jac on plain buffers: pose (B, 9) and, where J is not null, J (B, 9, dof) of q (B, dof)
-extern "C" __attribute__((visibility("default"))) void dcmik_fk_jac(const double* chain, int64_t dof, const double* q,
-                                                                    int64_t B, double* pose, double* J) {
-  for (int64_t b = 0; b < B; ++b) kin_row(chain, dof, q + b * dof, pose + 9 * b, J ? J + 9 * dof * b : nullptr);
-}
-
-// pose_to_xyzquat on plain buffers: out (N, 7) of pose (N, 9)
-extern "C" __attribute__((visibility("default"))) void dcmik_pose_to_xyzquat(const double* pose, int64_t N, double scale,
-                                                                             double half_turn_w, double* out) {
-  xyzquat_rows(pose, N, scale, half_turn_w, out);
-}
-
-#ifndef DCMIK_PLAIN
-// dcmik_exact_solve_metres with lm_solve's step (fast_exact.MetresSolve, lm)
-extern "C" __attribute__((visibility("default"))) int64_t dcmik_lm_solve_metres(const DcmikSolveArgs* a) {
-  NetSpec spec{};
-  for (int i = 0; i < 13; ++i) spec.p[i] = a->net[i];
-  spec.B = a->dims[0], spec.C = a->dims[1], spec.w = a->dims[2], spec.f32 = a->dims[3] != 0;
-  if (spec.w <= 0 || a->dof % spec.w) return 2;
-  return solve_metres(&spec, a->chain, a->dof, a->targets, a->N, a->W, a->b, a->R, a->lo, a->hi, a->free, a->weights,
-                      a->gains, a->f, a->n, a->turns, a->c, a->fb, a->nb, a->tb, a->tlen);
-}
-
-#endif
-
-#ifndef DCMIK_PLAIN
 TORCH_LIBRARY(dcmik_fastkin, m) {
   m.def("fk(Tensor q, Tensor chain) -> Tensor");
   m.def("fk_jac(Tensor q, Tensor chain) -> (Tensor, Tensor)");

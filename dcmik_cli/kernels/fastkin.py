@@ -39,16 +39,24 @@ if TYPE_CHECKING:
     from torch import Tensor
 
 SOURCE = Path(__file__).with_name("fastkin.cpp")
-PLAIN_FLAGS = ["-DDCMIK_PLAIN", "-fPIC", "-std=c++20", "-O3"]  # the extension's (torch's builder adds -fPIC -std=c++20)
+# what fastkin.cpp includes from beside it: the gated cells' kernels (fastcell.cpp's too) and the C header
+INCLUDES = (SOURCE.with_name("gated_kernels.h"), SOURCE.with_name("dcmik.h"))
+PLAIN_SOURCES = (SOURCE,)  # compiled into the plain library
+# torch's extension builder compiles with -fPIC -std=c++20 and the flags it is given (extension_flags):
+# the plain build takes the same, so that the code they share rounds alike (tests/test_fastkin.py reads
+# the extension's build file to hold them equal)
+PLAIN_FLAGS = ["-DDCMIK_PLAIN", "-fPIC", "-std=c++20"]
 _state: dict[str, Any] = {}
-PLAIN_FUNCTIONS = ("dcmik_exact_solve_nine", "dcmik_fk_jac", "dcmik_pose_to_xyzquat")  # what _load_plain binds
+SOLVE_FUNCTIONS = ("dcmik_exact_solve_nine", "dcmik_lm_solve_nine", "dcmik_lm_solve_metres")
+PLAIN_FUNCTIONS = (*SOLVE_FUNCTIONS, "dcmik_fk_jac", "dcmik_pose_to_xyzquat")  # what _load_plain binds
 
 _P, _I = ctypes.c_void_p, ctypes.c_int64
 
 
 class SolveArgs(ctypes.Structure):
-    """``fastkin.cpp``'s ``DcmikSolveArgs``, field for field: the one argument (by reference) of the solves'
-    C entry points (``dcmik_exact_solve_nine``, ``dcmik_exact_solve_metres``, ``dcmik_lm_solve_metres``).
+    """``dcmik.h``'s ``DcmikSolveArgs``, field for field: the one argument (by reference) of the solves'
+    C entry points (``dcmik_exact_solve_nine``, ``dcmik_exact_solve_metres``, ``dcmik_lm_solve_metres``,
+    ``dcmik_lm_solve_nine``).
     Addresses are the arrays' ``.ctypes.data``: the caller keeps the arrays alive through the call."""
 
     _fields_ = [
@@ -81,13 +89,24 @@ def ops() -> Any | None:
         try:
             from dcmik_cli.kernels import fastcell
 
-            flags = ["-O3", *fastcell.cpu_flags()]
-            _state["library"] = fastcell.load_extension("dcmik_fastkin", SOURCE, flags, (fastcell.SOURCE,))
+            _state["library"] = fastcell.load_extension("dcmik_fastkin", SOURCE, extension_flags(), INCLUDES)
             _state["ops"] = torch.ops.dcmik_fastkin
         except Exception as exc:  # no compiler, no headers, a failed build: pure torch remains
             text = str(exc).strip()
             _state["error"] = f"{type(exc).__name__}: {text.splitlines()[-1] if text else ''}"
     return _state["ops"]
+
+
+def extension_flags() -> list[str]:
+    """The flags the torch extension is built with beside torch's own: optimised, for this machine's CPU."""
+    from dcmik_cli.kernels.fastcell import cpu_flags
+
+    return ["-O3", *cpu_flags()]
+
+
+def plain_flags() -> list[str]:
+    """The plain library's compile flags: the extension's whole command line's (``PLAIN_FLAGS``), without torch."""
+    return [*PLAIN_FLAGS, *extension_flags()]
 
 
 def c_function(name: str) -> Any | None:
@@ -119,10 +138,8 @@ def plain_folder() -> Path:
     root = os.environ.get("DCMIK_CACHE_DIR")
     if not root:
         root = os.path.join(os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "dcmik")
-    from dcmik_cli.kernels.fastcell import cpu_flags
-
-    flags = [*PLAIN_FLAGS, *cpu_flags()]
-    tag = hashlib.sha256(SOURCE.read_bytes() + " ".join(flags).encode()).hexdigest()[:12]
+    text = b"".join(path.read_bytes() for path in (*PLAIN_SOURCES, *INCLUDES))  # every file the build reads
+    tag = hashlib.sha256(text + " ".join(plain_flags()).encode()).hexdigest()[:12]
     return Path(root) / f"dcmik_fastkin_plain_{tag}"
 
 
@@ -148,7 +165,7 @@ def _load_plain() -> Any:
     import ctypes
 
     from dcmik_cli.kernels import cache as kernelcache
-    from dcmik_cli.kernels.fastcell import build_lock, cpu_flags
+    from dcmik_cli.kernels.fastcell import build_lock
 
     folder = plain_folder()
     library, done = folder / "libdcmik_fastkin.so", folder / kernelcache.MARKER
@@ -166,10 +183,16 @@ def _load_plain() -> Any:
                 done.unlink(missing_ok=True)
                 compiler = os.environ.get("CXX") or shutil.which("c++") or "c++"  # as torch's builder
                 partial = folder / "libdcmik_fastkin.so.partial"
-                flags = [*PLAIN_FLAGS, *cpu_flags(), "-shared", "-pthread"]
-                run = subprocess.run(
-                    [compiler, *flags, str(SOURCE), "-o", str(partial)], capture_output=True, text=True, timeout=600
-                )
+                command = [
+                    compiler,
+                    *plain_flags(),
+                    "-shared",
+                    "-pthread",
+                    *map(str, PLAIN_SOURCES),
+                    "-o",
+                    str(partial),
+                ]
+                run = subprocess.run(command, capture_output=True, text=True, timeout=600)
                 if run.returncode != 0:
                     raise RuntimeError((run.stderr or run.stdout or f"{compiler} failed").strip()[-500:])
                 # loaded by the new name: a bad library dlopened at `library` would be handed back again
@@ -181,7 +204,8 @@ def _load_plain() -> Any:
         if lib is None:  # built meanwhile by another process
             lib = ctypes.CDLL(str(library))
     i64, ptr, f64 = ctypes.c_int64, ctypes.c_void_p, ctypes.c_double
-    bind_solve(lib.dcmik_exact_solve_nine)
+    for name in SOLVE_FUNCTIONS:
+        bind_solve(getattr(lib, name))
     lib.dcmik_fk_jac.restype = None
     lib.dcmik_fk_jac.argtypes = [ptr, i64, ptr, i64, ptr, ptr]
     lib.dcmik_pose_to_xyzquat.restype = None
@@ -212,12 +236,6 @@ def plain_fk_jac(arm: Any, q: np.ndarray) -> tuple[np.ndarray, np.ndarray] | Non
     pose, J = np.empty((B, 9)), np.empty((B, 9, dof))
     lib.dcmik_fk_jac(chain.ctypes.data, dof, q.ctypes.data, B, pose.ctypes.data, J.ctypes.data)
     return pose, J
-
-
-def source_tag() -> str:
-    from dcmik_cli.kernels import fastcell
-
-    return hashlib.sha256(SOURCE.read_bytes() + fastcell.SOURCE.read_bytes()).hexdigest()[:12]
 
 
 @functools.lru_cache(maxsize=64)
