@@ -309,7 +309,7 @@ def plain_kernel(
         net = (ctypes.c_void_p * 13)(*[a.ctypes.data if a.size else None for a in model.net])
         dims = model.dims
         args.net, args.dims = ctypes.addressof(net), dims.ctypes.data
-        rc = fastkin.bind_solve(lib.dcmik_lm_solve_nine)(ctypes.byref(args))
+        rc = lib.dcmik_lm_solve_nine(ctypes.byref(args))
     else:
         rc = lib.dcmik_exact_solve_nine(ctypes.byref(args))
     if rc != 0:
