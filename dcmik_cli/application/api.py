@@ -52,7 +52,7 @@ from dcmik_cli.geometry.arms import Arm, chain_arm, urdf_arm
 from dcmik_cli.geometry.units import joint_rows, pose9_to_metres, poses_from_metres
 from dcmik_cli.lazytorch import set_num_threads, torch
 from dcmik_cli.learning import distributed
-from dcmik_cli.learning.exported_net import load_model, torch_model
+from dcmik_cli.learning.loading import load_model, torch_model
 from dcmik_cli.limits import check_device
 from dcmik_cli.solving.plants.base import Plant
 from dcmik_cli.solving.solvers import SolveConfig, SolveResult

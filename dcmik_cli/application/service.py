@@ -34,7 +34,7 @@ from dcmik_cli.geometry.arms import Arm, build_arm
 from dcmik_cli.geometry.units import DEFAULT_POS_TOL_M
 from dcmik_cli.lazytorch import torch
 from dcmik_cli.learning import distributed
-from dcmik_cli.learning.exported_net import load_model, torch_model
+from dcmik_cli.learning.loading import load_model, torch_model
 from dcmik_cli.settings import optional_positive
 from dcmik_cli.solving.solvers import SOLVERS, PoseSource, SolveConfig, SolveResult, parse_lock, solve, solve_sequence
 from dcmik_cli.solving.solvers.model_first import (

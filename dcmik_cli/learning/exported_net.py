@@ -6,15 +6,16 @@ library only, so that ``dcmik solve --model FILE.safetensors --method lm`` runs 
   size is checked before anything is read: the header's length against the file, each entry's dtype,
   shape and offsets, the offsets covering the data without a hole or an overlap, the file's size against
   the memory. A file that lies is refused in one line (:class:`~dcmik_cli.errors.DcmikError`).
-- :func:`load_model`: ``(arm, model, history)`` of a ``--model`` file. An exported gated model (``dcm``,
+- :func:`exported_net`: the model of an exported file. A gated model (``dcm``,
   ``lstm``, without a prior) whose every field passes the checks the torch path makes
   (:func:`~dcmik_cli.learning.checkpoint.read_checkpoint_dict`, ``model_from_dict``, ``load_checkpoint``:
   its kind, format, arm, sizes, the weights' names, shapes and finite values, positive standard deviations)
-  gives an :class:`ExportedNet`; anything else, and a ``.pt``, gives ``load_checkpoint``'s model (torch),
-  whose refusals then speak in their own words.
+  gives an :class:`ExportedNet`; anything else ``None``: the torch path loads it
+  (:func:`dcmik_cli.learning.loading.load_model`), whose refusals then speak in their own words.
 - :class:`ExportedNet`: the arm, the model's sizes and its 13 arrays as the kernel takes them (the torch
   model's ``model_tensors``: float32, as ``load_checkpoint`` casts the weights). What needs the torch model
-  (another engine, a plant, a tool frame) asks :func:`torch_model`, which loads it from the same file.
+  (another engine, a plant, a tool frame) asks :func:`dcmik_cli.learning.loading.torch_model`, which loads
+  it from the same file.
 """
 
 from __future__ import annotations
@@ -151,7 +152,7 @@ NET_ORDER = (  # the kernel's 13 arrays (fastkin.cpp's NetSpec; gated.py's param
 class ExportedNet:
     """A gated model of an exported file, without torch: ``arm``, the ``cell`` and its sizes, ``net`` (the
     kernel's 13 float32 arrays, ``V`` empty for the LSTM), ``dims`` ``[B, C, w, 1]``, ``history``; the torch
-    model it stands for is :meth:`torch_model` (loaded from ``path`` on ``device`` when first asked)."""
+    model it stands for is :func:`dcmik_cli.learning.loading.torch_model`'s (from ``path`` on ``device``)."""
 
     path: str
     arm: Arm
@@ -163,7 +164,7 @@ class ExportedNet:
     weights: int  # the torch model's parameters (solve_bytes' estimate)
     history: list[dict[str, Any]]
     device: Any = "cpu"
-    _model: list[Any] = field(default_factory=list, repr=False)
+    loaded: list[Any] = field(default_factory=list, repr=False)  # the torch model, once loaded (loading.py)
 
     @property
     def dims(self) -> np.ndarray:
@@ -173,19 +174,6 @@ class ExportedNet:
         """:meth:`~dcmik_cli.learning.model.PoseModel.jacobian_mode` of the torch model on the CPU with its
         compiled steps: ``"forward"`` while ``dof + step_width`` is at most :data:`FORWARD_MODE_LIMIT`."""
         return "forward" if dof + self.step_width <= FORWARD_MODE_LIMIT else "reverse"
-
-    def torch_model(self) -> Any:
-        """The torch model of the same file (``load_checkpoint``'s), loaded once."""
-        if not self._model:
-            from dcmik_cli.learning.checkpoint import load_checkpoint
-
-            self._model.append(load_checkpoint(self.path, device=self.device).model)
-        return self._model[0]
-
-
-def torch_model(model: Any) -> Any:
-    """``model`` as the torch path takes it: an :class:`ExportedNet`'s torch model, anything else itself."""
-    return model.torch_model() if isinstance(model, ExportedNet) else model
 
 
 def _sizes(raw: Any) -> tuple[str, int, int, int] | None:
@@ -244,16 +232,3 @@ def exported_net(path: str | os.PathLike[str], device: Any = "cpu") -> ExportedN
     )
     weights = sum(int(v.size) for k, v in state.items() if k not in BUFFERS)
     return ExportedNet(str(path), arm, cell, B, C, w, net, weights, history, device)
-
-
-def load_model(path: str | os.PathLike[str], device: Any = "cpu") -> tuple[Arm, Any, list[dict[str, Any]]]:
-    """``(arm, model, history)`` of a ``--model`` file: an :class:`ExportedNet` where :func:`exported_net`
-    gives one (no torch), else ``load_checkpoint``'s torch model."""
-    if is_safetensors(path):
-        net = exported_net(path, device)
-        if net is not None:
-            return net.arm, net, list(net.history)
-    from dcmik_cli.learning.checkpoint import load_checkpoint
-
-    checkpoint = load_checkpoint(path, device=device)
-    return checkpoint.arm, checkpoint.model, list(checkpoint.history)
