@@ -494,7 +494,7 @@ def main(argv: list[str] | None = None) -> int:
     }
 
     if "startup" not in skip:  # first: fresh processes, before this one's work loads the machine
-        results["startup"] = startup_rows(log=log)
+        results["startup"] = startup_rows(log=log, model=args.panda_model)
     panda = urdf_arm(PANDA_URDF, PANDA_EE)
     panda_run = panda_part(args, skip, panda, results) if "panda" not in skip else None
     ur5 = ur5_part(args, results) if "ur5" not in skip else None

@@ -131,16 +131,24 @@ def compiled_goals(results: dict[str, Any]) -> list[dict[str, Any]]:
 
 
 def _startup_goal(rows: list[dict[str, Any]]) -> dict[str, Any]:
-    """start-up <= 1 s wall: ``dcmik --version`` and the one-target exact solve (pipelines/bench_startup.py)."""
+    """start-up <= 1 s wall: ``dcmik --version``, the one-target exact solve and, where the bench had its Panda
+    model, the one-target lm solve of its export (pipelines/bench_startup.py); the ``.pt``'s row is not judged."""
     goal = f"start-up <= {STARTUP_GOAL_S:g} s wall: `dcmik --version` and a one-target exact solve (fresh processes)"
-    if len(rows) < 2:
+    judged = [r for r in rows if r.get("judged", True)]
+    if any("--model" in r["command"] for r in judged):
+        goal = goal.replace(" and a one-target exact solve", ", a one-target exact solve and an exported model's lm")
+    if len(judged) < 2:
         return _goal(goal, False, "not run")
 
     def name(command: str) -> str:
+        if "--model" in command:
+            return "the exported model's one-target lm solve"
         return "the one-target exact solve" if command.startswith("dcmik solve") else f"`{command}`"
 
-    detail = "; ".join(f"{name(r['command'])} {r['wall_s']:.2f} s wall, {r['cpu_s']:.2f} s CPU" for r in rows)
-    return _goal(goal, all(r["wall_s"] <= STARTUP_GOAL_S for r in rows), detail + f" (median of {rows[0]['runs']})")
+    detail = "; ".join(f"{name(r['command'])} {r['wall_s']:.2f} s wall, {r['cpu_s']:.2f} s CPU" for r in judged)
+    reference = [r for r in rows if not r.get("judged", True)]
+    detail += "".join(f"; the .pt's (torch, not judged) {r['wall_s']:.2f} s wall" for r in reference)
+    return _goal(goal, all(r["wall_s"] <= STARTUP_GOAL_S for r in judged), detail + f" (median of {rows[0]['runs']})")
 
 
 def analysis(results: dict[str, Any]) -> list[str]:

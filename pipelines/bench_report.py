@@ -226,7 +226,7 @@ def render(res: dict[str, Any]) -> str:
         ]
         L += _table(
             ["command", "wall s", "CPU s"],
-            [[f"`{r['command']}`", f"{r['wall_s']:.3f}", f"{r['cpu_s']:.3f}"] for r in startup],
+            [[_startup_label(r), f"{r['wall_s']:.3f}", f"{r['cpu_s']:.3f}"] for r in startup],
         )
         L.append("")
     chain = [r for r in res["ik"] if r["arm"] == "chain40"]
@@ -498,3 +498,8 @@ def render(res: dict[str, Any]) -> str:
 if __name__ == "__main__":
     data = json.loads(Path(sys.argv[1]).read_text())
     sys.stdout.write(render(data))
+
+
+def _startup_label(row: dict[str, Any]) -> str:
+    """A start-up row's command; the ``.pt``'s lm solve beside its export's is the reference, not judged."""
+    return f"`{row['command']}`" + ("" if row.get("judged", True) else " (torch: the reference, not judged)")

@@ -292,3 +292,23 @@ def test_a_file_that_lies_is_refused_in_one_line_without_torch(models, tmp_path,
             run.stderr,
         )
         assert not out.exists()
+
+
+def test_make_bench_times_the_exported_lm_solve_beside_the_pt() -> None:
+    """``make bench``'s start-up rows (pipelines/bench_startup.py): the exported model's lm solve judged by the
+    goal, the ``.pt``'s timed beside it as the reference."""
+    from pipelines import bench_goals
+    from pipelines.bench_startup import startup_commands
+
+    commands = startup_commands(Path("one.json"), Path("/tmp/panda-model.pt"))
+    assert [(label.split()[:4], judged) for label, _, judged in commands[2:]] == [
+        (["dcmik", "solve", "--model", "panda-model.safetensors"], True),
+        (["dcmik", "solve", "--model", "panda-model.pt"], False),
+    ]
+    assert "/tmp/panda-model.safetensors" in commands[2][1] and "lm" in commands[2][1]
+    rows = [{"command": label, "wall_s": 0.7, "cpu_s": 0.6, "runs": 5, "judged": j} for label, _, j in commands]
+    rows[3]["wall_s"] = 2.5  # the torch path's start-up: not judged
+    goal = bench_goals._startup_goal(rows)
+    assert goal["met"] and "exported model's one-target lm solve 0.70 s" in goal["detail"], goal
+    rows[2]["wall_s"] = 1.2
+    assert not bench_goals._startup_goal(rows)["met"]
