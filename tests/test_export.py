@@ -68,7 +68,10 @@ def test_safetensors_holds_the_checkpoint_without_pickle(models: dict[str, Path]
         meta = json.loads(header["__metadata__"]["dcmik"])
         assert meta["kind"] == "dcmik-model" and meta["units"]["position"].startswith("metres")
         assert meta["provenance"]["source"] == str(pt) and "resume" not in meta
-        assert all(k.startswith("state_dict.") for k in header if k != "__metadata__")
+        # the weights, and the C solve's own tensors where it can run the model (tests/test_c_example.py)
+        assert all(k.startswith(("state_dict.", "solve.")) for k in header if k != "__metadata__")
+        c_solve = json.loads(header["__metadata__"]["dcmik.c_solve"])
+        assert c_solve["c_solve"] == name.startswith("chain") == any(k.startswith("solve.") for k in header), name
         a, b = load_checkpoint(pt), load_checkpoint(st)
         assert a.arm == b.arm and a.history == b.history and a.extra.get("prior") == b.extra.get("prior")
         sa, sb = a.model.state_dict(), b.model.state_dict()

@@ -193,3 +193,12 @@ def test_the_plain_build_takes_the_extensions_flags_and_hashes_its_includes() ->
             if line.startswith('#include "'):
                 assert source.with_name(line.split('"')[1]) in read, (source.name, line)
     assert fastkin.plain_folder().name.startswith("dcmik_fastkin_plain_")
+    # and an installed dcmik has them all: the package data names every source and header
+    import tomllib
+
+    from dcmik_cli.kernels import fastcell
+
+    root = Path(fastkin.__file__).parents[1]
+    patterns = tomllib.loads((root.parent / "pyproject.toml").read_text())["tool"]["setuptools"]["package-data"]
+    for source in read | {fastcell.SOURCE, fastcell.KERNELS}:
+        assert any(source.relative_to(root).match(p) for p in patterns["dcmik_cli"]), source.name

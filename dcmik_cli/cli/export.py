@@ -43,10 +43,16 @@ def export(
     check_output(out, "--out", {"--model": model})
     t0 = time.perf_counter()
     if suffix == ".safetensors":
-        write_safetensors(read_checkpoint_dict(model), model, out)
+        from dcmik_cli.application.exported_solve import solve_group
+
+        checkpoint = load_checkpoint(model)  # the C solve's tensors, where it can run this model
+        group = solve_group(checkpoint.arm, checkpoint.model)
+        write_safetensors(read_checkpoint_dict(model), model, out, group)
     else:
         checkpoint = load_checkpoint(model)
         write_onnx(checkpoint.model, checkpoint.arm, out, provenance(model))
     rows = [("model", str(model)), ("format", suffix[1:]), ("bytes", f"{out.stat().st_size:,}")]
+    if suffix == ".safetensors":  # whether a C program can solve with it (kernels/dcmik.h), or why not
+        rows.append(("C solve", "yes (solve.* tensors)" if group[1]["c_solve"] else f"no: {group[1]['reason']}"))
     rows.append(("seconds", f"{time.perf_counter() - t0:.2f}"))
     console.print(summary_table(f"exported {out}", rows))

@@ -13,11 +13,13 @@ the graph, without a compiler, or with ``DCMIK_FASTKIN=0`` in the environment.
 
 The same source is built a second time as a plain shared library, without torch's headers
 (:func:`plain_library`: ``-DDCMIK_PLAIN``, the system C++ compiler, the extension's flags, cached under
-``DCMIK_CACHE_DIR`` or ``~/.cache/dcmik`` by the source's and the flags' hash): its ``extern "C"``
-functions (the exact solve of 9-vectors, the kinematics, the pose conversion) on numpy buffers, through
-:mod:`ctypes`, so that an exact solve without a model or a plant never imports torch ('s
-start-up; :func:`dcmik_cli.solving.solvers.fast_exact.plain_kernel`). Where it cannot be built, or with
-``DCMIK_FASTKIN_PLAIN=0`` (or ``DCMIK_FASTKIN=0``), everything takes the extension as before.
+``DCMIK_CACHE_DIR`` or ``~/.cache/dcmik`` by the hash of the flags and of every file it reads), with
+``dcmik_model.cpp`` beside it: its ``extern "C"`` functions (``dcmik.h``: the exact and lm solves of
+9-vectors and of poses in metres, the kinematics, the pose conversion, and the model files of ``dcmik
+export``) on numpy buffers, through :mod:`ctypes`, so that an exact solve without a model or a plant never
+imports torch ('s start-up; :func:`dcmik_cli.solving.solvers.fast_exact.plain_kernel`), and for C programs
+(``examples/solve_one.c``). Where it cannot be built, or with ``DCMIK_FASTKIN_PLAIN=0`` (or
+``DCMIK_FASTKIN=0``), everything takes the extension as before.
 """
 
 from __future__ import annotations
@@ -41,14 +43,16 @@ if TYPE_CHECKING:
 SOURCE = Path(__file__).with_name("fastkin.cpp")
 # what fastkin.cpp includes from beside it: the gated cells' kernels (fastcell.cpp's too) and the C header
 INCLUDES = (SOURCE.with_name("gated_kernels.h"), SOURCE.with_name("dcmik.h"))
-PLAIN_SOURCES = (SOURCE,)  # compiled into the plain library
+MODEL_SOURCE = SOURCE.with_name("dcmik_model.cpp")  # dcmik.h's model files (the plain library only)
+PLAIN_SOURCES = (SOURCE, MODEL_SOURCE)  # compiled into the plain library
 # torch's extension builder compiles with -fPIC -std=c++20 and the flags it is given (extension_flags):
 # the plain build takes the same, so that the code they share rounds alike (tests/test_fastkin.py reads
 # the extension's build file to hold them equal)
 PLAIN_FLAGS = ["-DDCMIK_PLAIN", "-fPIC", "-std=c++20"]
 _state: dict[str, Any] = {}
 SOLVE_FUNCTIONS = ("dcmik_exact_solve_nine", "dcmik_lm_solve_nine", "dcmik_lm_solve_metres")
-PLAIN_FUNCTIONS = (*SOLVE_FUNCTIONS, "dcmik_fk_jac", "dcmik_pose_to_xyzquat")  # what _load_plain binds
+MODEL_FUNCTIONS = ("dcmik_model_open", "dcmik_model_dof", "dcmik_model_solve", "dcmik_model_close")  # C's, dcmik.h
+PLAIN_FUNCTIONS = (*SOLVE_FUNCTIONS, "dcmik_fk_jac", "dcmik_pose_to_xyzquat", *MODEL_FUNCTIONS)  # _load_plain binds
 
 _P, _I = ctypes.c_void_p, ctypes.c_int64
 
@@ -210,6 +214,14 @@ def _load_plain() -> Any:
     lib.dcmik_fk_jac.argtypes = [ptr, i64, ptr, i64, ptr, ptr]
     lib.dcmik_pose_to_xyzquat.restype = None
     lib.dcmik_pose_to_xyzquat.argtypes = [ptr, i64, f64, f64, ptr]
+    lib.dcmik_model_open.restype = ptr
+    lib.dcmik_model_open.argtypes = [ctypes.c_char_p, ctypes.c_char_p, ctypes.c_size_t]
+    lib.dcmik_model_dof.restype = i64
+    lib.dcmik_model_dof.argtypes = [ptr]
+    lib.dcmik_model_solve.restype = i64
+    lib.dcmik_model_solve.argtypes = [ptr, ptr, ptr, ptr, ptr, ptr, ptr]
+    lib.dcmik_model_close.restype = None
+    lib.dcmik_model_close.argtypes = [ptr]
     return lib
 
 

@@ -5,7 +5,10 @@
   JSON object under the header's ``__metadata__["dcmik"]``. The optimizer state of ``--resume`` is left
   out. :func:`read_exported_dict` gives back the same plain dict that :func:`~dcmik_cli.learning.checkpoint.
   read_checkpoint_dict` reads from a ``.pt``, so every command that takes ``--model`` takes this file and
-  builds, checks and solves with the same model (the same weights, bit for bit).
+  builds, checks and solves with the same model (the same weights, bit for bit). Beside the weights, a
+  model that the C solve can run has the ``solve.*`` tensors (:mod:`dcmik_cli.application.exported_solve`
+  makes them; ``kernels/dcmik.h`` reads them), and the header's ``__metadata__["dcmik.c_solve"]`` says
+  whether it has them and, where not, why; the reader here leaves both alone.
 - ``FILE.onnx``: the forward model as an ONNX graph, opset :data:`ONNX_OPSET`: input ``q`` float32
   ``(batch, dof)`` (joint values in the arm's units: radians, metres for prismatic joints), outputs
   ``position`` ``(batch, 3)`` in metres in the base frame and ``quaternion`` ``(batch, 4)``, x, y, z, w with
@@ -37,6 +40,8 @@ from dcmik_cli.limits import check_memory
 
 METADATA_KEY = "dcmik"
 PREFIX = "state_dict."
+SOLVE_PREFIX = "solve."  # the C solve's tensors (application/exported_solve.py): not the model's weights
+SOLVE_METADATA_KEY = "dcmik.c_solve"
 ONNX_OPSET = 18
 MAX_HEADER = 100_000_000  # bytes of JSON header: far above any model's (a URDF and a history)
 SAFETENSORS_SUFFIX = ".safetensors"
@@ -60,8 +65,15 @@ def provenance(source: str | os.PathLike[str]) -> dict[str, Any]:
     return {"source": str(source), "source_sha256": digest, "dcmik": __version__, "exported": now}
 
 
-def write_safetensors(d: dict[str, Any], source: str | os.PathLike[str], out: str | os.PathLike[str]) -> None:
-    """Write the checkpoint dict ``d`` (from ``read_checkpoint_dict(source)``) as ``out`` (atomically)."""
+def write_safetensors(
+    d: dict[str, Any],
+    source: str | os.PathLike[str],
+    out: str | os.PathLike[str],
+    solve: tuple[dict[str, np.ndarray], dict[str, Any]] | None = None,
+) -> None:
+    """Write the checkpoint dict ``d`` (from ``read_checkpoint_dict(source)``) as ``out`` (atomically);
+    ``solve``: the C solve's tensors (named ``solve.*``) and the ``dcmik.c_solve`` header object
+    (:func:`dcmik_cli.application.exported_solve.solve_group`)."""
     from safetensors.torch import save_file
 
     tensors = {PREFIX + k: v.detach().cpu().contiguous() for k, v in d["state_dict"].items()}
@@ -69,6 +81,11 @@ def write_safetensors(d: dict[str, Any], source: str | os.PathLike[str], out: st
     rest["units"] = units(d["arm"])
     rest["provenance"] = provenance(source)
     meta = {METADATA_KEY: json.dumps(rest, allow_nan=True)}
+    if solve is not None:
+        arrays, c_solve = solve
+        assert all(k.startswith(SOLVE_PREFIX) for k in arrays)
+        tensors.update({k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in arrays.items()})
+        meta[SOLVE_METADATA_KEY] = json.dumps(c_solve)
     with atomic_path(out) as tmp:
         save_file(tensors, str(tmp), metadata=meta)
 
@@ -99,7 +116,8 @@ def read_exported_dict(path: str | os.PathLike[str]) -> dict[str, Any]:
     try:
         with safe_open(str(path), framework="pt") as f:
             meta = f.metadata() or {}
-            tensors = {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118 - safe_open has no iterator
+            names = list(f.keys())  # safe_open has no iterator
+            tensors = {k: f.get_tensor(k) for k in names if k.startswith(PREFIX)}  # solve.*: the C solve's
     except (SafetensorError, OSError, ValueError) as exc:
         raise DcmikError(f"{path} is not a readable safetensors file: {str(exc).splitlines()[0][:160]}") from None
     if METADATA_KEY not in meta:
@@ -110,7 +128,7 @@ def read_exported_dict(path: str | os.PathLike[str]) -> dict[str, Any]:
         raise DcmikError(f"{path}: its dcmik metadata is not JSON ({exc.msg})") from None
     if not isinstance(d, dict):
         raise DcmikError(f"{path}: its dcmik metadata is not a JSON object")
-    stray = sorted(k for k in tensors if not k.startswith(PREFIX))
+    stray = sorted(k for k in names if not k.startswith((PREFIX, SOLVE_PREFIX)))
     if stray:
         raise DcmikError(f"{path} holds tensors that are not weights: {', '.join(stray[:3])}")
     d["state_dict"] = {k[len(PREFIX) :]: v for k, v in tensors.items()}
