@@ -25,7 +25,6 @@ import hashlib
 import json
 import logging
 import os
-import struct
 import warnings
 from pathlib import Path
 from typing import Any
@@ -36,14 +35,16 @@ from torch import Tensor, nn
 
 from dcmik_cli.errors import DcmikError
 from dcmik_cli.io import atomic_path
+from dcmik_cli.learning.exported_net import (  # the file's layout, one place (the torch-free reader's)
+    METADATA_KEY,
+    PREFIX,
+    SOLVE_PREFIX,
+    is_safetensors,
+)
 from dcmik_cli.limits import check_memory
 
-METADATA_KEY = "dcmik"
-PREFIX = "state_dict."
-SOLVE_PREFIX = "solve."  # the C solve's tensors (application/exported_solve.py): not the model's weights
 SOLVE_METADATA_KEY = "dcmik.c_solve"
 ONNX_OPSET = 18
-MAX_HEADER = 100_000_000  # bytes of JSON header: far above any model's (a URDF and a history)
 SAFETENSORS_SUFFIX = ".safetensors"
 
 
@@ -88,21 +89,6 @@ def write_safetensors(
         meta[SOLVE_METADATA_KEY] = json.dumps(c_solve)
     with atomic_path(out) as tmp:
         save_file(tensors, str(tmp), metadata=meta)
-
-
-def is_safetensors(path: str | os.PathLike[str]) -> bool:
-    """Whether ``path`` starts as a safetensors file does: an 8-byte little-endian header length that
-    fits the file, then a JSON object."""
-    try:
-        with open(path, "rb") as f:
-            head = f.read(9)
-            size = os.fstat(f.fileno()).st_size
-    except OSError:
-        return False
-    if len(head) < 9:
-        return False
-    (n,) = struct.unpack("<Q", head[:8])
-    return head[8:9] == b"{" and 0 < n <= min(MAX_HEADER, size - 8)
 
 
 def read_exported_dict(path: str | os.PathLike[str]) -> dict[str, Any]:

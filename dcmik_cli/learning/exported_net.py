@@ -38,7 +38,7 @@ FORMAT_VERSION = 1  # a checkpoint's format and kind (checkpoint.py reads them f
 KIND = "dcmik-model"
 METADATA_KEY = "dcmik"
 PREFIX = "state_dict."  # the weights
-SOLVE_PREFIX = "solve."  # the plain C solve's arrays (dcmik export): read and checked, not used here
+SOLVE_PREFIX = "solve."  # the C solve's tensors (application/exported_solve.py): read and checked, not used here
 MAX_HEADER = 100_000_000  # bytes of JSON header: far above any model's (a URDF and a history)
 # safetensors' dtypes that numpy reads (little-endian); its others (BF16, F8_*) are left to the torch reader
 DTYPES = {
