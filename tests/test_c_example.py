@@ -162,6 +162,13 @@ def test_the_c_api_takes_a_start_and_a_float64_model(example: Path, exported: di
                 assert rc == 0 and done is not None
                 np.testing.assert_array_equal(q, done[0].q[0], err_msg=str(path))
                 np.testing.assert_array_equal(achieved, done[1][0], err_msg=str(path))
+            # one model, several threads at once (ctypes lets go of the GIL): the same answers as one at a time
+            from concurrent.futures import ThreadPoolExecutor
+
+            with ThreadPoolExecutor(3) as pool:
+                together = list(pool.map(lambda p, h=handle: _solve(h, arm.dof, p, None)[1], [*poses, *poses]))
+            for k, q in enumerate(together):
+                np.testing.assert_array_equal(q, _solve(handle, arm.dof, poses[k % 3], None)[1])
             bad = poses[0].copy()
             bad[3:] = 0.0  # a zero quaternion: refused, nothing written
             rc, q, _ = _solve(handle, arm.dof, bad, None)
