@@ -51,14 +51,20 @@ def _model(arm, cell: str, seed: int) -> PoseModel:
 
 @pytest.fixture(scope="module")
 def models(tmp_path_factory: pytest.TempPathFactory, tiny_chain_model: Path) -> dict[str, tuple[Path, Path]]:
-    """``name -> (.pt, .safetensors)``: the session's trained chain DCM, an untrained Panda DCM, a UR5 LSTM
-    (full-turn joints)."""
+    """``name -> (.pt, .safetensors)``: the session's trained chain DCM, an untrained Panda DCM (and the same
+    saved in float64: loaded as float32, as every checkpoint), a UR5 LSTM (full-turn joints)."""
     folder = tmp_path_factory.mktemp("exported-solve")
     pts = {"chain-dcm": tiny_chain_model}
     for name, arm, cell in (("panda-dcm", urdf_arm("franka_panda/panda.urdf", "panda_hand"), "dcm"),
                             ("ur5-lstm", urdf_arm(str(UR5), "tool0"), "lstm")):  # fmt: skip
         pts[name] = folder / f"{name}.pt"
         save_checkpoint(pts[name], _model(arm, cell, len(pts)), arm, {"seed": 0}, [{"epoch": 1, "val_mse": 0.5}])
+    pts["panda-dcm64"] = folder / "panda-dcm64.pt"
+    panda = load_checkpoint(pts["panda-dcm"])
+    with torch.no_grad():  # float64 weights that float32 does not hold exactly
+        model = panda.model.double()
+        model.layer1.weight.add_(1e-9)
+    save_checkpoint(pts["panda-dcm64"], model, panda.arm, {"seed": 0}, [])
     out = {}
     for name, pt in pts.items():
         st = folder / f"{name}.safetensors"
@@ -98,7 +104,7 @@ def _files(out: Path) -> tuple[Any, dict]:
     return data, meta
 
 
-def test_the_exported_net_holds_the_torch_models_kernel_arrays(models, capsys) -> None:
+def test_the_exported_net_holds_the_torch_models_kernel_arrays(models) -> None:
     """The 13 arrays bit for bit those the torch model hands its kernel (``model_tensors``), its parameter
     count, and the torch model's Jacobian mode for every joint count."""
     for name, (pt, st) in models.items():
@@ -122,7 +128,7 @@ SOLVES = [
 ]
 
 
-@pytest.mark.parametrize("name", ["chain-dcm", "panda-dcm", "ur5-lstm"])
+@pytest.mark.parametrize("name", ["chain-dcm", "panda-dcm", "ur5-lstm", "panda-dcm64"])
 @pytest.mark.parametrize("extra", SOLVES)
 def test_the_lm_solve_without_torch_writes_what_the_pt_writes(models, name, extra, tmp_path, capsys) -> None:
     pt, st = models[name]
@@ -165,6 +171,13 @@ def test_more_targets_than_the_kernel_takes_solve_as_the_pt_does(models, tmp_pat
         assert code == 0, err
         outs.append(_files(out))
     assert outs[0] == outs[1]
+    # ... unless its Jacobians are few: the kernel takes any count then, and so does the plain library
+    args = ("solve", "--method", "lm", "--random", str(n), "--iterations", "30", "--jacobian-every", "5")
+    code, _, err = dcmik_in_process(capsys, *args, "--model", str(pt), "--out", str(tmp_path / "pt5.json"))
+    assert code == 0, err
+    run = _cli_blocked(*args, "--model", str(st), "--out", str(tmp_path / "st5.json"))
+    assert run.returncode == 0, run.stderr
+    assert _files(tmp_path / "st5.json") == _files(tmp_path / "pt5.json")
 
 
 DECLINED = [
@@ -187,6 +200,8 @@ def test_settings_the_plain_engine_declines_take_the_torch_model(models, extra, 
         assert code == 0, err
         outs.append(_files(out))
     assert outs[0] == outs[1]
+    run = _cli_blocked(*args)  # the exported model's: the torch path, which cannot import torch here
+    assert run.returncode != 0 and "torch" in run.stderr, run.stderr
 
 
 def test_a_trace_and_a_plant_take_the_torch_model(models, tmp_path, capsys) -> None:
@@ -312,3 +327,15 @@ def test_make_bench_times_the_exported_lm_solve_beside_the_pt() -> None:
     assert goal["met"] and "exported model's one-target lm solve 0.70 s" in goal["detail"], goal
     rows[2]["wall_s"] = 1.2
     assert not bench_goals._startup_goal(rows)["met"]
+
+
+def test_the_bench_rows_run_from_the_shell(models) -> None:
+    """The start-up rows with a model (one run each): the export made inside the bench run, all four timed."""
+    from pipelines.bench_startup import startup_rows
+
+    rows = startup_rows(runs=1, model=models["panda-dcm"][0])
+    assert [(r["command"].split()[2], r["judged"]) for r in rows[2:]] == [
+        ("--model", True),
+        ("--model", False),
+    ] and "safetensors" in rows[2]["command"]
+    assert all(r["wall_s"] > 0 and r["cpu_s"] > 0 and r["runs"] == 1 for r in rows)

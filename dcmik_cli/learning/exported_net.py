@@ -226,9 +226,10 @@ def exported_net(path: str | os.PathLike[str], device: Any = "cpu") -> ExportedN
     arm = Arm.from_json(d["arm"])
     if arm.step_width != w:
         return None
-    # float32, as load_checkpoint casts the model (model.float()): numpy rounds as torch does
+    # float32, as load_checkpoint casts the model (model.float()): numpy rounds as torch does; copies, so
+    # that the kernel reads aligned arrays of its own (the file's offsets need not be)
     net = tuple(
-        np.ascontiguousarray(state[k], dtype=np.float32) if k in state else np.empty(0, np.float32) for k in NET_ORDER
+        np.array(state[k], dtype=np.float32, order="C") if k in state else np.empty(0, np.float32) for k in NET_ORDER
     )
     weights = sum(int(v.size) for k, v in state.items() if k not in BUFFERS)
     return ExportedNet(str(path), arm, cell, B, C, w, net, weights, history, device)
