@@ -18,9 +18,8 @@ from pathlib import Path
 
 import torch
 
-from dcmik_cli.kernels import fastcell
-from dcmik_cli.kernels import fastkin
 from dcmik_cli.geometry.arms import urdf_arm
+from dcmik_cli.kernels import fastcell, fastkin
 from dcmik_cli.solving.solvers import SolveConfig, fast_exact, solve
 from pipelines.bench import load_model
 from pipelines.bench_ik import evaluate, make_targets
