@@ -21,8 +21,10 @@ the position difference over ``pos_sigma`` and the rotation difference (the vect
 its nominal value with standard deviations ``prior_pos`` and ``prior_rot``. A combination of
 parameters that the data cannot see (a shift along a revolute axis, traded with the next origin's)
 then stays at its nominal value, and one it sees well is unbiased to far below the noise. Derivatives are
-autograd through :meth:`CalibrationChain.end_effector`, the same walk as
-:class:`~dcmik_cli.geometry.arms.urdf.UrdfArm`'s (checked against it and PyBullet in tests/test_calibrate.py).
+autograd through :meth:`CalibrationChain.end_effector`: the path's changed origins folded into the
+constants of :func:`~dcmik_cli.geometry.walk.walk_chain`, the walk of
+:class:`~dcmik_cli.geometry.arms.urdf.UrdfArm` (checked against it in tests/test_walk.py, against PyBullet in
+tests/test_calibrate.py).
 
 A held-out share of the rows (``holdout``) is never fitted: the pose error on it before (the nominal
 URDF) and after tells whether calibration helped. The written URDF is the input text with only the
@@ -45,7 +47,9 @@ import torch
 from torch import Tensor
 
 from dcmik_cli.errors import DcmikError, name_mismatch, ref
-from dcmik_cli.geometry.kinematics import axis_angle_rotation, exp_so3, skew
+from dcmik_cli.geometry.kinematics import axis_angle_rotation, exp_so3, skew_vector
+from dcmik_cli.geometry.units import matrix_to_rpy
+from dcmik_cli.geometry.walk import FoldedChain, folded_chain, walk_chain
 from dcmik_cli.settings import at_least, integer_in, one_of, positive, setting, share, validate
 
 PARAMS_PER_JOINT = 6
@@ -188,35 +192,53 @@ class CalibrationChain:
     def end_effector(self, theta: Tensor, q: Tensor) -> tuple[Tensor, Tensor]:
         """``(R (N, 3, 3), p (N, 3) metres)`` of the end-effector link at joints ``q (N, dof)`` for
         parameters ``theta (P,)``."""
-        return self.walk(self.origins(theta), q)
+        return self.walk(self.fold(self.origins(theta)), q)
+
+    def fold(self, origins: list[tuple[Tensor, Tensor, Tensor]]) -> tuple[FoldedChain, Tensor]:
+        """The walk's constants of the path's origins (each shared or one per row, as :meth:`origins`
+        gives them), differentiably: every fixed joint's origin composed into the next movable joint's
+        (or, after the last, into the tail), each revolute joint's folded into Rodrigues' formula
+        (:func:`~dcmik_cli.geometry.walk.folded_chain`); and the movable joints' zero offsets ``(..., dof)``."""
+        dtype = origins[0][0].dtype
+        R: Tensor | None = None
+        p: Tensor | None = None
+        rotations, translations, offsets, axes, prismatic = [], [], [], [], []
+        for j, (Ro, po, offset) in zip(self.joints, origins, strict=True):
+            if R is None or p is None:
+                R, p = Ro, po
+            else:  # [R | p] · [Ro | po]
+                R, p = R @ Ro, p + (R @ po[..., None])[..., 0]
+            if j.movable:
+                rotations.append(R)
+                translations.append(p)
+                offsets.append(offset)
+                axes.append(j.axis)
+                prismatic.append(j.type == "prismatic")
+                R = p = None
+        if R is None or p is None:  # a movable last joint: no tail
+            R, p = torch.eye(3, dtype=dtype), torch.zeros(3, dtype=dtype)
+        chain = folded_chain(
+            torch.stack(torch.broadcast_tensors(*rotations), -3),
+            torch.stack(torch.broadcast_tensors(*translations), -2),
+            torch.as_tensor(np.array(axes), dtype=dtype),
+            prismatic,
+            R,
+            p,
+        )
+        return chain, torch.stack(torch.broadcast_tensors(*offsets), -1)
 
     def walk(
-        self, origins: list[tuple[Tensor, Tensor, Tensor]], q: Tensor, movable_frames: bool = False
+        self, folded: tuple[FoldedChain, Tensor], q: Tensor, movable_frames: bool = False
     ) -> tuple[Tensor, Tensor]:
-        """The end effector of :meth:`end_effector` from the path's origins (each shared or one per row);
-        with ``movable_frames`` instead the frames after every movable joint, ``(N, dof, 3, 3)``,
-        ``(N, dof, 3)`` (the gravity torque's, :mod:`dcmik_cli.geometry.joint_terms`)."""
-        n = q.shape[0]
-        R = torch.eye(3, dtype=q.dtype).expand(n, 3, 3)
-        p = torch.zeros(n, 3, dtype=q.dtype)
-        i = 0
-        Rs, ps = [], []
-        for j, (Ro, po, offset) in zip(self.joints, origins, strict=True):
-            p = p + (R @ po[..., None])[..., 0]
-            R = R @ Ro
-            if j.movable:
-                axis = torch.as_tensor(j.axis, dtype=q.dtype)
-                value = q[:, i] + offset
-                if j.type == "prismatic":
-                    p = p + value[:, None] * (R @ axis)
-                else:
-                    R = R @ axis_angle_rotation(axis, value)
-                i += 1
-                Rs.append(R)
-                ps.append(p)
+        """The end effector of :meth:`end_effector` from :meth:`fold`'s constants and offsets, the walk of
+        :func:`~dcmik_cli.geometry.walk.walk_chain` (:class:`~dcmik_cli.geometry.arms.urdf.UrdfArm`'s) at
+        ``q`` plus the offsets; with ``movable_frames`` instead the frames after every movable joint,
+        ``(N, dof, 3, 3)``, ``(N, dof, 3)`` (the gravity torque's, :mod:`dcmik_cli.geometry.joint_terms`)."""
+        chain, offsets = folded
+        rotations, positions = walk_chain(chain, q + offsets, keep=movable_frames)
         if movable_frames:
-            return torch.stack(Rs, 1), torch.stack(ps, 1)
-        return R, p
+            return torch.stack(rotations[:-1], -3), torch.stack(positions[:-1], -2)
+        return rotations[-1], positions[-1]
 
     def flat_origins(self, theta: Tensor) -> Tensor:
         """:meth:`origins` as one vector ``(13 · joints,)``: per joint ``R`` (9), ``p`` (3), offset (1)."""
@@ -320,10 +342,7 @@ def split_rows(n: int, holdout: float, seed: int) -> tuple[np.ndarray, np.ndarra
 # --- the fit -------------------------------------------------------------------------------------
 def rotation_residual(R_model: Tensor, R_meas: Tensor) -> Tensor:
     """``(N, 3)``: the vector of the skew part of ``R_measᵀ·R_model`` (``sin θ`` times the axis)."""
-    M = R_meas.transpose(-1, -2) @ R_model
-    return 0.5 * torch.stack(
-        [M[..., 2, 1] - M[..., 1, 2], M[..., 0, 2] - M[..., 2, 0], M[..., 1, 0] - M[..., 0, 1]], -1
-    )
+    return skew_vector(R_meas.transpose(-1, -2) @ R_model)
 
 
 def pose_errors_metres(
@@ -351,14 +370,6 @@ def error_summary(pos: np.ndarray, rot: np.ndarray) -> dict[str, float]:
 
 
 # --- writing the URDF ----------------------------------------------------------------------------
-def matrix_to_rpy(R: np.ndarray) -> np.ndarray:
-    """Roll, pitch, yaw (radians) of one rotation, ``R = Rz(yaw)·Ry(pitch)·Rx(roll)`` (URDF's ``rpy``)."""
-    pitch = math.atan2(-R[2, 0], math.hypot(R[0, 0], R[1, 0]))
-    if math.hypot(R[0, 0], R[1, 0]) < 1e-12:  # gimbal lock: yaw and roll share an axis; put it in roll
-        return np.array([math.atan2(-R[1, 2], R[1, 1]), pitch, 0.0])
-    return np.array([math.atan2(R[2, 1], R[2, 2]), pitch, math.atan2(R[1, 0], R[0, 0])])
-
-
 def calibrated_origins(chain: CalibrationChain, theta: np.ndarray) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """``{joint: (xyz, rpy)}`` of every path joint whose origin the parameters change (offsets folded in)."""
     out = {}
@@ -372,8 +383,7 @@ def calibrated_origins(chain: CalibrationChain, theta: np.ndarray) -> dict[str, 
         if j.type == "prismatic":
             p = p + off * (R @ j.axis)
         elif j.movable:
-            c, s, K = math.cos(off), math.sin(off), skew(torch.from_numpy(j.axis)).numpy()
-            R = R @ (np.eye(3) + s * K + (1.0 - c) * (K @ K))
+            R = R @ axis_angle_rotation(torch.from_numpy(j.axis), torch.tensor(off, dtype=torch.float64)).numpy()
         out[j.name] = (p, matrix_to_rpy(R))
     return out
 

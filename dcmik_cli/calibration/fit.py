@@ -147,13 +147,13 @@ class PhysicalModel:
         """``(R (N, 3, 3), p (N, 3))`` at commanded ``q``; ``physics`` false skips the gravity torque
         (every compliance zero: the torque would be multiplied away)."""
         geo, terms = self.unpack(theta)
-        origins = self.chain.origins(geo)
+        folded = self.chain.fold(self.chain.origins(geo))  # once: every walk below shares the constants
 
         def frames(th: Tensor) -> tuple[Tensor, Tensor]:
-            return self.chain.walk(origins, th, movable_frames=True)
+            return self.chain.walk(folded, th, movable_frames=True)
 
         actual = actual_angles(q, terms, frames, self.masses if physics else None, self.gravity)
-        return self.chain.walk(origins, actual)
+        return self.chain.walk(folded, actual)
 
     def jacobian(
         self, theta: Tensor, q: Tensor, R_meas: Tensor, p_meas: Tensor, config: CalibrationConfig, physics: bool
@@ -175,10 +175,10 @@ class PhysicalModel:
         n = q.shape[0]
         geo, terms = self.unpack(theta)
         chain = self.chain
-        origins = chain.origins(geo)
+        folded = chain.fold(chain.origins(geo))
 
         def frames(th: Tensor) -> tuple[Tensor, Tensor]:
-            return chain.walk(origins, th, movable_frames=True)
+            return chain.walk(folded, th, movable_frames=True)
 
         with torch.no_grad():
             th0 = q + harmonic_error(q, terms["transmission"], terms["coupled"])
@@ -211,7 +211,7 @@ class PhysicalModel:
         per_row = torch.zeros(n, chain.n_params, dtype=q.dtype, requires_grad=True)
         angles = actual.detach().clone().requires_grad_(True)
         flat = chain.flat_origins(geo.detach()).detach() + per_row @ D.T
-        R, p = chain.walk(chain.unflat_origins(flat), angles)
+        R, p = chain.walk(chain.fold(chain.unflat_origins(flat)), angles)
         r = torch.cat([(p - p_meas) / config.pos_sigma, rotation_residual(R, R_meas) / config.rot_sigma], 1)
         g_geo, g_ang = [], []
         for c in range(6):

@@ -2,6 +2,12 @@
 and joint angles moved by whole turns (:func:`nearest_equivalent`, which reads an arm's limits). Pure
 torch (and one numpy twin), no IO; nothing here computes an arm's kinematics.
 
+It is dcmik's one SO(3) module for tensors: the elementary rotations, Rodrigues' rotation
+(:func:`axis_angle_rotation`), the cross-product matrix and its inverse on a matrix's skew part
+(:func:`skew`, :func:`skew_vector`) and the exponential (:func:`exp_so3`, with its left Jacobian
+:func:`exp_so3_left_jacobian`); the numpy conversions at the boundary (quaternions, roll/pitch/yaw) are
+:mod:`dcmik_cli.geometry.units`'.
+
 Every function takes tensors of shape ``(..., k)`` in any float dtype and device and returns tensors of
 the same dtype and device, so autograd gives Jacobians and the solvers run batched. The kinematics
 themselves belong to each arm kind (:mod:`dcmik_cli.geometry.arms`: ``arm.forward_kinematics(q)``,
@@ -50,9 +56,7 @@ def rot_z(t: Tensor) -> Tensor:
 
 def axis_angle_rotation(axis: Tensor, angle: Tensor) -> Tensor:
     """Rodrigues' rotation about unit ``axis`` (3,) by ``angle`` (...,), shape ``(..., 3, 3)``."""
-    x, y, z = axis.unbind(-1)
-    zero = torch.zeros_like(x)
-    K = torch.stack([zero, -z, y, z, zero, -x, -y, x, zero]).reshape(3, 3)
+    K = skew(axis)
     s = torch.sin(angle)[..., None, None]
     c = torch.cos(angle)[..., None, None]
     eye = torch.eye(3, dtype=axis.dtype, device=axis.device)
@@ -66,15 +70,42 @@ def skew(w: Tensor) -> Tensor:
     return torch.stack([o, -z, y, z, o, -x, -y, x, o], -1).unflatten(-1, (3, 3))
 
 
-def exp_so3(omega: Tensor) -> Tensor:
-    """Rotations ``(..., 3, 3)`` of rotation vectors ``(..., 3)``, smooth (and differentiable) at zero."""
+def skew_vector(M: Tensor) -> Tensor:
+    """``(..., 3)``: the vector ``w`` of the skew part of ``M (..., 3, 3)``, ``(M − Mᵀ) / 2 = skew(w)``;
+    for a rotation, ``sin θ`` times its axis (the small-angle logarithm)."""
+    return 0.5 * torch.stack(
+        [M[..., 2, 1] - M[..., 1, 2], M[..., 0, 2] - M[..., 2, 0], M[..., 1, 0] - M[..., 0, 1]], -1
+    )
+
+
+def _exp(omega: Tensor, left_jacobian: bool) -> tuple[Tensor, Tensor | None]:
+    """``(Exp(ω), V or None)`` of rotation vectors ``omega (..., 3)``; below ``θ = 1e-4`` the coefficients
+    are their Taylor series (the guarded ``θ²`` keeps the other branch finite, and its gradient too)."""
     t2 = (omega * omega).sum(-1)
     small = t2 < 1e-8
-    t = torch.sqrt(torch.where(small, torch.ones_like(t2), t2))
-    a = torch.where(small, 1.0 - t2 / 6.0, torch.sin(t) / t)
-    b = torch.where(small, 0.5 - t2 / 24.0, (1.0 - torch.cos(t)) / torch.where(small, torch.ones_like(t2), t2))
+    t2s = torch.where(small, torch.ones_like(t2), t2)
+    t = torch.sqrt(t2s)
+    a = torch.where(small, 1.0 - t2 / 6.0, torch.sin(t) / t)  # sin θ / θ
+    b = torch.where(small, 0.5 - t2 / 24.0, (1.0 - torch.cos(t)) / t2s)  # (1 − cos θ) / θ²
+    c = torch.where(small, 1.0 / 6.0 - t2 / 120.0, (t - torch.sin(t)) / (t2s * t)) if left_jacobian else None
     K = skew(omega)
-    return torch.eye(3, dtype=omega.dtype) + a[..., None, None] * K + b[..., None, None] * (K @ K)
+    K2 = K @ K
+    eye = torch.eye(3, dtype=omega.dtype, device=omega.device)
+    R = eye + a[..., None, None] * K + b[..., None, None] * K2
+    return R, None if c is None else eye + b[..., None, None] * K + c[..., None, None] * K2
+
+
+def exp_so3(omega: Tensor) -> Tensor:
+    """Rotations ``(..., 3, 3)`` of rotation vectors ``(..., 3)``, smooth (and differentiable) at zero."""
+    return _exp(omega, left_jacobian=False)[0]
+
+
+def exp_so3_left_jacobian(omega: Tensor) -> tuple[Tensor, Tensor]:
+    """``(Exp(ω), V)``, each ``(..., 3, 3)``: :func:`exp_so3` and SO(3)'s left Jacobian ``V = I + (1 − cos θ)
+    / θ² · K + (θ − sin θ) / θ³ · K²`` (SE(3)'s exponential moves by ``V`` times its translation)."""
+    R, V = _exp(omega, left_jacobian=True)
+    assert V is not None
+    return R, V
 
 
 def encode_pose(R_base_ee: Tensor, p_base_ee: Tensor) -> Tensor:

@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from dcmik_cli.geometry.kinematics import skew
+from dcmik_cli.geometry.kinematics import exp_so3_left_jacobian
 from dcmik_cli.geometry.soft_spec import SoftSpec
 from dcmik_cli.lazytorch import torch
 
@@ -50,19 +50,9 @@ def curvature_map(spec: SoftSpec) -> np.ndarray:
 
 def arc(w: Tensor, length: Tensor) -> tuple[Tensor, Tensor]:
     """The rotation ``(..., 3, 3)`` and translation ``(..., 3)`` of an arc of ``length`` with the
-    rotation vector ``w = length · u (..., 3)`` (Rodrigues and SE(3)'s left Jacobian, Taylor near 0)."""
-    t2 = (w * w).sum(-1)
-    small = t2 < SMALL**2
-    t2s = torch.where(small, torch.ones_like(t2), t2)
-    t = torch.sqrt(t2s)
-    a = torch.where(small, 1 - t2 / 6, torch.sin(t) / t)  # sin θ / θ
-    b = torch.where(small, 0.5 - t2 / 24, (1 - torch.cos(t)) / t2s)  # (1 − cos θ) / θ²
-    c = torch.where(small, 1 / 6 - t2 / 120, (t - torch.sin(t)) / (t2s * t))  # (θ − sin θ) / θ³
-    W = skew(w)
-    W2 = W @ W
-    eye = torch.eye(3, dtype=w.dtype, device=w.device)
-    R = eye + a[..., None, None] * W + b[..., None, None] * W2
-    V = eye + b[..., None, None] * W + c[..., None, None] * W2
+    rotation vector ``w = length · u (..., 3)``: SE(3)'s exponential of the body twist ``(w, length · e3)``
+    (:func:`~dcmik_cli.geometry.kinematics.exp_so3_left_jacobian`, Taylor near 0)."""
+    R, V = exp_so3_left_jacobian(w)
     return R, length[..., None] * V[..., :, 2]
 
 

@@ -170,6 +170,15 @@ def rpy_to_matrix(rpy: Any, what: str = "roll, pitch, yaw") -> np.ndarray:
     )
 
 
+def matrix_to_rpy(R: np.ndarray) -> np.ndarray:
+    """Roll, pitch, yaw (radians) of one rotation ``R (3, 3)``, ``R = Rz(yaw)·Ry(pitch)·Rx(roll)`` (URDF's
+    ``rpy``): :func:`rpy_to_matrix`'s inverse, a gimbal lock's yaw put into the roll."""
+    pitch = math.atan2(-R[2, 0], math.hypot(R[0, 0], R[1, 0]))
+    if math.hypot(R[0, 0], R[1, 0]) < 1e-12:  # gimbal lock: yaw and roll share an axis; put it in roll
+        return np.array([math.atan2(-R[1, 2], R[1, 1]), pitch, 0.0])
+    return np.array([math.atan2(R[2, 1], R[2, 2]), pitch, math.atan2(R[1, 0], R[0, 0])])
+
+
 # --- the internal 9-vector ---------------------------------------------------------------------
 def check_pose9(pose: Any, what: str = "targets") -> np.ndarray:
     """A 9-wide pose array ``(N, 9)`` checked to be one: finite, axes unit length and orthogonal to 1e-6.

@@ -25,6 +25,7 @@ from dcmik_cli.errors import DcmikError, ref
 from dcmik_cli.geometry.arms.base import Arm, geometric_jacobian, register_arm_kind
 from dcmik_cli.geometry.arms.urdf_reader import read_urdf
 from dcmik_cli.geometry.urdf_checks import check_urdf_text
+from dcmik_cli.geometry.walk import FoldedChain, folded_chain, walk_chain
 from dcmik_cli.kernels import fastkin
 from dcmik_cli.lazytorch import torch
 from dcmik_cli.limits import MAX_JOINTS, MAX_URDF_CHARS, check_size
@@ -101,33 +102,11 @@ class UrdfArm(Arm):
 
     def _walk(self, q: Tensor, keep: bool) -> tuple[list[Tensor], list[Tensor]]:
         """The frames after every movable joint and the end effector's (only the last with ``keep``
-        false). A revolute joint's origin rotation and Rodrigues' formula are folded into three
-        constant matrices, ``T·Rot(a, θ) = A + sin θ · B + (1 − cos θ) · C`` with ``A = T``, ``B = T·K``,
-        ``C = T·K²`` (``K`` the axis' cross-product matrix): one product per joint and row."""
+        false): :func:`dcmik_cli.geometry.walk.walk_chain` on the constants folded once per arm, dtype
+        and device (a revolute joint's origin rotation folded into Rodrigues' formula)."""
         # a tracer's tensor (torch.export's fake ones) must not fill the cache that real calls read
-        walk = _walk_constants if type(q) is torch.Tensor else _walk_constants.__wrapped__
-        T_prev, axes, T_tail, folded = walk(self, q.dtype, q.device)
-        batch = q.shape[:-1]
-        R = torch.eye(3, dtype=q.dtype, device=q.device).expand(*batch, 3, 3)
-        p = torch.zeros(*batch, 3, dtype=q.dtype, device=q.device)
-        rotations, positions = [], []
-        for i, spec in enumerate(self.joint_specs):
-            p = p + (R @ T_prev[i, :3, 3, None])[..., 0]
-            if spec.type == "prismatic":
-                R = R @ T_prev[i, :3, :3]
-                p = p + q[..., i, None] * (R @ axes[i, :, None])[..., 0]
-            else:
-                A, B, C = folded[i]
-                angle = q[..., i, None, None]
-                R = R @ (A + torch.sin(angle) * B + (1.0 - torch.cos(angle)) * C)
-            if keep:
-                rotations.append(R)
-                positions.append(p)
-        p = p + (R @ T_tail[:3, 3, None])[..., 0]
-        R = R @ T_tail[:3, :3]
-        rotations.append(R)
-        positions.append(p)
-        return rotations, positions
+        constants = _walk_constants if type(q) is torch.Tensor else _walk_constants.__wrapped__
+        return walk_chain(constants(self, q.dtype, q.device), q, keep)
 
     def serial_chain(self) -> np.ndarray:
         return fastkin.chain_from_transforms(
@@ -417,13 +396,9 @@ def urdf_arm_from_text(
 
 
 @functools.lru_cache(maxsize=64)
-def _walk_constants(arm: Any, dtype: torch.dtype, device: torch.device) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """``(T_prev, axes, T_tail, folded (dof, 3, 3, 3))`` of :meth:`UrdfArm._walk`, made once per arm,
+def _walk_constants(arm: Any, dtype: torch.dtype, device: torch.device) -> FoldedChain:
+    """The :class:`~dcmik_cli.geometry.walk.FoldedChain` of :meth:`UrdfArm._walk`, made once per arm,
     dtype and device (arms are frozen and hashable)."""
     T_prev, axes, T_tail = arm._constants(dtype, device)
-    x, y, z = axes.unbind(-1)
-    zero = torch.zeros_like(x)
-    K = torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], -1).view(-1, 3, 3)
-    A = T_prev[:, :3, :3]
-    B = A @ K
-    return T_prev, axes, T_tail, torch.stack([A, B, B @ K], 1)
+    prismatic = [s.type == "prismatic" for s in arm.joint_specs]
+    return folded_chain(T_prev[:, :3, :3], T_prev[:, :3, 3], axes, prismatic, T_tail[:3, :3], T_tail[:3, 3])
