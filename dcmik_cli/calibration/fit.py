@@ -404,6 +404,7 @@ def fit(chain: CalibrationChain, data: MeasuredPoses, config: CalibrationConfig 
     small (rows × joints, a dense Jacobian of a few hundred columns): one torch and one BLAS thread,
     which a busy machine does not stall (two OpenBLAS threads on two shared cores took 50 times as
     long for the trust region's SVD)."""
+    import scipy.optimize  # noqa: F401  before the limit: threadpoolctl limits only the BLAS libraries loaded
     from threadpoolctl import threadpool_limits
 
     threads = torch.get_num_threads()
