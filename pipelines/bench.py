@@ -32,7 +32,6 @@ rows; :func:`main` alone assembles ``bench.json``.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import subprocess
 import sys
@@ -67,7 +66,7 @@ from pipelines.bench_ik import (
     pk_solver,
     pybullet_solver,
 )
-from pipelines.bench_latency import latency_rows
+from pipelines.bench_latency import latency_profiles, latency_rows, latency_solvers
 from pipelines.bench_machine import machine_info
 from pipelines.bench_profile import profile_solver, profile_training
 from pipelines.bench_report import render
@@ -76,7 +75,6 @@ from pipelines.bench_settings import (
     DEFAULT_SETTINGS,
     JACOBIAN_EVERY,
     JACOBIAN_EVERY_TARGETS,
-    LATENCY_LM,
     PANDA_EE,
     PANDA_SETTINGS,
     PANDA_URDF,
@@ -359,12 +357,10 @@ def latency_part(panda_run: PandaRun | None, ur5: Arm | None, results: dict[str,
     ):
         if arm is None:
             continue
-        settings = PANDA_SETTINGS if label == "franka_panda" else UR5_SETTINGS
-        dcmik = {"dcmik-exact": (settings["dcmik-exact"], None)}
-        if model is not None:
-            dcmik["dcmik-lm"] = (dataclasses.replace(settings["dcmik-lm"], **LATENCY_LM), model)
+        dcmik = latency_solvers(PANDA_SETTINGS if label == "franka_panda" else UR5_SETTINGS, model)
         log(f"{label}: single-call latency of {', '.join(dcmik)}{', roboticstoolbox, pinocchio' * with_anchors}")
         results["latency"] += latency_rows(label, arm, dcmik, with_anchors, log=log)
+        results["latency_profile"] = results.get("latency_profile", []) + latency_profiles(label, arm, dcmik)
 
 
 def chain_part(args: argparse.Namespace, skip: set[str], results: dict[str, Any]) -> list[str]:

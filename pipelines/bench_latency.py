@@ -13,8 +13,10 @@ Success is judged by the bench's one check (:func:`pipelines.bench_ik.evaluate`)
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -24,6 +26,7 @@ from dcmik_cli.geometry.arms import Arm
 from dcmik_cli.geometry.units import pose9_to_metres
 from dcmik_cli.solving.solvers import SolveConfig
 from pipelines.bench_ik import POS_TOL, ROT_TOL, evaluate, make_targets
+from pipelines.bench_settings import LATENCY_EXACT, LATENCY_LM
 
 NEAR_OFFSET = 0.05  # rad (or m): the standard deviation of the near start's offset from a solution
 LATENCY_SEED = 2121
@@ -38,33 +41,34 @@ def _starts(arm: Arm, q_true: np.ndarray, kind: str, rng: np.random.Generator) -
     return arm.sample_joints(len(q_true), rng)
 
 
+def dcmik_settings(arm: Arm, config: SolveConfig, every: bool = False) -> dict[str, Any]:
+    """``IK.solve``'s keywords for the bench's settings and tolerances (the start aside): those a caller
+    writes, the settings that differ from SolveConfig's defaults (``every``: all of them)."""
+    skip = ("method", "restarts", "seed", "iterations", "trace", "trace_q", "lock", "pos_tol")
+    default = {f.name: f.default for f in dataclasses.fields(SolveConfig)}
+    options = {
+        k: v
+        for k, v in config.to_json().items()
+        if k not in skip and (every or k == "lazy_restarts" or v != default.get(k, not v))
+    }
+    given = {"restarts": config.restarts, "iterations": config.iterations, "seed": config.seed}
+    return {"method": config.method, **given, "pos_tol_m": POS_TOL * arm.scale, **options, "rot_tol": ROT_TOL}
+
+
 def dcmik_calls(arm: Arm, config: SolveConfig, model: Any, targets: torch.Tensor, starts: np.ndarray) -> OneCall:
-    """``IK.solve`` of one pose per call, the bench's settings and tolerances."""
+    """``IK.solve`` of one pose per call, the bench's settings and tolerances (the keywords made once, as
+    a control loop that passes the same settings every cycle makes them; checked once to finish to the
+    same settings as every field given)."""
     from dcmik_cli.application.api import IK
 
     ik = IK(arm, model)
     xyz, quat = pose9_to_metres(arm, targets.numpy())
     poses = np.concatenate([xyz, quat], axis=1)
-    options = {
-        k: v
-        for k, v in config.to_json().items()
-        if k not in ("method", "restarts", "seed", "iterations", "trace", "trace_q", "lock", "pos_tol")
-    }
-
-    def call(i: int) -> np.ndarray:
-        sol = ik.solve(
-            poses[i],
-            method=config.method,
-            restarts=config.restarts,
-            iterations=config.iterations,
-            seed=config.seed,
-            start=starts[i],
-            pos_tol_m=POS_TOL * arm.scale,
-            **{**options, "rot_tol": ROT_TOL},
-        )
-        return sol.q[0]
-
-    return call
+    kw = dcmik_settings(arm, config)
+    a, b = (ik.solve(poses[0], start=starts[0], **k) for k in (kw, dcmik_settings(arm, config, every=True)))
+    if a.meta["solver"] != b.meta["solver"]:
+        raise AssertionError(f"the latency keywords finish otherwise: {a.meta['solver']} != {b.meta['solver']}")
+    return lambda i: ik.solve(poses[i], start=starts[i], **kw).q[0]
 
 
 def rtb_calls(arm: Arm, targets: torch.Tensor, starts: np.ndarray) -> OneCall:
@@ -81,22 +85,41 @@ def pinocchio_calls(arm: Arm, targets: torch.Tensor, starts: np.ndarray) -> OneC
     return lambda i: p.solve(T[i], starts[i], POS_TOL * arm.scale, ROT_TOL, rng)
 
 
+def latency_solvers(settings: dict[str, SolveConfig], model: Any) -> dict[str, tuple[Any, Any]]:
+    """The latency rows' dcmik solvers of an arm's bench settings (``dcmik-<method>`` -> SolveConfig):
+    exact with :data:`~pipelines.bench_settings.LATENCY_EXACT`, lm (where there is a model) with
+    :data:`~pipelines.bench_settings.LATENCY_LM`, one setting per start kind."""
+    out: dict[str, tuple[Any, Any]] = {
+        "dcmik-exact": (dataclasses.replace(settings["dcmik-exact"], **LATENCY_EXACT), None)
+    }
+    if model is not None and "dcmik-lm" in settings:
+        out["dcmik-lm"] = ({k: dataclasses.replace(settings["dcmik-lm"], **v) for k, v in LATENCY_LM.items()}, model)
+    return out
+
+
+def config_for(config: SolveConfig | dict[str, SolveConfig], kind: str) -> SolveConfig:
+    """A latency row's settings: one for both start kinds, or one per kind (``{"near": ..., "random": ...}``)."""
+    return config[kind] if isinstance(config, dict) else config
+
+
 def latency_rows(
     arm_label: str,
     arm: Arm,
-    dcmik: dict[str, tuple[SolveConfig, Any]],
+    dcmik: dict[str, tuple[SolveConfig | dict[str, SolveConfig], Any]],
     anchors: bool,
     calls: int = 100,
     warmup: int = 5,
     log: Callable[[str], None] | None = None,
 ) -> list[dict[str, Any]]:
-    """``{arm, solver, start, cpu_ms_per_call, success, calls}`` for every solver and start kind.
-    ``dcmik``: bench row name -> (settings, model or None); ``anchors``: add roboticstoolbox and pinocchio."""
+    """``{arm, solver, start, cpu_ms_per_call, success, calls[, settings]}`` for every solver and start kind.
+    ``dcmik``: bench row name -> (settings (:func:`config_for`), model or None); ``settings``: the
+    keywords of its ``IK.solve`` call; ``anchors``: add roboticstoolbox and pinocchio."""
     q_true, targets = make_targets(arm, calls + warmup, LATENCY_SEED)
     rows = []
     for kind in ("near", "random"):
         starts = _starts(arm, q_true, kind, np.random.default_rng(LATENCY_SEED + 1))
-        fns = {name: dcmik_calls(arm, config, model, targets, starts) for name, (config, model) in dcmik.items()}
+        configs = {name: config_for(config, kind) for name, (config, _) in dcmik.items()}
+        fns = {name: dcmik_calls(arm, configs[name], model, targets, starts) for name, (_, model) in dcmik.items()}
         if anchors:
             fns["roboticstoolbox"] = rtb_calls(arm, targets, starts)
             fns["pinocchio"] = pinocchio_calls(arm, targets, starts)
@@ -121,8 +144,198 @@ def latency_rows(
                 "success": round(check.success_rate, 4),
                 "calls": calls,
             }
+            if name in configs:
+                kw = dcmik_settings(arm, configs[name])
+                row["settings"] = {k: float(f"{v:.5g}") if isinstance(v, float) else v for k, v in kw.items()}
             rows.append(row)
             if log is not None:
                 ms = row["cpu_ms_per_call"]
                 log(f"  latency {arm_label} {name} {kind}: {ms:.3f} ms/call, success {row['success']}")
     return rows
+
+
+def latency_profiles(
+    arm_label: str, arm: Arm, dcmik: dict[str, tuple[SolveConfig | dict[str, SolveConfig], Any]], reps: int = 5
+) -> list[dict[str, Any]]:
+    """:func:`call_profile` of every dcmik latency row (near and random starts), for the report."""
+    return [
+        {"arm": arm_label, **call_profile(arm, config_for(config, kind), model, kind, reps=reps)}
+        for config, model in dcmik.values()
+        for kind in ("near", "random")
+    ]
+
+
+def _per_call_us(fn: OneCall, calls: int, reps: int) -> float:
+    """CPU microseconds per call, the least of ``reps`` rounds of ``calls`` calls (a shared host's other
+    work only adds, and the stages are told apart by differences)."""
+    rounds = []
+    for _ in range(reps):
+        t0 = time.process_time()
+        for i in range(calls):
+            fn(i)
+        rounds.append(1e6 * (time.process_time() - t0) / calls)
+    return min(rounds)
+
+
+def call_profile(
+    arm: Arm, config: SolveConfig, model: Any, kind: str, calls: int = 100, reps: int = 9, top: int = 8
+) -> dict[str, Any]:
+    """Where one ``IK.solve`` call of the latency rows goes (``kind``: ``near`` or ``random``), each stage
+    alone in a tight loop over the rows' targets (CPU µs per call, median of ``reps`` rounds): the whole call;
+    the per-call path's compiled call with its buffers and result (``fast_exact.MetresSolve``); the kernel
+    alone (the :mod:`ctypes` call on a filled argument struct: the C solve); an empty ctypes call (the
+    kernel's refusal of zero targets). Their differences are the API's checks and answer, the buffers and
+    result, the C solve. Then cProfile's functions with the most own time over the same calls."""
+    import cProfile
+    import ctypes
+    import io
+    import pstats
+
+    from dcmik_cli.application.api import IK
+    from dcmik_cli.kernels import fastkin
+
+    q_true, targets = make_targets(arm, calls, LATENCY_SEED)
+    starts = np.ascontiguousarray(_starts(arm, q_true, kind, np.random.default_rng(LATENCY_SEED + 1)))
+    xyz, quat = pose9_to_metres(arm, targets.numpy())
+    poses = np.ascontiguousarray(np.concatenate([xyz, quat], axis=1))
+    ik, kw = IK(arm, model), dcmik_settings(arm, config)
+
+    def whole(i: int) -> Any:
+        return ik.solve(poses[i], start=starts[i], **kw)
+
+    whole(0)
+    plans = [p for p in ik._plans.values() if p is not None]
+    if not plans:  # the reference path: nothing compiled to take apart
+        return {}
+    plan, d = plans[0], arm.dof
+    rows, views = [poses[i : i + 1] for i in range(calls)], [starts[i : i + 1] for i in range(calls)]
+    f, n, t = np.empty(d + 27), np.empty(5, dtype=np.int64), np.empty(2 * (config.iterations + 1))
+    args = fastkin.SolveArgs.from_buffer_copy(plan._args)
+    args.N, args.W, args.R, args.tlen = 1, 7, 1, config.iterations + 1
+    args.fb, args.nb, args.tb = f.ctypes.data, n.ctypes.data, t.ctypes.data
+    at_p, at_b, ref = poses.ctypes.data, starts.ctypes.data, ctypes.byref(args)
+    empty = fastkin.SolveArgs.from_buffer_copy(args)
+    empty.N, empty_ref = 0, ctypes.byref(empty)
+
+    def kernel(i: int) -> Any:
+        args.targets, args.b = at_p + 56 * i, at_b + 8 * d * i
+        return plan._kernel(ref)
+
+    stages = {
+        "IK.solve": whole,
+        "MetresSolve call": lambda i: plan(rows[i], views[i]),
+        "kernel (ctypes call, C solve)": kernel,
+        "empty ctypes call": lambda i: plan._kernel(empty_ref),
+    }
+    us = {name: _per_call_us(fn, calls, reps) for name, fn in stages.items()}
+    pr = cProfile.Profile()
+    pr.enable()
+    for i in range(calls):
+        whole(i)
+    pr.disable()
+    stats = pstats.Stats(pr, stream=io.StringIO()).stats  # type: ignore[attr-defined]
+    own = sorted(stats.items(), key=lambda kv: -kv[1][2])[:top]
+    functions = [
+        {"function": f"{Path(k[0]).name}:{k[2]}", "calls": v[1] / calls, "own_us": 1e6 * v[2] / calls} for k, v in own
+    ]
+    return {"kind": kind, "solver": f"dcmik-{config.method}", "stages_us": us, "cprofile": functions, "calls": calls}
+
+
+def profile_lines(profiles: list[dict[str, Any]]) -> list[str]:
+    """The report's table of :func:`call_profile`'s stages, one column per profile."""
+    profiles = [p for p in profiles if "stages_us" in p]
+    if not profiles:
+        return []
+    head = [f"{p.get('arm', '')} `{p['solver']}` {p['kind']}".strip() for p in profiles]
+    lines = ["| stage (CPU µs per call) | " + " | ".join(head) + " |", "|---" * (len(head) + 1) + "|"]
+    parts = [
+        ("whole `IK.solve`", lambda s: s["IK.solve"]),
+        ("API: checks, settings lookup, `IKSolution`", lambda s: s["IK.solve"] - s["MetresSolve call"]),
+        ("buffer, struct, `SolveResult`", lambda s: s["MetresSolve call"] - s["kernel (ctypes call, C solve)"]),
+        ("C solve", lambda s: s["kernel (ctypes call, C solve)"] - s["empty ctypes call"]),
+        ("ctypes call", lambda s: s["empty ctypes call"]),
+    ]
+    for label, value in parts:
+        lines.append(f"| {label} | " + " | ".join(f"{value(p['stages_us']):.1f}" for p in profiles) + " |")
+    return lines
+
+
+def latency_notes(rows: list[dict[str, Any]], profiles: list[dict[str, Any]]) -> list[str]:
+    """The report's lines under the latency table: each dcmik row's settings (the keywords of its call)
+    and the profile of one call (:func:`profile_lines`, :func:`call_profile`'s cProfile)."""
+    lines = ["Settings: the keywords of each dcmik call (the start aside), as a control loop passes them:", ""]
+    said: dict[tuple[str, str, str], list[str]] = {}
+    for r in rows:
+        if "settings" in r:
+            text = ", ".join(f"{k}={v}" for k, v in r["settings"].items())
+            said.setdefault((r["arm"], r["solver"], text), []).append(r["start"])
+    lines += [f"- {arm} `{solver}` ({' and '.join(kinds)}): {text}" for (arm, solver, text), kinds in said.items()]
+    table = profile_lines(profiles)
+    if not table:
+        return lines
+    lines += [
+        "",
+        "One call taken apart (`pipelines/bench_latency.py`'s `call_profile`): each stage alone in a tight "
+        "loop over the same targets, CPU µs per call, the least of 5 rounds of 100 calls, the stages told "
+        "apart by differences (so less than the table's calls, which meet the caches the other libraries' "
+        "turns left). Before and after the per-call path was trimmed: `reports/bench/studies/latency_profile.txt`.",
+        "",
+        *table,
+        "",
+    ]
+    for p in profiles:
+        if "cprofile" in p:
+            top = ", ".join(f"`{f['function']}` {f['own_us']:.1f}" for f in p["cprofile"][:5])
+            lines.append(f"- cProfile, {p['arm']} `{p['solver']}` {p['kind']} (own µs per call): {top}")
+    return lines
+
+
+def main(argv: list[str] | None = None) -> None:
+    """The latency rows alone, ``repeats`` times, and their medians (a quick look between bench runs)."""
+    import argparse
+    import json
+    import statistics
+
+    from dcmik_cli.geometry.arms import urdf_arm
+    from pipelines.bench_anchors import ur5_arm
+    from pipelines.bench_settings import PANDA_EE, PANDA_SETTINGS, PANDA_URDF, UR5_SETTINGS
+
+    ap = argparse.ArgumentParser(description=main.__doc__)
+    ap.add_argument("--panda-model", default="out/bench/panda-model.pt")
+    ap.add_argument("--calls", type=int, default=100)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--arms", default="franka_panda,ur5")
+    ap.add_argument("--no-anchors", action="store_true")
+    ap.add_argument("--rows", action=argparse.BooleanOptionalAction, default=True, help="the latency rows")
+    ap.add_argument("--profile", action="store_true", help="and the profile of one call (call_profile)")
+    ap.add_argument("--json", help="write the rows and profiles there")
+    args = ap.parse_args(argv)
+    from dcmik_cli.learning.checkpoint import load_checkpoint
+
+    arms = []
+    if "franka_panda" in args.arms:
+        model = load_checkpoint(args.panda_model).model if args.panda_model else None
+        arms.append(("franka_panda", urdf_arm(PANDA_URDF, PANDA_EE), latency_solvers(PANDA_SETTINGS, model)))
+    if "ur5" in args.arms:
+        arms.append(("ur5", ur5_arm(), latency_solvers(UR5_SETTINGS, None)))
+    runs: dict[tuple[str, str, str], list[float]] = {}
+    rows: list[dict[str, Any]] = []
+    profiles: list[dict[str, Any]] = []
+    for _ in range(args.repeats):  # the arms in turns, each round
+        for label, arm, dcmik in arms:
+            if args.rows:
+                new = latency_rows(label, arm, dcmik, not args.no_anchors, calls=args.calls)
+                rows += new
+                for r in new:
+                    runs.setdefault((r["arm"], r["solver"], r["start"]), []).append(r["cpu_ms_per_call"])
+            if args.profile:
+                profiles += latency_profiles(label, arm, dcmik)
+    for (label, name, kind), ms in runs.items():
+        print(f"{label:13s} {name:16s} {kind:7s} median {statistics.median(ms):.4f} ms  runs {json.dumps(ms)}")
+    print("\n".join(latency_notes(rows[: len(runs)], profiles)))
+    if args.json:
+        Path(args.json).write_text(json.dumps({"latency": rows, "latency_profile": profiles}, indent=1))
+
+
+if __name__ == "__main__":
+    main()

@@ -214,7 +214,9 @@ def render(res: dict[str, Any]) -> str:
                 for r in latency
             ],
         )
-        L.append("")
+        from pipelines.bench_latency import latency_notes  # here: the report reads results without the solvers
+
+        L += ["", *latency_notes(latency, res.get("latency_profile") or []), ""]
     startup = res.get("startup") or []
     if startup:
         L += ["## Start-up", ""]

@@ -76,11 +76,19 @@ PANDA_SETTINGS = dcmik_settings(
     restarts=3,
     seed=1,
 )
-# one call near a known solution (the latency table): the lm row's settings without its start pool and
-# Broyden updates, which pay for a batch from far starts: per call the pool would put 4,096 joint
-# vectors through the model (about 0.1 s) for a start that is given, and the API's compiled one call
-# per solve takes neither (fast_exact.MetresSolve)
-LATENCY_LM = {"start_pool": 0, "jacobian_every": 1}
+# one call per target (the latency table): the lm row's settings without its start pool, which pays for a
+# batch from far starts (per call it would put 4,096 joint vectors through the model, about 0.1 s, for a
+# start that is given; the API's compiled one call per solve takes none: fast_exact.MetresSolve). Near a
+# seed its Broyden updates stay (a fresh Jacobian every 6 accepted steps); from a random start a fresh one
+# every step, which keeps the success: on validation targets (300, seed 77, one IK.solve per target, CPU
+# ms per call on the shared 2-core host) near K = 1 / 3 / 6 / 10: 100 % each, 0.095 / 0.062 / 0.057 / 0.056
+# ms; random K = 1 / 3 / 6 / 10: 100 / 99.0 / 97.0 / 84.0 %, 0.78 / 0.54 / 0.54 / 0.66 ms
+LATENCY_LM = {"near": {"start_pool": 0}, "random": {"start_pool": 0, "jacobian_every": 1}}
+# exact, one call per target: 3 lazy restarts (IK.solve's default) where the batch rows wake 7. Near a seed
+# none wakes; from a random start the first start's stall wakes them all at once, and 3 keep the success at
+# fewer rows: on validation targets (500, seed 77, one IK.solve per target) Panda 100 % at both, 34.1 against
+# 43.5 rows measured per target, UR5 100 % at both, 33.3 against 41.3 (patience 3: 32.4-32.9, also 100 %)
+LATENCY_EXACT = {"restarts": 3}
 UR5_SETTINGS = {"dcmik-exact": SolveConfig(method="exact", seed=1, **EXACT)}  # no learned UR5 model yet
 
 

@@ -200,5 +200,92 @@ def test_lm_with_a_gated_model_takes_one_compiled_call(monkeypatch: pytest.Monke
         _takes_fast_path(m)
         sol = ik.solve(poses[0], method="lm", start=starts[0], iterations=5)
         assert sol.q.shape == (1, arm.dof)
+    # Broyden updates between fresh Jacobians: the per-call path as well (the kernel reads jacobian_every)
+    _same(ik, poses, method="lm", start=starts, jacobian_every=3, iterations=10)
+    _same(ik, poses[0], method="lm", start=starts[0], jacobian_every=6, restarts=2, lazy_restarts=False)
     # settings the kernel does not run take the application layer: the same answers still
-    _same(ik, poses, False, method="lm", start=starts, jacobian_every=3, iterations=10)
+    _same(ik, poses, False, method="lm", start=starts, start_pool=16, iterations=10)
+
+
+def test_strided_and_other_typed_inputs_are_copied_in(panda: IK) -> None:
+    """The call copies poses and starts into its own buffer: a column slice, a Fortran-ordered array, a
+    read-only array, float32 or a list give the answers of the same numbers in a C-contiguous array."""
+    poses, starts = _near(panda, 4, 8)
+    kw = {"restarts": 2, "iterations": 30}
+    ref = _same(panda, poses, start=starts, **kw)
+    wide = np.zeros((4, 14))
+    wide[:, ::2] = poses
+    frozen = starts.copy()
+    frozen.setflags(write=False)
+    for p, s in ((wide[:, ::2], np.asfortranarray(starts)), (np.asfortranarray(poses), frozen)):
+        sol = _same(panda, p, start=s, **kw)
+        np.testing.assert_array_equal(sol.q, ref.q)
+    one = _same(panda, poses[1].tolist(), start=starts[1].tolist(), **kw)
+    np.testing.assert_array_equal(one.q[0], _same(panda, poses[1], start=starts[1], **kw).q[0])
+
+
+def test_answers_are_whole_and_their_own(panda: IK) -> None:
+    """An answer of the per-call path has every field of IKSolution (it is made without ``__init__``),
+    and its arrays are not overwritten by the next call (each call has its own buffer)."""
+    import dataclasses
+
+    poses, starts = _near(panda, 2, 9)
+    first = _same(panda, poses[0], start=starts[0])
+    assert set(vars(first)) == {f.name for f in dataclasses.fields(api.IKSolution)}
+    kept = {name: np.array(getattr(first, name), copy=True) for name in FIELDS}
+    curve = first.result.mse_curve.copy()
+    panda.solve(poses[1], start=starts[1])
+    for name, value in kept.items():
+        np.testing.assert_array_equal(getattr(first, name), value, err_msg=name)
+    np.testing.assert_array_equal(first.result.mse_curve, curve)
+
+
+def test_options_in_another_order_and_calls_in_threads_agree(panda: IK, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The settings' fixed work is keyed by the options in the order given (another order: the same
+    settings again), and calls from several threads at once (the kernel runs without the GIL, each call
+    with its own argument struct) give the answers of the calls one by one."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    poses, starts = _near(panda, 16, 10)
+    kw = {"restarts": 3, "patience": 5, "rot_tol": 0.01, "iterations": 100}
+    alone = [panda.solve(poses[i], start=starts[i], **kw) for i in range(16)]
+    turned = panda.solve(poses[0], start=starts[0], **dict(reversed(list(kw.items()))))
+    np.testing.assert_array_equal(turned.q, alone[0].q)
+    assert turned.meta["solver"] == alone[0].meta["solver"]
+    _takes_fast_path(monkeypatch)
+    with ThreadPoolExecutor(4) as pool:
+        together = list(pool.map(lambda i: panda.solve(poses[i], start=starts[i], **kw), range(16)))
+    for a, b in zip(alone, together, strict=True):
+        np.testing.assert_array_equal(a.q, b.q)
+        np.testing.assert_array_equal(a.result.trace_mse, b.result.trace_mse)
+
+
+@pytest.mark.parametrize("rows", [1, 3])
+def test_the_answer_is_cut_as_buffers_result_cuts_it(panda: IK, rows: int) -> None:
+    """The per-call path cuts its answer out of the call's buffer with fewer numpy calls than
+    :func:`fast_exact.buffers_result` and makes the SolveResult without its ``__init__``: every field the
+    same (values, shapes, dtypes), none missing."""
+    import dataclasses
+
+    from dcmik_cli.solving.solvers import fast_exact
+    from dcmik_cli.solving.solvers.config import SolveResult
+
+    poses, starts = _near(panda, rows, 11)
+    panda.solve(poses, start=starts, iterations=40)
+    plan = next(p for p in panda._plans.values() if p is not None and p.config.iterations == 40)
+    lay = plan._layouts[rows, 7, rows]
+    v = np.frombuffer(lay.kind())
+    v[:] = np.random.default_rng(0).integers(0, 3, v.size)  # any numbers: the cut, not the solve
+    ours, xq, p9 = lay.answer(v, 0.0)
+    theirs = fast_exact.buffers_result(v, v[lay.o_n : lay.o_t].view(np.int64), v[lay.o_t : lay.o_p], rows, 7, 41, 0.0)
+    assert set(vars(ours)) == {f.name for f in dataclasses.fields(SolveResult)}
+    for f in dataclasses.fields(SolveResult):
+        a, b = getattr(ours, f.name), getattr(theirs, f.name)
+        if f.name == "seconds" or b is None:
+            assert (a is None) == (b is None), f.name
+            continue
+        assert a.shape == b.shape and a.dtype == b.dtype, f.name
+        np.testing.assert_array_equal(a, b, err_msg=f.name)
+    c = rows * (7 + 11)
+    np.testing.assert_array_equal(xq, v[c : c + 7 * rows].reshape(rows, 7))
+    np.testing.assert_array_equal(p9, v[c + 7 * rows : lay.o_n].reshape(rows, 9))

@@ -66,6 +66,8 @@ DEFAULT_THREADS = 1  # torch's CPU threads an IK sets (the command line's --thre
 MAX_THREADS = 1024  # the bound of the command line's --threads
 FAST_ROWS = 64  # poses per call that take the per-call path (more: the batch path, whose overhead is theirs to share)
 _PLANS = 32  # settings kept per IK: a control loop uses one or two
+# whether a process group is joined, looked up once (distributed.world_size() per call costs a microsecond)
+_joined = torch.distributed.is_initialized if torch.distributed.is_available() else None
 
 
 @dataclass(frozen=True)
@@ -93,6 +95,14 @@ class IKSolution:
 
     def __len__(self) -> int:
         return len(self.q)
+
+    @classmethod
+    def _of(cls, values: dict[str, Any]) -> IKSolution:
+        """The solution of every field's value (``values``: each field by name), made without the frozen
+        ``__init__``'s ``object.__setattr__`` per field (2 µs of a 20 µs call near a seed)."""
+        solution = object.__new__(cls)
+        solution.__dict__.update(values)
+        return solution
 
     @property
     def meta(self) -> dict[str, Any]:
@@ -328,26 +338,23 @@ class IK:
         file, anything a check would refuse or warn about: the reference path then says it)."""
         try:
             p = np.asarray(poses, dtype=np.float64)
-            q0 = None if start is None or isinstance(start, (str, os.PathLike)) else np.asarray(start, dtype=np.float64)
+            # an array first: os.PathLike's isinstance (an ABC's) costs a microsecond a call
+            named = type(start) is not np.ndarray and isinstance(start, (str, os.PathLike))
+            q0 = None if start is None or named else np.asarray(start, dtype=np.float64)
         except (TypeError, ValueError, OverflowError):
             return None
-        if p.ndim == 1:
-            p = p[None]
-        if p.ndim != 2 or p.shape[1] not in (3, 7) or not 0 < len(p) <= FAST_ROWS:
+        shape = (1, *p.shape) if p.ndim == 1 else p.shape  # one pose stays 1-D: the call copies it in as a row
+        if len(shape) != 2 or shape[1] not in (3, 7) or not 0 < shape[0] <= FAST_ROWS:
             return None
-        only = p.shape[1] == 3 if position_only is None else bool(position_only)
-        if start is not None:
-            if q0 is None:
-                return None
-            q0 = q0[None] if q0.ndim == 1 else q0
-            if q0.ndim != 2 or q0.shape[1] != self.arm.dof:
-                return None
-            q0 = q0 if q0.flags.c_contiguous and q0.flags.writeable else q0.copy()
-        if (not only and p.shape[1] == 3) or distributed.world_size() > 1:
+        only = shape[1] == 3 if position_only is None else bool(position_only)
+        if start is not None and (q0 is None or not 1 <= q0.ndim <= 2 or q0.shape[-1] != self.arm.dof):
             return None
-        # with the values' types: 1 and 1.0 (or True) hash alike, and SolveConfig refuses a float seed
-        given = (("method", method), ("restarts", restarts), ("iterations", iterations), ("seed", seed))
-        key = (only, *((k, v, type(v)) for k, v in (*given, ("pos_tol_m", pos_tol_m), *sorted(options.items()))))
+        if (not only and shape[1] == 3) or (_joined is not None and _joined() and distributed.world_size() > 1):
+            return None
+        # with the values' types: 1 and 1.0 (or True) hash alike, and SolveConfig refuses a float seed; the
+        # options in the order given (another order: another entry for the same settings)
+        values = (method, restarts, iterations, seed, pos_tol_m, *options.values())
+        key = (only, tuple(options), values, tuple(map(type, values)))
         try:
             plan = self._plans[key]
         except TypeError:  # an unhashable option (a list of locked joints): the reference path
@@ -356,7 +363,7 @@ class IK:
             plan = self._plan(key, method, only, restarts, iterations, seed, pos_tol_m, options)
         if plan is None:
             return None
-        done = plan(p if p.flags.c_contiguous and p.flags.writeable else p.copy(), q0)
+        done = plan(p, q0)  # copied into the call's buffer: any strides
         if done is None:
             return None
         result, xyzquat, pose9 = done
@@ -367,18 +374,20 @@ class IK:
             extra = {"device": str(device), "processes": 1, "sequential": False, "plant_target_queries": 0}
             return solution_metadata(rig, config, result, goal, "kinematics", extra)
 
-        return IKSolution(
-            q=result.q,
-            converged=result.converged,
-            pos_err_m=result.pos_err * self.arm.scale,
-            rot_err=result.rot_err,
-            xyz=xyzquat[:, :3],
-            quat=xyzquat[:, 3:],
-            iterations=result.iterations,
-            joint_names=self.arm.joint_names,
-            position_only=only,
-            result=result,
-            _meta=meta,
+        return IKSolution._of(
+            {
+                "q": result.q,
+                "converged": result.converged,
+                "pos_err_m": result.pos_err * self.arm.scale,
+                "rot_err": result.rot_err,
+                "xyz": xyzquat[:, :3],
+                "quat": xyzquat[:, 3:],
+                "iterations": result.iterations,
+                "joint_names": self.arm.joint_names,
+                "position_only": only,
+                "result": result,
+                "_meta": meta,
+            }
         )
 
     def _plan(

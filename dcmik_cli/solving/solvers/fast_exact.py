@@ -318,14 +318,17 @@ class MetresSolve:
     finite and bounded numbers and non-zero quaternions, :func:`~dcmik_cli.data.targets.check_reach`'s reach,
     :func:`~dcmik_cli.solving.solutions.check_start`'s limits): where any would speak, the call returns ``None``
     and the caller takes the reference path, which says it. :func:`make` is ``None`` where the kernel
-    cannot run the settings (curves longer than the loop pads, no compiled library).
+    cannot run the settings (curves longer than the loop pads, no compiled library, lm's start pool).
+
+    A call is one buffer (a :mod:`ctypes` array, whose address costs nothing to read where numpy's
+    ``.ctypes.data`` costs a microsecond per array): the poses and starts copied in, the outputs written
+    there and returned as views of it; the argument struct is taken from a list of filled ones (one per
+    call in flight: calls may overlap in threads, the kernel runs without the GIL).
     """
 
     def __init__(
         self, arm: Any, config: SolveConfig, base: np.ndarray, checks: tuple[float, ...], kernel: Any, model: Any = None
     ) -> None:
-        import ctypes
-
         free, weights, gains, fparams, iparams = _settings(arm, config)
         lower, upper = _limits(arm)
         self.arm, self.config, self.dof = arm, config, arm.dof
@@ -344,14 +347,16 @@ class MetresSolve:
                 iparams,
                 np.asarray(full_turn_joints(arm), dtype=np.bool_),
                 np.asarray(checks, dtype=np.float64),
+                self.base,
             )
         ]
-        chain, lo, hi, fr, w, g, fp, ip, turns, ch = (a.ctypes.data for a in self._keep)
+        chain, lo, hi, fr, w, g, fp, ip, turns, ch, self._base_at = (a.ctypes.data for a in self._keep)
         self._kernel = fastkin.bind_solve(kernel)
-        # the fixed fields, once; a call copies them and adds its own (a copy per call: calls may overlap)
+        # the fixed fields, once; a call takes a copy from _spare and sets its own
         self._args = fastkin.SolveArgs(
-            chain=chain, dof=arm.dof, lo=lo, hi=hi, free=fr, weights=w, gains=g, f=fp, n=ip, turns=turns, c=ch
-        )
+            chain=chain, dof=arm.dof, lo=lo, hi=hi, free=fr, weights=w, gains=g, f=fp, n=ip, turns=turns, c=ch,
+            tlen=self.length,
+        )  # fmt: skip
         if config.method == "lm":  # dcmik_lm_solve_metres: the model's 13 arrays and [B, C, w, float32]
             net = model_tensors(model, arm.dof, config)
             assert net is not None
@@ -361,6 +366,8 @@ class MetresSolve:
             c = model.config
             self._dims = np.array([c.blocks, c.cells, c.step_width, net[0].dtype == torch.float32], dtype=np.int64)
             self._args.net, self._args.dims = ctypes.addressof(self._net), self._dims.ctypes.data
+        self._spare: list[Any] = []
+        self._layouts: dict[tuple[int, int, int], tuple[Any, int, int, int, int]] = {}
 
     @classmethod
     def make(
@@ -370,24 +377,100 @@ class MetresSolve:
         kernel = fastkin.c_function("dcmik_lm_solve_metres" if config.method == "lm" else "dcmik_exact_solve_metres")
         if kernel is None or config.iterations + 1 > PAD_LIMIT:
             return None
-        if config.method == "lm" and (config.jacobian_every != 1 or config.start_pool):  # the loop's own
+        if config.method == "lm" and config.start_pool:  # the loop ranks the pool
             return None
         return cls(arm, config, base, checks, kernel, model)
 
+    def _layout(self, N: int, W: int, R: int) -> _Layout:
+        layout = _Layout(self, N, W, R)
+        if len(self._layouts) < 256:
+            self._layouts[N, W, R] = layout
+        return layout
+
     def __call__(self, poses: np.ndarray, start: np.ndarray | None) -> tuple[SolveResult, Any, Any] | None:
-        """``(result, xyzquat (N, 7), targets (N, 9))`` of ``poses (N, 3 | 7)`` (C-contiguous float64)
-        from ``start`` (``(R, dof)`` likewise, R = 1 or N; ``None``: the default start), or ``None`` where
-        a check speaks."""
+        """``(result, xyzquat (N, 7), targets (N, 9))`` of ``poses (N, 3 | 7)`` float64 (or one pose, 1-D)
+        from ``start`` (``(R, dof)`` float64, R = 1 or N, or one start, 1-D; ``None``: the default start),
+        or ``None`` where a check speaks."""
         t0 = time.perf_counter()
-        base = self.base if start is None else start
-        N, d, L = len(poses), self.dof, self.length
-        f, n, t = np.empty(N * (d + 27)), np.empty(N * 5, dtype=np.int64), np.empty(L * (N + 1))
-        args = fastkin.SolveArgs.from_buffer_copy(self._args)
-        args.targets, args.N, args.W, args.b, args.R = poses.ctypes.data, N, poses.shape[1], base.ctypes.data, len(base)
-        args.fb, args.nb, args.tb, args.tlen = f.ctypes.data, n.ctypes.data, t.ctypes.data, L
+        N, W = (1, len(poses)) if poses.ndim == 1 else poses.shape
+        R = 1 if start is None or start.ndim == 1 else len(start)
+        try:
+            lay = self._layouts[N, W, R]
+        except KeyError:
+            lay = self._layout(N, W, R)
+        buf = lay.kind()
+        at = ctypes.addressof(buf)
+        v = np.frombuffer(buf)
+        v[lay.o_p : lay.o_b] = poses if poses.ndim == 1 else poses.reshape(-1)
+        if start is not None:
+            v[lay.o_b :] = start if start.ndim == 1 else start.reshape(-1)
+        try:
+            args = lay.spare.pop()
+        except IndexError:  # none spare (the first call, or calls in flight in other threads)
+            args = fastkin.SolveArgs.from_buffer_copy(lay.args)
+        args.targets, args.fb, args.nb, args.tb = at + lay.a_p, at, at + lay.a_n, at + lay.a_t
+        args.b = self._base_at if start is None else at + lay.a_b
         rc = self._kernel(ctypes.byref(args))
+        lay.spare.append(args)
         if rc != 0:
             return None
-        c = N * (d + 11)
-        xyzquat, targets = f[c : c + 7 * N], f[c + 7 * N :]
-        return buffers_result(f, n, t, N, d, L, t0), xyzquat.reshape(N, 7), targets.reshape(N, 9)
+        return lay.answer(v, t0)
+
+
+class _Layout:
+    """A call's one buffer for ``N`` poses of width ``W`` and ``R`` starts, in float64 slots: the float64
+    outputs ``N (dof + 27)`` (the kernel's ``fb``: q, pose, pos_err, rot_err, xyzquat, targets), the int64
+    ones ``5 N`` (``nb``), the curves ``L (N + 1)`` (``tb``), the poses ``N W``, the starts ``R dof``; and
+    the argument structs of such calls (``N``, ``W``, ``R`` set)."""
+
+    __slots__ = ("L", "N", "a_b", "a_n", "a_p", "a_t", "args", "dof", "kind", "o_b", "o_n", "o_p", "o_t", "spare")
+
+    def __init__(self, solve: MetresSolve, N: int, W: int, R: int) -> None:
+        d, L = solve.dof, solve.length
+        self.N, self.dof, self.L = N, d, L
+        self.o_n = N * (d + 27)
+        self.o_t = self.o_n + 5 * N
+        self.o_p = self.o_t + L * (N + 1)
+        self.o_b = self.o_p + N * W
+        self.kind = ctypes.c_double * (self.o_b + R * d)
+        self.a_n, self.a_t, self.a_p, self.a_b = (8 * o for o in (self.o_n, self.o_t, self.o_p, self.o_b))
+        self.args = fastkin.SolveArgs.from_buffer_copy(solve._args)
+        self.args.N, self.args.W, self.args.R = N, W, R
+        self.spare: list[Any] = []
+
+    def answer(self, v: np.ndarray, t0: float) -> tuple[SolveResult, np.ndarray, np.ndarray]:
+        """:func:`buffers_result`'s result (every field, the same views), ``xyzquat`` and ``targets`` of the
+        buffer ``v``, with fewer numpy calls: one row's 2-D views cut as ``v[None, a:b]``, both flags in one
+        ``astype``, the result made without the dataclass's ``__init__`` (tests/test_api_fast.py holds it to
+        :func:`buffers_result`)."""
+        N, d, L = self.N, self.dof, self.L
+        a, b = N * d, N * (d + 9)
+        n = v[self.o_n : self.o_t].view(np.int64)
+        flags = n[3 * N :].astype(bool)
+        t = v[self.o_t : self.o_p]
+        if N == 1:
+            q, pose, trace = v[None, :a], v[None, a:b], t[L:, None]
+            xq, p9 = v[None, b + 2 : b + 9], v[None, b + 9 : b + 18]
+        else:
+            q, pose, trace = v[:a].reshape(N, d), v[a:b].reshape(N, 9), t[L:].reshape(L, N)
+            xq, p9 = v[b + 2 * N : b + 9 * N].reshape(N, 7), v[b + 9 * N : self.o_n].reshape(N, 9)
+        result = object.__new__(SolveResult)
+        result.__dict__.update(
+            q=q,
+            pose=pose,
+            pos_err=v[b : b + N],
+            rot_err=v[b + N : b + 2 * N],
+            iterations=n[:N],
+            converged=flags[:N],
+            mse_curve=t[:L],
+            trace_mse=trace,
+            trace_pos_err=None,
+            trace_rot_err=None,
+            trace_q=None,
+            seconds=time.perf_counter() - t0,
+            restart=n[N : 2 * N],
+            plant_queries=n[2 * N : 3 * N],
+            stalled=flags[N:],
+            out_of_moves=None,
+        )
+        return result, xq, p9
