@@ -95,7 +95,42 @@ def goals(results: dict[str, Any]) -> list[dict[str, Any]]:
         out.append(_goal(goal, ratio >= 1.6, detail))
     else:
         out.append(_goal(goal, False, "not run"))
-    return out + compiled_goals(results)
+    return out + compiled_goals(results) + latency_goals(results)
+
+
+LM_NEAR_MS = 0.1  # dcmik-lm's one call near a seed, CPU ms
+
+
+def latency_goals(results: dict[str, Any]) -> list[dict[str, Any]]:
+    """goals of the single-call latency against roboticstoolbox's in the same table: near a seed
+    ``dcmik-exact`` at most its CPU time per call (both arms) and ``dcmik-lm`` at most 0.1 ms; from a
+    random start both at most its."""
+    rtb, out = "roboticstoolbox", []
+    rows = {(r["arm"], r["solver"], r["start"]): r for r in results.get("latency", [])}
+    cases = [
+        ("franka_panda", "Panda:", "dcmik-exact", "near"),
+        ("ur5", "UR5:", "dcmik-exact", "near"),
+        ("franka_panda", "Panda:", "dcmik-lm", "near"),
+        ("franka_panda", "Panda:", "dcmik-exact", "random"),
+        ("ur5", "UR5:", "dcmik-exact", "random"),
+        ("franka_panda", "Panda:", "dcmik-lm", "random"),
+    ]
+    for arm, where, solver, start in cases:
+        r, ref = rows.get((arm, solver, start)), rows.get((arm, rtb, start))
+        at = "near a seed" if start == "near" else "from a random start"
+        if solver == "dcmik-lm" and start == "near":
+            goal = f"{where} `{solver}` one call {at} <= {LM_NEAR_MS:g} ms of CPU"
+            ok = r is not None and r["cpu_ms_per_call"] <= LM_NEAR_MS
+            out.append(_goal(goal, ok, f"{r['cpu_ms_per_call']:.3f} ms" if r else "not run"))
+            continue
+        goal = f"{where} `{solver}` one call {at} <= `{rtb}`'s CPU time"
+        if r is None or ref is None:
+            out.append(_goal(goal, False, "not run"))
+            continue
+        ms, theirs = r["cpu_ms_per_call"], ref["cpu_ms_per_call"]
+        detail = f"{ms:.3f} ms vs {theirs:.3f} ms = {ms / max(theirs, 1e-12):.2f}×"
+        out.append(_goal(goal, ms <= theirs, detail))
+    return out
 
 
 def compiled_goals(results: dict[str, Any]) -> list[dict[str, Any]]:

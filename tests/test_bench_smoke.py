@@ -354,6 +354,50 @@ def test_issue_21_goals_judge_roboticstoolbox_latency_and_the_default_solve() ->
     assert "not run" in bench_goals.compiled_goals({})[0]["detail"]
 
 
+def test_latency_goals_judge_each_row_against_roboticstoolbox_in_the_same_table() -> None:
+    rtb = "roboticstoolbox"
+    latency = [
+        {"arm": arm, "solver": s, "start": start, "cpu_ms_per_call": ms, "success": 1.0}
+        for arm, s, start, ms in (
+            ("franka_panda", "dcmik-exact", "near", 0.03),  # met: 0.03 <= 0.04
+            ("franka_panda", rtb, "near", 0.04),
+            ("ur5", "dcmik-exact", "near", 0.03),  # missed: 1.5x
+            ("ur5", rtb, "near", 0.02),
+            ("franka_panda", "dcmik-lm", "near", 0.11),  # missed: > 0.1 ms
+            ("franka_panda", "dcmik-exact", "random", 0.2),  # met
+            ("franka_panda", rtb, "random", 0.3),
+            ("franka_panda", "dcmik-lm", "random", 0.9),  # missed: 3x
+        )
+    ]
+    goals = bench_goals.latency_goals({"latency": latency})
+    assert [g["met"] for g in goals] == [True, False, False, True, False, False]
+    assert "0.030 ms vs 0.020 ms = 1.50×" in goals[1]["detail"] and "0.110 ms" in goals[2]["detail"]
+    assert goals[4]["detail"] == "not run" and "3.00×" in goals[5]["detail"]
+    assert "<= 0.1 ms" in goals[2]["goal"] and "from a random start" in goals[5]["goal"]
+
+
+def test_the_latency_section_prints_each_rows_settings_and_the_profile_of_one_call() -> None:
+    from pipelines.bench_latency import latency_notes
+
+    rows = [
+        {"arm": "ur5", "solver": "dcmik-exact", "start": k, "settings": {"method": "exact", "restarts": 3}}
+        for k in ("near", "random")
+    ]
+    rows.append({"arm": "ur5", "solver": "dcmik-lm", "start": "near", "settings": {"jacobian_every": 6}})
+    stages = {
+        "IK.solve": 20.0,
+        "MetresSolve call": 12.0,
+        "kernel (ctypes call, C solve)": 5.0,
+        "empty ctypes call": 0.5,
+    }
+    prof = {"arm": "ur5", "solver": "dcmik-exact", "kind": "near", "stages_us": stages, "cprofile": []}
+    text = "\n".join(latency_notes(rows, [prof, {"arm": "ur5"}]))  # a profile of the reference path: none
+    assert "- ur5 `dcmik-exact` (near and random): method=exact, restarts=3" in text
+    assert "- ur5 `dcmik-lm` (near): jacobian_every=6" in text
+    assert "| whole `IK.solve` | 20.0 |" in text and "| API: checks, settings lookup, `IKSolution` | 8.0 |" in text
+    assert "| buffer, struct, `SolveResult` | 7.0 |" in text and "| C solve | 4.5 |" in text
+
+
 def test_the_default_row_is_what_a_user_gets_without_asking() -> None:
     from dcmik_cli.solving.solvers.config import USER_LAZY_RESTARTS, USER_RESTARTS
 

@@ -144,12 +144,15 @@ def test_the_pool_starts_nearer_and_leaves_other_methods_alone(chain3: Arm) -> N
     np.testing.assert_array_equal(e0.q, e1.q)
 
 
-def test_the_apis_per_call_kernel_declines_a_start_pool_and_broyden_updates(chain3: Arm) -> None:
-    # the compiled loop (fast_exact.exact_solve) takes both; the API's one call per solve takes neither
+def test_the_apis_per_call_kernel_declines_a_start_pool_and_takes_broyden_updates(chain3: Arm) -> None:
+    # the compiled loop (fast_exact.exact_solve) takes both; the API's one call per solve no pool (the loop
+    # ranks it), Broyden updates yes (tests/test_api_fast.py holds its answers to the application layer's)
     from dcmik_cli.learning.model import ModelConfig, PoseModel
 
     model = PoseModel(ModelConfig(cell="dcm", blocks=2, cells=2, step_width=1))
-    for change in ({"start_pool": 64}, {"jacobian_every": 3}):
+    checks = (1.0, 1e3, 1.0, 0.0, 1e-6)
+    for change, taken in (({"start_pool": 64}, False), ({"jacobian_every": 3}, True)):
         config = SolveConfig(method="lm", **change)
         assert fast_exact.model_tensors(model, chain3.dof, config) is not None
-        assert fast_exact.MetresSolve.make(chain3, config, chain3.middle(), (1.0, 1e3, 1.0, 0.0, 1e-6), model) is None
+        made = fast_exact.MetresSolve.make(chain3, config, chain3.middle(), checks, model)
+        assert (made is not None) == taken, change

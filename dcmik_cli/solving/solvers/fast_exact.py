@@ -7,7 +7,7 @@ on the arm's kinematics (no plant), on the CPU, without traces, with compiled ki
 (:mod:`dcmik_cli.kernels.fastkin`). ``lm`` besides needs a gated model (``dcm``, ``lstm``) whose Jacobian the
 loop takes in forward mode, with feedback and one model step per measurement (``inner_steps = 1``),
 any ``jacobian_every`` and ``start_pool`` (the loop ranks the pool; the API's per-call path takes
-neither): the kernel runs that model's equations itself, row by row. Everything else, and
+no pool): the kernel runs that model's equations itself, row by row. Everything else, and
 ``DCMIK_FASTKIN=0``, takes the loop, which is the reference: tests/test_fastkin.py and
 tests/test_fast_lm.py hold the two to the same answers.
 
@@ -455,22 +455,22 @@ class _Layout:
             q, pose, trace = v[:a].reshape(N, d), v[a:b].reshape(N, 9), t[L:].reshape(L, N)
             xq, p9 = v[b + 2 * N : b + 9 * N].reshape(N, 7), v[b + 9 * N : self.o_n].reshape(N, 9)
         result = object.__new__(SolveResult)
-        result.__dict__.update(
-            q=q,
-            pose=pose,
-            pos_err=v[b : b + N],
-            rot_err=v[b + N : b + 2 * N],
-            iterations=n[:N],
-            converged=flags[:N],
-            mse_curve=t[:L],
-            trace_mse=trace,
-            trace_pos_err=None,
-            trace_rot_err=None,
-            trace_q=None,
-            seconds=time.perf_counter() - t0,
-            restart=n[N : 2 * N],
-            plant_queries=n[2 * N : 3 * N],
-            stalled=flags[N:],
-            out_of_moves=None,
-        )
+        result.__dict__ = {
+            "q": q,
+            "pose": pose,
+            "pos_err": v[b : b + N],
+            "rot_err": v[b + N : b + 2 * N],
+            "iterations": n[:N],
+            "converged": flags[:N],
+            "mse_curve": t[:L],
+            "trace_mse": trace,
+            "trace_pos_err": None,
+            "trace_rot_err": None,
+            "trace_q": None,
+            "seconds": time.perf_counter() - t0,
+            "restart": n[N : 2 * N],
+            "plant_queries": n[2 * N : 3 * N],
+            "stalled": flags[N:],
+            "out_of_moves": None,
+        }
         return result, xq, p9
