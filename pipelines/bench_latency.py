@@ -185,7 +185,8 @@ def call_profile(
     the per-call path's compiled call with its buffers and result (``fast_exact.MetresSolve``); the kernel
     alone (the :mod:`ctypes` call on a filled argument struct: the C solve); an empty ctypes call (the
     kernel's refusal of zero targets). Their differences are the API's checks and answer, the buffers and
-    result, the C solve. Then cProfile's functions with the most own time over the same calls."""
+    result, the C solve. Then cProfile's functions with the most own time over the same calls (the least
+    of ``reps`` rounds each)."""
     import cProfile
     import ctypes
     import io
@@ -228,15 +229,18 @@ def call_profile(
         "empty ctypes call": lambda i: plan._kernel(empty_ref),
     }
     us = {name: _per_call_us(fn, calls, reps) for name, fn in stages.items()}
-    pr = cProfile.Profile()
-    pr.enable()
-    for i in range(calls):
-        whole(i)
-    pr.disable()
-    stats = pstats.Stats(pr, stream=io.StringIO()).stats  # type: ignore[attr-defined]
-    own = sorted(stats.items(), key=lambda kv: -kv[1][2])[:top]
+    least: dict[Any, float] = {}  # each function's own time, the least of reps rounds (as the stages)
+    for _ in range(reps):
+        pr = cProfile.Profile()
+        pr.enable()
+        for i in range(calls):
+            whole(i)
+        pr.disable()
+        for k, v in pstats.Stats(pr, stream=io.StringIO()).stats.items():  # type: ignore[attr-defined]
+            least[k, v[1]] = min(least.get((k, v[1]), v[2]), v[2])
+    own = sorted(least.items(), key=lambda kv: -kv[1])[:top]
     functions = [
-        {"function": f"{Path(k[0]).name}:{k[2]}", "calls": v[1] / calls, "own_us": 1e6 * v[2] / calls} for k, v in own
+        {"function": f"{Path(k[0]).name}:{k[2]}", "calls": n / calls, "own_us": 1e6 * t / calls} for (k, n), t in own
     ]
     return {"kind": kind, "solver": f"dcmik-{config.method}", "stages_us": us, "cprofile": functions, "calls": calls}
 
