@@ -6,9 +6,16 @@ a shared host.
 Two kinds of start: ``near`` (a known solution moved by a small random offset, about what the previous
 cycle of a control loop hands over: a few iterations) and ``random`` (uniform within the limits).
 dcmik goes through :class:`dcmik_cli.application.api.IK` (``exact``, and ``lm`` with a learned model), with the
-bench's settings and its tolerances (``exact`` takes IK.solve's per-call path: one compiled call, the
-settings' fixed work done once per IK); roboticstoolbox and pinocchio as in :mod:`pipelines.bench_anchors`.
-Success is judged by the bench's one check (:func:`pipelines.bench_ik.evaluate`).
+bench's settings for one call per target (:func:`latency_solvers`: ``LATENCY_EXACT``, ``LATENCY_LM`` of
+:mod:`pipelines.bench_settings`, one per start kind where they differ) and its tolerances, passed as a caller
+writes them (the settings that differ from the defaults, the keywords made once); both take IK.solve's
+per-call path: one compiled call, the settings' fixed work done once per IK. Each row records its
+keywords, which the report prints. roboticstoolbox and pinocchio as in :mod:`pipelines.bench_anchors`.
+Success is judged by the bench's one check (:func:`pipelines.bench_ik.evaluate`). :func:`call_profile`
+takes one call apart for the report.
+
+``python -m pipelines.bench_latency [--profile] [--repeats N]`` runs these rows alone (a minute), in
+rounds, and prints their medians.
 """
 
 from __future__ import annotations
