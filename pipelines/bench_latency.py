@@ -162,13 +162,19 @@ def latency_rows(
 
 
 def latency_profiles(
-    arm_label: str, arm: Arm, dcmik: dict[str, tuple[SolveConfig | dict[str, SolveConfig], Any]], reps: int = 5
+    arm_label: str,
+    arm: Arm,
+    dcmik: dict[str, tuple[SolveConfig | dict[str, SolveConfig], Any]],
+    reps: int = 5,
+    kinds: tuple[str, ...] = ("near",),
 ) -> list[dict[str, Any]]:
-    """:func:`call_profile` of every dcmik latency row (near and random starts), for the report."""
+    """:func:`call_profile` of every dcmik latency row of the start ``kinds``, for the report: near a seed,
+    where the call's own work is most of it (from a random start the C solve is; there the stages, each a
+    difference of two loops over solves of uneven cost, are within its noise)."""
     return [
         {"arm": arm_label, **call_profile(arm, config_for(config, kind), model, kind, reps=reps)}
         for config, model in dcmik.values()
-        for kind in ("near", "random")
+        for kind in kinds
     ]
 
 
@@ -286,10 +292,11 @@ def latency_notes(rows: list[dict[str, Any]], profiles: list[dict[str, Any]]) ->
         return lines
     lines += [
         "",
-        "One call taken apart (`pipelines/bench_latency.py`'s `call_profile`): each stage alone in a tight "
-        "loop over the same targets, CPU µs per call, the least of 5 rounds of 100 calls, the stages told "
-        "apart by differences (so less than the table's calls, which meet the caches the other libraries' "
-        "turns left). Before and after the per-call path was trimmed: `reports/bench/studies/latency_profile.txt`.",
+        "One call near a seed taken apart (`pipelines/bench_latency.py`'s `call_profile`): each stage alone in "
+        "a tight loop over the same targets, CPU µs per call, the least of 5 rounds of 100 calls, the stages "
+        "told apart by differences (so less than the table's calls, which meet the caches the other libraries' "
+        "turns left; from a random start the C solve is most of a call). Before and after the per-call path "
+        "was trimmed: `reports/bench/studies/latency_profile.txt`.",
         "",
         *table,
         "",

@@ -53,8 +53,9 @@ if sys.argv[3] == "old":
 else:
     from MODULE import latency_solvers
     panda, ur5 = latency_solvers(PANDA_SETTINGS, model), latency_solvers(UR5_SETTINGS, None)
-out = latency_profiles("franka_panda", urdf_arm(PANDA_URDF, PANDA_EE), panda)
-out += latency_profiles("ur5", ur5_arm(), ur5)
+both = ("near", "random")
+out = latency_profiles("franka_panda", urdf_arm(PANDA_URDF, PANDA_EE), panda, kinds=both)
+out += latency_profiles("ur5", ur5_arm(), ur5, kinds=both)
 json.dump({"latency_profile": out}, open(sys.argv[2], "w"))
 """
 
