@@ -1197,7 +1197,7 @@ at::Tensor pose_to_xyzquat(const at::Tensor& pose_in, double scale, double half_
 // (units.poses_from_metres), solved (solve_targets), whole turns moved to the equivalent nearest the
 // start (kinematics.nearest_equivalent, where `turns`), the achieved poses made metres and quaternions
 // again (pose_to_xyzquat). `base` (R, dof), R = 1 or N. `checks` = [scale, max coordinate, reach (arm
-// lengths), start slack, half-turn w]; fparams and iparams as exact_solve's (iparams[10] lm's
+// lengths), start slack, half-turn w]; fparams and iparams as exact_solve's (lm's 11, the last its
 // jacobian_every). Writes float64 `fb` [q (N,
 // dof), pose (N, 9), pos_err (N), rot_err (N), xyzquat (N, 7), targets (N, 9)], int64 `nb` [iterations,
 // restart, queries, converged, stalled (N each)] and float64 `tb` [curve (tlen), trace (tlen, N)], tlen =
@@ -1249,7 +1249,7 @@ int64_t solve_metres(const NetSpec* net, const double* chain, int64_t dof, const
   for (int k = 0; k < 9; ++k) sw[k] = std::sqrt(weights[k]);
   Settings s{f[0], f[1], f[2], f[3], f[4], f[5] != 0.0, n[0] != 0, N, n[2], n[3], n[4], n[5], n[6], n[7],
              0, n[9], weights, sw.data(), gains, lo, hi, free};
-  s.jacobian_every = std::max<int64_t>(n[10], 1);  // lm: Broyden between fresh Jacobians, as make_settings
+  if (net) s.jacobian_every = std::max<int64_t>(n[10], 1);  // lm: Broyden between fresh ones, as make_settings
   if (tlen != s.T + 1 || tlen > s.pad_limit) return 2;
   const Out o = layout(fb, nb, N, dof);
   const auto curves = solve_targets(s, chain, dof, targets, b, R, o, net);
