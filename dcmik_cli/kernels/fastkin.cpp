@@ -1094,7 +1094,8 @@ Settings plain_settings(const double* f, const int64_t* n, int64_t N, int64_t fi
 // (units.poses_from_metres), solved (solve_targets), whole turns moved to the equivalent nearest the
 // start (kinematics.nearest_equivalent, where `turns`), the achieved poses made metres and quaternions
 // again (pose_to_xyzquat). `base` (R, dof), R = 1 or N. `checks` = [scale, max coordinate, reach (arm
-// lengths), start slack, half-turn w]; fparams and iparams as exact_solve's. Writes float64 `fb` [q (N,
+// lengths), start slack, half-turn w]; fparams and iparams as exact_solve's (lm's 11, the last its
+// jacobian_every). Writes float64 `fb` [q (N,
 // dof), pose (N, 9), pos_err (N), rot_err (N), xyzquat (N, 7), targets (N, 9)], int64 `nb` [iterations,
 // restart, queries, converged, stalled (N each)] and float64 `tb` [curve (tlen), trace (tlen, N)], tlen =
 // iterations + 1 (at most pad_limit). Returns 0; 1 where the reference path would refuse or warn (a
