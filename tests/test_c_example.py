@@ -21,7 +21,8 @@ from cli_run import ROOT, dcmik_in_process
 from kernels import need
 
 from dcmik_cli.application.api import IK
-from dcmik_cli.application.exported_solve import lm_config, solve_checks, solve_group
+from dcmik_cli.application.exported_solve import lm_config, solve_group
+from dcmik_cli.application.percall import kernel_checks
 from dcmik_cli.geometry.arms import urdf_arm
 from dcmik_cli.geometry.units import pose9_to_metres
 from dcmik_cli.kernels import fastkin
@@ -151,7 +152,7 @@ def test_the_c_api_takes_a_start_and_a_float64_model(example: Path, exported: di
         assert handle, err
         try:
             config = lm_config(arm)
-            ext = fast_exact.MetresSolve.make(arm, config, default_start(arm), solve_checks(arm), m)
+            ext = fast_exact.MetresSolve.make(arm, config, default_start(arm), kernel_checks(arm), m)
             assert ext is not None
             poses = _poses(arm, 3, seed=9)
             starts = arm.sample_joints(3, np.random.default_rng(10))

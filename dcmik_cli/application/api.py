@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import sys
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -66,8 +67,13 @@ DEFAULT_THREADS = 1  # torch's CPU threads an IK sets (the command line's --thre
 MAX_THREADS = 1024  # the bound of the command line's --threads
 FAST_ROWS = 64  # poses per call that take the per-call path (more: the batch path, whose overhead is theirs to share)
 _PLANS = 32  # settings kept per IK: a control loop uses one or two
-# whether a process group is joined, looked up once (distributed.world_size() per call costs a microsecond)
-_joined = torch.distributed.is_initialized if torch.distributed.is_available() else None
+
+
+def _joined() -> bool:
+    """Whether a process group is joined (distributed.world_size() per call costs a microsecond); never
+    without torch loaded, and asking imports nothing (an exported model's calls run without torch)."""
+    t = sys.modules.get("torch")
+    return t is not None and t.distributed.is_available() and t.distributed.is_initialized()
 
 
 @dataclass(frozen=True)
@@ -352,7 +358,7 @@ class IK:
         only = shape[1] == 3 if position_only is None else bool(position_only)
         if start is not None and (q0 is None or not 1 <= q0.ndim <= 2 or q0.shape[-1] != self.arm.dof):
             return None
-        if (not only and shape[1] == 3) or (_joined is not None and _joined() and distributed.world_size() > 1):
+        if (not only and shape[1] == 3) or (_joined() and distributed.world_size() > 1):
             return None
         # with the values' types: 1 and 1.0 (or True) hash alike, and SolveConfig refuses a float seed; the
         # options in the order given (another order: another entry for the same settings)

@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from dcmik_cli.application.percall import kernel_checks
 from dcmik_cli.application.service import finish_config
 from dcmik_cli.learning.exported import SOLVE_PREFIX
 from dcmik_cli.solving.solvers import SolveConfig
@@ -36,18 +37,6 @@ def lm_config(arm: Any) -> SolveConfig:
     }
     config = SolveConfig(**{**given, "method": "lm"})
     return finish_config(config, arm, np.array([False]))
-
-
-def solve_checks(arm: Any) -> tuple[float, ...]:
-    """``[scale, max coordinate, reach (arm lengths), start slack, half-turn w]``: what the kernel checks
-    before it solves (as :func:`~dcmik_cli.application.percall.fast_solver` gives them)."""
-    from dcmik_cli.geometry.units import HALF_TURN_W
-    from dcmik_cli.limits import MAX_COORDINATE
-    from dcmik_cli.solving.solutions import START_SLACK
-
-    tool = getattr(arm, "tool", None)  # as check_reach: a tool frame reaches its offset farther
-    reach = 1.0 + (float(np.linalg.norm(tool.xyz)) / arm.scale if tool is not None else 0.0)
-    return (float(arm.scale), MAX_COORDINATE, reach, START_SLACK, HALF_TURN_W)
 
 
 def unsolvable(arm: Any, model: Any, config: SolveConfig) -> str | None:
@@ -94,7 +83,7 @@ def solve_group(arm: Any, model: Any) -> tuple[dict[str, np.ndarray], dict[str, 
         "lower": lo,
         "upper": hi,
         "full_turn": np.asarray(full_turn_joints(arm), dtype=np.uint8),
-        "checks": np.asarray(solve_checks(arm), dtype=np.float64),
+        "checks": np.asarray(kernel_checks(arm), dtype=np.float64),
         "dims": np.array([c.blocks, c.cells, c.step_width, net[0].dtype.itemsize == 4], dtype=np.int64),
         "start": np.asarray(default_start(arm), dtype=np.float64),
         "free": free.astype(np.uint8),

@@ -18,6 +18,18 @@ from dcmik_cli.learning.exported_net import ExportedNet
 from dcmik_cli.solving.solvers import SolveConfig
 
 
+def kernel_checks(arm: Any) -> tuple[float, ...]:
+    """The metres kernels' ``checks`` of ``arm`` (:class:`~dcmik_cli.solving.solvers.fast_exact.MetresSolve`):
+    ``[scale, max coordinate, reach (arm lengths), start slack, half-turn w]``, the reference path's refusals."""
+    from dcmik_cli.geometry.units import HALF_TURN_W
+    from dcmik_cli.limits import MAX_COORDINATE
+    from dcmik_cli.solving.solutions import START_SLACK
+
+    tool = getattr(arm, "tool", None)  # as check_reach: a tool frame reaches its offset farther
+    reach = 1.0 + (float(np.linalg.norm(tool.xyz)) / arm.scale if tool is not None else 0.0)
+    return (float(arm.scale), MAX_COORDINATE, reach, START_SLACK, HALF_TURN_W)
+
+
 def fast_solver(
     rig: Rig,
     config: SolveConfig,
@@ -34,9 +46,7 @@ def fast_solver(
     give but the reach (which the kernel tests); ``None`` otherwise, and where :func:`run_solve` would
     refuse the settings (it then says why); ``tolerance`` is ``(pos_tol, pos_tol_m)`` as a
     :class:`SolveRequest` takes them. Its callers check per call that they run in one process."""
-    from dcmik_cli.geometry.units import HALF_TURN_W
-    from dcmik_cli.limits import MAX_COORDINATE, check_memory
-    from dcmik_cli.solving.solutions import START_SLACK
+    from dcmik_cli.limits import check_memory
     from dcmik_cli.solving.solvers import fast_exact
     from dcmik_cli.solving.solvers.config import check_lock
     from dcmik_cli.solving.solvers.engines import choose
@@ -62,9 +72,7 @@ def fast_solver(
         return None
     if model_warning(rig, config, judged_on):
         return None
-    tool = getattr(arm, "tool", None)  # as check_reach: a tool frame reaches its offset farther
-    reach = 1.0 + (float(np.linalg.norm(tool.xyz)) / arm.scale if tool is not None else 0.0)
-    checks = (float(arm.scale), MAX_COORDINATE, reach, START_SLACK, HALF_TURN_W)
+    checks = kernel_checks(arm)
     if exported:
         from dcmik_cli.solving.solvers.plain import PlainMetresSolve
 

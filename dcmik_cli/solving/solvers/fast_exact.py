@@ -364,18 +364,18 @@ class MetresSolve:
     def __init__(
         self, arm: Any, config: SolveConfig, base: np.ndarray, checks: tuple[float, ...], kernel: Any, model: Any = None
     ) -> None:
-        free, weights, gains, fparams, iparams = _settings(arm, config)
-        lower, upper = _limits(arm)
+        free, weights, gains, fparams, iparams = _settings_arrays(arm, config)
+        lower, upper = _limits_array(arm)
         self.arm, self.config, self.dof = arm, config, arm.dof
         self.base = np.ascontiguousarray(np.asarray(base, dtype=np.float64).reshape(1, arm.dof))
         self.length = config.iterations + 1  # the curves' length (make: at most PAD_LIMIT)
-        self._keep = [  # the fixed arrays, alive as long as their addresses are used
-            np.ascontiguousarray(t.numpy() if isinstance(t, torch.Tensor) else t)
-            for t in (
-                fastkin.chain_tensor(arm),
+        self._keep = [  # the fixed arrays (numpy: no torch needed), alive as long as their addresses are used
+            np.ascontiguousarray(a)
+            for a in (
+                fastkin.chain_array(arm),
                 lower,
                 upper,
-                free.numpy(),
+                free,
                 weights,
                 gains,
                 fparams,
@@ -393,16 +393,20 @@ class MetresSolve:
             tlen=self.length,
         )  # fmt: skip
         if config.method == "lm":  # dcmik_lm_solve_metres: the model's 13 arrays and [B, C, w, float32]
-            net = model_tensors(model, arm.dof, config)
-            assert net is not None
-            arrays = [np.ascontiguousarray(t.numpy()) for t in net]
+            arrays, self._dims = self._model_arrays(model, config)
             self._keep += arrays
             self._net = (ctypes.c_void_p * 13)(*[a.ctypes.data if a.size else None for a in arrays])
-            c = model.config
-            self._dims = np.array([c.blocks, c.cells, c.step_width, net[0].dtype == torch.float32], dtype=np.int64)
             self._args.net, self._args.dims = ctypes.addressof(self._net), self._dims.ctypes.data
         self._spare: list[Any] = []
         self._layouts: dict[tuple[int, int, int], tuple[Any, int, int, int, int]] = {}
+
+    def _model_arrays(self, model: Any, config: SolveConfig) -> tuple[list[np.ndarray], np.ndarray]:
+        """lm's model for the kernel: its 13 arrays (:func:`model_tensors`, C-contiguous) and ``[B, C, w, float32]``."""
+        net = model_tensors(model, self.dof, config)
+        assert net is not None
+        c = model.config
+        dims = np.array([c.blocks, c.cells, c.step_width, net[0].dtype == torch.float32], dtype=np.int64)
+        return [np.ascontiguousarray(t.numpy()) for t in net], dims
 
     @classmethod
     def make(

@@ -75,32 +75,9 @@ class PlainMetresSolve(fast_exact.MetresSolve):
     arrays), the plain library's ``dcmik_lm_solve_metres`` (or ``dcmik_exact_solve_metres``); a call is the
     parent's, torch never imported."""
 
-    def __init__(
-        self, arm: Any, config: SolveConfig, base: np.ndarray, checks: tuple[float, ...], kernel: Any, model: Any = None
-    ) -> None:
-        import ctypes
-
-        from dcmik_cli.geometry.kinematics import full_turn_joints
-        from dcmik_cli.kernels import fastkin
-
-        free, weights, gains, fparams, iparams = fast_exact._settings_arrays(arm, config)
-        lower, upper = fast_exact._limits_array(arm)
-        self.arm, self.config, self.dof = arm, config, arm.dof
-        self.base = np.ascontiguousarray(np.asarray(base, dtype=np.float64).reshape(1, arm.dof))
-        self.length = config.iterations + 1
-        fixed = (fastkin.chain_array(arm), lower, upper, free, weights, gains, fparams, iparams)
-        self._keep = [np.ascontiguousarray(a) for a in fixed]
-        self._keep += [np.asarray(full_turn_joints(arm), dtype=np.bool_), np.asarray(checks, dtype=np.float64)]
-        chain, lo, hi, fr, w, g, fp, ip, turns, ch = (a.ctypes.data for a in self._keep)
-        self._kernel = fastkin.bind_solve(kernel)
-        self._args = fastkin.SolveArgs(
-            chain=chain, dof=arm.dof, lo=lo, hi=hi, free=fr, weights=w, gains=g, f=fp, n=ip, turns=turns, c=ch
-        )
-        if config.method == "lm":  # the exported model's arrays, as MetresSolve passes the torch model's
-            self._keep += list(model.net)
-            self._net = (ctypes.c_void_p * 13)(*[a.ctypes.data if a.size else None for a in model.net])
-            self._dims = model.dims
-            self._args.net, self._args.dims = ctypes.addressof(self._net), self._dims.ctypes.data
+    def _model_arrays(self, model: Any, config: SolveConfig) -> tuple[list[np.ndarray], np.ndarray]:
+        """The exported model's 13 arrays and dims, as the parent passes the torch model's."""
+        return list(model.net), model.dims
 
     @classmethod
     def make(
@@ -116,6 +93,6 @@ class PlainMetresSolve(fast_exact.MetresSolve):
         kernel = getattr(lib, name, None) if lib is not None else None
         if kernel is None or config.iterations + 1 > PAD_LIMIT:
             return None
-        if config.method == "lm" and (config.jacobian_every != 1 or config.start_pool):  # as MetresSolve.make
+        if config.method == "lm" and config.start_pool:  # as MetresSolve.make
             return None
         return cls(arm, config, base, checks, kernel, model)
