@@ -40,8 +40,11 @@ typedef struct dcmik_model dcmik_model;
 
 /* Opens the .safetensors file at `path` and reads its `solve.*` group. Returns the model, or NULL with a
  * one-line reason in `err` (at most `errlen` bytes with its terminating 0; `err` may be NULL): the file is
- * unreadable or not a safetensors file, a tensor's dtype, shape or byte range is wrong, or the file has no
- * `solve.*` group (a model the C solve cannot run: its header's metadata says why). */
+ * unreadable or not a regular file, not a safetensors file (a bounded JSON header: depth 64, a million
+ * values, no key twice), a tensor's dtype, shape or byte range is wrong (the tensors back to back), the
+ * group is not the file's own model (its sizes, settings or arrays out of range, its arrays not the file's
+ * weights), or the file has no `solve.*` group (a model the C solve cannot run: its header's metadata says
+ * why). Never blocks on a FIFO; reads nothing outside the file. */
 dcmik_model* dcmik_model_open(const char* path, char* err, size_t errlen);
 
 /* The number of joint values of the model's arm (the length of `start` and `q_out`); -1 for NULL. */

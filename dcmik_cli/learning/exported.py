@@ -40,6 +40,7 @@ from dcmik_cli.learning.exported_net import (  # the file's layout, one place (t
     PREFIX,
     SOLVE_PREFIX,
     is_safetensors,
+    loads,
 )
 from dcmik_cli.limits import check_memory
 
@@ -109,9 +110,9 @@ def read_exported_dict(path: str | os.PathLike[str]) -> dict[str, Any]:
     if METADATA_KEY not in meta:
         raise DcmikError(f"{path} is a safetensors file but not a dcmik model (no {METADATA_KEY!r} metadata)")
     try:
-        d = json.loads(meta[METADATA_KEY])
-    except json.JSONDecodeError as exc:
-        raise DcmikError(f"{path}: its dcmik metadata is not JSON ({exc.msg})") from None
+        d = loads(meta[METADATA_KEY])
+    except ValueError as exc:
+        raise DcmikError(f"{path}: its dcmik metadata is not JSON ({str(exc)[:80]})") from None
     if not isinstance(d, dict):
         raise DcmikError(f"{path}: its dcmik metadata is not a JSON object")
     stray = sorted(k for k in names if not k.startswith((PREFIX, SOLVE_PREFIX)))

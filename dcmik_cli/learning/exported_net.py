@@ -23,6 +23,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import stat
 import struct
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -51,14 +52,36 @@ FORWARD_MODE_LIMIT = 18  # recurrent/base.py's forward_mode_limit with the compi
 GATED = {"dcm": True, "lstm": False}  # the kernel's cells: the DCM has gate-to-gate weights (v), the LSTM none
 
 
+def _distinct(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    """A JSON object of distinct keys (``json``'s hook; the C reader refuses a key twice too): a file whose
+    readers could take different tensors of one name is refused."""
+    d = dict(pairs)
+    if len(d) != len(pairs):
+        seen: set[str] = set()
+        twice = next(k for k, _ in pairs if k in seen or seen.add(k))
+        raise ValueError(f"the key {twice[:60]!r} twice in one object")
+    return d
+
+
+def loads(text: str | bytes) -> Any:
+    """``json.loads`` of a file's JSON with distinct keys; ``ValueError`` (one line) on anything else, a
+    nesting too deep for Python's parser (its ``RecursionError``) included."""
+    try:
+        return json.loads(text, object_pairs_hook=_distinct)
+    except RecursionError:
+        raise ValueError("it is nested too deeply") from None
+
+
 class TorchOnlyError(Exception):
     """The file is readable only by the torch reader (a dtype numpy lacks)."""
 
 
 def is_safetensors(path: str | os.PathLike[str]) -> bool:
     """Whether ``path`` starts as a safetensors file does: an 8-byte little-endian header length that
-    fits the file, then a JSON object."""
+    fits the file, then a JSON object. Only a regular file is opened: a FIFO would block the open."""
     try:
+        if not stat.S_ISREG(os.stat(path).st_mode):
+            return False
         with open(path, "rb") as f:
             head = f.read(9)
             size = os.fstat(f.fileno()).st_size
@@ -101,8 +124,8 @@ def read_safetensors(path: str | os.PathLike[str]) -> tuple[dict[str, str], dict
     (n,) = struct.unpack("<Q", raw[:8])
     bad = f"{path} is not a readable safetensors file"
     try:
-        header = json.loads(raw[8 : 8 + n].decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        header = loads(raw[8 : 8 + n].decode("utf-8"))
+    except ValueError as exc:  # UnicodeDecodeError and JSONDecodeError too
         raise DcmikError(f"{bad}: its header is not JSON ({str(exc)[:80]})") from None
     if not isinstance(header, dict):
         raise DcmikError(f"{bad}: its header is not a JSON object")
@@ -198,8 +221,8 @@ def exported_net(path: str | os.PathLike[str], device: Any = "cpu") -> ExportedN
     except TorchOnlyError:
         return None
     try:
-        d = json.loads(meta.get(METADATA_KEY, ""))
-    except json.JSONDecodeError:
+        d = loads(meta.get(METADATA_KEY, ""))
+    except ValueError:  # the torch path says what is wrong with it
         return None
     if not isinstance(d, dict) or d.get("kind") != KIND or d.get("format") != FORMAT_VERSION:
         return None
