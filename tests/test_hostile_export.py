@@ -182,6 +182,9 @@ def test_the_python_reader_refuses_a_key_twice_and_a_deep_header(export: Path, t
         with pytest.raises(DcmikError) as caught:
             IK.from_model(path)  # was a RecursionError's traceback for the deep ones
         assert words in str(caught.value) and "\n" not in str(caught.value)
+        # the torch path (dcmik info, export, train --init-from) refuses them alike: it took the key twice
+        with pytest.raises(DcmikError, match=words):
+            load_checkpoint(path)
 
 
 def test_the_cli_says_one_line_for_a_deep_header(export: Path, tmp_path: Path, capsys) -> None:
@@ -219,3 +222,19 @@ def test_the_c_reader_refuses_a_group_that_is_not_the_files_own_model(export: Pa
     )
     handle, err = _open(wide)
     assert handle and err == ""
+
+
+def test_a_checkpoint_renamed_safetensors_is_read_by_its_contents(export: Path, tmp_path: Path) -> None:
+    """torch.load hands a path ending in .safetensors to the safetensors reader: a .pt so named was refused
+    ("header too large"); an export named .pt was always read as one."""
+    import shutil
+
+    pt = export.with_suffix(".pt")
+    renamed, st_as_pt = tmp_path / "model.safetensors", tmp_path / "export.pt"
+    shutil.copyfile(pt, renamed)
+    shutil.copyfile(export, st_as_pt)
+    pose = [0.3, 0.1, 0.4, 0.0, 0.0, 0.0, 1.0]
+    ref = IK.from_model(pt).solve(pose, method="lm")
+    for path in (renamed, st_as_pt):
+        got = IK.from_model(path).solve(pose, method="lm")
+        np.testing.assert_array_equal(got.q, ref.q)

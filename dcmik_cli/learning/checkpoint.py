@@ -174,9 +174,11 @@ def _read_pt(p: Path) -> Any:
         raise DcmikError(f"refusing to load {p}: it is not a checkpoint (not a torch.save zip archive)")
     check_memory(2 * p.stat().st_size, f"checkpoint {p}")
     try:
-        with warnings.catch_warnings():
+        # an open file, not the path: torch.load hands a path ending in .safetensors to the safetensors
+        # reader, so a .pt renamed so was refused ("header too large"); the contents decide here
+        with warnings.catch_warnings(), open(p, "rb") as f:
             warnings.simplefilter("ignore")
-            return torch.load(p, map_location="cpu", weights_only=True)
+            return torch.load(f, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
         raise DcmikError(
             f"refusing to load {p}: it is not a plain-data dcmik checkpoint ({_refusal_reason(exc)})"

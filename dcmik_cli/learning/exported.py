@@ -39,8 +39,10 @@ from dcmik_cli.learning.exported_net import (  # the file's layout, one place (t
     METADATA_KEY,
     PREFIX,
     SOLVE_PREFIX,
+    TorchOnlyError,
     is_safetensors,
     loads,
+    read_safetensors,
 )
 from dcmik_cli.limits import check_memory
 
@@ -99,6 +101,8 @@ def read_exported_dict(path: str | os.PathLike[str]) -> dict[str, Any]:
 
     if not is_safetensors(path):
         raise DcmikError(f"{path} is not a safetensors file")
+    with contextlib.suppress(TorchOnlyError):  # the torch-free reader's checks first (a key twice, ...):
+        read_safetensors(path)  # every --model reader refuses the same files, whichever reads them
     check_memory(2 * Path(path).stat().st_size, f"model {path}")
     try:
         with safe_open(str(path), framework="pt") as f:
