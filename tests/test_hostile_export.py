@@ -238,3 +238,28 @@ def test_a_checkpoint_renamed_safetensors_is_read_by_its_contents(export: Path, 
     for path in (renamed, st_as_pt):
         got = IK.from_model(path).solve(pose, method="lm")
         np.testing.assert_array_equal(got.q, ref.q)
+
+
+@pytest.mark.parametrize("suffix", [".safetensors", ".onnx"])
+def test_an_export_the_folder_refuses_is_one_line(
+    export: Path, suffix: str, tmp_path: Path, capsys, monkeypatch
+) -> None:
+    """A folder that check_output allows but that refuses the file (/proc for root; a full disk) was an
+    OSError's traceback."""
+    pt = export.with_suffix(".pt")
+    if suffix == ".onnx":
+        pytest.importorskip("onnx")
+    if Path("/proc").is_dir():
+        code, _, err = dcmik_in_process(capsys, "export", "--model", str(pt), "--out", f"/proc/m{suffix}")
+        assert code == 2 and len(err.strip().splitlines()) == 1 and "--out /proc/m" in err, err
+    if suffix == ".safetensors":
+        import safetensors.torch
+
+        def full(*_args: object, **_kwargs: object) -> None:
+            raise OSError(28, "No space left on device")
+
+        monkeypatch.setattr(safetensors.torch, "save_file", full)
+        out = tmp_path / "m.safetensors"
+        code, _, err = dcmik_in_process(capsys, "export", "--model", str(pt), "--out", str(out))
+        assert code == 2 and err.strip().endswith(f"cannot write --out {out}: No space left on device"), err
+        assert not out.exists() and not list(tmp_path.iterdir())  # no temporary left behind

@@ -42,15 +42,17 @@ def export(
         raise DcmikError(f"--out {out}: give a file ending in {' or '.join(FORMATS)}")
     check_output(out, "--out", {"--model": model})
     t0 = time.perf_counter()
-    if suffix == ".safetensors":
-        from dcmik_cli.application.exported_solve import solve_group
+    checkpoint = load_checkpoint(model)
+    try:  # the folder can refuse what check_output allowed (/proc, a full disk, a folder removed meanwhile)
+        if suffix == ".safetensors":
+            from dcmik_cli.application.exported_solve import solve_group
 
-        checkpoint = load_checkpoint(model)  # the C solve's tensors, where it can run this model
-        group = solve_group(checkpoint.arm, checkpoint.model)
-        write_safetensors(read_checkpoint_dict(model), model, out, group)
-    else:
-        checkpoint = load_checkpoint(model)
-        write_onnx(checkpoint.model, checkpoint.arm, out, provenance(model))
+            group = solve_group(checkpoint.arm, checkpoint.model)  # the C solve's tensors, where it can run it
+            write_safetensors(read_checkpoint_dict(model), model, out, group)
+        else:
+            write_onnx(checkpoint.model, checkpoint.arm, out, provenance(model))
+    except OSError as exc:
+        raise DcmikError(f"cannot write --out {out}: {exc.strerror or exc}") from None
     rows = [("model", str(model)), ("format", suffix[1:]), ("bytes", f"{out.stat().st_size:,}")]
     if suffix == ".safetensors":  # whether a C program can solve with it (kernels/dcmik.h), or why not
         rows.append(("C solve", "yes (solve.* tensors)" if group[1]["c_solve"] else f"no: {group[1]['reason']}"))
