@@ -263,3 +263,16 @@ def test_an_export_the_folder_refuses_is_one_line(
         code, _, err = dcmik_in_process(capsys, "export", "--model", str(pt), "--out", str(out))
         assert code == 2 and err.strip().endswith(f"cannot write --out {out}: No space left on device"), err
         assert not out.exists() and not list(tmp_path.iterdir())  # no temporary left behind
+
+
+def test_an_export_is_as_readable_as_any_new_file(export: Path, tmp_path: Path) -> None:
+    """safetensors' save_file made the file 0600: a controller running as another user could not open it.
+    The export's mode is the umask's, as the .pt's and the .onnx's are."""
+    pt = export.with_suffix(".pt")
+    old = os.umask(0o022)
+    try:
+        out = tmp_path / "m.safetensors"
+        write_safetensors(read_checkpoint_dict(pt), pt, out)
+        assert out.stat().st_mode & 0o777 == 0o644
+    finally:
+        os.umask(old)

@@ -91,7 +91,9 @@ def write_safetensors(
         tensors.update({k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in arrays.items()})
         meta[SOLVE_METADATA_KEY] = json.dumps(c_solve)
     with atomic_path(out) as tmp:
+        mode = os.stat(tmp).st_mode & 0o777  # the umask's, as any new file: save_file makes it 0600
         save_file(tensors, str(tmp), metadata=meta)
+        os.chmod(tmp, mode)
 
 
 def read_exported_dict(path: str | os.PathLike[str]) -> dict[str, Any]:
