@@ -39,7 +39,10 @@ from dcmik_cli.learning.exported_net import (  # the file's layout, one place (t
     METADATA_KEY,
     PREFIX,
     SOLVE_PREFIX,
+    TorchOnlyError,
     is_safetensors,
+    loads,
+    read_safetensors,
 )
 from dcmik_cli.limits import check_memory
 
@@ -88,7 +91,9 @@ def write_safetensors(
         tensors.update({k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in arrays.items()})
         meta[SOLVE_METADATA_KEY] = json.dumps(c_solve)
     with atomic_path(out) as tmp:
+        mode = os.stat(tmp).st_mode & 0o777  # the umask's, as any new file: save_file makes it 0600
         save_file(tensors, str(tmp), metadata=meta)
+        os.chmod(tmp, mode)
 
 
 def read_exported_dict(path: str | os.PathLike[str]) -> dict[str, Any]:
@@ -98,6 +103,8 @@ def read_exported_dict(path: str | os.PathLike[str]) -> dict[str, Any]:
 
     if not is_safetensors(path):
         raise DcmikError(f"{path} is not a safetensors file")
+    with contextlib.suppress(TorchOnlyError):  # the torch-free reader's checks first (a key twice, ...):
+        read_safetensors(path)  # every --model reader refuses the same files, whichever reads them
     check_memory(2 * Path(path).stat().st_size, f"model {path}")
     try:
         with safe_open(str(path), framework="pt") as f:
@@ -109,9 +116,9 @@ def read_exported_dict(path: str | os.PathLike[str]) -> dict[str, Any]:
     if METADATA_KEY not in meta:
         raise DcmikError(f"{path} is a safetensors file but not a dcmik model (no {METADATA_KEY!r} metadata)")
     try:
-        d = json.loads(meta[METADATA_KEY])
-    except json.JSONDecodeError as exc:
-        raise DcmikError(f"{path}: its dcmik metadata is not JSON ({exc.msg})") from None
+        d = loads(meta[METADATA_KEY])
+    except ValueError as exc:
+        raise DcmikError(f"{path}: its dcmik metadata is not JSON ({str(exc)[:80]})") from None
     if not isinstance(d, dict):
         raise DcmikError(f"{path}: its dcmik metadata is not a JSON object")
     stray = sorted(k for k in names if not k.startswith((PREFIX, SOLVE_PREFIX)))
