@@ -59,3 +59,19 @@ def test_solve_refuses_bad_poses_and_starts() -> None:
             ik.solve(poses, iterations=3)
     with pytest.raises(DcmikError, match="start"):
         ik.solve([0.3, 0.2, 0.1], iterations=3, start=[float("nan")] * 6)
+
+
+def test_a_start_of_other_rows_than_poses_is_refused_not_cut() -> None:
+    """Starts of 2 rows for 1 or 3 poses: refused as a start file of those rows is (never a row silently
+    dropped), on the per-call path (few poses, exact) and on the reference path (``fd``); one row, or one
+    per pose, are taken."""
+    ik = IK.from_urdf("franka_panda/panda.urdf", ee_link="panda_hand")
+    q = np.tile(ik.arm.sample_joints(1, np.random.default_rng(0)), (3, 1))
+    xyz, quat = ik.fk(q)
+    poses = np.concatenate([xyz, quat], axis=1)
+    for method in ("exact", "fd"):
+        for chosen in (poses[0], poses):
+            with pytest.raises(DcmikError, match=r"start.*2 rows; give one per target"):
+                ik.solve(chosen, method=method, iterations=3, start=q[:2])
+    assert ik.solve(poses[:2], method="exact", iterations=3, start=q[:1]).q.shape == (2, 7)
+    assert ik.solve(poses[:2], method="exact", iterations=3, start=q[:2]).q.shape == (2, 7)

@@ -358,6 +358,8 @@ class IK:
         only = shape[1] == 3 if position_only is None else bool(position_only)
         if start is not None and (q0 is None or not 1 <= q0.ndim <= 2 or q0.shape[-1] != self.arm.dof):
             return None
+        if q0 is not None and q0.ndim == 2 and len(q0) not in (1, shape[0]):  # the reference path refuses it
+            return None
         if (not only and shape[1] == 3) or (_joined() and distributed.world_size() > 1):
             return None
         # with the values' types: 1 and 1.0 (or True) hash alike, and SolveConfig refuses a float seed; the

@@ -510,6 +510,8 @@ def read_start_joints(start: PathLike | np.ndarray | None, arm: Arm, rows: int) 
     from dcmik_cli.solving.solutions import check_start
 
     q = np.asarray(start, dtype=np.float64)
+    if q.ndim == 2 and len(q) not in (1, rows):  # as a start file's rows: never a row silently dropped
+        raise DcmikError(f"{ref('start')} has {len(q)} rows; give one per target ({rows}) or a single row")
     check_start(arm, q[None] if q.ndim == 1 else q)  # a start in degrees: refused, not clamped
     return q
 
