@@ -76,9 +76,11 @@ typedef struct DcmikSolveArgs {
   const bool* free;      /* (dof,) false: the joint keeps its start value */
   const double* weights; /* (9,) the error rows' weights */
   const double* gains;   /* (9,) feedback gains */
-  const double* f;       /* (6,) fparams: damping, pos_tol, rot_tol, stall gain, stall rel, position_only */
+  const double* f;       /* (6,) fparams: damping, pos_tol, rot_tol, stall gain, stall rel, position_only;
+                            gradient (9,): then eta, momentum, step_cap (damping: the metric's epsilon) */
   const int64_t* n;      /* (11,) iparams: lazy, -, starts, iterations, patience, stall_after, seed, stream, -,
-                            pad_limit, jacobian_every (lm) */
+                            pad_limit, jacobian_every (lm); gradient (14,): then metric_every, feedback (1),
+                            inner_steps (1) */
   const bool* turns;     /* (dof,) whole turns moved to the equivalent nearest the start (metres solves) */
   const double* c;       /* (5,) checks: scale, max coordinate, reach (arm lengths), start slack, half-turn w */
   int64_t first;         /* the first target's index (its random stream; nine-vector solves) */
@@ -98,6 +100,10 @@ int64_t dcmik_exact_solve_metres(const DcmikSolveArgs* a);
 int64_t dcmik_exact_solve_nine(const DcmikSolveArgs* a);
 int64_t dcmik_lm_solve_metres(const DcmikSolveArgs* a);
 int64_t dcmik_lm_solve_nine(const DcmikSolveArgs* a);
+/* dcmik_lm_solve_nine's arguments and outputs with the gradient method's step (solvers/gradient.py: the
+ * model's Jacobian-transpose gradient of the metric loss, momentum, the step cap, feedback); only with
+ * feedback and one inner step (n[12] = n[13] = 1; 2 otherwise) */
+int64_t dcmik_gradient_solve_nine(const DcmikSolveArgs* a);
 
 /* pose (B, 9) and, where J is not NULL, the geometric Jacobian J (B, 9, dof) of q (B, dof) */
 void dcmik_fk_jac(const double* chain, int64_t dof, const double* q, int64_t B, double* pose, double* J);

@@ -255,6 +255,12 @@ struct Settings {
   int64_t jacobian_every = 1;
   const double* pool = nullptr;
   int64_t keep = 0, pool_offset = 0;
+  // gradient (solvers/gradient.py with feedback and one inner step): the step η, the momentum μ, the cap
+  // on a joint's move (a share of its range), the metric's refresh period (0: the plain loss, taken at the
+  // start) and its ε (`damping`)
+  bool gradient = false;
+  double eta = 0.0, momentum = 0.0, step_cap = 0.0;
+  int64_t metric_every = 0;
 };
 
 constexpr double LAMBDA_MIN = 1e-9, LAMBDA_MAX = 1e6, LAMBDA_DOWN = 1.0 / 3.0, LAMBDA_UP = 10.0;
@@ -681,6 +687,88 @@ std::unique_ptr<Linearisation> make_net(const NetSpec* net, int64_t dof) {
   return std::make_unique<GatedNet<double>>(*net, dof);
 }
 
+// Eigenpairs of a symmetric n x n matrix A (row-major, overwritten) by cyclic Jacobi rotations: the
+// eigenvalues in lam, eigenvector i in column i of V (row-major), unsorted. For the 9 x 9 metric: accurate
+// to a few ulps of the largest eigenvalue, as LAPACK's (torch.linalg.eigh)
+void jacobi_eigen(double* A, int n, double* lam, double* V) {
+  for (int i = 0; i < n; ++i)
+    for (int j = 0; j < n; ++j) V[i * n + j] = i == j ? 1.0 : 0.0;
+  for (int sweep = 0; sweep < 100; ++sweep) {
+    double off = 0.0, diag = 0.0;
+    for (int i = 0; i < n; ++i) {
+      diag += A[i * n + i] * A[i * n + i];
+      for (int j = i + 1; j < n; ++j) off += A[i * n + j] * A[i * n + j];
+    }
+    if (off <= 1e-36 * diag || off == 0.0) break;
+    for (int p = 0; p < n - 1; ++p)
+      for (int q = p + 1; q < n; ++q) {
+        const double apq = A[p * n + q];
+        if (apq == 0.0) continue;
+        const double theta = (A[q * n + q] - A[p * n + p]) / (2.0 * apq);
+        const double t = (theta >= 0 ? 1.0 : -1.0) / (std::fabs(theta) + std::sqrt(theta * theta + 1.0));
+        const double c = 1.0 / std::sqrt(t * t + 1.0), sn = t * c;
+        for (int k = 0; k < n; ++k) {  // A <- A G (columns p, q)
+          const double akp = A[k * n + p], akq = A[k * n + q];
+          A[k * n + p] = c * akp - sn * akq, A[k * n + q] = sn * akp + c * akq;
+        }
+        for (int k = 0; k < n; ++k) {  // A <- Gᵀ A (rows p, q)
+          const double apk = A[p * n + k], aqk = A[q * n + k];
+          A[p * n + k] = c * apk - sn * aqk, A[q * n + k] = sn * apk + c * aqk;
+        }
+        A[p * n + q] = A[q * n + p] = 0.0;
+        for (int k = 0; k < n; ++k) {
+          const double vkp = V[k * n + p], vkq = V[k * n + q];
+          V[k * n + p] = c * vkp - sn * vkq, V[k * n + q] = sn * vkp + c * vkq;
+        }
+      }
+  }
+  for (int i = 0; i < n; ++i) lam[i] = A[i * n + i];
+}
+
+// solvers/ops.py gradient_metric for one row: M (9, 9) of J (9, dof). G = J_w J_wᵀ (J_w = W½ J, the locked
+// joints' columns 0), s = max(tr G / pose_dof, 1e-12); `whiten` false: M = W / s; else M = W½ V (Λ + ε s)⁻¹
+// Vᵀ W½ over the min(pose_dof, free joints) leading eigenpairs of G (eigenvalues clamped at 0; M does
+// not depend on the eigenvectors' signs, nor on their basis within an eigenvalue), symmetrised; non-finite 0
+void gradient_metric(const double* J, int64_t dof, const double* w, const double* sw, const bool* free, bool whiten,
+                     int pose_dof, double eps, std::vector<double>& M) {
+  M.assign(81, 0.0);
+  std::vector<double> Jw(9 * dof);
+  double G[81];
+  int64_t nfree = 0;
+  for (int64_t j = 0; j < dof; ++j) nfree += free[j];
+  for (int k = 0; k < 9; ++k)
+    for (int64_t j = 0; j < dof; ++j) Jw[k * dof + j] = free[j] ? J[k * dof + j] * sw[k] : 0.0;
+  double tr = 0.0;
+  for (int a = 0; a < 9; ++a)
+    for (int b = 0; b < 9; ++b) {
+      double acc = 0.0;
+      for (int64_t j = 0; j < dof; ++j) acc += Jw[a * dof + j] * Jw[b * dof + j];
+      G[a * 9 + b] = acc;
+    }
+  for (int a = 0; a < 9; ++a) tr += G[a * 9 + a];
+  const double sc = std::max(tr / pose_dof, 1e-12);
+  if (!whiten) {
+    for (int a = 0; a < 9; ++a) M[a * 9 + a] = w[a] / sc;
+  } else {
+    double lam[9], V[81], inner[81];
+    jacobi_eigen(G, 9, lam, V);
+    int order[9] = {0, 1, 2, 3, 4, 5, 6, 7, 8};
+    std::sort(order, order + 9, [&](int x, int y) { return lam[x] > lam[y]; });
+    const int64_t k = std::min<int64_t>(pose_dof, nfree);
+    for (int a = 0; a < 81; ++a) inner[a] = 0.0;
+    for (int64_t i = 0; i < k; ++i) {
+      const int c = order[i];
+      const double d = std::max(lam[c], 0.0) + eps * sc;
+      for (int a = 0; a < 9; ++a)
+        for (int b = 0; b < 9; ++b) inner[a * 9 + b] += V[a * 9 + c] / d * V[b * 9 + c];
+    }
+    for (int a = 0; a < 9; ++a)
+      for (int b = 0; b < 9; ++b) M[a * 9 + b] = sw[a] * (0.5 * (inner[a * 9 + b] + inner[b * 9 + a])) * sw[b];
+  }
+  for (double& v : M)
+    if (!std::isfinite(v)) v = 0.0;
+}
+
 struct Row {
   std::vector<double> q, J, bq, hist;
   double pose[9], err[9], bpose[9];
@@ -689,6 +777,7 @@ struct Row {
   double bpos = INF, brot = INF, bsq = INF, bscore = 0.0;      // the best pose so far
   bool conv = false, bconv = false, done = false, awake = true, stalled = false;
   bool pending = false;  // lm: the Jacobian to be taken at q when the row next steps (damped.py's settle)
+  std::vector<double> prev, M;  // gradient: Φ(τ−1) for the momentum, the loss metric (9, 9)
   int64_t steps_since = 0, pooled = 0;  // lm: accepted steps since J was taken; beginnings from the pool
   double reference = INF, stall_ref = INF;
   int64_t since = 0, stall_since = 0, iterations = 0, queries = 0, attempts = 0;
@@ -754,6 +843,7 @@ struct Target {
     r.pending = net != nullptr;
     r.steps_since = 0;
     reset_solver(r);
+    if (s->gradient) r.prev = r.q;  // GradientSolver.reset: no momentum at a beginning
   }
 
   void keep_best(Row& r) {
@@ -853,6 +943,45 @@ struct Target {
     }
   }
 
+  // GradientSolver.step with feedback and one inner step, for one row: the gradient Jᵀ M (y − z̃) of the
+  // loss at q, z̃ = y + γ (z − u), so y − z̃ = −γ (z − u) (the model's y cancels), J the model's Jacobian at
+  // q (the loop's back-propagation there: the same gradient to rounding); the metric M refreshed first where
+  // due (settle); the step capped at step_cap of a joint's range, the momentum added, the limits, the
+  // locked joints held. Every step is taken (no acceptance test)
+  __attribute__((noinline)) void gradient_step(Row& r) {
+    net->jacobian(r.q.data(), r.J.data());
+    if (r.pending) {
+      gradient_metric(r.J.data(), dof, s->w, s->sw, s->free, s->metric_every > 0, s->position_only ? 3 : 6,
+                      s->damping, r.M);
+      r.pending = false;
+    }
+    double e[9], mg[9];
+    for (int k = 0; k < 9; ++k) e[k] = -(s->gain[k] * (z[k] - r.pose[k]));
+    for (int a = 0; a < 9; ++a) {
+      double acc = 0.0;
+      for (int b = 0; b < 9; ++b) acc += r.M[a * 9 + b] * e[b];
+      mg[a] = acc;
+    }
+    double largest = 0.0;
+    for (int64_t j = 0; j < dof; ++j) {
+      double g = 0.0;
+      for (int k = 0; k < 9; ++k) g += r.J[k * dof + j] * mg[k];
+      if (!std::isfinite(g)) g = 0.0;
+      delta[j] = s->free[j] ? s->eta * g : 0.0;
+      const double span = std::max(s->upper[j] - s->lower[j], 1e-9);
+      largest = std::max(largest, std::fabs(delta[j]) / span);
+    }
+    const double cap = std::min(s->step_cap / std::max(largest, 1e-300), 1.0);
+    for (int64_t j = 0; j < dof; ++j) {
+      const double q = r.q[j], v = (q - delta[j] * cap) + s->momentum * (q - r.prev[j]);
+      qc[j] = s->free[j] ? std::min(std::max(v, s->lower[j]), s->upper[j]) : base[j];
+    }
+    std::swap(r.prev, r.q);
+    r.q.assign(qc.begin(), qc.end());
+    r.queries += 1;
+    measure(r.q.data(), r.pose, nullptr, r.pos_err, r.rot_err, r.conv, r.sq, r.obj);
+  }
+
   // the best error a row has visited (the score's error part), for the stall stop
   double best_error(const Row& r) const {
     if (r.bconv) return 0.0;
@@ -904,7 +1033,8 @@ struct Target {
       ran = tau;
       for (int64_t k : stepped) {
         Row& r = rows[k];
-        step(r);
+        if (s->gradient) gradient_step(r);
+        else step(r);
         r.iterations = tau;
         keep_best(r);
       }
@@ -952,6 +1082,10 @@ struct Target {
         if (!any)
           for (Row& r : rows) r.done = true;
       }
+      // GradientSolver.after_iteration: the metric refreshed at the joints the searching rows step from next
+      if (s->gradient && s->metric_every && tau % s->metric_every == 0 && tau < s->T)
+        for (int64_t k : stepped)
+          if (!rows[k].done) rows[k].pending = true;
       record();
     }
   }
@@ -1181,6 +1315,23 @@ int64_t solve_nine(const NetSpec* net, const double* chain, int64_t dof, const d
   return 0;
 }
 
+// The gradient solve of N 9-vector targets (solve_nine's arguments, outputs and returns, the model `net`):
+// solvers/gradient.py's step in solve_targets' loop, with fparams f[6..8] = [eta, momentum, step_cap] and
+// iparams n[11..13] = [metric_every, feedback, inner_steps] besides lm's (f[0], damping, is the metric's ε);
+// only with feedback and one inner step (returns 2 otherwise: the loop runs the others)
+int64_t gradient_nine(const NetSpec* net, const DcmikSolveArgs* a) {
+  if (a->N <= 0 || a->dof <= 0 || !(a->R == 1 || a->R == a->N) || a->threads < 1) return 2;
+  if (a->n[12] != 1 || a->n[13] != 1 || a->n[11] < 0) return 2;
+  std::vector<double> sw;
+  Settings s = plain_settings(a->f, a->n, a->N, a->first, a->weights, a->gains, a->lo, a->hi, a->free, true, sw);
+  s.gradient = true, s.eta = a->f[6], s.momentum = a->f[7], s.step_cap = a->f[8], s.metric_every = a->n[11];
+  if (a->tlen != s.T + 1 || a->tlen > s.pad_limit) return 2;
+  const auto curves =
+      solve_targets(s, a->chain, a->dof, a->targets, a->b, a->R, layout(a->fb, a->nb, a->N, a->dof), net, a->threads);
+  fill_trace(curves, a->tlen, a->tb + a->tlen, a->N, a->tb, 1);
+  return 0;
+}
+
 // lm's model from a DcmikSolveArgs' `net` (13 addresses, V null for the LSTM) and `dims` [B, C, w, float32],
 // or false where they cannot describe one for `dof` joint values
 bool net_of(const DcmikSolveArgs* a, NetSpec& spec) {
@@ -1221,6 +1372,13 @@ extern "C" __attribute__((visibility("default"))) int64_t dcmik_lm_solve_nine(co
   if (!net_of(a, spec)) return 2;
   return solve_nine(&spec, a->chain, a->dof, a->targets, a->N, a->b, a->R, a->lo, a->hi, a->free, a->weights,
                     a->gains, a->f, a->n, a->first, a->threads, a->fb, a->nb, a->tb, a->tlen);
+}
+
+// gradient_nine (the torch-free gradient solve of 9-vectors with feedback and one inner step)
+extern "C" __attribute__((visibility("default"))) int64_t dcmik_gradient_solve_nine(const DcmikSolveArgs* a) {
+  NetSpec spec{};
+  if (!net_of(a, spec)) return 2;
+  return gradient_nine(&spec, a);
 }
 
 // fk_jac on plain buffers: pose (B, 9) and, where J is not null, J (B, 9, dof) of q (B, dof)

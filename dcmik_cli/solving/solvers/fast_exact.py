@@ -179,7 +179,9 @@ def _settings(arm: Any, config: SolveConfig) -> tuple[Tensor, ...]:
 def _settings_arrays(arm: Any, config: SolveConfig) -> tuple[np.ndarray, ...]:
     """The kernel's per-call constants ``(free, weights, gains, fparams, iparams)``, C-contiguous arrays
     made once per arm and settings (both frozen and hashable), with the loop's own constants (the stall
-    stop's ``STALL_GAIN`` and ``STALL_REL``, ``RESTART_STREAM``, ``PAD_LIMIT``)."""
+    stop's ``STALL_GAIN`` and ``STALL_REL``, ``RESTART_STREAM``, ``PAD_LIMIT``). fparams (6,), iparams (11,)
+    (their order: fastkin.cpp's plain_settings, dcmik.h); method ``gradient`` appends fparams [6:9] = eta,
+    momentum, step_cap and iparams [11:14] = metric_every, feedback, inner_steps (dcmik_gradient_solve_nine)."""
     free = np.ones(arm.dof, dtype=np.bool_)
     free[list(config.lock)] = False
     w = np.full(9, 0.0 if config.position_only else float(config.rot_weight))
@@ -200,6 +202,9 @@ def _settings_arrays(arm: Any, config: SolveConfig) -> tuple[np.ndarray, ...]:
         PAD_LIMIT,
         config.jacobian_every,  # lm (the API's per-call path reads the first ten)
     ]
+    if config.method == "gradient":  # appended: the other methods' arrays (and exported files) keep their sizes
+        fparams += [config.eta, config.momentum, config.step_cap]
+        iparams += [config.metric_every, config.feedback, config.inner_steps]
     return (
         free,
         w,
