@@ -181,7 +181,8 @@ def test_more_targets_than_the_kernel_takes_solve_as_the_pt_does(models, tmp_pat
 
 
 DECLINED = [
-    ("--method", "gradient", "--iterations", "20"),  # the model's backward pass: torch
+    ("--method", "gradient", "--iterations", "20", "--no-feedback"),  # the plain gradient's: feedback only
+    ("--method", "gradient", "--iterations", "20", "--inner-steps", "2"),
     ("--method", "lm", "--start-pool", "16"),  # the pool is ranked by the torch model
     ("--method", "lm", "--inner-steps", "2"),
     ("--method", "lm", "--no-feedback"),
@@ -227,9 +228,10 @@ def test_a_trace_and_a_plant_take_the_torch_model(models, tmp_path, capsys) -> N
             outs.append((_files(out), _files(trace) if trace.exists() else None))
         assert outs[0] == outs[1], extra
     run = _cli_blocked(
-        "solve", "--method", "gradient", "--random", "2", "--model", str(st), "--out", str(tmp_path / "g.json")
-    )
-    assert run.returncode != 0 and "torch" in run.stderr  # the gradient needs torch: not importable here
+        "solve", "--method", "gradient", "--no-feedback", "--random", "2", "--model", str(st),
+        "--out", str(tmp_path / "g.json"),
+    )  # fmt: skip
+    assert run.returncode != 0 and "torch" in run.stderr  # open-loop gradient needs torch: not importable here
 
 
 API = """

@@ -8,6 +8,8 @@
 // torch spends hundreds of dispatched operators on. `lm_solve` is the same loop with lm's step, the
 // Jacobian a gated model's (GatedNet: model.py's forward-mode Jacobian, one row at a time, with the
 // step kernels of gated_kernels.h, fastcell.cpp's; tested against it and finite differences via `net_jacobian`).
+// The plain library's `dcmik_gradient_solve_nine` is the loop with solvers/gradient.py's step (feedback, one
+// inner step): its answers are the torch loop's to rounding (tests/test_plain_gradient.py).
 //
 // An arm is a chain tensor (dof + 1, 16) float64: row i < dof is movable joint i, [R (9, row-major) |
 // t (3)] the constant transform from the previous joint's moving frame, [12:15] its axis in its own

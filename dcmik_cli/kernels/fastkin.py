@@ -50,7 +50,12 @@ PLAIN_SOURCES = (SOURCE, MODEL_SOURCE)  # compiled into the plain library
 # the extension's build file to hold them equal)
 PLAIN_FLAGS = ["-DDCMIK_PLAIN", "-fPIC", "-std=c++20"]
 _state: dict[str, Any] = {}
-SOLVE_FUNCTIONS = ("dcmik_exact_solve_nine", "dcmik_lm_solve_nine", "dcmik_lm_solve_metres", "dcmik_gradient_solve_nine")
+SOLVE_FUNCTIONS = (
+    "dcmik_exact_solve_nine",
+    "dcmik_lm_solve_nine",
+    "dcmik_lm_solve_metres",
+    "dcmik_gradient_solve_nine",
+)
 MODEL_FUNCTIONS = ("dcmik_model_open", "dcmik_model_dof", "dcmik_model_solve", "dcmik_model_close")  # C's, dcmik.h
 PLAIN_FUNCTIONS = (*SOLVE_FUNCTIONS, "dcmik_fk_jac", "dcmik_pose_to_xyzquat", *MODEL_FUNCTIONS)  # _load_plain binds
 

@@ -6,7 +6,8 @@ The engines, fastest first; each gives the answers of the one below it bit for b
   (:mod:`~dcmik_cli.solving.solvers.plain`): method ``exact`` on a serial chain, CPU, no plant and no trace,
   every setting one the kernel reads; ``lm`` likewise with an exported model read without torch
   (:class:`~dcmik_cli.learning.exported_net.ExportedNet`) where ``compiled`` would take its torch model
-  (:func:`~dcmik_cli.solving.solvers.fast_exact.plain_net`; no start pool);
+  (:func:`~dcmik_cli.solving.solvers.fast_exact.plain_net`; no start pool); ``gradient`` with feedback and one
+  inner step with such a model too (the loop's answers to rounding, not to the bit: docs/design.md §6.2);
 - ``compiled``: the exact and lm loops in one call of fastkin's torch extension
   (:func:`~dcmik_cli.solving.solvers.fast_exact.exact_solve`, and the API's per-call
   :class:`~dcmik_cli.solving.solvers.fast_exact.MetresSolve`): the same, lm with a gated model for few targets;

@@ -14,7 +14,9 @@ tests/test_fast_lm.py hold the two to the same answers.
 :func:`plain_kernel` is the exact solve of :func:`exact_solve` on numpy arrays through the plain library
 (:func:`dcmik_cli.kernels.fastkin.plain_library`), where :func:`plain_eligible` (wherever :func:`eligible` sends an
 exact solve to the kernel): :mod:`dcmik_cli.solving.solvers.plain` runs it, after the loop's checks, so that such a
-solve imports no torch; it declines (``None``) where the loop would pad its curves differently.
+solve imports no torch; it declines (``None``) where the loop would pad its curves differently. With an exported
+model it runs lm and, with feedback and one inner step, gradient (``dcmik_gradient_solve_nine``: the loop's
+answers to rounding, docs/design.md §6.2).
 """
 
 from __future__ import annotations
@@ -85,9 +87,12 @@ def eligible(arm: Any, config: SolveConfig, device: Any, pose_source: Any, model
     return fastkin.ops() is not None and fastkin.chain_tensor(arm) is not None
 
 
-def _kernel_settings(config: SolveConfig, device: Any, pose_source: Any) -> bool:
-    """What :func:`eligible` and :func:`plain_eligible` ask of the settings alike."""
-    if config.method not in ("exact", "lm") or pose_source is not None or config.trace:
+def _kernel_settings(
+    config: SolveConfig, device: Any, pose_source: Any, methods: tuple[str, ...] = ("exact", "lm")
+) -> bool:
+    """What :func:`eligible` and :func:`plain_eligible` ask of the settings alike (``methods``: those the
+    kernel runs; the plain library's add ``gradient``)."""
+    if config.method not in methods or pose_source is not None or config.trace:
         return False
     return device_type(device) == "cpu" and not unknown_fields(type(config), config.method)
 
@@ -97,10 +102,11 @@ def plain_eligible(
 ) -> bool:
     """Whether :func:`plain_kernel` runs this solve: a solve that :func:`eligible` would send to the kernel,
     with the plain library in place of the extension (the same source and flags): exact, or lm with an
-    exported model (:func:`plain_net`)."""
-    if not _kernel_settings(config, device, pose_source):
+    exported model (:func:`plain_net`), or gradient with one (the plain library's alone: the loop runs a torch
+    model's)."""
+    if not _kernel_settings(config, device, pose_source, ("exact", "lm", "gradient")):
         return False
-    if config.method == "lm" and plain_net(model, arm.dof, config, targets) is None:
+    if config.method in ("lm", "gradient") and plain_net(model, arm.dof, config, targets) is None:
         return False
     return fastkin.plain_library() is not None and fastkin.chain_array(arm) is not None
 
@@ -109,16 +115,20 @@ def plain_net(model: Any, dof: int, config: SolveConfig, targets: int = 1) -> An
     """The exported model (:class:`~dcmik_cli.learning.exported_net.ExportedNet`) whose lm solve of ``targets``
     targets :func:`plain_kernel` runs, or ``None``: where :func:`eligible` sends the torch model's to the
     kernel (:func:`model_tensors`' rules, the same count of targets), without a start pool (the loop ranks
-    it with the torch model), and with a plain library that has the lm solve."""
+    it with the torch model), and with a plain library that has the lm solve. The gradient solve likewise
+    (a Jacobian per iteration, as lm's with ``jacobian_every`` 1: the same count of targets), with feedback and
+    one inner step (``dcmik_gradient_solve_nine``)."""
     from dcmik_cli.learning.exported_net import ExportedNet
 
     if not isinstance(model, ExportedNet) or not (config.feedback and config.inner_steps == 1):
         return None
-    few = targets <= LM_MAX_TARGETS or config.jacobian_every >= LM_KERNEL_EVERY
+    gradient = config.method == "gradient"
+    few = targets <= LM_MAX_TARGETS or (not gradient and config.jacobian_every >= LM_KERNEL_EVERY)
     if not few or config.start_pool or dof % model.step_width or model.jacobian_mode(dof) != "forward":
         return None
     lib = fastkin.plain_library()
-    return model if lib is not None and hasattr(lib, "dcmik_lm_solve_nine") else None
+    name = "dcmik_gradient_solve_nine" if gradient else "dcmik_lm_solve_nine"
+    return model if lib is not None and hasattr(lib, name) else None
 
 
 def model_tensors(model: Any, dof: int, config: SolveConfig) -> list[Tensor] | None:
@@ -310,11 +320,12 @@ def plain_kernel(
         threads=num_threads(), fb=f.ctypes.data, nb=n.ctypes.data, tb=t.ctypes.data, tlen=L,
     )  # fmt: skip
     lib = fastkin.plain_library()
-    if config.method == "lm":  # dcmik_lm_solve_nine: the model's 13 arrays (NULL for an empty V) and its dims
+    if config.method in ("lm", "gradient"):  # the model's 13 arrays (NULL for an empty V) and its dims
         net = (ctypes.c_void_p * 13)(*[a.ctypes.data if a.size else None for a in model.net])
         dims = model.dims
         args.net, args.dims = ctypes.addressof(net), dims.ctypes.data
-        rc = lib.dcmik_lm_solve_nine(ctypes.byref(args))
+        kernel = lib.dcmik_gradient_solve_nine if config.method == "gradient" else lib.dcmik_lm_solve_nine
+        rc = kernel(ctypes.byref(args))
     else:
         rc = lib.dcmik_exact_solve_nine(ctypes.byref(args))
     if rc != 0:

@@ -1,7 +1,8 @@
-"""The compiled exact and lm solves without torch (start-up): what :func:`dcmik_cli.solving.solvers.loop.solve`
-does, where it would hand an exact solve, or an lm solve with its model, to its kernel
-(:func:`~dcmik_cli.solving.solvers.fast_exact.eligible`), on numpy arrays and the plain compiled library
-(:func:`~dcmik_cli.solving.solvers.fast_exact.plain_kernel`); lm's model is an exported one read without torch
+"""The compiled exact, lm and gradient solves without torch (start-up): what
+:func:`dcmik_cli.solving.solvers.loop.solve` does, where it would hand an exact solve, or an lm solve with its
+model, to its kernel (:func:`~dcmik_cli.solving.solvers.fast_exact.eligible`), and a gradient solve with feedback
+(the loop's to rounding), on numpy arrays and the plain compiled library
+(:func:`~dcmik_cli.solving.solvers.fast_exact.plain_kernel`); the model is an exported one read without torch
 (:class:`~dcmik_cli.learning.exported_net.ExportedNet`, :func:`~dcmik_cli.solving.solvers.fast_exact.plain_net`).
 
 :func:`solve_plain` makes the loop's checks first, in the loop's order and with its words (the method,
