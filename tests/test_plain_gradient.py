@@ -214,3 +214,43 @@ def test_the_gradient_solve_without_torch_answers_as_the_pt(exported, tmp_path, 
     d = np.abs(q - q_ref).max(1)
     print(f"CLI: solved, one path: {d[same].max():.2g} rad; all: {d.max():.2g} rad")
     assert d[same].max() <= 1e-2
+
+
+API = """
+import json, sys
+sys.modules["torch"] = None
+import numpy as np
+from dcmik_cli.application.api import IK
+ik = IK.from_model({st!r})
+poses = np.array({poses!r})
+out = {{}}
+for n in (2, 30):  # a few poses (the API's per-call path declines gradient) and more
+    sol = ik.solve(poses[:n], method="gradient")
+    out[n] = [sol.q.tolist(), sol.converged.tolist(), sol.iterations.tolist()]
+print(json.dumps(out))
+"""
+
+
+def test_the_api_solves_gradient_without_torch_as_the_pt(exported) -> None:
+    """``IK.from_model(F.safetensors).solve(method="gradient")`` with torch unimportable: the plain gradient
+    solve (not the per-call path's metres solves, which have no gradient step), the ``.pt``'s answers as above."""
+    from dcmik_cli.application.api import IK
+    from dcmik_cli.geometry.units import pose9_to_metres
+
+    pt, st = exported
+    ik = IK.from_model(pt)
+    xyz, quat = pose9_to_metres(ik.arm, ik.arm.random_targets(30, np.random.default_rng(6))[1])
+    poses = np.concatenate([xyz, quat], 1)
+    run = subprocess.run(
+        [sys.executable, "-c", API.format(st=str(st), poses=poses.tolist())],
+        capture_output=True, text=True, env=ENV, cwd=ROOT, timeout=300,
+    )  # fmt: skip
+    assert run.returncode == 0, run.stderr
+    got = json.loads(run.stdout.strip().splitlines()[-1])
+    for n in (2, 30):
+        ref = ik.solve(poses[:n], method="gradient")
+        q, converged, iterations = (np.asarray(v) for v in got[str(n)])
+        assert ref.converged.mean() > 0.6 and (converged == ref.converged).mean() >= 0.9, n
+        same = (iterations == ref.iterations) & converged & ref.converged
+        assert same.sum() >= 0.8 * ref.converged.sum(), n
+        assert np.abs(q - ref.q)[same].max() <= 1e-2, n

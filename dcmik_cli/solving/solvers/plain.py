@@ -112,6 +112,8 @@ class PlainMetresSolve(fast_exact.MetresSolve):
         from dcmik_cli.kernels import fastkin
         from dcmik_cli.solving.solvers.config import PAD_LIMIT
 
+        if config.method not in ("exact", "lm"):  # no metres solve of the gradient: the reference path's nine
+            return None
         lib = fastkin.plain_library()
         name = "dcmik_lm_solve_metres" if config.method == "lm" else "dcmik_exact_solve_metres"
         kernel = getattr(lib, name, None) if lib is not None else None
