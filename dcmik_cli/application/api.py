@@ -50,7 +50,7 @@ from dcmik_cli.data.targets import Targets
 from dcmik_cli.errors import DcmikError
 from dcmik_cli.geometry.arms import Arm, chain_arm, urdf_arm
 from dcmik_cli.geometry.units import joint_rows, pose9_to_metres, poses_from_metres
-from dcmik_cli.lazytorch import set_num_threads, torch
+from dcmik_cli.lazytorch import loaded, set_num_threads, torch
 from dcmik_cli.learning import distributed
 from dcmik_cli.learning.loading import load_model, torch_model
 from dcmik_cli.limits import check_device
@@ -66,8 +66,17 @@ DEFAULT_THREADS = 1  # torch's CPU threads an IK sets (the command line's --thre
 MAX_THREADS = 1024  # the bound of the command line's --threads
 FAST_ROWS = 64  # poses per call that take the per-call path (more: the batch path, whose overhead is theirs to share)
 _PLANS = 32  # settings kept per IK: a control loop uses one or two
-# whether a process group is joined, looked up once (distributed.world_size() per call costs a microsecond)
-_joined = torch.distributed.is_initialized if torch.distributed.is_available() else None
+# whether a process group is joined, looked up once (distributed.world_size() per call costs a microsecond);
+# none is while torch is not loaded (an exported model's IK never imports it), so it is looked up once it is
+_JOINED: list[Any] = []
+
+
+def _joined() -> bool:
+    if not _JOINED:
+        if not loaded():
+            return False
+        _JOINED.append(torch.distributed.is_initialized if torch.distributed.is_available() else None)
+    return _JOINED[0] is not None and bool(_JOINED[0]())
 
 
 @dataclass(frozen=True)
@@ -352,7 +361,7 @@ class IK:
         only = shape[1] == 3 if position_only is None else bool(position_only)
         if start is not None and (q0 is None or not 1 <= q0.ndim <= 2 or q0.shape[-1] != self.arm.dof):
             return None
-        if (not only and shape[1] == 3) or (_joined is not None and _joined() and distributed.world_size() > 1):
+        if (not only and shape[1] == 3) or (_joined() and distributed.world_size() > 1):
             return None
         # with the values' types: 1 and 1.0 (or True) hash alike, and SolveConfig refuses a float seed; the
         # options in the order given (another order: another entry for the same settings)
