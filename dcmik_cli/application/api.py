@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import sys
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -50,7 +51,7 @@ from dcmik_cli.data.targets import Targets
 from dcmik_cli.errors import DcmikError
 from dcmik_cli.geometry.arms import Arm, chain_arm, urdf_arm
 from dcmik_cli.geometry.units import joint_rows, pose9_to_metres, poses_from_metres
-from dcmik_cli.lazytorch import loaded, set_num_threads, torch
+from dcmik_cli.lazytorch import set_num_threads, torch
 from dcmik_cli.learning import distributed
 from dcmik_cli.learning.loading import load_model, torch_model
 from dcmik_cli.limits import check_device
@@ -66,17 +67,13 @@ DEFAULT_THREADS = 1  # torch's CPU threads an IK sets (the command line's --thre
 MAX_THREADS = 1024  # the bound of the command line's --threads
 FAST_ROWS = 64  # poses per call that take the per-call path (more: the batch path, whose overhead is theirs to share)
 _PLANS = 32  # settings kept per IK: a control loop uses one or two
-# whether a process group is joined, looked up once (distributed.world_size() per call costs a microsecond);
-# none is while torch is not loaded (an exported model's IK never imports it), so it is looked up once it is
-_JOINED: list[Any] = []
 
 
 def _joined() -> bool:
-    if not _JOINED:
-        if not loaded():
-            return False
-        _JOINED.append(torch.distributed.is_initialized if torch.distributed.is_available() else None)
-    return _JOINED[0] is not None and bool(_JOINED[0]())
+    """Whether a process group is joined (distributed.world_size() per call costs a microsecond); never
+    without torch loaded, and asking imports nothing (an exported model's calls run without torch)."""
+    t = sys.modules.get("torch")
+    return t is not None and t.distributed.is_available() and t.distributed.is_initialized()
 
 
 @dataclass(frozen=True)
