@@ -177,10 +177,13 @@ def test_the_plain_engine_takes_gradient_with_an_exported_model(exported) -> Non
     net, torch_model = exported_net(st), load_checkpoint(pt).model
     config = SolveConfig(method="gradient")
     assert choose(net.arm, config, "cpu", None, net, 20) == "plain"
-    assert choose(net.arm, config, "cpu", None, torch_model, 20) == "loop"  # the .pt's: the loop
-    for change in ({"feedback": False}, {"inner_steps": 2}, {"trace": True}):
-        assert choose(net.arm, dataclasses.replace(config, **change), "cpu", None, net, 20) == "loop", change
-    assert choose(net.arm, config, "cpu", None, net, fast_exact.LM_MAX_TARGETS + 1) == "loop"
+    assert choose(net.arm, config, "cpu", None, torch_model, 20) == "compiled"  # the .pt's: the same C function
+    for change in ({"feedback": False}, {"inner_steps": 2}, {"trace": True}, {"iterations": 200_000}):
+        for model in (net, torch_model):
+            assert choose(net.arm, dataclasses.replace(config, **change), "cpu", None, model, 20) == "loop", change
+    for model in (net, torch_model):
+        assert choose(net.arm, config, "cpu", None, model, fast_exact.LM_MAX_TARGETS + 1) == "loop"
+    assert choose(net.arm, config, "cuda", None, torch_model, 20) == "loop"
 
 
 def _joints(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -190,30 +193,69 @@ def _joints(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return q, np.array([r["converged"] for r in rows]), np.array([r["iterations"] for r in rows])
 
 
-def test_the_gradient_solve_without_torch_answers_as_the_pt(exported, tmp_path, capsys) -> None:
-    """``dcmik solve --model F.safetensors --method gradient --random 20`` with torch unimportable, against the
-    ``.pt``'s solve (the torch loop): the same successes on 90 % of the targets, and the same joints to 1e-2 rad
-    on the solved ones whose searches run the same iterations (a float32 checkpoint: the gradients' rounding,
-    amplified; 1e-9 is not reached)."""
-    pt, st = exported
-    args = ["solve", "--method", "gradient", "--random", "20", "--seed", "3"]
-    code, _, err = dcmik_in_process(capsys, *args, "--model", str(pt), "--out", str(tmp_path / "pt.json"))
+def _spy(monkeypatch: pytest.MonkeyPatch) -> list[str]:
+    """The names of the C functions that fast_exact.exact_solve's gradient branch calls (the kernel ran)."""
+    names: list[str] = []
+    real = fastkin.c_function
+
+    def spy(name: str):
+        names.append(name)
+        return real(name)
+
+    monkeypatch.setattr(fastkin, "c_function", spy)
+    return names
+
+
+def _cli_pt(capsys, monkeypatch, pt: Path, out: Path, args: list[str], *, loop: bool = False) -> None:
+    with monkeypatch.context() as m:
+        if loop:  # the reference loop with the torch model (no kernel)
+            m.setattr(fast_exact, "eligible", lambda *a, **k: False)
+        names = _spy(m)
+        code, _, err = dcmik_in_process(capsys, *args, "--model", str(pt), "--out", str(out))
     assert code == 0, err
+    assert ("dcmik_gradient_solve_nine" in names) != loop  # the kernel ran, or (the loop's) did not
+
+
+def _blocked_cli(args: list[str], st: Path, out: Path) -> None:
     blocked = "import sys\nsys.modules['torch'] = None\nfrom dcmik_cli.cli.app import main\n"
     run = subprocess.run(
-        [sys.executable, "-c", blocked + f"main({[*args, '--model', str(st), '--out', str(tmp_path / 'st.json')]!r})"],
+        [sys.executable, "-c", blocked + f"main({[*args, '--model', str(st), '--out', str(out)]!r})"],
         capture_output=True, text=True, env=ENV, cwd=ROOT, timeout=300,
     )  # fmt: skip
     assert run.returncode == 0, run.stderr  # torch unimportable: the plain engine ran
-    q, converged, iterations = _joints(tmp_path / "st.json")
-    q_ref, converged_ref, iterations_ref = _joints(tmp_path / "pt.json")
+
+
+def test_the_gradient_solve_without_torch_answers_as_the_pt(exported, tmp_path, capsys, monkeypatch) -> None:
+    """``dcmik solve --model F.safetensors --method gradient --random 20`` with torch unimportable and the ``.pt``'s
+    solve: one C function (``dcmik_gradient_solve_nine``, the plain library's and the extension's build), the
+    same arrays: the same files but the metadata's model path and wall time, to the bit."""
+    pt, st = exported
+    args = ["solve", "--method", "gradient", "--random", "20", "--seed", "3"]
+    _cli_pt(capsys, monkeypatch, pt, tmp_path / "pt.json", args)
+    _blocked_cli(args, st, tmp_path / "st.json")
+    got, ref = (json.loads((tmp_path / f"{k}.json").read_text()) for k in ("st", "pt"))
+    assert len(got) == len(ref) == 20 and np.mean([r["converged"] for r in ref]) > 0.6
+    assert got == ref  # every row's joints, pose, errors, iterations, flags: bit for bit (json's repr)
+
+
+def test_how_far_the_pt_gradient_answers_moved_from_the_loop(exported, tmp_path, capsys, monkeypatch) -> None:
+    """The ``.pt``'s gradient solve of few targets moved from the reference loop to the kernel: the same
+    successes on 90 % of the targets, and the same joints to 1e-2 rad on the solved ones whose searches run the
+    same iterations (a float32 checkpoint: the two float32 gradients' rounding, amplified; 1.9e-3 measured);
+    the kernel is held to the loop above, as tests/test_fast_lm.py holds lm's."""
+    pt, _ = exported
+    args = ["solve", "--method", "gradient", "--random", "20", "--seed", "3"]
+    _cli_pt(capsys, monkeypatch, pt, tmp_path / "kernel.json", args)
+    _cli_pt(capsys, monkeypatch, pt, tmp_path / "loop.json", args, loop=True)
+    q, converged, iterations = _joints(tmp_path / "kernel.json")
+    q_ref, converged_ref, iterations_ref = _joints(tmp_path / "loop.json")
     assert converged_ref.mean() > 0.6
     assert (converged == converged_ref).mean() >= 0.9
     same = (iterations == iterations_ref) & converged & converged_ref
     assert same.sum() >= 0.8 * converged_ref.sum()
     d = np.abs(q - q_ref).max(1)
     print(f"CLI: solved, one path: {d[same].max():.2g} rad; all: {d.max():.2g} rad")
-    assert d[same].max() <= 1e-2
+    assert d.max() > 0 and d[same].max() <= 1e-2  # moved (not the loop's bits), by rounding only
 
 
 API = """
@@ -231,9 +273,10 @@ print(json.dumps(out))
 """
 
 
-def test_the_api_solves_gradient_without_torch_as_the_pt(exported) -> None:
+def test_the_api_solves_gradient_without_torch_as_the_pt(exported, monkeypatch) -> None:
     """``IK.from_model(F.safetensors).solve(method="gradient")`` with torch unimportable: the plain gradient
-    solve (not the per-call path's metres solves, which have no gradient step), the ``.pt``'s answers as above."""
+    solve (not the per-call path's metres solves, which have no gradient step), the ``.pt``'s answers (the
+    extension's build of the same function, the kernel run) to the bit."""
     from dcmik_cli.application.api import IK
     from dcmik_cli.geometry.units import pose9_to_metres
 
@@ -247,10 +290,10 @@ def test_the_api_solves_gradient_without_torch_as_the_pt(exported) -> None:
     )  # fmt: skip
     assert run.returncode == 0, run.stderr
     got = json.loads(run.stdout.strip().splitlines()[-1])
+    names = _spy(monkeypatch)
     for n in (2, 30):
+        names.clear()
         ref = ik.solve(poses[:n], method="gradient")
-        q, converged, iterations = (np.asarray(v) for v in got[str(n)])
-        assert ref.converged.mean() > 0.6 and (converged == ref.converged).mean() >= 0.9, n
-        same = (iterations == ref.iterations) & converged & ref.converged
-        assert same.sum() >= 0.8 * ref.converged.sum(), n
-        assert np.abs(q - ref.q)[same].max() <= 1e-2, n
+        assert "dcmik_gradient_solve_nine" in names, n  # the .pt's: the kernel
+        assert ref.converged.mean() > 0.6, n
+        assert got[str(n)] == [ref.q.tolist(), ref.converged.tolist(), ref.iterations.tolist()], n

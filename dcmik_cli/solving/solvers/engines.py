@@ -1,16 +1,23 @@
 """Which engine runs a solve: the one place where it is decided, asked by every front door.
 
-The engines, fastest first; each gives the answers of the one below it bit for bit where it runs:
+The engines, fastest first; each gives the answers of the one below it bit for bit where it runs (but the
+kernels' lm and gradient, which follow the loop to rounding: tests/test_fast_lm.py, tests/test_plain_gradient.py):
 
 - ``plain``: the exact and lm solves in fastkin's plain C library, without torch
   (:mod:`~dcmik_cli.solving.solvers.plain`): method ``exact`` on a serial chain, CPU, no plant and no trace,
   every setting one the kernel reads; ``lm`` likewise with an exported model read without torch
   (:class:`~dcmik_cli.learning.exported_net.ExportedNet`) where ``compiled`` would take its torch model
   (:func:`~dcmik_cli.solving.solvers.fast_exact.plain_net`; no start pool); ``gradient`` with feedback and one
-  inner step with such a model too (the loop's answers to rounding, not to the bit: docs/design.md §6.2);
+  inner step with such a model too (``dcmik_gradient_solve_nine``);
 - ``compiled``: the exact and lm loops in one call of fastkin's torch extension
   (:func:`~dcmik_cli.solving.solvers.fast_exact.exact_solve`, and the API's per-call
   :class:`~dcmik_cli.solving.solvers.fast_exact.MetresSolve`): the same, lm with a gated model for few targets;
+  and ``gradient`` with a gated torch model where ``plain`` would take the exported one (feedback, one inner
+  step, at most ``LM_MAX_TARGETS`` targets): the extension's build of the same ``dcmik_gradient_solve_nine``
+  (through :mod:`ctypes`, the model's 13 arrays as numpy), so that a ``.pt`` and its ``.safetensors`` give
+  the same answers to the bit. It is named ``compiled`` because it is the torch engines' compiled one (the
+  extension's library, a torch model); its answers are the loop's to rounding only (two float32 gradient
+  computations, Jacobi against LAPACK: docs/design.md §6.2), as lm's kernel's are;
 - ``loop``: the reference loop (:mod:`~dcmik_cli.solving.solvers.loop`): every method, plants, traces, CUDA,
   and targets whose random streams are keyed by their own pose (a plant in the loop).
 

@@ -16,7 +16,8 @@ tests/test_fast_lm.py hold the two to the same answers.
 exact solve to the kernel): :mod:`dcmik_cli.solving.solvers.plain` runs it, after the loop's checks, so that such a
 solve imports no torch; it declines (``None``) where the loop would pad its curves differently. With an exported
 model it runs lm and, with feedback and one inner step, gradient (``dcmik_gradient_solve_nine``: the loop's
-answers to rounding, docs/design.md §6.2).
+answers to rounding, docs/design.md §6.2); :func:`exact_solve` runs the same function (the extension's build,
+:func:`nine_call`) with a gated torch model's arrays, so that the two models' gradient solves are one arithmetic.
 """
 
 from __future__ import annotations
@@ -78,11 +79,17 @@ def device_type(device: Any) -> str:
 
 
 def eligible(arm: Any, config: SolveConfig, device: Any, pose_source: Any, model: Any = None, targets: int = 1) -> bool:
-    """Whether :func:`exact_solve` can run this solve (of ``targets`` targets)."""
-    if not _kernel_settings(config, device, pose_source):
+    """Whether :func:`exact_solve` can run this solve (of ``targets`` targets): exact; lm with a gated model;
+    gradient with one, feedback and one inner step, at most ``LM_MAX_TARGETS`` targets (a Jacobian every
+    iteration, as lm's with ``jacobian_every`` 1) and curves the kernel pads as the loop does
+    (``dcmik_gradient_solve_nine``, the exported model's function: the two models' solves alike)."""
+    if not _kernel_settings(config, device, pose_source, ("exact", "lm", "gradient")):
         return False
-    few = targets <= LM_MAX_TARGETS or config.jacobian_every >= LM_KERNEL_EVERY
-    if config.method == "lm" and (not few or model_tensors(model, arm.dof, config) is None):
+    gradient = config.method == "gradient"
+    few = targets <= LM_MAX_TARGETS or (not gradient and config.jacobian_every >= LM_KERNEL_EVERY)
+    if config.method != "exact" and (not few or model_tensors(model, arm.dof, config) is None):
+        return False
+    if gradient and config.iterations + 1 > PAD_LIMIT:  # the plain call's curves: the loop pads longer ones
         return False
     return fastkin.ops() is not None and fastkin.chain_tensor(arm) is not None
 
@@ -126,6 +133,8 @@ def plain_net(model: Any, dof: int, config: SolveConfig, targets: int = 1) -> An
     few = targets <= LM_MAX_TARGETS or (not gradient and config.jacobian_every >= LM_KERNEL_EVERY)
     if not few or config.start_pool or dof % model.step_width or model.jacobian_mode(dof) != "forward":
         return None
+    if gradient and config.iterations + 1 > PAD_LIMIT:  # as eligible: the torch model's solve takes the loop
+        return None
     lib = fastkin.plain_library()
     name = "dcmik_gradient_solve_nine" if gradient else "dcmik_lm_solve_nine"
     return model if lib is not None and hasattr(lib, name) else None
@@ -139,6 +148,16 @@ def model_tensors(model: Any, dof: int, config: SolveConfig) -> list[Tensor] | N
     if not _gated(model) or dof % model.config.step_width or model.jacobian_mode(dof) != "forward":
         return None
     return _net_tensors(model)
+
+
+def model_arrays(model: Any, dof: int, config: SolveConfig) -> tuple[list[np.ndarray], np.ndarray]:
+    """A gated torch model for the C functions: its 13 arrays (:func:`model_tensors`, C-contiguous numpy) and
+    ``[B, C, w, float32]``, as an exported model's ``net`` and ``dims``."""
+    net = model_tensors(model, dof, config)
+    assert net is not None
+    c = model.config
+    dims = np.array([c.blocks, c.cells, c.step_width, net[0].dtype == torch.float32], dtype=np.int64)
+    return [np.ascontiguousarray(t.numpy()) for t in net], dims
 
 
 def _gated(model: Any) -> bool:
@@ -260,6 +279,13 @@ def exact_solve(
     limits in the kernel), restarts drawn from the loop's streams; ``model``: lm's (``eligible``);
     ``pool``: lm's ranked start pool ``(N, keep, dof)`` (the loop's ``start_pool``), restart ``k``'s
     ``a``-th beginning from member ``k - pool_offset + restarts · a``."""
+    if config.method == "gradient":  # the extension's build of the exported model's C function
+        z, b = (np.ascontiguousarray(t.numpy(), dtype=np.float64) for t in (targets, base))
+        net, dims = model_arrays(model, arm.dof, config)
+        kernel = fastkin.bind_solve(fastkin.c_function("dcmik_gradient_solve_nine"))
+        result = nine_call(kernel, arm, config, z, b, first_target, t0, net, dims)
+        assert result is not None  # eligible: curves it pads
+        return result
     free, weights, gains, fparams, iparams = _settings(arm, config)
     lower, upper = _limits(arm)
     args = (fastkin.chain_tensor(arm), targets, base, lower, upper, free, weights, gains, fparams, iparams)
@@ -302,6 +328,27 @@ def plain_kernel(
     the plain library, on numpy arrays; ``None`` where the loop must run it (curves longer than it pads).
     ``model``: lm's, an exported one (:func:`plain_net`). Checked first by
     :func:`dcmik_cli.solving.solvers.plain.solve_plain`, as the loop checks."""
+    lib = fastkin.plain_library()
+    if config.method == "exact":
+        return nine_call(lib.dcmik_exact_solve_nine, arm, config, targets, base, first_target, t0)
+    kernel = lib.dcmik_gradient_solve_nine if config.method == "gradient" else lib.dcmik_lm_solve_nine
+    return nine_call(kernel, arm, config, targets, base, first_target, t0, list(model.net), model.dims)
+
+
+def nine_call(
+    kernel: Any,
+    arm: Any,
+    config: SolveConfig,
+    targets: np.ndarray,
+    base: np.ndarray,
+    first_target: int,
+    t0: float,
+    net: list[np.ndarray] | None = None,
+    dims: np.ndarray | None = None,
+) -> SolveResult | None:
+    """One call of a 9-vector solve's C function ``kernel`` (``dcmik_exact_solve_nine``, or with the model's 13
+    arrays ``net`` and ``dims`` ``dcmik_lm_solve_nine`` or ``dcmik_gradient_solve_nine``; the plain library's or
+    the extension's build, bit for bit alike) on numpy arrays; ``None`` where the loop must run it."""
     from dcmik_cli.lazytorch import num_threads
 
     z, (N, dof, T) = targets, (len(targets), arm.dof, config.iterations)
@@ -319,15 +366,10 @@ def plain_kernel(
         lo=lo_p, hi=hi_p, free=free_p, weights=w_p, gains=g_p, f=f_p, n=n_p, first=first_target,
         threads=num_threads(), fb=f.ctypes.data, nb=n.ctypes.data, tb=t.ctypes.data, tlen=L,
     )  # fmt: skip
-    lib = fastkin.plain_library()
-    if config.method in ("lm", "gradient"):  # the model's 13 arrays (NULL for an empty V) and its dims
-        net = (ctypes.c_void_p * 13)(*[a.ctypes.data if a.size else None for a in model.net])
-        dims = model.dims
-        args.net, args.dims = ctypes.addressof(net), dims.ctypes.data
-        kernel = lib.dcmik_gradient_solve_nine if config.method == "gradient" else lib.dcmik_lm_solve_nine
-        rc = kernel(ctypes.byref(args))
-    else:
-        rc = lib.dcmik_exact_solve_nine(ctypes.byref(args))
+    if net is not None and dims is not None:  # the model's 13 arrays (NULL for an empty V) and its dims
+        addresses = (ctypes.c_void_p * 13)(*[a.ctypes.data if a.size else None for a in net])
+        args.net, args.dims = ctypes.addressof(addresses), dims.ctypes.data
+    rc = kernel(ctypes.byref(args))
     if rc != 0:
         return None
     result = buffers_result(f, n, t, N, dof, L, t0)
@@ -417,18 +459,16 @@ class MetresSolve:
         self._layouts: dict[tuple[int, int, int], tuple[Any, int, int, int, int]] = {}
 
     def _model_arrays(self, model: Any, config: SolveConfig) -> tuple[list[np.ndarray], np.ndarray]:
-        """lm's model for the kernel: its 13 arrays (:func:`model_tensors`, C-contiguous) and ``[B, C, w, float32]``."""
-        net = model_tensors(model, self.dof, config)
-        assert net is not None
-        c = model.config
-        dims = np.array([c.blocks, c.cells, c.step_width, net[0].dtype == torch.float32], dtype=np.int64)
-        return [np.ascontiguousarray(t.numpy()) for t in net], dims
+        """lm's model for the kernel (:func:`model_arrays`)."""
+        return model_arrays(model, self.dof, config)
 
     @classmethod
     def make(
         cls, arm: Any, config: SolveConfig, base: np.ndarray, checks: tuple[float, ...], model: Any = None
     ) -> MetresSolve | None:
-        """``model``: lm's (:func:`eligible`)."""
+        """``model``: lm's (:func:`eligible`); no metres solve of the gradient (the reference path's nine)."""
+        if config.method not in ("exact", "lm"):
+            return None
         kernel = fastkin.c_function("dcmik_lm_solve_metres" if config.method == "lm" else "dcmik_exact_solve_metres")
         if kernel is None or config.iterations + 1 > PAD_LIMIT:
             return None
