@@ -1,6 +1,8 @@
 """The gradient method in the plain library (``dcmik_gradient_solve_nine``: solvers/gradient.py's step in
-fastkin.cpp's loop, feedback and one inner step) against the torch loop (``loop.solve`` with the torch model),
-and ``dcmik solve --model FILE.safetensors --method gradient`` without torch against the ``.pt``'s solve.
+fastkin.cpp's loop, feedback and one inner step) against the reference torch loop (``loop.solve`` with the torch
+model, the compiled engine turned off), and ``dcmik solve --model FILE.safetensors --method gradient`` without torch
+against the ``.pt``'s solve, which runs the same function (the extension's build, the torch model's arrays): to the
+bit. How far that moved the ``.pt``'s gradient answers from the loop's (few targets): below.
 
 How close they can be: the arithmetic is not the same. Between metric refreshes the loop back-propagates
 through the model, the kernel multiplies its forward-mode Jacobian (``Jᵀ M (y − z̃)``, the same gradient to
@@ -89,11 +91,19 @@ def _plain_gradient(arm, config: SolveConfig, model, targets: np.ndarray, base: 
     return rc, fast_exact.buffers_result(f, n, t, N, dof, L, 0.0)
 
 
+def _loop(arm, config: SolveConfig, model, targets: np.ndarray, base: np.ndarray):
+    """The reference loop's solve with the torch model (which the compiled engine would otherwise take)."""
+    assert choose(arm, config, torch.device("cpu"), None, model, len(targets), plain=False) == "compiled"
+    with pytest.MonkeyPatch.context() as m:
+        m.setattr(fast_exact, "eligible", lambda *a, **k: False)
+        return solve(arm, torch.from_numpy(targets), config, model, torch.from_numpy(base))
+
+
 def _compare(arm, model, config: SolveConfig, targets: np.ndarray, base: np.ndarray) -> float:
     """The largest joint difference of the plain solve and the loop's; every counter equal."""
     rc, got = _plain_gradient(arm, config, model, targets, base)
     assert rc == 0  # the plain library's gradient solve ran
-    ref = solve(arm, torch.from_numpy(targets), config, model, torch.from_numpy(base))
+    ref = _loop(arm, config, model, targets, base)
     for field in COUNTERS:
         np.testing.assert_array_equal(getattr(got, field), getattr(ref, field), err_msg=field)
     return float(np.abs(got.q - ref.q).max())
@@ -143,7 +153,7 @@ def test_long_solves_of_a_trained_model_agree_where_they_take_one_path(tiny_chai
         model = ck.model.to(dtype)
         rc, got = _plain_gradient(arm, config, model, targets, base)
         assert rc == 0
-        ref = solve(arm, torch.from_numpy(targets), config, model, torch.from_numpy(base))
+        ref = _loop(arm, config, model, targets, base)
         assert ref.converged.mean() > 0.6  # a real test: the solves get somewhere
         assert (got.converged == ref.converged).mean() >= 0.9, dtype
         same = (got.iterations == ref.iterations) & (got.restart == ref.restart) & ref.converged
