@@ -1,7 +1,8 @@
-"""The compiled exact and lm solves without torch (start-up): what :func:`dcmik_cli.solving.solvers.loop.solve`
-does, where it would hand an exact solve, or an lm solve with its model, to its kernel
-(:func:`~dcmik_cli.solving.solvers.fast_exact.eligible`), on numpy arrays and the plain compiled library
-(:func:`~dcmik_cli.solving.solvers.fast_exact.plain_kernel`); lm's model is an exported one read without torch
+"""The compiled exact, lm and gradient solves without torch (start-up): what
+:func:`dcmik_cli.solving.solvers.loop.solve` does, where it would hand an exact solve, or an lm solve with its
+model, to its kernel (:func:`~dcmik_cli.solving.solvers.fast_exact.eligible`), and a gradient solve with feedback
+(the loop's to rounding), on numpy arrays and the plain compiled library
+(:func:`~dcmik_cli.solving.solvers.fast_exact.plain_kernel`); the model is an exported one read without torch
 (:class:`~dcmik_cli.learning.exported_net.ExportedNet`, :func:`~dcmik_cli.solving.solvers.fast_exact.plain_net`).
 
 :func:`solve_plain` makes the loop's checks first, in the loop's order and with its words (the method,
@@ -88,6 +89,8 @@ class PlainMetresSolve(fast_exact.MetresSolve):
         from dcmik_cli.kernels import fastkin
         from dcmik_cli.solving.solvers.config import PAD_LIMIT
 
+        if config.method not in ("exact", "lm"):  # no metres solve of the gradient: the reference path's nine
+            return None
         lib = fastkin.plain_library()
         name = "dcmik_lm_solve_metres" if config.method == "lm" else "dcmik_exact_solve_metres"
         kernel = getattr(lib, name, None) if lib is not None else None
