@@ -26,7 +26,11 @@ every file so far.
 
 Usage: ``python -m pipelines.learning_study cells --plant all --sizes 50 100 300 1000 --designs planned random``;
 ``... moves --plant all``; ``... floor --plant payload --design random --rows 1000`` (the same joints measured
-without noise); ``... report --out reports/realarm/learning.md`` (``make realarm-learning``).
+without noise); ``... report --out reports/realarm/learning.md`` (``make realarm-learning``). The
+shrinkage sweep (``learning.md``, "Shrinkage"): ``cells ... --residual-shrink K ...`` retrains each cell's
+residual with every K on the same measurements and prior (``W/shrink-K/``); ``synthetic --sizes N ...
+--residual-shrink K ...``: the nominal Panda as its own plant (``none``: the prior is the truth;
+``harmonics``: two harmonics of every joint's angle, a residual to learn), tracker noise as above.
 Every step is a file under ``--out-dir`` (default ``out/learn``); a rerun skips what is done.
 """
 
@@ -172,16 +176,23 @@ def calibrate(measurements: list[Path], out: Path) -> tuple[float, dict[str, Any
     return seconds, json.loads(report.read_text())
 
 
-def train(measurements: list[Path], prior: Path, out: Path) -> tuple[float, dict[str, Any]]:
-    """``dcmik gen-data --measurements`` (every file) and ``dcmik train --prior`` with the defaults."""
+def train(
+    measurements: list[Path], prior: Path, out: Path, shrink: float | None = None
+) -> tuple[float, dict[str, Any]]:
+    """``dcmik gen-data --measurements`` (every file) and ``dcmik train --prior`` with the defaults (or
+    ``--residual-shrink shrink``)."""
     import torch
 
     data = out.with_suffix(".parquet")
     _cli("gen-data", *[a for m in measurements for a in ("--measurements", str(m))], "--out", str(data))
-    seconds = _timed("train", "--data", str(data), "--prior", str(prior), "--out", str(out))
+    extra = [] if shrink is None else ["--residual-shrink", repr(shrink)]
+    if prior.suffix == ".urdf":  # a URDF prior names its hand (the synthetic runs' nominal Panda)
+        extra += ["--prior-ee-link", realarm.EE_LINK]
+    seconds = _timed("train", "--data", str(data), "--prior", str(prior), *extra, "--out", str(out))
     ck = torch.load(out, map_location="cpu", weights_only=True)
     stop = (ck.get("train_config") or {}).get("early_stopping") or {}
-    return seconds, {"best_epoch": stop.get("best_epoch"), "epochs_run": stop.get("epochs_run")}
+    shrinkage = (ck.get("train_config") or {}).get("shrinkage")
+    return seconds, {"best_epoch": stop.get("best_epoch"), "epochs_run": stop.get("epochs_run"), "shrinkage": shrinkage}
 
 
 def fit_all(measurements: list[Path], where: Path) -> dict[str, Any]:
@@ -226,6 +237,72 @@ def cell(folder: Path, plant: str, design: str, n: int) -> dict[str, Any]:
     realarm._write_poses(meas, q, pose)
     row: dict[str, Any] = {"plant": plant, "design": design, "rows": n, **fit_all([meas], where)}
     row["errors"] = judge(where, *test_set(folder, plant))
+    done.write_text(json.dumps(row, indent=1) + "\n")
+    return row
+
+
+def shrunk_cell(folder: Path, plant: str, design: str, n: int, shrink: float) -> dict[str, Any]:
+    """The cell's residual trained again with ``--residual-shrink shrink`` on the same measurements and
+    prior (``PLANT/DESIGN-N/shrink-K/row.json``), judged as the cell's: the sweep that chose the default K."""
+    base = cell(folder, plant, design, n)
+    where = folder / plant / f"{design}-{n}" / f"shrink-{shrink:g}"
+    done = where / "row.json"
+    if done.is_file():
+        return json.loads(done.read_text())
+    where.mkdir(parents=True, exist_ok=True)
+    row: dict[str, Any] = {"plant": plant, "design": design, "rows": n, "residual_shrink": shrink}
+    meas, prior = where.parent / "measurements.csv", where.parent / "cal.json"
+    row["seconds_train"], stop = train([meas], prior, where / "residual.pt", shrink)
+    row.update(stop)
+    q, truth = test_set(folder, plant)
+    row["errors"] = {"joint terms": base["errors"]["joint terms"], "residual": errors(where / "residual.pt", q, truth)}
+    done.write_text(json.dumps(row, indent=1) + "\n")
+    return row
+
+
+class _Twin:
+    """The nominal Panda as its own plant: exact (``residual`` ``none``, the prior is the truth) or its joints
+    turned by two harmonics of their own angles (``harmonics``: 3 and 2 mrad, a residual the DCM can learn)."""
+
+    def __init__(self, residual: str) -> None:
+        self.arm, self.residual = realarm.nominal_arm(), residual
+
+    def measure_metres(self, q: np.ndarray) -> np.ndarray:
+        import torch
+
+        from dcmik_cli.geometry.units import matrix_to_quat
+
+        if self.residual == "harmonics":
+            q = q + 0.003 * np.sin(2 * q) + 0.002 * np.cos(3 * q + 0.5)
+        with torch.no_grad():
+            R, p = self.arm.end_effector(torch.from_numpy(q))
+        return np.concatenate([p.numpy() * self.arm.scale, matrix_to_quat(R.numpy())], 1)
+
+
+def synthetic(folder: Path, residual: str, n: int, shrink: float) -> dict[str, Any]:
+    """``n`` noisy poses of :class:`_Twin` (``residual``), ``train --prior`` the nominal URDF with
+    ``--residual-shrink shrink``, judged open loop on :data:`TEST_POSES` noise-free poses, with the largest
+    correction ``max |Δp|`` (mm) the model adds to its prior there (``synthetic/RESIDUAL-N/shrink-K/row.json``)."""
+    where = folder / "synthetic" / f"{residual}-{n}"
+    done = where / f"shrink-{shrink:g}" / "row.json"
+    if done.is_file():
+        return json.loads(done.read_text())
+    twin, meas = _Twin(residual), where / "measurements.csv"
+    if not meas.is_file():
+        q = twin.arm.sample_joints(n, np.random.default_rng([RANDOM_SEED, 9, n]))
+        realarm._write_poses(meas, q, _measure(twin, q, [realarm.NOISE_SEED, 9, n]))
+    done.parent.mkdir(parents=True, exist_ok=True)
+    model = done.parent / "residual.pt"
+    row: dict[str, Any] = {"residual": residual, "rows": n, "residual_shrink": shrink}
+    row["seconds_train"], stop = train([meas], Path(realarm.NOMINAL), model, shrink)
+    row.update(stop)
+    q = twin.arm.sample_joints(TEST_POSES, np.random.default_rng([TEST_SEED, 9]))
+    truth = twin.measure_metres(q)
+    row["errors"] = {"prior": errors(realarm.NOMINAL, q, truth), "residual": errors(model, q, truth)}
+    from dcmik_cli.application.api import IK
+
+    dp = IK.from_model(str(model)).fk(q)[0] - IK.from_urdf(realarm.NOMINAL, ee_link=realarm.EE_LINK).fk(q)[0]
+    row["max_correction_mm"] = float(np.linalg.norm(dp, axis=1).max() * 1e3)
     done.write_text(json.dumps(row, indent=1) + "\n")
     return row
 
@@ -340,6 +417,11 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--plant", choices=PLANTS, required=True)
     p.add_argument("--sizes", type=int, nargs="+", required=True)
     p.add_argument("--designs", choices=DESIGNS, nargs="+", default=list(DESIGNS))
+    p.add_argument("--residual-shrink", type=float, nargs="+", help="retrain each cell's residual with these K")
+    p = sub.add_parser("synthetic")
+    p.add_argument("--residual", choices=("none", "harmonics"), nargs="+", default=["none", "harmonics"])
+    p.add_argument("--sizes", type=int, nargs="+", required=True)
+    p.add_argument("--residual-shrink", type=float, nargs="+", required=True)
     p = sub.add_parser("moves")
     p.add_argument("--plant", choices=PLANTS, required=True)
     p = sub.add_parser("floor")
@@ -354,9 +436,31 @@ def main(argv: list[str] | None = None) -> None:
     if a.cmd == "cells":
         for n in a.sizes:
             for design in a.designs:
-                row = cell(a.out_dir, a.plant, design, n)
-                brief = {k: row[k] for k in ("plant", "design", "rows")}
-                print(json.dumps(brief | (row["errors"]["residual"] or {"refused": row["refused"]})), flush=True)
+                for k in a.residual_shrink or [None]:
+                    row = (
+                        cell(a.out_dir, a.plant, design, n)
+                        if k is None
+                        else shrunk_cell(a.out_dir, a.plant, design, n, k)
+                    )
+                    brief = {key: row[key] for key in ("plant", "design", "rows")} | {
+                        "K": k,
+                        "best_epoch": row.get("best_epoch"),
+                    }
+                    print(json.dumps(brief | (row["errors"]["residual"] or {"refused": row["refused"]})), flush=True)
+    elif a.cmd == "synthetic":
+        for residual, n, k in itertools.product(a.residual, a.sizes, a.residual_shrink):
+            row = synthetic(a.out_dir, residual, n, k)
+            brief = {
+                key: row[key] for key in ("residual", "rows", "residual_shrink", "best_epoch", "max_correction_mm")
+            }
+            print(
+                json.dumps(
+                    brief
+                    | {f"prior_{key}": v for key, v in row["errors"]["prior"].items() if "median" in key}
+                    | row["errors"]["residual"]
+                ),
+                flush=True,
+            )
     elif a.cmd == "moves":
         moves(a.out_dir, a.plant)
     elif a.cmd == "floor":

@@ -169,6 +169,14 @@ def _checkpoint(path: Path) -> tuple[Arm, list[tuple[str, Any]]]:
                 rows.append(("early stopping", stop_line(stopping)))
             except (KeyError, TypeError, ValueError):
                 rows.append(("early stopping", "malformed record"))
+        shrinkage = tc.get("shrinkage") if isinstance(tc, dict) else None
+        if isinstance(shrinkage, dict):  # a residual's L2 pull toward its start: K, n, λ
+            from dcmik_cli.learning.stopping import shrink_line
+
+            try:
+                rows.append(("shrinkage", shrink_line(shrinkage)))
+            except (KeyError, TypeError, ValueError):
+                rows.append(("shrinkage", "malformed record"))
         seconds = sum(h["seconds"] for h in history if _finite(h.get("seconds")))
         rows.append(("training seconds", f"{seconds:.1f}"))
     return arm, rows

@@ -68,6 +68,14 @@ def epoch_line(arm: Any, rec: dict[str, Any], total: int) -> str:
     )
 
 
+def _residual_rows(result: Any) -> list[tuple[str, Any]]:
+    """A residual's: stopped on the held-out mm + mrad (best weights kept), pulled toward its start (λ = K / n)."""
+    from dcmik_cli.learning.stopping import shrink_line, stop_line
+
+    rows = [] if result.early_stopping is None else [("early stopping", stop_line(result.early_stopping))]
+    return rows + ([] if result.shrinkage is None else [("shrinkage", shrink_line(result.shrinkage))])
+
+
 def _train(data: Path, out: Path, config: TrainConfig, dev: Any, resume: bool) -> None:
     main = distributed.is_main()
     bar = progress()
@@ -157,10 +165,7 @@ def _train(data: Path, out: Path, config: TrainConfig, dev: Any, resume: bool) -
             ("final val pose MSE", hist[-1]["val_mse"]),
             ("best val pose MSE", f"{best['val_mse']:.4g} (epoch {best['epoch']})"),
         ]
-    if result.early_stopping is not None:  # a residual: stopped on the held-out mm + mrad, best weights kept
-        from dcmik_cli.learning.stopping import stop_line
-
-        rows.append(("early stopping", stop_line(result.early_stopping)))
+    rows += _residual_rows(result)
     if new:
         rows += [
             ("seconds", result.seconds),

@@ -155,6 +155,8 @@ def prior_of_run(config: Any, arm: Any, init: Any) -> Any:
     if config.prior is None:
         if config.prior_ee_link is not None:
             raise FieldError("prior_ee_link", f"applies to a prior URDF only (give {ref('prior')})")
+        if getattr(config, "residual_shrink", None) is not None and init_prior is None:
+            raise FieldError("residual_shrink", f"applies to a residual only (give {ref('prior')})")
         return init_prior
     if init is not None and init_prior is None:
         raise DcmikError(

@@ -1,4 +1,6 @@
-"""Early stopping of a residual's training (``dcmik train --prior``) on the held-out pose error.
+"""How a residual's training (``dcmik train --prior``) is held to its prior: it starts at the zero
+correction, can be pulled back toward it by a decay sized by the data count, and stops early on the
+held-out pose error.
 
 A residual over a kinematic prior corrects fractions of a millimetre: the normalised MSE over the nine
 pose components (the whole poses' criterion) weighs its position and rotation by their spread over the
@@ -25,6 +27,27 @@ record carries the prior's score (``val_prior_score``), and the summary the prio
 Under torchrun the errors are rank 0's (it gathers every validation row), and the score reaches every
 rank, so all stop in the same epoch. A resumed run takes its best score from the history and the
 checkpoint's weights as the best so far.
+
+**The start and the pull toward it (shrinkage).** A new residual's network starts at the zero correction
+(:func:`zero_correction` of its seeded init: the prior's pose, to the float rounding of ``out_mean``), so that
+it leaves "no correction" only as far as the data ask. Training still works from there: the output layer's
+gradient is the loss's error times the hidden state, not zero, and after its first step the hidden layers get
+gradient through it. Every optimizer step is followed by a **decoupled** pull toward that start (L2-SP's
+target, AdamW's form): ``θ ← θ − lr · λ · (θ − θ₀)`` over every trainable parameter, ``λ = K / n`` (``K`` =
+``residual_shrink``, default :data:`RESIDUAL_SHRINK`, measured in ``reports/realarm/learning.md``; ``n`` the
+training rows; ``K = 0`` turns it off; under the paper schedule, whose gradient is a batch's sum, × the
+batch's rows). Why decoupled, not ``λ Σ‖θ − θ₀‖²`` in the loss: from the zero correction the hidden layers'
+data gradient is zero (the output layer is) and then small, and Adam divides every gradient by its own running
+scale, so a loss penalty's gradient, however small ``λ``, turns into full-sized steps back to ``θ₀`` for
+exactly the weights that have yet to learn (the decoupled pull weighs ``lr · λ`` per step whatever the
+gradient's scale; under SGD the two are the same). Measured once (one seed, so not separated from chance): on
+the payload plant's 3,000 random poses the loss penalty at K = 0.1 (λ = 4e-5) kept the training loss flat for
+ten epochs and the prior alone was kept. Under torchrun every rank applies the pull to the same weights, so
+they stay equal. **The default is K = 0** (no pull, the zero-correction start alone): no K > 0 did better than
+K = 0 on the real-arm cells measured. The recorded ``train_loss`` is the data term.
+``train_config["shrinkage"]`` records ``K``, ``n``, ``λ`` and the start; a resumed run takes ``θ₀`` from the
+checkpoint's training state (``resume["anchor"]``). ``--init-from`` a residual keeps that model's weights as
+its start and ``θ₀``.
 """
 
 from __future__ import annotations
@@ -35,12 +58,22 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+import torch
+from torch import Tensor
 
+from dcmik_cli.errors import DcmikError, ref
 from dcmik_cli.learning import distributed
+from dcmik_cli.settings import non_negative
 
 RESIDUAL_PATIENCE = 10  # epochs without a lower held-out score before a residual's run stops
 PRIOR_MARGIN_SE = 2.0  # an epoch beats the prior alone by this many standard errors of the paired row difference
 CRITERION = "held-out position error median (mm) + rotation error median (mrad)"
+RESIDUAL_SHRINK = 0.0  # K of λ = K / n: off; no K > 0 did better on the real-arm cells (reports/realarm/learning.md)
+SHRINK_KIND = "decoupled decay toward the start (L2-SP), lr·λ per step, λ = K / n"
+SHRINK_HELP = (
+    f"residual ({ref('prior')}): K of the pull toward the zero correction, lr·λ per step, λ = K / training rows "
+    f"(default {RESIDUAL_SHRINK:g}; 0: none)"
+)
 
 
 @dataclass
@@ -182,4 +215,101 @@ def stop_line(summary: dict[str, Any]) -> str:
         f"{summary['criterion']}: best {summary['best_score']:.4g} at epoch {summary['best_epoch']} of "
         f"{summary['epochs_run']} run{against} (patience {summary['patience']}); "
         f"weights of epoch {summary['best_epoch']}"
+    )
+
+
+@dataclass
+class Shrink:
+    """The decoupled pull of a residual's run toward its start ``θ₀``: ``lr · λ`` per step, ``λ = constant / rows``."""
+
+    constant: float  # K (residual_shrink)
+    rows: int  # n: the training rows (all ranks')
+    anchor: list[Tensor] = field(repr=False)  # θ₀, one tensor per trainable parameter, in parameters() order
+    start: str = "the zero correction"
+
+    @property
+    def strength(self) -> float:
+        """λ = K / n."""
+        return self.constant / max(self.rows, 1)
+
+    @property
+    def active(self) -> bool:
+        """Whether the pull is on (K > 0)."""
+        return bool(self.constant > 0 and self.anchor)
+
+    @torch.no_grad()
+    def decay(self, params: list[Tensor], rate: float) -> None:
+        """One decoupled step toward the start after the optimizer's: ``θ ← θ − rate · λ · (θ − θ₀)``
+        (``rate`` the step's learning rate, times the batch's rows where its gradient is their sum)."""
+        factor = min(1.0, rate * self.strength)
+        for p, a in zip(params, self.anchor, strict=True):
+            p.sub_((p - a) * factor)
+
+    def state(self, model: Any) -> dict[str, Tensor]:
+        """``resume["anchor"]``: θ₀ by the name of ``model``'s trainable parameter."""
+        names = [n for n, p in model.named_parameters() if p.requires_grad]
+        return {n: a.detach().cpu().clone() for n, a in zip(names, self.anchor, strict=True)}
+
+    def summary(self) -> dict[str, Any]:
+        """``train_config["shrinkage"]``."""
+        return {"kind": SHRINK_KIND, "K": self.constant, "n": self.rows, "lambda": self.strength, "start": self.start}
+
+    def record(self) -> dict[str, Any]:
+        """``{"shrinkage": summary()}``: the entry of ``train_config``."""
+        return {"shrinkage": self.summary()}
+
+
+def check_shrink(name: str, value: Any) -> None:
+    """``residual_shrink``: ``None`` (the default K) or a finite number of at least 0."""
+    if value is not None:
+        non_negative(name, value)
+
+
+def shrink_constant(configured: float | None, prior: Any, resumed: bool) -> float | None:
+    """K of a run: ``None`` without a prior (no residual), the configured one, else the default (a run
+    resumed from a checkpoint written before the setting existed: 0, as it was trained)."""
+    if prior is None:
+        return None
+    if configured is not None:
+        return float(configured)
+    return 0.0 if resumed else RESIDUAL_SHRINK
+
+
+def shrink_of(run: Any, checkpoint: dict[str, Any] | None) -> Shrink | None:
+    """The pull of ``run`` (a residual's, else ``None``; K = ``run.config.residual_shrink``): θ₀ the
+    model's weights now (a new run), or the ``checkpoint``'s ``resume["anchor"]`` (a resumed run: checked
+    against the model's parameters); K = 0 keeps no anchor and pulls nothing."""
+    k = run.config.residual_shrink
+    if run.prior is None or k is None:
+        return None
+    named = [(n, p) for n, p in run.model.named_parameters() if p.requires_grad]
+    record = (checkpoint or {}).get("train_config")
+    record = record.get("shrinkage") if isinstance(record, dict) else None
+    if isinstance(record, dict) and isinstance(record.get("start"), str):
+        start = record["start"]
+    else:
+        start = f"the model {run.config.init_from}" if run.config.init_from else "the zero correction"
+    if not k:
+        anchor: list[Tensor] = []
+    elif checkpoint is None:
+        anchor = [p.detach().clone() for _, p in named]
+    else:
+        stored = (checkpoint.get("resume") or {}).get("anchor")
+        ok = isinstance(stored, dict) and all(
+            isinstance(stored.get(n), Tensor) and stored[n].shape == p.shape and bool(torch.isfinite(stored[n]).all())
+            for n, p in named
+        )
+        if not ok:
+            raise DcmikError(f"{ref('resume')}: the checkpoint's training state has no usable shrinkage anchor")
+        anchor = [stored[n].to(device=p.device, dtype=p.dtype) for n, p in named]
+    return Shrink(float(k), len(run.split.u_train), anchor, start)
+
+
+def shrink_line(summary: dict[str, Any]) -> str:
+    """One line for the training log and ``dcmik info``: the pull's K, n and λ (or that it is off)."""
+    if not summary.get("K"):
+        return f"none (K = 0; started at {summary.get('start', 'the zero correction')})"
+    return (
+        f"{summary['kind']}: K {summary['K']:g} / n {summary['n']:,} = λ {summary['lambda']:.4g} "
+        f"(toward {summary['start']})"
     )

@@ -1,28 +1,29 @@
 """Training the forward model (``dcmik train``): data split, normalisation, schedules, checkpoints.
 
-- A seeded ``val_fraction`` of the rows is held out; the normalisation (per step feature of the
-  input, per pose component of the output) is fitted on the training rows and stored in the model's
-  buffers. The loss is the MSE of the *normalised* outputs; the reported validation MSE is in real
-  pose units (mean over the 9 components, docs/design.md §4), and every epoch also records the
-  validation pose error a roboticist reads (:func:`error_summary`: position median and p95 in arm
-  lengths, orientation in radians; ``dcmik train``, ``info`` and ``eval`` show mm and degrees).
+- A seeded ``val_fraction`` of the rows is held out; the normalisation (per step feature of the input, per pose
+  component of the output) is fitted on the training rows and stored in the model's buffers. The loss is the MSE of
+  the *normalised* outputs; the reported validation MSE is in real pose units (mean over the 9 components,
+  docs/design.md §4), and every epoch also records the validation pose error a roboticist reads
+  (:func:`error_summary`: position median and p95 in arm lengths, orientation in radians; ``dcmik train``, ``info``
+  and ``eval`` show mm and degrees).
 - The schedule (``paper``, ``default``: :mod:`dcmik_cli.learning.schedules`) gives the length of the run, every
   batch's learning rate, the optimizer, the gradient's sum or mean over a batch and the clip.
-- ``init_from``: a checkpoint of the same cell and step width and any joint count (curriculum). Its
-  weights *and its normalisation* are kept, so training starts from the function it learned.
-- After every epoch the checkpoint is written atomically, with the optimizer state and the epoch
-  count under ``"resume"``, so that ``resume`` continues an interrupted run and an interrupt or a
-  diverging (NaN / inf) loss leaves the last good epoch on disk.
+- ``init_from``: a checkpoint of the same cell and step width and any joint count (curriculum). Its weights *and its
+  normalisation* are kept, so training starts from the function it learned.
+- After every epoch the checkpoint is written atomically, with the optimizer state and the epoch count under
+  ``"resume"``, so that ``resume`` continues an interrupted run and an interrupt or a diverging (NaN / inf) loss
+  leaves the last good epoch on disk.
 - Several processes (``torchrun``, :mod:`dcmik_cli.learning.distributed`): the model is wrapped in
-  ``DistributedDataParallel``. ``batch_size`` is the batch *per process*; the global batch is
-  ``batch_size × processes``, fixed for the whole run (also on ``resume`` under another process
-  count). Every epoch the seeded permutation of the training rows (the same on every rank) is cut into
-  global batches, and rank ``r`` takes the ``r``-th contiguous part of each; each rank's loss is scaled
-  so that DDP's gradient average is the gradient of the mean (default) or sum (paper) over the global
-  batch. So 1 process with batch ``2b`` and 2 processes with batch ``b`` take the same steps (to
-  rounding). The epoch's loss and the validation MSE (validation rows split over ranks) are reduced
-  over ranks, so a NaN on any rank stops every rank in the same epoch; rank 0 alone writes the
-  checkpoint. The checkpoint's ``train_config`` then also records ``processes`` and ``global_batch``.
+  ``DistributedDataParallel``. ``batch_size`` is the batch *per process*; the global batch is ``batch_size ×
+  processes``, fixed for the whole run (also on ``resume`` under another process count). Every epoch the seeded
+  permutation of the training rows (the same on every rank) is cut into global batches, and rank ``r`` takes the
+  ``r``-th contiguous part of each; each rank's loss is scaled so that DDP's gradient average is the gradient of the
+  mean (default) or sum (paper) over the global batch. So 1 process with batch ``2b`` and 2 processes with batch ``b``
+  take the same steps (to rounding). The epoch's loss and the validation MSE (validation rows split over ranks) are
+  reduced over ranks, so a NaN on any rank stops every rank in the same epoch; rank 0 alone writes the checkpoint. The
+  checkpoint's ``train_config`` then also records ``processes`` and ``global_batch``.
+- A residual (``prior``) starts at the zero correction, is pulled back toward it (L2-SP, ``λ = residual_shrink / n``)
+  and stops early on the held-out mm + mrad: :mod:`dcmik_cli.learning.stopping`.
 """
 
 from __future__ import annotations
@@ -43,7 +44,7 @@ from dcmik_cli.data.datasets import read_dataset
 from dcmik_cli.errors import DcmikError, FieldError, ref
 from dcmik_cli.geometry.arms import Arm
 from dcmik_cli.geometry.kinematics import pose_errors
-from dcmik_cli.learning import distributed
+from dcmik_cli.learning import distributed, stopping
 from dcmik_cli.learning.checkpoint import (
     check_optimizer_state,
     load_checkpoint,
@@ -54,7 +55,6 @@ from dcmik_cli.learning.checkpoint import (
 from dcmik_cli.learning.model import CELLS, ModelConfig, PoseModel
 from dcmik_cli.learning.residual import in_arm_lengths, prior_of_run, residual_arm, residual_targets
 from dcmik_cli.learning.schedules import DEFAULT_EPOCHS, PAPER_LRS, PAPER_STAGE_EPOCHS, SCHEDULES, Schedule
-from dcmik_cli.learning.stopping import early_stop_of
 from dcmik_cli.limits import MAX_WIDTH
 from dcmik_cli.settings import at_least, integer_in, one_of, optional_positive, setting, share, validate
 
@@ -107,6 +107,7 @@ class TrainConfig:
     # a URDF: learn the residual over its kinematics (dcmik_cli.learning.residual)
     prior: str | None = setting(None, "a URDF (nominal or calibrated): learn the residual over its kinematics")
     prior_ee_link: str | None = setting(None, "the prior URDF's end-effector link")
+    residual_shrink: float | None = setting(None, stopping.SHRINK_HELP, check=stopping.check_shrink)  # λ = K / n
 
     def __post_init__(self) -> None:
         if isinstance(self.width, str) and self.width.isdigit():
@@ -281,6 +282,7 @@ class TrainResult:
     processes: int = 1  # torchrun's world size of this call
     global_batch: int = 0  # rows per optimizer step over all processes (config.batch_size × processes)
     early_stopping: dict[str, Any] | None = None  # a residual's (learning/stopping.py): criterion, best epoch
+    shrinkage: dict[str, Any] | None = None  # a residual's (learning/stopping.py): K, n, λ
 
 
 @dataclass
@@ -298,19 +300,16 @@ class _Run:
     global_batch: int  # rows per optimizer step over all processes
     net: Callable[[Tensor], Tensor] | None = None  # the training forward: model.core, or its DDP wrapper
     prior: Any = None  # the kinematic prior of a residual model (dcmik_cli.learning.residual.Prior), saved with it
+    shrink: Any = None  # a residual's L2 pull toward its start (dcmik_cli.learning.stopping.Shrink)
 
 
 def _global_batch(stored: dict[str, Any], config: TrainConfig) -> int:
     """The global batch of a run being resumed: recorded by several processes, else the batch of one."""
     value = stored.get("global_batch")
-    if isinstance(value, int) and not isinstance(value, bool) and value >= 1:
-        return value
-    return int(config.batch_size)
+    return value if isinstance(value, int) and not isinstance(value, bool) and value >= 1 else int(config.batch_size)
 
 
-def _resolve_architecture(
-    config: TrainConfig, arm: Arm, init: ModelConfig | None, init_path: str | None
-) -> ModelConfig:
+def _resolve_architecture(config: TrainConfig, arm: Arm, init: ModelConfig | None, path: str | None) -> ModelConfig:
     if init is None:
         mc = ModelConfig(
             cell=config.cell or "dcm",
@@ -321,19 +320,18 @@ def _resolve_architecture(
         return CELLS[mc.cell].configure(mc, config, arm)  # a feed-forward cell: width, depth, this arm's joints
     if init.step_width != arm.step_width:
         raise DcmikError(
-            f"{ref('init_from')} {init_path} has step width {init.step_width}, the data's arm has {arm.step_width}"
+            f"{ref('init_from')} {path} has step width {init.step_width}, the data's arm has {arm.step_width}"
         )
     if init.angles and init.angles != CELLS[init.cell].configure(init, config, arm).angles:
         raise DcmikError(
-            f"the model to start from ({init_path}) is a feed-forward model of {len(init.angles)} joint values, "
+            f"the model to start from ({path}) is a feed-forward model of {len(init.angles)} joint values, "
             f"of other types or number than the data's arm ({arm.dof}); it takes no curriculum"
         )
     for name in ("cell", "blocks", "cells", "width", "depth"):
         wanted = getattr(config, name)
         if wanted is not None and wanted != "auto" and wanted != getattr(init, name):
             raise DcmikError(
-                f"{ref('init_from')} {init_path} has {name} {getattr(init, name)!r}, "
-                f"but {ref(name)} {wanted!r} was given"
+                f"{ref('init_from')} {path} has {name} {getattr(init, name)!r}, but {ref(name)} {wanted!r} was given"
             )
     return init
 
@@ -343,8 +341,7 @@ def _prepare(data: str | os.PathLike[str], out: Path, config: TrainConfig, devic
     arm = ds.arm
     history: list[dict[str, Any]] = []
     start_epoch = 0
-    init = None
-    prior = None
+    init = prior = None
     if resume:
         d = read_checkpoint_dict(out) if out.is_file() else None
         if d is None:
@@ -385,6 +382,7 @@ def _prepare(data: str | os.PathLike[str], out: Path, config: TrainConfig, devic
         )
         model = PoseModel(mc).to(device)
         global_batch, recorded = config.batch_size * distributed.world_size(), False
+    config = replace(config, residual_shrink=stopping.shrink_constant(config.residual_shrink, prior, resume))
     train_idx, val_idx = split_indices(len(ds), config.val_fraction, config.seed)
     pose = ds.pose
     if prior is not None:  # the network learns what the prior's kinematics miss, in the model arm's lengths
@@ -394,6 +392,8 @@ def _prepare(data: str | os.PathLike[str], out: Path, config: TrainConfig, devic
             model.load_state_dict(getattr(init.model, "net", init.model).state_dict())  # weights and normalisation
         else:
             fit_normalisation(model, ds.q[train_idx], pose[train_idx])
+            if prior is not None:  # a residual starts at the zero correction: the prior's pose (stopping.py)
+                model.load_state_dict(stopping.zero_correction(model))
     model.train()
     split = make_split(model, ds.q, pose, train_idx, val_idx, device)
     if prior is not None:
@@ -415,7 +415,9 @@ def _prepare(data: str | os.PathLike[str], out: Path, config: TrainConfig, devic
     }
     if distributed.world_size() > 1 or recorded:  # one process records exactly what it always did
         info.update(processes=distributed.world_size(), global_batch=global_batch)
-    return _Run(config, model, arm, optimizer, split, history, start_epoch, info, global_batch, prior=prior)
+    run = _Run(config, model, arm, optimizer, split, history, start_epoch, info, global_batch, prior=prior)
+    run.shrink = stopping.shrink_of(run, d if resume else None)  # θ₀: the start, or a resumed run's stored one
+    return run
 
 
 def _train_epoch(
@@ -445,6 +447,7 @@ def _train_epoch(
         # W·n_r/B (the mean over the global batch of B rows) or W·n_r (the sum: paper schedule). A
         # rank without rows (a last batch smaller than W) still joins the all-reduce, one row at weight 0.
         scale, rows = 1.0, len(idx)
+        weight = rows if schedule.sums_gradient else 1  # the global batch's loss: its sum (paper) or mean
         if world > 1:
             lo, hi = distributed.rank_part(len(idx))
             global_rows, rows = len(idx), hi - lo
@@ -457,16 +460,13 @@ def _train_epoch(
         loss = torch.nn.functional.mse_loss(net(split.u_train[idx]), split.y_train[idx])
         # The paper's rates are online (per-sample) rates: its minibatch gradient is the sum of the
         # per-sample gradients. Adam (default) is scale-free and uses the mean.
-        if world > 1:
-            loss_grad = loss * scale
-        elif schedule.sums_gradient:
-            loss_grad = loss * len(idx)
-        else:
-            loss_grad = loss
+        loss_grad = loss * (scale if world > 1 else len(idx) if schedule.sums_gradient else 1.0)
         loss_grad.backward()
         if schedule.clip is not None:
             torch.nn.utils.clip_grad_norm_(params, schedule.clip, foreach=True)
         opt.step()
+        if run.shrink is not None and run.shrink.active:  # decoupled: lr·λ·(θ − θ₀), as the batch's loss weighs
+            run.shrink.decay(params, lr * weight)
         total += loss.detach() * rows
         seen += rows
         if on_batch is not None and (step % 16 == 15 or step == steps - 1):
@@ -497,7 +497,8 @@ def _prior_extra(run: _Run) -> dict[str, Any]:
 
 
 def _resume_state(run: _Run, epoch: int) -> dict[str, Any]:
-    return {"epoch": epoch, "optimizer": run.optimizer.state_dict(), "rows": run.info["rows"]}
+    anchor = {"anchor": run.shrink.state(run.model)} if run.shrink is not None and run.shrink.active else {}
+    return {"epoch": epoch, "optimizer": run.optimizer.state_dict(), "rows": run.info["rows"], **anchor}
 
 
 def train_model(
@@ -522,7 +523,7 @@ def train_model(
     device = torch.device(device)
     run = _prepare(data, out, config, device, resume)
     config = run.config
-    train_config = {**config.to_json(), **run.info}
+    train_config = {**config.to_json(), **run.info, **({} if run.shrink is None else run.shrink.record())}
     world = distributed.world_size()
     if world > 1:
         run.net = distributed.data_parallel(run.model, device)
@@ -531,7 +532,7 @@ def train_model(
     began = time.perf_counter()
     done = run.start_epoch
     local_rows = distributed.local_rows(len(run.split.u_train), run.global_batch)
-    stop = early_stop_of(run)  # a residual's: on the held-out mm + mrad (learning/stopping.py)
+    stop = stopping.early_stop_of(run)  # a residual's: on the held-out mm + mrad (learning/stopping.py)
     if stop is not None and run.start_epoch == 0:  # epoch 0: the prior alone, the score to beat
         stop.baseline(run.model, lambda: _validation(run)[1:])
     try:
@@ -595,4 +596,5 @@ def train_model(
         processes=world,
         global_batch=run.global_batch,
         early_stopping=None if stop is None else stop.summary(),
+        shrinkage=train_config.get("shrinkage"),
     )
