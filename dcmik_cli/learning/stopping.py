@@ -72,7 +72,7 @@ RESIDUAL_SHRINK = 0.0  # K of λ = K / n: off; no K > 0 did better on the real-a
 SHRINK_KIND = "decoupled decay toward the start (L2-SP), lr·λ per step, λ = K / n"
 SHRINK_HELP = (
     f"residual ({ref('prior')}): K of the pull toward the zero correction, lr·λ per step, λ = K / training rows "
-    f"(default {RESIDUAL_SHRINK:g}; 0: none)"
+    f"(default {RESIDUAL_SHRINK:g}{': none' if not RESIDUAL_SHRINK else '; 0: none'})"
 )
 
 
