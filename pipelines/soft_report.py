@@ -29,6 +29,8 @@ from typing import Any
 
 import numpy as np
 
+from pipelines.paper_report import cpu_model
+
 TOL_MM = 1.0
 MODELS = ("dcm", "res")  # the DCM (the paper's), the residual DCM over PCC
 POLICIES = ("model-first", "per-step")
@@ -260,16 +262,6 @@ def _gen_seconds(log: Path) -> dict[str, Any] | None:
     return {"rows": int(rows[-1].replace(",", "")), "seconds": float(secs[-1])}
 
 
-def _cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "CPU"
-
-
 def _f(v: float | None, fmt: str = ".2f") -> str:
     return "—" if v is None else format(v, fmt)
 
@@ -357,7 +349,7 @@ def goals(results: dict[str, dict[str, Any]]) -> list[str]:
 def report(folder: Path, arms: list[str], settings: str, out: Path, commands: str = "") -> None:
     results = {a: _arm_results(folder, a) for a in arms}
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
-    machine = f"{platform.machine()}, {_cpu_model()}, {os.cpu_count()} cores shared with other engineers' jobs"
+    machine = f"{platform.machine()}, {cpu_model()}, {os.cpu_count()} cores shared with other engineers' jobs"
     lines = [
         "# Soft continuum arms: a learned recurrent model where no URDF exists (`make soft`)",
         "",

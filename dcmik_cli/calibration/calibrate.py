@@ -262,6 +262,18 @@ def _path_joints(robot: Any, base: str, ee: str) -> list[Any]:
     return path[::-1]
 
 
+def read_calibration_chain(
+    path: Path | str, ee_link: str | None, base_link: str | None, source: str
+) -> CalibrationChain:
+    """:func:`calibration_chain` of the URDF file ``path`` (named ``source`` to the user); a file that cannot
+    be read is bad input."""
+    try:
+        text = Path(path).read_text()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise DcmikError(f"cannot read URDF {source}: {exc}") from None
+    return calibration_chain(text, ee_link, base_link, source)
+
+
 def calibration_chain(text: str, ee_link: str | None, base_link: str | None, source: str) -> CalibrationChain:
     """The calibration parameters of a URDF's path (checked as every dcmik URDF is)."""
     from dcmik_cli.geometry.arms.urdf import urdf_arm_from_text

@@ -66,8 +66,8 @@ def calibrate(
 
     from dcmik_cli.calibration.calibrate import (
         calibrated_urdf,
-        calibration_chain,
         check_measured,
+        read_calibration_chain,
         read_measured_files,
         relocate_meshes,
     )
@@ -87,11 +87,7 @@ def calibrate(
     if out.suffix.lower() == ".urdf":
         config = replace(config, terms="geometric")  # a URDF holds origins only: fit what it can say
     t0 = time.perf_counter()
-    try:
-        text = path.read_text()
-    except (OSError, UnicodeDecodeError) as exc:
-        raise DcmikError(f"cannot read URDF {urdf}: {exc}") from None
-    chain = calibration_chain(text, ee_link, base_link, str(urdf))
+    chain = read_calibration_chain(path, ee_link, base_link, str(urdf))
     data = read_measured_files(list(measurements), chain)
     if tool_frame is not None:  # a tracker on a known tool: its poses back to the end link's
         from dcmik_cli.solving.tool import end_link_of

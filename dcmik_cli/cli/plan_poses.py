@@ -35,7 +35,7 @@ def plan_poses(
 
     The index is the D-optimality of the calibration's own identification Jacobian, log det(I + sum J'J) with each parameter over its prior width and each residual over the tracker's noise (as calibrate weighs them); the poses are picked greedily from a seeded random pool with rank-6 updates (at least 1 - 1/e of the best subset's index). Measure the arm at each row, add the pose columns x, y, z, qx, qy, qz, qw (metres, quaternion), and pass the file to dcmik calibrate --measurements.
     """  # noqa: E501 - Typer keeps a docstring's line breaks: one line per paragraph
-    from dcmik_cli.calibration.calibrate import calibration_chain
+    from dcmik_cli.calibration.calibrate import read_calibration_chain
     from dcmik_cli.calibration.planning import plan_poses as plan
     from dcmik_cli.errors import DcmikError
     from dcmik_cli.geometry.arms.urdf import resolve_urdf_path
@@ -47,11 +47,7 @@ def plan_poses(
     check_output(out, "--out", inputs)
     config = PlanConfig(**(settings or {}))  # every field's bound, before any work
     t0 = time.perf_counter()
-    try:
-        text = path.read_text()
-    except (OSError, UnicodeDecodeError) as exc:
-        raise DcmikError(f"cannot read URDF {urdf}: {exc}") from None
-    chain = calibration_chain(text, ee_link, base_link, str(urdf))
+    chain = read_calibration_chain(path, ee_link, base_link, str(urdf))
     result = plan(chain, config)
     with atomic_path(out, "--out", inputs) as tmp:
         write_joints(tmp, chain.joint_names, result.q)
