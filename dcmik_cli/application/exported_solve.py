@@ -73,18 +73,16 @@ def solve_group(arm: Any, model: Any) -> tuple[dict[str, np.ndarray], dict[str, 
     why = unsolvable(arm, model, config)
     if why is not None:
         return {}, {"c_solve": False, "reason": why}
-    net = fast_exact.model_tensors(model, arm.dof, config)
-    assert net is not None
+    net, dims = fast_exact.model_arrays(model, arm.dof, config)
     free, weights, gains, fparams, iparams = fast_exact._settings_arrays(arm, config)
     lo, hi = fast_exact._limits_array(arm)
-    c = model.config
     arrays: dict[str, Any] = {
         "chain": fastkin.chain_array(arm),
         "lower": lo,
         "upper": hi,
         "full_turn": np.asarray(full_turn_joints(arm), dtype=np.uint8),
         "checks": np.asarray(kernel_checks(arm), dtype=np.float64),
-        "dims": np.array([c.blocks, c.cells, c.step_width, net[0].dtype.itemsize == 4], dtype=np.int64),
+        "dims": dims,
         "start": np.asarray(default_start(arm), dtype=np.float64),
         "free": free.astype(np.uint8),
         "weights": weights,
@@ -92,8 +90,8 @@ def solve_group(arm: Any, model: Any) -> tuple[dict[str, np.ndarray], dict[str, 
         "fparams": fparams,
         "iparams": iparams,
     }
-    for i, t in enumerate(net):
-        if t.numel():  # the LSTM's gate links (V1, V2) are empty: left out
-            arrays[f"net.{i}"] = t.detach().cpu().numpy()
+    for i, a in enumerate(net):
+        if a.size:  # the LSTM's gate links (V1, V2) are empty: left out
+            arrays[f"net.{i}"] = a
     tensors = {SOLVE_PREFIX + k: np.ascontiguousarray(v) for k, v in arrays.items()}
     return tensors, {"c_solve": True, "format": FORMAT, "method": "lm", "settings": config.to_json()}

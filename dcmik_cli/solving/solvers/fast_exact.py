@@ -78,6 +78,12 @@ def device_type(device: Any) -> str:
     return str(getattr(device, "type", device)).split(":")[0]
 
 
+def few_targets(config: SolveConfig, targets: int) -> bool:
+    """Whether a learned solve of ``targets`` targets pays in the kernel (``LM_MAX_TARGETS``; lm at any count
+    with Jacobians every ``LM_KERNEL_EVERY`` or more steps), for the torch model's and the exported model's alike."""
+    return targets <= LM_MAX_TARGETS or (config.method == "lm" and config.jacobian_every >= LM_KERNEL_EVERY)
+
+
 def eligible(arm: Any, config: SolveConfig, device: Any, pose_source: Any, model: Any = None, targets: int = 1) -> bool:
     """Whether :func:`exact_solve` can run this solve (of ``targets`` targets): exact; lm with a gated model;
     gradient with one, feedback and one inner step, at most ``LM_MAX_TARGETS`` targets (a Jacobian every
@@ -85,11 +91,12 @@ def eligible(arm: Any, config: SolveConfig, device: Any, pose_source: Any, model
     (``dcmik_gradient_solve_nine``, the exported model's function: the two models' solves alike)."""
     if not _kernel_settings(config, device, pose_source, ("exact", "lm", "gradient")):
         return False
-    gradient = config.method == "gradient"
-    few = targets <= LM_MAX_TARGETS or (not gradient and config.jacobian_every >= LM_KERNEL_EVERY)
-    if config.method != "exact" and (not few or model_tensors(model, arm.dof, config) is None):
+    learned = config.method != "exact"
+    if learned and (not few_targets(config, targets) or model_tensors(model, arm.dof, config) is None):
         return False
-    if gradient and config.iterations + 1 > PAD_LIMIT:  # the plain call's curves: the loop pads longer ones
+    if (
+        config.method == "gradient" and config.iterations + 1 > PAD_LIMIT
+    ):  # the plain call's curves: the loop pads longer ones
         return False
     return fastkin.ops() is not None and fastkin.chain_tensor(arm) is not None
 
@@ -129,10 +136,11 @@ def plain_net(model: Any, dof: int, config: SolveConfig, targets: int = 1) -> An
 
     if not isinstance(model, ExportedNet) or not (config.feedback and config.inner_steps == 1):
         return None
-    gradient = config.method == "gradient"
-    few = targets <= LM_MAX_TARGETS or (not gradient and config.jacobian_every >= LM_KERNEL_EVERY)
-    if not few or config.start_pool or dof % model.step_width or model.jacobian_mode(dof) != "forward":
+    if not few_targets(config, targets) or config.start_pool:
         return None
+    if dof % model.step_width or model.jacobian_mode(dof) != "forward":
+        return None
+    gradient = config.method == "gradient"
     if gradient and config.iterations + 1 > PAD_LIMIT:  # as eligible: the torch model's solve takes the loop
         return None
     lib = fastkin.plain_library()
