@@ -33,6 +33,7 @@ import numpy as np
 from pipelines import realarm
 
 HOLDOUT_ROWS = 5
+BIG_POOLS = ("2000", "20000", "limits")  # the first seed's bounds; the others' on the default pool alone
 TEST_POSES = 200
 DESIGNS = (  # (name, rows, how)
     ("planned 100", 100, "plan"),
@@ -101,15 +102,14 @@ def _theory(chain: Any, q: np.ndarray, test_blocks: np.ndarray) -> dict[str, flo
 
 
 def _i_optimal_ceiling(chain: Any, seed: int, count: int, test_blocks: np.ndarray) -> float:
-    """The linear theory's bound on any greedy selection from plan-poses' default pool: the predicted
-    variance of a greedy design that minimises that very quantity (I-optimality on the held-out poses,
-    the criterion the study judges by) instead of the D-optimality; batched over the candidates."""
+    """The linear theory's value of a greedy selection from plan-poses' default pool that minimises the
+    predicted variance itself (I-optimality on the held-out poses, the criterion the study judges by)
+    instead of the D-optimality; batched over the candidates."""
     from dcmik_cli.calibration.planning import MIN_CANDIDATES, PlanConfig, identification_blocks, information
 
     q = realarm.nominal_arm().sample_joints(MIN_CANDIDATES, np.random.default_rng(seed))
     B = identification_blocks(chain, q, PlanConfig().calibration())
-    pos = test_blocks[:, :3]
-    target = np.einsum("nip,niq->pq", pos, pos) / len(pos)  # the held-out poses' mean position information
+    target = _target(test_blocks)
     minv, taken, eye = np.eye(B.shape[-1]), np.zeros(len(B), bool), np.eye(6)
     for _ in range(count):
         S = eye + B @ minv @ B.transpose(0, 2, 1)
@@ -120,6 +120,62 @@ def _i_optimal_ceiling(chain: Any, seed: int, count: int, test_blocks: np.ndarra
         U = minv @ B[c].T
         minv = minv - U @ np.linalg.inv(eye + B[c] @ U) @ U.T
     return float(np.trace(target @ np.linalg.inv(information(B[taken]))))
+
+
+def _target(test_blocks: np.ndarray) -> np.ndarray:
+    """``(P, P)``: the held-out poses' mean position information, ``mean_t T_tᵀ T_t`` of their position rows."""
+    pos = test_blocks[:, :3]
+    return np.einsum("nip,niq->pq", pos, pos) / len(pos)
+
+
+def i_optimal_bound(blocks: np.ndarray, target: np.ndarray, count: int, iterations: int = 400) -> dict[str, float]:
+    """A certified lower bound on the predicted variance ``tr(A M(S)⁻¹)`` of *any* design ``S`` of ``count``
+    rows from the pool ``blocks (C, 6, P)`` (a row may repeat), ``A = target (P, P)``, ``M(S) = I + Σ_S J_iᵀ J_i``.
+
+    The continuous relaxation ``φ(w) = tr(A (I + count Σ_i w_i J_iᵀ J_i)⁻¹)`` over the simplex is convex
+    and takes every exact design's value at ``w = counts / count``, so its minimum bounds them all. Any
+    ``w`` gives a bound by convexity (the Frank–Wolfe gap): ``φ* ≥ φ(w) + min_i g_i − g·w`` with
+    ``g = ∇φ``, ``g_i = −count ‖J_i K^{1/2}‖²``, ``K = M⁻¹ A M⁻¹``. The weights are improved by the
+    multiplicative update ``w_i ← w_i d_i / Σ w d`` (``d = −g / count``), and the best bound seen is kept.
+    Returns ``{"bound", "relaxed"}``: the bound and the relaxation's value at the last weights (a
+    design measure no exact design beats by more than their gap)."""
+    C, _, P = blocks.shape
+    assert target.shape == (P, P), (target.shape, P)
+    w, eye, bound, phi = np.full(C, 1.0 / C), np.eye(P), -np.inf, np.inf
+    rows = blocks.reshape(C * 6, P)
+    for _ in range(iterations):
+        weighted = rows * np.repeat(np.sqrt(w), 6)[:, None]
+        Minv = np.linalg.inv(eye + count * (weighted.T @ weighted))
+        phi = float(np.trace(target @ Minv))
+        d = ((rows @ (Minv @ target @ Minv)) * rows).sum(1).reshape(C, 6).sum(1)
+        bound = max(bound, phi - count * (d.max() - d @ w))
+        w = w * d / (w @ d)
+    return {"bound": float(bound), "relaxed": phi}
+
+
+def _bounds(chain: Any, seed: int, count: int, test_blocks: np.ndarray, pools: tuple[str, ...]) -> dict[str, float]:
+    """:func:`i_optimal_bound` of ``count`` poses on each pool named in ``pools``: ``"2000"`` (plan-poses'
+    default pool for ``seed``), ``"20000"`` (uniform) and ``"limits"`` (20,000 joint vectors with each joint
+    at its lower or upper limit with probability 0.35 each, else uniform, and 5,000 uniform: a pool that
+    reaches the corners of the joint space a uniform draw rarely visits)."""
+    from dcmik_cli.calibration.planning import MIN_CANDIDATES, PlanConfig, identification_blocks
+
+    arm = realarm.nominal_arm()
+    rng = np.random.default_rng([31, seed])
+    out: dict[str, float] = {}
+    for name in pools:
+        if name == "2000":
+            q = arm.sample_joints(MIN_CANDIDATES, np.random.default_rng(seed))
+        elif name == "20000":
+            q = arm.sample_joints(20_000, rng)
+        else:
+            lo, hi = np.asarray(arm.lower), np.asarray(arm.upper)
+            q = lo + rng.random((20_000, arm.dof)) * (hi - lo)
+            at = rng.random(q.shape)
+            q = np.concatenate([np.where(at < 0.35, lo, np.where(at > 0.65, hi, q)), arm.sample_joints(5_000, rng)])
+        blocks = identification_blocks(chain, q, PlanConfig().calibration())
+        out[name] = i_optimal_bound(blocks, _target(test_blocks), count)["bound"]
+    return out
 
 
 def run(folder: Path, seeds: list[int]) -> dict[str, Any]:
@@ -136,6 +192,7 @@ def run(folder: Path, seeds: list[int]) -> dict[str, Any]:
     chain = calibration_chain(resolve_urdf_path(realarm.NOMINAL).read_text(), realarm.EE_LINK, None, realarm.NOMINAL)
     rows: list[dict[str, Any]] = []
     ceilings: dict[int, float] = {}
+    bounds: dict[int, dict[str, float]] = {}
     with realarm.open_plant(plant_json) as plant:
         for seed in seeds:
             out = folder / f"seed{seed}"
@@ -144,7 +201,8 @@ def run(folder: Path, seeds: list[int]) -> dict[str, Any]:
             truth = np.asarray(plant.measure_metres(q_test))
             test_blocks = identification_blocks(chain, q_test, PlanConfig().calibration())
             ceilings[seed] = _i_optimal_ceiling(chain, seed, 100, test_blocks)
-            print(json.dumps({"seed": seed, "i_optimal_pred_var": ceilings[seed]}), flush=True)
+            bounds[seed] = _bounds(chain, seed, 100, test_blocks, BIG_POOLS if seed == seeds[0] else ("2000",))
+            print(json.dumps({"seed": seed, "i_optimal_pred_var": ceilings[seed], "bounds": bounds[seed]}), flush=True)
             for d, (name, n, how) in enumerate(DESIGNS):
                 stem = name.replace(" ", "-").replace(",", "")
                 t0 = time.perf_counter()
@@ -209,6 +267,7 @@ def run(folder: Path, seeds: list[int]) -> dict[str, Any]:
         "perturbation": info,
         "nominal_last_seed": nominal,
         "i_optimal_pred_var": ceilings,
+        "i_optimal_bound": bounds,
     }
 
 
@@ -274,14 +333,31 @@ def write_report(results: dict[str, Any], path: Path, command: str) -> None:
         "",
     ]
     ceiling = float(np.mean(list(results["i_optimal_pred_var"].values())))
+    bounds = {str(k): v for k, v in results["i_optimal_bound"].items()}
+    default_bound = float(np.mean([b["2000"] for b in bounds.values()]))
+    first = bounds[str(seeds[0])]
+    r300 = _mean(rows, "random 300", "predicted_pos_var")
     lines += [
         "Why: under the linearised fit the held-out error is the square root of the predicted variance, and that of the 100 planned "
         f"poses ({_mean(rows, 'planned 100', 'predicted_pos_var'):.4g} σ²) is {1 - _mean(rows, 'planned 100', 'predicted_pos_var') / _mean(rows, 'random 100', 'predicted_pos_var'):.0%} below "
         f"100 random poses' ({_mean(rows, 'random 100', 'predicted_pos_var'):.4g}) but about three times 300 random poses' "
-        f"({_mean(rows, 'random 300', 'predicted_pos_var'):.4g}). Even a greedy selection of 100 poses from the same default pool that minimises "
+        f"({r300:.4g}). A greedy selection of 100 poses from the same default pool that minimises "
         f"this very predicted variance (I-optimality on the held-out poses, not what plan-poses maximises) reaches {ceiling:.4g} σ² "
-        "(mean over the seeds): a pose of the Panda's uniform pool carries about as much information as any other, so choosing "
-        "among them cannot triple it; 300 measurements are three times the information.",
+        "(mean over the seeds).",
+        "",
+        "No design of 100 poses can do better than a bound that this study certifies: the predicted variance of any 100 poses "
+        "from a pool (repeats allowed) is at least the minimum of its convex relaxation over design weights, and every set of "
+        "weights gives a lower bound on that minimum by convexity (the Frank–Wolfe gap; `pipelines.plan_study.i_optimal_bound`, "
+        "checked against every design of a small pool in `tests/test_plan_bound.py`). "
+        f"On plan-poses' default pool the bound is {default_bound:.4f} σ² (mean over the seeds); on seed {seeds[0]}'s held-out poses it is "
+        f"{first['2000']:.4g} on the default pool, {first.get('20000', float('nan')):.4g} on 20,000 uniform poses and "
+        f"{first.get('limits', float('nan')):.4g} on 20,000 poses with joints pushed to their limits (and 5,000 uniform). "
+        f"300 random poses reach {r300:.4g}: {min(min(b.values()) for b in bounds.values()) / r300:.1f} times below the lowest bound, "
+        f"so 100 poses, however chosen, have a predicted position error about {np.sqrt(min(min(b.values()) for b in bounds.values()) / r300):.2f} "
+        "times that of 300 random ones on this arm. The goal cannot be met by planning: a pose of the Panda carries about as much "
+        f"information as any other (seed {seeds[0]}'s bound moves by {(max(first.values()) - min(first.values())) / min(first.values()):.1%} "
+        "between the default pool, 20,000 candidates and the joint limits), "
+        "and 300 measurements are three times the information.",
         "",
     ]
     path.parent.mkdir(parents=True, exist_ok=True)
