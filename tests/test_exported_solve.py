@@ -205,7 +205,9 @@ def test_settings_the_plain_engine_declines_take_the_torch_model(models, extra, 
     assert run.returncode != 0 and "torch" in run.stderr, run.stderr
 
 
-def test_a_trace_and_a_plant_take_the_torch_model(models, tmp_path, capsys) -> None:
+def test_a_trace_takes_the_torch_model_and_a_plant_solves_as_the_pt(models, tmp_path, capsys) -> None:
+    """A trace takes the torch model of the file; a plant (model-first) the plain library's keyed search
+    (tests/test_exported_plant.py runs it without torch): either answers as the `.pt`."""
     pt, st = models["panda-dcm"]
     plant = tmp_path / "plant.py"
     plant.write_text(

@@ -34,6 +34,7 @@ from dcmik_cli.geometry.arms import Arm, build_arm
 from dcmik_cli.geometry.units import DEFAULT_POS_TOL_M
 from dcmik_cli.lazytorch import torch
 from dcmik_cli.learning import distributed
+from dcmik_cli.learning.exported_net import ExportedNet
 from dcmik_cli.learning.loading import load_model, torch_model
 from dcmik_cli.settings import optional_positive
 from dcmik_cli.solving.solvers import SOLVERS, PoseSource, SolveConfig, SolveResult, parse_lock, solve, solve_sequence
@@ -177,6 +178,12 @@ def pose_source(rig: Rig, config: SolveConfig) -> tuple[PoseSource | None, str]:
     cls = SOLVERS[config.method]
     cls.check(rig.arm, rig.model)
     if rig.plant is not None:
+        exported = rig.model_path if isinstance(rig.model, ExportedNet) else None
+        if exported is not None and policy(rig.arm, config, rig.plant) == "per-step":
+            raise DcmikError(
+                f"{ref('plant_policy')} per-step measures the plant at every step of the torch loop, which the "
+                f"exported model {exported} does not run: solve with the .pt it was exported from, or model-first"
+            )
         return rig.plant, "plant"
     if rig.arm.has_kinematics:
         return None, "kinematics"
@@ -395,7 +402,7 @@ def solve_sharded(
     if sequential and first:
         bar.begin(f"solve {rig.arm.name} {label} model-first in order", len(targets))
         done = lambda i: bar.update(i, f"target {i:,} of {len(targets):,}")  # noqa: E731
-        return model_first_sequence(rig.arm, targets, config, source, torch_model(rig.model), start, device, done)
+        return model_first_sequence(rig.arm, targets, config, source, rig.model, start, device, done)
     if sequential:
         check_solve(rig.arm, config, rig.model, source, None, device)  # a refusal before the bar: stdout empty
         bar.begin(f"solve {rig.arm.name} {label} in order", len(targets))
@@ -415,8 +422,8 @@ def solve_sharded(
     if first:  # the search on the model, the plant moved to its answers (solvers/model_first.py)
         bar.begin(f"solve {rig.arm.name} {label} model-first", config.max_moves)
         moved = lambda m, left: bar.update(m, f"move {m} of {config.max_moves}: {left:,} targets off")  # noqa: E731
-        model = torch_model(rig.model)
-        result = solve_model_first(rig.arm, targets[part], config, source, model, mine, device, moved)
+        # the model as loaded: an exported one's search runs without torch where the plain library takes it
+        result = solve_model_first(rig.arm, targets[part], config, source, rig.model, mine, device, moved)
         return distributed.gather_result(result) if part != slice(0, len(targets)) else result
     bar.begin(f"solve {rig.arm.name} {label}", config.iterations)
     kw: dict[str, Any] = {"model": rig.model, "device": device, "first_target": part.start, "pose_source": source}

@@ -65,7 +65,9 @@ void dcmik_model_close(dcmik_model* model);
 /* The arguments of the solves, one struct (fastkin.py's SolveArgs mirrors it field for field, in this
  * order): the chain, the targets (W = 9: nine-vectors; 3 or 7: metres and quaternions), the starts, the
  * settings' arrays, the outputs; `turns`, `c` the metres solves' only, `first`, `threads` the nine-vector
- * solves', `net`, `dims` lm's (the model's 13 addresses and [B, C, w, float32 (1) or 0]). */
+ * solves', `net`, `dims` lm's (the model's 13 addresses and [B, C, w, float32 (1) or 0]), `keys` the nine-vector
+ * solves' (optional; added last: a program built against an older header is rebuilt). Zero the struct first
+ * (`DcmikSolveArgs a = {0};`): a field added at its end then stays NULL. */
 typedef struct DcmikSolveArgs {
   const double* chain;   /* (dof + 1, 16) the serial chain (fastkin.cpp's header comment) */
   int64_t dof;
@@ -96,6 +98,9 @@ typedef struct DcmikSolveArgs {
   const void* const* net;/* lm: 13 addresses [W1, b1, P1, V1, W2, b2, P2, V2, Wo, bo, in_mean, in_std, out_std],
                             V1 and V2 NULL for the LSTM */
   const int64_t* dims;   /* lm: [B, C, w, float32 (1) or float64 (0)] */
+  const uint64_t* keys;  /* nine-vector solves: (N,) each target's key of its restarts' random stream in place
+                            of its index `first` + i (a target keyed by itself draws the same restarts in any
+                            batch); NULL (as a zeroed struct has it): the index */
 } DcmikSolveArgs;
 
 /* Each returns 0, 1 where a check refuses (metres solves only), 2 on arguments it cannot take. */

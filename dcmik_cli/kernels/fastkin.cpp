@@ -263,6 +263,9 @@ struct Settings {
   bool gradient = false;
   double eta = 0.0, momentum = 0.0, step_cap = 0.0;
   int64_t metric_every = 0;
+  // the targets' own keys of their restart streams (N,) in place of first_target + index (loop.py's
+  // target_keys: a target draws the same restarts in any batch); null: the index keys
+  const uint64_t* keys = nullptr;
 };
 
 constexpr double LAMBDA_MIN = 1e-9, LAMBDA_MAX = 1e6, LAMBDA_DOWN = 1.0 / 3.0, LAMBDA_UP = 10.0;
@@ -860,8 +863,8 @@ struct Target {
   // `begins`: the row begins there (a lazy row's first draw does not: it takes no pool member)
   void random_start(Row& r, int64_t k, bool begins = true) {
     r.attempts += 1;
-    const uint64_t keys[5] = {(uint64_t)s->seed, (uint64_t)s->stream, (uint64_t)(s->first_target + index),
-                              (uint64_t)k, (uint64_t)r.attempts};
+    const uint64_t key = s->keys ? s->keys[index] : (uint64_t)(s->first_target + index);
+    const uint64_t keys[5] = {(uint64_t)s->seed, (uint64_t)s->stream, key, (uint64_t)k, (uint64_t)r.attempts};
     uint64_t h = 0;
     for (uint64_t key : keys) h = mix(h ^ key);
     for (int64_t j = 0; j < dof; ++j) {
@@ -1308,10 +1311,11 @@ int64_t solve_metres(const NetSpec* net, const double* chain, int64_t dof, const
 int64_t solve_nine(const NetSpec* net, const double* chain, int64_t dof, const double* tp, int64_t N, const double* b,
                    int64_t R, const double* lo, const double* hi, const bool* free, const double* weights,
                    const double* gains, const double* f, const int64_t* n, int64_t first, int64_t threads, double* fb,
-                   int64_t* nb, double* tb, int64_t tlen) {
+                   int64_t* nb, double* tb, int64_t tlen, const uint64_t* keys) {
   if (N <= 0 || dof <= 0 || !(R == 1 || R == N) || threads < 1) return 2;
   std::vector<double> sw;
-  const Settings s = plain_settings(f, n, N, first, weights, gains, lo, hi, free, net != nullptr, sw);
+  Settings s = plain_settings(f, n, N, first, weights, gains, lo, hi, free, net != nullptr, sw);
+  s.keys = keys;
   if (tlen != s.T + 1 || tlen > s.pad_limit) return 2;
   const auto curves = solve_targets(s, chain, dof, tp, b, R, layout(fb, nb, N, dof), net, threads);
   fill_trace(curves, tlen, tb + tlen, N, tb, 1);
@@ -1328,6 +1332,7 @@ int64_t gradient_nine(const NetSpec* net, const DcmikSolveArgs* a) {
   std::vector<double> sw;
   Settings s = plain_settings(a->f, a->n, a->N, a->first, a->weights, a->gains, a->lo, a->hi, a->free, true, sw);
   s.gradient = true, s.eta = a->f[6], s.momentum = a->f[7], s.step_cap = a->f[8], s.metric_every = a->n[11];
+  s.keys = a->keys;
   if (a->tlen != s.T + 1 || a->tlen > s.pad_limit) return 2;
   const auto curves =
       solve_targets(s, a->chain, a->dof, a->targets, a->b, a->R, layout(a->fb, a->nb, a->N, a->dof), net, a->threads);
@@ -1358,7 +1363,7 @@ extern "C" __attribute__((visibility("default"))) int64_t dcmik_exact_solve_metr
 // solve_nine (fast_exact.plain_kernel: the application layer's exact solve without torch)
 extern "C" __attribute__((visibility("default"))) int64_t dcmik_exact_solve_nine(const DcmikSolveArgs* a) {
   return solve_nine(nullptr, a->chain, a->dof, a->targets, a->N, a->b, a->R, a->lo, a->hi, a->free, a->weights,
-                    a->gains, a->f, a->n, a->first, a->threads, a->fb, a->nb, a->tb, a->tlen);
+                    a->gains, a->f, a->n, a->first, a->threads, a->fb, a->nb, a->tb, a->tlen, a->keys);
 }
 
 // dcmik_exact_solve_metres with lm_solve's step (fast_exact.MetresSolve, lm; dcmik_model_solve)
@@ -1374,7 +1379,7 @@ extern "C" __attribute__((visibility("default"))) int64_t dcmik_lm_solve_nine(co
   NetSpec spec{};
   if (!net_of(a, spec)) return 2;
   return solve_nine(&spec, a->chain, a->dof, a->targets, a->N, a->b, a->R, a->lo, a->hi, a->free, a->weights,
-                    a->gains, a->f, a->n, a->first, a->threads, a->fb, a->nb, a->tb, a->tlen);
+                    a->gains, a->f, a->n, a->first, a->threads, a->fb, a->nb, a->tb, a->tlen, a->keys);
 }
 
 // gradient_nine (the torch-free gradient solve of 9-vectors with feedback and one inner step)

@@ -72,7 +72,7 @@ class SolveArgs(ctypes.Structure):
         ("chain", _P), ("dof", _I), ("targets", _P), ("N", _I), ("W", _I), ("b", _P), ("R", _I),
         ("lo", _P), ("hi", _P), ("free", _P), ("weights", _P), ("gains", _P), ("f", _P), ("n", _P),
         ("turns", _P), ("c", _P), ("first", _I), ("threads", _I),
-        ("fb", _P), ("nb", _P), ("tb", _P), ("tlen", _I), ("net", _P), ("dims", _P),
+        ("fb", _P), ("nb", _P), ("tb", _P), ("tlen", _I), ("net", _P), ("dims", _P), ("keys", _P),
     ]  # fmt: skip
 
 

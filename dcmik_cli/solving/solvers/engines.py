@@ -19,7 +19,11 @@ kernels' lm and gradient, which follow the loop to rounding: tests/test_fast_lm.
   extension's library, a torch model); its answers are the loop's to rounding only (two float32 gradient
   computations, Jacobi against LAPACK: docs/design.md §6.2), as lm's kernel's are;
 - ``loop``: the reference loop (:mod:`~dcmik_cli.solving.solvers.loop`): every method, plants, traces, CUDA,
-  and targets whose random streams are keyed by their own pose (a plant in the loop).
+  and lm's start pool where the targets' random streams are keyed by their own pose.
+
+Targets keyed by their own pose (``keyed``: a plant's solve, the model-first search; ``target_keys``) take the
+kernels as the others do, their keys passed along (``DcmikSolveArgs.keys``;
+:func:`~dcmik_cli.solving.solvers.loop.keyed_kernel`), but for lm's start pool (the loop's alone then).
 
 :func:`choose` names the engine; ``plain=False`` asks which of the torch engines runs (the loop's own
 question, where the plain library was already passed over or is not wanted).
@@ -46,8 +50,8 @@ def choose(
     plain: bool = True,
 ) -> str:
     """The engine (one of :data:`ENGINES`) that solves ``targets`` targets of ``arm`` with ``config``;
-    ``keyed``: the targets' streams are keyed by their poses (only the loop does that)."""
-    if keyed:
+    ``keyed``: the targets' streams are keyed by their poses (the kernels' keyed calls take no start pool)."""
+    if keyed and config.method == "lm" and config.start_pool:
         return "loop"
     if plain and fast_exact.plain_eligible(arm, config, device, pose_source, model, targets):
         return "plain"

@@ -331,16 +331,17 @@ def plain_kernel(
     first_target: int,
     t0: float,
     model: Any = None,
+    keys: np.ndarray | None = None,
 ) -> SolveResult | None:
     """:func:`exact_solve` of ``targets (N, 9)`` from ``base (N or 1, dof)`` (C-contiguous float64) through
     the plain library, on numpy arrays; ``None`` where the loop must run it (curves longer than it pads).
-    ``model``: lm's, an exported one (:func:`plain_net`). Checked first by
-    :func:`dcmik_cli.solving.solvers.plain.solve_plain`, as the loop checks."""
+    ``model``: lm's, an exported one (:func:`plain_net`); ``keys``: the targets' own stream keys (``target_keys``).
+    Checked first by :func:`dcmik_cli.solving.solvers.plain.solve_plain`, as the loop checks."""
     lib = fastkin.plain_library()
     if config.method == "exact":
-        return nine_call(lib.dcmik_exact_solve_nine, arm, config, targets, base, first_target, t0)
+        return nine_call(lib.dcmik_exact_solve_nine, arm, config, targets, base, first_target, t0, keys=keys)
     kernel = lib.dcmik_gradient_solve_nine if config.method == "gradient" else lib.dcmik_lm_solve_nine
-    return nine_call(kernel, arm, config, targets, base, first_target, t0, list(model.net), model.dims)
+    return nine_call(kernel, arm, config, targets, base, first_target, t0, list(model.net), model.dims, keys)
 
 
 def nine_call(
@@ -353,10 +354,12 @@ def nine_call(
     t0: float,
     net: list[np.ndarray] | None = None,
     dims: np.ndarray | None = None,
+    keys: np.ndarray | None = None,
 ) -> SolveResult | None:
     """One call of a 9-vector solve's C function ``kernel`` (``dcmik_exact_solve_nine``, or with the model's 13
     arrays ``net`` and ``dims`` ``dcmik_lm_solve_nine`` or ``dcmik_gradient_solve_nine``; the plain library's or
-    the extension's build, bit for bit alike) on numpy arrays; ``None`` where the loop must run it."""
+    the extension's build, bit for bit alike) on numpy arrays; ``None`` where the loop must run it. ``keys (N,)``
+    uint64: the targets' own stream keys (``DcmikSolveArgs.keys``) in place of their indices from ``first_target``."""
     from dcmik_cli.lazytorch import num_threads
 
     z, (N, dof, T) = targets, (len(targets), arm.dof, config.iterations)
@@ -377,6 +380,9 @@ def nine_call(
     if net is not None and dims is not None:  # the model's 13 arrays (NULL for an empty V) and its dims
         addresses = (ctypes.c_void_p * 13)(*[a.ctypes.data if a.size else None for a in net])
         args.net, args.dims = ctypes.addressof(addresses), dims.ctypes.data
+    if keys is not None:
+        assert keys.dtype == np.uint64 and keys.shape == (N,) and keys.flags.c_contiguous
+        args.keys = keys.ctypes.data
     rc = kernel(ctypes.byref(args))
     if rc != 0:
         return None

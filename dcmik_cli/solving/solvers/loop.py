@@ -40,6 +40,7 @@ import numpy as np
 from dcmik_cli.errors import DcmikError, FieldError
 from dcmik_cli.geometry.arms import Arm
 from dcmik_cli.geometry.kinematics import POSE_DIM, nearest_equivalent
+from dcmik_cli.kernels import fastkin
 from dcmik_cli.lazytorch import torch
 from dcmik_cli.limits import check_memory
 from dcmik_cli.solving.solvers import fast_exact
@@ -230,7 +231,15 @@ def solve(
     N, T = z.shape[0], config.iterations
     check_memory(solve_bytes(arm, N * (config.restarts + 1), config, model), solve_size(N, config), dev)
     keyed = target_keys is not None
-    if choose(arm, config, dev, pose_source, model, N, keyed=keyed, plain=False) == "compiled":
+    engine = choose(arm, config, dev, pose_source, model, N, keyed=keyed, plain=False)
+    if engine == "compiled" and keyed:  # this loop, compiled, each target's streams keyed by its own key
+        base = z.new_tensor(default_start(arm))[None] if start is None else as_batch(start, arm.dof, N, "start")
+        keyed_result = keyed_kernel(arm, config, z, base, np.asarray(target_keys), t0, model)
+        if keyed_result is not None:
+            if on_iteration is not None:
+                on_iteration(T, 0)
+            return keyed_result
+    elif engine == "compiled":
         # this loop, compiled (fast_exact.py), whose streams are keyed by the targets' indices
         base = z.new_tensor(default_start(arm))[None] if start is None else as_batch(start, arm.dof, N, "start")
         ranked = start_pool(arm, config, model, z, base, start is not None)
@@ -447,6 +456,22 @@ class _Run:
             plant_queries=self.problem.queries.view(starts, N).sum(0).cpu().numpy().astype(np.int64),
             stalled=(state.stalled[sel] & ~best.converged[sel]).cpu().numpy(),
         )
+
+
+NINE = {"exact": "dcmik_exact_solve_nine", "lm": "dcmik_lm_solve_nine", "gradient": "dcmik_gradient_solve_nine"}
+
+
+def keyed_kernel(
+    arm: Arm, config: SolveConfig, targets: Tensor, base: Tensor, keys: np.ndarray, t0: float, model: Model | None
+) -> SolveResult | None:
+    """The compiled solve of :func:`solve` (no start pool) with target ``i``'s restarts drawn from ``keys[i]``
+    (``target_keys``): the extension's build of the plain library's C functions
+    (:func:`~dcmik_cli.solving.solvers.fast_exact.nine_call`, the model's 13 arrays as numpy), so that an
+    exported model's keyed solve is the same; ``None`` where this loop must run it (curves it does not pad)."""
+    z, b = (np.ascontiguousarray(t.detach().cpu().numpy(), dtype=np.float64) for t in (targets, base))
+    kernel = fastkin.bind_solve(fastkin.c_function(NINE[config.method]))
+    net, dims = (None, None) if config.method == "exact" else fast_exact.model_arrays(model, arm.dof, config)
+    return fast_exact.nine_call(kernel, arm, config, z, b, 0, t0, net, dims, np.ascontiguousarray(keys, np.uint64))
 
 
 def start_pool(

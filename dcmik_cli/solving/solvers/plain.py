@@ -48,14 +48,16 @@ def solve_plain(
     on_iteration: Callable[[int, int], None] | None = None,
     pose_source: Any = None,
     first_target: int = 0,
+    target_keys: np.ndarray | None = None,
 ) -> SolveResult | None:
     """:func:`~dcmik_cli.solving.solvers.loop.solve`'s answer (its arguments, numpy ``targets (N, 9)``
     and ``start``) through the plain library, or ``None`` where the loop must run it: not the ``plain``
     engine of :func:`~dcmik_cli.solving.solvers.engines.choose` (``model``, which exact does not use,
-    counts in the memory estimate), or curves longer than it pads.
-    ``on_iteration`` is called once at the end, as the loop calls it after its compiled solve."""
+    counts in the memory estimate), or curves longer than it pads. ``target_keys``: the loop's (each target's
+    own stream key). ``on_iteration`` is called once at the end, as the loop calls it after its compiled solve."""
     rows = len(targets) if np.ndim(targets) == 2 else 1
-    if choose(arm, config, device, pose_source, model, rows) != "plain":  # the one engine choice (engines.py)
+    keyed = target_keys is not None
+    if choose(arm, config, device, pose_source, model, rows, keyed=keyed) != "plain":  # the one choice (engines.py)
         return None
     t0 = time.perf_counter()
     check_request(arm, config, model, pose_source)
@@ -63,7 +65,10 @@ def solve_plain(
     N = len(z)
     check_memory(solve_bytes(arm, N * (config.restarts + 1), config, model), solve_size(N, config), "cpu")
     base = default_start(arm)[None] if start is None else as_rows(start, arm.dof, N, "start")
-    result = fast_exact.plain_kernel(arm, config, z, np.ascontiguousarray(base), first_target, t0, model)
+    keys = None if target_keys is None else np.ascontiguousarray(target_keys, dtype=np.uint64)
+    if keys is not None and keys.shape != (N,):
+        raise ValueError(f"target_keys: {keys.shape} for {N} targets")
+    result = fast_exact.plain_kernel(arm, config, z, np.ascontiguousarray(base), first_target, t0, model, keys)
     if result is not None and on_iteration is not None:
         on_iteration(config.iterations, 0)
     return result
