@@ -110,10 +110,17 @@ def _solution(out: Path) -> tuple[Any, dict]:
 
 
 def _pt_and_st(capsys, models, name: str, tmp_path: Path, *args: str) -> tuple[tuple[Any, dict], tuple[Any, dict]]:
+    """The solve with the ``.pt`` in this process (its searches in the extension's keyed kernel: asserted) and
+    with the ``.safetensors`` where torch cannot be imported."""
     pt, st = models[name]
     ref_out, out = tmp_path / "pt.parquet", tmp_path / "st.parquet"
-    code, _, err = dcmik_in_process(capsys, "solve", *args, "--model", str(pt), "--out", str(ref_out))
+    calls: list[int] = []
+    real = loop_module.keyed_kernel
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(loop_module, "keyed_kernel", lambda *a: calls.append(len(a[2])) or real(*a))
+        code, _, err = dcmik_in_process(capsys, "solve", *args, "--model", str(pt), "--out", str(ref_out))
     assert code == 0, err
+    assert calls, "the .pt's model-first search did not run the keyed kernel"
     run = _cli_blocked("solve", *args, "--model", str(st), "--out", str(out))
     assert run.returncode == 0, run.stderr
     return _solution(ref_out), _solution(out)
