@@ -104,7 +104,7 @@ LM_NEAR_MS = 0.1  # dcmik-lm's one call near a seed, CPU ms
 def latency_goals(results: dict[str, Any]) -> list[dict[str, Any]]:
     """goals of the single-call latency against roboticstoolbox's in the same table: near a seed
     ``dcmik-exact`` at most its CPU time per call (both arms) and ``dcmik-lm`` at most 0.1 ms; from a
-    random start both at most its."""
+    random start both at most its, and lm begun at exact's answer (``--exact-start``) too."""
     rtb, out = "roboticstoolbox", []
     rows = {(r["arm"], r["solver"], r["start"]): r for r in results.get("latency", [])}
     cases = [
@@ -114,6 +114,7 @@ def latency_goals(results: dict[str, Any]) -> list[dict[str, Any]]:
         ("franka_panda", "Panda:", "dcmik-exact", "random"),
         ("ur5", "UR5:", "dcmik-exact", "random"),
         ("franka_panda", "Panda:", "dcmik-lm", "random"),
+        ("franka_panda", "Panda:", "dcmik-lm-exact-start", "random"),
     ]
     for arm, where, solver, start in cases:
         r, ref = rows.get((arm, solver, start)), rows.get((arm, rtb, start))

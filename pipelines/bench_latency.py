@@ -33,10 +33,11 @@ from dcmik_cli.geometry.arms import Arm
 from dcmik_cli.geometry.units import pose9_to_metres
 from dcmik_cli.solving.solvers import SolveConfig
 from pipelines.bench_ik import POS_TOL, ROT_TOL, evaluate, make_targets
-from pipelines.bench_settings import LATENCY_EXACT, LATENCY_LM
+from pipelines.bench_settings import LATENCY_EXACT, LATENCY_LM, LATENCY_LM_EXACT_START
 
 NEAR_OFFSET = 0.05  # rad (or m): the standard deviation of the near start's offset from a solution
 LATENCY_SEED = 2121
+LM_EXACT_START = "dcmik-lm-exact-start"  # lm begun at the exact solve's answer (--exact-start)
 
 OneCall = Callable[[int], np.ndarray]  # call i -> q (dof,)
 
@@ -95,12 +96,14 @@ def pinocchio_calls(arm: Arm, targets: torch.Tensor, starts: np.ndarray) -> OneC
 def latency_solvers(settings: dict[str, SolveConfig], model: Any) -> dict[str, tuple[Any, Any]]:
     """The latency rows' dcmik solvers of an arm's bench settings (``dcmik-<method>`` -> SolveConfig):
     exact with :data:`~pipelines.bench_settings.LATENCY_EXACT`, lm (where there is a model) with
-    :data:`~pipelines.bench_settings.LATENCY_LM`, one setting per start kind."""
+    :data:`~pipelines.bench_settings.LATENCY_LM`, one setting per start kind, and lm begun at exact's answer
+    (:data:`LM_EXACT_START`, :data:`~pipelines.bench_settings.LATENCY_LM_EXACT_START`)."""
     out: dict[str, tuple[Any, Any]] = {
         "dcmik-exact": (dataclasses.replace(settings["dcmik-exact"], **LATENCY_EXACT), None)
     }
     if model is not None and "dcmik-lm" in settings:
-        out["dcmik-lm"] = ({k: dataclasses.replace(settings["dcmik-lm"], **v) for k, v in LATENCY_LM.items()}, model)
+        for name, per_kind in (("dcmik-lm", LATENCY_LM), (LM_EXACT_START, LATENCY_LM_EXACT_START)):
+            out[name] = ({k: dataclasses.replace(settings["dcmik-lm"], **v) for k, v in per_kind.items()}, model)
     return out
 
 
@@ -173,7 +176,8 @@ def latency_profiles(
     difference of two loops over solves of uneven cost, are within its noise)."""
     return [
         {"arm": arm_label, **call_profile(arm, config_for(config, kind), model, kind, reps=reps)}
-        for config, model in dcmik.values()
+        for name, (config, model) in dcmik.items()
+        if name != LM_EXACT_START  # two compiled calls, each the exact's and the lm's rows' own
         for kind in kinds
     ]
 

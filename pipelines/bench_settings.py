@@ -84,6 +84,9 @@ PANDA_SETTINGS = dcmik_settings(
 # ms per call on the shared 2-core host) near K = 1 / 3 / 6 / 10: 100 % each, 0.095 / 0.062 / 0.057 / 0.056
 # ms; random K = 1 / 3 / 6 / 10: 100 / 99.0 / 97.0 / 84.0 %, 0.78 / 0.54 / 0.54 / 0.66 ms
 LATENCY_LM = {"near": {"start_pool": 0}, "random": {"start_pool": 0, "jacobian_every": 1}}
+# lm begun at the exact solve's answer on the arm's kinematics (--exact-start): from either start the learned
+# solve then begins near its answer, so it takes the near row's settings at both
+LATENCY_LM_EXACT_START = {kind: {**LATENCY_LM["near"], "exact_start": True} for kind in LATENCY_LM}
 # exact, one call per target: 3 lazy restarts (IK.solve's default) where the batch rows wake 7. Near a seed
 # none wakes; from a random start the first start's stall wakes them all at once, and 3 keep the success at
 # fewer rows: on validation targets (500, seed 77, one IK.solve per target) Panda 100 % at both, 34.1 against

@@ -47,12 +47,16 @@ def fast_solver(
     refuse the settings (it then says why); ``tolerance`` is ``(pos_tol, pos_tol_m)`` as a
     :class:`SolveRequest` takes them. Its callers check per call that they run in one process."""
     from dcmik_cli.limits import check_memory
-    from dcmik_cli.solving.solvers import fast_exact
+    from dcmik_cli.solving.solvers import exact_start, fast_exact
     from dcmik_cli.solving.solvers.config import check_lock
     from dcmik_cli.solving.solvers.engines import choose
     from dcmik_cli.solving.solvers.loop import solve_bytes, solve_size
     from dcmik_cli.solving.starts import default_start
 
+    if exact_start.wanted(config):  # the exact solve's plan, then the learned one's from its answers
+        first = fast_solver(rig, exact_start.exact_config(config), position_only, lock, tolerance, device, max_rows)
+        second = fast_solver(rig, exact_start.learned_config(config), position_only, lock, tolerance, device, max_rows)
+        return None if first is None or second is None else SeededSolve(first, second)
     arm = rig.arm
     try:
         source, judged_on = pose_source(rig, config)
@@ -78,3 +82,31 @@ def fast_solver(
 
         return PlainMetresSolve.make(arm, config, default_start(arm), checks, rig.model)
     return fast_exact.MetresSolve.make(arm, config, default_start(arm), checks, rig.model)
+
+
+class SeededSolve:
+    """The per-call solve of ``exact_start`` (:mod:`~dcmik_cli.solving.solvers.exact_start`): the exact
+    solve's plan on the arm's kinematics, then the learned solve's from its answers; called as one
+    :class:`~dcmik_cli.solving.solvers.fast_exact.MetresSolve` (its ``config`` the learned one's, with
+    ``exact_start``), the answer :func:`~dcmik_cli.solving.solvers.exact_start.joined`'s."""
+
+    def __init__(self, first: Any, second: Any) -> None:
+        import dataclasses
+
+        self.first, self.second = first, second
+        self.config = dataclasses.replace(second.config, exact_start=True)
+
+    def __call__(self, poses: np.ndarray, start: np.ndarray | None) -> Any:
+        import time
+
+        from dcmik_cli.solving.solvers.exact_start import joined
+
+        t0 = time.perf_counter()
+        seed = self.first(poses, start)
+        if seed is None:
+            return None
+        done = self.second(poses, seed[0].q)
+        if done is None:
+            return None
+        result, xyzquat, pose9 = done
+        return joined(seed[0], result, t0), xyzquat, pose9

@@ -108,6 +108,13 @@ class SolveConfig:
         check=at_least(0),
         methods=("lm",),
     )
+    # lm, gradient: begin where the exact solve on the arm's own kinematics ends (solvers/exact_start.py)
+    exact_start: bool = setting(
+        False,
+        "begin at the exact solve's answer on the arm's own kinematics (its URDF or chain; from the start, with "
+        "the restarts), then solve on the model from there",
+        methods=("lm", "gradient"),
+    )
     stall_iterations: int = setting(
         100, "a row whose best error gains < 0.1 % in K iterations stops, stalled; 0: never", check=at_least(0)
     )

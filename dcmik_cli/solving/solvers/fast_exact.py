@@ -60,6 +60,7 @@ KERNEL_FIELDS = frozenset({
     "restarts", "pos_tol", "rot_tol", "seed", "trace", "trace_q", "rot_weight", "metric_every", "patience",
     "position_only", "jacobian_every", "lazy_restarts", "inner_steps", "stall_iterations", "start_pool",
     "plant_policy", "max_moves",  # read by the policy around the loop (model_first.py), never with a plant inside
+    "exact_start",  # read by the front doors (loop.solve, plain.solve_plain, percall): two kernel solves, never one
 })  # fmt: skip
 
 
@@ -481,6 +482,8 @@ class MetresSolve:
         if kernel is None or config.iterations + 1 > PAD_LIMIT:
             return None
         if config.method == "lm" and config.start_pool:  # the loop ranks the pool
+            return None
+        if config.exact_start and config.method != "exact":  # two solves: percall.SeededSolve joins them
             return None
         return cls(arm, config, base, checks, kernel, model)
 

@@ -42,7 +42,7 @@ from dcmik_cli.geometry.arms import Arm
 from dcmik_cli.geometry.kinematics import POSE_DIM, nearest_equivalent
 from dcmik_cli.lazytorch import torch
 from dcmik_cli.limits import check_memory
-from dcmik_cli.solving.solvers import fast_exact
+from dcmik_cli.solving.solvers import exact_start, fast_exact
 from dcmik_cli.solving.solvers.base import Measured, PoseSource, Problem, RowRecord
 from dcmik_cli.solving.solvers.config import (  # the loop's constants live with the config: fast_exact reads them too
     PAD_LIMIT,
@@ -196,6 +196,7 @@ def check_request(arm: Arm, config: SolveConfig, model: Model | None, pose_sourc
     check_lock(tuple(config.lock), arm.dof)
     if not len(config.lock) < arm.dof:
         raise FieldError("lock", f"locks all {arm.dof} joint values: nothing would move")
+    exact_start.check(arm, config)
 
 
 def solve(
@@ -226,6 +227,12 @@ def solve(
     t0 = time.perf_counter()
     dev = torch.device(device)
     check_request(arm, config, model, pose_source)
+    if exact_start.wanted(config):  # the exact solve on the arm's kinematics first, the learned one from its answer
+        first = exact_start.exact_config(config)
+        seed = solve(arm, targets, first, None, start, dev, None, None, first_target, target_keys)
+        learned = exact_start.learned_config(config)
+        result = solve(arm, targets, learned, model, seed.q, dev, on_iteration, pose_source, first_target, target_keys)
+        return exact_start.joined(seed, result, t0)
     z = as_batch(targets, POSE_DIM, None, "targets").to(dev)
     N, T = z.shape[0], config.iterations
     check_memory(solve_bytes(arm, N * (config.restarts + 1), config, model), solve_size(N, config), dev)

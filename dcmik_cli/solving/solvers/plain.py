@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from dcmik_cli.limits import check_memory
-from dcmik_cli.solving.solvers import fast_exact
+from dcmik_cli.solving.solvers import exact_start, fast_exact
 from dcmik_cli.solving.solvers.config import SolveConfig, SolveResult
 from dcmik_cli.solving.solvers.engines import choose
 from dcmik_cli.solving.solvers.loop import check_request, solve_bytes, solve_size
@@ -59,6 +59,14 @@ def solve_plain(
         return None
     t0 = time.perf_counter()
     check_request(arm, config, model, pose_source)
+    if exact_start.wanted(config):  # as the loop: this library's exact solve first, the learned one from its answer
+        first = exact_start.exact_config(config)
+        seed = solve_plain(arm, targets, first, None, start, device, None, None, first_target)
+        if seed is None:
+            return None
+        learned = exact_start.learned_config(config)
+        result = solve_plain(arm, targets, learned, model, seed.q, device, on_iteration, pose_source, first_target)
+        return None if result is None else exact_start.joined(seed, result, t0)
     z = np.ascontiguousarray(as_rows(targets, 9, None, "targets"))
     N = len(z)
     check_memory(solve_bytes(arm, N * (config.restarts + 1), config, model), solve_size(N, config), "cpu")
@@ -96,6 +104,6 @@ class PlainMetresSolve(fast_exact.MetresSolve):
         kernel = getattr(lib, name, None) if lib is not None else None
         if kernel is None or config.iterations + 1 > PAD_LIMIT:
             return None
-        if config.method == "lm" and config.start_pool:  # as MetresSolve.make
+        if (config.method == "lm" and config.start_pool) or exact_start.wanted(config):  # as MetresSolve.make
             return None
         return cls(arm, config, base, checks, kernel, model)

@@ -1,0 +1,70 @@
+"""``exact_start``: a learned solve (``lm``, ``gradient``) that begins where the exact solve on the arm's
+own kinematics ends (docs/design.md §6.2).
+
+A learned model of an arm that also has kinematics (a URDF, a chain: the nominal arm of a real one, the
+prior of a residual) is close to them: the exact solve — the closed-form chain's damped least squares,
+compiled, from the given start with the restarts — lands within the model's error of the model's answer,
+and the learned solve then has millimetres to go instead of the whole way from a far start. The seed is
+exact's answer whether or not it met its tolerances (an unreachable pose's best try is still a start).
+
+:func:`exact_config` is the seed's settings: every field the exact method reads as the learned solve
+has it (iterations, restarts, tolerances, damping, lock, seed), the learned methods' own fields at
+their defaults; :func:`joined` is the answer of the two: the learned solve's, its ``iterations`` the sum
+of both, its ``seconds`` the whole. Every front door runs it alike (the loop,
+:func:`~dcmik_cli.solving.solvers.loop.solve`; the plain library, :func:`~dcmik_cli.solving.solvers.plain.solve_plain`;
+the API's per-call :class:`~dcmik_cli.application.percall.SeededSolve`), each seeding with its own engine's
+exact solve (the same kernel source), so a ``.pt`` and its ``.safetensors`` agree as without it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import time
+
+from dcmik_cli.errors import FieldError
+from dcmik_cli.solving.solvers.config import SolveConfig, SolveResult
+
+
+@functools.cache
+def _methods() -> tuple[str, ...]:
+    return next(f.metadata["methods"] for f in dataclasses.fields(SolveConfig) if f.name == "exact_start")
+
+
+def wanted(config: SolveConfig) -> bool:
+    """Whether ``config`` asks for the seed: ``exact_start`` with a method that reads it (the field's
+    ``methods``; another method ignores it, as every method ignores the others' settings)."""
+    return config.exact_start and config.method in _methods()
+
+
+def check(arm: object, config: SolveConfig) -> None:
+    """Refuse ``exact_start`` where there is no exact solve to begin at: an arm known only by measurement."""
+    if wanted(config) and not getattr(arm, "has_kinematics", False):
+        raise FieldError(
+            "exact_start",
+            f"needs the arm's own kinematics (a URDF or a chain); {getattr(arm, 'name', 'the arm')} is known only "
+            "by measurement",
+        )
+
+
+def exact_config(config: SolveConfig) -> SolveConfig:
+    """The seed's settings: ``config``'s fields that ``exact`` reads (no ``methods`` of their own, or
+    ``exact`` among them), the rest at their defaults; no trace (the learned solve's is the answer's)."""
+    keep = {
+        f.name: getattr(config, f.name)
+        for f in dataclasses.fields(config)
+        if not f.metadata.get("methods") or "exact" in f.metadata["methods"]
+    }
+    return dataclasses.replace(
+        type(config)(), **{**keep, "method": "exact", "exact_start": False, "trace": False, "trace_q": False}
+    )
+
+
+def learned_config(config: SolveConfig) -> SolveConfig:
+    """The learned solve's own settings once the seed is found."""
+    return dataclasses.replace(config, exact_start=False)
+
+
+def joined(seed: SolveResult, result: SolveResult, t0: float) -> SolveResult:
+    """The learned ``result`` with the seed's iterations added and the seconds since ``t0``."""
+    return dataclasses.replace(result, iterations=seed.iterations + result.iterations, seconds=time.perf_counter() - t0)
