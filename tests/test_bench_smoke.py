@@ -367,10 +367,12 @@ def test_latency_goals_judge_each_row_against_roboticstoolbox_in_the_same_table(
             ("franka_panda", "dcmik-exact", "random", 0.2),  # met
             ("franka_panda", rtb, "random", 0.3),
             ("franka_panda", "dcmik-lm", "random", 0.9),  # missed: 3x
+            ("franka_panda", "dcmik-lm-exact-start", "random", 0.25),  # met: 0.25 <= 0.3
         )
     ]
     goals = bench_goals.latency_goals({"latency": latency})
-    assert [g["met"] for g in goals] == [True, False, False, True, False, False]
+    assert [g["met"] for g in goals] == [True, False, False, True, False, False, True]
+    assert "`dcmik-lm-exact-start`" in goals[6]["goal"] and "0.83×" in goals[6]["detail"]
     assert "0.030 ms vs 0.020 ms = 1.50×" in goals[1]["detail"] and "0.110 ms" in goals[2]["detail"]
     assert goals[4]["detail"] == "not run" and "3.00×" in goals[5]["detail"]
     assert "<= 0.1 ms" in goals[2]["goal"] and "from a random start" in goals[5]["goal"]

@@ -103,6 +103,6 @@ def test_the_exported_model_without_torch_writes_what_the_pt_writes(panda_models
 
 def test_an_arm_known_only_by_measurement_is_refused() -> None:
     measured = SimpleNamespace(has_kinematics=False, name="lab-arm")
-    with pytest.raises(FieldError, match="exact_start|exact-start"):
+    with pytest.raises(FieldError, match=r"exact.start.*known only by measurement"):
         exact_start.check(measured, SolveConfig(method="lm", exact_start=True))
     exact_start.check(measured, SolveConfig(method="exact", exact_start=True))  # exact ignores it, as others' settings
