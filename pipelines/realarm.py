@@ -432,8 +432,8 @@ MOVES_TEXT = (
     "paper's loop, a measured pose at every search step (eq. 4; its restarts lazy). Moves are plant queries (joint rows passed to the "
     "plant) per target; *the plant's own count* is the total of rows the plant itself counted (`Plant.queries`, the solution metadata's `plant_rows`), against the sum of the solution's per-target `plant_queries`; the success "
     "column is re-measured on the plant from the answers' joints. Seconds: model-first's are mostly its searches on the model, run "
-    "by the reference loop (the compiled exact kernel keys its random streams by a target's index, not by the target), so they exceed "
-    "per-step's on this simulated plant, whose query costs a millisecond; on an arm whose move costs seconds the moves dominate."
+    "by the compiled kernels where they take them (exact's, its random streams keyed by the target) and by the reference loop "
+    "elsewhere (fd, the residuals); on an arm whose move costs seconds the moves dominate."
 )
 
 
