@@ -64,8 +64,10 @@ inline void cross(const double* a, const double* b, double* out) {
   out[2] = a[0] * b[1] - a[1] * b[0];
 }
 
-// The pose (9) of one row and, where J is not null, its Jacobian (9, dof) row-major.
-void kin_row(const double* chain, int64_t dof, const double* q, double* pose, double* J) {
+// The pose (9) of one row and, where J is not null, its Jacobian (9, dof) row-major. Never cloned for a
+// constant argument (a call with J null): a clone's code may round otherwise, and every caller's pose must
+// be the same bits (solve_targets' answers: the pose measured in the loop and the winner's)
+__attribute__((noclone)) void kin_row(const double* chain, int64_t dof, const double* q, double* pose, double* J) {
   double R[9] = {1, 0, 0, 0, 1, 0, 0, 0, 1}, p[3] = {0, 0, 0};
   // world axes and points on them, kept for the Jacobian (dof <= MAX_JOINTS: on the heap past 64)
   double small[2 * 3 * 64];
@@ -783,6 +785,19 @@ struct Row {
   int64_t steps_since = 0, pooled = 0;  // lm: accepted steps since J was taken; beginnings from the pool
   double reference = INF, stall_ref = INF;
   int64_t since = 0, stall_since = 0, iterations = 0, queries = 0, attempts = 0;
+
+  // A fresh row (every field as Row() has it, its vectors empty) that keeps its vectors' memory: a
+  // thread's rows serve target after target and call after call (solve_targets), and near a seed their
+  // allocations were a large part of the solve. `hist` reserved for `length` values (one per iteration)
+  void reset(int64_t length) {
+    std::vector<double> keep[] = {std::move(q), std::move(J), std::move(bq), std::move(hist), std::move(prev),
+                                  std::move(M)};
+    *this = Row();
+    q = std::move(keep[0]), J = std::move(keep[1]), bq = std::move(keep[2]), hist = std::move(keep[3]);
+    prev = std::move(keep[4]), M = std::move(keep[5]);
+    for (std::vector<double>* v : {&q, &J, &bq, &hist, &prev, &M}) v->clear();
+    hist.reserve(length);
+  }
 };
 
 struct Target {
@@ -796,6 +811,7 @@ struct Target {
   int64_t index;
   std::vector<double> scratch, qc, Jc, delta;
   std::vector<char> use;
+  std::vector<int64_t> stepped, again;  // run's rows of an iteration (members: their memory kept)
   Linearisation* net = nullptr;  // lm: the learned model's Jacobian; exact (nullptr): the kinematics'
 
   double score(const Row& r) const {
@@ -1026,7 +1042,6 @@ struct Target {
     freeze();
     record();
     ran = 0;
-    std::vector<int64_t> stepped;
     for (int64_t tau = 1; tau <= s->T; ++tau) {
       stepped.clear();
       for (int64_t k = 0; k < S; ++k)
@@ -1042,7 +1057,7 @@ struct Target {
       }
       freeze();
       if (S > 1 && s->patience && tau < s->T) {
-        std::vector<int64_t> again;
+        again.clear();
         bool first_stalled = false;
         for (int64_t k : stepped) {
           Row& r = rows[k];
@@ -1093,6 +1108,13 @@ struct Target {
   }
 };
 
+// A thread's working memory for solve_targets, reused by its next call (t's settings and model set per call)
+struct Workspace {
+  Target t;
+  std::vector<Row> rows;
+  std::vector<double> b;
+};
+
 // Where solve_targets writes the answers: q (N, dof), pose (N, 9), pos_err, rot_err (N,) and iterations,
 // restart, queries, converged, stalled (N,), each contiguous (segments of one buffer per dtype)
 struct Out {
@@ -1116,21 +1138,27 @@ std::vector<std::vector<double>> solve_targets(const Settings& s, const double* 
   const int64_t N = s.N, S = s.starts;
   std::vector<std::vector<double>> curves(N);
   parallel_rows(N, 1, threads, [&](int64_t i0, int64_t i1) {
-    Target t;
+    // the thread's target, rows and start, kept from call to call for their vectors' memory (every value
+    // is set afresh: Row::reset, run); the thread's own, so calls in other threads do not share them
+    thread_local Workspace ws;
+    Target& t = ws.t;
     t.chain = cp, t.dof = dof, t.s = &s;
     const std::unique_ptr<Linearisation> model = make_net(net, dof);  // one per thread: its scratch buffers
     t.net = model.get();
-    std::vector<Row> rows;
-    std::vector<int64_t> ran(1, 0);
-    std::vector<double> b(dof);
+    std::vector<Row>& rows = ws.rows;
+    int64_t ran = 0;
+    std::vector<double>& b = ws.b;
+    b.resize(dof);
+    rows.resize(S);  // exactly S: run's loops go over every row
+    const int64_t length = std::min<int64_t>(s.T + 1, 1024);
     for (int64_t i = i0; i < i1; ++i) {
       const double* bi = bp + dof * (base_rows == 1 ? 0 : i);
       for (int64_t j = 0; j < dof; ++j) b[j] = std::min(std::max(bi[j], s.lower[j]), s.upper[j]);
       t.z = tp + 9 * i, t.base = b.data(), t.index = i;
       t.ranked = s.pool ? s.pool + i * s.keep * dof : nullptr;
       pose_rotation(t.z, t.Rz);
-      rows.assign(S, Row());
-      t.run(rows, ran[0]);
+      for (Row& r : rows) r.reset(length);
+      t.run(rows, ran);
       int64_t win = 0;
       for (int64_t k = 1; k < S; ++k)
         if (rows[k].bscore < rows[win].bscore) win = k;
@@ -1148,16 +1176,26 @@ std::vector<std::vector<double>> solve_targets(const Settings& s, const double* 
       for (size_t k = 0; k < c.size(); ++k)
         if (std::isinf(c[k])) c[k] = rows[0].hist[k];
     }
+    t.net = nullptr;  // the model is this call's
   });
   return curves;
 }
 
 // each target's best-so-far MSE per iteration, its last value repeated (the loop's trace_mse), at
-// `tr` with row stride `ts`; the curve (their mean) at `cu` with stride `cs`
+// `tr` with row stride `ts`; the curve (their mean) at `cu` with stride `cs`. Past the longest curve every
+// row is the one before (the same values, so the same sum): copied, not summed and divided again (near a
+// seed a solve runs a few of its iterations, and the rest of the trace was about 7 % of its time, by perf)
 void fill_trace(const std::vector<std::vector<double>>& curves, int64_t length, double* tr, int64_t ts, double* cu,
                 int64_t cs) {
   const int64_t N = (int64_t)curves.size();
+  int64_t longest = 0;
+  for (const std::vector<double>& c : curves) longest = std::max<int64_t>(longest, (int64_t)c.size());
   for (int64_t t = 0; t < length; ++t) {
+    if (t > 0 && t >= longest) {
+      for (int64_t i = 0; i < N; ++i) tr[t * ts + i] = tr[(t - 1) * ts + i];
+      cu[t * cs] = cu[(t - 1) * cs];
+      continue;
+    }
     double sum = 0.0;
     for (int64_t i = 0; i < N; ++i) {
       const std::vector<double>& c = curves[i];
