@@ -69,11 +69,19 @@ FAST_ROWS = 64  # poses per call that take the per-call path (more: the batch pa
 _PLANS = 32  # settings kept per IK: a control loop uses one or two
 
 
+_IS_INITIALIZED: list[Callable[[], bool]] = []  # torch.distributed.is_initialized, found once torch is loaded
+
+
 def _joined() -> bool:
     """Whether a process group is joined (distributed.world_size() per call costs a microsecond); never
-    without torch loaded, and asking imports nothing (an exported model's calls run without torch)."""
-    t = sys.modules.get("torch")
-    return t is not None and t.distributed.is_available() and t.distributed.is_initialized()
+    without torch loaded, and asking imports nothing (an exported model's calls run without torch). The
+    question is found once (``is_available`` is the build's), and asked per call."""
+    if not _IS_INITIALIZED:
+        t = sys.modules.get("torch")
+        if t is None:
+            return False
+        _IS_INITIALIZED.append(t.distributed.is_initialized if t.distributed.is_available() else lambda: False)
+    return _IS_INITIALIZED[0]()
 
 
 @dataclass(frozen=True)

@@ -25,6 +25,7 @@ from __future__ import annotations
 import ctypes
 import dataclasses
 import functools
+import operator
 import time
 from typing import TYPE_CHECKING, Any
 
@@ -504,9 +505,9 @@ class MetresSolve:
         buf = lay.kind()
         at = ctypes.addressof(buf)
         v = np.frombuffer(buf)
-        v[lay.o_p : lay.o_b] = poses if poses.ndim == 1 else poses.reshape(-1)
+        v[lay.s_p] = poses if poses.ndim == 1 else poses.reshape(-1)
         if start is not None:
-            v[lay.o_b :] = start if start.ndim == 1 else start.reshape(-1)
+            v[lay.s_b] = start if start.ndim == 1 else start.reshape(-1)
         try:
             args = lay.spare.pop()
         except IndexError:  # none spare (the first call, or calls in flight in other threads)
@@ -524,9 +525,11 @@ class _Layout:
     """A call's one buffer for ``N`` poses of width ``W`` and ``R`` starts, in float64 slots: the float64
     outputs ``N (dof + 27)`` (the kernel's ``fb``: q, pose, pos_err, rot_err, xyzquat, targets), the int64
     ones ``5 N`` (``nb``), the curves ``L (N + 1)`` (``tb``), the poses ``N W``, the starts ``R dof``; and
-    the argument structs of such calls (``N``, ``W``, ``R`` set)."""
+    the argument structs of such calls (``N``, ``W``, ``R`` set), and the cuts of the answer's views (the
+    slices made once, :func:`operator.itemgetter`: one call cuts a group of them)."""
 
-    __slots__ = ("L", "N", "a_b", "a_n", "a_p", "a_t", "args", "dof", "kind", "o_b", "o_n", "o_p", "o_t", "spare")
+    __slots__ = ("L", "N", "a_b", "a_n", "a_p", "a_t", "args", "cut", "cut_f", "cut_n", "dof", "kind", "o_b", "o_n",
+                 "o_p", "o_t", "s_b", "s_f", "s_n", "s_p", "spare")  # fmt: skip
 
     def __init__(self, solve: MetresSolve, N: int, W: int, R: int) -> None:
         d, L = solve.dof, solve.length
@@ -540,40 +543,55 @@ class _Layout:
         self.args = fastkin.SolveArgs.from_buffer_copy(solve._args)
         self.args.N, self.args.W, self.args.R = N, W, R
         self.spare: list[Any] = []
+        a, b, o_t = N * d, N * (d + 9), self.o_t
+        self.s_p, self.s_b = slice(self.o_p, self.o_b), slice(self.o_b, None)  # the poses', the starts'
+        self.s_n, self.s_f = slice(self.o_n, o_t), slice(3 * N, None)  # the int64 outputs, the flags in them
+        # float64: pos_err, rot_err, the curve and, of one row, its 2-D views (v[None, a:b]) q, pose, the
+        # trace, xyzquat, targets; int64: iterations, restart, plant queries; the flags: converged, stalled
+        one = ((None, slice(0, a)), (None, slice(a, b)), (slice(o_t + L, self.o_p), None), (None, slice(b + 2, b + 9)),
+               (None, slice(b + 9, b + 18)))  # fmt: skip
+        self.cut = operator.itemgetter(
+            slice(b, b + N), slice(b + N, b + 2 * N), slice(o_t, o_t + L), *one[: 5 * (N == 1)]
+        )
+        self.cut_n = operator.itemgetter(slice(0, N), slice(N, 2 * N), slice(2 * N, 3 * N))
+        self.cut_f = operator.itemgetter(slice(0, N), slice(N, None))
 
     def answer(self, v: np.ndarray, t0: float) -> tuple[SolveResult, np.ndarray, np.ndarray]:
         """:func:`buffers_result`'s result (every field, the same views), ``xyzquat`` and ``targets`` of the
-        buffer ``v``, with fewer numpy calls: one row's 2-D views cut as ``v[None, a:b]``, both flags in one
-        ``astype``, the result made without the dataclass's ``__init__`` (tests/test_api_fast.py holds it to
-        :func:`buffers_result`)."""
-        N, d, L = self.N, self.dof, self.L
-        a, b = N * d, N * (d + 9)
-        n = v[self.o_n : self.o_t].view(np.int64)
-        flags = n[3 * N :].astype(bool)
-        t = v[self.o_t : self.o_p]
-        if N == 1:
-            q, pose, trace = v[None, :a], v[None, a:b], t[L:, None]
-            xq, p9 = v[None, b + 2 : b + 9], v[None, b + 9 : b + 18]
+        buffer ``v``, with fewer numpy calls: one row's 2-D views cut as ``v[None, a:b]``, the views cut in
+        groups (``cut``, ``cut_n``, ``cut_f``: 1 µs of 3.7 near a seed), both flags in one ``astype``, the
+        result made without the dataclass's ``__init__`` (tests/test_api_fast.py holds it to :func:`buffers_result`)."""
+        n = v[self.s_n].view(np.int64)
+        iterations, restart, queries = self.cut_n(n)
+        converged, stalled = self.cut_f(n[self.s_f].astype(bool))
+        if self.N == 1:
+            pos_err, rot_err, curve, q, pose, trace, xq, p9 = self.cut(v)
         else:
-            q, pose, trace = v[:a].reshape(N, d), v[a:b].reshape(N, 9), t[L:].reshape(L, N)
+            N, d, L, b = self.N, self.dof, self.L, self.N * (self.dof + 9)
+            pos_err, rot_err, curve = self.cut(v)
+            q, pose, trace = (
+                v[: N * d].reshape(N, d),
+                v[N * d : b].reshape(N, 9),
+                v[self.o_t + L : self.o_p].reshape(L, N),
+            )
             xq, p9 = v[b + 2 * N : b + 9 * N].reshape(N, 7), v[b + 9 * N : self.o_n].reshape(N, 9)
         result = object.__new__(SolveResult)
         result.__dict__ = {
             "q": q,
             "pose": pose,
-            "pos_err": v[b : b + N],
-            "rot_err": v[b + N : b + 2 * N],
-            "iterations": n[:N],
-            "converged": flags[:N],
-            "mse_curve": t[:L],
+            "pos_err": pos_err,
+            "rot_err": rot_err,
+            "iterations": iterations,
+            "converged": converged,
+            "mse_curve": curve,
             "trace_mse": trace,
             "trace_pos_err": None,
             "trace_rot_err": None,
             "trace_q": None,
             "seconds": time.perf_counter() - t0,
-            "restart": n[N : 2 * N],
-            "plant_queries": n[2 * N : 3 * N],
-            "stalled": flags[N:],
+            "restart": restart,
+            "plant_queries": queries,
+            "stalled": stalled,
             "out_of_moves": None,
         }
         return result, xq, p9
