@@ -1183,19 +1183,15 @@ std::vector<std::vector<double>> solve_targets(const Settings& s, const double* 
 
 // each target's best-so-far MSE per iteration, its last value repeated (the loop's trace_mse), at
 // `tr` with row stride `ts`; the curve (their mean) at `cu` with stride `cs`. Past the longest curve every
-// row is the one before (the same values, so the same sum): copied, not summed and divided again (near a
-// seed a solve runs a few of its iterations, and the rest of the trace was about 7 % of its time, by perf)
+// row is the one before (the same values, so the same sum and mean): written as constants, not summed and
+// divided again (near a seed a solve runs a few of its iterations, and the rest was 7 % of its time, by perf)
 void fill_trace(const std::vector<std::vector<double>>& curves, int64_t length, double* tr, int64_t ts, double* cu,
                 int64_t cs) {
   const int64_t N = (int64_t)curves.size();
-  int64_t longest = 0;
+  int64_t longest = 1;  // (one row at least: the mean of no targets is computed as it was)
   for (const std::vector<double>& c : curves) longest = std::max<int64_t>(longest, (int64_t)c.size());
-  for (int64_t t = 0; t < length; ++t) {
-    if (t > 0 && t >= longest) {
-      for (int64_t i = 0; i < N; ++i) tr[t * ts + i] = tr[(t - 1) * ts + i];
-      cu[t * cs] = cu[(t - 1) * cs];
-      continue;
-    }
+  const int64_t summed = std::min(length, longest);
+  for (int64_t t = 0; t < summed; ++t) {
     double sum = 0.0;
     for (int64_t i = 0; i < N; ++i) {
       const std::vector<double>& c = curves[i];
@@ -1203,6 +1199,12 @@ void fill_trace(const std::vector<std::vector<double>>& curves, int64_t length, 
       tr[t * ts + i] = v, sum += v;
     }
     cu[t * cs] = sum / (double)N;
+  }
+  if (summed < 1) return;
+  const double mean = cu[(summed - 1) * cs];
+  for (int64_t t = summed; t < length; ++t) {  // row by row, as above (a batch's rows are long)
+    for (int64_t i = 0; i < N; ++i) tr[t * ts + i] = curves[i].back();
+    cu[t * cs] = mean;
   }
 }
 
