@@ -10,6 +10,7 @@ import torch
 from kernels import need
 
 from dcmik_cli.geometry.arms import Arm, chain_arm
+from dcmik_cli.kernels import fastcell
 from dcmik_cli.solving.solvers import SolveConfig, fast_exact, pose_weights, solve
 from dcmik_cli.solving.solvers.config import POOL_STREAM
 from dcmik_cli.solving.solvers.loop import POOL_DRAWS, counter_uniform
@@ -41,7 +42,8 @@ def pool_of(arm: Arm, size: int, seed: int) -> torch.Tensor:
 
 @pytest.mark.parametrize("compiled", [False, True], ids=["topk", "compiled"])
 def test_pool_starts_are_the_nearest_by_the_models_weighted_pose(chain3: Arm, compiled: bool) -> None:
-    rank = fast_exact.pool_rank() if compiled else None
+    ops = fastcell.ops() if compiled else None
+    rank = None if ops is None else ops.pool_rank
     need(not (compiled and rank is None), "no compiled kernels")
     z = targets(chain3, 5, seed=1)
     pool = pool_of(chain3, 300, seed=2)
@@ -57,8 +59,8 @@ def test_pool_starts_are_the_nearest_by_the_models_weighted_pose(chain3: Arm, co
 def test_the_compiled_ranking_is_a_stable_sort_of_the_weighted_distance() -> None:
     # fastcell's pool_rank against a brute-force stable sort: pool sizes that are not a multiple of its
     # 4-member vectors, keep 1, keep past the pool, and exact ties (repeated poses: the earlier member first)
-    rank = fast_exact.pool_rank()
-    need(rank is not None, "no compiled kernels")
+    need(fastcell.ops() is not None, "no compiled kernels")
+    rank = fastcell.ops().pool_rank
     g = torch.Generator().manual_seed(3)
     w = pose_weights(0.3)
     for M, keep in ((1, 1), (7, 3), (13, 13), (301, 1), (301, 10), (4096, 10)):
@@ -83,8 +85,8 @@ def test_the_compiled_ranking_is_a_stable_sort_of_the_weighted_distance() -> Non
 def test_the_compiled_ranking_puts_a_nan_distance_last() -> None:
     # a finite target so far out that a member's products overflow to inf − inf: that member's distance
     # is NaN, and it must rank last (as in topk), neither first nor closing the list to the nearer members
-    rank = fast_exact.pool_rank()
-    need(rank is not None, "no compiled kernels")
+    need(fastcell.ops() is not None, "no compiled kernels")
+    rank = fastcell.ops().pool_rank
     w = torch.ones(9, dtype=torch.float64)
     z = torch.zeros(1, 9, dtype=torch.float64)
     z[0, :2] = 1e308

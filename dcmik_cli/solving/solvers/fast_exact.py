@@ -192,14 +192,6 @@ def pool_forward(model: Any, dof: int) -> Callable[[Tensor], Tensor] | None:
     return lambda q: fastcell.ops().gated_forward_rows(q, net, out_mean)
 
 
-def pool_rank() -> Callable[[Tensor, Tensor, Tensor, int], Tensor] | None:
-    """fastcell's ranking of lm's start pool (``pool_rank``: :func:`~dcmik_cli.solving.starts.pool_starts`'
-    ``rank``, CPU tensors), or ``None`` without the kernels (the distance matrix and topk then rank it)."""
-    from dcmik_cli.kernels import fastcell
-
-    return None if fastcell.ops() is None else fastcell.ops().pool_rank
-
-
 def _net_tensors(model: Any) -> list[Tensor] | None:
     params = [*model.cell.params(model), model.in_mean, model.in_std, model.out_std]
     dtype = params[0].dtype  # type: ignore[union-attr]

@@ -40,7 +40,7 @@ import numpy as np
 from dcmik_cli.errors import DcmikError, FieldError
 from dcmik_cli.geometry.arms import Arm
 from dcmik_cli.geometry.kinematics import POSE_DIM, nearest_equivalent
-from dcmik_cli.kernels import fastkin
+from dcmik_cli.kernels import fastcell, fastkin
 from dcmik_cli.lazytorch import torch
 from dcmik_cli.limits import check_memory
 from dcmik_cli.solving.solvers import exact_start, fast_exact
@@ -502,7 +502,9 @@ def start_pool(
     pool_q[:, ~free] = base[0, ~free]
     weights = pose_weights(config.rot_weight, f64, dev, config.position_only)
     compiled = fast_exact.pool_forward(model, arm.dof) if dev.type == "cpu" else None
-    rank = fast_exact.pool_rank() if dev.type == "cpu" else None
+    # fastcell's ranking (pool_rank: pool_starts' rank, CPU tensors); without it the distance matrix and topk
+    ops = fastcell.ops() if dev.type == "cpu" else None
+    rank = None if ops is None else ops.pool_rank
     keep = (0 if given else 1) + POOL_DRAWS * config.restarts
     ranked = pool_starts(pool_q, compiled or model, z, weights, keep, rank)
     ranked[:, :, ~free] = base[:, None, ~free]
