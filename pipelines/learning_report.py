@@ -259,14 +259,23 @@ def findings(rows_by_plant: dict[str, list[dict[str, Any]]]) -> list[str]:
             if p_ and r_ and p_["errors"]["joint terms"] and r_["errors"]["joint terms"]
         ]
         out.append(f"  Planned against random poses, joint-terms median (mm) — {'; '.join(text)}.")
+    won = [
+        f"{plant} {r['design']} {r['rows']:,} ({r['errors']['joint terms']['pos_median']:.4f} → {r['errors']['residual']['pos_median']:.4f} mm)"
+        for plant, rows in rows_by_plant.items()
+        for r in rows
+        if r.get("best_epoch")
+        and r["errors"]["residual"]["pos_median"] < 0.9 * r["errors"]["joint terms"]["pos_median"]
+    ]
     out += [
-        "- **Why the residual adds nothing here.** On `all` the calibration's model is the plant's (harmonics 1-3, compliance under gravity, "
+        "- **What the residual adds.** On `all` the calibration's model is the plant's (harmonics 1-3, compliance under gravity, "
         "geometry): what it leaves falls with the poses as the noise averages out (the table above), with nothing systematic for a network. "
         "On `payload` the floor near 0.1 mm that more poses do not lower is the terms outside the calibration's model (the 4th harmonics, the "
         "2nd harmonic of a neighbour): the noise-free twin of a cell (the table after the learning curve) leaves the same error as the noisy one, so it is not the tracker's. "
-        "It is a smooth function of the seven joints that the default residual DCM (24 × 3, patience 10) does not learn from these rows: "
-        "its validation score falls too slowly to beat the prior alone row by row within its patience, and the training keeps the prior "
-        "(never worse than it on the must-show cells; the cells where an epoch was kept on 5-30 validation rows are listed above).",
+        "It is a smooth function of the seven joints. The default residual DCM (24 × 3, patience 10) starts at the zero correction (epoch 0 "
+        "is the prior's pose) and keeps an epoch only where it beats the prior row by row on the validation rows; it lowered the median "
+        f"position error by more than 10 % at {'; '.join(won) or 'no cell'}, and elsewhere its validation score fell too slowly to beat "
+        "the prior within its patience, so the training kept the prior (never worse than it on the must-show cells; the cells where an "
+        "epoch was kept on 5-30 validation rows are listed above).",
         "- **Planned poses** (`plan-poses`: D-optimal for the *geometric* parameters) beat random ones for the joint terms only at the "
         "smallest sizes of the `all` plant; from 100 poses on, and on `payload` at every size, random poses calibrate the joint terms as "
         "well or better (the numbers per size above): the plan does not weigh the transmission, compliance and payload parameters.",
