@@ -106,3 +106,26 @@ def test_an_arm_known_only_by_measurement_is_refused() -> None:
     with pytest.raises(FieldError, match=r"exact.start.*known only by measurement"):
         exact_start.check(measured, SolveConfig(method="lm", exact_start=True))
     exact_start.check(measured, SolveConfig(method="exact", exact_start=True))  # exact ignores it, as others' settings
+
+
+def test_a_measured_arms_model_is_refused_in_one_line_before_any_guidance(tmp_path, capsys) -> None:
+    """The CLI's refusal comes before the warnings a solve on the model alone would print: one line, exit 2,
+    nothing written (a model whose validation error draws the uncorrected-model warning)."""
+    from dcmik_cli.geometry.arms.measured import measured_arm
+
+    panda = urdf_arm("franka_panda/panda.urdf", "panda_hand")
+    arm = measured_arm(panda.joint_names, panda.lower, panda.upper, panda.scale, label="lab-arm")
+    torch.manual_seed(0)
+    model = PoseModel(ModelConfig(cell="dcm", blocks=4, cells=2, step_width=arm.step_width)).eval()
+    pt, targets, out = tmp_path / "lab.pt", tmp_path / "t.csv", tmp_path / "s.csv"
+    save_checkpoint(pt, model, arm, {"seed": 0}, [{"epoch": 1, "val_mse": 0.5, "val_pos_median": 0.3}])
+    targets.write_text("x,y,z\n0.3,0.1,0.5\n")
+    args = ["solve", "--model", str(pt), "--method", "lm", "--targets", str(targets), "--no-feedback"]
+    args += ["--out", str(out)]
+    code, _, err = dcmik_in_process(capsys, *args)
+    assert code == 0 and "warning" in err, err  # the guidance the refusal must not follow
+    out.unlink()
+    code, _, err = dcmik_in_process(capsys, *args, "--exact-start")
+    lines = err.strip().splitlines()
+    assert code == 2 and len(lines) == 1 and lines[0].startswith("error: --exact-start"), err
+    assert "known only by measurement" in lines[0] and not out.exists()

@@ -261,3 +261,49 @@ def test_the_keyed_kernels_draw_the_loops_restarts(method: str) -> None:
     if method == "exact":  # the plain library's keyed call: the extension's build, bit for bit
         plain = solve_plain(arm, z, config, target_keys=keys)
         assert plain is not None and np.array_equal(plain.q, kernel.q) and np.array_equal(plain.restart, kernel.restart)
+
+
+@pytest.mark.parametrize("suffix", [".pt", ".safetensors"])
+def test_a_trace_of_the_model_first_policy_is_refused_before_the_plant_moves(models, suffix, tmp_path, capsys) -> None:
+    """Model-first has no per-step trace to write: ``--trace`` is refused in one line before the plant is
+    asked for a row (the plant counts its rows in a file of its own), with either model file."""
+    count, plant = tmp_path / "rows.txt", tmp_path / "plant.py"
+    plant.write_text(
+        "import numpy as np\n"
+        f"def real(q):\n    open({str(count)!r}, 'a').write(f'{{len(q)}}\\n')\n"
+        "    return np.tile([0.1, 0.0, 0.2, 0.0, 0.0, 0.0, 1.0], (len(q), 1))\n"
+    )
+    out, trace = tmp_path / "s.parquet", tmp_path / "t.parquet"
+    args = ["solve", "--method", "lm", "--random", "2", "--position-only", "--plant", f"{plant}:real"]
+    args += ["--model", str(models["chain"][suffix == ".safetensors"]), "--out", str(out)]
+    code, _, err = dcmik_in_process(capsys, *args, "--trace", str(trace))
+    lines = err.strip().splitlines()
+    assert code == 2 and len(lines) == 1 and lines[0].startswith("error: --trace"), err
+    assert "--plant-policy per-step" in lines[0] and not out.exists() and not trace.exists()
+    assert not count.exists(), "the plant moved before the refusal"
+    code, _, err = dcmik_in_process(capsys, *args)  # the same solve without a trace moves it
+    assert code == 0 and count.read_text().strip(), err
+
+
+def test_fd_on_a_measured_arm_with_an_exported_model_measures_as_the_pt(real_panda, tmp_path, capsys) -> None:
+    """``fd`` on an arm known only by measurement runs per-step on the plant and never steps through the
+    model: the ``.safetensors`` of the arm's model is not refused for it, and answers as its ``.pt``."""
+    from dcmik_cli.geometry.arms.measured import measured_arm
+
+    panda = _panda()
+    arm = measured_arm(panda.joint_names, panda.lower, panda.upper, panda.scale, label="lab-arm")
+    torch.manual_seed(1)
+    model = PoseModel(ModelConfig(cell="dcm", blocks=4, cells=2, step_width=arm.step_width)).eval()
+    pt, st = tmp_path / "lab.pt", tmp_path / "lab.safetensors"
+    save_checkpoint(pt, model, arm, {"seed": 0}, [{"epoch": 1, "val_mse": 0.5}])
+    assert dcmik_in_process(capsys, "export", "--model", str(pt), "--out", str(st))[0] == 0
+    args = ["solve", "--method", "fd", "--random", "2", "--iterations", "20", "--plant", str(real_panda)]
+    args += ["--plant-ee-link", "panda_hand"]
+    got = []
+    for model_file in (pt, st):
+        out = tmp_path / f"{model_file.suffix[1:]}.parquet"
+        code, _, err = dcmik_in_process(capsys, *args, "--model", str(model_file), "--out", str(out))
+        assert code == 0, err
+        got.append(_solution(out))
+    (table, meta), (ref_table, ref_meta) = got
+    assert table.equals(ref_table) and meta == ref_meta and meta["plant_policy"] == "per-step"

@@ -37,7 +37,16 @@ from dcmik_cli.learning import distributed
 from dcmik_cli.learning.exported_net import ExportedNet
 from dcmik_cli.learning.loading import load_model, torch_model
 from dcmik_cli.settings import optional_positive
-from dcmik_cli.solving.solvers import SOLVERS, PoseSource, SolveConfig, SolveResult, parse_lock, solve, solve_sequence
+from dcmik_cli.solving.solvers import (
+    SOLVERS,
+    PoseSource,
+    SolveConfig,
+    SolveResult,
+    exact_start,
+    parse_lock,
+    solve,
+    solve_sequence,
+)
 from dcmik_cli.solving.solvers.model_first import (
     ModelPoses,
     model_first_sequence,
@@ -177,9 +186,18 @@ def pose_source(rig: Rig, config: SolveConfig) -> tuple[PoseSource | None, str]:
     """
     cls = SOLVERS[config.method]
     cls.check(rig.arm, rig.model)
+    exact_start.check(rig.arm, config)  # before the guidance: a refused solve says one line, no warning first
     if rig.plant is not None:
+        runs = policy(rig.arm, config, rig.plant)
+        if config.trace and runs == "model-first":  # refused before the plant moves, not after the solve
+            raise DcmikError(
+                f"{ref('trace')} records every search step on the plant; {ref('plant_policy')} model-first "
+                f"searches on the model and moves the plant once a round: trace with {ref('plant_policy')} "
+                "per-step, or drop it"
+            )
         exported = rig.model_path if isinstance(rig.model, ExportedNet) else None
-        if exported is not None and policy(rig.arm, config, rig.plant) == "per-step":
+        # a method that never steps through the model (fd on an arm known only by measurement) needs no .pt
+        if exported is not None and runs == "per-step" and cls.needs_model:
             raise DcmikError(
                 f"{ref('plant_policy')} per-step measures the plant at every step of the torch loop, which the "
                 f"exported model {exported} does not run: solve with the .pt it was exported from, or model-first"

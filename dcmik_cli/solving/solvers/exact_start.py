@@ -2,10 +2,12 @@
 own kinematics ends (docs/design.md §6.2).
 
 A learned model of an arm that also has kinematics (a URDF, a chain: the nominal arm of a real one, the
-prior of a residual) is close to them: the exact solve — the closed-form chain's damped least squares,
-compiled, from the given start with the restarts — lands within the model's error of the model's answer,
-and the learned solve then has millimetres to go instead of the whole way from a far start. The seed is
-exact's answer whether or not it met its tolerances (an unreachable pose's best try is still a start).
+data's arm of a residual trained on a URDF's poses) is close to them: the exact solve — the closed-form
+chain's damped least squares, compiled, from the given start with the restarts — lands within the model's
+error of the model's answer, and the learned solve then has millimetres to go instead of the whole way
+from a far start. The seed is exact's answer whether or not it met its tolerances (an unreachable pose's
+best try is still a start). A model of measured data (a residual's too: its prior is the model's, not the
+arm's kinematics) is refused.
 
 :func:`exact_config` is the seed's settings: every field the exact method reads as the learned solve
 has it (iterations, restarts, tolerances, damping, lock, seed), the learned methods' own fields at
