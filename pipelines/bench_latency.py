@@ -199,7 +199,8 @@ def call_profile(
 ) -> dict[str, Any]:
     """Where one ``IK.solve`` call of the latency rows goes (``kind``: ``near`` or ``random``), each stage
     alone in a tight loop over the rows' targets (CPU µs per call, median of ``reps`` rounds): the whole call;
-    the per-call path's compiled call with its buffers and result (``fast_exact.MetresSolve``); the kernel
+    the per-call path's compiled call with its buffers (``fast_exact.MetresSolve.run``, as ``IK.solve`` makes
+    it: the answer's views wait until a field other than ``q`` is read), and with its answer; the kernel
     alone (the :mod:`ctypes` call on a filled argument struct: the C solve); an empty ctypes call (the
     kernel's refusal of zero targets). Their differences are the API's checks and answer, the buffers and
     result, the C solve. Then cProfile's functions with the most own time over the same calls (the least
@@ -242,6 +243,7 @@ def call_profile(
     stages = {
         "IK.solve": whole,
         "MetresSolve call": lambda i: plan(rows[i], views[i]),
+        "MetresSolve run": lambda i: plan.run(rows[i], views[i]),  # the call without its answer (IK.solve's)
         "kernel (ctypes call, C solve)": kernel,
         "empty ctypes call": lambda i: plan._kernel(empty_ref),
     }
@@ -271,8 +273,12 @@ def profile_lines(profiles: list[dict[str, Any]]) -> list[str]:
     lines = ["| stage (CPU µs per call) | " + " | ".join(head) + " |", "|---" * (len(head) + 1) + "|"]
     parts = [
         ("whole `IK.solve`", lambda s: s["IK.solve"]),
-        ("API: checks, settings lookup, `IKSolution`", lambda s: s["IK.solve"] - s["MetresSolve call"]),
-        ("buffer, struct, `SolveResult`", lambda s: s["MetresSolve call"] - s["kernel (ctypes call, C solve)"]),
+        ("API: checks, settings lookup, `IKSolution`", lambda s: s["IK.solve"] - s["MetresSolve run"]),
+        ("buffer, struct", lambda s: s["MetresSolve run"] - s["kernel (ctypes call, C solve)"]),
+        (
+            "(the answer's views, made when a field but `q` is first read)",
+            lambda s: s["MetresSolve call"] - s["MetresSolve run"],
+        ),
         ("C solve", lambda s: s["kernel (ctypes call, C solve)"] - s["empty ctypes call"]),
         ("ctypes call", lambda s: s["empty ctypes call"]),
     ]

@@ -289,3 +289,26 @@ def test_the_answer_is_cut_as_buffers_result_cuts_it(panda: IK, rows: int) -> No
     c = rows * (7 + 11)
     np.testing.assert_array_equal(xq, v[c : c + 7 * rows].reshape(rows, 7))
     np.testing.assert_array_equal(p9, v[c + 7 * rows : lay.o_n].reshape(rows, 9))
+
+
+def test_a_field_but_q_is_made_when_first_read_and_then_all_are() -> None:
+    """The per-call path hands out ``q`` and makes the other fields (the answer's views) when one is first
+    read: every field then equals the eagerly made answer's (the same call's ``MetresSolve``), ``meta`` and
+    ``dataclasses`` see them too, and no other attribute is invented."""
+    import dataclasses
+
+    panda = IK.from_urdf("franka_panda/panda.urdf", ee_link="panda_hand")  # its one plan: the calls' settings
+    poses, starts = _near(panda, 3, 21)
+    for i, read in enumerate(("converged", "meta", "result")):
+        sol = panda.solve(poses[i], start=starts[i])
+        assert set(vars(sol)) == {"q", "_values"}  # the rest not made yet
+        q = sol.q
+        getattr(sol, read)
+        assert set(vars(sol)) == {f.name for f in dataclasses.fields(api.IKSolution)} and sol.q is q
+        plan = next(p for p in panda._plans.values() if p is not None)
+        eager = panda._solution(plan(poses[i], starts[i]), False, plan.config)
+        for name in FIELDS:
+            np.testing.assert_array_equal(getattr(sol, name), getattr(eager, name), err_msg=name)
+        assert sol.meta["solver"] == eager.meta["solver"] and dataclasses.asdict(sol)["converged"] == sol.converged
+    fresh = panda.solve(poses[0], start=starts[0])
+    assert not hasattr(fresh, "no_such_field") and set(vars(fresh)) == {"q", "_values"}

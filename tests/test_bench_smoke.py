@@ -388,7 +388,8 @@ def test_the_latency_section_prints_each_rows_settings_and_the_profile_of_one_ca
     rows.append({"arm": "ur5", "solver": "dcmik-lm", "start": "near", "settings": {"jacobian_every": 6}})
     stages = {
         "IK.solve": 20.0,
-        "MetresSolve call": 12.0,
+        "MetresSolve call": 14.5,
+        "MetresSolve run": 12.0,
         "kernel (ctypes call, C solve)": 5.0,
         "empty ctypes call": 0.5,
     }
@@ -397,7 +398,8 @@ def test_the_latency_section_prints_each_rows_settings_and_the_profile_of_one_ca
     assert "- ur5 `dcmik-exact` (near and random): method=exact, restarts=3" in text
     assert "- ur5 `dcmik-lm` (near): jacobian_every=6" in text
     assert "| whole `IK.solve` | 20.0 |" in text and "| API: checks, settings lookup, `IKSolution` | 8.0 |" in text
-    assert "| buffer, struct, `SolveResult` | 7.0 |" in text and "| C solve | 4.5 |" in text
+    assert "| buffer, struct | 7.0 |" in text and "| C solve | 4.5 |" in text
+    assert "| (the answer's views, made when a field but `q` is first read) | 2.5 |" in text
 
 
 def test_the_default_row_is_what_a_user_gets_without_asking() -> None:

@@ -32,6 +32,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import sys
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -118,11 +119,38 @@ class IKSolution:
         solution.__dict__.update(values)
         return solution
 
+    @classmethod
+    def _later(cls, q: np.ndarray, values: Callable[[], dict[str, Any]]) -> IKSolution:
+        """The solution of ``q`` whose other fields ``values()`` makes when one is first read (the per-call
+        path: a control loop that reads ``q`` alone does not pay for the others' views, 3 µs of a call)."""
+        solution = object.__new__(cls)
+        solution.__dict__.update(q=q, _values=values)
+        return solution
+
+    def _made(self) -> None:
+        """Make a :meth:`_later` solution's fields (once)."""
+        values = self.__dict__.pop("_values", None)
+        if values is not None:
+            self.__dict__.update({k: v for k, v in values().items() if k != "q"})  # q: the view already handed out
+
+    def __getattr__(self, name: str) -> Any:
+        """A field of a :meth:`_later` solution, read for the first time: every field made now."""
+        if name not in _FIELDS or "_values" not in self.__dict__:
+            raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
+        self._made()
+        return getattr(self, name)
+
+    def __getstate__(self) -> dict[str, Any]:
+        """Every field (a :meth:`_later` solution's made first): what pickling and copying take."""
+        self._made()
+        return dict(self.__dict__)
+
     @property
     def meta(self) -> dict[str, Any]:
         """The solve's self-description, as a solution file's ``dcmik`` metadata
         (:func:`~dcmik_cli.application.service.solution_metadata`: the arm, the finished settings, the units);
         built when asked, so that a control loop does not pay for it."""
+        self._made()
         return {} if self._meta is None else self._meta()
 
 
@@ -145,6 +173,9 @@ class CallablePlant(Plant):
 
         with user_code(f"plant {self.spec}"):
             return as_numbers(self.function(q), f"plant {self.spec}")
+
+
+_FIELDS = frozenset(f.name for f in dataclasses.fields(IKSolution))  # what IKSolution.__getattr__ makes
 
 
 def _poses(poses: Any) -> np.ndarray:
@@ -382,11 +413,23 @@ class IK:
             plan = self._plan(key, method, only, restarts, iterations, seed, pos_tol_m, options)
         if plan is None:
             return None
-        done = plan(p, q0)  # copied into the call's buffer: any strides
-        if done is None:
+        run = getattr(plan, "run", None)  # a MetresSolve's: its answer made when a field is first read
+        if run is None:
+            done = plan(p, q0)  # copied into the call's buffer: any strides
+            return None if done is None else self._solution(done, only, plan.config)
+        ran = run(p, q0)
+        if ran is None:
             return None
+        lay, v, t0 = ran
+        t1 = time.perf_counter()
+        return IKSolution._later(lay.q(v), lambda: self._solution(lay.answer(v, t0, t1), only, plan.config).__dict__)
+
+    def _solution(
+        self, done: tuple[SolveResult, np.ndarray, np.ndarray], only: bool, config: SolveConfig
+    ) -> IKSolution:
+        """The solution of a per-call answer ``(result, xyzquat, targets)`` of ``config``."""
         result, xyzquat, pose9 = done
-        rig, config, device = self._rig, plan.config, self.device
+        rig, device = self._rig, self.device
 
         def meta() -> dict[str, Any]:
             goal = Targets(pose=pose9, position_only=np.full(len(pose9), only), source="poses")
