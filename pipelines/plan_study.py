@@ -101,14 +101,20 @@ def _theory(chain: Any, q: np.ndarray, test_blocks: np.ndarray) -> dict[str, flo
     return {"log_det": d_optimality(blocks), "predicted_pos_var": float(v[:, :3].sum(1).mean())}
 
 
-def _i_optimal_ceiling(chain: Any, seed: int, count: int, test_blocks: np.ndarray) -> float:
-    """The linear theory's value of a greedy selection from plan-poses' default pool that minimises the
-    predicted variance itself (I-optimality on the held-out poses, the criterion the study judges by)
-    instead of the D-optimality; batched over the candidates."""
-    from dcmik_cli.calibration.planning import MIN_CANDIDATES, PlanConfig, identification_blocks, information
+def _default_pool(chain: Any, seed: int) -> np.ndarray:
+    """``(C, 6, P)``: the identification blocks of plan-poses' default pool for ``seed`` (its candidates)."""
+    from dcmik_cli.calibration.planning import MIN_CANDIDATES, PlanConfig, identification_blocks
 
     q = realarm.nominal_arm().sample_joints(MIN_CANDIDATES, np.random.default_rng(seed))
-    B = identification_blocks(chain, q, PlanConfig().calibration())
+    return identification_blocks(chain, q, PlanConfig().calibration())
+
+
+def _i_optimal_ceiling(B: np.ndarray, count: int, test_blocks: np.ndarray) -> float:
+    """The linear theory's value of a greedy selection from the pool ``B`` (:func:`_default_pool`) that
+    minimises the predicted variance itself (I-optimality on the held-out poses, the criterion the study
+    judges by) instead of the D-optimality; batched over the candidates."""
+    from dcmik_cli.calibration.planning import information
+
     target = _target(test_blocks)
     minv, taken, eye = np.eye(B.shape[-1]), np.zeros(len(B), bool), np.eye(6)
     for _ in range(count):
@@ -153,20 +159,23 @@ def i_optimal_bound(blocks: np.ndarray, target: np.ndarray, count: int, iteratio
     return {"bound": float(bound), "relaxed": phi}
 
 
-def _bounds(chain: Any, seed: int, count: int, test_blocks: np.ndarray, pools: tuple[str, ...]) -> dict[str, float]:
+def _bounds(
+    chain: Any, seed: int, count: int, test_blocks: np.ndarray, pools: tuple[str, ...], default: np.ndarray
+) -> dict[str, float]:
     """:func:`i_optimal_bound` of ``count`` poses on each pool named in ``pools``: ``"2000"`` (plan-poses'
-    default pool for ``seed``), ``"20000"`` (uniform) and ``"limits"`` (20,000 joint vectors with each joint
-    at its lower or upper limit with probability 0.35 each, else uniform, and 5,000 uniform: a pool that
-    reaches the corners of the joint space a uniform draw rarely visits)."""
-    from dcmik_cli.calibration.planning import MIN_CANDIDATES, PlanConfig, identification_blocks
+    default pool for ``seed``, its blocks ``default``: :func:`_default_pool`), ``"20000"`` (uniform) and
+    ``"limits"`` (20,000 joint vectors with each joint at its lower or upper limit with probability 0.35
+    each, else uniform, and 5,000 uniform: a pool that reaches the corners a uniform draw rarely visits)."""
+    from dcmik_cli.calibration.planning import PlanConfig, identification_blocks
 
     arm = realarm.nominal_arm()
     rng = np.random.default_rng([31, seed])
     out: dict[str, float] = {}
     for name in pools:
         if name == "2000":
-            q = arm.sample_joints(MIN_CANDIDATES, np.random.default_rng(seed))
-        elif name == "20000":
+            out[name] = i_optimal_bound(default, _target(test_blocks), count)["bound"]
+            continue
+        if name == "20000":
             q = arm.sample_joints(20_000, rng)
         else:
             lo, hi = np.asarray(arm.lower), np.asarray(arm.upper)
@@ -200,8 +209,10 @@ def run(folder: Path, seeds: list[int]) -> dict[str, Any]:
             q_test = arm.sample_joints(TEST_POSES, np.random.default_rng([1000, seed]))
             truth = np.asarray(plant.measure_metres(q_test))
             test_blocks = identification_blocks(chain, q_test, PlanConfig().calibration())
-            ceilings[seed] = _i_optimal_ceiling(chain, seed, 100, test_blocks)
-            bounds[seed] = _bounds(chain, seed, 100, test_blocks, BIG_POOLS if seed == seeds[0] else ("2000",))
+            pool = _default_pool(chain, seed)  # the greedy ceiling's and the first bound's candidates
+            ceilings[seed] = _i_optimal_ceiling(pool, 100, test_blocks)
+            pools = BIG_POOLS if seed == seeds[0] else ("2000",)
+            bounds[seed] = _bounds(chain, seed, 100, test_blocks, pools, pool)
             print(json.dumps({"seed": seed, "i_optimal_pred_var": ceilings[seed], "bounds": bounds[seed]}), flush=True)
             for d, (name, n, how) in enumerate(DESIGNS):
                 stem = name.replace(" ", "-").replace(",", "")
