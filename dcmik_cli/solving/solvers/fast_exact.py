@@ -33,6 +33,7 @@ import numpy as np
 from dcmik_cli.geometry.kinematics import full_turn_joints, nearest_equivalent, nearest_equivalent_array
 from dcmik_cli.kernels import fastkin
 from dcmik_cli.lazytorch import torch
+from dcmik_cli.solving.solvers import exact_start
 from dcmik_cli.solving.solvers.config import PAD_LIMIT, RESTART_STREAM, STALL_GAIN, STALL_REL, SolveConfig, SolveResult
 from dcmik_cli.solving.solvers.layout import Layout
 
@@ -471,18 +472,24 @@ class MetresSolve:
         return model_arrays(model, self.dof, config)
 
     @classmethod
+    def c_function(cls, name: str) -> Any:
+        """The C function ``name`` this solve calls: the extension's build (``None`` where it lacks it)."""
+        return fastkin.c_function(name)
+
+    @classmethod
     def make(
         cls, arm: Any, config: SolveConfig, base: np.ndarray, checks: tuple[float, ...], model: Any = None
     ) -> MetresSolve | None:
-        """``model``: lm's (:func:`eligible`); no metres solve of the gradient (the reference path's nine)."""
+        """``model``: lm's (:func:`eligible`); ``None`` where :meth:`c_function` lacks the call or the kernel
+        cannot run the settings: no metres solve of the gradient (the reference path's nine)."""
         if config.method not in ("exact", "lm"):
             return None
-        kernel = fastkin.c_function("dcmik_lm_solve_metres" if config.method == "lm" else "dcmik_exact_solve_metres")
+        kernel = cls.c_function("dcmik_lm_solve_metres" if config.method == "lm" else "dcmik_exact_solve_metres")
         if kernel is None or config.iterations + 1 > PAD_LIMIT:
             return None
         if config.method == "lm" and config.start_pool:  # the loop ranks the pool
             return None
-        if config.exact_start and config.method != "exact":  # two solves: percall.SeededSolve joins them
+        if exact_start.wanted(config):  # two solves: percall.SeededSolve joins them
             return None
         return cls(arm, config, base, checks, kernel, model)
 

@@ -96,21 +96,10 @@ class PlainMetresSolve(fast_exact.MetresSolve):
         return list(model.net), model.dims
 
     @classmethod
-    def make(
-        cls, arm: Any, config: SolveConfig, base: np.ndarray, checks: tuple[float, ...], model: Any = None
-    ) -> PlainMetresSolve | None:
-        """``model``: lm's, an exported one (:func:`~dcmik_cli.solving.solvers.fast_exact.plain_net`); ``None``
-        where the plain library lacks the call or the parent's ``make`` would decline."""
+    def c_function(cls, name: str) -> Any:
+        """The plain library's build of the C function ``name`` (``None`` where it lacks it): the parent's
+        ``make`` then declines, as for every setting it declines."""
         from dcmik_cli.kernels import fastkin
-        from dcmik_cli.solving.solvers.config import PAD_LIMIT
 
-        if config.method not in ("exact", "lm"):  # no metres solve of the gradient: the reference path's nine
-            return None
         lib = fastkin.plain_library()
-        name = "dcmik_lm_solve_metres" if config.method == "lm" else "dcmik_exact_solve_metres"
-        kernel = getattr(lib, name, None) if lib is not None else None
-        if kernel is None or config.iterations + 1 > PAD_LIMIT:
-            return None
-        if (config.method == "lm" and config.start_pool) or exact_start.wanted(config):  # as MetresSolve.make
-            return None
-        return cls(arm, config, base, checks, kernel, model)
+        return getattr(lib, name, None) if lib is not None else None
