@@ -111,14 +111,14 @@ def test_set(folder: Path, plant: str) -> tuple[np.ndarray, np.ndarray]:
 def errors(model: str | Path, q: np.ndarray, truth: np.ndarray) -> dict[str, float]:
     """Open loop: the pose of ``model`` (a URDF, a calibrated ``.json`` or a ``.pt``) at ``q`` against ``truth``."""
     from dcmik_cli.application.api import IK
-    from dcmik_cli.geometry.units import quat_to_matrix
+    from dcmik_cli.geometry.units import geodesic_angle, quat_to_matrix
 
     m = str(model)
     ik = IK.from_model(m) if m.endswith(".pt") else IK.from_urdf(m, ee_link=realarm.EE_LINK)
     xyz, quat = ik.fk(q)
     pos = np.linalg.norm(xyz - truth[:, :3], axis=1) * 1e3
     diff = np.linalg.norm(quat_to_matrix(quat) - quat_to_matrix(truth[:, 3:]), axis=(1, 2))
-    rot = 2e3 * np.arcsin(np.clip(diff / np.sqrt(8.0), 0.0, 1.0))
+    rot = 1e3 * geodesic_angle(diff)
     out = {}
     for name, v in (("pos", pos), ("rot", rot)):
         out[f"{name}_median"] = float(np.median(v))

@@ -76,14 +76,14 @@ def _errors(urdf: Path, q: np.ndarray, truth: np.ndarray) -> dict[str, float]:
     import torch
 
     from dcmik_cli.geometry.arms import urdf_arm
-    from dcmik_cli.geometry.units import quat_to_matrix
+    from dcmik_cli.geometry.units import geodesic_angle, quat_to_matrix
 
     arm = urdf_arm(urdf, ee_link=realarm.EE_LINK)
     with torch.no_grad():
         R, p = arm.end_effector(torch.from_numpy(q))
     pos = np.linalg.norm(p.numpy() * arm.scale - truth[:, :3], axis=1)
     diff = np.linalg.norm(R.numpy() - quat_to_matrix(truth[:, 3:]), axis=(1, 2))
-    rot = 2.0 * np.arcsin(np.clip(diff / np.sqrt(8.0), 0.0, 1.0))
+    rot = geodesic_angle(diff)
     return {
         "pos_median_mm": float(np.median(pos) * 1e3),
         "pos_p95_mm": float(np.percentile(pos, 95) * 1e3),

@@ -197,7 +197,7 @@ def judge(solutions: Path, plant: Any, target_csv: Path) -> dict[str, Any]:
     import pyarrow.csv as pacsv
     import pyarrow.parquet as pq
 
-    from dcmik_cli.geometry.units import quat_to_matrix
+    from dcmik_cli.geometry.units import geodesic_angle, quat_to_matrix
     from dcmik_cli.solving.solutions import read_solutions
 
     s = read_solutions(solutions)
@@ -206,7 +206,7 @@ def judge(solutions: Path, plant: Any, target_csv: Path) -> dict[str, Any]:
     want = np.stack([t.column(c).to_numpy() for c in ("x", "y", "z", "qx", "qy", "qz", "qw")], 1)
     pos = np.linalg.norm(got[:, :3] - want[:, :3], axis=1)
     diff = np.linalg.norm(quat_to_matrix(got[:, 3:]) - quat_to_matrix(want[:, 3:]), axis=(1, 2))
-    rot = 2.0 * np.arcsin(np.clip(diff / np.sqrt(8.0), 0.0, 1.0))
+    rot = geodesic_angle(diff)
     names = pq.read_schema(solutions).names
     queries = (
         pq.read_table(solutions, columns=["plant_queries"]).column(0).to_numpy()

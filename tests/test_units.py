@@ -463,3 +463,21 @@ def test_pybullet_reference_agrees_with_solution_metres(panda, tmp_path: Path) -
         ref = sim.poses(q)
     xyz = np.stack([csv.column(k).to_numpy() for k in "xyz"], axis=1)
     np.testing.assert_allclose(xyz, ref[:, :3] * panda.scale, atol=1e-5)
+
+
+def test_geodesic_angle_is_scipys_angle_of_the_relative_rotation() -> None:
+    """``geodesic_angle(‖R₁ − R₂‖_F)`` against scipy's magnitude of ``R₁ᵀ R₂``, from a microradian to a half turn;
+    a distance past the largest (rounding) is a half turn, NaN stays NaN."""
+    from scipy.spatial.transform import Rotation
+
+    from dcmik_cli.geometry.units import geodesic_angle
+
+    rng = np.random.default_rng(5)
+    angles = np.concatenate([[1e-6, 1e-3, np.pi - 1e-6, np.pi], rng.uniform(0, np.pi, 200)])
+    axes = rng.normal(size=(len(angles), 3))
+    R1 = Rotation.random(len(angles), random_state=6)
+    R2 = R1 * Rotation.from_rotvec(axes / np.linalg.norm(axes, axis=1, keepdims=True) * angles[:, None])
+    diff = np.linalg.norm(R1.as_matrix() - R2.as_matrix(), axis=(1, 2))
+    np.testing.assert_allclose(geodesic_angle(diff), (R1.inv() * R2).magnitude(), rtol=1e-9, atol=1e-9)
+    assert geodesic_angle(np.array([np.sqrt(8.0) * (1 + 1e-15)]))[0] == np.pi
+    assert np.isnan(geodesic_angle(np.array([np.nan]))[0])

@@ -48,7 +48,7 @@ from torch import Tensor
 
 from dcmik_cli.errors import DcmikError, name_mismatch, ref
 from dcmik_cli.geometry.kinematics import axis_angle_rotation, exp_so3, skew_vector
-from dcmik_cli.geometry.units import matrix_to_rpy
+from dcmik_cli.geometry.units import geodesic_angle, matrix_to_rpy
 from dcmik_cli.geometry.walk import FoldedChain, folded_chain, walk_chain
 from dcmik_cli.settings import at_least, integer_in, one_of, positive, setting, share, validate
 
@@ -365,9 +365,7 @@ def pose_errors_metres(
         R, p = chain.end_effector(torch.from_numpy(theta), torch.from_numpy(data.q))
     pos = np.linalg.norm(p.numpy() - data.p, axis=1)
     M = np.swapaxes(data.R, 1, 2) @ R.numpy()
-    # 2 asin(|R1 - R2|_F / sqrt 8): the geodesic angle, exact near 0 (as kinematics.pose_errors)
-    diff = np.linalg.norm(M - np.eye(3), axis=(1, 2))
-    rot = 2.0 * np.arcsin(np.clip(diff / math.sqrt(8.0), 0.0, 1.0))
+    rot = geodesic_angle(np.linalg.norm(M - np.eye(3), axis=(1, 2)))
     return pos, rot
 
 

@@ -49,6 +49,7 @@ from dcmik_cli.calibration.calibrate import (
 )
 from dcmik_cli.errors import DcmikError
 from dcmik_cli.geometry.joint_terms import GRAVITY, JointTerms, MassModel, actual_angles, mass_model
+from dcmik_cli.geometry.units import geodesic_angle
 
 GROUPS = ("compliance", "payload", "harmonic", "coupled")
 
@@ -253,7 +254,7 @@ def _row_errors(R: Tensor, p: Tensor, data: MeasuredPoses) -> tuple[np.ndarray, 
     pos = np.linalg.norm(p.numpy() - data.p, axis=1)
     M = np.swapaxes(data.R, 1, 2) @ R.numpy()
     diff = np.linalg.norm(M - np.eye(3), axis=(1, 2))
-    return pos, 2.0 * np.arcsin(np.clip(diff / math.sqrt(8.0), 0.0, 1.0))
+    return pos, geodesic_angle(diff)
 
 
 def model_errors(model: PhysicalModel, theta: np.ndarray, data: MeasuredPoses) -> tuple[np.ndarray, np.ndarray]:

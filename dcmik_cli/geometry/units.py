@@ -226,6 +226,13 @@ def axes_to_rotation(pose: Any) -> np.ndarray:
     return np.stack([x, y, z], axis=-1)
 
 
+def geodesic_angle(frobenius: Any) -> np.ndarray:
+    """The angle (radians) between two rotations from ``‖R₁ − R₂‖_F`` (any shape): ``2 asin(‖·‖ / √8)``, which
+    unlike acos of the trace is exact near 0 (as :func:`dcmik_cli.geometry.kinematics.pose_errors`); NaN stays NaN."""
+    with np.errstate(invalid="ignore"):
+        return 2.0 * np.arcsin(np.minimum(np.asarray(frobenius) / math.sqrt(8.0), 1.0))
+
+
 def _scale(arm: Any) -> float:
     return float(getattr(arm, "scale", arm))
 

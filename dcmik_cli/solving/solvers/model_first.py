@@ -51,7 +51,7 @@ import numpy as np
 from dcmik_cli import lazytorch
 from dcmik_cli.errors import DcmikError, ref
 from dcmik_cli.geometry.arms import Arm
-from dcmik_cli.geometry.units import axes_to_rotation, matrix_to_quat, quat_to_matrix, rotation_to_axes
+from dcmik_cli.geometry.units import axes_to_rotation, geodesic_angle, matrix_to_quat, quat_to_matrix, rotation_to_axes
 from dcmik_cli.lazytorch import torch
 from dcmik_cli.solving.solvers.base import PoseSource
 from dcmik_cli.solving.solvers.config import SolveConfig, SolveResult
@@ -180,8 +180,7 @@ def pose_errors(pose: np.ndarray, target: np.ndarray, target_rotation: np.ndarra
     """:func:`~dcmik_cli.geometry.kinematics.pose_errors` on numpy ``(R, 9)`` poses (NaN where a pose is none)."""
     pos = np.linalg.norm(pose[:, :3] - target[:, :3], axis=1)
     diff = np.linalg.norm((axes_to_rotation(pose) - target_rotation).reshape(len(pose), 9), axis=1)
-    with np.errstate(invalid="ignore"):
-        return pos, 2.0 * np.arcsin(np.minimum(diff / math.sqrt(8.0), 1.0))
+    return pos, geodesic_angle(diff)
 
 
 def _rotvec(R: np.ndarray) -> np.ndarray:
