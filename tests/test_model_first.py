@@ -120,21 +120,21 @@ def test_reaim_adds_the_position_error_and_composes_the_orientation_on_so3() -> 
     rng = np.random.default_rng(0)
     n = 5
 
-    def pose(R: np.ndarray, p: np.ndarray) -> torch.Tensor:
-        return torch.as_tensor(np.concatenate([p, R[:, :, 2], R[:, :, 0]], 1))
+    def pose(R: np.ndarray, p: np.ndarray) -> np.ndarray:
+        return np.concatenate([p, R[:, :, 2], R[:, :, 0]], 1)
 
     Rz, Ry = Rotation.random(n, random_state=1).as_matrix(), Rotation.random(n, random_state=2).as_matrix()
     E = Rotation.from_rotvec(rng.normal(0, 0.05, (n, 3))).as_matrix()  # the plant = E ∘ model, a world-frame error
     pz, py, d = rng.normal(size=(n, 3)), rng.normal(size=(n, 3)), rng.normal(0, 0.01, (n, 3))
     z, y, u = pose(Rz, pz), pose(Ry, py), pose(E @ Ry, py + d)
-    full = reaim(z, u, y, y, torch.ones(n))
+    full = torch.from_numpy(reaim(z, u, y, y, np.ones(n)))
     assert np.allclose(full[:, :3].numpy(), pz - d, atol=1e-12)
     # the plant's orientation at the new aim, the error carried over, is the target's
     assert np.allclose(E @ pose_to_rotation(full).numpy(), Rz, atol=1e-9)
-    half = reaim(z, u, y, y, torch.full((n,), 0.5))
+    half = torch.from_numpy(reaim(z, u, y, y, np.full(n, 0.5)))
     assert np.allclose(half[:, :3].numpy(), (py + pz - d) / 2, atol=1e-12)
-    _, whole_angle = pose_errors(full, y)
-    _, half_angle = pose_errors(half, y)
+    _, whole_angle = pose_errors(full, torch.from_numpy(y))
+    _, half_angle = pose_errors(half, torch.from_numpy(y))
     assert np.allclose(half_angle.numpy(), whole_angle.numpy() / 2, atol=1e-9)  # half the geodesic
 
 

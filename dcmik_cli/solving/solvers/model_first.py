@@ -211,13 +211,13 @@ def _rotations(R: np.ndarray) -> np.ndarray:
     return finite & (off < 1e-6) & (np.linalg.det(safe) > 0)
 
 
-def reaim(z: Any, u: Any, y: Any, best_aim: Any, gain: Any, position_only: bool = False) -> Any:
+def reaim(
+    z: np.ndarray, u: np.ndarray, y: np.ndarray, best_aim: np.ndarray, gain: np.ndarray, position_only: bool = False
+) -> np.ndarray:
     """The next aims ``(R, 9)``: ``z − d`` for the model's error ``d = u − y`` at the best move (plant ``u``,
     model ``y``), taken by the fraction ``gain (R,)`` from ``best_aim`` (the aim of that move); the
     orientation composed on SO(3) (``R_y R_uᵀ R_z``, a fraction of the geodesic from the best aim's;
-    ``position_only``: the target's own axes). Numpy arrays in and out (CPU tensors: a tensor out)."""
-    tensors = lazytorch.loaded() and isinstance(z, torch.Tensor)
-    z, u, y, best_aim, gain = (np.asarray(a, dtype=np.float64) for a in (z, u, y, best_aim, gain))
+    ``position_only``: the target's own axes). Float64 numpy arrays."""
     g = gain[:, None]
     position = best_aim[:, :3] + g * ((z[:, :3] - (u[:, :3] - y[:, :3])) - best_aim[:, :3])
     if position_only:
@@ -232,7 +232,7 @@ def reaim(z: Any, u: Any, y: Any, best_aim: Any, gain: Any, position_only: bool 
         Ra = np.where(_rotations(Ra)[:, None, None], Ra, Rz)
         step = _rotvec(np.swapaxes(Ra, 1, 2) @ full) * gain[:, None]
         out = np.concatenate([position, rotation_to_axes(Ra @ _rotation(step))], axis=1)
-    return torch.from_numpy(out) if tensors else out
+    return out
 
 
 class _Best:
