@@ -23,6 +23,8 @@ from __future__ import annotations
 import dataclasses
 import functools
 import time
+from collections.abc import Callable
+from typing import Any
 
 from dcmik_cli.errors import FieldError
 from dcmik_cli.solving.solvers.config import SolveConfig, SolveResult
@@ -70,3 +72,18 @@ def learned_config(config: SolveConfig) -> SolveConfig:
 def joined(seed: SolveResult, result: SolveResult, t0: float) -> SolveResult:
     """The learned ``result`` with the seed's iterations added and the seconds since ``t0``."""
     return dataclasses.replace(result, iterations=seed.iterations + result.iterations, seconds=time.perf_counter() - t0)
+
+
+def seeded(solve: Callable[..., SolveResult | None], t0: float, *args: Any) -> SolveResult | None:
+    """The two solves through a front door's ``solve`` (the loop's :func:`~dcmik_cli.solving.solvers.loop.solve`,
+    the plain library's ``solve_plain``: one signature), ``args`` its arguments from the arm on (``arm, targets,
+    config, model, start, device, on_iteration, pose_source, first_target, target_keys``): the exact solve
+    on the arm's kinematics (no model, progress or pose source), then the learned one from its answer;
+    ``None`` where either answers ``None`` (the plain library declined). ``t0``: the call's start."""
+    arm, targets, config, model, start, device, on_iteration, pose_source, first_target, keys = args
+    seed = solve(arm, targets, exact_config(config), None, start, device, None, None, first_target, keys)
+    if seed is None:
+        return None
+    learned = learned_config(config)
+    result = solve(arm, targets, learned, model, seed.q, device, on_iteration, pose_source, first_target, keys)
+    return None if result is None else joined(seed, result, t0)

@@ -33,7 +33,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, fields, replace
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, cast
 
 import numpy as np
 
@@ -229,11 +229,8 @@ def solve(
     dev = torch.device(device)
     check_request(arm, config, model, pose_source)
     if exact_start.wanted(config):  # the exact solve on the arm's kinematics first, the learned one from its answer
-        first = exact_start.exact_config(config)
-        seed = solve(arm, targets, first, None, start, dev, None, None, first_target, target_keys)
-        learned = exact_start.learned_config(config)
-        result = solve(arm, targets, learned, model, seed.q, dev, on_iteration, pose_source, first_target, target_keys)
-        return exact_start.joined(seed, result, t0)
+        args = (arm, targets, config, model, start, dev, on_iteration, pose_source, first_target, target_keys)
+        return cast(SolveResult, exact_start.seeded(solve, t0, *args))  # the loop answers every solve
     z = as_batch(targets, POSE_DIM, None, "targets").to(dev)
     N, T = z.shape[0], config.iterations
     check_memory(solve_bytes(arm, N * (config.restarts + 1), config, model), solve_size(N, config), dev)

@@ -62,15 +62,8 @@ def solve_plain(
     t0 = time.perf_counter()
     check_request(arm, config, model, pose_source)
     if exact_start.wanted(config):  # as the loop: this library's exact solve first, the learned one from its answer
-        first = exact_start.exact_config(config)
-        seed = solve_plain(arm, targets, first, None, start, device, None, None, first_target, target_keys)
-        if seed is None:
-            return None
-        learned = exact_start.learned_config(config)
-        result = solve_plain(
-            arm, targets, learned, model, seed.q, device, on_iteration, pose_source, first_target, target_keys
-        )
-        return None if result is None else exact_start.joined(seed, result, t0)
+        args = (arm, targets, config, model, start, device, on_iteration, pose_source, first_target, target_keys)
+        return exact_start.seeded(solve_plain, t0, *args)
     z = np.ascontiguousarray(as_rows(targets, 9, None, "targets"))
     N = len(z)
     check_memory(solve_bytes(arm, N * (config.restarts + 1), config, model), solve_size(N, config), "cpu")
